@@ -1,0 +1,140 @@
+//! The two kinds of error the core reports. Both name the offending value.
+
+use core::fmt;
+
+/// A model or compensator parameter that cannot be used. Raised once, at construction;
+/// nothing on a per-sample path returns it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ParameterError {
+    /// A parameter is NaN or infinite.
+    NotFinite { name: &'static str, value: f64 },
+    /// A parameter is outside its valid range; `expected` says the range.
+    OutOfRange {
+        name: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    /// `dp ≤ sup dh/dU`: the output does not rise with the voltage everywhere, so
+    /// `dp·U − h(U) = yr` may have several solutions and the model cannot serve as a compensator.
+    NotInvertible { dp: f64, bound: f64 },
+    /// The voltage limits are not an interval.
+    Limits { u_min: f64, u_max: f64 },
+}
+
+impl fmt::Display for ParameterError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NotFinite { name, value } => write!(f, "{name} must be finite, got {value}"),
+            Self::OutOfRange {
+                name,
+                value,
+                expected,
+            } => write!(f, "{name} must be {expected}, got {value}"),
+            Self::NotInvertible { dp, bound } => write!(
+                f,
+                "model is not invertible: dp = {dp} µm/V must exceed sup dh/dU = {bound} µm/V \
+                 (the largest hysteresis slope over the reachable states), otherwise the \
+                 displacement does not rise with the voltage and the compensator has no unique solution"
+            ),
+            Self::Limits { u_min, u_max } => write!(
+                f,
+                "voltage limits must satisfy u_min < u_max (neither NaN), got u_min = {u_min} V, u_max = {u_max} V"
+            ),
+        }
+    }
+}
+
+impl core::error::Error for ParameterError {}
+
+/// A batch of samples that cannot be processed. Nothing is changed when it is returned.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InputError {
+    /// Sample `index` of `name` is NaN or infinite.
+    NonFinite {
+        name: &'static str,
+        index: usize,
+        value: f64,
+    },
+    /// Two series that must pair up have different lengths.
+    LengthMismatch {
+        left: &'static str,
+        left_len: usize,
+        right: &'static str,
+        right_len: usize,
+    },
+    /// A series is too short for the computation.
+    TooShort {
+        name: &'static str,
+        len: usize,
+        needed: usize,
+        why: &'static str,
+    },
+    /// A scalar argument is out of range.
+    OutOfRange {
+        name: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+}
+
+impl fmt::Display for InputError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NonFinite { name, index, value } => {
+                write!(f, "{name}[{index}] is {value}; every sample must be finite")
+            }
+            Self::LengthMismatch {
+                left,
+                left_len,
+                right,
+                right_len,
+            } => write!(
+                f,
+                "{left} and {right} must have the same length, got {left_len} and {right_len}"
+            ),
+            Self::TooShort {
+                name,
+                len,
+                needed,
+                why,
+            } => write!(f, "{name} has {len} samples, needs at least {needed}: {why}"),
+            Self::OutOfRange {
+                name,
+                value,
+                expected,
+            } => write!(f, "{name} must be {expected}, got {value}"),
+        }
+    }
+}
+
+impl core::error::Error for InputError {}
+
+/// First non-finite sample of `xs`, as an [`InputError`] naming the series.
+pub(crate) fn check_finite(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
+    match xs.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(InputError::NonFinite {
+            name,
+            index,
+            value: xs[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+pub(crate) fn check_same_len(
+    left: &'static str,
+    a: &[f64],
+    right: &'static str,
+    b: &[f64],
+) -> Result<(), InputError> {
+    if a.len() == b.len() {
+        Ok(())
+    } else {
+        Err(InputError::LengthMismatch {
+            left,
+            left_len: a.len(),
+            right,
+            right_len: b.len(),
+        })
+    }
+}

@@ -1,0 +1,23 @@
+//! # piezolin-core
+//!
+//! Open-loop hysteresis compensation for piezoelectric actuators: the rate-independent
+//! Bouc-Wen model ([`BoucWen`]), the inverse multiplicative compensator ([`Compensator`]) that
+//! uses the identified direct model as its own inverse, and the metrics that judge it.
+//!
+//! Units throughout: voltage in V, displacement in µm, `dp` and `A` in µm/V.
+//!
+//! Builds without `std` (`--no-default-features`, using `libm`); needs `alloc`.
+#![cfg_attr(not(feature = "std"), no_std)]
+
+extern crate alloc;
+
+pub mod boucwen;
+pub mod compensator;
+pub mod error;
+mod math;
+pub mod metrics;
+
+pub use boucwen::{BoucWen, BoucWenParams};
+pub use compensator::{Compensator, StepFlags};
+pub use error::{InputError, ParameterError};
+pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};

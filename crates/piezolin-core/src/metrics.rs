@@ -1,0 +1,229 @@
+//! Tracking and hysteresis metrics (DESIGN.md §2), one definition used everywhere.
+
+use alloc::vec;
+
+use crate::error::{check_finite, check_same_len, InputError};
+use crate::math;
+
+/// What the loop width is divided by in [`hysteresis_percent`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Normalization {
+    /// The output's peak absolute value (the paper's definition, the default).
+    #[default]
+    Peak,
+    /// The output's span, `max − min`.
+    Span,
+}
+
+/// Number of input levels at which the loop's vertical width is measured.
+const LEVELS: usize = 2001;
+
+/// Hysteresis in percent: the largest vertical width of the `(x, y)` loop, divided by the
+/// output's peak absolute value (or its span), × 100.
+///
+/// Pass whole steady periods. The width is measured at [`LEVELS`] evenly spaced input levels
+/// across the input's range: at each level, the spread of `y` over every crossing of the
+/// polyline through the samples.
+pub fn hysteresis_percent(x: &[f64], y: &[f64], norm: Normalization) -> Result<f64, InputError> {
+    check_same_len("x", x, "y", y)?;
+    check_finite("x", x)?;
+    check_finite("y", y)?;
+    if x.len() < 3 {
+        return Err(InputError::TooShort {
+            name: "x",
+            len: x.len(),
+            needed: 3,
+            why: "a loop needs a rising and a falling branch",
+        });
+    }
+    let (xmin, xmax) = min_max(x);
+    let (ymin_all, ymax_all) = min_max(y);
+    let denom = match norm {
+        Normalization::Peak => ymax_all.abs().max(ymin_all.abs()),
+        Normalization::Span => ymax_all - ymin_all,
+    };
+    if xmax <= xmin || denom == 0.0 {
+        return Ok(0.0);
+    }
+    let step = (xmax - xmin) / (LEVELS - 1) as f64;
+    let mut lo = vec![f64::INFINITY; LEVELS];
+    let mut hi = vec![f64::NEG_INFINITY; LEVELS];
+    for i in 0..x.len() - 1 {
+        let (x0, x1, y0, y1) = (x[i], x[i + 1], y[i], y[i + 1]);
+        if x0 == x1 {
+            continue;
+        }
+        let (a, b) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
+        let first = math::ceil((a - xmin) / step) as usize;
+        let last = (math::floor((b - xmin) / step) as usize).min(LEVELS - 1);
+        for j in first..=last {
+            let level = xmin + j as f64 * step;
+            let t = (level - x0) / (x1 - x0);
+            let yy = y0 + t * (y1 - y0);
+            lo[j] = lo[j].min(yy);
+            hi[j] = hi[j].max(yy);
+        }
+    }
+    let width = lo
+        .iter()
+        .zip(&hi)
+        .filter(|(l, h)| h >= l)
+        .map(|(l, h)| h - l)
+        .fold(0.0, f64::max);
+    Ok(100.0 * width / denom)
+}
+
+/// The complex amplitude of `x`'s component at `f_hz`, by DFT over the largest whole number
+/// of periods at the end of `x`: `(re, im)`, scaled so `|·|` is the sine's amplitude.
+fn fundamental(name: &'static str, x: &[f64], fs_hz: f64, f_hz: f64) -> Result<(f64, f64), InputError> {
+    check_finite(name, x)?;
+    if !(fs_hz.is_finite() && fs_hz > 0.0) {
+        return Err(InputError::OutOfRange { name: "fs", value: fs_hz, expected: "finite and > 0 Hz" });
+    }
+    if !(f_hz.is_finite() && f_hz > 0.0 && f_hz < fs_hz / 2.0) {
+        return Err(InputError::OutOfRange {
+            name: "f",
+            value: f_hz,
+            expected: "finite, > 0 Hz and below fs/2",
+        });
+    }
+    let per_period = fs_hz / f_hz;
+    let periods = math::floor(x.len() as f64 / per_period);
+    if periods < 1.0 {
+        return Err(InputError::TooShort {
+            name,
+            len: x.len(),
+            needed: math::ceil(per_period) as usize,
+            why: "the DFT needs at least one whole period of the fundamental",
+        });
+    }
+    let m = (math::round(periods * per_period) as usize).min(x.len());
+    let start = x.len() - m;
+    let w = core::f64::consts::TAU * f_hz / fs_hz;
+    let (mut re, mut im) = (0.0, 0.0);
+    for (k, &v) in x[start..].iter().enumerate() {
+        let (s, c) = math::sin_cos(w * k as f64);
+        re += v * c;
+        im -= v * s;
+    }
+    let scale = 2.0 / m as f64;
+    Ok((re * scale, im * scale))
+}
+
+/// Phase lag [degrees] of `output` behind `reference` at `f_hz`: the phase of the reference's
+/// fundamental minus the output's, by DFT over whole steady periods, wrapped to (−180, 180].
+pub fn phase_lag_deg(reference: &[f64], output: &[f64], fs_hz: f64, f_hz: f64) -> Result<f64, InputError> {
+    check_same_len("reference", reference, "output", output)?;
+    let (rr, ri) = fundamental("reference", reference, fs_hz, f_hz)?;
+    let (or, oi) = fundamental("output", output, fs_hz, f_hz)?;
+    // arg(R) − arg(O) = arg(R · conj(O)).
+    let re = rr * or + ri * oi;
+    let im = ri * or - rr * oi;
+    Ok(math::atan2(im, re).to_degrees())
+}
+
+/// Gain at `f_hz`: the output fundamental's amplitude over the reference's.
+pub fn gain(reference: &[f64], output: &[f64], fs_hz: f64, f_hz: f64) -> Result<f64, InputError> {
+    check_same_len("reference", reference, "output", output)?;
+    let (rr, ri) = fundamental("reference", reference, fs_hz, f_hz)?;
+    let (or, oi) = fundamental("output", output, fs_hz, f_hz)?;
+    let r = math::sqrt(rr * rr + ri * ri);
+    if r == 0.0 {
+        return Err(InputError::OutOfRange {
+            name: "reference",
+            value: 0.0,
+            expected: "a non-zero component at f (its fundamental amplitude is 0)",
+        });
+    }
+    Ok(math::sqrt(or * or + oi * oi) / r)
+}
+
+/// Tracking error of `output` against `reference` (same unit, e.g. µm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingError {
+    /// RMS of `output − reference`.
+    pub rms: f64,
+    /// Largest `|output − reference|`.
+    pub max: f64,
+    /// `rms / std(reference)`; infinite when the reference is constant and the error is not 0.
+    pub nrmse: f64,
+}
+
+/// RMS, max and normalized RMS of `output − reference`.
+pub fn tracking_error(reference: &[f64], output: &[f64]) -> Result<TrackingError, InputError> {
+    check_same_len("reference", reference, "output", output)?;
+    check_finite("reference", reference)?;
+    check_finite("output", output)?;
+    if reference.is_empty() {
+        return Err(InputError::TooShort { name: "reference", len: 0, needed: 1, why: "an error needs samples" });
+    }
+    let n = reference.len() as f64;
+    let (mut sq, mut max) = (0.0, 0.0f64);
+    for (r, o) in reference.iter().zip(output) {
+        let e = o - r;
+        sq += e * e;
+        max = max.max(e.abs());
+    }
+    let rms = math::sqrt(sq / n);
+    let mean = reference.iter().sum::<f64>() / n;
+    let var = reference.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n;
+    let std = math::sqrt(var);
+    let nrmse = if rms == 0.0 { 0.0 } else { rms / std };
+    Ok(TrackingError { rms, max, nrmse })
+}
+
+fn min_max(x: &[f64]) -> (f64, f64) {
+    x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alloc::vec::Vec;
+    use core::f64::consts::TAU;
+
+    fn wave(n: usize, fs: f64, f: f64, amp: f64, phase: f64) -> Vec<f64> {
+        (0..n).map(|k| amp * math::sin(TAU * f * k as f64 / fs + phase)).collect()
+    }
+
+    #[test]
+    fn phase_and_gain_of_known_sines() {
+        let r = wave(1000, 1000.0, 2.0, 3.0, 0.0);
+        let o = wave(1000, 1000.0, 2.0, 1.5, -0.3);
+        assert!((phase_lag_deg(&r, &o, 1000.0, 2.0).unwrap() - 0.3f64.to_degrees()).abs() < 1e-9);
+        assert!((gain(&r, &o, 1000.0, 2.0).unwrap() - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ellipse_hysteresis_is_its_width() {
+        // y = sin(t − φ) against x = sin t: vertical width at x = 0 is 2·sin φ, peak 1.
+        let phi = 0.4f64;
+        let x = wave(4000, 4000.0, 1.0, 1.0, 0.0);
+        let y = wave(4000, 4000.0, 1.0, 1.0, -phi);
+        let hp = hysteresis_percent(&x, &y, Normalization::Peak).unwrap();
+        assert!((hp - 200.0 * math::sin(phi)).abs() < 0.1, "{hp}");
+        let hs = hysteresis_percent(&x, &y, Normalization::Span).unwrap();
+        assert!((hs - 100.0 * math::sin(phi)).abs() < 0.1, "{hs}");
+        // A single-valued curve has none.
+        assert!(hysteresis_percent(&x, &x, Normalization::Peak).unwrap() < 1e-9);
+    }
+
+    #[test]
+    fn errors_name_the_problem() {
+        let e = hysteresis_percent(&[0.0, 1.0, f64::NAN], &[0.0; 3], Normalization::Peak).unwrap_err();
+        assert!(matches!(e, InputError::NonFinite { name: "x", index: 2, .. }), "{e:?}");
+        assert!(matches!(gain(&[0.0; 10], &[0.0; 10], 10.0, 0.5), Err(InputError::TooShort { .. })));
+        assert!(matches!(phase_lag_deg(&[0.0; 10], &[0.0; 9], 10.0, 1.0), Err(InputError::LengthMismatch { .. })));
+        assert!(matches!(gain(&[0.0; 10], &[0.0; 10], 10.0, 6.0), Err(InputError::OutOfRange { name: "f", .. })));
+    }
+
+    #[test]
+    fn tracking_error_values() {
+        let r = [1.0, -1.0, 1.0, -1.0];
+        let o = [1.5, -1.0, 1.0, -1.5];
+        let t = tracking_error(&r, &o).unwrap();
+        assert!((t.rms - math::sqrt(0.5 / 4.0)).abs() < 1e-15);
+        assert_eq!(t.max, 0.5);
+        assert!((t.nrmse - t.rms).abs() < 1e-15);
+    }
+}
