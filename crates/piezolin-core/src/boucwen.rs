@@ -294,6 +294,7 @@ fn exact_n1(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
 
 /// General-`n` update: Dormand–Prince 5(4) in `v = |ΔU|` on
 /// `dh/dv = s·A − B·h·|h|^(n−1) − s·Γ·|h|^n`, with relative tolerance 1e-12.
+#[inline(never)]
 fn integrate(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
     const RTOL: f64 = 1e-12;
     const MAX_STEPS: usize = 100_000;

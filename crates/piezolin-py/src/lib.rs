@@ -6,7 +6,7 @@
 // Doc comments here become Python docstrings (no Markdown), and pyo3 hands arguments by value.
 #![allow(clippy::doc_markdown, clippy::needless_pass_by_value)]
 
-use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1};
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyUntypedArrayMethods};
 use piezolin_core as core;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -33,17 +33,22 @@ fn input_err(e: &core::InputError) -> PyErr {
     InputError::new_err(e.to_string())
 }
 
-/// Any 1-D array-like of numbers (lists, float32, non-contiguous views) as owned `f64`s.
-/// Copying lets batch work run with the GIL released while Python code may touch the array.
-fn samples(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
+/// Any 1-D array-like of numbers (lists, float32, non-contiguous views) as a contiguous
+/// float64 array: the array itself when it already is one, otherwise a converted copy.
+///
+/// Batch calls read it with the GIL released; like numpy's own functions, they expect no other
+/// thread to write to the array during the call.
+fn samples<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<PyReadonlyArray1<'py, f64>> {
     if let Ok(arr) = obj.cast::<PyArray1<f64>>() {
-        return Ok(arr.readonly().as_array().to_vec());
+        if arr.is_contiguous() {
+            return Ok(arr.readonly());
+        }
     }
     let py = obj.py();
     let kwargs = PyDict::new(py);
     kwargs.set_item("dtype", "float64")?;
-    let converted = py
-        .import("numpy")?
+    let np = py.import("numpy")?;
+    let converted = np
         .call_method("asarray", (obj,), Some(&kwargs))
         .map_err(|e| InputError::new_err(format!("{name} must be a 1-D array of numbers: {e}")))?;
     let shape: Vec<usize> = converted.getattr("shape")?.extract()?;
@@ -52,8 +57,22 @@ fn samples(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
             "{name} must be 1-D, got an array of shape {shape:?}"
         )));
     }
-    let arr: PyReadonlyArray1<'_, f64> = converted.extract()?;
-    Ok(arr.as_array().to_vec())
+    Ok(np.call_method1("ascontiguousarray", (converted,))?.extract()?)
+}
+
+/// A new float64 array of `n` samples, filled by `fill` with the GIL released.
+fn batch<'py>(
+    py: Python<'py>,
+    n: usize,
+    fill: impl FnOnce(&mut [f64]) + Send,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let out = PyArray1::<f64>::zeros(py, n, false);
+    {
+        let mut rw = out.readwrite();
+        let slice = rw.as_slice_mut()?;
+        py.detach(|| fill(slice));
+    }
+    Ok(out)
 }
 
 fn first_non_finite(name: &str, xs: &[f64]) -> PyResult<()> {
@@ -154,14 +173,10 @@ impl PyBoucWen {
     /// displacements [µm] as float64. Nothing changes if a sample is not finite.
     fn simulate<'py>(&mut self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let u = samples(u, "u")?;
-        first_non_finite("u", &u)?;
+        let u = u.as_slice()?;
+        first_non_finite("u", u)?;
         let model = &mut self.inner;
-        let y = py.detach(|| {
-            let mut y = vec![0.0; u.len()];
-            model.simulate_into(&u, &mut y);
-            y
-        });
-        Ok(PyArray1::from_vec(py, y))
+        batch(py, u.len(), |y| model.simulate_into(u, y))
     }
 
     /// Back to rest (U = 0, h = 0).
@@ -240,14 +255,10 @@ impl PyCompensator {
     /// naming the first non-finite sample, and then changes nothing.
     fn compensate<'py>(&mut self, py: Python<'py>, yr: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let yr = samples(yr, "yr")?;
-        first_non_finite("yr", &yr)?;
+        let yr = yr.as_slice()?;
+        first_non_finite("yr", yr)?;
         let comp = &mut self.inner;
-        let u = py.detach(|| {
-            let mut u = vec![0.0; yr.len()];
-            comp.compensate_into(&yr, &mut u);
-            u
-        });
-        Ok(PyArray1::from_vec(py, u))
+        batch(py, yr.len(), |u| comp.compensate_into(yr, u))
     }
 
     /// Back to rest, counters cleared.
@@ -308,8 +319,9 @@ impl PyCompensator {
 #[pyo3(signature = (x, y, *, span = false))]
 fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>, span: bool) -> PyResult<f64> {
     let (x, y) = (samples(x, "x")?, samples(y, "y")?);
+    let (x, y) = (x.as_slice()?, y.as_slice()?);
     let norm = if span { core::Normalization::Span } else { core::Normalization::Peak };
-    py.detach(|| core::hysteresis_percent(&x, &y, norm)).map_err(|e| input_err(&e))
+    py.detach(|| core::hysteresis_percent(x, y, norm)).map_err(|e| input_err(&e))
 }
 
 /// Phase of the reference's fundamental at `f` [Hz] minus the output's, in degrees, by DFT
@@ -317,21 +329,24 @@ fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>
 #[pyfunction]
 fn phase_lag_deg(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
-    py.detach(|| core::phase_lag_deg(&r, &o, fs, f)).map_err(|e| input_err(&e))
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    py.detach(|| core::phase_lag_deg(r, o, fs, f)).map_err(|e| input_err(&e))
 }
 
 /// Output fundamental amplitude over the reference's at `f` [Hz], sampled at `fs` [Hz].
 #[pyfunction]
 fn gain(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
-    py.detach(|| core::gain(&r, &o, fs, f)).map_err(|e| input_err(&e))
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    py.detach(|| core::gain(r, o, fs, f)).map_err(|e| input_err(&e))
 }
 
 /// Tracking error of `output` against `reference`: (rms, max, nrmse), same unit as the inputs.
 #[pyfunction]
 fn tracking_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<(f64, f64, f64)> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
-    let t = py.detach(|| core::tracking_error(&r, &o)).map_err(|e| input_err(&e))?;
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    let t = py.detach(|| core::tracking_error(r, o)).map_err(|e| input_err(&e))?;
     Ok((t.rms, t.max, t.nrmse))
 }
 

@@ -1,0 +1,48 @@
+"""The ``piezolin`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from piezolin import demo
+
+    report = demo.run_offline(
+        out_dir=Path(args.out), frequency_hz=args.frequency, rate_hz=args.rate, periods=args.periods
+    )
+    print(demo.format_report(report))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    d = sub.add_parser(
+        "demo",
+        help="the paper's experiment: 80 µm sine, uncompensated vs compensated, with loop plots",
+    )
+    d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
+    d.add_argument("--frequency", type=float, default=0.1, help="reference frequency in Hz (default: 0.1)")
+    d.add_argument("--rate", type=float, default=1000.0, help="sample rate in Hz (default: 1000)")
+    d.add_argument("--periods", type=int, default=3, help="periods to run; metrics use the last (default: 3)")
+    d.set_defaults(func=_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ValueError as e:  # ParameterError, InputError and argument checks
+        print(f"piezolin {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
