@@ -61,11 +61,11 @@ fn samples<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<PyReadonlyArray
 }
 
 /// A new float64 array of `n` samples, filled by `fill` with the GIL released.
-fn batch<'py>(
-    py: Python<'py>,
+fn batch(
+    py: Python<'_>,
     n: usize,
     fill: impl FnOnce(&mut [f64]) + Send,
-) -> PyResult<Bound<'py, PyArray1<f64>>> {
+) -> PyResult<Bound<'_, PyArray1<f64>>> {
     let out = PyArray1::<f64>::zeros(py, n, false);
     {
         let mut rw = out.readwrite();
