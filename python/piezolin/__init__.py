@@ -8,6 +8,7 @@ The static Bouc-Wen model (``BoucWen``) and the inverse multiplicative compensat
 from piezolin._native import (
     BoucWen,
     Compensator,
+    IdentificationError,
     InputError,
     ParameterError,
     __version__,
@@ -17,15 +18,21 @@ from piezolin._native import (
     rms_error,
     tracking_error,
 )
+from piezolin.identification import Fit, identify, load_model, load_record
 
 __all__ = [
     "BoucWen",
     "Compensator",
+    "Fit",
+    "IdentificationError",
     "InputError",
     "ParameterError",
     "__version__",
     "gain",
     "hysteresis_percent",
+    "identify",
+    "load_model",
+    "load_record",
     "phase_lag_deg",
     "rms_error",
     "tracking_error",

@@ -1,5 +1,6 @@
 """Type stubs for the Rust extension ``piezolin._native`` (kept by hand, checked by stubtest)."""
 
+from collections.abc import Mapping
 from typing import Any, TypeAlias, final
 
 import numpy as np
@@ -8,10 +9,12 @@ import numpy.typing as npt
 __all__ = [
     "BoucWen",
     "Compensator",
+    "IdentificationError",
     "InputError",
     "ParameterError",
     "gain",
     "hysteresis_percent",
+    "identify_raw",
     "phase_lag_deg",
     "rms_error",
     "tracking_error",
@@ -24,6 +27,9 @@ _FloatArray: TypeAlias = npt.NDArray[np.float64]
 
 class ParameterError(ValueError):
     """A model, compensator or configuration parameter is invalid; the message names it."""
+
+class IdentificationError(RuntimeError):
+    """Identification did not converge; the message gives the iteration count."""
 
 class InputError(ValueError):
     """Input samples cannot be processed; the message names the first bad one."""
@@ -49,6 +55,9 @@ class BoucWen:
     def u(self) -> float: ...
     @property
     def y(self) -> float: ...
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BoucWen: ...
+    def to_dict(self) -> dict[str, float]: ...
     def params(self) -> dict[str, float]: ...
     def step(self, u: float) -> float: ...
     def simulate(self, u: _ArrayLike) -> _FloatArray: ...
@@ -89,3 +98,11 @@ def phase_lag_deg(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float
 def gain(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...
 def tracking_error(reference: _ArrayLike, output: _ArrayLike) -> tuple[float, float, float]: ...
 def rms_error(reference: _ArrayLike, output: _ArrayLike) -> float: ...
+def identify_raw(
+    u: _ArrayLike,
+    y: _ArrayLike,
+    *,
+    n: float = 1.0,
+    free_n: bool = False,
+    max_iterations: int = 200,
+) -> dict[str, Any]: ...

@@ -25,6 +25,13 @@ pyo3::create_exception!(
     "Input samples cannot be processed (non-finite sample, wrong shape or length); the message names the first bad one."
 );
 
+pyo3::create_exception!(
+    piezolin,
+    IdentificationError,
+    pyo3::exceptions::PyRuntimeError,
+    "Identification did not converge; the message gives the iteration count."
+);
+
 fn param_err(e: &core::ParameterError) -> PyErr {
     ParameterError::new_err(e.to_string())
 }
@@ -152,6 +159,31 @@ impl PyBoucWen {
     #[getter]
     fn y(&self) -> f64 {
         self.inner.y()
+    }
+
+    /// A model at rest from a mapping with keys dp, a, b, gamma and optionally n (default 1);
+    /// other keys are ignored.
+    #[classmethod]
+    fn from_dict(_cls: &Bound<'_, pyo3::types::PyType>, d: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let get = |k: &str| -> PyResult<Option<f64>> {
+            match d.get_item(k) {
+                Ok(v) => v
+                    .extract::<f64>()
+                    .map(Some)
+                    .map_err(|_| ParameterError::new_err(format!("{k} must be a number, got {v}"))),
+                Err(e) if e.is_instance_of::<pyo3::exceptions::PyKeyError>(d.py()) => Ok(None),
+                Err(e) => Err(e),
+            }
+        };
+        let need = |k: &str| -> PyResult<f64> {
+            get(k)?.ok_or_else(|| ParameterError::new_err(format!("missing model parameter {k:?}")))
+        };
+        Self::new(need("dp")?, need("a")?, need("b")?, need("gamma")?, get("n")?.unwrap_or(1.0))
+    }
+
+    /// The parameters as a dict {dp, a, b, gamma, n}; `BoucWen.from_dict` reverses it.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        self.params(py)
     }
 
     /// The parameters as a dict {dp, a, b, gamma, n}.
@@ -356,12 +388,59 @@ fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, Py
     Ok(tracking_error(py, reference, output)?.0)
 }
 
+/// Identifies the static Bouc-Wen model from voltages `u` [V] and displacements `y` [µm].
+/// Returns a dict of the fit; `piezolin.identify` wraps it in a `Fit`.
+#[pyfunction]
+#[pyo3(signature = (u, y, *, n = 1.0, free_n = false, max_iterations = 200))]
+fn identify_raw<'py>(
+    py: Python<'py>,
+    u: &Bound<'py, PyAny>,
+    y: &Bound<'py, PyAny>,
+    n: f64,
+    free_n: bool,
+    max_iterations: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (u, y) = (samples(u, "u")?, samples(y, "y")?);
+    let (u, y) = (u.as_slice()?, y.as_slice()?);
+    let opts = core::IdentifyOptions {
+        n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
+        max_iterations,
+    };
+    let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| match e {
+        core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
+        _ => InputError::new_err(e.to_string()),
+    })?;
+    let d = PyDict::new(py);
+    let p = fit.params;
+    d.set_item("model", Py::new(py, PyBoucWen { inner: core::BoucWen::new(p).map_err(|e| param_err(&e))? })?)?;
+    d.set_item("offset", fit.offset)?;
+    d.set_item("h0", fit.h0)?;
+    d.set_item("rmse", fit.rmse)?;
+    d.set_item("nrmse", fit.nrmse)?;
+    d.set_item("r2", fit.r2)?;
+    d.set_item("iterations", fit.iterations)?;
+    d.set_item("invertible", fit.invertible)?;
+    d.set_item("invertibility_bound", fit.invertibility_bound)?;
+    d.set_item("message", fit.invertibility_message())?;
+    let se = fit.std_errors;
+    let sd = PyDict::new(py);
+    for (k, v) in [("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)] {
+        sd.set_item(k, v)?;
+    }
+    if let Some(n) = se.n {
+        sd.set_item("n", n)?;
+    }
+    d.set_item("std_errors", sd)?;
+    d.set_item("samples", u.len())?;
+    Ok(d)
+}
+
 #[pymodule]
 mod _native {
     #[pymodule_export]
     use super::{
-        gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, InputError, ParameterError,
-        PyBoucWen, PyCompensator,
+        gain, hysteresis_percent, identify_raw, phase_lag_deg, rms_error, tracking_error, IdentificationError,
+        InputError, ParameterError, PyBoucWen, PyCompensator,
     };
 
     #[pymodule_init]

@@ -1,0 +1,592 @@
+//! Identification of the static Bouc-Wen model from a sampled `(u, y)` record.
+//!
+//! 1. **Start without a guess.** With `h = dp·u − y + c`, each step's state update is linear in
+//!    `(A, B, Γ)` once `dp` is fixed (trapezoidal form on a decimated record, which averages the
+//!    sensor noise). A golden-section search over `dp` with that linear least-squares solve
+//!    inside picks the start with the smallest *simulation* error.
+//! 2. **Minimize the output error.** Levenberg–Marquardt on the simulated output — the model run
+//!    from the record's first sample — over `dp, A, B, Γ` (and `n` if free), an output offset
+//!    `c` and the initial state `h0`, since real records do not start at rest. Fitting the
+//!    simulated output rather than the equation error keeps noise on `y` from biasing the
+//!    result.
+//! 3. **Report** parameters, RMSE, NRMSE, R², iterations, standard errors from the Jacobian,
+//!    and whether the model can serve as a compensator.
+
+use alloc::vec;
+use alloc::vec::Vec;
+use core::fmt;
+
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+use crate::boucwen::{BoucWen, BoucWenParams};
+use crate::error::{check_finite, check_same_len, InputError};
+use crate::math;
+
+/// How the exponent `n` is treated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Exponent {
+    /// Held at this value (`1` uses the exact solution and is the paper's model).
+    Fixed(f64),
+    /// Estimated with the other parameters (starting from 1).
+    Free,
+}
+
+/// Options of [`identify`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdentifyOptions {
+    pub n: Exponent,
+    /// Levenberg–Marquardt iterations before giving up with [`IdentifyError::NotConverged`].
+    pub max_iterations: usize,
+}
+
+impl Default for IdentifyOptions {
+    fn default() -> Self {
+        Self {
+            n: Exponent::Fixed(1.0),
+            max_iterations: 200,
+        }
+    }
+}
+
+/// Standard errors (one sigma, from `σ²·(JᵀJ)⁻¹` at the optimum) of the estimates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StdErrors {
+    pub dp: f64,
+    pub a: f64,
+    pub b: f64,
+    pub gamma: f64,
+    /// `None` when `n` was held fixed.
+    pub n: Option<f64>,
+    pub offset: f64,
+    pub h0: f64,
+}
+
+/// An identified model and how well it fits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fit {
+    /// The identified parameters.
+    pub params: BoucWenParams,
+    /// Output offset `c` [µm]: the record is `y ≈ dp·u − h + c`.
+    pub offset: f64,
+    /// Hysteresis state at the first sample [µm].
+    pub h0: f64,
+    /// RMS of the output error [µm].
+    pub rmse: f64,
+    /// `rmse / std(y)`.
+    pub nrmse: f64,
+    /// Coefficient of determination `1 − SSR/SST`.
+    pub r2: f64,
+    /// Levenberg–Marquardt iterations taken.
+    pub iterations: usize,
+    pub std_errors: StdErrors,
+    /// `sup dh/dU` from rest [µm/V]; the model serves as a compensator when `dp` exceeds it.
+    pub invertibility_bound: f64,
+    /// Whether `dp > sup dh/dU`, i.e. the model can serve as a compensator.
+    pub invertible: bool,
+}
+
+impl Fit {
+    /// Why the model cannot serve as a compensator, if it cannot.
+    pub fn invertibility_message(&self) -> Option<alloc::string::String> {
+        (!self.invertible).then(|| {
+            alloc::format!(
+                "identified model is not invertible: dp = {} µm/V does not exceed sup dh/dU = {} µm/V, \
+                 so it cannot serve as a compensator",
+                self.params.dp, self.invertibility_bound
+            )
+        })
+    }
+}
+
+/// Why identification failed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum IdentifyError {
+    /// Mismatched lengths, a non-finite sample, too few samples.
+    Input(InputError),
+    /// The input is constant: nothing can be identified.
+    ConstantInput { value: f64 },
+    /// `B` and `Γ` are identifiable only from a record that reverses direction at least twice.
+    TooFewReversals { found: usize },
+    /// Levenberg–Marquardt did not converge.
+    NotConverged { iterations: usize, rmse: f64 },
+}
+
+impl fmt::Display for IdentifyError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Input(e) => e.fmt(f),
+            Self::ConstantInput { value } => {
+                write!(f, "u is constant ({value} V): a record must sweep the voltage")
+            }
+            Self::TooFewReversals { found } => write!(
+                f,
+                "u reverses direction {found} time(s); at least 2 are needed, since B and gamma \
+                 are not identifiable from a monotone sweep"
+            ),
+            Self::NotConverged { iterations, rmse } => write!(
+                f,
+                "identification did not converge in {iterations} iterations (output RMSE {rmse} µm)"
+            ),
+        }
+    }
+}
+
+impl core::error::Error for IdentifyError {}
+
+impl From<InputError> for IdentifyError {
+    fn from(e: InputError) -> Self {
+        Self::Input(e)
+    }
+}
+
+/// Least samples in a record.
+const MIN_SAMPLES: usize = 10;
+
+/// Identifies `dp, A, B, Γ` (and `n` if free), an output offset and the initial state from
+/// voltages `u` [V] and displacements `y` [µm] sampled at any rate.
+pub fn identify(u: &[f64], y: &[f64], opts: &IdentifyOptions) -> Result<Fit, IdentifyError> {
+    check_same_len("u", u, "y", y)?;
+    if u.len() < MIN_SAMPLES {
+        return Err(InputError::TooShort {
+            name: "u",
+            len: u.len(),
+            needed: MIN_SAMPLES,
+            why: "a record must hold at least two voltage reversals",
+        }
+        .into());
+    }
+    check_finite("u", u)?;
+    check_finite("y", y)?;
+    if let Exponent::Fixed(n) = opts.n {
+        if !(n.is_finite() && n >= 1.0) {
+            return Err(InputError::OutOfRange { name: "n", value: n, expected: "finite and >= 1" }.into());
+        }
+    }
+    let (umin, umax) = u.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    if umax == umin {
+        return Err(IdentifyError::ConstantInput { value: umin });
+    }
+    let reversals = count_reversals(u);
+    if reversals < 2 {
+        return Err(IdentifyError::TooFewReversals { found: reversals });
+    }
+    let problem = Problem::new(u, y, opts.n);
+    let start = problem.initial_estimate(umax - umin);
+    problem.levenberg_marquardt(start, opts.max_iterations)
+}
+
+/// Direction changes of `u`, ignoring repeated samples.
+fn count_reversals(u: &[f64]) -> usize {
+    let mut last = 0.0;
+    let mut count = 0;
+    for w in u.windows(2) {
+        let d = w[1] - w[0];
+        if d != 0.0 {
+            let s = d.signum();
+            if last != 0.0 && s != last {
+                count += 1;
+            }
+            last = s;
+        }
+    }
+    count
+}
+
+/// The record and how parameters are laid out in the vector `θ`:
+/// `[dp, a, b, gamma, offset, h0]`, then `n` when it is free.
+struct Problem<'a> {
+    u: &'a [f64],
+    y: &'a [f64],
+    n: Exponent,
+    y_mean: f64,
+    sst: f64,
+}
+
+const DP: usize = 0;
+const A: usize = 1;
+const B: usize = 2;
+const G: usize = 3;
+const C: usize = 4;
+const H0: usize = 5;
+const N: usize = 6;
+
+impl<'a> Problem<'a> {
+    fn new(u: &'a [f64], y: &'a [f64], n: Exponent) -> Self {
+        let y_mean = y.iter().sum::<f64>() / y.len() as f64;
+        let sst = y.iter().map(|v| (v - y_mean) * (v - y_mean)).sum();
+        Self { u, y, n, y_mean, sst }
+    }
+
+    fn len(&self) -> usize {
+        if self.n == Exponent::Free {
+            7
+        } else {
+            6
+        }
+    }
+
+    fn params(&self, t: &[f64]) -> BoucWenParams {
+        let n = match self.n {
+            Exponent::Fixed(n) => n,
+            Exponent::Free => t[N],
+        };
+        BoucWenParams { dp: t[DP], a: t[A], b: t[B], gamma: t[G], n }
+    }
+
+    /// Simulated output minus the record, into `r`; `None` for parameters outside the model's
+    /// valid range.
+    fn residuals(&self, t: &[f64], r: &mut [f64]) -> Option<f64> {
+        let mut m = BoucWen::new(self.params(t)).ok()?;
+        m.set_state(self.u[0], t[H0]).ok()?;
+        let mut cost = 0.0;
+        for ((rk, &uk), &yk) in r.iter_mut().zip(self.u).zip(self.y) {
+            *rk = m.step(uk) + t[C] - yk;
+            cost += *rk * *rk;
+        }
+        cost.is_finite().then_some(cost)
+    }
+
+    fn cost(&self, t: &[f64]) -> Option<f64> {
+        let mut r = vec![0.0; self.u.len()];
+        self.residuals(t, &mut r)
+    }
+
+    /// Equation-error start: golden-section search on `dp`, linear least squares inside.
+    fn initial_estimate(&self, span_u: f64) -> Vec<f64> {
+        let (u, y) = (self.u, self.y);
+        let n = u.len() as f64;
+        let um = u.iter().sum::<f64>() / n;
+        let cov: f64 = u.iter().zip(y).map(|(a, b)| (a - um) * (b - self.y_mean)).sum();
+        let var: f64 = u.iter().map(|a| (a - um) * (a - um)).sum();
+        let slope = (cov / var).abs().max(f64::MIN_POSITIVE);
+        let knots = knots(u, span_u / 200.0);
+        let candidate = |dp: f64| -> (Vec<f64>, f64) {
+            let t = self.linear_start(dp, um, &knots);
+            let cost = self.cost(&t).unwrap_or(f64::INFINITY);
+            (t, cost)
+        };
+        // dp exceeds the loop's mean slope: h rises with u.
+        let (mut lo, mut hi) = (slope, 6.0 * slope);
+        let phi = 0.5 * (math::sqrt(5.0) - 1.0);
+        let mut x1 = hi - phi * (hi - lo);
+        let mut x2 = lo + phi * (hi - lo);
+        let (mut c1, mut c2) = (candidate(x1), candidate(x2));
+        for _ in 0..40 {
+            if c1.1 <= c2.1 {
+                hi = x2;
+                x2 = x1;
+                c2 = c1;
+                x1 = hi - phi * (hi - lo);
+                c1 = candidate(x1);
+            } else {
+                lo = x1;
+                x1 = x2;
+                c1 = c2;
+                x2 = lo + phi * (hi - lo);
+                c2 = candidate(x2);
+            }
+        }
+        if c1.1 <= c2.1 {
+            c1.0
+        } else {
+            c2.0
+        }
+    }
+
+    /// For fixed `dp`: offset from the means, `h = dp·u − y + c`, then `(A, B, Γ)` by linear
+    /// least squares on the trapezoidal state update between knots, projected onto the valid
+    /// range; `h0` from the first sample.
+    fn linear_start(&self, dp: f64, u_mean: f64, knots: &[usize]) -> Vec<f64> {
+        let (u, y) = (self.u, self.y);
+        let c = self.y_mean - dp * u_mean;
+        let h = |k: usize| dp * u[k] - y[k] + c;
+        let mut ata = Matrix3::<f64>::zeros();
+        let mut atb = Vector3::<f64>::zeros();
+        for w in knots.windows(2) {
+            let (i, j) = (w[0], w[1]);
+            let du = u[j] - u[i];
+            let hm = 0.5 * (h(i) + h(j));
+            let row = Vector3::new(du, -du.abs() * hm, -du * hm.abs());
+            ata += row * row.transpose();
+            atb += row * (h(j) - h(i));
+        }
+        let sol = ata
+            .try_inverse()
+            .map_or_else(|| Vector3::new(0.5 * dp, 0.01, 0.0), |inv| inv * atb);
+        let a = sol[0].clamp(0.0, 0.95 * dp);
+        let b = sol[1].max(0.0);
+        let mut gamma = sol[2];
+        let floor = 1e-6 / (u.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-12));
+        if b + gamma <= floor {
+            gamma = floor - b;
+        }
+        let mut t = vec![dp, a, b, gamma, c, h(0)];
+        if self.n == Exponent::Free {
+            t.push(1.0);
+        }
+        t
+    }
+
+    fn levenberg_marquardt(&self, mut t: Vec<f64>, max_iterations: usize) -> Result<Fit, IdentifyError> {
+        let np = self.len();
+        let nr = self.u.len();
+        let mut r = vec![0.0; nr];
+        let mut r_trial = vec![0.0; nr];
+        let mut cost = self
+            .residuals(&t, &mut r)
+            .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
+        let mut jac = DMatrix::<f64>::zeros(nr, np);
+        let mut lambda = 1e-3;
+        let mut converged = false;
+        let mut iterations = 0;
+        while iterations < max_iterations && !converged {
+            iterations += 1;
+            self.jacobian(&t, &r, &mut jac, &mut r_trial);
+            let jtj = jac.transpose() * &jac;
+            let jtr = jac.transpose() * DVector::from_column_slice(&r);
+            let mut improved = false;
+            while lambda < 1e16 {
+                let mut lhs = jtj.clone();
+                for i in 0..np {
+                    lhs[(i, i)] += lambda * jtj[(i, i)].max(1e-300);
+                }
+                let Some(step) = lhs.cholesky().map(|ch| ch.solve(&(-&jtr))) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let trial: Vec<f64> = t.iter().zip(step.iter()).map(|(a, d)| a + d).collect();
+                match self.residuals(&trial, &mut r_trial) {
+                    Some(c) if c <= cost => {
+                        let small_step = step
+                            .iter()
+                            .zip(&t)
+                            .enumerate()
+                            .all(|(i, (d, v))| d.abs() <= 1e-12 * v.abs().max(self.floor(i, &t)));
+                        converged = small_step || cost - c <= 1e-15 * cost || c == 0.0;
+                        t = trial;
+                        cost = c;
+                        core::mem::swap(&mut r, &mut r_trial);
+                        lambda = (lambda / 10.0).max(1e-12);
+                        improved = true;
+                        break;
+                    }
+                    _ => lambda *= 10.0,
+                }
+            }
+            if !improved {
+                // No step lowers the cost any more: a minimum to within rounding.
+                converged = true;
+            }
+        }
+        let rmse = math::sqrt(cost / nr as f64);
+        if !converged {
+            return Err(IdentifyError::NotConverged { iterations, rmse });
+        }
+        self.jacobian(&t, &r, &mut jac, &mut r_trial);
+        Ok(self.report(&t, cost, iterations, &jac))
+    }
+
+    /// A scale for parameter `i` when its value is near zero.
+    fn floor(&self, i: usize, t: &[f64]) -> f64 {
+        match i {
+            DP | A => t[DP],
+            B | G => t[B].abs() + t[G].abs(),
+            C | H0 => math::sqrt(self.sst / self.y.len() as f64).max(1e-12),
+            _ => 1.0,
+        }
+    }
+
+    /// Forward differences (steps upward stay inside the valid range).
+    fn jacobian(&self, t: &[f64], r: &[f64], jac: &mut DMatrix<f64>, scratch: &mut [f64]) {
+        let mut tp = t.to_vec();
+        for i in 0..t.len() {
+            let eps = 1e-7 * t[i].abs().max(self.floor(i, t));
+            tp[i] = t[i] + eps;
+            let ok = self.residuals(&tp, scratch).is_some();
+            for (k, (&a, &b)) in scratch.iter().zip(r).enumerate() {
+                jac[(k, i)] = if ok { (a - b) / eps } else { 0.0 };
+            }
+            tp[i] = t[i];
+        }
+    }
+
+    fn report(&self, t: &[f64], cost: f64, iterations: usize, jac: &DMatrix<f64>) -> Fit {
+        let nr = self.u.len();
+        let np = t.len();
+        let params = self.params(t);
+        let dof = nr.saturating_sub(np).max(1) as f64;
+        let sigma2 = cost / dof;
+        let cov = (jac.transpose() * jac).try_inverse();
+        let se = |i: usize| cov.as_ref().map_or(f64::NAN, |c| math::sqrt((sigma2 * c[(i, i)]).max(0.0)));
+        let bound = params.max_slope(params.saturation_pow_n());
+        let rmse = math::sqrt(cost / nr as f64);
+        let std_y = math::sqrt(self.sst / nr as f64);
+        Fit {
+            params,
+            offset: t[C],
+            h0: t[H0],
+            rmse,
+            nrmse: if std_y > 0.0 { rmse / std_y } else { f64::INFINITY },
+            r2: if self.sst > 0.0 { 1.0 - cost / self.sst } else { f64::NAN },
+            iterations,
+            std_errors: StdErrors {
+                dp: se(DP),
+                a: se(A),
+                b: se(B),
+                gamma: se(G),
+                n: (self.n == Exponent::Free).then(|| se(N)),
+                offset: se(C),
+                h0: se(H0),
+            },
+            invertibility_bound: bound,
+            invertible: params.dp > bound,
+        }
+    }
+}
+
+/// Sample indices at least `dv` volts of travel apart, plus every reversal and both ends.
+fn knots(u: &[f64], dv: f64) -> Vec<usize> {
+    let mut out = vec![0];
+    let mut travel = 0.0;
+    let mut last_dir = 0.0;
+    for k in 1..u.len() {
+        let d = u[k] - u[k - 1];
+        let dir = d.signum();
+        if d != 0.0 && last_dir != 0.0 && dir != last_dir && *out.last().unwrap_or(&0) != k - 1 {
+            out.push(k - 1);
+            travel = 0.0;
+        }
+        if d != 0.0 {
+            last_dir = dir;
+        }
+        travel += d.abs();
+        if travel >= dv {
+            out.push(k);
+            travel = 0.0;
+        }
+    }
+    if *out.last().unwrap_or(&0) != u.len() - 1 {
+        out.push(u.len() - 1);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic standard normal samples (xorshift64* + Box–Muller).
+    fn gaussian(seed: u64, n: usize) -> Vec<f64> {
+        let mut s = seed.max(1);
+        let mut next = move || {
+            s ^= s >> 12;
+            s ^= s << 25;
+            s ^= s >> 27;
+            (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n)
+            .map(|_| {
+                let (a, b) = (next().max(1e-300), next());
+                math::sqrt(-2.0 * math::ln1p(a - 1.0)) * math::sin_cos(core::f64::consts::TAU * b).1
+            })
+            .collect()
+    }
+
+    fn sine_record(p: BoucWenParams, amp: f64, fs: f64, f: f64, periods: f64, skip: usize) -> (Vec<f64>, Vec<f64>) {
+        let n = (periods * fs / f) as usize + skip;
+        let u: Vec<f64> = (0..n)
+            .map(|k| amp * math::sin_cos(core::f64::consts::TAU * f * k as f64 / fs).0)
+            .collect();
+        let mut m = BoucWen::new(p).unwrap();
+        let y: Vec<f64> = u.iter().map(|&x| m.step(x)).collect();
+        (u[skip..].to_vec(), y[skip..].to_vec())
+    }
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / b.abs()
+    }
+
+    #[test]
+    fn recovers_noise_free_parameters() {
+        let sets = [
+            BoucWenParams::PAPER,
+            BoucWenParams { dp: 1.2, a: 0.5, b: 0.012, gamma: 0.004, n: 1.0 },
+            BoucWenParams { dp: 2.0, a: 1.1, b: 0.003, gamma: 0.009, n: 1.0 },
+        ];
+        for p in sets {
+            let (u, y) = sine_record(p, 80.0, 200.0, 0.1, 2.0, 0);
+            let fit = identify(&u, &y, &IdentifyOptions::default()).unwrap();
+            let q = fit.params;
+            for (got, want) in [(q.dp, p.dp), (q.a, p.a), (q.b, p.b), (q.gamma, p.gamma)] {
+                assert!(rel(got, want) < 1e-6, "{p:?}: got {q:?}");
+            }
+            assert!(fit.h0.abs() < 1e-6 && fit.offset.abs() < 1e-6, "{fit:?}");
+            assert!(fit.rmse < 1e-6 && fit.invertible);
+        }
+    }
+
+    #[test]
+    fn noisy_offset_mid_loop_record() {
+        let p = BoucWenParams::PAPER;
+        let (u, y0) = sine_record(p, 80.0, 1000.0, 0.1, 3.0, 2500);
+        let noise = gaussian(7, u.len());
+        let y: Vec<f64> = y0.iter().zip(&noise).map(|(v, e)| v + 1.0 + 0.010 * e).collect();
+        let fit = identify(&u, &y, &IdentifyOptions::default()).unwrap();
+        let q = fit.params;
+        for (got, want) in [(q.dp, p.dp), (q.a, p.a), (q.b, p.b), (q.gamma, p.gamma)] {
+            assert!(rel(got, want) < 0.01, "got {q:?}");
+        }
+        assert!((fit.offset - 1.0).abs() < 0.01, "{}", fit.offset);
+        assert!((fit.rmse - 0.010).abs() < 0.001, "{}", fit.rmse);
+        assert!(fit.std_errors.dp > 0.0 && fit.std_errors.dp < 0.01 * p.dp);
+        assert!(fit.r2 > 0.9999);
+    }
+
+    #[test]
+    fn free_exponent_recovers_n() {
+        let p = BoucWenParams { dp: 1.6, a: 0.6, b: 0.004, gamma: 0.006, n: 1.3 };
+        let (u, y) = sine_record(p, 70.0, 50.0, 0.1, 2.0, 0);
+        let opts = IdentifyOptions { n: Exponent::Free, ..IdentifyOptions::default() };
+        let fit = identify(&u, &y, &opts).unwrap();
+        assert!(rel(fit.params.n, 1.3) < 1e-4, "{:?}", fit.params);
+        assert!(fit.std_errors.n.is_some());
+    }
+
+    #[test]
+    fn errors_name_the_problem() {
+        let u: Vec<f64> = (0..100).map(f64::from).collect();
+        let y = u.clone();
+        assert_eq!(
+            identify(&u, &y, &IdentifyOptions::default()),
+            Err(IdentifyError::TooFewReversals { found: 0 })
+        );
+        assert!(matches!(
+            identify(&u, &y[..99], &IdentifyOptions::default()),
+            Err(IdentifyError::Input(InputError::LengthMismatch { .. }))
+        ));
+        let mut bad = y.clone();
+        bad[42] = f64::NAN;
+        assert!(matches!(
+            identify(&u, &bad, &IdentifyOptions::default()),
+            Err(IdentifyError::Input(InputError::NonFinite { name: "y", index: 42, .. }))
+        ));
+        assert_eq!(
+            identify(&[3.0; 50], &[1.0; 50], &IdentifyOptions::default()),
+            Err(IdentifyError::ConstantInput { value: 3.0 })
+        );
+        let (u, y) = sine_record(BoucWenParams::PAPER, 80.0, 100.0, 0.1, 2.0, 0);
+        let opts = IdentifyOptions { max_iterations: 1, ..IdentifyOptions::default() };
+        let e = identify(&u, &y, &opts).unwrap_err();
+        assert!(matches!(e, IdentifyError::NotConverged { iterations: 1, .. }), "{e:?}");
+        assert!(alloc::format!("{e}").contains("1 iterations"));
+    }
+
+    #[test]
+    fn flags_a_model_that_cannot_compensate() {
+        let p = BoucWenParams { dp: 0.8, a: 0.9, b: 0.008, gamma: 0.008, n: 1.0 };
+        let (u, y) = sine_record(p, 80.0, 100.0, 0.1, 2.0, 0);
+        let fit = identify(&u, &y, &IdentifyOptions::default()).unwrap();
+        assert!(!fit.invertible);
+        assert!(fit.invertibility_message().unwrap().contains("not invertible"));
+    }
+}
