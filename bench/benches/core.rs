@@ -9,7 +9,7 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use piezolin_bench::sine;
-use piezolin_core::{BoucWen, BoucWenParams, Compensator};
+use piezolin_core::{BoucWen, BoucWenParams, Compensator, Plant, PlantParams};
 
 const BLOCK: usize = 1000;
 const BATCH: usize = 1_000_000;
@@ -71,6 +71,10 @@ fn batch(c: &mut Criterion) {
     g.bench_function("compensate", |b| {
         let mut comp = Compensator::new(paper(), -80.0, 80.0, false).unwrap();
         b.iter(|| comp.compensate_into(black_box(&u), &mut out));
+    });
+    g.bench_function("plant_run_default", |b| {
+        let mut plant = Plant::new(PlantParams::default()).unwrap();
+        b.iter(|| plant.run_into(black_box(&u), 10_000.0, &mut out));
     });
     g.finish();
 }

@@ -12,6 +12,7 @@ __all__ = [
     "IdentificationError",
     "InputError",
     "ParameterError",
+    "Plant",
     "gain",
     "hysteresis_percent",
     "identify_raw",
@@ -92,6 +93,49 @@ class Compensator:
     def faults(self) -> int: ...
     @property
     def clipped(self) -> int: ...
+
+@final
+class Plant:
+    """The simulated amplifier-and-cantilever plant."""
+
+    def __new__(
+        cls,
+        *,
+        dac_full_scale_v: float = 10.0,
+        amp_gain: float = 10.0,
+        amp_bandwidth_hz: float = 5000.0,
+        amp_slew_v_per_s: float = 1e5,
+        amp_limit_v: float = 100.0,
+        overvoltage_v: float = 80.0,
+        watchdog_s: float = 0.05,
+        watchdog_ramp_v_per_s: float = 400.0,
+        model: BoucWen | None = None,
+        creep: list[tuple[float, float]] | None = None,
+        lag_tau_s: float = 1e-3,
+        bending: tuple[float, float] | None = None,
+        noise_um: float = 0.010,
+        offset_um: float = 0.0,
+        resolution_um: float = 0.001,
+        seed: int = 1,
+    ) -> Plant: ...
+    def run(self, u_v: _ArrayLike, fs: float) -> _FloatArray: ...
+    def step(self, u_v: float, dt_s: float) -> float: ...
+    def set_code(self, code: int) -> None: ...
+    def advance(self, dt_s: float) -> float: ...
+    def enable(self, on: bool) -> None: ...
+    def code(self, u_v: float) -> int: ...
+    @property
+    def voltage_v(self) -> float: ...
+    @property
+    def y_true_um(self) -> float: ...
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def status_bits(self) -> int: ...
+    @property
+    def model(self) -> BoucWen: ...
+    @property
+    def span_v(self) -> float: ...
 
 def hysteresis_percent(x: _ArrayLike, y: _ArrayLike, *, span: bool = False) -> float: ...
 def phase_lag_deg(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...

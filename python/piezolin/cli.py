@@ -32,6 +32,55 @@ def _identify(args: argparse.Namespace) -> int:
     return 0 if fit.invertible else 3
 
 
+def _parse_window(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END in seconds, got {text!r}") from None
+    return a, b
+
+
+def _plant(args: argparse.Namespace) -> int:
+    import signal
+
+    from piezolin import sim
+
+    overrides: dict[str, object] = dict(sim.IDEAL) if args.ideal else {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.saturate_v is not None:
+        overrides["amp_limit_v"] = args.saturate_v
+    faults = sim.Faults(
+        drop_fraction=args.drop,
+        corrupt_fraction=args.corrupt,
+        heartbeat_stop_s=args.heartbeat_stop_s,
+        emcy_at_s=args.emcy_at_s,
+        dropout=list(args.dropout or []),
+        seed=args.seed or 0,
+    )
+
+    def make_plant() -> sim.Plant:
+        if args.config:
+            return sim.Plant.from_toml(args.config, **overrides)
+        return sim.Plant(**overrides)
+
+    make_plant()  # validate the configuration before listening
+
+    def make_node() -> sim.PlantNode:
+        return sim.PlantNode(
+            make_plant(), node_id=args.node_id, heartbeat_s=args.heartbeat_s,
+            displacement_every=args.displacement_every, faults=faults,
+        )
+
+    server = sim.SocketcandServer(make_node, port=args.port)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    signal.signal(signal.SIGINT, lambda *_: server.stop())
+    print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, node 0x{args.node_id:02X})", flush=True)
+    server.serve(max_seconds=args.max_seconds)
+    print("piezolin plant: stopped", flush=True)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
@@ -55,6 +104,23 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--n", type=float, default=None, help="hold the exponent n at this value (default 1)")
     g.add_argument("--free-n", action="store_true", help="estimate the exponent n too")
     i.set_defaults(func=_identify)
+
+    p = sub.add_parser("plant", help="serve the simulated amplifier and cantilever over socketcand on 127.0.0.1")
+    p.add_argument("--port", type=int, default=29536, help="TCP port on 127.0.0.1 (0: any free port; default 29536)")
+    p.add_argument("--config", help="TOML file with a [plant] table (default: the default plant)")
+    p.add_argument("--ideal", action="store_true", help="no creep, dynamics, amplifier limits or sensor noise")
+    p.add_argument("--node-id", type=lambda x: int(x, 0), default=0x10, help="CANopen node id (default 0x10)")
+    p.add_argument("--heartbeat-s", type=float, default=0.1, help="heartbeat period in s (default 0.1)")
+    p.add_argument("--displacement-every", type=int, default=1, help="answer every Nth setpoint (default 1)")
+    p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
+    p.add_argument("--drop", type=float, default=0.0, help="fault: fraction of outgoing frames dropped")
+    p.add_argument("--corrupt", type=float, default=0.0, help="fault: fraction of displacement frames corrupted")
+    p.add_argument("--heartbeat-stop-s", type=float, default=None, help="fault: stop heartbeats after T s")
+    p.add_argument("--emcy-at-s", type=float, default=None, help="fault: send an EMCY at T s")
+    p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
+    p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
+    p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
+    p.set_defaults(func=_plant)
     return parser
 
 

@@ -44,6 +44,14 @@ mod imp {
     pub fn sin(x: f64) -> f64 {
         x.sin()
     }
+    #[inline]
+    pub fn exp(x: f64) -> f64 {
+        x.exp()
+    }
+    #[inline]
+    pub fn ln(x: f64) -> f64 {
+        x.ln()
+    }
 }
 
 #[cfg(not(feature = "std"))]
@@ -88,6 +96,14 @@ mod imp {
     #[inline]
     pub fn sin(x: f64) -> f64 {
         libm::sin(x)
+    }
+    #[inline]
+    pub fn exp(x: f64) -> f64 {
+        libm::exp(x)
+    }
+    #[inline]
+    pub fn ln(x: f64) -> f64 {
+        libm::log(x)
     }
 }
 

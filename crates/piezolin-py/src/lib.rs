@@ -388,6 +388,138 @@ fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, Py
     Ok(tracking_error(py, reference, output)?.0)
 }
 
+/// The simulated amplifier-and-cantilever plant (DESIGN.md §5). All keyword arguments are
+/// optional; the defaults are the default plant. `creep` is a list of (gain, tau_s) modes,
+/// `bending` is (freq_hz, damping) or None, `model` a BoucWen with the true parameters.
+#[pyclass(module = "piezolin._native", name = "Plant")]
+pub struct PyPlant {
+    inner: core::Plant,
+}
+
+#[pymethods]
+impl PyPlant {
+    #[new]
+    #[pyo3(signature = (
+        *, dac_full_scale_v = 10.0, amp_gain = 10.0, amp_bandwidth_hz = 5000.0,
+        amp_slew_v_per_s = 1e5, amp_limit_v = 100.0, overvoltage_v = 80.0, watchdog_s = 0.05,
+        watchdog_ramp_v_per_s = 400.0, model = None, creep = None, lag_tau_s = 1e-3,
+        bending = None, noise_um = 0.010, offset_um = 0.0, resolution_um = 0.001, seed = 1
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        dac_full_scale_v: f64,
+        amp_gain: f64,
+        amp_bandwidth_hz: f64,
+        amp_slew_v_per_s: f64,
+        amp_limit_v: f64,
+        overvoltage_v: f64,
+        watchdog_s: f64,
+        watchdog_ramp_v_per_s: f64,
+        model: Option<PyRef<'_, PyBoucWen>>,
+        creep: Option<Vec<(f64, f64)>>,
+        lag_tau_s: f64,
+        bending: Option<(f64, f64)>,
+        noise_um: f64,
+        offset_um: f64,
+        resolution_um: f64,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let defaults = core::PlantParams::default();
+        let p = core::PlantParams {
+            dac: core::Dac { full_scale_v: dac_full_scale_v, gain: amp_gain },
+            amp_bandwidth_hz,
+            amp_slew_v_per_s,
+            amp_limit_v,
+            overvoltage_v,
+            watchdog_s,
+            watchdog_ramp_v_per_s,
+            model: model.map_or(defaults.model, |m| m.inner.params()),
+            creep: creep.map_or(defaults.creep, |c| {
+                c.into_iter().map(|(gain, tau_s)| core::CreepMode { gain, tau_s }).collect()
+            }),
+            lag_tau_s,
+            bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }),
+            noise_um,
+            offset_um,
+            resolution_um,
+            seed,
+        };
+        Ok(Self { inner: core::Plant::new(p).map_err(|e| param_err(&e))? })
+    }
+
+    /// Offline run: each voltage [V] (1-D) goes out as a DAC code for one period 1/fs [Hz];
+    /// returns the sensor readings [µm] at the end of each period. Enables the plant.
+    fn run<'py>(&mut self, py: Python<'py>, u_v: &Bound<'py, PyAny>, fs: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        if !(fs.is_finite() && fs > 0.0) {
+            return Err(InputError::new_err(format!("fs must be finite and > 0 Hz, got {fs}")));
+        }
+        let u = samples(u_v, "u_v")?;
+        let u = u.as_slice()?;
+        first_non_finite("u_v", u)?;
+        let plant = &mut self.inner;
+        batch(py, u.len(), |y| plant.run_into(u, fs, y))
+    }
+
+    /// One sample: sends voltage `u_v` [V] as a DAC code, holds it for `dt_s` [s], returns the
+    /// sensor reading [µm].
+    fn step(&mut self, u_v: f64, dt_s: f64) -> PyResult<f64> {
+        let code = self.inner.params().dac.code(finite_scalar("u_v", u_v)?);
+        self.inner.set_code(code);
+        Ok(self.inner.advance(finite_scalar("dt_s", dt_s)?))
+    }
+
+    /// A setpoint as received from the bus: the raw int16 DAC code. Restarts the watchdog.
+    fn set_code(&mut self, code: i16) {
+        self.inner.set_code(code);
+    }
+
+    /// Advances `dt_s` [s] holding the setpoint; returns the sensor reading [µm].
+    fn advance(&mut self, dt_s: f64) -> PyResult<f64> {
+        Ok(self.inner.advance(finite_scalar("dt_s", dt_s)?))
+    }
+
+    /// NMT start (True) or stop (False); stopped, the amplifier holds 0 V.
+    fn enable(&mut self, on: bool) {
+        self.inner.enable(on);
+    }
+
+    /// The DAC code for actuator voltage `u_v` [V].
+    fn code(&self, u_v: f64) -> i16 {
+        self.inner.params().dac.code(u_v)
+    }
+
+    /// Amplifier output [V].
+    #[getter]
+    fn voltage_v(&self) -> f64 {
+        self.inner.voltage_v()
+    }
+    /// True displacement [µm] (before the sensor).
+    #[getter]
+    fn y_true_um(&self) -> f64 {
+        self.inner.y_true_um()
+    }
+    /// Simulated time [s].
+    #[getter]
+    fn time_s(&self) -> f64 {
+        self.inner.time_s()
+    }
+    /// Status bits: 1 enabled, 2 saturated, 4 over-voltage, 8 watchdog.
+    #[getter]
+    fn status_bits(&self) -> u8 {
+        self.inner.status().bits()
+    }
+    /// The cantilever's true hysteresis model (a copy, at rest).
+    #[getter]
+    fn model(&self) -> PyResult<PyBoucWen> {
+        Ok(PyBoucWen { inner: core::BoucWen::new(self.inner.params().model).map_err(|e| param_err(&e))? })
+    }
+    /// Actuator voltage at full-scale code [V]: DAC full scale × amplifier gain.
+    #[getter]
+    fn span_v(&self) -> f64 {
+        self.inner.params().dac.span_v()
+    }
+}
+
 /// Identifies the static Bouc-Wen model from voltages `u` [V] and displacements `y` [µm].
 /// Returns a dict of the fit; `piezolin.identify` wraps it in a `Fit`.
 #[pyfunction]
@@ -440,7 +572,7 @@ mod _native {
     #[pymodule_export]
     use super::{
         gain, hysteresis_percent, identify_raw, phase_lag_deg, rms_error, tracking_error, IdentificationError,
-        InputError, ParameterError, PyBoucWen, PyCompensator,
+        InputError, ParameterError, PyBoucWen, PyCompensator, PyPlant,
     };
 
     #[pymodule_init]

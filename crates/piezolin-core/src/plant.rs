@@ -1,0 +1,576 @@
+//! The simulated amplifier-and-cantilever plant that stands in for the hardware.
+//!
+//! ```text
+//! DAC code ─▶ HV amplifier ─▶ cantilever ─────────────────────────────────▶ sensor
+//!  (int16,     (gain, first-     Bouc-Wen (true parameters) → x = dp·U − h
+//!   ZOH)        order lag,       y = D(s)·x + Σ creep_i(s)·dp·U,             (noise,
+//!               slew limit,      D = first-order lag · optional bending      offset,
+//!               rails,           mode, discretized exactly (ZOH) per step     resolution)
+//!               watchdog)
+//! ```
+//!
+//! Seeded and deterministic. Each step holds the input over the step (zero-order hold); the
+//! linear parts use their exact ZOH discretization for the step's length, recomputed only when
+//! the length changes.
+
+use alloc::vec::Vec;
+
+use crate::boucwen::{BoucWen, BoucWenParams};
+use crate::dac::Dac;
+use crate::error::ParameterError;
+use crate::math;
+use crate::rng::Rng;
+
+/// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CreepMode {
+    /// Fraction of `dp·U` the mode adds at steady state (dimensionless, `≥ 0`).
+    pub gain: f64,
+    /// Time constant [s], `> 0`.
+    pub tau_s: f64,
+}
+
+/// A second-order bending mode `ω²/(s² + 2ζω·s + ω²)` in series with the lag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BendingMode {
+    /// Natural frequency [Hz], `> 0`.
+    pub freq_hz: f64,
+    /// Damping ratio ζ, `0 < ζ < 1`.
+    pub damping: f64,
+}
+
+/// Everything that defines a plant. [`PlantParams::default`] is the default plant of
+/// DESIGN.md §5; each default says where it comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantParams {
+    /// DAC scaling (default ±10 V full scale, amplifier gain 10 V/V: DESIGN.md §4).
+    pub dac: Dac,
+    /// Amplifier small-signal bandwidth [Hz] (default 5 kHz: an estimate for a lab HV
+    /// amplifier driving a small piezo; `inf` = ideal).
+    pub amp_bandwidth_hz: f64,
+    /// Amplifier slew-rate limit [V/s] (default 1e5 V/s = 0.1 V/µs: an estimate; `inf` = none).
+    pub amp_slew_v_per_s: f64,
+    /// Amplifier output rails [V] (default 100 V: ±10 V × 10 V/V, DESIGN.md §4).
+    pub amp_limit_v: f64,
+    /// The actuator's safe voltage [V]: beyond it the plant flags over-voltage (default 80 V,
+    /// the actuator limit of DESIGN.md §4).
+    pub overvoltage_v: f64,
+    /// Setpoint watchdog [s]: without a setpoint for this long the amplifier ramps to 0 V
+    /// (default 50 ms: an estimate, five periods at the slowest supported 100 Hz stream).
+    pub watchdog_s: f64,
+    /// Ramp rate of the watchdog's return to 0 V [V/s] (default 400 V/s: 80 V in 0.2 s, estimate).
+    pub watchdog_ramp_v_per_s: f64,
+    /// The cantilever's *true* hysteresis (default: the seed paper's identified parameters).
+    pub model: BoucWenParams,
+    /// Creep modes (default 3 % at τ = 5 s and 2 % at τ = 50 s: an estimate of the few-percent
+    /// creep reported for PZT unimorphs over seconds to minutes).
+    pub creep: Vec<CreepMode>,
+    /// First-order lag of the linear dynamics [s] (default 1 ms: identified for this actuator
+    /// family, DESIGN.md §1; 0 = none).
+    pub lag_tau_s: f64,
+    /// Optional bending mode (default none; the family's first mode is in the kHz range).
+    pub bending: Option<BendingMode>,
+    /// Sensor noise [µm RMS] (default 10 nm: DESIGN.md §5).
+    pub noise_um: f64,
+    /// Sensor offset [µm] (default 0).
+    pub offset_um: f64,
+    /// Sensor resolution [µm] (default 1 nm, the protocol's unit; 0 = continuous).
+    pub resolution_um: f64,
+    /// Noise seed.
+    pub seed: u64,
+}
+
+impl Default for PlantParams {
+    fn default() -> Self {
+        Self {
+            dac: Dac::default(),
+            amp_bandwidth_hz: 5000.0,
+            amp_slew_v_per_s: 1e5,
+            amp_limit_v: 100.0,
+            overvoltage_v: 80.0,
+            watchdog_s: 0.05,
+            watchdog_ramp_v_per_s: 400.0,
+            model: BoucWenParams::PAPER,
+            creep: alloc::vec![
+                CreepMode { gain: 0.03, tau_s: 5.0 },
+                CreepMode { gain: 0.02, tau_s: 50.0 },
+            ],
+            lag_tau_s: 1e-3,
+            bending: None,
+            noise_um: 0.010,
+            offset_um: 0.0,
+            resolution_um: 0.001,
+            seed: 1,
+        }
+    }
+}
+
+impl PlantParams {
+    /// An ideal chain: no amplifier dynamics, no creep, no linear dynamics, no sensor noise or
+    /// quantization. Only the DAC quantization and the hysteresis remain.
+    pub fn ideal() -> Self {
+        Self {
+            amp_bandwidth_hz: f64::INFINITY,
+            amp_slew_v_per_s: f64::INFINITY,
+            creep: Vec::new(),
+            lag_tau_s: 0.0,
+            bending: None,
+            noise_um: 0.0,
+            resolution_um: 0.0,
+            ..Self::default()
+        }
+    }
+
+    /// Checks every value; errors name the parameter.
+    pub fn validate(&self) -> Result<(), ParameterError> {
+        let pos = |name: &'static str, v: f64, inf_ok: bool| {
+            if v > 0.0 && (v.is_finite() || inf_ok) {
+                Ok(())
+            } else {
+                Err(ParameterError::OutOfRange {
+                    name,
+                    value: v,
+                    expected: if inf_ok { "> 0 (inf allowed)" } else { "finite and > 0" },
+                })
+            }
+        };
+        let nonneg = |name: &'static str, v: f64| {
+            if v >= 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err(ParameterError::OutOfRange { name, value: v, expected: "finite and >= 0" })
+            }
+        };
+        Dac::new(self.dac.full_scale_v, self.dac.gain)?;
+        pos("amp_bandwidth_hz", self.amp_bandwidth_hz, true)?;
+        pos("amp_slew_v_per_s", self.amp_slew_v_per_s, true)?;
+        pos("amp_limit_v", self.amp_limit_v, false)?;
+        pos("overvoltage_v", self.overvoltage_v, false)?;
+        pos("watchdog_s", self.watchdog_s, true)?;
+        pos("watchdog_ramp_v_per_s", self.watchdog_ramp_v_per_s, false)?;
+        self.model.validate()?;
+        for m in &self.creep {
+            nonneg("creep.gain", m.gain)?;
+            pos("creep.tau_s", m.tau_s, false)?;
+        }
+        nonneg("lag_tau_s", self.lag_tau_s)?;
+        if let Some(b) = self.bending {
+            pos("bending.freq_hz", b.freq_hz, false)?;
+            if !(b.damping > 0.0 && b.damping < 1.0) {
+                return Err(ParameterError::OutOfRange {
+                    name: "bending.damping",
+                    value: b.damping,
+                    expected: "between 0 and 1 (exclusive)",
+                });
+            }
+        }
+        nonneg("noise_um", self.noise_um)?;
+        if !self.offset_um.is_finite() {
+            return Err(ParameterError::NotFinite { name: "offset_um", value: self.offset_um });
+        }
+        nonneg("resolution_um", self.resolution_um)
+    }
+}
+
+/// What the amplifier reports about itself (the monitor frame's status bits).
+#[allow(clippy::struct_excessive_bools)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Status {
+    /// Started (NMT operational): follows setpoints. Otherwise it holds 0 V.
+    pub enabled: bool,
+    /// The output is at a rail.
+    pub saturated: bool,
+    /// The output exceeds the actuator's safe voltage.
+    pub overvoltage: bool,
+    /// Setpoints stopped for the watchdog time: ramping to 0 V.
+    pub watchdog: bool,
+}
+
+impl Status {
+    /// Status bits as sent in the monitor frame: bit 0 enabled, 1 saturated, 2 over-voltage,
+    /// 3 watchdog.
+    pub fn bits(self) -> u8 {
+        u8::from(self.enabled)
+            | u8::from(self.saturated) << 1
+            | u8::from(self.overvoltage) << 2
+            | u8::from(self.watchdog) << 3
+    }
+}
+
+/// Discretization of the linear parts for one step length.
+#[derive(Debug, Clone, PartialEq)]
+struct Coeffs {
+    dt: f64,
+    amp: f64,
+    lag: f64,
+    creep: Vec<f64>,
+    /// Bending ZOH: `x ← Φ·x + Γ·in`.
+    phi: [[f64; 2]; 2],
+    gam: [f64; 2],
+}
+
+/// The plant with its state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plant {
+    p: PlantParams,
+    cantilever: BoucWen,
+    code: i16,
+    enabled: bool,
+    since_setpoint_s: f64,
+    watchdog: bool,
+    /// Command after the watchdog's override [V].
+    command_v: f64,
+    amp_v: f64,
+    creep: Vec<f64>,
+    lag: f64,
+    bend: [f64; 2],
+    y_true: f64,
+    rng: Rng,
+    c: Coeffs,
+    time_s: f64,
+}
+
+impl Plant {
+    /// A plant at rest: 0 V, not enabled.
+    pub fn new(p: PlantParams) -> Result<Self, ParameterError> {
+        p.validate()?;
+        let cantilever = BoucWen::new(p.model)?;
+        Ok(Self {
+            creep: alloc::vec![0.0; p.creep.len()],
+            rng: Rng::new(p.seed),
+            c: Coeffs { dt: f64::NAN, amp: 0.0, lag: 0.0, creep: alloc::vec![0.0; p.creep.len()], phi: [[0.0; 2]; 2], gam: [0.0; 2] },
+            cantilever,
+            code: 0,
+            enabled: false,
+            since_setpoint_s: 0.0,
+            watchdog: false,
+            command_v: 0.0,
+            amp_v: 0.0,
+            lag: 0.0,
+            bend: [0.0; 2],
+            y_true: 0.0,
+            time_s: 0.0,
+            p,
+        })
+    }
+
+    pub fn params(&self) -> &PlantParams {
+        &self.p
+    }
+
+    /// NMT start (`true`) or stop (`false`). Stopped, the amplifier holds 0 V.
+    pub fn enable(&mut self, on: bool) {
+        self.enabled = on;
+        self.since_setpoint_s = 0.0;
+        self.watchdog = false;
+    }
+
+    /// A new setpoint code; restarts the watchdog.
+    pub fn set_code(&mut self, code: i16) {
+        self.code = code;
+        self.since_setpoint_s = 0.0;
+        self.watchdog = false;
+    }
+
+    /// The amplifier's output [V].
+    pub fn voltage_v(&self) -> f64 {
+        self.amp_v
+    }
+
+    /// The cantilever's true displacement [µm], before the sensor.
+    pub fn y_true_um(&self) -> f64 {
+        self.y_true
+    }
+
+    /// Simulated time [s].
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    pub fn status(&self) -> Status {
+        Status {
+            enabled: self.enabled,
+            saturated: self.amp_v.abs() >= self.p.amp_limit_v,
+            overvoltage: self.amp_v.abs() > self.p.overvoltage_v,
+            watchdog: self.watchdog,
+        }
+    }
+
+    fn coeffs(&mut self, dt: f64) {
+        if self.c.dt == dt {
+            return;
+        }
+        let decay = |tau: f64| if tau > 0.0 { math::exp(-dt / tau) } else { 0.0 };
+        let amp_tau = 1.0 / (core::f64::consts::TAU * self.p.amp_bandwidth_hz);
+        self.c.amp = decay(amp_tau);
+        self.c.lag = decay(self.p.lag_tau_s);
+        for (c, m) in self.c.creep.iter_mut().zip(&self.p.creep) {
+            *c = decay(m.tau_s);
+        }
+        if let Some(b) = self.p.bending {
+            let w = core::f64::consts::TAU * b.freq_hz;
+            let z = b.damping;
+            let wd = w * math::sqrt(1.0 - z * z);
+            let e = math::exp(-z * w * dt);
+            let (s, c) = math::sin_cos(wd * dt);
+            let p11 = e * (c + z * w / wd * s);
+            let p12 = e * s / wd;
+            let p21 = -w * w * e * s / wd;
+            let p22 = e * (c - z * w / wd * s);
+            self.c.phi = [[p11, p12], [p21, p22]];
+            // Γ = A⁻¹(Φ − I)B with B = [0, ω²]ᵀ.
+            self.c.gam = [1.0 - p22 - 2.0 * z * w * p12, w * w * p12];
+        }
+        self.c.dt = dt;
+    }
+
+    /// Advances by `dt_s` [s] holding the current setpoint; returns the sensor reading [µm].
+    /// A non-positive or non-finite `dt_s` advances nothing.
+    pub fn advance(&mut self, dt_s: f64) -> f64 {
+        if dt_s > 0.0 && dt_s.is_finite() {
+            self.integrate(dt_s);
+        }
+        self.measure()
+    }
+
+    fn integrate(&mut self, dt: f64) {
+        self.coeffs(dt);
+        self.time_s += dt;
+        // Amplifier command: the setpoint while enabled and fed; otherwise a ramp to 0 V.
+        self.since_setpoint_s += dt;
+        if self.enabled && self.since_setpoint_s > self.p.watchdog_s {
+            self.watchdog = true;
+        }
+        let target = if self.enabled && !self.watchdog {
+            self.p.dac.volts(self.code)
+        } else {
+            let step = self.p.watchdog_ramp_v_per_s * dt;
+            self.command_v - self.command_v.clamp(-step, step)
+        };
+        self.command_v = target;
+        let mut v = target + (self.amp_v - target) * self.c.amp;
+        let slew = self.p.amp_slew_v_per_s * dt;
+        v = self.amp_v + (v - self.amp_v).clamp(-slew, slew);
+        self.amp_v = v.clamp(-self.p.amp_limit_v, self.p.amp_limit_v);
+        // Cantilever.
+        let u = self.amp_v;
+        let dp_u = self.p.model.dp * u;
+        let x = self.cantilever.step(u);
+        let mut creep = 0.0;
+        for ((c, m), a) in self.creep.iter_mut().zip(&self.p.creep).zip(&self.c.creep) {
+            *c = *c * a + (1.0 - a) * m.gain * dp_u;
+            creep += *c;
+        }
+        self.lag = self.lag * self.c.lag + (1.0 - self.c.lag) * x;
+        let d = if self.p.bending.is_some() {
+            let [[p11, p12], [p21, p22]] = self.c.phi;
+            let [g1, g2] = self.c.gam;
+            let [b1, b2] = self.bend;
+            self.bend = [p11 * b1 + p12 * b2 + g1 * self.lag, p21 * b1 + p22 * b2 + g2 * self.lag];
+            self.bend[0]
+        } else {
+            self.lag
+        };
+        self.y_true = d + creep;
+    }
+
+    fn measure(&mut self) -> f64 {
+        let noise = if self.p.noise_um > 0.0 { self.p.noise_um * self.rng.gaussian() } else { 0.0 };
+        let y = self.y_true + self.p.offset_um + noise;
+        if self.p.resolution_um > 0.0 {
+            math::round(y / self.p.resolution_um) * self.p.resolution_um
+        } else {
+            y
+        }
+    }
+
+    /// Offline run: enables the plant, feeds each voltage [V] as a DAC code for one sample
+    /// period `1/fs_hz`, writes the sensor readings [µm] at the end of each period into `y`.
+    pub fn run_into(&mut self, u_v: &[f64], fs_hz: f64, y: &mut [f64]) {
+        if !self.enabled {
+            self.enable(true);
+        }
+        let dt = 1.0 / fs_hz;
+        for (yk, &uk) in y.iter_mut().zip(u_v) {
+            self.set_code(self.p.dac.code(uk));
+            *yk = self.advance(dt);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alloc::vec;
+
+    fn sine(amp: f64, f: f64, fs: f64, n: usize) -> Vec<f64> {
+        (0..n).map(|k| amp * math::sin(core::f64::consts::TAU * f * k as f64 / fs)).collect()
+    }
+
+    /// Amplitude and phase [rad] of `x` at `f` by DFT over whole periods at the end.
+    fn fundamental(x: &[f64], f: f64, fs: f64) -> (f64, f64) {
+        let per = (fs / f).round() as usize;
+        let m = (x.len() / 2 / per) * per; // the last half: past the start-up transient
+        let xs = &x[x.len() - m..];
+        let (mut re, mut im) = (0.0, 0.0);
+        let start = (x.len() - m) as f64;
+        for (k, v) in xs.iter().enumerate() {
+            let (s, c) = math::sin_cos(core::f64::consts::TAU * f * (start + k as f64) / fs);
+            re += v * c;
+            im += v * s;
+        }
+        (2.0 * math::sqrt(re * re + im * im) / m as f64, math::atan2(re, im))
+    }
+
+    #[test]
+    fn ideal_plant_is_the_model_through_the_dac() {
+        let mut plant = Plant::new(PlantParams::ideal()).unwrap();
+        let u = sine(80.0, 0.1, 1000.0, 20_000);
+        let mut y = vec![0.0; u.len()];
+        plant.run_into(&u, 1000.0, &mut y);
+        let mut m = BoucWen::new(BoucWenParams::PAPER).unwrap();
+        let dac = Dac::default();
+        let lsb_um = dac.lsb_v() * (1.6 + 0.9);
+        for (k, (&uk, &yk)) in u.iter().zip(&y).enumerate() {
+            // Exactly the model fed the quantized voltage; within quantization of the ideal.
+            let exact = m.step(dac.volts(dac.code(uk)));
+            assert!((yk - exact).abs() < 1e-9, "{k}");
+        }
+        let mut ideal = BoucWen::new(BoucWenParams::PAPER).unwrap();
+        let worst = u.iter().zip(&y).map(|(&uk, &yk)| (ideal.step(uk) - yk).abs()).fold(0.0, f64::max);
+        assert!(worst <= lsb_um, "{worst} vs {lsb_um}");
+    }
+
+    fn linear_only(lag: f64, bending: Option<BendingMode>) -> PlantParams {
+        PlantParams {
+            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 },
+            lag_tau_s: lag,
+            bending,
+            dac: Dac { full_scale_v: 10.0, gain: 10.0 },
+            ..PlantParams::ideal()
+        }
+    }
+
+    #[test]
+    fn lag_matches_its_frequency_response() {
+        let fs = 100_000.0;
+        for f in [50.0, 160.0, 1000.0] {
+            let mut plant = Plant::new(linear_only(1e-3, None)).unwrap();
+            let u = sine(50.0, f, fs, (fs / f * 20.0) as usize);
+            let mut y = vec![0.0; u.len()];
+            plant.run_into(&u, fs, &mut y);
+            let (amp, ph) = fundamental(&y, f, fs);
+            let wt = core::f64::consts::TAU * f * 1e-3;
+            let want_amp = 50.0 / math::sqrt(1.0 + wt * wt);
+            // Readings come at the end of each hold (one sample early) and the hold itself
+            // delays by half a sample: a net lead of half a sample.
+            let want_ph = -math::atan2(wt, 1.0) + core::f64::consts::PI * f / fs;
+            assert!((amp / want_amp - 1.0).abs() < 2e-3, "{f}: {amp} vs {want_amp}");
+            assert!((ph - want_ph).abs() < 1e-3, "{f}: {ph} vs {want_ph}");
+        }
+    }
+
+    #[test]
+    fn bending_mode_matches_its_frequency_response() {
+        let fs = 200_000.0;
+        let mode = BendingMode { freq_hz: 2000.0, damping: 0.05 };
+        for f in [500.0, 2000.0, 4000.0] {
+            let mut plant = Plant::new(linear_only(0.0, Some(mode))).unwrap();
+            let u = sine(10.0, f, fs, (fs / f * 200.0) as usize);
+            let mut y = vec![0.0; u.len()];
+            plant.run_into(&u, fs, &mut y);
+            let (amp, _) = fundamental(&y, f, fs);
+            let r = f / mode.freq_hz;
+            let want = 10.0 / math::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
+            assert!((amp / want - 1.0).abs() < 0.02, "{f}: {amp} vs {want}");
+        }
+    }
+
+    #[test]
+    fn creep_step_response_has_its_time_constants() {
+        let p = PlantParams {
+            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
+            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 },
+            watchdog_s: f64::INFINITY,
+            ..PlantParams::ideal()
+        };
+        let mut plant = Plant::new(p).unwrap();
+        plant.enable(true);
+        plant.set_code(Dac::default().code(50.0));
+        let v = Dac::default().volts(Dac::default().code(50.0));
+        let fs = 100.0;
+        for k in 1..=20_000 {
+            let y = plant.advance(1.0 / fs);
+            let t = f64::from(k) / fs;
+            let want = v * (1.0 + 0.03 * (1.0 - math::exp(-t / 5.0)) + 0.02 * (1.0 - math::exp(-t / 50.0)));
+            assert!((y - want).abs() < 1e-9 * want, "t={t}: {y} vs {want}");
+        }
+    }
+
+    #[test]
+    fn watchdog_ramps_to_zero_and_disabled_holds_zero() {
+        let mut plant = Plant::new(PlantParams::ideal()).unwrap();
+        plant.set_code(Dac::default().code(40.0));
+        plant.advance(0.01);
+        assert_eq!(plant.voltage_v(), 0.0, "holds 0 V until started");
+        plant.enable(true);
+        plant.set_code(Dac::default().code(40.0));
+        plant.advance(0.001);
+        assert!((plant.voltage_v() - 40.0).abs() < 0.01);
+        // No further setpoints: after 50 ms the watchdog ramps at 400 V/s.
+        for _ in 0..48 {
+            plant.advance(0.001);
+        }
+        assert!(!plant.status().watchdog && (plant.voltage_v() - 40.0).abs() < 0.01);
+        let mut last = plant.voltage_v();
+        for _ in 0..200 {
+            plant.advance(0.001);
+            assert!(plant.voltage_v() <= last);
+            last = plant.voltage_v();
+        }
+        assert!(plant.status().watchdog);
+        assert_eq!(plant.voltage_v(), 0.0);
+    }
+
+    #[test]
+    fn saturation_and_overvoltage_are_reported() {
+        let mut plant = Plant::new(PlantParams { amp_limit_v: 60.0, ..PlantParams::ideal() }).unwrap();
+        plant.enable(true);
+        plant.set_code(Dac::default().code(90.0));
+        plant.advance(0.001);
+        assert_eq!(plant.voltage_v(), 60.0);
+        assert!(plant.status().saturated && !plant.status().overvoltage);
+        let mut plant = Plant::new(PlantParams::ideal()).unwrap();
+        plant.enable(true);
+        plant.set_code(Dac::default().code(90.0));
+        plant.advance(0.001);
+        assert!(plant.status().overvoltage && !plant.status().saturated);
+        assert_eq!(plant.status().bits(), 0b0101);
+    }
+
+    #[test]
+    fn seeded_noise_is_deterministic_with_the_right_level() {
+        let run = |seed| {
+            let mut plant = Plant::new(PlantParams { seed, ..PlantParams::default() }).unwrap();
+            let u = vec![0.0; 20_000];
+            let mut y = vec![0.0; u.len()];
+            plant.run_into(&u, 1000.0, &mut y);
+            y
+        };
+        let (a, b, c) = (run(3), run(3), run(4));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        let rms = math::sqrt(a.iter().map(|v| v * v).sum::<f64>() / a.len() as f64);
+        assert!((rms - 0.010).abs() < 0.0005, "{rms}");
+        assert!(a.iter().all(|v| (v / 0.001 - math::round(v / 0.001)).abs() < 1e-6));
+    }
+
+    #[test]
+    fn rejects_bad_parameters_by_name() {
+        let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("lag_tau_s"));
+        let e = Plant::new(PlantParams { bending: Some(BendingMode { freq_hz: 1e3, damping: 1.5 }), ..PlantParams::default() })
+            .unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("bending.damping"));
+    }
+}

@@ -1,0 +1,222 @@
+"""The amplifier link: every CAN frame of the protocol (DESIGN.md §4), shared by the daemon
+and the simulated plant.
+
+Classic frames, 11-bit ids, node id N (default 0x10):
+
+=================  ===========  =====================  ==========================================
+frame              id           direction              payload
+=================  ===========  =====================  ==========================================
+NMT                0x000        daemon → amp           ``[0x01, N]`` start, ``[0x02, N]`` stop
+setpoint RPDO1     0x200 + N    daemon → amp           int16 LE DAC code per channel, uint8 seq
+displacement TPDO1 0x180 + N    amp/sensor → daemon    int32 LE displacement [nm] per channel, seq
+monitor TPDO2      0x280 + N    amp → daemon           int16 LE output-voltage code, uint8 status
+EMCY               0x080 + N    amp → daemon           uint16 error code, uint8 register, 5 bytes
+heartbeat          0x700 + N    amp → daemon           uint8 NMT state
+=================  ===========  =====================  ==========================================
+
+``Codec.decode`` rejects malformed frames (wrong length, unknown id) with ``ProtocolError``;
+``Receiver`` wraps it for a live loop: it never raises, counts and logs each rejected frame, and
+also rejects duplicate or stale sequence numbers while counting gaps as lost frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import time
+from dataclasses import dataclass, field
+from typing import Union
+
+import can
+
+log = logging.getLogger("piezolin.protocol")
+
+DEFAULT_NODE_ID = 0x10
+NMT_ID = 0x000
+NMT_START = 0x01
+NMT_STOP = 0x02
+STATE_STOPPED = 0x04
+STATE_OPERATIONAL = 0x05
+STATE_PRE_OPERATIONAL = 0x7F
+#: Monitor status bits (see ``piezolin._native.Plant.status_bits``).
+STATUS_ENABLED, STATUS_SATURATED, STATUS_OVERVOLTAGE, STATUS_WATCHDOG = 1, 2, 4, 8
+#: CiA 301 emergency codes used by the amplifier.
+EMCY_OVERVOLTAGE = 0x3210
+EMCY_SATURATION = 0xFF01
+EMCY_WATCHDOG = 0x8250  # RPDO timeout
+EMCY_INJECTED = 0xFF00  # fault injection
+EMCY_NO_ERROR = 0x0000
+
+
+class ProtocolError(ValueError):
+    """A frame that does not belong to the protocol or is malformed."""
+
+
+@dataclass(frozen=True)
+class Nmt:
+    command: int
+    node: int
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    codes: tuple[int, ...]
+    seq: int
+
+
+@dataclass(frozen=True)
+class Displacement:
+    nm: tuple[int, ...]
+    seq: int
+
+    @property
+    def um(self) -> tuple[float, ...]:
+        return tuple(v / 1000.0 for v in self.nm)
+
+
+@dataclass(frozen=True)
+class Monitor:
+    code: int
+    status: int
+
+
+@dataclass(frozen=True)
+class Emcy:
+    error_code: int
+    register: int
+    data: bytes = b"\0\0\0\0\0"
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    state: int
+
+
+Frame = Union[Nmt, Setpoint, Displacement, Monitor, Emcy, Heartbeat]
+
+
+def frame_bits(data_bytes: int) -> int:
+    """Bits of one classic 11-bit frame with ``data_bytes`` of payload: 47 + 8·n
+    (DESIGN.md §4: one 16-bit channel plus sequence is ~71 bits)."""
+    return 47 + 8 * data_bytes
+
+
+def bus_load(rate_hz: float, channels: int, bitrate: int) -> float:
+    """Fraction of the bus the setpoint stream alone takes."""
+    return rate_hz * frame_bits(2 * channels + 1) / bitrate
+
+
+class Codec:
+    """Encodes and decodes the protocol's frames for one node."""
+
+    def __init__(self, node_id: int = DEFAULT_NODE_ID, channels: int = 1) -> None:
+        if not 1 <= node_id <= 0x7F:
+            raise ProtocolError(f"node id must be 1..127, got {node_id}")
+        if not 1 <= channels <= 2:
+            raise ProtocolError(f"channels must be 1 or 2 (a setpoint frame has 8 bytes), got {channels}")
+        self.node_id = node_id
+        self.channels = channels
+        self.setpoint_id = 0x200 + node_id
+        self.displacement_id = 0x180 + node_id
+        self.monitor_id = 0x280 + node_id
+        self.emcy_id = 0x080 + node_id
+        self.heartbeat_id = 0x700 + node_id
+        self._sp = struct.Struct(f"<{channels}hB")
+        self._disp = struct.Struct(f"<{channels}iB")
+
+    def encode(self, frame: Frame) -> can.Message:
+        if isinstance(frame, Nmt):
+            return _msg(NMT_ID, bytes([frame.command, frame.node]))
+        if isinstance(frame, Setpoint):
+            return _msg(self.setpoint_id, self._sp.pack(*frame.codes, frame.seq & 0xFF))
+        if isinstance(frame, Displacement):
+            return _msg(self.displacement_id, self._disp.pack(*frame.nm, frame.seq & 0xFF))
+        if isinstance(frame, Monitor):
+            return _msg(self.monitor_id, struct.pack("<hB", frame.code, frame.status))
+        if isinstance(frame, Emcy):
+            return _msg(self.emcy_id, struct.pack("<HB", frame.error_code, frame.register) + frame.data[:5].ljust(5, b"\0"))
+        if isinstance(frame, Heartbeat):
+            return _msg(self.heartbeat_id, bytes([frame.state]))
+        raise ProtocolError(f"not a protocol frame: {frame!r}")
+
+    def decode(self, msg: can.Message) -> Frame:
+        """The frame in ``msg``; ``ProtocolError`` naming the problem otherwise."""
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            raise ProtocolError(f"id 0x{msg.arbitration_id:X}: not a classic 11-bit data frame")
+        i, d = msg.arbitration_id, bytes(msg.data)
+
+        def need(n: int, what: str) -> None:
+            if len(d) != n:
+                raise ProtocolError(f"{what} frame 0x{i:03X}: {len(d)} bytes, expected {n}")
+
+        if i == NMT_ID:
+            need(2, "NMT")
+            return Nmt(d[0], d[1])
+        if i == self.setpoint_id:
+            need(self._sp.size, "setpoint")
+            *codes, seq = self._sp.unpack(d)
+            return Setpoint(tuple(codes), seq)
+        if i == self.displacement_id:
+            need(self._disp.size, "displacement")
+            *nm, seq = self._disp.unpack(d)
+            return Displacement(tuple(nm), seq)
+        if i == self.monitor_id:
+            need(3, "monitor")
+            code, status = struct.unpack("<hB", d)
+            return Monitor(code, status)
+        if i == self.emcy_id:
+            need(8, "EMCY")
+            code, reg = struct.unpack("<HB", d[:3])
+            return Emcy(code, reg, d[3:])
+        if i == self.heartbeat_id:
+            need(1, "heartbeat")
+            return Heartbeat(d[0])
+        raise ProtocolError(f"unknown id 0x{i:03X} for node 0x{self.node_id:02X}")
+
+
+def _msg(arbitration_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+
+@dataclass
+class Receiver:
+    """Decodes frames in a live loop without ever raising: rejected frames are counted by
+    reason and logged (at most once a second), duplicate or stale sequence numbers are rejected
+    and gaps are counted as lost frames."""
+
+    codec: Codec
+    errors: dict[str, int] = field(default_factory=dict)
+    lost: int = 0
+    _last_seq: dict[type, int] = field(default_factory=dict)
+    _last_log: float = 0.0
+
+    @property
+    def error_count(self) -> int:
+        return sum(self.errors.values())
+
+    def accept(self, msg: can.Message) -> Frame | None:
+        try:
+            frame = self.codec.decode(msg)
+        except ProtocolError as e:
+            self._reject("malformed", str(e))
+            return None
+        if isinstance(frame, (Setpoint, Displacement)):
+            last = self._last_seq.get(type(frame))
+            if last is not None:
+                delta = (frame.seq - last) % 256
+                if delta == 0 or delta > 128:
+                    self._reject("sequence", f"{type(frame).__name__} seq {frame.seq} after {last}")
+                    return None
+                self.lost += delta - 1
+            self._last_seq[type(frame)] = frame.seq
+        return frame
+
+    def reset_sequence(self) -> None:
+        self._last_seq.clear()
+
+    def _reject(self, kind: str, why: str) -> None:
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last_log >= 1.0:
+            self._last_log = now
+            log.warning("rejected frame (%s, %d so far): %s", kind, self.error_count, why)

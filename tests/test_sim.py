@@ -1,0 +1,203 @@
+"""The simulated plant: offline, as a protocol node, on the virtual bus, and as a separate
+socketcand process that a python-can client drives."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from conftest import PAPER, sine
+
+import piezolin as pl
+from piezolin import protocol as proto
+from piezolin import sim
+
+
+def test_ideal_plant_is_the_model_through_the_dac() -> None:
+    plant = sim.Plant(**sim.IDEAL)
+    u = sine(80, 0.1, 1000, 1.5)
+    y = plant.run(u, 1000.0)
+    lsb_v = 100.0 / 32767
+    y_model = pl.BoucWen(**PAPER).simulate(u)
+    assert np.max(np.abs(y - y_model)) <= lsb_v * (1.6 + 0.9)
+    y_quant = pl.BoucWen(**PAPER).simulate(np.round(u / lsb_v) * lsb_v)
+    np.testing.assert_allclose(y, y_quant, atol=1e-9)
+
+
+def test_default_plant_has_hysteresis_lag_and_noise() -> None:
+    plant = sim.Plant()
+    u = sine(80, 1.0, 1000, 3)
+    y = plant.run(u, 1000.0)
+    last = slice(2000, 3000)
+    assert 40 < pl.hysteresis_percent(u[last], y[last]) < 60
+    y_quiet = sim.Plant(noise_um=0.0, resolution_um=0.0).run(u, 1000.0)
+    assert np.std(y - y_quiet) == pytest.approx(0.010, rel=0.1)
+    np.testing.assert_array_equal(sim.Plant(seed=3).run(u, 1000.0), sim.Plant(seed=3).run(u, 1000.0))
+
+
+def test_step_per_sample_matches_run() -> None:
+    u = sine(50, 1, 500, 1)
+    a = sim.Plant(seed=2)
+    b = sim.Plant(seed=2)
+    b.native.enable(True)
+    np.testing.assert_array_equal(a.run(u, 500.0), [b.step(x, 1 / 500) for x in u])
+
+
+def test_plant_parameters_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(pl.ParameterError, match="lag_tau_s must be finite and >= 0, got -1"):
+        sim.Plant(lag_tau_s=-1)
+    with pytest.raises(pl.ParameterError, match="unknown plant parameter"):
+        sim.Plant(lag=1)
+    cfg = tmp_path / "plant.toml"
+    cfg.write_text(
+        "[plant]\nnoise_um = 0.0\nlag_tau_s = 0.002\n[plant.model]\ndp = 1.5\na = 0.8\nb = 0.01\ngamma = 0.006\n"
+        "[[plant.creep]]\ngain = 0.01\ntau_s = 2.0\n"
+    )
+    p = sim.Plant.from_toml(cfg)
+    assert p.true_model.dp == 1.5 and p.params["creep"] == [(0.01, 2.0)]
+    cfg.write_text("[plant]\nnoise_um = -1.0\n")
+    with pytest.raises(pl.ParameterError, match="plant.toml: noise_um"):
+        sim.Plant.from_toml(cfg)
+
+
+def node(**kw: object) -> sim.PlantNode:
+    return sim.PlantNode(sim.Plant(**sim.IDEAL), now=0.0, **kw)  # type: ignore[arg-type]
+
+
+def decode(n: sim.PlantNode, msgs: list[can.Message]) -> list[proto.Frame]:
+    return [n.codec.decode(m) for m in msgs]
+
+
+def test_node_starts_on_nmt_and_answers_setpoints() -> None:
+    n = node()
+    c = n.codec
+    sp = c.encode(proto.Setpoint((c_ := n.plant.native.code(40.0),), 0))
+    assert decode(n, n.handle(sp, 0.001)) == []  # pre-operational: ignored
+    assert proto.Heartbeat(proto.STATE_PRE_OPERATIONAL) in decode(n, n.poll(0.002))
+    out = decode(n, n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.003))
+    assert out == [proto.Heartbeat(proto.STATE_OPERATIONAL)]
+    (d,) = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 1)), 0.004))
+    assert isinstance(d, proto.Displacement) and d.seq == 1 and d.nm == (0,)
+    # Each reading is taken when a setpoint arrives: the response to the previous one.
+    (d,) = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 2)), 0.005))
+    assert isinstance(d, proto.Displacement) and d.seq == 2
+    assert d.um[0] == pytest.approx(pl.BoucWen(**PAPER).step(40.0), abs=0.01)
+
+
+def test_node_watchdog_emcy_and_injected_faults() -> None:
+    n = node(faults=sim.Faults(emcy_at_s=0.5, heartbeat_stop_s=0.3))
+    c = n.codec
+    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 0)), 0.01)
+    frames = []
+    t = 0.01
+    while t < 0.6:
+        t += 0.01
+        frames += decode(n, n.poll(t))
+    emcy = [f for f in frames if isinstance(f, proto.Emcy)]
+    assert [e.error_code for e in emcy] == [proto.EMCY_WATCHDOG, proto.EMCY_INJECTED]
+    assert n.plant.voltage_v == 0.0  # ramped down
+    hb_times = [f for f in frames if isinstance(f, proto.Heartbeat)]
+    assert 2 <= len(hb_times) <= 4  # heartbeats at 0.1 s until 0.3 s
+
+
+def test_node_drop_and_corrupt() -> None:
+    n = node(faults=sim.Faults(drop_fraction=0.5, corrupt_fraction=0.5, seed=1))
+    c = n.codec
+    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    got = []
+    for i in range(200):
+        got += n.handle(c.encode(proto.Setpoint((0,), i % 256)), 0.001 * (i + 1))
+    rx = proto.Receiver(c)
+    ok = [f for f in (rx.accept(m) for m in got) if isinstance(f, proto.Displacement)]
+    assert 20 < len(ok) < 80
+    assert rx.errors.get("malformed", 0) > 20
+
+
+def test_virtual_bus_peer() -> None:
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant()), channel="test-virtual-peer") as vp:
+        bus = can.Bus(interface="virtual", channel="test-virtual-peer", ignore_config=True)
+        try:
+            c = vp.node.codec
+            bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+            rx = proto.Receiver(c)
+            seen: list[proto.Frame] = []
+            for i in range(50):
+                bus.send(c.encode(proto.Setpoint((vp.node.plant.native.code(10.0 * i / 50),), i)))
+                time.sleep(0.001)
+            end = time.monotonic() + 2
+            while time.monotonic() < end:
+                m = bus.recv(timeout=0.05)
+                if m is None:
+                    break
+                f = rx.accept(m)
+                if f is not None:
+                    seen.append(f)
+            disp = [f for f in seen if isinstance(f, proto.Displacement)]
+            assert len(disp) == 50
+            assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in seen)
+        finally:
+            bus.shutdown()
+
+
+@pytest.fixture
+def plant_process(tmp_path: Path):  # type: ignore[no-untyped-def]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "listening on 127.0.0.1:" in line, line + proc.stderr.read() if proc.stderr else line
+    port = int(line.split("127.0.0.1:")[1].split()[0])
+    yield proc, port
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
+def test_separate_process_socketcand_client(plant_process) -> None:  # type: ignore[no-untyped-def]
+    proc, port = plant_process
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port, tcp_tune=True,
+                  ignore_config=True)
+    try:
+        c = proto.Codec(0x10)
+        rx = proto.Receiver(c)
+        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        frames: list[proto.Frame] = []
+        for i in range(100):
+            bus.send(c.encode(proto.Setpoint((c_ := round(20.0 / 100 * 32767),), i)))
+            while (m := bus.recv(timeout=0.0)) is not None:
+                if (f := rx.accept(m)) is not None:
+                    frames.append(f)
+            time.sleep(0.002)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            m = bus.recv(timeout=0.05)
+            if m is not None and (f := rx.accept(m)) is not None:
+                frames.append(f)
+        disp = [f for f in frames if isinstance(f, proto.Displacement)]
+        assert len(disp) == 100, len(disp)
+        expected = pl.BoucWen(**PAPER).step(20.0)
+        assert disp[-1].um[0] == pytest.approx(expected, rel=0.1)  # creep and lag make it approximate
+        assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in frames)
+        assert rx.error_count == 0
+    finally:
+        bus.shutdown()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+    assert proc.stdout is not None and "stopped" in proc.stdout.read()
+
+
+def test_plant_cli_rejects_bad_config(tmp_path: Path) -> None:
+    cfg = tmp_path / "p.toml"
+    cfg.write_text("[plant]\nwatchdog_s = 0\n")
+    r = subprocess.run([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "watchdog_s must be > 0" in r.stderr
+    assert os.path.exists(cfg)
