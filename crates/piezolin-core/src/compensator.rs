@@ -116,6 +116,15 @@ impl Compensator {
     /// a fault. Never returns a non-finite voltage and never fails.
     #[inline]
     pub fn step_flags(&mut self, yr_um: f64) -> (f64, StepFlags) {
+        self.step_limited(yr_um, |u| u)
+    }
+
+    /// [`Compensator::step_flags`] with a last say for the caller: `limit` gets the solved,
+    /// clipped voltage and returns the one actually applied (e.g. after a slew-rate limit).
+    /// The model advances with the returned voltage, so its state matches what was sent.
+    /// `limit` must return a finite voltage within `[u_min, u_max]`.
+    #[inline]
+    pub fn step_limited(&mut self, yr_um: f64, limit: impl FnOnce(f64) -> f64) -> (f64, StepFlags) {
         let mut flags = StepFlags::default();
         if !yr_um.is_finite() {
             self.faults += 1;
@@ -128,16 +137,28 @@ impl Compensator {
         } else {
             self.solve(yr_um)
         };
-        if u < self.u_min || u > self.u_max || h.is_nan() {
-            if u < self.u_min || u > self.u_max {
-                flags.clipped = true;
-                self.clipped += 1;
-                u = u.clamp(self.u_min, self.u_max);
-            }
+        if u < self.u_min || u > self.u_max {
+            flags.clipped = true;
+            self.clipped += 1;
+            u = u.clamp(self.u_min, self.u_max);
+            h = f64::NAN;
+        }
+        let applied = limit(u);
+        if applied != u || h.is_nan() {
+            u = applied;
             h = self.model.h_at(u);
         }
         self.model.commit(u, h);
         (u, flags)
+    }
+
+    /// Applies voltage `u_v` [V] directly (a safe-stop ramp, a hold): the model advances with
+    /// it. A non-finite voltage is ignored.
+    pub fn apply(&mut self, u_v: f64) {
+        if u_v.is_finite() {
+            let h = self.model.h_at(u_v);
+            self.model.commit(u_v, h);
+        }
     }
 
     /// Compensates a whole reference [µm], writing voltages [V] into `u` (same length).

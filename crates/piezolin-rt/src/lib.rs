@@ -1,0 +1,302 @@
+//! # piezolin-rt
+//!
+//! The real-time side of the piezolin daemon: the periodic [`Scheduler`] on absolute
+//! `CLOCK_MONOTONIC` deadlines, the per-tick [`Pipeline`] (reference → compensator → safety →
+//! DAC code), tick statistics ([`Histogram`]) and the lock-free record ring ([`record`]).
+//! [`RtLoop`] puts them together; the bus I/O lives outside (the Python layer), called once
+//! per tick between [`RtLoop::tick`] calls.
+
+pub mod clock;
+pub mod pipeline;
+pub mod realtime;
+pub mod record;
+pub mod reference;
+pub mod scheduler;
+pub mod stats;
+
+pub use clock::{monotonic_ns, Clock, Monotonic};
+pub use pipeline::{flags, Mode, Output, Pipeline, Safety};
+pub use record::Row;
+pub use reference::{LiveInput, LiveState, Reference};
+pub use scheduler::{Scheduler, Tick};
+pub use stats::Histogram;
+
+/// Where the loop is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Following the reference.
+    Running,
+    /// Ramping to 0 V for a safe stop.
+    Ramping,
+    /// At 0 V after a ramp: nothing more to send.
+    Done,
+}
+
+/// What to send this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOut {
+    pub index: u64,
+    pub code: i16,
+    pub u_v: f64,
+    pub phase: Phase,
+    pub skipped: u64,
+    pub lateness_ns: u64,
+}
+
+/// The daemon's real-time loop: scheduler, reference, pipeline, statistics and record.
+pub struct RtLoop<C: Clock = Monotonic> {
+    clock: C,
+    sched: Scheduler,
+    period_s: f64,
+    reference: Reference,
+    pipeline: Pipeline,
+    ramp_step_v: f64,
+    phase: Phase,
+    recorder: record::Recorder,
+    writer: Option<record::Writer>,
+    pending: Option<Row>,
+    pub lateness: Histogram,
+    ticks: u64,
+    last_y_um: f64,
+    ended: bool,
+}
+
+impl<C: Clock> RtLoop<C> {
+    /// A loop whose tick 0 falls `start_delay_ns` from now. `ramp_v_per_s` is the safe-stop
+    /// ramp rate; `ring` the record ring's capacity in rows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        mut clock: C,
+        period_ns: u64,
+        spin_ns: u64,
+        reference: Reference,
+        pipeline: Pipeline,
+        ramp_v_per_s: f64,
+        ring: usize,
+        start_delay_ns: u64,
+    ) -> Self {
+        let start = clock.now_ns() + start_delay_ns;
+        let (recorder, writer) = record::channel(ring);
+        let period_s = period_ns as f64 * 1e-9;
+        Self {
+            sched: Scheduler::new(period_ns, spin_ns, start),
+            clock,
+            period_s,
+            reference,
+            pipeline,
+            ramp_step_v: ramp_v_per_s * period_s,
+            phase: Phase::Running,
+            recorder,
+            writer: Some(writer),
+            pending: None,
+            lateness: Histogram::new(),
+            ticks: 0,
+            last_y_um: f64::NAN,
+            ended: false,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+
+    pub fn scheduler(&self) -> &Scheduler {
+        &self.sched
+    }
+
+    /// Ticks served (not counting skipped ones).
+    pub fn ticks(&self) -> u64 {
+        self.ticks
+    }
+
+    /// Whether the reference ran out (a file or chirp reference).
+    pub fn reference_ended(&self) -> bool {
+        self.ended
+    }
+
+    pub fn ring_overflow(&self) -> u64 {
+        self.recorder.overflow()
+    }
+
+    /// Start the safe stop: from the next tick the voltage ramps to 0 V.
+    pub fn begin_ramp(&mut self) {
+        if self.phase == Phase::Running {
+            self.phase = Phase::Ramping;
+        }
+    }
+
+    /// Closes the previous tick (its frame has been sent; `y_um` is the latest measurement,
+    /// NaN if none), waits for the next deadline and computes what to send. Returns `None`
+    /// once the safe-stop ramp is done.
+    pub fn tick(&mut self, y_um: f64) -> Option<TickOut> {
+        let now = self.clock.now_ns();
+        if y_um.is_finite() {
+            self.last_y_um = y_um;
+        }
+        if let Some(mut row) = self.pending.take() {
+            row.send_ns = now;
+            row.y_um = self.last_y_um;
+            self.recorder.push(row);
+        }
+        if self.phase == Phase::Done {
+            return None;
+        }
+        let tick = self.sched.wait(&mut self.clock);
+        self.lateness.record(tick.lateness_ns());
+        for i in tick.index - tick.skipped..tick.index {
+            let u = self.pipeline.u_v();
+            self.recorder.push(Row {
+                index: i,
+                deadline_ns: self.sched.deadline_of(i),
+                send_ns: 0,
+                yr: f64::NAN,
+                u_v: u,
+                code: self.pipeline.dac().code(u),
+                y_um: self.last_y_um,
+                flags: flags::SKIPPED,
+            });
+        }
+        let t_s = tick.index as f64 * self.period_s;
+        let (out, yr) = match self.phase {
+            Phase::Running => {
+                if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
+                    (self.pipeline.step(r), r)
+                } else {
+                    self.ended = true;
+                    self.phase = Phase::Ramping;
+                    (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN)
+                }
+            }
+            _ => (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN),
+        };
+        if self.phase == Phase::Ramping && out.u_v == 0.0 {
+            self.phase = Phase::Done;
+        }
+        self.ticks += 1;
+        self.pending = Some(Row {
+            index: tick.index,
+            deadline_ns: tick.deadline_ns,
+            send_ns: 0,
+            yr,
+            u_v: out.u_v,
+            code: out.code,
+            y_um: f64::NAN,
+            flags: out.flags,
+        });
+        Some(TickOut {
+            index: tick.index,
+            code: out.code,
+            u_v: out.u_v,
+            phase: self.phase,
+            skipped: tick.skipped,
+            lateness_ns: tick.lateness_ns(),
+        })
+    }
+
+    /// Closes the last tick (if its frame was sent, `sent`) and returns every row recorded.
+    pub fn finish(&mut self, sent: bool) -> Vec<Row> {
+        if let Some(mut row) = self.pending.take() {
+            if sent {
+                row.send_ns = self.clock.now_ns();
+            } else {
+                row.flags |= flags::SKIPPED;
+            }
+            row.y_um = self.last_y_um;
+            self.recorder.push(row);
+        }
+        self.writer.take().map(record::Writer::finish).unwrap_or_default()
+    }
+
+    /// Rows collected by the writer so far.
+    pub fn recorded(&self) -> usize {
+        self.writer.as_ref().map_or(0, record::Writer::len)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use piezolin_core::Dac;
+
+    /// Sleeping jumps to the target; one injected stall.
+    struct Fake {
+        now: u64,
+        stall: Option<(u64, u64)>,
+        sleeps: u64,
+    }
+    impl Clock for Fake {
+        fn now_ns(&mut self) -> u64 {
+            self.now += 100;
+            self.now
+        }
+        fn sleep_until_ns(&mut self, t: u64) {
+            self.sleeps += 1;
+            self.now = self.now.max(t);
+            if let Some((at, d)) = self.stall {
+                if self.sleeps == at {
+                    self.now += d;
+                }
+            }
+        }
+    }
+
+    fn rt(stall: Option<(u64, u64)>, reference: Reference) -> RtLoop<Fake> {
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap();
+        RtLoop::new(Fake { now: 0, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, 1_000_000)
+    }
+
+    #[test]
+    fn injected_stall_gives_flagged_continuous_rows() {
+        let mut l = rt(Some((50, 5_500_000)), Reference::Sine { amp: 10.0, freq_hz: 1.0, offset: 0.0, phase_rad: 0.0 });
+        let mut outs = vec![];
+        for _ in 0..200 {
+            outs.push(l.tick(1.0).unwrap());
+        }
+        let rows = l.finish(true);
+        assert_eq!(l.scheduler().missed(), 5);
+        assert_eq!(rows.len(), 205);
+        assert!(rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
+        let skipped: Vec<u64> = rows.iter().filter(|r| r.flags & flags::SKIPPED != 0).map(|r| r.index).collect();
+        assert_eq!(skipped, vec![49, 50, 51, 52, 53]);
+        // The tick after the stall is computed for its own deadline (no stale burst).
+        let after = outs.iter().find(|o| o.skipped > 0).unwrap();
+        assert_eq!(after.index, 54);
+        assert!((after.u_v - 10.0 * (core::f64::consts::TAU * 0.054).sin()).abs() < 0.01);
+    }
+
+    #[test]
+    fn ramp_to_zero_then_done() {
+        let mut l = rt(None, Reference::Sine { amp: 40.0, freq_hz: 0.0, offset: 40.0, phase_rad: 0.0 });
+        for _ in 0..5 {
+            l.tick(f64::NAN);
+        }
+        l.begin_ramp();
+        let mut n = 0;
+        while let Some(o) = l.tick(f64::NAN) {
+            assert!(o.u_v >= 0.0);
+            n += 1;
+            assert!(n < 1000);
+        }
+        // 40 V at 400 V/s: 100 ticks of 1 ms (one more for rounding).
+        assert!((100..=101).contains(&n), "{n}");
+        let rows = l.finish(true);
+        assert_eq!(rows.last().unwrap().u_v, 0.0);
+        assert!(rows[5..].iter().all(|r| r.flags & flags::RAMP != 0));
+    }
+
+    #[test]
+    fn samples_reference_ends_with_a_ramp() {
+        let mut l = rt(None, Reference::Samples { values: vec![8.0; 10], repeat: false });
+        let mut n = 0;
+        while l.tick(f64::NAN).is_some() {
+            n += 1;
+        }
+        assert!(l.reference_ended());
+        assert_eq!(n, 10 + 20); // 8 V at 0.4 V per tick
+    }
+}

@@ -1,0 +1,266 @@
+//! The per-tick pipeline: reference sample → compensator → safety (finite check, clamp, slew
+//! limit) → DAC code. Parameters are checked once at construction; `step` cannot fail and does
+//! not allocate.
+
+use piezolin_core::{Compensator, Dac, ParameterError};
+
+/// Row flags.
+pub mod flags {
+    /// The voltage was clipped to a limit.
+    pub const CLIPPED: u8 = 1;
+    /// The slew-rate limit cut the voltage step.
+    pub const SLEWED: u8 = 2;
+    /// The reference sample was not finite: the last voltage was held.
+    pub const FAULT: u8 = 4;
+    /// The deadline was missed and skipped: nothing was sent.
+    pub const SKIPPED: u8 = 8;
+    /// The safe-stop ramp to 0 V.
+    pub const RAMP: u8 = 16;
+}
+
+/// How the reference becomes a voltage.
+#[derive(Debug, Clone)]
+pub enum Mode {
+    /// The inverse multiplicative compensator (the reference is a displacement [µm]).
+    Compensated(Compensator),
+    /// `U = yr / dp` (the reference is a displacement [µm]).
+    Uncompensated { dp: f64 },
+    /// The reference is the voltage [V] itself (identification runs).
+    Voltage,
+}
+
+/// Actuator protection applied to every voltage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Safety {
+    /// Voltage limits [V].
+    pub u_min_v: f64,
+    pub u_max_v: f64,
+    /// Largest voltage rate [V/s] (`inf`: none).
+    pub slew_v_per_s: f64,
+}
+
+/// One tick's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Output {
+    pub u_v: f64,
+    pub code: i16,
+    pub flags: u8,
+}
+
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    mode: Mode,
+    safety: Safety,
+    max_step_v: f64,
+    dac: Dac,
+    u_v: f64,
+    /// Counts of clipped, slewed and faulty ticks.
+    pub clipped: u64,
+    pub slewed: u64,
+    pub faults: u64,
+}
+
+impl Pipeline {
+    /// Checks the limits (finite, `u_min < 0 < u_max`, inside the DAC's span), the slew rate
+    /// (`> 0`) and the period (`> 0`).
+    pub fn new(mode: Mode, safety: Safety, dac: Dac, period_s: f64) -> Result<Self, ParameterError> {
+        let Safety { u_min_v, u_max_v, slew_v_per_s } = safety;
+        let span = dac.span_v();
+        if !(u_min_v.is_finite() && u_max_v.is_finite() && u_min_v < 0.0 && u_max_v > 0.0) {
+            return Err(ParameterError::Limits { u_min: u_min_v, u_max: u_max_v });
+        }
+        for (name, v) in [("u_min_v", u_min_v), ("u_max_v", u_max_v)] {
+            if v.abs() > span {
+                return Err(ParameterError::OutOfRange { name, value: v, expected: "within the DAC span (gain × full scale)" });
+            }
+        }
+        if slew_v_per_s.is_nan() || slew_v_per_s <= 0.0 {
+            return Err(ParameterError::OutOfRange { name: "slew_v_per_s", value: slew_v_per_s, expected: "> 0 (inf: no limit)" });
+        }
+        if !(period_s > 0.0 && period_s.is_finite()) {
+            return Err(ParameterError::OutOfRange { name: "period_s", value: period_s, expected: "finite and > 0" });
+        }
+        if let Mode::Compensated(c) = &mode {
+            if c.u_min() < u_min_v || c.u_max() > u_max_v {
+                return Err(ParameterError::Limits { u_min: c.u_min(), u_max: c.u_max() });
+            }
+        }
+        if let Mode::Uncompensated { dp } = mode {
+            if !(dp > 0.0 && dp.is_finite()) {
+                return Err(ParameterError::OutOfRange { name: "dp", value: dp, expected: "finite and > 0 µm/V" });
+            }
+        }
+        Ok(Self {
+            mode,
+            safety,
+            max_step_v: slew_v_per_s * period_s,
+            dac,
+            u_v: 0.0,
+            clipped: 0,
+            slewed: 0,
+            faults: 0,
+        })
+    }
+
+    /// The last voltage sent [V].
+    pub fn u_v(&self) -> f64 {
+        self.u_v
+    }
+
+    pub fn dac(&self) -> Dac {
+        self.dac
+    }
+
+    /// The compensator, in compensated mode.
+    pub fn compensator(&self) -> Option<&Compensator> {
+        match &self.mode {
+            Mode::Compensated(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    fn slew(last: f64, max: f64, u: f64) -> f64 {
+        last + (u - last).clamp(-max, max)
+    }
+
+    /// One reference sample to one DAC code.
+    #[inline]
+    pub fn step(&mut self, reference: f64) -> Output {
+        let (last, max) = (self.u_v, self.max_step_v);
+        let mut fl = 0u8;
+        let u = match &mut self.mode {
+            Mode::Compensated(c) => {
+                let mut slewed = false;
+                let (u, f) = c.step_limited(reference, |u| {
+                    let v = Self::slew(last, max, u);
+                    slewed = v != u;
+                    v
+                });
+                if f.clipped {
+                    fl |= flags::CLIPPED;
+                }
+                if f.fault {
+                    fl |= flags::FAULT;
+                }
+                if slewed {
+                    fl |= flags::SLEWED;
+                }
+                u
+            }
+            Mode::Uncompensated { dp } => Self::limit(reference / *dp, last, max, &self.safety, &mut fl),
+            Mode::Voltage => Self::limit(reference, last, max, &self.safety, &mut fl),
+        };
+        self.count(fl);
+        self.emit(u, fl)
+    }
+
+    fn limit(u: f64, last: f64, max: f64, s: &Safety, fl: &mut u8) -> f64 {
+        if !u.is_finite() {
+            *fl |= flags::FAULT;
+            return last;
+        }
+        let c = u.clamp(s.u_min_v, s.u_max_v);
+        if c != u {
+            *fl |= flags::CLIPPED;
+        }
+        let v = Self::slew(last, max, c);
+        if v != c {
+            *fl |= flags::SLEWED;
+        }
+        v
+    }
+
+    fn count(&mut self, fl: u8) {
+        self.clipped += u64::from(fl & flags::CLIPPED != 0);
+        self.slewed += u64::from(fl & flags::SLEWED != 0);
+        self.faults += u64::from(fl & flags::FAULT != 0);
+    }
+
+    /// One tick of the safe-stop ramp: the voltage moves toward 0 V by at most `step_v`.
+    pub fn ramp_step(&mut self, step_v: f64) -> Output {
+        let u = self.u_v - self.u_v.clamp(-step_v, step_v);
+        if let Mode::Compensated(c) = &mut self.mode {
+            c.apply(u);
+        }
+        self.emit(u, flags::RAMP)
+    }
+
+    fn emit(&mut self, u: f64, fl: u8) -> Output {
+        self.u_v = u;
+        Output { u_v: u, code: self.dac.code(u), flags: fl }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use piezolin_core::{BoucWen, BoucWenParams};
+
+    fn comp() -> Compensator {
+        Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -80.0, 80.0, false).unwrap()
+    }
+
+    fn safety(slew: f64) -> Safety {
+        Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: slew }
+    }
+
+    #[test]
+    fn compensated_tracks_and_codes() {
+        let mut p = Pipeline::new(Mode::Compensated(comp()), safety(f64::INFINITY), Dac::default(), 1e-3).unwrap();
+        let mut m = BoucWen::new(BoucWenParams::PAPER).unwrap();
+        for k in 0..1000 {
+            let r = 60.0 * (core::f64::consts::TAU * f64::from(k) / 1000.0).sin();
+            let o = p.step(r);
+            assert_eq!(o.flags, 0);
+            assert!((m.step(o.u_v) - r).abs() < 1e-9);
+            assert_eq!(o.code, Dac::default().code(o.u_v));
+        }
+    }
+
+    #[test]
+    fn safety_clamps_slews_and_holds_faults() {
+        let mut p = Pipeline::new(Mode::Voltage, safety(1000.0), Dac::default(), 1e-3).unwrap();
+        let o = p.step(50.0);
+        assert_eq!((o.u_v, o.flags), (1.0, flags::SLEWED)); // 1000 V/s at 1 kHz: 1 V per tick
+        let o = p.step(f64::NAN);
+        assert_eq!((o.u_v, o.flags), (1.0, flags::FAULT));
+        let mut p = Pipeline::new(Mode::Voltage, safety(f64::INFINITY), Dac::default(), 1e-3).unwrap();
+        assert_eq!(p.step(120.0).u_v, 80.0);
+        assert_eq!(p.clipped, 1);
+    }
+
+    #[test]
+    fn compensator_state_follows_the_slewed_voltage() {
+        let mut p = Pipeline::new(Mode::Compensated(comp()), safety(2000.0), Dac::default(), 1e-3).unwrap();
+        let mut m = BoucWen::new(BoucWenParams::PAPER).unwrap();
+        for _ in 0..10 {
+            let o = p.step(40.0);
+            m.step(o.u_v);
+            let c = p.compensator().unwrap().model();
+            assert_eq!(c.u(), o.u_v);
+            assert!((c.h() - m.h()).abs() < 1e-12);
+        }
+        assert!(p.slewed > 0);
+    }
+
+    #[test]
+    fn ramp_reaches_zero() {
+        let mut p = Pipeline::new(Mode::Compensated(comp()), safety(f64::INFINITY), Dac::default(), 1e-3).unwrap();
+        p.step(60.0);
+        let mut n = 0;
+        while p.u_v() != 0.0 {
+            let o = p.ramp_step(0.4);
+            assert_eq!(o.flags, flags::RAMP);
+            n += 1;
+        }
+        assert!((100..200).contains(&n), "{n}");
+        assert_eq!(p.compensator().unwrap().model().u(), 0.0);
+    }
+
+    #[test]
+    fn bad_parameters_are_refused() {
+        assert!(Pipeline::new(Mode::Voltage, Safety { u_min_v: -120.0, u_max_v: 80.0, slew_v_per_s: 1.0 }, Dac::default(), 1e-3).is_err());
+        assert!(Pipeline::new(Mode::Voltage, safety(0.0), Dac::default(), 1e-3).is_err());
+        assert!(Pipeline::new(Mode::Uncompensated { dp: -1.0 }, safety(1.0), Dac::default(), 1e-3).is_err());
+    }
+}

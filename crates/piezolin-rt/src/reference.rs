@@ -1,0 +1,153 @@
+//! Reference signals, evaluated per tick without allocation.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use core::f64::consts::TAU;
+
+/// A mailbox from the live-control thread to the real-time loop: lock-free, one writer.
+#[derive(Debug, Default)]
+pub struct LiveInput {
+    target_bits: AtomicU64,
+    ramp_bits: AtomicU64,
+    generation: AtomicU64,
+    /// Last command of any kind [ns, `CLOCK_MONOTONIC`] (a liveness signal).
+    last_ns: AtomicU64,
+}
+
+impl LiveInput {
+    /// Move to `target` over `ramp_s` seconds, starting at the next tick.
+    pub fn command(&self, target: f64, ramp_s: f64, now_ns: u64) {
+        self.target_bits.store(target.to_bits(), Ordering::Relaxed);
+        self.ramp_bits.store(ramp_s.max(0.0).to_bits(), Ordering::Relaxed);
+        self.generation.fetch_add(1, Ordering::Release);
+        self.touch(now_ns);
+    }
+
+    /// Marks the source alive without moving.
+    pub fn touch(&self, now_ns: u64) {
+        self.last_ns.store(now_ns, Ordering::Release);
+    }
+
+    pub fn last_ns(&self) -> u64 {
+        self.last_ns.load(Ordering::Acquire)
+    }
+}
+
+/// A reference signal (displacement [µm] or, in voltage mode, voltage [V]).
+#[derive(Debug, Clone)]
+pub enum Reference {
+    /// `offset + amp·sin(2π·f·t + phase)`.
+    Sine { amp: f64, freq_hz: f64, offset: f64, phase_rad: f64 },
+    /// Symmetric triangle starting at `offset` rising, peaks `offset ± amp`.
+    Triangle { amp: f64, freq_hz: f64, offset: f64 },
+    /// Sum of sines `(amp, freq_hz, phase_rad)` plus `offset`.
+    Multisine { tones: Vec<(f64, f64, f64)>, offset: f64 },
+    /// Linear chirp from `f0_hz` to `f1_hz` over `duration_s`, then it ends.
+    Chirp { amp: f64, f0_hz: f64, f1_hz: f64, duration_s: f64, offset: f64 },
+    /// One sample per tick; after the last it ends, or starts over with `repeat`.
+    Samples { values: Vec<f64>, repeat: bool },
+    /// Commands from the live-control socket, ramped linearly.
+    Live(LiveState),
+}
+
+/// The real-time side of a live reference.
+#[derive(Debug, Clone)]
+pub struct LiveState {
+    pub input: Arc<LiveInput>,
+    seen: u64,
+    from: f64,
+    to: f64,
+    start_ns: u64,
+    ramp_ns: u64,
+}
+
+impl LiveState {
+    pub fn new(input: Arc<LiveInput>, initial: f64) -> Self {
+        Self { input, seen: 0, from: initial, to: initial, start_ns: 0, ramp_ns: 0 }
+    }
+
+    fn value(&mut self, now_ns: u64) -> f64 {
+        let g = self.input.generation.load(Ordering::Acquire);
+        if g != self.seen {
+            self.seen = g;
+            self.from = self.value_at(now_ns);
+            self.to = f64::from_bits(self.input.target_bits.load(Ordering::Relaxed));
+            self.ramp_ns = (f64::from_bits(self.input.ramp_bits.load(Ordering::Relaxed)) * 1e9) as u64;
+            self.start_ns = now_ns;
+        }
+        self.value_at(now_ns)
+    }
+
+    fn value_at(&self, now_ns: u64) -> f64 {
+        let dt = now_ns.saturating_sub(self.start_ns);
+        if self.ramp_ns == 0 || dt >= self.ramp_ns {
+            self.to
+        } else {
+            self.from + (self.to - self.from) * dt as f64 / self.ramp_ns as f64
+        }
+    }
+}
+
+impl Reference {
+    /// The sample for tick `index` at `t_s` since start (`now_ns` for live sources); `None`
+    /// when the reference has ended.
+    #[inline]
+    pub fn sample(&mut self, index: u64, t_s: f64, now_ns: u64) -> Option<f64> {
+        Some(match self {
+            Self::Sine { amp, freq_hz, offset, phase_rad } => *offset + *amp * (TAU * *freq_hz * t_s + *phase_rad).sin(),
+            Self::Triangle { amp, freq_hz, offset } => {
+                let x = (*freq_hz * t_s + 0.25).rem_euclid(1.0); // phase so it starts at 0 rising
+                *offset + *amp * (1.0 - 4.0 * (x - 0.5).abs())
+            }
+            Self::Multisine { tones, offset } => {
+                *offset + tones.iter().map(|(a, f, p)| a * (TAU * f * t_s + p).sin()).sum::<f64>()
+            }
+            Self::Chirp { amp, f0_hz, f1_hz, duration_s, offset } => {
+                if t_s > *duration_s {
+                    return None;
+                }
+                let k = (*f1_hz - *f0_hz) / *duration_s;
+                *offset + *amp * (TAU * (*f0_hz * t_s + 0.5 * k * t_s * t_s)).sin()
+            }
+            Self::Samples { values, repeat } => {
+                let n = values.len() as u64;
+                if n == 0 || (!*repeat && index >= n) {
+                    return None;
+                }
+                values[(index % n) as usize]
+            }
+            Self::Live(s) => s.value(now_ns),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes() {
+        let mut tri = Reference::Triangle { amp: 2.0, freq_hz: 1.0, offset: 0.0 };
+        let v: Vec<f64> = [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&t| tri.sample(0, t, 0).unwrap()).collect();
+        for (a, b) in v.iter().zip([0.0, 2.0, 0.0, -2.0, 0.0]) {
+            assert!((a - b).abs() < 1e-12, "{v:?}");
+        }
+        let mut s = Reference::Samples { values: vec![1.0, 2.0], repeat: false };
+        assert_eq!(s.sample(1, 0.0, 0), Some(2.0));
+        assert_eq!(s.sample(2, 0.0, 0), None);
+        let mut c = Reference::Chirp { amp: 1.0, f0_hz: 1.0, f1_hz: 2.0, duration_s: 1.0, offset: 0.0 };
+        assert!(c.sample(0, 0.5, 0).is_some() && c.sample(0, 1.5, 0).is_none());
+    }
+
+    #[test]
+    fn live_ramps_to_commands() {
+        let input = Arc::new(LiveInput::default());
+        let mut r = Reference::Live(LiveState::new(input.clone(), 0.0));
+        assert_eq!(r.sample(0, 0.0, 1_000), Some(0.0));
+        input.command(10.0, 1.0, 1_000);
+        assert_eq!(r.sample(1, 0.0, 1_000), Some(0.0));
+        assert!((r.sample(2, 0.0, 500_001_000).unwrap() - 5.0).abs() < 1e-9);
+        assert_eq!(r.sample(3, 0.0, 2_000_000_000), Some(10.0));
+    }
+}

@@ -1,0 +1,181 @@
+//! The periodic deadline scheduler: absolute deadlines on `CLOCK_MONOTONIC`, sleep then spin,
+//! lateness measured every tick, missed ticks skipped and counted.
+
+use crate::clock::Clock;
+
+/// One served tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tick {
+    /// Tick number since start; continuous with the skipped ones (`index = deadline / period`).
+    pub index: u64,
+    /// This tick's deadline [ns, `CLOCK_MONOTONIC`].
+    pub deadline_ns: u64,
+    /// When the loop resumed [ns]; `woke_ns − deadline_ns` is the lateness.
+    pub woke_ns: u64,
+    /// Deadlines missed just before this one (skipped, never served late in a burst).
+    pub skipped: u64,
+}
+
+impl Tick {
+    /// `woke − deadline` [ns].
+    pub fn lateness_ns(&self) -> u64 {
+        self.woke_ns.saturating_sub(self.deadline_ns)
+    }
+}
+
+/// Absolute-deadline periodic scheduler.
+///
+/// Missed-tick policy: when the loop resumes after one or more whole periods past a deadline
+/// (a preemption, a stall), the deadlines it slept through are *skipped*: the loop serves the
+/// latest deadline that has passed, reports how many it skipped, and the next deadline stays
+/// on the original grid. It never bursts stale ticks to catch up.
+#[derive(Debug, Clone)]
+pub struct Scheduler {
+    period_ns: u64,
+    spin_ns: u64,
+    start_ns: u64,
+    next_index: u64,
+    missed: u64,
+}
+
+impl Scheduler {
+    /// A scheduler with tick 0 at `start_ns`. `spin_ns` is how long before each deadline the
+    /// sleep ends and a busy-wait takes over (0: sleep only).
+    ///
+    /// # Panics
+    /// If `period_ns` is 0.
+    pub fn new(period_ns: u64, spin_ns: u64, start_ns: u64) -> Self {
+        assert!(period_ns > 0, "period must be > 0 ns");
+        Self {
+            period_ns,
+            spin_ns: spin_ns.min(period_ns),
+            start_ns,
+            next_index: 0,
+            missed: 0,
+        }
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Deadlines skipped so far.
+    pub fn missed(&self) -> u64 {
+        self.missed
+    }
+
+    /// The deadline of tick `index` [ns].
+    pub fn deadline_of(&self, index: u64) -> u64 {
+        self.start_ns + index * self.period_ns
+    }
+
+    /// Waits for the next deadline and returns the tick to serve.
+    pub fn wait(&mut self, clock: &mut impl Clock) -> Tick {
+        let deadline = self.deadline_of(self.next_index);
+        let wake = deadline.saturating_sub(self.spin_ns);
+        if clock.now_ns() < wake {
+            clock.sleep_until_ns(wake);
+        }
+        let mut now = clock.now_ns();
+        while now < deadline {
+            core::hint::spin_loop();
+            now = clock.now_ns();
+        }
+        let skipped = (now - deadline) / self.period_ns;
+        let index = self.next_index + skipped;
+        self.missed += skipped;
+        self.next_index = index + 1;
+        Tick {
+            index,
+            deadline_ns: self.deadline_of(index),
+            woke_ns: now,
+            skipped,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fake clock: sleeping jumps to the target; `stall_at` adds a stall once.
+    struct Fake {
+        now: u64,
+        stall_at_tick: Option<(u64, u64)>,
+        sleeps: u64,
+    }
+
+    impl Clock for Fake {
+        fn now_ns(&mut self) -> u64 {
+            self.now += 10; // reading the clock takes 10 ns
+            self.now
+        }
+        fn sleep_until_ns(&mut self, t: u64) {
+            self.sleeps += 1;
+            self.now = self.now.max(t);
+            if let Some((tick, stall)) = self.stall_at_tick {
+                if self.sleeps == tick {
+                    self.now += stall;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn ticks_on_the_grid_without_drift() {
+        let mut clock = Fake { now: 0, stall_at_tick: None, sleeps: 0 };
+        let mut s = Scheduler::new(1_000_000, 0, 5_000_000);
+        for i in 0..1000 {
+            let t = s.wait(&mut clock);
+            assert_eq!(t.index, i);
+            assert_eq!(t.deadline_ns, 5_000_000 + i * 1_000_000);
+            assert!(t.lateness_ns() < 100);
+            assert_eq!(t.skipped, 0);
+        }
+        assert_eq!(s.missed(), 0);
+    }
+
+    #[test]
+    fn a_stall_skips_missed_ticks_instead_of_bursting() {
+        // A 3.5 ms stall at the 10th sleep of a 1 kHz loop.
+        let mut clock = Fake { now: 0, stall_at_tick: Some((10, 3_500_000)), sleeps: 0 };
+        let mut s = Scheduler::new(1_000_000, 0, 0);
+        let ticks: Vec<Tick> = (0..20).map(|_| s.wait(&mut clock)).collect();
+        let k = ticks.iter().position(|t| t.skipped > 0).unwrap();
+        let stalled = ticks[k];
+        assert_eq!(stalled.skipped, 3);
+        assert_eq!(stalled.index, ticks[k - 1].index + 4);
+        assert!(stalled.lateness_ns() < 1_000_000);
+        // Indices stay continuous with the skipped ones, deadlines on the original grid.
+        assert_eq!(ticks[k + 1].index, stalled.index + 1);
+        assert_eq!(ticks[k + 1].deadline_ns, (stalled.index + 1) * 1_000_000);
+        assert_eq!(s.missed(), 3);
+        // Never two ticks served for one deadline, never a tick before its deadline.
+        for w in ticks.windows(2) {
+            assert!(w[1].index > w[0].index);
+            assert!(w[1].woke_ns >= w[1].deadline_ns);
+        }
+    }
+
+    #[test]
+    fn spins_the_last_stretch() {
+        struct Counting(u64, u64);
+        impl Clock for Counting {
+            fn now_ns(&mut self) -> u64 {
+                self.0 += 1000;
+                self.1 += 1;
+                self.0
+            }
+            fn sleep_until_ns(&mut self, t: u64) {
+                self.0 = t;
+            }
+        }
+        let mut c = Counting(0, 0);
+        let mut s = Scheduler::new(1_000_000, 50_000, 0);
+        s.wait(&mut c);
+        let reads = c.1;
+        s.wait(&mut c);
+        // 50 µs of spinning at 1 µs per read: about 50 clock reads.
+        assert!((40..70).contains(&(c.1 - reads)), "{}", c.1 - reads);
+    }
+}
