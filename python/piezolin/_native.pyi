@@ -11,12 +11,16 @@ __all__ = [
     "Compensator",
     "IdentificationError",
     "InputError",
+    "LiveHandle",
     "ParameterError",
     "Plant",
+    "RtLoop",
+    "bare_sleep_loop",
     "gain",
     "hysteresis_percent",
     "identify_raw",
     "phase_lag_deg",
+    "request_realtime",
     "rms_error",
     "tracking_error",
     "__version__",
@@ -137,6 +141,48 @@ class Plant:
     @property
     def span_v(self) -> float: ...
 
+@final
+class LiveHandle:
+    """Handle to a live reference, usable from another thread."""
+
+    def command(self, target: float, ramp_s: float) -> None: ...
+    def touch(self) -> None: ...
+    def age_s(self) -> float: ...
+
+@final
+class RtLoop:
+    """The daemon's real-time loop: call ``tick(y_um)`` once per period."""
+
+    def __new__(
+        cls,
+        *,
+        rate_hz: float,
+        mode: str,
+        reference: dict[str, Any],
+        model: BoucWen | None = None,
+        u_min_v: float = ...,
+        u_max_v: float = 80.0,
+        slew_v_per_s: float = ...,
+        dac_full_scale_v: float = 10.0,
+        amp_gain: float = 10.0,
+        ramp_v_per_s: float = 400.0,
+        spin_us: float = 50.0,
+        ring: int = ...,
+        start_delay_s: float = 0.01,
+    ) -> RtLoop: ...
+    def tick(self, y_um: float) -> tuple[int, int, float, str, int, int] | None: ...
+    def begin_ramp(self) -> None: ...
+    @property
+    def phase(self) -> str: ...
+    @property
+    def rate_hz(self) -> float: ...
+    def live_handle(self) -> LiveHandle | None: ...
+    def stats(self) -> dict[str, Any]: ...
+    def lateness_histogram(self) -> list[tuple[int, int]]: ...
+    def finish(self, sent: bool) -> dict[str, npt.NDArray[Any]]: ...
+
+def request_realtime(priority: int = 80, cpu: int | None = None) -> list[str]: ...
+def bare_sleep_loop(rate_hz: float, n: int, spin_us: float = 0.0) -> tuple[float, float, float]: ...
 def hysteresis_percent(x: _ArrayLike, y: _ArrayLike, *, span: bool = False) -> float: ...
 def phase_lag_deg(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...
 def gain(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...

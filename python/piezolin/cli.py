@@ -81,6 +81,20 @@ def _plant(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from piezolin import config, daemon
+
+    cfg = config.load(args.config)
+    if args.duration is not None and not args.duration > 0:
+        raise config.ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
+    out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream)
+    if stream is not None:
+        stream.write("\n")
+    print(daemon.summary(out), file=sys.stderr if out.exit_code else sys.stdout)
+    return out.exit_code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
@@ -121,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
+
+    r = sub.add_parser("run", help="run the real-time compensator daemon against an amplifier")
+    r.add_argument("config", help="TOML configuration ([bus], [daemon], [amplifier], [model], [reference], [record])")
+    r.add_argument("--duration", type=float, default=None, help="stop (with the safe ramp) after S seconds")
+    r.add_argument("--record", default=None, help="write the per-tick record (.npz) here (overrides [record] path)")
+    r.add_argument("--quiet", action="store_true", help="no live status line")
+    r.set_defaults(func=_run)
     return parser
 
 

@@ -8,6 +8,7 @@
 
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyUntypedArrayMethods};
 use piezolin_core as core;
+use piezolin_rt as rt;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -520,6 +521,287 @@ impl PyPlant {
     }
 }
 
+fn get_f64(spec: &Bound<'_, PyDict>, key: &str, default: Option<f64>) -> PyResult<f64> {
+    match spec.get_item(key)? {
+        Some(v) => v.extract::<f64>().map_err(|_| ParameterError::new_err(format!("reference.{key} must be a number, got {v}"))),
+        None => default.ok_or_else(|| ParameterError::new_err(format!("reference.{key} is required"))),
+    }
+}
+
+fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<(rt::Reference, Option<std::sync::Arc<rt::LiveInput>>)> {
+    let kind: String = spec
+        .get_item("kind")?
+        .ok_or_else(|| ParameterError::new_err("reference.kind is required"))?
+        .extract()?;
+    let offset = get_f64(spec, "offset", Some(0.0))?;
+    let r = match kind.as_str() {
+        "sine" => rt::Reference::Sine {
+            amp: get_f64(spec, "amp", None)?,
+            freq_hz: get_f64(spec, "freq_hz", None)?,
+            offset,
+            phase_rad: get_f64(spec, "phase_rad", Some(0.0))?,
+        },
+        "triangle" => rt::Reference::Triangle { amp: get_f64(spec, "amp", None)?, freq_hz: get_f64(spec, "freq_hz", None)?, offset },
+        "multisine" => {
+            let tones: Vec<(f64, f64, f64)> = spec
+                .get_item("tones")?
+                .ok_or_else(|| ParameterError::new_err("reference.tones is required"))?
+                .extract()
+                .map_err(|_| ParameterError::new_err("reference.tones must be a list of [amp, freq_hz, phase_rad]"))?;
+            rt::Reference::Multisine { tones, offset }
+        }
+        "chirp" => rt::Reference::Chirp {
+            amp: get_f64(spec, "amp", None)?,
+            f0_hz: get_f64(spec, "f0_hz", None)?,
+            f1_hz: get_f64(spec, "f1_hz", None)?,
+            duration_s: get_f64(spec, "duration_s", None)?,
+            offset,
+        },
+        "samples" => {
+            let v = spec.get_item("values")?.ok_or_else(|| ParameterError::new_err("reference.values is required"))?;
+            let values = samples(&v, "reference.values")?.as_slice()?.to_vec();
+            let repeat = spec.get_item("repeat")?.map(|r| r.is_truthy()).transpose()?.unwrap_or(false);
+            rt::Reference::Samples { values, repeat }
+        }
+        "live" => {
+            let input = std::sync::Arc::new(rt::LiveInput::default());
+            input.touch(rt::monotonic_ns());
+            let r = rt::Reference::Live(rt::LiveState::new(input.clone(), offset));
+            return Ok((r, Some(input)));
+        }
+        other => {
+            return Err(ParameterError::new_err(format!(
+                "reference.kind must be one of sine, triangle, multisine, chirp, samples, live; got {other:?}"
+            )))
+        }
+    };
+    Ok((r, None))
+}
+
+/// The daemon's real-time loop (Rust): deadline scheduler, reference, compensator, safety,
+/// DAC codes, lateness statistics and the lock-free record ring. The bus I/O is the caller's:
+/// call `tick(y_um)` once per period; it waits (GIL released) for the next deadline and returns
+/// what to send.
+#[pyclass(module = "piezolin._native", name = "RtLoop", unsendable)]
+pub struct PyRtLoop {
+    inner: rt::RtLoop,
+    live: Option<std::sync::Arc<rt::LiveInput>>,
+    rate_hz: f64,
+}
+
+/// A handle to a live reference, usable from another thread while the loop runs.
+#[pyclass(module = "piezolin._native", name = "LiveHandle")]
+pub struct PyLiveHandle {
+    input: std::sync::Arc<rt::LiveInput>,
+}
+
+#[pymethods]
+impl PyLiveHandle {
+    /// Move to `target` (µm, or V in voltage mode) over `ramp_s` seconds.
+    fn command(&self, target: f64, ramp_s: f64) -> PyResult<()> {
+        finite_scalar("target", target)?;
+        if !(ramp_s.is_finite() && ramp_s >= 0.0) {
+            return Err(InputError::new_err(format!("ramp_s must be finite and >= 0, got {ramp_s}")));
+        }
+        self.input.command(target, ramp_s, rt::monotonic_ns());
+        Ok(())
+    }
+    /// Marks the live source alive.
+    fn touch(&self) {
+        self.input.touch(rt::monotonic_ns());
+    }
+    /// Seconds since the last command or touch.
+    fn age_s(&self) -> f64 {
+        rt::monotonic_ns().saturating_sub(self.input.last_ns()) as f64 * 1e-9
+    }
+}
+
+#[pymethods]
+impl PyRtLoop {
+    #[new]
+    #[pyo3(signature = (
+        *, rate_hz, mode, reference, model = None, u_min_v = -80.0, u_max_v = 80.0,
+        slew_v_per_s = f64::INFINITY, dac_full_scale_v = 10.0, amp_gain = 10.0,
+        ramp_v_per_s = 400.0, spin_us = 50.0, ring = 1 << 18, start_delay_s = 0.01
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        rate_hz: f64,
+        mode: &str,
+        reference: &Bound<'_, PyDict>,
+        model: Option<PyRef<'_, PyBoucWen>>,
+        u_min_v: f64,
+        u_max_v: f64,
+        slew_v_per_s: f64,
+        dac_full_scale_v: f64,
+        amp_gain: f64,
+        ramp_v_per_s: f64,
+        spin_us: f64,
+        ring: usize,
+        start_delay_s: f64,
+    ) -> PyResult<Self> {
+        if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 100_000.0) {
+            return Err(ParameterError::new_err(format!("rate_hz must be in (0, 100000], got {rate_hz}")));
+        }
+        if !(ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0) {
+            return Err(ParameterError::new_err(format!("ramp_v_per_s must be finite and > 0, got {ramp_v_per_s}")));
+        }
+        if !(spin_us.is_finite() && spin_us >= 0.0) {
+            return Err(ParameterError::new_err(format!("spin_us must be finite and >= 0, got {spin_us}")));
+        }
+        if ring < 2 {
+            return Err(ParameterError::new_err(format!("ring must be >= 2 rows, got {ring}")));
+        }
+        let dac = core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| param_err(&e))?;
+        let need_model = || model.as_ref().ok_or_else(|| ParameterError::new_err(format!("mode {mode:?} needs a model")));
+        let m = match mode {
+            "compensated" => rt::Mode::Compensated(
+                core::Compensator::new(need_model()?.inner.clone(), u_min_v, u_max_v, false).map_err(|e| param_err(&e))?,
+            ),
+            "uncompensated" => rt::Mode::Uncompensated { dp: need_model()?.inner.params().dp },
+            "voltage" => rt::Mode::Voltage,
+            other => {
+                return Err(ParameterError::new_err(format!(
+                    "mode must be compensated, uncompensated or voltage; got {other:?}"
+                )))
+            }
+        };
+        let period_ns = (1e9 / rate_hz).round() as u64;
+        let safety = rt::Safety { u_min_v, u_max_v, slew_v_per_s };
+        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9).map_err(|e| param_err(&e))?;
+        rt::clock::set_timer_slack_1ns();
+        let (reference, live) = reference_from(reference)?;
+        let inner = rt::RtLoop::new(
+            rt::Monotonic,
+            period_ns,
+            (spin_us * 1e3) as u64,
+            reference,
+            pipeline,
+            ramp_v_per_s,
+            ring,
+            (start_delay_s.max(0.0) * 1e9) as u64,
+        );
+        Ok(Self { inner, live, rate_hz })
+    }
+
+    /// Closes the previous tick with the latest measurement `y_um` (NaN if none), waits for
+    /// the next deadline (GIL released) and returns (index, code, u_v, phase, skipped,
+    /// lateness_ns), or None once the safe-stop ramp has reached 0 V.
+    fn tick(&mut self, py: Python<'_>, y_um: f64) -> Option<(u64, i16, f64, &'static str, u64, u64)> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.tick(y_um)).map(|t| {
+            let phase = match t.phase {
+                rt::Phase::Running => "running",
+                rt::Phase::Ramping => "ramping",
+                rt::Phase::Done => "done",
+            };
+            (t.index, t.code, t.u_v, phase, t.skipped, t.lateness_ns)
+        })
+    }
+
+    /// Starts the safe stop: the voltage ramps to 0 V from the next tick.
+    fn begin_ramp(&mut self) {
+        self.inner.begin_ramp();
+    }
+
+    /// "running", "ramping" or "done".
+    #[getter]
+    fn phase(&self) -> &'static str {
+        match self.inner.phase() {
+            rt::Phase::Running => "running",
+            rt::Phase::Ramping => "ramping",
+            rt::Phase::Done => "done",
+        }
+    }
+
+    #[getter]
+    fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    /// The live reference's handle (None unless reference kind is "live").
+    fn live_handle(&self) -> Option<PyLiveHandle> {
+        self.live.as_ref().map(|i| PyLiveHandle { input: i.clone() })
+    }
+
+    /// Tick statistics so far.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let h = &self.inner.lateness;
+        let p = self.inner.pipeline();
+        d.set_item("rate_hz", self.rate_hz)?;
+        d.set_item("ticks", self.inner.ticks())?;
+        d.set_item("missed_ticks", self.inner.scheduler().missed())?;
+        d.set_item("lateness_p50_us", h.quantile_ns(0.5) as f64 * 1e-3)?;
+        d.set_item("lateness_p99_us", h.quantile_ns(0.99) as f64 * 1e-3)?;
+        d.set_item("lateness_p999_us", h.quantile_ns(0.999) as f64 * 1e-3)?;
+        d.set_item("lateness_max_us", h.max_ns() as f64 * 1e-3)?;
+        d.set_item("lateness_mean_us", h.mean_ns() * 1e-3)?;
+        d.set_item("clipped", p.clipped)?;
+        d.set_item("slewed", p.slewed)?;
+        d.set_item("faults", p.faults + p.compensator().map_or(0, core::Compensator::faults))?;
+        d.set_item("ring_overflow", self.inner.ring_overflow())?;
+        d.set_item("reference_ended", self.inner.reference_ended())?;
+        d.set_item("u_v", p.u_v())?;
+        Ok(d)
+    }
+
+    /// Lateness histogram: list of (bin lower edge ns, count), 1 µs bins.
+    fn lateness_histogram(&self) -> Vec<(u64, u64)> {
+        self.inner.lateness.nonzero_bins()
+    }
+
+    /// Closes the last tick (sent or not) and returns every row as numpy arrays.
+    fn finish<'py>(&mut self, py: Python<'py>, sent: bool) -> PyResult<Bound<'py, PyDict>> {
+        let inner = &mut self.inner;
+        let rows = py.detach(|| inner.finish(sent));
+        let d = PyDict::new(py);
+        macro_rules! col {
+            ($name:expr, $f:expr) => {
+                d.set_item($name, PyArray1::from_vec(py, rows.iter().map($f).collect()))?;
+            };
+        }
+        col!("index", |r: &rt::Row| r.index);
+        col!("deadline_ns", |r: &rt::Row| r.deadline_ns);
+        col!("send_ns", |r: &rt::Row| r.send_ns);
+        col!("yr", |r: &rt::Row| r.yr);
+        col!("u_v", |r: &rt::Row| r.u_v);
+        col!("code", |r: &rt::Row| r.code);
+        col!("y_um", |r: &rt::Row| r.y_um);
+        col!("flags", |r: &rt::Row| r.flags);
+        Ok(d)
+    }
+}
+
+/// Asks for SCHED_FIFO at `priority`, mlockall and (optionally) a CPU; returns one line per
+/// request saying whether the system granted it.
+#[pyfunction]
+#[pyo3(signature = (priority = 80, cpu = None))]
+fn request_realtime(priority: i32, cpu: Option<usize>) -> Vec<String> {
+    rt::realtime::request(priority, cpu)
+}
+
+/// A bare `clock_nanosleep` periodic loop (no work), for comparing the daemon's lateness with
+/// the machine's in the same run: returns lateness (p50, p99, max) in µs over `n` ticks.
+#[pyfunction]
+#[pyo3(signature = (rate_hz, n, spin_us = 0.0))]
+fn bare_sleep_loop(py: Python<'_>, rate_hz: f64, n: u64, spin_us: f64) -> PyResult<(f64, f64, f64)> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(ParameterError::new_err(format!("rate_hz must be > 0, got {rate_hz}")));
+    }
+    Ok(py.detach(|| {
+        rt::clock::set_timer_slack_1ns();
+        let mut clock = rt::Monotonic;
+        let period = (1e9 / rate_hz).round() as u64;
+        let mut s = rt::Scheduler::new(period, (spin_us * 1e3) as u64, rt::monotonic_ns() + period);
+        let mut h = rt::Histogram::new();
+        for _ in 0..n {
+            h.record(s.wait(&mut clock).lateness_ns());
+        }
+        (h.quantile_ns(0.5) as f64 * 1e-3, h.quantile_ns(0.99) as f64 * 1e-3, h.max_ns() as f64 * 1e-3)
+    }))
+}
+
 /// Identifies the static Bouc-Wen model from voltages `u` [V] and displacements `y` [µm].
 /// Returns a dict of the fit; `piezolin.identify` wraps it in a `Fit`.
 #[pyfunction]
@@ -572,7 +854,8 @@ mod _native {
     #[pymodule_export]
     use super::{
         gain, hysteresis_percent, identify_raw, phase_lag_deg, rms_error, tracking_error, IdentificationError,
-        InputError, ParameterError, PyBoucWen, PyCompensator, PyPlant,
+        InputError, ParameterError, PyBoucWen, PyCompensator, PyLiveHandle, PyPlant, PyRtLoop,
+        bare_sleep_loop, request_realtime,
     };
 
     #[pymodule_init]

@@ -148,12 +148,18 @@ impl<C: Clock> RtLoop<C> {
         let tick = self.sched.wait(&mut self.clock);
         self.lateness.record(tick.lateness_ns());
         for i in tick.index - tick.skipped..tick.index {
+            // What should have been sent, beside what the actuator held.
+            let deadline = self.sched.deadline_of(i);
+            let yr = match self.phase {
+                Phase::Running => self.reference.sample(i, i as f64 * self.period_s, deadline).unwrap_or(f64::NAN),
+                _ => f64::NAN,
+            };
             let u = self.pipeline.u_v();
             self.recorder.push(Row {
                 index: i,
-                deadline_ns: self.sched.deadline_of(i),
+                deadline_ns: deadline,
                 send_ns: 0,
-                yr: f64::NAN,
+                yr,
                 u_v: u,
                 code: self.pipeline.dac().code(u),
                 y_um: self.last_y_um,

@@ -14,7 +14,8 @@ pub struct Row {
     pub deadline_ns: u64,
     /// When the setpoint frame had been handed to the bus [ns]; 0 for skipped ticks.
     pub send_ns: u64,
-    /// Reference [µm, or V in voltage mode].
+    /// Reference [µm, or V in voltage mode]; for a skipped tick, the sample it should have sent;
+    /// NaN during the safe-stop ramp.
     pub yr: f64,
     /// Voltage sent [V].
     pub u_v: f64,

@@ -1,0 +1,231 @@
+"""The daemon's TOML configuration: every key checked at start, unknown keys refused.
+
+Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[daemon]``, ``[amplifier]``, ``[model]``,
+``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin import protocol
+from piezolin._native import BoucWen, ParameterError
+from piezolin.identification import MODEL_KEYS, load_model
+
+#: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
+MAX_BUS_LOAD = 0.80
+
+
+class ConfigError(ParameterError):
+    """A configuration key with a bad or unknown value."""
+
+
+Check = Callable[[Any], bool]
+
+
+def _num(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, inf_ok: bool = False) -> Check:
+    def ok(v: Any) -> bool:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return False
+        if math.isnan(v) or (math.isinf(v) and not inf_ok):
+            return False
+        return (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+
+    return ok
+
+
+def _range_text(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, inf_ok: bool = False) -> str:
+    return f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}" + (" (inf allowed)" if inf_ok else "")
+
+
+def num(lo: float, hi: float, **kw: bool) -> tuple[Check, str]:
+    return _num(lo, hi, **kw), _range_text(lo, hi, **kw)
+
+
+STR = (lambda v: isinstance(v, str) and v != "", "a non-empty string")
+BOOL = (lambda v: isinstance(v, bool), "true or false")
+
+SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
+    "daemon": {
+        "rate_hz": num(0, 100_000, lo_open=True),
+        "node_id": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 127, "an integer in [1, 127]"),
+        "safe_ramp_s": num(0, 60, lo_open=True),
+        "heartbeat_timeout_s": num(0, 60, lo_open=True),
+        "startup_timeout_s": num(0, 60, lo_open=True),
+        "spin_us": num(0, 1000),
+        "rt": BOOL,
+        "cpu": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a CPU number >= 0"),
+        "status_period_s": num(0, 60, lo_open=True),
+    },
+    "amplifier": {
+        "dac_full_scale_v": num(0, 1000, lo_open=True),
+        "gain": num(0, 1000, lo_open=True),
+        "u_min_v": num(-10_000, 0, hi_open=True),
+        "u_max_v": num(0, 10_000, lo_open=True),
+        "slew_v_per_s": num(0, math.inf, lo_open=True, inf_ok=True),
+    },
+    "model": {
+        "mode": (lambda v: v in ("compensated", "uncompensated", "voltage"), "compensated, uncompensated or voltage"),
+        "file": STR,
+        **{k: num(-1e9, 1e9) for k in MODEL_KEYS},
+    },
+    "reference": {
+        "kind": (lambda v: v in ("sine", "triangle", "multisine", "chirp", "file", "socket"),
+                 "sine, triangle, multisine, chirp, file or socket"),
+        "amp": num(-1e6, 1e6),
+        "freq_hz": num(0, 1e5),
+        "offset": num(-1e6, 1e6),
+        "phase_rad": num(-1e3, 1e3),
+        "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(isinstance(t, list) and len(t) == 3 for t in v),
+                  "a list of [amp, freq_hz, phase_rad]"),
+        "f0_hz": num(0, 1e5),
+        "f1_hz": num(0, 1e5),
+        "duration_s": num(0, 1e7, lo_open=True),
+        "path": STR,
+        "repeat": BOOL,
+        "socket": STR,
+        "stall_timeout_s": num(0, 3600, lo_open=True),
+        "initial": num(-1e6, 1e6),
+    },
+    "record": {"path": STR, "can_log": STR},
+}
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "daemon": {
+        "rate_hz": 1000.0, "node_id": protocol.DEFAULT_NODE_ID, "safe_ramp_s": 0.2, "heartbeat_timeout_s": 0.3,
+        "startup_timeout_s": 2.0, "spin_us": 50.0, "rt": False, "status_period_s": 0.5,
+    },
+    "amplifier": {"dac_full_scale_v": 10.0, "gain": 10.0, "u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": math.inf},
+    "model": {"mode": "compensated"},
+    "reference": {"offset": 0.0, "phase_rad": 0.0, "repeat": False, "stall_timeout_s": 5.0, "initial": 0.0},
+    "record": {},
+}
+
+REQUIRED_REFERENCE = {
+    "sine": ("amp", "freq_hz"),
+    "triangle": ("amp", "freq_hz"),
+    "multisine": ("tones",),
+    "chirp": ("amp", "f0_hz", "f1_hz", "duration_s"),
+    "file": ("path",),
+    "socket": ("socket",),
+}
+
+
+@dataclass
+class Config:
+    bus: dict[str, Any]
+    daemon: dict[str, Any]
+    amplifier: dict[str, Any]
+    model_mode: str
+    model: BoucWen | None
+    reference: dict[str, Any]
+    record: dict[str, Any]
+    source: Path | None = None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def reference_spec(self) -> dict[str, Any]:
+        """The reference as ``RtLoop`` takes it."""
+        r = dict(self.reference)
+        kind = r.pop("kind")
+        if kind == "file":
+            return {"kind": "samples", "values": r["values"], "repeat": r["repeat"]}
+        if kind == "socket":
+            return {"kind": "live", "offset": r["initial"]}
+        keep = {"sine": ("amp", "freq_hz", "offset", "phase_rad"), "triangle": ("amp", "freq_hz", "offset"),
+                "multisine": ("tones", "offset"), "chirp": ("amp", "f0_hz", "f1_hz", "duration_s", "offset")}[kind]
+        return {"kind": kind, **{k: r[k] for k in keep}}
+
+    def bus_load(self) -> float:
+        bitrate = int(self.bus.get("bitrate", 1_000_000))
+        return protocol.bus_load(self.daemon["rate_hz"], 1, bitrate)
+
+
+def load(path: str | Path) -> Config:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read configuration {path}: {e}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from e
+    return parse(data, base=path.parent, source=path)
+
+
+def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = None) -> Config:
+    unknown = set(data) - set(SCHEMA) - {"bus"}
+    if unknown:
+        raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [{'], ['.join(SCHEMA)}]")
+    if not isinstance(data.get("bus"), dict) or not data["bus"]:
+        raise ConfigError("[bus] is required: the keyword arguments of can.Bus (interface, channel, ...)")
+    sections: dict[str, dict[str, Any]] = {}
+    for name, schema in SCHEMA.items():
+        given = data.get(name, {})
+        if not isinstance(given, dict):
+            raise ConfigError(f"[{name}] must be a table")
+        for key, value in given.items():
+            if key not in schema:
+                raise ConfigError(f"[{name}] unknown key {key!r}; allowed: {', '.join(schema)}")
+            ok, text = schema[key]
+            if not ok(value):
+                raise ConfigError(f"[{name}] {key} = {value!r}: must be {text}")
+        sections[name] = {**DEFAULTS[name], **given}
+    d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
+    span = a["dac_full_scale_v"] * a["gain"]
+    for key in ("u_min_v", "u_max_v"):
+        if abs(a[key]) > span:
+            raise ConfigError(f"[amplifier] {key} = {a[key]!r}: must be within the DAC span ±{span:g} V (gain × full scale)")
+    model = _model(m, base)
+    if m["mode"] != "voltage" and model is None:
+        raise ConfigError(f"[model] mode = {m['mode']!r} needs a model: file = \"params.toml\" or inline dp, a, b, gamma")
+    if "kind" not in r:
+        raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
+    for key in REQUIRED_REFERENCE[r["kind"]]:
+        if key not in r:
+            raise ConfigError(f"[reference] kind = {r['kind']!r} needs {key}")
+    if r["kind"] == "file":
+        r["values"] = _reference_file(base / r["path"])
+    cfg = Config(bus=dict(data["bus"]), daemon=d, amplifier=a, model_mode=m["mode"], model=model,
+                 reference=r, record=sections["record"], source=source, raw=data)
+    load_ = cfg.bus_load()
+    if load_ > MAX_BUS_LOAD:
+        raise ConfigError(
+            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoint stream alone takes {100 * load_:.0f} % of the "
+            f"{int(cfg.bus.get('bitrate', 1_000_000))} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
+        )
+    return cfg
+
+
+def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
+    inline = {k: m[k] for k in MODEL_KEYS if k in m}
+    if "file" in m and inline:
+        raise ConfigError("[model] give either file or inline parameters, not both")
+    try:
+        if "file" in m:
+            return load_model(base / m["file"])
+        if inline:
+            return BoucWen.from_dict(inline)
+    except ParameterError as e:
+        raise ConfigError(f"[model] {e}") from e
+    return None
+
+
+def _reference_file(path: Path) -> npt.NDArray[np.float64]:
+    try:
+        if path.suffix == ".npy":
+            v = np.load(path, allow_pickle=False)
+        else:
+            v = np.loadtxt(path, delimiter=",", ndmin=1)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"[reference] path = {str(path)!r}: {e}") from e
+    v = np.asarray(v, dtype=np.float64)
+    if v.ndim != 1 or v.size == 0:
+        raise ConfigError(f"[reference] path = {str(path)!r}: need a non-empty 1-D series, got shape {v.shape}")
+    # Non-finite samples are kept: the loop holds the last voltage on each and counts it.
+    return v

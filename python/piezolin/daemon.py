@@ -1,0 +1,363 @@
+"""``piezolin run``: the real-time compensator daemon.
+
+The tick's timing belongs to Rust (``RtLoop``): each ``tick()`` waits for the next absolute
+deadline with the GIL released and returns the DAC code to send. This thread then hands the
+setpoint frame to python-can, drains whatever the amplifier sent (displacements, heartbeats,
+EMCY) without blocking, and checks the stop conditions. One thread owns the bus, so nothing
+contends for the GIL on the tick path.
+
+Stops: SIGINT/SIGTERM, the duration, the end of a file reference or a ``stop`` command ramp to
+0 V over the safe ramp, send NMT stop and exit 0. A lost heartbeat, an EMCY or a stalled live
+source do the same and exit 1 with the reason. A failed send stops sending at once and exits
+4 with python-can's error. The record is written after every kind of stop.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from piezolin import protocol as proto
+from piezolin._native import RtLoop, request_realtime
+from piezolin.config import Config
+
+log = logging.getLogger("piezolin.daemon")
+
+EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
+
+
+@dataclass
+class Outcome:
+    exit_code: int = EXIT_OK
+    reason: str = ""
+    stats: dict[str, Any] = field(default_factory=dict)
+    record_path: str | None = None
+
+
+class StartupError(RuntimeError):
+    pass
+
+
+def make_loop(cfg: Config) -> RtLoop:
+    a, d = cfg.amplifier, cfg.daemon
+    span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
+    return RtLoop(
+        rate_hz=d["rate_hz"], mode=cfg.model_mode, reference=cfg.reference_spec(), model=cfg.model,
+        u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
+        dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=span / d["safe_ramp_s"],
+        spin_us=d["spin_us"],
+    )
+
+
+def open_bus(cfg: Config) -> can.BusABC:
+    kwargs = dict(cfg.bus)
+    kwargs.setdefault("ignore_config", True)
+    return can.Bus(**kwargs)
+
+
+class LiveControl:
+    """The live-control surface: a Unix-domain socket (mode 0600) taking JSON lines.
+
+    ``{"cmd": "move", "y_um": 12.5, "ramp_s": 0.2}`` (or ``"u_v"`` in voltage mode),
+    ``{"cmd": "status"}``, ``{"cmd": "stop"}``. Malformed lines get an error reply and change
+    nothing. Nothing listens on a network port."""
+
+    def __init__(self, path: str, handle: Any, status: Any, on_stop: Any) -> None:
+        self.path = path
+        self.handle, self.status, self.on_stop = handle, status, on_stop
+        if os.path.exists(path):
+            os.unlink(path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old = os.umask(0o177)
+        try:
+            self.sock.bind(path)
+        finally:
+            os.umask(old)
+        os.chmod(path, 0o600)
+        self.sock.listen(4)
+        self.sock.settimeout(0.1)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="piezolin-live", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+        if os.path.exists(self.path):
+            os.unlink(self.path)
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
+
+    def _client(self, conn: socket.socket) -> None:
+        conn.settimeout(0.2)
+        buf = b""
+        with conn:
+            while not self._stop.is_set():
+                try:
+                    chunk = conn.recv(4096)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not chunk:
+                    return
+                buf += chunk
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    reply = self.command(line)
+                    try:
+                        conn.sendall((json.dumps(reply) + "\n").encode())
+                    except OSError:
+                        return
+
+    def command(self, line: bytes) -> dict[str, Any]:
+        try:
+            msg = json.loads(line)
+            if not isinstance(msg, dict):
+                raise ValueError("a command is a JSON object")
+            cmd = msg.get("cmd")
+            if cmd == "move":
+                target = msg.get("y_um", msg.get("u_v"))
+                ramp = msg.get("ramp_s", 0.0)
+                if not isinstance(target, (int, float)) or isinstance(target, bool) or not math.isfinite(target):
+                    raise ValueError(f"move needs a finite y_um (or u_v), got {target!r}")
+                if not isinstance(ramp, (int, float)) or isinstance(ramp, bool) or not (0 <= ramp < 3600):
+                    raise ValueError(f"ramp_s must be in [0, 3600), got {ramp!r}")
+                self.handle.command(float(target), float(ramp))
+                return {"ok": True}
+            if cmd == "status":
+                self.handle.touch()
+                return {"ok": True, **self.status()}
+            if cmd == "stop":
+                self.on_stop("stop command")
+                return {"ok": True}
+            raise ValueError(f"unknown cmd {cmd!r}; use move, status or stop")
+        except (ValueError, TypeError) as e:
+            return {"ok": False, "error": str(e)}
+
+
+def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
+        status_stream: Any = None) -> Outcome:
+    """Runs the daemon until a stop; returns the outcome (the record is written)."""
+    d = cfg.daemon
+    record_path = record_path or cfg.record.get("path")
+    if d.get("rt"):
+        for line in request_realtime(80, d.get("cpu")):
+            print(f"piezolin run: {line}", file=sys.stderr)
+    codec = proto.Codec(d["node_id"])
+    rx = proto.Receiver(codec)
+    out = Outcome()
+    stop_reason: list[tuple[str, int]] = []
+
+    def request_stop(reason: str, code: int = EXIT_OK) -> None:
+        if not stop_reason:
+            stop_reason.append((reason, code))
+
+    old_handlers = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
+                    for s in (signal.SIGINT, signal.SIGTERM)}
+    bus = open_bus(cfg)
+    logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
+    rt: RtLoop | None = None
+    live: LiveControl | None = None
+    sent_last = False
+    try:
+        _start(bus, codec, rx, d["startup_timeout_s"], logger)
+        rt = make_loop(cfg)
+        if cfg.reference["kind"] == "socket":
+            snapshot: dict[str, Any] = {}
+            live = LiveControl(cfg.reference["socket"], rt.live_handle(), lambda: dict(snapshot),
+                               lambda r: request_stop(r))
+        hb_timeout = d["heartbeat_timeout_s"]
+        last_hb = time.monotonic()
+        y_um = math.nan
+        started = time.monotonic()
+        next_status = started
+        status_period = d["status_period_s"]
+        while True:
+            t = rt.tick(y_um)
+            if t is None:
+                break
+            index, code, u_v, phase, _skipped, _late = t
+            msg = codec.encode(proto.Setpoint((code,), index & 0xFF))
+            try:
+                bus.send(msg)
+                sent_last = True
+            except (can.CanError, OSError) as e:
+                sent_last = False
+                out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
+                break
+            if logger is not None:
+                logger(msg)
+            y_new, events = _drain(bus, rx, logger)
+            now = time.monotonic()
+            if not math.isnan(y_new):
+                y_um = y_new
+            for kind, value in events:
+                if kind == "heartbeat":
+                    last_hb = now
+                    if value != proto.STATE_OPERATIONAL:
+                        request_stop(f"amplifier left operational state (NMT state 0x{value:02X})", EXIT_SAFETY)
+                elif kind == "emcy":
+                    request_stop(f"EMCY 0x{value:04X} from the amplifier", EXIT_SAFETY)
+            if now - last_hb > hb_timeout:
+                request_stop(f"heartbeat lost (none for {now - last_hb:.3f} s)", EXIT_SAFETY)
+            if duration_s is not None and now - started >= duration_s:
+                request_stop("duration reached")
+            if live is not None and rt.live_handle() is not None:
+                stall = cfg.reference["stall_timeout_s"]
+                age = rt.live_handle().age_s()  # type: ignore[union-attr]
+                if age > stall:
+                    request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
+            if stop_reason and phase == "running":
+                rt.begin_ramp()
+            if now >= next_status:
+                next_status = now + status_period
+                st = rt.stats()
+                if live is not None:
+                    snapshot.update(st, y_um=y_um)
+                if status_stream is not None:
+                    _status_line(status_stream, st, u_v, y_um)
+        if rt.stats()["reference_ended"]:
+            request_stop("reference ended")
+        if out.exit_code == EXIT_OK and stop_reason:
+            out.reason, out.exit_code = stop_reason[0]
+        if out.exit_code != EXIT_BUS:
+            _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])))
+    except StartupError as e:
+        out.exit_code, out.reason = EXIT_STARTUP, str(e)
+        _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])))
+    finally:
+        if live is not None:
+            live.close()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+        if rt is not None:
+            rows = rt.finish(sent_last)
+            out.stats = {**rt.stats(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
+                         "rows": int(rows["index"].size)}
+            if out.stats["ring_overflow"]:
+                out.exit_code = out.exit_code or EXIT_SAFETY
+                out.reason = (out.reason + "; " if out.reason else "") + \
+                    f"record ring overflowed: {out.stats['ring_overflow']} rows lost"
+            out.stats["lateness_histogram"] = rt.lateness_histogram()
+            if record_path:
+                out.record_path = write_record(record_path, rows, out, cfg)
+        if logger is not None:
+            logger.stop()
+        bus.shutdown()
+    return out
+
+
+def _start(bus: can.BusABC, codec: proto.Codec, rx: proto.Receiver, timeout_s: float, logger: Any) -> None:
+    """NMT start, then wait for the amplifier's operational heartbeat."""
+    msg = codec.encode(proto.Nmt(proto.NMT_START, codec.node_id))
+    try:
+        bus.send(msg)
+    except (can.CanError, OSError) as e:
+        raise StartupError(f"bus send failed: {e}") from e
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        m = bus.recv(timeout=0.05)
+        if m is None:
+            continue
+        if logger is not None:
+            logger(m)
+        f = rx.accept(m)
+        if isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL:
+            return
+    raise StartupError(
+        f"no operational heartbeat from node 0x{codec.node_id:02X} within {timeout_s:g} s; no setpoint was sent"
+    )
+
+
+def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, list[tuple[str, int]]]:
+    y = math.nan
+    events: list[tuple[str, int]] = []
+    for _ in range(64):  # bounded: a flood cannot starve the tick
+        m = bus.recv(timeout=0.0)
+        if m is None:
+            break
+        if logger is not None:
+            logger(m)
+        f = rx.accept(m)
+        if isinstance(f, proto.Displacement):
+            y = f.nm[0] / 1000.0
+        elif isinstance(f, proto.Heartbeat):
+            events.append(("heartbeat", f.state))
+        elif isinstance(f, proto.Emcy) and f.error_code != proto.EMCY_NO_ERROR:
+            events.append(("emcy", f.error_code))
+    return y, events
+
+
+def _send_quiet(bus: can.BusABC, msg: can.Message) -> None:
+    try:
+        bus.send(msg)
+    except (can.CanError, OSError) as e:
+        log.warning("could not send %s: %s", msg, e)
+
+
+def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> None:
+    stream.write(
+        f"\r{st['rate_hz']:g} Hz  ticks {st['ticks']}  missed {st['missed_ticks']}  "
+        f"p99 {st['lateness_p99_us']:.0f} µs  clipped {st['clipped']}  u {u_v:+7.2f} V  y {y_um:+8.3f} µm   "
+    )
+    stream.flush()
+
+
+def write_record(path: str | Path, rows: dict[str, Any], out: Outcome, cfg: Config) -> str:
+    """The record as ``.npz`` (one row per tick) with statistics and configuration as JSON;
+    written to a temporary file and renamed, so a reader never sees half a file."""
+    path = Path(path)
+    stats = {k: v for k, v in out.stats.items()}
+    stats["exit_code"], stats["reason"] = out.exit_code, out.reason
+    config = {k: v for k, v in cfg.raw.items()}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(
+        tmp,
+        index=rows["index"], deadline_ns=rows["deadline_ns"], send_ns=rows["send_ns"],
+        yr_um=rows["yr"], u_v=rows["u_v"], code=rows["code"], y_um=rows["y_um"], flags=rows["flags"],
+        stats_json=np.array(json.dumps(stats, default=str)), config_json=np.array(json.dumps(config, default=str)),
+        mode=np.array(cfg.model_mode),
+    )
+    os.replace(tmp, path)
+    return str(path)
+
+
+FLAG_NAMES = {"clipped": 1, "slewed": 2, "fault": 4, "skipped": 8, "ramp": 16}
+
+
+def summary(out: Outcome) -> str:
+    s = out.stats
+    if not s:
+        return f"piezolin run: {out.reason or 'not started'} (exit {out.exit_code})"
+    return (
+        f"piezolin run: stopped: {out.reason or 'done'} (exit {out.exit_code})\n"
+        f"  ticks {s['ticks']} served, {s['missed_ticks']} missed (skipped), {s['rows']} rows recorded\n"
+        f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
+        f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
+        f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
+        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
+        + (f"\n  record: {out.record_path}" if out.record_path else "")
+    )
