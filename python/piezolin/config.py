@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin import protocol
-from piezolin._native import BoucWen, ParameterError
+from piezolin._native import BoucWen, Compensator, ParameterError
 from piezolin.identification import MODEL_KEYS, load_model
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
@@ -184,6 +184,11 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     model = _model(m, base)
     if m["mode"] != "voltage" and model is None:
         raise ConfigError(f"[model] mode = {m['mode']!r} needs a model: file = \"params.toml\" or inline dp, a, b, gamma")
+    if m["mode"] == "compensated" and model is not None:
+        try:
+            Compensator(model, u_min=a["u_min_v"], u_max=a["u_max_v"])
+        except ParameterError as e:
+            raise ConfigError(f"[model] {e}") from e
     if "kind" not in r:
         raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
     for key in REQUIRED_REFERENCE[r["kind"]]:

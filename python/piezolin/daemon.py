@@ -51,6 +51,10 @@ class StartupError(RuntimeError):
     pass
 
 
+class BusFailure(RuntimeError):
+    pass
+
+
 def make_loop(cfg: Config) -> RtLoop:
     a, d = cfg.amplifier, cfg.daemon
     span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
@@ -177,7 +181,12 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
 
     old_handlers = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
                     for s in (signal.SIGINT, signal.SIGTERM)}
-    bus = open_bus(cfg)
+    try:
+        bus = open_bus(cfg)
+    except (can.CanError, OSError, ValueError) as e:
+        for s_, h in old_handlers.items():
+            signal.signal(s_, h)
+        return Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")
     logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
     rt: RtLoop | None = None
     live: LiveControl | None = None
@@ -210,7 +219,11 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                 break
             if logger is not None:
                 logger(msg)
-            y_new, events = _drain(bus, rx, logger)
+            try:
+                y_new, events = _drain(bus, rx, logger)
+            except BusFailure as e:
+                out.exit_code, out.reason = EXIT_BUS, str(e)
+                break
             now = time.monotonic()
             if not math.isnan(y_new):
                 y_um = y_new
@@ -296,7 +309,10 @@ def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, lis
     y = math.nan
     events: list[tuple[str, int]] = []
     for _ in range(64):  # bounded: a flood cannot starve the tick
-        m = bus.recv(timeout=0.0)
+        try:
+            m = bus.recv(timeout=0.0)
+        except (can.CanError, OSError) as e:
+            raise BusFailure(f"bus receive failed: {e}") from e
         if m is None:
             break
         if logger is not None:

@@ -739,7 +739,7 @@ impl PyRtLoop {
         d.set_item("lateness_mean_us", h.mean_ns() * 1e-3)?;
         d.set_item("clipped", p.clipped)?;
         d.set_item("slewed", p.slewed)?;
-        d.set_item("faults", p.faults + p.compensator().map_or(0, core::Compensator::faults))?;
+        d.set_item("faults", p.faults)?;
         d.set_item("ring_overflow", self.inner.ring_overflow())?;
         d.set_item("reference_ended", self.inner.reference_ended())?;
         d.set_item("u_v", p.u_v())?;

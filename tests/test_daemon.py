@@ -1,0 +1,266 @@
+"""`piezolin run`: configuration checks, the end-to-end run against the plant as separate
+processes, and every safety path."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import piezolin as pl
+from piezolin import config, daemon, sim
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def write_cfg(path: Path, *, port: int = 0, bus: str | None = None, rate: float = 1000, mode: str = "compensated",
+              reference: str = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0', extra: str = "") -> Path:
+    bus = bus or f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
+    path.write_text(
+        f"[bus]\n{bus}\n\n[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        f"[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n"
+        f'[model]\nmode = "{mode}"\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n\n[reference]\n{reference}\n{extra}'
+    )
+    return path
+
+
+class PlantProcess:
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", "120", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        assert "listening on 127.0.0.1:" in line, line
+        self.port = int(line.split("127.0.0.1:")[1].split()[0])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def plant():  # type: ignore[no-untyped-def]
+    procs: list[PlantProcess] = []
+
+    def start(*args: str) -> PlantProcess:
+        p = PlantProcess(*args)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.stop()
+
+
+def run_cli(cfg: Path, *args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def load(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    d["stats"] = json.loads(str(d["stats_json"]))
+    return d
+
+
+def tracking_hysteresis(rec: dict) -> float:
+    ok = rec["flags"] == 0
+    # The displacement answering tick k+1 is the response to tick k's voltage.
+    y = np.roll(rec["y_um"], -1)
+    idx = np.flatnonzero(ok)
+    idx = idx[(idx > len(ok) // 3) & (idx < len(ok) - 2)]
+    return pl.hysteresis_percent(rec["yr_um"][idx], y[idx])
+
+
+def assert_complete(rec: dict) -> None:
+    idx = rec["index"]
+    assert idx[0] == 0 and np.all(np.diff(idx) == 1), "every tick has a row"
+    assert rec["stats"]["rows"] == idx.size
+    assert rec["stats"]["ring_overflow"] == 0
+    skipped = (rec["flags"] & 8) != 0
+    assert skipped.sum() == rec["stats"]["missed_ticks"] + (1 if skipped[-1] and rec["stats"]["exit_code"] == 4 else 0)
+
+
+def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant("--ideal")
+    results = {}
+    for mode in ("compensated", "uncompensated"):
+        cfg = write_cfg(tmp_path / f"{mode}.toml", port=p.port, mode=mode)
+        rec_path = tmp_path / f"{mode}.npz"
+        r = run_cli(cfg, "--duration", "3", "--record", str(rec_path))
+        assert r.returncode == 0, r.stderr + r.stdout
+        assert "duration reached" in r.stdout
+        rec = load(rec_path)
+        assert_complete(rec)
+        assert np.all(np.abs(rec["u_v"]) <= 80.0)
+        assert rec["u_v"][-1] == 0.0 and (rec["flags"][-5:] & 16).all()  # ended on the safe ramp
+        results[mode] = tracking_hysteresis(rec)
+    assert results["uncompensated"] > 20
+    assert results["compensated"] < results["uncompensated"] / 10
+
+
+def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path = tmp_path / "r.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "signal SIGTERM" in out
+    rec = load(rec_path)
+    assert_complete(rec)
+    assert rec["u_v"][-1] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [(("--heartbeat-stop-s", "1.0"), "heartbeat lost"), (("--emcy-at-s", "1.0"), "EMCY 0xFF00")],
+)
+def test_amplifier_faults_stop_safely(tmp_path: Path, plant, fault: tuple[str, str], reason: str) -> None:  # type: ignore[no-untyped-def]
+    p = plant(*fault)
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path = tmp_path / "r.npz"
+    r = run_cli(cfg, "--duration", "10", "--record", str(rec_path))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert reason in r.stderr
+    rec = load(rec_path)
+    assert_complete(rec)
+    assert rec["u_v"][-1] == 0.0
+    assert rec["stats"]["reason"].startswith(reason.split()[0])
+    assert rec["index"].size < 5000  # stopped long before the duration
+
+
+def test_bus_loss_stops_sending_and_reports(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path = tmp_path / "r.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    p.proc.kill()
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 4, out + err
+    assert "bus" in err and "failed" in err
+    rec = load(rec_path)
+    assert rec["index"][0] == 0 and np.all(np.diff(rec["index"]) == 1)
+
+
+def test_no_heartbeat_at_start_sends_nothing(tmp_path: Path) -> None:
+    cfg = write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "nobody-home"',
+                    extra="")
+    text = cfg.read_text().replace("startup_timeout_s = 3.0", "startup_timeout_s = 0.3")
+    cfg.write_text(text)
+    r = run_cli(cfg, "--duration", "1", "--record", str(tmp_path / "r.npz"))
+    assert r.returncode == 3
+    assert "no operational heartbeat from node 0x10 within 0.3 s" in r.stderr
+    assert not (tmp_path / "r.npz").exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("rate_hz = 1000", "rate_hz = 0"), "[daemon] rate_hz = 0: must be a number in (0, 100000]"),
+        (("rate_hz = 1000", "rate_hz = 12000"), "takes 85 % of the 1000000 bit/s bus; at most 80 %"),
+        (("u_max_v = 80.0", "u_max_v = 150.0"), "[amplifier] u_max_v = 150.0: must be within the DAC span"),
+        (("[amplifier]", "[amplifier]\nvolts = 3"), "[amplifier] unknown key 'volts'"),
+        (("[reference]", "[extras]\n[reference]"), "unknown section(s) [extras]"),
+        (('mode = "compensated"', 'mode = "open"'), "[model] mode = 'open': must be compensated"),
+        (("dp = 1.6", "dp = 0.5"), "[model] model is not invertible"),
+        (('kind = "sine"', 'kind = "square"'), "[reference] kind = 'square'"),
+        (("amp = 60.0\n", ""), "[reference] kind = 'sine' needs amp"),
+    ],
+)
+def test_bad_config_is_refused_naming_the_key(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
+    cfg = write_cfg(tmp_path / "c.toml", port=1)
+    cfg.write_text(cfg.read_text().replace(*edit, 1))
+    r = run_cli(cfg, timeout=30)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr
+
+
+def test_examples_parse() -> None:
+    for name in ("sim.toml", "can0.toml"):
+        cfg = config.load(EXAMPLES / name)
+        assert cfg.daemon["rate_hz"] == 1000 and cfg.model_mode == "compensated"
+    assert config.load(EXAMPLES / "can0.toml").bus == {"interface": "socketcan", "channel": "can0", "bitrate": 1000000}
+
+
+def in_process(tmp_path: Path, channel: str, rate: float, reference: str, duration: float,
+               faults: sim.Faults | None = None, extra: str = "") -> tuple[daemon.Outcome, dict]:
+    cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "virtual"\nchannel = "{channel}"', rate=rate,
+                         reference=reference, extra=extra)
+    cfg = config.load(cfg_path)
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL), faults=faults), channel=channel):
+        out = daemon.run(cfg, duration_s=duration, record_path=str(tmp_path / "r.npz"))
+    return out, load(tmp_path / "r.npz")
+
+
+def test_virtual_bus_10khz_keeps_every_row(tmp_path: Path) -> None:
+    out, rec = in_process(tmp_path, "v10k", 10_000, 'kind = "sine"\namp = 40.0\nfreq_hz = 5.0', 2.0)
+    assert out.exit_code == 0, out.reason
+    assert_complete(rec)
+    assert rec["index"].size >= 20_000
+
+
+def test_bad_reference_samples_are_held_and_counted(tmp_path: Path) -> None:
+    ref = np.linspace(0, 40, 400)
+    ref[100:105] = np.nan
+    np.save(tmp_path / "ref.npy", ref)
+    out, rec = in_process(tmp_path, "vbad", 1000, 'kind = "file"\npath = "ref.npy"', 5.0)
+    assert out.exit_code == 0 and out.reason == "reference ended"
+    assert out.stats["faults"] == 5
+    faults = np.flatnonzero(rec["flags"] & 4)
+    assert len(faults) == 5 and all(np.isfinite(rec["u_v"]))
+    assert np.all(rec["u_v"][faults] == rec["u_v"][faults[0] - 1])
+
+
+def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
+    sock_path = str(tmp_path / "live.sock")
+    replies: list[dict] = []
+
+    def client() -> None:
+        for _ in range(200):
+            if os.path.exists(sock_path):
+                break
+            time.sleep(0.01)
+        assert stat.S_IMODE(os.stat(sock_path).st_mode) == 0o600
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(sock_path)
+            f = s.makefile("rw")
+            for line in ['{"cmd": "move", "y_um": 20.0, "ramp_s": 0.2}', "not json", '{"cmd": "jump"}',
+                         '{"cmd": "move", "y_um": "far"}', '{"cmd": "status"}']:
+                f.write(line + "\n")
+                f.flush()
+                replies.append(json.loads(f.readline()))
+                time.sleep(0.3)
+
+    t = threading.Thread(target=client)
+    t.start()
+    out, rec = in_process(tmp_path, "vlive", 1000,
+                          f'kind = "socket"\nsocket = "{sock_path}"\nstall_timeout_s = 2.0', 20.0)
+    t.join(5)
+    assert [r["ok"] for r in replies] == [True, False, False, False, True]
+    assert "unknown cmd 'jump'" in replies[2]["error"]
+    assert out.exit_code == 1 and out.reason.startswith("live source stalled")
+    running = rec["flags"] == 0
+    assert np.max(rec["yr_um"][running]) == pytest.approx(20.0)
+    assert rec["u_v"][-1] == 0.0
+    assert not os.path.exists(sock_path)
