@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import config, daemon, sim
+from piezolin import config, daemon, report, sim
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -79,9 +79,8 @@ def load(path: Path) -> dict:
 
 
 def tracking_hysteresis(rec: dict) -> float:
-    ok = rec["flags"] == 0
-    # The displacement answering tick k+1 is the response to tick k's voltage.
-    y = np.roll(rec["y_um"], -1)
+    y = report.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"])
+    ok = (rec["flags"] == 0) & np.isfinite(y)
     idx = np.flatnonzero(ok)
     idx = idx[(idx > len(ok) // 3) & (idx < len(ok) - 2)]
     return pl.hysteresis_percent(rec["yr_um"][idx], y[idx])

@@ -58,8 +58,8 @@ def test_receiver_counts_and_never_raises() -> None:
     assert rx.accept(good[2]) is not None  # seq 1 lost
     assert rx.errors == {"sequence": 1, "malformed": 2}
     assert rx.lost == 1
-    # wrap-around is fine; a jump back is stale
-    for seq in (100, 200, 255, 0):
+    # wrap-around and large gaps (the sender skipped ticks) are fine; only repeats are rejected
+    for seq in (100, 250, 255, 0, 200):
         assert rx.accept(c.encode(p.Displacement((0,), seq))) is not None
     assert rx.accept(c.encode(p.Displacement((0,), 200))) is None
 

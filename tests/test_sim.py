@@ -66,7 +66,7 @@ def test_plant_parameters_are_checked(tmp_path: Path) -> None:
 
 
 def node(**kw: object) -> sim.PlantNode:
-    return sim.PlantNode(sim.Plant(**sim.IDEAL), now=0.0, **kw)  # type: ignore[arg-type]
+    return sim.PlantNode(sim.Plant(**sim.IDEAL, watchdog_s=0.05), now=0.0, **kw)  # type: ignore[arg-type]
 
 
 def decode(n: sim.PlantNode, msgs: list[can.Message]) -> list[proto.Frame]:

@@ -111,7 +111,7 @@ class Plant:
         amp_slew_v_per_s: float = 1e5,
         amp_limit_v: float = 100.0,
         overvoltage_v: float = 80.0,
-        watchdog_s: float = 0.05,
+        watchdog_s: float = 0.5,
         watchdog_ramp_v_per_s: float = 400.0,
         model: BoucWen | None = None,
         creep: list[tuple[float, float]] | None = None,
@@ -170,7 +170,7 @@ class RtLoop:
         ring: int = ...,
         start_delay_s: float = 0.01,
     ) -> RtLoop: ...
-    def tick(self, y_um: float) -> tuple[int, int, float, str, int, int] | None: ...
+    def tick(self, y_um: float, y_tick: int = ...) -> tuple[int, int, float, str, int, int] | None: ...
     def begin_ramp(self) -> None: ...
     @property
     def phase(self) -> str: ...

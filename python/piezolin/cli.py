@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,10 +12,18 @@ from pathlib import Path
 def _demo(args: argparse.Namespace) -> int:
     from piezolin import demo
 
-    report = demo.run_offline(
-        out_dir=Path(args.out), frequency_hz=args.frequency, rate_hz=args.rate, periods=args.periods
-    )
-    print(demo.format_report(report))
+    freq = 0.1 if args.paper else args.frequency
+    result = demo.run(Path(args.out), frequency_hz=freq, ideal_plant=args.ideal_plant, periods=args.periods)
+    print(demo.format_summary(result))
+    print(f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from piezolin import report
+
+    result = report.report(args.record, args.out, vs=args.vs, frequency_hz=args.frequency)
+    print(json.dumps(result, indent=2))
     return 0
 
 
@@ -100,14 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    d = sub.add_parser(
-        "demo",
-        help="the paper's experiment: 80 µm sine, uncompensated vs compensated, with loop plots",
-    )
+    d = sub.add_parser("demo", help="the paper's experiment end to end on the simulated actuator")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
-    d.add_argument("--frequency", type=float, default=0.1, help="reference frequency in Hz (default: 0.1)")
-    d.add_argument("--rate", type=float, default=1000.0, help="sample rate in Hz (default: 1000)")
-    d.add_argument("--periods", type=int, default=3, help="periods to run; metrics use the last (default: 3)")
+    d.add_argument("--frequency", type=float, default=1.0, help="reference frequency in Hz (default: 1)")
+    d.add_argument("--paper", action="store_true", help="run exactly the paper's 0.1 Hz")
+    d.add_argument("--ideal-plant", action="store_true", help="plant without creep, dynamics and noise")
+    d.add_argument("--periods", type=float, default=3.0, help="periods per run (default: 3)")
     d.set_defaults(func=_demo)
 
     i = sub.add_parser("identify", help="fit the Bouc-Wen model to a measured (u, y) record")
@@ -142,6 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--record", default=None, help="write the per-tick record (.npz) here (overrides [record] path)")
     r.add_argument("--quiet", action="store_true", help="no live status line")
     r.set_defaults(func=_run)
+
+    rp = sub.add_parser("report", help="metrics and figures of a recorded run")
+    rp.add_argument("record", help="a record written by `piezolin run` (.npz)")
+    rp.add_argument("--vs", help="another record to compare with")
+    rp.add_argument("--out", required=True, help="directory for report.json and figures")
+    rp.add_argument("--frequency", type=float, default=None, help="reference frequency (default: from the record)")
+    rp.set_defaults(func=_report)
     return parser
 
 

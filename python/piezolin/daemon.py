@@ -163,8 +163,9 @@ class LiveControl:
 
 
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
-        status_stream: Any = None) -> Outcome:
-    """Runs the daemon until a stop; returns the outcome (the record is written)."""
+        status_stream: Any = None, progress: Any = None) -> Outcome:
+    """Runs the daemon until a stop; returns the outcome (the record is written).
+    ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
     d = cfg.daemon
     record_path = record_path or cfg.record.get("path")
     if d.get("rt"):
@@ -201,11 +202,13 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         hb_timeout = d["heartbeat_timeout_s"]
         last_hb = time.monotonic()
         y_um = math.nan
+        y_tick = -1
+        last_sent = -1
         started = time.monotonic()
         next_status = started
         status_period = d["status_period_s"]
         while True:
-            t = rt.tick(y_um)
+            t = rt.tick(y_um, y_tick)
             if t is None:
                 break
             index, code, u_v, phase, _skipped, _late = t
@@ -213,6 +216,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             try:
                 bus.send(msg)
                 sent_last = True
+                last_sent = index
             except (can.CanError, OSError) as e:
                 sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
@@ -220,13 +224,16 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             if logger is not None:
                 logger(msg)
             try:
-                y_new, events = _drain(bus, rx, logger)
+                y_new, y_seq, events = _drain(bus, rx, logger)
             except BusFailure as e:
                 out.exit_code, out.reason = EXIT_BUS, str(e)
                 break
             now = time.monotonic()
             if not math.isnan(y_new):
+                # The reading answering setpoint seq j was taken on its arrival: it is the
+                # response to the voltage of the tick before it.
                 y_um = y_new
+                y_tick = last_sent - ((last_sent - y_seq) & 0xFF) - 1
             for kind, value in events:
                 if kind == "heartbeat":
                     last_hb = now
@@ -252,6 +259,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                     snapshot.update(st, y_um=y_um)
                 if status_stream is not None:
                     _status_line(status_stream, st, u_v, y_um)
+                if progress is not None:
+                    progress(now - started)
         if rt.stats()["reference_ended"]:
             request_stop("reference ended")
         if out.exit_code == EXIT_OK and stop_reason:
@@ -305,8 +314,9 @@ def _start(bus: can.BusABC, codec: proto.Codec, rx: proto.Receiver, timeout_s: f
     )
 
 
-def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, list[tuple[str, int]]]:
+def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, int, list[tuple[str, int]]]:
     y = math.nan
+    seq = -1
     events: list[tuple[str, int]] = []
     for _ in range(64):  # bounded: a flood cannot starve the tick
         try:
@@ -319,12 +329,12 @@ def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, lis
             logger(m)
         f = rx.accept(m)
         if isinstance(f, proto.Displacement):
-            y = f.nm[0] / 1000.0
+            y, seq = f.nm[0] / 1000.0, f.seq
         elif isinstance(f, proto.Heartbeat):
             events.append(("heartbeat", f.state))
         elif isinstance(f, proto.Emcy) and f.error_code != proto.EMCY_NO_ERROR:
             events.append(("emcy", f.error_code))
-    return y, events
+    return y, seq, events
 
 
 def _send_quiet(bus: can.BusABC, msg: can.Message) -> None:
@@ -353,7 +363,8 @@ def write_record(path: str | Path, rows: dict[str, Any], out: Outcome, cfg: Conf
     np.savez(
         tmp,
         index=rows["index"], deadline_ns=rows["deadline_ns"], send_ns=rows["send_ns"],
-        yr_um=rows["yr"], u_v=rows["u_v"], code=rows["code"], y_um=rows["y_um"], flags=rows["flags"],
+        yr_um=rows["yr"], u_v=rows["u_v"], code=rows["code"], y_um=rows["y_um"], y_tick=rows["y_tick"],
+        flags=rows["flags"],
         stats_json=np.array(json.dumps(stats, default=str)), config_json=np.array(json.dumps(config, default=str)),
         mode=np.array(cfg.model_mode),
     )

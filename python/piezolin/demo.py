@@ -1,140 +1,209 @@
-"""The paper's experiment, offline through the library.
+"""``piezolin demo``: the paper's experiment end to end on the simulated actuator.
 
-An 80 µm sine reference at 0.1 Hz drives the paper's identified actuator model
-(dp = 1.6 µm/V, A = 0.9 µm/V, B = Γ = 0.008 1/V) twice: uncompensated (U = yr/dp) and through
-the inverse multiplicative compensator. The metrics are taken over the last whole period.
+1. ``piezolin plant`` starts as its own process on a free 127.0.0.1 port;
+2. identification run: the daemon in ``voltage`` mode drives an 80 V sine for 3 periods;
+3. identification on that record → ``params.toml`` and the fit plot (the paper's Fig. 4);
+4. tracking runs with an 80 µm sine: ``uncompensated`` (U = yr/dp) and ``compensated`` with
+   the identified model;
+5. ``report.md``, ``report.json`` and figures (Figs. 5a and 5b, the tick-lateness histogram).
+
+The plant process is always stopped, on success, error or Ctrl-C.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-import numpy.typing as npt
+from piezolin import config, daemon, report
+from piezolin.identification import identify, plot_fit
 
-from piezolin import BoucWen, Compensator, gain, hysteresis_percent, phase_lag_deg, tracking_error
-
-#: The seed paper's identified PZT/Nickel unimorph cantilever.
-PAPER_PARAMS = {"dp": 1.6, "a": 0.9, "b": 0.008, "gamma": 0.008}
-#: Actuator voltage limits [V].
-U_LIMIT_V = 80.0
-#: Reference amplitude [µm].
+AMPLITUDE_V = 80.0
 AMPLITUDE_UM = 80.0
+PAPER = {"uncompensated": {"hysteresis_percent": 56.0, "phase_lag_deg": 16.0},
+         "compensated": {"hysteresis_percent": 0.0, "phase_lag_deg": 3.0}}
 
-FloatArray = npt.NDArray[np.float64]
+CFG = """[bus]
+interface = "socketcand"
+channel = "can0"
+host = "127.0.0.1"
+port = {port}
+tcp_tune = true
 
+[daemon]
+rate_hz = {rate}
+startup_timeout_s = 5.0
 
-@dataclass
-class RunMetrics:
-    hysteresis_percent: float
-    phase_lag_deg: float
-    gain: float
-    rmse_um: float
-    max_error_um: float
+[amplifier]
+u_min_v = -80.0
+u_max_v = 80.0
 
+[model]
+mode = "{mode}"
+{model}
 
-@dataclass
-class DemoReport:
-    frequency_hz: float
-    rate_hz: float
-    periods: int
-    #: Hysteresis of the actuator's own (U, y) loop under an 80 V sine (the paper: ~56 %).
-    actuator_hysteresis_percent: float
-    uncompensated: RunMetrics
-    compensated: RunMetrics
-    figure: str
-
-
-def metrics(yr: FloatArray, y: FloatArray, rate_hz: float, frequency_hz: float) -> RunMetrics:
-    """Metrics of one steady stretch of whole periods."""
-    rms, mx, _ = tracking_error(yr, y)
-    return RunMetrics(
-        hysteresis_percent=hysteresis_percent(yr, y),
-        phase_lag_deg=phase_lag_deg(yr, y, rate_hz, frequency_hz),
-        gain=gain(yr, y, rate_hz, frequency_hz),
-        rmse_um=rms,
-        max_error_um=mx,
-    )
+[reference]
+kind = "sine"
+amp = {amp}
+freq_hz = {freq}
+"""
 
 
-def run_offline(
-    out_dir: Path, frequency_hz: float = 0.1, rate_hz: float = 1000.0, periods: int = 3
-) -> DemoReport:
-    """Runs both experiments, writes ``loops.png`` and ``report.json`` into ``out_dir``."""
-    if not (frequency_hz > 0 and rate_hz > 2 * frequency_hz):
-        raise ValueError(f"need 0 < frequency < rate/2, got frequency={frequency_hz} Hz, rate={rate_hz} Hz")
+class PlantProcess:
+    """``piezolin plant`` on a free port; stopped on exit from the ``with`` block."""
+
+    def __init__(self, ideal: bool) -> None:
+        args = [sys.executable, "-m", "piezolin", "plant", "--port", "0"] + (["--ideal"] if ideal else [])
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if "listening on 127.0.0.1:" not in line:
+            self.stop()
+            raise RuntimeError(f"the plant did not start: {line}{self.proc.stderr.read() if self.proc.stderr else ''}")
+        self.port = int(line.split("127.0.0.1:")[1].split()[0])
+
+    def __enter__(self) -> PlantProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+class Progress:
+    def __init__(self, name: str, total_s: float, stream: Any = sys.stderr) -> None:
+        self.name, self.total, self.stream = name, total_s, stream
+
+    def __call__(self, elapsed: float) -> None:
+        frac = min(1.0, elapsed / self.total)
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r  {self.name:28} [{bar:30}] {100 * frac:3.0f} %")
+        self.stream.flush()
+
+    def done(self, outcome: daemon.Outcome) -> None:
+        self(self.total)
+        self.stream.write(f"  {outcome.reason}\n")
+        self.stream.flush()
+
+
+def _daemon_run(out: Path, name: str, port: int, rate: float, mode: str, model: str, amp: float, freq: float,
+                periods: float) -> Path:
+    cfg_path = out / f"{name}.toml"
+    cfg_path.write_text(CFG.format(port=port, rate=rate, mode=mode, model=model, amp=amp, freq=freq))
+    duration = periods / freq
+    prog = Progress(name, duration)
+    outcome = daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(out / f"{name}.npz"),
+                         progress=prog)
+    prog.done(outcome)
+    if outcome.exit_code != 0:
+        raise RuntimeError(f"{name} run failed: {outcome.reason}")
+    return out / f"{name}.npz"
+
+
+def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rate_hz: float = 1000.0,
+        periods: float = 3.0) -> dict[str, Any]:
+    if not (0 < frequency_hz <= 5.0):
+        raise ValueError(f"frequency must be in (0, 5] Hz (the static model's band), got {frequency_hz}")
     if periods < 2:
-        raise ValueError(f"periods must be >= 2 (the first settles the loop), got {periods}")
-    per_period = round(rate_hz / frequency_hz)
-    n = per_period * periods
-    t = np.arange(n) / rate_hz
-    yr = AMPLITUDE_UM * np.sin(2 * np.pi * frequency_hz * t)
-
-    u_drive = U_LIMIT_V * np.sin(2 * np.pi * frequency_hz * t)
-    y_drive = BoucWen(**PAPER_PARAMS).simulate(u_drive)
-
-    u_open = np.clip(yr / PAPER_PARAMS["dp"], -U_LIMIT_V, U_LIMIT_V)
-    y_open = BoucWen(**PAPER_PARAMS).simulate(u_open)
-
-    comp = Compensator(BoucWen(**PAPER_PARAMS), u_min=-U_LIMIT_V, u_max=U_LIMIT_V)
-    u_comp = comp.compensate(yr)
-    y_comp = BoucWen(**PAPER_PARAMS).simulate(u_comp)
-
-    last = slice(n - per_period, n)
+        raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    figure = out_dir / "loops.png"
-    _plot(figure, yr[last], (u_open[last], y_open[last]), (u_comp[last], y_comp[last]))
-    report = DemoReport(
-        frequency_hz=frequency_hz,
-        rate_hz=rate_hz,
-        periods=periods,
-        actuator_hysteresis_percent=hysteresis_percent(u_drive[last], y_drive[last]),
-        uncompensated=metrics(yr[last], y_open[last], rate_hz, frequency_hz),
-        compensated=metrics(yr[last], y_comp[last], rate_hz, frequency_hz),
-        figure=str(figure),
-    )
-    (out_dir / "report.json").write_text(json.dumps(asdict(report), indent=2) + "\n")
-    return report
+    t0 = time.monotonic()
+    with PlantProcess(ideal_plant) as plant:
+        print(f"piezolin demo: plant on 127.0.0.1:{plant.port}{' (ideal)' if ideal_plant else ''}, "
+              f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
+        ident = _daemon_run(out_dir, "identification", plant.port, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
+                            periods + 0.25)
+        rec = report.load_run(ident)
+        fit = identify(rec.yr, rec.y_um)
+        fit.save(out_dir / "params.toml")
+        plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
+        if not fit.invertible:
+            raise RuntimeError(fit.message)
+        m = fit.model
+        model_toml = f'file = "params.toml"'
+        runs = {}
+        for mode in ("uncompensated", "compensated"):
+            path = _daemon_run(out_dir, mode, plant.port, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods)
+            runs[mode] = report.load_run(path)
+        true_model = _true_model(ideal_plant)
+    result: dict[str, Any] = {
+        "frequency_hz": frequency_hz,
+        "identified": {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma, "nrmse": fit.nrmse},
+        "true": true_model,
+        **{mode: asdict(report.metrics(run, frequency_hz)) for mode, run in runs.items()},
+        "daemon": report.daemon_summary(runs["compensated"]),
+        "elapsed_s": time.monotonic() - t0,
+    }
+    report.plot_loops(out_dir / "fig5a_loops.png", runs, frequency_hz)
+    report.plot_tracking(out_dir / "fig5b_tracking.png", runs, frequency_hz)
+    report.plot_lateness(out_dir / "lateness.png", runs)
+    (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out_dir / "report.md").write_text(markdown(result))
+    return result
 
 
-def _plot(
-    path: Path, yr: FloatArray, open_loop: tuple[FloatArray, FloatArray], comp: tuple[FloatArray, FloatArray]
-) -> None:
-    import matplotlib
+def _true_model(ideal: bool) -> dict[str, float]:
+    from piezolin.sim import Plant
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_v, ax_r) = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
-    ax_v.plot(open_loop[0], open_loop[1], label="uncompensated, U = yr/dp")
-    ax_v.plot(comp[0], comp[1], label="compensated")
-    ax_v.set(xlabel="voltage U [V]", ylabel="displacement y [µm]", title="Actuator: voltage to displacement")
-    ax_r.plot(yr, open_loop[1], label="uncompensated")
-    ax_r.plot(yr, comp[1], label="compensated")
-    ax_r.plot(yr, yr, "k:", lw=1, label="ideal y = yr")
-    ax_r.set(xlabel="reference yr [µm]", ylabel="displacement y [µm]", title="Tracking: reference to displacement")
-    for ax in (ax_v, ax_r):
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper left")
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    m = Plant().true_model
+    return {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma}
 
 
-def format_report(r: DemoReport) -> str:
-    rows = [
-        f"piezolin demo: {AMPLITUDE_UM:g} µm sine at {r.frequency_hz:g} Hz, {r.rate_hz:g} samples/s, "
-        f"paper's actuator (dp=1.6 µm/V, A=0.9 µm/V, B=Γ=0.008 1/V), limits ±{U_LIMIT_V:g} V",
-        f"actuator's own loop under an {U_LIMIT_V:g} V sine: {r.actuator_hysteresis_percent:.1f} % hysteresis "
-        "(the paper measured ~56 %)",
-        f"tracking {AMPLITUDE_UM:g} µm:",
-        f"{'':16}{'hysteresis %':>14}{'phase lag °':>13}{'gain':>9}{'RMSE µm':>11}{'max err µm':>12}",
+def markdown(r: dict[str, Any]) -> str:
+    u, c, i, t, d = r["uncompensated"], r["compensated"], r["identified"], r["true"], r["daemon"]
+    lines = [
+        f"# piezolin demo: the paper's experiment at {r['frequency_hz']:g} Hz",
+        "",
+        "Simulated amplifier and cantilever (`piezolin plant`), driven by the real daemon over socketcand.",
+        "",
+        "## Identification (80 V sine, 3 periods) — Fig. 4: `fig4_identification.png`",
+        "",
+        "| parameter | identified | plant's true value |",
+        "| --- | --- | --- |",
+        *[f"| {k} | {i[k]:.5g} | {t[k]:.5g} |" for k in ("dp", "a", "b", "gamma")],
+        f"| NRMSE | {i['nrmse']:.3g} | |",
+        "",
+        "## Tracking an 80 µm sine — Fig. 5a `fig5a_loops.png`, Fig. 5b `fig5b_tracking.png`",
+        "",
+        "| metric | uncompensated | compensated | paper (uncompensated → compensated) |",
+        "| --- | --- | --- | --- |",
+        f"| hysteresis % | {u['hysteresis_percent']:.2f} | {c['hysteresis_percent']:.3f} | 56 % → completely removed |",
+        f"| phase lag ° | {u['phase_lag_deg']:.2f} | {c['phase_lag_deg']:.3f} | 16° → 3° |",
+        f"| gain | {u['gain']:.4f} | {c['gain']:.4f} | 1 |",
+        f"| RMSE µm | {u['rmse_um']:.3f} | {c['rmse_um']:.3f} | |",
+        f"| max error µm | {u['max_error_um']:.3f} | {c['max_error_um']:.3f} | |",
+        "",
+        "## Daemon (compensated run) — `lateness.png`",
+        "",
+        f"{d['rate_hz']:g} Hz, {d['ticks']} ticks, {d['missed_ticks']} missed (skipped and recorded), "
+        f"tick lateness p99 {d['lateness_p99_us']:.0f} µs.",
+        "",
     ]
-    for name, m in (("uncompensated", r.uncompensated), ("compensated", r.compensated)):
-        rows.append(
-            f"{name:16}{m.hysteresis_percent:14.4f}{m.phase_lag_deg:13.4f}{m.gain:9.4f}"
-            f"{m.rmse_um:11.3g}{m.max_error_um:12.3g}"
-        )
-    rows.append(f"loops: {r.figure}")
-    return "\n".join(rows)
+    return "\n".join(lines)
+
+
+def format_summary(r: dict[str, Any]) -> str:
+    u, c = r["uncompensated"], r["compensated"]
+    return (
+        f"piezolin demo at {r['frequency_hz']:g} Hz ({r['elapsed_s']:.0f} s):\n"
+        f"  identified dp={r['identified']['dp']:.4g} a={r['identified']['a']:.4g} b={r['identified']['b']:.4g} "
+        f"gamma={r['identified']['gamma']:.4g} (NRMSE {r['identified']['nrmse']:.2g})\n"
+        f"  {'':14}{'hysteresis %':>14}{'phase lag °':>13}{'gain':>9}{'RMSE µm':>10}\n"
+        f"  {'uncompensated':14}{u['hysteresis_percent']:14.2f}{u['phase_lag_deg']:13.2f}{u['gain']:9.4f}{u['rmse_um']:10.3f}\n"
+        f"  {'compensated':14}{c['hysteresis_percent']:14.3f}{c['phase_lag_deg']:13.3f}{c['gain']:9.4f}{c['rmse_um']:10.3f}\n"
+        f"  (paper: 56 % → removed, 16° → 3°)"
+    )

@@ -16,7 +16,7 @@ heartbeat          0x700 + N    amp → daemon           uint8 NMT state
 
 ``Codec.decode`` rejects malformed frames (wrong length, unknown id) with ``ProtocolError``;
 ``Receiver`` wraps it for a live loop: it never raises, counts and logs each rejected frame, and
-also rejects duplicate or stale sequence numbers while counting gaps as lost frames.
+also rejects repeated sequence numbers while counting gaps as lost frames.
 """
 
 from __future__ import annotations
@@ -181,8 +181,8 @@ def _msg(arbitration_id: int, data: bytes) -> can.Message:
 @dataclass
 class Receiver:
     """Decodes frames in a live loop without ever raising: rejected frames are counted by
-    reason and logged (at most once a second), duplicate or stale sequence numbers are rejected
-    and gaps are counted as lost frames."""
+    reason and logged (at most once a second), repeated sequence numbers are rejected and gaps
+    are counted as lost frames (or ticks the sender skipped)."""
 
     codec: Codec
     errors: dict[str, int] = field(default_factory=dict)
@@ -203,9 +203,11 @@ class Receiver:
         if isinstance(frame, (Setpoint, Displacement)):
             last = self._last_seq.get(type(frame))
             if last is not None:
+                # CAN does not reorder frames, so any step but 0 (a repeat) is a gap of lost
+                # frames (or skipped ticks: the sender's sequence follows its tick index).
                 delta = (frame.seq - last) % 256
-                if delta == 0 or delta > 128:
-                    self._reject("sequence", f"{type(frame).__name__} seq {frame.seq} after {last}")
+                if delta == 0:
+                    self._reject("sequence", f"{type(frame).__name__} seq {frame.seq} repeated")
                     return None
                 self.lost += delta - 1
             self._last_seq[type(frame)] = frame.seq

@@ -41,7 +41,7 @@ PLANT_DEFAULTS: dict[str, Any] = {
     "amp_slew_v_per_s": 1e5,
     "amp_limit_v": 100.0,
     "overvoltage_v": 80.0,
-    "watchdog_s": 0.05,
+    "watchdog_s": 0.5,
     "watchdog_ramp_v_per_s": 400.0,
     "model": None,
     "creep": None,

@@ -52,11 +52,12 @@ pub struct PlantParams {
     pub amp_slew_v_per_s: f64,
     /// Amplifier output rails [V] (default 100 V: ±10 V × 10 V/V, DESIGN.md §4).
     pub amp_limit_v: f64,
-    /// The actuator's safe voltage [V]: beyond it the plant flags over-voltage (default 80 V,
-    /// the actuator limit of DESIGN.md §4).
+    /// The actuator's safe voltage [V]: beyond it (by more than one DAC code step) the plant
+    /// flags over-voltage (default 80 V, the actuator limit of DESIGN.md §4).
     pub overvoltage_v: f64,
     /// Setpoint watchdog [s]: without a setpoint for this long the amplifier ramps to 0 V
-    /// (default 50 ms: an estimate, five periods at the slowest supported 100 Hz stream).
+    /// (default 0.5 s: an estimate; generous, since the simulated plant shares a preempted VM
+    /// with the daemon and a stall of its own process looks like a setpoint gap).
     pub watchdog_s: f64,
     /// Ramp rate of the watchdog's return to 0 V [V/s] (default 400 V/s: 80 V in 0.2 s, estimate).
     pub watchdog_ramp_v_per_s: f64,
@@ -88,7 +89,7 @@ impl Default for PlantParams {
             amp_slew_v_per_s: 1e5,
             amp_limit_v: 100.0,
             overvoltage_v: 80.0,
-            watchdog_s: 0.05,
+            watchdog_s: 0.5,
             watchdog_ramp_v_per_s: 400.0,
             model: BoucWenParams::PAPER,
             creep: alloc::vec![
@@ -291,7 +292,8 @@ impl Plant {
         Status {
             enabled: self.enabled,
             saturated: self.amp_v.abs() >= self.p.amp_limit_v,
-            overvoltage: self.amp_v.abs() > self.p.overvoltage_v,
+            // One code step of tolerance: a setpoint at the limit may round just past it.
+            overvoltage: self.amp_v.abs() > self.p.overvoltage_v + self.p.dac.lsb_v(),
             watchdog: self.watchdog,
         }
     }
@@ -509,7 +511,7 @@ mod tests {
 
     #[test]
     fn watchdog_ramps_to_zero_and_disabled_holds_zero() {
-        let mut plant = Plant::new(PlantParams::ideal()).unwrap();
+        let mut plant = Plant::new(PlantParams { watchdog_s: 0.05, ..PlantParams::ideal() }).unwrap();
         plant.set_code(Dac::default().code(40.0));
         plant.advance(0.01);
         assert_eq!(plant.voltage_v(), 0.0, "holds 0 V until started");

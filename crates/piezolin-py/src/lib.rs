@@ -402,7 +402,7 @@ impl PyPlant {
     #[new]
     #[pyo3(signature = (
         *, dac_full_scale_v = 10.0, amp_gain = 10.0, amp_bandwidth_hz = 5000.0,
-        amp_slew_v_per_s = 1e5, amp_limit_v = 100.0, overvoltage_v = 80.0, watchdog_s = 0.05,
+        amp_slew_v_per_s = 1e5, amp_limit_v = 100.0, overvoltage_v = 80.0, watchdog_s = 0.5,
         watchdog_ramp_v_per_s = 400.0, model = None, creep = None, lag_tau_s = 1e-3,
         bending = None, noise_um = 0.010, offset_um = 0.0, resolution_um = 0.001, seed = 1
     ))]
@@ -684,12 +684,14 @@ impl PyRtLoop {
         Ok(Self { inner, live, rate_hz })
     }
 
-    /// Closes the previous tick with the latest measurement `y_um` (NaN if none), waits for
-    /// the next deadline (GIL released) and returns (index, code, u_v, phase, skipped,
-    /// lateness_ns), or None once the safe-stop ramp has reached 0 V.
-    fn tick(&mut self, py: Python<'_>, y_um: f64) -> Option<(u64, i16, f64, &'static str, u64, u64)> {
+    /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
+    /// whose voltage it answers (`y_tick`, −1 if none), waits for the next deadline (GIL
+    /// released) and returns (index, code, u_v, phase, skipped, lateness_ns), or None once the
+    /// safe-stop ramp has reached 0 V.
+    #[pyo3(signature = (y_um, y_tick = -1))]
+    fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64) -> Option<(u64, i16, f64, &'static str, u64, u64)> {
         let inner = &mut self.inner;
-        py.detach(|| inner.tick(y_um)).map(|t| {
+        py.detach(|| inner.tick(y_um, y_tick)).map(|t| {
             let phase = match t.phase {
                 rt::Phase::Running => "running",
                 rt::Phase::Ramping => "ramping",
@@ -768,6 +770,7 @@ impl PyRtLoop {
         col!("u_v", |r: &rt::Row| r.u_v);
         col!("code", |r: &rt::Row| r.code);
         col!("y_um", |r: &rt::Row| r.y_um);
+        col!("y_tick", |r: &rt::Row| r.y_tick);
         col!("flags", |r: &rt::Row| r.flags);
         Ok(d)
     }

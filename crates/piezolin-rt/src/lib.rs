@@ -58,6 +58,7 @@ pub struct RtLoop<C: Clock = Monotonic> {
     pub lateness: Histogram,
     ticks: u64,
     last_y_um: f64,
+    last_y_tick: i64,
     ended: bool,
 }
 
@@ -92,6 +93,7 @@ impl<C: Clock> RtLoop<C> {
             lateness: Histogram::new(),
             ticks: 0,
             last_y_um: f64::NAN,
+            last_y_tick: -1,
             ended: false,
         }
     }
@@ -130,16 +132,18 @@ impl<C: Clock> RtLoop<C> {
     }
 
     /// Closes the previous tick (its frame has been sent; `y_um` is the latest measurement,
-    /// NaN if none), waits for the next deadline and computes what to send. Returns `None`
-    /// once the safe-stop ramp is done.
-    pub fn tick(&mut self, y_um: f64) -> Option<TickOut> {
+    /// NaN if none, answering the voltage of tick `y_tick`), waits for the next deadline and
+    /// computes what to send. Returns `None` once the safe-stop ramp is done.
+    pub fn tick(&mut self, y_um: f64, y_tick: i64) -> Option<TickOut> {
         let now = self.clock.now_ns();
         if y_um.is_finite() {
             self.last_y_um = y_um;
+            self.last_y_tick = y_tick;
         }
         if let Some(mut row) = self.pending.take() {
             row.send_ns = now;
             row.y_um = self.last_y_um;
+            row.y_tick = self.last_y_tick;
             self.recorder.push(row);
         }
         if self.phase == Phase::Done {
@@ -163,6 +167,7 @@ impl<C: Clock> RtLoop<C> {
                 u_v: u,
                 code: self.pipeline.dac().code(u),
                 y_um: self.last_y_um,
+                y_tick: self.last_y_tick,
                 flags: flags::SKIPPED,
             });
         }
@@ -191,6 +196,7 @@ impl<C: Clock> RtLoop<C> {
             u_v: out.u_v,
             code: out.code,
             y_um: f64::NAN,
+            y_tick: -1,
             flags: out.flags,
         });
         Some(TickOut {
@@ -212,6 +218,7 @@ impl<C: Clock> RtLoop<C> {
                 row.flags |= flags::SKIPPED;
             }
             row.y_um = self.last_y_um;
+            row.y_tick = self.last_y_tick;
             self.recorder.push(row);
         }
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
@@ -261,7 +268,7 @@ mod tests {
         let mut l = rt(Some((50, 5_500_000)), Reference::Sine { amp: 10.0, freq_hz: 1.0, offset: 0.0, phase_rad: 0.0 });
         let mut outs = vec![];
         for _ in 0..200 {
-            outs.push(l.tick(1.0).unwrap());
+            outs.push(l.tick(1.0, 0).unwrap());
         }
         let rows = l.finish(true);
         assert_eq!(l.scheduler().missed(), 5);
@@ -279,11 +286,11 @@ mod tests {
     fn ramp_to_zero_then_done() {
         let mut l = rt(None, Reference::Sine { amp: 40.0, freq_hz: 0.0, offset: 40.0, phase_rad: 0.0 });
         for _ in 0..5 {
-            l.tick(f64::NAN);
+            l.tick(f64::NAN, -1);
         }
         l.begin_ramp();
         let mut n = 0;
-        while let Some(o) = l.tick(f64::NAN) {
+        while let Some(o) = l.tick(f64::NAN, -1) {
             assert!(o.u_v >= 0.0);
             n += 1;
             assert!(n < 1000);
@@ -299,7 +306,7 @@ mod tests {
     fn samples_reference_ends_with_a_ramp() {
         let mut l = rt(None, Reference::Samples { values: vec![8.0; 10], repeat: false });
         let mut n = 0;
-        while l.tick(f64::NAN).is_some() {
+        while l.tick(f64::NAN, -1).is_some() {
             n += 1;
         }
         assert!(l.reference_ended());

@@ -22,6 +22,8 @@ pub struct Row {
     pub code: i16,
     /// The latest measured displacement [µm] when the tick closed (NaN if none yet).
     pub y_um: f64,
+    /// The tick whose voltage that measurement answers (−1: none yet).
+    pub y_tick: i64,
     /// `pipeline::flags` bits.
     pub flags: u8,
 }

@@ -1,0 +1,213 @@
+"""Metrics and figures of recorded runs: ``piezolin report RECORD.npz [--vs OTHER.npz]``.
+
+A record's ``y_um`` column holds the latest reading when each tick closed, and ``y_tick`` the
+tick whose voltage that reading answers. ``load_run`` puts each reading beside its tick
+(interpolating the few ticks whose reading was superseded before the tick closed) and keeps
+the ticks that followed the reference: not the start-up before the first reading, nor the
+safe-stop ramp.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
+
+FloatArray = npt.NDArray[np.float64]
+RAMP, SKIPPED = 16, 8
+
+
+@dataclass
+class Run:
+    path: str
+    mode: str
+    rate_hz: float
+    t_s: FloatArray
+    yr: FloatArray
+    u_v: FloatArray
+    y_um: FloatArray
+    stats: dict[str, Any]
+    config: dict[str, Any]
+    lateness_histogram: list[tuple[int, int]]
+
+    @property
+    def frequency_hz(self) -> float | None:
+        f = self.config.get("reference", {}).get("freq_hz")
+        return float(f) if f else None
+
+
+@dataclass
+class Metrics:
+    hysteresis_percent: float
+    phase_lag_deg: float
+    gain: float
+    rmse_um: float
+    max_error_um: float
+
+
+def load_run(path: str | Path) -> Run:
+    path = Path(path)
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: not a piezolin record: {e}") from e
+    with z:
+        missing = {"index", "yr_um", "u_v", "y_um", "y_tick", "flags", "stats_json", "config_json"} - set(z.files)
+        if missing:
+            raise InputError(f"{path}: not a piezolin record (missing {', '.join(sorted(missing))})")
+        stats = json.loads(str(z["stats_json"]))
+        cfg = json.loads(str(z["config_json"]))
+        rate = float(stats["rate_hz"])
+        y_next = aligned_displacement(z["index"], z["y_um"], z["y_tick"])
+        keep = ((z["flags"] & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(z["yr_um"])
+        first = int(np.argmax(keep)) if keep.any() else len(keep)
+        keep[:first] = False
+        # Keep one contiguous stretch (uniform sampling for the DFT).
+        stop = first + int(np.argmin(keep[first:])) if not keep[first:].all() else len(keep)
+        sel = slice(first, stop)
+        return Run(
+            path=str(path), mode=str(z["mode"]) if "mode" in z.files else "", rate_hz=rate,
+            t_s=z["index"][sel] / rate, yr=z["yr_um"][sel].astype(np.float64), u_v=z["u_v"][sel].astype(np.float64),
+            y_um=y_next[sel], stats=stats, config=cfg,
+            lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
+        )
+
+
+def aligned_displacement(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any]) -> FloatArray:
+    """Each reading placed at the tick whose voltage it answers; gaps between two readings are
+    interpolated, ticks before the first or after the last reading are NaN."""
+    out = np.full(index.size, np.nan)
+    ok = (y_tick >= index[0]) & (y_tick <= index[-1]) & np.isfinite(y_um)
+    out[(y_tick[ok] - index[0]).astype(np.int64)] = y_um[ok]
+    have = np.flatnonzero(np.isfinite(out))
+    if have.size >= 2:
+        span = np.arange(have[0], have[-1] + 1)
+        out[span] = np.interp(span, have, out[have])
+    return out
+
+
+def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:
+    """Whole periods after the first ``settle_periods``."""
+    per = run.rate_hz / frequency_hz
+    start = int(round(settle_periods * per))
+    whole = int((len(run.yr) - start) // per)
+    if whole < 1:
+        raise InputError(
+            f"{run.path}: {len(run.yr)} usable samples at {run.rate_hz:g} Hz hold no whole steady period of "
+            f"{frequency_hz:g} Hz after {settle_periods:g} settling period(s)"
+        )
+    return slice(start, start + int(round(whole * per)))
+
+
+def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metrics:
+    """Tracking metrics of ``y`` against the reference (or against ``x``) over steady periods."""
+    s = steady(run, frequency_hz)
+    ref = (run.yr if x is None else x)[s]
+    y = run.y_um[s]
+    rms, mx, _ = tracking_error(ref, y)
+    return Metrics(
+        hysteresis_percent=hysteresis_percent(ref, y),
+        phase_lag_deg=phase_lag_deg(ref, y, run.rate_hz, frequency_hz),
+        gain=gain(ref, y, run.rate_hz, frequency_hz),
+        rmse_um=rms,
+        max_error_um=mx,
+    )
+
+
+def daemon_summary(run: Run) -> dict[str, Any]:
+    s = run.stats
+    return {"rate_hz": s["rate_hz"], "ticks": s["ticks"], "missed_ticks": s["missed_ticks"],
+            "lateness_p99_us": s["lateness_p99_us"]}
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_loops(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
+    """Reference-to-displacement loops (the paper's Fig. 5a)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 5.5), constrained_layout=True)
+    lo = hi = 0.0
+    for name, run in runs.items():
+        s = steady(run, frequency_hz)
+        ax.plot(run.yr[s], run.y_um[s], lw=1.2, label=name)
+        lo, hi = min(lo, run.yr[s].min()), max(hi, run.yr[s].max())
+    ax.plot([lo, hi], [lo, hi], "k:", lw=1, label="ideal y = yr")
+    ax.set(xlabel="reference yr [µm]", ylabel="measured displacement y [µm]",
+           title=f"Tracking loops at {frequency_hz:g} Hz")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_tracking(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
+    """Displacement and tracking error over time (the paper's Fig. 5b)."""
+    plt = _plt()
+    fig, (ax_y, ax_e) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, constrained_layout=True)
+    first = next(iter(runs.values()))
+    s0 = steady(first, frequency_hz)
+    ax_y.plot(first.t_s[s0], first.yr[s0], "k:", lw=1, label="reference yr")
+    for name, run in runs.items():
+        s = steady(run, frequency_hz)
+        ax_y.plot(run.t_s[s], run.y_um[s], lw=1, label=name)
+        ax_e.plot(run.t_s[s], run.y_um[s] - run.yr[s], lw=1, label=name)
+    ax_y.set(ylabel="displacement [µm]", title="Tracking over steady periods")
+    ax_e.set(xlabel="time [s]", ylabel="error y − yr [µm]")
+    for ax in (ax_y, ax_e):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_lateness(path: Path, runs: dict[str, Run]) -> Path:
+    """Tick-lateness histograms."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for name, run in runs.items():
+        h = np.array(run.lateness_histogram, dtype=np.float64).reshape(-1, 2)
+        if h.size:
+            ax.step(h[:, 0] / 1000.0 + 0.5, h[:, 1], where="mid", label=f"{name} (p99 {run.stats['lateness_p99_us']:.0f} µs)")
+    ax.set(xscale="log", yscale="log", xlabel="tick lateness (now − deadline) [µs]", ylabel="ticks",
+           title="Daemon tick lateness")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None,
+           frequency_hz: float | None = None) -> dict[str, Any]:
+    """Metrics and figures of a recorded run (and of another to compare with)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {Path(record).stem: load_run(record)}
+    if vs is not None:
+        runs[Path(vs).stem] = load_run(vs)
+    f = frequency_hz or next(iter(runs.values())).frequency_hz
+    if not f:
+        raise InputError("the record's reference has no freq_hz: pass --frequency")
+    result: dict[str, Any] = {"frequency_hz": f}
+    for name, run in runs.items():
+        result[name] = {**asdict(metrics(run, f)), "daemon": daemon_summary(run), "mode": run.mode}
+    plot_loops(out / "loops.png", runs, f)
+    plot_tracking(out / "tracking.png", runs, f)
+    plot_lateness(out / "lateness.png", runs)
+    (out / "report.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
