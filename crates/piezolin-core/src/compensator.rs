@@ -25,10 +25,18 @@ pub struct Compensator {
     u_min: f64,
     u_max: f64,
     delayed: bool,
-    /// `dp − sup dh/dU > 0` [µm/V]: the least slope of `U ↦ y(U)`, used to bracket the root.
-    min_gain: f64,
+    /// `1 / (dp − sup dh/dU)` [V/µm]: the inverse of the least slope of `U ↦ y(U)`, used to
+    /// bracket the root.
+    inv_min_gain: f64,
     faults: u64,
     clipped: u64,
+    /// `(dh/dU, 1/(dp − dh/dU))` at the current state for a voltage moving in direction
+    /// `next_dir` (0: not known), left by the last solve. For `n = 1`, `dh/dU` is affine in
+    /// `h` on a piece, so the solve computes them from its step while the model evaluation
+    /// runs, which takes a division and the slope off the next sample's critical path.
+    next_dir: f64,
+    next_slope: f64,
+    next_inv_gain: f64,
 }
 
 impl Compensator {
@@ -59,13 +67,16 @@ impl Compensator {
             return Err(ParameterError::NotInvertible { dp: p.dp, bound });
         }
         Ok(Self {
-            min_gain: p.dp - bound,
+            inv_min_gain: 1.0 / (p.dp - bound),
             model,
             u_min: u_min_v,
             u_max: u_max_v,
             delayed,
             faults: 0,
             clipped: 0,
+            next_dir: 0.0,
+            next_slope: 0.0,
+            next_inv_gain: 0.0,
         })
     }
 
@@ -104,6 +115,7 @@ impl Compensator {
         self.model.reset();
         self.faults = 0;
         self.clipped = 0;
+        self.next_dir = 0.0;
     }
 
     /// The voltage [V] that makes the model's displacement equal `yr_um` [µm].
@@ -147,6 +159,7 @@ impl Compensator {
         if applied != u || h.is_nan() {
             u = applied;
             h = self.model.h_at(u);
+            self.next_dir = 0.0;
         }
         self.model.commit(u, h);
         (u, flags)
@@ -158,6 +171,7 @@ impl Compensator {
         if u_v.is_finite() {
             let h = self.model.h_at(u_v);
             self.model.commit(u_v, h);
+            self.next_dir = 0.0;
         }
     }
 
@@ -170,15 +184,17 @@ impl Compensator {
 
     /// Solves `dp·u − h(u) = yr` from the model's current state; returns `(u, h(u))`.
     ///
-    /// `f(u) = dp·u − h(u) − yr` rises with slope `≥ min_gain`, so the root lies between the
-    /// last voltage `u0` and `u0 + (yr − y0)/min_gain`. A second-order predictor from the
+    /// `f(u) = dp·u − h(u) − yr` rises with slope `≥ dp − sup dh/dU`, so the root lies between
+    /// the last voltage `u0` and `u0 + (yr − y0)/(dp − sup dh/dU)`. A second-order predictor from the
     /// current state starts Newton steps on the exact state update, kept in that bracket
     /// (bisection when a step leaves it). The last Newton step is taken on the local Taylor
     /// expansion of `h` when its quadratic term is already below `f`'s rounding, which leaves
     /// `h` exact to third order and saves one evaluation per sample.
     #[inline]
-    fn solve(&self, yr: f64) -> (f64, f64) {
+    fn solve(&mut self, yr: f64) -> (f64, f64) {
         const MAX_ITER: usize = 100;
+        let cached = (self.next_dir, self.next_slope, self.next_inv_gain);
+        self.next_dir = 0.0;
         let m = &self.model;
         let p = m.params();
         let (u0, h0) = (m.u(), m.h());
@@ -187,15 +203,20 @@ impl Compensator {
             return (u0, h0);
         }
         let s = if e0 > 0.0 { 1.0 } else { -1.0 };
-        let far = u0 + e0 / self.min_gain;
+        let far = u0 + e0 * self.inv_min_gain;
         let (mut lo, mut hi) = if s > 0.0 { (u0, far) } else { (far, u0) };
         // Predictor from the current state (see `predictor_n1`): with a = dh/dU, g = dp − a
         // and κ = ∂(dh/dU)/∂h there, δ = d1·P(α, w), d1 = e0/g, α = a/g, w = κ·d1.
-        let a = p.slope(h0, s);
-        let inv_g = 1.0 / (p.dp - a);
+        let (a, inv_g) = if cached.0 == s {
+            (cached.1, cached.2)
+        } else {
+            let a = p.slope(h0, s);
+            (a, 1.0 / (p.dp - a))
+        };
         let d1 = e0 * inv_g;
         let alpha = a * inv_g;
-        let w = p.slope_dh(h0, s) * d1;
+        let kappa0 = p.slope_dh(h0, s);
+        let w = kappa0 * d1;
         let corr = if p.n == 1.0 {
             predictor_n1(alpha, w)
         } else {
@@ -207,7 +228,21 @@ impl Compensator {
         if !(u >= lo && u <= hi) {
             u = 0.5 * (lo + hi);
         }
+        // dh/dU after this step if it lands on the root: h − h0 = dp·δ − e0 there.
+        let a_next = a + kappa0 * (p.dp * (u - u0) - e0);
+        let inv_next = 1.0 / (p.dp - a_next);
         let mut h = m.h_at(u);
+        let f = p.dp * u - h - yr;
+        if p.n == 1.0
+            && h * h0 > 0.0
+            && f.abs() <= 4.0 * f64::EPSILON * (yr.abs() + h.abs() + p.dp * u.abs())
+        {
+            // Same piece (sign of h unchanged), root confirmed: keep the next gain.
+            self.next_dir = s;
+            self.next_slope = a_next;
+            self.next_inv_gain = inv_next;
+            return (u, h);
+        }
         for _ in 0..MAX_ITER {
             let f = p.dp * u - h - yr;
             // f's own rounding is a few ulps of the terms summed.
