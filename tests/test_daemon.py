@@ -162,6 +162,16 @@ def test_bus_loss_stops_sending_and_reports(tmp_path: Path, plant) -> None:  # t
     assert rec["index"][0] == 0 and np.all(np.diff(rec["index"]) == 1)
 
 
+def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    r = run_cli(cfg, "--duration", "0.5", "--rt", "--cpu", "0")
+    assert r.returncode == 0, r.stderr
+    for what in ("SCHED_FIFO priority 80:", "mlockall:", "CPU affinity 0:"):
+        assert what in r.stderr
+    assert "granted" in r.stderr or "refused" in r.stderr
+
+
 def test_no_heartbeat_at_start_sends_nothing(tmp_path: Path) -> None:
     cfg = write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "nobody-home"',
                     extra="")

@@ -106,6 +106,21 @@ def test_node_watchdog_emcy_and_injected_faults() -> None:
     assert 2 <= len(hb_times) <= 4  # heartbeats at 0.1 s until 0.3 s
 
 
+def test_node_sensor_dropout_sends_no_displacement() -> None:
+    n = node(faults=sim.Faults(dropout=[(0.1, 0.2)]))
+    c = n.codec
+    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    got = {}
+    for i in range(30):
+        t = 0.01 * (i + 1)
+        got[round(t, 2)] = [f for f in decode(n, n.handle(c.encode(proto.Setpoint((0,), i)), t))
+                            if isinstance(f, proto.Displacement)]
+    assert all(got[t] == [] for t in got if 0.1 <= t < 0.2)
+    assert all(len(got[t]) == 1 for t in got if t < 0.1 or t >= 0.2)
+    with pytest.raises(pl.ParameterError, match="end > start"):
+        sim.Faults(dropout=[(0.2, 0.1)])
+
+
 def test_node_drop_and_corrupt() -> None:
     n = node(faults=sim.Faults(drop_fraction=0.5, corrupt_fraction=0.5, seed=1))
     c = n.codec

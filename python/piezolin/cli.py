@@ -94,6 +94,10 @@ def _run(args: argparse.Namespace) -> int:
     from piezolin import config, daemon
 
     cfg = config.load(args.config)
+    if args.rt:
+        cfg.daemon["rt"] = True
+    if args.cpu is not None:
+        cfg.daemon["cpu"] = args.cpu
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration must be > 0 s, got {args.duration}")
     stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
@@ -148,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None, help="stop (with the safe ramp) after S seconds")
     r.add_argument("--record", default=None, help="write the per-tick record (.npz) here (overrides [record] path)")
     r.add_argument("--quiet", action="store_true", help="no live status line")
+    r.add_argument("--rt", action="store_true",
+                   help="ask for SCHED_FIFO, mlockall (and --cpu); says plainly if refused, then runs without")
+    r.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
     r.set_defaults(func=_run)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

@@ -14,6 +14,7 @@ source do the same and exit 1 with the reason. A failed send stops sending at on
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -192,6 +193,11 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
     rt: RtLoop | None = None
     live: LiveControl | None = None
     sent_last = False
+    # No cyclic garbage collection on the tick path: a full collection takes milliseconds.
+    # The loop's objects die by reference count; collection resumes when the run ends.
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
     try:
         _start(bus, codec, rx, d["startup_timeout_s"], logger)
         rt = make_loop(cfg)
@@ -271,6 +277,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         out.exit_code, out.reason = EXIT_STARTUP, str(e)
         _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])))
     finally:
+        if gc_was_enabled:
+            gc.enable()
         if live is not None:
             live.close()
         for s, h in old_handlers.items():

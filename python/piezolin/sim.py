@@ -306,6 +306,9 @@ class VirtualPlant:
             out += self.node.poll(now)
             for m in out:
                 self.bus.send(m)
+            # Hand the GIL over after each frame: the daemon in this process must not wait for
+            # Python's 5 ms switch interval to get it back at its deadline.
+            time.sleep(0)
 
 
 LOOPBACK = "127.0.0.1"
