@@ -4,7 +4,6 @@ processes, and every safety path."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import socket
@@ -71,6 +70,11 @@ def run_cli(cfg: Path, *args: str, timeout: float = 60) -> subprocess.CompletedP
                           capture_output=True, text=True, timeout=timeout)
 
 
+def start_run(cfg: Path, rec_path: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def load(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
@@ -117,8 +121,7 @@ def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_run(cfg, rec_path)
     time.sleep(2.0)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
@@ -151,8 +154,7 @@ def test_bus_loss_stops_sending_and_reports(tmp_path: Path, plant) -> None:  # t
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_run(cfg, rec_path)
     time.sleep(1.5)
     p.proc.kill()
     out, err = proc.communicate(timeout=30)

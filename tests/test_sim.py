@@ -186,7 +186,7 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
         bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
         frames: list[proto.Frame] = []
         for i in range(100):
-            bus.send(c.encode(proto.Setpoint((c_ := round(20.0 / 100 * 32767),), i)))
+            bus.send(c.encode(proto.Setpoint((round(20.0 / 100 * 32767),), i)))
             while (m := bus.recv(timeout=0.0)) is not None:
                 if (f := rx.accept(m)) is not None:
                     frames.append(f)

@@ -380,9 +380,6 @@ def write_record(path: str | Path, rows: dict[str, Any], out: Outcome, cfg: Conf
     return str(path)
 
 
-FLAG_NAMES = {"clipped": 1, "slewed": 2, "fault": 4, "skipped": 8, "ramp": 16}
-
-
 def summary(out: Outcome) -> str:
     s = out.stats
     if not s:

@@ -134,12 +134,12 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         if not fit.invertible:
             raise RuntimeError(fit.message)
         m = fit.model
-        model_toml = f'file = "params.toml"'
+        model_toml = 'file = "params.toml"'
         runs = {}
         for mode in ("uncompensated", "compensated"):
             path = _daemon_run(out_dir, mode, plant.port, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods)
             runs[mode] = report.load_run(path)
-        true_model = _true_model(ideal_plant)
+        true_model = _true_model()
     result: dict[str, Any] = {
         "frequency_hz": frequency_hz,
         "identified": {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma, "nrmse": fit.nrmse},
@@ -156,7 +156,8 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     return result
 
 
-def _true_model(ideal: bool) -> dict[str, float]:
+def _true_model() -> dict[str, float]:
+    """The plant's true hysteresis parameters (the same with or without --ideal-plant)."""
     from piezolin.sim import Plant
 
     m = Plant().true_model

@@ -18,7 +18,7 @@ import socket
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +185,6 @@ class PlantNode:
         self._last_status = 0
         self._emcy_sent = False
         self.setpoints = 0
-        self.sent: dict[str, int] = {}
 
     def _advance(self, now: float) -> None:
         dt = now - self._t_last
@@ -266,8 +265,6 @@ class PlantNode:
                 m.data = m.data[:-2]
                 m.dlc = len(m.data)
             m.timestamp = now
-            name = type(f).__name__
-            self.sent[name] = self.sent.get(name, 0) + 1
             msgs.append(m)
         return msgs
 
@@ -441,8 +438,3 @@ def format_frame(msg: can.Message) -> str:
     ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
     ts = msg.timestamp or time.time()
     return f"< frame {ident} {ts:.6f} {bytes(msg.data).hex().upper()} >"
-
-
-def faults_from(**kwargs: Any) -> Faults:
-    names = {f.name for f in fields(Faults)}
-    return Faults(**{k: v for k, v in kwargs.items() if k in names})

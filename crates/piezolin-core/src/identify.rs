@@ -475,21 +475,9 @@ fn knots(u: &[f64], dv: f64) -> Vec<usize> {
 mod tests {
     use super::*;
 
-    /// Deterministic standard normal samples (xorshift64* + Box–Muller).
     fn gaussian(seed: u64, n: usize) -> Vec<f64> {
-        let mut s = seed.max(1);
-        let mut next = move || {
-            s ^= s >> 12;
-            s ^= s << 25;
-            s ^= s >> 27;
-            (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        (0..n)
-            .map(|_| {
-                let (a, b) = (next().max(1e-300), next());
-                math::sqrt(-2.0 * math::ln1p(a - 1.0)) * math::sin_cos(core::f64::consts::TAU * b).1
-            })
-            .collect()
+        let mut rng = crate::rng::Rng::new(seed);
+        (0..n).map(|_| rng.gaussian()).collect()
     }
 
     fn sine_record(p: BoucWenParams, amp: f64, fs: f64, f: f64, periods: f64, skip: usize) -> (Vec<f64>, Vec<f64>) {

@@ -19,7 +19,7 @@ pub mod identify;
 mod math;
 pub mod metrics;
 pub mod plant;
-mod rng;
+pub mod rng;
 
 pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};

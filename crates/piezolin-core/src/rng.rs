@@ -3,6 +3,7 @@
 
 use crate::math;
 
+/// Seeded pseudo-random numbers: the same seed gives the same sequence everywhere.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rng {
     state: u64,
