@@ -201,9 +201,10 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
     try:
         _start(bus, codec, rx, d["startup_timeout_s"], logger)
         rt = make_loop(cfg)
-        if cfg.reference["kind"] == "socket":
+        live_handle = rt.live_handle()
+        if live_handle is not None:
             snapshot: dict[str, Any] = {}
-            live = LiveControl(cfg.reference["socket"], rt.live_handle(), lambda: dict(snapshot),
+            live = LiveControl(cfg.reference["socket"], live_handle, lambda: dict(snapshot),
                                lambda r: request_stop(r))
         hb_timeout = d["heartbeat_timeout_s"]
         last_hb = time.monotonic()
@@ -251,9 +252,9 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                 request_stop(f"heartbeat lost (none for {now - last_hb:.3f} s)", EXIT_SAFETY)
             if duration_s is not None and now - started >= duration_s:
                 request_stop("duration reached")
-            if live is not None and rt.live_handle() is not None:
+            if live_handle is not None:
                 stall = cfg.reference["stall_timeout_s"]
-                age = rt.live_handle().age_s()  # type: ignore[union-attr]
+                age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
             if stop_reason and phase == "running":

@@ -33,52 +33,39 @@ from piezolin._native import Plant as _NativePlant
 log = logging.getLogger("piezolin.sim")
 FloatArray = npt.NDArray[np.float64]
 
-#: Keyword arguments of ``Plant`` and their defaults (the default plant, DESIGN.md §5).
-PLANT_DEFAULTS: dict[str, Any] = {
-    "dac_full_scale_v": 10.0,
-    "amp_gain": 10.0,
-    "amp_bandwidth_hz": 5000.0,
-    "amp_slew_v_per_s": 1e5,
-    "amp_limit_v": 100.0,
-    "overvoltage_v": 80.0,
-    "watchdog_s": 0.5,
-    "watchdog_ramp_v_per_s": 400.0,
-    "model": None,
-    "creep": None,
-    "lag_tau_s": 1e-3,
-    "bending": None,
-    "noise_um": 0.010,
-    "offset_um": 0.0,
-    "resolution_um": 0.001,
-    "seed": 1,
-}
+#: Keyword arguments of ``Plant``; what is left out keeps the default plant's value (the
+#: Rust ``PlantParams::default``, documented there with where each value comes from).
+PLANT_KEYS = (
+    "dac_full_scale_v", "amp_gain", "amp_bandwidth_hz", "amp_slew_v_per_s", "amp_limit_v", "overvoltage_v",
+    "watchdog_s", "watchdog_ramp_v_per_s", "model", "creep", "lag_tau_s", "bending", "noise_um", "offset_um",
+    "resolution_um", "seed",
+)
 #: Settings that turn the plant into the bare hysteresis behind the DAC.
 IDEAL: dict[str, Any] = {
     "amp_bandwidth_hz": float("inf"),
     "amp_slew_v_per_s": float("inf"),
     "creep": [],
     "lag_tau_s": 0.0,
-    "bending": None,
     "noise_um": 0.0,
     "resolution_um": 0.0,
 }
 
 
 class Plant:
-    """The simulated plant. Keyword arguments: see ``PLANT_DEFAULTS``; ``model`` may be a
+    """The simulated plant. Keyword arguments: see ``PLANT_KEYS``; ``model`` may be a
     ``BoucWen`` or a dict of its parameters, ``creep`` a list of ``(gain, tau_s)`` or of
     ``{"gain":, "tau_s":}``, ``bending`` ``(freq_hz, damping)`` or a dict, or None."""
 
     def __init__(self, **params: Any) -> None:
-        unknown = set(params) - set(PLANT_DEFAULTS)
+        unknown = set(params) - set(PLANT_KEYS)
         if unknown:
             raise ParameterError(f"unknown plant parameter(s): {', '.join(sorted(unknown))}")
-        p = {**PLANT_DEFAULTS, **params}
-        if isinstance(p["model"], dict):
+        p = dict(params)
+        if isinstance(p.get("model"), dict):
             p["model"] = BoucWen.from_dict(p["model"])
-        if p["creep"] is not None:
+        if p.get("creep") is not None:
             p["creep"] = [(m["gain"], m["tau_s"]) if isinstance(m, dict) else tuple(m) for m in p["creep"]]
-        if isinstance(p["bending"], dict):
+        if isinstance(p.get("bending"), dict):
             p["bending"] = (p["bending"]["freq_hz"], p["bending"]["damping"])
         self.params = p
         self._p = _NativePlant(**p)

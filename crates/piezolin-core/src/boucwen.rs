@@ -113,7 +113,7 @@ impl BoucWenParams {
 
     /// `(|h|^(n−1), |h|^n)`.
     #[inline]
-    fn pows(&self, h: f64) -> (f64, f64) {
+    pub(crate) fn pows(&self, h: f64) -> (f64, f64) {
         let ah = h.abs();
         if self.n == 1.0 {
             (1.0, ah)
@@ -359,6 +359,7 @@ fn integrate(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::sine;
     use alloc::vec::Vec;
     use proptest::prelude::*;
 
@@ -401,12 +402,6 @@ mod tests {
         out
     }
 
-    fn sine(amp: f64, n: usize, periods: f64) -> Vec<f64> {
-        (0..n)
-            .map(|i| amp * crate::math::sin(core::f64::consts::TAU * periods * i as f64 / n as f64))
-            .collect()
-    }
-
     #[test]
     fn rejects_bad_parameters_naming_them() {
         let bad = [
@@ -426,7 +421,7 @@ mod tests {
     #[test]
     fn paper_loop_has_about_fifty_percent_hysteresis() {
         let mut m = model(BoucWenParams::PAPER);
-        let u = sine(80.0, 20_000, 2.0);
+        let u = sine(80.0, 2.0, 20_000.0, 20_000);
         let mut y = alloc::vec![0.0; u.len()];
         m.simulate_into(&u, &mut y);
         let half = u.len() / 2;
@@ -437,7 +432,7 @@ mod tests {
     #[test]
     fn exact_matches_fine_integration_on_paper_loop() {
         let p = BoucWenParams::PAPER;
-        let u = sine(80.0, 400, 1.5);
+        let u = sine(80.0, 1.5, 400.0, 400);
         let mut m = model(p);
         let y: Vec<f64> = u.iter().map(|&x| m.step(x)).collect();
         let r = substepped(&p, &u, 2000);
@@ -452,7 +447,7 @@ mod tests {
         // and ~0.4 µm at 20 samples/s.
         let p = BoucWenParams::PAPER;
         let err = |fs: usize| {
-            let u = sine(80.0, fs * 10, 1.0);
+            let u = sine(80.0, 1.0, (fs * 10) as f64, fs * 10);
             let (mut e, mut x) = (model(p), model(p));
             u.iter()
                 .map(|&uk| (e.step_euler(uk) - x.step(uk)).abs())
@@ -487,7 +482,7 @@ mod tests {
     #[test]
     fn general_n_matches_fine_integration() {
         let p = BoucWenParams { n: 1.7, b: 0.004, gamma: 0.012, a: 0.5, dp: 1.6 };
-        let u = sine(80.0, 300, 1.25);
+        let u = sine(80.0, 1.25, 300.0, 300);
         let mut m = model(p);
         let y: Vec<f64> = u.iter().map(|&x| m.step(x)).collect();
         let r = substepped(&p, &u, 20_000);
@@ -499,7 +494,7 @@ mod tests {
     #[test]
     fn general_n_one_agrees_with_exact() {
         let p = BoucWenParams::PAPER;
-        let u = sine(60.0, 200, 1.3);
+        let u = sine(60.0, 1.3, 200.0, 200);
         let mut m = model(p);
         for &uk in &u {
             let h_int = integrate(&p, m.h(), uk - m.u());

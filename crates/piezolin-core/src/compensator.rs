@@ -61,7 +61,7 @@ impl Compensator {
             });
         }
         let p = model.params();
-        let hn = p.saturation_pow_n().max(model.h().abs().powf_n(p.n));
+        let hn = p.saturation_pow_n().max(p.pows(model.h()).1);
         let bound = p.max_slope(hn);
         if p.dp <= bound {
             return Err(ParameterError::NotInvertible { dp: p.dp, bound });
@@ -313,36 +313,16 @@ fn predictor_n1(alpha: f64, w: f64) -> f64 {
     ((1.0 + c1 * w) + (c2 * w2 + c3 * w3)) + ((c4 * w4 + (c5 * w4) * w) + (c6 * w4) * w2)
 }
 
-/// `|h|ⁿ` helper on `f64`.
-trait PowN {
-    fn powf_n(self, n: f64) -> f64;
-}
-
-impl PowN for f64 {
-    fn powf_n(self, n: f64) -> f64 {
-        if n == 1.0 {
-            self
-        } else {
-            crate::math::powf(self, n)
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::sine;
     use crate::boucwen::BoucWenParams;
     use alloc::vec::Vec;
     use proptest::prelude::*;
 
     fn paper() -> BoucWen {
         BoucWen::new(BoucWenParams::PAPER).unwrap()
-    }
-
-    fn sine(amp: f64, n: usize, periods: f64) -> Vec<f64> {
-        (0..n)
-            .map(|i| amp * crate::math::sin(core::f64::consts::TAU * periods * i as f64 / n as f64))
-            .collect()
     }
 
     #[test]
@@ -373,7 +353,7 @@ mod tests {
     fn paper_tracking_is_exact_and_delay_costs() {
         // 80 µm sine at 0.1 Hz sampled at 1 kHz: zero-delay tracking is exact; the one-sample
         // delay leaves ~0.06 µm.
-        let yr = sine(80.0, 10_000, 1.0);
+        let yr = sine(80.0, 1.0, 10_000.0, 10_000);
         let run = |delayed| {
             let mut c = Compensator::new(paper(), -1e3, 1e3, delayed).unwrap();
             let mut plant = paper();
@@ -417,7 +397,7 @@ mod tests {
         let p = BoucWenParams { dp: 1.6, a: 0.6, b: 0.003, gamma: 0.006, n: 1.5 };
         let mut c = Compensator::new(BoucWen::new(p).unwrap(), -1e3, 1e3, false).unwrap();
         let mut plant = BoucWen::new(p).unwrap();
-        for r in sine(70.0, 500, 2.0) {
+        for r in sine(70.0, 2.0, 500.0, 500) {
             let y = plant.step(c.step(r));
             assert!((y - r).abs() < 1e-9, "{y} vs {r}");
         }

@@ -109,8 +109,8 @@ impl fmt::Display for InputError {
 
 impl core::error::Error for InputError {}
 
-/// First non-finite sample of `xs`, as an [`InputError`] naming the series.
-pub(crate) fn check_finite(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
+/// The first non-finite sample of `xs`, as an [`InputError`] naming the series.
+pub fn check_finite(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
     match xs.iter().position(|x| !x.is_finite()) {
         Some(index) => Err(InputError::NonFinite {
             name,

@@ -21,6 +21,7 @@ pub mod metrics;
 pub mod plant;
 pub mod rng;
 
+
 pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
@@ -28,3 +29,11 @@ pub use plant::{BendingMode, CreepMode, Plant, PlantParams, Status};
 pub use error::{InputError, ParameterError};
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
+
+#[cfg(test)]
+mod testutil {
+    /// `n` samples of `amp·sin(2π·f·k/fs)`.
+    pub fn sine(amp: f64, f: f64, fs: f64, n: usize) -> alloc::vec::Vec<f64> {
+        (0..n).map(|k| amp * crate::math::sin(core::f64::consts::TAU * f * k as f64 / fs)).collect()
+    }
+}

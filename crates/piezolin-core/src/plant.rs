@@ -403,25 +403,19 @@ impl Plant {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::sine;
     use alloc::vec;
 
-    fn sine(amp: f64, f: f64, fs: f64, n: usize) -> Vec<f64> {
-        (0..n).map(|k| amp * math::sin(core::f64::consts::TAU * f * k as f64 / fs)).collect()
-    }
-
-    /// Amplitude and phase [rad] of `x` at `f` by DFT over whole periods at the end.
-    fn fundamental(x: &[f64], f: f64, fs: f64) -> (f64, f64) {
+    /// Amplitude and phase [rad] of the response `y` to the unit-phase sine `u` at `f`, over
+    /// the last half (past the start-up transient), by the shared metrics.
+    fn response(u: &[f64], y: &[f64], f: f64, fs: f64) -> (f64, f64) {
         let per = (fs / f).round() as usize;
-        let m = (x.len() / 2 / per) * per; // the last half: past the start-up transient
-        let xs = &x[x.len() - m..];
-        let (mut re, mut im) = (0.0, 0.0);
-        let start = (x.len() - m) as f64;
-        for (k, v) in xs.iter().enumerate() {
-            let (s, c) = math::sin_cos(core::f64::consts::TAU * f * (start + k as f64) / fs);
-            re += v * c;
-            im += v * s;
-        }
-        (2.0 * math::sqrt(re * re + im * im) / m as f64, math::atan2(re, im))
+        let start = y.len() - (y.len() / 2 / per) * per;
+        let (u, y) = (&u[start..], &y[start..]);
+        let amp_u = math::sqrt(2.0 * u.iter().map(|v| v * v).sum::<f64>() / u.len() as f64);
+        let g = crate::metrics::gain(u, y, fs, f).unwrap();
+        let lag = crate::metrics::phase_lag_deg(u, y, fs, f).unwrap();
+        (g * amp_u, -lag.to_radians())
     }
 
     #[test]
@@ -461,7 +455,7 @@ mod tests {
             let u = sine(50.0, f, fs, (fs / f * 20.0) as usize);
             let mut y = vec![0.0; u.len()];
             plant.run_into(&u, fs, &mut y);
-            let (amp, ph) = fundamental(&y, f, fs);
+            let (amp, ph) = response(&u, &y, f, fs);
             let wt = core::f64::consts::TAU * f * 1e-3;
             let want_amp = 50.0 / math::sqrt(1.0 + wt * wt);
             // Readings come at the end of each hold (one sample early) and the hold itself
@@ -481,7 +475,7 @@ mod tests {
             let u = sine(10.0, f, fs, (fs / f * 200.0) as usize);
             let mut y = vec![0.0; u.len()];
             plant.run_into(&u, fs, &mut y);
-            let (amp, _) = fundamental(&y, f, fs);
+            let (amp, _) = response(&u, &y, f, fs);
             let r = f / mode.freq_hz;
             let want = 10.0 / math::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
             assert!((amp / want - 1.0).abs() < 0.02, "{f}: {amp} vs {want}");

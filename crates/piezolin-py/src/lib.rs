@@ -83,14 +83,8 @@ fn batch(
     Ok(out)
 }
 
-fn first_non_finite(name: &str, xs: &[f64]) -> PyResult<()> {
-    match xs.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(InputError::new_err(format!(
-            "{name}[{i}] is {}; every sample must be finite",
-            xs[i]
-        ))),
-        None => Ok(()),
-    }
+fn first_non_finite(name: &'static str, xs: &[f64]) -> PyResult<()> {
+    core::error::check_finite(name, xs).map_err(|e| input_err(&e))
 }
 
 fn finite_scalar(name: &str, x: f64) -> PyResult<f64> {
@@ -390,8 +384,9 @@ fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, Py
 }
 
 /// The simulated amplifier-and-cantilever plant (DESIGN.md §5). All keyword arguments are
-/// optional; the defaults are the default plant. `creep` is a list of (gain, tau_s) modes,
-/// `bending` is (freq_hz, damping) or None, `model` a BoucWen with the true parameters.
+/// optional; what is left out keeps the default plant's value (`PlantParams::default`, the one
+/// place the defaults live). `creep` is a list of (gain, tau_s) modes, `bending` is
+/// (freq_hz, damping), `model` a BoucWen with the true parameters.
 #[pyclass(module = "piezolin._native", name = "Plant")]
 pub struct PyPlant {
     inner: core::Plant,
@@ -401,49 +396,52 @@ pub struct PyPlant {
 impl PyPlant {
     #[new]
     #[pyo3(signature = (
-        *, dac_full_scale_v = 10.0, amp_gain = 10.0, amp_bandwidth_hz = 5000.0,
-        amp_slew_v_per_s = 1e5, amp_limit_v = 100.0, overvoltage_v = 80.0, watchdog_s = 0.5,
-        watchdog_ramp_v_per_s = 400.0, model = None, creep = None, lag_tau_s = 1e-3,
-        bending = None, noise_um = 0.010, offset_um = 0.0, resolution_um = 0.001, seed = 1
+        *, dac_full_scale_v = None, amp_gain = None, amp_bandwidth_hz = None,
+        amp_slew_v_per_s = None, amp_limit_v = None, overvoltage_v = None, watchdog_s = None,
+        watchdog_ramp_v_per_s = None, model = None, creep = None, lag_tau_s = None,
+        bending = None, noise_um = None, offset_um = None, resolution_um = None, seed = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
-        dac_full_scale_v: f64,
-        amp_gain: f64,
-        amp_bandwidth_hz: f64,
-        amp_slew_v_per_s: f64,
-        amp_limit_v: f64,
-        overvoltage_v: f64,
-        watchdog_s: f64,
-        watchdog_ramp_v_per_s: f64,
+        dac_full_scale_v: Option<f64>,
+        amp_gain: Option<f64>,
+        amp_bandwidth_hz: Option<f64>,
+        amp_slew_v_per_s: Option<f64>,
+        amp_limit_v: Option<f64>,
+        overvoltage_v: Option<f64>,
+        watchdog_s: Option<f64>,
+        watchdog_ramp_v_per_s: Option<f64>,
         model: Option<PyRef<'_, PyBoucWen>>,
         creep: Option<Vec<(f64, f64)>>,
-        lag_tau_s: f64,
+        lag_tau_s: Option<f64>,
         bending: Option<(f64, f64)>,
-        noise_um: f64,
-        offset_um: f64,
-        resolution_um: f64,
-        seed: u64,
+        noise_um: Option<f64>,
+        offset_um: Option<f64>,
+        resolution_um: Option<f64>,
+        seed: Option<u64>,
     ) -> PyResult<Self> {
-        let defaults = core::PlantParams::default();
+        let d = core::PlantParams::default();
         let p = core::PlantParams {
-            dac: core::Dac { full_scale_v: dac_full_scale_v, gain: amp_gain },
-            amp_bandwidth_hz,
-            amp_slew_v_per_s,
-            amp_limit_v,
-            overvoltage_v,
-            watchdog_s,
-            watchdog_ramp_v_per_s,
-            model: model.map_or(defaults.model, |m| m.inner.params()),
-            creep: creep.map_or(defaults.creep, |c| {
+            dac: core::Dac {
+                full_scale_v: dac_full_scale_v.unwrap_or(d.dac.full_scale_v),
+                gain: amp_gain.unwrap_or(d.dac.gain),
+            },
+            amp_bandwidth_hz: amp_bandwidth_hz.unwrap_or(d.amp_bandwidth_hz),
+            amp_slew_v_per_s: amp_slew_v_per_s.unwrap_or(d.amp_slew_v_per_s),
+            amp_limit_v: amp_limit_v.unwrap_or(d.amp_limit_v),
+            overvoltage_v: overvoltage_v.unwrap_or(d.overvoltage_v),
+            watchdog_s: watchdog_s.unwrap_or(d.watchdog_s),
+            watchdog_ramp_v_per_s: watchdog_ramp_v_per_s.unwrap_or(d.watchdog_ramp_v_per_s),
+            model: model.map_or(d.model, |m| m.inner.params()),
+            creep: creep.map_or(d.creep, |c| {
                 c.into_iter().map(|(gain, tau_s)| core::CreepMode { gain, tau_s }).collect()
             }),
-            lag_tau_s,
-            bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }),
-            noise_um,
-            offset_um,
-            resolution_um,
-            seed,
+            lag_tau_s: lag_tau_s.unwrap_or(d.lag_tau_s),
+            bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }).or(d.bending),
+            noise_um: noise_um.unwrap_or(d.noise_um),
+            offset_um: offset_um.unwrap_or(d.offset_um),
+            resolution_um: resolution_um.unwrap_or(d.resolution_um),
+            seed: seed.unwrap_or(d.seed),
         };
         Ok(Self { inner: core::Plant::new(p).map_err(|e| param_err(&e))? })
     }
@@ -589,6 +587,14 @@ pub struct PyRtLoop {
     rate_hz: f64,
 }
 
+fn phase_name(p: rt::Phase) -> &'static str {
+    match p {
+        rt::Phase::Running => "running",
+        rt::Phase::Ramping => "ramping",
+        rt::Phase::Done => "done",
+    }
+}
+
 /// A handle to a live reference, usable from another thread while the loop runs.
 #[pyclass(module = "piezolin._native", name = "LiveHandle")]
 pub struct PyLiveHandle {
@@ -691,14 +697,8 @@ impl PyRtLoop {
     #[pyo3(signature = (y_um, y_tick = -1))]
     fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64) -> Option<(u64, i16, f64, &'static str, u64, u64)> {
         let inner = &mut self.inner;
-        py.detach(|| inner.tick(y_um, y_tick)).map(|t| {
-            let phase = match t.phase {
-                rt::Phase::Running => "running",
-                rt::Phase::Ramping => "ramping",
-                rt::Phase::Done => "done",
-            };
-            (t.index, t.code, t.u_v, phase, t.skipped, t.lateness_ns)
-        })
+        py.detach(|| inner.tick(y_um, y_tick))
+            .map(|t| (t.index, t.code, t.u_v, phase_name(t.phase), t.skipped, t.lateness_ns))
     }
 
     /// Starts the safe stop: the voltage ramps to 0 V from the next tick.
@@ -709,11 +709,7 @@ impl PyRtLoop {
     /// "running", "ramping" or "done".
     #[getter]
     fn phase(&self) -> &'static str {
-        match self.inner.phase() {
-            rt::Phase::Running => "running",
-            rt::Phase::Ramping => "ramping",
-            rt::Phase::Done => "done",
-        }
+        phase_name(self.inner.phase())
     }
 
     #[getter]

@@ -44,3 +44,30 @@ pub fn set_timer_slack_1ns() -> bool {
     // SAFETY: PR_SET_TIMERSLACK takes one integer argument.
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) == 0 }
 }
+
+/// A fake clock for tests: each reading advances `read_ns`, sleeping jumps to the target, and
+/// the `stall.0`-th sleep overruns by `stall.1` ns once (a preemption).
+#[cfg(test)]
+pub(crate) struct FakeClock {
+    pub now: u64,
+    pub read_ns: u64,
+    pub stall: Option<(u64, u64)>,
+    pub sleeps: u64,
+}
+
+#[cfg(test)]
+impl Clock for FakeClock {
+    fn now_ns(&mut self) -> u64 {
+        self.now += self.read_ns;
+        self.now
+    }
+    fn sleep_until_ns(&mut self, t: u64) {
+        self.sleeps += 1;
+        self.now = self.now.max(t);
+        if let Some((at, d)) = self.stall {
+            if self.sleeps == at {
+                self.now += d;
+            }
+        }
+    }
+}

@@ -235,32 +235,12 @@ mod tests {
     use super::*;
     use piezolin_core::Dac;
 
-    /// Sleeping jumps to the target; one injected stall.
-    struct Fake {
-        now: u64,
-        stall: Option<(u64, u64)>,
-        sleeps: u64,
-    }
-    impl Clock for Fake {
-        fn now_ns(&mut self) -> u64 {
-            self.now += 100;
-            self.now
-        }
-        fn sleep_until_ns(&mut self, t: u64) {
-            self.sleeps += 1;
-            self.now = self.now.max(t);
-            if let Some((at, d)) = self.stall {
-                if self.sleeps == at {
-                    self.now += d;
-                }
-            }
-        }
-    }
+    use crate::clock::FakeClock;
 
-    fn rt(stall: Option<(u64, u64)>, reference: Reference) -> RtLoop<Fake> {
+    fn rt(stall: Option<(u64, u64)>, reference: Reference) -> RtLoop<FakeClock> {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap();
-        RtLoop::new(Fake { now: 0, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, 1_000_000)
+        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, 1_000_000)
     }
 
     #[test]

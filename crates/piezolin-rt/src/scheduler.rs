@@ -98,32 +98,15 @@ impl Scheduler {
 mod tests {
     use super::*;
 
-    /// A fake clock: sleeping jumps to the target; `stall_at` adds a stall once.
-    struct Fake {
-        now: u64,
-        stall_at_tick: Option<(u64, u64)>,
-        sleeps: u64,
-    }
+    use crate::clock::FakeClock;
 
-    impl Clock for Fake {
-        fn now_ns(&mut self) -> u64 {
-            self.now += 10; // reading the clock takes 10 ns
-            self.now
-        }
-        fn sleep_until_ns(&mut self, t: u64) {
-            self.sleeps += 1;
-            self.now = self.now.max(t);
-            if let Some((tick, stall)) = self.stall_at_tick {
-                if self.sleeps == tick {
-                    self.now += stall;
-                }
-            }
-        }
+    fn fake(stall: Option<(u64, u64)>) -> FakeClock {
+        FakeClock { now: 0, read_ns: 10, stall, sleeps: 0 }
     }
 
     #[test]
     fn ticks_on_the_grid_without_drift() {
-        let mut clock = Fake { now: 0, stall_at_tick: None, sleeps: 0 };
+        let mut clock = fake(None);
         let mut s = Scheduler::new(1_000_000, 0, 5_000_000);
         for i in 0..1000 {
             let t = s.wait(&mut clock);
@@ -138,7 +121,7 @@ mod tests {
     #[test]
     fn a_stall_skips_missed_ticks_instead_of_bursting() {
         // A 3.5 ms stall at the 10th sleep of a 1 kHz loop.
-        let mut clock = Fake { now: 0, stall_at_tick: Some((10, 3_500_000)), sleeps: 0 };
+        let mut clock = fake(Some((10, 3_500_000)));
         let mut s = Scheduler::new(1_000_000, 0, 0);
         let ticks: Vec<Tick> = (0..20).map(|_| s.wait(&mut clock)).collect();
         let k = ticks.iter().position(|t| t.skipped > 0).unwrap();
