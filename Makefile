@@ -28,7 +28,7 @@ test-rust:
 
 test-python: install
 	$(PY) -m mypy.stubtest piezolin._native
-	$(PY) -m mypy python/piezolin
+	$(PY) -m mypy python/piezolin bench
 	$(PY) -m pytest
 
 test: test-rust test-python

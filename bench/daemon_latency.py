@@ -2,28 +2,39 @@
 the same run.
 
 Run: `python bench/daemon_latency.py [--seconds 60]`. It measures, one after the other:
-  1. a bare periodic clock_nanosleep loop (Rust, no work) at 1 kHz and 10 kHz,
-  2. `piezolin run` at 1 kHz over socketcand against `piezolin plant` (separate processes),
+  1. a bare periodic clock_nanosleep loop (Rust, no work, the daemon's scheduler and skip
+     policy) at 1 kHz and 10 kHz,
+  2. `piezolin run` over socketcand against `piezolin plant` (separate processes) at 1 kHz and
+     at 10 kHz,
   3. the daemon at 10 kHz on python-can's virtual bus with the plant in the same process,
+  4. the two ways a tick can reach the bus, on the same per-tick work (a setpoint sent on the
+     virtual bus to the in-process plant, its answer drained): a Python thread waiting on the
+     Rust deadline with the GIL released (the daemon's design) and a Rust thread calling into
+     Python per tick,
 and prints tick-lateness p50/p99/max, missed ticks and record completeness for each, with the
-p99 ratio to the bare loop at the same rate (goal: within 1.5×).
+p99 ratio to the bare loop at the same rate (goal: within 1.5x).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
+import can
 import numpy as np
 
 from piezolin import config, daemon, sim
-from piezolin._native import bare_sleep_loop
+from piezolin import protocol as proto
+from piezolin._native import bare_sleep_loop, callback_loop
 
+SPIN_US = 50.0
 CFG = """[bus]
 {bus}
 [daemon]
@@ -51,29 +62,66 @@ def rows_ok(path: Path) -> tuple[int, bool]:
         return int(idx.size), bool(idx[0] == 0 and np.all(np.diff(idx) == 1))
 
 
+def socketcand_run(tmp: Path, rate: int, secs: float) -> tuple[dict[str, Any], int, bool, int]:
+    """`piezolin run` against `piezolin plant`, separate processes; (stats, rows, complete, exit)."""
+    plant = subprocess.Popen([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", str(secs + 60)],
+                             stdout=subprocess.PIPE, text=True)
+    assert plant.stdout is not None
+    port = int(plant.stdout.readline().split("127.0.0.1:")[1].split()[0])
+    cfg_path = tmp / f"sock{rate}.toml"
+    bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
+    cfg_path.write_text(CFG.format(bus=bus, rate=rate))
+    rec = tmp / f"sock{rate}.npz"
+    r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
+                        "--record", str(rec)], capture_output=True, text=True)
+    plant.send_signal(signal.SIGTERM)
+    plant.wait(10)
+    if not rec.exists():
+        sys.exit(f"piezolin run wrote no record (exit {r.returncode}): {r.stderr}")
+    with np.load(rec) as z:
+        st = json.loads(str(z["stats_json"]))
+    return (st, *rows_ok(rec), r.returncode)
+
+
+def design_comparison(rate: float, secs: float) -> dict[str, dict[str, float]]:
+    """Both tick-to-bus designs on the same work; lateness at wake-up and at the call."""
+    channel = "bench-design"
+    out = {}
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant()), channel=channel):
+        bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        codec = proto.Codec()
+        rx = proto.Receiver(codec)
+        bus.send(codec.encode(proto.Nmt(proto.NMT_START, codec.node_id)))
+
+        def work(index: int) -> None:
+            bus.send(codec.encode(proto.Setpoint((index % 4000,), index & 0xFF)))
+            daemon._drain(bus, rx, None)
+
+        gc.disable()
+        try:
+            for name, rust_thread in (("Python thread waits on the Rust deadline", False),
+                                      ("Rust thread calls into Python per tick", True)):
+                out[name] = callback_loop(rate, int(secs * rate), work, SPIN_US, rust_thread)
+        finally:
+            gc.enable()
+            bus.shutdown()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     args = ap.parse_args()
     secs = args.seconds
     tmp = Path(tempfile.mkdtemp(prefix="piezolin-bench-"))
-    results = []
-    bare = {rate: bare_sleep_loop(rate, int(min(secs, 10) * rate), 50.0) for rate in (1000.0, 10_000.0)}
+    bare_secs = min(secs, 10.0)
+    bare = {rate: bare_sleep_loop(rate, int(bare_secs * rate), SPIN_US) for rate in (1000.0, 10_000.0)}
 
-    plant = subprocess.Popen([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", str(secs + 60)],
-                             stdout=subprocess.PIPE, text=True)
-    assert plant.stdout is not None
-    port = int(plant.stdout.readline().split("127.0.0.1:")[1].split()[0])
-    cfg_path = tmp / "sock.toml"
-    cfg_path.write_text(CFG.format(bus=f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true', rate=1000))
-    rec = tmp / "sock.npz"
-    r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
-                        "--record", str(rec)], capture_output=True, text=True)
-    plant.send_signal(signal.SIGTERM)
-    plant.wait(10)
-    with np.load(rec) as z:
-        st = json.loads(str(z["stats_json"]))
-    results.append(("1 kHz, socketcand, separate processes", 1000.0, st, *rows_ok(rec), r.returncode))
+    results = []
+    for sock_rate in (1000, 10_000):
+        st, n, complete, code = socketcand_run(tmp, sock_rate, secs)
+        results.append((f"{sock_rate // 1000} kHz, socketcand, separate processes", float(sock_rate), st, n, complete,
+                        code))
 
     cfg_path = tmp / "virt.toml"
     cfg_path.write_text(CFG.format(bus='interface = "virtual"\nchannel = "bench10k"', rate=10_000))
@@ -82,13 +130,23 @@ def main() -> None:
         out = daemon.run(config.load(cfg_path), duration_s=secs, record_path=str(rec))
     results.append(("10 kHz, virtual bus, plant in-process", 10_000.0, out.stats, *rows_ok(rec), out.exit_code))
 
-    print(f"{'run':40}{'p50 µs':>9}{'p99 µs':>9}{'max µs':>9}{'missed':>8}{'rows':>9}{'complete':>10}{'p99/bare':>10}")
-    for rate, (p50, p99, mx) in bare.items():
-        print(f"{'bare clock_nanosleep ' + f'{rate / 1000:g} kHz':40}{p50:9.1f}{p99:9.1f}{mx:9.1f}")
+    designs = design_comparison(10_000.0, bare_secs)
+
+    print(f"{'run':44}{'p50 µs':>8}{'p99 µs':>8}{'max µs':>8}{'missed':>14}{'rows':>9}{'complete':>9}{'p99/bare':>9}")
+    for bare_rate, b in bare.items():
+        of = f"{b['missed']}/{b['ticks'] + b['missed']}"
+        print(f"{'bare clock_nanosleep ' + f'{bare_rate / 1000:g} kHz':44}{b['p50_us']:8.1f}{b['p99_us']:8.1f}"
+              f"{b['max_us']:8.1f}{of:>14}")
     for name, rate, st, n, complete, code in results:
-        ratio = st["lateness_p99_us"] / max(bare[rate][1], 1e-9)
-        print(f"{name:40}{st['lateness_p50_us']:9.1f}{st['lateness_p99_us']:9.1f}{st['lateness_max_us']:9.1f}"
-              f"{st['missed_ticks']:8d}{n:9d}{str(complete):>10}{ratio:10.2f}  (exit {code})")
+        ratio = st["lateness_p99_us"] / max(bare[rate]["p99_us"], 1e-9)
+        of = f"{st['missed_ticks']}/{n}"
+        print(f"{name:44}{st['lateness_p50_us']:8.1f}{st['lateness_p99_us']:8.1f}{st['lateness_max_us']:8.1f}"
+              f"{of:>14}{n:9d}{str(complete):>9}{ratio:9.2f}  (exit {code})")
+    print(f"\ndesign comparison, 10 kHz, {bare_secs:g} s each: lateness at wake-up | deadline to the call with the GIL")
+    for name, d in designs.items():
+        of = f"{d['missed']}/{d['ticks'] + d['missed']}"
+        print(f"{name:44}{d['p50_us']:8.1f}{d['p99_us']:8.1f}{d['max_us']:8.1f}{of:>14}   |"
+              f"{d['call_p50_us']:8.1f}{d['call_p99_us']:8.1f}{d['call_max_us']:8.1f}")
 
 
 if __name__ == "__main__":

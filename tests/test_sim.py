@@ -160,6 +160,43 @@ def test_virtual_bus_peer() -> None:
             bus.shutdown()
 
 
+def test_virtual_peer_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None:
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant(), heartbeat_s=0.05), channel="test-virtual-sync") as vp:
+        bus = can.Bus(interface="virtual", channel="test-virtual-sync", ignore_config=True)
+        try:
+            c = vp.node.codec
+            rx = proto.Receiver(c)
+            bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+            while bus.recv(timeout=0.0) is not None:
+                pass
+            for i in range(20):
+                bus.send(c.encode(proto.Setpoint((0,), i)))
+                # The answer is on the bus by the time send returns: no waiting.
+                m = bus.recv(timeout=0.0)
+                assert m is not None, f"setpoint {i}: no answer by the time send returned"
+                answer = rx.accept(m)
+                assert isinstance(answer, proto.Displacement) and answer.seq == i, answer
+                while bus.recv(timeout=0.0) is not None:  # monitor frames
+                    pass
+            # With nothing sent, the node's own thread still sends heartbeats.
+            beats = 0
+            end = time.monotonic() + 0.35
+            while time.monotonic() < end:
+                m = bus.recv(timeout=0.05)
+                if m is not None and isinstance(rx.accept(m), proto.Heartbeat):
+                    beats += 1
+            assert 4 <= beats <= 8, beats
+        finally:
+            bus.shutdown()
+    # The node's place on the channel is gone with it: a frame sent now reaches nobody.
+    bus = can.Bus(interface="virtual", channel="test-virtual-sync", ignore_config=True)
+    try:
+        bus.send(c.encode(proto.Setpoint((0,), 0)))
+        assert bus.recv(timeout=0.05) is None
+    finally:
+        bus.shutdown()
+
+
 @pytest.fixture
 def plant_process(tmp_path: Path):  # type: ignore[no-untyped-def]
     proc = subprocess.Popen(

@@ -1,6 +1,6 @@
 """Type stubs for the Rust extension ``piezolin._native`` (kept by hand, checked by stubtest)."""
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, TypeAlias, final
 
 import numpy as np
@@ -16,6 +16,7 @@ __all__ = [
     "Plant",
     "RtLoop",
     "bare_sleep_loop",
+    "callback_loop",
     "gain",
     "hysteresis_percent",
     "identify_raw",
@@ -182,7 +183,10 @@ class RtLoop:
     def finish(self, sent: bool) -> dict[str, npt.NDArray[Any]]: ...
 
 def request_realtime(priority: int = 80, cpu: int | None = None) -> list[str]: ...
-def bare_sleep_loop(rate_hz: float, n: int, spin_us: float = 0.0) -> tuple[float, float, float]: ...
+def bare_sleep_loop(rate_hz: float, n: int, spin_us: float = 0.0) -> dict[str, float]: ...
+def callback_loop(
+    rate_hz: float, n: int, callback: Callable[[int], object], spin_us: float = 0.0, rust_thread: bool = False
+) -> dict[str, float]: ...
 def hysteresis_percent(x: _ArrayLike, y: _ArrayLike, *, span: bool = False) -> float: ...
 def phase_lag_deg(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...
 def gain(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...

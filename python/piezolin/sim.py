@@ -4,7 +4,8 @@ separate process serving the socketcand protocol on 127.0.0.1.
 - ``Plant``: the Rust plant (DAC → HV amplifier → cantilever → sensor), ``run`` offline.
 - ``PlantNode``: the amplifier's side of the CAN protocol around a ``Plant``, with fault
   injection; transport-free (``handle(msg, now)`` and ``poll(now)`` return frames to send).
-- ``VirtualPlant``: a ``PlantNode`` on python-can's in-process ``virtual`` bus, in a thread.
+- ``VirtualPlant``: a ``PlantNode`` on python-can's in-process ``virtual`` bus, answering each
+  frame on delivery.
 - ``SocketcandServer``: a ``PlantNode`` behind a socketcand-protocol TCP server on 127.0.0.1,
   which python-can's ``socketcand`` interface connects to as to a real socketcand daemon.
 """
@@ -12,6 +13,7 @@ separate process serving the socketcand protocol on 127.0.0.1.
 from __future__ import annotations
 
 import logging
+import queue
 import random
 import selectors
 import socket
@@ -25,6 +27,7 @@ from typing import Any
 import can
 import numpy as np
 import numpy.typing as npt
+from can.interfaces.virtual import VirtualBus
 
 from piezolin import protocol as proto
 from piezolin._native import BoucWen, ParameterError
@@ -257,15 +260,33 @@ class PlantNode:
 
 
 class VirtualPlant:
-    """A ``PlantNode`` on python-can's in-process ``virtual`` bus, served by a thread.
+    """A ``PlantNode`` on python-can's in-process ``virtual`` bus.
+
+    The node answers each frame on delivery: python-can's virtual bus delivers a frame by
+    putting a copy into every other receiver's queue, and this node's place in the channel is
+    taken by an object whose ``put`` hands the frame to the node and sends its answers back on
+    the bus (to the other receivers' queues). So the plant's work runs in the sender's thread,
+    inside its ``send``, and adds a few µs of Python to it, instead of a second Python thread
+    taking turns with the sender for the GIL at every frame (at 10 kHz that cost the daemon a
+    GIL hand-over of tens of µs each way). A low-rate thread polls the node for heartbeats,
+    monitor frames and EMCY when no frames arrive. The bus never buffers for the node, so
+    nothing it was sent is dropped or late.
 
     Use as a context manager; ``stop()`` joins the thread (bounded)."""
 
     def __init__(self, node: PlantNode, channel: str = "piezolin") -> None:
         self.node = node
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False, ignore_config=True)
+        self.bus = VirtualBus(channel=channel, receive_own_messages=False)
+        self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="piezolin-virtual-plant", daemon=True)
+        self._thread = threading.Thread(target=self._poll, name="piezolin-virtual-plant", daemon=True)
+        self._poll_s = min(node.heartbeat_s / 10.0, 0.01)
+        # Take the bus's receive queue's place in the channel (see the class docstring); the
+        # bus skips its own ``queue`` when sending, so the node never hears its own answers.
+        members = self.bus.channel
+        delivery = _Delivery(self._deliver)
+        members[next(i for i, q in enumerate(members) if q is self.bus.queue)] = delivery
+        self.bus.queue = delivery
 
     def __enter__(self) -> VirtualPlant:
         self.start()
@@ -279,20 +300,35 @@ class VirtualPlant:
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
-        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
         self.bus.shutdown()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(timeout=0.002)
+    def _deliver(self, msg: can.Message) -> None:
+        with self._lock:
             now = time.monotonic()
-            out = self.node.handle(msg, now) if msg is not None else []
+            out = self.node.handle(msg, now)
             out += self.node.poll(now)
             for m in out:
                 self.bus.send(m)
-            # Hand the GIL over after each frame: the daemon in this process must not wait for
-            # Python's 5 ms switch interval to get it back at its deadline.
-            time.sleep(0)
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self._poll_s):
+            with self._lock:
+                out = self.node.poll(time.monotonic())
+                for m in out:
+                    self.bus.send(m)
+
+
+class _Delivery(queue.Queue[can.Message]):
+    """A virtual-bus receiver that handles each frame as it is delivered (``VirtualPlant``)."""
+
+    def __init__(self, handle: Any) -> None:
+        super().__init__()
+        self._handle = handle
+
+    def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        self._handle(msg)
 
 
 LOOPBACK = "127.0.0.1"
