@@ -14,11 +14,13 @@ import threading
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import config, daemon, report, sim
+from piezolin import config, daemon, record, report, sim
+from piezolin import protocol as proto
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -132,6 +134,45 @@ def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:
     assert rec["u_v"][-1] == 0.0
 
 
+def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path = tmp_path / "r.npz"
+    rows_path = tmp_path / "r.npz.rows"
+    proc = start_run(cfg, rec_path)
+    try:
+        # Rows reach the disk while the run goes on (bounded wait for ~1.5 s of ticks).
+        for _ in range(300):
+            if rows_path.exists() and rows_path.stat().st_size > 4096 + 1500 * 64:
+                break
+            time.sleep(0.02)
+        proc.kill()  # SIGKILL: no handler, no ramp, no record written by the daemon
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not rec_path.exists()
+    n_on_disk = record.read_rows(rows_path)[0]["index"].size
+    assert n_on_disk > 1000
+    r = subprocess.run([sys.executable, "-m", "piezolin", "recover", str(rows_path)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    rec = load(rec_path)
+    idx = rec["index"]
+    assert idx.size == n_on_disk and idx[0] == 0 and np.all(np.diff(idx) == 1)
+    assert "recovered" in rec["stats"]["reason"] and str(rec["mode"]) == "compensated"
+    assert json.loads(str(rec["config_json"]))["daemon"]["rate_hz"] == 1000
+    assert np.all(np.abs(rec["u_v"]) <= 80.0) and np.isfinite(rec["y_um"][-100:]).all()
+
+
+def test_unwritable_record_is_refused_before_anything_is_sent(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    r = run_cli(cfg, "--duration", "1", "--record", str(tmp_path / "no-such-dir" / "r.npz"), timeout=30)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "cannot write the record" in r.stdout + r.stderr and "no-such-dir" in r.stdout + r.stderr
+
+
 @pytest.mark.parametrize(
     ("fault", "reason"),
     [(("--heartbeat-stop-s", "1.0"), "heartbeat lost"), (("--emcy-at-s", "1.0"), "EMCY 0xFF00")],
@@ -229,6 +270,38 @@ def test_virtual_bus_10khz_keeps_every_row(tmp_path: Path) -> None:
     assert out.exit_code == 0, out.reason
     assert_complete(rec)
     assert rec["index"].size >= 20_000
+
+
+def test_can_log_holds_every_frame_of_the_run(tmp_path: Path) -> None:
+    log_path = tmp_path / "run.blf"
+    out, rec = in_process(tmp_path, "vlog", 1000, 'kind = "sine"\namp = 40.0\nfreq_hz = 5.0', 1.0,
+                          extra=f'\n[record]\ncan_log = "{log_path}"\n')
+    assert out.exit_code == 0, out.reason
+    codec = proto.Codec()
+    kinds: dict[str, int] = {}
+    setpoint_seqs = []
+    for m in can.LogReader(log_path):
+        f = codec.decode(m)
+        kinds[type(f).__name__] = kinds.get(type(f).__name__, 0) + 1
+        if isinstance(f, proto.Setpoint):
+            setpoint_seqs.append(f.seq)
+    sent = int(np.count_nonzero((rec["flags"] & record.SKIPPED) == 0))
+    assert kinds["Nmt"] == 2  # start and stop
+    assert kinds["Setpoint"] == sent
+    assert setpoint_seqs == [int(i) & 0xFF for i in rec["index"][(rec["flags"] & record.SKIPPED) == 0]]
+    assert kinds["Displacement"] >= sent - 5 and kinds["Heartbeat"] >= 5
+
+
+def test_bad_can_log_is_refused_naming_it(tmp_path: Path) -> None:
+    out, _ = in_process_outcome(tmp_path, "vlogbad", extra='\n[record]\ncan_log = "run.weird"\n')
+    assert out.exit_code == 2 and "can_log = 'run.weird'" in out.reason and ".weird" in out.reason
+    assert not (tmp_path / "r.npz.rows").exists()
+
+
+def in_process_outcome(tmp_path: Path, channel: str, extra: str) -> tuple[daemon.Outcome, Path]:
+    cfg = config.load(write_cfg(tmp_path / "c.toml", bus=f'interface = "virtual"\nchannel = "{channel}"', extra=extra))
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL)), channel=channel):
+        return daemon.run(cfg, duration_s=0.5, record_path=str(tmp_path / "r.npz")), tmp_path / "r.npz"
 
 
 def test_bad_reference_samples_are_held_and_counted(tmp_path: Path) -> None:

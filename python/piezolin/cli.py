@@ -27,6 +27,14 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recover(args: argparse.Namespace) -> int:
+    from piezolin import record
+
+    path = record.recover(args.rows, args.out)
+    print(f"piezolin recover: record written to {path}")
+    return 0
+
+
 def _identify(args: argparse.Namespace) -> int:
     from piezolin.identification import identify, load_record, plot_fit
 
@@ -163,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="directory for report.json and figures")
     rp.add_argument("--frequency", type=float, default=None, help="reference frequency (default: from the record)")
     rp.set_defaults(func=_report)
+
+    rc = sub.add_parser("recover", help="make the .npz record from the rows file a killed `piezolin run` left")
+    rc.add_argument("rows", help="the rows file (RECORD.npz.rows, streamed during the run)")
+    rc.add_argument("--out", default=None, help="record to write (default: the rows file's name without .rows)")
+    rc.set_defaults(func=_recover)
     return parser
 
 

@@ -29,9 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 
 from piezolin import protocol as proto
+from piezolin import record
 from piezolin._native import RtLoop, request_realtime
 from piezolin.config import Config
 
@@ -56,14 +56,16 @@ class BusFailure(RuntimeError):
     pass
 
 
-def make_loop(cfg: Config) -> RtLoop:
+def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
+    """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only)."""
     a, d = cfg.amplifier, cfg.daemon
     span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
     return RtLoop(
         rate_hz=d["rate_hz"], mode=cfg.model_mode, reference=cfg.reference_spec(), model=cfg.model,
         u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
         dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=span / d["safe_ramp_s"],
-        spin_us=d["spin_us"],
+        spin_us=d["spin_us"], rows_path=rows_path,
+        rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "",
     )
 
 
@@ -181,15 +183,30 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         if not stop_reason:
             stop_reason.append((reason, code))
 
-    old_handlers = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
-                    for s in (signal.SIGINT, signal.SIGTERM)}
+    rows_path = record.rows_path_for(record_path) if record_path else None
+    if rows_path is not None:
+        try:  # before anything is sent: a record that cannot be written stops the start
+            rows_path.touch()
+        except OSError as e:
+            return Outcome(EXIT_CONFIG, f"cannot write the record beside {record_path}: {e}")
+
+    def abandon(out: Outcome) -> Outcome:
+        if rows_path is not None:
+            rows_path.unlink(missing_ok=True)
+        return out
+
+    try:
+        logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
+    except (ValueError, OSError) as e:
+        return abandon(Outcome(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}"))
     try:
         bus = open_bus(cfg)
     except (can.CanError, OSError, ValueError) as e:
-        for s_, h in old_handlers.items():
-            signal.signal(s_, h)
-        return Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")
-    logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
+        if logger is not None:
+            logger.stop()
+        return abandon(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}"))
+    old_handlers = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
+                    for s in (signal.SIGINT, signal.SIGTERM)}
     rt: RtLoop | None = None
     live: LiveControl | None = None
     sent_last = False
@@ -200,7 +217,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
     gc.disable()
     try:
         _start(bus, codec, rx, d["startup_timeout_s"], logger)
-        rt = make_loop(cfg)
+        rt = make_loop(cfg, rows_path)
         live_handle = rt.live_handle()
         if live_handle is not None:
             snapshot: dict[str, Any] = {}
@@ -273,10 +290,10 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         if out.exit_code == EXIT_OK and stop_reason:
             out.reason, out.exit_code = stop_reason[0]
         if out.exit_code != EXIT_BUS:
-            _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])))
+            _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])), logger)
     except StartupError as e:
         out.exit_code, out.reason = EXIT_STARTUP, str(e)
-        _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])))
+        _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])), logger)
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -285,16 +302,22 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         for s, h in old_handlers.items():
             signal.signal(s, h)
         if rt is not None:
-            rows = rt.finish(sent_last)
+            done = rt.finish(sent_last)
             out.stats = {**rt.stats(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
-                         "rows": int(rows["index"].size)}
+                         "rows": done["rows"], "rows_lost": done["lost"]}
+            failures = []
             if out.stats["ring_overflow"]:
+                failures.append(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
+            if done["error"]:
+                failures.append(f"{done['error']}: {done['lost']} rows lost")
+            if failures:
                 out.exit_code = out.exit_code or EXIT_SAFETY
-                out.reason = (out.reason + "; " if out.reason else "") + \
-                    f"record ring overflowed: {out.stats['ring_overflow']} rows lost"
+                out.reason = "; ".join(([out.reason] if out.reason else []) + failures)
             out.stats["lateness_histogram"] = rt.lateness_histogram()
-            if record_path:
-                out.record_path = write_record(record_path, rows, out, cfg)
+            if record_path and rows_path is not None:
+                out.record_path = write_record(record_path, rows_path, out, cfg)
+        else:  # stopped before the first tick: nothing to record
+            abandon(out)
         if logger is not None:
             logger.stop()
         bus.shutdown()
@@ -306,6 +329,8 @@ def _start(bus: can.BusABC, codec: proto.Codec, rx: proto.Receiver, timeout_s: f
     msg = codec.encode(proto.Nmt(proto.NMT_START, codec.node_id))
     try:
         bus.send(msg)
+        if logger is not None:
+            logger(msg)
     except (can.CanError, OSError) as e:
         raise StartupError(f"bus send failed: {e}") from e
     end = time.monotonic() + timeout_s
@@ -346,9 +371,11 @@ def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, int
     return y, seq, events
 
 
-def _send_quiet(bus: can.BusABC, msg: can.Message) -> None:
+def _send_quiet(bus: can.BusABC, msg: can.Message, logger: Any) -> None:
     try:
         bus.send(msg)
+        if logger is not None:
+            logger(msg)
     except (can.CanError, OSError) as e:
         log.warning("could not send %s: %s", msg, e)
 
@@ -361,24 +388,14 @@ def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> No
     stream.flush()
 
 
-def write_record(path: str | Path, rows: dict[str, Any], out: Outcome, cfg: Config) -> str:
-    """The record as ``.npz`` (one row per tick) with statistics and configuration as JSON;
-    written to a temporary file and renamed, so a reader never sees half a file."""
-    path = Path(path)
-    stats = {k: v for k, v in out.stats.items()}
-    stats["exit_code"], stats["reason"] = out.exit_code, out.reason
-    config = {k: v for k, v in cfg.raw.items()}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(
-        tmp,
-        index=rows["index"], deadline_ns=rows["deadline_ns"], send_ns=rows["send_ns"],
-        yr_um=rows["yr"], u_v=rows["u_v"], code=rows["code"], y_um=rows["y_um"], y_tick=rows["y_tick"],
-        flags=rows["flags"],
-        stats_json=np.array(json.dumps(stats, default=str)), config_json=np.array(json.dumps(config, default=str)),
-        mode=np.array(cfg.model_mode),
-    )
-    os.replace(tmp, path)
-    return str(path)
+def write_record(path: str | Path, rows_path: Path, out: Outcome, cfg: Config) -> str:
+    """The run's ``.npz`` record from its rows file (removed once the record is written)."""
+    columns, _ = record.read_rows(rows_path)
+    stats = {**out.stats, "exit_code": out.exit_code, "reason": out.reason}
+    written = record.write_npz(path, columns, stats, cfg.raw, cfg.model_mode)
+    del columns
+    rows_path.unlink()
+    return written
 
 
 def summary(out: Outcome) -> str:

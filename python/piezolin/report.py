@@ -18,9 +18,9 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
+from piezolin.record import RAMP
 
 FloatArray = npt.NDArray[np.float64]
-RAMP, SKIPPED = 16, 8
 
 
 @dataclass

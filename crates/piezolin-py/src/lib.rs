@@ -579,7 +579,8 @@ fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<(rt::Reference, Option<s
 /// The daemon's real-time loop (Rust): deadline scheduler, reference, compensator, safety,
 /// DAC codes, lateness statistics and the lock-free record ring. The bus I/O is the caller's:
 /// call `tick(y_um)` once per period; it waits (GIL released) for the next deadline and returns
-/// what to send.
+/// what to send. Every tick's row is streamed to `rows_path` (a rows file whose header holds
+/// `rows_metadata`; see `piezolin.record`) or, without one, only counted.
 #[pyclass(module = "piezolin._native", name = "RtLoop", unsendable)]
 pub struct PyRtLoop {
     inner: rt::RtLoop,
@@ -628,7 +629,8 @@ impl PyRtLoop {
     #[pyo3(signature = (
         *, rate_hz, mode, reference, model = None, u_min_v = -80.0, u_max_v = 80.0,
         slew_v_per_s = f64::INFINITY, dac_full_scale_v = 10.0, amp_gain = 10.0,
-        ramp_v_per_s = 400.0, spin_us = 50.0, ring = 1 << 18, start_delay_s = 0.01
+        ramp_v_per_s = 400.0, spin_us = 50.0, ring = 1 << 18, start_delay_s = 0.01, rows_path = None,
+        rows_metadata = ""
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -645,6 +647,8 @@ impl PyRtLoop {
         spin_us: f64,
         ring: usize,
         start_delay_s: f64,
+        rows_path: Option<std::path::PathBuf>,
+        rows_metadata: &str,
     ) -> PyResult<Self> {
         if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 100_000.0) {
             return Err(ParameterError::new_err(format!("rate_hz must be in (0, 100000], got {rate_hz}")));
@@ -677,6 +681,12 @@ impl PyRtLoop {
         let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9).map_err(|e| param_err(&e))?;
         rt::clock::set_timer_slack_1ns();
         let (reference, live) = reference_from(reference)?;
+        let sink = match &rows_path {
+            Some(p) => rt::Sink::create_file(p, rows_metadata).map_err(|e| {
+                ParameterError::new_err(format!("cannot create the rows file {}: {e}", p.display()))
+            })?,
+            None => rt::Sink::Discard,
+        };
         let inner = rt::RtLoop::new(
             rt::Monotonic,
             period_ns,
@@ -685,6 +695,7 @@ impl PyRtLoop {
             pipeline,
             ramp_v_per_s,
             ring,
+            sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
         );
         Ok(Self { inner, live, rate_hz })
@@ -749,26 +760,23 @@ impl PyRtLoop {
         self.inner.lateness.nonzero_bins()
     }
 
-    /// Closes the last tick (sent or not) and returns every row as numpy arrays.
+    /// Closes the last tick (sent or not), waits for every row to be stored and returns what
+    /// was: `rows` stored (in the rows file, or counted without one), `lost` after a write
+    /// error, `error` (the first write error, or None). Read the rows with
+    /// `piezolin.record.read_rows`.
     fn finish<'py>(&mut self, py: Python<'py>, sent: bool) -> PyResult<Bound<'py, PyDict>> {
         let inner = &mut self.inner;
-        let rows = py.detach(|| inner.finish(sent));
+        let done = py.detach(|| inner.finish(sent));
         let d = PyDict::new(py);
-        macro_rules! col {
-            ($name:expr, $f:expr) => {
-                d.set_item($name, PyArray1::from_vec(py, rows.iter().map($f).collect()))?;
-            };
-        }
-        col!("index", |r: &rt::Row| r.index);
-        col!("deadline_ns", |r: &rt::Row| r.deadline_ns);
-        col!("send_ns", |r: &rt::Row| r.send_ns);
-        col!("yr", |r: &rt::Row| r.yr);
-        col!("u_v", |r: &rt::Row| r.u_v);
-        col!("code", |r: &rt::Row| r.code);
-        col!("y_um", |r: &rt::Row| r.y_um);
-        col!("y_tick", |r: &rt::Row| r.y_tick);
-        col!("flags", |r: &rt::Row| r.flags);
+        d.set_item("rows", done.count)?;
+        d.set_item("lost", done.lost)?;
+        d.set_item("error", done.error)?;
         Ok(d)
+    }
+
+    /// Rows stored so far.
+    fn recorded(&self) -> u64 {
+        self.inner.recorded()
     }
 }
 

@@ -16,7 +16,7 @@ pub mod stats;
 
 pub use clock::{monotonic_ns, Clock, Monotonic};
 pub use pipeline::{flags, Mode, Output, Pipeline, Safety};
-pub use record::Row;
+pub use record::{Finished, Row, Sink};
 pub use reference::{LiveInput, LiveState, Reference};
 pub use scheduler::{Scheduler, Tick};
 pub use stats::Histogram;
@@ -64,7 +64,7 @@ pub struct RtLoop<C: Clock = Monotonic> {
 
 impl<C: Clock> RtLoop<C> {
     /// A loop whose tick 0 falls `start_delay_ns` from now. `ramp_v_per_s` is the safe-stop
-    /// ramp rate; `ring` the record ring's capacity in rows.
+    /// ramp rate; `ring` the record ring's capacity in rows, `sink` where the rows go.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         mut clock: C,
@@ -74,10 +74,11 @@ impl<C: Clock> RtLoop<C> {
         pipeline: Pipeline,
         ramp_v_per_s: f64,
         ring: usize,
+        sink: Sink,
         start_delay_ns: u64,
     ) -> Self {
         let start = clock.now_ns() + start_delay_ns;
-        let (recorder, writer) = record::channel(ring);
+        let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
@@ -209,8 +210,9 @@ impl<C: Clock> RtLoop<C> {
         })
     }
 
-    /// Closes the last tick (if its frame was sent, `sent`) and returns every row recorded.
-    pub fn finish(&mut self, sent: bool) -> Vec<Row> {
+    /// Closes the last tick (if its frame was sent, `sent`), waits for the writer to store
+    /// every row and says what it stored (the rows themselves for [`Sink::Memory`]).
+    pub fn finish(&mut self, sent: bool) -> Finished {
         if let Some(mut row) = self.pending.take() {
             if sent {
                 row.send_ns = self.clock.now_ns();
@@ -224,8 +226,8 @@ impl<C: Clock> RtLoop<C> {
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
     }
 
-    /// Rows collected by the writer so far.
-    pub fn recorded(&self) -> usize {
+    /// Rows stored by the writer so far.
+    pub fn recorded(&self) -> u64 {
         self.writer.as_ref().map_or(0, record::Writer::len)
     }
 }
@@ -240,7 +242,7 @@ mod tests {
     fn rt(stall: Option<(u64, u64)>, reference: Reference) -> RtLoop<FakeClock> {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap();
-        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, 1_000_000)
+        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000)
     }
 
     #[test]
@@ -250,7 +252,7 @@ mod tests {
         for _ in 0..200 {
             outs.push(l.tick(1.0, 0).unwrap());
         }
-        let rows = l.finish(true);
+        let rows = l.finish(true).rows;
         assert_eq!(l.scheduler().missed(), 5);
         assert_eq!(rows.len(), 205);
         assert!(rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
@@ -277,7 +279,7 @@ mod tests {
         }
         // 40 V at 400 V/s: 100 ticks of 1 ms (one more for rounding).
         assert!((100..=101).contains(&n), "{n}");
-        let rows = l.finish(true);
+        let rows = l.finish(true).rows;
         assert_eq!(rows.last().unwrap().u_v, 0.0);
         assert!(rows[5..].iter().all(|r| r.flags & flags::RAMP != 0));
     }

@@ -1,8 +1,17 @@
 //! Every tick's record, carried off the real-time path by a wait-free SPSC ring (`rtrb`) to a
-//! writer thread that collects the rows.
+//! writer thread, which keeps the rows in memory, streams them to a rows file as they arrive,
+//! or only counts them ([`Sink`]). Streamed, a run of any length needs no memory for its
+//! record, and a daemon killed outright leaves every row flushed so far (at most a few ms old).
+//!
+//! Rows file: a header — [`FILE_MAGIC`], the header's length in bytes as a little-endian `u64`
+//! (a multiple of 64), UTF-8 metadata (the caller's, e.g. JSON), zero padding — then one
+//! [`ROW_BYTES`]-byte little-endian [`Row`] per tick ([`Row::to_le_bytes`]).
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -28,6 +37,74 @@ pub struct Row {
     pub flags: u8,
 }
 
+/// First bytes of a rows file.
+pub const FILE_MAGIC: &[u8; 16] = b"piezolin rows 1\n";
+/// Bytes per row in a rows file.
+pub const ROW_BYTES: usize = 64;
+
+impl Row {
+    /// The row as stored in a rows file: `index`, `deadline_ns`, `send_ns` (u64), `yr`, `u_v`,
+    /// `y_um` (f64), `y_tick` (i64), `code` (i16), `flags` (u8), 5 zero bytes; little-endian.
+    pub fn to_le_bytes(&self) -> [u8; ROW_BYTES] {
+        let mut b = [0u8; ROW_BYTES];
+        b[0..8].copy_from_slice(&self.index.to_le_bytes());
+        b[8..16].copy_from_slice(&self.deadline_ns.to_le_bytes());
+        b[16..24].copy_from_slice(&self.send_ns.to_le_bytes());
+        b[24..32].copy_from_slice(&self.yr.to_le_bytes());
+        b[32..40].copy_from_slice(&self.u_v.to_le_bytes());
+        b[40..48].copy_from_slice(&self.y_um.to_le_bytes());
+        b[48..56].copy_from_slice(&self.y_tick.to_le_bytes());
+        b[56..58].copy_from_slice(&self.code.to_le_bytes());
+        b[58] = self.flags;
+        b
+    }
+
+    /// The inverse of [`Row::to_le_bytes`].
+    pub fn from_le_bytes(b: &[u8; ROW_BYTES]) -> Self {
+        let u = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
+        Self {
+            index: u(0),
+            deadline_ns: u(8),
+            send_ns: u(16),
+            yr: f64::from_bits(u(24)),
+            u_v: f64::from_bits(u(32)),
+            y_um: f64::from_bits(u(40)),
+            y_tick: u(48).cast_signed(),
+            code: i16::from_le_bytes([b[56], b[57]]),
+            flags: b[58],
+        }
+    }
+}
+
+/// Where the writer puts the rows.
+pub enum Sink {
+    /// Kept in memory, returned by [`Writer::finish`].
+    Memory,
+    /// Streamed to a rows file (see the module docs), flushed after every batch.
+    File(File),
+    /// Counted only.
+    Discard,
+}
+
+impl Sink {
+    /// Creates (or truncates) the rows file at `path` and writes its header with `metadata`.
+    ///
+    /// # Errors
+    /// If the file cannot be created or written.
+    pub fn create_file(path: &Path, metadata: &str) -> io::Result<Self> {
+        let mut f = File::create(path)?;
+        let len = (FILE_MAGIC.len() + 8 + metadata.len()).div_ceil(64) * 64;
+        let mut header = Vec::with_capacity(len);
+        header.extend_from_slice(FILE_MAGIC);
+        header.extend_from_slice(&(len as u64).to_le_bytes());
+        header.extend_from_slice(metadata.as_bytes());
+        header.resize(len, 0);
+        f.write_all(&header)?;
+        f.flush()?;
+        Ok(Self::File(f))
+    }
+}
+
 /// The real-time end: pushing never blocks or allocates; a full ring counts an overflow.
 pub struct Recorder {
     producer: rtrb::Producer<Row>,
@@ -48,26 +125,40 @@ impl Recorder {
     }
 }
 
-/// The writer end: a thread draining the ring into memory.
+/// What the writer did, when it is finished.
+#[derive(Debug, Default)]
+pub struct Finished {
+    /// The rows ([`Sink::Memory`] only; empty otherwise).
+    pub rows: Vec<Row>,
+    /// Rows stored (in memory or in the file) or, for [`Sink::Discard`], counted.
+    pub count: u64,
+    /// Rows that could not be stored after a write error.
+    pub lost: u64,
+    /// The first write error, if any.
+    pub error: Option<String>,
+}
+
+struct Shared {
+    stop: AtomicBool,
+    count: AtomicU64,
+}
+
+/// The writer end: a thread draining the ring into the sink.
 pub struct Writer {
-    rows: Arc<Mutex<Vec<Row>>>,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<Finished>>,
 }
 
 impl Writer {
-    /// All rows so far, after draining what is in the ring; stops the writer thread.
-    pub fn finish(mut self) -> Vec<Row> {
-        self.stop.store(true, Ordering::Release);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        std::mem::take(&mut *self.rows.lock().unwrap_or_else(std::sync::PoisonError::into_inner))
+    /// Drains what is left in the ring, stops the writer thread and says what it stored.
+    pub fn finish(mut self) -> Finished {
+        self.shared.stop.store(true, Ordering::Release);
+        self.thread.take().and_then(|t| t.join().ok()).unwrap_or_default()
     }
 
-    /// Rows collected so far.
-    pub fn len(&self) -> usize {
-        self.rows.lock().map_or(0, |r| r.len())
+    /// Rows stored so far.
+    pub fn len(&self) -> u64 {
+        self.shared.count.load(Ordering::Acquire)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -75,63 +166,218 @@ impl Writer {
     }
 }
 
-/// A ring of `capacity` rows with its writer thread.
-pub fn channel(capacity: usize) -> (Recorder, Writer) {
+/// The writer thread's side of a sink.
+enum Store {
+    Memory(Vec<Row>),
+    File(BufWriter<File>),
+    Count,
+    /// A write failed: nothing more is stored.
+    Failed,
+}
+
+struct State {
+    store: Store,
+    count: u64,
+    lost: u64,
+    error: Option<String>,
+}
+
+impl State {
+    fn put(&mut self, rows: &[Row]) {
+        let failed = match &mut self.store {
+            Store::Memory(v) => {
+                v.extend_from_slice(rows);
+                None
+            }
+            Store::File(f) => rows
+                .iter()
+                .position(|r| f.write_all(&r.to_le_bytes()).is_err())
+                .map(|i| (io::Error::other("the write of a row failed"), rows.len() - i)),
+            Store::Count => None,
+            Store::Failed => {
+                self.lost += rows.len() as u64;
+                return;
+            }
+        };
+        self.count += rows.len() as u64;
+        if let Some((e, unstored)) = failed {
+            self.count -= unstored as u64;
+            self.lost += unstored as u64;
+            self.fail(&e);
+        }
+    }
+
+    fn flush(&mut self) {
+        if let Store::File(f) = &mut self.store {
+            if let Err(e) = f.flush() {
+                self.fail(&e);
+            }
+        }
+    }
+
+    /// A write failed: what was not yet on disk is lost, and so is everything after it.
+    fn fail(&mut self, e: &io::Error) {
+        if let Store::File(f) = std::mem::replace(&mut self.store, Store::Failed) {
+            let unwritten = f.buffer().len().div_ceil(ROW_BYTES) as u64;
+            self.count = self.count.saturating_sub(unwritten);
+            self.lost += unwritten;
+            self.error.get_or_insert_with(|| format!("record write failed: {e}"));
+            // Dropping the BufWriter would retry the write; the file is given up instead.
+            drop(f.into_parts());
+        }
+    }
+
+    fn finished(self) -> Finished {
+        let rows = if let Store::Memory(v) = self.store { v } else { Vec::new() };
+        Finished { rows, count: self.count, lost: self.lost, error: self.error }
+    }
+}
+
+/// A ring of `capacity` rows with its writer thread storing into `sink`.
+pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
     let (producer, mut consumer) = rtrb::RingBuffer::<Row>::new(capacity);
-    let rows = Arc::new(Mutex::new(Vec::with_capacity(capacity)));
-    let stop = Arc::new(AtomicBool::new(false));
-    let (r, s) = (rows.clone(), stop.clone());
+    let shared = Arc::new(Shared { stop: AtomicBool::new(false), count: AtomicU64::new(0) });
+    let store = match sink {
+        Sink::Memory => Store::Memory(Vec::with_capacity(capacity)),
+        Sink::File(f) => Store::File(BufWriter::with_capacity(1 << 16, f)),
+        Sink::Discard => Store::Count,
+    };
+    let mut state = State { store, count: 0, lost: 0, error: None };
+    let s = shared.clone();
     let thread = std::thread::Builder::new()
         .name("piezolin-record".into())
         .spawn(move || loop {
-            let done = s.load(Ordering::Acquire);
+            let done = s.stop.load(Ordering::Acquire);
             let n = consumer.slots();
             if n > 0 {
                 if let Ok(chunk) = consumer.read_chunk(n) {
-                    let mut guard = r.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
                     let (a, b) = chunk.as_slices();
-                    guard.extend_from_slice(a);
-                    guard.extend_from_slice(b);
-                    drop(guard);
+                    state.put(a);
+                    state.put(b);
                     chunk.commit_all();
+                    state.flush();
+                    s.count.store(state.count, Ordering::Release);
                 }
             } else if done {
-                break;
+                break state.finished();
             } else {
                 std::thread::sleep(Duration::from_millis(2));
             }
         })
         .expect("spawn the record writer");
-    (Recorder { producer, overflow: 0 }, Writer { rows, stop, thread: Some(thread) })
+    (Recorder { producer, overflow: 0 }, Writer { shared, thread: Some(thread) })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn row(i: u64) -> Row {
+        Row {
+            index: i,
+            deadline_ns: 1_000_000 * i,
+            send_ns: 1_000_000 * i + 7,
+            yr: -1.5 * i as f64,
+            u_v: 0.25 * i as f64,
+            code: -(i as i16),
+            y_um: f64::NAN,
+            y_tick: i.cast_signed() - 1,
+            flags: (i % 32) as u8,
+        }
+    }
+
     #[test]
     fn every_row_arrives_in_order() {
-        let (mut rec, w) = channel(1024);
+        let (mut rec, w) = channel(1024, Sink::Memory);
         for i in 0..100_000u64 {
             rec.push(Row { index: i, ..Row::default() });
             if i % 512 == 0 {
                 std::thread::sleep(Duration::from_millis(3));
             }
         }
-        let rows = w.finish();
+        let out = w.finish();
         assert_eq!(rec.overflow(), 0);
-        assert_eq!(rows.len(), 100_000);
-        assert!(rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
+        assert_eq!((out.rows.len(), out.count, out.lost), (100_000, 100_000, 0));
+        assert!(out.rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
     }
 
     #[test]
     fn overflow_is_counted() {
-        let (mut rec, w) = channel(16);
+        let (mut rec, w) = channel(16, Sink::Memory);
         for i in 0..100_000u64 {
             rec.push(Row { index: i, ..Row::default() });
         }
-        let rows = w.finish();
-        assert_eq!(rows.len() as u64 + rec.overflow(), 100_000);
+        let out = w.finish();
+        assert_eq!(out.rows.len() as u64 + rec.overflow(), 100_000);
         assert!(rec.overflow() > 0);
+    }
+
+    #[test]
+    fn row_bytes_round_trip() {
+        for i in [0, 1, 77, 40_000] {
+            let r = row(i);
+            let back = Row::from_le_bytes(&r.to_le_bytes());
+            assert_eq!(back.to_le_bytes(), r.to_le_bytes());
+            assert!(back.y_um.is_nan() && back.index == i && back.code == r.code && back.flags == r.flags);
+        }
+    }
+
+    #[test]
+    fn file_sink_streams_every_row_before_finish() {
+        let path = std::env::temp_dir().join(format!("piezolin-rows-test-{}", std::process::id()));
+        let meta = r#"{"rate_hz": 1000}"#;
+        let (mut rec, w) = channel(256, Sink::create_file(&path, meta).unwrap());
+        for i in 0..10_000u64 {
+            rec.push(row(i));
+            if i % 128 == 0 {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        // On disk while the run goes on (a killed daemon leaves them), within a bounded wait.
+        let header = 64u64;
+        let mut size = 0;
+        for _ in 0..500 {
+            size = std::fs::metadata(&path).unwrap().len();
+            if size == header + 10_000 * ROW_BYTES as u64 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(size, header + 10_000 * ROW_BYTES as u64);
+        assert_eq!(w.len(), 10_000);
+        let out = w.finish();
+        assert_eq!((out.count, out.lost, out.rows.len(), out.error), (10_000, 0, 0, None));
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(&bytes[..16], FILE_MAGIC);
+        assert_eq!(u64::from_le_bytes(bytes[16..24].try_into().unwrap()), header);
+        assert_eq!(&bytes[24..24 + meta.len()], meta.as_bytes());
+        for (i, chunk) in bytes[64..].chunks_exact(ROW_BYTES).enumerate() {
+            assert_eq!(chunk, row(i as u64).to_le_bytes());
+        }
+    }
+
+    #[test]
+    fn a_failing_file_loses_rows_counted_with_the_error() {
+        // /dev/full accepts the open and fails every write with ENOSPC.
+        let Ok(f) = File::options().write(true).open("/dev/full") else { return };
+        let (mut rec, w) = channel(1024, Sink::File(f));
+        for i in 0..1000 {
+            rec.push(row(i));
+        }
+        let out = w.finish();
+        assert_eq!(out.count + out.lost, 1000);
+        assert_eq!(out.count, 0);
+        assert!(out.error.unwrap().contains("record write failed"));
+    }
+
+    #[test]
+    fn discard_counts() {
+        let (mut rec, w) = channel(64, Sink::Discard);
+        for i in 0..50 {
+            rec.push(row(i));
+        }
+        let out = w.finish();
+        assert_eq!((out.count, out.rows.len()), (50, 0));
     }
 }

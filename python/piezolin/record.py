@@ -1,0 +1,105 @@
+"""The daemon's per-tick record.
+
+During a run the Rust writer streams one 64-byte row per tick to a *rows file* beside the
+record (``RUN.npz.rows``), flushed every few ms: a run of any length needs no memory for its
+record, and a daemon killed outright (SIGKILL, power loss of the host aside) leaves every row
+but the last few ms on disk. When the run stops, the rows become the ``.npz`` record (one array
+per column, the run's statistics and configuration as JSON) and the rows file is removed;
+``piezolin recover RUN.npz.rows`` makes the ``.npz`` from a rows file a killed run left.
+
+Rows file: ``ROWS_MAGIC``, the header's length in bytes (little-endian u64, a multiple of 64),
+JSON metadata (``config``, ``mode``), zero padding; then ``ROW_DTYPE`` rows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+ROWS_MAGIC = b"piezolin rows 1\n"
+#: One tick, as ``piezolin_rt::record::Row::to_le_bytes`` writes it.
+ROW_DTYPE = np.dtype([
+    ("index", "<u8"), ("deadline_ns", "<u8"), ("send_ns", "<u8"), ("yr_um", "<f8"), ("u_v", "<f8"),
+    ("y_um", "<f8"), ("y_tick", "<i8"), ("code", "<i2"), ("flags", "u1"), ("_pad", "V5"),
+])
+#: ``flags`` bits (``piezolin_rt::pipeline::flags``).
+CLIPPED, SLEWED, FAULT, SKIPPED, RAMP = 1, 2, 4, 8, 16
+#: The record's per-tick columns (``.npz`` arrays of the same names).
+COLUMNS = ("index", "deadline_ns", "send_ns", "yr_um", "u_v", "code", "y_um", "y_tick", "flags")
+
+
+class RecordError(ValueError):
+    """A rows file that is not one, or is damaged."""
+
+
+def rows_path_for(record_path: str | Path) -> Path:
+    """Where the rows of the record at ``record_path`` are streamed during a run."""
+    p = Path(record_path)
+    return p.with_name(p.name + ".rows")
+
+
+def rows_metadata(config: dict[str, Any], mode: str) -> str:
+    """The JSON the daemon puts in a rows file's header."""
+    return json.dumps({"config": config, "mode": mode}, default=str)
+
+
+def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]:
+    """The columns of a rows file (views of a read-only memory map: nothing is loaded) and
+    its header's metadata. A partial last row (a write cut short) is left out."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if len(head) < 24 or head[:16] != ROWS_MAGIC:
+            raise RecordError(f"{path}: not a piezolin rows file (no {ROWS_MAGIC!r} header)")
+        header_len = int.from_bytes(head[16:24], "little")
+        size = os.fstat(f.fileno()).st_size
+        if header_len < 24 or header_len % 64 or header_len > size:
+            raise RecordError(f"{path}: damaged header (length {header_len}, file {size} bytes)")
+        meta_bytes = f.read(header_len - 24).rstrip(b"\0")
+    try:
+        meta = json.loads(meta_bytes) if meta_bytes else {}
+    except ValueError as e:
+        raise RecordError(f"{path}: damaged header metadata: {e}") from e
+    n = (size - header_len) // ROW_DTYPE.itemsize
+    if n == 0:
+        rows: npt.NDArray[Any] = np.zeros(0, ROW_DTYPE)
+    else:
+        rows = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=header_len, shape=(n,))
+    return {c: rows[c] for c in COLUMNS}, meta
+
+
+def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dict[str, Any],
+              config: dict[str, Any], mode: str) -> str:
+    """The record as ``.npz``, written to a temporary file and renamed, so a reader never sees
+    half a file. The columns are copied through in chunks (a memory map stays unloaded)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    arrays: dict[str, Any] = {c: columns[c] for c in COLUMNS}
+    arrays["stats_json"] = np.array(json.dumps(stats, default=str))
+    arrays["config_json"] = np.array(json.dumps(config, default=str))
+    arrays["mode"] = np.array(mode)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return str(path)
+
+
+def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
+    """The ``.npz`` record from the rows file of a run that was killed before it could write
+    it (default: the rows file's name without ``.rows``). The statistics say so."""
+    rows_path = Path(rows_path)
+    columns, meta = read_rows(rows_path)
+    if out is None:
+        out = rows_path.with_suffix("") if rows_path.suffix == ".rows" else rows_path.with_name(rows_path.name + ".npz")
+    idx = columns["index"]
+    stats = {
+        "reason": f"recovered from {rows_path.name}: the run ended without writing its record",
+        "exit_code": None,
+        "rows": int(idx.size),
+        "missed_ticks": int(np.count_nonzero(columns["flags"] & SKIPPED)),
+    }
+    return write_npz(out, columns, stats, meta.get("config", {}), str(meta.get("mode", "")))

@@ -1,0 +1,61 @@
+"""The rows file the daemon streams during a run, and the .npz it becomes."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezolin import record
+from piezolin._native import RtLoop
+
+
+def short_run(rows_path: Path, ticks: int) -> dict:
+    rt = RtLoop(rate_hz=2000.0, mode="voltage", reference={"kind": "sine", "amp": 10.0, "freq_hz": 50.0},
+                spin_us=0.0, rows_path=rows_path, rows_metadata=record.rows_metadata({"daemon": {}}, "voltage"))
+    for i in range(ticks):
+        rt.tick(float(i), i - 1)
+    return rt.finish(True)
+
+
+def test_rows_file_round_trip(tmp_path: Path) -> None:
+    rows_path = tmp_path / "r.npz.rows"
+    done = short_run(rows_path, 300)
+    cols, meta = record.read_rows(rows_path)
+    assert done["rows"] == cols["index"].size >= 300 and done["lost"] == 0 and done["error"] is None
+    assert np.all(np.diff(cols["index"]) == 1) and meta == {"config": {"daemon": {}}, "mode": "voltage"}
+    served = (cols["flags"] & record.SKIPPED) == 0
+    t = cols["index"][served] / 2000.0
+    assert np.allclose(cols["u_v"][served], 10.0 * np.sin(2 * np.pi * 50.0 * t), atol=0.01)
+    assert np.all(cols["send_ns"][served] >= cols["deadline_ns"][served])
+    out = record.write_npz(tmp_path / "r.npz", cols, {"rows": done["rows"]}, {"daemon": {}}, "voltage")
+    with np.load(out) as z:
+        assert set(record.COLUMNS) <= set(z.files)
+        assert np.array_equal(z["u_v"], cols["u_v"]) and json.loads(str(z["stats_json"]))["rows"] == done["rows"]
+
+
+def test_partial_last_row_is_left_out_and_recover_names_it(tmp_path: Path) -> None:
+    rows_path = tmp_path / "r.npz.rows"
+    short_run(rows_path, 100)
+    n = record.read_rows(rows_path)[0]["index"].size
+    with open(rows_path, "ab") as f:
+        f.write(b"\x01" * 30)  # a write cut short by a kill
+    assert record.read_rows(rows_path)[0]["index"].size == n
+    out = record.recover(rows_path)
+    assert out == str(tmp_path / "r.npz")
+    with np.load(out) as z:
+        assert z["index"].size == n and "recovered from r.npz.rows" in json.loads(str(z["stats_json"]))["reason"]
+
+
+def test_not_a_rows_file_is_refused_naming_it(tmp_path: Path) -> None:
+    bad = tmp_path / "other.bin"
+    bad.write_bytes(b"PK\x03\x04 not rows at all, a zip perhaps")
+    with pytest.raises(record.RecordError, match="other.bin: not a piezolin rows file"):
+        record.read_rows(bad)
+
+
+def test_unwritable_rows_path_is_refused_at_construction(tmp_path: Path) -> None:
+    from piezolin._native import ParameterError
+
+    with pytest.raises(ParameterError, match="cannot create the rows file .*missing"):
+        short_run(tmp_path / "missing" / "r.rows", 1)
