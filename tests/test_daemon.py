@@ -85,7 +85,7 @@ def load(path: Path) -> dict:
 
 
 def tracking_hysteresis(rec: dict) -> float:
-    y = report.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"])
+    y = report.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
     ok = (rec["flags"] == 0) & np.isfinite(y)
     idx = np.flatnonzero(ok)
     idx = idx[(idx > len(ok) // 3) & (idx < len(ok) - 2)]
@@ -99,6 +99,18 @@ def assert_complete(rec: dict) -> None:
     assert rec["stats"]["ring_overflow"] == 0
     skipped = (rec["flags"] & 8) != 0
     assert skipped.sum() == rec["stats"]["missed_ticks"] + (1 if skipped[-1] and rec["stats"]["exit_code"] == 4 else 0)
+
+
+def test_readings_answer_the_setpoint_sent_before_even_across_skipped_ticks() -> None:
+    sent = daemon.SentTicks()
+    for i in [0, 1, 2, 6, 7, 300, 301]:  # 3..5 and 8..299 skipped
+        sent.sent(i)
+    assert sent.answered(0) == -1  # the first reading: the voltage before any setpoint
+    assert sent.answered(2) == 1
+    assert sent.answered(6) == 2  # not 5: nothing was sent for 3..5
+    assert sent.answered(7) == 6
+    assert sent.answered(300 & 0xFF) == 7
+    assert sent.answered(301 & 0xFF) == 300
 
 
 def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]

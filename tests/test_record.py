@@ -59,3 +59,30 @@ def test_unwritable_rows_path_is_refused_at_construction(tmp_path: Path) -> None
 
     with pytest.raises(ParameterError, match="cannot create the rows file .*missing"):
         short_run(tmp_path / "missing" / "r.rows", 1)
+
+
+def test_report_loop_width_ignores_ticks_no_reading_answers(tmp_path: Path) -> None:
+    """Skipped ticks leave holes in the measured loop; filling them in for the loop width
+    would draw a false hysteresis. Here the actuator tracks perfectly, bursts skipped."""
+    from piezolin import report
+
+    rate, n = 1000.0, 4000
+    idx = np.arange(n, dtype=np.uint64)
+    yr = 60.0 * np.sin(2 * np.pi * 1.0 * idx / rate)
+    flags = np.zeros(n, np.uint8)
+    for start in range(1500, 3900, 97):
+        flags[start:start + 3] = record.SKIPPED
+    sent = np.flatnonzero(flags == 0)
+    # The reading sent with setpoint k answers the setpoint sent before k; the actuator then
+    # holds that voltage, so it sits exactly on the reference at that tick.
+    y_tick = np.full(n, -1, np.int64)
+    y_um = np.full(n, np.nan)
+    y_tick[sent[1:]] = sent[:-1]
+    y_um[sent[1:]] = yr[sent[:-1]]
+    cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": idx * 1_000_000 + 5, "yr_um": yr,
+            "u_v": yr / 1.6, "code": np.zeros(n, np.int16), "y_um": y_um, "y_tick": y_tick, "flags": flags}
+    path = record.write_npz(tmp_path / "r.npz", cols, {"rate_hz": rate}, {"reference": {"freq_hz": 1.0}}, "compensated")
+    run = report.load_run(path)
+    m = report.metrics(run, 1.0)
+    assert m.hysteresis_percent < 1e-6 and m.max_error_um < 1e-9  # measured points only: exact
+    assert abs(m.gain - 1.0) < 1e-3 and abs(m.phase_lag_deg) < 0.1

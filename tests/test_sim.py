@@ -3,8 +3,10 @@ socketcand process that a python-can client drives."""
 
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -81,12 +83,17 @@ def test_node_starts_on_nmt_and_answers_setpoints() -> None:
     assert proto.Heartbeat(proto.STATE_PRE_OPERATIONAL) in decode(n, n.poll(0.002))
     out = decode(n, n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.003))
     assert out == [proto.Heartbeat(proto.STATE_OPERATIONAL)]
-    (d,) = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 1)), 0.004))
+    d, mon = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 1)), 0.004))
     assert isinstance(d, proto.Displacement) and d.seq == 1 and d.nm == (0,)
+    assert isinstance(mon, proto.Monitor)
     # Each reading is taken when a setpoint arrives: the response to the previous one.
     (d,) = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 2)), 0.005))
     assert isinstance(d, proto.Displacement) and d.seq == 2
     assert d.um[0] == pytest.approx(pl.BoucWen(**PAPER).step(40.0), abs=0.01)
+    # Monitor frames come every monitor_s (10 ms) whatever the setpoint rate: 100 ms at 10 kHz.
+    frames = [f for i in range(1000) for f in decode(n, n.handle(c.encode(proto.Setpoint((c_,), i % 256)), 0.006 + 1e-4 * i))]
+    assert sum(isinstance(f, proto.Monitor) for f in frames) in (10, 11)
+    assert sum(isinstance(f, proto.Displacement) for f in frames) == 1000
 
 
 def test_node_watchdog_emcy_and_injected_faults() -> None:
@@ -253,3 +260,44 @@ def test_plant_cli_rejects_bad_config(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "watchdog_s must be > 0" in r.stderr
     assert os.path.exists(cfg)
+
+
+def test_socketcand_frames_in_one_read_each_reach_the_plant() -> None:
+    """Two setpoints in one TCP segment: the reading answering the second holds the first's
+    voltage (it was applied, not overwritten at the same instant)."""
+    server = sim.SocketcandServer(lambda: sim.PlantNode(sim.Plant(**sim.IDEAL)), port=0)
+    t = threading.Thread(target=server.serve, kwargs={"max_seconds": 20.0}, daemon=True)
+    t.start()
+    c = proto.Codec(0x10)
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as s:
+            assert s.recv(64) == b"< hi >"
+            s.sendall(b"< open can0 >")
+            assert s.recv(64) == b"< ok >"
+            s.sendall(b"< rawmode >")
+            assert s.recv(64) == b"< ok >"
+
+            def send(*msgs: can.Message) -> None:
+                s.sendall(b"".join(f"< send {m.arbitration_id:03X} {m.dlc} {' '.join(f'{b:02X}' for b in m.data)} >"
+                                   .encode() for m in msgs))
+
+            send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+            time.sleep(0.05)
+            code_40v = sim.Plant(**sim.IDEAL).native.code(40.0)
+            send(c.encode(proto.Setpoint((code_40v,), 1)), c.encode(proto.Setpoint((0,), 2)))
+            text, end = "", time.monotonic() + 5.0
+            disp: dict[int, float] = {}
+            while len(disp) < 2 and time.monotonic() < end:
+                text += s.recv(65536).decode()
+                for item in text.split(">")[:-1]:
+                    parts = item.strip("< ").split()
+                    if parts[:1] == ["frame"] and int(parts[1], 16) == c.displacement_id:
+                        frame = c.decode(can.Message(arbitration_id=c.displacement_id, data=bytes.fromhex(parts[3]),
+                                                     is_extended_id=False))
+                        assert isinstance(frame, proto.Displacement)
+                        disp[frame.seq] = frame.um[0]
+    finally:
+        server.stop()
+        t.join(5.0)
+    assert disp[1] == pytest.approx(0.0, abs=1e-3)  # the voltage before setpoint 1: 0 V
+    assert disp[2] == pytest.approx(pl.BoucWen(**PAPER).step(40.0), abs=0.01)

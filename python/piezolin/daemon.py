@@ -4,12 +4,16 @@ The tick's timing belongs to Rust (``RtLoop``): each ``tick()`` waits for the ne
 deadline with the GIL released and returns the DAC code to send. This thread then hands the
 setpoint frame to python-can, drains whatever the amplifier sent (displacements, heartbeats,
 EMCY) without blocking, and checks the stop conditions. One thread owns the bus, so nothing
-contends for the GIL on the tick path.
+contends for the GIL on the tick path. (The other design, a Rust thread owning the deadlines
+and calling into Python per tick, measured the same lateness on the same work
+(``bench/daemon_latency.py``), but Python runs signal handlers only on the main thread, which
+would then sit blocked in the join: SIGINT/SIGTERM would wait for the run to end.)
 
 Stops: SIGINT/SIGTERM, the duration, the end of a file reference or a ``stop`` command ramp to
 0 V over the safe ramp, send NMT stop and exit 0. A lost heartbeat, an EMCY or a stalled live
 source do the same and exit 1 with the reason. A failed send stops sending at once and exits
-4 with python-can's error. The record is written after every kind of stop.
+4 with python-can's error. The record is written after every kind of stop; the rows are on
+disk all along (``piezolin.record``).
 """
 
 from __future__ import annotations
@@ -165,6 +169,27 @@ class LiveControl:
             return {"ok": False, "error": str(e)}
 
 
+class SentTicks:
+    """Which tick's voltage a displacement reading answers.
+
+    The amplifier samples the sensor when a setpoint arrives, so the reading tagged with the
+    sequence number of setpoint k answers the voltage of the setpoint sent before k: the tick
+    before it, unless ticks were skipped in between."""
+
+    def __init__(self) -> None:
+        self._before = [-1] * 256
+        self._last = -1
+
+    def sent(self, index: int) -> None:
+        self._before[index & 0xFF] = self._last
+        self._last = index
+
+    def answered(self, seq: int) -> int:
+        """The tick whose voltage the reading tagged ``seq`` answers (−1: the voltage before
+        the first setpoint)."""
+        return self._before[seq & 0xFF]
+
+
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
         status_stream: Any = None, progress: Any = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
@@ -227,7 +252,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
-        last_sent = -1
+        sent = SentTicks()
         started = time.monotonic()
         next_status = started
         status_period = d["status_period_s"]
@@ -240,7 +265,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             try:
                 bus.send(msg)
                 sent_last = True
-                last_sent = index
+                sent.sent(index)
             except (can.CanError, OSError) as e:
                 sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
@@ -254,10 +279,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                 break
             now = time.monotonic()
             if not math.isnan(y_new):
-                # The reading answering setpoint seq j was taken on its arrival: it is the
-                # response to the voltage of the tick before it.
                 y_um = y_new
-                y_tick = last_sent - ((last_sent - y_seq) & 0xFF) - 1
+                y_tick = sent.answered(y_seq)
             for kind, value in events:
                 if kind == "heartbeat":
                     last_hb = now

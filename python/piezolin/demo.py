@@ -85,18 +85,26 @@ class PlantProcess:
 
 
 class Progress:
+    """A progress bar redrawn in place on a terminal; elsewhere (a CI log) one line per run."""
+
     def __init__(self, name: str, total_s: float, stream: Any = sys.stderr) -> None:
         self.name, self.total, self.stream = name, total_s, stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
 
     def __call__(self, elapsed: float) -> None:
+        if not self.tty:
+            return
         frac = min(1.0, elapsed / self.total)
         bar = "#" * int(30 * frac)
         self.stream.write(f"\r  {self.name:28} [{bar:30}] {100 * frac:3.0f} %")
         self.stream.flush()
 
     def done(self, outcome: daemon.Outcome) -> None:
-        self(self.total)
-        self.stream.write(f"  {outcome.reason}\n")
+        if self.tty:
+            self(self.total)
+            self.stream.write(f"  {outcome.reason}\n")
+        else:
+            self.stream.write(f"  {self.name:28} {self.total:g} s: {outcome.reason}\n")
         self.stream.flush()
 
 

@@ -31,7 +31,10 @@ class Run:
     t_s: FloatArray
     yr: FloatArray
     u_v: FloatArray
+    #: Displacement answering each tick's voltage [µm]; interpolated where ``measured`` is False.
     y_um: FloatArray
+    #: Whether a reading answers the tick (False: skipped tick or lost frame, ``y_um`` filled in).
+    measured: npt.NDArray[np.bool_]
     stats: dict[str, Any]
     config: dict[str, Any]
     lateness_histogram: list[tuple[int, int]]
@@ -65,6 +68,7 @@ def load_run(path: str | Path) -> Run:
         cfg = json.loads(str(z["config_json"]))
         rate = float(stats["rate_hz"])
         y_next = aligned_displacement(z["index"], z["y_um"], z["y_tick"])
+        measured = np.isfinite(aligned_displacement(z["index"], z["y_um"], z["y_tick"], interpolate=False))
         keep = ((z["flags"] & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(z["yr_um"])
         first = int(np.argmax(keep)) if keep.any() else len(keep)
         keep[:first] = False
@@ -74,19 +78,22 @@ def load_run(path: str | Path) -> Run:
         return Run(
             path=str(path), mode=str(z["mode"]) if "mode" in z.files else "", rate_hz=rate,
             t_s=z["index"][sel] / rate, yr=z["yr_um"][sel].astype(np.float64), u_v=z["u_v"][sel].astype(np.float64),
-            y_um=y_next[sel], stats=stats, config=cfg,
+            y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
             lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
         )
 
 
-def aligned_displacement(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any]) -> FloatArray:
-    """Each reading placed at the tick whose voltage it answers; gaps between two readings are
-    interpolated, ticks before the first or after the last reading are NaN."""
+def aligned_displacement(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
+                         interpolate: bool = True) -> FloatArray:
+    """Each reading placed at the tick whose voltage it answers. Ticks no reading answers
+    (skipped ticks, lost frames) are NaN, or with ``interpolate`` filled in linearly between
+    two readings (for metrics that need uniform sampling); before the first or after the last
+    reading they stay NaN."""
     out = np.full(index.size, np.nan)
     ok = (y_tick >= index[0]) & (y_tick <= index[-1]) & np.isfinite(y_um)
     out[(y_tick[ok] - index[0]).astype(np.int64)] = y_um[ok]
     have = np.flatnonzero(np.isfinite(out))
-    if have.size >= 2:
+    if interpolate and have.size >= 2:
         span = np.arange(have[0], have[-1] + 1)
         out[span] = np.interp(span, have, out[have])
     return out
@@ -110,9 +117,11 @@ def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metri
     s = steady(run, frequency_hz)
     ref = (run.yr if x is None else x)[s]
     y = run.y_um[s]
-    rms, mx, _ = tracking_error(ref, y)
+    # Loop width and error over real readings only; phase and gain need the uniform series.
+    m = run.measured[s]
+    rms, mx, _ = tracking_error(ref[m], y[m])
     return Metrics(
-        hysteresis_percent=hysteresis_percent(ref, y),
+        hysteresis_percent=hysteresis_percent(ref[m], y[m]),
         phase_lag_deg=phase_lag_deg(ref, y, run.rate_hz, frequency_hz),
         gain=gain(ref, y, run.rate_hz, frequency_hz),
         rmse_um=rms,

@@ -141,7 +141,9 @@ class Faults:
 class PlantNode:
     """The amplifier's side of the protocol around a ``Plant``: starts on NMT start, applies
     setpoints, answers each ``displacement_every``-th with a displacement frame, sends
-    heartbeats, monitor frames and EMCY (over-voltage, saturation, watchdog).
+    heartbeats every ``heartbeat_s``, a monitor frame (output voltage, status) every
+    ``monitor_s`` while setpoints arrive and with each heartbeat, and EMCY (over-voltage,
+    saturation, watchdog).
 
     The displacement frame answering setpoint k carries the reading taken when setpoint k
     arrived: the response to setpoint k−1, held until then (as a real sensor sampled on the
@@ -153,6 +155,7 @@ class PlantNode:
         node_id: int = proto.DEFAULT_NODE_ID,
         heartbeat_s: float = 0.1,
         displacement_every: int = 1,
+        monitor_s: float = 0.01,
         faults: Faults | None = None,
         now: float | None = None,
     ) -> None:
@@ -160,17 +163,21 @@ class PlantNode:
             raise ParameterError(f"heartbeat_s must be > 0, got {heartbeat_s}")
         if displacement_every < 1:
             raise ParameterError(f"displacement_every must be >= 1, got {displacement_every}")
+        if not monitor_s > 0:
+            raise ParameterError(f"monitor_s must be > 0, got {monitor_s}")
         self.plant = plant
         self.codec = proto.Codec(node_id)
         self.rx = proto.Receiver(self.codec)
         self.heartbeat_s = heartbeat_s
         self.displacement_every = displacement_every
+        self.monitor_s = monitor_s
         self.faults = faults or Faults()
         self._rng = random.Random(self.faults.seed)
         t = time.monotonic() if now is None else now
         self.t0 = t
         self._t_last = t
         self._next_heartbeat = t
+        self._next_monitor = t
         self.state = proto.STATE_PRE_OPERATIONAL
         self._last_status = 0
         self._emcy_sent = False
@@ -203,7 +210,8 @@ class PlantNode:
             self.setpoints += 1
             if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):
                 out.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
-            if self.setpoints % 10 == 0:
+            if now >= self._next_monitor:
+                self._next_monitor = max(self._next_monitor + self.monitor_s, now)
                 out.append(self._monitor())
         return self._emit(out, now)
 
@@ -281,6 +289,7 @@ class VirtualPlant:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, name="piezolin-virtual-plant", daemon=True)
         self._poll_s = min(node.heartbeat_s / 10.0, 0.01)
+        self._delivered = False
         # Take the bus's receive queue's place in the channel (see the class docstring); the
         # bus skips its own ``queue`` when sending, so the node never hears its own answers.
         members = self.bus.channel
@@ -306,6 +315,7 @@ class VirtualPlant:
 
     def _deliver(self, msg: can.Message) -> None:
         with self._lock:
+            self._delivered = True
             now = time.monotonic()
             out = self.node.handle(msg, now)
             out += self.node.poll(now)
@@ -313,11 +323,16 @@ class VirtualPlant:
                 self.bus.send(m)
 
     def _poll(self) -> None:
-        while not self._stop.wait(self._poll_s):
+        # While frames arrive, each delivery polls the node; this thread then wakes only once
+        # a heartbeat period, since every wake-up takes the GIL from the sender.
+        wait = self._poll_s
+        while not self._stop.wait(wait):
             with self._lock:
-                out = self.node.poll(time.monotonic())
-                for m in out:
-                    self.bus.send(m)
+                busy, self._delivered = self._delivered, False
+                if not busy:
+                    for m in self.node.poll(time.monotonic()):
+                        self.bus.send(m)
+            wait = self.node.heartbeat_s if busy else self._poll_s
 
 
 class _Delivery(queue.Queue[can.Message]):
@@ -412,6 +427,11 @@ class SocketcandServer:
                     msg = parse_send(item)
                     if msg is not None:
                         talking = True
+                        # Each frame at its own time: frames that came in one TCP read must
+                        # not arrive at the same instant, or the plant would hold the first
+                        # setpoint for no time at all (and answer the next one with the
+                        # voltage before it).
+                        now = time.monotonic()
                         out += node.handle(msg, now)
                 if talking or now >= quiet_until:
                     talking = True
