@@ -114,8 +114,9 @@ def main() -> None:
     args = ap.parse_args()
     secs = args.seconds
     tmp = Path(tempfile.mkdtemp(prefix="piezolin-bench-"))
-    bare_secs = min(secs, 10.0)
-    bare = {rate: bare_sleep_loop(rate, int(bare_secs * rate), SPIN_US) for rate in (1000.0, 10_000.0)}
+    # As long as the daemon's runs: this VM's latency comes in bursts, and a shorter window
+    # would miss them.
+    bare = {rate: bare_sleep_loop(rate, int(secs * rate), SPIN_US) for rate in (1000.0, 10_000.0)}
 
     results = []
     for sock_rate in (1000, 10_000):
@@ -130,7 +131,8 @@ def main() -> None:
         out = daemon.run(config.load(cfg_path), duration_s=secs, record_path=str(rec))
     results.append(("10 kHz, virtual bus, plant in-process", 10_000.0, out.stats, *rows_ok(rec), out.exit_code))
 
-    designs = design_comparison(10_000.0, bare_secs)
+    design_secs = min(secs, 10.0)
+    designs = design_comparison(10_000.0, design_secs)
 
     print(f"{'run':44}{'p50 µs':>8}{'p99 µs':>8}{'max µs':>8}{'missed':>14}{'rows':>9}{'complete':>9}{'p99/bare':>9}")
     for bare_rate, b in bare.items():
@@ -142,7 +144,7 @@ def main() -> None:
         of = f"{st['missed_ticks']}/{n}"
         print(f"{name:44}{st['lateness_p50_us']:8.1f}{st['lateness_p99_us']:8.1f}{st['lateness_max_us']:8.1f}"
               f"{of:>14}{n:9d}{str(complete):>9}{ratio:9.2f}  (exit {code})")
-    print(f"\ndesign comparison, 10 kHz, {bare_secs:g} s each: lateness at wake-up | deadline to the call with the GIL")
+    print(f"\ndesign comparison, 10 kHz, {design_secs:g} s each: lateness at wake-up | deadline to the call with the GIL")
     for name, d in designs.items():
         of = f"{d['missed']}/{d['ticks'] + d['missed']}"
         print(f"{name:44}{d['p50_us']:8.1f}{d['p99_us']:8.1f}{d['max_us']:8.1f}{of:>14}   |"
