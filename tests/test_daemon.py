@@ -177,6 +177,45 @@ def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Pa
     assert np.all(np.abs(rec["u_v"]) <= 80.0) and np.isfinite(rec["y_um"][-100:]).all()
 
 
+def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_written(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    import resource
+
+    limit = 256 * 1024  # a full disk, as a file size limit on the daemon's process
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
+    r = subprocess.run(
+        [sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--duration", "30", "--record", str(rec_path)],
+        capture_output=True, text=True, timeout=60,
+        preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
+    )
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "the record stopped" in r.stderr and "record write failed: File too large" in r.stderr
+    rec = load(rec_path)  # the .npz (no bigger than the rows) still fits
+    n = rec["index"].size
+    assert n > 2000 and np.array_equal(rec["index"], np.arange(n))
+    assert rec["stats"]["rows"] == n and rec["stats"]["rows_lost"] > 0 and rec["stats"]["exit_code"] == 1
+    assert n < 30_000  # stopped long before the duration
+    assert not rows_path.exists()
+
+
+def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def full_disk(*_args: object, **_kw: object) -> str:
+        raise OSError(28, "No space left on device")
+
+    real = record.write_npz
+    monkeypatch.setattr(record, "write_npz", full_disk)
+    cfg = config.load(write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "vfull"'))
+    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL)), channel="vfull"):
+        out = daemon.run(cfg, duration_s=0.5, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 1 and "No space left on device" in out.reason
+    rows_path = tmp_path / "r.npz.rows"
+    assert f"piezolin recover {rows_path}" in out.reason and not (tmp_path / "r.npz").exists()
+    monkeypatch.setattr(record, "write_npz", real)
+    rec = load(Path(record.recover(rows_path)))
+    assert rec["index"].size == out.stats["rows"] and np.all(np.diff(rec["index"]) == 1)
+
+
 def test_unwritable_record_is_refused_before_anything_is_sent(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)

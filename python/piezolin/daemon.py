@@ -302,6 +302,10 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             if now >= next_status:
                 next_status = now + status_period
                 st = rt.stats()
+                if st["rows_lost"]:
+                    # The record can no longer be kept (disk full, file size limit): stop
+                    # safely rather than run on unrecorded. What was written stays on disk.
+                    request_stop(f"the record stopped: {st['rows_lost']} rows could not be written", EXIT_SAFETY)
                 if live is not None:
                     snapshot.update(st, y_um=y_um)
                 if status_stream is not None:
@@ -338,7 +342,13 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                 out.reason = "; ".join(([out.reason] if out.reason else []) + failures)
             out.stats["lateness_histogram"] = rt.lateness_histogram()
             if record_path and rows_path is not None:
-                out.record_path = write_record(record_path, rows_path, out, cfg)
+                try:
+                    out.record_path = write_record(record_path, rows_path, out, cfg)
+                except OSError as e:
+                    out.exit_code = out.exit_code or EXIT_SAFETY
+                    out.reason = "; ".join(([out.reason] if out.reason else []) + [
+                        f"the .npz record could not be written ({e}); every row recorded is in {rows_path}: "
+                        f"`piezolin recover {rows_path}` makes the record once there is room"])
         else:  # stopped before the first tick: nothing to record
             abandon(out)
         if logger is not None:

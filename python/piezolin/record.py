@@ -83,8 +83,12 @@ def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dic
     arrays["stats_json"] = np.array(json.dumps(stats, default=str))
     arrays["config_json"] = np.array(json.dumps(config, default=str))
     arrays["mode"] = np.array(mode)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return str(path)
 
 

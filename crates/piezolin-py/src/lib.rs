@@ -750,6 +750,7 @@ impl PyRtLoop {
         d.set_item("slewed", p.slewed)?;
         d.set_item("faults", p.faults)?;
         d.set_item("ring_overflow", self.inner.ring_overflow())?;
+        d.set_item("rows_lost", self.inner.record_lost())?;
         d.set_item("reference_ended", self.inner.reference_ended())?;
         d.set_item("u_v", p.u_v())?;
         Ok(d)

@@ -230,6 +230,11 @@ impl<C: Clock> RtLoop<C> {
     pub fn recorded(&self) -> u64 {
         self.writer.as_ref().map_or(0, record::Writer::len)
     }
+
+    /// Rows the writer could not store (a write error: disk full, file too large).
+    pub fn record_lost(&self) -> u64 {
+        self.writer.as_ref().map_or(0, record::Writer::lost)
+    }
 }
 
 #[cfg(test)]

@@ -141,6 +141,7 @@ pub struct Finished {
 struct Shared {
     stop: AtomicBool,
     count: AtomicU64,
+    lost: AtomicU64,
 }
 
 /// The writer end: a thread draining the ring into the sink.
@@ -159,6 +160,11 @@ impl Writer {
     /// Rows stored so far.
     pub fn len(&self) -> u64 {
         self.shared.count.load(Ordering::Acquire)
+    }
+
+    /// Rows lost so far to a write error (0 while the sink works).
+    pub fn lost(&self) -> u64 {
+        self.shared.lost.load(Ordering::Acquire)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -236,7 +242,7 @@ impl State {
 /// A ring of `capacity` rows with its writer thread storing into `sink`.
 pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
     let (producer, mut consumer) = rtrb::RingBuffer::<Row>::new(capacity);
-    let shared = Arc::new(Shared { stop: AtomicBool::new(false), count: AtomicU64::new(0) });
+    let shared = Arc::new(Shared { stop: AtomicBool::new(false), count: AtomicU64::new(0), lost: AtomicU64::new(0) });
     let store = match sink {
         Sink::Memory => Store::Memory(Vec::with_capacity(capacity)),
         Sink::File(f) => Store::File(BufWriter::with_capacity(1 << 16, f)),
@@ -257,6 +263,7 @@ pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
                     chunk.commit_all();
                     state.flush();
                     s.count.store(state.count, Ordering::Release);
+                    s.lost.store(state.lost, Ordering::Release);
                 }
             } else if done {
                 break state.finished();
@@ -365,6 +372,13 @@ mod tests {
         for i in 0..1000 {
             rec.push(row(i));
         }
+        for _ in 0..500 {
+            if w.lost() > 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(w.lost(), 1000, "the loss is visible while the writer runs");
         let out = w.finish();
         assert_eq!(out.count + out.lost, 1000);
         assert_eq!(out.count, 0);
