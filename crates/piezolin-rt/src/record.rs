@@ -197,8 +197,8 @@ impl State {
             }
             Store::File(f) => rows
                 .iter()
-                .position(|r| f.write_all(&r.to_le_bytes()).is_err())
-                .map(|i| (io::Error::other("the write of a row failed"), rows.len() - i)),
+                .enumerate()
+                .find_map(|(i, r)| f.write_all(&r.to_le_bytes()).err().map(|e| (e, rows.len() - i))),
             Store::Count => None,
             Store::Failed => {
                 self.lost += rows.len() as u64;
@@ -368,21 +368,22 @@ mod tests {
     fn a_failing_file_loses_rows_counted_with_the_error() {
         // /dev/full accepts the open and fails every write with ENOSPC.
         let Ok(f) = File::options().write(true).open("/dev/full") else { return };
-        let (mut rec, w) = channel(1024, Sink::File(f));
-        for i in 0..1000 {
+        // More rows than the write buffer holds: the failure comes from a row's write.
+        let (mut rec, w) = channel(4096, Sink::File(f));
+        for i in 0..3000 {
             rec.push(row(i));
         }
         for _ in 0..500 {
-            if w.lost() > 0 {
+            if w.lost() == 3000 {
                 break;
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        assert_eq!(w.lost(), 1000, "the loss is visible while the writer runs");
+        assert_eq!(w.lost(), 3000, "the loss is visible while the writer runs");
         let out = w.finish();
-        assert_eq!(out.count + out.lost, 1000);
-        assert_eq!(out.count, 0);
-        assert!(out.error.unwrap().contains("record write failed"));
+        assert_eq!((out.count, out.lost), (0, 3000));
+        let err = out.error.unwrap();
+        assert!(err.starts_with("record write failed: ") && err.contains("No space left"), "{err}");
     }
 
     #[test]
