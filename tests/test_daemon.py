@@ -205,9 +205,7 @@ def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypa
 
     real = record.write_npz
     monkeypatch.setattr(record, "write_npz", full_disk)
-    cfg = config.load(write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "vfull"'))
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL)), channel="vfull"):
-        out = daemon.run(cfg, duration_s=0.5, record_path=str(tmp_path / "r.npz"))
+    out = run_in_process(tmp_path, "vfull")
     assert out.exit_code == 1 and "No space left on device" in out.reason
     rows_path = tmp_path / "r.npz.rows"
     assert f"piezolin recover {rows_path}" in out.reason and not (tmp_path / "r.npz").exists()
@@ -306,13 +304,20 @@ def test_examples_parse() -> None:
     assert config.load(EXAMPLES / "can0.toml").bus == {"interface": "socketcan", "channel": "can0", "bitrate": 1000000}
 
 
-def in_process(tmp_path: Path, channel: str, rate: float, reference: str, duration: float,
-               faults: sim.Faults | None = None, extra: str = "") -> tuple[daemon.Outcome, dict]:
+def run_in_process(tmp_path: Path, channel: str, rate: float = 1000,
+                   reference: str = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0', duration: float = 0.5,
+                   faults: sim.Faults | None = None, extra: str = "") -> daemon.Outcome:
+    """The daemon against the ideal plant on the virtual bus, recording to ``tmp_path/r.npz``."""
     cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "virtual"\nchannel = "{channel}"', rate=rate,
                          reference=reference, extra=extra)
     cfg = config.load(cfg_path)
     with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL), faults=faults), channel=channel):
-        out = daemon.run(cfg, duration_s=duration, record_path=str(tmp_path / "r.npz"))
+        return daemon.run(cfg, duration_s=duration, record_path=str(tmp_path / "r.npz"))
+
+
+def in_process(tmp_path: Path, channel: str, rate: float, reference: str, duration: float,
+               faults: sim.Faults | None = None, extra: str = "") -> tuple[daemon.Outcome, dict]:
+    out = run_in_process(tmp_path, channel, rate, reference, duration, faults, extra)
     return out, load(tmp_path / "r.npz")
 
 
@@ -344,15 +349,9 @@ def test_can_log_holds_every_frame_of_the_run(tmp_path: Path) -> None:
 
 
 def test_bad_can_log_is_refused_naming_it(tmp_path: Path) -> None:
-    out, _ = in_process_outcome(tmp_path, "vlogbad", extra='\n[record]\ncan_log = "run.weird"\n')
+    out = run_in_process(tmp_path, "vlogbad", extra='\n[record]\ncan_log = "run.weird"\n')
     assert out.exit_code == 2 and "can_log = 'run.weird'" in out.reason and ".weird" in out.reason
     assert not (tmp_path / "r.npz.rows").exists()
-
-
-def in_process_outcome(tmp_path: Path, channel: str, extra: str) -> tuple[daemon.Outcome, Path]:
-    cfg = config.load(write_cfg(tmp_path / "c.toml", bus=f'interface = "virtual"\nchannel = "{channel}"', extra=extra))
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL)), channel=channel):
-        return daemon.run(cfg, duration_s=0.5, record_path=str(tmp_path / "r.npz")), tmp_path / "r.npz"
 
 
 def test_bad_reference_samples_are_held_and_counted(tmp_path: Path) -> None:

@@ -51,6 +51,11 @@ class Outcome:
     stats: dict[str, Any] = field(default_factory=dict)
     record_path: str | None = None
 
+    def failed(self, reason: str) -> None:
+        """A failure found after the stop (the record's): exit non-zero, reason appended."""
+        self.exit_code = self.exit_code or EXIT_SAFETY
+        self.reason = f"{self.reason}; {reason}" if self.reason else reason
+
 
 class StartupError(RuntimeError):
     pass
@@ -332,23 +337,17 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             done = rt.finish(sent_last)
             out.stats = {**rt.stats(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
                          "rows": done["rows"], "rows_lost": done["lost"]}
-            failures = []
             if out.stats["ring_overflow"]:
-                failures.append(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
+                out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
             if done["error"]:
-                failures.append(f"{done['error']}: {done['lost']} rows lost")
-            if failures:
-                out.exit_code = out.exit_code or EXIT_SAFETY
-                out.reason = "; ".join(([out.reason] if out.reason else []) + failures)
+                out.failed(f"{done['error']}: {done['lost']} rows lost")
             out.stats["lateness_histogram"] = rt.lateness_histogram()
             if record_path and rows_path is not None:
                 try:
                     out.record_path = write_record(record_path, rows_path, out, cfg)
                 except OSError as e:
-                    out.exit_code = out.exit_code or EXIT_SAFETY
-                    out.reason = "; ".join(([out.reason] if out.reason else []) + [
-                        f"the .npz record could not be written ({e}); every row recorded is in {rows_path}: "
-                        f"`piezolin recover {rows_path}` makes the record once there is room"])
+                    out.failed(f"the .npz record could not be written ({e}); every row recorded is in {rows_path}: "
+                               f"`piezolin recover {rows_path}` makes the record once there is room")
         else:  # stopped before the first tick: nothing to record
             abandon(out)
         if logger is not None:

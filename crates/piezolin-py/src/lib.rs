@@ -774,11 +774,6 @@ impl PyRtLoop {
         d.set_item("error", done.error)?;
         Ok(d)
     }
-
-    /// Rows stored so far.
-    fn recorded(&self) -> u64 {
-        self.inner.recorded()
-    }
 }
 
 /// Asks for SCHED_FIFO at `priority`, mlockall and (optionally) a CPU; returns one line per
