@@ -9,7 +9,8 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use piezolin_bench::sine;
-use piezolin_core::{BoucWen, BoucWenParams, Compensator, Plant, PlantParams};
+use piezolin_core::{BoucWen, BoucWenParams, Compensator};
+use piezolin_sim::{Plant, PlantParams};
 
 const BLOCK: usize = 1000;
 const BATCH: usize = 1_000_000;

@@ -18,14 +18,12 @@ pub mod error;
 pub mod identify;
 mod math;
 pub mod metrics;
-pub mod plant;
 pub mod rng;
 
 
 pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
-pub use plant::{BendingMode, CreepMode, Plant, PlantParams, Status};
 pub use error::{InputError, ParameterError};
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};

@@ -9,6 +9,7 @@
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyUntypedArrayMethods};
 use piezolin_core as core;
 use piezolin_rt as rt;
+use piezolin_sim as sim;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -389,7 +390,7 @@ fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, Py
 /// (freq_hz, damping), `model` a BoucWen with the true parameters.
 #[pyclass(module = "piezolin._native", name = "Plant")]
 pub struct PyPlant {
-    inner: core::Plant,
+    inner: sim::Plant,
 }
 
 #[pymethods]
@@ -420,8 +421,8 @@ impl PyPlant {
         resolution_um: Option<f64>,
         seed: Option<u64>,
     ) -> PyResult<Self> {
-        let d = core::PlantParams::default();
-        let p = core::PlantParams {
+        let d = sim::PlantParams::default();
+        let p = sim::PlantParams {
             dac: core::Dac {
                 full_scale_v: dac_full_scale_v.unwrap_or(d.dac.full_scale_v),
                 gain: amp_gain.unwrap_or(d.dac.gain),
@@ -434,16 +435,16 @@ impl PyPlant {
             watchdog_ramp_v_per_s: watchdog_ramp_v_per_s.unwrap_or(d.watchdog_ramp_v_per_s),
             model: model.map_or(d.model, |m| m.inner.params()),
             creep: creep.map_or(d.creep, |c| {
-                c.into_iter().map(|(gain, tau_s)| core::CreepMode { gain, tau_s }).collect()
+                c.into_iter().map(|(gain, tau_s)| sim::CreepMode { gain, tau_s }).collect()
             }),
             lag_tau_s: lag_tau_s.unwrap_or(d.lag_tau_s),
-            bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }).or(d.bending),
+            bending: bending.map(|(freq_hz, damping)| sim::BendingMode { freq_hz, damping }).or(d.bending),
             noise_um: noise_um.unwrap_or(d.noise_um),
             offset_um: offset_um.unwrap_or(d.offset_um),
             resolution_um: resolution_um.unwrap_or(d.resolution_um),
             seed: seed.unwrap_or(d.seed),
         };
-        Ok(Self { inner: core::Plant::new(p).map_err(|e| param_err(&e))? })
+        Ok(Self { inner: sim::Plant::new(p).map_err(|e| param_err(&e))? })
     }
 
     /// Offline run: each voltage [V] (1-D) goes out as a DAC code for one period 1/fs [Hz];

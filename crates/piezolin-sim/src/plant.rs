@@ -13,13 +13,8 @@
 //! linear parts use their exact ZOH discretization for the step's length, recomputed only when
 //! the length changes.
 
-use alloc::vec::Vec;
-
-use crate::boucwen::{BoucWen, BoucWenParams};
-use crate::dac::Dac;
-use crate::error::ParameterError;
-use crate::math;
-use crate::rng::Rng;
+use piezolin_core::rng::Rng;
+use piezolin_core::{BoucWen, BoucWenParams, Dac, ParameterError};
 
 /// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -92,7 +87,7 @@ impl Default for PlantParams {
             watchdog_s: 0.5,
             watchdog_ramp_v_per_s: 400.0,
             model: BoucWenParams::PAPER,
-            creep: alloc::vec![
+            creep: vec![
                 CreepMode { gain: 0.03, tau_s: 5.0 },
                 CreepMode { gain: 0.02, tau_s: 50.0 },
             ],
@@ -237,9 +232,9 @@ impl Plant {
         p.validate()?;
         let cantilever = BoucWen::new(p.model)?;
         Ok(Self {
-            creep: alloc::vec![0.0; p.creep.len()],
+            creep: vec![0.0; p.creep.len()],
             rng: Rng::new(p.seed),
-            c: Coeffs { dt: f64::NAN, amp: 0.0, lag: 0.0, creep: alloc::vec![0.0; p.creep.len()], phi: [[0.0; 2]; 2], gam: [0.0; 2] },
+            c: Coeffs { dt: f64::NAN, amp: 0.0, lag: 0.0, creep: vec![0.0; p.creep.len()], phi: [[0.0; 2]; 2], gam: [0.0; 2] },
             cantilever,
             code: 0,
             enabled: false,
@@ -302,19 +297,19 @@ impl Plant {
         if self.c.dt == dt {
             return;
         }
-        let decay = |tau: f64| if tau > 0.0 { math::exp(-dt / tau) } else { 0.0 };
-        let amp_tau = 1.0 / (core::f64::consts::TAU * self.p.amp_bandwidth_hz);
+        let decay = |tau: f64| if tau > 0.0 { f64::exp(-dt / tau) } else { 0.0 };
+        let amp_tau = 1.0 / (std::f64::consts::TAU * self.p.amp_bandwidth_hz);
         self.c.amp = decay(amp_tau);
         self.c.lag = decay(self.p.lag_tau_s);
         for (c, m) in self.c.creep.iter_mut().zip(&self.p.creep) {
             *c = decay(m.tau_s);
         }
         if let Some(b) = self.p.bending {
-            let w = core::f64::consts::TAU * b.freq_hz;
+            let w = std::f64::consts::TAU * b.freq_hz;
             let z = b.damping;
-            let wd = w * math::sqrt(1.0 - z * z);
-            let e = math::exp(-z * w * dt);
-            let (s, c) = math::sin_cos(wd * dt);
+            let wd = w * f64::sqrt(1.0 - z * z);
+            let e = f64::exp(-z * w * dt);
+            let (s, c) = f64::sin_cos(wd * dt);
             let p11 = e * (c + z * w / wd * s);
             let p12 = e * s / wd;
             let p21 = -w * w * e * s / wd;
@@ -380,7 +375,7 @@ impl Plant {
         let noise = if self.p.noise_um > 0.0 { self.p.noise_um * self.rng.gaussian() } else { 0.0 };
         let y = self.y_true + self.p.offset_um + noise;
         if self.p.resolution_um > 0.0 {
-            math::round(y / self.p.resolution_um) * self.p.resolution_um
+            f64::round(y / self.p.resolution_um) * self.p.resolution_um
         } else {
             y
         }
@@ -404,7 +399,6 @@ impl Plant {
 mod tests {
     use super::*;
     use crate::testutil::sine;
-    use alloc::vec;
 
     /// Amplitude and phase [rad] of the response `y` to the unit-phase sine `u` at `f`, over
     /// the last half (past the start-up transient), by the shared metrics.
@@ -412,9 +406,9 @@ mod tests {
         let per = (fs / f).round() as usize;
         let start = y.len() - (y.len() / 2 / per) * per;
         let (u, y) = (&u[start..], &y[start..]);
-        let amp_u = math::sqrt(2.0 * u.iter().map(|v| v * v).sum::<f64>() / u.len() as f64);
-        let g = crate::metrics::gain(u, y, fs, f).unwrap();
-        let lag = crate::metrics::phase_lag_deg(u, y, fs, f).unwrap();
+        let amp_u = f64::sqrt(2.0 * u.iter().map(|v| v * v).sum::<f64>() / u.len() as f64);
+        let g = piezolin_core::metrics::gain(u, y, fs, f).unwrap();
+        let lag = piezolin_core::metrics::phase_lag_deg(u, y, fs, f).unwrap();
         (g * amp_u, -lag.to_radians())
     }
 
@@ -456,11 +450,11 @@ mod tests {
             let mut y = vec![0.0; u.len()];
             plant.run_into(&u, fs, &mut y);
             let (amp, ph) = response(&u, &y, f, fs);
-            let wt = core::f64::consts::TAU * f * 1e-3;
-            let want_amp = 50.0 / math::sqrt(1.0 + wt * wt);
+            let wt = std::f64::consts::TAU * f * 1e-3;
+            let want_amp = 50.0 / f64::sqrt(1.0 + wt * wt);
             // Readings come at the end of each hold (one sample early) and the hold itself
             // delays by half a sample: a net lead of half a sample.
-            let want_ph = -math::atan2(wt, 1.0) + core::f64::consts::PI * f / fs;
+            let want_ph = -f64::atan2(wt, 1.0) + std::f64::consts::PI * f / fs;
             assert!((amp / want_amp - 1.0).abs() < 2e-3, "{f}: {amp} vs {want_amp}");
             assert!((ph - want_ph).abs() < 1e-3, "{f}: {ph} vs {want_ph}");
         }
@@ -477,7 +471,7 @@ mod tests {
             plant.run_into(&u, fs, &mut y);
             let (amp, _) = response(&u, &y, f, fs);
             let r = f / mode.freq_hz;
-            let want = 10.0 / math::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
+            let want = 10.0 / f64::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
             assert!((amp / want - 1.0).abs() < 0.02, "{f}: {amp} vs {want}");
         }
     }
@@ -498,7 +492,7 @@ mod tests {
         for k in 1..=20_000 {
             let y = plant.advance(1.0 / fs);
             let t = f64::from(k) / fs;
-            let want = v * (1.0 + 0.03 * (1.0 - math::exp(-t / 5.0)) + 0.02 * (1.0 - math::exp(-t / 50.0)));
+            let want = v * (1.0 + 0.03 * (1.0 - f64::exp(-t / 5.0)) + 0.02 * (1.0 - f64::exp(-t / 50.0)));
             assert!((y - want).abs() < 1e-9 * want, "t={t}: {y} vs {want}");
         }
     }
@@ -556,17 +550,17 @@ mod tests {
         let (a, b, c) = (run(3), run(3), run(4));
         assert_eq!(a, b);
         assert_ne!(a, c);
-        let rms = math::sqrt(a.iter().map(|v| v * v).sum::<f64>() / a.len() as f64);
+        let rms = f64::sqrt(a.iter().map(|v| v * v).sum::<f64>() / a.len() as f64);
         assert!((rms - 0.010).abs() < 0.0005, "{rms}");
-        assert!(a.iter().all(|v| (v / 0.001 - math::round(v / 0.001)).abs() < 1e-6));
+        assert!(a.iter().all(|v| (v / 0.001 - f64::round(v / 0.001)).abs() < 1e-6));
     }
 
     #[test]
     fn rejects_bad_parameters_by_name() {
         let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
-        assert!(alloc::format!("{e}").starts_with("lag_tau_s"));
+        assert!(format!("{e}").starts_with("lag_tau_s"));
         let e = Plant::new(PlantParams { bending: Some(BendingMode { freq_hz: 1e3, damping: 1.5 }), ..PlantParams::default() })
             .unwrap_err();
-        assert!(alloc::format!("{e}").starts_with("bending.damping"));
+        assert!(format!("{e}").starts_with("bending.damping"));
     }
 }
