@@ -6,9 +6,9 @@ Run: `python bench/daemon_latency.py [--seconds 60]`. It measures, one after the
      policy) at 1 kHz and 10 kHz,
   2. `piezolin run` over socketcand against `piezolin plant` (separate processes) at 1 kHz and
      at 10 kHz,
-  3. the daemon at 10 kHz on python-can's virtual bus with the plant in the same process,
+  3. the daemon at 10 kHz on the in-process plant's bus (``piezolin-sim``),
   4. the two ways a tick can reach the bus, on the same per-tick work (a setpoint sent on the
-     virtual bus to the in-process plant, its answer drained): a Python thread waiting on the
+     in-process plant's bus, its answer drained): a Python thread waiting on the
      Rust deadline with the GIL released (the daemon's design) and a Rust thread calling into
      Python per tick,
 and prints tick-lateness p50/p99/max, missed ticks and record completeness for each, with the
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,7 @@ import numpy as np
 from piezolin import config, daemon, sim
 from piezolin import protocol as proto
 from piezolin._native import bare_sleep_loop, callback_loop
+from piezolin.link import Link
 
 SPIN_US = 50.0
 CFG = """[bus]
@@ -64,18 +64,17 @@ def rows_ok(path: Path) -> tuple[int, bool]:
 
 def socketcand_run(tmp: Path, rate: int, secs: float) -> tuple[dict[str, Any], int, bool, int]:
     """`piezolin run` against `piezolin plant`, separate processes; (stats, rows, complete, exit)."""
-    plant = subprocess.Popen([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", str(secs + 60)],
-                             stdout=subprocess.PIPE, text=True)
-    assert plant.stdout is not None
-    port = int(plant.stdout.readline().split("127.0.0.1:")[1].split()[0])
+    with sim.PlantProcess(max_seconds=secs + 60) as plant:
+        return _socketcand_run(tmp, rate, secs, plant.port)
+
+
+def _socketcand_run(tmp: Path, rate: int, secs: float, port: int) -> tuple[dict[str, Any], int, bool, int]:
     cfg_path = tmp / f"sock{rate}.toml"
     bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
     cfg_path.write_text(CFG.format(bus=bus, rate=rate))
     rec = tmp / f"sock{rate}.npz"
     r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
                         "--record", str(rec)], capture_output=True, text=True)
-    plant.send_signal(signal.SIGTERM)
-    plant.wait(10)
     if not rec.exists():
         sys.exit(f"piezolin run wrote no record (exit {r.returncode}): {r.stderr}")
     with np.load(rec) as z:
@@ -85,26 +84,22 @@ def socketcand_run(tmp: Path, rate: int, secs: float) -> tuple[dict[str, Any], i
 
 def design_comparison(rate: float, secs: float) -> dict[str, dict[str, float]]:
     """Both tick-to-bus designs on the same work; lateness at wake-up and at the call."""
-    channel = "bench-design"
     out = {}
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant()), channel=channel):
-        bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-        codec = proto.Codec()
-        rx = proto.Receiver(codec)
-        bus.send(codec.encode(proto.Nmt(proto.NMT_START, codec.node_id)))
+    link = Link(can.Bus(interface="piezolin-sim", channel="bench-design", ignore_config=True), proto.Codec())
+    link.send(proto.Nmt(proto.NMT_START, link.codec.node_id))
 
-        def work(index: int) -> None:
-            bus.send(codec.encode(proto.Setpoint((index % 4000,), index & 0xFF)))
-            daemon._drain(bus, rx, None)
+    def work(index: int) -> None:
+        link.send(proto.Setpoint((index % 4000,), index & 0xFF))
+        link.drain()
 
-        gc.disable()
-        try:
-            for name, rust_thread in (("Python thread waits on the Rust deadline", False),
-                                      ("Rust thread calls into Python per tick", True)):
-                out[name] = callback_loop(rate, int(secs * rate), work, SPIN_US, rust_thread)
-        finally:
-            gc.enable()
-            bus.shutdown()
+    gc.disable()
+    try:
+        for name, rust_thread in (("Python thread waits on the Rust deadline", False),
+                                  ("Rust thread calls into Python per tick", True)):
+            out[name] = callback_loop(rate, int(secs * rate), work, SPIN_US, rust_thread)
+    finally:
+        gc.enable()
+        link.close()
     return out
 
 
@@ -125,11 +120,10 @@ def main() -> None:
                         code))
 
     cfg_path = tmp / "virt.toml"
-    cfg_path.write_text(CFG.format(bus='interface = "virtual"\nchannel = "bench10k"', rate=10_000))
+    cfg_path.write_text(CFG.format(bus='interface = "piezolin-sim"\nchannel = "bench10k"', rate=10_000))
     rec = tmp / "virt.npz"
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant()), channel="bench10k"):
-        out = daemon.run(config.load(cfg_path), duration_s=secs, record_path=str(rec))
-    results.append(("10 kHz, virtual bus, plant in-process", 10_000.0, out.stats, *rows_ok(rec), out.exit_code))
+    out = daemon.run(config.load(cfg_path), duration_s=secs, record_path=str(rec))
+    results.append(("10 kHz, piezolin-sim bus, plant in-process", 10_000.0, out.stats, *rows_ok(rec), out.exit_code))
 
     design_secs = min(secs, 10.0)
     designs = design_comparison(10_000.0, design_secs)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import config, daemon, record, report, sim
+from piezolin import alignment, config, daemon, record, sim
 from piezolin import protocol as proto
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -36,29 +36,12 @@ def write_cfg(path: Path, *, port: int = 0, bus: str | None = None, rate: float 
     return path
 
 
-class PlantProcess:
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", "120", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        assert "listening on 127.0.0.1:" in line, line
-        self.port = int(line.split("127.0.0.1:")[1].split()[0])
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            self.proc.wait(timeout=10)
-
-
 @pytest.fixture
 def plant():  # type: ignore[no-untyped-def]
-    procs: list[PlantProcess] = []
+    procs: list[sim.PlantProcess] = []
 
-    def start(*args: str) -> PlantProcess:
-        p = PlantProcess(*args)
+    def start(*args: str) -> sim.PlantProcess:
+        p = sim.PlantProcess(*args, max_seconds=120)
         procs.append(p)
         return p
 
@@ -85,7 +68,7 @@ def load(path: Path) -> dict:
 
 
 def tracking_hysteresis(rec: dict) -> float:
-    y = report.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
+    y = alignment.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
     ok = (rec["flags"] == 0) & np.isfinite(y)
     idx = np.flatnonzero(ok)
     idx = idx[(idx > len(ok) // 3) & (idx < len(ok) - 2)]
@@ -102,7 +85,7 @@ def assert_complete(rec: dict) -> None:
 
 
 def test_readings_answer_the_setpoint_sent_before_even_across_skipped_ticks() -> None:
-    sent = daemon.SentTicks()
+    sent = alignment.SentTicks()
     for i in [0, 1, 2, 6, 7, 300, 301]:  # 3..5 and 8..299 skipped
         sent.sent(i)
     assert sent.answered(0) == -1  # the first reading: the voltage before any setpoint
@@ -306,18 +289,17 @@ def test_examples_parse() -> None:
 
 def run_in_process(tmp_path: Path, channel: str, rate: float = 1000,
                    reference: str = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0', duration: float = 0.5,
-                   faults: sim.Faults | None = None, extra: str = "") -> daemon.Outcome:
-    """The daemon against the ideal plant on the virtual bus, recording to ``tmp_path/r.npz``."""
-    cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "virtual"\nchannel = "{channel}"', rate=rate,
-                         reference=reference, extra=extra)
-    cfg = config.load(cfg_path)
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant(**sim.IDEAL), faults=faults), channel=channel):
-        return daemon.run(cfg, duration_s=duration, record_path=str(tmp_path / "r.npz"))
+                   extra: str = "") -> daemon.Outcome:
+    """The daemon against the ideal plant in its process (the ``piezolin-sim`` interface),
+    recording to ``tmp_path/r.npz``."""
+    cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "piezolin-sim"\nchannel = "{channel}"\nideal = true',
+                         rate=rate, reference=reference, extra=extra)
+    return daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(tmp_path / "r.npz"))
 
 
 def in_process(tmp_path: Path, channel: str, rate: float, reference: str, duration: float,
-               faults: sim.Faults | None = None, extra: str = "") -> tuple[daemon.Outcome, dict]:
-    out = run_in_process(tmp_path, channel, rate, reference, duration, faults, extra)
+               extra: str = "") -> tuple[daemon.Outcome, dict]:
+    out = run_in_process(tmp_path, channel, rate, reference, duration, extra)
     return out, load(tmp_path / "r.npz")
 
 

@@ -68,15 +68,3 @@ def test_bus_load_matches_design() -> None:
     # DESIGN.md §4: one 16-bit channel plus sequence is ~71 bits; 10 kHz is ~71 % of 1 Mbit/s.
     assert p.frame_bits(3) == 71
     assert p.bus_load(10_000, 1, 1_000_000) == pytest.approx(0.71)
-
-
-def test_frames_deep_copy_field_by_field() -> None:
-    import copy
-
-    m = p.Codec().encode(p.Setpoint((-1234,), 7))
-    m.channel, m.timestamp = "vcan", 12.5
-    c = copy.deepcopy(m)
-    assert isinstance(c, can.Message) and c is not m
-    assert c.equals(m) and c.channel == "vcan" and c.timestamp == 12.5
-    c.data[0] ^= 0xFF
-    assert m.data != c.data  # the copy owns its data

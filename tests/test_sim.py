@@ -1,8 +1,7 @@
-"""The simulated plant: offline, as a protocol node, on the virtual bus, and as a separate
-socketcand process that a python-can client drives."""
+"""The simulated plant: offline, as a protocol node, as the in-process ``piezolin-sim`` bus, and
+as a separate socketcand process that a python-can client drives."""
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -141,88 +140,73 @@ def test_node_drop_and_corrupt() -> None:
     assert rx.errors.get("malformed", 0) > 20
 
 
-def test_virtual_bus_peer() -> None:
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant()), channel="test-virtual-peer") as vp:
-        bus = can.Bus(interface="virtual", channel="test-virtual-peer", ignore_config=True)
-        try:
-            c = vp.node.codec
-            bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
-            rx = proto.Receiver(c)
-            seen: list[proto.Frame] = []
-            for i in range(50):
-                bus.send(c.encode(proto.Setpoint((vp.node.plant.native.code(10.0 * i / 50),), i)))
-                time.sleep(0.001)
-            end = time.monotonic() + 2
-            while time.monotonic() < end:
-                m = bus.recv(timeout=0.05)
-                if m is None:
-                    break
-                f = rx.accept(m)
-                if f is not None:
-                    seen.append(f)
-            disp = [f for f in seen if isinstance(f, proto.Displacement)]
-            assert len(disp) == 50
-            assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in seen)
-        finally:
-            bus.shutdown()
-
-
-def test_virtual_peer_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None:
-    with sim.VirtualPlant(sim.PlantNode(sim.Plant(), heartbeat_s=0.05), channel="test-virtual-sync") as vp:
-        bus = can.Bus(interface="virtual", channel="test-virtual-sync", ignore_config=True)
-        try:
-            c = vp.node.codec
-            rx = proto.Receiver(c)
-            bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
-            while bus.recv(timeout=0.0) is not None:
-                pass
-            for i in range(20):
-                bus.send(c.encode(proto.Setpoint((0,), i)))
-                # The answer is on the bus by the time send returns: no waiting.
-                m = bus.recv(timeout=0.0)
-                assert m is not None, f"setpoint {i}: no answer by the time send returned"
-                answer = rx.accept(m)
-                assert isinstance(answer, proto.Displacement) and answer.seq == i, answer
-                while bus.recv(timeout=0.0) is not None:  # monitor frames
-                    pass
-            # With nothing sent, the node's own thread still sends heartbeats.
-            beats = 0
-            end = time.monotonic() + 0.35
-            while time.monotonic() < end:
-                m = bus.recv(timeout=0.05)
-                if m is not None and isinstance(rx.accept(m), proto.Heartbeat):
-                    beats += 1
-            assert 4 <= beats <= 8, beats
-        finally:
-            bus.shutdown()
-    # The node's place on the channel is gone with it: a frame sent now reaches nobody.
-    bus = can.Bus(interface="virtual", channel="test-virtual-sync", ignore_config=True)
+def test_plant_bus_is_a_python_can_interface() -> None:
+    bus = can.Bus(interface="piezolin-sim", channel="test-plant-bus", ignore_config=True)
     try:
-        bus.send(c.encode(proto.Setpoint((0,), 0)))
-        assert bus.recv(timeout=0.05) is None
+        assert isinstance(bus, sim.PlantBus) and isinstance(bus, can.BusABC)
+        c = bus.node.codec
+        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        rx = proto.Receiver(c)
+        seen: list[proto.Frame] = []
+        for i in range(50):
+            bus.send(c.encode(proto.Setpoint((bus.node.plant.native.code(10.0 * i / 50),), i)))
+        while (m := bus.recv(timeout=0.0)) is not None:
+            assert m.channel == "test-plant-bus"
+            f = rx.accept(m)
+            if f is not None:
+                seen.append(f)
+        disp = [f for f in seen if isinstance(f, proto.Displacement)]
+        assert len(disp) == 50
+        assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in seen)
     finally:
         bus.shutdown()
 
 
+def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None:
+    bus = sim.PlantBus("test-plant-sync", node=sim.PlantNode(sim.Plant(), heartbeat_s=0.05))
+    try:
+        c = bus.node.codec
+        rx = proto.Receiver(c)
+        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        while bus.recv(timeout=0.0) is not None:
+            pass
+        for i in range(20):
+            bus.send(c.encode(proto.Setpoint((0,), i)))
+            # The answer is queued by the time send returns: no waiting.
+            m = bus.recv(timeout=0.0)
+            assert m is not None, f"setpoint {i}: no answer by the time send returned"
+            answer = rx.accept(m)
+            assert isinstance(answer, proto.Displacement) and answer.seq == i, answer
+            while bus.recv(timeout=0.0) is not None:  # monitor frames
+                pass
+        # With nothing sent, a receiver waiting on the bus still gets the heartbeats.
+        beats = 0
+        end = time.monotonic() + 0.35
+        while time.monotonic() < end:
+            m = bus.recv(timeout=0.05)
+            if m is not None and isinstance(rx.accept(m), proto.Heartbeat):
+                beats += 1
+        assert 4 <= beats <= 8, beats
+    finally:
+        bus.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        bus.send(c.encode(proto.Setpoint((0,), 0)))
+
+
+def test_plant_bus_from_configuration_keywords() -> None:
+    with can.Bus(interface="piezolin-sim", channel="test-plant-ideal", ideal=True, ignore_config=True) as bus:
+        assert bus.node.plant.params == sim.IDEAL
+
+
 @pytest.fixture
-def plant_process(tmp_path: Path):  # type: ignore[no-untyped-def]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "piezolin", "plant", "--port", "0", "--max-seconds", "60"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert "listening on 127.0.0.1:" in line, line + proc.stderr.read() if proc.stderr else line
-    port = int(line.split("127.0.0.1:")[1].split()[0])
-    yield proc, port
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=10)
+def plant_process():  # type: ignore[no-untyped-def]
+    p = sim.PlantProcess(max_seconds=60)
+    yield p
+    p.stop()
 
 
 def test_separate_process_socketcand_client(plant_process) -> None:  # type: ignore[no-untyped-def]
-    proc, port = plant_process
-    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port, tcp_tune=True,
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=plant_process.port, tcp_tune=True,
                   ignore_config=True)
     try:
         c = proto.Codec(0x10)
@@ -248,9 +232,8 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
         assert rx.error_count == 0
     finally:
         bus.shutdown()
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=10) == 0
-    assert proc.stdout is not None and "stopped" in proc.stdout.read()
+    assert plant_process.stop() == 0
+    assert plant_process.proc.stdout is not None and "stopped" in plant_process.proc.stdout.read()
 
 
 def test_plant_cli_rejects_bad_config(tmp_path: Path) -> None:

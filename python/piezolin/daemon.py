@@ -14,20 +14,22 @@ Stops: SIGINT/SIGTERM, the duration, the end of a file reference or a ``stop`` c
 source do the same and exit 1 with the reason. A failed send stops sending at once and exits
 4 with python-can's error. The record is written after every kind of stop; the rows are on
 disk all along (``piezolin.record``).
+
+A run is a ``_Session``: ``open`` (rows file, CAN log, bus), ``start`` (the amplifier up),
+``loop`` (the ticks), ``stop`` (the amplifier down, the record written). Every frame goes
+through its ``Link`` (``piezolin.link``), which logs it; which tick a reading answers is
+``piezolin.alignment``'s.
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
-import json
-import logging
 import math
-import os
 import signal
-import socket
 import sys
-import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,10 +38,11 @@ import can
 
 from piezolin import protocol as proto
 from piezolin import record
-from piezolin._native import RtLoop, request_realtime
+from piezolin._native import LiveHandle, RtLoop, request_realtime
+from piezolin.alignment import SentTicks
 from piezolin.config import Config
-
-log = logging.getLogger("piezolin.daemon")
+from piezolin.link import BusFailure, Link
+from piezolin.live import LiveControl
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 
@@ -58,11 +61,7 @@ class Outcome:
 
 
 class StartupError(RuntimeError):
-    pass
-
-
-class BusFailure(RuntimeError):
-    pass
+    """The amplifier did not come up: no setpoint was sent."""
 
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
@@ -84,201 +83,178 @@ def open_bus(cfg: Config) -> can.BusABC:
     return can.Bus(**kwargs)
 
 
-class LiveControl:
-    """The live-control surface: a Unix-domain socket (mode 0600) taking JSON lines.
-
-    ``{"cmd": "move", "y_um": 12.5, "ramp_s": 0.2}`` (or ``"u_v"`` in voltage mode),
-    ``{"cmd": "status"}``, ``{"cmd": "stop"}``. Malformed lines get an error reply and change
-    nothing. Nothing listens on a network port."""
-
-    def __init__(self, path: str, handle: Any, status: Any, on_stop: Any) -> None:
-        self.path = path
-        self.handle, self.status, self.on_stop = handle, status, on_stop
-        if os.path.exists(path):
-            os.unlink(path)
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        old = os.umask(0o177)
-        try:
-            self.sock.bind(path)
-        finally:
-            os.umask(old)
-        os.chmod(path, 0o600)
-        self.sock.listen(4)
-        self.sock.settimeout(0.1)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="piezolin-live", daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        self.sock.close()
-        if os.path.exists(self.path):
-            os.unlink(self.path)
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
-
-    def _client(self, conn: socket.socket) -> None:
-        conn.settimeout(0.2)
-        buf = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    chunk = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not chunk:
-                    return
-                buf += chunk
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    reply = self.command(line)
-                    try:
-                        conn.sendall((json.dumps(reply) + "\n").encode())
-                    except OSError:
-                        return
-
-    def command(self, line: bytes) -> dict[str, Any]:
-        try:
-            msg = json.loads(line)
-            if not isinstance(msg, dict):
-                raise ValueError("a command is a JSON object")
-            cmd = msg.get("cmd")
-            if cmd == "move":
-                target = msg.get("y_um", msg.get("u_v"))
-                ramp = msg.get("ramp_s", 0.0)
-                if not isinstance(target, (int, float)) or isinstance(target, bool) or not math.isfinite(target):
-                    raise ValueError(f"move needs a finite y_um (or u_v), got {target!r}")
-                if not isinstance(ramp, (int, float)) or isinstance(ramp, bool) or not (0 <= ramp < 3600):
-                    raise ValueError(f"ramp_s must be in [0, 3600), got {ramp!r}")
-                self.handle.command(float(target), float(ramp))
-                return {"ok": True}
-            if cmd == "status":
-                self.handle.touch()
-                return {"ok": True, **self.status()}
-            if cmd == "stop":
-                self.on_stop("stop command")
-                return {"ok": True}
-            raise ValueError(f"unknown cmd {cmd!r}; use move, status or stop")
-        except (ValueError, TypeError) as e:
-            return {"ok": False, "error": str(e)}
-
-
-class SentTicks:
-    """Which tick's voltage a displacement reading answers.
-
-    The amplifier samples the sensor when a setpoint arrives, so the reading tagged with the
-    sequence number of setpoint k answers the voltage of the setpoint sent before k: the tick
-    before it, unless ticks were skipped in between."""
-
-    def __init__(self) -> None:
-        self._before = [-1] * 256
-        self._last = -1
-
-    def sent(self, index: int) -> None:
-        self._before[index & 0xFF] = self._last
-        self._last = index
-
-    def answered(self, seq: int) -> int:
-        """The tick whose voltage the reading tagged ``seq`` answers (−1: the voltage before
-        the first setpoint)."""
-        return self._before[seq & 0xFF]
-
-
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
         status_stream: Any = None, progress: Any = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
     ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
     d = cfg.daemon
-    record_path = record_path or cfg.record.get("path")
     if d.get("rt"):
         for line in request_realtime(80, d.get("cpu")):
             print(f"piezolin run: {line}", file=sys.stderr)
-    codec = proto.Codec(d["node_id"])
-    rx = proto.Receiver(codec)
-    out = Outcome()
-    stop_reason: list[tuple[str, int]] = []
-
-    def request_stop(reason: str, code: int = EXIT_OK) -> None:
-        if not stop_reason:
-            stop_reason.append((reason, code))
-
-    rows_path = record.rows_path_for(record_path) if record_path else None
-    if rows_path is not None:
-        try:  # before anything is sent: a record that cannot be written stops the start
-            rows_path.touch()
-        except OSError as e:
-            return Outcome(EXIT_CONFIG, f"cannot write the record beside {record_path}: {e}")
-
-    def abandon(out: Outcome) -> Outcome:
-        if rows_path is not None:
-            rows_path.unlink(missing_ok=True)
-        return out
-
     try:
-        logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
-    except (ValueError, OSError) as e:
-        return abandon(Outcome(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}"))
+        session = _Session.open(cfg, record_path or cfg.record.get("path"))
+    except _Refused as e:
+        return e.outcome
     try:
-        bus = open_bus(cfg)
-    except (can.CanError, OSError, ValueError) as e:
-        if logger is not None:
-            logger.stop()
-        return abandon(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}"))
-    old_handlers = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
-                    for s in (signal.SIGINT, signal.SIGTERM)}
-    rt: RtLoop | None = None
-    live: LiveControl | None = None
-    sent_last = False
-    # No cyclic garbage collection on the tick path: a full collection takes milliseconds.
-    # The loop's objects die by reference count; collection resumes when the run ends.
-    gc_was_enabled = gc.isenabled()
+        with _stop_signals(session.request_stop), _no_cyclic_gc():
+            try:
+                session.start()
+                session.loop(duration_s, status_stream, progress)
+            except StartupError as e:
+                session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
+    finally:
+        session.stop()
+    return session.out
+
+
+class _Refused(Exception):
+    """The run did not open: nothing was sent; ``outcome`` says why."""
+
+    def __init__(self, outcome: Outcome) -> None:
+        super().__init__(outcome.reason)
+        self.outcome = outcome
+
+
+@contextlib.contextmanager
+def _stop_signals(request_stop: Callable[[str], None]) -> Iterator[None]:
+    """SIGINT and SIGTERM request the safe stop while the run lasts."""
+    old = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
+           for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def _no_cyclic_gc() -> Iterator[None]:
+    """No cyclic garbage collection on the tick path: a full collection takes milliseconds.
+    The loop's objects die by reference count; collection resumes when the run ends."""
+    was_enabled = gc.isenabled()
     gc.collect()
     gc.disable()
     try:
-        _start(bus, codec, rx, d["startup_timeout_s"], logger)
-        rt = make_loop(cfg, rows_path)
-        live_handle = rt.live_handle()
-        if live_handle is not None:
-            snapshot: dict[str, Any] = {}
-            live = LiveControl(cfg.reference["socket"], live_handle, lambda: dict(snapshot),
-                               lambda r: request_stop(r))
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+class _Session:
+    """One run: ``open`` (the record's rows file, the CAN log, the bus), ``start`` (the
+    amplifier operational, the real-time loop made), ``loop`` (the ticks until a stop),
+    ``stop`` (the amplifier stopped, the record written, everything closed)."""
+
+    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link) -> None:
+        self.cfg = cfg
+        self.record_path = record_path
+        self.rows_path = rows_path
+        self.link = link
+        self.out = Outcome()
+        self.rt: RtLoop | None = None
+        self.live_handle: LiveHandle | None = None
+        self.live: LiveControl | None = None
+        #: What the live socket's ``status`` answers, refreshed every status period.
+        self.snapshot: dict[str, Any] = {}
+        #: Whether the last tick's setpoint reached the bus.
+        self.sent_last = False
+        self._stop_reason: tuple[str, int] | None = None
+
+    @classmethod
+    def open(cls, cfg: Config, record_path: str | None) -> _Session:
+        """Opens what the run writes to and the bus; ``_Refused`` (nothing left behind) if any
+        of them cannot be opened."""
+        rows_path = record.rows_path_for(record_path) if record_path else None
+        if rows_path is not None:
+            try:  # before anything is sent: a record that cannot be written stops the start
+                rows_path.touch()
+            except OSError as e:
+                raise _Refused(Outcome(EXIT_CONFIG, f"cannot write the record beside {record_path}: {e}")) from e
+
+        def refuse(out: Outcome) -> _Refused:
+            if rows_path is not None:
+                rows_path.unlink(missing_ok=True)
+            return _Refused(out)
+
+        try:
+            logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
+        except (ValueError, OSError) as e:
+            raise refuse(Outcome(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}")) from e
+        try:
+            bus = open_bus(cfg)
+        except (can.CanError, OSError, ValueError) as e:
+            if logger is not None:
+                logger.stop()
+            raise refuse(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")) from e
+        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.daemon["node_id"]), logger))
+
+    def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
+        """Asks for the safe stop; the first reason given is the run's."""
+        if self._stop_reason is None:
+            self._stop_reason = (reason, code)
+
+    def start(self) -> None:
+        """NMT start, the amplifier's operational heartbeat awaited (``StartupError`` if none
+        comes within the startup timeout), then the real-time loop and the live socket."""
+        link, timeout_s = self.link, self.cfg.daemon["startup_timeout_s"]
+        node_id = link.codec.node_id
+        try:
+            link.send(proto.Nmt(proto.NMT_START, node_id))
+            end = time.monotonic() + timeout_s
+            while True:
+                if time.monotonic() >= end:
+                    raise StartupError(
+                        f"no operational heartbeat from node 0x{node_id:02X} within {timeout_s:g} s; no setpoint was sent"
+                    )
+                m = link.recv(0.05)
+                if m is None:
+                    continue
+                f = link.rx.accept(m)
+                if isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL:
+                    break
+        except BusFailure as e:
+            raise StartupError(str(e)) from e
+        except (can.CanError, OSError) as e:
+            raise StartupError(f"bus send failed: {e}") from e
+        self.rt = make_loop(self.cfg, self.rows_path)
+        self.live_handle = self.rt.live_handle()
+        if self.live_handle is not None:
+            self.live = LiveControl(self.cfg.reference["socket"], self.live_handle, lambda: dict(self.snapshot),
+                                    lambda r: self.request_stop(r))
+
+    def loop(self, duration_s: float | None, status_stream: Any, progress: Any) -> None:
+        """Ticks until the loop ends (after the safe ramp) or the bus fails; the outcome's
+        exit code and reason are set."""
+        rt, link, out, cfg = self.rt, self.link, self.out, self.cfg
+        assert rt is not None
+        d = cfg.daemon
+        live_handle = self.live_handle
+        stall = cfg.reference["stall_timeout_s"]
         hb_timeout = d["heartbeat_timeout_s"]
+        status_period = d["status_period_s"]
+        request_stop = self.request_stop
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
         sent = SentTicks()
         started = time.monotonic()
         next_status = started
-        status_period = d["status_period_s"]
         while True:
             t = rt.tick(y_um, y_tick)
             if t is None:
                 break
             index, code, u_v, phase, _skipped, _late = t
-            msg = codec.encode(proto.Setpoint((code,), index & 0xFF))
             try:
-                bus.send(msg)
-                sent_last = True
+                link.send(proto.Setpoint((code,), index & 0xFF))
+                self.sent_last = True
                 sent.sent(index)
             except (can.CanError, OSError) as e:
-                sent_last = False
+                self.sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
                 break
-            if logger is not None:
-                logger(msg)
             try:
-                y_new, y_seq, events = _drain(bus, rx, logger)
+                y_new, y_seq, events = link.drain()
             except BusFailure as e:
                 out.exit_code, out.reason = EXIT_BUS, str(e)
                 break
@@ -298,11 +274,10 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             if duration_s is not None and now - started >= duration_s:
                 request_stop("duration reached")
             if live_handle is not None:
-                stall = cfg.reference["stall_timeout_s"]
                 age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
-            if stop_reason and phase == "running":
+            if self._stop_reason is not None and phase == "running":
                 rt.begin_ramp()
             if now >= next_status:
                 next_status = now + status_period
@@ -311,105 +286,44 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                     # The record can no longer be kept (disk full, file size limit): stop
                     # safely rather than run on unrecorded. What was written stays on disk.
                     request_stop(f"the record stopped: {st['rows_lost']} rows could not be written", EXIT_SAFETY)
-                if live is not None:
-                    snapshot.update(st, y_um=y_um)
+                if self.live is not None:
+                    self.snapshot.update(st, y_um=y_um)
                 if status_stream is not None:
                     _status_line(status_stream, st, u_v, y_um)
                 if progress is not None:
                     progress(now - started)
         if rt.stats()["reference_ended"]:
             request_stop("reference ended")
-        if out.exit_code == EXIT_OK and stop_reason:
-            out.reason, out.exit_code = stop_reason[0]
+        if out.exit_code == EXIT_OK and self._stop_reason is not None:
+            out.reason, out.exit_code = self._stop_reason
+
+    def stop(self) -> None:
+        """NMT stop (unless the bus failed), then the record from the loop's rows (none if no
+        tick ran), then the live socket, the CAN log and the bus closed."""
+        out, link, rt = self.out, self.link, self.rt
         if out.exit_code != EXIT_BUS:
-            _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])), logger)
-    except StartupError as e:
-        out.exit_code, out.reason = EXIT_STARTUP, str(e)
-        _send_quiet(bus, codec.encode(proto.Nmt(proto.NMT_STOP, d["node_id"])), logger)
-    finally:
-        if gc_was_enabled:
-            gc.enable()
-        if live is not None:
-            live.close()
-        for s, h in old_handlers.items():
-            signal.signal(s, h)
+            link.send_quiet(proto.Nmt(proto.NMT_STOP, link.codec.node_id))
+        if self.live is not None:
+            self.live.close()
         if rt is not None:
-            done = rt.finish(sent_last)
-            out.stats = {**rt.stats(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
+            done = rt.finish(self.sent_last)
+            out.stats = {**rt.stats(), "frame_errors": dict(link.rx.errors), "frames_lost": link.rx.lost,
                          "rows": done["rows"], "rows_lost": done["lost"]}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
             if done["error"]:
                 out.failed(f"{done['error']}: {done['lost']} rows lost")
             out.stats["lateness_histogram"] = rt.lateness_histogram()
-            if record_path and rows_path is not None:
+            if self.record_path and self.rows_path is not None:
                 try:
-                    out.record_path = write_record(record_path, rows_path, out, cfg)
+                    out.record_path = write_record(self.record_path, self.rows_path, out, self.cfg)
                 except OSError as e:
-                    out.failed(f"the .npz record could not be written ({e}); every row recorded is in {rows_path}: "
-                               f"`piezolin recover {rows_path}` makes the record once there is room")
-        else:  # stopped before the first tick: nothing to record
-            abandon(out)
-        if logger is not None:
-            logger.stop()
-        bus.shutdown()
-    return out
-
-
-def _start(bus: can.BusABC, codec: proto.Codec, rx: proto.Receiver, timeout_s: float, logger: Any) -> None:
-    """NMT start, then wait for the amplifier's operational heartbeat."""
-    msg = codec.encode(proto.Nmt(proto.NMT_START, codec.node_id))
-    try:
-        bus.send(msg)
-        if logger is not None:
-            logger(msg)
-    except (can.CanError, OSError) as e:
-        raise StartupError(f"bus send failed: {e}") from e
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        m = bus.recv(timeout=0.05)
-        if m is None:
-            continue
-        if logger is not None:
-            logger(m)
-        f = rx.accept(m)
-        if isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL:
-            return
-    raise StartupError(
-        f"no operational heartbeat from node 0x{codec.node_id:02X} within {timeout_s:g} s; no setpoint was sent"
-    )
-
-
-def _drain(bus: can.BusABC, rx: proto.Receiver, logger: Any) -> tuple[float, int, list[tuple[str, int]]]:
-    y = math.nan
-    seq = -1
-    events: list[tuple[str, int]] = []
-    for _ in range(64):  # bounded: a flood cannot starve the tick
-        try:
-            m = bus.recv(timeout=0.0)
-        except (can.CanError, OSError) as e:
-            raise BusFailure(f"bus receive failed: {e}") from e
-        if m is None:
-            break
-        if logger is not None:
-            logger(m)
-        f = rx.accept(m)
-        if isinstance(f, proto.Displacement):
-            y, seq = f.nm[0] / 1000.0, f.seq
-        elif isinstance(f, proto.Heartbeat):
-            events.append(("heartbeat", f.state))
-        elif isinstance(f, proto.Emcy) and f.error_code != proto.EMCY_NO_ERROR:
-            events.append(("emcy", f.error_code))
-    return y, seq, events
-
-
-def _send_quiet(bus: can.BusABC, msg: can.Message, logger: Any) -> None:
-    try:
-        bus.send(msg)
-        if logger is not None:
-            logger(msg)
-    except (can.CanError, OSError) as e:
-        log.warning("could not send %s: %s", msg, e)
+                    out.failed(f"the .npz record could not be written ({e}); every row recorded is in "
+                               f"{self.rows_path}: `piezolin recover {self.rows_path}` makes the record once there "
+                               f"is room")
+        elif self.rows_path is not None:  # stopped before the first tick: nothing to record
+            self.rows_path.unlink(missing_ok=True)
+        link.close()
 
 
 def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> None:

@@ -13,8 +13,6 @@ The plant process is always stopped, on success, error or Ctrl-C.
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
 import sys
 import time
 from dataclasses import asdict
@@ -23,6 +21,7 @@ from typing import Any
 
 from piezolin import config, daemon, report
 from piezolin.identification import identify, plot_fit
+from piezolin.sim.process import PlantProcess
 
 AMPLITUDE_V = 80.0
 AMPLITUDE_UM = 80.0
@@ -53,35 +52,6 @@ kind = "sine"
 amp = {amp}
 freq_hz = {freq}
 """
-
-
-class PlantProcess:
-    """``piezolin plant`` on a free port; stopped on exit from the ``with`` block."""
-
-    def __init__(self, ideal: bool) -> None:
-        args = [sys.executable, "-m", "piezolin", "plant", "--port", "0"] + (["--ideal"] if ideal else [])
-        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if "listening on 127.0.0.1:" not in line:
-            self.stop()
-            raise RuntimeError(f"the plant did not start: {line}{self.proc.stderr.read() if self.proc.stderr else ''}")
-        self.port = int(line.split("127.0.0.1:")[1].split()[0])
-
-    def __enter__(self) -> PlantProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
 
 
 class Progress:
@@ -130,7 +100,7 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    with PlantProcess(ideal_plant) as plant:
+    with PlantProcess(*(["--ideal"] if ideal_plant else [])) as plant:
         print(f"piezolin demo: plant on 127.0.0.1:{plant.port}{' (ideal)' if ideal_plant else ''}, "
               f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
         ident = _daemon_run(out_dir, "identification", plant.port, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,

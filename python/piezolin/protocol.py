@@ -25,7 +25,7 @@ import logging
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Union
 
 import can
 
@@ -174,26 +174,8 @@ class Codec:
         raise ProtocolError(f"unknown id 0x{i:03X} for node 0x{self.node_id:02X}")
 
 
-class Message(can.Message):
-    """A ``can.Message`` whose deep copy is a copy of its fields.
-
-    python-can's ``virtual`` bus deep-copies every frame once per receiver; the generic
-    ``copy.deepcopy`` of the data ``bytearray`` (through ``__reduce_ex__``) was over a third
-    of a 10 kHz tick's Python time there. Everything else is ``can.Message``'s."""
-
-    __slots__ = ()
-
-    def __deepcopy__(self, memo: dict[int, Any] | None) -> Message:
-        m = Message.__new__(Message)
-        m.timestamp, m.arbitration_id, m.is_extended_id = self.timestamp, self.arbitration_id, self.is_extended_id
-        m.is_remote_frame, m.is_error_frame, m.channel = self.is_remote_frame, self.is_error_frame, self.channel
-        m.dlc, m.data, m.is_fd, m.is_rx = self.dlc, bytearray(self.data), self.is_fd, self.is_rx
-        m.bitrate_switch, m.error_state_indicator = self.bitrate_switch, self.error_state_indicator
-        return m
-
-
 def _msg(arbitration_id: int, data: bytes) -> can.Message:
-    return Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
 @dataclass

@@ -1,10 +1,9 @@
 """Metrics and figures of recorded runs: ``piezolin report RECORD.npz [--vs OTHER.npz]``.
 
-A record's ``y_um`` column holds the latest reading when each tick closed, and ``y_tick`` the
-tick whose voltage that reading answers. ``load_run`` puts each reading beside its tick
-(interpolating the few ticks whose reading was superseded before the tick closed) and keeps
-the ticks that followed the reference: not the start-up before the first reading, nor the
-safe-stop ramp.
+``load_run`` puts each recorded reading beside the tick whose voltage it answers
+(``piezolin.alignment``; interpolating the few ticks whose reading was superseded before the
+tick closed) and keeps the ticks that followed the reference: not the start-up before the
+first reading, nor the safe-stop ramp.
 """
 
 from __future__ import annotations
@@ -18,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
+from piezolin.alignment import aligned_displacement
 from piezolin.record import RAMP
 
 FloatArray = npt.NDArray[np.float64]
@@ -81,22 +81,6 @@ def load_run(path: str | Path) -> Run:
             y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
             lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
         )
-
-
-def aligned_displacement(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
-                         interpolate: bool = True) -> FloatArray:
-    """Each reading placed at the tick whose voltage it answers. Ticks no reading answers
-    (skipped ticks, lost frames) are NaN, or with ``interpolate`` filled in linearly between
-    two readings (for metrics that need uniform sampling); before the first or after the last
-    reading they stay NaN."""
-    out = np.full(index.size, np.nan)
-    ok = (y_tick >= index[0]) & (y_tick <= index[-1]) & np.isfinite(y_um)
-    out[(y_tick[ok] - index[0]).astype(np.int64)] = y_um[ok]
-    have = np.flatnonzero(np.isfinite(out))
-    if interpolate and have.size >= 2:
-        span = np.arange(have[0], have[-1] + 1)
-        out[span] = np.interp(span, have, out[have])
-    return out
 
 
 def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:

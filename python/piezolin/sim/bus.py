@@ -1,0 +1,94 @@
+"""The simulated plant as a python-can interface in the caller's process.
+
+Registered as the ``piezolin-sim`` interface (an entry point in the ``can.interface`` group),
+so a configuration selects it as it would a real adapter::
+
+    [bus]
+    interface = "piezolin-sim"
+    channel = "sim"
+    ideal = true        # optional: the bare hysteresis behind the DAC (``IDEAL``)
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import can
+
+from piezolin.sim.node import PlantNode
+from piezolin.sim.plant import IDEAL, Plant
+
+
+class PlantBus(can.BusABC):
+    """A bus with one other node on it: a ``PlantNode``.
+
+    ``send()`` hands the frame to the node, which answers at once: its answers are queued
+    before ``send()`` returns, so the plant's work runs in the sender's thread and adds a few
+    µs of Python to the send, instead of a second Python thread taking the GIL from the
+    sender at every frame (at 10 kHz that hand-over cost tens of µs each way).
+    ``_recv_internal()`` returns the queued answers. The node's own frames (heartbeats,
+    monitor, EMCY) come from ``PlantNode.poll``: every send polls it, and a receiver finding
+    nothing queued polls it once every ``poll_s``, waiting for a send in between. No thread
+    of its own runs, so nothing runs when nobody uses the bus; the plant then catches up on
+    the elapsed time at the next call (it integrates over any interval exactly).
+
+    ``node``: the node to talk to (default: a ``PlantNode`` around the default plant, or the
+    ideal one with ``ideal``); any further keyword argument is ``BusABC``'s."""
+
+    def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: PlantNode | None = None,
+                 ideal: bool = False, **kwargs: Any) -> None:
+        self.node = node if node is not None else PlantNode(Plant(**(IDEAL if ideal else {})))
+        self.channel = channel
+        self.channel_info = f"piezolin simulated plant (node 0x{self.node.codec.node_id:02X}) on {channel!r}"
+        #: Longest time the node goes unpolled while a receiver waits [s].
+        self.poll_s = min(self.node.heartbeat_s / 10.0, 0.01)
+        self._answers: deque[can.Message] = deque()
+        self._ready = threading.Condition()
+        self._polled = time.monotonic()
+        super().__init__(channel, can_filters, **kwargs)  # last, as python-can asks
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError("the simulated plant's bus is shut down")
+        with self._ready:
+            now = time.monotonic()
+            out = self.node.handle(msg, now)
+            out += self.node.poll(now)
+            self._queue(out, now)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._ready:
+            while True:
+                if self._answers:
+                    return self._answers.popleft(), False
+                now = time.monotonic()
+                if now - self._polled >= self.poll_s:
+                    self._queue(self.node.poll(now), now)
+                    continue
+                wait = self._polled + self.poll_s - now
+                if end is not None:
+                    if now >= end:
+                        return None, False
+                    wait = min(wait, end - now)
+                self._ready.wait(wait)
+
+    def _queue(self, answers: list[can.Message], polled_at: float) -> None:
+        """Queues the node's answers (stamped with the wall-clock time of reception, as
+        python-can's interfaces stamp received frames); the caller holds ``_ready``."""
+        self._polled = polled_at
+        if answers:
+            wall = time.time()
+            for m in answers:
+                m.timestamp = wall
+                m.channel = self.channel
+            self._answers.extend(answers)
+            self._ready.notify_all()
+
+    def shutdown(self) -> None:
+        with self._ready:
+            self._answers.clear()
+        super().shutdown()

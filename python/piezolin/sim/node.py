@@ -1,0 +1,142 @@
+"""The amplifier's side of the CAN protocol around a ``Plant``, transport-free: ``handle(msg,
+now)`` and ``poll(now)`` return the frames to send."""
+
+from __future__ import annotations
+
+import random
+import time
+
+import can
+
+from piezolin import protocol as proto
+from piezolin._native import ParameterError
+from piezolin.sim.plant import Faults, Plant
+
+
+class PlantNode:
+    """The amplifier's side of the protocol around a ``Plant``: starts on NMT start, applies
+    setpoints, answers each ``displacement_every``-th with a displacement frame, sends
+    heartbeats every ``heartbeat_s``, a monitor frame (output voltage, status) every
+    ``monitor_s`` while setpoints arrive and with each heartbeat, and EMCY (over-voltage,
+    saturation, watchdog).
+
+    The displacement frame answering setpoint k carries the reading taken when setpoint k
+    arrived: the response to setpoint k−1, held until then (as a real sensor sampled on the
+    setpoint's arrival would see it)."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        node_id: int = proto.DEFAULT_NODE_ID,
+        heartbeat_s: float = 0.1,
+        displacement_every: int = 1,
+        monitor_s: float = 0.01,
+        faults: Faults | None = None,
+        now: float | None = None,
+    ) -> None:
+        if heartbeat_s <= 0:
+            raise ParameterError(f"heartbeat_s must be > 0, got {heartbeat_s}")
+        if displacement_every < 1:
+            raise ParameterError(f"displacement_every must be >= 1, got {displacement_every}")
+        if not monitor_s > 0:
+            raise ParameterError(f"monitor_s must be > 0, got {monitor_s}")
+        self.plant = plant
+        self.codec = proto.Codec(node_id)
+        self.rx = proto.Receiver(self.codec)
+        self.heartbeat_s = heartbeat_s
+        self.displacement_every = displacement_every
+        self.monitor_s = monitor_s
+        self.faults = faults or Faults()
+        self._rng = random.Random(self.faults.seed)
+        t = time.monotonic() if now is None else now
+        self.t0 = t
+        self._t_last = t
+        self._next_heartbeat = t
+        self._next_monitor = t
+        self.state = proto.STATE_PRE_OPERATIONAL
+        self._last_status = 0
+        self._emcy_sent = False
+        self.setpoints = 0
+
+    def _advance(self, now: float) -> None:
+        dt = now - self._t_last
+        if dt > 0:
+            self.plant.native.advance(dt)
+            self._t_last = now
+
+    def handle(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Frames to send in answer to ``msg`` received at ``now`` (monotonic seconds)."""
+        frame = self.rx.accept(msg)
+        out: list[proto.Frame] = []
+        if isinstance(frame, proto.Nmt) and frame.node in (0, self.codec.node_id):
+            self._advance(now)
+            if frame.command == proto.NMT_START:
+                self.plant.native.enable(True)
+                self.state = proto.STATE_OPERATIONAL
+                self.rx.reset_sequence()
+            elif frame.command == proto.NMT_STOP:
+                self.plant.native.enable(False)
+                self.state = proto.STATE_STOPPED
+            out.append(proto.Heartbeat(self.state))
+        elif isinstance(frame, proto.Setpoint) and self.state == proto.STATE_OPERATIONAL:
+            self._advance(now)
+            self.plant.native.set_code(frame.codes[0])
+            y_um = self.plant.native.advance(0.0)
+            self.setpoints += 1
+            if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):
+                out.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
+            if now >= self._next_monitor:
+                self._next_monitor = max(self._next_monitor + self.monitor_s, now)
+                out.append(self._monitor())
+        return self._emit(out, now)
+
+    def poll(self, now: float) -> list[can.Message]:
+        """Frames due at ``now``: heartbeats, monitor, EMCY on a status change or injection."""
+        self._advance(now)
+        out: list[proto.Frame] = []
+        t = now - self.t0
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = max(self._next_heartbeat + self.heartbeat_s, now)
+            hb_stopped = self.faults.heartbeat_stop_s is not None and t >= self.faults.heartbeat_stop_s
+            if not hb_stopped:
+                out.append(proto.Heartbeat(self.state))
+            out.append(self._monitor())
+        status = self.plant.native.status_bits
+        rising = status & ~self._last_status
+        self._last_status = status
+        for bit, code in (
+            (proto.STATUS_OVERVOLTAGE, proto.EMCY_OVERVOLTAGE),
+            (proto.STATUS_SATURATED, proto.EMCY_SATURATION),
+            (proto.STATUS_WATCHDOG, proto.EMCY_WATCHDOG),
+        ):
+            if rising & bit:
+                out.append(proto.Emcy(code, 0x05))
+        if self.faults.emcy_at_s is not None and t >= self.faults.emcy_at_s and not self._emcy_sent:
+            self._emcy_sent = True
+            out.append(proto.Emcy(proto.EMCY_INJECTED, 0x81))
+        return self._emit(out, now)
+
+    def _monitor(self) -> proto.Monitor:
+        n = self.plant.native
+        return proto.Monitor(n.code(n.voltage_v), n.status_bits)
+
+    def _in_dropout(self, now: float) -> bool:
+        t = now - self.t0
+        return any(a <= t < b for a, b in self.faults.dropout)
+
+    def _emit(self, frames: list[proto.Frame], now: float) -> list[can.Message]:
+        msgs = []
+        for f in frames:
+            if self.faults.drop_fraction and self._rng.random() < self.faults.drop_fraction:
+                continue
+            m = self.codec.encode(f)
+            if (
+                isinstance(f, proto.Displacement)
+                and self.faults.corrupt_fraction
+                and self._rng.random() < self.faults.corrupt_fraction
+            ):
+                m.data = m.data[:-2]
+                m.dlc = len(m.data)
+            m.timestamp = now
+            msgs.append(m)
+        return msgs

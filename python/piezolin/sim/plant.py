@@ -1,0 +1,118 @@
+"""The simulated plant (DAC → HV amplifier → cantilever → sensor) and the faults the plant on
+the bus can inject."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin._native import BoucWen, ParameterError
+from piezolin._native import Plant as _NativePlant
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Keyword arguments of ``Plant``; what is left out keeps the default plant's value (the
+#: Rust ``PlantParams::default``, documented there with where each value comes from).
+PLANT_KEYS = (
+    "dac_full_scale_v", "amp_gain", "amp_bandwidth_hz", "amp_slew_v_per_s", "amp_limit_v", "overvoltage_v",
+    "watchdog_s", "watchdog_ramp_v_per_s", "model", "creep", "lag_tau_s", "bending", "noise_um", "offset_um",
+    "resolution_um", "seed",
+)
+#: Settings that turn the plant into the bare hysteresis behind the DAC.
+IDEAL: dict[str, Any] = {
+    "amp_bandwidth_hz": float("inf"),
+    "amp_slew_v_per_s": float("inf"),
+    "creep": [],
+    "lag_tau_s": 0.0,
+    "noise_um": 0.0,
+    "resolution_um": 0.0,
+}
+
+
+class Plant:
+    """The simulated plant. Keyword arguments: see ``PLANT_KEYS``; ``model`` may be a
+    ``BoucWen`` or a dict of its parameters, ``creep`` a list of ``(gain, tau_s)`` or of
+    ``{"gain":, "tau_s":}``, ``bending`` ``(freq_hz, damping)`` or a dict, or None."""
+
+    def __init__(self, **params: Any) -> None:
+        unknown = set(params) - set(PLANT_KEYS)
+        if unknown:
+            raise ParameterError(f"unknown plant parameter(s): {', '.join(sorted(unknown))}")
+        p = dict(params)
+        if isinstance(p.get("model"), dict):
+            p["model"] = BoucWen.from_dict(p["model"])
+        if p.get("creep") is not None:
+            p["creep"] = [(m["gain"], m["tau_s"]) if isinstance(m, dict) else tuple(m) for m in p["creep"]]
+        if isinstance(p.get("bending"), dict):
+            p["bending"] = (p["bending"]["freq_hz"], p["bending"]["damping"])
+        self.params = p
+        self._p = _NativePlant(**p)
+
+    @classmethod
+    def from_toml(cls, path: str | Path, **overrides: Any) -> Plant:
+        """Reads a ``[plant]`` table (keys as the keyword arguments, ``[plant.model]``,
+        ``[[plant.creep]]``, ``[plant.bending]``)."""
+        path = Path(path)
+        data = tomllib.loads(path.read_text())
+        table = data.get("plant")
+        if not isinstance(table, dict):
+            raise ParameterError(f"{path}: no [plant] table")
+        try:
+            return cls(**{**table, **overrides})
+        except ParameterError as e:
+            raise ParameterError(f"{path}: {e}") from e
+
+    def run(self, u_v: npt.ArrayLike, fs: float) -> FloatArray:
+        """Offline: each voltage [V] held for 1/fs [s] as a DAC code; sensor readings [µm]."""
+        return self._p.run(u_v, fs)
+
+    def step(self, u_v: float, dt_s: float) -> float:
+        """One sample of voltage [V] held for dt_s [s]; the sensor reading [µm]."""
+        return self._p.step(u_v, dt_s)
+
+    @property
+    def native(self) -> _NativePlant:
+        return self._p
+
+    @property
+    def voltage_v(self) -> float:
+        return self._p.voltage_v
+
+    @property
+    def y_true_um(self) -> float:
+        return self._p.y_true_um
+
+    @property
+    def true_model(self) -> BoucWen:
+        return self._p.model
+
+
+@dataclass
+class Faults:
+    """Fault injection for the plant on the bus. Times are seconds since the node started."""
+
+    #: Fraction of outgoing frames silently dropped.
+    drop_fraction: float = 0.0
+    #: Fraction of outgoing displacement frames sent with a wrong length.
+    corrupt_fraction: float = 0.0
+    #: Heartbeats stop after this time.
+    heartbeat_stop_s: float | None = None
+    #: An EMCY is sent at this time.
+    emcy_at_s: float | None = None
+    #: Sensor dropouts: no displacement frames within these (start, end) windows.
+    dropout: list[tuple[float, float]] = field(default_factory=list)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("drop_fraction", "corrupt_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ParameterError(f"{name} must be between 0 and 1, got {v}")
+        for a, b in self.dropout:
+            if not b > a:
+                raise ParameterError(f"dropout window must have end > start, got ({a}, {b})")

@@ -1,0 +1,153 @@
+"""A ``PlantNode`` behind a socketcand-protocol TCP server on 127.0.0.1, which python-can's
+``socketcand`` interface connects to as to a real socketcand daemon (``piezolin plant``)."""
+
+from __future__ import annotations
+
+import logging
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import can
+
+from piezolin.sim.node import PlantNode
+
+log = logging.getLogger("piezolin.sim")
+
+LOOPBACK = "127.0.0.1"
+
+
+class SocketcandServer:
+    """A ``PlantNode`` behind the socketcand protocol on 127.0.0.1 (one client at a time).
+
+    The handshake is the one python-can's client expects: ``< hi >``, then ``< ok >`` for
+    ``< open CH >`` and for ``< rawmode >``, each in its own write; nothing else is sent until
+    the client sends its first frame or 0.2 s have passed, so the last ``< ok >`` is read alone.
+    """
+
+    def __init__(self, make_node: Callable[[], PlantNode], port: int = 0, channel: str = "can0") -> None:
+        self.make_node = make_node
+        self.channel = channel
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind((LOOPBACK, port))
+        self._sock.listen(1)
+        self.port: int = self._sock.getsockname()[1]
+        self._stop = threading.Event()
+        self.node: PlantNode | None = None
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def serve(self, max_seconds: float | None = None) -> None:
+        """Serves clients until ``stop()`` or ``max_seconds``."""
+        deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        self._sock.settimeout(0.05)
+        try:
+            while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                try:
+                    conn, _ = self._sock.accept()
+                except TimeoutError:
+                    continue
+                with conn:
+                    self._session(conn, deadline)
+        finally:
+            self._sock.close()
+
+    def _session(self, conn: socket.socket, deadline: float | None) -> None:
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(2.0)
+        try:
+            conn.sendall(b"< hi >")
+            buf = self._expect(conn, b"< open ", b"")
+            conn.sendall(b"< ok >")
+            buf = self._expect(conn, b"< rawmode >", buf)
+            conn.sendall(b"< ok >")
+        except (OSError, ConnectionError) as e:
+            log.warning("socketcand handshake failed: %s", e)
+            return
+        node = self.node = self.make_node()
+        quiet_until = time.monotonic() + 0.2
+        talking = False
+        conn.setblocking(False)
+        sel = selectors.DefaultSelector()
+        sel.register(conn, selectors.EVENT_READ)
+        text = buf.decode("ascii", "replace")
+        try:
+            while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                if sel.select(timeout=0.001):
+                    try:
+                        data = conn.recv(65536)
+                    except BlockingIOError:
+                        data = b"-"
+                    if not data:
+                        return
+                    if data != b"-":
+                        text += data.decode("ascii", "replace")
+                now = time.monotonic()
+                out: list[can.Message] = []
+                while True:
+                    start, end = text.find("<"), text.find(">")
+                    if start < 0 or end < 0:
+                        text = text[start:] if start >= 0 else ""
+                        break
+                    item, text = text[start : end + 1], text[end + 1 :]
+                    msg = parse_send(item)
+                    if msg is not None:
+                        talking = True
+                        # Each frame at its own time: frames that came in one TCP read must
+                        # not arrive at the same instant, or the plant would hold the first
+                        # setpoint for no time at all (and answer the next one with the
+                        # voltage before it).
+                        now = time.monotonic()
+                        out += node.handle(msg, now)
+                if talking or now >= quiet_until:
+                    talking = True
+                    out += node.poll(now)
+                if out:
+                    conn.sendall("".join(format_frame(m) for m in out).encode("ascii"))
+        except (ConnectionError, OSError) as e:
+            log.info("client gone: %s", e)
+        finally:
+            sel.close()
+
+    @staticmethod
+    def _expect(conn: socket.socket, token: bytes, buf: bytes) -> bytes:
+        end_by = time.monotonic() + 5.0
+        while True:
+            i = buf.find(token)
+            if i >= 0:
+                j = buf.find(b">", i)
+                if j >= 0:
+                    return buf[j + 1 :]
+            if time.monotonic() > end_by:
+                raise ConnectionError(f"expected {token!r}, got {buf!r}")
+            chunk = conn.recv(4096)
+            if not chunk:
+                raise ConnectionError("client closed during handshake")
+            buf += chunk
+
+
+def parse_send(item: str) -> can.Message | None:
+    """``< send ID LEN B0 B1 … >`` (hex) as a message, or None for anything else."""
+    parts = item.strip("<> ").split()
+    if len(parts) < 3 or parts[0] != "send":
+        return None
+    try:
+        can_id = int(parts[1], 16)
+        n = int(parts[2], 16)
+        data = bytes(int(b, 16) for b in parts[3 : 3 + n])
+    except ValueError:
+        return None
+    if len(data) != n or n > 8:
+        return None
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=len(parts[1]) > 3)
+
+
+def format_frame(msg: can.Message) -> str:
+    """A message as socketcand's ``< frame ID SEC.USEC HEXBYTES >``."""
+    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    ts = msg.timestamp or time.time()
+    return f"< frame {ident} {ts:.6f} {bytes(msg.data).hex().upper()} >"
