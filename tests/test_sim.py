@@ -245,6 +245,13 @@ def test_plant_cli_rejects_bad_config(tmp_path: Path) -> None:
     assert os.path.exists(cfg)
 
 
+def test_plant_process_that_cannot_start_says_why(tmp_path: Path) -> None:
+    cfg = tmp_path / "p.toml"
+    cfg.write_text("[plant]\nwatchdog_s = 0\n")
+    with pytest.raises(RuntimeError, match="the plant did not start: .*watchdog_s must be > 0"):
+        sim.PlantProcess("--config", str(cfg))
+
+
 def test_socketcand_frames_in_one_read_each_reach_the_plant() -> None:
     """Two setpoints in one TCP segment: the reading answering the second holds the first's
     voltage (it was applied, not overwritten at the same instant)."""
