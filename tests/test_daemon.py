@@ -303,7 +303,7 @@ def in_process(tmp_path: Path, channel: str, rate: float, reference: str, durati
     return out, load(tmp_path / "r.npz")
 
 
-def test_virtual_bus_10khz_keeps_every_row(tmp_path: Path) -> None:
+def test_in_process_plant_10khz_keeps_every_row(tmp_path: Path) -> None:
     out, rec = in_process(tmp_path, "v10k", 10_000, 'kind = "sine"\namp = 40.0\nfreq_hz = 5.0', 2.0)
     assert out.exit_code == 0, out.reason
     assert_complete(rec)

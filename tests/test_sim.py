@@ -194,8 +194,10 @@ def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None
 
 
 def test_plant_bus_from_configuration_keywords() -> None:
-    with can.Bus(interface="piezolin-sim", channel="test-plant-ideal", ideal=True, ignore_config=True) as bus:
-        assert bus.node.plant.params == sim.IDEAL
+    with can.Bus(interface="piezolin-sim", channel="test-plant-ideal", ideal=True, node_id=0x22,
+                 ignore_config=True) as bus:
+        assert isinstance(bus, sim.PlantBus)
+        assert bus.node.plant.params == sim.IDEAL and bus.node.codec.node_id == 0x22
 
 
 @pytest.fixture

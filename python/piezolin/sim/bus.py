@@ -7,6 +7,7 @@ so a configuration selects it as it would a real adapter::
     interface = "piezolin-sim"
     channel = "sim"
     ideal = true        # optional: the bare hysteresis behind the DAC (``IDEAL``)
+    node_id = 0x10      # optional: as the daemon's ``[daemon] node_id``
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 import can
 
+from piezolin.protocol import DEFAULT_NODE_ID
 from piezolin.sim.node import PlantNode
 from piezolin.sim.plant import IDEAL, Plant
 
@@ -32,15 +34,18 @@ class PlantBus(can.BusABC):
     ``_recv_internal()`` returns the queued answers. The node's own frames (heartbeats,
     monitor, EMCY) come from ``PlantNode.poll``: every send polls it, and a receiver finding
     nothing queued polls it once every ``poll_s``, waiting for a send in between. No thread
-    of its own runs, so nothing runs when nobody uses the bus; the plant then catches up on
-    the elapsed time at the next call (it integrates over any interval exactly).
+    of its own runs, so nothing runs while nobody uses the bus; the plant catches up on the
+    elapsed time at the next call, as it does between any two frames.
 
-    ``node``: the node to talk to (default: a ``PlantNode`` around the default plant, or the
-    ideal one with ``ideal``); any further keyword argument is ``BusABC``'s."""
+    ``node``: the node to talk to (default: a ``PlantNode`` with ``node_id`` around the
+    default plant, or the ideal one with ``ideal``); any further keyword argument is
+    ``BusABC``'s."""
 
     def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: PlantNode | None = None,
-                 ideal: bool = False, **kwargs: Any) -> None:
-        self.node = node if node is not None else PlantNode(Plant(**(IDEAL if ideal else {})))
+                 ideal: bool = False, node_id: int = DEFAULT_NODE_ID, **kwargs: Any) -> None:
+        if node is None:
+            node = PlantNode(Plant(**(IDEAL if ideal else {})), node_id=node_id)
+        self.node = node
         self.channel = channel
         self.channel_info = f"piezolin simulated plant (node 0x{self.node.codec.node_id:02X}) on {channel!r}"
         #: Longest time the node goes unpolled while a receiver waits [s].
