@@ -15,6 +15,16 @@ use crate::error::ParameterError;
 use crate::math;
 
 /// Parameters of the Bouc-Wen model. Units: voltage in V, displacement in µm.
+/// # Example
+/// ```
+/// use piezolin_core::BoucWenParams;
+///
+/// let p = BoucWenParams::PAPER;
+/// assert!(p.validate().is_ok());
+/// // From rest, sup dh/dU = A + max(0, B − Γ)·A/(B + Γ): with B = Γ it is A itself.
+/// assert_eq!(p.max_slope(p.saturation_pow_n()), 0.9);
+/// assert!(BoucWenParams { dp: -1.0, ..p }.validate().is_err());
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoucWenParams {
     /// Piezoelectric coefficient `dp` [µm/V], `> 0`.
@@ -129,6 +139,27 @@ impl BoucWenParams {
 /// The Bouc-Wen model with its state: the last voltage `u` [V] and the hysteresis `h` [µm].
 ///
 /// Starts at rest, `u = 0, h = 0`. [`BoucWen::step`] advances it by one voltage sample.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams};
+///
+/// let mut coarse = BoucWen::new(BoucWenParams::PAPER)?;
+/// let mut fine = coarse.clone();
+/// // 0 → 80 V in one sample, or in 1000: the exact n = 1 update gives the same state.
+/// let y1 = coarse.step(80.0);
+/// let mut y2 = 0.0;
+/// for k in 1..=1000 {
+///     y2 = fine.step(80.0 * f64::from(k) / 1000.0);
+/// }
+/// assert!((y1 - y2).abs() < 1e-9);
+/// // Hysteresis: back down to 40 V the displacement differs from the way up.
+/// let mut up = BoucWen::new(BoucWenParams::PAPER)?;
+/// let rising = up.step(40.0);
+/// up.step(80.0);
+/// let falling = up.step(40.0);
+/// assert!((falling - rising).abs() > 10.0);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct BoucWen {
     p: BoucWenParams,

@@ -10,6 +10,19 @@ use crate::boucwen::BoucWen;
 use crate::error::ParameterError;
 
 /// What one compensator step did, beyond the voltage it returned.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams, Compensator};
+///
+/// let mut c = Compensator::new(BoucWen::new(BoucWenParams::PAPER)?, -80.0, 80.0, false)?;
+/// let (u, flags) = c.step_flags(500.0); // 500 µm needs far more than 80 V
+/// assert_eq!(u, 80.0);
+/// assert!(flags.clipped && !flags.fault);
+/// let (held, flags) = c.step_flags(f64::NAN);
+/// assert_eq!(held, 80.0);
+/// assert!(flags.fault);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct StepFlags {
     /// The solved voltage was outside `[u_min, u_max]` and was clipped to the limit.
@@ -19,6 +32,26 @@ pub struct StepFlags {
 }
 
 /// Inverse multiplicative compensator around its own copy of a [`BoucWen`] model.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams, Compensator, ParameterError};
+///
+/// let model = BoucWen::new(BoucWenParams::PAPER)?;
+/// let mut comp = Compensator::new(model.clone(), -80.0, 80.0, false)?;
+/// let mut actuator = model; // the identified model itself stands in for the actuator
+/// for k in 0..1000 {
+///     let yr = 60.0 * (core::f64::consts::TAU * f64::from(k) / 1000.0).sin();
+///     let u = comp.step(yr);
+///     assert!((actuator.step(u) - yr).abs() < 1e-9); // solved within the sample
+/// }
+/// // dp = 0.8 µm/V does not exceed sup dh/dU = 0.9 µm/V: refused.
+/// let weak = BoucWen::new(BoucWenParams { dp: 0.8, ..BoucWenParams::PAPER })?;
+/// assert_eq!(
+///     Compensator::new(weak, -80.0, 80.0, false).unwrap_err(),
+///     ParameterError::NotInvertible { dp: 0.8, bound: 0.9 }
+/// );
+/// # Ok::<(), ParameterError>(())
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Compensator {
     model: BoucWen,

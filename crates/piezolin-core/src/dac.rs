@@ -8,6 +8,16 @@ use crate::math;
 pub const CODE_MAX: i16 = i16::MAX;
 
 /// Voltage scaling between actuator volts and DAC codes.
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+///
+/// let dac = Dac::default(); // ±10 V DAC, 10 V/V amplifier: ±100 V at full scale
+/// assert_eq!(dac.code(80.0), 26214); // round(80 / 100 · 32767)
+/// assert_eq!(dac.code(-1e9), -32767); // saturated
+/// assert!((dac.volts(dac.code(42.0)) - 42.0).abs() <= dac.lsb_v() / 2.0);
+/// assert!(Dac::new(0.0, 10.0).is_err());
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Dac {
     /// DAC full scale [V], `> 0` (default 10 V: the DAC spans ±10 V).

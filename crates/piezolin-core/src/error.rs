@@ -4,21 +4,47 @@ use core::fmt;
 
 /// A model or compensator parameter that cannot be used. Raised once, at construction;
 /// nothing on a per-sample path returns it.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams, ParameterError};
+///
+/// let e = BoucWen::new(BoucWenParams { dp: 0.0, ..BoucWenParams::PAPER }).unwrap_err();
+/// assert_eq!(e, ParameterError::OutOfRange { name: "dp", value: 0.0, expected: "> 0 µm/V" });
+/// assert_eq!(e.to_string(), "dp must be > 0 µm/V, got 0");
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub enum ParameterError {
     /// A parameter is NaN or infinite.
-    NotFinite { name: &'static str, value: f64 },
+    NotFinite {
+        /// The parameter's name as the caller spells it (`"dp"`, `"amp_gain"`, …).
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// A parameter is outside its valid range; `expected` says the range.
     OutOfRange {
+        /// The parameter's name.
         name: &'static str,
+        /// The value given.
         value: f64,
+        /// The valid range, in words (`"> 0 µm/V"`).
         expected: &'static str,
     },
     /// `dp ≤ sup dh/dU`: the output does not rise with the voltage everywhere, so
     /// `dp·U − h(U) = yr` may have several solutions and the model cannot serve as a compensator.
-    NotInvertible { dp: f64, bound: f64 },
+    NotInvertible {
+        /// The model's piezo coefficient [µm/V].
+        dp: f64,
+        /// `sup dh/dU` over the states the model can reach [µm/V]; `dp` must exceed it.
+        bound: f64,
+    },
     /// The voltage limits are not an interval.
-    Limits { u_min: f64, u_max: f64 },
+    Limits {
+        /// Lower limit given [V].
+        u_min: f64,
+        /// Upper limit given [V].
+        u_max: f64,
+    },
 }
 
 impl fmt::Display for ParameterError {
@@ -47,32 +73,54 @@ impl fmt::Display for ParameterError {
 impl core::error::Error for ParameterError {}
 
 /// A batch of samples that cannot be processed. Nothing is changed when it is returned.
+/// # Example
+/// ```
+/// use piezolin_core::{hysteresis_percent, InputError, Normalization};
+///
+/// let e = hysteresis_percent(&[0.0, 1.0, f64::NAN], &[0.0; 3], Normalization::Peak).unwrap_err();
+/// assert!(matches!(e, InputError::NonFinite { name: "x", index: 2, .. }));
+/// assert_eq!(e.to_string(), "x[2] is NaN; every sample must be finite");
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub enum InputError {
     /// Sample `index` of `name` is NaN or infinite.
     NonFinite {
+        /// The series' name (`"u"`, `"y"`, `"reference"`, …).
         name: &'static str,
+        /// Index of the first non-finite sample.
         index: usize,
+        /// That sample.
         value: f64,
     },
     /// Two series that must pair up have different lengths.
     LengthMismatch {
+        /// The first series' name.
         left: &'static str,
+        /// Its length [samples].
         left_len: usize,
+        /// The second series' name.
         right: &'static str,
+        /// Its length [samples].
         right_len: usize,
     },
     /// A series is too short for the computation.
     TooShort {
+        /// The series' name.
         name: &'static str,
+        /// Its length [samples].
         len: usize,
+        /// The least length the computation accepts [samples].
         needed: usize,
+        /// Why that many are needed, in words.
         why: &'static str,
     },
     /// A scalar argument is out of range.
     OutOfRange {
+        /// The argument's name (`"fs"`, `"f"`, `"n"`, …).
         name: &'static str,
+        /// The value given.
         value: f64,
+        /// The valid range, in words.
         expected: &'static str,
     },
 }

@@ -23,6 +23,14 @@ use crate::error::{check_finite, check_same_len, InputError};
 use crate::math;
 
 /// How the exponent `n` is treated.
+/// # Example
+/// ```
+/// use piezolin_core::{Exponent, IdentifyOptions};
+///
+/// let opts = IdentifyOptions { n: Exponent::Free, ..IdentifyOptions::default() };
+/// assert_eq!(IdentifyOptions::default().n, Exponent::Fixed(1.0));
+/// assert_eq!(opts.max_iterations, 200);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Exponent {
     /// Held at this value (`1` uses the exact solution and is the paper's model).
@@ -32,8 +40,16 @@ pub enum Exponent {
 }
 
 /// Options of [`identify`].
+/// # Example
+/// ```
+/// use piezolin_core::IdentifyOptions;
+///
+/// let opts = IdentifyOptions { max_iterations: 50, ..IdentifyOptions::default() };
+/// assert_eq!(opts.max_iterations, 50);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IdentifyOptions {
+    /// Whether the exponent `n` is held or estimated (default: held at 1, the exact model).
     pub n: Exponent,
     /// Levenberg–Marquardt iterations before giving up with [`IdentifyError::NotConverged`].
     pub max_iterations: usize,
@@ -49,19 +65,40 @@ impl Default for IdentifyOptions {
 }
 
 /// Standard errors (one sigma, from `σ²·(JᵀJ)⁻¹` at the optimum) of the estimates.
+/// See [`Fit`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StdErrors {
+    /// Of `dp` [µm/V].
     pub dp: f64,
+    /// Of `A` [µm/V].
     pub a: f64,
+    /// Of `B` [1/V for n = 1].
     pub b: f64,
+    /// Of `Γ` [1/V for n = 1].
     pub gamma: f64,
-    /// `None` when `n` was held fixed.
+    /// Of `n`; `None` when `n` was held fixed.
     pub n: Option<f64>,
+    /// Of the output offset [µm].
     pub offset: f64,
+    /// Of the initial hysteresis state [µm].
     pub h0: f64,
 }
 
 /// An identified model and how well it fits.
+/// # Example
+/// ```
+/// use piezolin_core::{identify, BoucWen, BoucWenParams, IdentifyOptions};
+///
+/// // Two periods of an 80 V, 0.1 Hz sine, 20 samples/s, through the paper's model.
+/// let u: Vec<f64> = (0..400).map(|k| 80.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
+/// let mut m = BoucWen::new(BoucWenParams::PAPER)?;
+/// let y: Vec<f64> = u.iter().map(|&v| m.step(v)).collect();
+/// let fit = identify(&u, &y, &IdentifyOptions::default())?;
+/// assert!((fit.params.dp - 1.6).abs() < 1e-6 && (fit.params.a - 0.9).abs() < 1e-6);
+/// assert!(fit.rmse < 1e-6 && fit.std_errors.n.is_none());
+/// assert!(fit.invertible && fit.invertibility_message().is_none());
+/// # Ok::<(), Box<dyn core::error::Error>>(())
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fit {
     /// The identified parameters.
@@ -78,6 +115,7 @@ pub struct Fit {
     pub r2: f64,
     /// Levenberg–Marquardt iterations taken.
     pub iterations: usize,
+    /// One-sigma standard errors of the estimates.
     pub std_errors: StdErrors,
     /// `sup dh/dU` from rest [µm/V]; the model serves as a compensator when `dp` exceeds it.
     pub invertibility_bound: f64,
@@ -99,16 +137,35 @@ impl Fit {
 }
 
 /// Why identification failed.
+/// # Example
+/// ```
+/// use piezolin_core::{identify, IdentifyError, IdentifyOptions};
+///
+/// let ramp: Vec<f64> = (0..100).map(f64::from).collect(); // a monotone sweep
+/// let e = identify(&ramp, &ramp, &IdentifyOptions::default()).unwrap_err();
+/// assert_eq!(e, IdentifyError::TooFewReversals { found: 0 });
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub enum IdentifyError {
     /// Mismatched lengths, a non-finite sample, too few samples.
     Input(InputError),
     /// The input is constant: nothing can be identified.
-    ConstantInput { value: f64 },
+    ConstantInput {
+        /// The one voltage the record holds [V].
+        value: f64,
+    },
     /// `B` and `Γ` are identifiable only from a record that reverses direction at least twice.
-    TooFewReversals { found: usize },
+    TooFewReversals {
+        /// Direction reversals of `u` in the record.
+        found: usize,
+    },
     /// Levenberg–Marquardt did not converge.
-    NotConverged { iterations: usize, rmse: f64 },
+    NotConverged {
+        /// Iterations taken before giving up.
+        iterations: usize,
+        /// Output RMSE at the last accepted estimate [µm] (NaN if the start could not be simulated).
+        rmse: f64,
+    },
 }
 
 impl fmt::Display for IdentifyError {

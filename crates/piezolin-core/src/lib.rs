@@ -7,7 +7,35 @@
 //! Units throughout: voltage in V, displacement in µm, `dp` and `A` in µm/V.
 //!
 //! Builds without `std` (`--no-default-features`, using `libm`); needs `alloc`.
+//!
+//! # Example
+//!
+//! The paper's experiment in a few lines: an 80 µm, 0.1 Hz sine tracked through the paper's
+//! actuator model, uncompensated (`U = yr / dp`) and compensated.
+//!
+//! ```
+//! use piezolin_core::{hysteresis_percent, BoucWen, BoucWenParams, Compensator, Normalization};
+//!
+//! let yr: Vec<f64> = (0..2000) // two periods at 100 samples/s
+//!     .map(|k| 80.0 * (core::f64::consts::TAU * f64::from(k) / 1000.0).sin())
+//!     .collect();
+//! let actuator = BoucWen::new(BoucWenParams::PAPER)?;
+//! let run = |u: &[f64]| {
+//!     let mut m = actuator.clone();
+//!     u.iter().map(|&v| m.step(v)).collect::<Vec<f64>>()
+//! };
+//! let open: Vec<f64> = yr.iter().map(|r| r / 1.6).collect();
+//! let mut comp = Compensator::new(actuator.clone(), -100.0, 100.0, false)?;
+//! let mut compensated = vec![0.0; yr.len()];
+//! comp.compensate_into(&yr, &mut compensated);
+//! let second = 1000..2000; // the steady period
+//! let h_open = hysteresis_percent(&yr[second.clone()], &run(&open)[second.clone()], Normalization::Peak)?;
+//! let h_comp = hysteresis_percent(&yr[second.clone()], &run(&compensated)[second], Normalization::Peak)?;
+//! assert!(h_open > 30.0 && h_comp < 1e-6);
+//! # Ok::<(), Box<dyn core::error::Error>>(())
+//! ```
 #![cfg_attr(not(feature = "std"), no_std)]
+#![deny(missing_docs)]
 
 extern crate alloc;
 

@@ -6,6 +6,19 @@ use crate::error::{check_finite, check_same_len, InputError};
 use crate::math;
 
 /// What the loop width is divided by in [`hysteresis_percent`].
+/// # Example
+/// ```
+/// use piezolin_core::{hysteresis_percent, Normalization};
+///
+/// // An output that lags its input by 90° draws a circle: width 2 at x = 0, peak 1, span 2.
+/// let n = 1000;
+/// let x: Vec<f64> = (0..n).map(|k| (core::f64::consts::TAU * k as f64 / n as f64).sin()).collect();
+/// let y: Vec<f64> = (0..n).map(|k| -(core::f64::consts::TAU * k as f64 / n as f64).cos()).collect();
+/// let peak = hysteresis_percent(&x, &y, Normalization::Peak)?;
+/// let span = hysteresis_percent(&x, &y, Normalization::Span)?;
+/// assert!((peak - 200.0).abs() < 0.5 && (span - 100.0).abs() < 0.5);
+/// # Ok::<(), piezolin_core::InputError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Normalization {
     /// The output's peak absolute value (the paper's definition, the default).
@@ -139,6 +152,17 @@ pub fn gain(reference: &[f64], output: &[f64], fs_hz: f64, f_hz: f64) -> Result<
 }
 
 /// Tracking error of `output` against `reference` (same unit, e.g. µm).
+/// # Example
+/// ```
+/// use piezolin_core::tracking_error;
+///
+/// let reference = [1.0, -1.0, 1.0, -1.0]; // std 1
+/// let output = [1.5, -1.0, 1.0, -1.5];
+/// let e = tracking_error(&reference, &output)?;
+/// assert_eq!(e.max, 0.5);
+/// assert!((e.rms - (0.5f64 / 4.0).sqrt()).abs() < 1e-15 && (e.nrmse - e.rms).abs() < 1e-15);
+/// # Ok::<(), piezolin_core::InputError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackingError {
     /// RMS of `output − reference`.

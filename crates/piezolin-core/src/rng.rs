@@ -4,6 +4,16 @@
 use crate::math;
 
 /// Seeded pseudo-random numbers: the same seed gives the same sequence everywhere.
+/// # Example
+/// ```
+/// use piezolin_core::rng::Rng;
+///
+/// let (mut a, mut b) = (Rng::new(7), Rng::new(7));
+/// let draws: Vec<f64> = (0..5).map(|_| a.uniform()).collect();
+/// assert!(draws.iter().all(|&x| (0.0..1.0).contains(&x)));
+/// assert_eq!(draws, (0..5).map(|_| b.uniform()).collect::<Vec<_>>());
+/// assert_ne!(Rng::new(8).uniform(), draws[0]);
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rng {
     state: u64,

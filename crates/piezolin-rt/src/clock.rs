@@ -1,6 +1,26 @@
 //! `CLOCK_MONOTONIC` in nanoseconds, and absolute sleeps on it.
 
 /// A monotonic clock the scheduler can sleep on. Tests substitute a fake one.
+/// # Example
+/// ```
+/// use piezolin_rt::Clock;
+///
+/// /// A clock that reads 1 µs later each time and wakes exactly on time.
+/// struct Fake(u64);
+/// impl Clock for Fake {
+///     fn now_ns(&mut self) -> u64 {
+///         self.0 += 1_000;
+///         self.0
+///     }
+///     fn sleep_until_ns(&mut self, t_ns: u64) {
+///         self.0 = self.0.max(t_ns);
+///     }
+/// }
+///
+/// let mut c = Fake(0);
+/// c.sleep_until_ns(5_000);
+/// assert_eq!(c.now_ns(), 6_000);
+/// ```
 pub trait Clock {
     /// Now [ns] on this clock.
     fn now_ns(&mut self) -> u64;
@@ -9,6 +29,15 @@ pub trait Clock {
 }
 
 /// The system's `CLOCK_MONOTONIC`, slept on with `clock_nanosleep(TIMER_ABSTIME)`.
+/// # Example
+/// ```
+/// use piezolin_rt::{Clock, Monotonic};
+///
+/// let mut clock = Monotonic;
+/// let t0 = clock.now_ns();
+/// clock.sleep_until_ns(t0); // already passed: returns at once
+/// assert!(clock.now_ns() >= t0);
+/// ```
 #[derive(Debug, Default, Clone, Copy)]
 pub struct Monotonic;
 

@@ -5,6 +5,7 @@
 //! DAC code), tick statistics ([`Histogram`]) and the lock-free record ring ([`record`]).
 //! [`RtLoop`] puts them together; the bus I/O lives outside (the Python layer), called once
 //! per tick between [`RtLoop::tick`] calls.
+#![deny(missing_docs)]
 
 pub mod clock;
 pub mod pipeline;
@@ -22,6 +23,7 @@ pub use scheduler::{Scheduler, Tick};
 pub use stats::Histogram;
 
 /// Where the loop is.
+/// See [`RtLoop`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
     /// Following the reference.
@@ -33,17 +35,66 @@ pub enum Phase {
 }
 
 /// What to send this tick.
+/// See [`RtLoop`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TickOut {
+    /// The tick's number since start (continuous with skipped ticks): the setpoint frame's
+    /// sequence number is its low byte.
     pub index: u64,
+    /// DAC code to send (−32767…32767).
     pub code: i16,
+    /// The actuator voltage that code commands [V].
     pub u_v: f64,
+    /// Where the loop is after this tick.
     pub phase: Phase,
+    /// Deadlines skipped just before this tick.
     pub skipped: u64,
+    /// How late the loop woke for this tick's deadline [ns].
     pub lateness_ns: u64,
 }
 
 /// The daemon's real-time loop: scheduler, reference, pipeline, statistics and record.
+/// The caller sends each tick's frame between two [`RtLoop::tick`] calls and passes back the
+/// latest reading; every deadline, served or skipped, becomes one record row.
+///
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+/// use piezolin_rt::{Clock, Mode, Phase, Pipeline, Reference, RtLoop, Safety, Sink};
+///
+/// /// A clock that reads 1 µs later each time and wakes exactly on time.
+/// struct Fake(u64);
+/// impl Clock for Fake {
+///     fn now_ns(&mut self) -> u64 {
+///         self.0 += 1_000;
+///         self.0
+///     }
+///     fn sleep_until_ns(&mut self, t_ns: u64) {
+///         self.0 = self.0.max(t_ns);
+///     }
+/// }
+///
+/// // Voltage mode at 1 kHz: a constant 8 V, then a stop ramp at 400 V/s (0.4 V per tick).
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+/// let pipeline = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3)?;
+/// let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
+/// let mut rt = RtLoop::new(Fake(0), 1_000_000, 0, reference, pipeline, 400.0, 1024, Sink::Memory, 0);
+/// for k in 0..5 {
+///     let out = rt.tick(f64::NAN, -1).unwrap(); // no reading yet
+///     assert_eq!((out.index, out.u_v, out.phase), (k, 8.0, Phase::Running));
+///     // ... send `out.code` with sequence `out.index as u8` here ...
+/// }
+/// rt.begin_ramp();
+/// let mut ramp = 0;
+/// while rt.tick(f64::NAN, -1).is_some() {
+///     ramp += 1;
+/// }
+/// assert_eq!(ramp, 20); // 8 V down to 0 V at 0.4 V per tick
+/// let rows = rt.finish(true).rows;
+/// assert_eq!(rows.len(), 25);
+/// assert_eq!(rows.last().unwrap().u_v, 0.0);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 pub struct RtLoop<C: Clock = Monotonic> {
     clock: C,
     sched: Scheduler,
@@ -55,6 +106,7 @@ pub struct RtLoop<C: Clock = Monotonic> {
     recorder: record::Recorder,
     writer: Option<record::Writer>,
     pending: Option<Row>,
+    /// Lateness of every served tick.
     pub lateness: Histogram,
     ticks: u64,
     last_y_um: f64,
@@ -99,14 +151,17 @@ impl<C: Clock> RtLoop<C> {
         }
     }
 
+    /// Where the loop is.
     pub fn phase(&self) -> Phase {
         self.phase
     }
 
+    /// The pipeline, with its counters and (in compensated mode) the compensator's state.
     pub fn pipeline(&self) -> &Pipeline {
         &self.pipeline
     }
 
+    /// The scheduler, with its count of missed deadlines.
     pub fn scheduler(&self) -> &Scheduler {
         &self.sched
     }
@@ -121,6 +176,7 @@ impl<C: Clock> RtLoop<C> {
         self.ended
     }
 
+    /// Rows lost because the record ring was full (0 unless the writer thread fell behind).
     pub fn ring_overflow(&self) -> u64 {
         self.recorder.overflow()
     }

@@ -5,6 +5,18 @@
 use piezolin_core::{Compensator, Dac, ParameterError};
 
 /// Row flags.
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+/// use piezolin_rt::{flags, Mode, Pipeline, Safety};
+///
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+/// let mut p = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3)?;
+/// assert_eq!(p.step(120.0).flags, flags::CLIPPED);
+/// assert_eq!(p.step(f64::NAN).flags, flags::FAULT);
+/// assert_eq!(p.ramp_step(1.0).flags, flags::RAMP);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 pub mod flags {
     /// The voltage was clipped to a limit.
     pub const CLIPPED: u8 = 1;
@@ -19,34 +31,98 @@ pub mod flags {
 }
 
 /// How the reference becomes a voltage.
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+/// use piezolin_rt::{Mode, Pipeline, Safety};
+///
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+/// let mut open = Pipeline::new(Mode::Uncompensated { dp: 1.6 }, safety, Dac::default(), 1e-3)?;
+/// assert_eq!(open.step(16.0).u_v, 10.0); // 16 µm / 1.6 µm/V
+/// assert!(Pipeline::new(Mode::Uncompensated { dp: 0.0 }, safety, Dac::default(), 1e-3).is_err());
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone)]
 pub enum Mode {
     /// The inverse multiplicative compensator (the reference is a displacement [µm]).
     Compensated(Compensator),
     /// `U = yr / dp` (the reference is a displacement [µm]).
-    Uncompensated { dp: f64 },
+    Uncompensated {
+        /// Piezo coefficient [µm/V], finite and `> 0`.
+        dp: f64,
+    },
     /// The reference is the voltage [V] itself (identification runs).
     Voltage,
 }
 
 /// Actuator protection applied to every voltage.
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+/// use piezolin_rt::{flags, Mode, Pipeline, Safety};
+///
+/// // 1000 V/s at 1 kHz: at most 1 V per tick.
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: 1000.0 };
+/// let mut p = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3)?;
+/// let out = p.step(50.0);
+/// assert_eq!((out.u_v, out.flags), (1.0, flags::SLEWED));
+/// // Limits beyond the DAC's ±100 V span are refused.
+/// let wide = Safety { u_min_v: -120.0, ..safety };
+/// assert!(Pipeline::new(Mode::Voltage, wide, Dac::default(), 1e-3).is_err());
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Safety {
-    /// Voltage limits [V].
+    /// Lower voltage limit [V], finite and `< 0`, within the DAC span.
     pub u_min_v: f64,
+    /// Upper voltage limit [V], finite and `> 0`, within the DAC span.
     pub u_max_v: f64,
     /// Largest voltage rate [V/s] (`inf`: none).
     pub slew_v_per_s: f64,
 }
 
 /// One tick's result.
+/// # Example
+/// ```
+/// use piezolin_core::Dac;
+/// use piezolin_rt::{Mode, Output, Pipeline, Safety};
+///
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+/// let mut p = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3)?;
+/// assert_eq!(p.step(80.0), Output { u_v: 80.0, code: 26214, flags: 0 });
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Output {
+    /// Voltage to apply [V], within the limits.
     pub u_v: f64,
+    /// Its DAC code.
     pub code: i16,
+    /// What safety did on the way ([`flags`] bits).
     pub flags: u8,
 }
 
+/// One reference sample in, one DAC code out: the mode's conversion, then safety (finite
+/// check, clamp to the limits, slew limit), then the DAC. In compensated mode the
+/// compensator's model advances with the voltage actually sent.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams, Compensator, Dac};
+/// use piezolin_rt::{Mode, Pipeline, Safety};
+///
+/// let model = BoucWen::new(BoucWenParams::PAPER)?;
+/// let comp = Compensator::new(model.clone(), -80.0, 80.0, false)?;
+/// let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+/// let mut p = Pipeline::new(Mode::Compensated(comp), safety, Dac::default(), 1e-3)?;
+/// let mut actuator = model;
+/// for k in 0..100 {
+///     let yr = 0.5 * f64::from(k); // µm
+///     let out = p.step(yr);
+///     assert_eq!(out.code, Dac::default().code(out.u_v));
+///     assert!((actuator.step(out.u_v) - yr).abs() < 1e-9);
+/// }
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone)]
 pub struct Pipeline {
     mode: Mode,
@@ -54,9 +130,11 @@ pub struct Pipeline {
     max_step_v: f64,
     dac: Dac,
     u_v: f64,
-    /// Counts of clipped, slewed and faulty ticks.
+    /// Ticks whose voltage was clipped to a limit.
     pub clipped: u64,
+    /// Ticks whose voltage step the slew-rate limit cut.
     pub slewed: u64,
+    /// Ticks whose reference sample was not finite (the last voltage was held).
     pub faults: u64,
 }
 
@@ -107,6 +185,7 @@ impl Pipeline {
         self.u_v
     }
 
+    /// The DAC scaling.
     pub fn dac(&self) -> Dac {
         self.dac
     }

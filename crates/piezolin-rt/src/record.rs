@@ -16,8 +16,20 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 /// One tick.
+/// # Example
+/// ```
+/// use piezolin_rt::{flags, Row};
+///
+/// let row = Row { index: 1, code: -2, flags: flags::CLIPPED, y_tick: -1, ..Row::default() };
+/// let b = row.to_le_bytes();
+/// assert_eq!(b[0..8], [1, 0, 0, 0, 0, 0, 0, 0]); // index
+/// assert_eq!(b[48..56], [0xFF; 8]); // y_tick = −1
+/// assert_eq!(b[56..59], [0xFE, 0xFF, 1]); // code = −2, flags
+/// assert_eq!(Row::from_le_bytes(&b), row);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Row {
+    /// Tick number since start (continuous, skipped ticks included).
     pub index: u64,
     /// Deadline [ns, `CLOCK_MONOTONIC`].
     pub deadline_ns: u64,
@@ -28,6 +40,7 @@ pub struct Row {
     pub yr: f64,
     /// Voltage sent [V].
     pub u_v: f64,
+    /// DAC code sent (for a skipped tick: the code the actuator held).
     pub code: i16,
     /// The latest measured displacement [µm] when the tick closed (NaN if none yet).
     pub y_um: f64,
@@ -77,6 +90,16 @@ impl Row {
 }
 
 /// Where the writer puts the rows.
+/// # Example
+/// ```
+/// use piezolin_rt::record::{channel, Row, Sink};
+///
+/// let (mut recorder, writer) = channel(16, Sink::Discard);
+/// recorder.push(Row::default());
+/// recorder.push(Row::default());
+/// let done = writer.finish();
+/// assert_eq!((done.count, done.rows.len()), (2, 0)); // counted, not kept
+/// ```
 pub enum Sink {
     /// Kept in memory, returned by [`Writer::finish`].
     Memory,
@@ -106,12 +129,26 @@ impl Sink {
 }
 
 /// The real-time end: pushing never blocks or allocates; a full ring counts an overflow.
+/// # Example
+/// ```
+/// use piezolin_rt::record::{channel, Row, Sink};
+///
+/// let (mut recorder, writer) = channel(256, Sink::Memory);
+/// for i in 0..200 {
+///     recorder.push(Row { index: i, ..Row::default() }); // never blocks
+/// }
+/// assert_eq!(recorder.overflow(), 0); // 200 rows fit the 256-row ring
+/// let done = writer.finish(); // drains the ring, joins the writer thread
+/// assert_eq!((done.count, done.lost, done.error), (200, 0, None));
+/// assert!(done.rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
+/// ```
 pub struct Recorder {
     producer: rtrb::Producer<Row>,
     overflow: u64,
 }
 
 impl Recorder {
+    /// Queues `row` for the writer; a full ring drops it and counts an overflow.
     #[inline]
     pub fn push(&mut self, row: Row) {
         if self.producer.push(row).is_err() {
@@ -126,6 +163,7 @@ impl Recorder {
 }
 
 /// What the writer did, when it is finished.
+/// See [`Recorder`] for an example.
 #[derive(Debug, Default)]
 pub struct Finished {
     /// The rows ([`Sink::Memory`] only; empty otherwise).
@@ -145,6 +183,7 @@ struct Shared {
 }
 
 /// The writer end: a thread draining the ring into the sink.
+/// See [`Recorder`] for an example.
 pub struct Writer {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<Finished>>,
@@ -167,6 +206,7 @@ impl Writer {
         self.shared.lost.load(Ordering::Acquire)
     }
 
+    /// Whether no row has been stored yet.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

@@ -6,6 +6,19 @@ use std::sync::Arc;
 use core::f64::consts::TAU;
 
 /// A mailbox from the live-control thread to the real-time loop: lock-free, one writer.
+/// # Example
+/// ```
+/// use std::sync::Arc;
+/// use piezolin_rt::{LiveInput, LiveState, Reference};
+///
+/// let input = Arc::new(LiveInput::default());
+/// let mut r = Reference::Live(LiveState::new(input.clone(), 0.0));
+/// input.command(10.0, 1.0, 1_000); // to 10 over 1 s, from the next tick
+/// assert_eq!(input.last_ns(), 1_000);
+/// assert_eq!(r.sample(0, 0.0, 1_000), Some(0.0));
+/// assert!((r.sample(1, 0.0, 500_001_000).unwrap() - 5.0).abs() < 1e-9); // half-way
+/// assert_eq!(r.sample(2, 0.0, 2_000_000_000), Some(10.0));
+/// ```
 #[derive(Debug, Default)]
 pub struct LiveInput {
     target_bits: AtomicU64,
@@ -29,31 +42,81 @@ impl LiveInput {
         self.last_ns.store(now_ns, Ordering::Release);
     }
 
+    /// When the last command or touch arrived [ns, `CLOCK_MONOTONIC`] (0: never).
     pub fn last_ns(&self) -> u64 {
         self.last_ns.load(Ordering::Acquire)
     }
 }
 
 /// A reference signal (displacement [µm] or, in voltage mode, voltage [V]).
+/// # Example
+/// ```
+/// use piezolin_rt::Reference;
+///
+/// let mut tri = Reference::Triangle { amp: 2.0, freq_hz: 1.0, offset: 0.0 };
+/// assert!((tri.sample(0, 0.25, 0).unwrap() - 2.0).abs() < 1e-12); // the peak, a quarter period in
+/// let mut file = Reference::Samples { values: vec![1.0, 2.0], repeat: false };
+/// assert_eq!(file.sample(1, 0.0, 0), Some(2.0));
+/// assert_eq!(file.sample(2, 0.0, 0), None); // ended: the loop ramps to 0 V
+/// ```
 #[derive(Debug, Clone)]
 pub enum Reference {
     /// `offset + amp·sin(2π·f·t + phase)`.
-    Sine { amp: f64, freq_hz: f64, offset: f64, phase_rad: f64 },
+    Sine {
+        /// Amplitude [µm, or V].
+        amp: f64,
+        /// Frequency [Hz] (0: the constant `offset + amp·sin(phase)`).
+        freq_hz: f64,
+        /// Centre value [µm, or V].
+        offset: f64,
+        /// Phase at `t = 0` [rad].
+        phase_rad: f64,
+    },
     /// Symmetric triangle starting at `offset` rising, peaks `offset ± amp`.
-    Triangle { amp: f64, freq_hz: f64, offset: f64 },
+    Triangle {
+        /// Amplitude [µm, or V].
+        amp: f64,
+        /// Frequency [Hz].
+        freq_hz: f64,
+        /// Centre value [µm, or V].
+        offset: f64,
+    },
     /// Sum of sines `(amp, freq_hz, phase_rad)` plus `offset`.
-    Multisine { tones: Vec<(f64, f64, f64)>, offset: f64 },
+    Multisine {
+        /// The tones: amplitude [µm, or V], frequency [Hz], phase at `t = 0` [rad].
+        tones: Vec<(f64, f64, f64)>,
+        /// Centre value [µm, or V].
+        offset: f64,
+    },
     /// Linear chirp from `f0_hz` to `f1_hz` over `duration_s`, then it ends.
-    Chirp { amp: f64, f0_hz: f64, f1_hz: f64, duration_s: f64, offset: f64 },
+    Chirp {
+        /// Amplitude [µm, or V].
+        amp: f64,
+        /// Start frequency [Hz].
+        f0_hz: f64,
+        /// End frequency [Hz].
+        f1_hz: f64,
+        /// Length [s]; the reference ends after it.
+        duration_s: f64,
+        /// Centre value [µm, or V].
+        offset: f64,
+    },
     /// One sample per tick; after the last it ends, or starts over with `repeat`.
-    Samples { values: Vec<f64>, repeat: bool },
+    Samples {
+        /// The samples [µm, or V], one per tick; a non-finite one holds the last voltage.
+        values: Vec<f64>,
+        /// Start over after the last sample instead of ending.
+        repeat: bool,
+    },
     /// Commands from the live-control socket, ramped linearly.
     Live(LiveState),
 }
 
 /// The real-time side of a live reference.
+/// See [`LiveInput`] for an example.
 #[derive(Debug, Clone)]
 pub struct LiveState {
+    /// The mailbox the live-control thread writes to.
     pub input: Arc<LiveInput>,
     seen: u64,
     from: f64,
@@ -63,6 +126,7 @@ pub struct LiveState {
 }
 
 impl LiveState {
+    /// Reads `input`, holding `initial` [µm, or V] until the first command.
     pub fn new(input: Arc<LiveInput>, initial: f64) -> Self {
         Self { input, seen: 0, from: initial, to: initial, start_ns: 0, ramp_ns: 0 }
     }

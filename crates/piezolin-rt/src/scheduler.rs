@@ -4,6 +4,7 @@
 use crate::clock::Clock;
 
 /// One served tick.
+/// See [`Scheduler`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tick {
     /// Tick number since start; continuous with the skipped ones (`index = deadline / period`).
@@ -29,6 +30,32 @@ impl Tick {
 /// (a preemption, a stall), the deadlines it slept through are *skipped*: the loop serves the
 /// latest deadline that has passed, reports how many it skipped, and the next deadline stays
 /// on the original grid. It never bursts stale ticks to catch up.
+/// # Example
+/// ```
+/// use piezolin_rt::{Clock, Scheduler};
+///
+/// /// A clock that reads 1 µs later each time and wakes exactly on time.
+/// struct Fake(u64);
+/// impl Clock for Fake {
+///     fn now_ns(&mut self) -> u64 {
+///         self.0 += 1_000;
+///         self.0
+///     }
+///     fn sleep_until_ns(&mut self, t_ns: u64) {
+///         self.0 = self.0.max(t_ns);
+///     }
+/// }
+///
+/// let mut clock = Fake(0);
+/// let mut s = Scheduler::new(1_000_000, 0, 1_000_000); // 1 kHz, tick 0 at 1 ms
+/// assert_eq!(s.wait(&mut clock).index, 0);
+/// clock.0 += 4_500_000; // preempted for 4.5 ms: now 5.5 ms
+/// let t = s.wait(&mut clock);
+/// assert_eq!((t.index, t.skipped), (4, 3)); // ticks 1..=3 skipped, not served late
+/// assert_eq!(t.deadline_ns, 5_000_000); // still on the grid
+/// assert!(t.lateness_ns() < 1_000_000);
+/// assert_eq!(s.missed(), 3);
+/// ```
 #[derive(Debug, Clone)]
 pub struct Scheduler {
     period_ns: u64,
@@ -55,6 +82,7 @@ impl Scheduler {
         }
     }
 
+    /// The period [ns].
     pub fn period_ns(&self) -> u64 {
         self.period_ns
     }

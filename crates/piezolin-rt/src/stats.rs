@@ -1,6 +1,18 @@
 //! Tick statistics: counts and a lateness histogram (1 µs bins up to 20 ms, then overflow).
 
 /// Lateness histogram with percentiles. Allocates once, at construction.
+/// # Example
+/// ```
+/// use piezolin_rt::Histogram;
+///
+/// let mut h = Histogram::new();
+/// for us in 0..100 {
+///     h.record(us * 1_000 + 500); // 0.5 µs … 99.5 µs
+/// }
+/// assert_eq!(h.count(), 100);
+/// assert_eq!(h.quantile_ns(0.5), 50_000); // to the bin's upper edge (1 µs bins)
+/// assert_eq!(h.max_ns(), 99_500);
+/// ```
 #[derive(Debug, Clone)]
 pub struct Histogram {
     bins: Vec<u64>,
@@ -21,6 +33,7 @@ impl Default for Histogram {
 }
 
 impl Histogram {
+    /// An empty histogram (its bins allocated now, once).
     pub fn new() -> Self {
         Self {
             bins: vec![0; BINS + 1],
@@ -40,14 +53,17 @@ impl Histogram {
         self.sum_ns += u128::from(ns);
     }
 
+    /// Latenesses recorded.
     pub fn count(&self) -> u64 {
         self.count
     }
 
+    /// The largest lateness recorded [ns] (0 when empty).
     pub fn max_ns(&self) -> u64 {
         self.max_ns
     }
 
+    /// The mean lateness [ns] (0 when empty).
     pub fn mean_ns(&self) -> f64 {
         if self.count == 0 {
             0.0

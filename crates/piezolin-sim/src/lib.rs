@@ -7,6 +7,22 @@
 //! identification, metrics and DAC scaling.
 //!
 //! Units throughout: voltage in V, displacement in µm, time in s.
+//!
+//! # Example
+//!
+//! ```
+//! use piezolin_sim::{Plant, PlantParams};
+//!
+//! // The default plant (hysteresis, creep, 1 ms lag, 10 nm noise), 1 s of 40 V at 1 kHz.
+//! let mut plant = Plant::new(PlantParams::default())?;
+//! let mut y = vec![0.0; 1000];
+//! plant.run_into(&[40.0; 1000], 1000.0, &mut y);
+//! assert!((plant.voltage_v() - 40.0).abs() < 0.01); // the DAC's quantization
+//! assert!(y[999] > 30.0 && y[999] < 1.6 * 40.0); // below dp·U by the hysteresis state
+//! assert!((plant.time_s() - 1.0).abs() < 1e-9);
+//! # Ok::<(), piezolin_core::ParameterError>(())
+//! ```
+#![deny(missing_docs)]
 
 pub mod plant;
 

@@ -17,6 +17,30 @@ use piezolin_core::rng::Rng;
 use piezolin_core::{BoucWen, BoucWenParams, Dac, ParameterError};
 
 /// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWenParams, Dac};
+/// use piezolin_sim::{CreepMode, Plant, PlantParams};
+///
+/// // A linear cantilever (A = 0) with one 5 % creep mode of 1 s, fed 50 V from t = 0.
+/// let p = PlantParams {
+///     model: BoucWenParams { a: 0.0, ..BoucWenParams::PAPER },
+///     creep: vec![CreepMode { gain: 0.05, tau_s: 1.0 }],
+///     ..PlantParams::ideal()
+/// };
+/// let mut plant = Plant::new(p)?;
+/// plant.enable(true);
+/// plant.set_code(Dac::default().code(50.0));
+/// let at_once = plant.advance(0.001);
+/// let mut later = at_once;
+/// for _ in 0..299 {
+///     later = plant.advance(0.001); // 0.3 s in all, under the 0.5 s watchdog
+/// }
+/// let dp_u = 1.6 * Dac::default().volts(Dac::default().code(50.0));
+/// assert!((later - dp_u * (1.0 + 0.05 * (1.0 - (-0.3f64).exp()))).abs() < 1e-9);
+/// assert!(later > at_once);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CreepMode {
     /// Fraction of `dp·U` the mode adds at steady state (dimensionless, `≥ 0`).
@@ -26,6 +50,15 @@ pub struct CreepMode {
 }
 
 /// A second-order bending mode `ω²/(s² + 2ζω·s + ω²)` in series with the lag.
+/// # Example
+/// ```
+/// use piezolin_sim::{BendingMode, Plant, PlantParams};
+///
+/// let ok = PlantParams { bending: Some(BendingMode { freq_hz: 2000.0, damping: 0.05 }), ..PlantParams::default() };
+/// assert!(Plant::new(ok).is_ok());
+/// let over = PlantParams { bending: Some(BendingMode { freq_hz: 2000.0, damping: 1.5 }), ..PlantParams::default() };
+/// assert!(Plant::new(over).unwrap_err().to_string().starts_with("bending.damping"));
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BendingMode {
     /// Natural frequency [Hz], `> 0`.
@@ -36,6 +69,18 @@ pub struct BendingMode {
 
 /// Everything that defines a plant. [`PlantParams::default`] is the default plant of
 /// DESIGN.md §5; each default says where it comes from.
+/// # Example
+/// ```
+/// use piezolin_core::BoucWenParams;
+/// use piezolin_sim::PlantParams;
+///
+/// let p = PlantParams::default();
+/// assert_eq!(p.model, BoucWenParams::PAPER);
+/// assert_eq!((p.lag_tau_s, p.noise_um, p.amp_limit_v), (1e-3, 0.010, 100.0));
+/// assert!(p.validate().is_ok());
+/// let bad = PlantParams { lag_tau_s: -1.0, ..p };
+/// assert!(bad.validate().unwrap_err().to_string().starts_with("lag_tau_s"));
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantParams {
     /// DAC scaling (default ±10 V full scale, amplifier gain 10 V/V: DESIGN.md §4).
@@ -72,7 +117,7 @@ pub struct PlantParams {
     pub offset_um: f64,
     /// Sensor resolution [µm] (default 1 nm, the protocol's unit; 0 = continuous).
     pub resolution_um: f64,
-    /// Noise seed.
+    /// Noise seed (default 1): the same seed gives the same readings.
     pub seed: u64,
 }
 
@@ -169,6 +214,14 @@ impl PlantParams {
 }
 
 /// What the amplifier reports about itself (the monitor frame's status bits).
+/// # Example
+/// ```
+/// use piezolin_sim::Status;
+///
+/// let s = Status { enabled: true, overvoltage: true, ..Status::default() };
+/// assert_eq!(s.bits(), 0b0101);
+/// assert_eq!(Status::default().bits(), 0);
+/// ```
 #[allow(clippy::struct_excessive_bools)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Status {
@@ -206,6 +259,28 @@ struct Coeffs {
 }
 
 /// The plant with its state.
+/// # Example
+/// ```
+/// use piezolin_core::{BoucWen, BoucWenParams, Dac};
+/// use piezolin_sim::{Plant, PlantParams};
+///
+/// // The ideal plant is the true model fed the DAC-quantized voltage.
+/// let mut plant = Plant::new(PlantParams::ideal())?;
+/// let u: Vec<f64> = (0..1000).map(|k| 80.0 * (core::f64::consts::TAU * f64::from(k) / 1000.0).sin()).collect();
+/// let mut y = vec![0.0; u.len()];
+/// plant.run_into(&u, 1000.0, &mut y);
+/// let (dac, mut m) = (Dac::default(), BoucWen::new(BoucWenParams::PAPER)?);
+/// for (&uk, &yk) in u.iter().zip(&y) {
+///     assert!((yk - m.step(dac.volts(dac.code(uk)))).abs() < 1e-9);
+/// }
+/// // Not started, the amplifier holds 0 V whatever it is sent.
+/// let mut idle = Plant::new(PlantParams::default())?;
+/// idle.set_code(dac.code(40.0));
+/// idle.advance(0.01);
+/// assert_eq!(idle.voltage_v(), 0.0);
+/// assert!(!idle.status().enabled);
+/// # Ok::<(), piezolin_core::ParameterError>(())
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
     p: PlantParams,
@@ -250,6 +325,7 @@ impl Plant {
         })
     }
 
+    /// The parameters the plant was built with.
     pub fn params(&self) -> &PlantParams {
         &self.p
     }
@@ -283,6 +359,8 @@ impl Plant {
         self.time_s
     }
 
+    /// The amplifier's status now: enabled, at a rail, over the actuator's safe voltage
+    /// (by more than one DAC code step), watchdog ramp.
     pub fn status(&self) -> Status {
         Status {
             enabled: self.enabled,
