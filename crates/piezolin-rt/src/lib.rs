@@ -115,8 +115,14 @@ pub struct RtLoop<C: Clock = Monotonic> {
 }
 
 impl<C: Clock> RtLoop<C> {
-    /// A loop whose tick 0 falls `start_delay_ns` from now. `ramp_v_per_s` is the safe-stop
-    /// ramp rate; `ring` the record ring's capacity in rows, `sink` where the rows go.
+    /// A loop whose tick 0 falls `start_delay_ns` from now. `period_ns` is the tick period
+    /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
+    /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
+    /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
+    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go.
+    ///
+    /// # Panics
+    /// If `period_ns` is 0.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         mut clock: C,
