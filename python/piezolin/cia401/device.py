@@ -1,0 +1,388 @@
+"""The simulated CiA 401 analog I/O module: the simulated plant's amplifier input on analog
+output 1 (0x6411:1), its displacement sensor on analog input 1 (0x6401:1 / 0x6402:1).
+
+Transport-free like ``piezolin.sim.PlantNode``: ``handle(msg, now)`` and ``poll(now)`` return
+the frames to send (``now`` in monotonic seconds, any clock the caller chooses). What it does,
+by CiA 301/401:
+
+- NMT state machine: boot-up ``[0x00]`` on 0x700 + N at start and after a reset (pending for
+  the next ``poll``), then PRE-OPERATIONAL; start, stop, pre-operational, reset node (every
+  value back to the EDS default) and reset communication (0x1000–0x1FFF back).
+- SDO server on 0x600/0x580 + N (``sdo.SdoServer``), except in STOPPED.
+- Heartbeat producer (0x1017, also sent at once on a state change, as CANopenNode does) and
+  consumer (0x1016). On a consumer expiry: EMCY 0x8130 (manufacturer byte 0 = the silent
+  node), error register bit 4, 0x1029:1 (0 → pre-operational, 1 → no change, 2 → stopped),
+  and each analog output whose 0x6443 is 1 goes to its 0x6444 value until a new output value
+  arrives: the module drives 0 V by itself when the daemon dies.
+- SYNC consumer (0x1005): a SYNC whose length does not match 0x1019 (one counter byte when it
+  is 2..240, none when 0) raises EMCY 0x8240 (byte 0 = the length) and is ignored. At a SYNC
+  in OPERATIONAL: inputs sampled (``sample_after_output`` False, the default), then the
+  synchronous RPDO received since the previous SYNC applied, then synchronous TPDOs sent
+  (type 1..240 every n-th SYNC, type 0 when the value changed). With ``sample_after_output``
+  the inputs are sampled ``settle_s`` after the new output instead.
+- RPDOs (OPERATIONAL only): a payload shorter than the mapping raises EMCY 0x8210, longer
+  0x8220 (byte 0 = the length), and the frame is ignored; synchronous ones (type 0..240) are
+  double-buffered to the next SYNC, event-driven ones applied at once.
+- Event-driven TPDOs (254/255) only while 0x6423 is TRUE (CiA 401: analog inputs do not
+  interrupt until enabled): sent when the value changes, no more often than the inhibit time
+  (sub 3, 100 µs), and at the event timer (sub 5, ms) if set.
+- PDO configuration rules: see ``pdo.check_write``.
+
+The module drives its analog output continuously, so the plant's own setpoint watchdog never
+fires behind it: the fail-safe is the module's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import can
+
+from piezolin.cia401 import analog, emcy, nmt, od, pdo, sdo, sync
+
+_INT16 = (-32768, 32767)
+_INT32 = (-(2**31), 2**31 - 1)
+
+
+def _clamp(v: int, lim: tuple[int, int]) -> int:
+    return max(lim[0], min(lim[1], v))
+
+
+class Cia401Device:
+    """The module at node ``node_id`` around ``plant`` (a ``piezolin.sim.Plant`` or a
+    ``piezolin._native.Plant``).
+
+    ``output``: count ↔ volts of the analog outputs (the module's DAC). ``amp_input_full_scale_v``:
+    the amplifier input voltage that the plant's DAC code 32767 stands for (the plant's
+    ``dac_full_scale_v``; read from a ``sim.Plant``'s parameters when not given).
+    ``input_um_per_count``: the sensor channel's scale at 16 bits (0x6401); 0x6402 carries the
+    same range with 16 more bits. ``sample_after_output``/``settle_s``: see the module doc."""
+
+    def __init__(
+        self,
+        plant: Any,
+        node_id: int = 0x20,
+        now: float = 0.0,
+        eds: str | Path | None = None,
+        output: analog.Scaling | None = None,
+        amp_input_full_scale_v: float | None = None,
+        input_um_per_count: float = 0.0025,
+        sample_after_output: bool = False,
+        settle_s: float = 50e-6,
+    ) -> None:
+        if not 1 <= node_id <= 0x7F:
+            raise ValueError(f"node id must be 1..127, got {node_id}")
+        if not input_um_per_count > 0:
+            raise ValueError(f"input_um_per_count must be > 0, got {input_um_per_count}")
+        if not settle_s >= 0:
+            raise ValueError(f"settle_s must be >= 0, got {settle_s}")
+        self.native = plant.native if hasattr(plant, "native") else plant
+        if amp_input_full_scale_v is None:
+            params = getattr(plant, "params", {})
+            amp_input_full_scale_v = float(params.get("dac_full_scale_v", 10.0))
+        if not amp_input_full_scale_v > 0:
+            raise ValueError(f"amp_input_full_scale_v must be > 0, got {amp_input_full_scale_v}")
+        self.node_id = node_id
+        self.od = od.load(eds, node_id)
+        for index, sub in ((od.AO16, 1), (od.AI16, 1), (od.AO_ERROR_MODE, 1), (od.AO_ERROR_VALUE, 1)):
+            od.variable(self.od, index, sub)  # OdError naming what the EDS lacks
+        self.values = od.Values(self.od)
+        self._present = {(v.index, v.subindex) for v in od.entries(self.od)}
+        self.output = output or analog.Scaling()
+        self.amp_input_full_scale_v = amp_input_full_scale_v
+        self.input_um_per_count = input_um_per_count
+        self.sample_after_output = sample_after_output
+        self.settle_s = settle_s
+        self.sdo = sdo.SdoServer(self)
+        self.consumer = nmt.HeartbeatConsumer()
+        self.pdos = sorted({p for i in self.od.indices if (p := pdo.find(i)) is not None}, key=lambda p: p.comm)
+        #: Every SDO download applied, as ``(index, sub)``, in order.
+        self.downloads: list[tuple[int, int]] = []
+        #: EMCY codes sent, in order.
+        self.emcies: list[int] = []
+        self.syncs = 0
+        self.native.enable(True)
+        self._t = now
+        self._now = now
+        self._boot(now)
+
+    # -- NMT -------------------------------------------------------------------------------
+
+    def _boot(self, now: float) -> None:
+        self.state = nmt.PRE_OPERATIONAL
+        self._pending = [self._frame(nmt.HEARTBEAT_COB_ID + self.node_id, nmt.heartbeat(nmt.BOOT_UP))]
+        self._next_heartbeat = now + self._heartbeat_period_s()
+        self.consumer.configure(self._consumer_entries())
+        self._rpdo_buffer: dict[int, list[tuple[pdo.Entry, od.Value]]] = {}
+        self._tpdo_last: dict[int, tuple[bytes, float]] = {}
+        self._fail_safe = False
+        self.syncs = 0
+
+    def _set_state(self, state: int, out: list[can.Message]) -> None:
+        if state == self.state:
+            return
+        self.state = state
+        if state == nmt.OPERATIONAL:
+            self.syncs = 0
+            self._rpdo_buffer = {}
+        if self._heartbeat_period_s() != float("inf"):
+            out.append(self._heartbeat())
+            self._next_heartbeat = self._now + self._heartbeat_period_s()
+
+    def _nmt(self, data: bytes, out: list[can.Message]) -> None:
+        if len(data) != 2 or data[1] not in (0, self.node_id):
+            return
+        cmd = data[0]
+        if cmd == nmt.START:
+            self._set_state(nmt.OPERATIONAL, out)
+        elif cmd == nmt.STOP:
+            self._set_state(nmt.STOPPED, out)
+        elif cmd == nmt.ENTER_PRE_OPERATIONAL:
+            self._set_state(nmt.PRE_OPERATIONAL, out)
+        elif cmd in (nmt.RESET_NODE, nmt.RESET_COMMUNICATION):
+            self.values.reset(0x1000, 0x2000) if cmd == nmt.RESET_COMMUNICATION else self.values.reset(0, 0x10000)
+            self._boot(self._now)
+
+    def _heartbeat_period_s(self) -> float:
+        ms = self.values.number(od.PRODUCER_HEARTBEAT)
+        return ms / 1000.0 if ms else float("inf")
+
+    def _heartbeat(self) -> can.Message:
+        return self._frame(nmt.HEARTBEAT_COB_ID + self.node_id, nmt.heartbeat(self.state))
+
+    def _consumer_entries(self) -> list[int]:
+        n = self.values.number(od.CONSUMER_HEARTBEAT, 0)
+        return [self.values.number(od.CONSUMER_HEARTBEAT, s) for s in range(1, n + 1)]
+
+    @property
+    def heartbeat_s(self) -> float:
+        """How often ``poll`` needs calling when no frames arrive [s]."""
+        times = [self._heartbeat_period_s()] + [(e & 0xFFFF) / 4000.0 for e in self._consumer_entries() if e & 0xFFFF]
+        return min(min(times), 0.1)
+
+    # -- frames ------------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Frames to send in answer to ``msg`` received at ``now``."""
+        self._advance(now)
+        out: list[can.Message] = []
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return out
+        cob, data = msg.arbitration_id, bytes(msg.data)
+        if cob == nmt.COB_ID:
+            self._nmt(data, out)
+        elif cob == self.values.number(od.COB_ID_SYNC) & 0x7FF:
+            self._sync(data, out)
+        elif cob == sdo.REQUEST_COB_ID + self.node_id:
+            if self.state != nmt.STOPPED:
+                response = self.sdo.handle(data)
+                if response:
+                    out.append(self._frame(sdo.RESPONSE_COB_ID + self.node_id, response))
+        elif nmt.HEARTBEAT_COB_ID < cob <= nmt.HEARTBEAT_COB_ID + 0x7F and len(data) == 1:
+            if self.consumer.heard(cob - nmt.HEARTBEAT_COB_ID, now):
+                self._set_register(self._register() & ~emcy.REGISTER_COMMUNICATION)
+                self._emcy(emcy.NO_ERROR, b"", out)
+        elif self.state == nmt.OPERATIONAL:
+            self._rpdo(cob, data, out)
+        self._drive()
+        return out
+
+    def poll(self, now: float) -> list[can.Message]:
+        """Frames due at ``now``: boot-up, heartbeats, consumer expiry, event-driven TPDOs."""
+        self._advance(now)
+        out, self._pending = self._pending, []
+        if now >= self._next_heartbeat:
+            out.append(self._heartbeat())
+            self._next_heartbeat = max(self._next_heartbeat + self._heartbeat_period_s(), now)
+        for node in self.consumer.expired(now):
+            self._communication_error(node, out)
+        if self.state == nmt.OPERATIONAL and self.values.number(od.AI_INTERRUPT_ENABLE):
+            self._event_tpdos(now, out)
+        self._drive()
+        return out
+
+    def _frame(self, cob: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=cob, data=data, is_extended_id=False, timestamp=self._now)
+
+    # -- EMCY and errors --------------------------------------------------------------------
+
+    def _register(self) -> int:
+        return self.values.number(od.ERROR_REGISTER)
+
+    def _set_register(self, value: int) -> None:
+        generic = emcy.REGISTER_GENERIC if value & ~emcy.REGISTER_GENERIC else 0
+        self.values[(od.ERROR_REGISTER, 0)] = (value & ~emcy.REGISTER_GENERIC) | generic
+
+    def _emcy(self, code: int, info: bytes, out: list[can.Message]) -> None:
+        cob = self.values.number(od.COB_ID_EMCY)
+        if self.state == nmt.STOPPED or cob & pdo.COB_ID_DISABLED:
+            return
+        self.emcies.append(code)
+        out.append(self._frame(cob & 0x7FF, emcy.payload(code, self._register(), info)))
+
+    def _communication_error(self, node: int, out: list[can.Message]) -> None:
+        self._set_register(self._register() | emcy.REGISTER_COMMUNICATION)
+        self._emcy(emcy.HEARTBEAT, bytes([node]), out)
+        self._fail_safe = True
+        behaviour = self.values.number(od.ERROR_BEHAVIOUR, 1) if (od.ERROR_BEHAVIOUR, 1) in self._present else 0
+        if behaviour == od.ERROR_TO_PRE_OPERATIONAL and self.state == nmt.OPERATIONAL:
+            self._set_state(nmt.PRE_OPERATIONAL, out)
+        elif behaviour == od.ERROR_TO_STOPPED:
+            self._set_state(nmt.STOPPED, out)
+
+    # -- plant I/O --------------------------------------------------------------------------
+
+    def _advance(self, now: float) -> None:
+        self._now = now
+        if now > self._t:
+            self.native.advance(now - self._t)
+            self._t = now
+
+    def output_count(self, channel: int = 1) -> int:
+        """What analog output ``channel`` drives: 0x6411, or 0x6444 in the fail-safe."""
+        if self._fail_safe and self.values.number(od.AO_ERROR_MODE, channel) == 1:
+            return _clamp(self.values.number(od.AO_ERROR_VALUE, channel), _INT16)
+        return self.values.number(od.AO16, channel)
+
+    def output_v(self, channel: int = 1) -> float:
+        return self.output.volts(self.output_count(channel))
+
+    def _drive(self) -> None:
+        code = round(self.output_v(1) / self.amp_input_full_scale_v * 32767)
+        self.native.set_code(_clamp(code, (-32767, 32767)))
+
+    def _sample(self) -> None:
+        y_um = self.native.advance(0.0)
+        self.values[(od.AI16, 1)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
+        if (od.AI32, 1) in self._present:
+            self.values[(od.AI32, 1)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
+
+    # -- SYNC and PDOs ----------------------------------------------------------------------
+
+    def _sync(self, data: bytes, out: list[can.Message]) -> None:
+        if self.state == nmt.STOPPED:
+            return
+        if len(data) != (1 if self.values.number(od.SYNC_OVERFLOW) else 0):
+            self._emcy(emcy.SYNC_LENGTH, bytes([len(data)]), out)
+            return
+        if self.state != nmt.OPERATIONAL:
+            return
+        self.syncs += 1
+        if not self.sample_after_output:
+            self._sample()
+        for number, values in self._rpdo_buffer.items():
+            self._apply(values)
+        self._rpdo_buffer = {}
+        self._drive()
+        if self.sample_after_output:
+            self.native.advance(self.settle_s)
+            self._t += self.settle_s
+            self._sample()
+        for p in self.pdos:
+            if p.receive or not self._enabled(p):
+                continue
+            tt = self.values.number(p.comm, 2)
+            if not pdo.is_synchronous(tt):
+                continue
+            data_out = pdo.pack(self.values, pdo.entries(self.values, p))
+            last = self._tpdo_last.get(p.number)
+            due = (last is None or last[0] != data_out) if tt == pdo.SYNC_ACYCLIC else self.syncs % tt == 0
+            if due:
+                self._send_tpdo(p, data_out, out)
+
+    def _enabled(self, p: pdo.Pdo) -> bool:
+        return not self.values.number(p.comm, 1) & pdo.COB_ID_DISABLED
+
+    def _send_tpdo(self, p: pdo.Pdo, data: bytes, out: list[can.Message]) -> None:
+        self._tpdo_last[p.number] = (data, self._now)
+        out.append(self._frame(self.values.number(p.comm, 1) & 0x7FF, data))
+
+    def _rpdo(self, cob: int, data: bytes, out: list[can.Message]) -> None:
+        for p in self.pdos:
+            if not (p.receive and self._enabled(p) and self.values.number(p.comm, 1) & 0x7FF == cob):
+                continue
+            mapped = pdo.entries(self.values, p)
+            n = pdo.length_bytes(mapped)
+            if len(data) != n:
+                code = emcy.PDO_TOO_SHORT if len(data) < n else emcy.PDO_TOO_LONG
+                self._emcy(code, bytes([len(data)]), out)
+                return
+            values = pdo.unpack(self.values, mapped, data)
+            if pdo.is_synchronous(self.values.number(p.comm, 2)):
+                self._rpdo_buffer[p.number] = values
+            else:
+                self._apply(values)
+            return
+
+    def _apply(self, values: list[tuple[pdo.Entry, od.Value]]) -> None:
+        for e, v in values:
+            self.values[(e.index, e.sub)] = v
+            if e.index == od.AO16:
+                self._fail_safe = False
+
+    def _event_tpdos(self, now: float, out: list[can.Message]) -> None:
+        self._sample()
+        for p in self.pdos:
+            if p.receive or not self._enabled(p) or pdo.is_synchronous(self.values.number(p.comm, 2)):
+                continue
+            data = pdo.pack(self.values, pdo.entries(self.values, p))
+            last = self._tpdo_last.get(p.number)
+            inhibit_s = self._sub(p.comm, 3) * 100e-6
+            timer_s = self._sub(p.comm, 5) / 1000.0
+            if last is None:
+                due = True
+            elif now - last[1] < inhibit_s:
+                due = False
+            else:
+                due = last[0] != data or (timer_s > 0 and now - last[1] >= timer_s)
+            if due:
+                self._send_tpdo(p, data, out)
+
+    def _sub(self, index: int, sub: int) -> int:
+        return self.values.number(index, sub) if (index, sub) in self._present else 0
+
+    # -- the SDO server's dictionary ----------------------------------------------------------
+
+    def upload(self, index: int, sub: int) -> bytes:
+        if index in (od.AI16, od.AI32) and sub >= 1:
+            self._sample()
+        return self.values.upload(index, sub)
+
+    def check_download(self, index: int, sub: int) -> None:
+        if not self.values.entry(index, sub).writable:
+            raise sdo.SdoAbort(sdo.ABORT_READ_ONLY)
+
+    def download(self, index: int, sub: int, data: bytes) -> None:
+        value = self.values.decode_download(index, sub, data)
+        if isinstance(value, int):
+            self._check(index, sub, value)
+        self.values[(index, sub)] = value
+        self.downloads.append((index, sub))
+        if index == od.CONSUMER_HEARTBEAT:
+            self.consumer.configure(self._consumer_entries())
+        elif index == od.PRODUCER_HEARTBEAT:
+            self._next_heartbeat = self._now + self._heartbeat_period_s()
+        elif index == od.AO16:
+            self._fail_safe = False
+
+    def _check(self, index: int, sub: int, value: int) -> None:
+        """Object-specific rules of a download; ``SdoAbort`` when ``value`` breaks one."""
+        pdo.check_write(self.values, index, sub, value, self.state == nmt.PRE_OPERATIONAL)
+        if index == od.SYNC_OVERFLOW:
+            if self.values.number(od.CYCLE_PERIOD) != 0:
+                raise sdo.SdoAbort(sdo.ABORT_DEVICE_STATE)
+            try:
+                sync.check_overflow(value)
+            except sync.SyncError:
+                raise sdo.SdoAbort(sdo.ABORT_VALUE) from None
+        elif index in (od.COB_ID_SYNC, od.COB_ID_EMCY) and value & (pdo.COB_ID_EXTENDED | 1 << 30 if index == od.COB_ID_SYNC else pdo.COB_ID_EXTENDED):
+            raise sdo.SdoAbort(sdo.ABORT_VALUE)  # 29-bit ids, and producing SYNC, unsupported
+        elif index == od.ERROR_BEHAVIOUR and sub >= 1 and value > od.ERROR_TO_STOPPED:
+            raise sdo.SdoAbort(sdo.ABORT_VALUE)
+        elif index == od.AO_ERROR_MODE and value > 1:
+            raise sdo.SdoAbort(sdo.ABORT_VALUE)
+        elif index == od.CONSUMER_HEARTBEAT and sub >= 1 and value & 0xFFFF and value >> 16 & 0x7F:
+            for s, e in enumerate(self._consumer_entries(), start=1):
+                if s != sub and e & 0xFFFF and e >> 16 & 0x7F == value >> 16 & 0x7F:
+                    raise sdo.SdoAbort(sdo.ABORT_INCOMPATIBLE)

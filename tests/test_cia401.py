@@ -1,0 +1,467 @@
+"""The CiA 301/401 profile: wire bytes pinned, the simulated module's SDO/NMT/SYNC/PDO/EMCY
+behaviour, and the master's start-up and cycle against it with ``canopen`` over python-can's
+in-process ``virtual`` bus. Time is a fake clock the tests move; the module answers each frame
+as it is delivered, in the sender's thread, so nothing waits on another thread's timing."""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+from piezolin.cia401 import analog, emcy, master, nmt, od, pdo, sdo, sync
+from piezolin.cia401.device import Cia401Device
+from piezolin.sim import IDEAL, Plant
+
+N = 0x20
+DAEMON = 0x01
+_channels = itertools.count()
+
+
+def frame(cob: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=cob, data=data, is_extended_id=False)
+
+
+def sdo_request(data: bytes) -> can.Message:
+    return frame(0x600 + N, data)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+
+class _Delivery(queue.Queue[can.Message]):
+    def __init__(self, handle: Any) -> None:
+        super().__init__()
+        self._handle = handle
+
+    def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        self._handle(msg)
+
+
+class OnBus:
+    """``device`` on a virtual channel: each frame sent to it is handled on delivery at the
+    clock's time; ``run_until`` polls it in bounded fixed steps of fake time."""
+
+    def __init__(self, device: Cia401Device, channel: str, clock: Clock) -> None:
+        self.device, self.clock = device, clock
+        self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True, receive_own_messages=False)
+        members = self.bus.channel
+        delivery = _Delivery(self._deliver)
+        members[next(i for i, q in enumerate(members) if q is self.bus.queue)] = delivery
+        self.bus.queue = delivery
+
+    def _deliver(self, msg: can.Message) -> None:
+        for m in self.device.handle(msg, self.clock.now) + self.device.poll(self.clock.now):
+            self.bus.send(m)
+
+    def poll(self) -> None:
+        for m in self.device.poll(self.clock.now):
+            self.bus.send(m)
+
+    def run_until(self, t: float, step_s: float = 0.001, each: Any = None) -> None:
+        for _ in range(round((t - self.clock.now) / step_s)):
+            self.clock.now += step_s
+            self.poll()
+            if each is not None:
+                each()
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(0)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.fixture
+def clock() -> Clock:
+    return Clock()
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"cia401-{next(_channels)}"
+
+
+@pytest.fixture
+def device(clock: Clock) -> Cia401Device:
+    return Cia401Device(Plant(**IDEAL), node_id=N, now=clock.now)
+
+
+@pytest.fixture
+def module(device: Cia401Device, channel: str, clock: Clock) -> Iterator[OnBus]:
+    m = OnBus(device, channel, clock)
+    m.poll()  # boot-up
+    yield m
+    m.bus.shutdown()
+
+
+@pytest.fixture
+def raw(channel: str, module: OnBus) -> Iterator[can.BusABC]:
+    """The daemon's side as a plain bus (the cycle's hot path)."""
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    yield bus
+    bus.shutdown()
+
+
+@pytest.fixture
+def network(channel: str, module: OnBus) -> Iterator[canopen.Network]:
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+    net.connect()
+    yield net
+    net.disconnect()
+
+
+def link(**kw: Any) -> master.Link:
+    return master.Link(**{"node_id": N, "daemon_node_id": DAEMON, "startup_timeout_s": 1.0, **kw})
+
+
+def started(network: canopen.Network, module: OnBus, **kw: Any) -> master.Link:
+    lk = link(**kw)
+    master.start(network, lk, master.load_od(lk, None))
+    assert module.device.state == nmt.OPERATIONAL
+    return lk
+
+
+# -- wire bytes ---------------------------------------------------------------------------------
+
+
+def test_wire_bytes_are_the_cia301_layouts() -> None:
+    assert sync.payload(None) == b""
+    producer = sync.Producer(240)
+    assert [producer.next() for _ in range(2)] == [(0, b"\x01"), (1, b"\x02")]
+    producer.sent = 239
+    assert producer.next() == (239, b"\xf0") and producer.next() == (240, b"\x01")
+    assert nmt.command(nmt.START, N) == b"\x01\x20"
+    assert nmt.command(nmt.ENTER_PRE_OPERATIONAL, N) == b"\x80\x20"
+    assert nmt.heartbeat(nmt.OPERATIONAL) == b"\x05" and nmt.heartbeat(nmt.BOOT_UP) == b"\x00"
+    assert nmt.consumer_entry(DAEMON, 300) == 0x0001012C
+    assert emcy.payload(emcy.HEARTBEAT, 0x11, b"\x01") == b"\x30\x81\x11\x01\x00\x00\x00\x00"
+    assert emcy.payload(emcy.PDO_TOO_SHORT, 0x00, b"\x01") == b"\x10\x82\x00\x01\x00\x00\x00\x00"
+    assert emcy.payload(emcy.PDO_TOO_LONG, 0x00, b"\x06") == b"\x20\x82\x00\x06\x00\x00\x00\x00"
+    assert pdo.Entry(0x6411, 1, 16).encode() == 0x64110110
+    lk = link()
+    codec = master.CycleCodec(lk)
+    sp = codec.setpoint(5.0)  # 5 V of ±10 V: 16383.5 rounds to 16384
+    assert (sp.arbitration_id, bytes(sp.data)) == (0x320, b"\x00\x40")
+    s = codec.sync_frame(0.0)
+    assert (s.arbitration_id, bytes(s.data)) == (0x080, b"\x01")
+    r = codec.reading(frame(0x2A0, b"\x10\x27"), 0.0001)
+    assert r is not None and (r.count, r.y_um, r.sync_counter, r.answers) == (10000, 25.0, 1, -1)
+    no_counter = master.CycleCodec(link(sync_counter=0)).sync_frame(0.0)
+    assert bytes(no_counter.data) == b""
+    assert master.heartbeat_frame(lk).arbitration_id == 0x701
+
+
+def test_boot_up_and_nmt_heartbeats(device: Cia401Device) -> None:
+    boot = device.poll(0.0)
+    assert [(m.arbitration_id, bytes(m.data)) for m in boot] == [(0x720, b"\x00")]
+    assert device.poll(0.5) == []  # factory 0x1017 = 0: no heartbeat
+    device.handle(sdo_request(b"\x2b\x17\x10\x00\x64\x00\x00\x00"), 0.5)  # 0x1017 = 100 ms
+    out = device.handle(frame(0x000, b"\x01\x20"), 0.6)
+    assert [(m.arbitration_id, bytes(m.data)) for m in out] == [(0x720, b"\x05")]
+    assert [bytes(m.data) for m in device.poll(0.71)] == [b"\x05"]
+    device.handle(frame(0x000, b"\x81\x00"), 0.8)  # reset node (broadcast)
+    assert [(m.arbitration_id, bytes(m.data)) for m in device.poll(0.8)] == [(0x720, b"\x00")]
+    assert device.state == nmt.PRE_OPERATIONAL and device.values.number(od.PRODUCER_HEARTBEAT) == 0
+
+
+# -- SDO server -------------------------------------------------------------------------------
+
+
+def test_sdo_expedited_download_and_upload_bytes(device: Cia401Device) -> None:
+    out = device.handle(sdo_request(b"\x2b\x17\x10\x00\x64\x00\x00\x00"), 0.0)
+    assert [(m.arbitration_id, bytes(m.data)) for m in out] == [(0x5A0, b"\x60\x17\x10\x00\x00\x00\x00\x00")]
+    out = device.handle(sdo_request(b"\x40\x17\x10\x00\x00\x00\x00\x00"), 0.0)
+    assert bytes(out[0].data) == b"\x4b\x17\x10\x00\x64\x00\x00\x00"
+    out = device.handle(sdo_request(b"\x40\x00\x10\x00\x00\x00\x00\x00"), 0.0)
+    assert bytes(out[0].data) == b"\x43\x00\x10\x00\x91\x01\x0c\x00"  # device type 0x000C0191
+
+
+@pytest.mark.parametrize(
+    ("request_bytes", "code"),
+    [
+        (b"\x40\x00\x20\x00\x00\x00\x00\x00", sdo.ABORT_NO_OBJECT),  # upload 0x2000
+        (b"\x40\x18\x10\x07\x00\x00\x00\x00", sdo.ABORT_NO_SUBINDEX),  # upload 0x1018:07
+        (b"\x2b\x00\x10\x00\x01\x00\x00\x00", sdo.ABORT_READ_ONLY),  # download 0x1000
+        (b"\x23\x17\x10\x00\x64\x00\x00\x00", sdo.ABORT_LENGTH_HIGH),  # 4 bytes to U16 0x1017
+        (b"\x2f\x06\x10\x00\x01\x00\x00\x00", sdo.ABORT_LENGTH_LOW),  # 1 byte to U32 0x1006
+        (b"\x23\x01\x16\x01\x10\x01\x11\x64", sdo.ABORT_UNSUPPORTED),  # mapping while RPDO2 enabled
+        (b"\x2f\x01\x14\x02\xf5\x00\x00\x00", sdo.ABORT_VALUE),  # transmission type 245
+        (b"\x2f\x19\x10\x00\x01\x00\x00\x00", sdo.ABORT_VALUE),  # 0x1019 = 1
+        (b"\xc0\x08\x10\x00\x00\x00\x00\x00", sdo.ABORT_COMMAND),  # block upload
+    ],
+)
+def test_sdo_aborts(device: Cia401Device, request_bytes: bytes, code: int) -> None:
+    out = device.handle(sdo_request(request_bytes), 0.0)
+    assert len(out) == 1 and out[0].arbitration_id == 0x5A0
+    assert bytes(out[0].data) == b"\x80" + request_bytes[1:4] + code.to_bytes(4, "little")
+
+
+def test_pdo_configuration_rules(device: Cia401Device) -> None:
+    def write(index: int, sub: int, value: int, size: int) -> bytes:
+        cmd = 0x23 | (4 - size) << 2
+        req = bytes([cmd]) + index.to_bytes(2, "little") + bytes([sub]) + value.to_bytes(4, "little")
+        return bytes(device.handle(sdo_request(req), 0.0)[0].data)
+
+    ok = b"\x60"
+    disabled = 0x80000320
+    assert write(0x1401, 1, disabled, 4)[:1] == ok
+    assert write(0x1601, 1, 0x64110110, 4)[4:] == sdo.ABORT_UNSUPPORTED.to_bytes(4, "little")  # sub0 = 2
+    assert write(0x1601, 0, 0, 1)[:1] == ok
+    assert write(0x1601, 1, 0x64010110, 4)[4:] == sdo.ABORT_NOT_MAPPABLE.to_bytes(4, "little")  # input in an RPDO
+    assert write(0x1601, 1, 0x64110120, 4)[4:] == sdo.ABORT_NOT_MAPPABLE.to_bytes(4, "little")  # wrong length
+    assert write(0x1601, 1, 0x64110110, 4)[:1] == ok
+    assert write(0x1601, 0, 1, 1)[:1] == ok
+    assert write(0x1401, 1, 0x321, 4)[:1] == ok  # the id may change while disabled
+    assert write(0x1401, 1, 0x322, 4)[4:] == sdo.ABORT_VALUE.to_bytes(4, "little")  # not while enabled
+    device.handle(frame(0x000, b"\x01\x20"), 0.0)
+    assert write(0x1401, 2, 1, 1)[4:] == sdo.ABORT_DEVICE_STATE.to_bytes(4, "little")  # only in pre-op
+    assert write(0x1006, 0, 1000, 4)[:1] == ok
+    assert write(0x1019, 0, 240, 1)[4:] == sdo.ABORT_DEVICE_STATE.to_bytes(4, "little")  # 0x1006 ≠ 0
+
+
+def test_segmented_upload_and_download(network: canopen.Network, module: OnBus) -> None:
+    node = network.add_node(N, str(od.EDS_PATH))
+    assert node.sdo.upload(od.DEVICE_NAME, 0).decode() == "piezolin simulated CiA 401 analog I/O module"
+    node.sdo.download(od.CYCLE_PERIOD, 0, (2500).to_bytes(4, "little"), force_segment=True)
+    assert module.device.values.number(od.CYCLE_PERIOD) == 2500
+    with pytest.raises(canopen.SdoAbortedError) as e:
+        node.sdo.download(od.DEVICE_NAME, 0, b"a longer name", force_segment=True)
+    assert e.value.code == sdo.ABORT_READ_ONLY
+
+
+# -- start-up ----------------------------------------------------------------------------------
+
+
+def test_startup_writes_exactly_the_listed_objects(network: canopen.Network, module: OnBus) -> None:
+    lk = link(rate_hz=1000.0)
+    writes = master.start(network, lk, master.load_od(lk, None))
+    assert writes == master.configuration(lk)
+    final = {(i, s): v for i, s, v in writes}
+    assert set(module.device.downloads) == set(final)
+    expected = {
+        (0x1401, 1): 0x320, (0x1401, 2): 1, (0x1601, 0): 1, (0x1601, 1): 0x64110110,
+        (0x1801, 1): 0x2A0, (0x1801, 2): 1, (0x1A01, 0): 1, (0x1A01, 1): 0x64010110,
+        (0x6423, 0): 1, (0x1006, 0): 1000, (0x1007, 0): 500, (0x1019, 0): 240, (0x1017, 0): 100,
+        (0x1016, 1): 0x0001012C, (0x1029, 1): 0, (0x6443, 1): 1, (0x6444, 1): 0,
+    }  # fmt: skip
+    assert final == expected
+    node = network.add_node(N, str(od.EDS_PATH))
+    for (index, sub), value in expected.items():
+        assert int(od.variable(node.object_dictionary, index, sub).decode_raw(node.sdo.upload(index, sub))) == value
+    assert module.device.state == nmt.OPERATIONAL
+
+
+def test_factory_defaults_need_configure(network: canopen.Network, module: OnBus) -> None:
+    lk = link(configure=False)
+    with pytest.raises(master.StartupError) as e:
+        master.start(network, lk, master.load_od(lk, None))
+    msg = str(e.value)
+    assert "TPDO2 transmission type 0x1801:02 is 255 (event-driven), expected 1" in msg
+    assert "RPDO2 mapping 0x1601:00 is 0x6411:01 (16 bits), 0x6411:02 (16 bits), expected 0x6411:01 (16 bits)" in msg
+    assert "set configure = true" in msg
+    assert module.device.state == nmt.PRE_OPERATIONAL and module.device.downloads == []
+    started(network, module)  # the same module works once configured
+
+
+def test_sdo_abort_is_a_startup_error_naming_the_object(network: canopen.Network, module: OnBus, tmp_path: Path) -> None:
+    text = od.EDS_PATH.read_text()
+    lk = link(output_channel=3)  # the module has two outputs
+    eds = tmp_path / "three-outputs.eds"
+    extra = "".join(
+        f"\n[{i:04X}sub3]\nParameterName=channel 3\nObjectType=0x7\nDataType=0x{t:04X}\nAccessType=rw\nDefaultValue=0\nPDOMapping=1\n"
+        for i, t in ((0x6411, 3), (0x6443, 5), (0x6444, 4))
+    )
+    eds.write_text(text + extra)
+    with pytest.raises(master.StartupError) as e:
+        master.start(network, lk, master.load_od(lk, str(eds)))
+    assert "0x1601:01" in str(e.value)
+    assert "0x06040041 (object cannot be mapped to the PDO)" in str(e.value)
+    assert "node 0x20" in str(e.value)
+
+
+def test_missing_eds_or_objects_are_startup_errors(tmp_path: Path) -> None:
+    with pytest.raises(master.StartupError, match="no such file"):
+        master.load_od(link(), str(tmp_path / "absent.eds"))
+    text = od.EDS_PATH.read_text()
+    without = re.sub(r"\[6411(sub\d)?\][^\[]*", "", text).replace("\n0x6411\n", "\n")
+    eds = tmp_path / "no-6411.eds"
+    eds.write_text(without)
+    with pytest.raises(master.StartupError, match="no object 0x6411"):
+        master.load_od(link(), str(eds))
+
+
+def test_node_that_never_boots(channel: str) -> None:
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+    net.connect()
+    try:
+        lk = link()
+        with pytest.raises(master.StartupError, match=r"0x1401:01 .* no valid answer .*is the node on the bus"):
+            master.start(net, lk, master.load_od(lk, None))
+    finally:
+        net.disconnect()
+
+
+# -- the cycle ---------------------------------------------------------------------------------
+
+
+def test_setpoint_applied_one_sync_late_and_readings_align(network: canopen.Network, module: OnBus, raw: can.BusABC, clock: Clock) -> None:
+    lk = started(network, module)
+    codec = master.CycleCodec(lk)
+    dev = module.device
+    drain(raw)
+    # An RPDO waits for the next SYNC.
+    raw.send(codec.setpoint(2.0))
+    assert dev.output_count() == 0
+    period = 1.0 / lk.rate_hz
+    u = 6.0 * np.sin(np.linspace(0.0, 4 * np.pi, 200))  # module volts; the amplifier's gain is 10
+    readings = []
+    for k, uk in enumerate(u):
+        clock.now = k * period
+        raw.send(codec.setpoint(float(uk)))
+        raw.send(codec.sync_frame(clock.now))
+        assert dev.output_count() == lk.output.count(float(uk))  # applied at this tick's SYNC
+        for m in drain(raw):
+            if codec.is_reading(m):
+                r = codec.reading(m, clock.now)
+                assert r is not None
+                readings.append(r)
+    assert [r.sync_index for r in readings] == list(range(len(u)))
+    assert [r.sync_counter for r in readings] == [k % 240 + 1 for k in range(len(u))]
+    assert not any(r.late for r in readings) and codec.late == 0
+    # The reading at SYNC k answers the setpoint applied at SYNC k-1 (sampled before applying).
+    codes = [lk.output.count(float(v)) for v in u]
+    offline = Plant(**IDEAL).run(np.array(codes) / 32767 * 100.0, lk.rate_hz)
+    y = np.array([r.y_um for r in readings[1:]])
+    assert [r.answers for r in readings[1:]] == list(range(len(u) - 1))
+    np.testing.assert_allclose(y, offline[:-1], atol=lk.um_per_count)
+    assert np.ptp(y) > 50.0
+
+
+def test_a_second_reading_for_one_sync_is_late() -> None:
+    codec = master.CycleCodec(link())
+    codec.sync_frame(0.0)
+    first = codec.reading(frame(0x2A0, b"\x01\x00"), 0.0001)
+    second = codec.reading(frame(0x2A0, b"\x02\x00"), 0.0002)
+    assert first is not None and not first.late
+    assert second is not None and second.late and codec.late == 1
+    outside = codec.reading(frame(0x2A0, b"\x02\x00"), -1.0)
+    assert outside is None and codec.unmatched == 1
+
+
+def test_sample_after_output_answers_the_same_tick(clock: Clock, channel: str) -> None:
+    dev = Cia401Device(Plant(**IDEAL), node_id=N, sample_after_output=True)
+    for index, sub, value in master.configuration(link()):
+        size = len(od.variable(dev.od, index, sub)) // 8
+        dev.handle(sdo_request(bytes([0x23 | (4 - size) << 2]) + index.to_bytes(2, "little") + bytes([sub]) + value.to_bytes(4, "little")), 0.0)
+    dev.handle(frame(0x000, b"\x01\x20"), 0.0)
+    dev.handle(frame(0x320, (16384).to_bytes(2, "little")), 0.0)
+    out = dev.handle(frame(0x080, b"\x01"), 0.0)
+    (tpdo,) = [m for m in out if m.arbitration_id == 0x2A0]
+    assert int.from_bytes(tpdo.data, "little", signed=True) > 0  # the new output, settled
+
+
+def test_rpdo_and_sync_length_errors_raise_emcy(device: Cia401Device) -> None:
+    device.handle(frame(0x000, b"\x01\x20"), 0.0)  # factory mapping: two 16-bit outputs
+    out = device.handle(frame(0x320, b"\x00\x40"), 0.0)
+    assert [(m.arbitration_id, bytes(m.data)) for m in out] == [(0x0A0, b"\x10\x82\x00\x02\x00\x00\x00\x00")]
+    out = device.handle(frame(0x320, b"\x00\x40\x00\x40\x00\x40"), 0.0)
+    assert [bytes(m.data) for m in out] == [b"\x20\x82\x00\x06\x00\x00\x00\x00"]
+    assert device.values.number(od.AO16, 1) == 0  # both ignored
+    out = device.handle(frame(0x080, b"\x01"), 0.0)  # 0x1019 = 0 expects no counter
+    assert [bytes(m.data) for m in out] == [b"\x40\x82\x00\x01\x00\x00\x00\x00"]
+    assert device.emcies == [emcy.PDO_TOO_SHORT, emcy.PDO_TOO_LONG, emcy.SYNC_LENGTH]
+
+
+def test_event_driven_tpdo_is_off_until_0x6423(device: Cia401Device) -> None:
+    device.handle(frame(0x000, b"\x01\x20"), 0.0)
+    device.poll(0.0)
+    assert not [m for m in device.poll(0.01) if m.arbitration_id == 0x2A0]
+    device.handle(sdo_request(b"\x2f\x23\x64\x00\x01\x00\x00\x00"), 0.01)  # 0x6423 = TRUE
+    assert [m.arbitration_id for m in device.poll(0.02)] == [0x2A0]
+    assert device.poll(0.03) == []  # unchanged input: no event
+
+
+def test_consumer_heartbeat_expiry_ramps_the_output_to_zero(network: canopen.Network, channel: str, clock: Clock) -> None:
+    plant = Plant(watchdog_s=1e9)  # the plant's own watchdog out of the picture
+    dev = Cia401Device(plant, node_id=N, now=clock.now)
+    module = OnBus(dev, channel, clock)
+    module.poll()
+    lk = started(network, module)
+    raw = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        codec = master.CycleCodec(lk)
+        period = 1.0 / lk.rate_hz
+
+        def tick() -> None:
+            raw.send(codec.setpoint(6.0))
+            raw.send(codec.sync_frame(clock.now))
+            if round(clock.now / period) % 100 == 0:
+                raw.send(master.heartbeat_frame(lk))
+
+        module.run_until(0.5, period, tick)
+        assert plant.voltage_v == pytest.approx(60.0, abs=0.1)
+        drain(raw)
+        # The daemon dies: no more frames. The module notices after 0x1016's 300 ms.
+        volts: list[float] = []
+        zero_at: list[tuple[int, float]] = []
+
+        def watch() -> None:
+            volts.append(plant.voltage_v)
+            if dev.output_count() == 0 and not zero_at:
+                zero_at.append((len(volts) - 1, clock.now))
+
+        module.run_until(1.5, period, watch)
+        frames = [(m.arbitration_id, bytes(m.data)) for m in drain(raw)]
+        assert (0x0A0, b"\x30\x81\x11\x01\x00\x00\x00\x00") in frames
+        assert (0x720, b"\x7f") in frames  # 0x1029 = 0: to pre-operational
+        assert dev.state == nmt.PRE_OPERATIONAL and dev.output_count() == 0
+        i0, t0 = zero_at[0]
+        assert 0.8 < t0 <= 0.802  # last heartbeat at 0.5 s, consumer time 300 ms
+        ramp = volts[i0:]
+        assert all(b <= a + 1e-9 for a, b in itertools.pairwise(ramp))
+        assert abs(volts[-1]) < 0.01
+    finally:
+        raw.shutdown()
+        module.bus.shutdown()
+
+
+# -- bus budget -------------------------------------------------------------------------------
+
+
+def test_bus_budget_from_frame_sizes() -> None:
+    assert [master.frame_bits(n) for n in (0, 1, 2, 4)] == [55, 65, 75, 95]
+    lk = link(rate_hz=1000.0)
+    assert master.cycle_bits(lk) == 65 + 75 + 75
+    assert master.check_budget(lk, 1_000_000) == pytest.approx(0.215)
+    with pytest.raises(master.BudgetError, match=r"5000 Hz needs 108% of the 1000000 bit/s bus .* at most 1860 Hz"):
+        master.check_budget(link(rate_hz=5000.0), 1_000_000)
+
+
+def test_scaling_left_and_right_justified() -> None:
+    s = analog.Scaling()
+    assert (s.count(10.0), s.count(-20.0), s.count(float("nan"))) == (32767, -32767, 0)
+    twelve = analog.Scaling(bits=12)
+    assert twelve.volts(0x0010 + 0x000F) == twelve.volts(0x0010)
+    right = analog.Scaling(full_scale_count=2047, bits=12, left_justified=False)
+    assert right.count(5.0) == 1024
+    with pytest.raises(analog.ScalingError, match="full_scale_count must be 1..2047"):
+        analog.Scaling(bits=12, left_justified=False)
+
+
+def test_link_validation_names_the_bad_value() -> None:
+    with pytest.raises(ValueError, match="sync_counter|0x1019.*got 1"):
+        link(sync_counter=1)
+    with pytest.raises(ValueError, match="input_bits must be 16 .* got 24"):
+        link(input_bits=24)
