@@ -199,7 +199,7 @@ def test_sdo_expedited_download_and_upload_bytes(device: Cia401Device) -> None:
         (b"\x23\x01\x16\x01\x10\x01\x11\x64", sdo.ABORT_UNSUPPORTED),  # mapping while RPDO2 enabled
         (b"\x2f\x01\x14\x02\xf5\x00\x00\x00", sdo.ABORT_VALUE),  # transmission type 245
         (b"\x2f\x19\x10\x00\x01\x00\x00\x00", sdo.ABORT_VALUE),  # 0x1019 = 1
-        (b"\xc0\x08\x10\x00\x00\x00\x00\x00", sdo.ABORT_COMMAND),  # block upload
+        (b"\xc0\x08\x10\x00\x00\x00\x00\x00", sdo.ABORT_COMMAND),  # block download
     ],
 )
 def test_sdo_aborts(device: Cia401Device, request_bytes: bytes, code: int) -> None:
@@ -381,7 +381,7 @@ def test_rpdo_and_sync_length_errors_raise_emcy(device: Cia401Device) -> None:
     assert device.values.number(od.AO16, 1) == 0  # both ignored
     out = device.handle(frame(0x080, b"\x01"), 0.0)  # 0x1019 = 0 expects no counter
     assert [bytes(m.data) for m in out] == [b"\x40\x82\x00\x01\x00\x00\x00\x00"]
-    assert device.emcies == [emcy.PDO_TOO_SHORT, emcy.PDO_TOO_LONG, emcy.SYNC_LENGTH]
+    assert list(device.emcies) == [emcy.PDO_TOO_SHORT, emcy.PDO_TOO_LONG, emcy.SYNC_LENGTH]
 
 
 def test_event_driven_tpdo_is_off_until_0x6423(device: Cia401Device) -> None:
@@ -465,3 +465,24 @@ def test_link_validation_names_the_bad_value() -> None:
         link(sync_counter=1)
     with pytest.raises(ValueError, match="input_bits must be 16 .* got 24"):
         link(input_bits=24)
+
+
+def test_tpdo_transmission_types_0_and_n(device: Cia401Device) -> None:
+    def write(index: int, sub: int, value: int, size: int) -> None:
+        req = bytes([0x23 | (4 - size) << 2]) + index.to_bytes(2, "little") + bytes([sub]) + value.to_bytes(4, "little")
+        assert device.handle(sdo_request(req), 0.0)[0].data[0] == 0x60
+
+    def tpdos_at_syncs(n: int) -> list[int]:
+        sent = []
+        for k in range(n):
+            out = device.handle(frame(0x080, b""), k * 0.001)
+            sent += [k for m in out if m.arbitration_id == 0x2A0]
+        return sent
+
+    write(0x1801, 2, 2, 1)  # every second SYNC
+    device.handle(frame(0x000, b"\x01\x20"), 0.0)
+    assert tpdos_at_syncs(6) == [1, 3, 5]
+    device.handle(frame(0x000, b"\x80\x20"), 0.0)
+    write(0x1801, 2, 0, 1)  # acyclic synchronous: at a SYNC, when the value changed
+    device.handle(frame(0x000, b"\x01\x20"), 0.0)
+    assert tpdos_at_syncs(4) == [0]  # the ideal plant at rest: the input never changes

@@ -34,6 +34,7 @@ fires behind it: the fail-safe is the module's.
 
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -99,8 +100,8 @@ class Cia401Device:
         self.pdos = sorted({p for i in self.od.indices if (p := pdo.find(i)) is not None}, key=lambda p: p.comm)
         #: Every SDO download applied, as ``(index, sub)``, in order.
         self.downloads: list[tuple[int, int]] = []
-        #: EMCY codes sent, in order.
-        self.emcies: list[int] = []
+        #: The last EMCY codes sent, oldest first.
+        self.emcies: deque[int] = deque(maxlen=64)
         self.syncs = 0
         self.native.enable(True)
         self._t = now
@@ -126,6 +127,7 @@ class Cia401Device:
         if state == nmt.OPERATIONAL:
             self.syncs = 0
             self._rpdo_buffer = {}
+            self._tpdo_last = {}
         if self._heartbeat_period_s() != float("inf"):
             out.append(self._heartbeat())
             self._next_heartbeat = self._now + self._heartbeat_period_s()
@@ -322,10 +324,10 @@ class Cia401Device:
                 self._fail_safe = False
 
     def _event_tpdos(self, now: float, out: list[can.Message]) -> None:
-        self._sample()
-        for p in self.pdos:
-            if p.receive or not self._enabled(p) or pdo.is_synchronous(self.values.number(p.comm, 2)):
-                continue
+        event = [p for p in self.pdos if not p.receive and self._enabled(p) and not pdo.is_synchronous(self.values.number(p.comm, 2))]
+        if event:
+            self._sample()
+        for p in event:
             data = pdo.pack(self.values, pdo.entries(self.values, p))
             last = self._tpdo_last.get(p.number)
             inhibit_s = self._sub(p.comm, 3) * 100e-6

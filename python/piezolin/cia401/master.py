@@ -83,7 +83,8 @@ class Link:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
         for name in ("rpdo", "tpdo"):
-            pdo.Pdo(True, getattr(self, name))  # ValueError naming a bad number
+            if not 1 <= getattr(self, name) <= 512:
+                raise ValueError(f"{name} (the PDO number) must be 1..512, got {getattr(self, name)}")
         for name in ("rpdo_cob_id", "tpdo_cob_id"):
             v = getattr(self, name)
             if v is not None and not 0x001 <= v <= 0x7FF:

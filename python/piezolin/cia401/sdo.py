@@ -37,6 +37,7 @@ ABORT_NO_SUBINDEX = 0x06090011
 ABORT_VALUE = 0x06090030
 ABORT_GENERAL = 0x08000000
 ABORT_DEVICE_STATE = 0x08000022
+ABORT_NO_DATA = 0x08000024
 
 #: What each abort code means (CiA 301 §7.2.4.3.17), in short.
 MEANINGS = {
@@ -57,6 +58,7 @@ MEANINGS = {
     ABORT_VALUE: "invalid value for parameter",
     ABORT_GENERAL: "general error",
     ABORT_DEVICE_STATE: "data cannot be transferred or stored because of the present device state",
+    ABORT_NO_DATA: "no data available",
 }
 
 
@@ -125,6 +127,8 @@ class SdoServer:
     def _init_upload(self, request: bytes) -> bytes:
         _, self._index, self._sub = _HEAD.unpack_from(request)
         data = self.dictionary.upload(self._index, self._sub)
+        if not data:
+            raise SdoAbort(ABORT_NO_DATA)
         if len(data) <= 4:
             cmd = _SCS_UPLOAD << 5 | (4 - len(data)) << 2 | _EXPEDITED | _SIZED
             return _HEAD.pack(cmd, self._index, self._sub) + data.ljust(4, b"\0")
