@@ -486,3 +486,18 @@ def test_tpdo_transmission_types_0_and_n(device: Cia401Device) -> None:
     write(0x1801, 2, 0, 1)  # acyclic synchronous: at a SYNC, when the value changed
     device.handle(frame(0x000, b"\x01\x20"), 0.0)
     assert tpdos_at_syncs(4) == [0]  # the ideal plant at rest: the input never changes
+
+
+def test_link_from_the_device_table() -> None:
+    table = {
+        "profile": "cia401", "node_id": 0x20, "eds": "module.eds", "configure": True,
+        "output": {"channel": 1, "full_scale_v": 10.0, "full_scale_count": 32767},
+        "input": {"channel": 1, "um_per_count": 0.0025, "offset_um": 0.0},
+        "sync_counter": 240, "heartbeat_ms": 100, "consumer_heartbeat_ms": 300,
+    }  # fmt: skip
+    lk = master.Link.from_table(table, rate_hz=1000.0, daemon_node_id=DAEMON)
+    assert (lk.rpdo_id, lk.tpdo_id, lk.output_entry.encode(), lk.input_entry.encode()) == (0x320, 0x2A0, 0x64110110, 0x64010110)
+    right = master.Link.from_table({"output": {"full_scale_count": 2047, "bits": 12, "left_justified": False}, "input": {"bits": 32}}, 500.0, DAEMON)
+    assert right.output.count(10.0) == 2047 and right.input_entry.encode() == 0x64020120
+    with pytest.raises(ValueError, match=r"\[device\] output: unknown key\(s\) volts"):
+        master.Link.from_table({"output": {"volts": 10}}, 1000.0, DAEMON)

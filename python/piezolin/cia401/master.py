@@ -24,6 +24,7 @@ import struct
 import threading
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 import canopen
@@ -109,6 +110,38 @@ class Link:
         if not self.startup_timeout_s > 0:
             raise ValueError(f"startup_timeout_s must be > 0, got {self.startup_timeout_s}")
 
+    @classmethod
+    def from_table(cls, table: dict[str, Any], rate_hz: float, daemon_node_id: int) -> Link:
+        """From a ``[device]`` table (``profile`` and ``eds`` are the caller's)::
+
+            node_id = 0x20, configure = true, sync_counter = 240, heartbeat_ms = 100, …
+            rpdo = 2, rpdo_cob_id = 0x320, tpdo = 2, tpdo_cob_id = 0x2A0      # optional
+            output = { channel = 1, full_scale_v = 10.0, full_scale_count = 32767, bits = 16, left_justified = true }
+            input  = { channel = 1, bits = 16, um_per_count = 0.0025, offset_um = 0.0 }
+
+        ``ValueError`` naming an unknown key or a bad value."""
+        t = dict(table)
+        t.pop("profile", None)
+        t.pop("eds", None)
+        out, inp = dict(t.pop("output", {})), dict(t.pop("input", {}))
+        for name, sub, allowed in (
+            ("output", out, _OUTPUT_KEYS),
+            ("input", inp, _INPUT_KEYS),
+            ("", t, _LINK_KEYS),
+        ):
+            unknown = set(sub) - allowed
+            if unknown:
+                where = f"[device] {name}" if name else "[device]"
+                raise ValueError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        kw: dict[str, Any] = dict(t, rate_hz=rate_hz, daemon_node_id=daemon_node_id)
+        if "channel" in out:
+            kw["output_channel"] = out.pop("channel")
+        kw["output"] = analog.Scaling(**out)
+        for key, field_name in (("channel", "input_channel"), ("bits", "input_bits"), ("um_per_count", "um_per_count"), ("offset_um", "offset_um")):
+            if key in inp:
+                kw[field_name] = inp[key]
+        return cls(**kw)
+
     @property
     def period_us(self) -> int:
         return round(1e6 / self.rate_hz)
@@ -132,6 +165,14 @@ class Link:
     @property
     def input_entry(self) -> pdo.Entry:
         return pdo.Entry(od.AI16 if self.input_bits == 16 else od.AI32, self.input_channel, self.input_bits)
+
+
+_OUTPUT_KEYS = {"channel", "full_scale_v", "full_scale_count", "bits", "left_justified"}
+_INPUT_KEYS = {"channel", "bits", "um_per_count", "offset_um"}
+_LINK_KEYS = {
+    "node_id", "configure", "rpdo", "rpdo_cob_id", "tpdo", "tpdo_cob_id", "sync_counter", "sync_window_us",
+    "heartbeat_ms", "consumer_heartbeat_ms", "error_behaviour", "sample_after_output", "startup_timeout_s",
+}
 
 
 # -- start-up ---------------------------------------------------------------------------------
