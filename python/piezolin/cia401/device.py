@@ -43,6 +43,7 @@ import can
 from piezolin.cia401 import analog, emcy, nmt, od, pdo, sdo, sync
 
 _INT16 = (-32768, 32767)
+_SYNC_PRODUCER = 1 << 30  # 0x1005 bit 30: this node produces SYNC
 _INT32 = (-(2**31), 2**31 - 1)
 
 
@@ -378,8 +379,10 @@ class Cia401Device:
                 sync.check_overflow(value)
             except sync.SyncError:
                 raise sdo.SdoAbort(sdo.ABORT_VALUE) from None
-        elif index in (od.COB_ID_SYNC, od.COB_ID_EMCY) and value & (pdo.COB_ID_EXTENDED | 1 << 30 if index == od.COB_ID_SYNC else pdo.COB_ID_EXTENDED):
+        elif index == od.COB_ID_SYNC and value & (pdo.COB_ID_EXTENDED | _SYNC_PRODUCER):
             raise sdo.SdoAbort(sdo.ABORT_VALUE)  # 29-bit ids, and producing SYNC, unsupported
+        elif index == od.COB_ID_EMCY and value & pdo.COB_ID_EXTENDED:
+            raise sdo.SdoAbort(sdo.ABORT_VALUE)
         elif index == od.ERROR_BEHAVIOUR and sub >= 1 and value > od.ERROR_TO_STOPPED:
             raise sdo.SdoAbort(sdo.ABORT_VALUE)
         elif index == od.AO_ERROR_MODE and value > 1:

@@ -137,9 +137,8 @@ class Link:
         if "channel" in out:
             kw["output_channel"] = out.pop("channel")
         kw["output"] = analog.Scaling(**out)
-        for key, field_name in (("channel", "input_channel"), ("bits", "input_bits"), ("um_per_count", "um_per_count"), ("offset_um", "offset_um")):
-            if key in inp:
-                kw[field_name] = inp[key]
+        names = {"channel": "input_channel", "bits": "input_bits", "um_per_count": "um_per_count", "offset_um": "offset_um"}
+        kw.update({names[key]: value for key, value in inp.items()})
         return cls(**kw)
 
     @property
@@ -211,7 +210,8 @@ def configuration(link: Link) -> list[tuple[int, int, int]]:
 
 def required_objects(link: Link) -> list[tuple[int, int]]:
     """Objects the EDS must have for this link."""
-    return sorted({(i, s) for i, s, _ in configuration(link)} | {(link.output_entry.index, link.output_channel), (link.input_entry.index, link.input_channel)})
+    channels = {(link.output_entry.index, link.output_channel), (link.input_entry.index, link.input_channel)}
+    return sorted({(i, s) for i, s, _ in configuration(link)} | channels)
 
 
 def load_od(link: Link, eds: str | None) -> ObjectDictionary:
@@ -272,7 +272,8 @@ def check_ready(access: _Sdo, link: Link) -> None:
         if not ok:
             wrong.append(f"{what} {od.name(index, sub)} is {got}, expected {want}")
 
-    for p, cob, entry in ((pdo.Pdo.rpdo(link.rpdo), link.rpdo_id, link.output_entry), (pdo.Pdo.tpdo(link.tpdo), link.tpdo_id, link.input_entry)):
+    pdos = ((pdo.Pdo.rpdo(link.rpdo), link.rpdo_id, link.output_entry), (pdo.Pdo.tpdo(link.tpdo), link.tpdo_id, link.input_entry))
+    for p, cob, entry in pdos:
         got = access.read(p.comm, 1)
         expect(p.comm, 1, f"{p.label} COB-ID", got == cob, f"0x{got:08X}", f"0x{cob:03X} (enabled)")
         tt = access.read(p.comm, 2)
