@@ -32,7 +32,7 @@ import numpy as np
 
 from piezolin import config, daemon, sim
 from piezolin import protocol as proto
-from piezolin._native import bare_sleep_loop, callback_loop
+from piezolin._native._bench import bare_sleep_loop, callback_loop
 
 SPIN_US = 50.0
 CFG = """[bus]

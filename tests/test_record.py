@@ -7,12 +7,18 @@ import numpy as np
 import pytest
 
 from piezolin import record
-from piezolin._native import RtLoop
+from piezolin._native import Finished, LoopConfig, Mode, RtLoop
 
 
-def short_run(rows_path: Path, ticks: int) -> dict:
-    rt = RtLoop(rate_hz=2000.0, mode="voltage", reference={"kind": "sine", "amp": 10.0, "freq_hz": 50.0},
-                spin_us=0.0, rows_path=rows_path, rows_metadata=record.rows_metadata({"daemon": {}}, "voltage"))
+def voltage_loop(rate_hz: float = 2000.0) -> LoopConfig:
+    return LoopConfig(rate_hz=rate_hz, mode=Mode.VOLTAGE, reference={"kind": "sine", "amp": 10.0, "freq_hz": 50.0},
+                      model=None, u_min_v=-80.0, u_max_v=80.0, slew_v_per_s=float("inf"), dac_full_scale_v=10.0,
+                      amp_gain=10.0, ramp_v_per_s=400.0, spin_us=0.0)
+
+
+def short_run(rows_path: Path, ticks: int) -> Finished:
+    rt = RtLoop(config=voltage_loop(), rows_path=rows_path,
+                rows_metadata=record.rows_metadata({"daemon": {}}, "voltage"))
     for i in range(ticks):
         rt.tick(float(i), i - 1)
     return rt.finish(True)
@@ -22,16 +28,17 @@ def test_rows_file_round_trip(tmp_path: Path) -> None:
     rows_path = tmp_path / "r.npz.rows"
     done = short_run(rows_path, 300)
     cols, meta = record.read_rows(rows_path)
-    assert done["rows"] == cols["index"].size >= 300 and done["lost"] == 0 and done["error"] is None
+    assert done.rows == cols["index"].size >= 300 and done.lost == 0 and done.error is None
     assert np.all(np.diff(cols["index"]) == 1) and meta == {"config": {"daemon": {}}, "mode": "voltage"}
     served = (cols["flags"] & record.SKIPPED) == 0
     t = cols["index"][served] / 2000.0
     assert np.allclose(cols["u_v"][served], 10.0 * np.sin(2 * np.pi * 50.0 * t), atol=0.01)
     assert np.all(cols["send_ns"][served] >= cols["deadline_ns"][served])
-    out = record.write_npz(tmp_path / "r.npz", cols, {"rows": done["rows"]}, {"daemon": {}}, "voltage")
+    out = record.write_npz(tmp_path / "r.npz", cols, {"rows": done.rows}, {"daemon": {}}, "voltage")
     with np.load(out) as z:
-        assert set(record.COLUMNS) <= set(z.files)
-        assert np.array_equal(z["u_v"], cols["u_v"]) and json.loads(str(z["stats_json"]))["rows"] == done["rows"]
+        assert set(record.column_names("voltage")) <= set(z.files) and "ur_v" in z.files and "yr_um" not in z.files
+        assert np.array_equal(z["u_v"], cols["u_v"]) and json.loads(str(z["stats_json"]))["rows"] == done.rows
+        assert np.array_equal(z["ur_v"], cols["ur_v"])
 
 
 def test_partial_last_row_is_left_out_and_recover_names_it(tmp_path: Path) -> None:

@@ -2,7 +2,8 @@
 
 import pytest
 
-from piezolin._native import ParameterError, bare_sleep_loop, callback_loop
+from piezolin._native import ParameterError
+from piezolin._native._bench import bare_sleep_loop, callback_loop
 
 
 def test_bare_loop_counts_every_deadline() -> None:

@@ -2,6 +2,11 @@
 
 Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[daemon]``, ``[amplifier]``, ``[model]``,
 ``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
+
+This module owns the keys' names, types and defaults. The physical rules of a run (the rate
+limit, voltage limits inside the DAC span, an invertible model, what each reference kind needs)
+belong to the Rust loop: ``parse`` builds its ``LoopConfig`` once and turns the error's
+``name`` into the ``[section] key`` it came from (``LOOP_KEYS``).
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin import protocol
-from piezolin._native import BoucWen, Compensator, ParameterError
+from piezolin._native import BoucWen, LoopConfig, Mode, ParameterError
 from piezolin.identification import MODEL_KEYS, load_model
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
@@ -50,11 +55,12 @@ def num(lo: float, hi: float, **kw: bool) -> tuple[Check, str]:
 
 
 STR = (lambda v: isinstance(v, str) and v != "", "a non-empty string")
+NUMBER = (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isnan(v), "a number")
 BOOL = (lambda v: isinstance(v, bool), "true or false")
 
 SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
     "daemon": {
-        "rate_hz": num(0, 100_000, lo_open=True),
+        "rate_hz": NUMBER,  # its range is the loop's rule (LoopConfig)
         "node_id": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 127, "an integer in [1, 127]"),
         "safe_ramp_s": num(0, 60, lo_open=True),
         "heartbeat_timeout_s": num(0, 60, lo_open=True),
@@ -108,13 +114,22 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "record": {},
 }
 
-REQUIRED_REFERENCE = {
-    "sine": ("amp", "freq_hz"),
-    "triangle": ("amp", "freq_hz"),
-    "multisine": ("tones",),
-    "chirp": ("amp", "f0_hz", "f1_hz", "duration_s"),
-    "file": ("path",),
-    "socket": ("socket",),
+#: The reference keys only Python reads (the loop is handed the samples and the socket's start).
+PYTHON_REFERENCE_KEYS = {"file": "path", "socket": "socket"}
+
+#: ``LoopConfig`` argument (an error's ``name``) -> the ``(section, key)`` it comes from.
+LOOP_KEYS: dict[str, tuple[str, str]] = {
+    "rate_hz": ("daemon", "rate_hz"),
+    "spin_us": ("daemon", "spin_us"),
+    "ramp_v_per_s": ("daemon", "safe_ramp_s"),
+    "u_min_v": ("amplifier", "u_min_v"),
+    "u_max_v": ("amplifier", "u_max_v"),
+    "slew_v_per_s": ("amplifier", "slew_v_per_s"),
+    "dac_full_scale_v": ("amplifier", "dac_full_scale_v"),
+    "amp_gain": ("amplifier", "gain"),
+    "mode": ("model", "mode"),
+    "model": ("model", "mode"),
+    **{k: ("model", k) for k in MODEL_KEYS},
 }
 
 
@@ -127,20 +142,10 @@ class Config:
     model: BoucWen | None
     reference: dict[str, Any]
     record: dict[str, Any]
+    #: The run's settings as the real-time loop checked them.
+    loop: LoopConfig
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
-
-    def reference_spec(self) -> dict[str, Any]:
-        """The reference as ``RtLoop`` takes it."""
-        r = dict(self.reference)
-        kind = r.pop("kind")
-        if kind == "file":
-            return {"kind": "samples", "values": r["values"], "repeat": r["repeat"]}
-        if kind == "socket":
-            return {"kind": "live", "offset": r["initial"]}
-        keep = {"sine": ("amp", "freq_hz", "offset", "phase_rad"), "triangle": ("amp", "freq_hz", "offset"),
-                "multisine": ("tones", "offset"), "chirp": ("amp", "f0_hz", "f1_hz", "duration_s", "offset")}[kind]
-        return {"kind": kind, **{k: r[k] for k in keep}}
 
     def bus_load(self) -> float:
         bitrate = int(self.bus.get("bitrate", 1_000_000))
@@ -177,27 +182,17 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
                 raise ConfigError(f"[{name}] {key} = {value!r}: must be {text}")
         sections[name] = {**DEFAULTS[name], **given}
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
-    span = a["dac_full_scale_v"] * a["gain"]
-    for key in ("u_min_v", "u_max_v"):
-        if abs(a[key]) > span:
-            raise ConfigError(f"[amplifier] {key} = {a[key]!r}: must be within the DAC span ±{span:g} V (gain × full scale)")
     model = _model(m, base)
-    if m["mode"] != "voltage" and model is None:
-        raise ConfigError(f"[model] mode = {m['mode']!r} needs a model: file = \"params.toml\" or inline dp, a, b, gamma")
-    if m["mode"] == "compensated" and model is not None:
-        try:
-            Compensator(model, u_min=a["u_min_v"], u_max=a["u_max_v"])
-        except ParameterError as e:
-            raise ConfigError(f"[model] {e}") from e
     if "kind" not in r:
         raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
-    for key in REQUIRED_REFERENCE[r["kind"]]:
-        if key not in r:
-            raise ConfigError(f"[reference] kind = {r['kind']!r} needs {key}")
+    python_key = PYTHON_REFERENCE_KEYS.get(r["kind"])
+    if python_key is not None and python_key not in r:
+        raise ConfigError(f"[reference] kind = {r['kind']!r} needs {python_key}")
     if r["kind"] == "file":
         r["values"] = _reference_file(base / r["path"])
+    loop = _loop(sections, model)
     cfg = Config(bus=dict(data["bus"]), daemon=d, amplifier=a, model_mode=m["mode"], model=model,
-                 reference=r, record=sections["record"], source=source, raw=data)
+                 reference=r, record=sections["record"], loop=loop, source=source, raw=data)
     load_ = cfg.bus_load()
     if load_ > MAX_BUS_LOAD:
         raise ConfigError(
@@ -205,6 +200,40 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
             f"{int(cfg.bus.get('bitrate', 1_000_000))} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
         )
     return cfg
+
+
+def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | None) -> LoopConfig:
+    """The loop's settings; the loop's refusal as a ``ConfigError`` naming the key."""
+    d, a, r = sections["daemon"], sections["amplifier"], sections["reference"]
+    try:
+        return LoopConfig(
+            rate_hz=d["rate_hz"], mode=getattr(Mode, sections["model"]["mode"].upper()), reference=r, model=model,
+            u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
+            dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"],
+            ramp_v_per_s=max(abs(a["u_min_v"]), abs(a["u_max_v"])) / d["safe_ramp_s"], spin_us=d["spin_us"],
+        )
+    except ParameterError as e:
+        raise _loop_error(e, sections) from e
+
+
+def _loop_error(e: ParameterError, sections: dict[str, dict[str, Any]]) -> ConfigError:
+    """The loop's error said as the configuration key it comes from."""
+    name = e.name or ""
+    if name == "model":
+        mode = sections["model"]["mode"]
+        return ConfigError(f"[model] mode = {mode!r} needs a model: file = \"params.toml\" or inline dp, a, b, gamma")
+    if name.startswith("reference."):
+        section, key = "reference", name.removeprefix("reference.")
+        if key not in sections["reference"]:
+            return ConfigError(f"[reference] kind = {sections['reference']['kind']!r} needs {key}")
+    elif name in LOOP_KEYS:
+        section, key = LOOP_KEYS[name]
+    else:
+        return ConfigError(str(e))
+    given = sections[section].get(key)
+    if e.expected is not None and key == name.removeprefix("reference.") and given is not None:
+        return ConfigError(f"[{section}] {key} = {given!r}: must be {e.expected}")
+    return ConfigError(f"[{section}] {e}")
 
 
 def _model(m: dict[str, Any], base: Path) -> BoucWen | None:

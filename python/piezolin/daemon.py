@@ -36,7 +36,7 @@ import can
 
 from piezolin import protocol as proto
 from piezolin import record
-from piezolin._native import RtLoop, request_realtime
+from piezolin._native import Phase, RtLoop, Stats, request_realtime
 from piezolin.config import Config
 
 log = logging.getLogger("piezolin.daemon")
@@ -67,13 +67,8 @@ class BusFailure(RuntimeError):
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
     """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only)."""
-    a, d = cfg.amplifier, cfg.daemon
-    span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
     return RtLoop(
-        rate_hz=d["rate_hz"], mode=cfg.model_mode, reference=cfg.reference_spec(), model=cfg.model,
-        u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
-        dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=span / d["safe_ramp_s"],
-        spin_us=d["spin_us"], rows_path=rows_path,
+        config=cfg.loop, rows_path=rows_path,
         rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "",
     )
 
@@ -159,9 +154,9 @@ class LiveControl:
                 ramp = msg.get("ramp_s", 0.0)
                 if not isinstance(target, (int, float)) or isinstance(target, bool) or not math.isfinite(target):
                     raise ValueError(f"move needs a finite y_um (or u_v), got {target!r}")
-                if not isinstance(ramp, (int, float)) or isinstance(ramp, bool) or not (0 <= ramp < 3600):
-                    raise ValueError(f"ramp_s must be in [0, 3600), got {ramp!r}")
-                self.handle.command(float(target), float(ramp))
+                if not isinstance(ramp, (int, float)) or isinstance(ramp, bool):
+                    raise ValueError(f"ramp_s must be a number, got {ramp!r}")
+                self.handle.command(float(target), float(ramp))  # the loop checks its range
                 return {"ok": True}
             if cmd == "status":
                 self.handle.touch()
@@ -265,12 +260,11 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             t = rt.tick(y_um, y_tick)
             if t is None:
                 break
-            index, code, u_v, phase, _skipped, _late = t
-            msg = codec.encode(proto.Setpoint((code,), index & 0xFF))
+            msg = codec.encode(proto.Setpoint((t.code,), t.index & 0xFF))
             try:
                 bus.send(msg)
                 sent_last = True
-                sent.sent(index)
+                sent.sent(t.index)
             except (can.CanError, OSError) as e:
                 sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
@@ -302,22 +296,22 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                 age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
-            if stop_reason and phase == "running":
+            if stop_reason and t.phase == Phase.RUNNING:
                 rt.begin_ramp()
             if now >= next_status:
                 next_status = now + status_period
                 st = rt.stats()
-                if st["rows_lost"]:
+                if st.rows_lost:
                     # The record can no longer be kept (disk full, file size limit): stop
                     # safely rather than run on unrecorded. What was written stays on disk.
-                    request_stop(f"the record stopped: {st['rows_lost']} rows could not be written", EXIT_SAFETY)
+                    request_stop(f"the record stopped: {st.rows_lost} rows could not be written", EXIT_SAFETY)
                 if live is not None:
-                    snapshot.update(st, y_um=y_um)
+                    snapshot.update(st.to_dict(), y_um=y_um)
                 if status_stream is not None:
-                    _status_line(status_stream, st, u_v, y_um)
+                    _status_line(status_stream, st, t.u_v, y_um)
                 if progress is not None:
                     progress(now - started)
-        if rt.stats()["reference_ended"]:
+        if rt.stats().reference_ended:
             request_stop("reference ended")
         if out.exit_code == EXIT_OK and stop_reason:
             out.reason, out.exit_code = stop_reason[0]
@@ -335,12 +329,12 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             signal.signal(s, h)
         if rt is not None:
             done = rt.finish(sent_last)
-            out.stats = {**rt.stats(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
-                         "rows": done["rows"], "rows_lost": done["lost"]}
+            out.stats = {**rt.stats().to_dict(), "frame_errors": dict(rx.errors), "frames_lost": rx.lost,
+                         "rows": done.rows, "rows_lost": done.lost}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
-            if done["error"]:
-                out.failed(f"{done['error']}: {done['lost']} rows lost")
+            if done.error:
+                out.failed(f"{done.error}: {done.lost} rows lost")
             out.stats["lateness_histogram"] = rt.lateness_histogram()
             if record_path and rows_path is not None:
                 try:
@@ -412,10 +406,10 @@ def _send_quiet(bus: can.BusABC, msg: can.Message, logger: Any) -> None:
         log.warning("could not send %s: %s", msg, e)
 
 
-def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> None:
+def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
     stream.write(
-        f"\r{st['rate_hz']:g} Hz  ticks {st['ticks']}  missed {st['missed_ticks']}  "
-        f"p99 {st['lateness_p99_us']:.0f} µs  clipped {st['clipped']}  u {u_v:+7.2f} V  y {y_um:+8.3f} µm   "
+        f"\r{st.rate_hz:g} Hz  ticks {st.ticks}  missed {st.missed_ticks}  "
+        f"p99 {st.lateness_p99_us:.0f} µs  clipped {st.clipped}  u {u_v:+7.2f} V  y {y_um:+8.3f} µm   "
     )
     stream.flush()
 

@@ -134,7 +134,9 @@ def identify(
         raw = identify_raw(u, y, n=1.0 if n is None else float(n), max_iterations=max_iterations)
     else:
         raise ParameterError(f"n must be None, a number >= 1 or 'free', got {n!r}")
-    return Fit(**raw)
+    return Fit(model=raw.model, offset=raw.offset, h0=raw.h0, rmse=raw.rmse, nrmse=raw.nrmse, r2=raw.r2,
+               iterations=raw.iterations, std_errors=raw.std_errors, invertible=raw.invertible,
+               invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples)
 
 
 def load_model(path: str | Path) -> BoucWen:

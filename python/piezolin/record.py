@@ -8,7 +8,8 @@ per column, the run's statistics and configuration as JSON) and the rows file is
 ``piezolin recover RUN.npz.rows`` makes the ``.npz`` from a rows file a killed run left.
 
 Rows file: ``ROWS_MAGIC``, the header's length in bytes (little-endian u64, a multiple of 64),
-JSON metadata (``config``, ``mode``), zero padding; then ``ROW_DTYPE`` rows.
+JSON metadata (``config``, ``mode``), zero padding; then ``ROW_DTYPE`` rows. The layout
+(magic, row size, fields, flag bits) comes from the Rust writer (``_native.record_layout``).
 """
 
 from __future__ import annotations
@@ -21,16 +22,35 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-ROWS_MAGIC = b"piezolin rows 1\n"
-#: One tick, as ``piezolin_rt::record::Row::to_le_bytes`` writes it.
-ROW_DTYPE = np.dtype([
-    ("index", "<u8"), ("deadline_ns", "<u8"), ("send_ns", "<u8"), ("yr_um", "<f8"), ("u_v", "<f8"),
-    ("y_um", "<f8"), ("y_tick", "<i8"), ("code", "<i2"), ("flags", "u1"), ("_pad", "V5"),
-])
+from piezolin import _native
+
+#: The rows file's layout, defined once in Rust (``piezolin_rt::record``).
+LAYOUT = _native.record_layout()
+ROWS_MAGIC: bytes = LAYOUT["magic"]
+#: One tick, as ``piezolin_rt::record::Row::to_le_bytes`` writes it. Its ``reference`` column
+#: is named for what it holds when it becomes a record column (``reference_column``).
+ROW_DTYPE = np.dtype({
+    "names": [name for name, _, _ in LAYOUT["fields"]],
+    "formats": [dtype for _, dtype, _ in LAYOUT["fields"]],
+    "offsets": [offset for _, _, offset in LAYOUT["fields"]],
+    "itemsize": LAYOUT["row_bytes"],
+})
 #: ``flags`` bits (``piezolin_rt::pipeline::flags``).
-CLIPPED, SLEWED, FAULT, SKIPPED, RAMP = 1, 2, 4, 8, 16
-#: The record's per-tick columns (``.npz`` arrays of the same names).
-COLUMNS = ("index", "deadline_ns", "send_ns", "yr_um", "u_v", "code", "y_um", "y_tick", "flags")
+FLAGS: dict[str, int] = LAYOUT["flags"]
+CLIPPED, SLEWED, FAULT, SKIPPED, RAMP = (FLAGS[k] for k in ("CLIPPED", "SLEWED", "FAULT", "SKIPPED", "RAMP"))
+
+
+def reference_column(mode: str) -> str:
+    """The reference column's name in a record of ``mode``: ``yr_um`` (a displacement [µm]) or,
+    in voltage mode, ``ur_v`` (a voltage [V]). Records written before the split call it
+    ``yr_um`` in every mode; readers fall back to it."""
+    m = getattr(_native.Mode, mode.upper(), None)
+    return m.reference_column if isinstance(m, _native.Mode) else "yr_um"
+
+
+def column_names(mode: str) -> tuple[str, ...]:
+    """The record's per-tick columns in ``mode`` (``.npz`` arrays of the same names)."""
+    return ("index", "deadline_ns", "send_ns", reference_column(mode), "u_v", "code", "y_um", "y_tick", "flags")
 
 
 class RecordError(ValueError):
@@ -49,8 +69,9 @@ def rows_metadata(config: dict[str, Any], mode: str) -> str:
 
 
 def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]:
-    """The columns of a rows file (views of a read-only memory map: nothing is loaded) and
-    its header's metadata. A partial last row (a write cut short) is left out."""
+    """The columns of a rows file (views of a read-only memory map: nothing is loaded), named
+    as ``column_names(mode)`` for the header's mode, and its header's metadata. A partial last row
+    (a write cut short) is left out."""
     path = Path(path)
     with open(path, "rb") as f:
         head = f.read(24)
@@ -70,7 +91,9 @@ def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, 
         rows: npt.NDArray[Any] = np.zeros(0, ROW_DTYPE)
     else:
         rows = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=header_len, shape=(n,))
-    return {c: rows[c] for c in COLUMNS}, meta
+    names = dict(zip(ROW_DTYPE.names or (), ROW_DTYPE.names or ()))
+    names["reference"] = reference_column(str(meta.get("mode", "")))
+    return {names[c]: rows[c] for c in ROW_DTYPE.names or ()}, meta
 
 
 def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dict[str, Any],
@@ -79,7 +102,7 @@ def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dic
     half a file. The columns are copied through in chunks (a memory map stays unloaded)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp.npz")
-    arrays: dict[str, Any] = {c: columns[c] for c in COLUMNS}
+    arrays: dict[str, Any] = {c: columns[c] for c in column_names(mode)}
     arrays["stats_json"] = np.array(json.dumps(stats, default=str))
     arrays["config_json"] = np.array(json.dumps(config, default=str))
     arrays["mode"] = np.array(mode)

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
-from piezolin.record import RAMP
+from piezolin.record import RAMP, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -61,7 +61,10 @@ def load_run(path: str | Path) -> Run:
     except (OSError, ValueError) as e:
         raise InputError(f"{path}: not a piezolin record: {e}") from e
     with z:
-        missing = {"index", "yr_um", "u_v", "y_um", "y_tick", "flags", "stats_json", "config_json"} - set(z.files)
+        mode = str(z["mode"]) if "mode" in z.files else ""
+        # The reference column is named for its unit; older records call it yr_um in every mode.
+        ref = next((c for c in (reference_column(mode), "yr_um") if c in z.files), reference_column(mode))
+        missing = {"index", ref, "u_v", "y_um", "y_tick", "flags", "stats_json", "config_json"} - set(z.files)
         if missing:
             raise InputError(f"{path}: not a piezolin record (missing {', '.join(sorted(missing))})")
         stats = json.loads(str(z["stats_json"]))
@@ -69,15 +72,15 @@ def load_run(path: str | Path) -> Run:
         rate = float(stats["rate_hz"])
         y_next = aligned_displacement(z["index"], z["y_um"], z["y_tick"])
         measured = np.isfinite(aligned_displacement(z["index"], z["y_um"], z["y_tick"], interpolate=False))
-        keep = ((z["flags"] & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(z["yr_um"])
+        keep = ((z["flags"] & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(z[ref])
         first = int(np.argmax(keep)) if keep.any() else len(keep)
         keep[:first] = False
         # Keep one contiguous stretch (uniform sampling for the DFT).
         stop = first + int(np.argmin(keep[first:])) if not keep[first:].all() else len(keep)
         sel = slice(first, stop)
         return Run(
-            path=str(path), mode=str(z["mode"]) if "mode" in z.files else "", rate_hz=rate,
-            t_s=z["index"][sel] / rate, yr=z["yr_um"][sel].astype(np.float64), u_v=z["u_v"][sel].astype(np.float64),
+            path=str(path), mode=mode, rate_hz=rate,
+            t_s=z["index"][sel] / rate, yr=z[ref][sel].astype(np.float64), u_v=z["u_v"][sel].astype(np.float64),
             y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
             lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
         )

@@ -16,6 +16,9 @@ pub mod flags {
     pub const SKIPPED: u8 = 8;
     /// The safe-stop ramp to 0 V.
     pub const RAMP: u8 = 16;
+    /// Every flag by name (the record's readers take them from here).
+    pub const ALL: [(&str, u8); 5] =
+        [("CLIPPED", CLIPPED), ("SLEWED", SLEWED), ("FAULT", FAULT), ("SKIPPED", SKIPPED), ("RAMP", RAMP)];
 }
 
 /// How the reference becomes a voltage.

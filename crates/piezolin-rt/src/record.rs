@@ -42,9 +42,34 @@ pub const FILE_MAGIC: &[u8; 16] = b"piezolin rows 1\n";
 /// Bytes per row in a rows file.
 pub const ROW_BYTES: usize = 64;
 
+/// One column of a stored row: its name, numpy dtype string and byte offset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Field {
+    pub name: &'static str,
+    pub dtype: &'static str,
+    pub offset: usize,
+}
+
+const fn field(name: &'static str, dtype: &'static str, offset: usize) -> Field {
+    Field { name, dtype, offset }
+}
+
+/// The columns of a stored row, in order ([`Row::to_le_bytes`] writes them here; the bytes
+/// from 59 to 63 are zero). `reference` is [`Row::yr`]: µm, or V in voltage mode.
+pub const FIELDS: [Field; 9] = [
+    field("index", "<u8", 0),
+    field("deadline_ns", "<u8", 8),
+    field("send_ns", "<u8", 16),
+    field("reference", "<f8", 24),
+    field("u_v", "<f8", 32),
+    field("y_um", "<f8", 40),
+    field("y_tick", "<i8", 48),
+    field("code", "<i2", 56),
+    field("flags", "u1", 58),
+];
+
 impl Row {
-    /// The row as stored in a rows file: `index`, `deadline_ns`, `send_ns` (u64), `yr`, `u_v`,
-    /// `y_um` (f64), `y_tick` (i64), `code` (i16), `flags` (u8), 5 zero bytes; little-endian.
+    /// The row as stored in a rows file, laid out as [`FIELDS`] says; little-endian.
     pub fn to_le_bytes(&self) -> [u8; ROW_BYTES] {
         let mut b = [0u8; ROW_BYTES];
         b[0..8].copy_from_slice(&self.index.to_le_bytes());
@@ -394,5 +419,25 @@ mod tests {
         }
         let out = w.finish();
         assert_eq!((out.count, out.rows.len()), (50, 0));
+    }
+
+    #[test]
+    fn fields_say_where_to_le_bytes_puts_each_value() {
+        let r = Row { index: 3, deadline_ns: 5, send_ns: 7, yr: -1.5, u_v: 2.25, code: -9, y_um: 4.5, y_tick: -1, flags: 0x11 };
+        let b = r.to_le_bytes();
+        let at = |name: &str| FIELDS.iter().find(|f| f.name == name).expect(name);
+        let bytes = |name: &str, n: usize| b[at(name).offset..at(name).offset + n].to_vec();
+        assert_eq!(bytes("index", 8), 3u64.to_le_bytes());
+        assert_eq!(bytes("deadline_ns", 8), 5u64.to_le_bytes());
+        assert_eq!(bytes("send_ns", 8), 7u64.to_le_bytes());
+        assert_eq!(bytes("reference", 8), (-1.5f64).to_le_bytes());
+        assert_eq!(bytes("u_v", 8), 2.25f64.to_le_bytes());
+        assert_eq!(bytes("y_um", 8), 4.5f64.to_le_bytes());
+        assert_eq!(bytes("y_tick", 8), (-1i64).to_le_bytes());
+        assert_eq!(bytes("code", 2), (-9i16).to_le_bytes());
+        assert_eq!(bytes("flags", 1), [0x11]);
+        let size = |d: &str| d[d.len() - 1..].parse::<usize>().unwrap();
+        let end = FIELDS.iter().map(|f| f.offset + size(f.dtype)).max().unwrap();
+        assert!(end <= ROW_BYTES && b[end..].iter().all(|&x| x == 0), "padding after the last field is zero");
     }
 }

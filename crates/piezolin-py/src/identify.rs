@@ -1,0 +1,112 @@
+//! Identification of the static Bouc-Wen model from a record: `identify_raw` and its result.
+
+use piezolin_core as core;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::arrays::samples;
+use crate::errors::{self, IdentificationError};
+use crate::model::PyBoucWen;
+
+/// The result of `identify_raw`; `piezolin.identify` wraps it in a `Fit`.
+#[pyclass(module = "piezolin._native", name = "FitResult", frozen)]
+pub struct PyFitResult {
+    /// The identified model, at rest.
+    #[pyo3(get)]
+    model: Py<PyBoucWen>,
+    /// Output offset c [µm]: the record is y ≈ dp·u − h + c.
+    #[pyo3(get)]
+    offset: f64,
+    /// Hysteresis state at the record's first sample [µm].
+    #[pyo3(get)]
+    h0: f64,
+    /// RMS output error [µm].
+    #[pyo3(get)]
+    rmse: f64,
+    /// rmse / std(y).
+    #[pyo3(get)]
+    nrmse: f64,
+    /// 1 − SSR/SST.
+    #[pyo3(get)]
+    r2: f64,
+    /// Gauss-Newton iterations taken.
+    #[pyo3(get)]
+    iterations: usize,
+    /// Whether dp > sup dh/dU, i.e. the model can serve as a compensator.
+    #[pyo3(get)]
+    invertible: bool,
+    /// sup dh/dU from rest [µm/V].
+    #[pyo3(get)]
+    invertibility_bound: f64,
+    /// Why the model cannot serve as a compensator, or None.
+    #[pyo3(get)]
+    message: Option<String>,
+    /// Samples in the record.
+    #[pyo3(get)]
+    samples: usize,
+    std_errors: Vec<(&'static str, f64)>,
+}
+
+#[pymethods]
+impl PyFitResult {
+    /// One-sigma standard errors by parameter name (dp, a, b, gamma, offset, h0, and n when
+    /// it was fitted).
+    #[getter]
+    fn std_errors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for &(k, v) in &self.std_errors {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    fn __repr__(&self) -> String {
+        format!("FitResult(rmse={:?}, r2={:?}, iterations={}, invertible={})", self.rmse, self.r2, self.iterations,
+            if self.invertible { "True" } else { "False" })
+    }
+}
+
+/// Identifies the static Bouc-Wen model from voltages `u` [V] and displacements `y` [µm].
+#[pyfunction]
+#[pyo3(signature = (u, y, *, n = 1.0, free_n = false, max_iterations = 200))]
+pub fn identify_raw<'py>(
+    py: Python<'py>,
+    u: &Bound<'py, PyAny>,
+    y: &Bound<'py, PyAny>,
+    n: f64,
+    free_n: bool,
+    max_iterations: usize,
+) -> PyResult<PyFitResult> {
+    let (u, y) = (samples(u, "u")?, samples(y, "y")?);
+    let (u, y) = (u.as_slice()?, y.as_slice()?);
+    let opts = core::IdentifyOptions {
+        n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
+        max_iterations,
+    };
+    let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| match e {
+        core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
+        core::IdentifyError::Input(ref i) => errors::from_input(i),
+        core::IdentifyError::ConstantInput { value } => errors::input(e.to_string(), errors::Cause::named("u").value(value)),
+        core::IdentifyError::TooFewReversals { .. } => errors::input(e.to_string(), errors::Cause::named("u")),
+    })?;
+    let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
+    let se = fit.std_errors;
+    let mut std_errors = vec![("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)];
+    if let Some(n) = se.n {
+        std_errors.push(("n", n));
+    }
+    Ok(PyFitResult {
+        model: Py::new(py, PyBoucWen { inner: model })?,
+        offset: fit.offset,
+        h0: fit.h0,
+        rmse: fit.rmse,
+        nrmse: fit.nrmse,
+        r2: fit.r2,
+        iterations: fit.iterations,
+        invertible: fit.invertible,
+        invertibility_bound: fit.invertibility_bound,
+        message: fit.invertibility_message(),
+        samples: u.len(),
+        std_errors,
+    })
+}

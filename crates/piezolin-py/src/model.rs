@@ -1,0 +1,298 @@
+//! The model: `BoucWen`, `Compensator` and the loop metrics.
+
+use numpy::PyArray1;
+use piezolin_core as core;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::arrays::{batch, check_finite, samples};
+use crate::errors::{self, finite_scalar, Cause};
+
+/// Static Bouc-Wen hysteresis model of a piezo actuator (voltage in V, displacement in µm).
+///
+/// y = dp·U − h,  dh = a·dU − b·|dU|·h·|h|^(n−1) − gamma·dU·|h|^n.
+/// Starts at rest (U = 0, h = 0). Exact for n = 1 at any sample rate.
+#[pyclass(module = "piezolin._native", name = "BoucWen")]
+pub struct PyBoucWen {
+    pub inner: core::BoucWen,
+}
+
+#[pymethods]
+impl PyBoucWen {
+    #[new]
+    #[pyo3(signature = (dp, a, b, gamma, n = 1.0))]
+    fn new(dp: f64, a: f64, b: f64, gamma: f64, n: f64) -> PyResult<Self> {
+        let p = core::BoucWenParams { dp, a, b, gamma, n };
+        Ok(Self {
+            inner: core::BoucWen::new(p).map_err(|e| errors::from_parameter(&e))?,
+        })
+    }
+
+    /// Piezoelectric coefficient [µm/V].
+    #[getter]
+    fn dp(&self) -> f64 {
+        self.inner.params().dp
+    }
+    /// Hysteresis amplitude A [µm/V].
+    #[getter]
+    fn a(&self) -> f64 {
+        self.inner.params().a
+    }
+    /// Loop shape B [1/V].
+    #[getter]
+    fn b(&self) -> f64 {
+        self.inner.params().b
+    }
+    /// Loop shape Γ [1/V].
+    #[getter]
+    fn gamma(&self) -> f64 {
+        self.inner.params().gamma
+    }
+    /// Exponent n.
+    #[getter]
+    fn n(&self) -> f64 {
+        self.inner.params().n
+    }
+    /// Hysteresis state h [µm].
+    #[getter]
+    fn h(&self) -> f64 {
+        self.inner.h()
+    }
+    /// Last applied voltage [V].
+    #[getter]
+    fn u(&self) -> f64 {
+        self.inner.u()
+    }
+    /// Current displacement dp·u − h [µm].
+    #[getter]
+    fn y(&self) -> f64 {
+        self.inner.y()
+    }
+
+    /// A model at rest from a mapping with keys dp, a, b, gamma and optionally n (default 1);
+    /// other keys are ignored.
+    #[classmethod]
+    fn from_dict(_cls: &Bound<'_, pyo3::types::PyType>, d: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let get = |k: &str| -> PyResult<Option<f64>> {
+            match d.get_item(k) {
+                Ok(v) => v
+                    .extract::<f64>()
+                    .map(Some)
+                    .map_err(|_| errors::parameter(format!("{k} must be a number, got {v}"), Cause::named(k).expected("a number"))),
+                Err(e) if e.is_instance_of::<pyo3::exceptions::PyKeyError>(d.py()) => Ok(None),
+                Err(e) => Err(e),
+            }
+        };
+        let need = |k: &str| -> PyResult<f64> {
+            get(k)?.ok_or_else(|| errors::parameter(format!("missing model parameter {k:?}"), Cause::named(k)))
+        };
+        Self::new(need("dp")?, need("a")?, need("b")?, need("gamma")?, get("n")?.unwrap_or(1.0))
+    }
+
+    /// The parameters as a dict {dp, a, b, gamma, n}; `BoucWen.from_dict` reverses it.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        self.params(py)
+    }
+
+    /// The parameters as a dict {dp, a, b, gamma, n}.
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let p = self.inner.params();
+        let d = PyDict::new(py);
+        for (k, v) in [("dp", p.dp), ("a", p.a), ("b", p.b), ("gamma", p.gamma), ("n", p.n)] {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    /// Advances to voltage `u` [V]; returns the displacement [µm].
+    fn step(&mut self, u: f64) -> PyResult<f64> {
+        Ok(self.inner.step(finite_scalar("u", u)?))
+    }
+
+    /// Runs the model over the voltages `u` [V] (1-D), advancing its state; returns the
+    /// displacements [µm] as float64. Nothing changes if a sample is not finite.
+    fn simulate<'py>(&mut self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let u = samples(u, "u")?;
+        let u = u.as_slice()?;
+        check_finite("u", u)?;
+        let model = &mut self.inner;
+        batch(py, u.len(), |y| model.simulate_into(u, y))
+    }
+
+    /// Back to rest (U = 0, h = 0).
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    /// Sets the state: last voltage `u` [V] and hysteresis `h` [µm].
+    fn set_state(&mut self, u: f64, h: f64) -> PyResult<()> {
+        self.inner.set_state(u, h).map_err(|e| errors::from_parameter(&e))
+    }
+
+    fn __repr__(&self) -> String {
+        let p = self.inner.params();
+        format!(
+            "BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?})",
+            p.dp, p.a, p.b, p.gamma, p.n
+        )
+    }
+
+    fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {
+        other
+            .cast::<Self>()
+            .is_ok_and(|o| o.borrow().inner == self.inner)
+    }
+
+    fn __getnewargs__(&self) -> (f64, f64, f64, f64, f64) {
+        let p = self.inner.params();
+        (p.dp, p.a, p.b, p.gamma, p.n)
+    }
+
+    fn __getstate__(&self) -> (f64, f64) {
+        (self.inner.u(), self.inner.h())
+    }
+
+    fn __setstate__(&mut self, state: (f64, f64)) -> PyResult<()> {
+        self.set_state(state.0, state.1)
+    }
+
+    fn __copy__(&self) -> Self {
+        Self { inner: self.inner.clone() }
+    }
+
+    fn __deepcopy__(&self, _memo: &Bound<'_, PyAny>) -> Self {
+        self.__copy__()
+    }
+}
+
+/// Inverse multiplicative compensator: U = (yr + h(U)) / dp, solved within each sample.
+///
+/// Holds its own copy of `model` (state included). Refuses a model whose output does not rise
+/// with the voltage everywhere (dp ≤ sup dh/dU). Voltages are clipped to [u_min, u_max] V and
+/// the internal model advances with the clipped voltage.
+#[pyclass(module = "piezolin._native", name = "Compensator")]
+pub struct PyCompensator {
+    inner: core::Compensator,
+}
+
+#[pymethods]
+impl PyCompensator {
+    #[new]
+    #[pyo3(signature = (model, *, u_min, u_max, delayed = false))]
+    fn new(model: PyRef<'_, PyBoucWen>, u_min: f64, u_max: f64, delayed: bool) -> PyResult<Self> {
+        let inner = core::Compensator::new(model.inner.clone(), u_min, u_max, delayed)
+            .map_err(|e| errors::from_parameter(&e))?;
+        Ok(Self { inner })
+    }
+
+    /// The voltage [V] for one reference sample [µm]. A non-finite reference holds the last
+    /// voltage, leaves the state unchanged and counts a fault.
+    fn step(&mut self, yr: f64) -> f64 {
+        self.inner.step(yr)
+    }
+
+    /// Voltages [V] for a whole reference [µm] (1-D), advancing the state. Raises InputError
+    /// naming the first non-finite sample, and then changes nothing.
+    fn compensate<'py>(&mut self, py: Python<'py>, yr: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let yr = samples(yr, "yr")?;
+        let yr = yr.as_slice()?;
+        check_finite("yr", yr)?;
+        let comp = &mut self.inner;
+        batch(py, yr.len(), |u| comp.compensate_into(yr, u))
+    }
+
+    /// Back to rest, counters cleared.
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    /// A copy of the internal model with its current state.
+    #[getter]
+    fn model(&self) -> PyBoucWen {
+        PyBoucWen { inner: self.inner.model().clone() }
+    }
+    /// Lower voltage limit [V].
+    #[getter]
+    fn u_min(&self) -> f64 {
+        self.inner.u_min()
+    }
+    /// Upper voltage limit [V].
+    #[getter]
+    fn u_max(&self) -> f64 {
+        self.inner.u_max()
+    }
+    /// Whether this is the one-sample-delay variant.
+    #[getter]
+    fn delayed(&self) -> bool {
+        self.inner.delayed()
+    }
+    /// Non-finite reference samples met by `step` (each held the last voltage).
+    #[getter]
+    fn faults(&self) -> u64 {
+        self.inner.faults()
+    }
+    /// Samples clipped to a voltage limit.
+    #[getter]
+    fn clipped(&self) -> u64 {
+        self.inner.clipped()
+    }
+
+    fn __repr__(&self) -> String {
+        let p = self.inner.model().params();
+        format!(
+            "Compensator(BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), u_min={:?}, u_max={:?}, delayed={})",
+            p.dp,
+            p.a,
+            p.b,
+            p.gamma,
+            p.n,
+            self.inner.u_min(),
+            self.inner.u_max(),
+            if self.inner.delayed() { "True" } else { "False" }
+        )
+    }
+}
+
+/// Largest vertical width of the (x, y) loop over its output's peak |y| (or span, with
+/// span=True), in percent. Pass whole steady periods.
+#[pyfunction]
+#[pyo3(signature = (x, y, *, span = false))]
+pub fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>, span: bool) -> PyResult<f64> {
+    let (x, y) = (samples(x, "x")?, samples(y, "y")?);
+    let (x, y) = (x.as_slice()?, y.as_slice()?);
+    let norm = if span { core::Normalization::Span } else { core::Normalization::Peak };
+    py.detach(|| core::hysteresis_percent(x, y, norm)).map_err(|e| errors::from_input(&e))
+}
+
+/// Phase of the reference's fundamental at `f` [Hz] minus the output's, in degrees, by DFT
+/// over whole periods sampled at `fs` [Hz].
+#[pyfunction]
+pub fn phase_lag_deg(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
+    let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    py.detach(|| core::phase_lag_deg(r, o, fs, f)).map_err(|e| errors::from_input(&e))
+}
+
+/// Output fundamental amplitude over the reference's at `f` [Hz], sampled at `fs` [Hz].
+#[pyfunction]
+pub fn gain(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
+    let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    py.detach(|| core::gain(r, o, fs, f)).map_err(|e| errors::from_input(&e))
+}
+
+/// Tracking error of `output` against `reference`: (rms, max, nrmse), same unit as the inputs.
+#[pyfunction]
+pub fn tracking_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<(f64, f64, f64)> {
+    let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
+    let (r, o) = (r.as_slice()?, o.as_slice()?);
+    let t = py.detach(|| core::tracking_error(r, o)).map_err(|e| errors::from_input(&e))?;
+    Ok((t.rms, t.max, t.nrmse))
+}
+
+/// RMS of `output − reference`.
+#[pyfunction]
+pub fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<f64> {
+    Ok(tracking_error(py, reference, output)?.0)
+}
+

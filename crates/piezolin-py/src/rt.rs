@@ -1,0 +1,556 @@
+//! The daemon's real-time loop (`piezolin-rt`): `LoopConfig`, `RtLoop`, `LiveHandle`, the
+//! values a tick, the statistics and the end of a run return, and the record's layout.
+//!
+//! The physical rules of a run (rate ≤ 100 kHz, voltage limits inside the DAC span, an
+//! invertible model, the live ramp's range) are checked here, once, and each error names the
+//! `LoopConfig` argument at fault; `piezolin.config` maps that name to its `[section] key`.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use piezolin_core as core;
+use piezolin_rt as rt;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+
+use crate::arrays::samples;
+use crate::errors::{self, finite_scalar, Cause};
+use crate::model::PyBoucWen;
+
+/// The highest loop rate [Hz]: the setpoint frame and the deadline scheduler's resolution.
+const MAX_RATE_HZ: f64 = 100_000.0;
+/// The longest live ramp [s].
+const MAX_LIVE_RAMP_S: f64 = 3600.0;
+
+/// Where the loop is.
+#[pyclass(module = "piezolin._native", name = "Phase", eq, frozen, hash, skip_from_py_object)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PyPhase {
+    /// Following the reference.
+    #[pyo3(name = "RUNNING")]
+    Running,
+    /// Ramping to 0 V for a safe stop.
+    #[pyo3(name = "RAMPING")]
+    Ramping,
+    /// At 0 V after the ramp: nothing more to send.
+    #[pyo3(name = "DONE")]
+    Done,
+}
+
+impl From<rt::Phase> for PyPhase {
+    fn from(p: rt::Phase) -> Self {
+        match p {
+            rt::Phase::Running => Self::Running,
+            rt::Phase::Ramping => Self::Ramping,
+            rt::Phase::Done => Self::Done,
+        }
+    }
+}
+
+/// How the reference becomes a voltage.
+#[pyclass(module = "piezolin._native", name = "Mode", eq, frozen, hash, from_py_object)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PyMode {
+    /// The inverse compensator; the reference is a displacement [µm].
+    #[pyo3(name = "COMPENSATED")]
+    Compensated,
+    /// U = yr / dp; the reference is a displacement [µm].
+    #[pyo3(name = "UNCOMPENSATED")]
+    Uncompensated,
+    /// The reference is the voltage [V] itself (identification runs).
+    #[pyo3(name = "VOLTAGE")]
+    Voltage,
+}
+
+// pyo3 methods take `&self`, even of a one-byte enum.
+#[allow(clippy::trivially_copy_pass_by_ref)]
+#[pymethods]
+impl PyMode {
+    /// The configuration's name of the mode: "compensated", "uncompensated" or "voltage".
+    #[getter]
+    fn value(&self) -> &'static str {
+        match self {
+            Self::Compensated => "compensated",
+            Self::Uncompensated => "uncompensated",
+            Self::Voltage => "voltage",
+        }
+    }
+
+    /// What the record's reference column holds in this mode: "yr_um" (a displacement [µm])
+    /// or, in voltage mode, "ur_v" (a voltage [V]).
+    #[getter]
+    fn reference_column(&self) -> &'static str {
+        match self {
+            Self::Voltage => "ur_v",
+            _ => "yr_um",
+        }
+    }
+}
+
+/// What to send this tick.
+#[pyclass(module = "piezolin._native", name = "Tick", frozen, get_all)]
+pub struct PyTick {
+    /// Tick index (deadline number since the start).
+    index: u64,
+    /// The int16 DAC code to send.
+    code: i16,
+    /// The voltage it stands for [V].
+    u_v: f64,
+    /// Where the loop is after this tick.
+    phase: PyPhase,
+    /// Deadlines skipped before this one.
+    skipped: u64,
+    /// How late the wake-up was [ns].
+    lateness_ns: u64,
+}
+
+#[pymethods]
+impl PyTick {
+    fn __repr__(&self) -> String {
+        format!(
+            "Tick(index={}, code={}, u_v={:?}, phase={:?}, skipped={}, lateness_ns={})",
+            self.index, self.code, self.u_v, self.phase, self.skipped, self.lateness_ns
+        )
+    }
+}
+
+/// The loop's statistics so far.
+#[pyclass(module = "piezolin._native", name = "Stats", frozen, get_all)]
+pub struct PyStats {
+    /// Loop rate [Hz].
+    rate_hz: f64,
+    /// Ticks served (skipped ones not counted).
+    ticks: u64,
+    /// Deadlines skipped.
+    missed_ticks: u64,
+    /// Wake-up lateness quantiles, maximum and mean [µs].
+    lateness_p50_us: f64,
+    lateness_p99_us: f64,
+    lateness_p999_us: f64,
+    lateness_max_us: f64,
+    lateness_mean_us: f64,
+    /// Ticks whose voltage was clipped to a limit, slowed by the slew limit, or held on a
+    /// non-finite reference.
+    clipped: u64,
+    slewed: u64,
+    faults: u64,
+    /// Rows lost because the record ring was full.
+    ring_overflow: u64,
+    /// Rows the writer could not store (a write error).
+    rows_lost: u64,
+    /// Whether the reference ran out (a file or chirp reference).
+    reference_ended: bool,
+    /// The last voltage sent [V].
+    u_v: f64,
+}
+
+#[pymethods]
+impl PyStats {
+    /// The statistics as a plain dict (for the record's JSON), keyed by attribute name.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        d.set_item("rate_hz", self.rate_hz)?;
+        d.set_item("ticks", self.ticks)?;
+        d.set_item("missed_ticks", self.missed_ticks)?;
+        d.set_item("lateness_p50_us", self.lateness_p50_us)?;
+        d.set_item("lateness_p99_us", self.lateness_p99_us)?;
+        d.set_item("lateness_p999_us", self.lateness_p999_us)?;
+        d.set_item("lateness_max_us", self.lateness_max_us)?;
+        d.set_item("lateness_mean_us", self.lateness_mean_us)?;
+        d.set_item("clipped", self.clipped)?;
+        d.set_item("slewed", self.slewed)?;
+        d.set_item("faults", self.faults)?;
+        d.set_item("ring_overflow", self.ring_overflow)?;
+        d.set_item("rows_lost", self.rows_lost)?;
+        d.set_item("reference_ended", self.reference_ended)?;
+        d.set_item("u_v", self.u_v)?;
+        Ok(d)
+    }
+}
+
+/// What the record's writer stored when the run finished.
+#[pyclass(module = "piezolin._native", name = "Finished", frozen, get_all)]
+pub struct PyFinished {
+    /// Rows stored (in the rows file, or counted without one).
+    rows: u64,
+    /// Rows lost after a write error.
+    lost: u64,
+    /// The first write error, or None.
+    error: Option<String>,
+}
+
+/// A handle to a live reference, usable from another thread while the loop runs.
+#[pyclass(module = "piezolin._native", name = "LiveHandle")]
+pub struct PyLiveHandle {
+    input: Arc<rt::LiveInput>,
+}
+
+#[pymethods]
+impl PyLiveHandle {
+    /// Move to `target` (µm, or V in voltage mode) over `ramp_s` seconds, in [0, 3600).
+    /// Raises InputError naming `target` or `ramp_s`.
+    fn command(&self, target: f64, ramp_s: f64) -> PyResult<()> {
+        finite_scalar("target", target)?;
+        if !(0.0..MAX_LIVE_RAMP_S).contains(&ramp_s) {
+            return Err(errors::input(
+                format!("ramp_s must be in [0, 3600), got {ramp_s}"),
+                Cause::named("ramp_s").value(ramp_s).expected("in [0, 3600)"),
+            ));
+        }
+        self.input.command(target, ramp_s, rt::monotonic_ns());
+        Ok(())
+    }
+    /// Marks the live source alive.
+    fn touch(&self) {
+        self.input.touch(rt::monotonic_ns());
+    }
+    /// Seconds since the last command or touch.
+    fn age_s(&self) -> f64 {
+        rt::monotonic_ns().saturating_sub(self.input.last_ns()) as f64 * 1e-9
+    }
+}
+
+/// A checked reference: a signal, or a live source made afresh for each loop.
+#[derive(Clone)]
+enum ReferenceSpec {
+    Signal(rt::Reference),
+    Live { initial: f64 },
+}
+
+fn reference_key(spec: &Bound<'_, PyDict>, kind: &str, key: &str, default: Option<f64>) -> PyResult<f64> {
+    let name = format!("reference.{key}");
+    match spec.get_item(key)? {
+        Some(v) => v.extract::<f64>().map_err(|_| {
+            errors::parameter(format!("{name} must be a number, got {v}"), Cause::named(&name).expected("a number"))
+        }),
+        None => default.ok_or_else(|| {
+            errors::parameter(format!("reference kind {kind:?} needs {key}"), Cause::named(&name))
+        }),
+    }
+}
+
+/// The reference from its spec: `kind` (sine, triangle, multisine, chirp, file, socket; the
+/// configuration's names) and that kind's keys, the configuration's names too.
+fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
+    let kind: String = spec
+        .get_item("kind")?
+        .ok_or_else(|| errors::parameter("reference.kind is required", Cause::named("reference.kind")))?
+        .extract()?;
+    let key = |k: &str, default: Option<f64>| reference_key(spec, &kind, k, default);
+    let r = match kind.as_str() {
+        "sine" => rt::Reference::Sine {
+            amp: key("amp", None)?,
+            freq_hz: key("freq_hz", None)?,
+            offset: key("offset", Some(0.0))?,
+            phase_rad: key("phase_rad", Some(0.0))?,
+        },
+        "triangle" => rt::Reference::Triangle { amp: key("amp", None)?, freq_hz: key("freq_hz", None)?, offset: key("offset", Some(0.0))? },
+        "multisine" => {
+            let bad = || {
+                errors::parameter(
+                    "reference.tones must be a list of [amp, freq_hz, phase_rad]",
+                    Cause::named("reference.tones").expected("a list of [amp, freq_hz, phase_rad]"),
+                )
+            };
+            let tones: Vec<Vec<f64>> = spec
+                .get_item("tones")?
+                .ok_or_else(|| errors::parameter(format!("reference kind {kind:?} needs tones"), Cause::named("reference.tones")))?
+                .extract()
+                .map_err(|_| bad())?;
+            let tones = tones
+                .into_iter()
+                .map(|t| match t[..] {
+                    [amp, freq_hz, phase_rad] => Ok((amp, freq_hz, phase_rad)),
+                    _ => Err(bad()),
+                })
+                .collect::<PyResult<Vec<_>>>()?;
+            rt::Reference::Multisine { tones, offset: key("offset", Some(0.0))? }
+        }
+        "chirp" => rt::Reference::Chirp {
+            amp: key("amp", None)?,
+            f0_hz: key("f0_hz", None)?,
+            f1_hz: key("f1_hz", None)?,
+            duration_s: key("duration_s", None)?,
+            offset: key("offset", Some(0.0))?,
+        },
+        "file" => {
+            let v = spec
+                .get_item("values")?
+                .ok_or_else(|| errors::parameter(format!("reference kind {kind:?} needs values"), Cause::named("reference.values")))?;
+            let values = samples(&v, "reference.values")?.as_slice()?.to_vec();
+            let repeat = spec.get_item("repeat")?.map(|r| r.is_truthy()).transpose()?.unwrap_or(false);
+            rt::Reference::Samples { values, repeat }
+        }
+        "socket" => return Ok(ReferenceSpec::Live { initial: key("initial", Some(0.0))? }),
+        other => {
+            return Err(errors::parameter(
+                format!("reference.kind must be one of sine, triangle, multisine, chirp, file, socket; got {other:?}"),
+                Cause::named("reference.kind"),
+            ))
+        }
+    };
+    Ok(ReferenceSpec::Signal(r))
+}
+
+fn positive(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
+    if ok {
+        Ok(x)
+    } else {
+        Err(errors::parameter(format!("{name} must be {expected}, got {x}"), Cause::named(name).value(x).expected(expected)))
+    }
+}
+
+/// A run's settings, checked once: every physical rule holds when this exists. Errors are
+/// ParameterErrors whose `name` is the argument at fault (`dp` for a model that is not
+/// invertible, `reference.KEY` for a reference key).
+///
+/// `mode` COMPENSATED and UNCOMPENSATED need `model`. `reference` is a dict: `kind` and that
+/// kind's keys (`file` takes the samples as `values`, `socket` its start as `initial`).
+/// `ramp_v_per_s` is the safe-stop ramp rate, `spin_us` how long before each deadline the
+/// scheduler stops sleeping and spins.
+#[pyclass(module = "piezolin._native", name = "LoopConfig", frozen)]
+pub struct PyLoopConfig {
+    rate_hz: f64,
+    mode: PyMode,
+    period_ns: u64,
+    spin_ns: u64,
+    ramp_v_per_s: f64,
+    pipeline: rt::Pipeline,
+    reference: ReferenceSpec,
+}
+
+#[pymethods]
+impl PyLoopConfig {
+    #[new]
+    #[pyo3(signature = (
+        *, rate_hz, mode, reference, model, u_min_v, u_max_v, slew_v_per_s, dac_full_scale_v,
+        amp_gain, ramp_v_per_s, spin_us
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        rate_hz: f64,
+        mode: PyMode,
+        reference: &Bound<'_, PyDict>,
+        model: Option<PyRef<'_, PyBoucWen>>,
+        u_min_v: f64,
+        u_max_v: f64,
+        slew_v_per_s: f64,
+        dac_full_scale_v: f64,
+        amp_gain: f64,
+        ramp_v_per_s: f64,
+        spin_us: f64,
+    ) -> PyResult<Self> {
+        let rate_hz = positive("rate_hz", rate_hz, rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ, "a number in (0, 100000]")?;
+        let ramp_v_per_s = positive("ramp_v_per_s", ramp_v_per_s, ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0, "finite and > 0")?;
+        let spin_us = positive("spin_us", spin_us, spin_us.is_finite() && spin_us >= 0.0, "finite and >= 0")?;
+        let dac = core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
+        let need_model = || {
+            model.as_ref().ok_or_else(|| {
+                errors::parameter(format!("mode {} needs a model", mode.value()), Cause::named("model"))
+            })
+        };
+        let m = match mode {
+            PyMode::Compensated => rt::Mode::Compensated(
+                core::Compensator::new(need_model()?.inner.clone(), u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?,
+            ),
+            PyMode::Uncompensated => rt::Mode::Uncompensated { dp: need_model()?.inner.params().dp },
+            PyMode::Voltage => rt::Mode::Voltage,
+        };
+        let period_ns = (1e9 / rate_hz).round() as u64;
+        let safety = rt::Safety { u_min_v, u_max_v, slew_v_per_s };
+        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9).map_err(|e| limits_err(&e))?;
+        Ok(Self {
+            rate_hz,
+            mode,
+            period_ns,
+            spin_ns: (spin_us * 1e3) as u64,
+            ramp_v_per_s,
+            pipeline,
+            reference: reference_from(reference)?,
+        })
+    }
+
+    /// Loop rate [Hz].
+    #[getter]
+    fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+    /// How the reference becomes a voltage.
+    #[getter]
+    fn mode(&self) -> PyMode {
+        self.mode
+    }
+}
+
+/// The core's error, with `u_min`/`u_max` named as `LoopConfig`'s `u_min_v`/`u_max_v`.
+fn limits_err(e: &core::ParameterError) -> PyErr {
+    match *e {
+        core::ParameterError::Limits { u_min, .. } => errors::parameter(
+            e.to_string(),
+            Cause::named("u_min_v").value(u_min).expected("u_min_v < 0 < u_max_v"),
+        ),
+        _ => errors::from_parameter(e),
+    }
+}
+
+/// The daemon's real-time loop (Rust): deadline scheduler, reference, compensator, safety,
+/// DAC codes, lateness statistics and the lock-free record ring, as `config` says. The bus I/O
+/// is the caller's: call `tick(y_um, y_tick)` once per period; it waits (GIL released) for the
+/// next deadline and returns what to send. Every tick's row is streamed to `rows_path` (a rows
+/// file whose header holds `rows_metadata`; see `piezolin.record`) or, with None, only counted.
+/// `ring` is the record ring's capacity [rows], `start_delay_s` the time to tick 0.
+#[pyclass(module = "piezolin._native", name = "RtLoop", unsendable)]
+pub struct PyRtLoop {
+    inner: rt::RtLoop,
+    live: Option<Arc<rt::LiveInput>>,
+    rate_hz: f64,
+}
+
+#[pymethods]
+impl PyRtLoop {
+    #[new]
+    #[pyo3(signature = (*, config, rows_path, rows_metadata, ring = 1 << 18, start_delay_s = 0.01))]
+    fn new(
+        config: &PyLoopConfig,
+        rows_path: Option<PathBuf>,
+        rows_metadata: &str,
+        ring: usize,
+        start_delay_s: f64,
+    ) -> PyResult<Self> {
+        if ring < 2 {
+            return Err(errors::parameter(
+                format!("ring must be >= 2 rows, got {ring}"),
+                Cause::named("ring").value(ring as f64).expected(">= 2"),
+            ));
+        }
+        let (reference, live) = match &config.reference {
+            ReferenceSpec::Signal(r) => (r.clone(), None),
+            ReferenceSpec::Live { initial } => {
+                let input = Arc::new(rt::LiveInput::default());
+                input.touch(rt::monotonic_ns());
+                (rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)), Some(input))
+            }
+        };
+        let sink = match &rows_path {
+            Some(p) => rt::Sink::create_file(p, rows_metadata).map_err(|e| {
+                errors::parameter(format!("cannot create the rows file {}: {e}", p.display()), Cause::named("rows_path"))
+            })?,
+            None => rt::Sink::Discard,
+        };
+        rt::clock::set_timer_slack_1ns();
+        let inner = rt::RtLoop::new(
+            rt::Monotonic,
+            config.period_ns,
+            config.spin_ns,
+            reference,
+            config.pipeline.clone(),
+            config.ramp_v_per_s,
+            ring,
+            sink,
+            (start_delay_s.max(0.0) * 1e9) as u64,
+        );
+        Ok(Self { inner, live, rate_hz: config.rate_hz })
+    }
+
+    /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
+    /// whose voltage it answers (`y_tick`, −1 if none), waits for the next deadline (GIL
+    /// released) and returns what to send, or None once the safe-stop ramp has reached 0 V.
+    #[pyo3(signature = (y_um, y_tick = -1))]
+    fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64) -> Option<PyTick> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.tick(y_um, y_tick)).map(|t| PyTick {
+            index: t.index,
+            code: t.code,
+            u_v: t.u_v,
+            phase: t.phase.into(),
+            skipped: t.skipped,
+            lateness_ns: t.lateness_ns,
+        })
+    }
+
+    /// Starts the safe stop: the voltage ramps to 0 V from the next tick.
+    fn begin_ramp(&mut self) {
+        self.inner.begin_ramp();
+    }
+
+    /// Where the loop is.
+    #[getter]
+    fn phase(&self) -> PyPhase {
+        self.inner.phase().into()
+    }
+
+    /// Loop rate [Hz].
+    #[getter]
+    fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    /// The live reference's handle (None unless the reference kind is "socket").
+    fn live_handle(&self) -> Option<PyLiveHandle> {
+        self.live.as_ref().map(|i| PyLiveHandle { input: i.clone() })
+    }
+
+    /// Tick statistics so far.
+    fn stats(&self) -> PyStats {
+        let h = &self.inner.lateness;
+        let p = self.inner.pipeline();
+        PyStats {
+            rate_hz: self.rate_hz,
+            ticks: self.inner.ticks(),
+            missed_ticks: self.inner.scheduler().missed(),
+            lateness_p50_us: h.quantile_ns(0.5) as f64 * 1e-3,
+            lateness_p99_us: h.quantile_ns(0.99) as f64 * 1e-3,
+            lateness_p999_us: h.quantile_ns(0.999) as f64 * 1e-3,
+            lateness_max_us: h.max_ns() as f64 * 1e-3,
+            lateness_mean_us: h.mean_ns() * 1e-3,
+            clipped: p.clipped,
+            slewed: p.slewed,
+            faults: p.faults,
+            ring_overflow: self.inner.ring_overflow(),
+            rows_lost: self.inner.record_lost(),
+            reference_ended: self.inner.reference_ended(),
+            u_v: p.u_v(),
+        }
+    }
+
+    /// Lateness histogram: list of (bin lower edge ns, count), 1 µs bins.
+    fn lateness_histogram(&self) -> Vec<(u64, u64)> {
+        self.inner.lateness.nonzero_bins()
+    }
+
+    /// Closes the last tick (sent or not), waits for every row to be stored and says what
+    /// was. Read the rows with `piezolin.record.read_rows`.
+    fn finish(&mut self, py: Python<'_>, sent: bool) -> PyFinished {
+        let inner = &mut self.inner;
+        let done = py.detach(|| inner.finish(sent));
+        PyFinished { rows: done.count, lost: done.lost, error: done.error }
+    }
+}
+
+/// The rows file's layout, as `piezolin_rt::record` writes it: `magic` (bytes), `row_bytes`,
+/// `fields` (a list of (name, numpy dtype string, byte offset); the reference column is
+/// `reference`, named for its unit by `Mode.reference_column` in the record), `flags` (name to
+/// bit of the `flags` column).
+#[pyfunction]
+pub fn record_layout(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    use rt::record;
+    let d = PyDict::new(py);
+    d.set_item("magic", PyBytes::new(py, record::FILE_MAGIC))?;
+    d.set_item("row_bytes", record::ROW_BYTES)?;
+    let fields: Vec<(&str, &str, usize)> = record::FIELDS.iter().map(|f| (f.name, f.dtype, f.offset)).collect();
+    d.set_item("fields", fields)?;
+    let flags = PyDict::new(py);
+    for (name, bit) in rt::flags::ALL {
+        flags.set_item(name, bit)?;
+    }
+    d.set_item("flags", flags)?;
+    Ok(d)
+}
+
+/// Asks for SCHED_FIFO at `priority`, mlockall and (optionally) a CPU; returns one line per
+/// request saying whether the system granted it.
+#[pyfunction]
+#[pyo3(signature = (priority = 80, cpu = None))]
+pub fn request_realtime(priority: i32, cpu: Option<usize>) -> Vec<String> {
+    rt::realtime::request(priority, cpu)
+}

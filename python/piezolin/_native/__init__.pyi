@@ -1,0 +1,410 @@
+"""Type stubs for the Rust extension ``piezolin._native`` (kept by hand, checked by stubtest)."""
+
+import os
+from collections.abc import Mapping
+from typing import Any, ClassVar, Literal, TypeAlias, TypedDict, final
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin._native import _bench as _bench
+
+__all__ = [
+    "BoucWen",
+    "Compensator",
+    "FitResult",
+    "Finished",
+    "IdentificationError",
+    "InputError",
+    "LiveHandle",
+    "LoopConfig",
+    "Mode",
+    "ParameterError",
+    "Phase",
+    "Plant",
+    "RtLoop",
+    "Stats",
+    "Tick",
+    "gain",
+    "hysteresis_percent",
+    "identify_raw",
+    "phase_lag_deg",
+    "record_layout",
+    "request_realtime",
+    "rms_error",
+    "tracking_error",
+    "__version__",
+    "_bench",
+]
+__version__: str
+
+_ArrayLike: TypeAlias = npt.ArrayLike
+_FloatArray: TypeAlias = npt.NDArray[np.float64]
+
+class ParameterError(ValueError):
+    """A model, compensator or configuration parameter is invalid; the message names it."""
+
+    #: The parameter at fault (e.g. ``"u_max_v"``, ``"dp"``, ``"reference.amp"``), if known.
+    name: str | None
+    #: Its value, when it is a number.
+    value: float | None
+    #: What it must be, when the rule says so (e.g. ``"a number in (0, 100000]"``).
+    expected: str | None
+
+class IdentificationError(RuntimeError):
+    """Identification did not converge; the message gives the iteration count."""
+
+class InputError(ValueError):
+    """Input samples cannot be processed; the message names the first bad one."""
+
+    #: The input at fault (e.g. ``"u"``, ``"ramp_s"``), if known.
+    name: str | None
+    #: The first bad sample or value, when it is a number.
+    value: float | None
+    #: What it must be, when the rule says so.
+    expected: str | None
+
+@final
+class BoucWen:
+    """Static Bouc-Wen hysteresis model (voltage in V, displacement in µm)."""
+
+    def __new__(cls, dp: float, a: float, b: float, gamma: float, n: float = 1.0) -> BoucWen: ...
+    @property
+    def dp(self) -> float: ...
+    @property
+    def a(self) -> float: ...
+    @property
+    def b(self) -> float: ...
+    @property
+    def gamma(self) -> float: ...
+    @property
+    def n(self) -> float: ...
+    @property
+    def h(self) -> float: ...
+    @property
+    def u(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BoucWen: ...
+    def to_dict(self) -> dict[str, float]: ...
+    def params(self) -> dict[str, float]: ...
+    def step(self, u: float) -> float: ...
+    def simulate(self, u: _ArrayLike) -> _FloatArray: ...
+    def reset(self) -> None: ...
+    def set_state(self, u: float, h: float) -> None: ...
+    def __eq__(self, value: object, /) -> bool: ...
+    def __getnewargs__(self) -> tuple[float, float, float, float, float]: ...
+    def __getstate__(self) -> tuple[float, float]: ...
+    def __setstate__(self, state: tuple[float, float]) -> None: ...
+    def __copy__(self) -> BoucWen: ...
+    def __deepcopy__(self, _memo: Any) -> BoucWen: ...
+
+@final
+class Compensator:
+    """Inverse multiplicative compensator, U = (yr + h(U)) / dp solved within each sample."""
+
+    def __new__(
+        cls, model: BoucWen, *, u_min: float, u_max: float, delayed: bool = False
+    ) -> Compensator: ...
+    def step(self, yr: float) -> float: ...
+    def compensate(self, yr: _ArrayLike) -> _FloatArray: ...
+    def reset(self) -> None: ...
+    @property
+    def model(self) -> BoucWen: ...
+    @property
+    def u_min(self) -> float: ...
+    @property
+    def u_max(self) -> float: ...
+    @property
+    def delayed(self) -> bool: ...
+    @property
+    def faults(self) -> int: ...
+    @property
+    def clipped(self) -> int: ...
+
+@final
+class Plant:
+    """The simulated amplifier-and-cantilever plant."""
+
+    def __new__(
+        cls,
+        *,
+        dac_full_scale_v: float | None = None,
+        amp_gain: float | None = None,
+        amp_bandwidth_hz: float | None = None,
+        amp_slew_v_per_s: float | None = None,
+        amp_limit_v: float | None = None,
+        overvoltage_v: float | None = None,
+        watchdog_s: float | None = None,
+        watchdog_ramp_v_per_s: float | None = None,
+        model: BoucWen | None = None,
+        creep: list[tuple[float, float]] | None = None,
+        lag_tau_s: float | None = None,
+        bending: tuple[float, float] | None = None,
+        noise_um: float | None = None,
+        offset_um: float | None = None,
+        resolution_um: float | None = None,
+        seed: int | None = None,
+    ) -> Plant: ...
+    def run(self, u_v: _ArrayLike, fs: float) -> _FloatArray: ...
+    def step(self, u_v: float, dt_s: float) -> float: ...
+    def set_code(self, code: int) -> None: ...
+    def advance(self, dt_s: float) -> float: ...
+    def enable(self, on: bool) -> None: ...
+    def code(self, u_v: float) -> int: ...
+    @classmethod
+    def default_params(cls) -> dict[str, Any]:
+        """The default plant's keyword arguments: ``Plant(**Plant.default_params())`` is ``Plant()``."""
+    @classmethod
+    def ideal_params(cls) -> dict[str, Any]:
+        """The ideal chain's keyword arguments (no amplifier dynamics, creep, lag, noise)."""
+    @property
+    def voltage_v(self) -> float: ...
+    @property
+    def y_true_um(self) -> float: ...
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def status_bits(self) -> int: ...
+    @property
+    def model(self) -> BoucWen: ...
+    @property
+    def span_v(self) -> float: ...
+
+@final
+class LiveHandle:
+    """Handle to a live reference, usable from another thread."""
+
+    def command(self, target: float, ramp_s: float) -> None: ...
+    def touch(self) -> None: ...
+    def age_s(self) -> float: ...
+
+@final
+class Phase:
+    """Where the loop is."""
+
+    RUNNING: ClassVar[Phase]
+    RAMPING: ClassVar[Phase]
+    DONE: ClassVar[Phase]
+    def __eq__(self, other: object, /) -> bool: ...
+    def __hash__(self) -> int: ...
+
+@final
+class Mode:
+    """How the reference becomes a voltage."""
+
+    COMPENSATED: ClassVar[Mode]
+    UNCOMPENSATED: ClassVar[Mode]
+    VOLTAGE: ClassVar[Mode]
+    def __eq__(self, other: object, /) -> bool: ...
+    def __hash__(self) -> int: ...
+    @property
+    def value(self) -> Literal["compensated", "uncompensated", "voltage"]:
+        """The configuration's name of the mode."""
+    @property
+    def reference_column(self) -> Literal["yr_um", "ur_v"]:
+        """The record's reference column: ``yr_um`` [µm], or ``ur_v`` [V] in voltage mode."""
+
+@final
+class Tick:
+    """What to send this tick."""
+
+    @property
+    def index(self) -> int:
+        """Tick index (deadline number since the start)."""
+    @property
+    def code(self) -> int:
+        """The int16 DAC code to send."""
+    @property
+    def u_v(self) -> float:
+        """The voltage it stands for [V]."""
+    @property
+    def phase(self) -> Phase:
+        """Where the loop is after this tick."""
+    @property
+    def skipped(self) -> int:
+        """Deadlines skipped before this one."""
+    @property
+    def lateness_ns(self) -> int:
+        """How late the wake-up was [ns]."""
+
+class _StatsDict(TypedDict):
+    rate_hz: float
+    ticks: int
+    missed_ticks: int
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_p999_us: float
+    lateness_max_us: float
+    lateness_mean_us: float
+    clipped: int
+    slewed: int
+    faults: int
+    ring_overflow: int
+    rows_lost: int
+    reference_ended: bool
+    u_v: float
+
+@final
+class Stats:
+    """The loop's statistics so far."""
+
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def ticks(self) -> int:
+        """Ticks served (skipped ones not counted)."""
+    @property
+    def missed_ticks(self) -> int:
+        """Deadlines skipped."""
+    @property
+    def lateness_p50_us(self) -> float: ...
+    @property
+    def lateness_p99_us(self) -> float: ...
+    @property
+    def lateness_p999_us(self) -> float: ...
+    @property
+    def lateness_max_us(self) -> float: ...
+    @property
+    def lateness_mean_us(self) -> float: ...
+    @property
+    def clipped(self) -> int: ...
+    @property
+    def slewed(self) -> int: ...
+    @property
+    def faults(self) -> int: ...
+    @property
+    def ring_overflow(self) -> int:
+        """Rows lost because the record ring was full."""
+    @property
+    def rows_lost(self) -> int:
+        """Rows the writer could not store (a write error)."""
+    @property
+    def reference_ended(self) -> bool: ...
+    @property
+    def u_v(self) -> float:
+        """The last voltage sent [V]."""
+    def to_dict(self) -> _StatsDict:
+        """The statistics as a plain dict (for the record's JSON)."""
+
+@final
+class Finished:
+    """What the record's writer stored when the run finished."""
+
+    @property
+    def rows(self) -> int:
+        """Rows stored (in the rows file, or counted without one)."""
+    @property
+    def lost(self) -> int:
+        """Rows lost after a write error."""
+    @property
+    def error(self) -> str | None:
+        """The first write error, or None."""
+
+_ReferenceKind: TypeAlias = Literal["sine", "triangle", "multisine", "chirp", "file", "socket"]
+
+@final
+class LoopConfig:
+    """A run's settings, checked once (rate, limits in the DAC span, invertibility, reference).
+
+    ``reference`` holds ``kind`` (one of ``_ReferenceKind``) and that kind's keys; ``file``
+    takes its samples as ``values``, ``socket`` its start as ``initial``. Errors are
+    ``ParameterError`` whose ``name`` is the argument at fault."""
+
+    def __new__(
+        cls,
+        *,
+        rate_hz: float,
+        mode: Mode,
+        reference: Mapping[str, Any],
+        model: BoucWen | None,
+        u_min_v: float,
+        u_max_v: float,
+        slew_v_per_s: float,
+        dac_full_scale_v: float,
+        amp_gain: float,
+        ramp_v_per_s: float,
+        spin_us: float,
+    ) -> LoopConfig: ...
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def mode(self) -> Mode: ...
+
+@final
+class RtLoop:
+    """The daemon's real-time loop: call ``tick(y_um, y_tick)`` once per period."""
+
+    def __new__(
+        cls,
+        *,
+        config: LoopConfig,
+        rows_path: str | os.PathLike[str] | None,
+        rows_metadata: str,
+        ring: int = ...,
+        start_delay_s: float = 0.01,
+    ) -> RtLoop: ...
+    def tick(self, y_um: float, y_tick: int = ...) -> Tick | None:
+        """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
+    def begin_ramp(self) -> None: ...
+    @property
+    def phase(self) -> Phase: ...
+    @property
+    def rate_hz(self) -> float: ...
+    def live_handle(self) -> LiveHandle | None: ...
+    def stats(self) -> Stats: ...
+    def lateness_histogram(self) -> list[tuple[int, int]]: ...
+    def finish(self, sent: bool) -> Finished: ...
+
+@final
+class FitResult:
+    """The result of ``identify_raw``; ``piezolin.identify`` wraps it in a ``Fit``."""
+
+    @property
+    def model(self) -> BoucWen: ...
+    @property
+    def offset(self) -> float: ...
+    @property
+    def h0(self) -> float: ...
+    @property
+    def rmse(self) -> float: ...
+    @property
+    def nrmse(self) -> float: ...
+    @property
+    def r2(self) -> float: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def invertible(self) -> bool: ...
+    @property
+    def invertibility_bound(self) -> float: ...
+    @property
+    def message(self) -> str | None: ...
+    @property
+    def samples(self) -> int: ...
+    @property
+    def std_errors(self) -> dict[str, float]: ...
+
+class _RecordLayout(TypedDict):
+    magic: bytes
+    row_bytes: int
+    fields: list[tuple[str, str, int]]
+    flags: dict[str, int]
+
+def record_layout() -> _RecordLayout:
+    """The rows file's layout as the Rust writer defines it."""
+def request_realtime(priority: int = 80, cpu: int | None = None) -> list[str]: ...
+def hysteresis_percent(x: _ArrayLike, y: _ArrayLike, *, span: bool = False) -> float: ...
+def phase_lag_deg(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...
+def gain(reference: _ArrayLike, output: _ArrayLike, fs: float, f: float) -> float: ...
+def tracking_error(reference: _ArrayLike, output: _ArrayLike) -> tuple[float, float, float]: ...
+def rms_error(reference: _ArrayLike, output: _ArrayLike) -> float: ...
+def identify_raw(
+    u: _ArrayLike,
+    y: _ArrayLike,
+    *,
+    n: float = 1.0,
+    free_n: bool = False,
+    max_iterations: int = 200,
+) -> FitResult: ...
