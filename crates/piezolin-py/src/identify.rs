@@ -61,8 +61,13 @@ impl PyFitResult {
     }
 
     fn __repr__(&self) -> String {
-        format!("FitResult(rmse={:?}, r2={:?}, iterations={}, invertible={})", self.rmse, self.r2, self.iterations,
-            if self.invertible { "True" } else { "False" })
+        format!(
+            "FitResult(rmse={:?}, r2={:?}, iterations={}, invertible={})",
+            self.rmse,
+            self.r2,
+            self.iterations,
+            if self.invertible { "True" } else { "False" }
+        )
     }
 }
 
@@ -80,18 +85,35 @@ pub fn identify_raw<'py>(
     let (u, y) = (samples(u, "u")?, samples(y, "y")?);
     let (u, y) = (u.as_slice()?, y.as_slice()?);
     let opts = core::IdentifyOptions {
-        n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
+        n: if free_n {
+            core::Exponent::Free
+        } else {
+            core::Exponent::Fixed(n)
+        },
         max_iterations,
     };
-    let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| match e {
-        core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
-        core::IdentifyError::Input(ref i) => errors::from_input(i),
-        core::IdentifyError::ConstantInput { value } => errors::input(e.to_string(), errors::Cause::named("u").value(value)),
-        core::IdentifyError::TooFewReversals { .. } => errors::input(e.to_string(), errors::Cause::named("u")),
-    })?;
+    let fit = py
+        .detach(|| core::identify(u, y, &opts))
+        .map_err(|e| match e {
+            core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
+            core::IdentifyError::Input(ref i) => errors::from_input(i),
+            core::IdentifyError::ConstantInput { value } => {
+                errors::input(e.to_string(), errors::Cause::named("u").value(value))
+            }
+            core::IdentifyError::TooFewReversals { .. } => {
+                errors::input(e.to_string(), errors::Cause::named("u"))
+            }
+        })?;
     let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
     let se = fit.std_errors;
-    let mut std_errors = vec![("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)];
+    let mut std_errors = vec![
+        ("dp", se.dp),
+        ("a", se.a),
+        ("b", se.b),
+        ("gamma", se.gamma),
+        ("offset", se.offset),
+        ("h0", se.h0),
+    ];
     if let Some(n) = se.n {
         std_errors.push(("n", n));
     }

@@ -75,18 +75,28 @@ impl PyBoucWen {
     fn from_dict(_cls: &Bound<'_, pyo3::types::PyType>, d: &Bound<'_, PyAny>) -> PyResult<Self> {
         let get = |k: &str| -> PyResult<Option<f64>> {
             match d.get_item(k) {
-                Ok(v) => v
-                    .extract::<f64>()
-                    .map(Some)
-                    .map_err(|_| errors::parameter(format!("{k} must be a number, got {v}"), Cause::named(k).expected("a number"))),
+                Ok(v) => v.extract::<f64>().map(Some).map_err(|_| {
+                    errors::parameter(
+                        format!("{k} must be a number, got {v}"),
+                        Cause::named(k).expected("a number"),
+                    )
+                }),
                 Err(e) if e.is_instance_of::<pyo3::exceptions::PyKeyError>(d.py()) => Ok(None),
                 Err(e) => Err(e),
             }
         };
         let need = |k: &str| -> PyResult<f64> {
-            get(k)?.ok_or_else(|| errors::parameter(format!("missing model parameter {k:?}"), Cause::named(k)))
+            get(k)?.ok_or_else(|| {
+                errors::parameter(format!("missing model parameter {k:?}"), Cause::named(k))
+            })
         };
-        Self::new(need("dp")?, need("a")?, need("b")?, need("gamma")?, get("n")?.unwrap_or(1.0))
+        Self::new(
+            need("dp")?,
+            need("a")?,
+            need("b")?,
+            need("gamma")?,
+            get("n")?.unwrap_or(1.0),
+        )
     }
 
     /// The parameters as a dict {dp, a, b, gamma, n}; `BoucWen.from_dict` reverses it.
@@ -98,7 +108,13 @@ impl PyBoucWen {
     fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let p = self.inner.params();
         let d = PyDict::new(py);
-        for (k, v) in [("dp", p.dp), ("a", p.a), ("b", p.b), ("gamma", p.gamma), ("n", p.n)] {
+        for (k, v) in [
+            ("dp", p.dp),
+            ("a", p.a),
+            ("b", p.b),
+            ("gamma", p.gamma),
+            ("n", p.n),
+        ] {
             d.set_item(k, v)?;
         }
         Ok(d)
@@ -111,7 +127,11 @@ impl PyBoucWen {
 
     /// Runs the model over the voltages `u` [V] (1-D), advancing its state; returns the
     /// displacements [µm] as float64. Nothing changes if a sample is not finite.
-    fn simulate<'py>(&mut self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn simulate<'py>(
+        &mut self,
+        py: Python<'py>,
+        u: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let u = samples(u, "u")?;
         let u = u.as_slice()?;
         check_finite("u", u)?;
@@ -126,7 +146,9 @@ impl PyBoucWen {
 
     /// Sets the state: last voltage `u` [V] and hysteresis `h` [µm].
     fn set_state(&mut self, u: f64, h: f64) -> PyResult<()> {
-        self.inner.set_state(u, h).map_err(|e| errors::from_parameter(&e))
+        self.inner
+            .set_state(u, h)
+            .map_err(|e| errors::from_parameter(&e))
     }
 
     fn __repr__(&self) -> String {
@@ -157,7 +179,9 @@ impl PyBoucWen {
     }
 
     fn __copy__(&self) -> Self {
-        Self { inner: self.inner.clone() }
+        Self {
+            inner: self.inner.clone(),
+        }
     }
 
     fn __deepcopy__(&self, _memo: &Bound<'_, PyAny>) -> Self {
@@ -193,7 +217,11 @@ impl PyCompensator {
 
     /// Voltages [V] for a whole reference [µm] (1-D), advancing the state. Raises InputError
     /// naming the first non-finite sample, and then changes nothing.
-    fn compensate<'py>(&mut self, py: Python<'py>, yr: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn compensate<'py>(
+        &mut self,
+        py: Python<'py>,
+        yr: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let yr = samples(yr, "yr")?;
         let yr = yr.as_slice()?;
         check_finite("yr", yr)?;
@@ -209,7 +237,9 @@ impl PyCompensator {
     /// A copy of the internal model with its current state.
     #[getter]
     fn model(&self) -> PyBoucWen {
-        PyBoucWen { inner: self.inner.model().clone() }
+        PyBoucWen {
+            inner: self.inner.model().clone(),
+        }
     }
     /// Lower voltage limit [V].
     #[getter]
@@ -257,42 +287,75 @@ impl PyCompensator {
 /// span=True), in percent. Pass whole steady periods.
 #[pyfunction]
 #[pyo3(signature = (x, y, *, span = false))]
-pub fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>, span: bool) -> PyResult<f64> {
+pub fn hysteresis_percent(
+    py: Python<'_>,
+    x: &Bound<'_, PyAny>,
+    y: &Bound<'_, PyAny>,
+    span: bool,
+) -> PyResult<f64> {
     let (x, y) = (samples(x, "x")?, samples(y, "y")?);
     let (x, y) = (x.as_slice()?, y.as_slice()?);
-    let norm = if span { core::Normalization::Span } else { core::Normalization::Peak };
-    py.detach(|| core::hysteresis_percent(x, y, norm)).map_err(|e| errors::from_input(&e))
+    let norm = if span {
+        core::Normalization::Span
+    } else {
+        core::Normalization::Peak
+    };
+    py.detach(|| core::hysteresis_percent(x, y, norm))
+        .map_err(|e| errors::from_input(&e))
 }
 
 /// Phase of the reference's fundamental at `f` [Hz] minus the output's, in degrees, by DFT
 /// over whole periods sampled at `fs` [Hz].
 #[pyfunction]
-pub fn phase_lag_deg(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
+pub fn phase_lag_deg(
+    py: Python<'_>,
+    reference: &Bound<'_, PyAny>,
+    output: &Bound<'_, PyAny>,
+    fs: f64,
+    f: f64,
+) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    py.detach(|| core::phase_lag_deg(r, o, fs, f)).map_err(|e| errors::from_input(&e))
+    py.detach(|| core::phase_lag_deg(r, o, fs, f))
+        .map_err(|e| errors::from_input(&e))
 }
 
 /// Output fundamental amplitude over the reference's at `f` [Hz], sampled at `fs` [Hz].
 #[pyfunction]
-pub fn gain(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
+pub fn gain(
+    py: Python<'_>,
+    reference: &Bound<'_, PyAny>,
+    output: &Bound<'_, PyAny>,
+    fs: f64,
+    f: f64,
+) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    py.detach(|| core::gain(r, o, fs, f)).map_err(|e| errors::from_input(&e))
+    py.detach(|| core::gain(r, o, fs, f))
+        .map_err(|e| errors::from_input(&e))
 }
 
 /// Tracking error of `output` against `reference`: (rms, max, nrmse), same unit as the inputs.
 #[pyfunction]
-pub fn tracking_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<(f64, f64, f64)> {
+pub fn tracking_error(
+    py: Python<'_>,
+    reference: &Bound<'_, PyAny>,
+    output: &Bound<'_, PyAny>,
+) -> PyResult<(f64, f64, f64)> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    let t = py.detach(|| core::tracking_error(r, o)).map_err(|e| errors::from_input(&e))?;
+    let t = py
+        .detach(|| core::tracking_error(r, o))
+        .map_err(|e| errors::from_input(&e))?;
     Ok((t.rms, t.max, t.nrmse))
 }
 
 /// RMS of `output − reference`.
 #[pyfunction]
-pub fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<f64> {
+pub fn rms_error(
+    py: Python<'_>,
+    reference: &Bound<'_, PyAny>,
+    output: &Bound<'_, PyAny>,
+) -> PyResult<f64> {
     Ok(tracking_error(py, reference, output)?.0)
 }
-

@@ -23,7 +23,14 @@ const MAX_RATE_HZ: f64 = 100_000.0;
 const MAX_LIVE_RAMP_S: f64 = 3600.0;
 
 /// Where the loop is.
-#[pyclass(module = "piezolin._native", name = "Phase", eq, frozen, hash, skip_from_py_object)]
+#[pyclass(
+    module = "piezolin._native",
+    name = "Phase",
+    eq,
+    frozen,
+    hash,
+    skip_from_py_object
+)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PyPhase {
     /// Following the reference.
@@ -48,7 +55,14 @@ impl From<rt::Phase> for PyPhase {
 }
 
 /// How the reference becomes a voltage.
-#[pyclass(module = "piezolin._native", name = "Mode", eq, frozen, hash, from_py_object)]
+#[pyclass(
+    module = "piezolin._native",
+    name = "Mode",
+    eq,
+    frozen,
+    hash,
+    from_py_object
+)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PyMode {
     /// The inverse compensator; the reference is a displacement [µm].
@@ -194,7 +208,9 @@ impl PyLiveHandle {
         if !(0.0..MAX_LIVE_RAMP_S).contains(&ramp_s) {
             return Err(errors::input(
                 format!("ramp_s must be in [0, 3600), got {ramp_s}"),
-                Cause::named("ramp_s").value(ramp_s).expected("in [0, 3600)"),
+                Cause::named("ramp_s")
+                    .value(ramp_s)
+                    .expected("in [0, 3600)"),
             ));
         }
         self.input.command(target, ramp_s, rt::monotonic_ns());
@@ -217,14 +233,25 @@ enum ReferenceSpec {
     Live { initial: f64 },
 }
 
-fn reference_key(spec: &Bound<'_, PyDict>, kind: &str, key: &str, default: Option<f64>) -> PyResult<f64> {
+fn reference_key(
+    spec: &Bound<'_, PyDict>,
+    kind: &str,
+    key: &str,
+    default: Option<f64>,
+) -> PyResult<f64> {
     let name = format!("reference.{key}");
     match spec.get_item(key)? {
         Some(v) => v.extract::<f64>().map_err(|_| {
-            errors::parameter(format!("{name} must be a number, got {v}"), Cause::named(&name).expected("a number"))
+            errors::parameter(
+                format!("{name} must be a number, got {v}"),
+                Cause::named(&name).expected("a number"),
+            )
         }),
         None => default.ok_or_else(|| {
-            errors::parameter(format!("reference kind {kind:?} needs {key}"), Cause::named(&name))
+            errors::parameter(
+                format!("reference kind {kind:?} needs {key}"),
+                Cause::named(&name),
+            )
         }),
     }
 }
@@ -234,7 +261,9 @@ fn reference_key(spec: &Bound<'_, PyDict>, kind: &str, key: &str, default: Optio
 fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
     let kind: String = spec
         .get_item("kind")?
-        .ok_or_else(|| errors::parameter("reference.kind is required", Cause::named("reference.kind")))?
+        .ok_or_else(|| {
+            errors::parameter("reference.kind is required", Cause::named("reference.kind"))
+        })?
         .extract()?;
     let key = |k: &str, default: Option<f64>| reference_key(spec, &kind, k, default);
     let r = match kind.as_str() {
@@ -296,7 +325,10 @@ fn positive(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
     if ok {
         Ok(x)
     } else {
-        Err(errors::parameter(format!("{name} must be {expected}, got {x}"), Cause::named(name).value(x).expected(expected)))
+        Err(errors::parameter(
+            format!("{name} must be {expected}, got {x}"),
+            Cause::named(name).value(x).expected(expected),
+        ))
     }
 }
 
@@ -340,25 +372,52 @@ impl PyLoopConfig {
         ramp_v_per_s: f64,
         spin_us: f64,
     ) -> PyResult<Self> {
-        let rate_hz = positive("rate_hz", rate_hz, rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ, "a number in (0, 100000]")?;
-        let ramp_v_per_s = positive("ramp_v_per_s", ramp_v_per_s, ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0, "finite and > 0")?;
-        let spin_us = positive("spin_us", spin_us, spin_us.is_finite() && spin_us >= 0.0, "finite and >= 0")?;
-        let dac = core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
+        let rate_hz = positive(
+            "rate_hz",
+            rate_hz,
+            rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ,
+            "a number in (0, 100000]",
+        )?;
+        let ramp_v_per_s = positive(
+            "ramp_v_per_s",
+            ramp_v_per_s,
+            ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0,
+            "finite and > 0",
+        )?;
+        let spin_us = positive(
+            "spin_us",
+            spin_us,
+            spin_us.is_finite() && spin_us >= 0.0,
+            "finite and >= 0",
+        )?;
+        let dac =
+            core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
         let need_model = || {
             model.as_ref().ok_or_else(|| {
-                errors::parameter(format!("mode {} needs a model", mode.value()), Cause::named("model"))
+                errors::parameter(
+                    format!("mode {} needs a model", mode.value()),
+                    Cause::named("model"),
+                )
             })
         };
         let m = match mode {
             PyMode::Compensated => rt::Mode::Compensated(
-                core::Compensator::new(need_model()?.inner.clone(), u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?,
+                core::Compensator::new(need_model()?.inner.clone(), u_min_v, u_max_v, false)
+                    .map_err(|e| limits_err(&e))?,
             ),
-            PyMode::Uncompensated => rt::Mode::Uncompensated { dp: need_model()?.inner.params().dp },
+            PyMode::Uncompensated => rt::Mode::Uncompensated {
+                dp: need_model()?.inner.params().dp,
+            },
             PyMode::Voltage => rt::Mode::Voltage,
         };
         let period_ns = (1e9 / rate_hz).round() as u64;
-        let safety = rt::Safety { u_min_v, u_max_v, slew_v_per_s };
-        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9).map_err(|e| limits_err(&e))?;
+        let safety = rt::Safety {
+            u_min_v,
+            u_max_v,
+            slew_v_per_s,
+        };
+        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9)
+            .map_err(|e| limits_err(&e))?;
         Ok(Self {
             rate_hz,
             mode,
@@ -387,7 +446,9 @@ fn limits_err(e: &core::ParameterError) -> PyErr {
     match *e {
         core::ParameterError::Limits { u_min, .. } => errors::parameter(
             e.to_string(),
-            Cause::named("u_min_v").value(u_min).expected("u_min_v < 0 < u_max_v"),
+            Cause::named("u_min_v")
+                .value(u_min)
+                .expected("u_min_v < 0 < u_max_v"),
         ),
         _ => errors::from_parameter(e),
     }
@@ -428,12 +489,18 @@ impl PyRtLoop {
             ReferenceSpec::Live { initial } => {
                 let input = Arc::new(rt::LiveInput::default());
                 input.touch(rt::monotonic_ns());
-                (rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)), Some(input))
+                (
+                    rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)),
+                    Some(input),
+                )
             }
         };
         let sink = match &rows_path {
             Some(p) => rt::Sink::create_file(p, rows_metadata).map_err(|e| {
-                errors::parameter(format!("cannot create the rows file {}: {e}", p.display()), Cause::named("rows_path"))
+                errors::parameter(
+                    format!("cannot create the rows file {}: {e}", p.display()),
+                    Cause::named("rows_path"),
+                )
             })?,
             None => rt::Sink::Discard,
         };
@@ -449,7 +516,11 @@ impl PyRtLoop {
             sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
         );
-        Ok(Self { inner, live, rate_hz: config.rate_hz })
+        Ok(Self {
+            inner,
+            live,
+            rate_hz: config.rate_hz,
+        })
     }
 
     /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
@@ -487,7 +558,9 @@ impl PyRtLoop {
 
     /// The live reference's handle (None unless the reference kind is "socket").
     fn live_handle(&self) -> Option<PyLiveHandle> {
-        self.live.as_ref().map(|i| PyLiveHandle { input: i.clone() })
+        self.live
+            .as_ref()
+            .map(|i| PyLiveHandle { input: i.clone() })
     }
 
     /// Tick statistics so far.
@@ -523,7 +596,11 @@ impl PyRtLoop {
     fn finish(&mut self, py: Python<'_>, sent: bool) -> PyFinished {
         let inner = &mut self.inner;
         let done = py.detach(|| inner.finish(sent));
-        PyFinished { rows: done.count, lost: done.lost, error: done.error }
+        PyFinished {
+            rows: done.count,
+            lost: done.lost,
+            error: done.error,
+        }
     }
 }
 
@@ -537,7 +614,10 @@ pub fn record_layout(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("magic", PyBytes::new(py, record::FILE_MAGIC))?;
     d.set_item("row_bytes", record::ROW_BYTES)?;
-    let fields: Vec<(&str, &str, usize)> = record::FIELDS.iter().map(|f| (f.name, f.dtype, f.offset)).collect();
+    let fields: Vec<(&str, &str, usize)> = record::FIELDS
+        .iter()
+        .map(|f| (f.name, f.dtype, f.offset))
+        .collect();
     d.set_item("fields", fields)?;
     let flags = PyDict::new(py);
     for (name, bit) in rt::flags::ALL {

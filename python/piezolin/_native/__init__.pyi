@@ -302,13 +302,12 @@ class Finished:
     def error(self) -> str | None:
         """The first write error, or None."""
 
-_ReferenceKind: TypeAlias = Literal["sine", "triangle", "multisine", "chirp", "file", "socket"]
-
 @final
 class LoopConfig:
     """A run's settings, checked once (rate, limits in the DAC span, invertibility, reference).
 
-    ``reference`` holds ``kind`` (one of ``_ReferenceKind``) and that kind's keys; ``file``
+    ``reference`` holds ``kind`` (sine, triangle, multisine, chirp, file or socket: the
+    configuration's names) and that kind's keys; ``file``
     takes its samples as ``values``, ``socket`` its start as ``initial``. Errors are
     ``ParameterError`` whose ``name`` is the argument at fault."""
 
