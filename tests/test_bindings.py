@@ -40,8 +40,10 @@ def loop(**changes: Any) -> RtLoop:
 def test_tick_is_a_frozen_typed_value_and_the_phases_follow_the_ramp() -> None:
     rt = loop()
     t = rt.tick(math.nan)
-    assert isinstance(t, Tick) and t.index == 0 and t.phase == Phase.RUNNING and rt.phase == Phase.RUNNING
-    assert t.code == 0 and t.u_v == 0.0 and t.skipped >= 0 and t.lateness_ns >= 0
+    assert isinstance(t, Tick) and t.phase == Phase.RUNNING and rt.phase == Phase.RUNNING
+    assert t.index == t.skipped and t.lateness_ns >= 0  # the first tick: skipped ticks came before it
+    assert t.u_v == pytest.approx(10.0 * math.sin(2 * math.pi * 50.0 * t.index / 2000.0), abs=0.01)
+    assert isinstance(t.code, int) and repr(t).startswith(f"Tick(index={t.index}, ") and "Phase.RUNNING" in repr(t)
     with pytest.raises(AttributeError):
         t.index = 3  # type: ignore[misc]
     rt.begin_ramp()
@@ -107,9 +109,14 @@ def test_reference_kinds_use_the_configuration_names() -> None:
     tones = [[1.0, 10.0, 0.0], [0.5, 20.0, 1.0]]  # lists, as TOML gives them
     rt = loop(reference={"kind": "multisine", "tones": tones})
     assert rt.tick(math.nan) is not None
-    rt = loop(reference={"kind": "file", "values": [1.0, 2.0, 3.0]})
-    us = [t.u_v for t in iter(lambda: rt.tick(math.nan), None)]
-    assert us[:3] == pytest.approx([1.0, 2.0, 3.0], abs=0.01) and rt.stats().reference_ended
+    rt = loop(reference={"kind": "file", "values": [1.0, 2.0, 3.0], "repeat": True})
+    for _ in range(10):
+        t = rt.tick(math.nan)
+        assert t is not None and t.u_v == pytest.approx(1.0 + t.index % 3, abs=0.01)
+    rt = loop(reference={"kind": "file", "values": [1.0]})
+    while rt.tick(math.nan) is not None:
+        pass
+    assert rt.stats().reference_ended
     rt = loop(reference={"kind": "socket", "initial": 2.0})
     handle = rt.live_handle()
     assert handle is not None and rt.tick(math.nan).u_v == pytest.approx(2.0, abs=0.01)  # type: ignore[union-attr]

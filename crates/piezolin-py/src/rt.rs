@@ -44,6 +44,16 @@ pub enum PyPhase {
     Done,
 }
 
+impl PyPhase {
+    fn repr(self) -> &'static str {
+        match self {
+            Self::Running => "Phase.RUNNING",
+            Self::Ramping => "Phase.RAMPING",
+            Self::Done => "Phase.DONE",
+        }
+    }
+}
+
 impl From<rt::Phase> for PyPhase {
     fn from(p: rt::Phase) -> Self {
         match p {
@@ -122,8 +132,13 @@ pub struct PyTick {
 impl PyTick {
     fn __repr__(&self) -> String {
         format!(
-            "Tick(index={}, code={}, u_v={:?}, phase={:?}, skipped={}, lateness_ns={})",
-            self.index, self.code, self.u_v, self.phase, self.skipped, self.lateness_ns
+            "Tick(index={}, code={}, u_v={:?}, phase={}, skipped={}, lateness_ns={})",
+            self.index,
+            self.code,
+            self.u_v,
+            self.phase.repr(),
+            self.skipped,
+            self.lateness_ns
         )
     }
 }
