@@ -212,3 +212,13 @@ def test_benchmark_harnesses_are_outside_the_production_namespace() -> None:
     assert not hasattr(native, "bare_sleep_loop") and not hasattr(native, "callback_loop")
     bench = importlib.import_module("piezolin._native._bench")
     assert callable(bench.bare_sleep_loop) and callable(bench.callback_loop)
+
+
+def test_plant_defaults_give_what_sim_restates_today() -> None:
+    """`sim.PLANT_KEYS` and `sim.IDEAL` can be derived from the Rust defaults: the keyword
+    names, and the ideal chain as the keys where it differs from the default plant."""
+    from piezolin import sim
+
+    d, ideal = Plant.default_params(), Plant.ideal_params()
+    assert tuple(d) == sim.PLANT_KEYS
+    assert {k: v for k, v in ideal.items() if v != d[k]} == sim.IDEAL

@@ -360,9 +360,15 @@ mod tests {
         let meta = r#"{"rate_hz": 1000}"#;
         let (mut rec, w) = channel(256, Sink::create_file(&path, meta).unwrap());
         for i in 0..10_000u64 {
-            rec.push(row(i));
-            if i % 128 == 0 {
-                std::thread::sleep(Duration::from_millis(1));
+            // A full ring drops the row (counted); here every row must arrive, so a row the
+            // ring had no room for is offered again once the writer has drained some.
+            loop {
+                let dropped = rec.overflow();
+                rec.push(row(i));
+                if rec.overflow() == dropped {
+                    break;
+                }
+                std::thread::yield_now();
             }
         }
         // On disk while the run goes on (a killed daemon leaves them), within a bounded wait.
