@@ -31,7 +31,7 @@ import numpy as np
 
 from piezolin import config, daemon, sim
 from piezolin import protocol as proto
-from piezolin._native import bare_sleep_loop, callback_loop
+from piezolin._native._bench import bare_sleep_loop, callback_loop
 from piezolin.link import Link
 
 SPIN_US = 50.0

@@ -18,20 +18,11 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Keyword arguments of ``Plant``; what is left out keeps the default plant's value (the
 #: Rust ``PlantParams::default``, documented there with where each value comes from).
-PLANT_KEYS = (
-    "dac_full_scale_v", "amp_gain", "amp_bandwidth_hz", "amp_slew_v_per_s", "amp_limit_v", "overvoltage_v",
-    "watchdog_s", "watchdog_ramp_v_per_s", "model", "creep", "lag_tau_s", "bending", "noise_um", "offset_um",
-    "resolution_um", "seed",
-)
-#: Settings that turn the plant into the bare hysteresis behind the DAC.
-IDEAL: dict[str, Any] = {
-    "amp_bandwidth_hz": float("inf"),
-    "amp_slew_v_per_s": float("inf"),
-    "creep": [],
-    "lag_tau_s": 0.0,
-    "noise_um": 0.0,
-    "resolution_um": 0.0,
-}
+PLANT_KEYS = tuple(_NativePlant.default_params())
+_DEFAULTS = _NativePlant.default_params()
+#: Settings that turn the plant into the bare hysteresis behind the DAC: the keys where the
+#: Rust ``PlantParams::ideal`` differs from the default plant.
+IDEAL: dict[str, Any] = {k: v for k, v in _NativePlant.ideal_params().items() if v != _DEFAULTS[k]}
 
 
 class Plant:
