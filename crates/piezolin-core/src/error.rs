@@ -19,6 +19,14 @@ pub enum ParameterError {
     NotInvertible { dp: f64, bound: f64 },
     /// The voltage limits are not an interval.
     Limits { u_min: f64, u_max: f64 },
+    /// Creep mode `index` has a negative gain: `dp + Cr(s)` is then not positive-real and the
+    /// creep inverse may be unstable.
+    CreepNotInvertible {
+        /// Which mode (0-based, in the model's order).
+        index: usize,
+        /// Its gain [µm/V].
+        k_um_per_v: f64,
+    },
 }
 
 impl fmt::Display for ParameterError {
@@ -39,6 +47,12 @@ impl fmt::Display for ParameterError {
             Self::Limits { u_min, u_max } => write!(
                 f,
                 "voltage limits must satisfy u_min < u_max (neither NaN), got u_min = {u_min} V, u_max = {u_max} V"
+            ),
+            Self::CreepNotInvertible { index, k_um_per_v } => write!(
+                f,
+                "creep mode {index} has gain k = {k_um_per_v} µm/V < 0: the creep inverse is stable \
+                 when every k_i >= 0 (then dp + Cr(s) is positive-real), so this model cannot \
+                 serve as a compensator"
             ),
         }
     }

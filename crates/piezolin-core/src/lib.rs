@@ -16,9 +16,13 @@ pub mod compensator;
 pub mod dac;
 pub mod error;
 pub mod identify;
+pub mod linear;
 mod math;
 pub mod metrics;
+pub mod model;
+pub mod model_compensator;
 pub mod rng;
+pub mod shaper;
 
 
 pub use boucwen::{BoucWen, BoucWenParams};
@@ -26,6 +30,10 @@ pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
 pub use error::{InputError, ParameterError};
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
+pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
+pub use model::{Model, ModelParams};
+pub use model_compensator::{ModelCompensator, PrefilterOptions};
+pub use shaper::{Shaper, ShaperKind};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
 
 #[cfg(test)]

@@ -1,0 +1,513 @@
+//! The complete open-loop compensator for a [`Model`]: hysteresis, creep and dynamics.
+//!
+//! Per sample, for a reference `yr` [µm]:
+//!
+//! 1. **Prefilter** `v = P·yr`, `P ≈ G⁻¹` within the actuator's limits:
+//!    - a first-order *lead filter* `1/(τf s + 1)` (exact ZOH) on the reference, then the
+//!      exact discrete inverse of the model's lag, `v = (w − a·ŷ)/(1 − a)` with `ŷ` the
+//!      model's lag state: together the lead `(τs + 1)/(τf s + 1)`. `τf` bounds the voltage
+//!      a step asks for (a step of `Δ` first asks `Δ·(1 − a_f)/(1 − a)`); `τf = 0` inverts the
+//!      lag exactly. Since `ŷ` advances with the voltage actually applied, a clipped sample
+//!      is caught up on the next ones instead of winding up.
+//!    - for the bending mode, discrete-time **ZVD input shaping** ([`Shaper`]). Measured on
+//!      a 10 µm step commanded in one sample (paper hysteresis, 1 ms lag, 800 Hz mode with
+//!      ζ = 0.02, 10 kHz, `τf` = 0.25 ms; residual peak-to-peak from 5 ms on, in % of the
+//!      step): unshaped 72 %; ZV 0.0 % with the exact frequency, 12.6 % / 10.1 % with it
+//!      10 % low / high; ZVD 0.0 % exact, 2.3 % / 1.5 % at ±10 %. ZVD is the default: it
+//!      alone meets the ±10 % goal (≤ 5 %), for twice ZV's delay (one damped period instead
+//!      of half, ~0.63 ms of low-frequency delay at 800 Hz, which preview removes). An
+//!      inverse-dynamics biquad or a notch cancels the poles without delay but is as
+//!      sensitive to the frequency as ZV and, cancelling a mode with ζ = 0.02, asks for large
+//!      voltage excursions; it was not measured here. (Test
+//!      `residual_vibration_of_a_10um_step` recomputes these figures.)
+//! 2. **Inverse multiplicative structure for hysteresis and creep**, solved in-sample:
+//!    `U = (v + h(U) − Σ x_i(U))/dp`, where each creep state's update with the new `U`,
+//!    `x_i(U) = a_i·x_i + (1 − a_i)·k_i·U`, is part of the solve. It reads
+//!    `(dp + K)·U − h(U) = v − Σ a_i x_i` with `K = Σ (1 − a_i)·k_i`, which is the hysteresis
+//!    compensator's own equation with `dp + K` for `dp`: the same [`Compensator`] solves it.
+//!
+//! **Stability of the creep inverse.** The inverse of `dp + Cr(s)` is stable when its zeros
+//! are in the left half-plane; with every `k_i ≥ 0`, `dp + Cr(s)` is positive-real and so is
+//! its inverse. Construction refuses a negative gain ([`ParameterError::CreepNotInvertible`]).
+//!
+//! **Delay and preview.** Shaping and the lead filter delay the output: the compensated
+//! actuator follows the reference [`ModelCompensator::delay_s`] late (a 0.8 ms delay is 5.5°
+//! at 20 Hz). For references known in advance, [`ModelCompensator::compensate_preview_into`]
+//! evaluates the reference that many samples ahead, so the output is on time; a live
+//! reference gets the causal [`ModelCompensator::step`] and this delay.
+//!
+//! **Clipping.** The voltage is clipped to `[u_min, u_max]` and the model's hysteresis, creep,
+//! lag and bending states advance with the voltage applied.
+
+use crate::boucwen::{BoucWen, BoucWenParams};
+use crate::compensator::{Compensator, StepFlags};
+use crate::error::ParameterError;
+use crate::linear::{Bending, Creep, Lag};
+use crate::model::{Model, ModelParams};
+use crate::shaper::{Shaper, ShaperKind};
+
+/// How the prefilter inverts the model's dynamics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PrefilterOptions {
+    /// Time constant `τf` [s] of the lead's pole, finite and `≥ 0`; `None`: a quarter of the
+    /// model's lag (no lag: none). `0` inverts the lag exactly.
+    pub lead_tau_f_s: Option<f64>,
+    /// The shaper for the bending mode (used only when the model has one).
+    pub shaper: ShaperKind,
+}
+
+impl Default for PrefilterOptions {
+    fn default() -> Self {
+        Self { lead_tau_f_s: None, shaper: ShaperKind::Zvd }
+    }
+}
+
+/// The complete compensator: prefilter, then hysteresis and creep solved in-sample.
+///
+/// ```
+/// use piezolin_core::{BoucWenParams, CreepMode, Model, ModelCompensator, ModelParams, PrefilterOptions};
+/// let params = ModelParams {
+///     creep: vec![CreepMode { k_um_per_v: 0.03, tau_s: 5.0 }],
+///     lag_tau_s: Some(1e-3),
+///     ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+/// };
+/// let model = Model::new(params, 10_000.0).unwrap();
+/// let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+/// let mut comp = ModelCompensator::new(&model, -1e3, 1e3, opts).unwrap();
+/// let mut plant = model.clone();
+/// for k in 0..20_000 {
+///     let yr = 30.0 * (k as f64 * 1e-3).sin();
+///     let y = plant.step(comp.step(yr));
+///     assert!((y - yr).abs() < 1e-9); // exact: the lag is inverted exactly, creep solved in-sample
+/// }
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelCompensator {
+    params: ModelParams,
+    /// The hysteresis compensator around a model with `dp + K` for `dp`.
+    inner: Compensator,
+    creep: Option<Creep>,
+    /// The model's lag, advanced with what was applied, and `1/(1 − a)`.
+    lag: Option<(Lag, f64)>,
+    bending: Option<Bending>,
+    lead: Option<Lag>,
+    shaper: Option<Shaper>,
+    ts_s: f64,
+    delay_s: f64,
+    y_um: f64,
+}
+
+impl ModelCompensator {
+    /// A compensator for `model` (copied, state included; its sample rate is the
+    /// compensator's) and the voltage limits `[u_min_v, u_max_v]` [V]. Refuses a model whose
+    /// hysteresis is not invertible, a negative creep gain (see the module documentation), a
+    /// bending mode too fast for the rate, and a bad `lead_tau_f_s`.
+    pub fn new(model: &Model, u_min_v: f64, u_max_v: f64, opts: PrefilterOptions) -> Result<Self, ParameterError> {
+        let ts_s = model.period_s();
+        let hysteresis = model.hysteresis().clone();
+        // The hysteresis alone must be invertible (and the limits an interval).
+        Compensator::new(hysteresis.clone(), u_min_v, u_max_v, false)?;
+        for (index, m) in model.params().creep.iter().enumerate() {
+            if m.k_um_per_v < 0.0 {
+                return Err(ParameterError::CreepNotInvertible { index, k_um_per_v: m.k_um_per_v });
+            }
+        }
+        let creep = model.creep().cloned();
+        let k = creep.as_ref().map_or(0.0, Creep::input_gain_um_per_v);
+        let p = hysteresis.params();
+        let mut solver_model = BoucWen::new(BoucWenParams { dp: p.dp + k, ..p })?;
+        solver_model.set_state(hysteresis.u(), hysteresis.h())?;
+        let inner = Compensator::new(solver_model, u_min_v, u_max_v, false)?;
+        let lag = model.lag().map(|l| (l.clone(), 1.0 / (1.0 - l.decay())));
+        let tau_f = match opts.lead_tau_f_s {
+            Some(t) => {
+                crate::linear::require(t.is_finite() && t >= 0.0, "lead_tau_f_s", t, "finite and >= 0 s")?;
+                t
+            }
+            None => model.lag().map_or(0.0, |l| 0.25 * l.tau_s()),
+        };
+        let lead = if tau_f > 0.0 { Some(Lag::new(tau_f, ts_s)?) } else { None };
+        let bending = model.bending().cloned();
+        let shaper = bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
+        let mut delay = 0.0;
+        if let Some(l) = &lead {
+            delay += l.decay() / (1.0 - l.decay());
+        }
+        if let Some(s) = &shaper {
+            delay += s.delay_samples();
+        }
+        if let Some(b) = &bending {
+            delay += b.dc_delay_samples();
+        }
+        Ok(Self {
+            params: model.params().clone(),
+            inner,
+            creep,
+            lag,
+            bending,
+            lead,
+            shaper,
+            ts_s,
+            delay_s: delay.max(0.0) * ts_s,
+            y_um: model.y(),
+        })
+    }
+
+    /// The model's displacement [µm] for the voltages applied so far: what the actuator does
+    /// if the model is right.
+    pub fn y(&self) -> f64 {
+        self.y_um
+    }
+
+    /// A copy of the compensator's model with the state it has reached.
+    pub fn model(&self) -> Model {
+        let mut h = BoucWen::new(self.params.hysteresis).expect("validated when the model was built");
+        let m = self.inner.model();
+        h.set_state(m.u(), m.h()).expect("the solver's state is finite");
+        Model::from_parts(
+            self.params.clone(),
+            h,
+            self.creep.clone(),
+            self.lag.as_ref().map(|l| l.0.clone()),
+            self.bending.clone(),
+            self.ts_s,
+            self.y_um,
+        )
+    }
+
+    /// How late the compensated output follows a slow reference [s]: the low-frequency delay
+    /// of lead filter, shaper and the bending mode together.
+    pub fn delay_s(&self) -> f64 {
+        self.delay_s
+    }
+
+    /// [`ModelCompensator::delay_s`] rounded to whole samples: the preview distance.
+    pub fn delay_samples(&self) -> usize {
+        math_round(self.delay_s / self.ts_s)
+    }
+
+    /// Non-finite references met so far (each held the last voltage).
+    pub fn faults(&self) -> u64 {
+        self.inner.faults()
+    }
+
+    /// Samples whose voltage was clipped to a limit so far.
+    pub fn clipped(&self) -> u64 {
+        self.inner.clipped()
+    }
+
+    /// Back to rest (all states, the prefilter's included), counters cleared.
+    pub fn reset(&mut self) {
+        self.inner.reset();
+        if let Some(c) = &mut self.creep {
+            c.reset();
+        }
+        if let Some((l, _)) = &mut self.lag {
+            l.reset();
+        }
+        if let Some(b) = &mut self.bending {
+            b.reset();
+        }
+        if let Some(l) = &mut self.lead {
+            l.reset();
+        }
+        if let Some(s) = &mut self.shaper {
+            s.settle_at(0.0);
+        }
+        self.y_um = 0.0;
+    }
+
+    /// The voltage [V] for reference `yr_um` [µm] (causal: the output follows
+    /// [`ModelCompensator::delay_s`] late).
+    #[inline]
+    pub fn step(&mut self, yr_um: f64) -> f64 {
+        self.step_limited(yr_um, |u| u).0
+    }
+
+    /// [`ModelCompensator::step`], also saying whether the voltage was clipped or the
+    /// reference was a fault.
+    #[inline]
+    pub fn step_flags(&mut self, yr_um: f64) -> (f64, StepFlags) {
+        self.step_limited(yr_um, |u| u)
+    }
+
+    /// [`ModelCompensator::step_flags`] with a last say for the caller: `limit` gets the
+    /// solved, clipped voltage and returns the one applied (finite, within the limits); every
+    /// state advances with it. A non-finite reference holds the last voltage and changes no
+    /// state.
+    #[inline]
+    pub fn step_limited(&mut self, yr_um: f64, limit: impl FnOnce(f64) -> f64) -> (f64, StepFlags) {
+        if !yr_um.is_finite() {
+            return self.inner.step_limited(yr_um, limit);
+        }
+        let mut w = yr_um;
+        if let Some(l) = &mut self.lead {
+            w = l.step(w);
+        }
+        if let Some(s) = &mut self.shaper {
+            w = s.step(w);
+        }
+        let v = match &self.lag {
+            Some((l, gain)) => (w - l.decay() * l.output()) * gain,
+            None => w,
+        };
+        let free = self.creep.as_ref().map_or(0.0, Creep::free_response_um);
+        let (u, flags) = self.inner.step_limited(v - free, limit);
+        self.advance_model(u);
+        (u, flags)
+    }
+
+    /// Applies voltage `u_v` [V] directly (a safe-stop ramp, a hold): the model advances with
+    /// it; the prefilter does not. A non-finite voltage is ignored.
+    pub fn apply(&mut self, u_v: f64) {
+        if u_v.is_finite() {
+            self.inner.apply(u_v);
+            self.advance_model(u_v);
+        }
+    }
+
+    /// Advances creep, lag and bending with the applied `u_v`, whose hysteresis state the
+    /// solver has committed.
+    #[inline]
+    fn advance_model(&mut self, u_v: f64) {
+        let m = self.inner.model();
+        let mut x = self.params.hysteresis.dp * u_v - m.h();
+        if let Some(c) = &mut self.creep {
+            x += c.step(u_v);
+        }
+        if let Some((l, _)) = &mut self.lag {
+            x = l.step(x);
+        }
+        if let Some(b) = &mut self.bending {
+            x = b.step(x);
+        }
+        self.y_um = x;
+    }
+
+    /// Compensates a reference [µm] causally, writing voltages [V] into `u` (same length).
+    pub fn compensate_into(&mut self, yr_um: &[f64], u: &mut [f64]) {
+        for (uk, &r) in u.iter_mut().zip(yr_um) {
+            *uk = self.step(r);
+        }
+    }
+
+    /// Compensates a reference known in advance with preview: sample `k` is computed from
+    /// `yr[k + d]` (`d` = [`ModelCompensator::delay_samples`], the last sample repeated past
+    /// the end), so the actuator's output is on time. Writes voltages [V] into `u`.
+    pub fn compensate_preview_into(&mut self, yr_um: &[f64], u: &mut [f64]) {
+        let d = self.delay_samples();
+        let last = yr_um.len().saturating_sub(1);
+        for (k, uk) in u.iter_mut().enumerate().take(yr_um.len()) {
+            *uk = self.step(yr_um[(k + d).min(last)]);
+        }
+    }
+}
+
+fn math_round(x: f64) -> usize {
+    crate::math::round(x).max(0.0) as usize
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::linear::{BendingMode, CreepMode};
+    use crate::testutil::sine;
+    use alloc::vec::Vec;
+    use proptest::prelude::*;
+
+    fn full(bending: Option<BendingMode>) -> ModelParams {
+        ModelParams {
+            creep: alloc::vec![
+                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
+                CreepMode { k_um_per_v: 0.032, tau_s: 50.0 },
+            ],
+            lag_tau_s: Some(1e-3),
+            bending,
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        }
+    }
+
+    const MODE: BendingMode = BendingMode { freq_hz: 800.0, damping: 0.02 };
+
+    #[test]
+    fn refuses_negative_creep_gain_saying_why() {
+        let mut p = full(None);
+        p.creep[1].k_um_per_v = -0.01;
+        let m = Model::new(p, 1e4).unwrap();
+        let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
+        assert_eq!(e, ParameterError::CreepNotInvertible { index: 1, k_um_per_v: -0.01 });
+        assert!(alloc::format!("{e}").contains("positive-real"));
+    }
+
+    #[test]
+    fn refuses_other_bad_setups() {
+        let p = ModelParams { hysteresis: BoucWenParams { dp: 0.8, ..BoucWenParams::PAPER }, ..full(None) };
+        let m = Model::new(p, 1e4).unwrap();
+        assert!(matches!(
+            ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()),
+            Err(ParameterError::NotInvertible { .. })
+        ));
+        let m = Model::new(full(Some(BendingMode { freq_hz: 6000.0, damping: 0.02 })), 1e4).unwrap();
+        let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("bending.freq_hz"));
+        let m = Model::new(full(None), 1e4).unwrap();
+        let opts = PrefilterOptions { lead_tau_f_s: Some(-1.0), ..PrefilterOptions::default() };
+        let e = ModelCompensator::new(&m, -80.0, 80.0, opts).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("lead_tau_f_s"));
+        assert!(matches!(
+            ModelCompensator::new(&m, 1.0, -1.0, PrefilterOptions::default()),
+            Err(ParameterError::Limits { .. })
+        ));
+    }
+
+    /// Peak-to-peak of `y − 10 µm` from 5 ms after a 10 µm step commanded in one sample, in %
+    /// of the step, with the compensator's mode at `design_hz`.
+    fn step_residual_percent(design_hz: f64, kind: Option<ShaperKind>) -> f64 {
+        let fs = 10_000.0;
+        let plant_model = Model::new(full(Some(MODE)), fs).unwrap();
+        let design = match kind {
+            Some(_) => Some(BendingMode { freq_hz: design_hz, ..MODE }),
+            None => None,
+        };
+        let comp_model = Model::new(full(design), fs).unwrap();
+        let opts = PrefilterOptions { shaper: kind.unwrap_or(ShaperKind::Zvd), ..PrefilterOptions::default() };
+        let mut comp = ModelCompensator::new(&comp_model, -80.0, 80.0, opts).unwrap();
+        let mut plant = plant_model;
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for k in 0..(0.05 * fs) as usize {
+            let y = plant.step(comp.step(10.0));
+            if k as f64 >= 0.005 * fs {
+                lo = lo.min(y);
+                hi = hi.max(y);
+            }
+        }
+        assert_eq!(comp.clipped(), 0);
+        (hi - lo) / 10.0 * 100.0
+    }
+
+    #[test]
+    fn residual_vibration_of_a_10um_step() {
+        let none = step_residual_percent(800.0, None);
+        let zv: Vec<f64> = [800.0, 720.0, 880.0].iter().map(|&f| step_residual_percent(f, Some(ShaperKind::Zv))).collect();
+        let zvd: Vec<f64> = [800.0, 720.0, 880.0].iter().map(|&f| step_residual_percent(f, Some(ShaperKind::Zvd))).collect();
+        std::println!("residual after 5 ms [% of step]: unshaped {none:.2}; ZV {zv:.2?}; ZVD {zvd:.2?}");
+        // The goals: ≤ 2 % with the exact mode, ≤ 5 % with it ±10 % off.
+        assert!(zvd[0] <= 2.0 && zvd[1] <= 5.0 && zvd[2] <= 5.0, "{zvd:?}");
+        assert!(none > zvd[1] && zv[1] > zvd[1] && zv[2] > zvd[2], "{none} {zv:?} {zvd:?}");
+    }
+
+    #[test]
+    fn preview_puts_the_output_on_time() {
+        let fs = 10_000.0;
+        let model = Model::new(full(Some(MODE)), fs).unwrap();
+        let yr = sine(60.0, 20.0, fs, 20_000);
+        let run = |preview: bool| {
+            let mut comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
+            let mut u = alloc::vec![0.0; yr.len()];
+            if preview {
+                comp.compensate_preview_into(&yr, &mut u);
+            } else {
+                comp.compensate_into(&yr, &mut u);
+            }
+            let mut plant = model.clone();
+            let mut y = alloc::vec![0.0; yr.len()];
+            plant.simulate_into(&u, fs, &mut y).unwrap();
+            crate::metrics::phase_lag_deg(&yr[10_000..19_500], &y[10_000..19_500], fs, 20.0).unwrap()
+        };
+        let comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
+        let causal = run(false);
+        let expected = 360.0 * 20.0 * comp.delay_s();
+        assert!((causal - expected).abs() < 0.05, "{causal} vs {expected}");
+        let previewed = run(true);
+        assert!(previewed.abs() < 0.5 * 360.0 * 20.0 / fs + 0.01, "{previewed}");
+    }
+
+    #[test]
+    fn clipping_keeps_the_model_with_the_applied_voltage() {
+        let fs = 10_000.0;
+        let model = Model::new(full(None), fs).unwrap();
+        let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+        let mut comp = ModelCompensator::new(&model, -80.0, 80.0, opts).unwrap();
+        let mut plant = model.clone();
+        let mut clipped = 0;
+        for k in 0..2000 {
+            let yr = if k < 1000 { 60.0 } else { -60.0 };
+            let (u, flags) = comp.step_flags(yr);
+            clipped += usize::from(flags.clipped);
+            assert!((-80.0..=80.0).contains(&u));
+            let y = plant.step(u);
+            assert!((comp.y() - y).abs() < 1e-9, "{k}");
+            let (mine, true_h) = (comp.model().hysteresis().h(), plant.hysteresis().h());
+            assert_eq!(comp.model().u(), plant.u());
+            assert!((mine - true_h).abs() <= 1e-12 * true_h.abs().max(1.0));
+        }
+        assert!(clipped > 0);
+        // Caught up after the clipped samples: the lag state follows what was applied.
+        assert!((plant.y() + 60.0).abs() < 1e-6, "{}", plant.y());
+    }
+
+    #[test]
+    fn fault_holds_and_counts() {
+        let model = Model::new(full(Some(MODE)), 1e4).unwrap();
+        let mut comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let u = comp.step(5.0);
+        let before = comp.clone();
+        let (v, flags) = comp.step_flags(f64::NAN);
+        assert!(flags.fault && v == u && comp.faults() == 1);
+        assert_eq!(comp.model(), before.model());
+    }
+
+    fn creep_lag() -> impl Strategy<Value = ModelParams> {
+        (
+            proptest::collection::vec((0.0f64..0.1, 1e-3f64..1e3), 0..5),
+            proptest::option::of(1e-4f64..1e-2),
+            0.0f64..0.9,
+        )
+            .prop_map(|(modes, lag, af)| {
+                let per_a = BoucWenParams { a: 1.0, ..BoucWenParams::PAPER }.max_slope(1.0 / 0.016);
+                ModelParams {
+                    hysteresis: BoucWenParams { a: af * 1.6 / per_a, ..BoucWenParams::PAPER },
+                    creep: modes.into_iter().map(|(k, tau_s)| CreepMode { k_um_per_v: k, tau_s }).collect(),
+                    lag_tau_s: lag,
+                    bending: None,
+                }
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn round_trip_is_exact_for_creep_and_lag(p in creep_lag(), fs in 100.0f64..20_000.0, yr in proptest::collection::vec(-100.0f64..100.0, 1..80), tau_f in proptest::option::of(1e-4f64..1e-2)) {
+            let model = Model::new(p, fs).unwrap();
+            let opts = PrefilterOptions { lead_tau_f_s: Some(tau_f.unwrap_or(0.0)), ..PrefilterOptions::default() };
+            let mut comp = ModelCompensator::new(&model, f64::NEG_INFINITY, f64::INFINITY, opts).unwrap();
+            let mut plant = model.clone();
+            let mut lead = Lag::new(tau_f.unwrap_or(0.0), 1.0 / fs).unwrap();
+            for &r in &yr {
+                let y = plant.step(comp.step(r));
+                // With τf = 0 the lead filter is a pass-through: y = yr exactly.
+                let want = lead.step(r);
+                prop_assert!((y - want).abs() <= 1e-9 * (1.0 + want.abs()), "y {} vs {}", y, want);
+            }
+        }
+
+        #[test]
+        fn steps_settle_exactly_after_the_shaper(p in creep_lag(), f in 200.0f64..2000.0, zeta in 0.005f64..0.3, levels in proptest::collection::vec(-80.0f64..80.0, 1..6)) {
+            let fs = 20_000.0;
+            let p = ModelParams { bending: Some(BendingMode { freq_hz: f, damping: zeta }), ..p };
+            let model = Model::new(p, fs).unwrap();
+            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let mut comp = ModelCompensator::new(&model, f64::NEG_INFINITY, f64::INFINITY, opts).unwrap();
+            let settle = Shaper::new(BendingMode { freq_hz: f, damping: zeta }, 1.0 / fs, ShaperKind::Zvd).unwrap().length_samples();
+            let mut plant = model.clone();
+            for &level in &levels {
+                for k in 0..settle + 20 {
+                    let y = plant.step(comp.step(level));
+                    if k >= settle {
+                        prop_assert!((y - level).abs() <= 1e-8 * (1.0 + level.abs()), "{}: {} vs {}", k, y, level);
+                    }
+                }
+            }
+        }
+    }
+}
