@@ -57,7 +57,8 @@ impl ModelParams {
 /// let u = vec![50.0; 60_000]; // 50 V held for a minute
 /// let mut y = vec![0.0; u.len()];
 /// m.simulate_into(&u, 1000.0, &mut y).unwrap();
-/// assert!(y[59_999] > y[999] + 1.5); // ~1.6 µm of creep after the first second
+/// // creep k·U = 1.6 µm in all, 0.29 µm of it after the first second
+/// assert!((y[59_999] - y[999] - 1.6 * (-0.2f64).exp()).abs() < 1e-3);
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Model {

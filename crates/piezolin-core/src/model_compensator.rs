@@ -366,10 +366,7 @@ mod tests {
     fn step_residual_percent(design_hz: f64, kind: Option<ShaperKind>) -> f64 {
         let fs = 10_000.0;
         let plant_model = Model::new(full(Some(MODE)), fs).unwrap();
-        let design = match kind {
-            Some(_) => Some(BendingMode { freq_hz: design_hz, ..MODE }),
-            None => None,
-        };
+        let design = kind.map(|_| BendingMode { freq_hz: design_hz, ..MODE });
         let comp_model = Model::new(full(design), fs).unwrap();
         let opts = PrefilterOptions { shaper: kind.unwrap_or(ShaperKind::Zvd), ..PrefilterOptions::default() };
         let mut comp = ModelCompensator::new(&comp_model, -80.0, 80.0, opts).unwrap();

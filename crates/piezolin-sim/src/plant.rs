@@ -2,36 +2,30 @@
 //!
 //! ```text
 //! DAC code ─▶ HV amplifier ─▶ cantilever ─────────────────────────────────▶ sensor
-//!  (int16,     (gain, first-     Bouc-Wen (true parameters) → x = dp·U − h
-//!   ZOH)        order lag,       y = D(s)·x + Σ creep_i(s)·dp·U,             (noise,
+//!  (int16,     (gain, first-     the core's Model with the true parameters:
+//!   ZOH)        order lag,       y = D(s)·[dp·U − h + Σ creep_i(s)·dp·U],     (noise,
 //!               slew limit,      D = first-order lag · optional bending      offset,
 //!               rails,           mode, discretized exactly (ZOH) per step     resolution)
 //!               watchdog)
 //! ```
 //!
 //! Seeded and deterministic. Each step holds the input over the step (zero-order hold); the
-//! linear parts use their exact ZOH discretization for the step's length, recomputed only when
-//! the length changes.
+//! linear parts are piezolin-core's blocks ([`piezolin_core::Lag`], [`piezolin_core::Creep`],
+//! [`piezolin_core::Bending`], inside a [`piezolin_core::Model`]) with their exact ZOH
+//! discretization for the step's length, recomputed only when the length changes.
 
 use piezolin_core::rng::Rng;
-use piezolin_core::{BoucWen, BoucWenParams, Dac, ParameterError};
+pub use piezolin_core::BendingMode;
+use piezolin_core::{BoucWenParams, Dac, Lag, Model, ModelParams, ParameterError};
 
-/// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`.
+/// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`, i.e. the
+/// core's [`piezolin_core::CreepMode`] with `k = gain·dp`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CreepMode {
     /// Fraction of `dp·U` the mode adds at steady state (dimensionless, `≥ 0`).
     pub gain: f64,
     /// Time constant [s], `> 0`.
     pub tau_s: f64,
-}
-
-/// A second-order bending mode `ω²/(s² + 2ζω·s + ω²)` in series with the lag.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BendingMode {
-    /// Natural frequency [Hz], `> 0`.
-    pub freq_hz: f64,
-    /// Damping ratio ζ, `0 < ζ < 1`.
-    pub damping: f64,
 }
 
 /// Everything that defines a plant. [`PlantParams::default`] is the default plant of
@@ -64,7 +58,8 @@ pub struct PlantParams {
     /// First-order lag of the linear dynamics [s] (default 1 ms: identified for this actuator
     /// family, DESIGN.md §1; 0 = none).
     pub lag_tau_s: f64,
-    /// Optional bending mode (default none; the family's first mode is in the kHz range).
+    /// Optional bending mode in series with the lag (default none; the family's first mode is
+    /// in the kHz range).
     pub bending: Option<BendingMode>,
     /// Sensor noise [µm RMS] (default 10 nm: DESIGN.md §5).
     pub noise_um: f64,
@@ -151,20 +146,27 @@ impl PlantParams {
         }
         nonneg("lag_tau_s", self.lag_tau_s)?;
         if let Some(b) = self.bending {
-            pos("bending.freq_hz", b.freq_hz, false)?;
-            if !(b.damping > 0.0 && b.damping < 1.0) {
-                return Err(ParameterError::OutOfRange {
-                    name: "bending.damping",
-                    value: b.damping,
-                    expected: "between 0 and 1 (exclusive)",
-                });
-            }
+            b.validate()?;
         }
         nonneg("noise_um", self.noise_um)?;
         if !self.offset_um.is_finite() {
             return Err(ParameterError::NotFinite { name: "offset_um", value: self.offset_um });
         }
         nonneg("resolution_um", self.resolution_um)
+    }
+
+    /// The cantilever as the core's model: creep gains as `k = gain·dp` [µm/V].
+    pub fn cantilever(&self) -> ModelParams {
+        ModelParams {
+            hysteresis: self.model,
+            creep: self
+                .creep
+                .iter()
+                .map(|m| piezolin_core::CreepMode { k_um_per_v: m.gain * self.model.dp, tau_s: m.tau_s })
+                .collect(),
+            lag_tau_s: Some(self.lag_tau_s),
+            bending: self.bending,
+        }
     }
 }
 
@@ -193,23 +195,15 @@ impl Status {
     }
 }
 
-/// Discretization of the linear parts for one step length.
-#[derive(Debug, Clone, PartialEq)]
-struct Coeffs {
-    dt: f64,
-    amp: f64,
-    lag: f64,
-    creep: Vec<f64>,
-    /// Bending ZOH: `x ← Φ·x + Γ·in`.
-    phi: [[f64; 2]; 2],
-    gam: [f64; 2],
-}
-
 /// The plant with its state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
     p: PlantParams,
-    cantilever: BoucWen,
+    cantilever: Model,
+    /// The amplifier's bandwidth as a first-order lag on the command [V].
+    amp: Lag,
+    /// The step length the blocks are discretized for [s].
+    dt_s: f64,
     code: i16,
     enabled: bool,
     since_setpoint_s: f64,
@@ -217,12 +211,8 @@ pub struct Plant {
     /// Command after the watchdog's override [V].
     command_v: f64,
     amp_v: f64,
-    creep: Vec<f64>,
-    lag: f64,
-    bend: [f64; 2],
     y_true: f64,
     rng: Rng,
-    c: Coeffs,
     time_s: f64,
 }
 
@@ -230,20 +220,21 @@ impl Plant {
     /// A plant at rest: 0 V, not enabled.
     pub fn new(p: PlantParams) -> Result<Self, ParameterError> {
         p.validate()?;
-        let cantilever = BoucWen::new(p.model)?;
+        // Discretized for 1 ms until the first step says its length.
+        let dt_s = 1e-3;
+        let cantilever = Model::new(p.cantilever(), 1.0 / dt_s)?;
+        let amp = Lag::new(1.0 / (std::f64::consts::TAU * p.amp_bandwidth_hz), dt_s)?;
         Ok(Self {
-            creep: vec![0.0; p.creep.len()],
             rng: Rng::new(p.seed),
-            c: Coeffs { dt: f64::NAN, amp: 0.0, lag: 0.0, creep: vec![0.0; p.creep.len()], phi: [[0.0; 2]; 2], gam: [0.0; 2] },
             cantilever,
+            amp,
+            dt_s,
             code: 0,
             enabled: false,
             since_setpoint_s: 0.0,
             watchdog: false,
             command_v: 0.0,
             amp_v: 0.0,
-            lag: 0.0,
-            bend: [0.0; 2],
             y_true: 0.0,
             time_s: 0.0,
             p,
@@ -293,32 +284,13 @@ impl Plant {
         }
     }
 
-    fn coeffs(&mut self, dt: f64) {
-        if self.c.dt == dt {
-            return;
+    /// Re-discretizes the linear blocks for steps of `dt` [s] (finite, `> 0`).
+    fn set_step(&mut self, dt: f64) {
+        if self.dt_s != dt {
+            self.cantilever.set_period(dt).expect("dt is finite and > 0");
+            self.amp.set_period(dt).expect("dt is finite and > 0");
+            self.dt_s = dt;
         }
-        let decay = |tau: f64| if tau > 0.0 { f64::exp(-dt / tau) } else { 0.0 };
-        let amp_tau = 1.0 / (std::f64::consts::TAU * self.p.amp_bandwidth_hz);
-        self.c.amp = decay(amp_tau);
-        self.c.lag = decay(self.p.lag_tau_s);
-        for (c, m) in self.c.creep.iter_mut().zip(&self.p.creep) {
-            *c = decay(m.tau_s);
-        }
-        if let Some(b) = self.p.bending {
-            let w = std::f64::consts::TAU * b.freq_hz;
-            let z = b.damping;
-            let wd = w * f64::sqrt(1.0 - z * z);
-            let e = f64::exp(-z * w * dt);
-            let (s, c) = f64::sin_cos(wd * dt);
-            let p11 = e * (c + z * w / wd * s);
-            let p12 = e * s / wd;
-            let p21 = -w * w * e * s / wd;
-            let p22 = e * (c - z * w / wd * s);
-            self.c.phi = [[p11, p12], [p21, p22]];
-            // Γ = A⁻¹(Φ − I)B with B = [0, ω²]ᵀ.
-            self.c.gam = [1.0 - p22 - 2.0 * z * w * p12, w * w * p12];
-        }
-        self.c.dt = dt;
     }
 
     /// Advances by `dt_s` [s] holding the current setpoint; returns the sensor reading [µm].
@@ -331,7 +303,7 @@ impl Plant {
     }
 
     fn integrate(&mut self, dt: f64) {
-        self.coeffs(dt);
+        self.set_step(dt);
         self.time_s += dt;
         // Amplifier command: the setpoint while enabled and fed; otherwise a ramp to 0 V.
         self.since_setpoint_s += dt;
@@ -345,30 +317,12 @@ impl Plant {
             self.command_v - self.command_v.clamp(-step, step)
         };
         self.command_v = target;
-        let mut v = target + (self.amp_v - target) * self.c.amp;
+        let mut v = self.amp.step(target);
         let slew = self.p.amp_slew_v_per_s * dt;
         v = self.amp_v + (v - self.amp_v).clamp(-slew, slew);
         self.amp_v = v.clamp(-self.p.amp_limit_v, self.p.amp_limit_v);
-        // Cantilever.
-        let u = self.amp_v;
-        let dp_u = self.p.model.dp * u;
-        let x = self.cantilever.step(u);
-        let mut creep = 0.0;
-        for ((c, m), a) in self.creep.iter_mut().zip(&self.p.creep).zip(&self.c.creep) {
-            *c = *c * a + (1.0 - a) * m.gain * dp_u;
-            creep += *c;
-        }
-        self.lag = self.lag * self.c.lag + (1.0 - self.c.lag) * x;
-        let d = if self.p.bending.is_some() {
-            let [[p11, p12], [p21, p22]] = self.c.phi;
-            let [g1, g2] = self.c.gam;
-            let [b1, b2] = self.bend;
-            self.bend = [p11 * b1 + p12 * b2 + g1 * self.lag, p21 * b1 + p22 * b2 + g2 * self.lag];
-            self.bend[0]
-        } else {
-            self.lag
-        };
-        self.y_true = d + creep;
+        self.amp.set_output(self.amp_v);
+        self.y_true = self.cantilever.step(self.amp_v);
     }
 
     fn measure(&mut self) -> f64 {
@@ -399,6 +353,7 @@ impl Plant {
 mod tests {
     use super::*;
     use crate::testutil::sine;
+    use piezolin_core::BoucWen;
 
     /// Amplitude and phase [rad] of the response `y` to the unit-phase sine `u` at `f`, over
     /// the last half (past the start-up transient), by the shared metrics.
