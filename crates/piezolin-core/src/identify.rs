@@ -109,6 +109,20 @@ pub enum IdentifyError {
     TooFewReversals { found: usize },
     /// Levenberg–Marquardt did not converge.
     NotConverged { iterations: usize, rmse: f64 },
+    /// Creep was asked for, but the record holds no constant voltage for `needed_s` [s]
+    /// (its longest hold is `longest_s`).
+    NoLongHold {
+        /// The least hold needed [s].
+        needed_s: f64,
+        /// The record's longest hold [s].
+        longest_s: f64,
+    },
+    /// Dynamics were asked for, but the record has no voltage step with `window_s` [s] of
+    /// constant voltage before and after it.
+    NoStep {
+        /// The hold needed on each side [s].
+        window_s: f64,
+    },
 }
 
 impl fmt::Display for IdentifyError {
@@ -126,6 +140,16 @@ impl fmt::Display for IdentifyError {
             Self::NotConverged { iterations, rmse } => write!(
                 f,
                 "identification did not converge in {iterations} iterations (output RMSE {rmse} µm)"
+            ),
+            Self::NoLongHold { needed_s, longest_s } => write!(
+                f,
+                "no hold longer than {needed_s} s (the longest constant voltage lasts {longest_s} s): \
+                 creep cannot be identified"
+            ),
+            Self::NoStep { window_s } => write!(
+                f,
+                "no voltage step with {window_s} s of constant voltage before and after it: the lag \
+                 and bending mode cannot be identified"
             ),
         }
     }
@@ -145,6 +169,17 @@ const MIN_SAMPLES: usize = 10;
 /// Identifies `dp, A, B, Γ` (and `n` if free), an output offset and the initial state from
 /// voltages `u` [V] and displacements `y` [µm] sampled at any rate.
 pub fn identify(u: &[f64], y: &[f64], opts: &IdentifyOptions) -> Result<Fit, IdentifyError> {
+    identify_through(u, y, opts, None)
+}
+
+/// [`identify`] for a record whose static output passes through known linear dynamics
+/// `dynamics` (started settled at the first sample's static output) before the offset.
+pub(crate) fn identify_through(
+    u: &[f64],
+    y: &[f64],
+    opts: &IdentifyOptions,
+    dynamics: Option<&crate::identify_model::Dynamics>,
+) -> Result<Fit, IdentifyError> {
     check_same_len("u", u, "y", y)?;
     if u.len() < MIN_SAMPLES {
         return Err(InputError::TooShort {
@@ -170,7 +205,11 @@ pub fn identify(u: &[f64], y: &[f64], opts: &IdentifyOptions) -> Result<Fit, Ide
     if reversals < 2 {
         return Err(IdentifyError::TooFewReversals { found: reversals });
     }
-    let problem = Problem::new(u, y, opts.n);
+    let mut problem = Problem::new(u, y, opts.n);
+    if let Some(d) = dynamics {
+        problem.y_start = Some(d.undo_lag(y));
+        problem.dynamics = Some(d);
+    }
     let start = problem.initial_estimate(umax - umin);
     problem.levenberg_marquardt(start, opts.max_iterations)
 }
@@ -200,6 +239,10 @@ struct Problem<'a> {
     n: Exponent,
     y_mean: f64,
     sst: f64,
+    /// Linear dynamics after the static model, if any.
+    dynamics: Option<&'a crate::identify_model::Dynamics>,
+    /// The record with the dynamics roughly undone, for the equation-error start.
+    y_start: Option<Vec<f64>>,
 }
 
 const DP: usize = 0;
@@ -214,7 +257,7 @@ impl<'a> Problem<'a> {
     fn new(u: &'a [f64], y: &'a [f64], n: Exponent) -> Self {
         let y_mean = y.iter().sum::<f64>() / y.len() as f64;
         let sst = y.iter().map(|v| (v - y_mean) * (v - y_mean)).sum();
-        Self { u, y, n, y_mean, sst }
+        Self { u, y, n, y_mean, sst, dynamics: None, y_start: None }
     }
 
     fn len(&self) -> usize {
@@ -239,6 +282,14 @@ impl<'a> Problem<'a> {
         let mut m = BoucWen::new(self.params(t)).ok()?;
         m.set_state(self.u[0], t[H0]).ok()?;
         let mut cost = 0.0;
+        if let Some(d) = self.dynamics {
+            let mut g = d.settled_at(m.y());
+            for ((rk, &uk), &yk) in r.iter_mut().zip(self.u).zip(self.y) {
+                *rk = g.step(m.step(uk)) + t[C] - yk;
+                cost += *rk * *rk;
+            }
+            return cost.is_finite().then_some(cost);
+        }
         for ((rk, &uk), &yk) in r.iter_mut().zip(self.u).zip(self.y) {
             *rk = m.step(uk) + t[C] - yk;
             cost += *rk * *rk;
@@ -253,7 +304,7 @@ impl<'a> Problem<'a> {
 
     /// Equation-error start: golden-section search on `dp`, linear least squares inside.
     fn initial_estimate(&self, span_u: f64) -> Vec<f64> {
-        let (u, y) = (self.u, self.y);
+        let (u, y) = (self.u, self.y_start.as_deref().unwrap_or(self.y));
         let n = u.len() as f64;
         let um = u.iter().sum::<f64>() / n;
         let cov: f64 = u.iter().zip(y).map(|(a, b)| (a - um) * (b - self.y_mean)).sum();
@@ -297,7 +348,7 @@ impl<'a> Problem<'a> {
     /// least squares on the trapezoidal state update between knots, projected onto the valid
     /// range; `h0` from the first sample.
     fn linear_start(&self, dp: f64, u_mean: f64, knots: &[usize]) -> Vec<f64> {
-        let (u, y) = (self.u, self.y);
+        let (u, y) = (self.u, self.y_start.as_deref().unwrap_or(self.y));
         let c = self.y_mean - dp * u_mean;
         let h = |k: usize| dp * u[k] - y[k] + c;
         let mut ata = Matrix3::<f64>::zeros();

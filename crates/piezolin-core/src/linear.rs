@@ -337,6 +337,11 @@ impl Bending {
         self.x = [0.0; 2];
     }
 
+    /// At rest at position `x` (a constant input `x` held for long).
+    pub fn settle_at(&mut self, x: f64) {
+        self.x = [x, 0.0];
+    }
+
     /// Low-frequency group delay of the discrete block [samples], from its transfer function
     /// `(n0 + n1 z⁻¹) / (1 + d1 z⁻¹ + d2 z⁻²)`.
     pub(crate) fn dc_delay_samples(&self) -> f64 {

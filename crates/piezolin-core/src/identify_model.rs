@@ -1,0 +1,586 @@
+//! Identification of the complete [`Model`](crate::Model) — creep, lag, bending mode and
+//! hysteresis — from one record `(u, y)` sampled at `fs`.
+//!
+//! The record must start at rest (creep relaxed, dynamics settled) and hold, besides the
+//! voltage sweeps that identify the hysteresis, steps with holds: at least one step with
+//! `step_window_s` of constant voltage before and after it (for the dynamics) and a hold of at
+//! least `min_hold_s` (for the creep).
+//!
+//! 1. **Dynamics** from the largest such step: during the hold `h` is constant (the
+//!    hysteresis is rate independent), so the output is `α + β·g(t) + creep`, `g` the unit
+//!    step response of `G`. The lag `τ` (and `ωn`, `ζ`) minimize the least-squares misfit of
+//!    that form with `α, β` (and a drift) solved linearly inside (variable projection;
+//!    golden-section search for the lag alone, Nelder–Mead with a frequency grid start for
+//!    lag and mode).
+//! 2. **Creep** with the time constants fixed: on every hold, once `G` has settled, the output
+//!    moves only by creep, `y − ȳ = Σ k_i·(r_i − r̄_i)` with `r_i = G·U/(τ_i s + 1)` known, so
+//!    the gains follow by non-negative linear least squares. Steps 1 and 2 alternate three
+//!    times, each dynamics fit on the record with the creep found so far removed.
+//! 3. **Hysteresis** on what is left, `y − G·Cr·U`, by [`identify`](crate::identify)'s output-
+//!    error fit with `G` in the loop.
+//!
+//! Not done: a final joint refinement of all parameters on the output error.
+
+use alloc::vec;
+use alloc::vec::Vec;
+
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+use crate::boucwen::BoucWen;
+use crate::error::{check_finite, check_same_len, InputError};
+use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
+use crate::linear::{Bending, BendingMode, CreepMode, Lag};
+use crate::math;
+use crate::model::ModelParams;
+
+/// What [`identify_model`] identifies and how.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelIdentifyOptions {
+    /// Sample rate of the record [Hz], finite and `> 0`.
+    pub fs_hz: f64,
+    /// Creep time constants [s] (each finite, `> 0`) whose gains are fitted; empty: no creep.
+    /// [`log_spaced_taus`] gives a usual grid.
+    pub creep_taus_s: Vec<f64>,
+    /// Identify a first-order lag.
+    pub lag: bool,
+    /// Identify a bending mode.
+    pub bending: bool,
+    /// Least hold [s] the record must contain when creep is identified (default 10 s).
+    pub min_hold_s: f64,
+    /// Constant voltage needed before and after the step the dynamics are fitted on [s]
+    /// (default 0.1 s: several lag time constants and bending decay times).
+    pub step_window_s: f64,
+    /// Options of the hysteresis stage.
+    pub hysteresis: IdentifyOptions,
+}
+
+impl ModelIdentifyOptions {
+    /// Creep on one mode per decade from 0.1 s to 1000 s, a lag, no bending mode, for a
+    /// record sampled at `fs_hz`.
+    pub fn new(fs_hz: f64) -> Self {
+        Self {
+            fs_hz,
+            creep_taus_s: log_spaced_taus(0.1, 1000.0, 1),
+            lag: true,
+            bending: false,
+            min_hold_s: 10.0,
+            step_window_s: 0.1,
+            hysteresis: IdentifyOptions::default(),
+        }
+    }
+}
+
+/// `per_decade` time constants per decade from `tau_min_s` to `tau_max_s` [s], both ends
+/// included (`0 < tau_min_s ≤ tau_max_s`, `per_decade ≥ 1`; otherwise empty).
+///
+/// ```
+/// let t = piezolin_core::identify_model::log_spaced_taus(0.1, 100.0, 1);
+/// assert_eq!(t.len(), 4);
+/// assert!((t[3] - 100.0).abs() < 1e-9);
+/// ```
+pub fn log_spaced_taus(tau_min_s: f64, tau_max_s: f64, per_decade: usize) -> Vec<f64> {
+    if !(tau_min_s > 0.0 && tau_max_s >= tau_min_s && tau_max_s.is_finite()) || per_decade == 0 {
+        return Vec::new();
+    }
+    let decades = math::ln(tau_max_s / tau_min_s) / core::f64::consts::LN_10;
+    let n = math::round(decades * per_decade as f64) as usize;
+    (0..=n).map(|i| tau_min_s * math::exp(core::f64::consts::LN_10 * i as f64 / per_decade as f64)).collect()
+}
+
+/// An identified [`ModelParams`] and how well it fits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelFit {
+    /// The identified model.
+    pub model: ModelParams,
+    /// The hysteresis stage's fit: its `rmse`, `nrmse`, `r2` are those of the whole model's
+    /// output error, its `offset` the output offset [µm].
+    pub fit: Fit,
+}
+
+/// The linear dynamics `G` (lag then bending), a template cloned for each simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Dynamics {
+    lag: Option<Lag>,
+    bending: Option<Bending>,
+}
+
+impl Dynamics {
+    fn new(lag_tau_s: Option<f64>, bending: Option<BendingMode>, ts_s: f64) -> Option<Self> {
+        let lag = match lag_tau_s {
+            Some(t) => Some(Lag::new(t, ts_s).ok()?),
+            None => None,
+        };
+        let bending = match bending {
+            Some(b) => Some(Bending::new(b, ts_s).ok()?),
+            None => None,
+        };
+        Some(Self { lag, bending })
+    }
+
+    /// A copy at rest at output `x` (input `x` held for long).
+    pub(crate) fn settled_at(&self, x: f64) -> Self {
+        let mut d = self.clone();
+        if let Some(l) = &mut d.lag {
+            l.set_output(x);
+        }
+        if let Some(b) = &mut d.bending {
+            b.settle_at(x);
+        }
+        d
+    }
+
+    #[inline]
+    pub(crate) fn step(&mut self, x: f64) -> f64 {
+        let mut y = x;
+        if let Some(l) = &mut self.lag {
+            y = l.step(y);
+        }
+        if let Some(b) = &mut self.bending {
+            y = b.step(y);
+        }
+        y
+    }
+
+    fn filter(&self, x: &[f64]) -> Vec<f64> {
+        let mut d = self.settled_at(0.0);
+        x.iter().map(|&v| d.step(v)).collect()
+    }
+
+    /// `y` with the lag's exact discrete inverse applied (the bending mode left in): a start
+    /// for the static fit.
+    pub(crate) fn undo_lag(&self, y: &[f64]) -> Vec<f64> {
+        match &self.lag {
+            Some(l) => {
+                let a = l.decay();
+                let mut prev = y[0];
+                y.iter()
+                    .map(|&v| {
+                        let x = (v - a * prev) / (1.0 - a);
+                        prev = v;
+                        x
+                    })
+                    .collect()
+            }
+            None => y.to_vec(),
+        }
+    }
+}
+
+/// Identifies the complete model from voltages `u` [V] and displacements `y` [µm].
+///
+/// ```
+/// use piezolin_core::identify_model::{identify_model, ModelIdentifyOptions};
+/// let e = identify_model(&[0.0; 100], &[0.0; 100], &ModelIdentifyOptions::new(1000.0)).unwrap_err();
+/// assert!(e.to_string().contains("lag"), "{e}");
+/// ```
+pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<ModelFit, IdentifyError> {
+    check_same_len("u", u, "y", y)?;
+    check_finite("u", u)?;
+    check_finite("y", y)?;
+    let positive = |name, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(InputError::OutOfRange { name, value: v, expected: "finite and > 0" })
+        }
+    };
+    positive("fs_hz", opts.fs_hz)?;
+    positive("min_hold_s", opts.min_hold_s)?;
+    positive("step_window_s", opts.step_window_s)?;
+    for &t in &opts.creep_taus_s {
+        positive("creep_taus_s", t)?;
+    }
+    let ts = 1.0 / opts.fs_hz;
+    let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
+    let dynamic = opts.lag || opts.bending;
+    let step = if dynamic {
+        Some(largest_step(u, window).ok_or(IdentifyError::NoStep { window_s: opts.step_window_s })?)
+    } else {
+        None
+    };
+    let creep_wanted = !opts.creep_taus_s.is_empty();
+    if creep_wanted {
+        let longest = holds(u, 1).iter().map(|&(a, b)| b - a).max().unwrap_or(0) as f64 * ts;
+        if longest < opts.min_hold_s {
+            return Err(IdentifyError::NoLongHold { needed_s: opts.min_hold_s, longest_s: longest });
+        }
+    }
+    let mut creep_k = vec![0.0; opts.creep_taus_s.len()];
+    let mut lag_tau = None;
+    let mut mode = None;
+    let mut dynamics = Dynamics { lag: None, bending: None };
+    let rounds = if dynamic && creep_wanted { 3 } else { 1 };
+    let mut regressors: Vec<Vec<f64>> = Vec::new();
+    for _ in 0..rounds {
+        if let Some(k0) = step {
+            // The record with the creep found so far removed, around the step.
+            let mut yw: Vec<f64> = y[k0..k0 + window].to_vec();
+            for (r, k) in regressors.iter().zip(&creep_k) {
+                for (j, v) in yw.iter_mut().enumerate() {
+                    *v -= k * r[k0 + j];
+                }
+            }
+            (lag_tau, mode) = fit_dynamics(&yw, ts, opts.lag, opts.bending);
+            dynamics = Dynamics::new(lag_tau, mode, ts).ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
+        }
+        if creep_wanted {
+            regressors = opts
+                .creep_taus_s
+                .iter()
+                .map(|&tau| {
+                    let mut lp = Lag::new(tau, ts).expect("tau checked positive");
+                    let slow: Vec<f64> = u.iter().map(|&v| lp.step(v)).collect();
+                    dynamics.filter(&slow)
+                })
+                .collect();
+            let settle = settle_samples(&dynamics, ts);
+            creep_k = fit_creep(y, &regressors, &holds(u, settle + 2), settle);
+        }
+    }
+    let mut z = y.to_vec();
+    for (r, k) in regressors.iter().zip(&creep_k) {
+        for (v, rk) in z.iter_mut().zip(r) {
+            *v -= k * rk;
+        }
+    }
+    let fit = identify_through(u, &z, &opts.hysteresis, dynamic.then_some(&dynamics))?;
+    // The whole model's output error is the hysteresis stage's: the creep part is exact.
+    let model = ModelParams {
+        hysteresis: fit.params,
+        creep: opts
+            .creep_taus_s
+            .iter()
+            .zip(&creep_k)
+            .map(|(&tau_s, &k)| CreepMode { k_um_per_v: k, tau_s })
+            .collect(),
+        lag_tau_s: lag_tau,
+        bending: mode,
+    };
+    let _ = BoucWen::new(model.hysteresis).map_err(|_| IdentifyError::NotConverged { iterations: fit.iterations, rmse: fit.rmse })?;
+    Ok(ModelFit { model, fit })
+}
+
+/// Runs of constant `u` at least `min_len` samples long, as `[start, end)`.
+fn holds(u: &[f64], min_len: usize) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    for k in 1..=u.len() {
+        if k == u.len() || u[k] != u[start] {
+            if k - start >= min_len {
+                out.push((start, k));
+            }
+            start = k;
+        }
+    }
+    out
+}
+
+/// The first sample of the largest voltage step with `window` constant samples before and
+/// after it (the step's sample included in the after-hold).
+fn largest_step(u: &[f64], window: usize) -> Option<usize> {
+    let hs = holds(u, window);
+    hs.windows(2)
+        .filter(|w| w[0].1 == w[1].0)
+        .map(|w| w[1].0)
+        .max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
+}
+
+/// Samples for `G` to settle after a step: ten lag time constants, fifteen bending decay times.
+fn settle_samples(d: &Dynamics, ts: f64) -> usize {
+    let mut t: f64 = 0.0;
+    if let Some(l) = &d.lag {
+        t = t.max(10.0 * l.tau_s());
+    }
+    if let Some(b) = &d.bending {
+        let m = b.mode();
+        t = t.max(15.0 / (m.damping * m.omega_n()));
+    }
+    math::ceil(t / ts) as usize + 1
+}
+
+/// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics.
+fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
+    let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else { return f64::INFINITY };
+    let mut d = d.settled_at(0.0);
+    let mut ata = Matrix3::<f64>::zeros();
+    let mut atb = Vector3::<f64>::zeros();
+    let mut yy = 0.0;
+    let y0 = yw[0];
+    let scale = 1.0 / yw.len() as f64;
+    for (j, &v) in yw.iter().enumerate() {
+        let row = Vector3::new(1.0, d.step(1.0), j as f64 * scale);
+        ata += row * row.transpose();
+        atb += row * (v - y0);
+        yy += (v - y0) * (v - y0);
+    }
+    match ata.try_inverse() {
+        Some(inv) => (yy - (atb.transpose() * inv * atb)[0]).max(0.0),
+        None => f64::INFINITY,
+    }
+}
+
+/// Lag time constant and bending mode from the window after a step.
+fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
+    let span = yw.len() as f64 * ts;
+    let lag_only = |ln_tau: f64| step_misfit(yw, ts, Some(math::exp(ln_tau)), None);
+    let mut ln_tau = golden(lag_only, math::ln(ts / 20.0), math::ln(span / 3.0));
+    if !bending {
+        return (Some(math::exp(ln_tau)), None);
+    }
+    let mode = |f: f64, z: f64| BendingMode { freq_hz: f, damping: z };
+    let cost = |x: &[f64; 3]| {
+        let (f, z) = (math::exp(x[1]), math::exp(x[2]));
+        if !(f < 0.45 / ts && z < 0.99) {
+            return f64::INFINITY;
+        }
+        step_misfit(yw, ts, lag.then(|| math::exp(x[0])), Some(mode(f, z)))
+    };
+    // Start: the best of a frequency grid at ζ = 0.05.
+    let (f_lo, f_hi) = (3.0 / span, 0.4 / ts);
+    let mut best = (f64::INFINITY, f_lo);
+    for i in 0..80 {
+        let f = f_lo * math::exp(math::ln(f_hi / f_lo) * f64::from(i) / 79.0);
+        let c = cost(&[ln_tau, math::ln(f), math::ln(0.05)]);
+        if c < best.0 {
+            best = (c, f);
+        }
+    }
+    let x = nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
+    ln_tau = x[0];
+    (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
+}
+
+/// Creep gains by non-negative least squares over the settled part of every hold.
+fn fit_creep(y: &[f64], regressors: &[Vec<f64>], holds: &[(usize, usize)], settle: usize) -> Vec<f64> {
+    let n = regressors.len();
+    let mut ata = DMatrix::<f64>::zeros(n, n);
+    let mut atb = DVector::<f64>::zeros(n);
+    for &(a, b) in holds {
+        let (a, b) = (a + settle, b);
+        let len = (b - a) as f64;
+        let y_mean = y[a..b].iter().sum::<f64>() / len;
+        let r_mean: Vec<f64> = regressors.iter().map(|r| r[a..b].iter().sum::<f64>() / len).collect();
+        for k in a..b {
+            let row: Vec<f64> = regressors.iter().zip(&r_mean).map(|(r, m)| r[k] - m).collect();
+            let dy = y[k] - y_mean;
+            for i in 0..n {
+                atb[i] += row[i] * dy;
+                for j in 0..n {
+                    ata[(i, j)] += row[i] * row[j];
+                }
+            }
+        }
+    }
+    nnls(&ata, &atb)
+}
+
+/// Lawson–Hanson non-negative least squares on the normal equations `AᵀA·x = Aᵀb`.
+fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
+    let n = atb.len();
+    let mut x = DVector::<f64>::zeros(n);
+    let mut passive = vec![false; n];
+    let tol = 1e-12 * ata.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
+    for _ in 0..3 * n + 3 {
+        let w = atb - ata * &x;
+        let Some(j) = (0..n).filter(|&i| !passive[i] && w[i] > tol).max_by(|&a, &b| w[a].total_cmp(&w[b])) else {
+            break;
+        };
+        passive[j] = true;
+        for _ in 0..3 * n + 3 {
+            let idx: Vec<usize> = (0..n).filter(|&i| passive[i]).collect();
+            let sub = DMatrix::from_fn(idx.len(), idx.len(), |r, c| ata[(idx[r], idx[c])]);
+            let rhs = DVector::from_fn(idx.len(), |r, _| atb[idx[r]]);
+            let Some(sol) = sub.cholesky().map(|c| c.solve(&rhs)) else { break };
+            let mut s = DVector::<f64>::zeros(n);
+            for (r, &i) in idx.iter().enumerate() {
+                s[i] = sol[r];
+            }
+            if idx.iter().all(|&i| s[i] > 0.0) {
+                x = s;
+                break;
+            }
+            let alpha = idx
+                .iter()
+                .filter(|&&i| s[i] <= 0.0)
+                .map(|&i| x[i] / (x[i] - s[i]))
+                .fold(f64::INFINITY, f64::min);
+            x += (s - &x) * alpha;
+            for &i in &idx {
+                if x[i] <= tol {
+                    x[i] = 0.0;
+                    passive[i] = false;
+                }
+            }
+        }
+    }
+    x.iter().copied().collect()
+}
+
+/// Golden-section minimum of `f` on `[lo, hi]`.
+fn golden(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
+    let phi = 0.5 * (math::sqrt(5.0) - 1.0);
+    let mut x1 = hi - phi * (hi - lo);
+    let mut x2 = lo + phi * (hi - lo);
+    let (mut f1, mut f2) = (f(x1), f(x2));
+    for _ in 0..100 {
+        if f1 <= f2 {
+            hi = x2;
+            x2 = x1;
+            f2 = f1;
+            x1 = hi - phi * (hi - lo);
+            f1 = f(x1);
+        } else {
+            lo = x1;
+            x1 = x2;
+            f1 = f2;
+            x2 = lo + phi * (hi - lo);
+            f2 = f(x2);
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// Nelder–Mead minimum of `f` from `x0` with initial steps `step`.
+fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_evals: usize) -> [f64; 3] {
+    let mut simplex: Vec<([f64; 3], f64)> = (0..4)
+        .map(|i| {
+            let mut x = x0;
+            if i > 0 {
+                x[i - 1] += step[i - 1];
+            }
+            (x, f(&x))
+        })
+        .collect();
+    let mut evals = 4;
+    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
+    while evals < max_evals {
+        simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let spread = (0..3).map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
+        if spread < 1e-10 {
+            break;
+        }
+        let centroid: [f64; 3] = core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
+        let worst = simplex[3];
+        let xr = comb(&centroid, &worst.0, -1.0);
+        let fr = f(&xr);
+        evals += 1;
+        if fr < simplex[0].1 {
+            let xe = comb(&centroid, &worst.0, -2.0);
+            let fe = f(&xe);
+            evals += 1;
+            simplex[3] = if fe < fr { (xe, fe) } else { (xr, fr) };
+        } else if fr < simplex[2].1 {
+            simplex[3] = (xr, fr);
+        } else {
+            let xc = comb(&centroid, &worst.0, 0.5);
+            let fc = f(&xc);
+            evals += 1;
+            if fc < worst.1 {
+                simplex[3] = (xc, fc);
+            } else {
+                let best = simplex[0].0;
+                for s in simplex.iter_mut().skip(1) {
+                    s.0 = comb(&best, &s.0, 0.5);
+                    s.1 = f(&s.0);
+                }
+                evals += 3;
+            }
+        }
+    }
+    simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
+    simplex[0].0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::boucwen::BoucWenParams;
+    use crate::model::Model;
+
+    /// A calibration-like record: a sine with reversals, a short rest, then steps with holds.
+    fn record(fs: f64) -> Vec<f64> {
+        let mut u = vec![0.0; (0.2 * fs) as usize];
+        let n = (fs * 1.0) as usize;
+        u.extend((0..n).map(|k| 70.0 * math::sin(core::f64::consts::TAU * 2.0 * k as f64 / fs)));
+        u.extend(vec![0.0; (0.3 * fs) as usize]);
+        for (level, hold_s) in [(50.0, 15.0), (-40.0, 15.0), (10.0, 5.0)] {
+            u.extend(vec![level; (hold_s * fs) as usize]);
+        }
+        u
+    }
+
+    fn truth() -> ModelParams {
+        ModelParams {
+            creep: vec![
+                CreepMode { k_um_per_v: 0.032, tau_s: 0.5 },
+                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
+                CreepMode { k_um_per_v: 0.040, tau_s: 50.0 },
+            ],
+            lag_tau_s: Some(1e-3),
+            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.05 }),
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        }
+    }
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / b.abs()
+    }
+
+    #[test]
+    fn recovers_creep_lag_bending_and_hysteresis() {
+        let fs = 2000.0;
+        let u = record(fs);
+        let p = truth();
+        let mut m = Model::new(p.clone(), fs).unwrap();
+        let mut y = vec![0.0; u.len()];
+        m.simulate_into(&u, fs, &mut y).unwrap();
+        let opts = ModelIdentifyOptions {
+            creep_taus_s: vec![0.5, 5.0, 50.0],
+            bending: true,
+            ..ModelIdentifyOptions::new(fs)
+        };
+        let got = identify_model(&u, &y, &opts).unwrap();
+        let q = &got.model;
+        for (a, b) in q.creep.iter().zip(&p.creep) {
+            assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{:?}", q.creep);
+        }
+        assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
+        let (b, t) = (q.bending.unwrap(), p.bending.unwrap());
+        assert!(rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01, "{b:?}");
+        let (h, th) = (q.hysteresis, p.hysteresis);
+        for (a, b) in [(h.dp, th.dp), (h.a, th.a), (h.b, th.b), (h.gamma, th.gamma)] {
+            assert!(rel(a, b) < 0.01, "{h:?}");
+        }
+        assert!(got.fit.nrmse < 1e-3, "{}", got.fit.nrmse);
+    }
+
+    #[test]
+    fn errors_name_what_the_record_lacks() {
+        let fs = 1000.0;
+        let u: Vec<f64> = (0..5000).map(|k| 50.0 * math::sin(f64::from(k) * 0.01)).collect();
+        let y = u.clone();
+        let e = identify_model(&u, &y, &ModelIdentifyOptions::new(fs)).unwrap_err();
+        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1 });
+        assert!(alloc::format!("{e}").contains("lag and bending mode cannot be identified"));
+        let mut u2 = vec![0.0; 500];
+        u2.extend(vec![30.0; 3000]);
+        u2.extend(u.iter().copied());
+        let y2 = u2.clone();
+        let opts = ModelIdentifyOptions { lag: false, ..ModelIdentifyOptions::new(fs) };
+        let e = identify_model(&u2, &y2, &opts).unwrap_err();
+        assert!(matches!(e, IdentifyError::NoLongHold { .. }), "{e:?}");
+        assert!(alloc::format!("{e}").starts_with("no hold longer than 10 s"), "{e}");
+        let opts = ModelIdentifyOptions { fs_hz: 0.0, ..ModelIdentifyOptions::new(fs) };
+        assert!(matches!(identify_model(&u, &y, &opts), Err(IdentifyError::Input(InputError::OutOfRange { name: "fs_hz", .. }))));
+    }
+
+    #[test]
+    fn nnls_keeps_gains_non_negative() {
+        // Unconstrained LS gives x = [11/3, −3/4]; with x ≥ 0 the slope is 0 and the
+        // intercept the mean, 13/6.
+        let a = DMatrix::from_row_slice(3, 2, &[1.0, 1.0, 1.0, 2.0, 1.0, 3.0]);
+        let b = DVector::from_row_slice(&[3.0, 2.0, 1.5]);
+        let x = nnls(&(a.transpose() * &a), &(a.transpose() * &b));
+        assert!(x[1] == 0.0 && (x[0] - 13.0 / 6.0).abs() < 1e-12, "{x:?}");
+    }
+}
