@@ -84,7 +84,9 @@ pub fn log_spaced_taus(tau_min_s: f64, tau_max_s: f64, per_decade: usize) -> Vec
     }
     let decades = math::ln(tau_max_s / tau_min_s) / core::f64::consts::LN_10;
     let n = math::round(decades * per_decade as f64) as usize;
-    (0..=n).map(|i| tau_min_s * math::exp(core::f64::consts::LN_10 * i as f64 / per_decade as f64)).collect()
+    (0..=n)
+        .map(|i| tau_min_s * math::exp(core::f64::consts::LN_10 * i as f64 / per_decade as f64))
+        .collect()
 }
 
 /// An identified [`ModelParams`] and how well it fits.
@@ -173,7 +175,11 @@ impl Dynamics {
 /// let e = identify_model(&[0.0; 100], &[0.0; 100], &ModelIdentifyOptions::new(1000.0)).unwrap_err();
 /// assert!(e.to_string().contains("lag"), "{e}");
 /// ```
-pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<ModelFit, IdentifyError> {
+pub fn identify_model(
+    u: &[f64],
+    y: &[f64],
+    opts: &ModelIdentifyOptions,
+) -> Result<ModelFit, IdentifyError> {
     check_same_len("u", u, "y", y)?;
     check_finite("u", u)?;
     check_finite("y", y)?;
@@ -181,7 +187,11 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
         if v.is_finite() && v > 0.0 {
             Ok(())
         } else {
-            Err(InputError::OutOfRange { name, value: v, expected: "finite and > 0" })
+            Err(InputError::OutOfRange {
+                name,
+                value: v,
+                expected: "finite and > 0",
+            })
         }
     };
     positive("fs_hz", opts.fs_hz)?;
@@ -194,7 +204,9 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
     let step = if dynamic {
-        Some(largest_step(u, window).ok_or(IdentifyError::NoStep { window_s: opts.step_window_s })?)
+        Some(largest_step(u, window).ok_or(IdentifyError::NoStep {
+            window_s: opts.step_window_s,
+        })?)
     } else {
         None
     };
@@ -202,13 +214,19 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     if creep_wanted {
         let longest = holds(u, 1).iter().map(|&(a, b)| b - a).max().unwrap_or(0) as f64 * ts;
         if longest < opts.min_hold_s {
-            return Err(IdentifyError::NoLongHold { needed_s: opts.min_hold_s, longest_s: longest });
+            return Err(IdentifyError::NoLongHold {
+                needed_s: opts.min_hold_s,
+                longest_s: longest,
+            });
         }
     }
     let mut creep_k = vec![0.0; opts.creep_taus_s.len()];
     let mut lag_tau = None;
     let mut mode = None;
-    let mut dynamics = Dynamics { lag: None, bending: None };
+    let mut dynamics = Dynamics {
+        lag: None,
+        bending: None,
+    };
     let rounds = if dynamic && creep_wanted { 3 } else { 1 };
     let mut regressors: Vec<Vec<f64>> = Vec::new();
     for _ in 0..rounds {
@@ -221,7 +239,10 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
                 }
             }
             (lag_tau, mode) = fit_dynamics(&yw, ts, opts.lag, opts.bending);
-            dynamics = Dynamics::new(lag_tau, mode, ts).ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
+            dynamics = Dynamics::new(lag_tau, mode, ts).ok_or(IdentifyError::NotConverged {
+                iterations: 0,
+                rmse: f64::NAN,
+            })?;
         }
         if creep_wanted {
             regressors = opts
@@ -251,12 +272,18 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             .creep_taus_s
             .iter()
             .zip(&creep_k)
-            .map(|(&tau_s, &k)| CreepMode { k_um_per_v: k, tau_s })
+            .map(|(&tau_s, &k)| CreepMode {
+                k_um_per_v: k,
+                tau_s,
+            })
             .collect(),
         lag_tau_s: lag_tau,
         bending: mode,
     };
-    let _ = BoucWen::new(model.hysteresis).map_err(|_| IdentifyError::NotConverged { iterations: fit.iterations, rmse: fit.rmse })?;
+    let _ = BoucWen::new(model.hysteresis).map_err(|_| IdentifyError::NotConverged {
+        iterations: fit.iterations,
+        rmse: fit.rmse,
+    })?;
     Ok(ModelFit { model, fit })
 }
 
@@ -300,7 +327,9 @@ fn settle_samples(d: &Dynamics, ts: f64) -> usize {
 
 /// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics.
 fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
-    let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else { return f64::INFINITY };
+    let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else {
+        return f64::INFINITY;
+    };
     let mut d = d.settled_at(0.0);
     let mut ata = Matrix3::<f64>::zeros();
     let mut atb = Vector3::<f64>::zeros();
@@ -320,14 +349,22 @@ fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<Bending
 }
 
 /// Lag time constant and bending mode from the window after a step.
-fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
+fn fit_dynamics(
+    yw: &[f64],
+    ts: f64,
+    lag: bool,
+    bending: bool,
+) -> (Option<f64>, Option<BendingMode>) {
     let span = yw.len() as f64 * ts;
     let lag_only = |ln_tau: f64| step_misfit(yw, ts, Some(math::exp(ln_tau)), None);
     let mut ln_tau = golden(lag_only, math::ln(ts / 20.0), math::ln(span / 3.0));
     if !bending {
         return (Some(math::exp(ln_tau)), None);
     }
-    let mode = |f: f64, z: f64| BendingMode { freq_hz: f, damping: z };
+    let mode = |f: f64, z: f64| BendingMode {
+        freq_hz: f,
+        damping: z,
+    };
     let cost = |x: &[f64; 3]| {
         let (f, z) = (math::exp(x[1]), math::exp(x[2]));
         if !(f < 0.45 / ts && z < 0.99) {
@@ -345,13 +382,26 @@ fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, 
             best = (c, f);
         }
     }
-    let x = nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
+    let x = nelder_mead(
+        cost,
+        [ln_tau, math::ln(best.1), math::ln(0.05)],
+        [0.3, 0.1, 0.5],
+        2000,
+    );
     ln_tau = x[0];
-    (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
+    (
+        lag.then(|| math::exp(ln_tau)),
+        Some(mode(math::exp(x[1]), math::exp(x[2]))),
+    )
 }
 
 /// Creep gains by non-negative least squares over the settled part of every hold.
-fn fit_creep(y: &[f64], regressors: &[Vec<f64>], holds: &[(usize, usize)], settle: usize) -> Vec<f64> {
+fn fit_creep(
+    y: &[f64],
+    regressors: &[Vec<f64>],
+    holds: &[(usize, usize)],
+    settle: usize,
+) -> Vec<f64> {
     let n = regressors.len();
     let mut ata = DMatrix::<f64>::zeros(n, n);
     let mut atb = DVector::<f64>::zeros(n);
@@ -359,9 +409,16 @@ fn fit_creep(y: &[f64], regressors: &[Vec<f64>], holds: &[(usize, usize)], settl
         let (a, b) = (a + settle, b);
         let len = (b - a) as f64;
         let y_mean = y[a..b].iter().sum::<f64>() / len;
-        let r_mean: Vec<f64> = regressors.iter().map(|r| r[a..b].iter().sum::<f64>() / len).collect();
+        let r_mean: Vec<f64> = regressors
+            .iter()
+            .map(|r| r[a..b].iter().sum::<f64>() / len)
+            .collect();
         for k in a..b {
-            let row: Vec<f64> = regressors.iter().zip(&r_mean).map(|(r, m)| r[k] - m).collect();
+            let row: Vec<f64> = regressors
+                .iter()
+                .zip(&r_mean)
+                .map(|(r, m)| r[k] - m)
+                .collect();
             let dy = y[k] - y_mean;
             for i in 0..n {
                 atb[i] += row[i] * dy;
@@ -379,10 +436,17 @@ fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
     let n = atb.len();
     let mut x = DVector::<f64>::zeros(n);
     let mut passive = vec![false; n];
-    let tol = 1e-12 * ata.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
+    let tol = 1e-12
+        * ata
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()))
+            .max(f64::MIN_POSITIVE);
     for _ in 0..3 * n + 3 {
         let w = atb - ata * &x;
-        let Some(j) = (0..n).filter(|&i| !passive[i] && w[i] > tol).max_by(|&a, &b| w[a].total_cmp(&w[b])) else {
+        let Some(j) = (0..n)
+            .filter(|&i| !passive[i] && w[i] > tol)
+            .max_by(|&a, &b| w[a].total_cmp(&w[b]))
+        else {
             break;
         };
         passive[j] = true;
@@ -390,7 +454,9 @@ fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
             let idx: Vec<usize> = (0..n).filter(|&i| passive[i]).collect();
             let sub = DMatrix::from_fn(idx.len(), idx.len(), |r, c| ata[(idx[r], idx[c])]);
             let rhs = DVector::from_fn(idx.len(), |r, _| atb[idx[r]]);
-            let Some(sol) = sub.cholesky().map(|c| c.solve(&rhs)) else { break };
+            let Some(sol) = sub.cholesky().map(|c| c.solve(&rhs)) else {
+                break;
+            };
             let mut s = DVector::<f64>::zeros(n);
             for (r, &i) in idx.iter().enumerate() {
                 s[i] = sol[r];
@@ -441,7 +507,12 @@ fn golden(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
 }
 
 /// Nelder–Mead minimum of `f` from `x0` with initial steps `step`.
-fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_evals: usize) -> [f64; 3] {
+fn nelder_mead(
+    f: impl Fn(&[f64; 3]) -> f64,
+    x0: [f64; 3],
+    step: [f64; 3],
+    max_evals: usize,
+) -> [f64; 3] {
     let mut simplex: Vec<([f64; 3], f64)> = (0..4)
         .map(|i| {
             let mut x = x0;
@@ -452,14 +523,19 @@ fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_e
         })
         .collect();
     let mut evals = 4;
-    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
+    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] {
+        core::array::from_fn(|i| a[i] + t * (b[i] - a[i]))
+    };
     while evals < max_evals {
         simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let spread = (0..3).map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
+        let spread = (0..3)
+            .map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs())
+            .fold(0.0, f64::max);
         if spread < 1e-10 {
             break;
         }
-        let centroid: [f64; 3] = core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
+        let centroid: [f64; 3] =
+            core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
         let worst = simplex[3];
         let xr = comb(&centroid, &worst.0, -1.0);
         let fr = f(&xr);
@@ -512,12 +588,24 @@ mod tests {
     fn truth() -> ModelParams {
         ModelParams {
             creep: vec![
-                CreepMode { k_um_per_v: 0.032, tau_s: 0.5 },
-                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
-                CreepMode { k_um_per_v: 0.040, tau_s: 50.0 },
+                CreepMode {
+                    k_um_per_v: 0.032,
+                    tau_s: 0.5,
+                },
+                CreepMode {
+                    k_um_per_v: 0.048,
+                    tau_s: 5.0,
+                },
+                CreepMode {
+                    k_um_per_v: 0.040,
+                    tau_s: 50.0,
+                },
             ],
             lag_tau_s: Some(1e-3),
-            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.05 }),
+            bending: Some(BendingMode {
+                freq_hz: 150.0,
+                damping: 0.05,
+            }),
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         }
     }
@@ -546,7 +634,10 @@ mod tests {
         }
         assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
         let (b, t) = (q.bending.unwrap(), p.bending.unwrap());
-        assert!(rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01, "{b:?}");
+        assert!(
+            rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01,
+            "{b:?}"
+        );
         let (h, th) = (q.hysteresis, p.hysteresis);
         for (a, b) in [(h.dp, th.dp), (h.a, th.a), (h.b, th.b), (h.gamma, th.gamma)] {
             assert!(rel(a, b) < 0.01, "{h:?}");
@@ -557,7 +648,9 @@ mod tests {
     #[test]
     fn errors_name_what_the_record_lacks() {
         let fs = 1000.0;
-        let u: Vec<f64> = (0..5000).map(|k| 50.0 * math::sin(f64::from(k) * 0.01)).collect();
+        let u: Vec<f64> = (0..5000)
+            .map(|k| 50.0 * math::sin(f64::from(k) * 0.01))
+            .collect();
         let y = u.clone();
         let e = identify_model(&u, &y, &ModelIdentifyOptions::new(fs)).unwrap_err();
         assert_eq!(e, IdentifyError::NoStep { window_s: 0.1 });
@@ -566,12 +659,27 @@ mod tests {
         u2.extend(vec![30.0; 3000]);
         u2.extend(u.iter().copied());
         let y2 = u2.clone();
-        let opts = ModelIdentifyOptions { lag: false, ..ModelIdentifyOptions::new(fs) };
+        let opts = ModelIdentifyOptions {
+            lag: false,
+            ..ModelIdentifyOptions::new(fs)
+        };
         let e = identify_model(&u2, &y2, &opts).unwrap_err();
         assert!(matches!(e, IdentifyError::NoLongHold { .. }), "{e:?}");
-        assert!(alloc::format!("{e}").starts_with("no hold longer than 10 s"), "{e}");
-        let opts = ModelIdentifyOptions { fs_hz: 0.0, ..ModelIdentifyOptions::new(fs) };
-        assert!(matches!(identify_model(&u, &y, &opts), Err(IdentifyError::Input(InputError::OutOfRange { name: "fs_hz", .. }))));
+        assert!(
+            alloc::format!("{e}").starts_with("no hold longer than 10 s"),
+            "{e}"
+        );
+        let opts = ModelIdentifyOptions {
+            fs_hz: 0.0,
+            ..ModelIdentifyOptions::new(fs)
+        };
+        assert!(matches!(
+            identify_model(&u, &y, &opts),
+            Err(IdentifyError::Input(InputError::OutOfRange {
+                name: "fs_hz",
+                ..
+            }))
+        ));
     }
 
     #[test]

@@ -511,6 +511,44 @@ mod tests {
     }
 
     #[test]
+    fn core_identification_recovers_the_plants_cantilever() {
+        // The core's Model has the plant's structure: identified on a noise-free record of the
+        // plant, it recovers the plant's creep, lag and bending mode.
+        let fs = 2000.0;
+        let p = PlantParams {
+            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
+            lag_tau_s: 1e-3,
+            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.05 }),
+            ..PlantParams::ideal()
+        };
+        let mut u = vec![0.0; 400];
+        u.extend((0..2000).map(|k| 70.0 * (std::f64::consts::TAU * 2.0 * f64::from(k) / fs).sin()));
+        u.extend(vec![0.0; 600]);
+        for level in [50.0, -40.0] {
+            u.extend(vec![level; 30_000]);
+        }
+        let mut plant = Plant::new(p.clone()).unwrap();
+        let mut y = vec![0.0; u.len()];
+        plant.run_into(&u, fs, &mut y);
+        let dac = p.dac;
+        let applied: Vec<f64> = u.iter().map(|&v| dac.volts(dac.code(v))).collect();
+        let opts = piezolin_core::ModelIdentifyOptions {
+            creep_taus_s: vec![5.0, 50.0],
+            bending: true,
+            ..piezolin_core::ModelIdentifyOptions::new(fs)
+        };
+        let fit = piezolin_core::identify_model(&applied, &y, &opts).unwrap();
+        let rel = |a: f64, b: f64| (a - b).abs() / b.abs();
+        let want = p.cantilever();
+        for (got, want) in fit.model.creep.iter().zip(&want.creep) {
+            assert!(rel(got.k_um_per_v, want.k_um_per_v) < 0.01, "{:?}", fit.model.creep);
+        }
+        assert!(rel(fit.model.lag_tau_s.unwrap(), 1e-3) < 0.01);
+        let b = fit.model.bending.unwrap();
+        assert!(rel(b.freq_hz, 150.0) < 0.01 && rel(b.damping, 0.05) < 0.01, "{b:?}");
+    }
+
+    #[test]
     fn rejects_bad_parameters_by_name() {
         let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
         assert!(format!("{e}").starts_with("lag_tau_s"));
