@@ -26,7 +26,6 @@ use alloc::vec::Vec;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
-use crate::boucwen::BoucWen;
 use crate::error::{check_finite, check_same_len, InputError};
 use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
 use crate::linear::{Bending, BendingMode, CreepMode, Lag};
@@ -180,26 +179,7 @@ pub fn identify_model(
     y: &[f64],
     opts: &ModelIdentifyOptions,
 ) -> Result<ModelFit, IdentifyError> {
-    check_same_len("u", u, "y", y)?;
-    check_finite("u", u)?;
-    check_finite("y", y)?;
-    let positive = |name, v: f64| {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(InputError::OutOfRange {
-                name,
-                value: v,
-                expected: "finite and > 0",
-            })
-        }
-    };
-    positive("fs_hz", opts.fs_hz)?;
-    positive("min_hold_s", opts.min_hold_s)?;
-    positive("step_window_s", opts.step_window_s)?;
-    for &t in &opts.creep_taus_s {
-        positive("creep_taus_s", t)?;
-    }
+    check_record(u, y, opts)?;
     let ts = 1.0 / opts.fs_hz;
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
@@ -280,11 +260,32 @@ pub fn identify_model(
         lag_tau_s: lag_tau,
         bending: mode,
     };
-    let _ = BoucWen::new(model.hysteresis).map_err(|_| IdentifyError::NotConverged {
-        iterations: fit.iterations,
-        rmse: fit.rmse,
-    })?;
     Ok(ModelFit { model, fit })
+}
+
+/// The record's and options' own checks, before anything is fitted.
+fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(), IdentifyError> {
+    check_same_len("u", u, "y", y)?;
+    check_finite("u", u)?;
+    check_finite("y", y)?;
+    let positive = |name, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(InputError::OutOfRange {
+                name,
+                value: v,
+                expected: "finite and > 0",
+            })
+        }
+    };
+    positive("fs_hz", opts.fs_hz)?;
+    positive("min_hold_s", opts.min_hold_s)?;
+    positive("step_window_s", opts.step_window_s)?;
+    for &t in &opts.creep_taus_s {
+        positive("creep_taus_s", t)?;
+    }
+    Ok(())
 }
 
 /// Runs of constant `u` at least `min_len` samples long, as `[start, end)`.
