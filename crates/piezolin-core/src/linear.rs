@@ -81,9 +81,13 @@ pub struct CreepMode {
 pub struct Creep {
     modes: Vec<CreepMode>,
     decay: Vec<f64>,
+    /// `(1 − a_i)·k_i` [µm/V] per mode.
+    drive: Vec<f64>,
     state_um: Vec<f64>,
     /// `Σ (1 − a_i)·k_i` [µm/V]: how much this sample's voltage moves the output.
     input_gain: f64,
+    /// `Σ a_i·x_i` [µm], kept up to date by `step`.
+    free_um: f64,
     ts_s: f64,
 }
 
@@ -108,8 +112,10 @@ impl Creep {
         let mut c = Self {
             modes: modes.to_vec(),
             decay: alloc::vec![0.0; modes.len()],
+            drive: alloc::vec![0.0; modes.len()],
             state_um: alloc::vec![0.0; modes.len()],
             input_gain: 0.0,
+            free_um: 0.0,
             ts_s: f64::NAN,
         };
         c.set_period(ts_s)?;
@@ -120,14 +126,16 @@ impl Creep {
     pub fn set_period(&mut self, ts_s: f64) -> Result<(), ParameterError> {
         check_period(ts_s)?;
         if ts_s != self.ts_s {
-            for (a, m) in self.decay.iter_mut().zip(&self.modes) {
+            for ((a, b), m) in self.decay.iter_mut().zip(&mut self.drive).zip(&self.modes) {
                 *a = decay(ts_s, m.tau_s);
+                *b = (1.0 - *a) * m.k_um_per_v;
             }
-            self.input_gain = self
-                .decay
+            self.input_gain = self.drive.iter().sum();
+            self.free_um = self
+                .state_um
                 .iter()
-                .zip(&self.modes)
-                .map(|(a, m)| (1.0 - a) * m.k_um_per_v)
+                .zip(&self.decay)
+                .map(|(x, a)| a * x)
                 .sum();
             self.ts_s = ts_s;
         }
@@ -137,11 +145,13 @@ impl Creep {
     /// Holds `u_v` [V] for one period; returns the creep displacement `Σ x_i` [µm] at its end.
     #[inline]
     pub fn step(&mut self, u_v: f64) -> f64 {
-        let mut sum = 0.0;
-        for ((x, &a), m) in self.state_um.iter_mut().zip(&self.decay).zip(&self.modes) {
-            *x = a * *x + (1.0 - a) * m.k_um_per_v * u_v;
+        let (mut sum, mut free) = (0.0, 0.0);
+        for ((x, &a), &b) in self.state_um.iter_mut().zip(&self.decay).zip(&self.drive) {
+            *x = a * *x + b * u_v;
             sum += *x;
+            free += a * *x;
         }
+        self.free_um = free;
         sum
     }
 
@@ -154,11 +164,7 @@ impl Creep {
     /// the output is this plus `U·`[`Creep::input_gain_um_per_v`].
     #[inline]
     pub fn free_response_um(&self) -> f64 {
-        self.state_um
-            .iter()
-            .zip(&self.decay)
-            .map(|(x, a)| a * x)
-            .sum()
+        self.free_um
     }
 
     /// `Σ (1 − a_i)·k_i` [µm/V]: the output's change per volt held for one period.
@@ -190,6 +196,7 @@ impl Creep {
     /// Back to rest (every `x_i = 0`).
     pub fn reset(&mut self) {
         self.state_um.fill(0.0);
+        self.free_um = 0.0;
     }
 }
 

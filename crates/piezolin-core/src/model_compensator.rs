@@ -527,6 +527,24 @@ mod tests {
     }
 
     #[test]
+    fn hysteresis_only_matches_the_hysteresis_compensator() {
+        let model = Model::new(ModelParams::hysteresis_only(BoucWenParams::PAPER), 1e3).unwrap();
+        let mut full =
+            ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let mut plain = Compensator::new(
+            BoucWen::new(BoucWenParams::PAPER).unwrap(),
+            -80.0,
+            80.0,
+            false,
+        )
+        .unwrap();
+        assert_eq!(full.delay_samples(), 0);
+        for r in sine(100.0, 2.0, 1000.0, 2000) {
+            assert_eq!(full.step_flags(r), plain.step_flags(r));
+        }
+    }
+
+    #[test]
     fn fault_holds_and_counts() {
         let model = Model::new(full(Some(MODE)), 1e4).unwrap();
         let mut comp =
