@@ -33,6 +33,12 @@ use crate::math;
 use crate::model::ModelParams;
 
 /// What [`identify_model`] identifies and how.
+///
+/// ```
+/// use piezolin_core::ModelIdentifyOptions;
+/// let opts = ModelIdentifyOptions { bending: true, ..ModelIdentifyOptions::new(10_000.0) };
+/// assert_eq!(opts.creep_taus_s.len(), 5); // 0.1 s … 1000 s, one per decade
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelIdentifyOptions {
     /// Sample rate of the record [Hz], finite and `> 0`.
@@ -89,6 +95,19 @@ pub fn log_spaced_taus(tau_min_s: f64, tau_max_s: f64, per_decade: usize) -> Vec
 }
 
 /// An identified [`ModelParams`] and how well it fits.
+///
+/// ```
+/// use piezolin_core::{BoucWenParams, Model, ModelIdentifyOptions, ModelParams, identify_model};
+/// // A lag-free, creep-free record: two sine periods identify the hysteresis alone.
+/// let fs = 200.0;
+/// let u: Vec<f64> = (0..400).map(|k| 80.0 * (k as f64 * std::f64::consts::TAU / 200.0).sin()).collect();
+/// let mut m = Model::new(ModelParams::hysteresis_only(BoucWenParams::PAPER), fs).unwrap();
+/// let mut y = vec![0.0; u.len()];
+/// m.simulate_into(&u, fs, &mut y).unwrap();
+/// let opts = ModelIdentifyOptions { creep_taus_s: vec![], lag: false, ..ModelIdentifyOptions::new(fs) };
+/// let fit = identify_model(&u, &y, &opts).unwrap();
+/// assert!((fit.model.hysteresis.dp - 1.6).abs() < 1e-6 && fit.fit.rmse < 1e-6);
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelFit {
     /// The identified model.

@@ -54,6 +54,14 @@ fn decay(ts_s: f64, tau_s: f64) -> f64 {
 }
 
 /// One creep mode `k / (τ s + 1)`: a step of `U` volts adds `k·U·(1 − e^(−t/τ))` µm.
+///
+/// ```
+/// use piezolin_core::{Creep, CreepMode};
+/// // 2 % of dp = 1.6 µm/V, settling over about 5 s: a mode of a few-percent creep law.
+/// let mode = CreepMode { k_um_per_v: 0.02 * 1.6, tau_s: 5.0 };
+/// assert!(Creep::new(&[mode], 1e-3).is_ok());
+/// assert!(Creep::new(&[CreepMode { tau_s: -1.0, ..mode }], 1e-3).is_err());
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CreepMode {
     /// Steady-state gain `k` [µm/V], finite. A compensator needs `k ≥ 0` (see
@@ -283,6 +291,14 @@ impl Lag {
 }
 
 /// A lightly damped second-order bending mode `ωn² / (s² + 2ζωn s + ωn²)`, `ωn = 2π·freq_hz`.
+///
+/// ```
+/// use piezolin_core::BendingMode;
+/// let mode = BendingMode { freq_hz: 800.0, damping: 0.02 };
+/// assert!(mode.validate().is_ok());
+/// assert!((mode.omega_d() / mode.omega_n() - (1.0f64 - 0.0004).sqrt()).abs() < 1e-15);
+/// assert!(BendingMode { damping: 1.0, ..mode }.validate().is_err());
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BendingMode {
     /// Natural frequency [Hz], finite and `> 0`.

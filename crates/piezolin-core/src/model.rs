@@ -22,6 +22,16 @@ use crate::linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 
 /// Everything that defines a [`Model`]. Parts other than the hysteresis are optional; a
 /// hysteresis with `A = 0` is a plain linear gain `dp`.
+///
+/// ```
+/// use piezolin_core::{BendingMode, BoucWenParams, ModelParams};
+/// let full = ModelParams {
+///     lag_tau_s: Some(1e-3),
+///     bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }),
+///     ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+/// };
+/// assert!(full.creep.is_empty());
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelParams {
     /// The static Bouc-Wen hysteresis (and the piezo coefficient `dp`).

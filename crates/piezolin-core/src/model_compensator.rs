@@ -48,6 +48,18 @@ use crate::model::{Model, ModelParams};
 use crate::shaper::{Shaper, ShaperKind};
 
 /// How the prefilter inverts the model's dynamics.
+///
+/// ```
+/// use piezolin_core::{BoucWenParams, Model, ModelCompensator, ModelParams, PrefilterOptions};
+/// let params = ModelParams { lag_tau_s: Some(1e-3), ..ModelParams::hysteresis_only(BoucWenParams::PAPER) };
+/// let model = Model::new(params, 10_000.0).unwrap();
+/// // The default lead filter (τf = 0.25 ms) delays the output by about 2 samples ...
+/// let soft = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+/// assert_eq!(soft.delay_samples(), 2);
+/// // ... τf = 0 inverts the lag exactly, asking ~10× the step for one sample.
+/// let exact = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+/// assert_eq!(ModelCompensator::new(&model, -80.0, 80.0, exact).unwrap().delay_samples(), 0);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PrefilterOptions {
     /// Time constant `τf` [s] of the lead's pole, finite and `≥ 0`; `None`: a quarter of the

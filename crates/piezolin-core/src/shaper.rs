@@ -18,6 +18,15 @@ use crate::linear::BendingMode;
 use crate::math;
 
 /// Which shaper.
+///
+/// ```
+/// use piezolin_core::{BendingMode, Shaper, ShaperKind};
+/// let mode = BendingMode { freq_hz: 800.0, damping: 0.02 };
+/// let zv = Shaper::new(mode, 1e-4, ShaperKind::Zv).unwrap();
+/// let zvd = Shaper::new(mode, 1e-4, ShaperKind::Zvd).unwrap();
+/// assert_eq!((zv.taps().len(), zvd.taps().len()), (3, 6));
+/// assert!(zvd.delay_samples() > 1.9 * zv.delay_samples()); // robustness costs delay
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ShaperKind {
     /// Zero vibration: 3 taps, delay about half a damped period; sensitive to frequency error.
