@@ -122,6 +122,8 @@ pub enum IdentifyError {
     NoStep {
         /// The hold needed on each side [s].
         window_s: f64,
+        /// The largest step allowed [V].
+        max_v: f64,
     },
 }
 
@@ -146,10 +148,10 @@ impl fmt::Display for IdentifyError {
                 "no hold longer than {needed_s} s (the longest constant voltage lasts {longest_s} s): \
                  creep cannot be identified"
             ),
-            Self::NoStep { window_s } => write!(
+            Self::NoStep { window_s, max_v } => write!(
                 f,
-                "no voltage step with {window_s} s of constant voltage before and after it: the lag \
-                 and bending mode cannot be identified"
+                "no voltage step of at most {max_v} V with {window_s} s of constant voltage before \
+                 and after it: the lag and bending mode cannot be identified"
             ),
         }
     }

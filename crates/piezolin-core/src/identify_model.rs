@@ -55,6 +55,9 @@ pub struct ModelIdentifyOptions {
     /// Constant voltage needed before and after the step the dynamics are fitted on [s]
     /// (default 0.1 s: several lag time constants and bending decay times).
     pub step_window_s: f64,
+    /// Largest voltage step the dynamics are fitted on [V], `> 0` (default `inf`). Keep it
+    /// below what the amplifier slews in one sample: a slewed step looks like extra lag.
+    pub step_max_v: f64,
     /// Options of the hysteresis stage.
     pub hysteresis: IdentifyOptions,
 }
@@ -70,6 +73,7 @@ impl ModelIdentifyOptions {
             bending: false,
             min_hold_s: 10.0,
             step_window_s: 0.1,
+            step_max_v: f64::INFINITY,
             hysteresis: IdentifyOptions::default(),
         }
     }
@@ -203,9 +207,12 @@ pub fn identify_model(
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
     let step = if dynamic {
-        Some(largest_step(u, window).ok_or(IdentifyError::NoStep {
-            window_s: opts.step_window_s,
-        })?)
+        Some(
+            largest_step(u, window, opts.step_max_v).ok_or(IdentifyError::NoStep {
+                window_s: opts.step_window_s,
+                max_v: opts.step_max_v,
+            })?,
+        )
     } else {
         None
     };
@@ -301,6 +308,14 @@ fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(),
     positive("fs_hz", opts.fs_hz)?;
     positive("min_hold_s", opts.min_hold_s)?;
     positive("step_window_s", opts.step_window_s)?;
+    if !(opts.step_max_v > 0.0) {
+        return Err(InputError::OutOfRange {
+            name: "step_max_v",
+            value: opts.step_max_v,
+            expected: "> 0 V (inf allowed)",
+        }
+        .into());
+    }
     for &t in &opts.creep_taus_s {
         positive("creep_taus_s", t)?;
     }
@@ -322,13 +337,14 @@ fn holds(u: &[f64], min_len: usize) -> Vec<(usize, usize)> {
     out
 }
 
-/// The first sample of the largest voltage step with `window` constant samples before and
-/// after it (the step's sample included in the after-hold).
-fn largest_step(u: &[f64], window: usize) -> Option<usize> {
+/// The first sample of the largest voltage step of at most `max_v` [V] with `window`
+/// constant samples before and after it (the step's sample included in the after-hold).
+fn largest_step(u: &[f64], window: usize, max_v: f64) -> Option<usize> {
     let hs = holds(u, window);
     hs.windows(2)
         .filter(|w| w[0].1 == w[1].0)
         .map(|w| w[1].0)
+        .filter(|&k| (u[k] - u[k - 1]).abs() <= max_v)
         .max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
 }
 
@@ -673,7 +689,13 @@ mod tests {
             .collect();
         let y = u.clone();
         let e = identify_model(&u, &y, &ModelIdentifyOptions::new(fs)).unwrap_err();
-        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1 });
+        assert_eq!(
+            e,
+            IdentifyError::NoStep {
+                window_s: 0.1,
+                max_v: f64::INFINITY
+            }
+        );
         assert!(alloc::format!("{e}").contains("lag and bending mode cannot be identified"));
         let mut u2 = vec![0.0; 500];
         u2.extend(vec![30.0; 3000]);

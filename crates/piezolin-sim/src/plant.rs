@@ -512,20 +512,19 @@ mod tests {
 
     #[test]
     fn core_identification_recovers_the_plants_cantilever() {
-        // The core's Model has the plant's structure: identified on a noise-free record of the
-        // plant, it recovers the plant's creep, lag and bending mode.
-        let fs = 2000.0;
-        let p = PlantParams {
-            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
-            lag_tau_s: 1e-3,
-            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.05 }),
-            ..PlantParams::ideal()
-        };
-        let mut u = vec![0.0; 400];
-        u.extend((0..2000).map(|k| 70.0 * (std::f64::consts::TAU * 2.0 * f64::from(k) / fs).sin()));
-        u.extend(vec![0.0; 600]);
-        for level in [50.0, -40.0] {
-            u.extend(vec![level; 30_000]);
+        // The core's Model has the plant's structure: identified on a record of the default
+        // plant (sensor noise, DAC, amplifier bandwidth and slew limit) with an 800 Hz bending
+        // mode, it recovers the cantilever. The dynamics come from a small step the amplifier
+        // does not slew (8 V; it slews 10 V per 0.1 ms sample).
+        let fs = 10_000.0;
+        let p = PlantParams { bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }), ..PlantParams::default() };
+        let mut u = vec![0.0; 4000];
+        u.extend((0..10_000).map(|k| 70.0 * (std::f64::consts::TAU * f64::from(k) / fs).sin()));
+        u.extend(vec![0.0; 6000]);
+        u.extend(vec![8.0; 3000]);
+        u.extend(vec![0.0; 3000]);
+        for level in [60.0, -40.0] {
+            u.extend(vec![level; 60_000]);
         }
         let mut plant = Plant::new(p.clone()).unwrap();
         let mut y = vec![0.0; u.len()];
@@ -535,6 +534,8 @@ mod tests {
         let opts = piezolin_core::ModelIdentifyOptions {
             creep_taus_s: vec![5.0, 50.0],
             bending: true,
+            step_max_v: 10.0,
+            min_hold_s: 5.0,
             ..piezolin_core::ModelIdentifyOptions::new(fs)
         };
         let fit = piezolin_core::identify_model(&applied, &y, &opts).unwrap();
@@ -543,9 +544,14 @@ mod tests {
         for (got, want) in fit.model.creep.iter().zip(&want.creep) {
             assert!(rel(got.k_um_per_v, want.k_um_per_v) < 0.01, "{:?}", fit.model.creep);
         }
-        assert!(rel(fit.model.lag_tau_s.unwrap(), 1e-3) < 0.01);
+        // The amplifier's 5 kHz bandwidth (32 µs) adds to the 1 ms lag.
+        assert!(rel(fit.model.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", fit.model.lag_tau_s);
         let b = fit.model.bending.unwrap();
-        assert!(rel(b.freq_hz, 150.0) < 0.01 && rel(b.damping, 0.05) < 0.01, "{b:?}");
+        assert!(rel(b.freq_hz, 800.0) < 0.01 && rel(b.damping, 0.02) < 0.01, "{b:?}");
+        let (h, t) = (fit.model.hysteresis, p.model);
+        for (a, b) in [(h.dp, t.dp), (h.a, t.a), (h.b, t.b), (h.gamma, t.gamma)] {
+            assert!(rel(a, b) < 0.01, "{h:?}");
+        }
     }
 
     #[test]
