@@ -308,7 +308,7 @@ fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(),
     positive("fs_hz", opts.fs_hz)?;
     positive("min_hold_s", opts.min_hold_s)?;
     positive("step_window_s", opts.step_window_s)?;
-    if !(opts.step_max_v > 0.0) {
+    if opts.step_max_v.is_nan() || opts.step_max_v <= 0.0 {
         return Err(InputError::OutOfRange {
             name: "step_max_v",
             value: opts.step_max_v,
