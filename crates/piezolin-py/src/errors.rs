@@ -98,6 +98,9 @@ pub fn from_parameter(e: &core::ParameterError) -> PyErr {
         } => Cause::named(name).value(value).expected(expected),
         E::NotInvertible { dp, .. } => Cause::named("dp").value(dp),
         E::Limits { u_min, .. } => Cause::named("u_min").value(u_min).expected("u_min < u_max"),
+        E::CreepNotInvertible { k_um_per_v, .. } => Cause::named("creep.k_um_per_v")
+            .value(k_um_per_v)
+            .expected(">= 0"),
     };
     parameter(e.to_string(), cause)
 }

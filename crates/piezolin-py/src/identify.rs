@@ -100,7 +100,9 @@ pub fn identify_raw<'py>(
             core::IdentifyError::ConstantInput { value } => {
                 errors::input(e.to_string(), errors::Cause::named("u").value(value))
             }
-            core::IdentifyError::TooFewReversals { .. } => {
+            core::IdentifyError::TooFewReversals { .. }
+            | core::IdentifyError::NoLongHold { .. }
+            | core::IdentifyError::NoStep { .. } => {
                 errors::input(e.to_string(), errors::Cause::named("u"))
             }
         })?;
