@@ -57,6 +57,17 @@ def _parse_window(text: str) -> tuple[float, float]:
     return a, b
 
 
+def _parse_injection(text: str) -> tuple[float, bytes]:
+    at, sep, line = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        # Backslash escapes (\xff, \n) give bytes the shell cannot pass as they are.
+        return float(at), line.encode("latin-1").decode("unicode_escape").encode("latin-1")
+    except (ValueError, UnicodeError):
+        raise argparse.ArgumentTypeError(f"expected SECONDS:TEXT, got {text!r}") from None
+
+
 def _plant(args: argparse.Namespace) -> int:
     import signal
 
@@ -89,7 +100,13 @@ def _plant(args: argparse.Namespace) -> int:
             displacement_every=args.displacement_every, faults=faults,
         )
 
-    server = sim.SocketcandServer(make_node, port=args.port)
+    def session_end(node: sim.PlantNode) -> None:
+        # What the amplifier was left at, for whoever watches the plant (the tests do).
+        print(f"piezolin plant: session ended: NMT state 0x{node.state:02X}, last setpoint code {node.last_code}, "
+              f"{node.setpoints} setpoints", flush=True)
+
+    server = sim.SocketcandServer(make_node, port=args.port, inject=list(args.inject_line or []),
+                                  on_session_end=session_end)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
     print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, node 0x{args.node_id:02X})", flush=True)
@@ -152,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--emcy-at-s", type=float, default=None, help="fault: send an EMCY at T s")
     p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
+    p.add_argument("--inject-line", type=_parse_injection, action="append",
+                   help="fault: write TEXT (backslash escapes allowed) to the client as it is, SECONDS after it "
+                        "connected: SECONDS:TEXT (repeatable)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
 

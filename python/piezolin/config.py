@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
-from piezolin import protocol
+from piezolin import busconfig, protocol
 from piezolin._native import BoucWen, Compensator, ParameterError
 from piezolin.identification import MODEL_KEYS, load_model
 
@@ -83,8 +83,9 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
         "freq_hz": num(0, 1e5),
         "offset": num(-1e6, 1e6),
         "phase_rad": num(-1e3, 1e3),
-        "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(isinstance(t, list) and len(t) == 3 for t in v),
-                  "a list of [amp, freq_hz, phase_rad]"),
+        "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(
+                      isinstance(t, list) and len(t) == 3 and all(_num(-1e6, 1e6)(x) for x in t) for t in v),
+                  "a non-empty list of [amp, freq_hz, phase_rad] (numbers)"),
         "f0_hz": num(0, 1e5),
         "f1_hz": num(0, 1e5),
         "duration_s": num(0, 1e7, lo_open=True),
@@ -140,7 +141,10 @@ class Config:
             return {"kind": "live", "offset": r["initial"]}
         keep = {"sine": ("amp", "freq_hz", "offset", "phase_rad"), "triangle": ("amp", "freq_hz", "offset"),
                 "multisine": ("tones", "offset"), "chirp": ("amp", "f0_hz", "f1_hz", "duration_s", "offset")}[kind]
-        return {"kind": kind, **{k: r[k] for k in keep}}
+        spec = {"kind": kind, **{k: r[k] for k in keep}}
+        if kind == "multisine":  # TOML gives each tone as a list; the loop takes (amp, freq_hz, phase_rad)
+            spec["tones"] = [tuple(t) for t in r["tones"]]
+        return spec
 
     def bus_load(self) -> float:
         bitrate = int(self.bus.get("bitrate", 1_000_000))
@@ -164,6 +168,10 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [{'], ['.join(SCHEMA)}]")
     if not isinstance(data.get("bus"), dict) or not data["bus"]:
         raise ConfigError("[bus] is required: the keyword arguments of can.Bus (interface, channel, ...)")
+    try:
+        busconfig.check(data["bus"])
+    except busconfig.BusConfigError as e:
+        raise ConfigError(str(e)) from e
     sections: dict[str, dict[str, Any]] = {}
     for name, schema in SCHEMA.items():
         given = data.get(name, {})

@@ -9,16 +9,20 @@ and calling into Python per tick, measured the same lateness on the same work
 (``bench/daemon_latency.py``), but Python runs signal handlers only on the main thread, which
 would then sit blocked in the join: SIGINT/SIGTERM would wait for the run to end.)
 
-Stops: SIGINT/SIGTERM, the duration, the end of a file reference or a ``stop`` command ramp to
-0 V over the safe ramp, send NMT stop and exit 0. A lost heartbeat, an EMCY or a stalled live
-source do the same and exit 1 with the reason. A failed send stops sending at once and exits
-4 with python-can's error. The record is written after every kind of stop; the rows are on
-disk all along (``piezolin.record``).
+Stops: SIGINT/SIGTERM/SIGHUP/SIGQUIT, the duration, the end of a file reference or a ``stop``
+command ramp to 0 V over the safe ramp (no faster than the amplifier's ``slew_v_per_s``), send
+NMT stop and exit 0. A lost heartbeat, an EMCY, a stalled live source or a failed *receive*
+(python-can raising on what arrived) do the same and exit 1 with the reason: sending still
+works, so the amplifier is brought down. Only a failed *send* stops sending at once and exits 4
+with python-can's error. The record is written after every kind of stop; the rows are on disk
+all along (``piezolin.record``).
 
-A run is a ``_Session``: ``open`` (rows file, CAN log, bus), ``start`` (the amplifier up),
-``loop`` (the ticks), ``stop`` (the amplifier down, the record written). Every frame goes
-through its ``Link`` (``piezolin.link``), which logs it; which tick a reading answers is
-``piezolin.alignment``'s.
+A run is a ``_Session``: ``open`` (everything that can be refused: the rows file, the CAN log,
+the real-time loop's parameters, the live socket, the bus), ``start`` (NMT start, the
+amplifier's heartbeat awaited, the loop made), ``loop`` (the ticks), ``stop`` (the amplifier
+down, the record written). Nothing is sent before ``open`` has succeeded, so a refusal leaves
+the amplifier untouched. Every frame goes through its ``Link`` (``piezolin.link``), which logs
+it; which tick a reading answers is ``piezolin.alignment``'s.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import os
 import signal
 import sys
 import time
@@ -38,13 +43,17 @@ import can
 
 from piezolin import protocol as proto
 from piezolin import record
-from piezolin._native import LiveHandle, RtLoop, request_realtime
+from piezolin._native import LiveHandle, ParameterError, RtLoop, request_realtime
 from piezolin.alignment import SentTicks
 from piezolin.config import Config
-from piezolin.link import BusFailure, Link
-from piezolin.live import LiveControl
+from piezolin.link import BusFailure, CanLogRouter, Link
+from piezolin.live import LiveControl, LiveSocketError
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
+#: The signals that ask for the safe stop.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+#: Share of a tick's period the drain of received frames may take.
+DRAIN_SHARE = 0.25
 
 
 @dataclass
@@ -64,14 +73,22 @@ class StartupError(RuntimeError):
     """The amplifier did not come up: no setpoint was sent."""
 
 
-def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
-    """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only)."""
-    a, d = cfg.amplifier, cfg.daemon
+def safe_ramp_v_per_s(cfg: Config) -> float:
+    """The safe stop's ramp rate [V/s]: the full span over ``safe_ramp_s``, or the amplifier's
+    ``slew_v_per_s`` if that is slower."""
+    a = cfg.amplifier
     span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
+    return min(span / cfg.daemon["safe_ramp_s"], a["slew_v_per_s"])
+
+
+def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
+    """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only).
+    Its tick 0 falls 10 ms after it is made."""
+    a, d = cfg.amplifier, cfg.daemon
     return RtLoop(
         rate_hz=d["rate_hz"], mode=cfg.model_mode, reference=cfg.reference_spec(), model=cfg.model,
         u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
-        dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=span / d["safe_ramp_s"],
+        dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=safe_ramp_v_per_s(cfg),
         spin_us=d["spin_us"], rows_path=rows_path,
         rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "",
     )
@@ -83,27 +100,42 @@ def open_bus(cfg: Config) -> can.BusABC:
     return can.Bus(**kwargs)
 
 
+def check_cpu(cfg: Config) -> str | None:
+    """Why ``[daemon] cpu`` cannot be used with ``rt`` (None if it can, or is not asked for)."""
+    cpu = cfg.daemon.get("cpu")
+    if not cfg.daemon.get("rt") or cpu is None:
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        return f"[daemon] cpu = {cpu}: not a CPU this process may run on (allowed: {', '.join(map(str, allowed))})"
+    return None
+
+
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
         status_stream: Any = None, progress: Any = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
     ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
     d = cfg.daemon
+    bad_cpu = check_cpu(cfg)
+    if bad_cpu is not None:
+        return Outcome(EXIT_CONFIG, bad_cpu)
     if d.get("rt"):
         for line in request_realtime(80, d.get("cpu")):
             print(f"piezolin run: {line}", file=sys.stderr)
-    try:
-        session = _Session.open(cfg, record_path or cfg.record.get("path"))
-    except _Refused as e:
-        return e.outcome
-    try:
-        with _stop_signals(session.request_stop), _no_cyclic_gc():
-            try:
-                session.start()
-                session.loop(duration_s, status_stream, progress)
-            except StartupError as e:
-                session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
-    finally:
-        session.stop()
+    with CanLogRouter() as can_log:
+        try:
+            session = _Session.open(cfg, record_path or cfg.record.get("path"))
+        except _Refused as e:
+            return e.outcome
+        try:
+            with _stop_signals(session.request_stop), _no_cyclic_gc():
+                try:
+                    if session.start():
+                        session.loop(duration_s, status_stream, progress)
+                except StartupError as e:
+                    session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
+        finally:
+            session.stop(can_log.counts)
     return session.out
 
 
@@ -117,9 +149,9 @@ class _Refused(Exception):
 
 @contextlib.contextmanager
 def _stop_signals(request_stop: Callable[[str], None]) -> Iterator[None]:
-    """SIGINT and SIGTERM request the safe stop while the run lasts."""
+    """SIGINT, SIGTERM, SIGHUP and SIGQUIT request the safe stop while the run lasts."""
     old = {s: signal.signal(s, lambda n, _f: request_stop(f"signal {signal.Signals(n).name}"))
-           for s in (signal.SIGINT, signal.SIGTERM)}
+           for s in STOP_SIGNALS}
     try:
         yield
     finally:
@@ -142,11 +174,13 @@ def _no_cyclic_gc() -> Iterator[None]:
 
 
 class _Session:
-    """One run: ``open`` (the record's rows file, the CAN log, the bus), ``start`` (the
-    amplifier operational, the real-time loop made), ``loop`` (the ticks until a stop),
-    ``stop`` (the amplifier stopped, the record written, everything closed)."""
+    """One run: ``open`` (the record's rows file, the CAN log, the loop's parameters checked,
+    the live socket, the bus), ``start`` (the amplifier operational, the real-time loop made),
+    ``loop`` (the ticks until a stop), ``stop`` (the amplifier stopped, the record written,
+    everything closed)."""
 
-    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link) -> None:
+    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link,
+                 live: LiveControl | None) -> None:
         self.cfg = cfg
         self.record_path = record_path
         self.rows_path = rows_path
@@ -154,55 +188,83 @@ class _Session:
         self.out = Outcome()
         self.rt: RtLoop | None = None
         self.live_handle: LiveHandle | None = None
-        self.live: LiveControl | None = None
+        self.live = live
         #: What the live socket's ``status`` answers, refreshed every status period.
         self.snapshot: dict[str, Any] = {}
         #: Whether the last tick's setpoint reached the bus.
         self.sent_last = False
+        #: Whether NMT start went out (then NMT stop goes out at the end, whatever happens).
+        self.started = False
         self._stop_reason: tuple[str, int] | None = None
 
     @classmethod
     def open(cls, cfg: Config, record_path: str | None) -> _Session:
-        """Opens what the run writes to and the bus; ``_Refused`` (nothing left behind) if any
-        of them cannot be opened."""
+        """Opens what the run writes to, checks the loop's parameters, binds the live socket
+        and opens the bus; ``_Refused`` (nothing sent, nothing left behind) if any of them
+        cannot be had."""
         rows_path = record.rows_path_for(record_path) if record_path else None
         if rows_path is not None:
+            if rows_path.exists():  # never overwrite the rows a killed run left
+                raise _Refused(Outcome(EXIT_CONFIG, (
+                    f"{rows_path} exists: the rows of an earlier run that did not finish; "
+                    f"`piezolin recover {rows_path}` makes its record (or remove the file to discard it)")))
             try:  # before anything is sent: a record that cannot be written stops the start
                 rows_path.touch()
             except OSError as e:
                 raise _Refused(Outcome(EXIT_CONFIG, f"cannot write the record beside {record_path}: {e}")) from e
+        undo: list[Callable[[], None]] = []
+        if rows_path is not None:
+            undo.append(lambda: rows_path.unlink(missing_ok=True))
 
-        def refuse(out: Outcome) -> _Refused:
-            if rows_path is not None:
-                rows_path.unlink(missing_ok=True)
-            return _Refused(out)
+        def refuse(code: int, reason: str) -> _Refused:
+            for f in reversed(undo):
+                f()
+            return _Refused(Outcome(code, reason))
 
+        try:
+            # The loop as it will run, made and dropped: a parameter it refuses is refused here.
+            make_loop(cfg, None)
+        except (ParameterError, ValueError, TypeError) as e:
+            raise refuse(EXIT_CONFIG, f"the real-time loop refuses this configuration: {e}") from e
         try:
             logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
         except (ValueError, OSError) as e:
-            raise refuse(Outcome(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}")) from e
+            raise refuse(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}") from e
+        if logger is not None:
+            undo.append(logger.stop)
+        live = None
+        if cfg.reference["kind"] == "socket":
+            try:
+                live = LiveControl(cfg.reference["socket"], cfg.model_mode)
+            except LiveSocketError as e:
+                raise refuse(EXIT_CONFIG, f"[reference] socket = {cfg.reference['socket']!r}: {e}") from e
+            undo.append(live.close)
         try:
             bus = open_bus(cfg)
-        except (can.CanError, OSError, ValueError) as e:
-            if logger is not None:
-                logger.stop()
-            raise refuse(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")) from e
-        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.daemon["node_id"]), logger))
+        except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as e:
+            raise refuse(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}") from e
+        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.daemon["node_id"]), logger), live)
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
         """Asks for the safe stop; the first reason given is the run's."""
         if self._stop_reason is None:
             self._stop_reason = (reason, code)
 
-    def start(self) -> None:
+    def start(self) -> bool:
         """NMT start, the amplifier's operational heartbeat awaited (``StartupError`` if none
-        comes within the startup timeout), then the real-time loop and the live socket."""
+        comes within the startup timeout), then the real-time loop and the live socket's
+        answers. False (no setpoint sent) if a stop was asked for while waiting."""
         link, timeout_s = self.link, self.cfg.daemon["startup_timeout_s"]
         node_id = link.codec.node_id
         try:
             link.send(proto.Nmt(proto.NMT_START, node_id))
+            self.started = True
             end = time.monotonic() + timeout_s
             while True:
+                if self._stop_reason is not None:
+                    self.out.reason, self.out.exit_code = self._stop_reason
+                    self.out.reason += " (before the first setpoint)"
+                    return False
                 if time.monotonic() >= end:
                     raise StartupError(
                         f"no operational heartbeat from node 0x{node_id:02X} within {timeout_s:g} s; no setpoint was sent"
@@ -217,15 +279,19 @@ class _Session:
             raise StartupError(str(e)) from e
         except (can.CanError, OSError) as e:
             raise StartupError(f"bus send failed: {e}") from e
-        self.rt = make_loop(self.cfg, self.rows_path)
+        try:
+            self.rt = make_loop(self.cfg, self.rows_path)
+        except ParameterError as e:  # checked in ``open``: only the rows file can fail here
+            raise StartupError(f"the real-time loop could not be made: {e}; no setpoint was sent") from e
         self.live_handle = self.rt.live_handle()
-        if self.live_handle is not None:
-            self.live = LiveControl(self.cfg.reference["socket"], self.live_handle, lambda: dict(self.snapshot),
-                                    lambda r: self.request_stop(r))
+        if self.live is not None and self.live_handle is not None:
+            self.live.serve(self.live_handle, lambda: dict(self.snapshot), lambda r: self.request_stop(r))
+        return True
 
     def loop(self, duration_s: float | None, status_stream: Any, progress: Any) -> None:
-        """Ticks until the loop ends (after the safe ramp) or the bus fails; the outcome's
-        exit code and reason are set."""
+        """Ticks until the loop ends (after the safe ramp) or a send fails; the outcome's
+        exit code and reason are set. After a failed receive, ticks go on without receiving,
+        down the safe ramp."""
         rt, link, out, cfg = self.rt, self.link, self.out, self.cfg
         assert rt is not None
         d = cfg.daemon
@@ -233,7 +299,9 @@ class _Session:
         stall = cfg.reference["stall_timeout_s"]
         hb_timeout = d["heartbeat_timeout_s"]
         status_period = d["status_period_s"]
+        drain_budget_s = DRAIN_SHARE / d["rate_hz"]
         request_stop = self.request_stop
+        receiving = True
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
@@ -253,24 +321,28 @@ class _Session:
                 self.sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
                 break
-            try:
-                y_new, y_seq, events = link.drain()
-            except BusFailure as e:
-                out.exit_code, out.reason = EXIT_BUS, str(e)
-                break
             now = time.monotonic()
-            if not math.isnan(y_new):
-                y_um = y_new
-                y_tick = sent.answered(y_seq)
-            for kind, value in events:
-                if kind == "heartbeat":
-                    last_hb = now
-                    if value != proto.STATE_OPERATIONAL:
-                        request_stop(f"amplifier left operational state (NMT state 0x{value:02X})", EXIT_SAFETY)
-                elif kind == "emcy":
-                    request_stop(f"EMCY 0x{value:04X} from the amplifier", EXIT_SAFETY)
-            if now - last_hb > hb_timeout:
-                request_stop(f"heartbeat lost (none for {now - last_hb:.3f} s)", EXIT_SAFETY)
+            if receiving:
+                try:
+                    y_new, y_seq, events = link.drain(drain_budget_s)
+                except BusFailure as e:
+                    # Sending still works: bring the amplifier down like any safety stop.
+                    receiving = False
+                    request_stop(f"{e}; stopped receiving", EXIT_SAFETY)
+                    y_new, y_seq, events = math.nan, -1, []
+                now = time.monotonic()
+                if not math.isnan(y_new):
+                    y_um = y_new
+                    y_tick = sent.answered(y_seq)
+                for kind, value in events:
+                    if kind == "heartbeat":
+                        last_hb = now
+                        if value != proto.STATE_OPERATIONAL:
+                            request_stop(f"amplifier left operational state (NMT state 0x{value:02X})", EXIT_SAFETY)
+                    elif kind == "emcy":
+                        request_stop(f"EMCY 0x{value:04X} from the amplifier", EXIT_SAFETY)
+                if now - last_hb > hb_timeout:
+                    request_stop(f"heartbeat lost (none for {now - last_hb:.3f} s)", EXIT_SAFETY)
             if duration_s is not None and now - started >= duration_s:
                 request_stop("duration reached")
             if live_handle is not None:
@@ -297,17 +369,19 @@ class _Session:
         if out.exit_code == EXIT_OK and self._stop_reason is not None:
             out.reason, out.exit_code = self._stop_reason
 
-    def stop(self) -> None:
-        """NMT stop (unless the bus failed), then the record from the loop's rows (none if no
-        tick ran), then the live socket, the CAN log and the bus closed."""
+    def stop(self, can_log_counts: dict[str, int] | None = None) -> None:
+        """NMT stop (once NMT start went out, unless a send failed), then the record from the
+        loop's rows (none if no tick ran), then the live socket, the CAN log and the bus
+        closed. ``can_log_counts``: python-can's log records of the run, by kind."""
         out, link, rt = self.out, self.link, self.rt
-        if out.exit_code != EXIT_BUS:
+        if self.started and out.exit_code != EXIT_BUS:
             link.send_quiet(proto.Nmt(proto.NMT_STOP, link.codec.node_id))
         if self.live is not None:
             self.live.close()
         if rt is not None:
             done = rt.finish(self.sent_last)
             out.stats = {**rt.stats(), "frame_errors": dict(link.rx.errors), "frames_lost": link.rx.lost,
+                         "frames_ignored": link.ignored, "python_can_log": dict(can_log_counts or {}),
                          "rows": done["rows"], "rows_lost": done["lost"]}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")

@@ -1,92 +1,240 @@
-"""The live reference's control surface: JSON lines on a Unix-domain socket."""
+"""The live reference's control surface: JSON lines on a Unix-domain socket.
+
+One thread serves every client with a selector, doing a bounded piece of work between two
+system calls (each of which lets the tick's thread take the GIL): at most ``MAX_READ`` bytes
+read and ``MAX_LINES_PER_READ`` lines answered per client at a time, lines no longer than
+``MAX_LINE`` bytes (a longer one gets an error reply and the client is dropped), newlines
+searched only in what arrived since the last search.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+import selectors
 import socket
+import stat
 import threading
+from collections.abc import Callable
 from typing import Any
+
+#: Longest command line accepted [bytes], newline excluded.
+MAX_LINE = 4096
+#: Bytes read from one client at a time.
+MAX_READ = 4096
+#: Lines answered for one client before the others (and the tick) get a turn.
+MAX_LINES_PER_READ = 8
+#: Clients connected at once; more are answered with an error and closed.
+MAX_CLIENTS = 8
+
+
+class LiveSocketError(ValueError):
+    """The socket path cannot be used (the message names the path)."""
+
+
+def _clear_stale_socket(path: str) -> None:
+    """Removes ``path`` if it is a socket nobody listens on; refuses anything else there."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise LiveSocketError(f"{path} exists and is not a socket (left as it is); choose another path")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(0.5)
+    try:
+        probe.connect(path)
+    except (ConnectionRefusedError, FileNotFoundError):
+        os.unlink(path)  # a socket a dead process left
+        return
+    except OSError as e:
+        raise LiveSocketError(f"{path}: cannot tell whether the socket there is in use: {e}") from e
+    finally:
+        probe.close()
+    raise LiveSocketError(f"{path}: another process is listening on this socket")
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as None, so that the reply is valid JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+class _Client:
+    def __init__(self, conn: socket.socket) -> None:
+        self.conn = conn
+        self.buf = bytearray()
+        self.scanned = 0  # bytes of ``buf`` known to hold no newline
 
 
 class LiveControl:
     """The live-control surface: a Unix-domain socket (mode 0600) taking JSON lines.
 
-    ``{"cmd": "move", "y_um": 12.5, "ramp_s": 0.2}`` (or ``"u_v"`` in voltage mode),
-    ``{"cmd": "status"}``, ``{"cmd": "stop"}``. Malformed lines get an error reply and change
-    nothing. Nothing listens on a network port."""
+    ``{"cmd": "move", "y_um": 12.5, "ramp_s": 0.2}`` (``"u_v"`` instead in voltage mode; the
+    other key is refused), ``{"cmd": "status"}``, ``{"cmd": "stop"}``. Malformed lines get an
+    error reply and change nothing. Nothing listens on a network port.
 
-    def __init__(self, path: str, handle: Any, status: Any, on_stop: Any) -> None:
+    Made in two steps so that the socket is bound before the amplifier starts: the
+    constructor binds ``path`` (``LiveSocketError`` if it cannot: a missing directory, a file
+    that is not a stale socket), ``serve`` starts answering."""
+
+    def __init__(self, path: str, mode: str) -> None:
         self.path = path
-        self.handle, self.status, self.on_stop = handle, status, on_stop
-        if os.path.exists(path):
-            os.unlink(path)
+        self.target_key = "u_v" if mode == "voltage" else "y_um"
+        self.other_key = "y_um" if mode == "voltage" else "u_v"
+        self.mode = mode
+        _clear_stale_socket(path)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         old = os.umask(0o177)
         try:
             self.sock.bind(path)
+        except OSError as e:
+            self.sock.close()
+            raise LiveSocketError(f"cannot make the socket {path}: {e.strerror or e}") from e
         finally:
             os.umask(old)
         os.chmod(path, 0o600)
         self.sock.listen(4)
-        self.sock.settimeout(0.1)
+        self.sock.setblocking(False)
+        self.handle: Any = None
+        self.status: Callable[[], dict[str, Any]] = dict
+        self.on_stop: Callable[[str], None] = lambda _r: None
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def serve(self, handle: Any, status: Callable[[], dict[str, Any]], on_stop: Callable[[str], None]) -> None:
+        """Starts answering: moves go to ``handle`` (a ``LiveHandle``), ``status`` gives the
+        status reply, ``on_stop(reason)`` is the stop command's."""
+        self.handle, self.status, self.on_stop = handle, status, on_stop
         self._thread = threading.Thread(target=self._serve, name="piezolin-live", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)
+        if self._thread is not None:
+            self._thread.join(2.0)
         self.sock.close()
-        if os.path.exists(self.path):
-            os.unlink(self.path)
+        try:
+            if stat.S_ISSOCK(os.lstat(self.path).st_mode):
+                os.unlink(self.path)
+        except FileNotFoundError:
+            pass
 
     def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
-
-    def _client(self, conn: socket.socket) -> None:
-        conn.settimeout(0.2)
-        buf = b""
-        with conn:
+        sel = selectors.DefaultSelector()
+        sel.register(self.sock, selectors.EVENT_READ, None)
+        clients: dict[socket.socket, _Client] = {}
+        pending: set[_Client] = set()  # clients with whole lines not yet answered
+        try:
             while not self._stop.is_set():
-                try:
-                    chunk = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not chunk:
-                    return
-                buf += chunk
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    reply = self.command(line)
-                    try:
-                        conn.sendall((json.dumps(reply) + "\n").encode())
-                    except OSError:
-                        return
+                for key, _ in sel.select(timeout=0.0 if pending else 0.1):
+                    if key.data is None:
+                        self._accept(sel, clients)
+                    else:
+                        c = key.data
+                        if not self._read(c) or not self._answer(c, pending):
+                            self._drop(sel, clients, pending, c)
+                for c in list(pending):
+                    if c.conn in clients and not self._answer(c, pending):
+                        self._drop(sel, clients, pending, c)
+        finally:
+            for c in list(clients.values()):
+                c.conn.close()
+            sel.close()
+
+    def _accept(self, sel: selectors.BaseSelector, clients: dict[socket.socket, _Client]) -> None:
+        try:
+            conn, _ = self.sock.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._stop.set()
+            return
+        conn.setblocking(False)
+        if len(clients) >= MAX_CLIENTS:
+            self._send(conn, {"ok": False, "error": f"at most {MAX_CLIENTS} clients at once"})
+            conn.close()
+            return
+        c = _Client(conn)
+        clients[conn] = c
+        sel.register(conn, selectors.EVENT_READ, c)
+
+    @staticmethod
+    def _drop(sel: selectors.BaseSelector, clients: dict[socket.socket, _Client], pending: set[_Client],
+              c: _Client) -> None:
+        pending.discard(c)
+        if clients.pop(c.conn, None) is not None:
+            sel.unregister(c.conn)
+        c.conn.close()
+
+    @staticmethod
+    def _read(c: _Client) -> bool:
+        """Reads what one client sent (at most ``MAX_READ`` bytes); False once it has gone."""
+        try:
+            chunk = c.conn.recv(MAX_READ)
+        except (BlockingIOError, InterruptedError):
+            return True
+        except OSError:
+            return False
+        if not chunk:
+            return False
+        c.buf += chunk
+        return True
+
+    def _answer(self, c: _Client, pending: set[_Client]) -> bool:
+        """Answers up to ``MAX_LINES_PER_READ`` whole lines of ``c``; False to drop it."""
+        for _ in range(MAX_LINES_PER_READ):
+            i = c.buf.find(b"\n", c.scanned)
+            if i < 0:
+                c.scanned = len(c.buf)
+                pending.discard(c)
+                if len(c.buf) > MAX_LINE:
+                    self._send(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
+                    return False
+                return True
+            if i > MAX_LINE:
+                self._send(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
+                return False
+            line = bytes(c.buf[:i])
+            del c.buf[: i + 1]
+            c.scanned = 0
+            if not self._send(c.conn, self.command(line)):
+                return False
+        pending.add(c)
+        return True
+
+    @staticmethod
+    def _send(conn: socket.socket, reply: dict[str, Any]) -> bool:
+        """Sends one reply; False if it did not go out whole (a client that does not read
+        its replies is dropped rather than waited for)."""
+        data = (json.dumps(json_safe(reply), allow_nan=False) + "\n").encode()
+        try:
+            return conn.send(data) == len(data)
+        except OSError:
+            return False
 
     def command(self, line: bytes) -> dict[str, Any]:
+        """The reply to one command line (never raises)."""
         try:
             msg = json.loads(line)
             if not isinstance(msg, dict):
                 raise ValueError("a command is a JSON object")
             cmd = msg.get("cmd")
             if cmd == "move":
-                target = msg.get("y_um", msg.get("u_v"))
+                if self.other_key in msg:
+                    raise ValueError(f"move in {self.mode} mode takes {self.target_key}, not {self.other_key}")
+                target = msg.get(self.target_key)
                 ramp = msg.get("ramp_s", 0.0)
-                if not isinstance(target, (int, float)) or isinstance(target, bool) or not math.isfinite(target):
-                    raise ValueError(f"move needs a finite y_um (or u_v), got {target!r}")
-                if not isinstance(ramp, (int, float)) or isinstance(ramp, bool) or not (0 <= ramp < 3600):
-                    raise ValueError(f"ramp_s must be in [0, 3600), got {ramp!r}")
+                if not _finite_number(target):
+                    raise ValueError(f"move needs a finite {self.target_key}, got {_short(target)}")
+                if not _finite_number(ramp) or not 0 <= ramp < 3600:
+                    raise ValueError(f"ramp_s must be in [0, 3600), got {_short(ramp)}")
                 self.handle.command(float(target), float(ramp))
                 return {"ok": True}
             if cmd == "status":
@@ -95,6 +243,23 @@ class LiveControl:
             if cmd == "stop":
                 self.on_stop("stop command")
                 return {"ok": True}
-            raise ValueError(f"unknown cmd {cmd!r}; use move, status or stop")
-        except (ValueError, TypeError) as e:
-            return {"ok": False, "error": str(e)}
+            raise ValueError(f"unknown cmd {_short(cmd)}; use move, status or stop")
+        except RecursionError:
+            return {"ok": False, "error": "JSON nested too deeply"}
+        except Exception as e:  # noqa: BLE001 - any bad line gets a reply, the server lives on
+            return {"ok": False, "error": str(e) or type(e).__name__}
+
+
+def _finite_number(v: Any) -> bool:
+    """A JSON number a float holds finitely (a 400-digit integer does not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else f"{text[:37]}..."

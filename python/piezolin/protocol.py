@@ -16,7 +16,8 @@ heartbeat          0x700 + N    amp → daemon           uint8 NMT state
 
 ``Codec.decode`` rejects malformed frames (wrong length, unknown id) with ``ProtocolError``;
 ``Receiver`` wraps it for a live loop: it never raises, counts and logs each rejected frame, and
-also rejects repeated sequence numbers while counting gaps as lost frames.
+also rejects repeated sequence numbers while counting gaps as lost frames. An EMCY of the wrong
+length with a non-zero error code is the exception: it is acted on (and counted).
 """
 
 from __future__ import annotations
@@ -198,6 +199,10 @@ class Receiver:
         try:
             frame = self.codec.decode(msg)
         except ProtocolError as e:
+            emcy = self._short_emcy(msg)
+            if emcy is not None:
+                self._reject("emcy_length", f"{e}; acted on its error code 0x{emcy.error_code:04X}")
+                return emcy
             self._reject("malformed", str(e))
             return None
         if isinstance(frame, (Setpoint, Displacement)):
@@ -212,6 +217,17 @@ class Receiver:
                 self.lost += delta - 1
             self._last_seq[type(frame)] = frame.seq
         return frame
+
+    def _short_emcy(self, msg: can.Message) -> Emcy | None:
+        """An EMCY of the wrong length whose error code is there and not 0x0000: an
+        amplifier reporting an error badly is still reporting one (counted as ``emcy_length``)."""
+        d = bytes(msg.data)
+        if msg.arbitration_id != self.codec.emcy_id or msg.is_extended_id or msg.is_remote_frame or len(d) < 2:
+            return None
+        code = int.from_bytes(d[:2], "little")
+        if code == EMCY_NO_ERROR:
+            return None
+        return Emcy(code, d[2] if len(d) > 2 else 0, d[3:8])
 
     def reset_sequence(self) -> None:
         self._last_seq.clear()

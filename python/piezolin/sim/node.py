@@ -57,6 +57,8 @@ class PlantNode:
         self._last_status = 0
         self._emcy_sent = False
         self.setpoints = 0
+        #: The DAC code of the last setpoint applied (0 before any).
+        self.last_code = 0
 
     def _advance(self, now: float) -> None:
         dt = now - self._t_last
@@ -81,6 +83,7 @@ class PlantNode:
         elif isinstance(frame, proto.Setpoint) and self.state == proto.STATE_OPERATIONAL:
             self._advance(now)
             self.plant.native.set_code(frame.codes[0])
+            self.last_code = frame.codes[0]
             y_um = self.plant.native.advance(0.0)
             self.setpoints += 1
             if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):

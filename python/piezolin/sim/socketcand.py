@@ -27,9 +27,15 @@ class SocketcandServer:
     the client sends its first frame or 0.2 s have passed, so the last ``< ok >`` is read alone.
     """
 
-    def __init__(self, make_node: Callable[[], PlantNode], port: int = 0, channel: str = "can0") -> None:
+    def __init__(self, make_node: Callable[[], PlantNode], port: int = 0, channel: str = "can0",
+                 inject: list[tuple[float, bytes]] | None = None,
+                 on_session_end: Callable[[PlantNode], None] | None = None) -> None:
         self.make_node = make_node
         self.channel = channel
+        #: Fault injection: raw bytes written to the client at these times [s] after the
+        #: handshake, as they are (malformed lines, non-ASCII bytes), in time order.
+        self.inject = sorted(inject or [])
+        self.on_session_end = on_session_end
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._sock.bind((LOOPBACK, port))
@@ -69,7 +75,9 @@ class SocketcandServer:
             log.warning("socketcand handshake failed: %s", e)
             return
         node = self.node = self.make_node()
-        quiet_until = time.monotonic() + 0.2
+        t0 = time.monotonic()
+        quiet_until = t0 + 0.2
+        inject = list(self.inject)
         talking = False
         conn.setblocking(False)
         sel = selectors.DefaultSelector()
@@ -108,10 +116,14 @@ class SocketcandServer:
                     out += node.poll(now)
                 if out:
                     conn.sendall("".join(format_frame(m) for m in out).encode("ascii"))
+                while inject and now - t0 >= inject[0][0]:
+                    conn.sendall(inject.pop(0)[1])
         except (ConnectionError, OSError) as e:
             log.info("client gone: %s", e)
         finally:
             sel.close()
+            if self.on_session_end is not None:
+                self.on_session_end(node)
 
     @staticmethod
     def _expect(conn: socket.socket, token: bytes, buf: bytes) -> bytes:
