@@ -53,7 +53,7 @@ EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 #: The signals that ask for the safe stop.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 #: Share of a tick's period the drain of received frames may take.
-DRAIN_SHARE = 0.25
+DRAIN_SHARE = 0.5
 
 
 @dataclass
