@@ -90,7 +90,7 @@ def design_comparison(rate: float, secs: float) -> dict[str, dict[str, float]]:
 
     def work(index: int) -> None:
         link.send(proto.Setpoint((index % 4000,), index & 0xFF))
-        link.drain()
+        link.drain(0.5 / rate)  # half a period, as the daemon (daemon.DRAIN_SHARE)
 
     gc.disable()
     try:

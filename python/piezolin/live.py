@@ -229,8 +229,8 @@ class LiveControl:
             if cmd == "move":
                 if self.other_key in msg:
                     raise ValueError(f"move in {self.mode} mode takes {self.target_key}, not {self.other_key}")
-                target = msg.get(self.target_key)
-                ramp = msg.get("ramp_s", 0.0)
+                target: Any = msg.get(self.target_key)
+                ramp: Any = msg.get("ramp_s", 0.0)
                 if not _finite_number(target):
                     raise ValueError(f"move needs a finite {self.target_key}, got {_short(target)}")
                 if not _finite_number(ramp) or not 0 <= ramp < 3600:

@@ -17,6 +17,8 @@ from piezolin.sim.node import PlantNode
 log = logging.getLogger("piezolin.sim")
 
 LOOPBACK = "127.0.0.1"
+#: Longest ``< … >`` item kept while waiting for its end [characters].
+MAX_ITEM = 4096
 
 
 class SocketcandServer:
@@ -82,27 +84,42 @@ class SocketcandServer:
         conn.setblocking(False)
         sel = selectors.DefaultSelector()
         sel.register(conn, selectors.EVENT_READ)
-        text = buf.decode("ascii", "replace")
+        # Memory stays flat however long the session (it grew by 2-5 MB/min at 10 kHz, all of it
+        # outside Python's objects: heap fragmentation): each read goes into one reused buffer
+        # (``recv(65536)`` allocated 64 KiB per read and shrank it to the few bytes read), and
+        # is split into its ``< … >`` items in one pass (slicing items off the front one by one
+        # copied the rest of the text at every item whenever the plant fell behind).
+        # ``pending``: what arrived after the last complete item.
+        pending = buf.decode("ascii", "replace")
+        arrived = True  # the handshake's last read may hold frames already
+        rbuf = bytearray(65536)
+        rview = memoryview(rbuf)
         try:
             while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 if sel.select(timeout=0.001):
                     try:
-                        data = conn.recv(65536)
+                        n = conn.recv_into(rbuf)
                     except BlockingIOError:
-                        data = b"-"
-                    if not data:
+                        n = -1
+                    if n == 0:
                         return
-                    if data != b"-":
-                        text += data.decode("ascii", "replace")
+                    if n > 0:
+                        pending += str(rview[:n], "ascii", "replace")
+                        arrived = True
+                pieces: list[str] = []
+                if arrived:
+                    arrived = False
+                    end = pending.rfind(">")
+                    if end >= 0:
+                        pieces = pending[:end].split(">")
+                        pending = pending[end + 1 :]
+                    elif len(pending) > MAX_ITEM:
+                        pending = ""  # not the protocol: no item is that long
                 now = time.monotonic()
                 out: list[can.Message] = []
-                while True:
-                    start, end = text.find("<"), text.find(">")
-                    if start < 0 or end < 0:
-                        text = text[start:] if start >= 0 else ""
-                        break
-                    item, text = text[start : end + 1], text[end + 1 :]
-                    msg = parse_send(item)
+                for piece in pieces:
+                    start = piece.rfind("<")
+                    msg = parse_send(piece[start:]) if start >= 0 else None
                     if msg is not None:
                         talking = True
                         # Each frame at its own time: frames that came in one TCP read must
