@@ -428,6 +428,9 @@ def summary(out: Outcome) -> str:
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
-        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
+        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}, "
+        f"frames of other ids {s['frames_ignored']}"
+        + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"
+           if s["python_can_log"] else "")
         + (f"\n  record: {out.record_path}" if out.record_path else "")
     )
