@@ -96,6 +96,9 @@ def test_receive_error_ramps_down_and_sends_nmt_stop(tmp_path: Path, plant, line
     assert r.returncode == 1, r.stdout + r.stderr
     assert "bus receive failed" in r.stderr and "stopped receiving" in r.stderr
     rec = load(rec_path)
+    reason = rec["stats"]["reason"]
+    assert reason.startswith("bus receive failed: CanError: Failed to receive:") and "\n" not in reason
+    assert "Traceback" not in reason
     assert rec["u_v"][-1] == 0.0 and (rec["flags"][-5:] & record.RAMP).all()
     assert rec["index"].size < 10_000  # stopped at the fault, not at the duration
     assert STOPPED in plant_saw(p)

@@ -63,7 +63,7 @@ class Link:
         try:
             msg = self.bus.recv(timeout=timeout_s)
         except Exception as e:  # noqa: BLE001 - an interface may raise anything on bad input
-            raise BusFailure(f"bus receive failed: {type(e).__name__}: {e}") from e
+            raise BusFailure(f"bus receive failed: {type(e).__name__}: {_first_line(e)}") from e
         if msg is not None:
             self._log(msg)
         return msg
@@ -105,6 +105,12 @@ class Link:
     def _log(self, msg: can.Message) -> None:
         if self.logger is not None:
             self.logger(msg)
+
+
+def _first_line(e: Exception) -> str:
+    """An error's message without the traceback some interfaces put in it (socketcand's)."""
+    text = str(e).split("Traceback (most recent call last)")[0].strip()
+    return text.splitlines()[0] if text else type(e).__name__
 
 
 def listened_ids(codec: proto.Codec) -> tuple[int, ...]:
