@@ -160,6 +160,20 @@ def test_live_bad_json_gets_an_error_reply_and_the_client_goes_on(tmp_path: Path
         lc.close()
 
 
+def test_live_many_lines_at_once_are_all_answered_in_order(tmp_path: Path) -> None:
+    lc, handle, _ = make_live(tmp_path)
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(lc.path)
+            s.sendall(b"".join(b'{"cmd": "move", "y_um": %d}\n' % i for i in range(1000)))
+            f = s.makefile("rb")
+            replies = [strict_json(f.readline().decode()) for _ in range(1000)]
+        assert replies == [{"ok": True}] * 1000
+        assert handle.commands == [(float(i), 0.0) for i in range(1000)]
+    finally:
+        lc.close()
+
+
 def test_live_voltage_mode_refuses_y_um(tmp_path: Path) -> None:
     lc, handle, _ = make_live(tmp_path, mode="voltage")
     try:

@@ -136,12 +136,12 @@ class LiveControl:
                 for key, _ in sel.select(timeout=0.0 if pending else 0.1):
                     if key.data is None:
                         self._accept(sel, clients)
-                    else:
+                    elif key.data not in pending:  # a client's unanswered lines first: its buffer stays bounded
                         c = key.data
                         if not self._read(c) or not self._answer(c, pending):
                             self._drop(sel, clients, pending, c)
                 for c in list(pending):
-                    if c.conn in clients and not self._answer(c, pending):
+                    if not self._answer(c, pending):
                         self._drop(sel, clients, pending, c)
         finally:
             for c in list(clients.values()):
