@@ -40,7 +40,7 @@ def bus_class(interface: str) -> type[can.BusABC]:
         ) from None
     try:
         return getattr(importlib.import_module(module_name), class_name)  # type: ignore[no-any-return]
-    except Exception as e:  # noqa: BLE001 - an interface module may fail to import in any way
+    except Exception as e:  # an interface module may fail to import in any way
         raise BusConfigError(f"[bus] interface = {interface!r}: cannot be loaded: {e}") from e
 
 

@@ -62,7 +62,7 @@ class Link:
         receiving failed (python-can raised: a lost connection, a line it cannot parse)."""
         try:
             msg = self.bus.recv(timeout=timeout_s)
-        except Exception as e:  # noqa: BLE001 - an interface may raise anything on bad input
+        except Exception as e:  # an interface may raise anything on bad input
             raise BusFailure(f"bus receive failed: {type(e).__name__}: {_first_line(e)}") from e
         if msg is not None:
             self._log(msg)

@@ -246,7 +246,7 @@ class LiveControl:
             raise ValueError(f"unknown cmd {_short(cmd)}; use move, status or stop")
         except RecursionError:
             return {"ok": False, "error": "JSON nested too deeply"}
-        except Exception as e:  # noqa: BLE001 - any bad line gets a reply, the server lives on
+        except Exception as e:  # any bad line gets a reply, the server lives on
             return {"ok": False, "error": str(e) or type(e).__name__}
 
 
