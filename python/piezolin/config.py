@@ -20,7 +20,7 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
-from piezolin import protocol
+from piezolin import busconfig, protocol
 from piezolin._native import BoucWen, LoopConfig, Mode, ParameterError
 from piezolin.identification import MODEL_KEYS, load_model
 
@@ -89,8 +89,9 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
         "freq_hz": num(0, 1e5),
         "offset": num(-1e6, 1e6),
         "phase_rad": num(-1e3, 1e3),
-        "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(isinstance(t, list) and len(t) == 3 for t in v),
-                  "a list of [amp, freq_hz, phase_rad]"),
+        "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(
+                      isinstance(t, list) and len(t) == 3 and all(_num(-1e6, 1e6)(x) for x in t) for t in v),
+                  "a non-empty list of [amp, freq_hz, phase_rad] (numbers)"),
         "f0_hz": num(0, 1e5),
         "f1_hz": num(0, 1e5),
         "duration_s": num(0, 1e7, lo_open=True),
@@ -169,6 +170,10 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [{'], ['.join(SCHEMA)}]")
     if not isinstance(data.get("bus"), dict) or not data["bus"]:
         raise ConfigError("[bus] is required: the keyword arguments of can.Bus (interface, channel, ...)")
+    try:
+        busconfig.check(data["bus"])
+    except busconfig.BusConfigError as e:
+        raise ConfigError(str(e)) from e
     sections: dict[str, dict[str, Any]] = {}
     for name, schema in SCHEMA.items():
         given = data.get(name, {})
@@ -202,6 +207,13 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     return cfg
 
 
+def safe_ramp_v_per_s(a: dict[str, Any], d: dict[str, Any]) -> float:
+    """The safe stop's ramp rate [V/s] from the ``[amplifier]`` and ``[daemon]`` sections: the
+    full span over ``safe_ramp_s``, or ``slew_v_per_s`` if that is slower."""
+    span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
+    return float(min(span / d["safe_ramp_s"], a["slew_v_per_s"]))
+
+
 def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | None) -> LoopConfig:
     """The loop's settings; the loop's refusal as a ``ConfigError`` naming the key."""
     d, a, r = sections["daemon"], sections["amplifier"], sections["reference"]
@@ -210,7 +222,7 @@ def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | None) -> LoopCon
             rate_hz=d["rate_hz"], mode=getattr(Mode, sections["model"]["mode"].upper()), reference=r, model=model,
             u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
             dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"],
-            ramp_v_per_s=max(abs(a["u_min_v"]), abs(a["u_max_v"])) / d["safe_ramp_s"], spin_us=d["spin_us"],
+            ramp_v_per_s=safe_ramp_v_per_s(a, d), spin_us=d["spin_us"],
         )
     except ParameterError as e:
         raise _loop_error(e, sections) from e
