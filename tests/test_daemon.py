@@ -4,6 +4,7 @@ processes, and every safety path."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -380,3 +381,63 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     assert np.max(rec["yr_um"][running]) == pytest.approx(20.0)
     assert rec["u_v"][-1] == 0.0
     assert not os.path.exists(sock_path)
+
+
+def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) -> None:
+    # 0.1 Hz: ticks 10 s apart. SIGTERM arrives right after the first tick (from the first
+    # progress call); the ramp tick must follow within the check period, not at 10 s.
+    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "vslow"\nideal = true',
+                         rate=0.1, mode="voltage", reference='kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 5.0')
+    signalled: list[float] = []
+
+    def progress(elapsed_s: float) -> None:
+        if not signalled:
+            signalled.append(elapsed_s)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
+    assert out.exit_code == 0 and out.reason == "signal SIGTERM", out.reason
+    rec = load(tmp_path / "r.npz")
+    assert_complete(rec)
+    assert list(rec["index"]) == [0, 1] and list(rec["u_v"]) == [5.0, 0.0]
+    assert rec["flags"][1] & record.RAMP
+    # The ramp tick came when the stop was seen, a small part of the 10 s period after tick 0.
+    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9
+
+
+def test_slow_rate_honours_the_duration_between_ticks(tmp_path: Path) -> None:
+    out, rec = in_process(tmp_path, "vslowdur", 0.05, 'kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 3.0', 0.3)
+    assert out.exit_code == 0 and out.reason == "duration reached", out.reason
+    assert list(rec["index"]) == [0, 1] and rec["u_v"][-1] == 0.0
+    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9  # the period is 20 s
+
+
+def test_rate_the_model_cannot_hold_is_refused_before_the_bus_opens(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    # The complaint: n = 100 costs 6.5 ms per tick, at 1 kHz. The cost is injected (no timing).
+    measured: list[float] = []
+    monkeypatch.setattr(daemon, "measure_tick_cost_s", lambda cfg: measured.append(cfg.loop.rate_hz) or 6.5e-3)
+    monkeypatch.setattr(daemon, "open_bus", lambda cfg: pytest.fail("the bus must not open"))
+    out = run_in_process(tmp_path, "vslowmodel", rate=1000)
+    assert measured == [1000]
+    assert out.exit_code == daemon.EXIT_CONFIG
+    assert "rate_hz = 1000" in out.reason and "6.5 ms" in out.reason and "1 ms period" in out.reason
+    assert "76.9 Hz" in out.reason  # the highest rate it could hold: half the period for the tick
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.npz.rows").exists()
+
+
+@pytest.mark.parametrize(("rate_hz", "cost_s", "ok"), [
+    (1000, 6.5e-3, False), (1000, 0.5e-3, True), (1000, 0.51e-3, False), (10_000, 2e-6, True), (0.05, 6.5e-3, True),
+])
+def test_realtime_decision_is_half_the_period(rate_hz: float, cost_s: float, ok: bool) -> None:
+    problem = daemon.realtime_problem(rate_hz, cost_s)
+    assert (problem is None) == ok, problem
+    if problem is not None:
+        assert f"rate_hz = {rate_hz:g}" in problem
+
+
+def test_tick_cost_is_measured_for_the_configured_loop(tmp_path: Path) -> None:
+    for reference in ('kind = "sine"\namp = 60.0\nfreq_hz = 1.0', 'kind = "socket"\nsocket = "s.sock"'):
+        cfg = config.load(write_cfg(tmp_path / "c.toml", reference=reference))
+        cost = cfg.loop.measure_tick_cost_s()
+        assert math.isfinite(cost) and cost > 0

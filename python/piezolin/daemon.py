@@ -13,7 +13,12 @@ Stops: SIGINT/SIGTERM, the duration, the end of a file reference or a ``stop`` c
 0 V over the safe ramp, send NMT stop and exit 0. A lost heartbeat, an EMCY or a stalled live
 source do the same and exit 1 with the reason. A failed send stops sending at once and exits
 4 with python-can's error. The record is written after every kind of stop; the rows are on
-disk all along (``piezolin.record``).
+disk all along (``piezolin.record``). Whatever the rate, the loop waits for a deadline in
+slices of ``CHECK_PERIOD_S`` (10 ms) and checks the stops, the duration and the bus between
+them; at a slow rate a stop's ramp starts at once, not at the next deadline.
+
+A configuration whose tick costs more than half the period (``realtime_problem``, measured
+before the bus opens) is refused with exit 2.
 
 A run is a ``_Session``: ``open`` (rows file, CAN log, bus), ``start`` (the amplifier up),
 ``loop`` (the ticks), ``stop`` (the amplifier down, the record written). Every frame goes
@@ -46,6 +51,13 @@ from piezolin.live import LiveControl
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 
+#: The longest the loop waits without checking stops, the duration and the bus [s]: at slow
+#: rates it waits for a deadline in slices of this length.
+CHECK_PERIOD_S = 0.01
+#: The share of the period one tick's computation may take; the rest is for the bus I/O,
+#: the checks and the wake-up.
+TICK_BUDGET_SHARE = 0.5
+
 
 @dataclass
 class Outcome:
@@ -72,6 +84,30 @@ def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
     )
 
 
+def measure_tick_cost_s(cfg: Config) -> float:
+    """One tick's computation for ``cfg`` on this machine [s] (``LoopConfig.measure_tick_cost_s``)."""
+    return cfg.loop.measure_tick_cost_s()
+
+
+def realtime_problem(rate_hz: float, tick_cost_s: float) -> str | None:
+    """Why a loop at ``rate_hz`` whose ticks cost ``tick_cost_s`` cannot run in real time, or
+    None: a tick may take at most ``TICK_BUDGET_SHARE`` of the period."""
+    budget_s = TICK_BUDGET_SHARE / rate_hz
+    if tick_cost_s <= budget_s:
+        return None
+    return (f"[daemon] rate_hz = {rate_hz:g}: one tick of this configuration takes {_seconds(tick_cost_s)} "
+            f"(measured), more than {100 * TICK_BUDGET_SHARE:.0f} % of the {_seconds(1 / rate_hz)} period; "
+            f"the highest rate it can hold is {TICK_BUDGET_SHARE / tick_cost_s:.3g} Hz (or use a cheaper model: "
+            f"n = 1 is exact and fast)")
+
+
+def _seconds(x: float) -> str:
+    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("µs", 1e-6)):
+        if x >= scale:
+            return f"{x / scale:.3g} {unit}"
+    return f"{x * 1e9:.3g} ns"
+
+
 def open_bus(cfg: Config) -> can.BusABC:
     kwargs = dict(cfg.bus)
     kwargs.setdefault("ignore_config", True)
@@ -82,6 +118,9 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         status_stream: Any = None, progress: Any = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
     ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
+    problem = realtime_problem(cfg.loop.rate_hz, measure_tick_cost_s(cfg))
+    if problem is not None:  # before the bus opens: nothing is sent
+        return Outcome(EXIT_CONFIG, problem)
     d = cfg.daemon
     if d.get("rt"):
         for line in request_realtime(80, d.get("cpu")):
@@ -236,17 +275,20 @@ class _Session:
         started = time.monotonic()
         next_status = started
         while True:
-            t = rt.tick(y_um, y_tick)
-            if t is None:
-                break
-            try:
-                link.send(proto.Setpoint((t.code,), t.index & 0xFF))
-                self.sent_last = True
-                sent.sent(t.index)
-            except (can.CanError, OSError) as e:
-                self.sent_last = False
-                out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
-                break
+            # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
+            # checks below run at least every CHECK_PERIOD_S; above, a tick is always due.
+            if rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
+                t = rt.tick(y_um, y_tick)
+                if t is None:
+                    break
+                try:
+                    link.send(proto.Setpoint((t.code,), t.index & 0xFF))
+                    self.sent_last = True
+                    sent.sent(t.index)
+                except (can.CanError, OSError) as e:
+                    self.sent_last = False
+                    out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
+                    break
             try:
                 y_new, y_seq, events = link.drain()
             except BusFailure as e:
@@ -271,7 +313,7 @@ class _Session:
                 age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
-            if self._stop_reason is not None and t.phase == Phase.RUNNING:
+            if self._stop_reason is not None and rt.phase == Phase.RUNNING:
                 rt.begin_ramp()
             if now >= next_status:
                 next_status = now + status_period
@@ -283,7 +325,7 @@ class _Session:
                 if self.live is not None:
                     self.snapshot.update(st.to_dict(), y_um=y_um)
                 if status_stream is not None:
-                    _status_line(status_stream, st, t.u_v, y_um)
+                    _status_line(status_stream, st, st.u_v, y_um)
                 if progress is not None:
                     progress(now - started)
         if rt.stats().reference_ended:

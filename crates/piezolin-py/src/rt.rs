@@ -454,7 +454,52 @@ impl PyLoopConfig {
     fn mode(&self) -> PyMode {
         self.mode
     }
+
+    /// What one tick's computation costs on this machine [s]: the configured reference
+    /// through a copy of the configured pipeline (compensator, limits, DAC code), the fastest
+    /// of up to 5 batches of 100 ticks (a live reference: a triangle over ± the DAC span, as
+    /// a displacement in compensated mode). Stops after about 0.2 s, so a model far
+    /// too slow is measured on fewer ticks. The daemon refuses a rate it cannot hold.
+    fn measure_tick_cost_s(&self, py: Python<'_>) -> f64 {
+        let mut pipeline = self.pipeline.clone();
+        let mut reference = match &self.reference {
+            ReferenceSpec::Signal(r) => r.clone(),
+            ReferenceSpec::Live { .. } => {
+                let span_v = self.pipeline.dac().span_v();
+                let amp = self.pipeline.compensator().map_or(span_v, |c| c.model().params().dp * span_v);
+                rt::Reference::Triangle { amp, freq_hz: self.rate_hz / f64::from(COST_BATCH_TICKS), offset: 0.0 }
+            }
+        };
+        let period_s = self.period_ns as f64 * 1e-9;
+        py.detach(move || {
+            let start = rt::monotonic_ns();
+            let mut best_ns = f64::INFINITY;
+            let mut index = 0u64;
+            for _ in 0..COST_BATCHES {
+                let t0 = rt::monotonic_ns();
+                let mut n = 0u32;
+                let mut now = t0;
+                while n < COST_BATCH_TICKS && now - start < COST_BUDGET_NS {
+                    let r = reference.sample(index, index as f64 * period_s, now).unwrap_or(0.0);
+                    std::hint::black_box(pipeline.step(r));
+                    index += 1;
+                    n += 1;
+                    now = rt::monotonic_ns();
+                }
+                best_ns = best_ns.min((now - t0) as f64 / f64::from(n));
+                if now - start >= COST_BUDGET_NS {
+                    break;
+                }
+            }
+            best_ns * 1e-9
+        })
+    }
 }
+
+/// `LoopConfig.measure_tick_cost_s`: batches, ticks per batch, and the time it may take [ns].
+const COST_BATCHES: usize = 5;
+const COST_BATCH_TICKS: u32 = 100;
+const COST_BUDGET_NS: u64 = 200_000_000;
 
 /// The core's error, with `u_min`/`u_max` named as `LoopConfig`'s `u_min_v`/`u_max_v`.
 fn limits_err(e: &core::ParameterError) -> PyErr {
@@ -552,6 +597,26 @@ impl PyRtLoop {
             skipped: t.skipped,
             lateness_ns: t.lateness_ns,
         })
+    }
+
+    /// Takes the latest measurement as `tick` does and waits (GIL released) for the next
+    /// tick, at most `max_wait_s` [s, >= 0]: True when it is due (call `tick` now), False
+    /// after a slice that ended before it. The daemon waits in 10 ms slices, so its stop and
+    /// bus checks run every slice at any rate; at rates above 1/`max_wait_s` it is True at
+    /// once. After `begin_ramp` at a slower rate, the first ramp tick is due at once.
+    /// Raises InputError naming `max_wait_s` if it is negative or NaN.
+    #[pyo3(signature = (y_um, y_tick = -1, *, max_wait_s))]
+    fn wait(&mut self, py: Python<'_>, y_um: f64, y_tick: i64, max_wait_s: f64) -> PyResult<bool> {
+        if max_wait_s.is_nan() || max_wait_s < 0.0 {
+            return Err(errors::input(
+                format!("max_wait_s must be >= 0, got {max_wait_s}"),
+                Cause::named("max_wait_s").value(max_wait_s).expected(">= 0"),
+            ));
+        }
+        // Saturates: inf waits for the deadline itself.
+        let max_wait_ns = (max_wait_s * 1e9) as u64;
+        let inner = &mut self.inner;
+        Ok(py.detach(|| inner.wait(y_um, y_tick, max_wait_ns)))
     }
 
     /// Starts the safe stop: the voltage ramps to 0 V from the next tick.

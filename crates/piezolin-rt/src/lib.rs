@@ -57,6 +57,11 @@ pub struct TickOut {
 /// The caller sends each tick's frame between two [`RtLoop::tick`] calls and passes back the
 /// latest reading; every deadline, served or skipped, becomes one record row.
 ///
+/// At slow rates the caller keeps control between ticks with [`RtLoop::wait`]: it sleeps at
+/// most a given slice and says whether the next tick is due, so stop requests and bus checks
+/// run every slice whatever the period; a safe stop then starts its ramp at once rather than
+/// at the next deadline.
+///
 /// # Example
 /// ```
 /// use piezolin_core::Dac;
@@ -112,6 +117,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     last_y_um: f64,
     last_y_tick: i64,
     ended: bool,
+    /// A safe stop was asked for and its first ramp tick is not served yet.
+    ramp_requested: bool,
 }
 
 impl<C: Clock> RtLoop<C> {
@@ -154,6 +161,7 @@ impl<C: Clock> RtLoop<C> {
             last_y_um: f64::NAN,
             last_y_tick: -1,
             ended: false,
+            ramp_requested: false,
         }
     }
 
@@ -191,6 +199,43 @@ impl<C: Clock> RtLoop<C> {
     pub fn begin_ramp(&mut self) {
         if self.phase == Phase::Running {
             self.phase = Phase::Ramping;
+            self.ramp_requested = true;
+        }
+    }
+
+    /// Takes the latest reading (as [`RtLoop::tick`] does) and waits for the next tick, at
+    /// most `max_wait_ns`: returns `true` when the tick is due (call [`RtLoop::tick`] now; it
+    /// does the last sleep and the spin), `false` after a slice that ended before it. The
+    /// first call after a tick marks that tick's frame as sent.
+    ///
+    /// When the next deadline is more than `max_wait_ns` away and a safe stop was asked for
+    /// since the last tick, the grid moves so that the first ramp tick is due now (see
+    /// [`Scheduler::advance_next_to`]). With `max_wait_ns` at least the period this returns
+    /// `true` at once and changes nothing.
+    pub fn wait(&mut self, y_um: f64, y_tick: i64, max_wait_ns: u64) -> bool {
+        let now = self.clock.now_ns();
+        self.take_reading(y_um, y_tick);
+        if let Some(row) = self.pending.as_mut() {
+            if row.send_ns == 0 {
+                row.send_ns = now;
+            }
+        }
+        let slice_end = now.saturating_add(max_wait_ns);
+        if self.phase == Phase::Done || self.sched.next_wake_ns() <= slice_end {
+            return true;
+        }
+        if self.ramp_requested {
+            self.sched.advance_next_to(now);
+            return true;
+        }
+        self.clock.sleep_until_ns(slice_end);
+        false
+    }
+
+    fn take_reading(&mut self, y_um: f64, y_tick: i64) {
+        if y_um.is_finite() {
+            self.last_y_um = y_um;
+            self.last_y_tick = y_tick;
         }
     }
 
@@ -199,12 +244,11 @@ impl<C: Clock> RtLoop<C> {
     /// computes what to send. Returns `None` once the safe-stop ramp is done.
     pub fn tick(&mut self, y_um: f64, y_tick: i64) -> Option<TickOut> {
         let now = self.clock.now_ns();
-        if y_um.is_finite() {
-            self.last_y_um = y_um;
-            self.last_y_tick = y_tick;
-        }
+        self.take_reading(y_um, y_tick);
         if let Some(mut row) = self.pending.take() {
-            row.send_ns = now;
+            if row.send_ns == 0 {
+                row.send_ns = now;
+            }
             row.y_um = self.last_y_um;
             row.y_tick = self.last_y_tick;
             self.recorder.push(row);
@@ -213,6 +257,7 @@ impl<C: Clock> RtLoop<C> {
             return None;
         }
         let tick = self.sched.wait(&mut self.clock);
+        self.ramp_requested = false;
         self.lateness.record(tick.lateness_ns());
         for i in tick.index - tick.skipped..tick.index {
             // What should have been sent, beside what the actuator held.
@@ -349,6 +394,77 @@ mod tests {
         let rows = l.finish(true).rows;
         assert_eq!(rows.last().unwrap().u_v, 0.0);
         assert!(rows[5..].iter().all(|r| r.flags & flags::RAMP != 0));
+    }
+
+    /// A 0.05 Hz voltage-mode loop at a constant 8 V (tick 0 at 1 ms).
+    fn slow() -> RtLoop<FakeClock> {
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
+        let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
+        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 1_000_000)
+    }
+
+    const SLICE_NS: u64 = 10_000_000;
+
+    #[test]
+    fn slow_rate_waits_in_slices_and_a_stop_ramps_at_once() {
+        let mut l = slow();
+        assert!(l.wait(f64::NAN, -1, SLICE_NS));
+        assert_eq!(l.tick(f64::NAN, -1).unwrap().index, 0);
+        // Between two ticks 20 s apart the caller gets control back every slice.
+        let mut slices = 0;
+        loop {
+            let before = l.clock.now;
+            let due = l.wait(1.0, 0, SLICE_NS);
+            assert!(l.clock.now - before <= SLICE_NS + 1_000);
+            if due {
+                break;
+            }
+            slices += 1;
+        }
+        assert!((1999..=2000).contains(&slices), "{slices}");
+        let t1 = l.tick(1.0, 0).unwrap();
+        assert_eq!((t1.index, t1.skipped), (1, 0));
+        assert!(t1.lateness_ns < 1_000, "served on its deadline after the slices");
+        // A stop 30 ms into the next period: the ramp's first tick is due at the next call.
+        for _ in 0..3 {
+            assert!(!l.wait(1.0, 0, SLICE_NS));
+        }
+        l.begin_ramp();
+        let asked = l.clock.now;
+        assert!(l.wait(1.0, 0, SLICE_NS));
+        let ramp = l.tick(1.0, 0).unwrap();
+        assert_eq!((ramp.index, ramp.u_v, ramp.phase), (2, 0.0, Phase::Done));
+        assert!(l.wait(1.0, 0, SLICE_NS));
+        assert!(l.tick(1.0, 0).is_none());
+        let rows = l.finish(true).rows;
+        assert_eq!(rows.iter().map(|r| r.index).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
+        assert!(rows[2].deadline_ns >= asked && rows[2].deadline_ns - asked < 1_000);
+        assert!(rows.iter().all(|r| r.flags & flags::SKIPPED == 0));
+        // The row of tick 1 holds its frame's send time (the first wait after it) and the reading.
+        assert!(rows[1].send_ns > rows[1].deadline_ns && rows[1].send_ns < rows[1].deadline_ns + 1_000);
+        assert_eq!((rows[1].y_um, rows[1].y_tick), (1.0, 0));
+    }
+
+    #[test]
+    fn waiting_in_slices_changes_nothing_at_khz() {
+        let sine = || Reference::Sine { amp: 10.0, freq_hz: 5.0, offset: 0.0, phase_rad: 0.0 };
+        let mut plain = rt(Some((50, 3_500_000)), sine());
+        let mut sliced = rt(Some((50, 3_500_000)), sine());
+        for k in 0..300 {
+            if k == 200 {
+                plain.begin_ramp();
+                sliced.begin_ramp();
+            }
+            let a = plain.tick(0.5, 1);
+            assert!(sliced.wait(0.5, 1, SLICE_NS), "a 1 ms tick is always due within a slice");
+            let b = sliced.tick(0.5, 1);
+            assert_eq!(a.map(|t| (t.index, t.code, t.phase, t.skipped)), b.map(|t| (t.index, t.code, t.phase, t.skipped)));
+        }
+        let key = |r: &Row| (r.index, r.deadline_ns, r.code, r.flags);
+        let (a, b) = (plain.finish(true).rows, sliced.finish(true).rows);
+        assert_eq!(a.iter().map(key).collect::<Vec<_>>(), b.iter().map(key).collect::<Vec<_>>());
     }
 
     #[test]

@@ -7,7 +7,8 @@ use crate::clock::Clock;
 /// See [`Scheduler`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tick {
-    /// Tick number since start; continuous with the skipped ones (`index = deadline / period`).
+    /// Tick number since start; continuous with the skipped ones (deadlines a period apart,
+    /// except where [`Scheduler::advance_next_to`] moved the grid forward).
     pub index: u64,
     /// This tick's deadline [ns, `CLOCK_MONOTONIC`].
     pub deadline_ns: u64,
@@ -60,7 +61,10 @@ impl Tick {
 pub struct Scheduler {
     period_ns: u64,
     spin_ns: u64,
-    start_ns: u64,
+    /// The grid: tick `grid_index` falls at `grid_ns`, the others a whole number of periods
+    /// from it.
+    grid_ns: u64,
+    grid_index: u64,
     next_index: u64,
     missed: u64,
 }
@@ -76,7 +80,8 @@ impl Scheduler {
         Self {
             period_ns,
             spin_ns: spin_ns.min(period_ns),
-            start_ns,
+            grid_ns: start_ns,
+            grid_index: 0,
             next_index: 0,
             missed: 0,
         }
@@ -94,7 +99,26 @@ impl Scheduler {
 
     /// The deadline of tick `index` [ns].
     pub fn deadline_of(&self, index: u64) -> u64 {
-        self.start_ns + index * self.period_ns
+        if index >= self.grid_index {
+            self.grid_ns + (index - self.grid_index) * self.period_ns
+        } else {
+            self.grid_ns.saturating_sub((self.grid_index - index) * self.period_ns)
+        }
+    }
+
+    /// When the wait for the next deadline stops sleeping [ns]: the deadline less the spin.
+    pub fn next_wake_ns(&self) -> u64 {
+        self.deadline_of(self.next_index).saturating_sub(self.spin_ns)
+    }
+
+    /// Moves the grid so that the next tick's deadline is `now_ns` (if that is earlier than
+    /// its deadline): the tick is served at once, the ones after it a period apart. Indices
+    /// stay continuous; deadlines before the move keep their times.
+    pub fn advance_next_to(&mut self, now_ns: u64) {
+        if now_ns < self.deadline_of(self.next_index) {
+            self.grid_ns = now_ns;
+            self.grid_index = self.next_index;
+        }
     }
 
     /// Waits for the next deadline and returns the tick to serve.
@@ -166,6 +190,23 @@ mod tests {
             assert!(w[1].index > w[0].index);
             assert!(w[1].woke_ns >= w[1].deadline_ns);
         }
+    }
+
+    #[test]
+    fn advancing_serves_the_next_tick_now_and_keeps_the_period() {
+        let mut clock = fake(None);
+        let mut s = Scheduler::new(10_000_000_000, 0, 1_000); // 0.1 Hz
+        assert_eq!(s.wait(&mut clock).index, 0);
+        clock.now += 2_000_000; // 2 ms after tick 0
+        let now = clock.now;
+        s.advance_next_to(now);
+        assert_eq!(s.next_wake_ns(), now);
+        let t = s.wait(&mut clock);
+        assert_eq!((t.index, t.deadline_ns, t.skipped), (1, now, 0));
+        assert_eq!(s.wait(&mut clock).deadline_ns, now + 10_000_000_000);
+        // A time after the deadline moves nothing.
+        s.advance_next_to(now + 30_000_000_000);
+        assert_eq!(s.next_wake_ns(), now + 20_000_000_000);
     }
 
     #[test]

@@ -330,6 +330,9 @@ class LoopConfig:
     def rate_hz(self) -> float: ...
     @property
     def mode(self) -> Mode: ...
+    def measure_tick_cost_s(self) -> float:
+        """One tick's computation on this machine [s]: the fastest of a few batches of ticks
+        of the configured reference and pipeline (at most about 0.2 s of measuring)."""
 
 @final
 class RtLoop:
@@ -346,6 +349,10 @@ class RtLoop:
     ) -> RtLoop: ...
     def tick(self, y_um: float, y_tick: int = ...) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
+    def wait(self, y_um: float, y_tick: int = ..., *, max_wait_s: float) -> bool:
+        """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
+        False after a slice that ended first. After ``begin_ramp`` at a rate slower than
+        1/``max_wait_s`` the first ramp tick is due at once."""
     def begin_ramp(self) -> None: ...
     @property
     def phase(self) -> Phase: ...
