@@ -34,6 +34,17 @@ def test_bad_parameters_raise_parameter_error_naming_them(kwargs: dict, name: st
         pl.BoucWen(**{**PAPER, **kwargs})
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [({"b": 1e308}, "b"), ({"gamma": 1e308}, "gamma"), ({"a": 1e306}, "a"), ({"dp": 1e305}, "dp"),
+     ({"b": 0.0, "gamma": 1e-320}, "gamma")],
+)
+def test_parameters_that_would_overflow_in_range_are_refused(kwargs: dict, name: str) -> None:
+    with pytest.raises(pl.ParameterError, match=rf"^{name} must be .*finite") as e:
+        pl.BoucWen(**{**PAPER, **kwargs})
+    assert e.value.name == name
+
+
 def test_bad_n() -> None:
     with pytest.raises(pl.ParameterError, match=r"n must be >= 1, got 0.5"):
         pl.BoucWen(**PAPER, n=0.5)

@@ -50,8 +50,14 @@ impl BoucWenParams {
         n: 1.0,
     };
 
+    /// The voltage range over which a valid model stays finite [V]: `|U| ≤ 10 kV`, beyond
+    /// any actuator limit the daemon accepts.
+    pub const RANGE_V: f64 = 10_000.0;
+
     /// Checks every parameter: all finite, `dp > 0`, `A ≥ 0`, `B ≥ 0`, `B + Γ > 0` (the
-    /// state stays bounded) and `n ≥ 1`.
+    /// state stays bounded) and `n ≥ 1`; and that no term of the model can overflow for
+    /// voltages within ±[`BoucWenParams::RANGE_V`]: `dp·U`, `A·ΔU`, `(B + |Γ|)·ΔU`, the
+    /// saturation `A/(B + Γ)` and `sup dh/dU·ΔU` finite, for `|ΔU|` up to twice the range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         for (name, value) in [
             ("dp", self.dp),
@@ -84,7 +90,31 @@ impl BoucWenParams {
             self.gamma,
             "> -b (b + gamma > 0 keeps the hysteresis state bounded)",
         )?;
-        range(self.n >= 1.0, "n", self.n, ">= 1")
+        range(self.n >= 1.0, "n", self.n, ">= 1")?;
+        self.validate_overflow()
+    }
+
+    fn validate_overflow(&self) -> Result<(), ParameterError> {
+        let du = 2.0 * Self::RANGE_V;
+        let finite = |x: f64, name, value, expected| {
+            if x.is_finite() {
+                Ok(())
+            } else {
+                Err(ParameterError::OutOfRange { name, value, expected })
+            }
+        };
+        finite(self.dp * Self::RANGE_V, "dp", self.dp, "small enough that dp·10 kV is finite")?;
+        finite(self.a * du, "a", self.a, "small enough that a·20 kV is finite")?;
+        let (name, value) = if self.b >= self.gamma.abs() { ("b", self.b) } else { ("gamma", self.gamma) };
+        finite((self.b + self.gamma.abs()) * du, name, value, "small enough that (b + |gamma|)·20 kV is finite")?;
+        let saturation = self.saturation_pow_n();
+        finite(saturation, "gamma", self.gamma, "far enough from -b that a/(b + gamma) is finite")?;
+        finite(
+            self.max_slope(saturation) * du,
+            "b",
+            self.b,
+            "such that sup dh/dU·20 kV is finite (b − gamma times a/(b + gamma) overflows)",
+        )
     }
 
     /// `|h|ⁿ` at saturation, `A / (B + Γ)`: from rest, `|h|ⁿ` never exceeds it.
@@ -433,7 +463,28 @@ mod tests {
         out
     }
 
-    #[test]
+#[test]
+    fn parameters_that_overflow_in_range_are_refused_by_name() {
+        let p = BoucWenParams::PAPER;
+        let name = |q: BoucWenParams| match q.validate() {
+            Err(ParameterError::OutOfRange { name, .. }) => name,
+            other => panic!("{q:?} gave {other:?}"),
+        };
+        assert_eq!(name(BoucWenParams { b: 1e308, ..p }), "b");
+        assert_eq!(name(BoucWenParams { gamma: 1e308, ..p }), "gamma");
+        assert_eq!(name(BoucWenParams { gamma: -1e307, b: 1e307 * (1.0 + 1e-15), ..p }), "b");
+        assert_eq!(name(BoucWenParams { a: 1e306, ..p }), "a");
+        assert_eq!(name(BoucWenParams { dp: 1e305, ..p }), "dp");
+        assert_eq!(name(BoucWenParams { b: 0.0, gamma: 1e-320, ..p }), "gamma");
+        // Large but representable: builds, and stays finite over the range.
+        let mut m = model(BoucWenParams { b: 1e9, gamma: 1e9, ..p });
+        for k in 0..400 {
+            let u = BoucWenParams::RANGE_V * (f64::from(k) * 0.05).sin();
+            assert!(m.step(u).is_finite());
+        }
+    }
+
+        #[test]
     fn rejects_bad_parameters_naming_them() {
         let bad = [
             (BoucWenParams { dp: 0.0, ..BoucWenParams::PAPER }, "dp"),
