@@ -1,6 +1,8 @@
 """The configuration maps the loop's refusals (named by the Rust error) to its own keys."""
 
 import copy
+import tomllib
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -55,3 +57,41 @@ def test_loop_rules_are_reported_as_config_keys(section: str, changes: dict[str,
 def test_parsed_config_holds_the_checked_loop() -> None:
     cfg = parse("reference", {"kind": "multisine", "tones": [[10.0, 1.0, 0.0], [5.0, 3.0, 0.5]]}, ("amp", "freq_hz"))
     assert cfg.loop.rate_hz == 1000.0 and cfg.loop.mode == Mode.COMPENSATED
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("b = 1e12", "[model] file = 'm.toml': b = 1000000000000.0 in "),
+        ("b = true", "[model] file = 'm.toml': b = True in "),
+        ("b = nan", "[model] file = 'm.toml': b = nan in "),
+        ("b = inf", "[model] file = 'm.toml': b = inf in "),
+        ('b = "0.008"', "[model] file = 'm.toml': b = '0.008' in "),
+    ],
+)
+def test_model_file_values_get_the_inline_range_checks(tmp_path: Path, line: str, message: str) -> None:
+    inline = copy.deepcopy(BASE)
+    inline["model"]["b"] = tomllib.loads(line)["b"]
+    with pytest.raises(config.ConfigError) as e:
+        config.parse(inline)
+    assert "[model] b = " in str(e.value) and "must be a number in [-1e+09, 1e+09]" in str(e.value)
+
+    (tmp_path / "m.toml").write_text(f"[model]\ndp = 1.6\na = 0.9\n{line}\ngamma = 0.008\n")
+    data = copy.deepcopy(BASE)
+    data["model"] = {"mode": "compensated", "file": "m.toml"}
+    with pytest.raises(config.ConfigError) as e:
+        config.parse(data, base=tmp_path)
+    assert message in str(e.value) and "must be a number in [-1e+09, 1e+09]" in str(e.value)
+
+
+def test_model_file_problems_name_the_key_and_file(tmp_path: Path) -> None:
+    data = copy.deepcopy(BASE)
+    data["model"] = {"mode": "compensated", "file": "missing.toml"}
+    with pytest.raises(config.ConfigError, match=r"\[model\] file = 'missing.toml': cannot read the model file"):
+        config.parse(data, base=tmp_path)
+    (tmp_path / "m.toml").write_text("[model]\ndp = 0.5\na = 0.9\nb = 0.008\ngamma = 0.008\n")
+    data["model"]["file"] = "m.toml"
+    with pytest.raises(config.ConfigError, match=r"\[model\] model is not invertible"):
+        config.parse(data, base=tmp_path)
+    (tmp_path / "m.toml").write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n")
+    assert config.parse(data, base=tmp_path).model is not None

@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from piezolin import protocol
 from piezolin._native import BoucWen, LoopConfig, Mode, ParameterError
-from piezolin.identification import MODEL_KEYS, load_model
+from piezolin.identification import MODEL_KEYS, read_model_table
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
 MAX_BUS_LOAD = 0.80
@@ -240,14 +240,31 @@ def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
     inline = {k: m[k] for k in MODEL_KEYS if k in m}
     if "file" in m and inline:
         raise ConfigError("[model] give either file or inline parameters, not both")
+    if "file" in m:
+        return _model_file(m["file"], base)
+    if not inline:
+        return None
     try:
-        if "file" in m:
-            return load_model(base / m["file"])
-        if inline:
-            return BoucWen.from_dict(inline)
+        return BoucWen.from_dict(inline)
     except ParameterError as e:
         raise ConfigError(f"[model] {e}") from e
-    return None
+
+
+def _model_file(name: str, base: Path) -> BoucWen:
+    """The model in file ``name``, its values held to the ranges inline values are."""
+    path = base / name
+    try:
+        table = read_model_table(path)
+    except ParameterError as e:
+        raise ConfigError(f"[model] file = {name!r}: {e}") from e
+    for key, value in table.items():
+        ok, text = SCHEMA["model"][key]
+        if not ok(value):
+            raise ConfigError(f"[model] file = {name!r}: {key} = {value!r} in {path}: must be {text}")
+    try:
+        return BoucWen.from_dict(table)
+    except ParameterError as e:
+        raise ConfigError(f"[model] file = {name!r}: {path}: {e}") from e
 
 
 def _reference_file(path: Path) -> npt.NDArray[np.float64]:

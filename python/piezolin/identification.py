@@ -139,20 +139,31 @@ def identify(
                invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples)
 
 
-def load_model(path: str | Path) -> BoucWen:
-    """Reads a model file written by ``Fit.save`` (or any TOML with a ``[model]`` table)."""
+def read_model_table(path: str | Path) -> dict[str, Any]:
+    """The ``[model]`` table of a model file as written (``ParameterError`` naming the file
+    if it cannot be read, is not TOML, has no such table or has keys other than
+    dp, a, b, gamma, n)."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
+    except OSError as e:
+        raise ParameterError(f"cannot read the model file {path}: {e}") from e
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ParameterError(f"{path}: not valid TOML: {e}") from e
     if "model" not in data or not isinstance(data["model"], dict):
         raise ParameterError(f"{path}: no [model] table with dp, a, b, gamma")
     unknown = set(data["model"]) - set(MODEL_KEYS)
     if unknown:
         raise ParameterError(f"{path}: unknown key(s) in [model]: {', '.join(sorted(unknown))}")
+    table: dict[str, Any] = data["model"]
+    return table
+
+
+def load_model(path: str | Path) -> BoucWen:
+    """Reads a model file written by ``Fit.save`` (or any TOML with a ``[model]`` table)."""
+    table = read_model_table(path)
     try:
-        return BoucWen.from_dict(data["model"])
+        return BoucWen.from_dict(table)
     except ParameterError as e:
         raise ParameterError(f"{path}: {e}") from e
 
