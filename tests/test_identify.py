@@ -123,7 +123,7 @@ def test_cli_identify_paper_record(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=120,
     )
     assert r.returncode == 0, r.stderr
-    assert "RMSE" in r.stdout and "invertible" in r.stdout
+    assert "RMSE" in r.stdout and "invertible" in r.stdout and "usable as compensator" in r.stdout
     m = pl.load_model(out)
     for k, v in PAPER.items():
         assert getattr(m, k) == pytest.approx(v, rel=0.01)
@@ -134,6 +134,25 @@ def test_cli_identify_paper_record(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "piezolin", "identify", str(npz), "--out", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_poor_fit_is_not_called_usable(tmp_path: Path) -> None:
+    # An invertible model fitted to a record mostly noise: the verdict follows the fit's quality.
+    u, y = record(PAPER, fs=200, periods=2, noise_um=60.0, seed=3)
+    fit = pl.identify(u, y)
+    assert fit.nrmse > pl.identification.MAX_NRMSE
+    assert not fit.usable and any("NRMSE" in p and "R²" in p for p in fit.problems)
+    assert "usable as compensator: invertible" not in fit.report()
+    assert "NOT usable as compensator: the fit explains too little" in fit.report()
+    assert fit.to_dict()["fit"]["usable"] is False
+    npz = tmp_path / "noisy.npz"
+    np.savez(npz, u_v=u, y_um=y)
+    r = subprocess.run([sys.executable, "-m", "piezolin", "identify", str(npz), "--out", str(tmp_path / "p.toml")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stderr
+    assert "NOT usable as compensator" in r.stdout and "NRMSE" in r.stdout
+    good = pl.identify(*record(PAPER, fs=200, periods=2, noise_um=0.01))
+    assert good.usable and good.problems == []
 
 
 def test_cli_identify_bad_record(tmp_path: Path) -> None:

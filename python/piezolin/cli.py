@@ -46,7 +46,7 @@ def _identify(args: argparse.Namespace) -> int:
     print(f"parameters written to {args.out}")
     if args.plot:
         print(f"loop plot written to {plot_fit(args.plot, u, y, fit)}")
-    return 0 if fit.invertible else 3
+    return 0 if fit.usable else 3
 
 
 def _parse_window(text: str) -> tuple[float, float]:
@@ -129,7 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--periods", type=float, default=3.0, help="periods per run (default: 3)")
     d.set_defaults(func=_demo)
 
-    i = sub.add_parser("identify", help="fit the Bouc-Wen model to a measured (u, y) record")
+    i = sub.add_parser("identify", help="fit the Bouc-Wen model to a measured (u, y) record",
+                       description="Fits the model and writes it; exits 3 if the model is not usable as a "
+                                   "compensator (not invertible, or NRMSE above 0.1), saying why.")
     i.add_argument("record", help="CSV with columns u_v and y_um (others ignored), or .npz with those arrays")
     i.add_argument("--out", required=True, help="TOML parameter file to write (read by `piezolin run`)")
     i.add_argument("--plot", help="PNG of measured and model loops")

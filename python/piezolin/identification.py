@@ -2,7 +2,9 @@
 
 ``identify(u, y)`` fits the static Bouc-Wen model to a record of any length and rate by
 minimizing the simulation (output) error, estimating an output offset and the initial state
-too. ``Fit.save`` writes a TOML parameter file that ``load_model`` and the daemon read.
+too. ``Fit.save`` writes a TOML parameter file that ``load_model`` and the daemon read;
+``Fit.usable`` says whether the model can serve as a compensator (invertible *and* a close
+enough fit) and ``Fit.problems`` why not.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from piezolin._native import BoucWen, InputError, ParameterError, identify_raw
 
 FloatArray = npt.NDArray[np.float64]
 MODEL_KEYS = ("dp", "a", "b", "gamma", "n")
+#: The largest NRMSE (rmse / std(y)) of a fit usable as a compensator: the model then explains
+#: the record to within a tenth of its spread (R² = 1 − NRMSE² ≥ 0.99).
+MAX_NRMSE = 0.1
 
 
 @dataclass
@@ -48,6 +53,22 @@ class Fit:
     message: str | None
     samples: int
 
+    @property
+    def problems(self) -> list[str]:
+        """Why the model should not serve as a compensator: not invertible, or a fit that
+        explains too little of the record (NRMSE above ``MAX_NRMSE``). Empty if usable."""
+        out = [] if self.invertible else [self.message or "the model is not invertible"]
+        if not self.nrmse <= MAX_NRMSE:  # NaN is not a fit either
+            out.append(f"the fit explains too little of the record: NRMSE {self.nrmse:.3g} > {MAX_NRMSE:g} "
+                       f"(R² {self.r2:.4g} < {1 - MAX_NRMSE ** 2:g}); check the record's columns and units, "
+                       f"or whether the actuator is static Bouc-Wen at all (try --free-n)")
+        return out
+
+    @property
+    def usable(self) -> bool:
+        """Whether the model can serve as a compensator: invertible and a close fit."""
+        return not self.problems
+
     def to_dict(self) -> dict[str, Any]:
         """Plain data: ``{"model": {dp, a, b, gamma, n}, "fit": {...}}``."""
         return {
@@ -61,6 +82,7 @@ class Fit:
                 "iterations": self.iterations,
                 "samples": self.samples,
                 "invertible": self.invertible,
+                "usable": self.usable,
                 "invertibility_bound_um_per_v": self.invertibility_bound,
                 "std_errors": dict(self.std_errors),
             },
@@ -94,9 +116,11 @@ class Fit:
         rows.append(f"  offset = {self.offset:.6g} ± {se['offset']:.3g} µm, h0 = {self.h0:.6g} ± {se['h0']:.3g} µm")
         rows.append(f"  RMSE {self.rmse:.4g} µm, NRMSE {self.nrmse:.3g}, R² {self.r2:.8f}")
         if self.invertible:
-            rows.append(f"  invertible: dp > sup dh/dU = {self.invertibility_bound:.4g} µm/V (usable as compensator)")
+            rows.append(f"  invertible: dp > sup dh/dU = {self.invertibility_bound:.4g} µm/V")
+        if self.usable:
+            rows.append(f"  usable as compensator: invertible, NRMSE {self.nrmse:.3g} <= {MAX_NRMSE:g}")
         else:
-            rows.append(f"  WARNING: {self.message}")
+            rows += [f"  NOT usable as compensator: {p}" for p in self.problems]
         return "\n".join(rows)
 
 
@@ -124,7 +148,14 @@ def identify(
     """Identifies the static Bouc-Wen model from voltages ``u`` [V] and displacements ``y`` [µm].
 
     ``n=None`` fits the paper's model (n = 1, exact integration); a number holds n there;
-    ``"free"`` estimates n too. Raises ``InputError`` naming what is wrong with the record
+    ``"free"`` estimates n too.
+
+    Memory: the record itself as float64, 16 bytes per sample (``u`` and ``y`` are used in
+    place when they already are contiguous float64 arrays, copied otherwise), and nothing more
+    per sample: each iteration streams the record through the model and its perturbed copies
+    and accumulates the normal equations as it goes (a 2 M-sample record peaked 0.2 MB above
+    its arrays; the former Jacobian-matrix version took 120 bytes per sample, 6 GB at 50 M).
+    Time grows linearly with the length (about 8 simulations of the record per iteration). Raises ``InputError`` naming what is wrong with the record
     (lengths, non-finite samples, constant input, fewer than two reversals) and
     ``IdentificationError`` when the fit does not converge.
     """

@@ -335,30 +335,91 @@ impl<'a> Problem<'a> {
         BoucWenParams { dp: t[DP], a: t[A], b: t[B], gamma: t[G], n }
     }
 
-    /// Simulated output minus the record, into `r`; `None` for parameters outside the model's
-    /// valid range.
-    fn residuals(&self, t: &[f64], r: &mut [f64]) -> Option<f64> {
-        let mut m = BoucWen::new(self.params(t)).ok()?;
-        m.set_state(self.u[0], t[H0]).ok()?;
-        let mut cost = 0.0;
-        if let Some(d) = self.dynamics {
-            let mut g = d.settled_at(m.y());
-            for ((rk, &uk), &yk) in r.iter_mut().zip(self.u).zip(self.y) {
-                *rk = g.step(m.step(uk)) + t[C] - yk;
-                cost += *rk * *rk;
-            }
-            return cost.is_finite().then_some(cost);
-        }
-        for ((rk, &uk), &yk) in r.iter_mut().zip(self.u).zip(self.y) {
-            *rk = m.step(uk) + t[C] - yk;
-            cost += *rk * *rk;
-        }
+    /// The model (and the dynamics, if any) for parameters `t`, started at the record's first
+    /// sample; `None` for parameters outside the model's valid range.
+    fn simulation(&self, t: &[f64]) -> Option<Simulation> {
+        let mut model = BoucWen::new(self.params(t)).ok()?;
+        model.set_state(self.u[0], t[H0]).ok()?;
+        let dynamics = self.dynamics.map(|d| d.settled_at(model.y()));
+        Some(Simulation { model, dynamics, offset: t[C] })
+    }
+
+    /// The sum of squared output errors for `t`, streamed over the record; `None` for
+    /// parameters outside the model's valid range or a non-finite cost.
+    fn cost(&self, t: &[f64]) -> Option<f64> {
+        let mut sim = self.simulation(t)?;
+        let cost: f64 = self
+            .u
+            .iter()
+            .zip(self.y)
+            .map(|(&uk, &yk)| {
+                let r = sim.output(uk) - yk;
+                r * r
+            })
+            .sum();
         cost.is_finite().then_some(cost)
     }
 
-    fn cost(&self, t: &[f64]) -> Option<f64> {
-        let mut r = vec![0.0; self.u.len()];
-        self.residuals(t, &mut r)
+    /// The Gauss-Newton normal equations at `t`, `JᵀJ` and `Jᵀr` (`None` if the cost is not
+    /// finite), with the
+    /// Jacobian by forward differences (steps upward stay inside the valid range; a column
+    /// whose step leaves it, or whose output is not finite, is zero). The base and the
+    /// perturbed models run side by side over the record and each sample's Jacobian row is
+    /// accumulated at once, so memory does not grow with the record's length.
+    fn normal_equations(&self, t: &[f64]) -> Option<NormalEquations> {
+        let np = t.len();
+        let mut base = self.simulation(t)?;
+        let mut eps = Vec::with_capacity(np);
+        let mut perturbed = Vec::with_capacity(np);
+        let mut tp = t.to_vec();
+        for i in 0..np {
+            let e = 1e-7 * t[i].abs().max(self.floor(i, t));
+            tp[i] = t[i] + e;
+            eps.push(e);
+            perturbed.push(self.simulation(&tp));
+            tp[i] = t[i];
+        }
+        let mut jtj = DMatrix::<f64>::zeros(np, np);
+        let mut jtr = DVector::<f64>::zeros(np);
+        let mut perturbed_cost = vec![0.0; np];
+        let mut row = vec![0.0; np];
+        let mut cost = 0.0;
+        for (&uk, &yk) in self.u.iter().zip(self.y) {
+            let r = base.output(uk) - yk;
+            cost += r * r;
+            for (i, sim) in perturbed.iter_mut().enumerate() {
+                row[i] = match sim {
+                    Some(sim) => {
+                        let rp = sim.output(uk) - yk;
+                        perturbed_cost[i] += rp * rp;
+                        (rp - r) / eps[i]
+                    }
+                    None => 0.0,
+                };
+            }
+            for i in 0..np {
+                jtr[i] += row[i] * r;
+                for j in 0..=i {
+                    jtj[(i, j)] += row[i] * row[j];
+                }
+            }
+        }
+        if !cost.is_finite() {
+            return None;
+        }
+        for i in 0..np {
+            if !perturbed_cost[i].is_finite() {
+                jtr[i] = 0.0;
+                for j in 0..np {
+                    jtj[(i, j)] = 0.0;
+                    jtj[(j, i)] = 0.0;
+                }
+            }
+            for j in 0..i {
+                jtj[(j, i)] = jtj[(i, j)];
+            }
+        }
+        Some(NormalEquations { jtj, jtr })
     }
 
     /// Equation-error start: golden-section search on `dp`, linear least squares inside.
@@ -440,20 +501,14 @@ impl<'a> Problem<'a> {
     fn levenberg_marquardt(&self, mut t: Vec<f64>, max_iterations: usize) -> Result<Fit, IdentifyError> {
         let np = self.len();
         let nr = self.u.len();
-        let mut r = vec![0.0; nr];
-        let mut r_trial = vec![0.0; nr];
-        let mut cost = self
-            .residuals(&t, &mut r)
-            .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
-        let mut jac = DMatrix::<f64>::zeros(nr, np);
+        let not_finite = |iterations| IdentifyError::NotConverged { iterations, rmse: f64::NAN };
+        let mut cost = self.cost(&t).ok_or(not_finite(0))?;
         let mut lambda = 1e-3;
         let mut converged = false;
         let mut iterations = 0;
         while iterations < max_iterations && !converged {
             iterations += 1;
-            self.jacobian(&t, &r, &mut jac, &mut r_trial);
-            let jtj = jac.transpose() * &jac;
-            let jtr = jac.transpose() * DVector::from_column_slice(&r);
+            let NormalEquations { jtj, jtr } = self.normal_equations(&t).ok_or(not_finite(iterations))?;
             let mut improved = false;
             while lambda < 1e16 {
                 let mut lhs = jtj.clone();
@@ -465,7 +520,7 @@ impl<'a> Problem<'a> {
                     continue;
                 };
                 let trial: Vec<f64> = t.iter().zip(step.iter()).map(|(a, d)| a + d).collect();
-                match self.residuals(&trial, &mut r_trial) {
+                match self.cost(&trial) {
                     Some(c) if c <= cost => {
                         let small_step = step
                             .iter()
@@ -475,7 +530,6 @@ impl<'a> Problem<'a> {
                         converged = small_step || cost - c <= 1e-15 * cost || c == 0.0;
                         t = trial;
                         cost = c;
-                        core::mem::swap(&mut r, &mut r_trial);
                         lambda = (lambda / 10.0).max(1e-12);
                         improved = true;
                         break;
@@ -492,8 +546,8 @@ impl<'a> Problem<'a> {
         if !converged {
             return Err(IdentifyError::NotConverged { iterations, rmse });
         }
-        self.jacobian(&t, &r, &mut jac, &mut r_trial);
-        Ok(self.report(&t, cost, iterations, &jac))
+        let at_fit = self.normal_equations(&t).ok_or(not_finite(iterations))?;
+        Ok(self.report(&t, cost, iterations, &at_fit.jtj))
     }
 
     /// A scale for parameter `i` when its value is near zero.
@@ -506,27 +560,13 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// Forward differences (steps upward stay inside the valid range).
-    fn jacobian(&self, t: &[f64], r: &[f64], jac: &mut DMatrix<f64>, scratch: &mut [f64]) {
-        let mut tp = t.to_vec();
-        for i in 0..t.len() {
-            let eps = 1e-7 * t[i].abs().max(self.floor(i, t));
-            tp[i] = t[i] + eps;
-            let ok = self.residuals(&tp, scratch).is_some();
-            for (k, (&a, &b)) in scratch.iter().zip(r).enumerate() {
-                jac[(k, i)] = if ok { (a - b) / eps } else { 0.0 };
-            }
-            tp[i] = t[i];
-        }
-    }
-
-    fn report(&self, t: &[f64], cost: f64, iterations: usize, jac: &DMatrix<f64>) -> Fit {
+    fn report(&self, t: &[f64], cost: f64, iterations: usize, jtj: &DMatrix<f64>) -> Fit {
         let nr = self.u.len();
         let np = t.len();
         let params = self.params(t);
         let dof = nr.saturating_sub(np).max(1) as f64;
         let sigma2 = cost / dof;
-        let cov = (jac.transpose() * jac).try_inverse();
+        let cov = jtj.clone().try_inverse();
         let se = |i: usize| cov.as_ref().map_or(f64::NAN, |c| math::sqrt((sigma2 * c[(i, i)]).max(0.0)));
         let bound = params.max_slope(params.saturation_pow_n());
         let rmse = math::sqrt(cost / nr as f64);
@@ -552,6 +592,32 @@ impl<'a> Problem<'a> {
             invertible: params.dp > bound,
         }
     }
+}
+
+/// One run of the model over the record (see [`Problem::simulation`]).
+struct Simulation {
+    model: BoucWen,
+    dynamics: Option<crate::identify_model::Dynamics>,
+    offset: f64,
+}
+
+impl Simulation {
+    /// The simulated record's next output sample [µm] for voltage `u` [V].
+    #[inline]
+    fn output(&mut self, u: f64) -> f64 {
+        let x = self.model.step(u);
+        let x = match &mut self.dynamics {
+            Some(g) => g.step(x),
+            None => x,
+        };
+        x + self.offset
+    }
+}
+
+/// `JᵀJ` and `Jᵀr` at one parameter vector.
+struct NormalEquations {
+    jtj: DMatrix<f64>,
+    jtr: DVector<f64>,
 }
 
 /// Sample indices at least `dv` volts of travel apart, plus every reversal and both ends.
