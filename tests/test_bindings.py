@@ -168,6 +168,50 @@ def test_arrays_that_would_be_damaged_by_conversion_are_refused(paper: pl.BoucWe
     assert (paper.u, paper.h) == (0.0, 0.0)
 
 
+def _batch_calls() -> list[tuple[str, Any]]:
+    """Every batch call: (the argument's name, a call that passes `bad` there and good arrays
+    elsewhere)."""
+    good = 40.0 * np.sin(np.linspace(0.0, 12.0, 400))
+    fit_y = pl.BoucWen(**PAPER).simulate(good)
+
+    def comp() -> pl.Compensator:
+        return pl.Compensator(pl.BoucWen(**PAPER), u_min=-80.0, u_max=80.0)
+
+    calls: list[tuple[str, Any]] = [
+        ("u", lambda b: pl.BoucWen(**PAPER).simulate(b)),
+        ("yr", lambda b: comp().compensate(b)),
+        ("u_v", lambda b: Plant().run(b, 1000.0)),
+        ("u", lambda b: pl.identify(b, fit_y)),
+        ("y", lambda b: pl.identify(good, b)),
+        ("x", lambda b: pl.hysteresis_percent(b, good)),
+        ("y", lambda b: pl.hysteresis_percent(good, b)),
+    ]
+    for metric in (pl.tracking_error, pl.rms_error):
+        calls += [("reference", lambda b, m=metric: m(b, good)), ("output", lambda b, m=metric: m(good, b))]
+    for metric in (pl.gain, pl.phase_lag_deg):
+        calls += [("reference", lambda b, m=metric: m(b, good, 1000.0, 10.0)),
+                  ("output", lambda b, m=metric: m(good, b, 1000.0, 10.0))]
+    return calls
+
+
+@pytest.mark.parametrize(("name", "call"), _batch_calls())
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.array([1.0 + 2.0j] * 400),
+        np.array(np.arange(400), dtype="datetime64[s]"),
+        np.array(np.arange(400), dtype="timedelta64[ms]"),
+        np.ma.masked_array(np.ones(400), mask=np.arange(400) % 7 == 0),
+        [0.5j] * 400,
+    ],
+    ids=["complex", "datetime64", "timedelta64", "masked", "complex list"],
+)
+def test_every_batch_call_refuses_damaging_arrays_naming_the_argument(name: str, call: Any, bad: Any) -> None:
+    with pytest.raises(InputError, match=rf"^{name} must be ") as e:
+        call(bad)
+    assert e.value.name == name
+
+
 def test_array_conversion_still_takes_lists_float32_and_views(paper: pl.BoucWen) -> None:
     u = np.linspace(0.0, 40.0, 20)
     want = pl.BoucWen(**PAPER).simulate(u)
