@@ -405,6 +405,46 @@ def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) ->
     assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9
 
 
+def test_slow_rate_honours_a_live_stop_long_before_the_next_tick(tmp_path: Path) -> None:
+    sock_path = str(tmp_path / "live.sock")
+    replies: list[dict] = []
+
+    def client() -> None:
+        for _ in range(500):  # the socket is bound once the loop is made
+            if os.path.exists(sock_path):
+                break
+            time.sleep(0.01)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(sock_path)
+            f = s.makefile("rw")
+            f.write('{"cmd": "stop"}\n')
+            f.flush()
+            replies.append(json.loads(f.readline()))
+
+    t = threading.Thread(target=client)
+    t.start()
+    out, rec = in_process(tmp_path, "vslowlive", 0.1, f'kind = "socket"\nsocket = "{sock_path}"\ninitial = 4.0', 60.0)
+    t.join(5)
+    assert replies and replies[0]["ok"] is True
+    assert out.exit_code == 0 and out.reason == "stop command", out.reason
+    assert list(rec["index"]) == [0, 1] and rec["u_v"][-1] == 0.0
+    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9  # the period is 10 s
+
+
+def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    # The amplifier's setpoint watchdog (0.5 s by default) would fire between 10 s ticks.
+    (tmp_path / "plant.toml").write_text("[plant]\nwatchdog_s = 60.0\n")
+    p = plant("--config", str(tmp_path / "plant.toml"), "--heartbeat-stop-s", "0.5")
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port, rate=0.1, mode="voltage",
+                    reference='kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 5.0')
+    rec_path = tmp_path / "r.npz"
+    r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
+    assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
+    rec = load(rec_path)
+    assert list(rec["index"]) == [0, 1] and list(rec["u_v"]) == [5.0, 0.0]
+    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 5e9  # the period is 10 s
+
+
 def test_slow_rate_honours_the_duration_between_ticks(tmp_path: Path) -> None:
     out, rec = in_process(tmp_path, "vslowdur", 0.05, 'kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 3.0', 0.3)
     assert out.exit_code == 0 and out.reason == "duration reached", out.reason
