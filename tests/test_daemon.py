@@ -383,6 +383,18 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     assert not os.path.exists(sock_path)
 
 
+def assert_prompt_paced_ramp(rec: dict, period_s: float) -> None:
+    """A slow loop's stop: after the running ticks, the ramp began a small part of the period
+    after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V."""
+    assert_complete(rec)
+    ramp = np.flatnonzero(rec["flags"] & record.RAMP)
+    assert ramp.size >= 1 and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0
+    d = rec["deadline_ns"].astype(np.int64)
+    assert d[ramp[0]] - d[ramp[0] - 1] < 0.2 * period_s * 1e9
+    assert np.all(np.diff(d[ramp]) == 10_000_000)
+    assert np.all(np.abs(np.diff(rec["u_v"][ramp[0] - 1:])) <= 4.0 + 1e-9)
+
+
 def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) -> None:
     # 0.1 Hz: ticks 10 s apart. SIGTERM arrives right after the first tick (from the first
     # progress call); the ramp tick must follow within the check period, not at 10 s.
@@ -398,11 +410,9 @@ def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) ->
     out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
     assert out.exit_code == 0 and out.reason == "signal SIGTERM", out.reason
     rec = load(tmp_path / "r.npz")
-    assert_complete(rec)
-    assert list(rec["index"]) == [0, 1] and list(rec["u_v"]) == [5.0, 0.0]
-    assert rec["flags"][1] & record.RAMP
-    # The ramp tick came when the stop was seen, a small part of the 10 s period after tick 0.
-    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9
+    # One running tick at 5 V, then the ramp: 1 V, 0 V.
+    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert_prompt_paced_ramp(rec, 10.0)
 
 
 def test_slow_rate_honours_a_live_stop_long_before_the_next_tick(tmp_path: Path) -> None:
@@ -427,8 +437,8 @@ def test_slow_rate_honours_a_live_stop_long_before_the_next_tick(tmp_path: Path)
     t.join(5)
     assert replies and replies[0]["ok"] is True
     assert out.exit_code == 0 and out.reason == "stop command", out.reason
-    assert list(rec["index"]) == [0, 1] and rec["u_v"][-1] == 0.0
-    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9  # the period is 10 s
+    assert rec["flags"][0] == 0
+    assert_prompt_paced_ramp(rec, 10.0)
 
 
 def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -441,15 +451,15 @@ def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant)
     r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
     assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
     rec = load(rec_path)
-    assert list(rec["index"]) == [0, 1] and list(rec["u_v"]) == [5.0, 0.0]
-    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 5e9  # the period is 10 s
+    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert_prompt_paced_ramp(rec, 10.0)
 
 
 def test_slow_rate_honours_the_duration_between_ticks(tmp_path: Path) -> None:
     out, rec = in_process(tmp_path, "vslowdur", 0.05, 'kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 3.0', 0.3)
     assert out.exit_code == 0 and out.reason == "duration reached", out.reason
-    assert list(rec["index"]) == [0, 1] and rec["u_v"][-1] == 0.0
-    assert rec["deadline_ns"][1] - rec["deadline_ns"][0] < 2e9  # the period is 20 s
+    assert rec["flags"][0] == 0 and rec["u_v"][0] > 4.0  # about 4.1 V for 3 µm: two ramp steps
+    assert_prompt_paced_ramp(rec, 20.0)
 
 
 def test_rate_the_model_cannot_hold_is_refused_before_the_bus_opens(tmp_path: Path,

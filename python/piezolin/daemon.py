@@ -15,7 +15,8 @@ source do the same and exit 1 with the reason. A failed send stops sending at on
 4 with python-can's error. The record is written after every kind of stop; the rows are on
 disk all along (``piezolin.record``). Whatever the rate, the loop waits for a deadline in
 slices of ``CHECK_PERIOD_S`` (10 ms) and checks the stops, the duration and the bus between
-them; at a slow rate a stop's ramp starts at once, not at the next deadline.
+them. At a rate below 100 Hz a stop's ramp starts at once, not at the next deadline, and
+steps every 10 ms (``RtLoop``), so it keeps the safe ramp's rate instead of jumping to 0 V.
 
 A configuration whose tick costs more than half the period (``realtime_problem``, measured
 before the bus opens) is refused with exit 2.

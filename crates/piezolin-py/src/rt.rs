@@ -603,7 +603,7 @@ impl PyRtLoop {
     /// tick, at most `max_wait_s` [s, >= 0]: True when it is due (call `tick` now), False
     /// after a slice that ended before it. The daemon waits in 10 ms slices, so its stop and
     /// bus checks run every slice at any rate; at rates above 1/`max_wait_s` it is True at
-    /// once. After `begin_ramp` at a slower rate, the first ramp tick is due at once.
+    /// once.
     /// Raises InputError naming `max_wait_s` if it is negative or NaN.
     #[pyo3(signature = (y_um, y_tick = -1, *, max_wait_s))]
     fn wait(&mut self, py: Python<'_>, y_um: f64, y_tick: i64, max_wait_s: f64) -> PyResult<bool> {
@@ -619,7 +619,9 @@ impl PyRtLoop {
         Ok(py.detach(|| inner.wait(y_um, y_tick, max_wait_ns)))
     }
 
-    /// Starts the safe stop: the voltage ramps to 0 V from the next tick.
+    /// Starts the safe stop: the voltage ramps to 0 V from the next tick. Below 100 Hz the
+    /// ramp ticks every 10 ms instead, its first tick due now (10 ms after the last tick at
+    /// the earliest), so a slow loop stops at once and at the ramp's rate.
     fn begin_ramp(&mut self) {
         self.inner.begin_ramp();
     }

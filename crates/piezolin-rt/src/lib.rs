@@ -59,8 +59,9 @@ pub struct TickOut {
 ///
 /// At slow rates the caller keeps control between ticks with [`RtLoop::wait`]: it sleeps at
 /// most a given slice and says whether the next tick is due, so stop requests and bus checks
-/// run every slice whatever the period; a safe stop then starts its ramp at once rather than
-/// at the next deadline.
+/// run every slice whatever the period. The safe-stop ramp ticks at least every
+/// [`RtLoop::MAX_RAMP_PERIOD_NS`]: at a slower rate it starts at once (not at the next
+/// deadline) and steps 10 ms apart, so it keeps its rate in V/s instead of jumping to 0 V.
 ///
 /// # Example
 /// ```
@@ -117,11 +118,13 @@ pub struct RtLoop<C: Clock = Monotonic> {
     last_y_um: f64,
     last_y_tick: i64,
     ended: bool,
-    /// A safe stop was asked for and its first ramp tick is not served yet.
-    ramp_requested: bool,
+    ramp_v_per_s: f64,
 }
 
 impl<C: Clock> RtLoop<C> {
+    /// The longest period of the safe-stop ramp's ticks [ns]: 10 ms.
+    pub const MAX_RAMP_PERIOD_NS: u64 = 10_000_000;
+
     /// A loop whose tick 0 falls `start_delay_ns` from now. `period_ns` is the tick period
     /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
     /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
@@ -161,7 +164,7 @@ impl<C: Clock> RtLoop<C> {
             last_y_um: f64::NAN,
             last_y_tick: -1,
             ended: false,
-            ramp_requested: false,
+            ramp_v_per_s,
         }
     }
 
@@ -196,10 +199,23 @@ impl<C: Clock> RtLoop<C> {
     }
 
     /// Start the safe stop: from the next tick the voltage ramps to 0 V.
+    ///
+    /// At periods above [`RtLoop::MAX_RAMP_PERIOD_NS`] the ramp gets its own grid: its first
+    /// tick is due now (or that period after the last served tick, if later), the next ones
+    /// that period apart, each stepping the ramp rate times that period.
     pub fn begin_ramp(&mut self) {
-        if self.phase == Phase::Running {
-            self.phase = Phase::Ramping;
-            self.ramp_requested = true;
+        if self.phase != Phase::Running {
+            return;
+        }
+        self.phase = Phase::Ramping;
+        if self.sched.period_ns() > Self::MAX_RAMP_PERIOD_NS {
+            let after_last = match self.sched.next_index().checked_sub(1) {
+                Some(last) => self.sched.deadline_of(last) + Self::MAX_RAMP_PERIOD_NS,
+                None => 0,
+            };
+            let first = self.clock.now_ns().max(after_last);
+            self.sched.regrid(first, Self::MAX_RAMP_PERIOD_NS);
+            self.ramp_step_v = self.ramp_v_per_s * Self::MAX_RAMP_PERIOD_NS as f64 * 1e-9;
         }
     }
 
@@ -208,10 +224,7 @@ impl<C: Clock> RtLoop<C> {
     /// does the last sleep and the spin), `false` after a slice that ended before it. The
     /// first call after a tick marks that tick's frame as sent.
     ///
-    /// When the next deadline is more than `max_wait_ns` away and a safe stop was asked for
-    /// since the last tick, the grid moves so that the first ramp tick is due now (see
-    /// [`Scheduler::advance_next_to`]). With `max_wait_ns` at least the period this returns
-    /// `true` at once and changes nothing.
+    /// With `max_wait_ns` at least the period this returns `true` at once and changes nothing.
     pub fn wait(&mut self, y_um: f64, y_tick: i64, max_wait_ns: u64) -> bool {
         let now = self.clock.now_ns();
         self.take_reading(y_um, y_tick);
@@ -222,10 +235,6 @@ impl<C: Clock> RtLoop<C> {
         }
         let slice_end = now.saturating_add(max_wait_ns);
         if self.phase == Phase::Done || self.sched.next_wake_ns() <= slice_end {
-            return true;
-        }
-        if self.ramp_requested {
-            self.sched.advance_next_to(now);
             return true;
         }
         self.clock.sleep_until_ns(slice_end);
@@ -257,7 +266,6 @@ impl<C: Clock> RtLoop<C> {
             return None;
         }
         let tick = self.sched.wait(&mut self.clock);
-        self.ramp_requested = false;
         self.lateness.record(tick.lateness_ns());
         for i in tick.index - tick.skipped..tick.index {
             // What should have been sent, beside what the actuator held.
@@ -286,7 +294,7 @@ impl<C: Clock> RtLoop<C> {
                     (self.pipeline.step(r), r)
                 } else {
                     self.ended = true;
-                    self.phase = Phase::Ramping;
+                    self.begin_ramp();
                     (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN)
                 }
             }
@@ -426,7 +434,8 @@ mod tests {
         let t1 = l.tick(1.0, 0).unwrap();
         assert_eq!((t1.index, t1.skipped), (1, 0));
         assert!(t1.lateness_ns < 1_000, "served on its deadline after the slices");
-        // A stop 30 ms into the next period: the ramp's first tick is due at the next call.
+        // A stop 30 ms into the next period: the ramp's first tick is due at the next call,
+        // and it steps 4 V (400 V/s for 10 ms) every 10 ms, not 8 V at once.
         for _ in 0..3 {
             assert!(!l.wait(1.0, 0, SLICE_NS));
         }
@@ -434,17 +443,49 @@ mod tests {
         let asked = l.clock.now;
         assert!(l.wait(1.0, 0, SLICE_NS));
         let ramp = l.tick(1.0, 0).unwrap();
-        assert_eq!((ramp.index, ramp.u_v, ramp.phase), (2, 0.0, Phase::Done));
+        assert_eq!((ramp.index, ramp.u_v, ramp.phase), (2, 4.0, Phase::Ramping));
+        let mut slices = 0;
+        while !l.wait(1.0, 0, SLICE_NS) {
+            slices += 1;
+        }
+        assert_eq!(slices, 0, "the next ramp tick is within one slice");
+        let last = l.tick(1.0, 0).unwrap();
+        assert_eq!((last.index, last.u_v, last.phase), (3, 0.0, Phase::Done));
         assert!(l.wait(1.0, 0, SLICE_NS));
         assert!(l.tick(1.0, 0).is_none());
         let rows = l.finish(true).rows;
-        assert_eq!(rows.iter().map(|r| r.index).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(rows.iter().map(|r| r.index).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
         assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
         assert!(rows[2].deadline_ns >= asked && rows[2].deadline_ns - asked < 1_000);
+        assert_eq!(rows[3].deadline_ns - rows[2].deadline_ns, 10_000_000);
         assert!(rows.iter().all(|r| r.flags & flags::SKIPPED == 0));
+        assert!(rows[2..].iter().all(|r| r.flags & flags::RAMP != 0));
         // The row of tick 1 holds its frame's send time (the first wait after it) and the reading.
         assert!(rows[1].send_ns > rows[1].deadline_ns && rows[1].send_ns < rows[1].deadline_ns + 1_000);
         assert_eq!((rows[1].y_um, rows[1].y_tick), (1.0, 0));
+    }
+
+    #[test]
+    fn slow_ramp_after_a_tick_waits_its_own_period_and_an_ended_reference_ramps_too() {
+        // A stop right after a tick: the first ramp step comes 10 ms after that tick.
+        let mut l = slow();
+        l.tick(f64::NAN, -1).unwrap();
+        l.begin_ramp();
+        let first = l.tick(f64::NAN, -1).unwrap();
+        assert_eq!(first.u_v, 4.0);
+        // A 0.05 Hz file reference that ends: the ramp after it is paced the same way.
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
+        let reference = Reference::Samples { values: vec![8.0], repeat: false };
+        let mut e = RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 0);
+        let mut us = vec![];
+        while let Some(t) = e.tick(f64::NAN, -1) {
+            us.push(t.u_v);
+        }
+        assert_eq!(us, vec![8.0, 4.0, 0.0]);
+        let rows = e.finish(true).rows;
+        assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
+        assert_eq!(rows[2].deadline_ns - rows[1].deadline_ns, 10_000_000);
     }
 
     #[test]

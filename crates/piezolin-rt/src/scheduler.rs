@@ -8,7 +8,7 @@ use crate::clock::Clock;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tick {
     /// Tick number since start; continuous with the skipped ones (deadlines a period apart,
-    /// except where [`Scheduler::advance_next_to`] moved the grid forward).
+    /// except where [`Scheduler::regrid`] started a new grid).
     pub index: u64,
     /// This tick's deadline [ns, `CLOCK_MONOTONIC`].
     pub deadline_ns: u64,
@@ -92,6 +92,11 @@ impl Scheduler {
         self.period_ns
     }
 
+    /// The index of the next tick to serve.
+    pub fn next_index(&self) -> u64 {
+        self.next_index
+    }
+
     /// Deadlines skipped so far.
     pub fn missed(&self) -> u64 {
         self.missed
@@ -111,14 +116,18 @@ impl Scheduler {
         self.deadline_of(self.next_index).saturating_sub(self.spin_ns)
     }
 
-    /// Moves the grid so that the next tick's deadline is `now_ns` (if that is earlier than
-    /// its deadline): the tick is served at once, the ones after it a period apart. Indices
-    /// stay continuous; deadlines before the move keep their times.
-    pub fn advance_next_to(&mut self, now_ns: u64) {
-        if now_ns < self.deadline_of(self.next_index) {
-            self.grid_ns = now_ns;
-            self.grid_index = self.next_index;
-        }
+    /// A new grid from the next tick on: its deadline at `next_ns`, the ones after it
+    /// `period_ns` apart (`> 0`). Indices stay continuous; [`Scheduler::deadline_of`] then
+    /// answers for the new grid's ticks only (the served ones' deadlines are in their ticks).
+    ///
+    /// # Panics
+    /// If `period_ns` is 0.
+    pub fn regrid(&mut self, next_ns: u64, period_ns: u64) {
+        assert!(period_ns > 0, "period must be > 0 ns");
+        self.grid_ns = next_ns;
+        self.grid_index = self.next_index;
+        self.spin_ns = self.spin_ns.min(period_ns);
+        self.period_ns = period_ns;
     }
 
     /// Waits for the next deadline and returns the tick to serve.
@@ -193,20 +202,19 @@ mod tests {
     }
 
     #[test]
-    fn advancing_serves_the_next_tick_now_and_keeps_the_period() {
+    fn regrid_moves_the_next_deadline_and_the_period() {
         let mut clock = fake(None);
         let mut s = Scheduler::new(10_000_000_000, 0, 1_000); // 0.1 Hz
         assert_eq!(s.wait(&mut clock).index, 0);
         clock.now += 2_000_000; // 2 ms after tick 0
         let now = clock.now;
-        s.advance_next_to(now);
+        s.regrid(now, 10_000_000);
         assert_eq!(s.next_wake_ns(), now);
         let t = s.wait(&mut clock);
         assert_eq!((t.index, t.deadline_ns, t.skipped), (1, now, 0));
-        assert_eq!(s.wait(&mut clock).deadline_ns, now + 10_000_000_000);
-        // A time after the deadline moves nothing.
-        s.advance_next_to(now + 30_000_000_000);
-        assert_eq!(s.next_wake_ns(), now + 20_000_000_000);
+        let t = s.wait(&mut clock);
+        assert_eq!((t.index, t.deadline_ns), (2, now + 10_000_000));
+        assert_eq!(s.period_ns(), 10_000_000);
     }
 
     #[test]

@@ -351,9 +351,9 @@ class RtLoop:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
     def wait(self, y_um: float, y_tick: int = ..., *, max_wait_s: float) -> bool:
         """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
-        False after a slice that ended first. After ``begin_ramp`` at a rate slower than
-        1/``max_wait_s`` the first ramp tick is due at once."""
-    def begin_ramp(self) -> None: ...
+        False after a slice that ended first."""
+    def begin_ramp(self) -> None:
+        """Starts the safe stop; below 100 Hz the ramp ticks every 10 ms, the first one now."""
     @property
     def phase(self) -> Phase: ...
     @property
