@@ -4,6 +4,7 @@ processes, and every safety path."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -380,3 +381,113 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     assert np.max(rec["yr_um"][running]) == pytest.approx(20.0)
     assert rec["u_v"][-1] == 0.0
     assert not os.path.exists(sock_path)
+
+
+def assert_prompt_paced_ramp(rec: dict, period_s: float) -> None:
+    """A slow loop's stop: after the running ticks, the ramp began a small part of the period
+    after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V."""
+    assert_complete(rec)
+    ramp = np.flatnonzero(rec["flags"] & record.RAMP)
+    assert ramp.size >= 1 and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0
+    d = rec["deadline_ns"].astype(np.int64)
+    assert d[ramp[0]] - d[ramp[0] - 1] < 0.2 * period_s * 1e9
+    assert np.all(np.diff(d[ramp]) == 10_000_000)
+    assert np.all(np.abs(np.diff(rec["u_v"][ramp[0] - 1:])) <= 4.0 + 1e-9)
+
+
+def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) -> None:
+    # 0.1 Hz: ticks 10 s apart. SIGTERM arrives right after the first tick (from the first
+    # progress call); the ramp tick must follow within the check period, not at 10 s.
+    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "vslow"\nideal = true',
+                         rate=0.1, mode="voltage", reference='kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 5.0')
+    signalled: list[float] = []
+
+    def progress(elapsed_s: float) -> None:
+        if not signalled:
+            signalled.append(elapsed_s)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
+    assert out.exit_code == 0 and out.reason == "signal SIGTERM", out.reason
+    rec = load(tmp_path / "r.npz")
+    # One running tick at 5 V, then the ramp: 1 V, 0 V.
+    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert_prompt_paced_ramp(rec, 10.0)
+
+
+def test_slow_rate_honours_a_live_stop_long_before_the_next_tick(tmp_path: Path) -> None:
+    sock_path = str(tmp_path / "live.sock")
+    replies: list[dict] = []
+
+    def client() -> None:
+        for _ in range(500):  # the socket is bound once the loop is made
+            if os.path.exists(sock_path):
+                break
+            time.sleep(0.01)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(sock_path)
+            f = s.makefile("rw")
+            f.write('{"cmd": "stop"}\n')
+            f.flush()
+            replies.append(json.loads(f.readline()))
+
+    t = threading.Thread(target=client)
+    t.start()
+    out, rec = in_process(tmp_path, "vslowlive", 0.1, f'kind = "socket"\nsocket = "{sock_path}"\ninitial = 4.0', 60.0)
+    t.join(5)
+    assert replies and replies[0]["ok"] is True
+    assert out.exit_code == 0 and out.reason == "stop command", out.reason
+    assert rec["flags"][0] == 0
+    assert_prompt_paced_ramp(rec, 10.0)
+
+
+def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    # The amplifier's setpoint watchdog (0.5 s by default) would fire between 10 s ticks.
+    (tmp_path / "plant.toml").write_text("[plant]\nwatchdog_s = 60.0\n")
+    p = plant("--config", str(tmp_path / "plant.toml"), "--heartbeat-stop-s", "0.5")
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port, rate=0.1, mode="voltage",
+                    reference='kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 5.0')
+    rec_path = tmp_path / "r.npz"
+    r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
+    assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
+    rec = load(rec_path)
+    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert_prompt_paced_ramp(rec, 10.0)
+
+
+def test_slow_rate_honours_the_duration_between_ticks(tmp_path: Path) -> None:
+    out, rec = in_process(tmp_path, "vslowdur", 0.05, 'kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 3.0', 0.3)
+    assert out.exit_code == 0 and out.reason == "duration reached", out.reason
+    assert rec["flags"][0] == 0 and rec["u_v"][0] > 4.0  # about 4.1 V for 3 µm: two ramp steps
+    assert_prompt_paced_ramp(rec, 20.0)
+
+
+def test_rate_the_model_cannot_hold_is_refused_before_the_bus_opens(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    # The complaint: n = 100 costs 6.5 ms per tick, at 1 kHz. The cost is injected (no timing).
+    measured: list[float] = []
+    monkeypatch.setattr(daemon, "measure_tick_cost_s", lambda cfg: measured.append(cfg.loop.rate_hz) or 6.5e-3)
+    monkeypatch.setattr(daemon, "open_bus", lambda cfg: pytest.fail("the bus must not open"))
+    out = run_in_process(tmp_path, "vslowmodel", rate=1000)
+    assert measured == [1000]
+    assert out.exit_code == daemon.EXIT_CONFIG
+    assert "rate_hz = 1000" in out.reason and "6.5 ms" in out.reason and "1 ms period" in out.reason
+    assert "76.9 Hz" in out.reason  # the highest rate it could hold: half the period for the tick
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.npz.rows").exists()
+
+
+@pytest.mark.parametrize(("rate_hz", "cost_s", "ok"), [
+    (1000, 6.5e-3, False), (1000, 0.5e-3, True), (1000, 0.51e-3, False), (10_000, 2e-6, True), (0.05, 6.5e-3, True),
+])
+def test_realtime_decision_is_half_the_period(rate_hz: float, cost_s: float, ok: bool) -> None:
+    problem = daemon.realtime_problem(rate_hz, cost_s)
+    assert (problem is None) == ok, problem
+    if problem is not None:
+        assert f"rate_hz = {rate_hz:g}" in problem
+
+
+def test_tick_cost_is_measured_for_the_configured_loop(tmp_path: Path) -> None:
+    for reference in ('kind = "sine"\namp = 60.0\nfreq_hz = 1.0', 'kind = "socket"\nsocket = "s.sock"'):
+        cfg = config.load(write_cfg(tmp_path / "c.toml", reference=reference))
+        cost = cfg.loop.measure_tick_cost_s()
+        assert math.isfinite(cost) and cost > 0

@@ -57,6 +57,12 @@ pub struct TickOut {
 /// The caller sends each tick's frame between two [`RtLoop::tick`] calls and passes back the
 /// latest reading; every deadline, served or skipped, becomes one record row.
 ///
+/// At slow rates the caller keeps control between ticks with [`RtLoop::wait`]: it sleeps at
+/// most a given slice and says whether the next tick is due, so stop requests and bus checks
+/// run every slice whatever the period. The safe-stop ramp ticks at least every
+/// [`RtLoop::MAX_RAMP_PERIOD_NS`]: at a slower rate it starts at once (not at the next
+/// deadline) and steps 10 ms apart, so it keeps its rate in V/s instead of jumping to 0 V.
+///
 /// # Example
 /// ```
 /// use piezolin_core::Dac;
@@ -112,9 +118,13 @@ pub struct RtLoop<C: Clock = Monotonic> {
     last_y_um: f64,
     last_y_tick: i64,
     ended: bool,
+    ramp_v_per_s: f64,
 }
 
 impl<C: Clock> RtLoop<C> {
+    /// The longest period of the safe-stop ramp's ticks [ns]: 10 ms.
+    pub const MAX_RAMP_PERIOD_NS: u64 = 10_000_000;
+
     /// A loop whose tick 0 falls `start_delay_ns` from now. `period_ns` is the tick period
     /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
     /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
@@ -154,6 +164,7 @@ impl<C: Clock> RtLoop<C> {
             last_y_um: f64::NAN,
             last_y_tick: -1,
             ended: false,
+            ramp_v_per_s,
         }
     }
 
@@ -188,9 +199,52 @@ impl<C: Clock> RtLoop<C> {
     }
 
     /// Start the safe stop: from the next tick the voltage ramps to 0 V.
+    ///
+    /// At periods above [`RtLoop::MAX_RAMP_PERIOD_NS`] the ramp gets its own grid: its first
+    /// tick is due now (or that period after the last served tick, if later), the next ones
+    /// that period apart, each stepping the ramp rate times that period.
     pub fn begin_ramp(&mut self) {
-        if self.phase == Phase::Running {
-            self.phase = Phase::Ramping;
+        if self.phase != Phase::Running {
+            return;
+        }
+        self.phase = Phase::Ramping;
+        if self.sched.period_ns() > Self::MAX_RAMP_PERIOD_NS {
+            let after_last = match self.sched.next_index().checked_sub(1) {
+                Some(last) => self.sched.deadline_of(last) + Self::MAX_RAMP_PERIOD_NS,
+                None => 0,
+            };
+            let first = self.clock.now_ns().max(after_last);
+            self.sched.regrid(first, Self::MAX_RAMP_PERIOD_NS);
+            self.ramp_step_v = self.ramp_v_per_s * Self::MAX_RAMP_PERIOD_NS as f64 * 1e-9;
+        }
+    }
+
+    /// Takes the latest reading (as [`RtLoop::tick`] does) and waits for the next tick, at
+    /// most `max_wait_ns`: returns `true` when the tick is due (call [`RtLoop::tick`] now; it
+    /// does the last sleep and the spin), `false` after a slice that ended before it. The
+    /// first call after a tick marks that tick's frame as sent.
+    ///
+    /// With `max_wait_ns` at least the period this returns `true` at once and changes nothing.
+    pub fn wait(&mut self, y_um: f64, y_tick: i64, max_wait_ns: u64) -> bool {
+        let now = self.clock.now_ns();
+        self.take_reading(y_um, y_tick);
+        if let Some(row) = self.pending.as_mut() {
+            if row.send_ns == 0 {
+                row.send_ns = now;
+            }
+        }
+        let slice_end = now.saturating_add(max_wait_ns);
+        if self.phase == Phase::Done || self.sched.next_wake_ns() <= slice_end {
+            return true;
+        }
+        self.clock.sleep_until_ns(slice_end);
+        false
+    }
+
+    fn take_reading(&mut self, y_um: f64, y_tick: i64) {
+        if y_um.is_finite() {
+            self.last_y_um = y_um;
+            self.last_y_tick = y_tick;
         }
     }
 
@@ -199,12 +253,11 @@ impl<C: Clock> RtLoop<C> {
     /// computes what to send. Returns `None` once the safe-stop ramp is done.
     pub fn tick(&mut self, y_um: f64, y_tick: i64) -> Option<TickOut> {
         let now = self.clock.now_ns();
-        if y_um.is_finite() {
-            self.last_y_um = y_um;
-            self.last_y_tick = y_tick;
-        }
+        self.take_reading(y_um, y_tick);
         if let Some(mut row) = self.pending.take() {
-            row.send_ns = now;
+            if row.send_ns == 0 {
+                row.send_ns = now;
+            }
             row.y_um = self.last_y_um;
             row.y_tick = self.last_y_tick;
             self.recorder.push(row);
@@ -241,7 +294,7 @@ impl<C: Clock> RtLoop<C> {
                     (self.pipeline.step(r), r)
                 } else {
                     self.ended = true;
-                    self.phase = Phase::Ramping;
+                    self.begin_ramp();
                     (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN)
                 }
             }
@@ -349,6 +402,110 @@ mod tests {
         let rows = l.finish(true).rows;
         assert_eq!(rows.last().unwrap().u_v, 0.0);
         assert!(rows[5..].iter().all(|r| r.flags & flags::RAMP != 0));
+    }
+
+    /// A 0.05 Hz voltage-mode loop at a constant 8 V (tick 0 at 1 ms).
+    fn slow() -> RtLoop<FakeClock> {
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
+        let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
+        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 1_000_000)
+    }
+
+    const SLICE_NS: u64 = 10_000_000;
+
+    #[test]
+    fn slow_rate_waits_in_slices_and_a_stop_ramps_at_once() {
+        let mut l = slow();
+        assert!(l.wait(f64::NAN, -1, SLICE_NS));
+        assert_eq!(l.tick(f64::NAN, -1).unwrap().index, 0);
+        // Between two ticks 20 s apart the caller gets control back every slice.
+        let mut slices = 0;
+        loop {
+            let before = l.clock.now;
+            let due = l.wait(1.0, 0, SLICE_NS);
+            assert!(l.clock.now - before <= SLICE_NS + 1_000);
+            if due {
+                break;
+            }
+            slices += 1;
+        }
+        assert!((1999..=2000).contains(&slices), "{slices}");
+        let t1 = l.tick(1.0, 0).unwrap();
+        assert_eq!((t1.index, t1.skipped), (1, 0));
+        assert!(t1.lateness_ns < 1_000, "served on its deadline after the slices");
+        // A stop 30 ms into the next period: the ramp's first tick is due at the next call,
+        // and it steps 4 V (400 V/s for 10 ms) every 10 ms, not 8 V at once.
+        for _ in 0..3 {
+            assert!(!l.wait(1.0, 0, SLICE_NS));
+        }
+        l.begin_ramp();
+        let asked = l.clock.now;
+        assert!(l.wait(1.0, 0, SLICE_NS));
+        let ramp = l.tick(1.0, 0).unwrap();
+        assert_eq!((ramp.index, ramp.u_v, ramp.phase), (2, 4.0, Phase::Ramping));
+        let mut slices = 0;
+        while !l.wait(1.0, 0, SLICE_NS) {
+            slices += 1;
+        }
+        assert_eq!(slices, 0, "the next ramp tick is within one slice");
+        let last = l.tick(1.0, 0).unwrap();
+        assert_eq!((last.index, last.u_v, last.phase), (3, 0.0, Phase::Done));
+        assert!(l.wait(1.0, 0, SLICE_NS));
+        assert!(l.tick(1.0, 0).is_none());
+        let rows = l.finish(true).rows;
+        assert_eq!(rows.iter().map(|r| r.index).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+        assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
+        assert!(rows[2].deadline_ns >= asked && rows[2].deadline_ns - asked < 1_000);
+        assert_eq!(rows[3].deadline_ns - rows[2].deadline_ns, 10_000_000);
+        assert!(rows.iter().all(|r| r.flags & flags::SKIPPED == 0));
+        assert!(rows[2..].iter().all(|r| r.flags & flags::RAMP != 0));
+        // The row of tick 1 holds its frame's send time (the first wait after it) and the reading.
+        assert!(rows[1].send_ns > rows[1].deadline_ns && rows[1].send_ns < rows[1].deadline_ns + 1_000);
+        assert_eq!((rows[1].y_um, rows[1].y_tick), (1.0, 0));
+    }
+
+    #[test]
+    fn slow_ramp_after_a_tick_waits_its_own_period_and_an_ended_reference_ramps_too() {
+        // A stop right after a tick: the first ramp step comes 10 ms after that tick.
+        let mut l = slow();
+        l.tick(f64::NAN, -1).unwrap();
+        l.begin_ramp();
+        let first = l.tick(f64::NAN, -1).unwrap();
+        assert_eq!(first.u_v, 4.0);
+        // A 0.05 Hz file reference that ends: the ramp after it is paced the same way.
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
+        let reference = Reference::Samples { values: vec![8.0], repeat: false };
+        let mut e = RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 0);
+        let mut us = vec![];
+        while let Some(t) = e.tick(f64::NAN, -1) {
+            us.push(t.u_v);
+        }
+        assert_eq!(us, vec![8.0, 4.0, 0.0]);
+        let rows = e.finish(true).rows;
+        assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
+        assert_eq!(rows[2].deadline_ns - rows[1].deadline_ns, 10_000_000);
+    }
+
+    #[test]
+    fn waiting_in_slices_changes_nothing_at_khz() {
+        let sine = || Reference::Sine { amp: 10.0, freq_hz: 5.0, offset: 0.0, phase_rad: 0.0 };
+        let mut plain = rt(Some((50, 3_500_000)), sine());
+        let mut sliced = rt(Some((50, 3_500_000)), sine());
+        for k in 0..300 {
+            if k == 200 {
+                plain.begin_ramp();
+                sliced.begin_ramp();
+            }
+            let a = plain.tick(0.5, 1);
+            assert!(sliced.wait(0.5, 1, SLICE_NS), "a 1 ms tick is always due within a slice");
+            let b = sliced.tick(0.5, 1);
+            assert_eq!(a.map(|t| (t.index, t.code, t.phase, t.skipped)), b.map(|t| (t.index, t.code, t.phase, t.skipped)));
+        }
+        let key = |r: &Row| (r.index, r.deadline_ns, r.code, r.flags);
+        let (a, b) = (plain.finish(true).rows, sliced.finish(true).rows);
+        assert_eq!(a.iter().map(key).collect::<Vec<_>>(), b.iter().map(key).collect::<Vec<_>>());
     }
 
     #[test]

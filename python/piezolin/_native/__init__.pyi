@@ -330,6 +330,9 @@ class LoopConfig:
     def rate_hz(self) -> float: ...
     @property
     def mode(self) -> Mode: ...
+    def measure_tick_cost_s(self) -> float:
+        """One tick's computation on this machine [s]: the fastest of a few batches of ticks
+        of the configured reference and pipeline (at most about 0.2 s of measuring)."""
 
 @final
 class RtLoop:
@@ -346,7 +349,11 @@ class RtLoop:
     ) -> RtLoop: ...
     def tick(self, y_um: float, y_tick: int = ...) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
-    def begin_ramp(self) -> None: ...
+    def wait(self, y_um: float, y_tick: int = ..., *, max_wait_s: float) -> bool:
+        """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
+        False after a slice that ended first."""
+    def begin_ramp(self) -> None:
+        """Starts the safe stop; below 100 Hz the ramp ticks every 10 ms, the first one now."""
     @property
     def phase(self) -> Phase: ...
     @property
