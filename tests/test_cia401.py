@@ -157,7 +157,7 @@ def test_wire_bytes_are_the_cia301_layouts() -> None:
     s = codec.sync_frame(0.0)
     assert (s.arbitration_id, bytes(s.data)) == (0x080, b"\x01")
     r = codec.reading(frame(0x2A0, b"\x10\x27"), 0.0001)
-    assert r is not None and (r.count, r.y_um, r.sync_counter, r.answers) == (10000, 25.0, 1, -1)
+    assert r is not None and (r.count, r.y_um, r.sync_counter, r.answers) == (10000, 50.0, 1, -1)
     no_counter = master.CycleCodec(link(sync_counter=0)).sync_frame(0.0)
     assert bytes(no_counter.data) == b""
     assert master.heartbeat_frame(lk).arbitration_id == 0x701

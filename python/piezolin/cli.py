@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -57,42 +58,54 @@ def _parse_window(text: str) -> tuple[float, float]:
     return a, b
 
 
+#: ``piezolin plant`` options of one profile's node only (their defaults are the node's own).
+_NODE_OPTIONS = {
+    "piezolin": ("heartbeat_s", "displacement_every", "drop", "corrupt", "heartbeat_stop_s", "emcy_at_s", "dropout"),
+    "cia401": ("eds", "input_um_per_count", "sample_after_output"),
+}
+#: The fast profile's fault options and the ``sim.Faults`` field each sets.
+_FAULTS = {"drop": "drop_fraction", "corrupt": "corrupt_fraction", "heartbeat_stop_s": "heartbeat_stop_s",
+           "emcy_at_s": "emcy_at_s", "dropout": "dropout"}
+
+
 def _plant(args: argparse.Namespace) -> int:
     import signal
+    import time
 
     from piezolin import sim
 
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    wrong = [k for profile, keys in _NODE_OPTIONS.items() if profile != args.profile for k in keys if k in given]
+    if wrong:
+        flags = ", ".join("--" + k.replace("_", "-") for k in wrong)
+        raise ValueError(f"{flags}: not an option of the {args.profile} profile's node")
     overrides: dict[str, object] = dict(sim.IDEAL) if args.ideal else {}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.saturate_v is not None:
         overrides["amp_limit_v"] = args.saturate_v
-    faults = sim.Faults(
-        drop_fraction=args.drop,
-        corrupt_fraction=args.corrupt,
-        heartbeat_stop_s=args.heartbeat_stop_s,
-        emcy_at_s=args.emcy_at_s,
-        dropout=list(args.dropout or []),
-        seed=args.seed or 0,
-    )
+    options: dict[str, Any] = {k: given[k] for k in _NODE_OPTIONS[args.profile] if k in given}
+    if args.profile == "piezolin":
+        faults = {field: options.pop(k) for k, field in _FAULTS.items() if k in options}
+        options["faults"] = sim.Faults(**faults, seed=args.seed or 0)
 
     def make_plant() -> sim.Plant:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
         return sim.Plant(**overrides)
 
-    make_plant()  # validate the configuration before listening
+    def node() -> sim.Node:
+        return sim.make_node(args.profile, make_plant(), node_id=args.node_id, now=time.monotonic(), **options)
 
-    def make_node() -> sim.PlantNode:
-        return sim.PlantNode(
-            make_plant(), node_id=args.node_id, heartbeat_s=args.heartbeat_s,
-            displacement_every=args.displacement_every, faults=faults,
-        )
-
-    server = sim.SocketcandServer(make_node, port=args.port)
+    node()  # validate the configuration before listening
+    # A CiA 401 module is one device that stays powered between runs; the fast profile's
+    # amplifier starts afresh for each client.
+    server = sim.SocketcandServer(node, port=args.port, keep_node=args.profile == "cia401")
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
-    print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, node 0x{args.node_id:02X})", flush=True)
+    node_id = args.node_id if args.node_id is not None else sim.DEFAULT_NODE_ID[args.profile]
+    print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, {args.profile} profile, "
+          f"node 0x{node_id:02X})", flush=True)
     server.serve(max_seconds=args.max_seconds)
     print("piezolin plant: stopped", flush=True)
     return 0
@@ -142,14 +155,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=29536, help="TCP port on 127.0.0.1 (0: any free port; default 29536)")
     p.add_argument("--config", help="TOML file with a [plant] table (default: the default plant)")
     p.add_argument("--ideal", action="store_true", help="no creep, dynamics, amplifier limits or sensor noise")
-    p.add_argument("--node-id", type=lambda x: int(x, 0), default=0x10, help="CANopen node id (default 0x10)")
-    p.add_argument("--heartbeat-s", type=float, default=0.1, help="heartbeat period in s (default 0.1)")
-    p.add_argument("--displacement-every", type=int, default=1, help="answer every Nth setpoint (default 1)")
+    p.add_argument("--profile", choices=("piezolin", "cia401"), default="piezolin",
+                   help="the link it speaks: piezolin (the fast profile's amplifier, default) or cia401 (the "
+                        "amplifier and sensor behind a simulated CiA 401 analog I/O module)")
+    p.add_argument("--node-id", type=lambda x: int(x, 0), default=None,
+                   help="CANopen node id (default 0x10; 0x20 with --profile cia401)")
+    p.add_argument("--heartbeat-s", type=float, help="heartbeat period in s (default 0.1)")
+    p.add_argument("--displacement-every", type=int, help="answer every Nth setpoint (default 1)")
+    p.add_argument("--eds", default=None, help="cia401: the EDS the module serves (default: the shipped one)")
+    p.add_argument("--input-um-per-count", type=float, default=None,
+                   help="cia401: the sensor's scale on analog input 1 at 16 bits, µm per count (default 0.005: ±163.8 µm)")
+    p.add_argument("--sample-after-output", action="store_true", default=None,
+                   help="cia401: sample the inputs after applying the new output at a SYNC (default: before)")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
-    p.add_argument("--drop", type=float, default=0.0, help="fault: fraction of outgoing frames dropped")
-    p.add_argument("--corrupt", type=float, default=0.0, help="fault: fraction of displacement frames corrupted")
-    p.add_argument("--heartbeat-stop-s", type=float, default=None, help="fault: stop heartbeats after T s")
-    p.add_argument("--emcy-at-s", type=float, default=None, help="fault: send an EMCY at T s")
+    p.add_argument("--drop", type=float, help="fault: fraction of outgoing frames dropped")
+    p.add_argument("--corrupt", type=float, help="fault: fraction of displacement frames corrupted")
+    p.add_argument("--heartbeat-stop-s", type=float, help="fault: stop heartbeats after T s")
+    p.add_argument("--emcy-at-s", type=float, help="fault: send an EMCY at T s")
     p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")

@@ -1,13 +1,15 @@
 """The daemon's TOML configuration: every key checked at start, unknown keys refused.
 
-Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[daemon]``, ``[amplifier]``, ``[model]``,
-``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
+Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the daemon drives and
+the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[reference]``,
+``[record]``. Errors name the key, the value and the allowed range.
 """
 
 from __future__ import annotations
 
 import math
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -17,10 +19,16 @@ import numpy.typing as npt
 
 from piezolin import protocol
 from piezolin._native import BoucWen, Compensator, ParameterError
+from piezolin.cia401 import master as cia401
 from piezolin.identification import MODEL_KEYS, load_model
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
 MAX_BUS_LOAD = 0.80
+#: Largest share of the bus the CiA 401 cycle (SYNC + RPDO + TPDO) may take (DESIGN.md §8).
+MAX_CIA401_BUS_LOAD = 0.40
+#: The link profiles of ``[device] profile``: our own fast frames, or a CiA 401 I/O module.
+PROFILES = ("piezolin", "cia401")
+DEFAULT_NODE_ID = {"piezolin": protocol.DEFAULT_NODE_ID, "cia401": cia401.Link.node_id}
 
 
 class ConfigError(ParameterError):
@@ -51,11 +59,35 @@ def num(lo: float, hi: float, **kw: bool) -> tuple[Check, str]:
 
 STR = (lambda v: isinstance(v, str) and v != "", "a non-empty string")
 BOOL = (lambda v: isinstance(v, bool), "true or false")
+NODE_ID = (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 127, "an integer in [1, 127]")
+INT = (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer")
+TABLE = (lambda v: isinstance(v, dict), "a table, e.g. { channel = 1 }")
 
 SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
+    "device": {
+        "profile": (lambda v: v in PROFILES, " or ".join(PROFILES)),
+        "node_id": NODE_ID,
+        # The rest: the cia401 profile's (``piezolin.cia401.master.Link``, which checks the values).
+        "daemon_node_id": NODE_ID,
+        "eds": STR,
+        "configure": BOOL,
+        "output": TABLE,
+        "input": TABLE,
+        "sync_counter": INT,
+        "sync_window_us": INT,
+        "heartbeat_ms": INT,
+        "consumer_heartbeat_ms": INT,
+        "sample_after_output": BOOL,
+        "error_behaviour": INT,
+        "rpdo": INT,
+        "rpdo_cob_id": INT,
+        "tpdo": INT,
+        "tpdo_cob_id": INT,
+    },
     "daemon": {
         "rate_hz": num(0, 100_000, lo_open=True),
-        "node_id": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 127, "an integer in [1, 127]"),
+        # Deprecated: the node id is ``[device] node_id``; still read for the piezolin profile.
+        "node_id": NODE_ID,
         "safe_ramp_s": num(0, 60, lo_open=True),
         "heartbeat_timeout_s": num(0, 60, lo_open=True),
         "startup_timeout_s": num(0, 60, lo_open=True),
@@ -98,8 +130,9 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
 }
 
 DEFAULTS: dict[str, dict[str, Any]] = {
+    "device": {"profile": "piezolin"},
     "daemon": {
-        "rate_hz": 1000.0, "node_id": protocol.DEFAULT_NODE_ID, "safe_ramp_s": 0.2, "heartbeat_timeout_s": 0.3,
+        "rate_hz": 1000.0, "safe_ramp_s": 0.2, "heartbeat_timeout_s": 0.3,
         "startup_timeout_s": 2.0, "spin_us": 50.0, "rt": False, "status_period_s": 0.5,
     },
     "amplifier": {"dac_full_scale_v": 10.0, "gain": 10.0, "u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": math.inf},
@@ -121,6 +154,8 @@ REQUIRED_REFERENCE = {
 @dataclass
 class Config:
     bus: dict[str, Any]
+    #: ``profile`` and ``node_id`` (the driven node's), always; the cia401 profile's keys as given.
+    device: dict[str, Any]
     daemon: dict[str, Any]
     amplifier: dict[str, Any]
     model_mode: str
@@ -129,6 +164,19 @@ class Config:
     record: dict[str, Any]
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    #: The cia401 profile's link settings (None for the piezolin profile).
+    cia401: cia401.Link | None = None
+    #: The module's EDS, relative paths resolved against the configuration's directory
+    #: (None: the simulated module's, shipped with piezolin).
+    eds: Path | None = None
+
+    @property
+    def profile(self) -> str:
+        return str(self.device["profile"])
+
+    @property
+    def bitrate(self) -> int:
+        return int(self.bus.get("bitrate", 1_000_000))
 
     def reference_spec(self) -> dict[str, Any]:
         """The reference as ``RtLoop`` takes it."""
@@ -143,8 +191,8 @@ class Config:
         return {"kind": kind, **{k: r[k] for k in keep}}
 
     def bus_load(self) -> float:
-        bitrate = int(self.bus.get("bitrate", 1_000_000))
-        return protocol.bus_load(self.daemon["rate_hz"], 1, bitrate)
+        """The share of the bus the piezolin profile's setpoint stream takes."""
+        return protocol.bus_load(self.daemon["rate_hz"], 1, self.bitrate)
 
 
 def load(path: str | Path) -> Config:
@@ -177,6 +225,7 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
                 raise ConfigError(f"[{name}] {key} = {value!r}: must be {text}")
         sections[name] = {**DEFAULTS[name], **given}
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
+    device = _device(sections["device"], d)
     span = a["dac_full_scale_v"] * a["gain"]
     for key in ("u_min_v", "u_max_v"):
         if abs(a[key]) > span:
@@ -196,15 +245,66 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
             raise ConfigError(f"[reference] kind = {r['kind']!r} needs {key}")
     if r["kind"] == "file":
         r["values"] = _reference_file(base / r["path"])
-    cfg = Config(bus=dict(data["bus"]), daemon=d, amplifier=a, model_mode=m["mode"], model=model,
+    cfg = Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=a, model_mode=m["mode"], model=model,
                  reference=r, record=sections["record"], source=source, raw=data)
+    if cfg.profile == "cia401":
+        cfg.cia401 = _cia401_link(device, d, a)
+        cfg.eds = base / device["eds"] if "eds" in device else None
+        try:
+            cia401.check_budget(cfg.cia401, cfg.bitrate, MAX_CIA401_BUS_LOAD)
+        except cia401.BudgetError as e:
+            raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
+        return cfg
     load_ = cfg.bus_load()
     if load_ > MAX_BUS_LOAD:
         raise ConfigError(
             f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoint stream alone takes {100 * load_:.0f} % of the "
-            f"{int(cfg.bus.get('bitrate', 1_000_000))} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
+            f"{cfg.bitrate} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
         )
     return cfg
+
+
+def _device(dev: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
+    """``[device]`` with its ``node_id``, taking the deprecated ``[daemon] node_id`` for the
+    piezolin profile (with a warning)."""
+    profile = dev["profile"]
+    if profile == "piezolin":
+        extra = sorted(set(dev) - {"profile", "node_id"})
+        if extra:
+            raise ConfigError(f"[device] {', '.join(extra)}: only for profile = \"cia401\" (profile is \"piezolin\")")
+    old = d.pop("node_id", None)
+    if old is not None:
+        if "node_id" in dev:
+            raise ConfigError("[daemon] node_id and [device] node_id are both given: keep [device] node_id only")
+        if profile != "piezolin":
+            raise ConfigError(f"[daemon] node_id: profile = \"{profile}\" takes the node id as [device] node_id")
+        warnings.warn("[daemon] node_id is deprecated: write it as [device] node_id", FutureWarning, stacklevel=3)
+        dev["node_id"] = old
+    dev.setdefault("node_id", DEFAULT_NODE_ID[profile])
+    return dev
+
+
+def _cia401_link(dev: dict[str, Any], d: dict[str, Any], a: dict[str, Any]) -> cia401.Link:
+    """The cia401 profile's link from ``[device]`` (values checked by ``cia401.Link``) and
+    ``[daemon]``, checked against ``[daemon]`` and ``[amplifier]``."""
+    table = {k: v for k, v in dev.items() if k != "daemon_node_id"}
+    own = dev.get("daemon_node_id", cia401.Link.daemon_node_id)
+    try:
+        link = cia401.Link.from_table({**table, "startup_timeout_s": d["startup_timeout_s"]}, d["rate_hz"], own)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e) if str(e).startswith("[device]") else f"[device] {e}") from e
+    if d["heartbeat_timeout_s"] * 1000.0 <= link.heartbeat_ms:
+        raise ConfigError(
+            f"[daemon] heartbeat_timeout_s = {d['heartbeat_timeout_s']:g}: must be longer than the module's "
+            f"heartbeat period, [device] heartbeat_ms = {link.heartbeat_ms}"
+        )
+    span_v = max(abs(a["u_min_v"]), abs(a["u_max_v"])) / a["gain"]
+    if span_v > link.output.full_scale_v:
+        raise ConfigError(
+            f"[amplifier] u_min_v/u_max_v: ±{span_v * a['gain']:g} V needs ±{span_v:g} V at the amplifier's input "
+            f"(gain {a['gain']:g}), beyond the module's [device] output full_scale_v = {link.output.full_scale_v:g}"
+        )
+    return link
 
 
 def _model(m: dict[str, Any], base: Path) -> BoucWen | None:

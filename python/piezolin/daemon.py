@@ -187,7 +187,7 @@ class _Session:
             if logger is not None:
                 logger.stop()
             raise refuse(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")) from e
-        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.daemon["node_id"]), logger))
+        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.device["node_id"]), logger))
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
         """Asks for the safe stop; the first reason given is the run's."""

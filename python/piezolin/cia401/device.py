@@ -28,6 +28,10 @@ by CiA 301/401:
   (sub 3, 100 µs), and at the event timer (sub 5, ms) if set.
 - PDO configuration rules: see ``pdo.check_write``.
 
+Analog input 2 (0x6401:2, 0x6402:2) is wired to the amplifier's voltage monitor output: the
+amplifier's output voltage / ``MONITOR_RATIO``, ±10 V = ±32767 (a lab wires it the same way
+to watch what the actuator gets).
+
 The module drives its analog output continuously, so the plant's own setpoint watchdog never
 fires behind it: the fail-safe is the module's.
 """
@@ -42,9 +46,19 @@ import can
 
 from piezolin.cia401 import analog, emcy, nmt, od, pdo, sdo, sync
 
+#: The simulated module's node id unless told otherwise (``piezolin plant --profile cia401``).
+DEFAULT_NODE_ID = 0x20
 _INT16 = (-32768, 32767)
 _SYNC_PRODUCER = 1 << 30  # 0x1005 bit 30: this node produces SYNC
 _INT32 = (-(2**31), 2**31 - 1)
+#: The amplifier's voltage monitor: output voltage / 10 on analog input 2.
+MONITOR_RATIO = 10.0
+_MONITOR_FULL_SCALE_V = 10.0
+
+
+def monitor_volts(count: int) -> float:
+    """The amplifier's output voltage [V] that analog input 2's 16-bit ``count`` stands for."""
+    return count / 32767 * _MONITOR_FULL_SCALE_V * MONITOR_RATIO
 
 
 def _clamp(v: int, lim: tuple[int, int]) -> int:
@@ -64,12 +78,12 @@ class Cia401Device:
     def __init__(
         self,
         plant: Any,
-        node_id: int = 0x20,
+        node_id: int = DEFAULT_NODE_ID,
         now: float = 0.0,
         eds: str | Path | None = None,
         output: analog.Scaling | None = None,
         amp_input_full_scale_v: float | None = None,
-        input_um_per_count: float = 0.0025,
+        input_um_per_count: float = 0.005,
         sample_after_output: bool = False,
         settle_s: float = 50e-6,
     ) -> None:
@@ -260,6 +274,11 @@ class Cia401Device:
         self.values[(od.AI16, 1)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
         if (od.AI32, 1) in self._present:
             self.values[(od.AI32, 1)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
+        monitor = self.native.voltage_v / MONITOR_RATIO / _MONITOR_FULL_SCALE_V
+        if (od.AI16, 2) in self._present:
+            self.values[(od.AI16, 2)] = _clamp(round(monitor * 32767), _INT16)
+        if (od.AI32, 2) in self._present:
+            self.values[(od.AI32, 2)] = _clamp(round(monitor * 32767 * 65536), _INT32)
 
     # -- SYNC and PDOs ----------------------------------------------------------------------
 

@@ -60,7 +60,9 @@ class Link:
     input_channel: int = 1
     #: 16 → 0x6401 (INTEGER16), 32 → 0x6402 (INTEGER32).
     input_bits: int = 16
-    um_per_count: float = 0.0025
+    #: The sensor channel's scale [µm per count]; the default is the simulated module's
+    #: (±163.8 µm on ±32767).
+    um_per_count: float = 0.005
     offset_um: float = 0.0
     #: 0x1019: 0 = SYNC without counter, else 2..240.
     sync_counter: int = 240
@@ -117,7 +119,7 @@ class Link:
             node_id = 0x20, configure = true, sync_counter = 240, heartbeat_ms = 100, …
             rpdo = 2, rpdo_cob_id = 0x320, tpdo = 2, tpdo_cob_id = 0x2A0      # optional
             output = { channel = 1, full_scale_v = 10.0, full_scale_count = 32767, bits = 16, left_justified = true }
-            input  = { channel = 1, bits = 16, um_per_count = 0.0025, offset_um = 0.0 }
+            input  = { channel = 1, bits = 16, um_per_count = 0.005, offset_um = 0.0 }
 
         ``ValueError`` naming an unknown key or a bad value."""
         t = dict(table)

@@ -7,7 +7,8 @@ so a configuration selects it as it would a real adapter::
     interface = "piezolin-sim"
     channel = "sim"
     ideal = true        # optional: the bare hysteresis behind the DAC (``IDEAL``)
-    node_id = 0x10      # optional: as the daemon's ``[daemon] node_id``
+    profile = "cia401"  # optional: the plant behind a CiA 401 I/O module (default "piezolin")
+    node_id = 0x20      # optional: as ``[device] node_id`` (default: the profile's, 0x10 / 0x20)
 """
 
 from __future__ import annotations
@@ -19,13 +20,13 @@ from typing import Any
 
 import can
 
-from piezolin.protocol import DEFAULT_NODE_ID
-from piezolin.sim.node import PlantNode
+from piezolin.sim.node import Node
 from piezolin.sim.plant import IDEAL, Plant
+from piezolin.sim.profiles import make_node
 
 
 class PlantBus(can.BusABC):
-    """A bus with one other node on it: a ``PlantNode``.
+    """A bus with one other node on it: a ``PlantNode`` or a ``Cia401Device`` (any ``Node``).
 
     ``send()`` hands the frame to the node, which answers at once: its answers are queued
     before ``send()`` returns, so the plant's work runs in the sender's thread and adds a few
@@ -37,17 +38,17 @@ class PlantBus(can.BusABC):
     of its own runs, so nothing runs while nobody uses the bus; the plant catches up on the
     elapsed time at the next call, as it does between any two frames.
 
-    ``node``: the node to talk to (default: a ``PlantNode`` with ``node_id`` around the
-    default plant, or the ideal one with ``ideal``); any further keyword argument is
-    ``BusABC``'s."""
+    ``node``: the node to talk to (default: ``profile``'s node with ``node_id`` around the
+    default plant, or the ideal one with ``ideal``, see ``piezolin.sim.profiles``); any
+    further keyword argument is ``BusABC``'s."""
 
-    def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: PlantNode | None = None,
-                 ideal: bool = False, node_id: int = DEFAULT_NODE_ID, **kwargs: Any) -> None:
+    def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: Node | None = None,
+                 ideal: bool = False, profile: str = "piezolin", node_id: int | None = None, **kwargs: Any) -> None:
         if node is None:
-            node = PlantNode(Plant(**(IDEAL if ideal else {})), node_id=node_id)
+            node = make_node(profile, Plant(**(IDEAL if ideal else {})), node_id=node_id)
         self.node = node
         self.channel = channel
-        self.channel_info = f"piezolin simulated plant (node 0x{self.node.codec.node_id:02X}) on {channel!r}"
+        self.channel_info = f"piezolin simulated plant (node 0x{self.node.node_id:02X}) on {channel!r}"
         #: Longest time the node goes unpolled while a receiver waits [s].
         self.poll_s = min(self.node.heartbeat_s / 10.0, 0.01)
         self._answers: deque[can.Message] = deque()

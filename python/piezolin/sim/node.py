@@ -1,16 +1,39 @@
 """The amplifier's side of the CAN protocol around a ``Plant``, transport-free: ``handle(msg,
-now)`` and ``poll(now)`` return the frames to send."""
+now)`` and ``poll(now)`` return the frames to send. ``Node`` is what the transports (``PlantBus``,
+``SocketcandServer``) need of a node: this one, or the CiA 401 module
+(``piezolin.cia401.device.Cia401Device``)."""
 
 from __future__ import annotations
 
 import random
 import time
+from typing import Protocol
 
 import can
 
 from piezolin import protocol as proto
 from piezolin._native import ParameterError
 from piezolin.sim.plant import Faults, Plant
+
+
+class Node(Protocol):
+    """A simulated node as the transports drive it. Times are monotonic seconds."""
+
+    @property
+    def node_id(self) -> int: ...
+
+    @property
+    def heartbeat_s(self) -> float:
+        """How often ``poll`` needs calling when no frames arrive [s]."""
+        ...
+
+    def handle(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Frames to send in answer to ``msg`` received at ``now``."""
+        ...
+
+    def poll(self, now: float) -> list[can.Message]:
+        """Frames due at ``now`` without any frame received."""
+        ...
 
 
 class PlantNode:
@@ -57,6 +80,10 @@ class PlantNode:
         self._last_status = 0
         self._emcy_sent = False
         self.setpoints = 0
+
+    @property
+    def node_id(self) -> int:
+        return self.codec.node_id
 
     def _advance(self, now: float) -> None:
         dt = now - self._t_last

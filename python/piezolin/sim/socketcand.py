@@ -1,5 +1,6 @@
-"""A ``PlantNode`` behind a socketcand-protocol TCP server on 127.0.0.1, which python-can's
-``socketcand`` interface connects to as to a real socketcand daemon (``piezolin plant``)."""
+"""A simulated node (``PlantNode`` or ``Cia401Device``) behind a socketcand-protocol TCP server
+on 127.0.0.1, which python-can's ``socketcand`` interface connects to as to a real socketcand
+daemon (``piezolin plant``)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from collections.abc import Callable
 
 import can
 
-from piezolin.sim.node import PlantNode
+from piezolin.sim.node import Node
 
 log = logging.getLogger("piezolin.sim")
 
@@ -20,14 +21,24 @@ LOOPBACK = "127.0.0.1"
 
 
 class SocketcandServer:
-    """A ``PlantNode`` behind the socketcand protocol on 127.0.0.1 (one client at a time).
+    """A node behind the socketcand protocol on 127.0.0.1 (one client at a time).
+
+    ``keep_node`` False: each client gets a new node from ``make_node`` (the fast profile's
+    amplifier, fresh for every run). True: one node for the server's life, polled while no
+    client is connected too, as a powered module on a bus stays (the CiA 401 module: its
+    heartbeat consumer notices a master that died and drives its fail-safe output; what it
+    sends while nobody listens is lost).
+
+    Frames sent are stamped with the wall-clock time they leave (``time.time()``), as
+    socketcand stamps frames with their reception time.
 
     The handshake is the one python-can's client expects: ``< hi >``, then ``< ok >`` for
     ``< open CH >`` and for ``< rawmode >``, each in its own write; nothing else is sent until
     the client sends its first frame or 0.2 s have passed, so the last ``< ok >`` is read alone.
     """
 
-    def __init__(self, make_node: Callable[[], PlantNode], port: int = 0, channel: str = "can0") -> None:
+    def __init__(self, make_node: Callable[[], Node], port: int = 0, channel: str = "can0",
+                 keep_node: bool = False) -> None:
         self.make_node = make_node
         self.channel = channel
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -36,7 +47,8 @@ class SocketcandServer:
         self._sock.listen(1)
         self.port: int = self._sock.getsockname()[1]
         self._stop = threading.Event()
-        self.node: PlantNode | None = None
+        self.keep_node = keep_node
+        self.node: Node | None = make_node() if keep_node else None
 
     def stop(self) -> None:
         self._stop.set()
@@ -44,12 +56,15 @@ class SocketcandServer:
     def serve(self, max_seconds: float | None = None) -> None:
         """Serves clients until ``stop()`` or ``max_seconds``."""
         deadline = None if max_seconds is None else time.monotonic() + max_seconds
-        self._sock.settimeout(0.05)
+        idle_poll_s = 0.05 if self.node is None else min(0.01, self.node.heartbeat_s / 10.0)
+        self._sock.settimeout(idle_poll_s)
         try:
             while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 try:
                     conn, _ = self._sock.accept()
                 except TimeoutError:
+                    if self.keep_node and self.node is not None:
+                        self.node.poll(time.monotonic())  # nobody listens: its frames are lost
                     continue
                 with conn:
                     self._session(conn, deadline)
@@ -68,7 +83,9 @@ class SocketcandServer:
         except (OSError, ConnectionError) as e:
             log.warning("socketcand handshake failed: %s", e)
             return
-        node = self.node = self.make_node()
+        if not self.keep_node or self.node is None:
+            self.node = self.make_node()
+        node = self.node
         quiet_until = time.monotonic() + 0.2
         talking = False
         conn.setblocking(False)
@@ -107,6 +124,9 @@ class SocketcandServer:
                     talking = True
                     out += node.poll(now)
                 if out:
+                    sent_at = time.time()
+                    for m in out:
+                        m.timestamp = sent_at
                     conn.sendall("".join(format_frame(m) for m in out).encode("ascii"))
         except (ConnectionError, OSError) as e:
             log.info("client gone: %s", e)

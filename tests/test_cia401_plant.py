@@ -1,0 +1,185 @@
+"""The simulated CiA 401 module on both transports (``piezolin plant --profile cia401`` over
+socketcand, the ``piezolin-sim`` interface in-process) driven by the master's start-up and the
+cycle codec, and the ``[device]`` table of the configuration."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+import pytest
+
+from piezolin import config, sim
+from piezolin.cia401 import device, master, nmt
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+N = 0x20
+
+
+@pytest.fixture(params=["in-process", "socketcand"])
+def bus(request: pytest.FixtureRequest) -> Iterator[can.BusABC]:
+    """A bus with the simulated module (node 0x20) on it, at its factory defaults."""
+    if request.param == "in-process":
+        b = can.Bus(interface="piezolin-sim", channel="cia401-plant", profile="cia401", ideal=True, ignore_config=True)
+        yield b
+        b.shutdown()
+        return
+    with sim.PlantProcess("--profile", "cia401", "--ideal", max_seconds=60) as plant:
+        b = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=plant.port, tcp_tune=True,
+                    ignore_config=True)
+        yield b
+        b.shutdown()
+
+
+def started(b: can.BusABC, **kw: Any) -> master.Link:
+    """The module brought up by the master's start-up; only the notifier stops afterwards."""
+    link = master.Link(node_id=N, **kw)
+    network = canopen.Network(b)
+    network.connect()
+    try:
+        master.start(network, link, master.load_od(link, None))
+    finally:
+        assert network.notifier is not None
+        network.notifier.stop()
+    return link
+
+
+def readings(b: can.BusABC, codec: master.CycleCodec, volts: list[float]) -> list[master.Reading]:
+    """One cycle per value (setpoint RPDO, then SYNC), each TPDO awaited before the next cycle."""
+    out = []
+    for v in volts:
+        b.send(codec.setpoint(v))
+        b.send(codec.sync_frame(time.time()))  # on the clock python-can stamps frames with
+        while True:
+            m = b.recv(timeout=5.0)
+            assert m is not None, "no TPDO within 5 s"
+            if codec.is_reading(m):
+                r = codec.reading(m, m.timestamp)
+                assert r is not None
+                out.append(r)
+                break
+    return out
+
+
+def test_plant_serves_the_module_on_both_transports(bus: can.BusABC) -> None:
+    link = started(bus)
+    codec = master.CycleCodec(link)
+    volts = [0.0, 5.0, 5.0, 5.0, 0.0]
+    got = readings(bus, codec, volts)
+    assert [r.sync_counter for r in got] == [1, 2, 3, 4, 5]
+    assert [r.answers for r in got] == [-1, 0, 1, 2, 3]
+    # The ideal plant: 5 V at the module is 50 V at the actuator; the reading at SYNC k answers
+    # the output applied at SYNC k - 1.
+    assert got[0].y_um == 0.0 and got[1].y_um == 0.0
+    assert got[2].y_um > 40.0 and got[3].y_um == pytest.approx(got[2].y_um, abs=0.01)
+
+
+def test_in_process_module_watches_the_daemons_heartbeat() -> None:
+    with can.Bus(interface="piezolin-sim", channel="cia401-hb", profile="cia401", ideal=True,
+                 ignore_config=True) as b:
+        assert isinstance(b, sim.PlantBus) and isinstance(b.node, device.Cia401Device)
+        assert b.node.node_id == N and "node 0x20" in b.channel_info
+        link = started(b)
+        b.send(master.heartbeat_frame(link))
+        assert b.node.state == nmt.OPERATIONAL
+        # The daemon falls silent: within the consumer time (300 ms) the module leaves
+        # operational and says so (EMCY 0x8130, heartbeat 0x7F).
+        seen = set()
+        while not {0x0A0, 0x720} <= seen:
+            m = b.recv(timeout=2.0)
+            assert m is not None, "no EMCY and heartbeat within 2 s"
+            if (m.arbitration_id, bytes(m.data)) in ((0x0A0, b"\x30\x81\x11\x01\x00\x00\x00\x00"), (0x720, b"\x7f")):
+                seen.add(m.arbitration_id)
+        assert b.node.state == nmt.PRE_OPERATIONAL and b.node.output_count() == 0
+
+
+def test_plant_cli_refuses_the_other_profiles_options() -> None:
+    r = subprocess.run([sys.executable, "-m", "piezolin", "plant", "--profile", "cia401", "--drop", "0.1",
+                        "--max-seconds", "1"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--drop: not an option of the cia401 profile's node" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "piezolin", "plant", "--eds", "x.eds", "--max-seconds", "1"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--eds: not an option of the piezolin profile's node" in r.stderr
+
+
+def test_plant_cli_says_which_profile_and_node() -> None:
+    with sim.PlantProcess("--profile", "cia401", "--node-id", "0x21", max_seconds=30) as plant:
+        assert plant.port > 0
+    assert plant.proc.stdout is not None
+    # PlantProcess read the listening line; the rest is the stop line.
+    assert "stopped" in plant.proc.stdout.read()
+
+
+# -- the [device] table ---------------------------------------------------------------------
+
+BASE: dict[str, Any] = {
+    "bus": {"interface": "virtual"},
+    "model": {"mode": "voltage"},
+    "reference": {"kind": "sine", "amp": 1.0, "freq_hz": 1.0},
+}
+
+
+def parse(**sections: Any) -> config.Config:
+    return config.parse({**BASE, **sections}, base=Path("/cfg"))
+
+
+def test_device_table_selects_the_profile() -> None:
+    fast = parse()
+    assert (fast.profile, fast.device["node_id"], fast.cia401) == ("piezolin", 0x10, None)
+    assert parse(device={"node_id": 0x12}).device["node_id"] == 0x12
+    c = parse(device={"profile": "cia401", "eds": "module.eds", "configure": False, "sync_counter": 0,
+                      "output": {"full_scale_count": 2047, "bits": 12, "left_justified": False},
+                      "input": {"bits": 32, "um_per_count": 0.0001}, "sample_after_output": True},
+              daemon={"rate_hz": 500.0, "startup_timeout_s": 1.5})
+    lk = c.cia401
+    assert lk is not None and c.eds == Path("/cfg/module.eds") and c.device["node_id"] == 0x20
+    assert (lk.node_id, lk.daemon_node_id, lk.rate_hz, lk.configure, lk.sync_counter) == (0x20, 0x01, 500.0, False, 0)
+    assert (lk.output.count(10.0), lk.input_entry.index, lk.sample_after_output, lk.startup_timeout_s) == (2047, 0x6402, True, 1.5)
+    example = config.load(EXAMPLES / "cia401.toml")
+    assert example.cia401 is not None and example.cia401.tpdo_id == 0x2A0 and example.eds is None
+
+
+def test_deprecated_daemon_node_id_is_still_read_for_the_fast_profile() -> None:
+    with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated: write it as \[device\] node_id"):
+        c = parse(daemon={"node_id": 0x11})
+    assert c.device["node_id"] == 0x11 and "node_id" not in c.daemon
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("sim.toml", "can0.toml", "cia401.toml"):
+            config.load(EXAMPLES / name)
+
+
+@pytest.mark.parametrize(
+    ("sections", "message"),
+    [
+        ({"device": {"profile": "canopen"}}, "[device] profile = 'canopen': must be piezolin or cia401"),
+        ({"device": {"eds": "m.eds"}}, '[device] eds: only for profile = "cia401"'),
+        ({"device": {"node_id": 0x12}, "daemon": {"node_id": 0x12}}, "keep [device] node_id only"),
+        ({"device": {"profile": "cia401"}, "daemon": {"node_id": 0x20}}, "takes the node id as [device] node_id"),
+        ({"device": {"profile": "cia401", "output": {"volts": 10}}}, "[device] output: unknown key(s) volts"),
+        ({"device": {"profile": "cia401", "sync_counter": 1}}, "[device] SYNC counter overflow (0x1019) must be 0 or 2..240, got 1"),
+        ({"device": {"profile": "cia401", "input": {"bits": 24}}}, "[device] input_bits must be 16 (0x6401) or 32 (0x6402), got 24"),
+        ({"device": {"profile": "cia401", "node_id": 1}}, "[device] node_id and daemon_node_id must differ"),
+        ({"device": {"profile": "cia401"}, "daemon": {"rate_hz": 3000.0}},
+         "[daemon] rate_hz = 3000: 3000 Hz needs 64% of the 1000000 bit/s bus (SYNC + RPDO + TPDO = 215 bits"),
+        ({"device": {"profile": "cia401", "heartbeat_ms": 500}}, "must be longer than the module's heartbeat period"),
+        ({"device": {"profile": "cia401", "output": {"full_scale_v": 5.0}}}, "beyond the module's [device] output full_scale_v = 5"),
+    ],
+)
+def test_bad_device_table_is_refused_naming_the_key(sections: dict[str, Any], message: str) -> None:
+    with pytest.raises(config.ConfigError) as e:
+        parse(**sections)
+    assert message in str(e.value)
+
+
+def test_budget_names_the_load_from_the_real_frames() -> None:
+    c = parse(device={"profile": "cia401"})
+    assert c.cia401 is not None
+    assert master.check_budget(c.cia401, c.bitrate) == pytest.approx(0.215)
