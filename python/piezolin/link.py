@@ -5,10 +5,18 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
+from typing import Any
 
 import can
+import canopen
+from canopen.network import MessageListener
+from canopen.objectdictionary import ObjectDictionary
 
 from piezolin import protocol as proto
+from piezolin.cia401 import master as cia401
+from piezolin.cia401 import nmt
 
 log = logging.getLogger("piezolin.daemon")
 
@@ -84,3 +92,211 @@ class Link:
     def _log(self, msg: can.Message) -> None:
         if self.logger is not None:
             self.logger(msg)
+
+
+class Cia401Link:
+    """The cia401 profile's link to a CiA 401 analog I/O module over ``bus`` (DESIGN.md §8),
+    every frame logged to ``logger`` if there is one.
+
+    ``start``: the module brought up with ``canopen`` (``piezolin.cia401.master.start``: NMT,
+    the SDO configuration, the read-back check, NMT start, the operational heartbeat), the
+    daemon's own heartbeat started first, on a thread of its own (off the tick path), every
+    third of the module's consumer time. After start-up only the notifier of ``canopen`` is
+    stopped: the bus stays the daemon's, and the cycle is raw python-can frames.
+
+    Per tick (``send_setpoint``): the setpoint RPDO (the module's output volts: the actuator
+    voltage / the amplifier's gain), then SYNC with its counter. ``drain`` tags each TPDO with
+    the SYNC that sampled it (``CycleCodec``) and so with the tick whose voltage it answers,
+    exactly, skipped ticks included; a late TPDO (after its synchronous window, or a second
+    one for a SYNC) cannot be placed and is counted, not used. Arrival times are the bus's
+    receive timestamps (python-can's interfaces stamp frames with the wall clock,
+    ``time.time()``), and so is the SYNC's send time."""
+
+    def __init__(self, bus: can.BusABC, settings: cia401.Link, dictionary: ObjectDictionary, amp_gain: float,
+                 logger: can.Listener | None = None) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.dictionary = dictionary
+        self.amp_gain = amp_gain
+        self.logger = logger
+        self.codec = cia401.CycleCodec(settings)
+        self.node_id = settings.node_id
+        self._heartbeat_id = nmt.HEARTBEAT_COB_ID + settings.node_id
+        self._emcy_id = _EMCY_COB_ID + settings.node_id
+        self._tpdo_id = settings.tpdo_id
+        #: The tick index of each SYNC sent, by SYNC index (the last few).
+        self._tick_of_sync: dict[int, int] = {}
+        self._log_lock = threading.Lock()
+        self._heartbeat_stop = threading.Event()
+        self._heartbeat_thread: threading.Thread | None = None
+        #: The heartbeat thread's send failure, if one happened (it then stops).
+        self.heartbeat_error: str | None = None
+        self.heartbeats_sent = 0
+        #: The SDO writes of the start-up, as ``(index, sub, value)``.
+        self.startup_writes: list[tuple[int, int, int]] = []
+        #: Frames of other ids (SDO answers after start-up, other nodes) dropped unread.
+        self.ignored = 0
+        self.started = False
+
+    # -- start-up ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Brings the module up; ``piezolin.cia401.master.StartupError`` naming what failed
+        (nothing was sent to the output). The daemon's heartbeat runs from here on."""
+        self._start_heartbeat()
+        network = _LoggedNetwork(self.bus, self._log)
+        network.connect()
+        try:
+            self.startup_writes = cia401.start(network, self.settings, self.dictionary)
+        finally:
+            if network.notifier is not None:
+                network.notifier.stop()
+        self.started = True
+
+    def _start_heartbeat(self) -> None:
+        msg = cia401.heartbeat_frame(self.settings)
+        period_s = self.settings.consumer_heartbeat_ms / 3000.0
+
+        def beat() -> None:
+            while not self._heartbeat_stop.is_set():
+                try:
+                    self._send(msg)
+                    self.heartbeats_sent += 1
+                except (can.CanError, OSError) as e:
+                    self.heartbeat_error = f"the daemon's heartbeat could not be sent: {e}"
+                    return
+                self._heartbeat_stop.wait(period_s)
+
+        self._heartbeat_thread = threading.Thread(target=beat, name="piezolin-heartbeat", daemon=True)
+        self._heartbeat_thread.start()
+
+    def stop_heartbeat(self) -> None:
+        """Stops the daemon's heartbeat (the module's consumer then expires: its fail-safe)."""
+        self._heartbeat_stop.set()
+        if self._heartbeat_thread is not None:
+            self._heartbeat_thread.join(5.0)
+
+    # -- the cycle --------------------------------------------------------------------------
+
+    def send_setpoint(self, index: int, u_v: float) -> None:
+        """Tick ``index``'s actuator voltage ``u_v`` [V]: its RPDO, then SYNC; python-can's
+        error if a send failed."""
+        codec = self.codec
+        self._send(codec.setpoint(u_v / self.amp_gain))
+        sync = codec.sync_frame(time.time())
+        self._send(sync)
+        k = codec.producer.sent - 1
+        self._tick_of_sync[k] = index
+        self._tick_of_sync.pop(k - 8, None)
+
+    def drain(self, budget_s: float) -> tuple[float, int, list[Event]]:
+        """Whatever has arrived, without waiting, for at most ``budget_s``: the latest
+        reading placed in time [µm] and the tick it answers (NaN, −1 if none), and the
+        module's heartbeats and EMCYs in order."""
+        y, y_tick = math.nan, -1
+        events: list[Event] = []
+        end = time.perf_counter() + budget_s
+        while True:
+            m = self.recv(0.0)
+            if m is None:
+                break
+            cob = m.arbitration_id
+            if m.is_extended_id or m.is_remote_frame:
+                self.ignored += 1
+            elif cob == self._tpdo_id:
+                r = self.codec.reading(m, m.timestamp)
+                if r is not None and not r.late:
+                    y = r.y_um
+                    y_tick = self._tick_of_sync.get(r.answers, -1)
+            elif cob == self._heartbeat_id and len(m.data) == 1:
+                events.append(("heartbeat", m.data[0]))
+            elif cob == self._emcy_id and len(m.data) == 8:
+                code = m.data[0] | m.data[1] << 8
+                if code != 0:
+                    events.append(("emcy", code))
+            else:
+                self.ignored += 1
+            if time.perf_counter() >= end:
+                break
+        return y, y_tick, events
+
+    def stop_node(self) -> None:
+        """The last words: NMT stop to the module, then the daemon's heartbeat stopped (a
+        failure is logged, not raised)."""
+        try:
+            self._send(can.Message(arbitration_id=nmt.COB_ID, data=nmt.command(nmt.STOP, self.node_id),
+                                   is_extended_id=False))
+        except (can.CanError, OSError) as e:
+            log.warning("could not send NMT stop to node 0x%02X: %s", self.node_id, e)
+        self.stop_heartbeat()
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "tpdo_late": self.codec.late, "tpdo_unmatched": self.codec.unmatched, "frames_ignored": self.ignored,
+            "syncs_sent": self.codec.producer.sent, "daemon_heartbeats": self.heartbeats_sent,
+            "startup_writes": len(self.startup_writes),
+        }
+
+    # -- frames -----------------------------------------------------------------------------
+
+    def recv(self, timeout_s: float) -> can.Message | None:
+        try:
+            msg = self.bus.recv(timeout=timeout_s)
+        except Exception as e:  # noqa: BLE001 - an interface may raise anything on bad input
+            raise BusFailure(f"bus receive failed: {type(e).__name__}: {e}") from e
+        if msg is not None:
+            self._log(msg)
+        return msg
+
+    def _send(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        self._log(msg)
+
+    def close(self) -> None:
+        """Stops the heartbeat and the log and shuts the bus down."""
+        self.stop_heartbeat()
+        if self.logger is not None:
+            with self._log_lock:
+                self.logger.stop()
+        self.bus.shutdown()
+
+    def _log(self, msg: can.Message) -> None:
+        if self.logger is not None:
+            with self._log_lock:  # the heartbeat thread and canopen's notifier log too
+                self.logger(msg)
+
+
+#: EMCY COB-ID base (0x1014 default: 0x080 + node id).
+_EMCY_COB_ID = 0x080
+
+
+class _LoggedNetwork(canopen.Network):
+    """``canopen``'s network over a bus it does not own, every frame it sends and receives
+    passed to ``log``; its notifier wakes every 50 ms so that stopping it is quick."""
+
+    NOTIFIER_CYCLE = 0.05
+
+    def __init__(self, bus: can.BusABC, log: Any) -> None:
+        super().__init__(bus)
+        self._log_frame = log
+        self.listeners = [_LoggingListener(self, log)]
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        msg = can.Message(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data, is_remote_frame=remote)
+        with self.send_lock:
+            assert self.bus is not None
+            self.bus.send(msg)
+        self._log_frame(msg)
+        self.check()
+
+
+class _LoggingListener(MessageListener):
+    """``canopen``'s dispatch of received frames, each logged first."""
+
+    def __init__(self, network: canopen.Network, log: Any) -> None:
+        super().__init__(network)
+        self._log_frame = log
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._log_frame(msg)
+        super().on_message_received(msg)
