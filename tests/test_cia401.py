@@ -360,6 +360,40 @@ def test_a_second_reading_for_one_sync_is_late() -> None:
     assert outside is None and codec.unmatched == 1
 
 
+def test_readings_are_counted_against_the_syncs() -> None:
+    """The n-th reading answers the n-th SYNC, however late; a reading outside the window is
+    late; after a lost TPDO (every reading then late) the count is dropped and taken up again
+    from a reading inside the window."""
+    codec = master.CycleCodec(link(sync_window_us=900))
+    ms = 0.001
+    tpdo = frame(0x2A0, b"\x00\x00")
+
+    def at(t_ms: float) -> tuple[int, bool, bool]:
+        r = codec.reading(tpdo, t_ms * ms)
+        assert r is not None
+        return r.sync_index, r.late, r.placed
+
+    for t in (0.0, 1.0, 2.0):
+        codec.sync_frame(t * ms)
+    assert at(0.2) == (0, False, True)
+    # The module fell behind: SYNC 1 answered 1.5 ms late, SYNC 2 in time, both placed.
+    assert [at(2.5), at(2.6)] == [(1, True, True), (2, False, True)]
+    codec.sync_frame(3.0 * ms)
+    codec.sync_frame(3.6 * ms)  # the next tick's SYNC before the module answered SYNC 3
+    assert [at(3.7), at(3.9)] == [(3, False, True), (4, False, True)]
+    assert at(3.95) == (4, True, False)  # an extra TPDO before the next SYNC: not placed
+    codec.sync_frame(5.0 * ms)  # its TPDO is lost: the count is one behind, all late
+    late = []
+    for k in range(6, 6 + master._LOST_AFTER):
+        codec.sync_frame(k * ms)
+        late.append(at(k + 0.1))
+    assert late == [(k - 1, True, True) for k in range(6, 6 + master._LOST_AFTER)]
+    k = 6 + master._LOST_AFTER
+    codec.sync_frame(k * ms)
+    assert at(k + 0.1) == (k, False, True)  # the count taken up again
+    assert codec.late == 2 + master._LOST_AFTER and codec.unplaced == 1 and codec.unmatched == 0
+
+
 def test_sample_after_output_answers_the_same_tick(clock: Clock, channel: str) -> None:
     dev = Cia401Device(Plant(**IDEAL), node_id=N, sample_after_output=True)
     for index, sub, value in master.configuration(link()):

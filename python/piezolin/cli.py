@@ -14,7 +14,8 @@ def _demo(args: argparse.Namespace) -> int:
     from piezolin import demo
 
     freq = 0.1 if args.paper else args.frequency
-    result = demo.run(Path(args.out), frequency_hz=freq, ideal_plant=args.ideal_plant, periods=args.periods)
+    result = demo.run(Path(args.out), frequency_hz=freq, ideal_plant=args.ideal_plant, periods=args.periods,
+                      profile=args.profile)
     print(demo.format_summary(result))
     print(f"report: {Path(args.out) / 'report.md'}")
     return 0
@@ -140,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--paper", action="store_true", help="run exactly the paper's 0.1 Hz")
     d.add_argument("--ideal-plant", action="store_true", help="plant without creep, dynamics and noise")
     d.add_argument("--periods", type=float, default=3.0, help="periods per run (default: 3)")
+    d.add_argument("--profile", choices=("piezolin", "cia401"), default="piezolin",
+                   help="the link: piezolin (the fast profile, default) or cia401 (through a simulated CiA 401 "
+                        "I/O module, SYNC-driven PDOs)")
     d.set_defaults(func=_demo)
 
     i = sub.add_parser("identify", help="fit the Bouc-Wen model to a measured (u, y) record")

@@ -39,9 +39,9 @@ import can
 from piezolin import protocol as proto
 from piezolin import record
 from piezolin._native import LiveHandle, RtLoop, request_realtime
-from piezolin.alignment import SentTicks
+from piezolin.cia401 import master as cia401
 from piezolin.config import Config
-from piezolin.link import BusFailure, Link
+from piezolin.link import BusFailure, Cia401Link, Link
 from piezolin.live import LiveControl
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
@@ -146,7 +146,7 @@ class _Session:
     amplifier operational, the real-time loop made), ``loop`` (the ticks until a stop),
     ``stop`` (the amplifier stopped, the record written, everything closed)."""
 
-    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link) -> None:
+    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link | Cia401Link) -> None:
         self.cfg = cfg
         self.record_path = record_path
         self.rows_path = rows_path
@@ -181,13 +181,25 @@ class _Session:
             logger = can.Logger(cfg.record["can_log"]) if cfg.record.get("can_log") else None
         except (ValueError, OSError) as e:
             raise refuse(Outcome(EXIT_CONFIG, f"[record] can_log = {cfg.record['can_log']!r}: {e}")) from e
+        dictionary = None
+        if cfg.cia401 is not None:
+            try:  # the module's EDS, checked for every object the link uses
+                dictionary = cia401.load_od(cfg.cia401, str(cfg.eds) if cfg.eds is not None else None)
+            except cia401.StartupError as e:
+                if logger is not None:
+                    logger.stop()
+                raise refuse(Outcome(EXIT_STARTUP, f"[device] eds: {e}; nothing was sent")) from e
         try:
             bus = open_bus(cfg)
         except (can.CanError, OSError, ValueError) as e:
             if logger is not None:
                 logger.stop()
             raise refuse(Outcome(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}")) from e
-        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.device["node_id"]), logger))
+        if cfg.cia401 is not None and dictionary is not None:
+            link: Link | Cia401Link = Cia401Link(bus, cfg.cia401, dictionary, cfg.amplifier["gain"], logger)
+        else:
+            link = Link(bus, proto.Codec(cfg.device["node_id"]), logger)
+        return cls(cfg, record_path, rows_path, link)
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
         """Asks for the safe stop; the first reason given is the run's."""
@@ -198,6 +210,21 @@ class _Session:
         """NMT start, the amplifier's operational heartbeat awaited (``StartupError`` if none
         comes within the startup timeout), then the real-time loop and the live socket."""
         link, timeout_s = self.link, self.cfg.daemon["startup_timeout_s"]
+        if isinstance(link, Cia401Link):
+            try:
+                link.start()
+            except cia401.StartupError as e:
+                raise StartupError(f"{e}; no setpoint was sent") from e
+        else:
+            self._start_fast(link, timeout_s)
+        self.rt = make_loop(self.cfg, self.rows_path)
+        self.live_handle = self.rt.live_handle()
+        if self.live_handle is not None:
+            self.live = LiveControl(self.cfg.reference["socket"], self.live_handle, lambda: dict(self.snapshot),
+                                    lambda r: self.request_stop(r))
+
+    def _start_fast(self, link: Link, timeout_s: float) -> None:
+        """The piezolin profile's start: NMT start, the operational heartbeat awaited."""
         node_id = link.codec.node_id
         try:
             link.send(proto.Nmt(proto.NMT_START, node_id))
@@ -217,11 +244,6 @@ class _Session:
             raise StartupError(str(e)) from e
         except (can.CanError, OSError) as e:
             raise StartupError(f"bus send failed: {e}") from e
-        self.rt = make_loop(self.cfg, self.rows_path)
-        self.live_handle = self.rt.live_handle()
-        if self.live_handle is not None:
-            self.live = LiveControl(self.cfg.reference["socket"], self.live_handle, lambda: dict(self.snapshot),
-                                    lambda r: self.request_stop(r))
 
     def loop(self, duration_s: float | None, status_stream: Any, progress: Any) -> None:
         """Ticks until the loop ends (after the safe ramp) or the bus fails; the outcome's
@@ -237,7 +259,6 @@ class _Session:
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
-        sent = SentTicks()
         started = time.monotonic()
         next_status = started
         while True:
@@ -246,22 +267,20 @@ class _Session:
                 break
             index, code, u_v, phase, _skipped, _late = t
             try:
-                link.send(proto.Setpoint((code,), index & 0xFF))
+                link.send_setpoint(index, code, u_v)
                 self.sent_last = True
-                sent.sent(index)
             except (can.CanError, OSError) as e:
                 self.sent_last = False
                 out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
                 break
             try:
-                y_new, y_seq, events = link.drain()
+                y_new, y_new_tick, events = link.drain()
             except BusFailure as e:
                 out.exit_code, out.reason = EXIT_BUS, str(e)
                 break
             now = time.monotonic()
             if not math.isnan(y_new):
-                y_um = y_new
-                y_tick = sent.answered(y_seq)
+                y_um, y_tick = y_new, y_new_tick
             for kind, value in events:
                 if kind == "heartbeat":
                     last_hb = now
@@ -302,12 +321,12 @@ class _Session:
         tick ran), then the live socket, the CAN log and the bus closed."""
         out, link, rt = self.out, self.link, self.rt
         if out.exit_code != EXIT_BUS:
-            link.send_quiet(proto.Nmt(proto.NMT_STOP, link.codec.node_id))
+            link.stop_node()
         if self.live is not None:
             self.live.close()
         if rt is not None:
             done = rt.finish(self.sent_last)
-            out.stats = {**rt.stats(), "frame_errors": dict(link.rx.errors), "frames_lost": link.rx.lost,
+            out.stats = {**rt.stats(), **link.stats(), "profile": self.cfg.profile,
                          "rows": done["rows"], "rows_lost": done["lost"]}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
@@ -324,6 +343,13 @@ class _Session:
         elif self.rows_path is not None:  # stopped before the first tick: nothing to record
             self.rows_path.unlink(missing_ok=True)
         link.close()
+
+
+def _link_summary(s: dict[str, Any]) -> str:
+    if s.get("profile") == "cia401":
+        return (f"readings late {s['tpdo_late']} (not used), unplaced {s['tpdo_unplaced']}, unmatched {s['tpdo_unmatched']}, "
+                f"{s['syncs_sent']} SYNCs, {s['startup_writes']} SDO writes at start")
+    return f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
 
 
 def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> None:
@@ -354,6 +380,6 @@ def summary(out: Outcome) -> str:
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
-        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
+        + _link_summary(s)
         + (f"\n  record: {out.record_path}" if out.record_path else "")
     )

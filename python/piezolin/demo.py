@@ -1,13 +1,14 @@
 """``piezolin demo``: the paper's experiment end to end on the simulated actuator.
 
-1. ``piezolin plant`` starts as its own process on a free 127.0.0.1 port;
+1. for each run ``piezolin plant`` starts as its own process on a free 127.0.0.1 port (with
+   ``profile = "cia401"``: behind a simulated CiA 401 I/O module, driven by SYNC-driven PDOs);
 2. identification run: the daemon in ``voltage`` mode drives an 80 V sine for 3 periods;
 3. identification on that record → ``params.toml`` and the fit plot (the paper's Fig. 4);
 4. tracking runs with an 80 µm sine: ``uncompensated`` (U = yr/dp) and ``compensated`` with
    the identified model;
 5. ``report.md``, ``report.json`` and figures (Figs. 5a and 5b, the tick-lateness histogram).
 
-The plant process is always stopped, on success, error or Ctrl-C.
+The plant processes are always stopped, on success, error or Ctrl-C.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ host = "127.0.0.1"
 port = {port}
 tcp_tune = true
 
+{device}
 [daemon]
 rate_hz = {rate}
 startup_timeout_s = 5.0
@@ -52,6 +54,22 @@ kind = "sine"
 amp = {amp}
 freq_hz = {freq}
 """
+
+
+#: ``[device]`` of each link profile against the demo's plant.
+DEVICE = {
+    "piezolin": "",
+    # The simulated sensor's range on the module's 16-bit input: ±163.8 µm. The synchronous
+    # window is most of the period: over socketcand on a loaded host the module's answers can
+    # leave later than half a period after their SYNC (they are still placed exactly; a later
+    # one would be counted late and not used).
+    "cia401": """[device]
+profile = "cia401"
+node_id = 0x20
+input = {{ um_per_count = 0.005 }}
+sync_window_us = {window_us}
+""",
+}
 
 
 class Progress:
@@ -78,14 +96,20 @@ class Progress:
         self.stream.flush()
 
 
-def _daemon_run(out: Path, name: str, port: int, rate: float, mode: str, model: str, amp: float, freq: float,
-                periods: float) -> Path:
+def _daemon_run(out: Path, name: str, plant_args: list[str], rate: float, mode: str, model: str, amp: float,
+                freq: float, periods: float, profile: str) -> Path:
+    """One daemon run against a plant of its own: the runs do not inherit each other's creep
+    (the fast profile's plant starts afresh for each client anyway; a CiA 401 module stays
+    powered between clients, and so would its plant)."""
     cfg_path = out / f"{name}.toml"
-    cfg_path.write_text(CFG.format(port=port, rate=rate, mode=mode, model=model, amp=amp, freq=freq))
+    device = DEVICE[profile].format(window_us=round(0.9e6 / rate))
     duration = periods / freq
     prog = Progress(name, duration)
-    outcome = daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(out / f"{name}.npz"),
-                         progress=prog)
+    with PlantProcess(*plant_args) as plant:
+        cfg_path.write_text(CFG.format(port=plant.port, rate=rate, mode=mode, model=model, amp=amp, freq=freq,
+                                       device=device))
+        outcome = daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(out / f"{name}.npz"),
+                             progress=prog)
     prog.done(outcome)
     if outcome.exit_code != 0:
         raise RuntimeError(f"{name} run failed: {outcome.reason}")
@@ -93,33 +117,37 @@ def _daemon_run(out: Path, name: str, port: int, rate: float, mode: str, model: 
 
 
 def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rate_hz: float = 1000.0,
-        periods: float = 3.0) -> dict[str, Any]:
+        periods: float = 3.0, profile: str = "piezolin") -> dict[str, Any]:
+    if profile not in DEVICE:
+        raise ValueError(f"profile must be {' or '.join(DEVICE)}, got {profile!r}")
     if not (0 < frequency_hz <= 5.0):
         raise ValueError(f"frequency must be in (0, 5] Hz (the static model's band), got {frequency_hz}")
     if periods < 2:
         raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    with PlantProcess(*(["--ideal"] if ideal_plant else [])) as plant:
-        print(f"piezolin demo: plant on 127.0.0.1:{plant.port}{' (ideal)' if ideal_plant else ''}, "
-              f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
-        ident = _daemon_run(out_dir, "identification", plant.port, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
-                            periods + 0.25)
-        rec = report.load_run(ident)
-        fit = identify(rec.yr, rec.y_um)
-        fit.save(out_dir / "params.toml")
-        plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
-        if not fit.invertible:
-            raise RuntimeError(fit.message)
-        m = fit.model
-        model_toml = 'file = "params.toml"'
-        runs = {}
-        for mode in ("uncompensated", "compensated"):
-            path = _daemon_run(out_dir, mode, plant.port, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods)
-            runs[mode] = report.load_run(path)
-        true_model = _true_model()
+    plant_args = ["--profile", profile, *(["--ideal"] if ideal_plant else [])]
+    print(f"piezolin demo: plant on 127.0.0.1 (socketcand){' (ideal)' if ideal_plant else ''}, {profile} profile, "
+          f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
+    ident = _daemon_run(out_dir, "identification", plant_args, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
+                        periods + 0.25, profile)
+    rec = report.load_run(ident)
+    fit = identify(rec.yr, rec.y_um)
+    fit.save(out_dir / "params.toml")
+    plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
+    if not fit.invertible:
+        raise RuntimeError(fit.message)
+    m = fit.model
+    model_toml = 'file = "params.toml"'
+    runs = {}
+    for mode in ("uncompensated", "compensated"):
+        path = _daemon_run(out_dir, mode, plant_args, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods,
+                           profile)
+        runs[mode] = report.load_run(path)
+    true_model = _true_model()
     result: dict[str, Any] = {
         "frequency_hz": frequency_hz,
+        "profile": profile,
         "identified": {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma, "nrmse": fit.nrmse},
         "true": true_model,
         **{mode: asdict(report.metrics(run, frequency_hz)) for mode, run in runs.items()},
@@ -147,7 +175,8 @@ def markdown(r: dict[str, Any]) -> str:
     lines = [
         f"# piezolin demo: the paper's experiment at {r['frequency_hz']:g} Hz",
         "",
-        "Simulated amplifier and cantilever (`piezolin plant`), driven by the real daemon over socketcand.",
+        "Simulated amplifier and cantilever (`piezolin plant`), driven by the real daemon over socketcand"
+        + (", through a simulated CiA 401 I/O module (SYNC-driven PDOs)." if r.get("profile") == "cia401" else "."),
         "",
         "## Identification (80 V sine, 3 periods) — Fig. 4: `fig4_identification.png`",
         "",
@@ -178,7 +207,7 @@ def markdown(r: dict[str, Any]) -> str:
 def format_summary(r: dict[str, Any]) -> str:
     u, c = r["uncompensated"], r["compensated"]
     return (
-        f"piezolin demo at {r['frequency_hz']:g} Hz ({r['elapsed_s']:.0f} s):\n"
+        f"piezolin demo at {r['frequency_hz']:g} Hz, {r.get('profile', 'piezolin')} profile ({r['elapsed_s']:.0f} s):\n"
         f"  identified dp={r['identified']['dp']:.4g} a={r['identified']['a']:.4g} b={r['identified']['b']:.4g} "
         f"gamma={r['identified']['gamma']:.4g} (NRMSE {r['identified']['nrmse']:.2g})\n"
         f"  {'':14}{'hysteresis %':>14}{'phase lag °':>13}{'gain':>9}{'RMSE µm':>10}\n"

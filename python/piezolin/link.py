@@ -1,5 +1,16 @@
-"""The daemon's link to the amplifier: the bus, the protocol's codec and the optional CAN log.
-Every frame the daemon sends or receives passes through here, and is logged here."""
+"""The daemon's link to the node it drives: the bus, the profile's frames and the optional CAN
+log. Every frame the daemon sends or receives passes through here, and is logged here.
+
+Two profiles (``[device] profile``), one interface the daemon's tick uses:
+``send_setpoint(index, code, u_v)``, ``drain(...)`` → the latest reading, the tick whose
+voltage it answers and the node's heartbeats and EMCYs, ``stop_node()``, ``stats()``,
+``close()``.
+
+- ``Link``, ``piezolin``: our own frames (``piezolin.protocol``) to a custom amplifier node, up
+  to 10 kHz; readings echo the setpoint's sequence number (``piezolin.alignment``).
+- ``Cia401Link``, ``cia401``: a standard CiA 401 analog I/O module, SYNC-driven PDOs, set up
+  over SDO with ``canopen`` (``piezolin.cia401.master``).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +26,7 @@ from canopen.network import MessageListener
 from canopen.objectdictionary import ObjectDictionary
 
 from piezolin import protocol as proto
+from piezolin.alignment import SentTicks
 from piezolin.cia401 import master as cia401
 from piezolin.cia401 import nmt
 
@@ -38,6 +50,21 @@ class Link:
         self.codec = codec
         self.rx = proto.Receiver(codec)
         self.logger = logger
+        self.sent = SentTicks()
+        self.node_id = codec.node_id
+
+    def send_setpoint(self, index: int, code: int, u_v: float) -> None:
+        """Tick ``index``'s DAC ``code`` (``u_v`` is the cia401 profile's); python-can's error
+        if the send failed."""
+        self.send(proto.Setpoint((code,), index & 0xFF))
+        self.sent.sent(index)
+
+    def stop_node(self) -> None:
+        """The last words: NMT stop (a failure is logged, not raised)."""
+        self.send_quiet(proto.Nmt(proto.NMT_STOP, self.node_id))
+
+    def stats(self) -> dict[str, Any]:
+        return {"frame_errors": dict(self.rx.errors), "frames_lost": self.rx.lost}
 
     def send(self, frame: proto.Frame) -> None:
         """Encodes, sends and logs ``frame``; python-can's error (``can.CanError``,
@@ -65,8 +92,8 @@ class Link:
 
     def drain(self, limit: int = 64) -> tuple[float, int, list[Event]]:
         """Whatever has arrived, without waiting (at most ``limit`` frames, so that a flood
-        cannot starve the tick): the latest displacement [µm] and its sequence number (NaN,
-        −1 if none), and the heartbeats and EMCYs in order."""
+        cannot starve the tick): the latest displacement [µm] and the tick whose voltage it
+        answers (NaN, −1 if none), and the heartbeats and EMCYs in order."""
         y = math.nan
         seq = -1
         events: list[Event] = []
@@ -81,7 +108,7 @@ class Link:
                 events.append(("heartbeat", f.state))
             elif isinstance(f, proto.Emcy) and f.error_code != proto.EMCY_NO_ERROR:
                 events.append(("emcy", f.error_code))
-        return y, seq, events
+        return y, self.sent.answered(seq) if seq >= 0 else -1, events
 
     def close(self) -> None:
         """Stops the log (flushing it) and shuts the bus down."""
@@ -107,8 +134,8 @@ class Cia401Link:
     Per tick (``send_setpoint``): the setpoint RPDO (the module's output volts: the actuator
     voltage / the amplifier's gain), then SYNC with its counter. ``drain`` tags each TPDO with
     the SYNC that sampled it (``CycleCodec``) and so with the tick whose voltage it answers,
-    exactly, skipped ticks included; a late TPDO (after its synchronous window, or a second
-    one for a SYNC) cannot be placed and is counted, not used. Arrival times are the bus's
+    exactly, skipped ticks included; a late TPDO (after its synchronous window) is counted, not
+    used. Arrival times are the bus's
     receive timestamps (python-can's interfaces stamp frames with the wall clock,
     ``time.time()``), and so is the SYNC's send time."""
 
@@ -178,9 +205,9 @@ class Cia401Link:
 
     # -- the cycle --------------------------------------------------------------------------
 
-    def send_setpoint(self, index: int, u_v: float) -> None:
-        """Tick ``index``'s actuator voltage ``u_v`` [V]: its RPDO, then SYNC; python-can's
-        error if a send failed."""
+    def send_setpoint(self, index: int, code: int, u_v: float) -> None:
+        """Tick ``index``'s actuator voltage ``u_v`` [V] (``code``, the fast profile's, is
+        not used): its RPDO, then SYNC; python-can's error if a send failed."""
         codec = self.codec
         self._send(codec.setpoint(u_v / self.amp_gain))
         sync = codec.sync_frame(time.time())
@@ -189,14 +216,13 @@ class Cia401Link:
         self._tick_of_sync[k] = index
         self._tick_of_sync.pop(k - 8, None)
 
-    def drain(self, budget_s: float) -> tuple[float, int, list[Event]]:
-        """Whatever has arrived, without waiting, for at most ``budget_s``: the latest
+    def drain(self, limit: int = 64) -> tuple[float, int, list[Event]]:
+        """Whatever has arrived, without waiting (at most ``limit`` frames): the latest
         reading placed in time [µm] and the tick it answers (NaN, −1 if none), and the
         module's heartbeats and EMCYs in order."""
         y, y_tick = math.nan, -1
         events: list[Event] = []
-        end = time.perf_counter() + budget_s
-        while True:
+        for _ in range(limit):
             m = self.recv(0.0)
             if m is None:
                 break
@@ -205,7 +231,7 @@ class Cia401Link:
                 self.ignored += 1
             elif cob == self._tpdo_id:
                 r = self.codec.reading(m, m.timestamp)
-                if r is not None and not r.late:
+                if r is not None and r.placed and not r.late:
                     y = r.y_um
                     y_tick = self._tick_of_sync.get(r.answers, -1)
             elif cob == self._heartbeat_id and len(m.data) == 1:
@@ -216,13 +242,15 @@ class Cia401Link:
                     events.append(("emcy", code))
             else:
                 self.ignored += 1
-            if time.perf_counter() >= end:
-                break
         return y, y_tick, events
 
     def stop_node(self) -> None:
-        """The last words: NMT stop to the module, then the daemon's heartbeat stopped (a
-        failure is logged, not raised)."""
+        """The last words: NMT stop to the module if it was started (after a failed start it
+        stays pre-operational), then the daemon's heartbeat stopped (a failure is logged, not
+        raised)."""
+        if not self.started:
+            self.stop_heartbeat()
+            return
         try:
             self._send(can.Message(arbitration_id=nmt.COB_ID, data=nmt.command(nmt.STOP, self.node_id),
                                    is_extended_id=False))
@@ -232,7 +260,8 @@ class Cia401Link:
 
     def stats(self) -> dict[str, Any]:
         return {
-            "tpdo_late": self.codec.late, "tpdo_unmatched": self.codec.unmatched, "frames_ignored": self.ignored,
+            "tpdo_late": self.codec.late, "tpdo_unplaced": self.codec.unplaced, "tpdo_unmatched": self.codec.unmatched,
+            "frames_ignored": self.ignored,
             "syncs_sent": self.codec.producer.sent, "daemon_heartbeats": self.heartbeats_sent,
             "startup_writes": len(self.startup_writes),
         }

@@ -340,20 +340,34 @@ class Reading:
     sync_counter: int | None
     count: int
     y_um: float
-    #: The tick (= SYNC index) whose setpoint this reading answers.
+    #: The tick (= SYNC index) whose setpoint this reading answers (−1: the output before
+    #: the first SYNC; meaningless when not ``placed``).
     answers: int
-    #: Arrived outside the synchronous window or after a reading for the same SYNC: its
-    #: tick cannot be known.
+    #: Sent later than the synchronous window after its SYNC.
     late: bool
+    #: Whether the SYNC that sampled it is known (``sync_index`` is otherwise the newest
+    #: SYNC sent before it).
+    placed: bool = True
 
 
-#: SYNCs a late reading can still be matched to.
-_KEEP_SYNCS = 4
+#: SYNCs kept for matching readings to.
+_KEEP_SYNCS = 32
+#: Late readings in a row after which the count is taken as lost (a TPDO that never came).
+_LOST_AFTER = 16
 
 
 class CycleCodec:
     """Frames of the synchronous cycle for one link. Arrival times passed to ``reading``
-    must be in the clock of ``sync_frame``'s ``now``."""
+    must be in the clock of ``sync_frame``'s ``now``.
+
+    Readings are counted: a synchronous TPDO (type 1) answers every SYNC once, in the order
+    of the SYNCs, so the n-th reading answers the n-th SYNC, however late the module is (a
+    module that falls behind for a while is still placed exactly). A reading sent later than
+    the synchronous window after its SYNC is ``late``: the daemon counts it and does not use
+    it, since after a lost TPDO the count would place it one SYNC early, and every later
+    reading would then be a period late too: after ``_LOST_AFTER`` late ones in a row the
+    count is dropped, readings are not ``placed``, and it is taken up again from the first
+    reading that arrives within the window after the newest SYNC sent before it."""
 
     def __init__(self, link: Link) -> None:
         self.link = link
@@ -361,9 +375,13 @@ class CycleCodec:
         self._input = struct.Struct("<h" if link.input_bits == 16 else "<i")
         self._window_s = link.window_us * 1e-6
         self._sent: deque[tuple[int, float]] = deque(maxlen=_KEEP_SYNCS)
-        self._answered: set[int] = set()
+        #: The SYNC the next reading answers (None: the count is lost).
+        self._next: int | None = 0
+        self._late_in_a_row = 0
         self.late = 0
         self.unmatched = 0
+        #: Readings whose tick could not be known (the count lost, or an extra TPDO).
+        self.unplaced = 0
 
     def setpoint(self, u_v: float) -> can.Message:
         """The RPDO commanding ``u_v`` [V] on the output channel."""
@@ -373,7 +391,6 @@ class CycleCodec:
         """The next SYNC (after the tick's setpoint), sent at ``now``."""
         k, data = self.producer.next()
         self._sent.append((k, now))
-        self._answered.discard(k - _KEEP_SYNCS)
         return _msg(sync.COB_ID, data)
 
     def is_reading(self, msg: can.Message) -> bool:
@@ -389,15 +406,33 @@ class CycleCodec:
         if not before:
             self.unmatched += 1
             return None
-        k, t = before[-1]
-        late = k in self._answered or received_at - t > self._window_s
-        self._answered.add(k)
+        newest, newest_at = before[-1]
+        sent_at = dict(before)
+        k, placed = newest, False
+        if self._next is None:  # take the count up again from a reading in the window
+            if received_at - newest_at <= self._window_s:
+                k, placed = newest, True
+                self._next, self._late_in_a_row = newest + 1, 0
+        elif self._next in sent_at:
+            k, placed = self._next, True
+            self._next += 1
+        elif self._next < before[0][0]:  # fell behind beyond the SYNCs kept
+            self._next = None
+        # else: a reading before its SYNC went out: an extra TPDO, not counted
+        if not placed:
+            self.unplaced += 1
+            late = True
+        else:
+            late = received_at - sent_at[k] > self._window_s
+            self._late_in_a_row = self._late_in_a_row + 1 if late else 0
+            if self._late_in_a_row >= _LOST_AFTER:
+                self._next = None
         if late:
             self.late += 1
         (count,) = self._input.unpack(bytes(msg.data))
-        answers = k if self.link.sample_after_output else k - 1
+        answers = (k if self.link.sample_after_output else k - 1) if placed else -2
         y_um = count * self.link.um_per_count + self.link.offset_um
-        return Reading(k, self.producer.counter_of(k), count, y_um, answers, late)
+        return Reading(k, self.producer.counter_of(k), count, y_um, answers, late, placed)
 
 
 def heartbeat_frame(link: Link) -> can.Message:
