@@ -168,7 +168,7 @@ def test_setpoints_one_sync_late_and_readings_aligned_by_the_counter(tmp_path: P
     out = transport.run(cfg, 1.0, tmp_path / "r.npz")
     assert out.exit_code == 0, out.reason
     rec = load(tmp_path / "r.npz")
-    index, y, y_tick, u = rec["index"], rec["y_um"], rec["y_tick"], rec["u_v"]
+    index, y_tick = rec["index"], rec["y_tick"]
     sent = (rec["flags"] & record.SKIPPED) == 0
     # The cycle on the wire: per tick the setpoint RPDO, then SYNC with counter 1, 2, ….
     frames = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log_path))]
@@ -177,24 +177,44 @@ def test_setpoints_one_sync_late_and_readings_aligned_by_the_counter(tmp_path: P
     assert [f[1][0] for f in cycle[1::2]] == [k % 240 + 1 for k in range(int(sent.sum()))]
     # The record places each reading by its SYNC: it answers the voltage of a tick that was
     # sent before it arrived; the ideal plant's response to exactly that tick's voltage.
-    have = y_tick >= 0
-    assert have.sum() > 0.5 * index.size
-    assert np.all(y_tick[have] < index[have])
-    sent_ticks = index[sent]
-    assert np.isin(y_tick[have], sent_ticks).all()
-    offline = sim.Plant(**sim.IDEAL).run(u[sent], 1000.0)  # rate-independent: one sample per setpoint
-    expected = offline[np.searchsorted(sent_ticks, y_tick[have])]
-    np.testing.assert_allclose(y[have], expected, atol=0.006)  # the sensor's 5 nm step
-    assert np.ptp(y[have]) > 50.0
-    # Off by one SYNC it would not match: the 2 Hz, 60 V sine moves ~1 µm per tick.
-    shifted = offline[np.clip(np.searchsorted(sent_ticks, y_tick[have]) + 1, 0, offline.size - 1)]
-    assert np.max(np.abs(y[have] - shifted)) > 0.5
+    assert_placed_exactly(rec)
     assert out.stats["syncs_sent"] == sent.sum()
     if transport.kind == "in-process":
         # The module answers within the SYNC's send: after tick k the reading answers the
         # tick sent before k (the rare late one, its tick unknown, is not used).
-        previous = np.concatenate(([-1], sent_ticks[:-1]))
+        previous = np.concatenate(([-1], index[sent][:-1]))
         assert np.mean(y_tick[sent] == previous) > 0.9
+
+
+def assert_placed_exactly(rec: dict[str, Any], before_v: tuple[float, ...] = (), same_tick: bool = False) -> None:
+    """Each recorded reading is the ideal plant's response to the voltages sent up to the
+    tick it answers (``before_v``: what the actuator got before the first tick)."""
+    index, y, y_tick, u = rec["index"], rec["y_um"], rec["y_tick"], rec["u_v"]
+    sent = (rec["flags"] & record.SKIPPED) == 0
+    have = y_tick >= 0
+    assert have.sum() > 0.5 * index.size
+    assert np.all(y_tick[have] <= index[have]) if same_tick else np.all(y_tick[have] < index[have])
+    sent_ticks = index[sent]
+    assert np.isin(y_tick[have], sent_ticks).all()
+    # Rate-independent: one sample per setpoint.
+    offline = sim.Plant(**sim.IDEAL).run(np.concatenate((before_v, u[sent])), 1000.0)[len(before_v):]
+    at = np.searchsorted(sent_ticks, y_tick[have])
+    np.testing.assert_allclose(y[have], offline[at], atol=0.006)  # the sensor's 5 nm step
+    assert np.ptp(y[have]) > 50.0
+    # Off by one SYNC it would not match: the 2 Hz, 60 V sine moves ~1 µm per tick.
+    assert np.max(np.abs(y[have] - offline[np.clip(at + 1, 0, offline.size - 1)])) > 0.5
+
+
+def test_sampling_order_measured_at_start(tmp_path: Path, plant: Any) -> None:
+    p = plant("--ideal", "--sample-after-output")
+    cfg = write_cfg(tmp_path / "c.toml", socketcand_bus(p.port), device_extra="measure_sampling = true")
+    out = daemon.run(config.load(cfg), duration_s=1.0, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    rec = load(tmp_path / "r.npz")
+    assert rec["stats"]["sample_after_output"] is True and rec["stats"]["sampling_measured"] is True
+    step_v = 10.0 * master.Link.measure_step_v  # at the module's output, through the amplifier's gain
+    # A reading now answers the tick whose SYNC sampled it; the step test came first.
+    assert_placed_exactly(rec, tuple(step_v * f for f in master.STEP_TEST), same_tick=True)
 
 
 def test_factory_defaults_need_configure(tmp_path: Path, plant: Any) -> None:

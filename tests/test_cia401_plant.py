@@ -18,6 +18,7 @@ import pytest
 
 from piezolin import config, sim
 from piezolin.cia401 import device, master, nmt
+from piezolin.link import Cia401Link
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 N = 0x20
@@ -183,3 +184,27 @@ def test_budget_names_the_load_from_the_real_frames() -> None:
     c = parse(device={"profile": "cia401"})
     assert c.cia401 is not None
     assert master.check_budget(c.cia401, c.bitrate) == pytest.approx(0.215)
+
+
+@pytest.mark.parametrize("after", [False, True])
+@pytest.mark.parametrize("ideal", [True, False])
+def test_sampling_order_measured_at_start(after: bool, ideal: bool) -> None:
+    node = device.Cia401Device(sim.Plant(**(sim.IDEAL if ideal else {})), now=time.monotonic(),
+                               sample_after_output=after)
+    settings = master.Link(measure_sampling=True)
+    link = Cia401Link(sim.PlantBus("cia401-sampling", node=node), settings, master.load_od(settings, None), 10.0)
+    try:
+        link.start()
+        assert link.codec.sample_after_output is after
+        assert link.stats()["sample_after_output"] is after and link.stats()["sampling_measured"]
+        assert node.output_count() == 0  # back to 0 V after the step
+    finally:
+        link.close()
+
+
+def test_sampling_order_test_needs_a_sensor_that_moves() -> None:
+    rest = [0, 2, -1, 1, 0, 2, 1, 0]  # noise up to 3 counts per SYNC
+    assert master.sampling_order([*rest, 5, 900, 0, 0], 20) is False
+    assert master.sampling_order([*rest, 40, 900, 0, 0], 20) is True
+    with pytest.raises(master.StartupError, match="the output step moved the input by 30 counts only .*40 needed"):
+        master.sampling_order([*rest, 0, 30, 0, 0], 20)

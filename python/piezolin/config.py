@@ -78,6 +78,8 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
         "heartbeat_ms": INT,
         "consumer_heartbeat_ms": INT,
         "sample_after_output": BOOL,
+        "measure_sampling": BOOL,
+        "measure_step_v": num(-1000, 1000),
         "error_behaviour": INT,
         "rpdo": INT,
         "rpdo_cob_id": INT,

@@ -179,6 +179,36 @@ class Cia401Link:
             if network.notifier is not None:
                 network.notifier.stop()
         self.started = True
+        if self.settings.measure_sampling:
+            self._measure_sampling()
+
+    def _measure_sampling(self) -> None:
+        """The sampling-order test (``measure_sampling``): ``STEP_TEST``'s outputs, a cycle
+        each, each reading awaited; readings are then placed by what it found.
+        ``StartupError`` if a reading does not come or the step does not show."""
+        settings = self.settings
+        counts: list[int] = []
+        try:
+            for factor in cia401.STEP_TEST:
+                self._send(self.codec.setpoint(factor * settings.measure_step_v))
+                self._send(self.codec.sync_frame(time.time()))
+                counts.append(self._await_reading(settings.startup_timeout_s))
+        except (can.CanError, OSError) as e:
+            raise cia401.StartupError(f"sampling-order test: bus send failed: {e}") from e
+        self.codec.sample_after_output = cia401.sampling_order(counts, _STEP_MIN_COUNTS)
+
+    def _await_reading(self, timeout_s: float) -> int:
+        end = time.monotonic() + timeout_s
+        while (left := end - time.monotonic()) > 0:
+            m = self.recv(left)
+            if m is not None and self.codec.is_reading(m):
+                r = self.codec.reading(m, m.timestamp)
+                if r is not None:
+                    return r.count
+        raise cia401.StartupError(
+            f"sampling-order test: no TPDO 0x{self._tpdo_id:03X} from node 0x{self.node_id:02X} within {timeout_s:g} s "
+            "of a SYNC"
+        )
 
     def _start_heartbeat(self) -> None:
         msg = cia401.heartbeat_frame(self.settings)
@@ -263,7 +293,8 @@ class Cia401Link:
             "tpdo_late": self.codec.late, "tpdo_unplaced": self.codec.unplaced, "tpdo_unmatched": self.codec.unmatched,
             "frames_ignored": self.ignored,
             "syncs_sent": self.codec.producer.sent, "daemon_heartbeats": self.heartbeats_sent,
-            "startup_writes": len(self.startup_writes),
+            "startup_writes": len(self.startup_writes), "sample_after_output": self.codec.sample_after_output,
+            "sampling_measured": self.settings.measure_sampling,
         }
 
     # -- frames -----------------------------------------------------------------------------
@@ -297,6 +328,8 @@ class Cia401Link:
 
 #: EMCY COB-ID base (0x1014 default: 0x080 + node id).
 _EMCY_COB_ID = 0x080
+#: The sampling-order test's step must move the input by this many counts at least.
+_STEP_MIN_COUNTS = 20
 
 
 class _LoggedNetwork(canopen.Network):

@@ -74,6 +74,10 @@ class Link:
     error_behaviour: int = od.ERROR_TO_PRE_OPERATIONAL
     #: Whether the module samples its inputs after applying the new output at a SYNC.
     sample_after_output: bool = False
+    #: Measure ``sample_after_output`` at start instead (``measure_sampling``): a step of
+    #: ``measure_step_v`` [V at the module's output] and back, before the first tick.
+    measure_sampling: bool = False
+    measure_step_v: float = 1.0
     startup_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
@@ -109,6 +113,10 @@ class Link:
                 raise ValueError(f"{name} must be 1..65535 ms, got {v}")
         if self.error_behaviour not in (0, 1, 2):
             raise ValueError(f"error_behaviour must be 0, 1 or 2, got {self.error_behaviour}")
+        if not (math.isfinite(self.measure_step_v) and 0 < abs(self.measure_step_v) <= self.output.full_scale_v):
+            raise ValueError(
+                f"measure_step_v must be non-zero and within ±{self.output.full_scale_v:g} V, got {self.measure_step_v}"
+            )
         if not self.startup_timeout_s > 0:
             raise ValueError(f"startup_timeout_s must be > 0, got {self.startup_timeout_s}")
 
@@ -172,7 +180,8 @@ _OUTPUT_KEYS = {"channel", "full_scale_v", "full_scale_count", "bits", "left_jus
 _INPUT_KEYS = {"channel", "bits", "um_per_count", "offset_um"}
 _LINK_KEYS = {
     "node_id", "configure", "rpdo", "rpdo_cob_id", "tpdo", "tpdo_cob_id", "sync_counter", "sync_window_us",
-    "heartbeat_ms", "consumer_heartbeat_ms", "error_behaviour", "sample_after_output", "startup_timeout_s",
+    "heartbeat_ms", "consumer_heartbeat_ms", "error_behaviour", "sample_after_output", "measure_sampling",
+    "measure_step_v", "startup_timeout_s",
 }
 
 
@@ -375,6 +384,8 @@ class CycleCodec:
         self._input = struct.Struct("<h" if link.input_bits == 16 else "<i")
         self._window_s = link.window_us * 1e-6
         self._sent: deque[tuple[int, float]] = deque(maxlen=_KEEP_SYNCS)
+        #: The link's ``sample_after_output``, or what ``measure_sampling`` found.
+        self.sample_after_output = link.sample_after_output
         #: The SYNC the next reading answers (None: the count is lost).
         self._next: int | None = 0
         self._late_in_a_row = 0
@@ -430,9 +441,34 @@ class CycleCodec:
         if late:
             self.late += 1
         (count,) = self._input.unpack(bytes(msg.data))
-        answers = (k if self.link.sample_after_output else k - 1) if placed else -2
+        answers = (k if self.sample_after_output else k - 1) if placed else -2
         y_um = count * self.link.um_per_count + self.link.offset_um
         return Reading(k, self.producer.counter_of(k), count, y_um, answers, late, placed)
+
+
+#: The output of each cycle of the sampling-order test, as multiples of the step: the step
+#: is applied at SYNC ``_STEP_AT`` (0-based), after readings at rest that show the noise.
+STEP_TEST = (0,) * 8 + (1, 1, 0, 0)
+_STEP_AT = 8
+
+
+def sampling_order(counts: list[int], min_counts: int) -> bool:
+    """From the input ``counts`` read at each SYNC of ``STEP_TEST``: whether the module
+    samples after applying the new output, i.e. the reading at the step's SYNC already moved
+    beyond the noise of the readings at rest (by any part of the step: the actuator and
+    sensor take time to follow). ``StartupError`` when the step did not move the input by at
+    least ``min_counts`` counts and well beyond that noise."""
+    rest = counts[:_STEP_AT]
+    noise = max(abs(b - a) for a, b in zip(rest, rest[1:]))
+    base, at_step, after = rest[-1], counts[_STEP_AT], counts[_STEP_AT + 1]
+    moved = after - base
+    if abs(moved) < max(min_counts, 10 * (noise + 1)):
+        raise StartupError(
+            f"sampling-order test: the output step moved the input by {moved} counts only (at least "
+            f"{max(min_counts, 10 * (noise + 1))} needed, the input at rest moves by up to {noise} counts per SYNC): "
+            f"is the sensor wired to the input and the actuator to the output? A larger measure_step_v helps"
+        )
+    return abs(at_step - base) > 3 * noise + 3
 
 
 def heartbeat_frame(link: Link) -> can.Message:
