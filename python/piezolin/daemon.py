@@ -38,7 +38,7 @@ import can
 
 from piezolin import protocol as proto
 from piezolin import record
-from piezolin._native import LiveHandle, RtLoop, request_realtime
+from piezolin._native import LiveHandle, Phase, RtLoop, Stats, request_realtime
 from piezolin.cia401 import master as cia401
 from piezolin.config import Config
 from piezolin.link import BusFailure, Cia401Link, Link
@@ -66,13 +66,8 @@ class StartupError(RuntimeError):
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
     """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only)."""
-    a, d = cfg.amplifier, cfg.daemon
-    span = max(abs(a["u_min_v"]), abs(a["u_max_v"]))
     return RtLoop(
-        rate_hz=d["rate_hz"], mode=cfg.model_mode, reference=cfg.reference_spec(), model=cfg.model,
-        u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
-        dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"], ramp_v_per_s=span / d["safe_ramp_s"],
-        spin_us=d["spin_us"], rows_path=rows_path,
+        config=cfg.loop, rows_path=rows_path,
         rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "",
     )
 
@@ -265,9 +260,8 @@ class _Session:
             t = rt.tick(y_um, y_tick)
             if t is None:
                 break
-            index, code, u_v, phase, _skipped, _late = t
             try:
-                link.send_setpoint(index, code, u_v)
+                link.send_setpoint(t.index, t.code, t.u_v)
                 self.sent_last = True
             except (can.CanError, OSError) as e:
                 self.sent_last = False
@@ -296,22 +290,22 @@ class _Session:
                 age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
-            if self._stop_reason is not None and phase == "running":
+            if self._stop_reason is not None and t.phase == Phase.RUNNING:
                 rt.begin_ramp()
             if now >= next_status:
                 next_status = now + status_period
                 st = rt.stats()
-                if st["rows_lost"]:
+                if st.rows_lost:
                     # The record can no longer be kept (disk full, file size limit): stop
                     # safely rather than run on unrecorded. What was written stays on disk.
-                    request_stop(f"the record stopped: {st['rows_lost']} rows could not be written", EXIT_SAFETY)
+                    request_stop(f"the record stopped: {st.rows_lost} rows could not be written", EXIT_SAFETY)
                 if self.live is not None:
-                    self.snapshot.update(st, y_um=y_um)
+                    self.snapshot.update(st.to_dict(), y_um=y_um)
                 if status_stream is not None:
-                    _status_line(status_stream, st, u_v, y_um)
+                    _status_line(status_stream, st, t.u_v, y_um)
                 if progress is not None:
                     progress(now - started)
-        if rt.stats()["reference_ended"]:
+        if rt.stats().reference_ended:
             request_stop("reference ended")
         if out.exit_code == EXIT_OK and self._stop_reason is not None:
             out.reason, out.exit_code = self._stop_reason
@@ -326,12 +320,12 @@ class _Session:
             self.live.close()
         if rt is not None:
             done = rt.finish(self.sent_last)
-            out.stats = {**rt.stats(), **link.stats(), "profile": self.cfg.profile,
-                         "rows": done["rows"], "rows_lost": done["lost"]}
+            out.stats = {**rt.stats().to_dict(), **link.stats(), "profile": self.cfg.profile,
+                         "rows": done.rows, "rows_lost": done.lost}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
-            if done["error"]:
-                out.failed(f"{done['error']}: {done['lost']} rows lost")
+            if done.error:
+                out.failed(f"{done.error}: {done.lost} rows lost")
             out.stats["lateness_histogram"] = rt.lateness_histogram()
             if self.record_path and self.rows_path is not None:
                 try:
@@ -352,10 +346,10 @@ def _link_summary(s: dict[str, Any]) -> str:
     return f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
 
 
-def _status_line(stream: Any, st: dict[str, Any], u_v: float, y_um: float) -> None:
+def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
     stream.write(
-        f"\r{st['rate_hz']:g} Hz  ticks {st['ticks']}  missed {st['missed_ticks']}  "
-        f"p99 {st['lateness_p99_us']:.0f} µs  clipped {st['clipped']}  u {u_v:+7.2f} V  y {y_um:+8.3f} µm   "
+        f"\r{st.rate_hz:g} Hz  ticks {st.ticks}  missed {st.missed_ticks}  "
+        f"p99 {st.lateness_p99_us:.0f} µs  clipped {st.clipped}  u {u_v:+7.2f} V  y {y_um:+8.3f} µm   "
     )
     stream.flush()
 
