@@ -59,6 +59,17 @@ def _parse_window(text: str) -> tuple[float, float]:
     return a, b
 
 
+def _parse_injection(text: str) -> tuple[float, bytes]:
+    at, sep, line = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        # Backslash escapes (\xff, \n) give bytes the shell cannot pass as they are.
+        return float(at), line.encode("latin-1").decode("unicode_escape").encode("latin-1")
+    except (ValueError, UnicodeError):
+        raise argparse.ArgumentTypeError(f"expected SECONDS:TEXT, got {text!r}") from None
+
+
 #: ``piezolin plant`` options of one profile's node only (their defaults are the node's own).
 _NODE_OPTIONS = {
     "piezolin": ("heartbeat_s", "displacement_every", "drop", "corrupt", "heartbeat_stop_s", "emcy_at_s", "dropout"),
@@ -74,6 +85,7 @@ def _plant(args: argparse.Namespace) -> int:
     import time
 
     from piezolin import sim
+    from piezolin.cia401.device import Cia401Device
 
     given = {k: v for k, v in vars(args).items() if v is not None}
     wrong = [k for profile, keys in _NODE_OPTIONS.items() if profile != args.profile for k in keys if k in given]
@@ -99,9 +111,21 @@ def _plant(args: argparse.Namespace) -> int:
         return sim.make_node(args.profile, make_plant(), node_id=args.node_id, now=time.monotonic(), **options)
 
     node()  # validate the configuration before listening
+
+    def session_end(node: sim.Node) -> None:
+        # What the node was left at, for whoever watches the plant (the tests do).
+        if isinstance(node, sim.PlantNode):
+            state, left = node.state, f"last setpoint code {node.last_code}, {node.setpoints} setpoints"
+        elif isinstance(node, Cia401Device):
+            state, left = node.state, f"output count {node.output_count()}, {node.syncs} SYNCs"
+        else:
+            return
+        print(f"piezolin plant: session ended: NMT state 0x{state:02X}, {left}", flush=True)
+
     # A CiA 401 module is one device that stays powered between runs; the fast profile's
     # amplifier starts afresh for each client.
-    server = sim.SocketcandServer(node, port=args.port, keep_node=args.profile == "cia401")
+    server = sim.SocketcandServer(node, port=args.port, keep_node=args.profile == "cia401",
+                                  inject=list(args.inject_line or []), on_session_end=session_end)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
     node_id = args.node_id if args.node_id is not None else sim.DEFAULT_NODE_ID[args.profile]
@@ -178,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--emcy-at-s", type=float, help="fault: send an EMCY at T s")
     p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
+    p.add_argument("--inject-line", type=_parse_injection, action="append",
+                   help="fault: write TEXT (backslash escapes allowed) to the client as it is, SECONDS after it "
+                        "connected: SECONDS:TEXT (repeatable)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
 
