@@ -149,9 +149,8 @@ class Cia401Link:
     voltage / the amplifier's gain), then SYNC with its counter. ``drain`` tags each TPDO with
     the SYNC that sampled it (``CycleCodec``) and so with the tick whose voltage it answers,
     exactly, skipped ticks included; a late TPDO (after its synchronous window) is counted, not
-    used. Arrival times are the bus's
-    receive timestamps (python-can's interfaces stamp frames with the wall clock,
-    ``time.time()``), and so is the SYNC's send time."""
+    used. Arrival times are the bus's receive timestamps (python-can's interfaces stamp frames
+    with the wall clock, ``time.time()``), and so is the SYNC's send time."""
 
     def __init__(self, bus: can.BusABC, settings: cia401.Link, dictionary: ObjectDictionary, amp_gain: float,
                  logger: can.Listener | None = None) -> None:
@@ -165,7 +164,7 @@ class Cia401Link:
         self._heartbeat_id = nmt.HEARTBEAT_COB_ID + settings.node_id
         self._emcy_id = _EMCY_COB_ID + settings.node_id
         self._tpdo_id = settings.tpdo_id
-        #: The tick index of each SYNC sent, by SYNC index (the last few).
+        #: The tick index of each SYNC sent, by SYNC index (the last ``_TICKS_KEPT``).
         self._tick_of_sync: dict[int, int] = {}
         self._log_lock = threading.Lock()
         self._heartbeat_stop = threading.Event()
@@ -261,7 +260,7 @@ class Cia401Link:
         self._send(sync)
         k = codec.producer.sent - 1
         self._tick_of_sync[k] = index
-        self._tick_of_sync.pop(k - 8, None)
+        self._tick_of_sync.pop(k - _TICKS_KEPT, None)
 
     def drain(self, budget_s: float) -> tuple[float, int, list[Event]]:
         """Whatever has arrived, without waiting, for at most ``budget_s``: the latest
@@ -279,7 +278,8 @@ class Cia401Link:
                 self.ignored += 1
             elif cob == self._tpdo_id:
                 r = self.codec.reading(m, m.timestamp)
-                if r is not None and r.placed and not r.late:
+                # answers = −1: the output before the first SYNC (as the piezolin profile's first reading)
+                if r is not None and r.placed and not r.late and (r.answers == -1 or r.answers in self._tick_of_sync):
                     y = r.y_um
                     y_tick = self._tick_of_sync.get(r.answers, -1)
             elif cob == self._heartbeat_id and len(m.data) == 1:
@@ -313,7 +313,7 @@ class Cia401Link:
             "frames_ignored": self.ignored,
             "syncs_sent": self.codec.producer.sent, "daemon_heartbeats": self.heartbeats_sent,
             "startup_writes": len(self.startup_writes), "sample_after_output": self.codec.sample_after_output,
-            "sampling_measured": self.settings.measure_sampling,
+            "sampling_measured": self.settings.measure_sampling, "daemon_heartbeat_error": self.heartbeat_error,
         }
 
     # -- frames -----------------------------------------------------------------------------
@@ -342,6 +342,8 @@ class Cia401Link:
 
 #: EMCY COB-ID base (0x1014 default: 0x080 + node id).
 _EMCY_COB_ID = 0x080
+#: SYNCs whose tick a reading can still be placed at (a module this far behind is late anyway).
+_TICKS_KEPT = 64
 #: The sampling-order test's step must move the input by this many counts at least.
 _STEP_MIN_COUNTS = 20
 
