@@ -388,10 +388,21 @@ def test_readings_are_counted_against_the_syncs() -> None:
         codec.sync_frame(k * ms)
         late.append(at(k + 0.1))
     assert late == [(k - 1, True, True) for k in range(6, 6 + master._LOST_AFTER)]
+    # The count is dropped; a module catching up (two readings after one SYNC) does not take
+    # it up again, readings that keep time do.
     k = 6 + master._LOST_AFTER
     codec.sync_frame(k * ms)
-    assert at(k + 0.1) == (k, False, True)  # the count taken up again
-    assert codec.late == 2 + master._LOST_AFTER and codec.unplaced == 1 and codec.unmatched == 0
+    assert [at(k + 0.1), at(k + 0.2)] == [(k, True, False)] * 2
+    regained = []
+    for j in range(k + 1, k + 1 + master._REGAIN_AFTER):
+        codec.sync_frame(j * ms)
+        regained.append(at(j + 0.1))
+    in_time = [(j, True, False) for j in range(k + 1, k + master._REGAIN_AFTER)]
+    assert regained == [*in_time, (k + master._REGAIN_AFTER, False, True)]
+    codec.sync_frame((k + 4) * ms)
+    assert at(k + 4.1) == (k + 4, False, True)
+    unplaced = 1 + 2 + master._REGAIN_AFTER - 1
+    assert codec.late == 1 + master._LOST_AFTER + unplaced and codec.unplaced == unplaced and codec.unmatched == 0
 
 
 def test_sample_after_output_answers_the_same_tick(clock: Clock, channel: str) -> None:

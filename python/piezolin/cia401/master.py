@@ -359,10 +359,12 @@ class Reading:
     placed: bool = True
 
 
-#: SYNCs kept for matching readings to.
-_KEEP_SYNCS = 32
+#: SYNCs kept for matching readings to (256 ms at 1 kHz).
+_KEEP_SYNCS = 256
 #: Late readings in a row after which the count is taken as lost (a TPDO that never came).
-_LOST_AFTER = 16
+_LOST_AFTER = 64
+#: Readings in a row, each inside the window after the next SYNC, that take a lost count up again.
+_REGAIN_AFTER = 3
 
 
 class CycleCodec:
@@ -374,21 +376,27 @@ class CycleCodec:
     module that falls behind for a while is still placed exactly). A reading sent later than
     the synchronous window after its SYNC is ``late``: the daemon counts it and does not use
     it, since after a lost TPDO the count would place it one SYNC early, and every later
-    reading would then be a period late too: after ``_LOST_AFTER`` late ones in a row the
-    count is dropped, readings are not ``placed``, and it is taken up again from the first
-    reading that arrives within the window after the newest SYNC sent before it."""
+    reading would then be a period late too. After ``_LOST_AFTER`` late ones in a row (or a
+    module more than ``_KEEP_SYNCS`` behind) the count is dropped and readings are not
+    ``placed`` until ``_REGAIN_AFTER`` in a row have each arrived inside the window after the
+    SYNC following the previous one's: the module keeps time again, and the count goes on
+    from there. (A module catching up sends several readings after one SYNC: that does not
+    take the count up.)"""
 
     def __init__(self, link: Link) -> None:
         self.link = link
         self.producer = sync.Producer(link.sync_counter)
         self._input = struct.Struct("<h" if link.input_bits == 16 else "<i")
         self._window_s = link.window_us * 1e-6
+        #: ``(index, sent at)`` of the SYNCs kept, indices consecutive.
         self._sent: deque[tuple[int, float]] = deque(maxlen=_KEEP_SYNCS)
         #: The link's ``sample_after_output``, or what ``measure_sampling`` found.
         self.sample_after_output = link.sample_after_output
         #: The SYNC the next reading answers (None: the count is lost).
         self._next: int | None = 0
         self._late_in_a_row = 0
+        #: While the count is lost: the SYNCs of the last readings that kept time.
+        self._in_time: list[int] = []
         self.late = 0
         self.unmatched = 0
         #: Readings whose tick could not be known (the count lost, or an extra TPDO).
@@ -410,40 +418,53 @@ class CycleCodec:
     def reading(self, msg: can.Message, received_at: float) -> Reading | None:
         """The TPDO ``msg`` that arrived at ``received_at`` as a reading; None (counted in
         ``unmatched``) for a wrong length or one from before any SYNC kept."""
-        if len(msg.data) != self._input.size:
+        sent = self._sent
+        if len(msg.data) != self._input.size or not sent or sent[0][1] > received_at:
             self.unmatched += 1
             return None
-        before = [(k, t) for k, t in self._sent if t <= received_at]
-        if not before:
-            self.unmatched += 1
-            return None
-        newest, newest_at = before[-1]
-        sent_at = dict(before)
+        i = len(sent) - 1
+        while sent[i][1] > received_at:  # the newest SYNC sent before it: nearly always the last
+            i -= 1
+        newest, newest_at = sent[i]
+        first = sent[0][0]
         k, placed = newest, False
-        if self._next is None:  # take the count up again from a reading in the window
-            if received_at - newest_at <= self._window_s:
-                k, placed = newest, True
-                self._next, self._late_in_a_row = newest + 1, 0
-        elif self._next in sent_at:
+        if self._next is None:
+            self._regain(newest, received_at - newest_at <= self._window_s)
+            placed = self._next is not None
+        elif first <= self._next <= newest:
             k, placed = self._next, True
             self._next += 1
-        elif self._next < before[0][0]:  # fell behind beyond the SYNCs kept
-            self._next = None
+        elif self._next < first:  # fell behind beyond the SYNCs kept
+            self._lose()
         # else: a reading before its SYNC went out: an extra TPDO, not counted
         if not placed:
             self.unplaced += 1
             late = True
         else:
-            late = received_at - sent_at[k] > self._window_s
+            late = received_at - sent[k - first][1] > self._window_s
             self._late_in_a_row = self._late_in_a_row + 1 if late else 0
             if self._late_in_a_row >= _LOST_AFTER:
-                self._next = None
+                self._lose()
         if late:
             self.late += 1
         (count,) = self._input.unpack(bytes(msg.data))
         answers = (k if self.sample_after_output else k - 1) if placed else -2
         y_um = count * self.link.um_per_count + self.link.offset_um
         return Reading(k, self.producer.counter_of(k), count, y_um, answers, late, placed)
+
+    def _lose(self) -> None:
+        self._next, self._in_time, self._late_in_a_row = None, [], 0
+
+    def _regain(self, newest: int, in_window: bool) -> None:
+        """A reading while the count is lost, inside the window after SYNC ``newest`` or not."""
+        if not in_window or (self._in_time and newest == self._in_time[-1]):  # late, or a backlog
+            self._in_time = []
+            return
+        if self._in_time and newest != self._in_time[-1] + 1:
+            self._in_time = []
+        self._in_time.append(newest)
+        if len(self._in_time) >= _REGAIN_AFTER:
+            self._next, self._in_time = newest + 1, []
 
 
 #: The output of each cycle of the sampling-order test, as multiples of the step: the step
