@@ -217,16 +217,17 @@ def test_sampling_order_measured_at_start(tmp_path: Path, plant: Any) -> None:
     assert_placed_exactly(rec, tuple(step_v * f for f in master.STEP_TEST), same_tick=True)
 
 
-def test_factory_defaults_need_configure(tmp_path: Path, plant: Any) -> None:
-    p = plant("--ideal")
-    cfg = write_cfg(tmp_path / "c.toml", socketcand_bus(p.port), device_extra="configure = false")
+def test_factory_defaults_need_configure(tmp_path: Path, transport: Transport) -> None:
+    # The module starts at its factory defaults (event-driven TPDO, 0x6423 FALSE, two outputs
+    # mapped); over socketcand the same module serves both runs.
+    cfg = write_cfg(tmp_path / "c.toml", transport.bus, device_extra="configure = false")
     r = run_cli(cfg, "--duration", "1", "--record", str(tmp_path / "r.npz"))
     assert r.returncode == 3, r.stdout + r.stderr
     assert "node 0x20 is not set up for the synchronous cycle" in r.stderr
     assert "TPDO2 transmission type 0x1801:02 is 255 (event-driven), expected 1" in r.stderr
     assert "set configure = true" in r.stderr and "no setpoint was sent" in r.stderr
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.npz.rows").exists()
-    # The same module with configure = true.
+    # With configure = true.
     cfg.write_text(cfg.read_text().replace("configure = false", "configure = true"))
     r = run_cli(cfg, "--duration", "0.5", "--record", str(tmp_path / "r.npz"))
     assert r.returncode == 0, r.stdout + r.stderr
