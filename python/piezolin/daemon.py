@@ -51,9 +51,9 @@ import can
 from piezolin import protocol as proto
 from piezolin import record
 from piezolin._native import LiveHandle, ParameterError, Phase, RtLoop, Stats, request_realtime
-from piezolin.alignment import SentTicks
+from piezolin.cia401 import master as cia401
 from piezolin.config import Config
-from piezolin.link import BusFailure, CanLogRouter, Link
+from piezolin.link import BusFailure, CanLogRouter, Cia401Link, Link
 from piezolin.live import LiveControl, LiveSocketError
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
@@ -208,7 +208,7 @@ class _Session:
     ``loop`` (the ticks until a stop), ``stop`` (the amplifier stopped, the record written,
     everything closed)."""
 
-    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link,
+    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link | Cia401Link,
                  live: LiveControl | None) -> None:
         self.cfg = cfg
         self.record_path = record_path
@@ -263,11 +263,21 @@ class _Session:
             except LiveSocketError as e:
                 raise refuse(EXIT_CONFIG, f"[reference] socket = {cfg.reference['socket']!r}: {e}") from e
             undo.append(live.close)
+        dictionary = None
+        if cfg.cia401 is not None:
+            try:  # the module's EDS, checked for every object the link uses
+                dictionary = cia401.load_od(cfg.cia401, str(cfg.eds) if cfg.eds is not None else None)
+            except cia401.StartupError as e:
+                raise refuse(EXIT_STARTUP, f"[device] eds: {e}; nothing was sent") from e
         try:
             bus = open_bus(cfg)
         except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as e:
             raise refuse(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}") from e
-        return cls(cfg, record_path, rows_path, Link(bus, proto.Codec(cfg.daemon["node_id"]), logger), live)
+        if cfg.cia401 is not None and dictionary is not None:
+            link: Link | Cia401Link = Cia401Link(bus, cfg.cia401, dictionary, cfg.amplifier["gain"], logger)
+        else:
+            link = Link(bus, proto.Codec(cfg.device["node_id"]), logger)
+        return cls(cfg, record_path, rows_path, link, live)
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
         """Asks for the safe stop; the first reason given is the run's."""
@@ -275,10 +285,37 @@ class _Session:
             self._stop_reason = (reason, code)
 
     def start(self) -> bool:
-        """NMT start, the amplifier's operational heartbeat awaited (``StartupError`` if none
-        comes within the startup timeout), then the real-time loop and the live socket's
+        """The node brought up (``StartupError`` if it does not come up: the piezolin
+        profile's NMT start and operational heartbeat within the startup timeout, the cia401
+        profile's ``Cia401Link.start``), then the real-time loop and the live socket's
         answers. False (no setpoint sent) if a stop was asked for while waiting."""
-        link, timeout_s = self.link, self.cfg.daemon["startup_timeout_s"]
+        link = self.link
+        if isinstance(link, Cia401Link):
+            self.started = True  # NMT commands go out from here on
+            try:
+                link.start()
+            except cia401.StartupError as e:
+                raise StartupError(f"{e}; no setpoint was sent") from e
+            except BusFailure as e:
+                raise StartupError(str(e)) from e
+            if self._stop_reason is not None:
+                self.out.reason, self.out.exit_code = self._stop_reason
+                self.out.reason += " (before the first setpoint)"
+                return False
+        elif not self._start_fast(link, self.cfg.daemon["startup_timeout_s"]):
+            return False
+        try:
+            self.rt = make_loop(self.cfg, self.rows_path)
+        except ParameterError as e:  # checked at parse time: only the rows file can fail here
+            raise StartupError(f"the real-time loop could not be made: {e}; no setpoint was sent") from e
+        self.live_handle = self.rt.live_handle()
+        if self.live is not None and self.live_handle is not None:
+            self.live.serve(self.live_handle, lambda: dict(self.snapshot), lambda r: self.request_stop(r))
+        return True
+
+    def _start_fast(self, link: Link, timeout_s: float) -> bool:
+        """The piezolin profile's start: NMT start, the operational heartbeat awaited; False
+        if a stop was asked for while waiting."""
         node_id = link.codec.node_id
         try:
             link.send(proto.Nmt(proto.NMT_START, node_id))
@@ -303,13 +340,6 @@ class _Session:
             raise StartupError(str(e)) from e
         except (can.CanError, OSError) as e:
             raise StartupError(f"bus send failed: {e}") from e
-        try:
-            self.rt = make_loop(self.cfg, self.rows_path)
-        except ParameterError as e:  # checked at parse time: only the rows file can fail here
-            raise StartupError(f"the real-time loop could not be made: {e}; no setpoint was sent") from e
-        self.live_handle = self.rt.live_handle()
-        if self.live is not None and self.live_handle is not None:
-            self.live.serve(self.live_handle, lambda: dict(self.snapshot), lambda r: self.request_stop(r))
         return True
 
     def loop(self, duration_s: float | None, status_stream: Any, progress: Any) -> None:
@@ -330,7 +360,6 @@ class _Session:
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
-        sent = SentTicks()
         started = time.monotonic()
         next_status = started
         while True:
@@ -341,9 +370,8 @@ class _Session:
                 if t is None:
                     break
                 try:
-                    link.send(proto.Setpoint((t.code,), t.index & 0xFF))
+                    link.send_setpoint(t.index, t.code, t.u_v)
                     self.sent_last = True
-                    sent.sent(t.index)
                 except (can.CanError, OSError) as e:
                     self.sent_last = False
                     out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
@@ -351,16 +379,15 @@ class _Session:
             now = time.monotonic()
             if receiving:
                 try:
-                    y_new, y_seq, events = link.drain(drain_budget_s)
+                    y_new, y_new_tick, events = link.drain(drain_budget_s)
                 except BusFailure as e:
                     # Sending still works: bring the amplifier down like any safety stop.
                     receiving = False
                     request_stop(f"{e}; stopped receiving", EXIT_SAFETY)
-                    y_new, y_seq, events = math.nan, -1, []
+                    y_new, y_new_tick, events = math.nan, -1, []
                 now = time.monotonic()
                 if not math.isnan(y_new):
-                    y_um = y_new
-                    y_tick = sent.answered(y_seq)
+                    y_um, y_tick = y_new, y_new_tick
                 for kind, value in events:
                     if kind == "heartbeat":
                         last_hb = now
@@ -402,13 +429,13 @@ class _Session:
         closed. ``can_log_counts``: python-can's log records of the run, by kind."""
         out, link, rt = self.out, self.link, self.rt
         if self.started and out.exit_code != EXIT_BUS:
-            link.send_quiet(proto.Nmt(proto.NMT_STOP, link.codec.node_id))
+            link.stop_node()
         if self.live is not None:
             self.live.close()
         if rt is not None:
             done = rt.finish(self.sent_last)
-            out.stats = {**rt.stats().to_dict(), "frame_errors": dict(link.rx.errors), "frames_lost": link.rx.lost,
-                         "frames_ignored": link.ignored, "python_can_log": dict(can_log_counts or {}),
+            out.stats = {**rt.stats().to_dict(), **link.stats(), "profile": self.cfg.profile,
+                         "python_can_log": dict(can_log_counts or {}),
                          "rows": done.rows, "rows_lost": done.lost}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
@@ -425,6 +452,15 @@ class _Session:
         elif self.rows_path is not None:  # stopped before the first tick: nothing to record
             self.rows_path.unlink(missing_ok=True)
         link.close()
+
+
+def _link_summary(s: dict[str, Any]) -> str:
+    if s.get("profile") == "cia401":
+        return (f"readings late {s['tpdo_late']} (not used), unplaced {s['tpdo_unplaced']}, "
+                f"unmatched {s['tpdo_unmatched']}, frames of other ids {s['frames_ignored']}, "
+                f"{s['syncs_sent']} SYNCs, {s['startup_writes']} SDO writes at start")
+    return (f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}, "
+            f"frames of other ids {s['frames_ignored']}")
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
@@ -455,8 +491,7 @@ def summary(out: Outcome) -> str:
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
-        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}, "
-        f"frames of other ids {s['frames_ignored']}"
+        + _link_summary(s)
         + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"
            if s["python_can_log"] else "")
         + (f"\n  record: {out.record_path}" if out.record_path else "")

@@ -60,7 +60,9 @@ class Link:
     input_channel: int = 1
     #: 16 → 0x6401 (INTEGER16), 32 → 0x6402 (INTEGER32).
     input_bits: int = 16
-    um_per_count: float = 0.0025
+    #: The sensor channel's scale [µm per count]; the default is the simulated module's
+    #: (±163.8 µm on ±32767).
+    um_per_count: float = 0.005
     offset_um: float = 0.0
     #: 0x1019: 0 = SYNC without counter, else 2..240.
     sync_counter: int = 240
@@ -72,6 +74,10 @@ class Link:
     error_behaviour: int = od.ERROR_TO_PRE_OPERATIONAL
     #: Whether the module samples its inputs after applying the new output at a SYNC.
     sample_after_output: bool = False
+    #: Measure ``sample_after_output`` at start instead (``measure_sampling``): a step of
+    #: ``measure_step_v`` [V at the module's output] and back, before the first tick.
+    measure_sampling: bool = False
+    measure_step_v: float = 1.0
     startup_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
@@ -107,6 +113,10 @@ class Link:
                 raise ValueError(f"{name} must be 1..65535 ms, got {v}")
         if self.error_behaviour not in (0, 1, 2):
             raise ValueError(f"error_behaviour must be 0, 1 or 2, got {self.error_behaviour}")
+        if not (math.isfinite(self.measure_step_v) and 0 < abs(self.measure_step_v) <= self.output.full_scale_v):
+            raise ValueError(
+                f"measure_step_v must be non-zero and within ±{self.output.full_scale_v:g} V, got {self.measure_step_v}"
+            )
         if not self.startup_timeout_s > 0:
             raise ValueError(f"startup_timeout_s must be > 0, got {self.startup_timeout_s}")
 
@@ -117,7 +127,7 @@ class Link:
             node_id = 0x20, configure = true, sync_counter = 240, heartbeat_ms = 100, …
             rpdo = 2, rpdo_cob_id = 0x320, tpdo = 2, tpdo_cob_id = 0x2A0      # optional
             output = { channel = 1, full_scale_v = 10.0, full_scale_count = 32767, bits = 16, left_justified = true }
-            input  = { channel = 1, bits = 16, um_per_count = 0.0025, offset_um = 0.0 }
+            input  = { channel = 1, bits = 16, um_per_count = 0.005, offset_um = 0.0 }
 
         ``ValueError`` naming an unknown key or a bad value."""
         t = dict(table)
@@ -170,7 +180,8 @@ _OUTPUT_KEYS = {"channel", "full_scale_v", "full_scale_count", "bits", "left_jus
 _INPUT_KEYS = {"channel", "bits", "um_per_count", "offset_um"}
 _LINK_KEYS = {
     "node_id", "configure", "rpdo", "rpdo_cob_id", "tpdo", "tpdo_cob_id", "sync_counter", "sync_window_us",
-    "heartbeat_ms", "consumer_heartbeat_ms", "error_behaviour", "sample_after_output", "startup_timeout_s",
+    "heartbeat_ms", "consumer_heartbeat_ms", "error_behaviour", "sample_after_output", "measure_sampling",
+    "measure_step_v", "startup_timeout_s",
 }
 
 
@@ -338,30 +349,58 @@ class Reading:
     sync_counter: int | None
     count: int
     y_um: float
-    #: The tick (= SYNC index) whose setpoint this reading answers.
+    #: The tick (= SYNC index) whose setpoint this reading answers (−1: the output before
+    #: the first SYNC; meaningless when not ``placed``).
     answers: int
-    #: Arrived outside the synchronous window or after a reading for the same SYNC: its
-    #: tick cannot be known.
+    #: Sent later than the synchronous window after its SYNC.
     late: bool
+    #: Whether the SYNC that sampled it is known (``sync_index`` is otherwise the newest
+    #: SYNC sent before it).
+    placed: bool = True
 
 
-#: SYNCs a late reading can still be matched to.
-_KEEP_SYNCS = 4
+#: SYNCs kept for matching readings to (256 ms at 1 kHz).
+_KEEP_SYNCS = 256
+#: Late readings in a row after which the count is taken as lost (a TPDO that never came).
+_LOST_AFTER = 64
+#: Readings in a row, each inside the window after the next SYNC, that take a lost count up again.
+_REGAIN_AFTER = 3
 
 
 class CycleCodec:
     """Frames of the synchronous cycle for one link. Arrival times passed to ``reading``
-    must be in the clock of ``sync_frame``'s ``now``."""
+    must be in the clock of ``sync_frame``'s ``now``.
+
+    Readings are counted: a synchronous TPDO (type 1) answers every SYNC once, in the order
+    of the SYNCs, so the n-th reading answers the n-th SYNC, however late the module is (a
+    module that falls behind for a while is still placed exactly). A reading sent later than
+    the synchronous window after its SYNC is ``late``: the daemon counts it and does not use
+    it, since after a lost TPDO the count would place it one SYNC early, and every later
+    reading would then be a period late too. After ``_LOST_AFTER`` late ones in a row (or a
+    module more than ``_KEEP_SYNCS`` behind) the count is dropped and readings are not
+    ``placed`` until ``_REGAIN_AFTER`` in a row have each arrived inside the window after the
+    SYNC following the previous one's: the module keeps time again, and the count goes on
+    from there. (A module catching up sends several readings after one SYNC: that does not
+    take the count up.)"""
 
     def __init__(self, link: Link) -> None:
         self.link = link
         self.producer = sync.Producer(link.sync_counter)
         self._input = struct.Struct("<h" if link.input_bits == 16 else "<i")
         self._window_s = link.window_us * 1e-6
+        #: ``(index, sent at)`` of the SYNCs kept, indices consecutive.
         self._sent: deque[tuple[int, float]] = deque(maxlen=_KEEP_SYNCS)
-        self._answered: set[int] = set()
+        #: The link's ``sample_after_output``, or what ``measure_sampling`` found.
+        self.sample_after_output = link.sample_after_output
+        #: The SYNC the next reading answers (None: the count is lost).
+        self._next: int | None = 0
+        self._late_in_a_row = 0
+        #: While the count is lost: the SYNCs of the last readings that kept time.
+        self._in_time: list[int] = []
         self.late = 0
         self.unmatched = 0
+        #: Readings whose tick could not be known (the count lost, or an extra TPDO).
+        self.unplaced = 0
 
     def setpoint(self, u_v: float) -> can.Message:
         """The RPDO commanding ``u_v`` [V] on the output channel."""
@@ -371,7 +410,6 @@ class CycleCodec:
         """The next SYNC (after the tick's setpoint), sent at ``now``."""
         k, data = self.producer.next()
         self._sent.append((k, now))
-        self._answered.discard(k - _KEEP_SYNCS)
         return _msg(sync.COB_ID, data)
 
     def is_reading(self, msg: can.Message) -> bool:
@@ -380,22 +418,78 @@ class CycleCodec:
     def reading(self, msg: can.Message, received_at: float) -> Reading | None:
         """The TPDO ``msg`` that arrived at ``received_at`` as a reading; None (counted in
         ``unmatched``) for a wrong length or one from before any SYNC kept."""
-        if len(msg.data) != self._input.size:
+        sent = self._sent
+        if len(msg.data) != self._input.size or not sent or sent[0][1] > received_at:
             self.unmatched += 1
             return None
-        before = [(k, t) for k, t in self._sent if t <= received_at]
-        if not before:
-            self.unmatched += 1
-            return None
-        k, t = before[-1]
-        late = k in self._answered or received_at - t > self._window_s
-        self._answered.add(k)
+        i = len(sent) - 1
+        while sent[i][1] > received_at:  # the newest SYNC sent before it: nearly always the last
+            i -= 1
+        newest, newest_at = sent[i]
+        first = sent[0][0]
+        k, placed = newest, False
+        if self._next is None:
+            self._regain(newest, received_at - newest_at <= self._window_s)
+            placed = self._next is not None
+        elif first <= self._next <= newest:
+            k, placed = self._next, True
+            self._next += 1
+        elif self._next < first:  # fell behind beyond the SYNCs kept
+            self._lose()
+        # else: a reading before its SYNC went out: an extra TPDO, not counted
+        if not placed:
+            self.unplaced += 1
+            late = True
+        else:
+            late = received_at - sent[k - first][1] > self._window_s
+            self._late_in_a_row = self._late_in_a_row + 1 if late else 0
+            if self._late_in_a_row >= _LOST_AFTER:
+                self._lose()
         if late:
             self.late += 1
         (count,) = self._input.unpack(bytes(msg.data))
-        answers = k if self.link.sample_after_output else k - 1
+        answers = (k if self.sample_after_output else k - 1) if placed else -2
         y_um = count * self.link.um_per_count + self.link.offset_um
-        return Reading(k, self.producer.counter_of(k), count, y_um, answers, late)
+        return Reading(k, self.producer.counter_of(k), count, y_um, answers, late, placed)
+
+    def _lose(self) -> None:
+        self._next, self._in_time, self._late_in_a_row = None, [], 0
+
+    def _regain(self, newest: int, in_window: bool) -> None:
+        """A reading while the count is lost, inside the window after SYNC ``newest`` or not."""
+        if not in_window or (self._in_time and newest == self._in_time[-1]):  # late, or a backlog
+            self._in_time = []
+            return
+        if self._in_time and newest != self._in_time[-1] + 1:
+            self._in_time = []
+        self._in_time.append(newest)
+        if len(self._in_time) >= _REGAIN_AFTER:
+            self._next, self._in_time = newest + 1, []
+
+
+#: The output of each cycle of the sampling-order test, as multiples of the step: the step
+#: is applied at SYNC ``_STEP_AT`` (0-based), after readings at rest that show the noise.
+STEP_TEST = (0,) * 8 + (1, 1, 0, 0)
+_STEP_AT = 8
+
+
+def sampling_order(counts: list[int], min_counts: int) -> bool:
+    """From the input ``counts`` read at each SYNC of ``STEP_TEST``: whether the module
+    samples after applying the new output, i.e. the reading at the step's SYNC already moved
+    beyond the noise of the readings at rest (by any part of the step: the actuator and
+    sensor take time to follow). ``StartupError`` when the step did not move the input by at
+    least ``min_counts`` counts and well beyond that noise."""
+    rest = counts[:_STEP_AT]
+    noise = max(abs(b - a) for a, b in zip(rest, rest[1:]))
+    base, at_step, after = rest[-1], counts[_STEP_AT], counts[_STEP_AT + 1]
+    moved = after - base
+    if abs(moved) < max(min_counts, 10 * (noise + 1)):
+        raise StartupError(
+            f"sampling-order test: the output step moved the input by {moved} counts only (at least "
+            f"{max(min_counts, 10 * (noise + 1))} needed, the input at rest moves by up to {noise} counts per SYNC): "
+            f"is the sensor wired to the input and the actuator to the output? A larger measure_step_v helps"
+        )
+    return abs(at_step - base) > 3 * noise + 3
 
 
 def heartbeat_frame(link: Link) -> can.Message:
