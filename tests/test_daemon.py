@@ -308,7 +308,9 @@ def test_in_process_plant_10khz_keeps_every_row(tmp_path: Path) -> None:
     out, rec = in_process(tmp_path, "v10k", 10_000, 'kind = "sine"\namp = 40.0\nfreq_hz = 5.0', 2.0)
     assert out.exit_code == 0, out.reason
     assert_complete(rec)
-    assert rec["index"].size >= 20_000
+    # Every deadline from tick 0 (10 ms after the loop is made) to the 2 s stop has its row,
+    # served or skipped; the safe ramp adds rows after it.
+    assert rec["index"].size >= (2.0 - 0.01) * 10_000
 
 
 def test_can_log_holds_every_frame_of_the_run(tmp_path: Path) -> None:
