@@ -8,8 +8,12 @@ from piezolin._native._bench import bare_sleep_loop, callback_loop
 
 def test_bare_loop_counts_every_deadline() -> None:
     s = bare_sleep_loop(2000.0, 200, 20.0)
+    # Each of the 200 deadlines served or missed once, however late the last wake-up (a stall
+    # past the end is not more ticks). The scheduler's Rust tests pin this with a fake clock.
     assert s["ticks"] + s["missed"] == 200
-    assert 0 <= s["p50_us"] <= s["p99_us"] <= s["max_us"] < 500.0  # capped below one period by skipping
+    assert s["ticks"] >= 1
+    # A served tick is never a whole period late: the deadlines slept through are skipped.
+    assert s["max_us"] < 500.0
 
 
 @pytest.mark.parametrize("rust_thread", [False, True])
@@ -18,7 +22,9 @@ def test_callback_loop_calls_once_per_served_tick_in_order(rust_thread: bool) ->
     s = callback_loop(2000.0, 300, seen.append, 20.0, rust_thread)
     assert len(seen) == s["ticks"] and s["ticks"] + s["missed"] == 300
     assert seen == sorted(set(seen)) and seen[-1] <= 299
-    assert s["call_p50_us"] >= 0 and s["call_max_us"] >= s["call_p99_us"]
+    # The call starts after the wake-up, tick by tick: its lateness is never below the wake-up's.
+    for call, wake in (("call_p50_us", "p50_us"), ("call_p99_us", "p99_us"), ("call_max_us", "max_us")):
+        assert s[call] >= s[wake], (call, s)
 
 
 @pytest.mark.parametrize("rust_thread", [False, True])

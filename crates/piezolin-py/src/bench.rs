@@ -43,12 +43,10 @@ impl BenchTicks {
         })
     }
 
-    /// Waits for the next deadline (skipping missed ones, as the daemon does); None after `n`.
+    /// Waits for the next deadline (skipping missed ones, as the daemon does); None once all
+    /// `n` are served or missed (`served + missed == n`, however late the last wake-up).
     fn next(&mut self) -> Option<rt::Tick> {
-        if self.served + self.sched.missed() >= self.n {
-            return None;
-        }
-        let tick = self.sched.wait(&mut self.clock);
+        let tick = self.sched.wait_within(&mut self.clock, self.n)?;
         self.lateness.record(tick.lateness_ns());
         self.served += 1;
         Some(tick)

@@ -339,10 +339,47 @@ mod tests {
         assert_eq!(p.compensator().unwrap().model().u(), 0.0);
     }
 
+    /// The error `Pipeline::new` gives for these arguments (it must refuse them).
+    fn refusal(mode: Mode, s: Safety, period_s: f64) -> ParameterError {
+        Pipeline::new(mode, s, Dac::default(), period_s).expect_err("must be refused")
+    }
+
+    fn out_of_range(name: &'static str, value: f64, expected: &'static str) -> ParameterError {
+        ParameterError::OutOfRange { name, value, expected }
+    }
+
     #[test]
-    fn bad_parameters_are_refused() {
-        assert!(Pipeline::new(Mode::Voltage, Safety { u_min_v: -120.0, u_max_v: 80.0, slew_v_per_s: 1.0 }, Dac::default(), 1e-3).is_err());
-        assert!(Pipeline::new(Mode::Voltage, safety(0.0), Dac::default(), 1e-3).is_err());
-        assert!(Pipeline::new(Mode::Uncompensated { dp: -1.0 }, safety(1.0), Dac::default(), 1e-3).is_err());
+    fn bad_parameters_are_refused_naming_the_check() {
+        let span = "within the DAC span (gain × full scale)";
+        let limits = |u_min_v, u_max_v| Safety { u_min_v, u_max_v, slew_v_per_s: 1.0 };
+        // Limits: finite, u_min < 0 < u_max, inside the DAC's ±100 V.
+        assert_eq!(refusal(Mode::Voltage, limits(-120.0, 80.0), 1e-3), out_of_range("u_min_v", -120.0, span));
+        assert_eq!(refusal(Mode::Voltage, limits(-80.0, 100.5), 1e-3), out_of_range("u_max_v", 100.5, span));
+        for (lo, hi) in [(5.0, 80.0), (-80.0, -5.0), (0.0, 80.0), (f64::NEG_INFINITY, 80.0)] {
+            assert_eq!(refusal(Mode::Voltage, limits(lo, hi), 1e-3), ParameterError::Limits { u_min: lo, u_max: hi });
+        }
+        assert!(matches!(refusal(Mode::Voltage, limits(f64::NAN, 80.0), 1e-3), ParameterError::Limits { .. }));
+        // The span follows the DAC: ±100 V is inside a ±10 V × 12 V/V DAC.
+        let wide = Dac::new(10.0, 12.0).unwrap();
+        assert!(Pipeline::new(Mode::Voltage, limits(-100.0, 100.0), wide, 1e-3).is_ok());
+        // Slew rate > 0 (inf allowed); period finite and > 0.
+        let slew = "> 0 (inf: no limit)";
+        assert_eq!(refusal(Mode::Voltage, safety(0.0), 1e-3), out_of_range("slew_v_per_s", 0.0, slew));
+        assert_eq!(refusal(Mode::Voltage, safety(-5.0), 1e-3), out_of_range("slew_v_per_s", -5.0, slew));
+        assert!(matches!(refusal(Mode::Voltage, safety(f64::NAN), 1e-3),
+                         ParameterError::OutOfRange { name: "slew_v_per_s", .. }));
+        for period in [0.0, -1e-3, f64::INFINITY] {
+            assert_eq!(refusal(Mode::Voltage, safety(1.0), period), out_of_range("period_s", period, "finite and > 0"));
+        }
+        // dp finite and > 0.
+        for dp in [-1.0, 0.0, f64::INFINITY] {
+            assert_eq!(refusal(Mode::Uncompensated { dp }, safety(1.0), 1e-3),
+                       out_of_range("dp", dp, "finite and > 0 µm/V"));
+        }
+        // The compensator's own limits inside the safety limits.
+        let c = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -90.0, 80.0, false).unwrap();
+        assert_eq!(refusal(Mode::Compensated(c), safety(1.0), 1e-3), ParameterError::Limits { u_min: -90.0, u_max: 80.0 });
+        let inner = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -60.0, 60.0, false).unwrap();
+        assert!(Pipeline::new(Mode::Compensated(inner), safety(1.0), Dac::default(), 1e-3).is_ok());
     }
 }

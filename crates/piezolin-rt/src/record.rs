@@ -347,6 +347,8 @@ pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
 mod tests {
     use super::*;
 
+    use std::time::Instant;
+
     fn row(i: u64) -> Row {
         Row {
             index: i,
@@ -355,23 +357,43 @@ mod tests {
             yr: -1.5 * i as f64,
             u_v: 0.25 * i as f64,
             code: -(i as i16),
-            y_um: f64::NAN,
+            // NaN (no reading yet) on every third row, a value on the others.
+            y_um: if i.is_multiple_of(3) { f64::NAN } else { 0.001 * i as f64 - 2.0 },
             y_tick: i.cast_signed() - 1,
             flags: (i % 32) as u8,
         }
     }
 
+    /// Pushes `row`, offering it again while the ring is full (the writer drains it in its own
+    /// time): every row arrives however the writer thread is scheduled.
+    fn push_until_taken(rec: &mut Recorder, row: Row) {
+        loop {
+            let before = rec.overflow();
+            rec.push(row);
+            if rec.overflow() == before {
+                return;
+            }
+            std::thread::yield_now();
+        }
+    }
+
+    /// Waits until `done()` holds, failing after a bound no preempted machine reaches.
+    fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
+        let end = Instant::now() + Duration::from_secs(60);
+        while !done() {
+            assert!(Instant::now() < end, "{what}: not within 60 s");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
     #[test]
     fn every_row_arrives_in_order() {
+        // A small ring that wraps about a hundred times: order survives the wrap-around.
         let (mut rec, w) = channel(1024, Sink::Memory);
         for i in 0..100_000u64 {
-            rec.push(Row { index: i, ..Row::default() });
-            if i % 512 == 0 {
-                std::thread::sleep(Duration::from_millis(3));
-            }
+            push_until_taken(&mut rec, Row { index: i, ..Row::default() });
         }
         let out = w.finish();
-        assert_eq!(rec.overflow(), 0);
         assert_eq!((out.rows.len(), out.count, out.lost), (100_000, 100_000, 0));
         assert!(out.rows.iter().enumerate().all(|(i, r)| r.index == i as u64));
     }
@@ -392,9 +414,13 @@ mod tests {
         for i in [0, 1, 77, 40_000] {
             let r = row(i);
             let back = Row::from_le_bytes(&r.to_le_bytes());
-            assert_eq!(back.to_le_bytes(), r.to_le_bytes());
-            assert!(back.y_um.is_nan() && back.index == i && back.code == r.code && back.flags == r.flags);
+            // Field by field: a field both directions skipped would still give equal bytes.
+            assert_eq!((back.index, back.deadline_ns, back.send_ns), (i, r.deadline_ns, r.send_ns));
+            assert_eq!((back.yr, back.u_v), (r.yr, r.u_v));
+            assert_eq!((back.code, back.y_tick, back.flags), (r.code, r.y_tick, r.flags));
+            assert_eq!(back.y_um.to_bits(), r.y_um.to_bits(), "y_um (NaN or a value) bit for bit");
         }
+        assert!(row(0).y_um.is_nan() && row(77).y_um.is_finite(), "both kinds of y_um above");
     }
 
     #[test]
@@ -403,29 +429,14 @@ mod tests {
         let meta = r#"{"rate_hz": 1000}"#;
         let (mut rec, w) = channel(256, Sink::create_file(&path, meta).unwrap());
         for i in 0..10_000u64 {
-            // A full ring drops the row (counted); here every row must arrive, so a row the
-            // ring had no room for is offered again once the writer has drained some.
-            loop {
-                let dropped = rec.overflow();
-                rec.push(row(i));
-                if rec.overflow() == dropped {
-                    break;
-                }
-                std::thread::yield_now();
-            }
+            // A full ring drops the row (counted); here every row must arrive.
+            push_until_taken(&mut rec, row(i));
         }
-        // On disk while the run goes on (a killed daemon leaves them), within a bounded wait.
+        // The writer counts a batch once it is flushed: then it is on disk while the run goes
+        // on (a killed daemon leaves it).
+        wait_for("the writer stores 10 000 rows", || w.len() == 10_000);
         let header = 64u64;
-        let mut size = 0;
-        for _ in 0..500 {
-            size = std::fs::metadata(&path).unwrap().len();
-            if size == header + 10_000 * ROW_BYTES as u64 {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        assert_eq!(size, header + 10_000 * ROW_BYTES as u64);
-        assert_eq!(w.len(), 10_000);
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), header + 10_000 * ROW_BYTES as u64);
         let out = w.finish();
         assert_eq!((out.count, out.lost, out.rows.len(), out.error), (10_000, 0, 0, None));
         let bytes = std::fs::read(&path).unwrap();
@@ -440,24 +451,23 @@ mod tests {
 
     #[test]
     fn a_failing_file_loses_rows_counted_with_the_error() {
-        // /dev/full accepts the open and fails every write with ENOSPC.
-        let Ok(f) = File::options().write(true).open("/dev/full") else { return };
+        // A pipe whose reading end is closed fails every write (EPIPE; the Rust runtime
+        // ignores SIGPIPE), on every Unix, as a full disk would.
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let f = File::from(std::os::fd::OwnedFd::from(writer));
         // More rows than the write buffer holds: the failure comes from a row's write.
         let (mut rec, w) = channel(4096, Sink::File(f));
         for i in 0..3000 {
             rec.push(row(i));
         }
-        for _ in 0..500 {
-            if w.lost() == 3000 {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        assert_eq!(w.lost(), 3000, "the loss is visible while the writer runs");
+        assert_eq!(rec.overflow(), 0);
+        wait_for("the writer reports 3000 rows lost", || w.lost() == 3000);
+        assert_eq!(w.len(), 0, "the loss is visible while the writer runs, nothing counted stored");
         let out = w.finish();
         assert_eq!((out.count, out.lost), (0, 3000));
         let err = out.error.unwrap();
-        assert!(err.starts_with("record write failed: ") && err.contains("No space left"), "{err}");
+        assert!(err.starts_with("record write failed: ") && err.contains("Broken pipe"), "{err}");
     }
 
     #[test]

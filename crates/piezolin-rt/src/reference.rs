@@ -204,6 +204,44 @@ mod tests {
         assert!(c.sample(0, 0.5, 0).is_some() && c.sample(0, 1.5, 0).is_none());
     }
 
+    fn close(a: Option<f64>, b: f64) -> bool {
+        a.is_some_and(|a| (a - b).abs() < 1e-12)
+    }
+
+    #[test]
+    fn sine_has_its_amplitude_frequency_offset_and_phase() {
+        let mut s = Reference::Sine { amp: 3.0, freq_hz: 2.0, offset: 1.0, phase_rad: core::f64::consts::FRAC_PI_2 };
+        // cos-shaped from the quarter-period phase: peak at t = 0, trough half a period (0.25 s) on.
+        for (t, want) in [(0.0, 4.0), (0.125, 1.0), (0.25, -2.0), (0.375, 1.0), (0.5, 4.0)] {
+            assert!(close(s.sample(0, t, 0), want), "t = {t}: {:?}", s.sample(0, t, 0));
+        }
+        let mut constant = Reference::Sine { amp: 2.0, freq_hz: 0.0, offset: 1.0, phase_rad: -core::f64::consts::FRAC_PI_2 };
+        assert!(close(constant.sample(0, 7.3, 0), -1.0), "0 Hz: offset + amp·sin(phase)");
+    }
+
+    #[test]
+    fn multisine_sums_its_tones_around_the_offset() {
+        let tones = vec![(2.0, 1.0, 0.0), (0.5, 10.0, core::f64::consts::FRAC_PI_2)];
+        let mut m = Reference::Multisine { tones, offset: -1.0 };
+        for t in [0.0, 0.01, 0.025, 0.3, 1.77] {
+            let want = -1.0 + 2.0 * (TAU * t).sin() + 0.5 * (TAU * 10.0 * t + core::f64::consts::FRAC_PI_2).sin();
+            assert!(close(m.sample(0, t, 0), want), "t = {t}");
+        }
+        assert!(close(m.sample(0, 0.0, 0), -0.5)); // the second tone starts at its peak
+        let mut silent = Reference::Multisine { tones: vec![], offset: 2.5 };
+        assert!(close(silent.sample(0, 0.4, 0), 2.5));
+    }
+
+    #[test]
+    fn repeated_samples_start_over_and_never_end() {
+        let mut s = Reference::Samples { values: vec![1.0, 2.0, 3.0], repeat: true };
+        let v: Vec<Option<f64>> = (0..7).map(|i| s.sample(i, 0.0, 0)).collect();
+        assert_eq!(v, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0, 1.0].map(Some));
+        assert_eq!(s.sample(3_000_000_001, 0.0, 0), Some(2.0), "index 3e9 + 1 is sample 1 of 3");
+        let mut empty = Reference::Samples { values: vec![], repeat: true };
+        assert_eq!(empty.sample(0, 0.0, 0), None, "nothing to repeat: ended");
+    }
+
     #[test]
     fn live_ramps_to_commands() {
         let input = Arc::new(LiveInput::default());

@@ -120,6 +120,24 @@ impl Scheduler {
             skipped,
         }
     }
+
+    /// [`wait`](Self::wait) for a run of `n` deadlines (indices `0..n`): `None` once they are
+    /// all accounted for, served or missed. A stall past the last one counts the deadlines it
+    /// slept through up to `n − 1` as missed and serves nothing after them, so
+    /// `served + missed() == n` at the end.
+    pub fn wait_within(&mut self, clock: &mut impl Clock, n: u64) -> Option<Tick> {
+        if self.next_index >= n {
+            return None;
+        }
+        let tick = self.wait(clock);
+        if tick.index < n {
+            return Some(tick);
+        }
+        // Deadlines n..=tick.index are not the run's: the ones skipped among them are not missed.
+        self.missed -= tick.index - n;
+        self.next_index = n;
+        None
+    }
 }
 
 #[cfg(test)]
@@ -166,6 +184,28 @@ mod tests {
             assert!(w[1].index > w[0].index);
             assert!(w[1].woke_ns >= w[1].deadline_ns);
         }
+    }
+
+    #[test]
+    fn a_run_of_n_deadlines_serves_or_misses_each_once_even_if_the_last_is_slept_through() {
+        // 10 deadlines at 1 kHz from 1 ms (tick k is the (k+1)-th sleep); the sleep for tick 8
+        // overruns by 3.5 ms: ticks 8 and 9 are slept through, and the wake-up lands past
+        // deadline 11, outside the run.
+        let mut clock = fake(Some((9, 3_500_000)));
+        let mut s = Scheduler::new(1_000_000, 0, 1_000_000);
+        let mut served = Vec::new();
+        while let Some(t) = s.wait_within(&mut clock, 10) {
+            served.push(t.index);
+        }
+        assert_eq!(served, (0..8).collect::<Vec<_>>());
+        assert_eq!(s.missed(), 2, "ticks 8 and 9, not 10");
+        assert_eq!(served.len() as u64 + s.missed(), 10);
+        assert!(s.wait_within(&mut clock, 10).is_none(), "stays ended");
+        // Without a stall every deadline is served.
+        let mut s = Scheduler::new(1_000_000, 0, 1_000_000);
+        let mut clock = fake(None);
+        let n = std::iter::from_fn(|| s.wait_within(&mut clock, 10)).count();
+        assert_eq!((n, s.missed()), (10, 0));
     }
 
     #[test]

@@ -536,14 +536,71 @@ mod tests {
             plant.advance(0.001);
         }
         assert!(!plant.status().watchdog && (plant.voltage_v() - 40.0).abs() < 0.01);
+        // A ramp at 400 V/s, 0.4 V per 1 ms step, not a jump: 40 V takes 100 steps.
         let mut last = plant.voltage_v();
+        let mut ramp_steps = 0;
         for _ in 0..200 {
             plant.advance(0.001);
-            assert!(plant.voltage_v() <= last);
-            last = plant.voltage_v();
+            let v = plant.voltage_v();
+            let drop = last - v;
+            assert!((0.0..=0.4 + 1e-9).contains(&drop), "dropped {drop} V in 1 ms (400 V/s is 0.4 V)");
+            if v > 0.0 {
+                assert!((drop - 0.4).abs() < 1e-9 || ramp_steps == 0, "{drop} V: the ramp is steady");
+            }
+            ramp_steps += usize::from(drop > 0.0);
+            last = v;
         }
         assert!(plant.status().watchdog);
         assert_eq!(plant.voltage_v(), 0.0);
+        assert!((100..=101).contains(&ramp_steps), "{ramp_steps} ms from 40 V to 0 V");
+    }
+
+    #[test]
+    fn amplifier_follows_its_bandwidth_for_small_steps() {
+        // 5 kHz: τ = 1/(2π·5 kHz) ≈ 31.8 µs; a 1 V step reaches 1 − 1/e of it one τ later.
+        let p = PlantParams { amp_bandwidth_hz: 5000.0, ..PlantParams::ideal() };
+        let tau_s = 1.0 / (std::f64::consts::TAU * 5000.0);
+        let mut plant = Plant::new(p).unwrap();
+        plant.enable(true);
+        let code = Dac::default().code(1.0);
+        plant.set_code(code);
+        let target = Dac::default().volts(code);
+        let n = 100;
+        for _ in 0..n {
+            plant.advance(tau_s / f64::from(n));
+        }
+        let frac = plant.voltage_v() / target;
+        assert!((frac - (1.0 - (-1.0f64).exp())).abs() < 1e-3, "{frac} of the step after one τ");
+        for _ in 0..10 {
+            plant.advance(tau_s);
+        }
+        assert!((plant.voltage_v() / target - 1.0).abs() < 1e-4, "settled after 11 τ");
+    }
+
+    #[test]
+    fn amplifier_slews_large_steps_at_its_rate() {
+        // 1e5 V/s: 1 V per 10 µs step, so 0 → 50 V takes 50 steps (0.5 ms).
+        let p = PlantParams { amp_slew_v_per_s: 1e5, ..PlantParams::ideal() };
+        let mut plant = Plant::new(p).unwrap();
+        plant.enable(true);
+        let code = Dac::default().code(50.0);
+        plant.set_code(code);
+        for k in 1..=49 {
+            plant.advance(1e-5);
+            assert!((plant.voltage_v() - f64::from(k)).abs() < 1e-9, "step {k}: {} V", plant.voltage_v());
+        }
+        plant.advance(1e-5);
+        plant.advance(1e-5);
+        assert_eq!(plant.voltage_v(), Dac::default().volts(code), "there, and no overshoot");
+        // The cantilever sees the slewed voltage: after 10 µs, as 1 V, not 50 V.
+        let mut ideal = Plant::new(PlantParams::ideal()).unwrap();
+        ideal.enable(true);
+        let mut slewed = Plant::new(PlantParams { amp_slew_v_per_s: 1e5, ..PlantParams::ideal() }).unwrap();
+        slewed.enable(true);
+        slewed.set_code(code);
+        ideal.set_code(Dac::default().code(1.0));
+        let (a, b) = (slewed.advance(1e-5), ideal.advance(1e-5));
+        assert!((a - b).abs() < 0.01, "{a} µm vs {b} µm");
     }
 
     #[test]
