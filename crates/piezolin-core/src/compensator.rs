@@ -401,6 +401,56 @@ mod tests {
     }
 
     #[test]
+    fn apply_advances_the_model_with_the_voltage_given_and_tracking_resumes_from_there() {
+        let mut c = Compensator::new(paper(), -80.0, 80.0, false).unwrap();
+        let mut plant = paper();
+        for k in 0..200 {
+            let r = 50.0 * crate::math::sin(0.05 * f64::from(k));
+            plant.step(c.step(r));
+        }
+        // A safe-stop ramp from wherever the voltage is: the model follows it exactly.
+        let start = c.model().u();
+        for k in 1..=40 {
+            let u = start * (1.0 - f64::from(k) / 40.0);
+            c.apply(u);
+            plant.step(u);
+            assert_eq!(c.model().u(), u);
+            assert!((c.model().h() - plant.h()).abs() < 1e-12, "tick {k}: h {} vs {}", c.model().h(), plant.h());
+        }
+        // A non-finite voltage is ignored.
+        let (u, h) = (c.model().u(), c.model().h());
+        c.apply(f64::NAN);
+        c.apply(f64::INFINITY);
+        assert_eq!((c.model().u(), c.model().h()), (u, h));
+        // Tracking picks up from the applied state (not from the last solved one).
+        for r in [10.0, 25.0, -5.0] {
+            let got = plant.step(c.step(r));
+            assert!((got - r).abs() < 1e-9, "{got} µm for {r} µm");
+        }
+    }
+
+    #[test]
+    fn compensate_into_is_step_by_step_and_keeps_its_state_across_calls() {
+        let yr = sine(70.0, 1.0, 1000.0, 1500);
+        let mut by_step = Compensator::new(paper(), -80.0, 80.0, false).unwrap();
+        let want: Vec<f64> = yr.iter().map(|&r| by_step.step(r)).collect();
+        // In two calls split mid-period: the second continues from the first's state.
+        let mut batch = Compensator::new(paper(), -80.0, 80.0, false).unwrap();
+        let mut u = alloc::vec![f64::NAN; yr.len()];
+        let (a, b) = u.split_at_mut(700);
+        batch.compensate_into(&yr[..700], a);
+        batch.compensate_into(&yr[700..], b);
+        assert!(u.iter().zip(&want).all(|(x, y)| x.to_bits() == y.to_bits()), "bit for bit");
+        assert_eq!((batch.model().u(), batch.model().h()), (by_step.model().u(), by_step.model().h()));
+        // Clipping and faults are counted as by `step`.
+        let mut c = Compensator::new(paper(), -30.0, 30.0, false).unwrap();
+        let mut out = [0.0; 4];
+        c.compensate_into(&[10.0, 200.0, f64::NAN, -200.0], &mut out);
+        assert_eq!((out[1], out[2], out[3]), (30.0, 30.0, -30.0));
+        assert_eq!((c.clipped(), c.faults()), (2, 1));
+    }
+
+    #[test]
     fn predictor_inverts_the_piece_equation() {
         // x − α(eˣ − 1 − x) = w, solved by the series, to ~w⁷.
         for (alpha, w) in [(1.3, 1e-3), (0.5, -2e-2), (4.0, 5e-3), (0.0, 0.1)] {

@@ -681,6 +681,49 @@ mod tests {
     }
 
     #[test]
+    fn hysteresis_only_identification_of_the_default_plant_says_how_far_creep_and_lag_move_it() {
+        // The demo's identification: an 80 V sine, 3 periods at 1 kHz, on the default plant
+        // (creep 3 % at 5 s and 2 % at 50 s, 1 ms lag, 5 kHz amplifier, 10 nm noise), fitted
+        // with the static Bouc-Wen model, which has no creep or lag. The creep the model cannot
+        // represent goes into dp and A (up) and Γ (down), more so the slower the sine. Measured
+        // (seeded): at 0.1 Hz dp +4.7 %, A +7.1 %, B −0.8 %, Γ −15 %, RMSE 0.14 µm; at 1 Hz
+        // dp +1.4 %, A +2.7 %, B −0.6 %, Γ −4.1 %, RMSE 0.075 µm. The bounds leave room for
+        // a changed seed or solver, not for a fit that ignores the data.
+        struct Want {
+            f_hz: f64,
+            dp: (f64, f64),
+            a: (f64, f64),
+            b: (f64, f64),
+            gamma: (f64, f64),
+            rmse_um: f64,
+        }
+        let fs = 1000.0;
+        for w in [
+            Want { f_hz: 0.1, dp: (0.03, 0.065), a: (0.05, 0.095), b: (-0.02, 0.01), gamma: (-0.20, -0.11), rmse_um: 0.2 },
+            Want { f_hz: 1.0, dp: (0.005, 0.025), a: (0.015, 0.04), b: (-0.015, 0.005), gamma: (-0.07, -0.02), rmse_um: 0.1 },
+        ] {
+            let n = (3.0 * fs / w.f_hz) as usize;
+            let u: Vec<f64> = (0..n).map(|k| 80.0 * (std::f64::consts::TAU * w.f_hz * k as f64 / fs).sin()).collect();
+            let mut plant = Plant::new(PlantParams::default()).unwrap();
+            let mut y = vec![0.0; n];
+            plant.run_into(&u, fs, &mut y);
+            let dac = PlantParams::default().dac;
+            let applied: Vec<f64> = u.iter().map(|&v| dac.volts(dac.code(v))).collect();
+            let fit = piezolin_core::identify(&applied, &y, &piezolin_core::IdentifyOptions::default()).unwrap();
+            let (h, t) = (fit.params, BoucWenParams::PAPER);
+            let f = w.f_hz;
+            for (name, got, want, (lo, hi)) in
+                [("dp", h.dp, t.dp, w.dp), ("A", h.a, t.a, w.a), ("B", h.b, t.b, w.b), ("gamma", h.gamma, t.gamma, w.gamma)]
+            {
+                let rel = (got - want) / want;
+                assert!((lo..=hi).contains(&rel), "{f} Hz: {name} {got} is {:+.1} % off the true {want}", 100.0 * rel);
+            }
+            assert!(fit.rmse < w.rmse_um && fit.r2 > 0.9999, "{f} Hz: RMSE {} µm, R² {}", fit.rmse, fit.r2);
+            assert!(fit.invertible, "{f} Hz: still usable as a compensator");
+        }
+    }
+
+    #[test]
     fn rejects_bad_parameters_by_name() {
         let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
         assert!(format!("{e}").starts_with("lag_tau_s"));
