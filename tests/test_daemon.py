@@ -29,7 +29,7 @@ def write_cfg(path: Path, *, port: int = 0, bus: str | None = None, rate: float 
               reference: str = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0', extra: str = "") -> Path:
     bus = bus or f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
     path.write_text(
-        f"[bus]\n{bus}\n\n[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        f"[bus]\n{bus}\n\n[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 1.0\n\n"
         f"[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n"
         f'[model]\nmode = "{mode}"\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n\n[reference]\n{reference}\n{extra}'
     )
@@ -58,6 +58,45 @@ def run_cli(cfg: Path, *args: str, timeout: float = 60) -> subprocess.CompletedP
 def start_run(cfg: Path, rec_path: Path) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_ready(proc: subprocess.Popen[str]) -> list[str]:
+    """Reads the daemon's stderr up to its ready line (operational, stop signals handled); the
+    lines before it. Fails with what it printed if it exits first."""
+    assert proc.stderr is not None
+    before: list[str] = []
+    while True:
+        line = proc.stderr.readline()
+        if not line:
+            out, err = proc.communicate(timeout=30)
+            raise AssertionError(f"the daemon exited ({proc.returncode}) before it was ready:\n"
+                                 f"{''.join(before)}{err}{out}")
+        if line.rstrip("\n") == daemon.READY_LINE:
+            return before
+        before.append(line)
+
+
+def wait_rows(proc: subprocess.Popen[str], rows_path: Path, n: int) -> None:
+    """Waits until the running daemon has streamed ``n`` rows to its rows file (its own
+    progress, not a guess at how long that takes); a bound no loaded machine reaches."""
+    end = time.monotonic() + 60.0
+    while not (rows_path.exists() and rows_path.stat().st_size >= 4096 + n * 64):
+        assert proc.poll() is None, f"the daemon exited ({proc.returncode}) before {n} rows"
+        assert time.monotonic() < end, f"fewer than {n} rows after 60 s"
+        time.sleep(0.01)
+
+
+def start_run_ready(cfg: Path, rec_path: Path, rows: int = 500) -> subprocess.Popen[str]:
+    """``piezolin run`` once operational and ``rows`` ticks into the run."""
+    proc = start_run(cfg, rec_path)
+    try:
+        wait_ready(proc)
+        wait_rows(proc, record.rows_path_for(str(rec_path)), rows)
+    except BaseException:
+        proc.kill()
+        proc.communicate(timeout=30)
+        raise
+    return proc
 
 
 def load(path: Path) -> dict:
@@ -118,14 +157,15 @@ def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = start_run(cfg, rec_path)
-    time.sleep(2.0)
+    proc = start_run_ready(cfg, rec_path)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert "signal SIGTERM" in out
     rec = load(rec_path)
     assert_complete(rec)
+    ramp = (rec["flags"] & record.RAMP) != 0
+    assert rec["index"].size >= 500 and ramp[-1] and np.abs(rec["u_v"][~ramp]).max() > 10.0  # moving, then ramped
     assert rec["u_v"][-1] == 0.0
 
 
@@ -227,14 +267,18 @@ def test_bus_loss_stops_sending_and_reports(tmp_path: Path, plant) -> None:  # t
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = start_run(cfg, rec_path)
-    time.sleep(1.5)
+    proc = start_run_ready(cfg, rec_path)
     p.proc.kill()
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 4, out + err
     assert "bus" in err and "failed" in err
     rec = load(rec_path)
     assert rec["index"][0] == 0 and np.all(np.diff(rec["index"]) == 1)
+    # Sending stopped at the first failed send: that tick, the record's last, is recorded as
+    # not sent; every tick before it was sent.
+    assert rec["flags"][-1] & record.SKIPPED and rec["send_ns"][-1] == 0
+    assert np.all(rec["send_ns"][:-1][(rec["flags"][:-1] & record.SKIPPED) == 0] > 0)
+    assert rec["stats"]["exit_code"] == 4 and "failed" in rec["stats"]["reason"]
 
 
 def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -242,20 +286,45 @@ def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> No
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     r = run_cli(cfg, "--duration", "0.5", "--rt", "--cpu", "0")
     assert r.returncode == 0, r.stderr
-    for what in ("SCHED_FIFO priority 80:", "mlockall:", "CPU affinity 0:"):
-        assert what in r.stderr
-    assert "granted" in r.stderr or "refused" in r.stderr
+    # The same three requests from a fresh process of the same user say what the system grants.
+    probe = subprocess.run([sys.executable, "-c", RT_PROBE], capture_output=True, text=True, timeout=30)
+    assert probe.returncode == 0, probe.stderr
+    granted = dict(line.split("=") for line in probe.stdout.split())
+    for what, key in (("SCHED_FIFO priority 80:", "fifo"), ("mlockall:", "mlockall"), ("CPU affinity 0:", "cpu")):
+        (line,) = [ln for ln in r.stderr.splitlines() if what in ln]
+        verdict = line.split(what, 1)[1].split()[0]
+        assert verdict == ("granted" if granted[key] == "1" else "refused"), (line, granted)
 
 
-def test_no_heartbeat_at_start_sends_nothing(tmp_path: Path) -> None:
+#: Asks for what ``--rt --cpu 0`` asks for and prints whether each was granted.
+RT_PROBE = """
+import ctypes, os
+def ok(f):
+    try:
+        return int(f() in (None, 0))
+    except OSError:
+        return 0
+libc = ctypes.CDLL(None, use_errno=True)
+print("fifo=%d" % ok(lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))))
+print("mlockall=%d" % ok(lambda: libc.mlockall(3)))
+print("cpu=%d" % ok(lambda: os.sched_setaffinity(0, {0})))
+"""
+
+
+def test_no_heartbeat_at_start_sends_no_setpoint(tmp_path: Path) -> None:
+    log_path = tmp_path / "run.blf"
     cfg = write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "nobody-home"',
-                    extra="")
+                    extra=f'\n[record]\ncan_log = "{log_path}"\n')
     text = cfg.read_text().replace("startup_timeout_s = 3.0", "startup_timeout_s = 0.3")
     cfg.write_text(text)
     r = run_cli(cfg, "--duration", "1", "--record", str(tmp_path / "r.npz"))
     assert r.returncode == 3
     assert "no operational heartbeat from node 0x10 within 0.3 s" in r.stderr
-    assert not (tmp_path / "r.npz").exists()
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.npz.rows").exists()
+    # On the bus: NMT start (the question), NMT stop (the answer to silence), nothing else.
+    codec = proto.Codec()
+    frames = [codec.decode(m) for m in can.LogReader(log_path)]
+    assert frames == [proto.Nmt(proto.NMT_START, 0x10), proto.Nmt(proto.NMT_STOP, 0x10)]
 
 
 @pytest.mark.parametrize(

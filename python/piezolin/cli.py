@@ -109,7 +109,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration must be > 0 s, got {args.duration}")
     stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
-    out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream)
+    out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream,
+                     on_ready=lambda: print(daemon.READY_LINE, file=sys.stderr, flush=True))
     if stream is not None:
         stream.write("\n")
     print(daemon.summary(out), file=sys.stderr if out.exit_code else sys.stdout)

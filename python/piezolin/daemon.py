@@ -46,6 +46,10 @@ from piezolin.live import LiveControl
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 
+#: The line ``piezolin run`` prints on stderr once operational (``run``'s ``on_ready``): a
+#: supervisor or test waits for it instead of guessing how long start-up takes.
+READY_LINE = "piezolin run: operational"
+
 
 @dataclass
 class Outcome:
@@ -79,9 +83,12 @@ def open_bus(cfg: Config) -> can.BusABC:
 
 
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
-        status_stream: Any = None, progress: Any = None) -> Outcome:
+        status_stream: Any = None, progress: Any = None, on_ready: Callable[[], None] | None = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
-    ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
+    ``progress(elapsed_s)`` is called every status period, off the tick's critical part.
+    ``on_ready()`` is called once the run is operational, just before the first tick: the
+    amplifier answered NMT start, the loop is built, and SIGINT/SIGTERM request the safe stop
+    (``piezolin run`` prints ``READY_LINE`` then, for whoever waits on it)."""
     d = cfg.daemon
     if d.get("rt"):
         for line in request_realtime(80, d.get("cpu")):
@@ -94,6 +101,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         with _stop_signals(session.request_stop), _no_cyclic_gc():
             try:
                 session.start()
+                if on_ready is not None:
+                    on_ready()
                 session.loop(duration_s, status_stream, progress)
             except StartupError as e:
                 session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)

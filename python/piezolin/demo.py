@@ -38,6 +38,10 @@ tcp_tune = true
 [daemon]
 rate_hz = {rate}
 startup_timeout_s = 5.0
+# The simulated plant is a process on this machine: when a loaded VM deschedules it, its
+# heartbeats pause as if the amplifier were gone. 1 s (ten heartbeat periods) rides out such
+# stalls; the 0.3 s default, right for hardware, failed the demo on a 0.2 s stall.
+heartbeat_timeout_s = 1.0
 
 [amplifier]
 u_min_v = -80.0
