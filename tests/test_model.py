@@ -2,7 +2,9 @@
 
 import copy
 import pickle
+import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -149,20 +151,35 @@ def test_general_n_runs_and_is_odd() -> None:
 
 
 def test_simulate_releases_the_gil() -> None:
-    # While a long batch runs in one thread, another thread keeps running Python code.
+    """While a long batch runs, another Python thread can run. With a switch interval far
+    longer than the test, this thread never hands the GIL over between bytecodes: the other
+    thread (which sleeps, so it asks for the GIL again and again) runs only while this one
+    waits with it released, i.e. inside ``simulate``. A simulate holding the GIL lets it run
+    never; one releasing it lets it run as soon as the OS schedules it, so a few tries (under
+    a bound no loaded machine reaches) are enough."""
     u = sine(80, 1, 1000, 3000)  # 3 M samples
-    ticks = []
+    ran = [0]
     done = threading.Event()
 
-    def spin() -> None:
+    def other() -> None:
         while not done.is_set():
-            ticks.append(1)
+            ran[0] += 1
+            time.sleep(1e-4)  # releases the GIL; coming back asks for it
 
-    t = threading.Thread(target=spin)
-    t.start()
-    before = len(ticks)
-    pl.BoucWen(**PAPER).simulate(u)
-    during = len(ticks) - before
-    done.set()
-    t.join()
-    assert during > 100
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(60.0)
+    t = threading.Thread(target=other)
+    try:
+        t.start()
+        for _ in range(20):
+            model = pl.BoucWen(**PAPER)
+            before = ran[0]
+            model.simulate(u)
+            if ran[0] > before:
+                break
+        during = ran[0] - before
+    finally:
+        done.set()
+        sys.setswitchinterval(interval)
+        t.join()
+    assert during > 0, "the other thread never ran during simulate"

@@ -1,7 +1,6 @@
 """The simulated plant: offline, as a protocol node, as the in-process ``piezolin-sim`` bus, and
 as a separate socketcand process that a python-can client drives."""
 
-import os
 import socket
 import subprocess
 import sys
@@ -30,7 +29,7 @@ def test_ideal_plant_is_the_model_through_the_dac() -> None:
     np.testing.assert_allclose(y, y_quant, atol=1e-9)
 
 
-def test_default_plant_has_hysteresis_lag_and_noise() -> None:
+def test_default_plant_has_hysteresis_lag_creep_and_noise() -> None:
     plant = sim.Plant()
     u = sine(80, 1.0, 1000, 3)
     y = plant.run(u, 1000.0)
@@ -39,6 +38,23 @@ def test_default_plant_has_hysteresis_lag_and_noise() -> None:
     y_quiet = sim.Plant(noise_um=0.0, resolution_um=0.0).run(u, 1000.0)
     assert np.std(y - y_quiet) == pytest.approx(0.010, rel=0.1)
     np.testing.assert_array_equal(sim.Plant(seed=3).run(u, 1000.0), sim.Plant(seed=3).run(u, 1000.0))
+    # Lag: a 5 V step (small enough not to slew) settles as the 1 ms first-order lag does,
+    # 1 − e^(−t/τ), the 5 kHz amplifier (32 µs) adding little.
+    fs = 10_000.0
+    step = sim.Plant(noise_um=0.0, resolution_um=0.0).run(np.full(200, 5.0), fs)
+    assert step[4] / step[-1] == pytest.approx(1 - np.exp(-0.5), abs=0.01)  # 0.5 ms
+    assert step[9] / step[-1] == pytest.approx(1 - np.exp(-1.0), abs=0.01)  # 1 ms
+    # Creep: 40 V held 20 s; from 0.1 s on the output rises by dp·U·Σ gain·(e^(−0.1/τ) − e^(−20/τ))
+    # for the modes 3 % at 5 s and 2 % at 50 s; without creep it holds.
+    hold = np.full(2000, 40.0)
+    y_hold = sim.Plant(noise_um=0.0, resolution_um=0.0).run(hold, 100.0)
+    lsb_v = 100.0 / 32767
+    dp_u = 1.6 * np.round(40.0 / lsb_v) * lsb_v
+    rise = dp_u * sum(g * (np.exp(-0.1 / tau) - np.exp(-20.0 / tau)) for g, tau in ((0.03, 5.0), (0.02, 50.0)))
+    assert y_hold[-1] - y_hold[10] == pytest.approx(rise, rel=0.02)
+    assert rise > 2.0  # µm: the 20 s creep is a few percent of the displacement
+    flat = sim.Plant(noise_um=0.0, resolution_um=0.0, creep=[]).run(hold, 100.0)
+    assert flat[-1] == flat[10]
 
 
 def test_step_per_sample_matches_run() -> None:
@@ -163,7 +179,15 @@ def test_plant_bus_is_a_python_can_interface() -> None:
 
 
 def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None:
-    bus = sim.PlantBus("test-plant-sync", node=sim.PlantNode(sim.Plant(), heartbeat_s=0.05))
+    # A fake monotonic clock in steps of 1/1024 s (exact in binary): the heartbeats, every
+    # 1/16 s, follow it, not the wall clock.
+    ticks = [0]
+
+    def clock() -> float:
+        return 100.0 + ticks[0] / 1024
+
+    bus = sim.PlantBus("test-plant-sync", node=sim.PlantNode(sim.Plant(), heartbeat_s=1 / 16, now=clock()),
+                       clock=clock)
     try:
         c = bus.node.codec
         rx = proto.Receiver(c)
@@ -171,6 +195,7 @@ def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None
         while bus.recv(timeout=0.0) is not None:
             pass
         for i in range(20):
+            ticks[0] += 1
             bus.send(c.encode(proto.Setpoint((0,), i)))
             # The answer is queued by the time send returns: no waiting.
             m = bus.recv(timeout=0.0)
@@ -179,18 +204,31 @@ def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None
             assert isinstance(answer, proto.Displacement) and answer.seq == i, answer
             while bus.recv(timeout=0.0) is not None:  # monitor frames
                 pass
-        # With nothing sent, a receiver waiting on the bus still gets the heartbeats.
-        beats = 0
-        end = time.monotonic() + 0.35
-        while time.monotonic() < end:
-            m = bus.recv(timeout=0.05)
-            if m is not None and isinstance(rx.accept(m), proto.Heartbeat):
-                beats += 1
-        assert 4 <= beats <= 8, beats
+        # With nothing sent, a receiver polling the bus every 8/1024 s (longer than its poll_s)
+        # still gets the heartbeats: each at the first poll from its due time k/16 s, which is
+        # 4/1024 s later here (the polls fall at 20 + 8j).
+        beats = []
+        while ticks[0] < 400:
+            ticks[0] += 8
+            while (m := bus.recv(timeout=0.0)) is not None:
+                if isinstance(rx.accept(m), proto.Heartbeat):
+                    beats.append(ticks[0])
+        assert beats == [64 * k + 4 for k in range(1, 7)], beats
     finally:
         bus.shutdown()
     with pytest.raises(can.CanOperationError, match="shut down"):
         bus.send(c.encode(proto.Setpoint((0,), 0)))
+
+
+def test_plant_bus_receiver_waiting_in_real_time_wakes_for_the_heartbeat() -> None:
+    with sim.PlantBus("test-plant-wait", node=sim.PlantNode(sim.Plant(), heartbeat_s=0.05)) as bus:
+        rx = proto.Receiver(bus.node.codec)
+        while bus.recv(timeout=0.0) is not None:  # the heartbeat due at start
+            pass
+        # Nothing is sent: the next heartbeat comes from the receiver's own wait (a generous
+        # timeout, returned from as soon as the frame is there).
+        m = bus.recv(timeout=30.0)
+        assert m is not None and isinstance(rx.accept(m), proto.Heartbeat)
 
 
 def test_plant_bus_from_configuration_keywords() -> None:
@@ -244,7 +282,7 @@ def test_plant_cli_rejects_bad_config(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--config", str(cfg)],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "watchdog_s must be > 0" in r.stderr
-    assert os.path.exists(cfg)
+    assert "listening" not in r.stdout  # refused before it listened
 
 
 def test_plant_process_that_cannot_start_says_why(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -38,13 +39,16 @@ class PlantBus(can.BusABC):
     elapsed time at the next call, as it does between any two frames.
 
     ``node``: the node to talk to (default: a ``PlantNode`` with ``node_id`` around the
-    default plant, or the ideal one with ``ideal``); any further keyword argument is
-    ``BusABC``'s."""
+    default plant, or the ideal one with ``ideal``); ``clock``: the monotonic seconds the node
+    is driven with (tests pass a fake one, with a node made at the same ``now``); any further
+    keyword argument is ``BusABC``'s."""
 
     def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: PlantNode | None = None,
-                 ideal: bool = False, node_id: int = DEFAULT_NODE_ID, **kwargs: Any) -> None:
+                 ideal: bool = False, node_id: int = DEFAULT_NODE_ID, clock: Callable[[], float] = time.monotonic,
+                 **kwargs: Any) -> None:
+        self._clock = clock
         if node is None:
-            node = PlantNode(Plant(**(IDEAL if ideal else {})), node_id=node_id)
+            node = PlantNode(Plant(**(IDEAL if ideal else {})), node_id=node_id, now=clock())
         self.node = node
         self.channel = channel
         self.channel_info = f"piezolin simulated plant (node 0x{self.node.codec.node_id:02X}) on {channel!r}"
@@ -52,25 +56,25 @@ class PlantBus(can.BusABC):
         self.poll_s = min(self.node.heartbeat_s / 10.0, 0.01)
         self._answers: deque[can.Message] = deque()
         self._ready = threading.Condition()
-        self._polled = time.monotonic()
+        self._polled = clock()
         super().__init__(channel, can_filters, **kwargs)  # last, as python-can asks
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
             raise can.CanOperationError("the simulated plant's bus is shut down")
         with self._ready:
-            now = time.monotonic()
+            now = self._clock()
             out = self.node.handle(msg, now)
             out += self.node.poll(now)
             self._queue(out, now)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        end = None if timeout is None else time.monotonic() + timeout
+        end = None if timeout is None else self._clock() + timeout
         with self._ready:
             while True:
                 if self._answers:
                     return self._answers.popleft(), False
-                now = time.monotonic()
+                now = self._clock()
                 if now - self._polled >= self.poll_s:
                     self._queue(self.node.poll(now), now)
                     continue
