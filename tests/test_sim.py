@@ -128,6 +128,19 @@ def test_node_watchdog_emcy_and_injected_faults() -> None:
     assert 2 <= len(hb_times) <= 4  # heartbeats at 0.1 s until 0.3 s
 
 
+def test_node_reports_a_watchdog_trip_that_the_next_setpoint_ends() -> None:
+    # Nothing polls the node between two setpoints 0.2 s apart (as when the daemon stalls and
+    # an in-process bus has nobody waiting on it): the trip is still reported, once.
+    n = node()  # watchdog 50 ms
+    c = n.codec
+    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 0)), 0.01)
+    late = decode(n, n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 1)), 0.21))
+    assert [f.error_code for f in late if isinstance(f, proto.Emcy)] == [proto.EMCY_WATCHDOG]
+    after = decode(n, n.handle(c.encode(proto.Setpoint((0,), 2)), 0.211)) + decode(n, n.poll(0.212))
+    assert not any(isinstance(f, proto.Emcy) for f in after)
+
+
 def test_node_sensor_dropout_sends_no_displacement() -> None:
     n = node(faults=sim.Faults(dropout=[(0.1, 0.2)]))
     c = n.codec

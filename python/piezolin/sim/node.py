@@ -80,6 +80,7 @@ class PlantNode:
             out.append(proto.Heartbeat(self.state))
         elif isinstance(frame, proto.Setpoint) and self.state == proto.STATE_OPERATIONAL:
             self._advance(now)
+            out += self._status_emcy()  # e.g. the watchdog that tripped while it waited for this one
             self.plant.native.set_code(frame.codes[0])
             y_um = self.plant.native.advance(0.0)
             self.setpoints += 1
@@ -101,20 +102,22 @@ class PlantNode:
             if not hb_stopped:
                 out.append(proto.Heartbeat(self.state))
             out.append(self._monitor())
-        status = self.plant.native.status_bits
-        rising = status & ~self._last_status
-        self._last_status = status
-        for bit, code in (
-            (proto.STATUS_OVERVOLTAGE, proto.EMCY_OVERVOLTAGE),
-            (proto.STATUS_SATURATED, proto.EMCY_SATURATION),
-            (proto.STATUS_WATCHDOG, proto.EMCY_WATCHDOG),
-        ):
-            if rising & bit:
-                out.append(proto.Emcy(code, 0x05))
+        out += self._status_emcy()
         if self.faults.emcy_at_s is not None and t >= self.faults.emcy_at_s and not self._emcy_sent:
             self._emcy_sent = True
             out.append(proto.Emcy(proto.EMCY_INJECTED, 0x81))
         return self._emit(out, now)
+
+    def _status_emcy(self) -> list[proto.Frame]:
+        """An EMCY for each status bit (over-voltage, saturation, watchdog) set since the last look."""
+        status = self.plant.native.status_bits
+        rising = status & ~self._last_status
+        self._last_status = status
+        return [proto.Emcy(code, 0x05) for bit, code in (
+            (proto.STATUS_OVERVOLTAGE, proto.EMCY_OVERVOLTAGE),
+            (proto.STATUS_SATURATED, proto.EMCY_SATURATION),
+            (proto.STATUS_WATCHDOG, proto.EMCY_WATCHDOG),
+        ) if rising & bit]
 
     def _monitor(self) -> proto.Monitor:
         n = self.plant.native
