@@ -196,8 +196,14 @@ def test_bus_that_cannot_be_opened_is_exit_4_naming_it(tmp_path: Path) -> None:
 
 
 def fresh_readings(rec: dict) -> np.ndarray:
-    """Rows whose reading is new (its ``y_tick`` moved on)."""
-    return np.flatnonzero(np.diff(rec["y_tick"]) != 0) + 1
+    """Whether each row's reading is new (its ``y_tick`` moved on)."""
+    return np.concatenate([[rec["y_tick"][0] >= 0], np.diff(rec["y_tick"]) != 0])
+
+
+def sent(rec: dict) -> np.ndarray:
+    """Whether each row's setpoint was sent (a loaded machine skips some ticks: no setpoint,
+    no answer)."""
+    return (rec["flags"] & record.SKIPPED) == 0
 
 
 def test_corrupted_frames_reach_the_daemon_counted_and_never_used(tmp_path: Path,
@@ -207,12 +213,12 @@ def test_corrupted_frames_reach_the_daemon_counted_and_never_used(tmp_path: Path
     assert out.exit_code == 0, out.reason
     assert rec is not None
     malformed = out.stats["frame_errors"].get("malformed", 0)
-    n = rec["index"].size
+    n = int(sent(rec).sum())  # each sent setpoint is answered by one displacement frame
     assert 0.2 * n < malformed < 0.4 * n, (malformed, n)
-    # A corrupted reading is dropped: about 70 % of the ticks bring one, every one on the plant's
-    # hysteresis loop (the ideal plant's readings are within the ±80 V loop's ±130 µm).
-    fresh = fresh_readings(rec)
-    assert 0.6 * n < fresh.size < 0.8 * n
+    # A corrupted reading is dropped: about 70 % of the sent ticks get a new one, every one on
+    # the plant's hysteresis loop (the ideal plant's readings are within the ±80 V loop's ±130 µm).
+    fresh = fresh_readings(rec) & sent(rec)
+    assert 0.6 * n < fresh.sum() < 0.8 * n
     assert np.all(np.abs(rec["y_um"][fresh]) < 130.0)
 
 
@@ -221,9 +227,11 @@ def test_dropped_frames_reach_the_daemon_as_lost(tmp_path: Path, monkeypatch: py
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=1.0)
     assert out.exit_code == 0, out.reason  # 20 % of heartbeats lost is no heartbeat loss
     assert rec is not None
-    n = rec["index"].size
-    assert 0.1 * n < out.stats["frames_lost"] < 0.3 * n, (out.stats["frames_lost"], n)
-    assert 0.7 * n < fresh_readings(rec).size < 0.9 * n
+    n = int(sent(rec).sum())
+    # The sequence gaps count the dropped displacements and the ticks skipped (nothing sent).
+    dropped = out.stats["frames_lost"] - out.stats["missed_ticks"]
+    assert 0.1 * n < dropped < 0.3 * n, (out.stats["frames_lost"], out.stats["missed_ticks"], n)
+    assert 0.7 * n < (fresh_readings(rec) & sent(rec)).sum() < 0.9 * n
 
 
 def test_sensor_dropout_holds_the_last_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -233,11 +241,10 @@ def test_sensor_dropout_holds_the_last_reading(tmp_path: Path, monkeypatch: pyte
     assert rec is not None
     # Times on the plant's clock (CLOCK_MONOTONIC, as the deadlines): from the node's start.
     t = rec["deadline_ns"] * 1e-9 - node.t0
-    fresh = np.zeros(rec["index"].size, bool)
-    fresh[fresh_readings(rec)] = True
+    fresh = fresh_readings(rec)
     inside = (t > 0.45) & (t < 0.65)
-    outside = (t > 0.1) & ((t < 0.35) | (t > 0.8)) & ((rec["flags"] & record.RAMP) == 0)
+    outside = (t > 0.1) & ((t < 0.35) | (t > 0.8)) & sent(rec)
     assert not fresh[inside].any(), "no reading within the dropout"
-    assert fresh[outside].mean() > 0.95, "a reading every tick outside it"
+    assert fresh[outside].all(), "a reading every sent tick outside it"
     held = rec["y_um"][inside]
     assert np.all(held == held[0]), "the last reading before the dropout is held"
