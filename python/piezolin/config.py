@@ -247,6 +247,8 @@ def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
             return BoucWen.from_dict(inline)
     except ParameterError as e:
         raise ConfigError(f"[model] {e}") from e
+    except OSError as e:
+        raise ConfigError(f"[model] file = {m['file']!r}: {e}") from e
     return None
 
 
