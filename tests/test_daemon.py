@@ -174,13 +174,9 @@ def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Pa
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
     rows_path = tmp_path / "r.npz.rows"
-    proc = start_run(cfg, rec_path)
+    # Rows reach the disk while the run goes on: 1500 of them before the kill.
+    proc = start_run_ready(cfg, rec_path, rows=1500)
     try:
-        # Rows reach the disk while the run goes on (bounded wait for ~1.5 s of ticks).
-        for _ in range(300):
-            if rows_path.exists() and rows_path.stat().st_size > 4096 + 1500 * 64:
-                break
-            time.sleep(0.02)
         proc.kill()  # SIGKILL: no handler, no ramp, no record written by the daemon
         proc.wait(10)
     finally:

@@ -248,3 +248,28 @@ def test_sensor_dropout_holds_the_last_reading(tmp_path: Path, monkeypatch: pyte
     assert fresh[outside].all(), "a reading every sent tick outside it"
     held = rec["y_um"][inside]
     assert np.all(held == held[0]), "the last reading before the dropout is held"
+
+
+def test_record_ring_overflow_fails_the_run_saying_how_many_rows(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    # A 2-row ring at 5 kHz: the writer, sleeping 2 ms whenever it finds the ring empty, comes
+    # back to ~10 rows each time, and the ring drops all but 2.
+    from piezolin._native import RtLoop
+
+    def tiny_ring(cfg: config.Config, rows_path: Path | None) -> RtLoop:
+        return RtLoop(config=cfg.loop, rows_path=rows_path, ring=2,
+                      rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "")
+
+    monkeypatch.setattr(daemon, "make_loop", tiny_ring)
+    node = ideal_node()
+    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "stop-paths"', rate=5000)
+    monkeypatch.setattr(daemon, "open_bus", lambda _cfg: sim.PlantBus("stop-paths", node=node))
+    out = daemon.run(config.load(cfg_path), duration_s=0.5, record_path=str(tmp_path / "r.npz"))
+    lost = out.stats["ring_overflow"]
+    assert lost > 0
+    assert out.exit_code == daemon.EXIT_SAFETY
+    assert f"record ring overflowed: {lost} rows lost" in out.reason
+    rec = load(tmp_path / "r.npz")
+    assert rec["index"].size + lost == out.stats["ticks"] + out.stats["missed_ticks"]  # every tick kept or counted
+    assert rec["stats"]["ring_overflow"] == lost and rec["stats"]["exit_code"] == 1
+    assert node.state == proto.STATE_STOPPED and node.plant.voltage_v == 0.0  # the run itself stopped safely
