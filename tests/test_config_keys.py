@@ -34,10 +34,17 @@ def run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *, node: sim.PlantNode 
     its outcome, record and the node."""
     path = tmp_path / "c.toml"
     path.write_text(cfg_text(**cfg))
-    node = node or sim.PlantNode(sim.Plant(**sim.IDEAL))
+    node = node or sim.PlantNode(ideal_plant())
     monkeypatch.setattr(daemon, "open_bus", lambda _cfg: sim.PlantBus("cfg-keys", node=node))
     out = daemon.run(config.load(path), duration_s=duration, record_path=str(tmp_path / "r.npz"), progress=progress)
     return out, load(tmp_path / "r.npz"), node
+
+
+def ideal_plant(**params: Any) -> sim.Plant:
+    """The ideal plant with a 5 s watchdog: in this process a stall of a loaded machine is a
+    real setpoint gap (the amplifier's watchdog would ramp it down), and these tests are not
+    about that."""
+    return sim.Plant(**{**sim.IDEAL, "watchdog_s": 5.0, **params})
 
 
 def running(rec: dict) -> np.ndarray:
@@ -114,12 +121,12 @@ def test_safe_ramp_s_sets_the_ramp_rate(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    node = sim.PlantNode(sim.Plant(**sim.IDEAL), node_id=0x22)
+    node = sim.PlantNode(ideal_plant(), node_id=0x22)
     ref = 'kind = "sine"\namp = 10.0\nfreq_hz = 1.0'
     out, rec, _ = run(tmp_path, monkeypatch, node=node, daemon_keys="node_id = 0x22", reference=ref)
     assert out.exit_code == 0, out.reason
     assert node.setpoints > 0 and node.state == proto.STATE_STOPPED
-    other = sim.PlantNode(sim.Plant(**sim.IDEAL), node_id=0x22)
+    other = sim.PlantNode(ideal_plant(), node_id=0x22)
     path = tmp_path / "c.toml"
     path.write_text(cfg_text(daemon_keys="node_id = 0x23\nstartup_timeout_s = 0.3", reference=ref).replace(
         "startup_timeout_s = 3.0\n", ""))
@@ -174,7 +181,7 @@ def test_slew_v_per_s_limits_every_voltage_step(tmp_path: Path, monkeypatch: pyt
 
 def test_dac_scaling_sets_the_codes_and_the_plants_voltage(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # ±5 V DAC into a 16 V/V amplifier: ±80 V at full-scale code.
-    plant = sim.Plant(**sim.IDEAL, dac_full_scale_v=5.0, amp_gain=16.0)
+    plant = ideal_plant(dac_full_scale_v=5.0, amp_gain=16.0)
     node = sim.PlantNode(plant)
     out, rec, _ = run(tmp_path, monkeypatch, node=node, amplifier="dac_full_scale_v = 5.0\ngain = 16.0",
                       reference='kind = "sine"\namp = 60.0\nfreq_hz = 2.0', duration=0.6)
@@ -184,7 +191,7 @@ def test_dac_scaling_sets_the_codes_and_the_plants_voltage(tmp_path: Path, monke
     assert rec["code"][sent].max() > 24000  # 60 V is 3/4 of full scale here (not 60 % as with ±100 V)
     # The plant, scaling the same way, applied the voltage meant (to one code step).
     seen: list[float] = []
-    node2 = sim.PlantNode(sim.Plant(**sim.IDEAL, dac_full_scale_v=5.0, amp_gain=16.0))
+    node2 = sim.PlantNode(ideal_plant(dac_full_scale_v=5.0, amp_gain=16.0))
     for code in (int(c) for c in rec["code"][sent][:50]):
         node2.plant.native.enable(True)
         node2.plant.native.set_code(code)
@@ -209,14 +216,14 @@ def base_data() -> dict[str, Any]:
     }
 
 
-def edited(section: str, changes: dict[str, Any] | None = None, drop: tuple[str, ...] = ()) -> dict[str, Any]:
+def edited(section: str, changes: Any, drop: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``base_data()`` with ``section`` updated by ``changes`` (or replaced by a non-table) and
+    the keys ``drop`` removed."""
     data = base_data()
-    if section not in data:
-        data[section] = {}
     if not isinstance(changes, dict):
         data[section] = changes
         return data
-    data[section].update(changes)
+    data.setdefault(section, {}).update(changes)
     for k in drop:
         del data[section][k]
     return data
@@ -226,19 +233,22 @@ def edited(section: str, changes: dict[str, Any] | None = None, drop: tuple[str,
     ("data", "message"),
     [
         ({k: v for k, v in base_data().items() if k != "bus"}, "[bus] is required"),
-        (edited("daemon", 3), "[daemon] must be a table"),  # type: ignore[arg-type]
+        (edited("daemon", 3), "[daemon] must be a table"),
         (edited("daemon", {"node_id": 0}), "[daemon] node_id = 0: must be an integer in [1, 127]"),
         (edited("daemon", {"node_id": 128}), "[daemon] node_id = 128: must be an integer in [1, 127]"),
         (edited("daemon", {"node_id": True}), "[daemon] node_id = True: must be an integer in [1, 127]"),
         (edited("daemon", {"safe_ramp_s": 0}), "[daemon] safe_ramp_s = 0: must be a number in (0, 60]"),
-        (edited("daemon", {"heartbeat_timeout_s": -1}), "[daemon] heartbeat_timeout_s = -1: must be a number in (0, 60]"),
-        (edited("daemon", {"startup_timeout_s": math.inf}), "[daemon] startup_timeout_s = inf: must be a number in (0, 60]"),
+        (edited("daemon", {"heartbeat_timeout_s": -1}),
+         "[daemon] heartbeat_timeout_s = -1: must be a number in (0, 60]"),
+        (edited("daemon", {"startup_timeout_s": math.inf}),
+         "[daemon] startup_timeout_s = inf: must be a number in (0, 60]"),
         (edited("daemon", {"spin_us": 2000}), "[daemon] spin_us = 2000: must be a number in [0, 1000]"),
         (edited("daemon", {"rt": "yes"}), "[daemon] rt = 'yes': must be true or false"),
         (edited("daemon", {"cpu": -1}), "[daemon] cpu = -1: must be a CPU number >= 0"),
         (edited("daemon", {"status_period_s": 0}), "[daemon] status_period_s = 0: must be a number in (0, 60]"),
         (edited("daemon", {"rate_hz": "fast"}), "[daemon] rate_hz = 'fast': must be a number"),
-        (edited("amplifier", {"dac_full_scale_v": 0}), "[amplifier] dac_full_scale_v = 0: must be a number in (0, 1000]"),
+        (edited("amplifier", {"dac_full_scale_v": 0}),
+         "[amplifier] dac_full_scale_v = 0: must be a number in (0, 1000]"),
         (edited("amplifier", {"gain": -10}), "[amplifier] gain = -10: must be a number in (0, 1000]"),
         (edited("amplifier", {"u_min_v": 5.0}), "[amplifier] u_min_v = 5.0: must be a number in [-10000, 0)"),
         (edited("amplifier", {"slew_v_per_s": 0}), "[amplifier] slew_v_per_s = 0: must be a number in (0, inf]"),

@@ -210,12 +210,19 @@ def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_writte
     )
     assert r.returncode == 1, r.stdout + r.stderr
     assert "the record stopped" in r.stderr and "record write failed: File too large" in r.stderr
-    rec = load(rec_path)  # the .npz (no bigger than the rows) still fits
+    if rec_path.exists():  # the .npz fitted under the limit: the rows file is gone
+        rec = load(rec_path)
+        assert rec["stats"]["rows_lost"] > 0 and rec["stats"]["exit_code"] == 1
+        assert not rows_path.exists()
+    else:
+        # It did not: under load the statistics (the lateness histogram) make the .npz larger
+        # than the rows. Every row is still in the rows file, and recover makes the record.
+        assert f"piezolin recover {rows_path}" in r.stderr
+        rec = load(Path(record.recover(rows_path)))
     n = rec["index"].size
     assert n > 2000 and np.array_equal(rec["index"], np.arange(n))
-    assert rec["stats"]["rows"] == n and rec["stats"]["rows_lost"] > 0 and rec["stats"]["exit_code"] == 1
+    assert rec["stats"]["rows"] == n
     assert n < 30_000  # stopped long before the duration
-    assert not rows_path.exists()
 
 
 def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -403,14 +410,24 @@ def test_bad_can_log_is_refused_naming_it(tmp_path: Path) -> None:
 
 def test_bad_reference_samples_are_held_and_counted(tmp_path: Path) -> None:
     ref = np.linspace(0, 40, 400)
-    ref[100:105] = np.nan
+    groups = [(100, 105), (200, 205), (300, 305)]  # three, so a stall cannot skip them all
+    for a, b in groups:
+        ref[a:b] = np.nan
     np.save(tmp_path / "ref.npy", ref)
     out, rec = in_process(tmp_path, "vbad", 1000, 'kind = "file"\npath = "ref.npy"', 5.0)
     assert out.exit_code == 0 and out.reason == "reference ended"
-    assert out.stats["faults"] == 5
-    faults = np.flatnonzero(rec["flags"] & 4)
-    assert len(faults) == 5 and all(np.isfinite(rec["u_v"]))
-    assert np.all(rec["u_v"][faults] == rec["u_v"][faults[0] - 1])
+    # A tick skipped under load never reads its sample: the faults are the NaN ticks served.
+    served = (rec["flags"] & record.SKIPPED) == 0
+    idx = rec["index"]
+    nan_served = served & ~np.isfinite(ref[np.minimum(idx, ref.size - 1)]) & (idx < ref.size)
+    faults = np.flatnonzero(rec["flags"] & record.FAULT)
+    assert out.stats["faults"] == nan_served.sum() and nan_served.any()
+    np.testing.assert_array_equal(faults, np.flatnonzero(nan_served))
+    assert all(np.isfinite(rec["u_v"]))
+    for a, b in groups:  # each held the last voltage before it
+        in_group = nan_served & (idx >= a) & (idx < b)
+        before = rec["u_v"][np.flatnonzero(served & (idx < a))[-1]]
+        assert np.all(rec["u_v"][in_group] == before), (a, b)
 
 
 def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:

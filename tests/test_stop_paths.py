@@ -28,7 +28,9 @@ SINE = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0'
 
 
 def ideal_node(faults: sim.Faults | None = None, **plant: Any) -> sim.PlantNode:
-    return sim.PlantNode(sim.Plant(**{**sim.IDEAL, **plant}), faults=faults)
+    """The ideal plant's node. Its watchdog (unless ``plant`` sets one) is 5 s: in this process
+    a stall of the loaded machine is a real setpoint gap, and these tests are not about it."""
+    return sim.PlantNode(sim.Plant(**{**sim.IDEAL, "watchdog_s": 5.0, **plant}), faults=faults)
 
 
 class CountingBus(sim.PlantBus):
@@ -239,13 +241,19 @@ def test_sensor_dropout_holds_the_last_reading(tmp_path: Path, monkeypatch: pyte
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=1.2)
     assert out.exit_code == 0, out.reason
     assert rec is not None
-    # Times on the plant's clock (CLOCK_MONOTONIC, as the deadlines): from the node's start.
-    t = rec["deadline_ns"] * 1e-9 - node.t0
+    # When the plant took each setpoint, on its clock (CLOCK_MONOTONIC, from the node's start):
+    # just before the send returned (send_ns), however late the tick ran on a loaded machine.
+    t = rec["send_ns"] * 1e-9 - node.t0
     fresh = fresh_readings(rec)
-    inside = (t > 0.45) & (t < 0.65)
-    outside = (t > 0.1) & ((t < 0.35) | (t > 0.8)) & sent(rec)
+    inside = sent(rec) & (t > 0.45) & (t < 0.65)
+    # (The first setpoint's reading answers none, y_tick −1 as before any reading: left out.)
+    first = rec["index"][sent(rec)][0]
+    outside = sent(rec) & (rec["index"] > first) & (t > 0.1) & ((t < 0.35) | (t > 0.8))
     assert not fresh[inside].any(), "no reading within the dropout"
-    assert fresh[outside].all(), "a reading every sent tick outside it"
+    stale = np.flatnonzero(outside & ~fresh)
+    assert stale.size == 0, ("a reading every sent tick outside it", [
+        (int(rec["index"][i]), round(float(t[i]), 4), rec["y_tick"][max(i - 3, 0):i + 2].tolist(),
+         rec["flags"][max(i - 3, 0):i + 2].tolist()) for i in stale[:5]])
     held = rec["y_um"][inside]
     assert np.all(held == held[0]), "the last reading before the dropout is held"
 
