@@ -30,7 +30,7 @@ def write_cfg(path: Path, *, port: int = 0, bus: str | None = None, rate: float 
               reference: str = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0', extra: str = "") -> Path:
     bus = bus or f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
     path.write_text(
-        f"[bus]\n{bus}\n\n[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        f"[bus]\n{bus}\n\n[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 1.0\n\n"
         f"[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n"
         f'[model]\nmode = "{mode}"\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n\n[reference]\n{reference}\n{extra}'
     )
@@ -59,6 +59,45 @@ def run_cli(cfg: Path, *args: str, timeout: float = 60) -> subprocess.CompletedP
 def start_run(cfg: Path, rec_path: Path) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--record", str(rec_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_ready(proc: subprocess.Popen[str]) -> list[str]:
+    """Reads the daemon's stderr up to its ready line (operational, stop signals handled); the
+    lines before it. Fails with what it printed if it exits first."""
+    assert proc.stderr is not None
+    before: list[str] = []
+    while True:
+        line = proc.stderr.readline()
+        if not line:
+            out, err = proc.communicate(timeout=30)
+            raise AssertionError(f"the daemon exited ({proc.returncode}) before it was ready:\n"
+                                 f"{''.join(before)}{err}{out}")
+        if line.rstrip("\n") == daemon.READY_LINE:
+            return before
+        before.append(line)
+
+
+def wait_rows(proc: subprocess.Popen[str], rows_path: Path, n: int) -> None:
+    """Waits until the running daemon has streamed ``n`` rows to its rows file (its own
+    progress, not a guess at how long that takes); a bound no loaded machine reaches."""
+    end = time.monotonic() + 60.0
+    while not (rows_path.exists() and rows_path.stat().st_size >= 4096 + n * 64):
+        assert proc.poll() is None, f"the daemon exited ({proc.returncode}) before {n} rows"
+        assert time.monotonic() < end, f"fewer than {n} rows after 60 s"
+        time.sleep(0.01)
+
+
+def start_run_ready(cfg: Path, rec_path: Path, rows: int = 500) -> subprocess.Popen[str]:
+    """``piezolin run`` once operational and ``rows`` ticks into the run."""
+    proc = start_run(cfg, rec_path)
+    try:
+        wait_ready(proc)
+        wait_rows(proc, record.rows_path_for(str(rec_path)), rows)
+    except BaseException:
+        proc.kill()
+        proc.communicate(timeout=30)
+        raise
+    return proc
 
 
 def load(path: Path) -> dict:
@@ -119,14 +158,15 @@ def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = start_run(cfg, rec_path)
-    time.sleep(2.0)
+    proc = start_run_ready(cfg, rec_path)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert "signal SIGTERM" in out
     rec = load(rec_path)
     assert_complete(rec)
+    ramp = (rec["flags"] & record.RAMP) != 0
+    assert rec["index"].size >= 500 and ramp[-1] and np.abs(rec["u_v"][~ramp]).max() > 10.0  # moving, then ramped
     assert rec["u_v"][-1] == 0.0
 
 
@@ -135,13 +175,9 @@ def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Pa
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
     rows_path = tmp_path / "r.npz.rows"
-    proc = start_run(cfg, rec_path)
+    # Rows reach the disk while the run goes on: 1500 of them before the kill.
+    proc = start_run_ready(cfg, rec_path, rows=1500)
     try:
-        # Rows reach the disk while the run goes on (bounded wait for ~1.5 s of ticks).
-        for _ in range(300):
-            if rows_path.exists() and rows_path.stat().st_size > 4096 + 1500 * 64:
-                break
-            time.sleep(0.02)
         proc.kill()  # SIGKILL: no handler, no ramp, no record written by the daemon
         proc.wait(10)
     finally:
@@ -175,12 +211,19 @@ def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_writte
     )
     assert r.returncode == 1, r.stdout + r.stderr
     assert "the record stopped" in r.stderr and "record write failed: File too large" in r.stderr
-    rec = load(rec_path)  # the .npz (no bigger than the rows) still fits
+    if rec_path.exists():  # the .npz fitted under the limit: the rows file is gone
+        rec = load(rec_path)
+        assert rec["stats"]["rows_lost"] > 0 and rec["stats"]["exit_code"] == 1
+        assert not rows_path.exists()
+    else:
+        # It did not: under load the statistics (the lateness histogram) make the .npz larger
+        # than the rows. Every row is still in the rows file, and recover makes the record.
+        assert f"piezolin recover {rows_path}" in r.stderr
+        rec = load(Path(record.recover(rows_path)))
     n = rec["index"].size
     assert n > 2000 and np.array_equal(rec["index"], np.arange(n))
-    assert rec["stats"]["rows"] == n and rec["stats"]["rows_lost"] > 0 and rec["stats"]["exit_code"] == 1
+    assert rec["stats"]["rows"] == n
     assert n < 30_000  # stopped long before the duration
-    assert not rows_path.exists()
 
 
 def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -228,14 +271,18 @@ def test_bus_loss_stops_sending_and_reports(tmp_path: Path, plant) -> None:  # t
     p = plant()
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     rec_path = tmp_path / "r.npz"
-    proc = start_run(cfg, rec_path)
-    time.sleep(1.5)
+    proc = start_run_ready(cfg, rec_path)
     p.proc.kill()
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 4, out + err
     assert "bus" in err and "failed" in err
     rec = load(rec_path)
     assert rec["index"][0] == 0 and np.all(np.diff(rec["index"]) == 1)
+    # Sending stopped at the first failed send: that tick, the record's last, is recorded as
+    # not sent; every tick before it was sent.
+    assert rec["flags"][-1] & record.SKIPPED and rec["send_ns"][-1] == 0
+    assert np.all(rec["send_ns"][:-1][(rec["flags"][:-1] & record.SKIPPED) == 0] > 0)
+    assert rec["stats"]["exit_code"] == 4 and "failed" in rec["stats"]["reason"]
 
 
 def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -243,20 +290,45 @@ def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> No
     cfg = write_cfg(tmp_path / "c.toml", port=p.port)
     r = run_cli(cfg, "--duration", "0.5", "--rt", "--cpu", "0")
     assert r.returncode == 0, r.stderr
-    for what in ("SCHED_FIFO priority 80:", "mlockall:", "CPU affinity 0:"):
-        assert what in r.stderr
-    assert "granted" in r.stderr or "refused" in r.stderr
+    # The same three requests from a fresh process of the same user say what the system grants.
+    probe = subprocess.run([sys.executable, "-c", RT_PROBE], capture_output=True, text=True, timeout=30)
+    assert probe.returncode == 0, probe.stderr
+    granted = dict(line.split("=") for line in probe.stdout.split())
+    for what, key in (("SCHED_FIFO priority 80:", "fifo"), ("mlockall:", "mlockall"), ("CPU affinity 0:", "cpu")):
+        (line,) = [ln for ln in r.stderr.splitlines() if what in ln]
+        verdict = line.split(what, 1)[1].split()[0]
+        assert verdict == ("granted" if granted[key] == "1" else "refused"), (line, granted)
 
 
-def test_no_heartbeat_at_start_sends_nothing(tmp_path: Path) -> None:
+#: Asks for what ``--rt --cpu 0`` asks for and prints whether each was granted.
+RT_PROBE = """
+import ctypes, os
+def ok(f):
+    try:
+        return int(f() in (None, 0))
+    except OSError:
+        return 0
+libc = ctypes.CDLL(None, use_errno=True)
+print("fifo=%d" % ok(lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))))
+print("mlockall=%d" % ok(lambda: libc.mlockall(3)))
+print("cpu=%d" % ok(lambda: os.sched_setaffinity(0, {0})))
+"""
+
+
+def test_no_heartbeat_at_start_sends_no_setpoint(tmp_path: Path) -> None:
+    log_path = tmp_path / "run.blf"
     cfg = write_cfg(tmp_path / "c.toml", bus='interface = "virtual"\nchannel = "nobody-home"',
-                    extra="")
+                    extra=f'\n[record]\ncan_log = "{log_path}"\n')
     text = cfg.read_text().replace("startup_timeout_s = 3.0", "startup_timeout_s = 0.3")
     cfg.write_text(text)
     r = run_cli(cfg, "--duration", "1", "--record", str(tmp_path / "r.npz"))
     assert r.returncode == 3
     assert "no operational heartbeat from node 0x10 within 0.3 s" in r.stderr
-    assert not (tmp_path / "r.npz").exists()
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.npz.rows").exists()
+    # On the bus: NMT start (the question), NMT stop (the answer to silence), nothing else.
+    codec = proto.Codec()
+    frames = [codec.decode(m) for m in can.LogReader(log_path)]
+    assert frames == [proto.Nmt(proto.NMT_START, 0x10), proto.Nmt(proto.NMT_STOP, 0x10)]
 
 
 @pytest.mark.parametrize(
@@ -341,14 +413,24 @@ def test_bad_can_log_is_refused_naming_it(tmp_path: Path) -> None:
 
 def test_bad_reference_samples_are_held_and_counted(tmp_path: Path) -> None:
     ref = np.linspace(0, 40, 400)
-    ref[100:105] = np.nan
+    groups = [(100, 105), (200, 205), (300, 305)]  # three, so a stall cannot skip them all
+    for a, b in groups:
+        ref[a:b] = np.nan
     np.save(tmp_path / "ref.npy", ref)
     out, rec = in_process(tmp_path, "vbad", 1000, 'kind = "file"\npath = "ref.npy"', 5.0)
     assert out.exit_code == 0 and out.reason == "reference ended"
-    assert out.stats["faults"] == 5
-    faults = np.flatnonzero(rec["flags"] & 4)
-    assert len(faults) == 5 and all(np.isfinite(rec["u_v"]))
-    assert np.all(rec["u_v"][faults] == rec["u_v"][faults[0] - 1])
+    # A tick skipped under load never reads its sample: the faults are the NaN ticks served.
+    served = (rec["flags"] & record.SKIPPED) == 0
+    idx = rec["index"]
+    nan_served = served & ~np.isfinite(ref[np.minimum(idx, ref.size - 1)]) & (idx < ref.size)
+    faults = np.flatnonzero(rec["flags"] & record.FAULT)
+    assert out.stats["faults"] == nan_served.sum() and nan_served.any()
+    np.testing.assert_array_equal(faults, np.flatnonzero(nan_served))
+    assert all(np.isfinite(rec["u_v"]))
+    for a, b in groups:  # each held the last voltage before it
+        in_group = nan_served & (idx >= a) & (idx < b)
+        before = rec["u_v"][np.flatnonzero(served & (idx < a))[-1]]
+        assert np.all(rec["u_v"][in_group] == before), (a, b)
 
 
 def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:

@@ -69,6 +69,10 @@ CHECK_PERIOD_S = 0.01
 #: the checks and the wake-up.
 TICK_BUDGET_SHARE = 0.5
 
+#: The line ``piezolin run`` prints on stderr once operational (``run``'s ``on_ready``): a
+#: supervisor or test waits for it instead of guessing how long start-up takes.
+READY_LINE = "piezolin run: operational"
+
 
 @dataclass
 class Outcome:
@@ -138,9 +142,12 @@ def check_cpu(cfg: Config) -> str | None:
 
 
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
-        status_stream: Any = None, progress: Any = None) -> Outcome:
+        status_stream: Any = None, progress: Any = None, on_ready: Callable[[], None] | None = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
-    ``progress(elapsed_s)`` is called every status period, off the tick's critical part."""
+    ``progress(elapsed_s)`` is called every status period, off the tick's critical part.
+    ``on_ready()`` is called once the run is operational, just before the first tick: the
+    amplifier answered NMT start, the loop is built, and SIGINT/SIGTERM request the safe stop
+    (``piezolin run`` prints ``READY_LINE`` then, for whoever waits on it)."""
     problem = realtime_problem(cfg.loop.rate_hz, measure_tick_cost_s(cfg))
     if problem is not None:  # before the bus opens: nothing is sent
         return Outcome(EXIT_CONFIG, problem)
@@ -160,6 +167,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             with _stop_signals(session.request_stop), _no_cyclic_gc():
                 try:
                     if session.start():
+                        if on_ready is not None:
+                            on_ready()
                         session.loop(duration_s, status_stream, progress)
                 except StartupError as e:
                     session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
