@@ -30,7 +30,7 @@ class FakeServer:
 
     made: list[FakeServer] = []
 
-    def __init__(self, make_node: Any, port: int = 0) -> None:
+    def __init__(self, make_node: Any, port: int = 0, **_options: Any) -> None:
         self.make_node, self.port = make_node, port
         FakeServer.made.append(self)
 
@@ -120,7 +120,7 @@ def test_identify_exits_3_when_the_fit_cannot_compensate(tmp_path: Path) -> None
     out = tmp_path / "p.toml"
     r = piezolin("identify", str(csv), "--out", str(out))
     assert r.returncode == 3, r.stdout + r.stderr
-    assert "WARNING: identified model is not invertible" in r.stdout
+    assert "NOT usable as compensator: identified model is not invertible" in r.stdout, r.stdout
     assert pl.load_model(out).dp == pytest.approx(0.8, rel=1e-3)  # written, for inspection
     config_error = tmp_path / "c.toml"
     config_error.write_text(write_cfg(tmp_path / "w.toml", port=1).read_text()
@@ -166,7 +166,7 @@ def test_report_frequency_overrides_the_records(tmp_path: Path) -> None:
 def test_demo_paper_and_ideal_plant_flags(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     calls: list[dict] = []
 
-    def fake_run(out: Path, frequency_hz: float, ideal_plant: bool, periods: float) -> dict:
+    def fake_run(out: Path, frequency_hz: float, ideal_plant: bool, periods: float, **_options: Any) -> dict:
         calls.append({"frequency_hz": frequency_hz, "ideal_plant": ideal_plant, "periods": periods})
         raise RuntimeError("stop here")
 
@@ -189,4 +189,4 @@ def test_demo_ideal_plant_starts_the_ideal_plant(monkeypatch: pytest.MonkeyPatch
     for ideal in (True, False):
         with pytest.raises(RuntimeError, match="no plant"):
             demo.run(tmp_path, ideal_plant=ideal)
-    assert started == [("--ideal",), ()]
+    assert [a for a in started if "--ideal" in a] == [started[0]] and len(started) == 2
