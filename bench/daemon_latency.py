@@ -35,8 +35,14 @@ from piezolin._native._bench import bare_sleep_loop, callback_loop
 from piezolin.link import Link
 
 SPIN_US = 50.0
+#: The simulated transports have no bit timing. A setpoint and its displacement answer take
+#: 174 bits per tick (DESIGN.md §4): 10 kHz is 174 % of a 1 Mbit/s classic CAN bus, which the
+#: daemon refuses. These runs declare a 5 Mbit/s link (35 %), which no classic CAN bus is: they
+#: measure the daemon, not a bus.
+SIM_BITRATE = 5_000_000
 CFG = """[bus]
 {bus}
+bitrate = {bitrate}
 [daemon]
 rate_hz = {rate}
 spin_us = 50
@@ -71,7 +77,7 @@ def socketcand_run(tmp: Path, rate: int, secs: float) -> tuple[dict[str, Any], i
 def _socketcand_run(tmp: Path, rate: int, secs: float, port: int) -> tuple[dict[str, Any], int, bool, int]:
     cfg_path = tmp / f"sock{rate}.toml"
     bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
-    cfg_path.write_text(CFG.format(bus=bus, rate=rate))
+    cfg_path.write_text(CFG.format(bus=bus, rate=rate, bitrate=SIM_BITRATE))
     rec = tmp / f"sock{rate}.npz"
     r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
                         "--record", str(rec)], capture_output=True, text=True)
@@ -89,7 +95,7 @@ def design_comparison(rate: float, secs: float) -> dict[str, dict[str, float]]:
     link.send(proto.Nmt(proto.NMT_START, link.codec.node_id))
 
     def work(index: int) -> None:
-        link.send(proto.Setpoint((index % 4000,), index & 0xFF))
+        link.send(proto.Setpoint((index % 4000,), index % proto.SEQ_MODULUS))
         link.drain()
 
     gc.disable()
@@ -120,7 +126,8 @@ def main() -> None:
                         code))
 
     cfg_path = tmp / "virt.toml"
-    cfg_path.write_text(CFG.format(bus='interface = "piezolin-sim"\nchannel = "bench10k"', rate=10_000))
+    cfg_path.write_text(CFG.format(bus='interface = "piezolin-sim"\nchannel = "bench10k"', rate=10_000,
+                                  bitrate=SIM_BITRATE))
     rec = tmp / "virt.npz"
     out = daemon.run(config.load(cfg_path), duration_s=secs, record_path=str(rec))
     results.append(("10 kHz, piezolin-sim bus, plant in-process", 10_000.0, out.stats, *rows_ok(rec), out.exit_code))

@@ -92,8 +92,8 @@ def test_readings_answer_the_setpoint_sent_before_even_across_skipped_ticks() ->
     assert sent.answered(2) == 1
     assert sent.answered(6) == 2  # not 5: nothing was sent for 3..5
     assert sent.answered(7) == 6
-    assert sent.answered(300 & 0xFF) == 7
-    assert sent.answered(301 & 0xFF) == 300
+    assert sent.answered(300) == 7
+    assert sent.answered(301) == 300
 
 
 def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -262,7 +262,7 @@ def test_no_heartbeat_at_start_sends_nothing(tmp_path: Path) -> None:
     ("edit", "message"),
     [
         (("rate_hz = 1000", "rate_hz = 0"), "[daemon] rate_hz = 0: must be a number in (0, 100000]"),
-        (("rate_hz = 1000", "rate_hz = 12000"), "takes 85 % of the 1000000 bit/s bus; at most 80 %"),
+        (("rate_hz = 1000", "rate_hz = 5000"), "take 87 % of the 1000000 bit/s bus ([bus] bitrate); at most 80 %"),
         (("u_max_v = 80.0", "u_max_v = 150.0"), "[amplifier] u_max_v = 150.0: must be within the DAC span"),
         (("[amplifier]", "[amplifier]\nvolts = 3"), "[amplifier] unknown key 'volts'"),
         (("[reference]", "[extras]\n[reference]"), "unknown section(s) [extras]"),
@@ -292,7 +292,9 @@ def run_in_process(tmp_path: Path, channel: str, rate: float = 1000,
                    extra: str = "") -> daemon.Outcome:
     """The daemon against the ideal plant in its process (the ``piezolin-sim`` interface),
     recording to ``tmp_path/r.npz``."""
-    cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "piezolin-sim"\nchannel = "{channel}"\nideal = true',
+    # The simulated bus has no bit timing; 5 Mbit/s lets 10 kHz pass the bus-load check.
+    cfg_path = write_cfg(tmp_path / "c.toml", bus=f'interface = "piezolin-sim"\nchannel = "{channel}"\nideal = true\n'
+                         'bitrate = 5000000',
                          rate=rate, reference=reference, extra=extra)
     return daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(tmp_path / "r.npz"))
 
@@ -326,7 +328,7 @@ def test_can_log_holds_every_frame_of_the_run(tmp_path: Path) -> None:
     sent = int(np.count_nonzero((rec["flags"] & record.SKIPPED) == 0))
     assert kinds["Nmt"] == 2  # start and stop
     assert kinds["Setpoint"] == sent
-    assert setpoint_seqs == [int(i) & 0xFF for i in rec["index"][(rec["flags"] & record.SKIPPED) == 0]]
+    assert setpoint_seqs == [int(i) % proto.SEQ_MODULUS for i in rec["index"][(rec["flags"] & record.SKIPPED) == 0]]
     assert kinds["Displacement"] >= sent - 5 and kinds["Heartbeat"] >= 5
 
 

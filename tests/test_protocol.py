@@ -1,28 +1,105 @@
-"""The CAN codec shared by daemon and plant: round trips and malformed frames."""
+"""The fast profile's CAN frames: pinned to the literal bytes of docs/design.md §4 (not a round
+trip through the codec the daemon and the plant share), checked against the DBC file with
+cantools, and malformed frames."""
+
+from pathlib import Path
 
 import can
+import cantools
+import numpy as np
 import pytest
 
+from piezolin import alignment, config, daemon, record
 from piezolin import protocol as p
 
+ROOT = Path(__file__).resolve().parent.parent
+DESIGN = (ROOT / "docs" / "design.md").read_text()
+DBC = cantools.database.load_file(str(ROOT / "docs" / "piezolin-fast.dbc"))
 
-@pytest.mark.parametrize(
-    "frame",
-    [
-        p.Nmt(p.NMT_START, 0x10),
-        p.Setpoint((-32767,), 0),
-        p.Setpoint((12345,), 255),
-        p.Displacement((-80_000_123,), 7),
-        p.Monitor(-5, 0b1011),
-        p.Emcy(p.EMCY_OVERVOLTAGE, 0x05, b"\1\2\3\4\5"),
-        p.Heartbeat(p.STATE_OPERATIONAL),
-    ],
-)
-def test_round_trip(frame: p.Frame) -> None:
+#: Every example of docs/design.md §4's table, node 0x10: the frame, its id, its bytes, and
+#: what the DBC file decodes from those bytes.
+WIRE = [
+    (p.Nmt(p.NMT_START, 0x10), 0x000, "01 10", {"Command": 1, "Node": 0x10}),
+    (p.Nmt(p.NMT_STOP, 0x10), 0x000, "02 10", {"Command": 2, "Node": 0x10}),
+    (p.Setpoint((26214,), 5), 0x210, "66 66 05 00", {"Code": 26214, "Seq": 5}),
+    (p.Setpoint((-8192,), 0x1234), 0x210, "00 E0 34 12", {"Code": -8192, "Seq": 0x1234}),
+    (p.Displacement((12345,), 5), 0x190, "39 30 00 00 05 00", {"Displacement": 12.345, "Seq": 5}),
+    (p.Displacement((-80_000,), 0xFFFF), 0x190, "80 C7 FE FF FF FF", {"Displacement": -80.0, "Seq": 0xFFFF}),
+    (p.Displacement((-(2**31),), 0x0100), 0x190, "00 00 00 80 00 01", {"Displacement": -2147483.648, "Seq": 256}),
+    (p.Monitor(26214, p.STATUS_ENABLED), 0x290, "66 66 01",
+     {"VoltageCode": 26214, "Enabled": 1, "AtRail": 0, "OverVoltage": 0, "Watchdog": 0}),
+    (p.Monitor(29490, p.STATUS_ENABLED | p.STATUS_OVERVOLTAGE), 0x290, "32 73 05",
+     {"VoltageCode": 29490, "Enabled": 1, "AtRail": 0, "OverVoltage": 1, "Watchdog": 0}),
+    (p.Emcy(p.EMCY_OVERVOLTAGE, 0x05), 0x090, "10 32 05 00 00 00 00 00",
+     {"ErrorCode": 0x3210, "ErrorRegister": 5, "Data": 0}),
+    (p.Emcy(p.EMCY_WATCHDOG, 0x05), 0x090, "50 82 05 00 00 00 00 00",
+     {"ErrorCode": 0x8250, "ErrorRegister": 5, "Data": 0}),
+    (p.Heartbeat(p.STATE_OPERATIONAL), 0x710, "05", {"State": 5}),
+]
+
+
+@pytest.mark.parametrize(("frame", "can_id", "wire", "_signals"), WIRE, ids=[w[2] for w in WIRE])
+def test_frames_are_the_design_documents_bytes(frame: p.Frame, can_id: int, wire: str, _signals: dict) -> None:
+    data = bytes.fromhex(wire)
+    msg = p.Codec(0x10).encode(frame)
+    assert (msg.arbitration_id, bytes(msg.data), msg.is_extended_id) == (can_id, data, False)
+    got = p.Codec(0x10).decode(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+    assert got == frame
+    assert f"`{wire}`" in DESIGN, f"{wire} is not in docs/design.md"
+
+
+@pytest.mark.parametrize(("_frame", "can_id", "wire", "signals"), WIRE, ids=[w[2] for w in WIRE])
+def test_the_dbc_file_decodes_the_same_bytes(_frame: p.Frame, can_id: int, wire: str, signals: dict) -> None:
+    got = DBC.decode_message(can_id, bytes.fromhex(wire), decode_choices=False)
+    assert got == pytest.approx(signals)
+
+
+def test_the_dbc_file_has_every_frame_of_the_profile() -> None:
     c = p.Codec(0x10)
-    msg = c.encode(frame)
-    assert not msg.is_extended_id and len(msg.data) <= 8
-    assert c.decode(msg) == frame
+    sizes = {DBC.get_message_by_frame_id(i).name: DBC.get_message_by_frame_id(i).length
+             for i in (p.NMT_ID, c.setpoint_id, c.displacement_id, c.monitor_id, c.emcy_id, c.heartbeat_id)}
+    assert sizes == {"Nmt": 2, "Setpoint": p.SETPOINT_BYTES, "Displacement": p.DISPLACEMENT_BYTES, "Monitor": 3,
+                     "Emcy": 8, "Heartbeat": 1}
+
+
+def test_one_channel_per_frame() -> None:
+    with pytest.raises(p.ProtocolError, match="one channel per frame"):
+        p.Codec().encode(p.Setpoint((1, 2), 0))
+
+
+def test_a_recorded_can_log_decoded_with_the_dbc_matches_the_record(tmp_path: Path) -> None:
+    """A short in-process run logs every frame to BLF; cantools reads it back through the DBC
+    file, and the setpoints and readings in the log are those of the record."""
+    log_path = tmp_path / "run.blf"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        '[bus]\ninterface = "piezolin-sim"\nchannel = "dbc-log"\nideal = true\n\n'
+        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
+        f'[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n\n[record]\ncan_log = "{log_path}"\n'
+    )
+    out = daemon.run(config.load(cfg), duration_s=0.4, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    with np.load(tmp_path / "r.npz") as z:
+        rec = {k: z[k] for k in ("index", "code", "y_um", "y_tick", "flags")}
+    setpoints: list[tuple[int, int]] = []
+    readings: set[tuple[int, float]] = set()
+    sent = alignment.SentTicks()
+    for m in can.LogReader(str(log_path)):
+        name = DBC.get_message_by_frame_id(m.arbitration_id).name
+        sig = DBC.decode_message(m.arbitration_id, m.data, decode_choices=False)
+        if name == "Setpoint":
+            setpoints.append((int(sig["Seq"]), int(sig["Code"])))
+            sent.sent(int(sig["Seq"]))  # the run is shorter than a sequence cycle: seq = index
+        elif name == "Displacement":
+            tick = sent.answered(int(sig["Seq"]))
+            assert tick is not None
+            readings.add((tick, round(float(sig["Displacement"]), 3)))
+    was_sent = (rec["flags"] & record.SKIPPED) == 0
+    assert setpoints == [(int(i), int(c)) for i, c in zip(rec["index"][was_sent], rec["code"][was_sent])]
+    recorded = {(int(t), round(float(y), 3)) for t, y in zip(rec["y_tick"], rec["y_um"]) if t >= 0}
+    assert len(recorded) > 300 and recorded <= readings
+    assert not np.any(rec["flags"] & record.READING_FLAGS)
 
 
 def test_ids_follow_the_node() -> None:
@@ -32,13 +109,13 @@ def test_ids_follow_the_node() -> None:
     assert c.encode(p.Monitor(0, 0)).arbitration_id == 0x2A2
     assert c.encode(p.Emcy(0, 0)).arbitration_id == 0x0A2
     assert c.encode(p.Heartbeat(5)).arbitration_id == 0x722
-    assert c.encode(p.Displacement((1000,), 3)).data == bytes([0xE8, 0x03, 0, 0, 3])
+    assert c.encode(p.Displacement((1000,), 3)).data == bytes([0xE8, 0x03, 0, 0, 3, 0])
 
 
 def test_malformed_frames_raise_naming_the_problem() -> None:
     c = p.Codec(0x10)
-    with pytest.raises(p.ProtocolError, match=r"setpoint frame 0x210: 2 bytes, expected 3"):
-        c.decode(can.Message(arbitration_id=0x210, data=b"\0\0", is_extended_id=False))
+    with pytest.raises(p.ProtocolError, match=r"setpoint frame 0x210: 3 bytes, expected 4"):
+        c.decode(can.Message(arbitration_id=0x210, data=b"\0\0\0", is_extended_id=False))
     with pytest.raises(p.ProtocolError, match=r"unknown id 0x211"):
         c.decode(can.Message(arbitration_id=0x211, data=b"\0\0\0", is_extended_id=False))
     with pytest.raises(p.ProtocolError, match="not a classic 11-bit"):
@@ -59,12 +136,31 @@ def test_receiver_counts_and_never_raises() -> None:
     assert rx.errors == {"sequence": 1, "malformed": 2}
     assert rx.lost == 1
     # wrap-around and large gaps (the sender skipped ticks) are fine; only repeats are rejected
-    for seq in (100, 250, 255, 0, 200):
+    for seq in (100, 250, 65535, 0, 200):
         assert rx.accept(c.encode(p.Displacement((0,), seq))) is not None
     assert rx.accept(c.encode(p.Displacement((0,), 200))) is None
 
 
-def test_bus_load_matches_design() -> None:
-    # DESIGN.md §4: one 16-bit channel plus sequence is ~71 bits; 10 kHz is ~71 % of 1 Mbit/s.
-    assert p.frame_bits(3) == 71
-    assert p.bus_load(10_000, 1, 1_000_000) == pytest.approx(0.71)
+def test_bus_load_counts_the_setpoint_and_its_answer() -> None:
+    # docs/design.md §4: 79 + 95 = 174 bits per tick: 17.4 % of 1 Mbit/s at 1 kHz, 174 % at 10 kHz.
+    assert (p.frame_bits(p.SETPOINT_BYTES), p.frame_bits(p.DISPLACEMENT_BYTES), p.TICK_BITS) == (79, 95, 174)
+    assert p.bus_load(1000, 1_000_000) == pytest.approx(0.174)
+    assert p.bus_load(10_000, 1_000_000) == pytest.approx(1.74)
+
+
+def test_sent_ticks_name_the_tick_only_when_it_can_be_known() -> None:
+    sent = alignment.SentTicks()
+    for i in [0, 1, 2, 6, 7]:  # 3..5 skipped
+        sent.sent(i)
+    assert (sent.answered(0), sent.answered(2), sent.answered(6)) == (-1, 1, 2)
+    assert sent.answered(4) is None  # a sequence never sent (a skipped tick's)
+    assert sent.answered(9) is None  # not sent yet
+    # 16 bits: a reading delayed by 300 ticks is still matched (8 bits wrapped after 256).
+    for i in range(8, 40_000):
+        sent.sent(i)
+    assert sent.answered(39_700) == 39_699
+    # A setpoint older than the history (half the sequence space) answers no tick it can name.
+    assert sent.answered(39_999 - sent.HISTORY) is None
+    assert sent.answered(40_000 - sent.HISTORY) == 39_999 - sent.HISTORY
+    sent.sent(70_000)  # a long stall: 70 000 % 65 536 = 4 464, the sequence of tick 4 464 earlier
+    assert sent.answered(70_000 % p.SEQ_MODULUS) == 39_999

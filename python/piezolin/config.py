@@ -149,7 +149,7 @@ class Config:
 
     def bus_load(self) -> float:
         bitrate = int(self.bus.get("bitrate", 1_000_000))
-        return protocol.bus_load(self.daemon["rate_hz"], 1, bitrate)
+        return protocol.bus_load(self.daemon["rate_hz"], bitrate)
 
 
 def load(path: str | Path) -> Config:
@@ -196,8 +196,9 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     load_ = cfg.bus_load()
     if load_ > MAX_BUS_LOAD:
         raise ConfigError(
-            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoint stream alone takes {100 * load_:.0f} % of the "
-            f"{int(cfg.bus.get('bitrate', 1_000_000))} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
+            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoints and the displacements answering them take "
+            f"{100 * load_:.0f} % of the {int(cfg.bus.get('bitrate', 1_000_000))} bit/s bus ([bus] bitrate); at most "
+            f"{100 * MAX_BUS_LOAD:.0f} % is allowed"
         )
     return cfg
 

@@ -154,6 +154,7 @@ class _Session:
         self.snapshot: dict[str, Any] = {}
         #: Whether the last tick's setpoint reached the bus.
         self.sent_last = False
+        self.readings = _Readings()
         self._stop_reason: tuple[str, int] | None = None
 
     @classmethod
@@ -232,15 +233,17 @@ class _Session:
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
+        y_flags = 0
         sent = SentTicks()
+        readings = self.readings
         started = time.monotonic()
         next_status = started
         while True:
-            t = rt.tick(y_um, y_tick)
+            t = rt.tick(y_um, y_tick, y_flags)
             if t is None:
                 break
             try:
-                link.send(proto.Setpoint((t.code,), t.index & 0xFF))
+                link.send(proto.Setpoint((t.code,), t.index % proto.SEQ_MODULUS))
                 self.sent_last = True
                 sent.sent(t.index)
             except (can.CanError, OSError) as e:
@@ -255,7 +258,7 @@ class _Session:
             now = time.monotonic()
             if not math.isnan(y_new):
                 y_um = y_new
-                y_tick = sent.answered(y_seq)
+                y_tick, y_flags = readings.classify(y_new, sent.answered(y_seq))
             for kind, value in events:
                 if kind == "heartbeat":
                     last_hb = now
@@ -302,7 +305,7 @@ class _Session:
         if rt is not None:
             done = rt.finish(self.sent_last)
             out.stats = {**rt.stats().to_dict(), "frame_errors": dict(link.rx.errors), "frames_lost": link.rx.lost,
-                         "rows": done.rows, "rows_lost": done.lost}
+                         "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
             if done.error:
@@ -318,6 +321,32 @@ class _Session:
         elif self.rows_path is not None:  # stopped before the first tick: nothing to record
             self.rows_path.unlink(missing_ok=True)
         link.close()
+
+
+class _Readings:
+    """Counts the readings the daemon took in: those it could use, those whose tick cannot
+    be known and those at the sensor's out-of-range value (both flagged in the record)."""
+
+    def __init__(self) -> None:
+        self.fresh = self.unknown_tick = self.out_of_range = 0
+
+    def classify(self, y_um: float, answered: int | None) -> tuple[int, int]:
+        """The ``y_tick`` and reading flags to record for a new reading ``y_um`` answering the
+        tick ``answered`` (None: cannot be known)."""
+        flags = 0
+        if answered is None:
+            flags |= record.Y_UNKNOWN_TICK
+            self.unknown_tick += 1
+        if round(y_um * 1000.0) in proto.NM_OUT_OF_RANGE:
+            flags |= record.Y_OUT_OF_RANGE
+            self.out_of_range += 1
+        if not flags:
+            self.fresh += 1
+        return (-1 if answered is None else answered), flags
+
+    def stats(self) -> dict[str, int]:
+        return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,
+                "readings_out_of_range": self.out_of_range}
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
@@ -348,6 +377,8 @@ def summary(out: Outcome) -> str:
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
-        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}"
+        f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}\n"
+        f"  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "
+        f"{s['readings_unknown_tick']} whose tick cannot be known, {s['readings_out_of_range']} out of range"
         + (f"\n  record: {out.record_path}" if out.record_path else "")
     )

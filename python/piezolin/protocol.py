@@ -7,12 +7,16 @@ Classic frames, 11-bit ids, node id N (default 0x10):
 frame              id           direction              payload
 =================  ===========  =====================  ==========================================
 NMT                0x000        daemon → amp           ``[0x01, N]`` start, ``[0x02, N]`` stop
-setpoint RPDO1     0x200 + N    daemon → amp           int16 LE DAC code per channel, uint8 seq
-displacement TPDO1 0x180 + N    amp/sensor → daemon    int32 LE displacement [nm] per channel, seq
+setpoint RPDO1     0x200 + N    daemon → amp           int16 LE DAC code, uint16 LE sequence
+displacement TPDO1 0x180 + N    amp/sensor → daemon    int32 LE displacement [nm], uint16 LE sequence
 monitor TPDO2      0x280 + N    amp → daemon           int16 LE output-voltage code, uint8 status
 EMCY               0x080 + N    amp → daemon           uint16 error code, uint8 register, 5 bytes
 heartbeat          0x700 + N    amp → daemon           uint8 NMT state
 =================  ===========  =====================  ==========================================
+
+The sequence is the setpoint's tick index modulo 2¹⁶ (``SEQ_MODULUS``), and a displacement
+frame echoes the sequence of the setpoint it was sampled at: it wraps after 6.5 s at 10 kHz, so
+no plausible stall makes two readings with the same number ambiguous.
 
 ``Codec.decode`` rejects malformed frames (wrong length, unknown id) with ``ProtocolError``;
 ``Receiver`` wraps it for a live loop: it never raises, counts and logs each rejected frame, and
@@ -46,6 +50,10 @@ EMCY_SATURATION = 0xFF01
 EMCY_WATCHDOG = 0x8250  # RPDO timeout
 EMCY_INJECTED = 0xFF00  # fault injection
 EMCY_NO_ERROR = 0x0000
+#: Sequence numbers count ticks modulo this (a uint16 on the wire).
+SEQ_MODULUS = 1 << 16
+#: A displacement reading at either end of int32 is the sensor's "out of range", not a distance.
+NM_OUT_OF_RANGE = (-(1 << 31), (1 << 31) - 1)
 
 
 class ProtocolError(ValueError):
@@ -95,42 +103,52 @@ class Heartbeat:
 Frame = Union[Nmt, Setpoint, Displacement, Monitor, Emcy, Heartbeat]
 
 
+#: Payload bytes of the frames sent every tick: the setpoint (int16 code, uint16 sequence)
+#: and the displacement answering it (int32 nm, uint16 sequence).
+SETPOINT_BYTES, DISPLACEMENT_BYTES = 4, 6
+
+
 def frame_bits(data_bytes: int) -> int:
-    """Bits of one classic 11-bit frame with ``data_bytes`` of payload: 47 + 8·n
-    (DESIGN.md §4: one 16-bit channel plus sequence is ~71 bits)."""
+    """Bits of one classic 11-bit frame with ``data_bytes`` of payload before bit stuffing:
+    47 + 8·n (DESIGN.md §4)."""
     return 47 + 8 * data_bytes
 
 
-def bus_load(rate_hz: float, channels: int, bitrate: int) -> float:
-    """Fraction of the bus the setpoint stream alone takes."""
-    return rate_hz * frame_bits(2 * channels + 1) / bitrate
+#: Bits on the bus per tick: a setpoint (79 bits) and the displacement answering it (95 bits).
+TICK_BITS = frame_bits(SETPOINT_BYTES) + frame_bits(DISPLACEMENT_BYTES)
+
+
+def bus_load(rate_hz: float, bitrate: int) -> float:
+    """Fraction of a ``bitrate`` bus that ``rate_hz`` ticks take, each a setpoint and the
+    displacement answering it (stuff bits, heartbeats and monitor frames not counted)."""
+    return rate_hz * TICK_BITS / bitrate
 
 
 class Codec:
     """Encodes and decodes the protocol's frames for one node."""
 
-    def __init__(self, node_id: int = DEFAULT_NODE_ID, channels: int = 1) -> None:
+    def __init__(self, node_id: int = DEFAULT_NODE_ID) -> None:
         if not 1 <= node_id <= 0x7F:
             raise ProtocolError(f"node id must be 1..127, got {node_id}")
-        if not 1 <= channels <= 2:
-            raise ProtocolError(f"channels must be 1 or 2 (a setpoint frame has 8 bytes), got {channels}")
         self.node_id = node_id
-        self.channels = channels
         self.setpoint_id = 0x200 + node_id
         self.displacement_id = 0x180 + node_id
         self.monitor_id = 0x280 + node_id
         self.emcy_id = 0x080 + node_id
         self.heartbeat_id = 0x700 + node_id
-        self._sp = struct.Struct(f"<{channels}hB")
-        self._disp = struct.Struct(f"<{channels}iB")
+        # One channel: a second int32 reading beside the 16-bit sequence would need 10 bytes.
+        self._sp = struct.Struct("<hH")
+        self._disp = struct.Struct("<iH")
 
     def encode(self, frame: Frame) -> can.Message:
         if isinstance(frame, Nmt):
             return _msg(NMT_ID, bytes([frame.command, frame.node]))
+        if isinstance(frame, (Setpoint, Displacement)) and len(_values(frame)) != 1:
+            raise ProtocolError(f"one channel per frame, got {frame!r}")
         if isinstance(frame, Setpoint):
-            return _msg(self.setpoint_id, self._sp.pack(*frame.codes, frame.seq & 0xFF))
+            return _msg(self.setpoint_id, self._sp.pack(*frame.codes, frame.seq % SEQ_MODULUS))
         if isinstance(frame, Displacement):
-            return _msg(self.displacement_id, self._disp.pack(*frame.nm, frame.seq & 0xFF))
+            return _msg(self.displacement_id, self._disp.pack(*frame.nm, frame.seq % SEQ_MODULUS))
         if isinstance(frame, Monitor):
             return _msg(self.monitor_id, struct.pack("<hB", frame.code, frame.status))
         if isinstance(frame, Emcy):
@@ -174,6 +192,10 @@ class Codec:
         raise ProtocolError(f"unknown id 0x{i:03X} for node 0x{self.node_id:02X}")
 
 
+def _values(frame: Setpoint | Displacement) -> tuple[int, ...]:
+    return frame.codes if isinstance(frame, Setpoint) else frame.nm
+
+
 def _msg(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
@@ -205,7 +227,7 @@ class Receiver:
             if last is not None:
                 # CAN does not reorder frames, so any step but 0 (a repeat) is a gap of lost
                 # frames (or skipped ticks: the sender's sequence follows its tick index).
-                delta = (frame.seq - last) % 256
+                delta = (frame.seq - last) % SEQ_MODULUS
                 if delta == 0:
                     self._reject("sequence", f"{type(frame).__name__} seq {frame.seq} repeated")
                     return None

@@ -35,9 +35,13 @@ ROW_DTYPE = np.dtype({
     "offsets": [offset for _, _, offset in LAYOUT["fields"]],
     "itemsize": LAYOUT["row_bytes"],
 })
-#: ``flags`` bits (``piezolin_rt::pipeline::flags``).
+#: ``flags`` bits (``piezolin_rt::record::all_flags``): the pipeline's, then the reading's.
 FLAGS: dict[str, int] = LAYOUT["flags"]
 CLIPPED, SLEWED, FAULT, SKIPPED, RAMP = (FLAGS[k] for k in ("CLIPPED", "SLEWED", "FAULT", "SKIPPED", "RAMP"))
+#: The row's reading answers a tick that cannot be known (``y_tick`` −1); it is the sensor's
+#: out-of-range value (±2³¹ nm), not a displacement. Reports leave such readings out.
+Y_UNKNOWN_TICK, Y_OUT_OF_RANGE = FLAGS["Y_UNKNOWN_TICK"], FLAGS["Y_OUT_OF_RANGE"]
+READING_FLAGS = Y_UNKNOWN_TICK | Y_OUT_OF_RANGE
 
 
 def reference_column(mode: str) -> str:

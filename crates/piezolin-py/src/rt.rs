@@ -539,12 +539,14 @@ impl PyRtLoop {
     }
 
     /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
-    /// whose voltage it answers (`y_tick`, −1 if none), waits for the next deadline (GIL
-    /// released) and returns what to send, or None once the safe-stop ramp has reached 0 V.
-    #[pyo3(signature = (y_um, y_tick = -1))]
-    fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64) -> Option<PyTick> {
+    /// whose voltage it answers (`y_tick`, −1 if none) and that measurement's reading flags
+    /// (`y_flags`: `Y_UNKNOWN_TICK`, `Y_OUT_OF_RANGE` of `record_layout()["flags"]`), waits for
+    /// the next deadline (GIL released) and returns what to send, or None once the safe-stop
+    /// ramp has reached 0 V.
+    #[pyo3(signature = (y_um, y_tick = -1, y_flags = 0))]
+    fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64, y_flags: u8) -> Option<PyTick> {
         let inner = &mut self.inner;
-        py.detach(|| inner.tick(y_um, y_tick)).map(|t| PyTick {
+        py.detach(|| inner.tick_flagged(y_um, y_tick, y_flags)).map(|t| PyTick {
             index: t.index,
             code: t.code,
             u_v: t.u_v,
@@ -635,7 +637,7 @@ pub fn record_layout(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
         .collect();
     d.set_item("fields", fields)?;
     let flags = PyDict::new(py);
-    for (name, bit) in rt::flags::ALL {
+    for (name, bit) in record::all_flags() {
         flags.set_item(name, bit)?;
     }
     d.set_item("flags", flags)?;

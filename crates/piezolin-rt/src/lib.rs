@@ -111,6 +111,7 @@ pub struct RtLoop<C: Clock = Monotonic> {
     ticks: u64,
     last_y_um: f64,
     last_y_tick: i64,
+    last_y_flags: u8,
     ended: bool,
 }
 
@@ -153,6 +154,7 @@ impl<C: Clock> RtLoop<C> {
             ticks: 0,
             last_y_um: f64::NAN,
             last_y_tick: -1,
+            last_y_flags: 0,
             ended: false,
         }
     }
@@ -198,15 +200,23 @@ impl<C: Clock> RtLoop<C> {
     /// NaN if none, answering the voltage of tick `y_tick`), waits for the next deadline and
     /// computes what to send. Returns `None` once the safe-stop ramp is done.
     pub fn tick(&mut self, y_um: f64, y_tick: i64) -> Option<TickOut> {
+        self.tick_flagged(y_um, y_tick, 0)
+    }
+
+    /// [`RtLoop::tick`] with `y_flags`, the [`record::reading_flags`] of that measurement: every
+    /// row that carries it carries them too.
+    pub fn tick_flagged(&mut self, y_um: f64, y_tick: i64, y_flags: u8) -> Option<TickOut> {
         let now = self.clock.now_ns();
         if y_um.is_finite() {
             self.last_y_um = y_um;
             self.last_y_tick = y_tick;
+            self.last_y_flags = y_flags & record::reading_flags::MASK;
         }
         if let Some(mut row) = self.pending.take() {
             row.send_ns = now;
             row.y_um = self.last_y_um;
             row.y_tick = self.last_y_tick;
+            row.flags |= self.last_y_flags;
             self.recorder.push(row);
         }
         if self.phase == Phase::Done {
@@ -231,7 +241,7 @@ impl<C: Clock> RtLoop<C> {
                 code: self.pipeline.dac().code(u),
                 y_um: self.last_y_um,
                 y_tick: self.last_y_tick,
-                flags: flags::SKIPPED,
+                flags: flags::SKIPPED | self.last_y_flags,
             });
         }
         let t_s = tick.index as f64 * self.period_s;
@@ -283,6 +293,7 @@ impl<C: Clock> RtLoop<C> {
             }
             row.y_um = self.last_y_um;
             row.y_tick = self.last_y_tick;
+            row.flags |= self.last_y_flags;
             self.recorder.push(row);
         }
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
@@ -329,6 +340,22 @@ mod tests {
         let after = outs.iter().find(|o| o.skipped > 0).unwrap();
         assert_eq!(after.index, 54);
         assert!((after.u_v - 10.0 * (core::f64::consts::TAU * 0.054).sin()).abs() < 0.01);
+    }
+
+    #[test]
+    fn reading_flags_follow_their_reading_into_every_row() {
+        use record::reading_flags::{OUT_OF_RANGE, UNKNOWN_TICK};
+        let mut l = rt(None, Reference::Sine { amp: 10.0, freq_hz: 1.0, offset: 0.0, phase_rad: 0.0 });
+        l.tick_flagged(f64::NAN, -1, 0); // row 0 closes with reading 1.0 (tick 0)
+        l.tick_flagged(1.0, 0, 0); // row 1 closes with the unknown-tick reading
+        l.tick_flagged(2.0, -1, UNKNOWN_TICK | flags::CLIPPED); // not a reading flag: dropped
+        l.tick_flagged(f64::NAN, -1, OUT_OF_RANGE); // no new reading: the flags stay its own
+        l.tick_flagged(3.0, 2, OUT_OF_RANGE);
+        l.tick_flagged(4.0, 3, 0);
+        let rows = l.finish(true).rows;
+        let got: Vec<(f64, i64, u8)> = rows.iter().map(|r| (r.y_um, r.y_tick, r.flags)).collect();
+        assert_eq!(got[1..], [(2.0, -1, UNKNOWN_TICK), (2.0, -1, UNKNOWN_TICK), (3.0, 2, OUT_OF_RANGE), (4.0, 3, 0), (4.0, 3, 0)]);
+        assert_eq!(got[0].2, 0);
     }
 
     #[test]

@@ -46,8 +46,27 @@ pub struct Row {
     pub y_um: f64,
     /// The tick whose voltage that measurement answers (−1: none yet).
     pub y_tick: i64,
-    /// `pipeline::flags` bits.
+    /// `pipeline::flags` and [`reading_flags`] bits ([`all_flags`]).
     pub flags: u8,
+}
+
+/// Bits of a row's `flags` about the measurement it carries (the bits from 1 to 16 are the
+/// pipeline's, [`crate::flags`]). The report leaves a reading with any of them out.
+pub mod reading_flags {
+    /// The tick the reading answers cannot be known (its sequence number was never sent, or
+    /// belongs to a setpoint older than the daemon's history): `y_tick` is −1.
+    pub const UNKNOWN_TICK: u8 = 32;
+    /// The sensor reported the end of its range (±2³¹ nm on the wire), not a displacement.
+    pub const OUT_OF_RANGE: u8 = 64;
+    /// Every reading flag.
+    pub const MASK: u8 = UNKNOWN_TICK | OUT_OF_RANGE;
+    /// Every reading flag by name.
+    pub const ALL: [(&str, u8); 2] = [("Y_UNKNOWN_TICK", UNKNOWN_TICK), ("Y_OUT_OF_RANGE", OUT_OF_RANGE)];
+}
+
+/// Every bit of a row's `flags` by name: the pipeline's and the reading's.
+pub fn all_flags() -> impl Iterator<Item = (&'static str, u8)> {
+    crate::flags::ALL.into_iter().chain(reading_flags::ALL)
 }
 
 /// First bytes of a rows file.
@@ -346,6 +365,14 @@ pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_flag_has_its_own_bit() {
+        let bits: Vec<u8> = all_flags().map(|(_, b)| b).collect();
+        assert_eq!(bits, [1, 2, 4, 8, 16, 32, 64]);
+        let names: Vec<&str> = all_flags().map(|(n, _)| n).collect();
+        assert_eq!(names[5..], ["Y_UNKNOWN_TICK", "Y_OUT_OF_RANGE"]);
+    }
 
     fn row(i: u64) -> Row {
         Row {

@@ -344,7 +344,7 @@ class RtLoop:
         ring: int = ...,
         start_delay_s: float = 0.01,
     ) -> RtLoop: ...
-    def tick(self, y_um: float, y_tick: int = ...) -> Tick | None:
+    def tick(self, y_um: float, y_tick: int = ..., y_flags: int = ...) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
     def begin_ramp(self) -> None: ...
     @property
