@@ -82,11 +82,14 @@ def _plant(args: argparse.Namespace) -> int:
         return sim.Plant(**overrides)
 
     make_plant()  # validate the configuration before listening
+    if args.rate_hz is not None and not 1.0 <= args.rate_hz <= 100_000.0:
+        raise ValueError(f"--rate-hz must be in [1, 100000] Hz, got {args.rate_hz}")
 
     def make_node() -> sim.PlantNode:
         return sim.PlantNode(
             make_plant(), node_id=args.node_id, heartbeat_s=args.heartbeat_s,
             displacement_every=args.displacement_every, faults=faults,
+            tick_s=None if args.rate_hz is None else 1.0 / args.rate_hz,
         )
 
     server = sim.SocketcandServer(make_node, port=args.port)
@@ -146,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-s", type=float, default=0.1, help="heartbeat period in s (default 0.1)")
     p.add_argument("--displacement-every", type=int, default=1, help="answer every Nth setpoint (default 1)")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="the daemon's rate: setpoints that queued while the plant stalled take effect one tick "
+                        "apart, as they were sent (default: when they are read)")
     p.add_argument("--drop", type=float, default=0.0, help="fault: fraction of outgoing frames dropped")
     p.add_argument("--corrupt", type=float, default=0.0, help="fault: fraction of displacement frames corrupted")
     p.add_argument("--heartbeat-stop-s", type=float, default=None, help="fault: stop heartbeats after T s")

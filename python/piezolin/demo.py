@@ -38,6 +38,9 @@ tcp_tune = true
 [daemon]
 rate_hz = {rate}
 startup_timeout_s = 5.0
+# The plant shares the machine with the daemon: on a loaded 2-core VM it can stall for a few
+# tenths of a second, which the default 0.3 s would take for a lost amplifier.
+heartbeat_timeout_s = 1.0
 
 [amplifier]
 u_min_v = -80.0
@@ -100,15 +103,19 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    with PlantProcess(*(["--ideal"] if ideal_plant else [])) as plant:
+    # --rate-hz: setpoints that queue up while the plant process stalls (a loaded machine) are
+    # applied one tick apart, as the daemon sent them (PlantNode.tick_s).
+    with PlantProcess("--rate-hz", f"{rate_hz:g}", *(["--ideal"] if ideal_plant else [])) as plant:
         print(f"piezolin demo: plant on 127.0.0.1:{plant.port}{' (ideal)' if ideal_plant else ''}, "
               f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
         ident = _daemon_run(out_dir, "identification", plant.port, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
                             periods + 0.25)
-        rec = report.load_run(ident)
-        fit = identify(rec.yr, rec.y_um)
+        # The voltage the actuator had (a skipped tick's reference was never sent), at the ticks
+        # a reading answers (none is interpolated).
+        u, y = identification_samples(report.load_run(ident))
+        fit = identify(u, y)
         fit.save(out_dir / "params.toml")
-        plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
+        plot_fit(out_dir / "fig4_identification.png", u, y, fit)
         if not fit.invertible:
             raise RuntimeError(fit.message)
         m = fit.model
@@ -132,6 +139,13 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
     (out_dir / "report.md").write_text(markdown(result))
     return result
+
+
+def identification_samples(run: report.Run) -> tuple[report.FloatArray, report.FloatArray]:
+    """``(u_v, y_um)`` of a voltage-mode record for identification: the voltage applied at each
+    tick a reading answers, and that reading."""
+    m = run.measured
+    return run.u_v[m], run.y_um[m]
 
 
 def _true_model() -> dict[str, float]:

@@ -4,12 +4,22 @@
 (``piezolin.alignment``; interpolating the few ticks whose reading was superseded before the
 tick closed) and keeps the ticks that followed the reference: not the start-up before the
 first reading, nor the safe-stop ramp.
+
+Readings that do not measure the compensator are left out of the metrics, and counted
+(``Run.left_out``): those the daemon flagged (``Y_UNKNOWN_TICK``: the tick they answer cannot
+be known; ``Y_OUT_OF_RANGE``: the sensor's out-of-range value) and those answering the first
+setpoint sent after skipped ticks (``after_skipped``: the voltage jumped by what the skipped
+ticks would have moved it, and the reading, one tick later, shows the actuator's step response
+through its lag rather than where the compensator put it).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+import math
+import zipfile
+import zlib
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +27,8 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
-from piezolin.alignment import aligned_displacement
-from piezolin.record import RAMP, reference_column
+from piezolin.alignment import aligned_displacement, left_out_readings
+from piezolin.record import RAMP, SKIPPED, Y_OUT_OF_RANGE, Y_UNKNOWN_TICK, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -28,6 +38,8 @@ class Run:
     path: str
     mode: str
     rate_hz: float
+    #: Tick index of each sample.
+    index: npt.NDArray[np.int64]
     t_s: FloatArray
     yr: FloatArray
     u_v: FloatArray
@@ -38,6 +50,8 @@ class Run:
     stats: dict[str, Any]
     config: dict[str, Any]
     lateness_histogram: list[tuple[int, int]]
+    #: Readings of the whole record left out of the metrics, by reason (module docs).
+    left_out: dict[str, int] = field(default_factory=dict)
 
     @property
     def frequency_hz(self) -> float | None:
@@ -52,14 +66,34 @@ class Metrics:
     gain: float
     rmse_um: float
     max_error_um: float
+    #: The tick where the error is largest (its index in the record).
+    max_error_tick: int
+    #: Readings over the steady periods the metrics use (the rest of the ticks interpolated).
+    readings: int
+
+
+#: Errors numpy and zipfile raise on a damaged ``.npz``.
+_DAMAGED = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
 def load_run(path: str | Path) -> Run:
+    """The record at ``path``; ``InputError`` naming the file and what is wrong with it."""
     path = Path(path)
     try:
+        return _load_run(path)
+    except InputError:
+        raise
+    except _DAMAGED as e:
+        raise InputError(f"{path}: not a readable piezolin record ({type(e).__name__}: {e})") from e
+
+
+def _load_run(path: Path) -> Run:
+    try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError) as e:
         raise InputError(f"{path}: not a piezolin record: {e}") from e
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise InputError(f"{path}: not a piezolin record (a single array, not an .npz archive)")
     with z:
         mode = str(z["mode"]) if "mode" in z.files else ""
         # The reference column is named for its unit; older records call it yr_um in every mode.
@@ -69,25 +103,55 @@ def load_run(path: str | Path) -> Run:
             raise InputError(f"{path}: not a piezolin record (missing {', '.join(sorted(missing))})")
         stats = json.loads(str(z["stats_json"]))
         cfg = json.loads(str(z["config_json"]))
-        rate = float(stats["rate_hz"])
-        y_next = aligned_displacement(z["index"], z["y_um"], z["y_tick"])
-        measured = np.isfinite(aligned_displacement(z["index"], z["y_um"], z["y_tick"], interpolate=False))
-        keep = ((z["flags"] & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(z[ref])
-        first = int(np.argmax(keep)) if keep.any() else len(keep)
-        keep[:first] = False
-        # Keep one contiguous stretch (uniform sampling for the DFT).
-        stop = first + int(np.argmin(keep[first:])) if not keep[first:].all() else len(keep)
-        sel = slice(first, stop)
-        return Run(
-            path=str(path), mode=mode, rate_hz=rate,
-            t_s=z["index"][sel] / rate, yr=z[ref][sel].astype(np.float64), u_v=z["u_v"][sel].astype(np.float64),
-            y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
-            lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
-        )
+        cols = {c: z[c] for c in ("index", "deadline_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
+        yr_col = z[ref]
+    n = cols["index"].size
+    if n == 0 or any(c.size != n for c in (*cols.values(), yr_col)):
+        raise InputError(f"{path}: the record holds no rows" if n == 0 else
+                         f"{path}: damaged record (columns of different lengths)")
+    index, flags, y_tick = cols["index"].astype(np.int64), cols["flags"], cols["y_tick"]
+    if np.any(np.diff(index) != 1):
+        raise InputError(f"{path}: damaged record (tick indices not consecutive)")
+    # Records recovered by older versions lack the rate: the deadlines give it.
+    rate = stats.get("rate_hz")
+    if rate is None and "deadline_ns" in cols and n >= 2:
+        rate = 1e9 / float(np.median(np.diff(cols["deadline_ns"].astype(np.int64))))
+    if not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+        raise InputError(f"{path}: the record names no tick rate (stats rate_hz = {rate!r})")
+    rate = float(rate)
+    # Readings answering the first tick sent after skipped ones: a step response (module docs).
+    after_skipped = np.zeros(n, dtype=bool)
+    after_skipped[1:] = ((flags[:-1] & SKIPPED) != 0) & ((flags[1:] & SKIPPED) == 0)
+    step = (y_tick >= index[0]) & after_skipped[np.clip(y_tick - index[0], 0, n - 1)]
+    y_um = cols["y_um"]
+    left_out = {
+        "unknown_tick": left_out_readings(y_um, y_tick, flags & Y_UNKNOWN_TICK),
+        "out_of_range": left_out_readings(y_um, y_tick, flags & Y_OUT_OF_RANGE),
+        "after_skipped": left_out_readings(y_um, y_tick, np.where(step, Y_UNKNOWN_TICK, 0)),
+    }
+    usable = np.where(step, flags | Y_UNKNOWN_TICK, flags)  # left out as the flagged ones are
+    y_next = aligned_displacement(index, y_um, y_tick, flags=usable)
+    measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=usable))
+    keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
+    first = int(np.argmax(keep)) if keep.any() else len(keep)
+    keep[:first] = False
+    # Keep one contiguous stretch (uniform sampling for the DFT).
+    stop = first + int(np.argmin(keep[first:])) if not keep[first:].all() else len(keep)
+    sel = slice(first, stop)
+    return Run(
+        path=str(path), mode=mode, rate_hz=rate, index=index[sel],
+        t_s=index[sel] / rate, yr=yr_col[sel].astype(np.float64), u_v=cols["u_v"][sel].astype(np.float64),
+        y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
+        lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
+        left_out=left_out,
+    )
 
 
 def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:
     """Whole periods after the first ``settle_periods``."""
+    if not (math.isfinite(frequency_hz) and 0 < frequency_hz <= run.rate_hz / 2):
+        raise InputError(f"frequency must be a number in (0, {run.rate_hz / 2:g}] Hz (half the record's tick rate), "
+                         f"got {frequency_hz}")
     per = run.rate_hz / frequency_hz
     start = int(round(settle_periods * per))
     whole = int((len(run.yr) - start) // per)
@@ -106,20 +170,27 @@ def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metri
     y = run.y_um[s]
     # Loop width and error over real readings only; phase and gain need the uniform series.
     m = run.measured[s]
+    if np.count_nonzero(m) < 3:
+        raise InputError(f"{run.path}: {np.count_nonzero(m)} usable readings over the steady periods; a loop needs 3")
     rms, mx, _ = tracking_error(ref[m], y[m])
+    worst = int(np.argmax(np.abs(y[m] - ref[m])))
     return Metrics(
         hysteresis_percent=hysteresis_percent(ref[m], y[m]),
         phase_lag_deg=phase_lag_deg(ref, y, run.rate_hz, frequency_hz),
         gain=gain(ref, y, run.rate_hz, frequency_hz),
         rmse_um=rms,
         max_error_um=mx,
+        max_error_tick=int(run.index[s][m][worst]),
+        readings=int(np.count_nonzero(m)),
     )
 
 
 def daemon_summary(run: Run) -> dict[str, Any]:
+    """What the daemon said about the run (None where a recovered record does not know), and
+    the readings of the whole record the metrics leave out, by reason."""
     s = run.stats
-    return {"rate_hz": s["rate_hz"], "ticks": s["ticks"], "missed_ticks": s["missed_ticks"],
-            "lateness_p99_us": s["lateness_p99_us"]}
+    return {"rate_hz": run.rate_hz, "ticks": s.get("ticks"), "missed_ticks": s.get("missed_ticks"),
+            "lateness_p99_us": s.get("lateness_p99_us"), "readings_left_out": dict(run.left_out)}
 
 
 def _plt() -> Any:
@@ -178,7 +249,7 @@ def plot_lateness(path: Path, runs: dict[str, Run]) -> Path:
     for name, run in runs.items():
         h = np.array(run.lateness_histogram, dtype=np.float64).reshape(-1, 2)
         if h.size:
-            ax.step(h[:, 0] / 1000.0 + 0.5, h[:, 1], where="mid", label=f"{name} (p99 {run.stats['lateness_p99_us']:.0f} µs)")
+            ax.step(h[:, 0] / 1000.0 + 0.5, h[:, 1], where="mid", label=f"{name} (p99 {run.stats.get('lateness_p99_us', math.nan):.0f} µs)")
     ax.set(xscale="log", yscale="log", xlabel="tick lateness (now − deadline) [µs]", ylabel="ticks",
            title="Daemon tick lateness")
     ax.grid(True, alpha=0.3, which="both")

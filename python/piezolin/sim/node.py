@@ -22,7 +22,15 @@ class PlantNode:
 
     The displacement frame answering setpoint k carries the reading taken when setpoint k
     arrived: the response to setpoint k−1, held until then (as a real sensor sampled on the
-    setpoint's arrival would see it)."""
+    setpoint's arrival would see it), and echoes its sequence number.
+
+    ``tick_s``, the daemon's tick period if given, paces the setpoints: each takes effect no
+    earlier than its predecessor plus the ticks between their sequence numbers. A plant
+    process that fell behind (a stall on a loaded machine) then finds a backlog of setpoints
+    and applies them one tick apart, as the daemon sent them, instead of holding each for the
+    microseconds it takes to read the next one (which would answer every setpoint of the
+    backlog with the voltage before it). The physics then runs up to a backlog ahead of the
+    wall clock and waits for it. Without ``tick_s`` setpoints take effect when they are read."""
 
     def __init__(
         self,
@@ -33,6 +41,7 @@ class PlantNode:
         monitor_s: float = 0.01,
         faults: Faults | None = None,
         now: float | None = None,
+        tick_s: float | None = None,
     ) -> None:
         if heartbeat_s <= 0:
             raise ParameterError(f"heartbeat_s must be > 0, got {heartbeat_s}")
@@ -40,6 +49,11 @@ class PlantNode:
             raise ParameterError(f"displacement_every must be >= 1, got {displacement_every}")
         if not monitor_s > 0:
             raise ParameterError(f"monitor_s must be > 0, got {monitor_s}")
+        if tick_s is not None and not 0 < tick_s <= 1.0:
+            raise ParameterError(f"tick_s must be in (0, 1] s, got {tick_s}")
+        self.tick_s = tick_s
+        self._setpoint_seq: int | None = None
+        self._setpoint_at = 0.0
         self.plant = plant
         self.codec = proto.Codec(node_id)
         self.rx = proto.Receiver(self.codec)
@@ -74,11 +88,13 @@ class PlantNode:
                 self.plant.native.enable(True)
                 self.state = proto.STATE_OPERATIONAL
                 self.rx.reset_sequence()
+                self._setpoint_seq = None
             elif frame.command == proto.NMT_STOP:
                 self.plant.native.enable(False)
                 self.state = proto.STATE_STOPPED
             out.append(proto.Heartbeat(self.state))
         elif isinstance(frame, proto.Setpoint) and self.state == proto.STATE_OPERATIONAL:
+            now = self._takes_effect(frame.seq, now)
             self._advance(now)
             self.plant.native.set_code(frame.codes[0])
             y_um = self.plant.native.advance(0.0)
@@ -89,6 +105,14 @@ class PlantNode:
                 self._next_monitor = max(self._next_monitor + self.monitor_s, now)
                 out.append(self._monitor())
         return self._emit(out, now)
+
+    def _takes_effect(self, seq: int, now: float) -> float:
+        """When the setpoint tagged ``seq`` read at ``now`` takes effect (see ``tick_s``)."""
+        if self.tick_s is not None and self._setpoint_seq is not None:
+            ticks = (seq - self._setpoint_seq) % proto.SEQ_MODULUS
+            now = max(now, self._setpoint_at + ticks * self.tick_s)
+        self._setpoint_seq, self._setpoint_at = seq, now
+        return now
 
     def poll(self, now: float) -> list[can.Message]:
         """Frames due at ``now``: heartbeats, monitor, EMCY on a status change or injection."""
