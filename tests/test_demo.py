@@ -8,11 +8,34 @@ from pathlib import Path
 import pytest
 
 
+#: What README.md and docs/design.md §6 claim for `make demo` (1 Hz, default plant) and the
+#: range this test allows. The margins cover runs on this 2-core VM shared with other work and
+#: with a busy loop on one core, where the daemon skipped 20-33 % of its ticks; measured there:
+#: compensated hysteresis 0.18-0.58 %, gain 0.998-1.001, phase lag -0.06 to 0.07°, RMSE
+#: 0.07-0.25 µm. The uncompensated loop is measured from fewer readings under that load (the
+#: report leaves out those answering ticks sent off schedule), and the gaps cut its widest point:
+#: 25-41 %, phase lag 8.3-11.5°, gain 0.549-0.582.
+CLAIMS = {
+    # metric: (claimed, allowed)
+    "uncompensated hysteresis %": (41.0, (20.0, 44.0)),
+    "compensated hysteresis %": (0.7, (0.0, 1.0)),
+    "uncompensated phase lag deg": (9.2, (7.0, 13.0)),
+    "compensated phase lag deg": (0.01, (-0.3, 0.3)),
+    "uncompensated gain": (0.55, (0.52, 0.60)),
+    "compensated gain": (1.001, (0.99, 1.01)),
+    "compensated RMSE um": (0.1, (0.0, 0.4)),
+}
+#: Identified against true parameters: the fit absorbs the plant's creep and 1 ms lag (which the
+#: static model lacks) and, under load, works from fewer readings (measured: dp −3 to +3 %, A −1
+#: to +4 %, B −1 to +8 %, Γ −9 to +14 %): dp and A within 5 %, B within 10 %, Γ within 15 %.
+PARAMETER_TOLERANCE = {"dp": 0.05, "a": 0.05, "b": 0.10, "gamma": 0.15}
+
+
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo")
     r = subprocess.run(
-        [sys.executable, "-m", "piezolin", "demo", "--out", str(out), "--frequency", "2", "--periods", "3"],
+        [sys.executable, "-m", "piezolin", "demo", "--out", str(out), "--frequency", "1", "--periods", "3"],
         capture_output=True, text=True, timeout=300,
     )
     assert r.returncode == 0, r.stdout + r.stderr
@@ -25,16 +48,35 @@ def test_short_demo_report(demo_out: Path) -> None:
     assert set(report) >= {"frequency_hz", "identified", "true", "uncompensated", "compensated", "daemon"}
     assert set(report["identified"]) == {"dp", "a", "b", "gamma", "nrmse"}
     for run in ("uncompensated", "compensated"):
-        assert set(report[run]) == {"hysteresis_percent", "phase_lag_deg", "gain", "rmse_um", "max_error_um"}
-    assert set(report["daemon"]) == {"rate_hz", "ticks", "missed_ticks", "lateness_p99_us"}
-    u, c = report["uncompensated"], report["compensated"]
-    assert u["hysteresis_percent"] > 30
-    assert c["hysteresis_percent"] < u["hysteresis_percent"] / 5
-    assert abs(c["gain"] - 1) < 0.05
+        assert set(report[run]) == {"hysteresis_percent", "phase_lag_deg", "gain", "rmse_um", "max_error_um",
+                                    "max_error_tick", "readings"}
+    assert set(report["daemon"]) == {"rate_hz", "ticks", "missed_ticks", "lateness_p99_us", "readings_left_out"}
     for name in ("fig4_identification.png", "fig5a_loops.png", "fig5b_tracking.png", "lateness.png", "report.md",
                  "params.toml"):
         assert (demo_out / name).stat().st_size > 500, name
     assert "| hysteresis % |" in (demo_out / "report.md").read_text()
+
+
+def test_demo_holds_the_readmes_claims(demo_out: Path) -> None:
+    r = json.loads((demo_out / "report.json").read_text())
+    u, c = r["uncompensated"], r["compensated"]
+    got = {
+        "uncompensated hysteresis %": u["hysteresis_percent"], "compensated hysteresis %": c["hysteresis_percent"],
+        "uncompensated phase lag deg": u["phase_lag_deg"], "compensated phase lag deg": c["phase_lag_deg"],
+        "uncompensated gain": u["gain"], "compensated gain": c["gain"], "compensated RMSE um": c["rmse_um"],
+    }
+    outside = {k: (v, CLAIMS[k]) for k, v in got.items() if not CLAIMS[k][1][0] <= v <= CLAIMS[k][1][1]}
+    assert not outside, f"outside the claims' margins (got, (claimed, allowed)): {outside}; daemon {r['daemon']}"
+    # The metrics agree with each other: the largest error is within a few RMSE of noise-free
+    # tracking, and the report says at which tick it is.
+    assert c["max_error_um"] <= 8 * c["rmse_um"], c
+    assert c["readings"] >= 100, c
+
+
+def test_demo_identifies_the_plants_true_parameters(demo_out: Path) -> None:
+    r = json.loads((demo_out / "report.json").read_text())
+    off = {k: r["identified"][k] / r["true"][k] - 1 for k in PARAMETER_TOLERANCE}
+    assert all(abs(off[k]) <= PARAMETER_TOLERANCE[k] for k in off), (off, r["identified"], r["true"])
 
 
 def test_report_command_on_recorded_runs(demo_out: Path, tmp_path: Path) -> None:
@@ -45,7 +87,7 @@ def test_report_command_on_recorded_runs(demo_out: Path, tmp_path: Path) -> None
     )
     assert r.returncode == 0, r.stderr
     result = json.loads((tmp_path / "report.json").read_text())
-    assert result["frequency_hz"] == 2.0
+    assert result["frequency_hz"] == 1.0
     assert result["compensated"]["hysteresis_percent"] < result["uncompensated"]["hysteresis_percent"]
     for name in ("loops.png", "tracking.png", "lateness.png"):
         assert (tmp_path / name).exists()

@@ -7,10 +7,13 @@ first reading, nor the safe-stop ramp.
 
 Readings that do not measure the compensator are left out of the metrics, and counted
 (``Run.left_out``): those the daemon flagged (``Y_UNKNOWN_TICK``: the tick they answer cannot
-be known; ``Y_OUT_OF_RANGE``: the sensor's out-of-range value) and those answering the first
-setpoint sent after skipped ticks (``after_skipped``: the voltage jumped by what the skipped
-ticks would have moved it, and the reading, one tick later, shows the actuator's step response
-through its lag rather than where the compensator put it).
+be known; ``Y_OUT_OF_RANGE``: the sensor's out-of-range value) and those answering a tick sent
+off the schedule (``off_schedule``): a tick k unless ticks k−2 to k+1 were all sent. After
+skipped ticks the voltage jumps by what the skipped ticks would have moved it (spread over two
+ticks when the slew limit cuts it), and a reading then shows the actuator's step response
+through its lag; a skipped k+1 holds k's voltage for two ticks or more before the reading, which
+then lacks the lag every other reading has. Both are the loop's timing on a loaded machine, not
+the compensator, and on such a machine they set the loop width alone (a max over readings).
 """
 
 from __future__ import annotations
@@ -26,9 +29,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from piezolin._native import InputError, gain, hysteresis_percent, phase_lag_deg, tracking_error
+from piezolin._native import InputError, hysteresis_percent, tracking_error
 from piezolin.alignment import aligned_displacement, left_out_readings
-from piezolin.record import RAMP, SKIPPED, Y_OUT_OF_RANGE, Y_UNKNOWN_TICK, reference_column
+from piezolin.record import RAMP, READING_FLAGS, SKIPPED, Y_OUT_OF_RANGE, Y_UNKNOWN_TICK, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -119,17 +122,20 @@ def _load_run(path: Path) -> Run:
     if not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise InputError(f"{path}: the record names no tick rate (stats rate_hz = {rate!r})")
     rate = float(rate)
-    # Readings answering the first tick sent after skipped ones: a step response (module docs).
-    after_skipped = np.zeros(n, dtype=bool)
-    after_skipped[1:] = ((flags[:-1] & SKIPPED) != 0) & ((flags[1:] & SKIPPED) == 0)
-    step = (y_tick >= index[0]) & after_skipped[np.clip(y_tick - index[0], 0, n - 1)]
+    # Readings answering a tick sent off the schedule (module docs).
+    sent = (flags & SKIPPED) == 0
+    on_schedule = sent.copy()
+    on_schedule[:2] = False
+    on_schedule[2:] &= sent[1:-1] & sent[:-2]
+    on_schedule[:-1] &= sent[1:]
+    off = (y_tick >= index[0]) & ~on_schedule[np.clip(y_tick - index[0], 0, n - 1)]
     y_um = cols["y_um"]
     left_out = {
         "unknown_tick": left_out_readings(y_um, y_tick, flags & Y_UNKNOWN_TICK),
         "out_of_range": left_out_readings(y_um, y_tick, flags & Y_OUT_OF_RANGE),
-        "after_skipped": left_out_readings(y_um, y_tick, np.where(step, Y_UNKNOWN_TICK, 0)),
+        "off_schedule": left_out_readings(y_um, y_tick, np.where(off & ((flags & READING_FLAGS) == 0), Y_UNKNOWN_TICK, 0)),
     }
-    usable = np.where(step, flags | Y_UNKNOWN_TICK, flags)  # left out as the flagged ones are
+    usable = np.where(off, flags | Y_UNKNOWN_TICK, flags)  # left out as the flagged ones are
     y_next = aligned_displacement(index, y_um, y_tick, flags=usable)
     measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=usable))
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
@@ -163,21 +169,37 @@ def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:
     return slice(start, start + int(round(whole * per)))
 
 
+def fundamental(t_s: FloatArray, x: FloatArray, frequency_hz: float) -> complex:
+    """The component of ``x`` at ``frequency_hz`` as a complex amplitude, by least squares on
+    ``a·sin + b·cos + offset`` over the samples given (which need not be uniform): over whole
+    periods of uniform samples it is the DFT's bin at that frequency."""
+    w = 2 * np.pi * frequency_hz * t_s
+    basis = np.column_stack([np.sin(w), np.cos(w), np.ones_like(w)])
+    (a, b, _), *_ = np.linalg.lstsq(basis, x, rcond=None)
+    return complex(a, b)
+
+
 def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metrics:
-    """Tracking metrics of ``y`` against the reference (or against ``x``) over steady periods."""
+    """Tracking metrics of ``y`` against the reference (or against ``x``) over steady periods,
+    from the readings alone: no interpolated sample enters any of them. Gain and phase lag come
+    from the fundamental of the readings against that of the reference (``fundamental``), so
+    gaps of left-out readings do not bias them."""
     s = steady(run, frequency_hz)
     ref = (run.yr if x is None else x)[s]
     y = run.y_um[s]
-    # Loop width and error over real readings only; phase and gain need the uniform series.
+    t = run.t_s[s]
     m = run.measured[s]
     if np.count_nonzero(m) < 3:
         raise InputError(f"{run.path}: {np.count_nonzero(m)} usable readings over the steady periods; a loop needs 3")
     rms, mx, _ = tracking_error(ref[m], y[m])
     worst = int(np.argmax(np.abs(y[m] - ref[m])))
+    r1, y1 = fundamental(t, ref, frequency_hz), fundamental(t[m], y[m], frequency_hz)
+    # A lag delays y: the reference's phase minus y's, in (-180°, 180°].
+    lag = math.degrees(math.atan2((r1 / y1).imag, (r1 / y1).real)) if abs(y1) > 0 else math.nan
     return Metrics(
         hysteresis_percent=hysteresis_percent(ref[m], y[m]),
-        phase_lag_deg=phase_lag_deg(ref, y, run.rate_hz, frequency_hz),
-        gain=gain(ref, y, run.rate_hz, frequency_hz),
+        phase_lag_deg=lag,
+        gain=abs(y1) / abs(r1) if abs(r1) > 0 else math.nan,
         rmse_um=rms,
         max_error_um=mx,
         max_error_tick=int(run.index[s][m][worst]),
