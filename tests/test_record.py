@@ -93,3 +93,150 @@ def test_report_loop_width_ignores_ticks_no_reading_answers(tmp_path: Path) -> N
     m = report.metrics(run, 1.0)
     assert m.hysteresis_percent < 1e-6 and m.max_error_um < 1e-9  # measured points only: exact
     assert abs(m.gain - 1.0) < 1e-3 and abs(m.phase_lag_deg) < 0.1
+
+
+def good_record(tmp_path: Path) -> Path:
+    """A record made the way `piezolin recover` makes one, from a short run's rows file."""
+    rows_path = tmp_path / "good.npz.rows"
+    short_run(rows_path, 400)
+    return Path(record.recover(rows_path))
+
+
+def cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    from piezolin import cli as piezolin_cli
+
+    code = piezolin_cli.main(argv)
+    return code, capsys.readouterr().err
+
+
+def test_recover_then_report_works(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = good_record(tmp_path)
+    with np.load(rec) as z:
+        stats = json.loads(str(z["stats_json"]))
+    assert stats["rate_hz"] == pytest.approx(2000.0) and stats["ticks"] + stats["missed_ticks"] == stats["rows"]
+    code, err = cli(["report", str(rec), "--out", str(tmp_path / "rep"), "--frequency", "50"], capsys)
+    assert code == 0, err
+    result = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert result["good"]["daemon"]["rate_hz"] == pytest.approx(2000.0)
+
+
+def damage(kind: str, good: Path, tmp_path: Path) -> Path:
+    bad = tmp_path / f"{kind}.npz"
+    data = good.read_bytes()
+    if kind == "truncated":
+        bad.write_bytes(data[: len(data) // 2])
+    elif kind == "empty":
+        bad.write_bytes(b"")
+    elif kind == "bit-flipped":
+        with np.load(good) as z:
+            names = list(z.files)
+        # a bit in the middle of the y_um array's data: the zip's CRC no longer matches
+        at = data.index(b"y_um.npy") + 200 + 8 * 100 if "y_um" in names else len(data) // 2
+        bad.write_bytes(data[:at] + bytes([data[at] ^ 0x10]) + data[at + 1:])
+    elif kind == "zero-row":
+        empty = {c: np.zeros(0, record.ROW_DTYPE[f]) for c, f in
+                 zip(record.column_names("voltage"), ("index", "deadline_ns", "send_ns", "reference", "u_v", "code",
+                                                      "y_um", "y_tick", "flags"))}
+        record.write_npz(bad, empty, {"rate_hz": 2000.0}, {}, "voltage")
+    return bad
+
+
+@pytest.mark.parametrize("kind", ["truncated", "empty", "bit-flipped", "zero-row"])
+def test_a_damaged_record_is_one_line_naming_the_file(kind: str, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    bad = damage(kind, good_record(tmp_path), tmp_path)
+    for argv in (["report", str(bad), "--out", str(tmp_path / "rep"), "--frequency", "50"],
+                 ["identify", str(bad), "--out", str(tmp_path / "p.toml")]):
+        code, err = cli(argv, capsys)
+        assert code == 2, (argv, err)
+        assert err.count("\n") == 1 and str(bad) in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("freq", ["inf", "nan", "0", "-1"])
+def test_report_refuses_a_frequency_that_is_not_one(freq: str, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = cli(["report", str(good_record(tmp_path)), "--out", str(tmp_path / "rep"), "--frequency", freq],
+                    capsys)
+    assert code == 2 and err.count("\n") == 1 and f"--frequency must be a finite number of Hz > 0, got {float(freq)}" in err
+
+
+def test_recovering_a_long_rows_file_keeps_memory_flat(tmp_path: Path) -> None:
+    """1 M rows (64 MB, 100 s at 10 kHz) become the .npz in chunks: the process's peak
+    resident memory grows by a few MB, not by the file's size."""
+    import subprocess
+    import sys
+
+    rows_path = tmp_path / "long.npz.rows"
+    meta = record.rows_metadata({"daemon": {"rate_hz": 10000}}, "compensated").encode()
+    header_len = (24 + len(meta) + 63) // 64 * 64
+    n = 1 << 20
+    with open(rows_path, "wb") as f:
+        f.write(record.ROWS_MAGIC + header_len.to_bytes(8, "little") + meta.ljust(header_len - 24, b"\0"))
+        rows = np.zeros(n, record.ROW_DTYPE)
+        rows["index"] = np.arange(n)
+        rows["deadline_ns"] = rows["index"] * 100_000
+        rows["y_tick"] = rows["index"].astype(np.int64) - 2
+        f.write(rows.tobytes())
+    del rows
+    script = (
+        "import resource, sys\n"
+        "from piezolin import record\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "record.recover(sys.argv[1])\n"
+        "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script, str(rows_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert float(r.stdout) < 24, f"peak RSS grew by {r.stdout.strip()} MB for a {n * 64 >> 20} MB rows file"
+    with np.load(tmp_path / "long.npz") as z:
+        assert z["index"].size == n and int(z["index"][-1]) == n - 1 and np.array_equal(z["y_tick"][:3], [-2, -1, 0])
+        assert json.loads(str(z["stats_json"]))["rate_hz"] == pytest.approx(10_000.0)
+
+
+def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_left_out(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """End to end: an amplifier that answers some setpoints with the sensor's out-of-range
+    value (−2³¹ nm) and some with a sequence number never sent. The daemon records both
+    flagged and counts them; the report leaves them out and says how many."""
+    from piezolin import config, daemon, report, sim
+    from piezolin import protocol as proto
+
+    class Garbling(sim.PlantNode):
+        def handle(self, msg, now):  # type: ignore[no-untyped-def]
+            out = super().handle(msg, now)
+            for m in out:
+                if m.arbitration_id == self.codec.displacement_id:
+                    nm, seq = int.from_bytes(m.data[:4], "little", signed=True), int.from_bytes(m.data[4:], "little")
+                    if seq % 40 == 10:
+                        nm = -(2**31)
+                    elif seq % 40 == 30:
+                        seq = (seq + 30_000) % proto.SEQ_MODULUS  # a setpoint not sent yet
+                    m.data = bytearray(nm.to_bytes(4, "little", signed=True) + seq.to_bytes(2, "little"))
+            return out
+
+    monkeypatch.setattr("piezolin.sim.bus.PlantNode", Garbling)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        '[bus]\ninterface = "piezolin-sim"\nchannel = "garbling"\nideal = true\n\n'
+        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
+        '[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n'
+    )
+    out = daemon.run(config.load(cfg), duration_s=0.6, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    st = out.stats
+    assert st["readings_out_of_range"] >= 10 and st["readings_unknown_tick"] >= 10
+    assert st["readings"] >= 400
+    with np.load(tmp_path / "r.npz") as z:
+        y_um, y_tick, flags = z["y_um"], z["y_tick"], z["flags"]
+    out_of_range = (flags & record.Y_OUT_OF_RANGE) != 0
+    unknown = (flags & record.Y_UNKNOWN_TICK) != 0
+    assert np.all(y_um[out_of_range] == -2147483.648) and np.all(y_um[~out_of_range] > -100)
+    assert np.all(y_tick[unknown] == -1)
+    run = report.load_run(tmp_path / "r.npz")
+    assert run.left_out["out_of_range"] == st["readings_out_of_range"]
+    assert run.left_out["unknown_tick"] == st["readings_unknown_tick"]
+    assert np.all(np.abs(run.y_um) < 100)  # none of them reached the metrics
+    assert (f"readings: {st['readings']} usable for {st['ticks']} ticks served; left out of reports: "
+            f"{st['readings_unknown_tick']} whose tick cannot be known, {st['readings_out_of_range']} out of range"
+            ) in daemon.summary(out)

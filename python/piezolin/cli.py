@@ -20,8 +20,12 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    import math
+
     from piezolin import report
 
+    if args.frequency is not None and not (math.isfinite(args.frequency) and args.frequency > 0):
+        raise ValueError(f"--frequency must be a finite number of Hz > 0, got {args.frequency}")
     result = report.report(args.record, args.out, vs=args.vs, frequency_hz=args.frequency)
     print(json.dumps(result, indent=2))
     return 0

@@ -359,10 +359,8 @@ def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
 
 def write_record(path: str | Path, rows_path: Path, out: Outcome, cfg: Config) -> str:
     """The run's ``.npz`` record from its rows file (removed once the record is written)."""
-    columns, _ = record.read_rows(rows_path)
     stats = {**out.stats, "exit_code": out.exit_code, "reason": out.reason}
-    written = record.write_npz(path, columns, stats, cfg.raw, cfg.model_mode)
-    del columns
+    written = record.rows_to_npz(rows_path, path, stats)
     rows_path.unlink()
     return written
 

@@ -112,7 +112,7 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
                             periods + 0.25)
         # The voltage the actuator had (a skipped tick's reference was never sent), at the ticks
         # a reading answers (none is interpolated).
-        u, y = identification_samples(report.load_run(ident))
+        u, y = report.voltage_and_readings(report.load_run(ident))
         fit = identify(u, y)
         fit.save(out_dir / "params.toml")
         plot_fit(out_dir / "fig4_identification.png", u, y, fit)
@@ -139,13 +139,6 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
     (out_dir / "report.md").write_text(markdown(result))
     return result
-
-
-def identification_samples(run: report.Run) -> tuple[report.FloatArray, report.FloatArray]:
-    """``(u_v, y_um)`` of a voltage-mode record for identification: the voltage applied at each
-    tick a reading answers, and that reading."""
-    m = run.measured
-    return run.u_v[m], run.y_um[m]
 
 
 def _true_model() -> dict[str, float]:

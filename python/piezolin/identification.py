@@ -162,11 +162,7 @@ def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
     or ``.npz`` with arrays ``u_v`` and ``y_um``."""
     path = Path(path)
     if path.suffix == ".npz":
-        with np.load(path) as z:
-            missing = [k for k in ("u_v", "y_um") if k not in z.files]
-            if missing:
-                raise InputError(f"{path}: missing array(s) {', '.join(missing)}; found {', '.join(z.files)}")
-            return np.asarray(z["u_v"], dtype=np.float64), np.asarray(z["y_um"], dtype=np.float64)
+        return _load_npz(path)
     with path.open() as f:
         header = f.readline().strip().split(",")
     cols = [c.strip() for c in header]
@@ -178,6 +174,30 @@ def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
     except ValueError as e:
         raise InputError(f"{path}: {e}") from e
     return data[:, 0].copy(), data[:, 1].copy()
+
+
+def _load_npz(path: Path) -> tuple[FloatArray, FloatArray]:
+    """``u_v`` and ``y_um`` of an ``.npz``; of a daemon's record (``y_tick`` beside them), the
+    voltage at each tick a usable reading answers and that reading (``report.load_run``),
+    since its ``y_um`` column holds the latest reading when each tick closed."""
+    import zipfile
+
+    from piezolin import report
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = list(z.files)
+            daemon_record = {"y_tick", "flags", "index"} <= set(files)
+            if not daemon_record:
+                missing = [k for k in ("u_v", "y_um") if k not in files]
+                if missing:
+                    raise InputError(f"{path}: missing array(s) {', '.join(missing)}; found {', '.join(files)}")
+                return np.asarray(z["u_v"], dtype=np.float64), np.asarray(z["y_um"], dtype=np.float64)
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
+        raise InputError(f"{path}: not a readable .npz record ({type(e).__name__}: {e})") from e
+    return report.voltage_and_readings(report.load_run(path))
 
 
 def plot_fit(path: str | Path, u: FloatArray, y: FloatArray, fit: Fit) -> Path:

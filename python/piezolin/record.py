@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -72,11 +74,9 @@ def rows_metadata(config: dict[str, Any], mode: str) -> str:
     return json.dumps({"config": config, "mode": mode}, default=str)
 
 
-def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]:
-    """The columns of a rows file (views of a read-only memory map: nothing is loaded), named
-    as ``column_names(mode)`` for the header's mode, and its header's metadata. A partial last row
-    (a write cut short) is left out."""
-    path = Path(path)
+def _read_header(path: Path) -> tuple[int, int, dict[str, Any]]:
+    """A rows file's header length [bytes], whole rows and metadata; ``RecordError`` naming
+    the file if it is not one or is damaged."""
     with open(path, "rb") as f:
         head = f.read(24)
         if len(head) < 24 or head[:16] != ROWS_MAGIC:
@@ -90,28 +90,98 @@ def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, 
         meta = json.loads(meta_bytes) if meta_bytes else {}
     except ValueError as e:
         raise RecordError(f"{path}: damaged header metadata: {e}") from e
-    n = (size - header_len) // ROW_DTYPE.itemsize
+    if not isinstance(meta, dict):
+        raise RecordError(f"{path}: damaged header metadata (not a JSON object)")
+    return header_len, (size - header_len) // ROW_DTYPE.itemsize, meta
+
+
+def _column_names(mode: str) -> dict[str, str]:
+    """Row field name → record column name."""
+    names = dict(zip(ROW_DTYPE.names or (), ROW_DTYPE.names or ()))
+    names["reference"] = reference_column(mode)
+    return names
+
+
+def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]:
+    """The columns of a rows file (views of a read-only memory map: nothing is loaded), named
+    as ``column_names(mode)`` for the header's mode, and its header's metadata. A partial last row
+    (a write cut short) is left out."""
+    path = Path(path)
+    header_len, n, meta = _read_header(path)
     if n == 0:
         rows: npt.NDArray[Any] = np.zeros(0, ROW_DTYPE)
     else:
         rows = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=header_len, shape=(n,))
-    names = dict(zip(ROW_DTYPE.names or (), ROW_DTYPE.names or ()))
-    names["reference"] = reference_column(str(meta.get("mode", "")))
+    names = _column_names(str(meta.get("mode", "")))
     return {names[c]: rows[c] for c in ROW_DTYPE.names or ()}, meta
 
 
 def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dict[str, Any],
               config: dict[str, Any], mode: str) -> str:
-    """The record as ``.npz``, written to a temporary file and renamed, so a reader never sees
-    half a file. The columns are copied through in chunks (a memory map stays unloaded)."""
-    path = Path(path)
+    """The record as ``.npz`` from ``columns`` (arrays in memory or memory maps), written to a
+    temporary file and renamed, so a reader never sees half a file."""
+    n = len(columns["index"])
+
+    def chunks(name: str) -> Iterator[npt.NDArray[Any]]:
+        for start in range(0, n, CHUNK_ROWS):
+            yield np.asarray(columns[name][start:start + CHUNK_ROWS])
+
+    dtypes = {c: np.asarray(columns[c][:0]).dtype for c in column_names(mode)}
+    return _write_npz(Path(path), n, dtypes, chunks, stats, config, mode)
+
+
+def rows_to_npz(rows_path: str | Path, out: str | Path, stats: dict[str, Any]) -> str:
+    """The ``.npz`` record from a rows file, column by column, each read in chunks of
+    ``CHUNK_ROWS`` rows: memory stays flat whatever the run's length (the page cache aside)."""
+    rows_path = Path(rows_path)
+    header_len, n, meta = _read_header(rows_path)
+    mode = str(meta.get("mode", ""))
+    names = _column_names(mode)
+
+    def chunks(name: str) -> Iterator[npt.NDArray[Any]]:
+        field = next(k for k, v in names.items() if v == name)
+        for rows in _row_chunks(rows_path, header_len, n):
+            yield rows[field]
+
+    dtypes = {names[c]: ROW_DTYPE.fields[c][0] for c in ROW_DTYPE.names or ()}  # type: ignore[index]
+    return _write_npz(Path(out), n, dtypes, chunks, stats, meta.get("config", {}), mode)
+
+
+#: Rows per chunk when a record is copied column by column (64 Ki rows: 4 MiB of rows).
+CHUNK_ROWS = 1 << 16
+
+
+def _row_chunks(path: Path, header_len: int, n: int) -> Iterator[npt.NDArray[Any]]:
+    """The ``n`` rows of a rows file, ``CHUNK_ROWS`` at a time, read (not memory-mapped, so
+    the process's resident memory stays one chunk whatever the file's size)."""
+    with open(path, "rb") as f:
+        f.seek(header_len)
+        for start in range(0, n, CHUNK_ROWS):
+            count = min(CHUNK_ROWS, n - start)
+            data = f.read(count * ROW_DTYPE.itemsize)
+            if len(data) < count * ROW_DTYPE.itemsize:
+                raise RecordError(f"{path}: shrank while being read ({start} of {n} rows)")
+            yield np.frombuffer(data, dtype=ROW_DTYPE, count=count)
+
+
+def _write_npz(path: Path, n: int, dtypes: dict[str, np.dtype[Any]],
+               chunks: Callable[[str], Iterator[npt.NDArray[Any]]], stats: dict[str, Any],
+               config: dict[str, Any], mode: str) -> str:
     tmp = path.with_name(path.name + ".tmp.npz")
-    arrays: dict[str, Any] = {c: columns[c] for c in column_names(mode)}
-    arrays["stats_json"] = np.array(json.dumps(stats, default=str))
-    arrays["config_json"] = np.array(json.dumps(config, default=str))
-    arrays["mode"] = np.array(mode)
+    small = {"stats_json": np.array(json.dumps(stats, default=str)),
+             "config_json": np.array(json.dumps(config, default=str)), "mode": np.array(mode)}
     try:
-        np.savez(tmp, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for name in column_names(mode):
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtypes[name])),
+                              "fortran_order": False, "shape": (n,)}
+                    np.lib.format.write_array_header_2_0(f, header)
+                    for chunk in chunks(name):
+                        f.write(np.ascontiguousarray(chunk, dtype=dtypes[name]).tobytes())
+            for name, value in small.items():
+                with zf.open(f"{name}.npy", "w") as f:
+                    np.lib.format.write_array(f, value, allow_pickle=False)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -123,14 +193,25 @@ def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
     """The ``.npz`` record from the rows file of a run that was killed before it could write
     it (default: the rows file's name without ``.rows``). The statistics say so."""
     rows_path = Path(rows_path)
-    columns, meta = read_rows(rows_path)
+    header_len, n, meta = _read_header(rows_path)
     if out is None:
         out = rows_path.with_suffix("") if rows_path.suffix == ".rows" else rows_path.with_name(rows_path.name + ".npz")
-    idx = columns["index"]
+    if n == 0:
+        raise RecordError(f"{rows_path}: no rows to recover (the run stopped before its first tick was written)")
+    skipped = 0
+    first_deadline = last_deadline = 0
+    for i, rows in enumerate(_row_chunks(rows_path, header_len, n)):
+        skipped += int(np.count_nonzero(rows["flags"] & SKIPPED))
+        first_deadline = int(rows["deadline_ns"][0]) if i == 0 else first_deadline
+        last_deadline = int(rows["deadline_ns"][-1])
     stats = {
         "reason": f"recovered from {rows_path.name}: the run ended without writing its record",
         "exit_code": None,
-        "rows": int(idx.size),
-        "missed_ticks": int(np.count_nonzero(columns["flags"] & SKIPPED)),
+        "rows": n,
+        "missed_ticks": skipped,
+        "ticks": n - skipped,
+        # One row per deadline, skipped ones included: the deadlines give the rate.
+        "rate_hz": 1e9 * (n - 1) / (last_deadline - first_deadline) if last_deadline > first_deadline
+        else float(meta.get("config", {}).get("daemon", {}).get("rate_hz", 1000.0)),
     }
-    return write_npz(out, columns, stats, meta.get("config", {}), str(meta.get("mode", "")))
+    return rows_to_npz(rows_path, out, stats)

@@ -153,6 +153,14 @@ def _load_run(path: Path) -> Run:
     )
 
 
+def voltage_and_readings(run: Run) -> tuple[FloatArray, FloatArray]:
+    """``(u_v, y_um)`` for identification: the voltage applied at each tick a usable reading
+    answers (for a skipped tick, the voltage held: its reference was never sent), and that
+    reading; no interpolated sample."""
+    m = run.measured
+    return run.u_v[m], run.y_um[m]
+
+
 def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:
     """Whole periods after the first ``settle_periods``."""
     if not (math.isfinite(frequency_hz) and 0 < frequency_hz <= run.rate_hz / 2):
@@ -275,7 +283,10 @@ def plot_lateness(path: Path, runs: dict[str, Run]) -> Path:
     ax.set(xscale="log", yscale="log", xlabel="tick lateness (now − deadline) [µs]", ylabel="ticks",
            title="Daemon tick lateness")
     ax.grid(True, alpha=0.3, which="both")
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    else:  # a recovered record: the daemon could not write its statistics
+        ax.text(0.5, 0.5, "no lateness histogram in the record", ha="center", transform=ax.transAxes)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
