@@ -179,7 +179,8 @@ def test_array_conversion_still_takes_lists_float32_and_views(paper: pl.BoucWen)
 def test_record_layout_is_the_rust_writers() -> None:
     layout = record_layout()
     assert layout["magic"] == b"piezolin rows 1\n" and layout["row_bytes"] == 64
-    assert layout["flags"] == {"CLIPPED": 1, "SLEWED": 2, "FAULT": 4, "SKIPPED": 8, "RAMP": 16}
+    assert layout["flags"] == {"CLIPPED": 1, "SLEWED": 2, "FAULT": 4, "SKIPPED": 8, "RAMP": 16, "Y_UNKNOWN_TICK": 32,
+                              "Y_OUT_OF_RANGE": 64}
     assert [f[0] for f in layout["fields"]] == [
         "index", "deadline_ns", "send_ns", "reference", "u_v", "y_um", "y_tick", "code", "flags"]
     assert record.ROW_DTYPE.itemsize == 64 and record.ROW_DTYPE.fields is not None
