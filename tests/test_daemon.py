@@ -186,13 +186,13 @@ def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypa
     def full_disk(*_args: object, **_kw: object) -> str:
         raise OSError(28, "No space left on device")
 
-    real = record.write_npz
-    monkeypatch.setattr(record, "write_npz", full_disk)
+    real = record.rows_to_npz
+    monkeypatch.setattr(record, "rows_to_npz", full_disk)
     out = run_in_process(tmp_path, "vfull")
     assert out.exit_code == 1 and "No space left on device" in out.reason
     rows_path = tmp_path / "r.npz.rows"
     assert f"piezolin recover {rows_path}" in out.reason and not (tmp_path / "r.npz").exists()
-    monkeypatch.setattr(record, "write_npz", real)
+    monkeypatch.setattr(record, "rows_to_npz", real)
     rec = load(Path(record.recover(rows_path)))
     assert rec["index"].size == out.stats["rows"] and np.all(np.diff(rec["index"]) == 1)
 

@@ -95,10 +95,28 @@ def test_report_loop_width_ignores_ticks_no_reading_answers(tmp_path: Path) -> N
     assert abs(m.gain - 1.0) < 1e-3 and abs(m.phase_lag_deg) < 0.1
 
 
+def synthetic_rows(path: Path, n: int, rate_hz: float) -> None:
+    """A rows file as the daemon writes one (no timing involved): a 50 Hz, 10 V sine in voltage
+    mode, each row carrying the reading answering the tick before it."""
+    meta = record.rows_metadata({"daemon": {"rate_hz": rate_hz}}, "voltage").encode()
+    header_len = (24 + len(meta) + 63) // 64 * 64
+    rows = np.zeros(n, record.ROW_DTYPE)
+    rows["index"] = np.arange(n)
+    rows["deadline_ns"] = rows["index"] * round(1e9 / rate_hz)
+    rows["send_ns"] = rows["deadline_ns"] + 7000
+    rows["reference"] = 10.0 * np.sin(2 * np.pi * 50.0 * rows["index"] / rate_hz)
+    rows["u_v"] = rows["reference"]
+    rows["y_tick"] = rows["index"].astype(np.int64) - 1
+    rows["y_um"] = 1.6 * np.r_[0.0, rows["u_v"][:-1]]
+    with open(path, "wb") as f:
+        f.write(record.ROWS_MAGIC + header_len.to_bytes(8, "little") + meta.ljust(header_len - 24, b"\0"))
+        f.write(rows.tobytes())
+
+
 def good_record(tmp_path: Path) -> Path:
-    """A record made the way `piezolin recover` makes one, from a short run's rows file."""
+    """A record made the way `piezolin recover` makes one, from a rows file."""
     rows_path = tmp_path / "good.npz.rows"
-    short_run(rows_path, 400)
+    synthetic_rows(rows_path, 400, 2000.0)
     return Path(record.recover(rows_path))
 
 
@@ -113,11 +131,12 @@ def test_recover_then_report_works(tmp_path: Path, capsys: pytest.CaptureFixture
     rec = good_record(tmp_path)
     with np.load(rec) as z:
         stats = json.loads(str(z["stats_json"]))
-    assert stats["rate_hz"] == pytest.approx(2000.0) and stats["ticks"] + stats["missed_ticks"] == stats["rows"]
+    assert (stats["rate_hz"], stats["ticks"], stats["missed_ticks"], stats["rows"]) == (2000.0, 400, 0, 400)
     code, err = cli(["report", str(rec), "--out", str(tmp_path / "rep"), "--frequency", "50"], capsys)
     assert code == 0, err
     result = json.loads((tmp_path / "rep" / "report.json").read_text())
-    assert result["good"]["daemon"]["rate_hz"] == pytest.approx(2000.0)
+    assert result["good"]["daemon"]["rate_hz"] == 2000.0
+    assert result["good"]["gain"] == pytest.approx(1.6, rel=1e-6) and result["good"]["hysteresis_percent"] < 0.01
 
 
 def damage(kind: str, good: Path, tmp_path: Path) -> Path:
@@ -231,7 +250,7 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
         y_um, y_tick, flags = z["y_um"], z["y_tick"], z["flags"]
     out_of_range = (flags & record.Y_OUT_OF_RANGE) != 0
     unknown = (flags & record.Y_UNKNOWN_TICK) != 0
-    assert np.all(y_um[out_of_range] == -2147483.648) and np.all(y_um[~out_of_range] > -100)
+    assert np.all(y_um[out_of_range] == -2147483.648) and not np.any(y_um[~out_of_range] < -100)
     assert np.all(y_tick[unknown] == -1)
     run = report.load_run(tmp_path / "r.npz")
     assert run.left_out["out_of_range"] == st["readings_out_of_range"]

@@ -239,7 +239,8 @@ def plot_loops(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
     lo = hi = 0.0
     for name, run in runs.items():
         s = steady(run, frequency_hz)
-        ax.plot(run.yr[s], run.y_um[s], lw=1.2, label=name)
+        m = run.measured[s]  # the readings the metrics use, nothing interpolated
+        ax.plot(run.yr[s][m], run.y_um[s][m], lw=1.2, label=name)
         lo, hi = min(lo, run.yr[s].min()), max(hi, run.yr[s].max())
     ax.plot([lo, hi], [lo, hi], "k:", lw=1, label="ideal y = yr")
     ax.set(xlabel="reference yr [µm]", ylabel="measured displacement y [µm]",
@@ -260,8 +261,13 @@ def plot_tracking(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path
     ax_y.plot(first.t_s[s0], first.yr[s0], "k:", lw=1, label="reference yr")
     for name, run in runs.items():
         s = steady(run, frequency_hz)
-        ax_y.plot(run.t_s[s], run.y_um[s], lw=1, label=name)
-        ax_e.plot(run.t_s[s], run.y_um[s] - run.yr[s], lw=1, label=name)
+        m = run.measured[s]  # the readings the metrics use, nothing interpolated
+        t, y, e = run.t_s[s][m], run.y_um[s][m], (run.y_um[s] - run.yr[s])[m]
+        ax_y.plot(t, y, lw=1, label=name)
+        ax_e.plot(t, e, lw=1, label=name)
+        worst = int(np.argmax(np.abs(e)))
+        ax_e.annotate(f"max {abs(e[worst]):.3g} µm, tick {run.index[s][m][worst]}", (t[worst], e[worst]),
+                      fontsize=8)
     ax_y.set(ylabel="displacement [µm]", title="Tracking over steady periods")
     ax_e.set(xlabel="time [s]", ylabel="error y − yr [µm]")
     for ax in (ax_y, ax_e):
