@@ -106,6 +106,8 @@ def _load_run(path: Path) -> Run:
             raise InputError(f"{path}: not a piezolin record (missing {', '.join(sorted(missing))})")
         stats = json.loads(str(z["stats_json"]))
         cfg = json.loads(str(z["config_json"]))
+        if not (isinstance(stats, dict) and isinstance(cfg, dict)):
+            raise InputError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
         cols = {c: z[c] for c in ("index", "deadline_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
         yr_col = z[ref]
     n = cols["index"].size
@@ -141,7 +143,7 @@ def _load_run(path: Path) -> Run:
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
     first = int(np.argmax(keep)) if keep.any() else len(keep)
     keep[:first] = False
-    # Keep one contiguous stretch (uniform sampling for the DFT).
+    # Keep one contiguous stretch of ticks (whole periods from the first reading on).
     stop = first + int(np.argmin(keep[first:])) if not keep[first:].all() else len(keep)
     sel = slice(first, stop)
     return Run(
