@@ -9,19 +9,19 @@ import pytest
 
 
 #: What README.md and docs/design.md §6 claim for `make demo` (1 Hz, default plant) and the
-#: range this test allows. The margins cover runs on this 2-core VM shared with other work and
-#: with a busy loop on one core, where the daemon skipped 20-33 % of its ticks; measured there:
-#: compensated hysteresis 0.18-0.58 %, gain 0.998-1.001, phase lag -0.06 to 0.07°, RMSE
-#: 0.07-0.25 µm. The uncompensated loop is measured from fewer readings under that load (the
-#: report leaves out those answering ticks sent off schedule), and the gaps cut its widest point:
-#: 25-41 %, phase lag 8.3-11.5°, gain 0.549-0.582.
+#: range this test allows. Measured on 2026-12-14 on this 2-core VM: compensated hysteresis
+#: 0.22 % alone and 0.23-0.28 % beside a busy loop on one core (gain 1.0005-1.0007, phase lag
+#: 0.006-0.027°, RMSE 0.09 µm). The margins also cover heavier load (three busy loops and other
+#: work, 20-43 % of ticks skipped: compensated 0.18-0.58 %, once 1.7 %), where the uncompensated
+#: loop is measured from fewer readings (the report leaves out those answering ticks sent off
+#: schedule) and the gaps cut its widest point: 24-41 %, phase lag 8.3-11.5°, gain 0.549-0.593.
 CLAIMS = {
     # metric: (claimed, allowed)
     "uncompensated hysteresis %": (41.0, (20.0, 44.0)),
-    "compensated hysteresis %": (0.7, (0.0, 1.0)),
+    "compensated hysteresis %": (0.4, (0.0, 1.0)),
     "uncompensated phase lag deg": (9.2, (7.0, 13.0)),
     "compensated phase lag deg": (0.01, (-0.3, 0.3)),
-    "uncompensated gain": (0.55, (0.52, 0.60)),
+    "uncompensated gain": (0.55, (0.52, 0.61)),
     "compensated gain": (1.001, (0.99, 1.01)),
     "compensated RMSE um": (0.1, (0.0, 0.4)),
 }
