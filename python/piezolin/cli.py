@@ -22,8 +22,12 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    import math
+
     from piezolin import report
 
+    if args.frequency is not None and not (math.isfinite(args.frequency) and args.frequency > 0):
+        raise ValueError(f"--frequency must be a finite number of Hz > 0, got {args.frequency}")
     result = report.report(args.record, args.out, vs=args.vs, frequency_hz=args.frequency)
     print(json.dumps(result, indent=2))
     return 0
@@ -72,7 +76,8 @@ def _parse_injection(text: str) -> tuple[float, bytes]:
 
 #: ``piezolin plant`` options of one profile's node only (their defaults are the node's own).
 _NODE_OPTIONS = {
-    "piezolin": ("heartbeat_s", "displacement_every", "drop", "corrupt", "heartbeat_stop_s", "emcy_at_s", "dropout"),
+    "piezolin": ("heartbeat_s", "displacement_every", "rate_hz", "drop", "corrupt", "heartbeat_stop_s", "emcy_at_s",
+                 "dropout"),
     "cia401": ("eds", "input_um_per_count", "sample_after_output"),
 }
 #: The fast profile's fault options and the ``sim.Faults`` field each sets.
@@ -101,11 +106,16 @@ def _plant(args: argparse.Namespace) -> int:
     if args.profile == "piezolin":
         faults = {field: options.pop(k) for k, field in _FAULTS.items() if k in options}
         options["faults"] = sim.Faults(**faults, seed=args.seed or 0)
+        if "rate_hz" in options:
+            options["tick_s"] = 1.0 / options.pop("rate_hz")
 
     def make_plant() -> sim.Plant:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
         return sim.Plant(**overrides)
+
+    if args.rate_hz is not None and not 1.0 <= args.rate_hz <= 100_000.0:
+        raise ValueError(f"--rate-hz must be in [1, 100000] Hz, got {args.rate_hz}")
 
     def node() -> sim.Node:
         return sim.make_node(args.profile, make_plant(), node_id=args.node_id, now=time.monotonic(), **options)
@@ -199,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-after-output", action="store_true", default=None,
                    help="cia401: sample the inputs after applying the new output at a SYNC (default: before)")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="piezolin: the daemon's rate: setpoints that queued while the plant stalled take effect "
+                        "one tick apart, as they were sent (default: when they are read)")
     p.add_argument("--drop", type=float, help="fault: fraction of outgoing frames dropped")
     p.add_argument("--corrupt", type=float, help="fault: fraction of displacement frames corrupted")
     p.add_argument("--heartbeat-stop-s", type=float, help="fault: stop heartbeats after T s")

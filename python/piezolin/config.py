@@ -200,8 +200,9 @@ class Config:
         return int(self.bus.get("bitrate", 1_000_000))
 
     def bus_load(self) -> float:
-        """The share of the bus the piezolin profile's setpoint stream takes."""
-        return protocol.bus_load(self.daemon["rate_hz"], 1, self.bitrate)
+        """The share of the bus the piezolin profile takes: setpoints and the displacements
+        answering them."""
+        return protocol.bus_load(self.daemon["rate_hz"], self.bitrate)
 
 
 def load(path: str | Path) -> Config:
@@ -261,8 +262,9 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     load_ = cfg.bus_load()
     if load_ > MAX_BUS_LOAD:
         raise ConfigError(
-            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoint stream alone takes {100 * load_:.0f} % of the "
-            f"{cfg.bitrate} bit/s bus; at most {100 * MAX_BUS_LOAD:.0f} % is allowed"
+            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoints and the displacements answering them take "
+            f"{100 * load_:.0f} % of the {cfg.bitrate} bit/s bus ([bus] bitrate); at most "
+            f"{100 * MAX_BUS_LOAD:.0f} % is allowed"
         )
     return cfg
 

@@ -233,6 +233,7 @@ class _Session:
         self.sent_last = False
         #: Whether NMT start went out (then NMT stop goes out at the end, whatever happens).
         self.started = False
+        self.readings = _Readings()
         self._stop_reason: tuple[str, int] | None = None
 
     @classmethod
@@ -369,13 +370,15 @@ class _Session:
         last_hb = time.monotonic()
         y_um = math.nan
         y_tick = -1
+        y_flags = 0
+        readings = self.readings
         started = time.monotonic()
         next_status = started
         while True:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due.
             if rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
-                t = rt.tick(y_um, y_tick)
+                t = rt.tick(y_um, y_tick, y_flags)
                 if t is None:
                     break
                 try:
@@ -396,7 +399,8 @@ class _Session:
                     y_new, y_new_tick, events = math.nan, -1, []
                 now = time.monotonic()
                 if not math.isnan(y_new):
-                    y_um, y_tick = y_new, y_new_tick
+                    y_um = y_new
+                    y_tick, y_flags = readings.classify(y_new, y_new_tick)
                 for kind, value in events:
                     if kind == "heartbeat":
                         last_hb = now
@@ -445,7 +449,7 @@ class _Session:
             done = rt.finish(self.sent_last)
             out.stats = {**rt.stats().to_dict(), **link.stats(), "profile": self.cfg.profile,
                          "python_can_log": dict(can_log_counts or {}),
-                         "rows": done.rows, "rows_lost": done.lost}
+                         "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:
                 out.failed(f"record ring overflowed: {out.stats['ring_overflow']} rows lost")
             if done.error:
@@ -472,6 +476,32 @@ def _link_summary(s: dict[str, Any]) -> str:
             f"frames of other ids {s['frames_ignored']}")
 
 
+class _Readings:
+    """Counts the readings the daemon took in: those it could use, those whose tick cannot
+    be known and those at the sensor's out-of-range value (both flagged in the record)."""
+
+    def __init__(self) -> None:
+        self.fresh = self.unknown_tick = self.out_of_range = 0
+
+    def classify(self, y_um: float, answered: int | None) -> tuple[int, int]:
+        """The ``y_tick`` and reading flags to record for a new reading ``y_um`` answering the
+        tick ``answered`` (None: cannot be known)."""
+        flags = 0
+        if answered is None:
+            flags |= record.Y_UNKNOWN_TICK
+            self.unknown_tick += 1
+        if round(y_um * 1000.0) in proto.NM_OUT_OF_RANGE:
+            flags |= record.Y_OUT_OF_RANGE
+            self.out_of_range += 1
+        if not flags:
+            self.fresh += 1
+        return (-1 if answered is None else answered), flags
+
+    def stats(self) -> dict[str, int]:
+        return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,
+                "readings_out_of_range": self.out_of_range}
+
+
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
     stream.write(
         f"\r{st.rate_hz:g} Hz  ticks {st.ticks}  missed {st.missed_ticks}  "
@@ -482,10 +512,8 @@ def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
 
 def write_record(path: str | Path, rows_path: Path, out: Outcome, cfg: Config) -> str:
     """The run's ``.npz`` record from its rows file (removed once the record is written)."""
-    columns, _ = record.read_rows(rows_path)
     stats = {**out.stats, "exit_code": out.exit_code, "reason": out.reason}
-    written = record.write_npz(path, columns, stats, cfg.raw, cfg.model_mode)
-    del columns
+    written = record.rows_to_npz(rows_path, path, stats)
     rows_path.unlink()
     return written
 
@@ -501,6 +529,8 @@ def summary(out: Outcome) -> str:
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
         + _link_summary(s)
+        + f"\n  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "
+          f"{s['readings_unknown_tick']} whose tick cannot be known, {s['readings_out_of_range']} out of range"
         + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"
            if s["python_can_log"] else "")
         + (f"\n  record: {out.record_path}" if out.record_path else "")

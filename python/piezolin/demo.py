@@ -130,15 +130,20 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    plant_args = ["--profile", profile, *(["--ideal"] if ideal_plant else [])]
+    # --rate-hz (fast profile): setpoints that queue up while the plant process stalls (a loaded
+    # machine) are applied one tick apart, as the daemon sent them (PlantNode.tick_s).
+    plant_args = ["--profile", profile, *(["--ideal"] if ideal_plant else []),
+                  *(["--rate-hz", f"{rate_hz:g}"] if profile == "piezolin" else [])]
     print(f"piezolin demo: plant on 127.0.0.1 (socketcand){' (ideal)' if ideal_plant else ''}, {profile} profile, "
           f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
     ident = _daemon_run(out_dir, "identification", plant_args, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
                         periods + 0.25, profile)
-    rec = report.load_run(ident)
-    fit = identify(rec.yr, rec.y_um)
+    # The voltage the actuator had (a skipped tick's reference was never sent), at the ticks
+    # a reading answers (none is interpolated).
+    u, y = report.voltage_and_readings(report.load_run(ident))
+    fit = identify(u, y)
     fit.save(out_dir / "params.toml")
-    plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
+    plot_fit(out_dir / "fig4_identification.png", u, y, fit)
     if not fit.invertible:
         raise RuntimeError(fit.message)
     m = fit.model

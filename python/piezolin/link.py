@@ -67,7 +67,7 @@ class Link:
     def send_setpoint(self, index: int, code: int, u_v: float) -> None:
         """Tick ``index``'s DAC ``code`` (``u_v`` is the cia401 profile's); python-can's error
         if the send failed."""
-        self.send(proto.Setpoint((code,), index & 0xFF))
+        self.send(proto.Setpoint((code,), index % proto.SEQ_MODULUS))
         self.sent.sent(index)
 
     def stop_node(self) -> None:
@@ -96,11 +96,12 @@ class Link:
         receiving failed (python-can raised: a lost connection, a line it cannot parse)."""
         return _recv(self.bus, timeout_s, self._log)
 
-    def drain(self, budget_s: float) -> tuple[float, int, list[Event]]:
+    def drain(self, budget_s: float) -> tuple[float, int | None, list[Event]]:
         """Whatever has arrived, without waiting, for at most ``budget_s`` of this thread's
         time (so that a flood cannot starve the tick; what is left waits for the next drain):
-        the latest displacement [µm] and the tick whose voltage it answers (NaN, −1 if none),
-        and the heartbeats and EMCYs in order."""
+        the latest displacement [µm] and the tick whose voltage it answers (NaN, −1 if none;
+        None if that tick cannot be known, ``alignment.SentTicks``), and the heartbeats and EMCYs
+        in order."""
         y = math.nan
         seq = -1
         events: list[Event] = []
