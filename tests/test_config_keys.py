@@ -267,7 +267,7 @@ def edited(section: str, changes: Any, drop: tuple[str, ...] = ()) -> dict[str, 
         (edited("record", {"format": "csv"}), "[record] unknown key 'format'"),
         (edited("extras", {}), "unknown section(s) [extras]"),
         ({**base_data(), "bus": {"interface": "virtual", "bitrate": 62_500}},
-         "[daemon] rate_hz = 1000: the setpoint stream alone takes 114 % of the 62500 bit/s bus"),
+         "[daemon] rate_hz = 1000: the setpoints and the displacements answering them take 278 % of the 62500 bit/s bus"),
     ],
 )
 def test_each_config_error_names_the_key(data: dict[str, Any], message: str) -> None:

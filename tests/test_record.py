@@ -233,7 +233,7 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
                     m.data = bytearray(nm.to_bytes(4, "little", signed=True) + seq.to_bytes(2, "little"))
             return out
 
-    monkeypatch.setattr("piezolin.sim.bus.PlantNode", Garbling)
+    monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Garbling)
     cfg = tmp_path / "c.toml"
     cfg.write_text(
         '[bus]\ninterface = "piezolin-sim"\nchannel = "garbling"\nideal = true\n\n'

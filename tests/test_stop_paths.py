@@ -270,7 +270,9 @@ def test_record_ring_overflow_fails_the_run_saying_how_many_rows(tmp_path: Path,
 
     monkeypatch.setattr(daemon, "make_loop", tiny_ring)
     node = ideal_node()
-    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "stop-paths"', rate=5000)
+    # The simulated bus has no bit timing; 5 Mbit/s lets 5 kHz pass the bus-load check.
+    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "stop-paths"\nbitrate = 5000000',
+                         rate=5000)
     monkeypatch.setattr(daemon, "open_bus", lambda _cfg: sim.PlantBus("stop-paths", node=node))
     out = daemon.run(config.load(cfg_path), duration_s=0.5, record_path=str(tmp_path / "r.npz"))
     lost = out.stats["ring_overflow"]
