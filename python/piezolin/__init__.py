@@ -2,7 +2,9 @@
 
 The static Bouc-Wen model (``BoucWen``) and the inverse multiplicative compensator
 (``Compensator``), which uses the identified direct model as its own inverse:
-``U = (yr + H(U)) / dp``, solved within each sample. Voltages in V, displacements in µm.
+``U = (yr + H(U)) / dp``, solved within each sample; the complete ``Model`` adds creep and
+the linear dynamics, and its ``Compensator`` inverts them too. ``calibration_signal`` is the
+excitation ``identify`` needs for all of it. Voltages in V, displacements in µm.
 """
 
 from piezolin._native import (
@@ -10,6 +12,7 @@ from piezolin._native import (
     Compensator,
     IdentificationError,
     InputError,
+    Model,
     ParameterError,
     __version__,
     gain,
@@ -18,6 +21,7 @@ from piezolin._native import (
     rms_error,
     tracking_error,
 )
+from piezolin.calibration import calibration_signal
 from piezolin.identification import Fit, identify, load_model, load_record
 
 __all__ = [
@@ -26,8 +30,10 @@ __all__ = [
     "Fit",
     "IdentificationError",
     "InputError",
+    "Model",
     "ParameterError",
     "__version__",
+    "calibration_signal",
     "gain",
     "hysteresis_percent",
     "identify",

@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin import protocol
-from piezolin._native import BoucWen, LoopConfig, Mode, ParameterError
+from piezolin._native import BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.identification import MODEL_KEYS, load_model
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
@@ -139,7 +139,7 @@ class Config:
     daemon: dict[str, Any]
     amplifier: dict[str, Any]
     model_mode: str
-    model: BoucWen | None
+    model: BoucWen | Model | None
     reference: dict[str, Any]
     record: dict[str, Any]
     #: The run's settings as the real-time loop checked them.
@@ -183,6 +183,7 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         sections[name] = {**DEFAULTS[name], **given}
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
     model = _model(m, base)
+    _check_bending(model, d["rate_hz"])
     if "kind" not in r:
         raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
     python_key = PYTHON_REFERENCE_KEYS.get(r["kind"])
@@ -202,7 +203,7 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     return cfg
 
 
-def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | None) -> LoopConfig:
+def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | Model | None) -> LoopConfig:
     """The loop's settings; the loop's refusal as a ``ConfigError`` naming the key."""
     d, a, r = sections["daemon"], sections["amplifier"], sections["reference"]
     try:
@@ -236,7 +237,23 @@ def _loop_error(e: ParameterError, sections: dict[str, dict[str, Any]]) -> Confi
     return ConfigError(f"[{section}] {e}")
 
 
-def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
+#: The fastest bending mode the loop can shape, as a share of its tick rate: the shaper needs
+#: several samples per damped period to place its impulses.
+MAX_BENDING_SHARE = 0.1
+
+
+def _check_bending(model: BoucWen | Model | None, rate_hz: Any) -> None:
+    if not isinstance(model, Model) or model.bending is None or not isinstance(rate_hz, (int, float)):
+        return
+    f = model.bending[0]
+    if f > MAX_BENDING_SHARE * rate_hz:
+        raise ConfigError(
+            f"[model] bending mode at {f:g} Hz is above a tenth of [daemon] rate_hz = {rate_hz:g}: it cannot be "
+            f"compensated at this rate; raise rate_hz to at least {f / MAX_BENDING_SHARE:g} Hz"
+        )
+
+
+def _model(m: dict[str, Any], base: Path) -> BoucWen | Model | None:
     inline = {k: m[k] for k in MODEL_KEYS if k in m}
     if "file" in m and inline:
         raise ConfigError("[model] give either file or inline parameters, not both")

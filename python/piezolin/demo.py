@@ -111,7 +111,7 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         plot_fit(out_dir / "fig4_identification.png", rec.yr, rec.y_um, fit)
         if not fit.invertible:
             raise RuntimeError(fit.message)
-        m = fit.model
+        m = fit.hysteresis
         model_toml = 'file = "params.toml"'
         runs = {}
         for mode in ("uncompensated", "compensated"):

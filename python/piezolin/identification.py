@@ -2,31 +2,53 @@
 
 ``identify(u, y)`` fits the static Bouc-Wen model to a record of any length and rate by
 minimizing the simulation (output) error, estimating an output offset and the initial state
-too. ``Fit.save`` writes a TOML parameter file that ``load_model`` and the daemon read.
+too. ``identify(u, y, fs=fs, creep=True, dynamics=True)`` fits the complete ``Model``
+(creep, lag, bending mode, then the hysteresis on what is left). ``Fit.save`` writes a TOML
+parameter file that ``load_model`` and the daemon read.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from piezolin._native import BoucWen, InputError, ParameterError, identify_raw
+from piezolin._native import (
+    BoucWen,
+    FitResult,
+    InputError,
+    Model,
+    ParameterError,
+    identify_model_raw,
+    identify_raw,
+)
 
 FloatArray = npt.NDArray[np.float64]
 MODEL_KEYS = ("dp", "a", "b", "gamma", "n")
+#: The model file's keys beyond the hysteresis: ``lag_tau_s`` [s] in ``[model]``, and the
+#: tables ``[model.creep]`` (arrays ``k_um_per_v``, ``tau_s``) and ``[model.bending]``
+#: (``freq_hz``, ``damping``).
+DYNAMICS_KEYS = ("lag_tau_s", "creep", "bending")
+#: Creep time constants per decade when ``identify`` picks them (one per decade let the
+#: hysteresis fit drift when the true τ fall between grid points).
+CREEP_TAUS_PER_DECADE = 3
+#: A fitted bending mode damped this much or more has no resonance: it is refitted as a lag.
+NO_RESONANCE_DAMPING = 0.7
 
 
 @dataclass
 class Fit:
     """An identified model and how well it fits the record."""
 
-    model: BoucWen
+    #: The hysteresis alone (``identify`` without ``creep``/``dynamics``), or the whole model.
+    model: BoucWen | Model
     #: Output offset c [µm]: the record is y ≈ dp·u − h + c.
     offset: float
     #: Hysteresis state at the record's first sample [µm].
@@ -48,10 +70,17 @@ class Fit:
     message: str | None
     samples: int
 
+    @property
+    def hysteresis(self) -> BoucWen:
+        """The hysteresis part, at rest."""
+        return self.model if isinstance(self.model, BoucWen) else self.model.hysteresis
+
     def to_dict(self) -> dict[str, Any]:
-        """Plain data: ``{"model": {dp, a, b, gamma, n}, "fit": {...}}``."""
+        """Plain data: ``{"model": {dp, a, b, gamma, n[, lag_tau_s, creep, bending]}, "fit": {...}}``
+        (``creep`` as ``{"k_um_per_v": [...], "tau_s": [...]}``, ``bending`` as
+        ``{"freq_hz", "damping"}``, each only when the model has it)."""
         return {
-            "model": self.model.to_dict(),
+            "model": model_dict(self.model),
             "fit": {
                 "offset_um": self.offset,
                 "h0_um": self.h0,
@@ -70,8 +99,11 @@ class Fit:
         """Writes the parameters and the fit report as TOML; ``load_model`` reads it back."""
         path = Path(path)
         d = self.to_dict()
-        lines = ["# piezolin: identified static Bouc-Wen model (voltage in V, displacement in µm)", "[model]"]
-        lines += [f"{k} = {_toml(v)}" for k, v in d["model"].items()]
+        lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
+        lines += [f"{k} = {_toml(v)}" for k, v in d["model"].items() if not isinstance(v, dict)]
+        for table, values in d["model"].items():
+            if isinstance(values, dict):
+                lines += ["", f"[model.{table}]"] + [f"{k} = {_toml(v)}" for k, v in values.items()]
         lines += ["", "[fit]"]
         fit = d["fit"]
         lines += [f"{k} = {_toml(v)}" for k, v in fit.items() if not isinstance(v, dict)]
@@ -84,7 +116,7 @@ class Fit:
 
     def report(self) -> str:
         """A human-readable summary."""
-        m = self.model.to_dict()
+        m = self.hysteresis.to_dict()
         se = self.std_errors
         rows = [f"identified from {self.samples} samples in {self.iterations} iterations:"]
         units = {"dp": "µm/V", "a": "µm/V", "b": "1/V", "gamma": "1/V", "n": ""}
@@ -92,6 +124,8 @@ class Fit:
             err = f" ± {se[k]:.3g}" if k in se else " (fixed)"
             rows.append(f"  {k:6} = {m[k]:.6g}{err} {units[k]}")
         rows.append(f"  offset = {self.offset:.6g} ± {se['offset']:.3g} µm, h0 = {self.h0:.6g} ± {se['h0']:.3g} µm")
+        if isinstance(self.model, Model):
+            rows += _dynamics_rows(self.model)
         rows.append(f"  RMSE {self.rmse:.4g} µm, NRMSE {self.nrmse:.3g}, R² {self.r2:.8f}")
         if self.invertible:
             rows.append(f"  invertible: dp > sup dh/dU = {self.invertibility_bound:.4g} µm/V (usable as compensator)")
@@ -100,7 +134,67 @@ class Fit:
         return "\n".join(rows)
 
 
+def _dynamics_rows(m: Model) -> list[str]:
+    rows = []
+    if m.creep:
+        modes = ", ".join(f"{k:.3g}@{tau:.3g}s" for k, tau in m.creep if k > 0) or "all zero"
+        rows.append(f"  creep  = {m.creep_dc_gain_um_per_v:.4g} µm/V in all ({len(m.creep)} modes; k@τ: {modes})")
+    if m.lag_tau_s:
+        rows.append(f"  lag    = {m.lag_tau_s * 1e3:.4g} ms")
+    if m.bending is not None:
+        rows.append(f"  bending mode {m.bending[0]:.5g} Hz, ζ = {m.bending[1]:.3g}")
+    return rows
+
+
+def model_dict(model: BoucWen | Model) -> dict[str, Any]:
+    """The model file's ``[model]`` content: the hysteresis keys, then ``lag_tau_s`` and the
+    ``creep`` and ``bending`` tables when the model has them."""
+    if isinstance(model, BoucWen):
+        return model.to_dict()
+    d: dict[str, Any] = dict(model.hysteresis.to_dict())
+    if model.lag_tau_s:
+        d["lag_tau_s"] = model.lag_tau_s
+    if model.creep:
+        d["creep"] = {"k_um_per_v": [k for k, _ in model.creep], "tau_s": [t for _, t in model.creep]}
+    if model.bending is not None:
+        d["bending"] = {"freq_hz": model.bending[0], "damping": model.bending[1]}
+    return d
+
+
+def model_from_dict(d: dict[str, Any]) -> BoucWen | Model:
+    """``model_dict`` reversed: a ``BoucWen`` when only hysteresis keys are present, else a
+    ``Model``. Errors name the bad key."""
+    unknown = set(d) - set(MODEL_KEYS) - set(DYNAMICS_KEYS)
+    if unknown:
+        raise ParameterError(f"unknown key(s) in [model]: {', '.join(sorted(unknown))}")
+    hysteresis = BoucWen.from_dict({k: v for k, v in d.items() if k in MODEL_KEYS})
+    if not any(k in d for k in DYNAMICS_KEYS):
+        return hysteresis
+    creep = d.get("creep", {})
+    if not isinstance(creep, dict) or set(creep) != {"k_um_per_v", "tau_s"}:
+        raise ParameterError("[model.creep] needs exactly the arrays k_um_per_v and tau_s")
+    k, tau = creep.get("k_um_per_v", []), creep.get("tau_s", [])
+    if not (isinstance(k, list) and isinstance(tau, list) and len(k) == len(tau)):
+        raise ParameterError(f"[model.creep] k_um_per_v and tau_s must be arrays of one length, got {k!r} and {tau!r}")
+    bending = d.get("bending")
+    mode = None
+    if bending is not None:
+        if not isinstance(bending, dict) or set(bending) != {"freq_hz", "damping"}:
+            raise ParameterError("[model.bending] needs exactly freq_hz and damping")
+        mode = (float(bending["freq_hz"]), float(bending["damping"]))
+    lag = d.get("lag_tau_s")
+    if lag is not None and (isinstance(lag, bool) or not isinstance(lag, (int, float))):
+        raise ParameterError(f"[model] lag_tau_s must be a number of seconds, got {lag!r}")
+    try:
+        return Model(hysteresis, creep=[(float(a), float(b)) for a, b in zip(k, tau)],
+                     lag_tau_s=None if lag is None else float(lag), bending=mode)
+    except (TypeError, ValueError) as e:
+        raise ParameterError(f"[model] {e}") from e
+
+
 def _toml(v: object) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -120,27 +214,85 @@ def identify(
     n: float | Literal["free"] | None = None,
     *,
     max_iterations: int = 200,
+    fs: float | None = None,
+    creep: bool | Sequence[float] = False,
+    dynamics: bool = False,
+    bending: bool = True,
+    step_max_v: float = math.inf,
+    min_hold_s: float = 10.0,
 ) -> Fit:
-    """Identifies the static Bouc-Wen model from voltages ``u`` [V] and displacements ``y`` [µm].
+    """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm].
 
-    ``n=None`` fits the paper's model (n = 1, exact integration); a number holds n there;
-    ``"free"`` estimates n too. Raises ``InputError`` naming what is wrong with the record
-    (lengths, non-finite samples, constant input, fewer than two reversals) and
+    Without ``creep`` and ``dynamics`` it fits the static Bouc-Wen model (``Fit.model`` is a
+    ``BoucWen``) to a record of any rate. ``n=None`` fits the paper's model (n = 1, exact
+    integration); a number holds n there; ``"free"`` estimates n too.
+
+    With ``creep`` and/or ``dynamics`` (both need the sample rate ``fs`` [Hz]) it fits the
+    complete model and ``Fit.model`` is a ``Model``: ``creep=True`` fits creep gains on
+    ``CREEP_TAUS_PER_DECADE`` time constants per decade from 10 ms to the longest hold (a
+    sequence gives the time constants [s] instead); the record then needs a hold of at least
+    ``min_hold_s``. ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
+    mode, from the largest step with 0.1 s of constant voltage on both sides no larger than
+    ``step_max_v`` [V] (keep it within what the amplifier slews in one sample). A fitted mode
+    damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is refitted as a lag alone.
+    The record must start at rest.
+
+    Raises ``InputError`` naming what is wrong with the record (lengths, non-finite samples,
+    constant input, fewer than two reversals, no long hold, no step) and
     ``IdentificationError`` when the fit does not converge.
     """
     if n == "free":
-        raw = identify_raw(u, y, free_n=True, max_iterations=max_iterations)
-    elif n is None or isinstance(n, (int, float)):
-        raw = identify_raw(u, y, n=1.0 if n is None else float(n), max_iterations=max_iterations)
+        n_kw: dict[str, Any] = {"free_n": True}
+    elif n is None or (isinstance(n, (int, float)) and not isinstance(n, bool)):
+        n_kw = {"n": 1.0 if n is None else float(n)}
     else:
         raise ParameterError(f"n must be None, a number >= 1 or 'free', got {n!r}")
-    return Fit(model=raw.model, offset=raw.offset, h0=raw.h0, rmse=raw.rmse, nrmse=raw.nrmse, r2=raw.r2,
+    if creep is False and not dynamics:
+        raw = identify_raw(u, y, max_iterations=max_iterations, **n_kw)
+        return _fit(raw.model, raw)
+    if fs is None or isinstance(fs, bool) or not isinstance(fs, (int, float)) or not (0 < fs < math.inf):
+        raise ParameterError(f"identifying creep or dynamics needs the sample rate fs > 0 Hz, got {fs!r}")
+    u_arr = np.asarray(u, dtype=np.float64)
+    if creep is True:
+        longest = _longest_hold_s(u_arr, fs)
+        taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]
+    elif creep is False:
+        taus = []
+    else:
+        taus = [float(t) for t in creep]
+    kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, lag=dynamics, step_max_v=step_max_v,
+                              min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
+    model, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
+    if model.bending is not None and model.bending[1] >= NO_RESONANCE_DAMPING:
+        model, raw = identify_model_raw(u_arr, y, bending=False, **kw)
+    return _fit(model, raw)
+
+
+def _fit(model: BoucWen | Model, raw: FitResult) -> Fit:
+    return Fit(model=model, offset=raw.offset, h0=raw.h0, rmse=raw.rmse, nrmse=raw.nrmse, r2=raw.r2,
                iterations=raw.iterations, std_errors=raw.std_errors, invertible=raw.invertible,
                invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples)
 
 
-def load_model(path: str | Path) -> BoucWen:
-    """Reads a model file written by ``Fit.save`` (or any TOML with a ``[model]`` table)."""
+def _creep_taus(tau_max_s: float) -> list[float]:
+    """``CREEP_TAUS_PER_DECADE`` time constants per decade from 10 ms to ``tau_max_s``."""
+    decades = max(math.log10(tau_max_s / 0.01), 0.0)
+    count = round(decades * CREEP_TAUS_PER_DECADE)
+    return [0.01 * 10 ** (i / CREEP_TAUS_PER_DECADE) for i in range(count + 1)]
+
+
+def _longest_hold_s(u: FloatArray, fs: float) -> float:
+    """The longest run of one constant voltage in ``u`` [s]."""
+    if u.size == 0:
+        return 0.0
+    change = np.flatnonzero(np.diff(u) != 0)
+    edges = np.concatenate(([-1], change, [u.size - 1]))
+    return float(np.max(np.diff(edges))) / fs
+
+
+def load_model(path: str | Path) -> BoucWen | Model:
+    """Reads a model file written by ``Fit.save`` (or any TOML with a ``[model]`` table): a
+    ``BoucWen`` when it holds only the hysteresis, else a ``Model`` (see ``DYNAMICS_KEYS``)."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -148,11 +300,8 @@ def load_model(path: str | Path) -> BoucWen:
         raise ParameterError(f"{path}: not valid TOML: {e}") from e
     if "model" not in data or not isinstance(data["model"], dict):
         raise ParameterError(f"{path}: no [model] table with dp, a, b, gamma")
-    unknown = set(data["model"]) - set(MODEL_KEYS)
-    if unknown:
-        raise ParameterError(f"{path}: unknown key(s) in [model]: {', '.join(sorted(unknown))}")
     try:
-        return BoucWen.from_dict(data["model"])
+        return model_from_dict(data["model"])
     except ParameterError as e:
         raise ParameterError(f"{path}: {e}") from e
 
@@ -180,16 +329,22 @@ def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
     return data[:, 0].copy(), data[:, 1].copy()
 
 
-def plot_fit(path: str | Path, u: FloatArray, y: FloatArray, fit: Fit) -> Path:
-    """Measured and model loops on one axis (the paper's Fig. 4)."""
+def plot_fit(path: str | Path, u: FloatArray, y: FloatArray, fit: Fit, fs: float | None = None) -> Path:
+    """Measured and model loops on one axis (the paper's Fig. 4); a ``Model`` needs the
+    record's rate ``fs`` [Hz]."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    m = BoucWen.from_dict(fit.model.to_dict())
-    m.set_state(float(u[0]), fit.h0)
-    y_model = m.simulate(u) + fit.offset
+    if isinstance(fit.model, Model):
+        if fs is None:
+            raise ParameterError("plot_fit needs the record's rate fs for a Model")
+        y_model = copy.copy(fit.model).simulate(u, fs) + fit.offset
+    else:
+        m = BoucWen.from_dict(fit.model.to_dict())
+        m.set_state(float(u[0]), fit.h0)
+        y_model = m.simulate(u) + fit.offset
     fig, ax = plt.subplots(figsize=(6.5, 5), constrained_layout=True)
     ax.plot(u, y, ".", ms=1.5, color="0.6", label="measured")
     ax.plot(u, y_model, "-", lw=1.2, color="C3", label=f"model (RMSE {fit.rmse * 1e3:.1f} nm)")

@@ -224,6 +224,16 @@ impl ModelCompensator {
         math_round(self.delay_s / self.ts_s)
     }
 
+    /// Lower voltage limit [V].
+    pub fn u_min(&self) -> f64 {
+        self.inner.u_min()
+    }
+
+    /// Upper voltage limit [V].
+    pub fn u_max(&self) -> f64 {
+        self.inner.u_max()
+    }
+
     /// Non-finite references met so far (each held the last voltage).
     pub fn faults(&self) -> u64 {
         self.inner.faults()

@@ -94,43 +94,55 @@ pub fn identify_raw<'py>(
     };
     let fit = py
         .detach(|| core::identify(u, y, &opts))
-        .map_err(|e| match e {
-            core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
-            core::IdentifyError::Input(ref i) => errors::from_input(i),
-            core::IdentifyError::ConstantInput { value } => {
-                errors::input(e.to_string(), errors::Cause::named("u").value(value))
-            }
-            core::IdentifyError::TooFewReversals { .. }
-            | core::IdentifyError::NoLongHold { .. }
-            | core::IdentifyError::NoStep { .. } => {
-                errors::input(e.to_string(), errors::Cause::named("u"))
-            }
-        })?;
-    let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
-    let se = fit.std_errors;
-    let mut std_errors = vec![
-        ("dp", se.dp),
-        ("a", se.a),
-        ("b", se.b),
-        ("gamma", se.gamma),
-        ("offset", se.offset),
-        ("h0", se.h0),
-    ];
-    if let Some(n) = se.n {
-        std_errors.push(("n", n));
+        .map_err(|e| identify_error(&e))?;
+    PyFitResult::from_fit(py, &fit, u.len())
+}
+
+/// The identification error as the Python exception that names its cause.
+pub fn identify_error(e: &core::IdentifyError) -> PyErr {
+    match e {
+        core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
+        core::IdentifyError::Input(i) => errors::from_input(i),
+        core::IdentifyError::ConstantInput { value } => {
+            errors::input(e.to_string(), errors::Cause::named("u").value(*value))
+        }
+        core::IdentifyError::TooFewReversals { .. }
+        | core::IdentifyError::NoLongHold { .. }
+        | core::IdentifyError::NoStep { .. } => {
+            errors::input(e.to_string(), errors::Cause::named("u"))
+        }
     }
-    Ok(PyFitResult {
-        model: Py::new(py, PyBoucWen { inner: model })?,
-        offset: fit.offset,
-        h0: fit.h0,
-        rmse: fit.rmse,
-        nrmse: fit.nrmse,
-        r2: fit.r2,
-        iterations: fit.iterations,
-        invertible: fit.invertible,
-        invertibility_bound: fit.invertibility_bound,
-        message: fit.invertibility_message(),
-        samples: u.len(),
-        std_errors,
-    })
+}
+
+impl PyFitResult {
+    /// The result for `fit`, identified from `samples` samples.
+    pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize) -> PyResult<Self> {
+        let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
+        let se = fit.std_errors;
+        let mut std_errors = vec![
+            ("dp", se.dp),
+            ("a", se.a),
+            ("b", se.b),
+            ("gamma", se.gamma),
+            ("offset", se.offset),
+            ("h0", se.h0),
+        ];
+        if let Some(n) = se.n {
+            std_errors.push(("n", n));
+        }
+        Ok(Self {
+            model: Py::new(py, PyBoucWen { inner: model })?,
+            offset: fit.offset,
+            h0: fit.h0,
+            rmse: fit.rmse,
+            nrmse: fit.nrmse,
+            r2: fit.r2,
+            iterations: fit.iterations,
+            invertible: fit.invertible,
+            invertibility_bound: fit.invertibility_bound,
+            message: fit.invertibility_message(),
+            samples,
+            std_errors,
+        })
+    }
 }

@@ -13,6 +13,7 @@
 mod arrays;
 mod bench;
 mod errors;
+mod full_model;
 mod identify;
 mod model;
 mod plant;
@@ -24,6 +25,8 @@ mod _native {
 
     #[pymodule_export]
     use super::errors::{IdentificationError, InputError, ParameterError};
+    #[pymodule_export]
+    use super::full_model::{identify_model_raw, PyModel};
     #[pymodule_export]
     use super::identify::{identify_raw, PyFitResult};
     #[pymodule_export]

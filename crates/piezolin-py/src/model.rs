@@ -7,6 +7,7 @@ use pyo3::types::PyDict;
 
 use crate::arrays::{batch, check_finite, samples};
 use crate::errors::{self, finite_scalar, Cause};
+use crate::full_model::PyModel;
 
 /// Static Bouc-Wen hysteresis model of a piezo actuator (voltage in V, displacement in µm).
 ///
@@ -100,7 +101,7 @@ impl PyBoucWen {
     }
 
     /// The parameters as a dict {dp, a, b, gamma, n}; `BoucWen.from_dict` reverses it.
-    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+    pub fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         self.params(py)
     }
 
@@ -191,32 +192,131 @@ impl PyBoucWen {
 
 /// Inverse multiplicative compensator: U = (yr + h(U)) / dp, solved within each sample.
 ///
-/// Holds its own copy of `model` (state included). Refuses a model whose output does not rise
-/// with the voltage everywhere (dp ≤ sup dh/dU). Voltages are clipped to [u_min, u_max] V and
-/// the internal model advances with the clipped voltage.
+/// `model` is a `BoucWen` (hysteresis only) or a `Model`; a `Model` with creep or dynamics
+/// needs the sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting
+/// the dynamics (a lead for the lag with pole `lead_tau_f_s`, default a quarter of the lag;
+/// 0 inverts it exactly; a ZVD or ZV `shaper` for the bending mode), then hysteresis and creep
+/// solved together, U = (v + h(U) − Σ x_i)/dp. Holds its own copy of the model (state
+/// included). Refuses a model whose output does not rise with the voltage everywhere
+/// (dp ≤ sup dh/dU) and a negative creep gain (dp + Cr(s) must stay positive-real). Voltages
+/// are clipped to [u_min, u_max] V and every state advances with the clipped voltage.
 #[pyclass(module = "piezolin._native", name = "Compensator")]
 pub struct PyCompensator {
-    inner: core::Compensator,
+    inner: Inner,
+}
+
+/// Which compensator, and whether it was built from a `Model`.
+enum Inner {
+    Hysteresis(core::Compensator),
+    Full(Box<core::ModelCompensator>),
+}
+
+impl PyCompensator {
+    /// The complete compensator for `model` at `fs_hz` (`None`: the model's own rate, only for
+    /// a hysteresis-only model).
+    fn full(
+        model: &PyModel,
+        u_min: f64,
+        u_max: f64,
+        fs: Option<f64>,
+        opts: core::PrefilterOptions,
+    ) -> PyResult<core::ModelCompensator> {
+        let mut m = model.inner.clone();
+        match fs {
+            Some(fs) => {
+                if !(fs.is_finite() && fs > 0.0) {
+                    return Err(errors::parameter(
+                        format!("fs must be finite and > 0 Hz, got {fs}"),
+                        Cause::named("fs").value(fs).expected("finite and > 0 Hz"),
+                    ));
+                }
+                m.set_period(1.0 / fs)
+                    .map_err(|e| errors::from_parameter(&e))?;
+            }
+            None if !model.is_hysteresis_only() => {
+                return Err(errors::parameter(
+                    "a Model with creep or dynamics needs the sample rate fs [Hz]",
+                    Cause::named("fs"),
+                ))
+            }
+            None => {}
+        }
+        core::ModelCompensator::new(&m, u_min, u_max, opts).map_err(|e| errors::from_parameter(&e))
+    }
 }
 
 #[pymethods]
 impl PyCompensator {
     #[new]
-    #[pyo3(signature = (model, *, u_min, u_max, delayed = false))]
-    fn new(model: PyRef<'_, PyBoucWen>, u_min: f64, u_max: f64, delayed: bool) -> PyResult<Self> {
-        let inner = core::Compensator::new(model.inner.clone(), u_min, u_max, delayed)
-            .map_err(|e| errors::from_parameter(&e))?;
-        Ok(Self { inner })
+    #[pyo3(signature = (
+        model, *, u_min, u_max, delayed = false, fs = None, lead_tau_f_s = None, shaper = "zvd"
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        model: &Bound<'_, PyAny>,
+        u_min: f64,
+        u_max: f64,
+        delayed: bool,
+        fs: Option<f64>,
+        lead_tau_f_s: Option<f64>,
+        shaper: &str,
+    ) -> PyResult<Self> {
+        if let Ok(bw) = model.cast::<PyBoucWen>() {
+            let inner = core::Compensator::new(bw.borrow().inner.clone(), u_min, u_max, delayed)
+                .map_err(|e| errors::from_parameter(&e))?;
+            return Ok(Self {
+                inner: Inner::Hysteresis(inner),
+            });
+        }
+        let Ok(full) = model.cast::<PyModel>() else {
+            return Err(errors::parameter(
+                format!(
+                    "model must be a BoucWen or a Model, got {}",
+                    model.get_type().name()?
+                ),
+                Cause::named("model"),
+            ));
+        };
+        if delayed {
+            return Err(errors::parameter(
+                "delayed=True is the hysteresis-only variant: pass a BoucWen",
+                Cause::named("delayed"),
+            ));
+        }
+        let shaper = match shaper {
+            "zvd" => core::ShaperKind::Zvd,
+            "zv" => core::ShaperKind::Zv,
+            other => {
+                return Err(errors::parameter(
+                    format!("shaper must be \"zvd\" or \"zv\", got {other:?}"),
+                    Cause::named("shaper").expected("\"zvd\" or \"zv\""),
+                ))
+            }
+        };
+        let opts = core::PrefilterOptions {
+            lead_tau_f_s,
+            shaper,
+        };
+        let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts)?;
+        Ok(Self {
+            inner: Inner::Full(Box::new(comp)),
+        })
     }
 
-    /// The voltage [V] for one reference sample [µm]. A non-finite reference holds the last
-    /// voltage, leaves the state unchanged and counts a fault.
+    /// The voltage [V] for one reference sample [µm], causally: with a prefilter the output
+    /// follows the reference `delay_s` late. A non-finite reference holds the last voltage,
+    /// leaves the state unchanged and counts a fault.
     fn step(&mut self, yr: f64) -> f64 {
-        self.inner.step(yr)
+        match &mut self.inner {
+            Inner::Hysteresis(c) => c.step(yr),
+            Inner::Full(c) => c.step(yr),
+        }
     }
 
-    /// Voltages [V] for a whole reference [µm] (1-D), advancing the state. Raises InputError
-    /// naming the first non-finite sample, and then changes nothing.
+    /// Voltages [V] for a whole reference [µm] (1-D), advancing the state. The reference is
+    /// known in advance, so sample k is computed from yr[k + delay] (the last sample repeated
+    /// past the end): the actuator's output is on time. Raises InputError naming the first
+    /// non-finite sample, and then changes nothing.
     fn compensate<'py>(
         &mut self,
         py: Python<'py>,
@@ -225,60 +325,100 @@ impl PyCompensator {
         let yr = samples(yr, "yr")?;
         let yr = yr.as_slice()?;
         check_finite("yr", yr)?;
-        let comp = &mut self.inner;
-        batch(py, yr.len(), |u| comp.compensate_into(yr, u))
+        match &mut self.inner {
+            Inner::Hysteresis(c) => batch(py, yr.len(), |u| c.compensate_into(yr, u)),
+            Inner::Full(c) => batch(py, yr.len(), |u| c.compensate_preview_into(yr, u)),
+        }
     }
 
     /// Back to rest, counters cleared.
     fn reset(&mut self) {
-        self.inner.reset();
+        match &mut self.inner {
+            Inner::Hysteresis(c) => c.reset(),
+            Inner::Full(c) => c.reset(),
+        }
     }
 
-    /// A copy of the internal model with its current state.
+    /// A copy of the internal model with its current state (a BoucWen or a Model, as given).
     #[getter]
-    fn model(&self) -> PyBoucWen {
-        PyBoucWen {
-            inner: self.inner.model().clone(),
-        }
+    fn model(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        Ok(match &self.inner {
+            Inner::Hysteresis(c) => Py::new(
+                py,
+                PyBoucWen {
+                    inner: c.model().clone(),
+                },
+            )?
+            .into_any(),
+            Inner::Full(c) => Py::new(py, PyModel { inner: c.model() })?.into_any(),
+        })
     }
     /// Lower voltage limit [V].
     #[getter]
     fn u_min(&self) -> f64 {
-        self.inner.u_min()
+        match &self.inner {
+            Inner::Hysteresis(c) => c.u_min(),
+            Inner::Full(c) => c.u_min(),
+        }
     }
     /// Upper voltage limit [V].
     #[getter]
     fn u_max(&self) -> f64 {
-        self.inner.u_max()
+        match &self.inner {
+            Inner::Hysteresis(c) => c.u_max(),
+            Inner::Full(c) => c.u_max(),
+        }
     }
     /// Whether this is the one-sample-delay variant.
     #[getter]
     fn delayed(&self) -> bool {
-        self.inner.delayed()
+        match &self.inner {
+            Inner::Hysteresis(c) => c.delayed(),
+            Inner::Full(_) => false,
+        }
+    }
+    /// How late `step`'s output follows a slow reference [s] (the prefilter's delay; 0 for
+    /// hysteresis only). `compensate` previews by this much.
+    #[getter]
+    fn delay_s(&self) -> f64 {
+        match &self.inner {
+            Inner::Hysteresis(_) => 0.0,
+            Inner::Full(c) => c.delay_s(),
+        }
     }
     /// Non-finite reference samples met by `step` (each held the last voltage).
     #[getter]
     fn faults(&self) -> u64 {
-        self.inner.faults()
+        match &self.inner {
+            Inner::Hysteresis(c) => c.faults(),
+            Inner::Full(c) => c.faults(),
+        }
     }
     /// Samples clipped to a voltage limit.
     #[getter]
     fn clipped(&self) -> u64 {
-        self.inner.clipped()
+        match &self.inner {
+            Inner::Hysteresis(c) => c.clipped(),
+            Inner::Full(c) => c.clipped(),
+        }
     }
 
     fn __repr__(&self) -> String {
-        let p = self.inner.model().params();
+        let (p, kind) = match &self.inner {
+            Inner::Hysteresis(c) => (c.model().params(), "BoucWen"),
+            Inner::Full(c) => (c.model().params().hysteresis, "Model"),
+        };
         format!(
-            "Compensator(BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), u_min={:?}, u_max={:?}, delayed={})",
+            "Compensator({kind}(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), u_min={:?}, u_max={:?}, delayed={}, delay_s={:?})",
             p.dp,
             p.a,
             p.b,
             p.gamma,
             p.n,
-            self.inner.u_min(),
-            self.inner.u_max(),
-            if self.inner.delayed() { "True" } else { "False" }
+            self.u_min(),
+            self.u_max(),
+            if self.delayed() { "True" } else { "False" },
+            self.delay_s()
         )
     }
 }

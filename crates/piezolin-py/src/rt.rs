@@ -15,6 +15,7 @@ use pyo3::types::{PyBytes, PyDict};
 
 use crate::arrays::samples;
 use crate::errors::{self, finite_scalar, Cause};
+use crate::full_model::PyModel;
 use crate::model::PyBoucWen;
 
 /// The highest loop rate [Hz]: the setpoint frame and the deadline scheduler's resolution.
@@ -351,7 +352,9 @@ fn positive(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
 /// ParameterErrors whose `name` is the argument at fault (`dp` for a model that is not
 /// invertible, `reference.KEY` for a reference key).
 ///
-/// `mode` COMPENSATED and UNCOMPENSATED need `model`. `reference` is a dict: `kind` and that
+/// `mode` COMPENSATED and UNCOMPENSATED need `model`: a BoucWen, or a Model (with creep or
+/// dynamics, COMPENSATED runs the complete compensator at the loop's rate and samples references
+/// known in advance ahead by its delay). `reference` is a dict: `kind` and that
 /// kind's keys (`file` takes the samples as `values`, `socket` its start as `initial`).
 /// `ramp_v_per_s` is the safe-stop ramp rate, `spin_us` how long before each deadline the
 /// scheduler stops sleeping and spins.
@@ -378,7 +381,7 @@ impl PyLoopConfig {
         rate_hz: f64,
         mode: PyMode,
         reference: &Bound<'_, PyDict>,
-        model: Option<PyRef<'_, PyBoucWen>>,
+        model: Option<&Bound<'_, PyAny>>,
         u_min_v: f64,
         u_max_v: f64,
         slew_v_per_s: f64,
@@ -408,7 +411,7 @@ impl PyLoopConfig {
         let dac =
             core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
         let need_model = || {
-            model.as_ref().ok_or_else(|| {
+            model.ok_or_else(|| {
                 errors::parameter(
                     format!("mode {} needs a model", mode.value()),
                     Cause::named("model"),
@@ -416,12 +419,9 @@ impl PyLoopConfig {
             })
         };
         let m = match mode {
-            PyMode::Compensated => rt::Mode::Compensated(
-                core::Compensator::new(need_model()?.inner.clone(), u_min_v, u_max_v, false)
-                    .map_err(|e| limits_err(&e))?,
-            ),
+            PyMode::Compensated => compensated_mode(need_model()?, rate_hz, u_min_v, u_max_v)?,
             PyMode::Uncompensated => rt::Mode::Uncompensated {
-                dp: need_model()?.inner.params().dp,
+                dp: model_dp(need_model()?)?,
             },
             PyMode::Voltage => rt::Mode::Voltage,
         };
@@ -454,6 +454,54 @@ impl PyLoopConfig {
     fn mode(&self) -> PyMode {
         self.mode
     }
+}
+
+/// The compensator for `model` (a `BoucWen`: the hysteresis compensator, as fast as ever; a
+/// `Model` with creep or dynamics: the complete one at the loop's rate).
+fn compensated_mode(
+    model: &Bound<'_, PyAny>,
+    rate_hz: f64,
+    u_min_v: f64,
+    u_max_v: f64,
+) -> PyResult<rt::Mode> {
+    if let Ok(full) = model.cast::<PyModel>() {
+        let full = full.borrow();
+        if !full.is_hysteresis_only() {
+            let mut m = full.inner.clone();
+            m.set_period(1.0 / rate_hz)
+                .map_err(|e| errors::from_parameter(&e))?;
+            let comp =
+                core::ModelCompensator::new(&m, u_min_v, u_max_v, core::PrefilterOptions::default())
+                    .map_err(|e| limits_err(&e))?;
+            return Ok(rt::Mode::Full(Box::new(comp)));
+        }
+    }
+    let hysteresis = hysteresis_of(model)?;
+    Ok(rt::Mode::Compensated(
+        core::Compensator::new(hysteresis, u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?,
+    ))
+}
+
+/// The hysteresis part of a `BoucWen` or `Model` (at rest for a `Model`).
+fn hysteresis_of(model: &Bound<'_, PyAny>) -> PyResult<core::BoucWen> {
+    if let Ok(bw) = model.cast::<PyBoucWen>() {
+        return Ok(bw.borrow().inner.clone());
+    }
+    if let Ok(full) = model.cast::<PyModel>() {
+        return core::BoucWen::new(full.borrow().inner.params().hysteresis)
+            .map_err(|e| errors::from_parameter(&e));
+    }
+    Err(errors::parameter(
+        format!(
+            "model must be a BoucWen or a Model, got {}",
+            model.get_type().name()?
+        ),
+        Cause::named("model"),
+    ))
+}
+
+fn model_dp(model: &Bound<'_, PyAny>) -> PyResult<f64> {
+    Ok(hysteresis_of(model)?.params().dp)
 }
 
 /// The core's error, with `u_min`/`u_max` named as `LoopConfig`'s `u_min_v`/`u_max_v`.

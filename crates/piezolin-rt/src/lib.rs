@@ -100,6 +100,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     sched: Scheduler,
     period_s: f64,
     reference: Reference,
+    /// How far ahead the reference is sampled for the pipeline (0 for a live reference).
+    preview_ticks: u64,
     pipeline: Pipeline,
     ramp_step_v: f64,
     phase: Phase,
@@ -119,7 +121,10 @@ impl<C: Clock> RtLoop<C> {
     /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
     /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
     /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
-    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go.
+    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
+    /// compensator a reference known in advance (all but a live one) reaches the pipeline
+    /// [`Pipeline::preview_ticks`] early, so the output is on time; the record keeps the
+    /// on-time reference.
     ///
     /// # Panics
     /// If `period_ns` is 0.
@@ -138,11 +143,13 @@ impl<C: Clock> RtLoop<C> {
         let start = clock.now_ns() + start_delay_ns;
         let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
+        let preview_ticks = if matches!(reference, Reference::Live(_)) { 0 } else { pipeline.preview_ticks() };
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
             clock,
             period_s,
             reference,
+            preview_ticks,
             pipeline,
             ramp_step_v: ramp_v_per_s * period_s,
             phase: Phase::Running,
@@ -238,7 +245,16 @@ impl<C: Clock> RtLoop<C> {
         let (out, yr) = match self.phase {
             Phase::Running => {
                 if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
-                    (self.pipeline.step(r), r)
+                    // The record keeps the on-time reference; the pipeline gets it previewed
+                    // (near the end of a file, the last samples on time).
+                    let ahead = match self.preview_ticks {
+                        0 => r,
+                        d => {
+                            let j = tick.index + d;
+                            self.reference.sample(j, j as f64 * self.period_s, tick.woke_ns).unwrap_or(r)
+                        }
+                    };
+                    (self.pipeline.step(ahead), r)
                 } else {
                     self.ended = true;
                     self.phase = Phase::Ramping;

@@ -2,7 +2,7 @@
 //! limit) → DAC code. Parameters are checked once at construction; `step` cannot fail and does
 //! not allocate.
 
-use piezolin_core::{Compensator, Dac, ParameterError};
+use piezolin_core::{Compensator, Dac, ModelCompensator, ParameterError, StepFlags};
 
 /// Row flags.
 /// # Example
@@ -49,6 +49,10 @@ pub mod flags {
 pub enum Mode {
     /// The inverse multiplicative compensator (the reference is a displacement [µm]).
     Compensated(Compensator),
+    /// The complete compensator: prefilter for the dynamics, hysteresis and creep (the
+    /// reference is a displacement [µm]). Its prefilter delays the output by
+    /// [`Pipeline::preview_ticks`]; references known in advance are sampled that far ahead.
+    Full(Box<ModelCompensator>),
     /// `U = yr / dp` (the reference is a displacement [µm]).
     Uncompensated {
         /// Piezo coefficient [µm/V], finite and `> 0`.
@@ -161,9 +165,14 @@ impl Pipeline {
         if !(period_s > 0.0 && period_s.is_finite()) {
             return Err(ParameterError::OutOfRange { name: "period_s", value: period_s, expected: "finite and > 0" });
         }
-        if let Mode::Compensated(c) = &mode {
-            if c.u_min() < u_min_v || c.u_max() > u_max_v {
-                return Err(ParameterError::Limits { u_min: c.u_min(), u_max: c.u_max() });
+        let limits = match &mode {
+            Mode::Compensated(c) => Some((c.u_min(), c.u_max())),
+            Mode::Full(c) => Some((c.u_min(), c.u_max())),
+            _ => None,
+        };
+        if let Some((u_min, u_max)) = limits {
+            if u_min < u_min_v || u_max > u_max_v {
+                return Err(ParameterError::Limits { u_min, u_max });
             }
         }
         if let Mode::Uncompensated { dp } = mode {
@@ -201,6 +210,15 @@ impl Pipeline {
         }
     }
 
+    /// How many ticks ahead a reference known in advance is sampled so that the output is on
+    /// time: the complete compensator's delay, 0 otherwise.
+    pub fn preview_ticks(&self) -> u64 {
+        match &self.mode {
+            Mode::Full(c) => c.delay_samples() as u64,
+            _ => 0,
+        }
+    }
+
     fn slew(last: f64, max: f64, u: f64) -> f64 {
         last + (u - last).clamp(-max, max)
     }
@@ -218,15 +236,18 @@ impl Pipeline {
                     slewed = v != u;
                     v
                 });
-                if f.clipped {
-                    fl |= flags::CLIPPED;
-                }
-                if f.fault {
-                    fl |= flags::FAULT;
-                }
-                if slewed {
-                    fl |= flags::SLEWED;
-                }
+                fl |= Self::solver_flags(f, slewed);
+                u
+            }
+            Mode::Full(c) => {
+                // Every state (hysteresis, creep, lag, bending) advances with the slewed voltage.
+                let mut slewed = false;
+                let (u, f) = c.step_limited(reference, |u| {
+                    let v = Self::slew(last, max, u);
+                    slewed = v != u;
+                    v
+                });
+                fl |= Self::solver_flags(f, slewed);
                 u
             }
             Mode::Uncompensated { dp } => Self::limit(reference / *dp, last, max, &self.safety, &mut fl),
@@ -234,6 +255,20 @@ impl Pipeline {
         };
         self.count(fl);
         self.emit(u, fl)
+    }
+
+    fn solver_flags(f: StepFlags, slewed: bool) -> u8 {
+        let mut fl = 0;
+        if f.clipped {
+            fl |= flags::CLIPPED;
+        }
+        if f.fault {
+            fl |= flags::FAULT;
+        }
+        if slewed {
+            fl |= flags::SLEWED;
+        }
+        fl
     }
 
     fn limit(u: f64, last: f64, max: f64, s: &Safety, fl: &mut u8) -> f64 {
@@ -261,8 +296,10 @@ impl Pipeline {
     /// One tick of the safe-stop ramp: the voltage moves toward 0 V by at most `step_v`.
     pub fn ramp_step(&mut self, step_v: f64) -> Output {
         let u = self.u_v - self.u_v.clamp(-step_v, step_v);
-        if let Mode::Compensated(c) = &mut self.mode {
-            c.apply(u);
+        match &mut self.mode {
+            Mode::Compensated(c) => c.apply(u),
+            Mode::Full(c) => c.apply(u),
+            _ => {}
         }
         self.emit(u, flags::RAMP)
     }

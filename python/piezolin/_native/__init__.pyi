@@ -19,6 +19,7 @@ __all__ = [
     "LiveHandle",
     "LoopConfig",
     "Mode",
+    "Model",
     "ParameterError",
     "Phase",
     "Plant",
@@ -27,6 +28,7 @@ __all__ = [
     "Tick",
     "gain",
     "hysteresis_percent",
+    "identify_model_raw",
     "identify_raw",
     "phase_lag_deg",
     "record_layout",
@@ -101,23 +103,67 @@ class BoucWen:
     def __deepcopy__(self, _memo: Any) -> BoucWen: ...
 
 @final
-class Compensator:
-    """Inverse multiplicative compensator, U = (yr + h(U)) / dp solved within each sample."""
+class Model:
+    """The actuator model y = G(s)·[dp·U − h(U) + Cr(s)·U] (voltage in V, displacement in µm)."""
 
     def __new__(
-        cls, model: BoucWen, *, u_min: float, u_max: float, delayed: bool = False
+        cls,
+        hysteresis: BoucWen,
+        *,
+        creep: list[tuple[float, float]] | None = None,
+        lag_tau_s: float | None = None,
+        bending: tuple[float, float] | None = None,
+    ) -> Model: ...
+    @property
+    def hysteresis(self) -> BoucWen: ...
+    @property
+    def creep(self) -> list[tuple[float, float]]: ...
+    @property
+    def lag_tau_s(self) -> float | None: ...
+    @property
+    def bending(self) -> tuple[float, float] | None: ...
+    @property
+    def creep_dc_gain_um_per_v(self) -> float: ...
+    @property
+    def u(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    def simulate(self, u: _ArrayLike, fs: float) -> _FloatArray: ...
+    def reset(self) -> None: ...
+    def to_dict(self) -> dict[str, Any]: ...
+    def __eq__(self, value: object, /) -> bool: ...
+    def __copy__(self) -> Model: ...
+    def __deepcopy__(self, _memo: Any) -> Model: ...
+
+@final
+class Compensator:
+    """Inverse multiplicative compensator, U = (yr + h(U)) / dp solved within each sample;
+    with a ``Model``, a prefilter for the dynamics and creep solved with the hysteresis."""
+
+    def __new__(
+        cls,
+        model: BoucWen | Model,
+        *,
+        u_min: float,
+        u_max: float,
+        delayed: bool = False,
+        fs: float | None = None,
+        lead_tau_f_s: float | None = None,
+        shaper: Literal["zvd", "zv"] = "zvd",
     ) -> Compensator: ...
     def step(self, yr: float) -> float: ...
     def compensate(self, yr: _ArrayLike) -> _FloatArray: ...
     def reset(self) -> None: ...
     @property
-    def model(self) -> BoucWen: ...
+    def model(self) -> BoucWen | Model: ...
     @property
     def u_min(self) -> float: ...
     @property
     def u_max(self) -> float: ...
     @property
     def delayed(self) -> bool: ...
+    @property
+    def delay_s(self) -> float: ...
     @property
     def faults(self) -> int: ...
     @property
@@ -317,7 +363,7 @@ class LoopConfig:
         rate_hz: float,
         mode: Mode,
         reference: Mapping[str, Any],
-        model: BoucWen | None,
+        model: BoucWen | Model | None,
         u_min_v: float,
         u_max_v: float,
         slew_v_per_s: float,
@@ -407,3 +453,18 @@ def identify_raw(
     free_n: bool = False,
     max_iterations: int = 200,
 ) -> FitResult: ...
+def identify_model_raw(
+    u: _ArrayLike,
+    y: _ArrayLike,
+    *,
+    fs: float,
+    creep_taus_s: list[float],
+    lag: bool,
+    bending: bool,
+    min_hold_s: float = 10.0,
+    step_window_s: float = 0.1,
+    step_max_v: float = ...,
+    n: float = 1.0,
+    free_n: bool = False,
+    max_iterations: int = 200,
+) -> tuple[Model, FitResult]: ...

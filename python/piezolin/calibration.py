@@ -1,0 +1,197 @@
+"""Calibration: one excitation that identifies the complete model, and ``piezolin calibrate``.
+
+``calibration_signal`` is the voltage sequence; ``calibrate`` drives it through the daemon in
+voltage mode (the same safety paths as every run), identifies the model on all but the
+signal's last ``VALIDATION_S`` seconds, checks it on those and writes the model file.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin._native import Model, ParameterError
+from piezolin.identification import Fit, identify
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Length of the held-out validation part at the signal's end [s].
+VALIDATION_S = 14.0
+#: Constant voltage around the dynamics steps [s] (identification needs 0.1 s each side).
+STEP_HOLD_S = 0.5
+#: Rest at 0 V before anything moves [s].
+REST_S = 0.5
+
+
+def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float = 5.0,
+                       hold_s: float = 120.0) -> FloatArray:
+    """The voltage excitation [V] at ``fs_hz`` samples/s that identifies hysteresis, creep and
+    the linear dynamics in one run (``identify(u, y, fs=fs_hz, creep=True, dynamics=True,
+    step_max_v=step_v)``), starting and ending at 0 V:
+
+    1. ``REST_S`` at 0 V (the record starts at rest);
+    2. the dynamics: a step of ``step_v`` up and back down, each held ``STEP_HOLD_S`` (choose
+       ``step_v`` within what the amplifier slews in one sample, or the step looks like lag);
+    3. the hysteresis, about 20 s: three periods of a 1 Hz sine of ``amplitude_v``, one of
+       0.2 Hz, five of 5 Hz (the dynamics in the loop), then a 1 Hz sine decaying from the
+       full amplitude to a fifth (nested minor loops) and two periods of a half-amplitude sine
+       about ``amplitude_v / 3`` (offset minor loops);
+    4. creep: a step to ``0.75·amplitude_v`` held ``hold_s``, down to 0 V held ``hold_s``, to
+       ``−0.5·amplitude_v`` held ``hold_s / 2`` and back to 0 V for ``hold_s / 2`` (creep
+       needs holds of at least 10 s; longer holds pin the slow modes);
+    5. ``VALIDATION_S`` of held-out data: two periods of a 0.5 Hz sine of ``0.8·amplitude_v``,
+       a step to ``0.5·amplitude_v`` held 8 s, and 2 s at 0 V.
+
+    With the default ``hold_s`` it lasts about 6.6 minutes (at most 10 minutes are allowed:
+    ``hold_s ≤ 180``).
+    """
+    if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= 1e5):
+        raise ParameterError(f"fs_hz must be a rate in [100, 100000] Hz, got {fs_hz!r}")
+    for name, v in (("amplitude_v", amplitude_v), ("step_v", step_v)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < math.inf):
+            raise ParameterError(f"{name} must be a voltage > 0, got {v!r}")
+    if step_v > amplitude_v:
+        raise ParameterError(f"step_v = {step_v!r} must not exceed amplitude_v = {amplitude_v!r}")
+    if isinstance(hold_s, bool) or not isinstance(hold_s, (int, float)) or not (10.0 <= hold_s <= 180.0):
+        raise ParameterError(f"hold_s must be in [10, 180] s (creep needs 10 s, the signal at most 10 min), got {hold_s!r}")
+    a = float(amplitude_v)
+
+    def const(v: float, seconds: float) -> FloatArray:
+        return np.full(int(round(seconds * fs_hz)), v)
+
+    def sine(amp: float, f: float, periods: float, offset: float = 0.0, decay_to: float = 1.0) -> FloatArray:
+        t = np.arange(int(round(periods / f * fs_hz))) / fs_hz
+        env = np.linspace(1.0, decay_to, t.size)
+        return offset + amp * env * np.sin(2 * np.pi * f * t)
+
+    def offset_sine(amp: float, f: float, periods: float, centre: float) -> FloatArray:
+        # From 0 up to the centre along a half cosine, then around it, then back down.
+        n_ramp = int(round(0.5 * fs_hz))
+        up = centre * 0.5 * (1 - np.cos(np.linspace(0, np.pi, n_ramp)))
+        return np.concatenate((up, sine(amp, f, periods, centre), up[::-1]))
+
+    parts = [
+        const(0.0, REST_S),
+        const(step_v, STEP_HOLD_S), const(0.0, STEP_HOLD_S),
+        sine(a, 1.0, 3), sine(a, 0.2, 1), sine(a, 5.0, 5),
+        sine(a, 1.0, 6, decay_to=0.2), offset_sine(a / 2, 1.0, 2, a / 3),
+        const(0.75 * a, hold_s), const(0.0, hold_s), const(-0.5 * a, hold_s / 2), const(0.0, hold_s / 2),
+        validation_part(fs_hz, a),
+    ]
+    return np.concatenate(parts)
+
+
+def validation_part(fs_hz: float, amplitude_v: float) -> FloatArray:
+    """The signal's last ``VALIDATION_S`` seconds (held out of the identification)."""
+    t = np.arange(int(round(4.0 * fs_hz))) / fs_hz
+    wave = 0.8 * amplitude_v * np.sin(2 * np.pi * 0.5 * t)
+    out = np.concatenate((wave, np.full(int(round(8.0 * fs_hz)), 0.5 * amplitude_v), np.zeros(int(round(2.0 * fs_hz)))))
+    assert out.size == int(round(VALIDATION_S * fs_hz))
+    return out
+
+
+@dataclass
+class Calibration:
+    """What ``calibrate`` found."""
+
+    fit: Fit
+    #: RMS output error of the model on the held-out part [µm], and its peak-to-peak [µm].
+    validation_rmse_um: float
+    validation_span_um: float
+    rate_hz: float
+    record_path: Path
+
+    def report(self) -> str:
+        share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
+        return (f"{self.fit.report()}\n  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
+                f"({share:.3g} % of its {self.validation_span_um:.4g} µm span)")
+
+
+def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
+              plot: str | Path | None = None, progress: Any = None) -> Calibration:
+    """Drives ``calibration_signal`` through the daemon configured by ``config_path`` in
+    voltage mode, identifies the complete model, validates it on the held-out end, writes
+    the model file ``out`` and returns the result. The configuration's ``[model]`` and
+    ``[reference]`` are replaced; its amplifier limits, slew limit and bus are kept. The
+    amplitude defaults to the smaller voltage limit."""
+    from piezolin import config, daemon, report
+
+    config_path, out = Path(config_path), Path(out)
+    try:
+        data = tomllib.loads(config_path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise config.ConfigError(f"{config_path}: {e}") from e
+    base_cfg = _parsed(config, data, {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}, config_path.parent)
+    rate = float(base_cfg.daemon["rate_hz"])
+    a = base_cfg.amplifier
+    amp = amplitude_v if amplitude_v is not None else min(-a["u_min_v"], a["u_max_v"])
+    # The dynamics step: within what the slew limit lets through in one tick.
+    step_v = min(5.0, 0.1 * amp, a["slew_v_per_s"] / rate)
+    u = calibration_signal(rate, amp, step_v=step_v, hold_s=hold_s)
+    signal_path = out.with_name(out.stem + ".calibration.npy")
+    np.save(signal_path, u)
+    cfg = _parsed(config, data, {"kind": "file", "path": str(signal_path.resolve())}, config_path.parent)
+    record_path = out.with_name(out.stem + ".calibration.npz")
+    outcome = daemon.run(cfg, duration_s=u.size / rate + 1.0, record_path=str(record_path), progress=progress)
+    if outcome.exit_code != 0 or not outcome.stats.get("reference_ended", True):
+        raise RuntimeError(f"calibration run failed: {outcome.reason}")
+    rec = report.load_run(record_path)
+    n_val = int(round(VALIDATION_S * rate))
+    if rec.u_v.size <= n_val + int(rate * 30):
+        raise RuntimeError(f"{record_path}: only {rec.u_v.size} usable samples; the calibration run was cut short")
+    n_id = rec.u_v.size - n_val
+    fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001)
+    if not isinstance(fit.model, Model):
+        raise TypeError("identify with creep and dynamics returns a Model")
+    simulated = copy.copy(fit.model).simulate(rec.u_v, rate) + fit.offset
+    err = simulated[n_id:] - rec.y_um[n_id:]
+    measured = rec.y_um[n_id:]
+    result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
+                         validation_span_um=float(np.ptp(measured)), rate_hz=rate, record_path=record_path)
+    fit.save(out)
+    if plot is not None:
+        plot_calibration(plot, rec.t_s, rec.u_v, rec.y_um, simulated, n_id)
+    return result
+
+
+def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path) -> Any:
+    d = {k: v for k, v in data.items() if k not in ("model", "reference")}
+    d["model"], d["reference"] = {"mode": "voltage"}, reference
+    return config.parse(d, base=base)
+
+
+def plot_calibration(path: str | Path, t: FloatArray, u: FloatArray, y: FloatArray, y_model: FloatArray,
+                     n_id: int) -> Path:
+    """The calibration record: voltage, measured and model displacement, and the model's
+    error, with the held-out part marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_u, ax_y, ax_e) = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
+    ax_u.plot(t, u, lw=0.6, color="C0")
+    ax_u.set(ylabel="U [V]", title="Calibration run")
+    ax_y.plot(t, y, lw=0.6, color="0.5", label="measured")
+    ax_y.plot(t, y_model, lw=0.6, color="C3", label="model")
+    ax_y.set(ylabel="y [µm]")
+    ax_y.legend(loc="upper right")
+    ax_e.plot(t, y_model - y, lw=0.5, color="C3")
+    ax_e.set(xlabel="t [s]", ylabel="model − measured [µm]")
+    for ax in (ax_u, ax_y, ax_e):
+        ax.axvspan(t[n_id], t[-1], color="C2", alpha=0.12, lw=0)
+        ax.grid(True, alpha=0.3)
+    ax_e.text(t[n_id], ax_e.get_ylim()[1], " held out", va="top", fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"piezolin calibrate: figure written to {path}", file=sys.stderr)
+    return path

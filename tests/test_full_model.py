@@ -1,0 +1,168 @@
+"""The complete model from Python: Model, its Compensator, identify with creep and dynamics,
+calibration_signal and model files."""
+
+import copy
+
+import numpy as np
+import pytest
+from conftest import PAPER, sine
+
+import piezolin as pl
+from piezolin.identification import load_model, model_from_dict
+
+FS = 10_000.0
+CREEP = [(0.048, 5.0), (0.032, 50.0)]
+MODE = (800.0, 0.02)
+
+
+def full(paper: pl.BoucWen, bending: tuple[float, float] | None = MODE) -> pl.Model:
+    return pl.Model(paper, creep=CREEP, lag_tau_s=1e-3, bending=bending)
+
+
+def test_hysteresis_only_model_is_boucwen(paper: pl.BoucWen) -> None:
+    u = sine(80.0, 2.0, 1000.0, 3)
+    m = pl.Model(paper)
+    assert np.array_equal(m.simulate(u, 1000.0), copy.copy(paper).simulate(u))
+    assert (m.creep, m.lag_tau_s, m.bending) == ([], None, None)
+    assert m.u == u[-1]
+
+
+def test_parts_and_plain_data_round_trip(paper: pl.BoucWen) -> None:
+    m = full(paper)
+    assert m.hysteresis == paper and m.creep == CREEP and m.lag_tau_s == 1e-3 and m.bending == MODE
+    assert m.creep_dc_gain_um_per_v == pytest.approx(0.08)
+    assert model_from_dict(m.to_dict()["hysteresis"]) == paper
+    d = {**PAPER, "lag_tau_s": 1e-3, "creep": {"k_um_per_v": [0.048, 0.032], "tau_s": [5.0, 50.0]},
+         "bending": {"freq_hz": 800.0, "damping": 0.02}}
+    assert model_from_dict(d) == m
+    assert "creep=<2 modes>, lag_tau_s=0.001, bending=(800.0, 0.02)" in repr(m)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"lag_tau_s": -1e-3}, "lag_tau_s"),
+        ({"creep": [(0.01, 0.0)]}, "creep.tau_s"),
+        ({"creep": [(float("nan"), 1.0)]}, "creep.k_um_per_v"),
+        ({"bending": (800.0, 1.5)}, "bending.damping"),
+        ({"bending": (-1.0, 0.02)}, "bending.freq_hz"),
+    ],
+)
+def test_bad_parts_are_named(paper: pl.BoucWen, kwargs: dict, name: str) -> None:
+    with pytest.raises(pl.ParameterError, match=rf"^{name}") as e:
+        pl.Model(paper, **kwargs)
+    assert e.value.name == name
+
+
+def test_creep_and_lag_are_inverted_exactly(paper: pl.BoucWen) -> None:
+    m = full(paper, bending=None)
+    comp = pl.Compensator(m, u_min=-1e3, u_max=1e3, fs=FS, lead_tau_f_s=0.0)
+    assert comp.delay_s == 0.0
+    yr = sine(60.0, 3.0, FS, 4) + 10.0 * np.arange(int(4 * FS / 3)) / FS
+    y = full(paper, bending=None).simulate(comp.compensate(yr), FS)
+    assert np.max(np.abs(y - yr)) < 1e-9
+
+
+def test_batch_output_is_on_time_and_step_is_late_by_delay_s(paper: pl.BoucWen) -> None:
+    yr = sine(60.0, 5.0, FS, 6)
+    comp = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS)
+    d = comp.delay_s
+    assert 0.5e-3 < d < 1.5e-3  # the lead's 0.25 ms and the ZVD's one damped period
+    y_batch = full(paper).simulate(comp.compensate(yr), FS)
+    last = slice(len(yr) // 2, None)
+    assert pl.phase_lag_deg(yr[last], y_batch[last], FS, 5.0) == pytest.approx(0.0, abs=0.1)
+    causal = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS)
+    y_step = full(paper).simulate(np.array([causal.step(r) for r in yr]), FS)
+    assert pl.phase_lag_deg(yr[last], y_step[last], FS, 5.0) == pytest.approx(360 * 5.0 * d, rel=0.05)
+
+
+def test_one_sample_step_rings_little(paper: pl.BoucWen) -> None:
+    comp = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS)
+    yr = np.r_[np.zeros(100), np.full(1000, 10.0)]
+    y = full(paper).simulate(comp.compensate(yr), FS)
+    after = y[100 + 50:]  # 5 ms after the step
+    assert np.ptp(after) < 0.02 * 10.0
+
+
+def test_compensator_refusals(paper: pl.BoucWen) -> None:
+    with pytest.raises(pl.ParameterError, match="fs") as e:
+        pl.Compensator(full(paper), u_min=-80.0, u_max=80.0)
+    assert e.value.name == "fs"
+    pl.Compensator(pl.Model(paper), u_min=-80.0, u_max=80.0)  # hysteresis only: no rate needed
+    with pytest.raises(pl.ParameterError, match="positive-real"):
+        pl.Compensator(pl.Model(paper, creep=[(-0.01, 5.0)]), u_min=-80.0, u_max=80.0, fs=FS)
+    with pytest.raises(pl.ParameterError, match="delayed"):
+        pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS, delayed=True)
+    with pytest.raises(pl.ParameterError, match="shaper"):
+        pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS, shaper="notch")  # type: ignore[arg-type]
+    with pytest.raises(pl.ParameterError, match="BoucWen or a Model"):
+        pl.Compensator(PAPER, u_min=-80.0, u_max=80.0)  # type: ignore[arg-type]
+    with pytest.raises(pl.ParameterError, match="not invertible|dp"):
+        pl.Compensator(pl.Model(pl.BoucWen(0.8, 0.9, 0.008, 0.008)), u_min=-80.0, u_max=80.0)
+
+
+def test_calibration_signal_shape() -> None:
+    u = pl.calibration_signal(1000.0, 60.0)
+    assert u[0] == 0.0 and abs(u[-1]) < 1e-9
+    assert np.max(np.abs(u)) == pytest.approx(60.0, rel=1e-3)
+    assert u.size / 1000.0 <= 600.0
+    assert pl.calibration_signal(1000.0, hold_s=180.0).size <= 600_000
+    with pytest.raises(pl.ParameterError, match="hold_s"):
+        pl.calibration_signal(1000.0, hold_s=5.0)
+    with pytest.raises(pl.ParameterError, match="fs_hz"):
+        pl.calibration_signal(0.0)
+    with pytest.raises(pl.ParameterError, match="step_v"):
+        pl.calibration_signal(1000.0, 10.0, step_v=20.0)
+
+
+def test_identify_recovers_creep_lag_and_bending(paper: pl.BoucWen) -> None:
+    true = full(pl.BoucWen(**{**PAPER, "gamma": 0.005}))
+    u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)
+    y = copy.copy(true).simulate(u, FS)
+    fit = pl.identify(u, y, fs=FS, creep=[5.0, 50.0], dynamics=True, step_max_v=5.0)
+    m = fit.model
+    assert isinstance(m, pl.Model)
+    assert m.lag_tau_s == pytest.approx(1e-3, rel=0.01)
+    assert m.bending is not None
+    assert m.bending[0] == pytest.approx(800.0, rel=0.01) and m.bending[1] == pytest.approx(0.02, rel=0.01)
+    for (k, tau), (k_true, tau_true) in zip(m.creep, CREEP):
+        assert tau == tau_true and k == pytest.approx(k_true, rel=0.01)
+    h = m.hysteresis
+    assert (h.dp, h.a, h.b, h.gamma) == pytest.approx((1.6, 0.9, 0.008, 0.005), rel=0.01)
+    assert "creep" in fit.report() and "bending mode" in fit.report()
+
+
+def test_identify_without_resonance_fits_a_lag_alone(paper: pl.BoucWen) -> None:
+    fs = 2000.0
+    true = full(paper, bending=None)
+    u = pl.calibration_signal(fs, 80.0, step_v=5.0, hold_s=12.0)
+    fit = pl.identify(u, copy.copy(true).simulate(u, fs), fs=fs, creep=True, dynamics=True, step_max_v=5.0)
+    assert isinstance(fit.model, pl.Model)
+    assert fit.model.bending is None
+    assert fit.model.lag_tau_s == pytest.approx(1e-3, rel=0.01)
+
+
+def test_identify_refuses_records_missing_a_part(paper: pl.BoucWen) -> None:
+    u = sine(80.0, 1.0, 1000.0, 3)
+    y = copy.copy(paper).simulate(u)
+    with pytest.raises(pl.InputError, match="hold"):
+        pl.identify(u, y, fs=1000.0, creep=True)
+    with pytest.raises(pl.InputError, match="step"):
+        pl.identify(u, y, fs=1000.0, dynamics=True)
+    with pytest.raises(pl.ParameterError, match="fs"):
+        pl.identify(u, y, creep=True)
+    assert isinstance(pl.identify(u, y).model, pl.BoucWen)  # today's call, today's result
+
+
+def test_model_file_round_trip(tmp_path, paper: pl.BoucWen) -> None:
+    m = full(paper)
+    u = sine(80.0, 1.0, 1000.0, 3)
+    fit = pl.identify(u, copy.copy(paper).simulate(u))
+    fit.model = m
+    path = fit.save(tmp_path / "model.toml")
+    text = path.read_text()
+    assert "[model.creep]" in text and "[model.bending]" in text and "lag_tau_s = 0.001" in text
+    assert load_model(path) == m
+    (tmp_path / "bad.toml").write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\nlag = 1\n")
+    with pytest.raises(pl.ParameterError, match="unknown key.*lag"):
+        load_model(tmp_path / "bad.toml")
