@@ -89,6 +89,12 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
     return np.concatenate(parts)
 
 
+def duration_s(hold_s: float = 120.0) -> float:
+    """How long ``calibration_signal`` lasts with creep holds of ``hold_s`` [s]."""
+    rate = 100.0
+    return calibration_signal(rate, 10.0, step_v=1.0, hold_s=hold_s).size / rate
+
+
 def validation_part(fs_hz: float, amplitude_v: float) -> FloatArray:
     """The signal's last ``VALIDATION_S`` seconds (held out of the identification)."""
     t = np.arange(int(round(4.0 * fs_hz))) / fs_hz

@@ -49,6 +49,27 @@ def _identify(args: argparse.Namespace) -> int:
     return 0 if fit.invertible else 3
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from piezolin.calibration import calibrate, duration_s
+    from piezolin.demo import Progress
+
+    progress = Progress("calibration", duration_s(args.hold_s))
+    result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
+                       progress=progress)
+    progress.done_text("recorded")
+    print(result.report())
+    print(f"model written to {args.out} (record: {result.record_path})")
+    return 0 if result.fit.invertible else 3
+
+
+def _parse_bending(text: str) -> tuple[float, float]:
+    try:
+        f, z = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FREQ_HZ:DAMPING, e.g. 800:0.02, got {text!r}") from None
+    return f, z
+
+
 def _parse_window(text: str) -> tuple[float, float]:
     try:
         a, b = (float(x) for x in text.split(":"))
@@ -67,6 +88,8 @@ def _plant(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if args.saturate_v is not None:
         overrides["amp_limit_v"] = args.saturate_v
+    if args.bending is not None:
+        overrides["bending"] = args.bending
     faults = sim.Faults(
         drop_fraction=args.drop,
         corrupt_fraction=args.corrupt,
@@ -152,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--emcy-at-s", type=float, default=None, help="fault: send an EMCY at T s")
     p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
+    p.add_argument("--bending", type=_parse_bending, default=None, metavar="FREQ:ZETA",
+                   help="the cantilever's first bending mode, e.g. 800:0.02 (default: none)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
 
@@ -164,6 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ask for SCHED_FIFO, mlockall (and --cpu); says plainly if refused, then runs without")
     r.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
     r.set_defaults(func=_run)
+
+    c = sub.add_parser("calibrate", help="identify the complete model (hysteresis, creep, dynamics) in one run")
+    c.add_argument("config", help="the daemon's TOML configuration ([model] and [reference] are ignored)")
+    c.add_argument("--out", required=True, help="model file to write (TOML, for [model] file = ...)")
+    c.add_argument("--plot", default=None, help="PNG of the calibration record, the model and its error")
+    c.add_argument("--hold-s", type=float, default=120.0,
+                   help="length of the creep holds in s (10..180; default 120: a 6.6-minute run)")
+    c.add_argument("--amplitude-v", type=float, default=None, help="sine amplitude in V (default: the voltage limit)")
+    c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")
     rp.add_argument("record", help="a record written by `piezolin run` (.npz)")

@@ -70,11 +70,14 @@ class Progress:
         self.stream.flush()
 
     def done(self, outcome: daemon.Outcome) -> None:
+        self.done_text(outcome.reason)
+
+    def done_text(self, text: str) -> None:
         if self.tty:
             self(self.total)
-            self.stream.write(f"  {outcome.reason}\n")
+            self.stream.write(f"  {text}\n")
         else:
-            self.stream.write(f"  {self.name:28} {self.total:g} s: {outcome.reason}\n")
+            self.stream.write(f"  {self.name:28} {self.total:g} s: {text}\n")
         self.stream.flush()
 
 

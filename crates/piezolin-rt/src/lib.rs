@@ -368,6 +368,35 @@ mod tests {
     }
 
     #[test]
+    fn complete_compensator_gets_the_reference_ahead_and_the_record_keeps_it_on_time() {
+        use piezolin_core::{BoucWenParams, CreepMode, Model, ModelCompensator, ModelParams, PrefilterOptions};
+        let params = ModelParams {
+            creep: vec![CreepMode { k_um_per_v: 0.05, tau_s: 1.0 }],
+            lag_tau_s: Some(4e-3),
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        };
+        let model = Model::new(params, 1e3).unwrap();
+        let comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
+        let d = pipe.preview_ticks();
+        assert_eq!(d, comp.delay_samples() as u64);
+        assert!(d >= 1);
+        let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
+        let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
+        let reference = Reference::Samples { values: values.clone(), repeat: false };
+        let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
+        let mut causal = comp;
+        for k in 0..300 {
+            let out = l.tick(f64::NAN, -1).unwrap();
+            // What the causal compensator sends for the sample d ticks ahead.
+            assert!((out.u_v - causal.step(values[k + d as usize])).abs() < 1e-12);
+        }
+        let rows = l.finish(true).rows;
+        assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
+    }
+
+    #[test]
     fn samples_reference_ends_with_a_ramp() {
         let mut l = rt(None, Reference::Samples { values: vec![8.0; 10], repeat: false });
         let mut n = 0;

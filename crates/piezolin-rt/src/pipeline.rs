@@ -362,6 +362,36 @@ mod tests {
         assert!(p.slewed > 0);
     }
 
+    fn full_model(fs_hz: f64) -> piezolin_core::Model {
+        use piezolin_core::{BendingMode, CreepMode, Model, ModelParams};
+        let params = ModelParams {
+            creep: vec![CreepMode { k_um_per_v: 0.048, tau_s: 5.0 }],
+            lag_tau_s: Some(1e-3),
+            bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }),
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        };
+        Model::new(params, fs_hz).unwrap()
+    }
+
+    #[test]
+    fn full_model_state_follows_the_slewed_voltage() {
+        // 10 V per tick at 10 kHz: a 60 µm step is slewed over several ticks; the model the
+        // compensator holds must have seen exactly the voltages sent, or its hysteresis
+        // remembers a peak that never happened.
+        let model = full_model(1e4);
+        let comp = ModelCompensator::new(&model, -80.0, 80.0, piezolin_core::PrefilterOptions::default()).unwrap();
+        let mut p = Pipeline::new(Mode::Full(Box::new(comp)), safety(1e5), Dac::default(), 1e-4).unwrap();
+        assert!(p.preview_ticks() > 0);
+        let mut actuator = model;
+        let mut y = 0.0;
+        for k in 0..20_000 {
+            let o = p.step(if k < 100 { 0.0 } else { 60.0 });
+            y = actuator.step(o.u_v);
+        }
+        assert!(p.slewed > 0);
+        assert!((y - 60.0).abs() < 1e-6, "{y}");
+    }
+
     #[test]
     fn ramp_reaches_zero() {
         let mut p = Pipeline::new(Mode::Compensated(comp()), safety(f64::INFINITY), Dac::default(), 1e-3).unwrap();

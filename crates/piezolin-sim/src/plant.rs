@@ -88,8 +88,8 @@ pub struct PlantParams {
     pub watchdog_ramp_v_per_s: f64,
     /// The cantilever's *true* hysteresis (default: the seed paper's identified parameters).
     pub model: BoucWenParams,
-    /// Creep modes (default 3 % at τ = 5 s and 2 % at τ = 50 s: an estimate of the few-percent
-    /// creep reported for PZT unimorphs over seconds to minutes).
+    /// Creep modes (default [`PlantParams::creep_law`]: 1.5 %/decade from 10 ms to 10⁴ s, in
+    /// the 1–2 %/decade that vendors state for the logarithmic creep law).
     pub creep: Vec<CreepMode>,
     /// First-order lag of the linear dynamics [s] (default 1 ms: identified for this actuator
     /// family, DESIGN.md §1; 0 = none).
@@ -118,10 +118,7 @@ impl Default for PlantParams {
             watchdog_s: 0.5,
             watchdog_ramp_v_per_s: 400.0,
             model: BoucWenParams::PAPER,
-            creep: vec![
-                CreepMode { gain: 0.03, tau_s: 5.0 },
-                CreepMode { gain: 0.02, tau_s: 50.0 },
-            ],
+            creep: Self::creep_law(0.015),
             lag_tau_s: 1e-3,
             bending: None,
             noise_um: 0.010,
@@ -133,6 +130,22 @@ impl Default for PlantParams {
 }
 
 impl PlantParams {
+    /// The logarithmic creep law `y(t) = y₀·[1 + γ·log10(t/t₀)]` with `γ = per_decade` from
+    /// about 10 ms to 10⁴ s, as a Prony series: one mode per third of a decade, each adding
+    /// `γ/3`. The time constants start at 12.5 ms, off the decades on purpose: an
+    /// identification grid on the decades must not find the true modes by coincidence.
+    ///
+    /// ```
+    /// let law = piezolin_sim::PlantParams::creep_law(0.015);
+    /// assert_eq!(law.len(), 19);
+    /// assert!((law.iter().map(|m| m.gain).sum::<f64>() - 19.0 * 0.005).abs() < 1e-12);
+    /// ```
+    pub fn creep_law(per_decade: f64) -> Vec<CreepMode> {
+        (0..19)
+            .map(|i| CreepMode { gain: per_decade / 3.0, tau_s: 0.0125 * 10f64.powf(f64::from(i) / 3.0) })
+            .collect()
+    }
+
     /// An ideal chain: no amplifier dynamics, no creep, no linear dynamics, no sensor noise or
     /// quantization. Only the DAC quantization and the hysteresis remain.
     pub fn ideal() -> Self {
@@ -584,9 +597,14 @@ mod tests {
         // The core's Model has the plant's structure: identified on a record of the default
         // plant (sensor noise, DAC, amplifier bandwidth and slew limit) with an 800 Hz bending
         // mode, it recovers the cantilever. The dynamics come from a small step the amplifier
-        // does not slew (8 V; it slews 10 V per 0.1 ms sample).
+        // does not slew (8 V; it slews 10 V per 0.1 ms sample). Two creep modes on the
+        // identification's grid: the test is about the structure, not the creep law's grid.
         let fs = 10_000.0;
-        let p = PlantParams { bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }), ..PlantParams::default() };
+        let p = PlantParams {
+            bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }),
+            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
+            ..PlantParams::default()
+        };
         let mut u = vec![0.0; 4000];
         u.extend((0..10_000).map(|k| 70.0 * (std::f64::consts::TAU * f64::from(k) / fs).sin()));
         u.extend(vec![0.0; 6000]);
