@@ -29,6 +29,8 @@ VALIDATION_S = 14.0
 STEP_HOLD_S = 0.5
 #: Rest at 0 V before anything moves [s].
 REST_S = 0.5
+#: Length of the hysteresis sines [s] (3 + 5 + 1 + 6 periods and the 3 s offset loops).
+SINES_S = 18.0
 
 
 def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float = 5.0,
@@ -38,12 +40,13 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
     step_max_v=step_v)``), starting and ending at 0 V:
 
     1. ``REST_S`` at 0 V (the record starts at rest);
-    2. the dynamics: a step of ``step_v`` up and back down, each held ``STEP_HOLD_S`` (choose
-       ``step_v`` within what the amplifier slews in one sample, or the step looks like lag);
-    3. the hysteresis, about 20 s: three periods of a 1 Hz sine of ``amplitude_v``, one of
+    2. the hysteresis, about 18 s: three periods of a 1 Hz sine of ``amplitude_v``, one of
        0.2 Hz, five of 5 Hz (the dynamics in the loop), then a 1 Hz sine decaying from the
        full amplitude to a fifth (nested minor loops) and two periods of a half-amplitude sine
        about ``amplitude_v / 3`` (offset minor loops);
+    3. the dynamics: ``STEP_HOLD_S`` at 0 V, a step of ``step_v`` held as long, and back to
+       0 V (choose ``step_v`` within what the amplifier slews in one sample, or the step looks
+       like lag; it comes after the sines so that a run's start-up does not touch it);
     4. creep: a step to ``0.75·amplitude_v`` held ``hold_s``, down to 0 V held ``hold_s``, to
        ``−0.5·amplitude_v`` held ``hold_s / 2`` and back to 0 V for ``hold_s / 2`` (creep
        needs holds of at least 10 s; longer holds pin the slow modes);
@@ -80,9 +83,9 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
 
     parts = [
         const(0.0, REST_S),
-        const(step_v, STEP_HOLD_S), const(0.0, STEP_HOLD_S),
         sine(a, 1.0, 3), sine(a, 0.2, 1), sine(a, 5.0, 5),
         sine(a, 1.0, 6, decay_to=0.2), offset_sine(a / 2, 1.0, 2, a / 3),
+        const(0.0, STEP_HOLD_S), const(step_v, STEP_HOLD_S), const(0.0, STEP_HOLD_S),
         const(0.75 * a, hold_s), const(0.0, hold_s), const(-0.5 * a, hold_s / 2), const(0.0, hold_s / 2),
         validation_part(fs_hz, a),
     ]
@@ -153,6 +156,7 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     n_val = int(round(VALIDATION_S * rate))
     if rec.u_v.size <= n_val + int(rate * 30):
         raise RuntimeError(f"{record_path}: only {rec.u_v.size} usable samples; the calibration run was cut short")
+    _check_dynamics_readings(rec.t_s, rec.measured, record_path)
     n_id = rec.u_v.size - n_val
     fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001)
     if not isinstance(fit.model, Model):
@@ -166,6 +170,27 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     if plot is not None:
         plot_calibration(plot, rec.t_s, rec.u_v, rec.y_um, simulated, n_id)
     return result
+
+
+#: Largest share of the readings around the dynamics step that may be missing (skipped ticks,
+#: lost frames): the record there is interpolated, and an interpolated step response
+#: identifies a wrong lag and mode.
+MAX_MISSING_AROUND_STEP = 0.01
+
+
+class CalibrationError(RuntimeError):
+    """The calibration run's record cannot identify the model; the message says why."""
+
+
+def _check_dynamics_readings(t_s: FloatArray, measured: npt.NDArray[np.bool_], record_path: Path) -> None:
+    start = REST_S + SINES_S
+    window = (t_s >= start) & (t_s < start + 3 * STEP_HOLD_S)
+    missing = 1.0 - float(np.mean(measured[window])) if window.any() else 1.0
+    if missing > MAX_MISSING_AROUND_STEP:
+        raise CalibrationError(
+            f"{record_path}: {100 * missing:.1f} % of the readings around the dynamics step are missing (skipped "
+            f"ticks or lost frames; at most {100 * MAX_MISSING_AROUND_STEP:g} %): the lag and bending mode cannot be "
+            "identified; run the calibration again on a quieter machine or with --rt")
 
 
 def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path) -> Any:

@@ -39,8 +39,9 @@ DYNAMICS_KEYS = ("lag_tau_s", "creep", "bending")
 #: Creep time constants per decade when ``identify`` picks them (one per decade let the
 #: hysteresis fit drift when the true τ fall between grid points).
 CREEP_TAUS_PER_DECADE = 3
-#: A fitted bending mode damped this much or more has no resonance: it is refitted as a lag.
-NO_RESONANCE_DAMPING = 0.7
+#: A fitted bending mode damped this much or more is not a vibration to shape (a cantilever's
+#: first mode has ζ of a few %): the dynamics are refitted as a lag alone.
+NO_RESONANCE_DAMPING = 0.3
 
 
 @dataclass

@@ -1,0 +1,60 @@
+"""`piezolin calibrate` against `piezolin plant` (separate processes), then a step held with the
+model it wrote: the record shows the creep compensated."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import piezolin as pl
+from piezolin import report
+from piezolin.identification import load_model
+from piezolin.sim.process import PlantProcess
+
+
+def config_text(port: int, rate: float = 1000.0) -> str:
+    # A generous heartbeat timeout: a minute-long run on a loaded machine must not stop for a stall.
+    return (f'[bus]\ninterface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true\n\n'
+            f"[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 5.0\nheartbeat_timeout_s = 2.0\n\n"
+            "[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\nslew_v_per_s = 1e5\n")
+
+
+def piezolin(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "piezolin", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
+    # The default plant, with a watchdog that a stall of the loaded test machine does not trip.
+    plant_cfg = tmp_path / "plant.toml"
+    plant_cfg.write_text("[plant]\nwatchdog_s = 3.0\n")
+    with PlantProcess("--config", str(plant_cfg), max_seconds=300) as plant:
+        cfg = tmp_path / "amp.toml"
+        cfg.write_text(config_text(plant.port))
+        model_path = tmp_path / "model.toml"
+        r = piezolin("calibrate", str(cfg), "--out", str(model_path), "--hold-s", "10",
+                     "--plot", str(tmp_path / "cal.png"), timeout=240)
+        if "readings around the dynamics step are missing" in r.stderr:
+            # The designed refusal when the loaded machine skipped ticks during the step.
+            pytest.skip(f"machine too loaded for a clean calibration record: {r.stderr.strip().splitlines()[-1]}")
+        assert r.returncode == 0, r.stderr + r.stdout
+        assert "held-out validation" in r.stdout and "creep" in r.stdout and "lag" in r.stdout
+        assert (tmp_path / "cal.png").stat().st_size > 0
+        model = load_model(model_path)
+        assert isinstance(model, pl.Model)
+        assert model.lag_tau_s == pytest.approx(1e-3, rel=0.1)
+        assert model.bending is None  # the default plant has none
+        step = tmp_path / "step.toml"
+        step.write_text(config_text(plant.port) + '\n[model]\nmode = "compensated"\nfile = "model.toml"\n\n'
+                        '[reference]\nkind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 60.0\n')
+        r = piezolin("run", str(step), "--quiet", "--duration", "8", "--record", str(tmp_path / "step.npz"), timeout=60)
+        assert r.returncode == 0, r.stderr + r.stdout
+    rec = report.load_run(tmp_path / "step.npz")
+    held = rec.t_s >= 1.0
+    assert rec.t_s[-1] > 7.0
+    # The plant creeps 1.5 %/decade: about 1 µm of the 60 µm step from 1 s to 8 s.
+    err = rec.y_um[held] - rec.yr[held]
+    assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
