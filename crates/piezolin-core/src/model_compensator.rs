@@ -339,14 +339,18 @@ impl ModelCompensator {
         }
     }
 
-    /// Compensates a reference known in advance with preview: sample `k` is computed from
-    /// `yr[k + d]` (`d` = [`ModelCompensator::delay_samples`], the last sample repeated past
-    /// the end), so the actuator's output is on time. Writes voltages [V] into `u`.
+    /// Compensates a reference known in advance with preview: sample `k` is computed from the
+    /// reference at `k + D`, `D` = [`ModelCompensator::delay_s`] in samples (fractional: linear
+    /// interpolation between its neighbours; the last sample repeated past the end), so the
+    /// actuator's output is on time. Writes voltages [V] into `u`.
     pub fn compensate_preview_into(&mut self, yr_um: &[f64], u: &mut [f64]) {
-        let d = self.delay_samples();
+        let ahead = self.delay_s / self.ts_s;
+        let whole = crate::math::floor(ahead);
+        let (d, frac) = (whole as usize, ahead - whole);
         let last = yr_um.len().saturating_sub(1);
         for (k, uk) in u.iter_mut().enumerate().take(yr_um.len()) {
-            *uk = self.step(yr_um[(k + d).min(last)]);
+            let (a, b) = (yr_um[(k + d).min(last)], yr_um[(k + d + 1).min(last)]);
+            *uk = self.step(a + frac * (b - a));
         }
     }
 }
@@ -516,7 +520,7 @@ mod tests {
         assert!((causal - expected).abs() < 0.05, "{causal} vs {expected}");
         let previewed = run(true);
         assert!(
-            previewed.abs() < 0.5 * 360.0 * 20.0 / fs + 0.01,
+            previewed.abs() < 0.01,
             "{previewed}"
         );
     }

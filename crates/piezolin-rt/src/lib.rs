@@ -100,8 +100,9 @@ pub struct RtLoop<C: Clock = Monotonic> {
     sched: Scheduler,
     period_s: f64,
     reference: Reference,
-    /// How far ahead the reference is sampled for the pipeline (0 for a live reference).
-    preview_ticks: u64,
+    /// How far ahead the reference is sampled for the pipeline, in ticks (for samples) and in
+    /// seconds (for functions of time); `None` for a live reference or no preview.
+    preview: Option<(u64, f64)>,
     pipeline: Pipeline,
     ramp_step_v: f64,
     phase: Phase,
@@ -123,8 +124,8 @@ impl<C: Clock> RtLoop<C> {
     /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
     /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
     /// compensator a reference known in advance (all but a live one) reaches the pipeline
-    /// [`Pipeline::preview_ticks`] early, so the output is on time; the record keeps the
-    /// on-time reference.
+    /// [`Pipeline::preview_s`] early (functions of time exactly, samples to the nearest tick),
+    /// so the output is on time; the record keeps the on-time reference.
     ///
     /// # Panics
     /// If `period_ns` is 0.
@@ -143,13 +144,15 @@ impl<C: Clock> RtLoop<C> {
         let start = clock.now_ns() + start_delay_ns;
         let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
-        let preview_ticks = if matches!(reference, Reference::Live(_)) { 0 } else { pipeline.preview_ticks() };
+        let ahead_s = pipeline.preview_s();
+        let preview = (ahead_s > 0.0 && !matches!(reference, Reference::Live(_)))
+            .then(|| ((ahead_s / (period_ns as f64 * 1e-9)).round() as u64, ahead_s));
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
             clock,
             period_s,
             reference,
-            preview_ticks,
+            preview,
             pipeline,
             ramp_step_v: ramp_v_per_s * period_s,
             phase: Phase::Running,
@@ -247,11 +250,10 @@ impl<C: Clock> RtLoop<C> {
                 if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
                     // The record keeps the on-time reference; the pipeline gets it previewed
                     // (near the end of a file, the last samples on time).
-                    let ahead = match self.preview_ticks {
-                        0 => r,
-                        d => {
-                            let j = tick.index + d;
-                            self.reference.sample(j, j as f64 * self.period_s, tick.woke_ns).unwrap_or(r)
+                    let ahead = match self.preview {
+                        None => r,
+                        Some((ticks, s)) => {
+                            self.reference.sample(tick.index + ticks, t_s + s, tick.woke_ns).unwrap_or(r)
                         }
                     };
                     (self.pipeline.step(ahead), r)
@@ -379,8 +381,8 @@ mod tests {
         let comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
-        let d = pipe.preview_ticks();
-        assert_eq!(d, comp.delay_samples() as u64);
+        assert_eq!(pipe.preview_s(), comp.delay_s());
+        let d = comp.delay_samples() as u64;
         assert!(d >= 1);
         let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
         let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };

@@ -51,7 +51,7 @@ pub enum Mode {
     Compensated(Compensator),
     /// The complete compensator: prefilter for the dynamics, hysteresis and creep (the
     /// reference is a displacement [µm]). Its prefilter delays the output by
-    /// [`Pipeline::preview_ticks`]; references known in advance are sampled that far ahead.
+    /// [`Pipeline::preview_s`]; references known in advance are sampled that far ahead.
     Full(Box<ModelCompensator>),
     /// `U = yr / dp` (the reference is a displacement [µm]).
     Uncompensated {
@@ -210,12 +210,12 @@ impl Pipeline {
         }
     }
 
-    /// How many ticks ahead a reference known in advance is sampled so that the output is on
+    /// How far ahead [s] a reference known in advance is sampled so that the output is on
     /// time: the complete compensator's delay, 0 otherwise.
-    pub fn preview_ticks(&self) -> u64 {
+    pub fn preview_s(&self) -> f64 {
         match &self.mode {
-            Mode::Full(c) => c.delay_samples() as u64,
-            _ => 0,
+            Mode::Full(c) => c.delay_s(),
+            _ => 0.0,
         }
     }
 
@@ -381,7 +381,7 @@ mod tests {
         let model = full_model(1e4);
         let comp = ModelCompensator::new(&model, -80.0, 80.0, piezolin_core::PrefilterOptions::default()).unwrap();
         let mut p = Pipeline::new(Mode::Full(Box::new(comp)), safety(1e5), Dac::default(), 1e-4).unwrap();
-        assert!(p.preview_ticks() > 0);
+        assert!(p.preview_s() > 0.0);
         let mut actuator = model;
         let mut y = 0.0;
         for k in 0..20_000 {
