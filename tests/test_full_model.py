@@ -166,3 +166,24 @@ def test_model_file_round_trip(tmp_path, paper: pl.BoucWen) -> None:
     (tmp_path / "bad.toml").write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\nlag = 1\n")
     with pytest.raises(pl.ParameterError, match="unknown key.*lag"):
         load_model(tmp_path / "bad.toml")
+
+
+def test_config_loads_the_complete_model_and_refuses_a_mode_too_fast_for_the_rate(tmp_path, paper: pl.BoucWen) -> None:
+    from piezolin import config
+
+    u = sine(80.0, 1.0, 1000.0, 3)
+    fit = pl.identify(u, copy.copy(paper).simulate(u))
+    fit.model = full(paper)
+    fit.save(tmp_path / "model.toml")
+    data = {
+        "bus": {"interface": "virtual", "channel": "full-model"},
+        "daemon": {"rate_hz": 10_000},
+        "amplifier": {"u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": 1e5},
+        "model": {"mode": "compensated", "file": "model.toml"},
+        "reference": {"kind": "sine", "amp": 60.0, "freq_hz": 1.0},
+    }
+    cfg = config.parse(data, base=tmp_path)
+    assert cfg.model == full(paper)
+    data["daemon"] = {"rate_hz": 5000}
+    with pytest.raises(config.ConfigError, match=r"bending mode at 800 Hz is above a tenth of \[daemon\] rate_hz = 5000"):
+        config.parse(data, base=tmp_path)
