@@ -184,6 +184,10 @@ def test_config_loads_the_complete_model_and_refuses_a_mode_too_fast_for_the_rat
     }
     cfg = config.parse(data, base=tmp_path)
     assert cfg.model == full(paper)
+    assert cfg.loop.delay_s == pytest.approx(pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=1e4).delay_s)
+    data["model"]["mode"] = "uncompensated"
+    assert config.parse(data, base=tmp_path).loop.delay_s == 0.0
+    data["model"]["mode"] = "compensated"
     data["daemon"] = {"rate_hz": 5000}
     with pytest.raises(config.ConfigError, match=r"bending mode at 800 Hz is above a tenth of \[daemon\] rate_hz = 5000"):
         config.parse(data, base=tmp_path)

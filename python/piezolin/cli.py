@@ -40,12 +40,14 @@ def _identify(args: argparse.Namespace) -> int:
 
     u, y = load_record(args.record)
     n: float | str | None = "free" if args.free_n else args.n
-    fit = identify(u, y, n=n)  # type: ignore[arg-type]
+    if (args.creep or args.dynamics) and args.fs is None:
+        raise ValueError("--creep and --dynamics need the record's sample rate --fs HZ")
+    fit = identify(u, y, n=n, fs=args.fs, creep=args.creep, dynamics=args.dynamics)  # type: ignore[arg-type]
     fit.save(args.out)
     print(fit.report())
     print(f"parameters written to {args.out}")
     if args.plot:
-        print(f"loop plot written to {plot_fit(args.plot, u, y, fit)}")
+        print(f"loop plot written to {plot_fit(args.plot, u, y, fit, fs=args.fs)}")
     return 0 if fit.invertible else 3
 
 
@@ -131,6 +133,11 @@ def _run(args: argparse.Namespace) -> int:
         cfg.daemon["cpu"] = args.cpu
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    if cfg.loop.delay_s > 0:
+        live = cfg.reference["kind"] == "socket"
+        print(f"piezolin run: complete compensator, prefilter delay {cfg.loop.delay_s * 1e3:.3g} ms: "
+              + ("the live reference is followed that late" if live else "the reference is previewed by it"),
+              file=sys.stderr)
     stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
     out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream)
     if stream is not None:
@@ -159,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = i.add_mutually_exclusive_group()
     g.add_argument("--n", type=float, default=None, help="hold the exponent n at this value (default 1)")
     g.add_argument("--free-n", action="store_true", help="estimate the exponent n too")
+    i.add_argument("--fs", type=float, default=None, help="the record's sample rate in Hz (for --creep, --dynamics)")
+    i.add_argument("--creep", action="store_true", help="identify creep too (the record needs a hold of 10 s)")
+    i.add_argument("--dynamics", action="store_true", help="identify the lag and a bending mode (from a step)")
     i.set_defaults(func=_identify)
 
     p = sub.add_parser("plant", help="serve the simulated amplifier and cantilever over socketcand on 127.0.0.1")

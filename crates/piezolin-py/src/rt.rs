@@ -454,6 +454,13 @@ impl PyLoopConfig {
     fn mode(&self) -> PyMode {
         self.mode
     }
+    /// How late the actuator's output follows the reference the compensator is given [s]:
+    /// the complete compensator's prefilter delay (0 otherwise). References known in advance
+    /// are sampled this far ahead; a live (socket) reference follows this late.
+    #[getter]
+    fn delay_s(&self) -> f64 {
+        self.pipeline.preview_s()
+    }
 }
 
 /// The compensator for `model` (a `BoucWen`: the hysteresis compensator, as fast as ever; a

@@ -376,6 +376,10 @@ class LoopConfig:
     def rate_hz(self) -> float: ...
     @property
     def mode(self) -> Mode: ...
+    @property
+    def delay_s(self) -> float:
+        """The complete compensator's prefilter delay [s] (0 otherwise): references known in
+        advance are sampled this far ahead; a live reference follows this late."""
 
 @final
 class RtLoop:
