@@ -46,13 +46,36 @@ def _identify(args: argparse.Namespace) -> int:
 
     u, y = load_record(args.record)
     n: float | str | None = "free" if args.free_n else args.n
-    fit = identify(u, y, n=n)  # type: ignore[arg-type]
+    if (args.creep or args.dynamics) and args.fs is None:
+        raise ValueError("--creep and --dynamics need the record's sample rate --fs HZ")
+    fit = identify(u, y, n=n, fs=args.fs, creep=args.creep, dynamics=args.dynamics)  # type: ignore[arg-type]
     fit.save(args.out)
     print(fit.report())
     print(f"parameters written to {args.out}")
     if args.plot:
-        print(f"loop plot written to {plot_fit(args.plot, u, y, fit)}")
+        print(f"loop plot written to {plot_fit(args.plot, u, y, fit, fs=args.fs)}")
     return 0 if fit.usable else 3
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from piezolin.calibration import calibrate, duration_s
+    from piezolin.demo import Progress
+
+    progress = Progress("calibration", duration_s(args.hold_s))
+    result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
+                       progress=progress)
+    progress.done_text("recorded")
+    print(result.report())
+    print(f"model written to {args.out} (record: {result.record_path})")
+    return 0 if result.fit.usable else 3
+
+
+def _parse_bending(text: str) -> tuple[float, float]:
+    try:
+        f, z = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FREQ_HZ:DAMPING, e.g. 800:0.02, got {text!r}") from None
+    return f, z
 
 
 def _parse_window(text: str) -> tuple[float, float]:
@@ -102,6 +125,8 @@ def _plant(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if args.saturate_v is not None:
         overrides["amp_limit_v"] = args.saturate_v
+    if args.bending is not None:
+        overrides["bending"] = args.bending
     options: dict[str, Any] = {k: given[k] for k in _NODE_OPTIONS[args.profile] if k in given}
     if args.profile == "piezolin":
         faults = {field: options.pop(k) for k, field in _FAULTS.items() if k in options}
@@ -156,6 +181,11 @@ def _run(args: argparse.Namespace) -> int:
         cfg.daemon["cpu"] = args.cpu
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    if cfg.loop.delay_s > 0:
+        live = cfg.reference["kind"] == "socket"
+        print(f"piezolin run: complete compensator, prefilter delay {cfg.loop.delay_s * 1e3:.3g} ms: "
+              + ("the live reference is followed that late" if live else "the reference is previewed by it"),
+              file=sys.stderr)
     stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
     out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream,
                      on_ready=lambda: print(daemon.READY_LINE, file=sys.stderr, flush=True))
@@ -190,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = i.add_mutually_exclusive_group()
     g.add_argument("--n", type=float, default=None, help="hold the exponent n at this value (default 1)")
     g.add_argument("--free-n", action="store_true", help="estimate the exponent n too")
+    i.add_argument("--fs", type=float, default=None, help="the record's sample rate in Hz (for --creep, --dynamics)")
+    i.add_argument("--creep", action="store_true", help="identify creep too (the record needs a hold of 10 s)")
+    i.add_argument("--dynamics", action="store_true", help="identify the lag and a bending mode (from a step)")
     i.set_defaults(func=_identify)
 
     p = sub.add_parser("plant", help="serve the simulated amplifier and cantilever over socketcand on 127.0.0.1")
@@ -221,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject-line", type=_parse_injection, action="append",
                    help="fault: write TEXT (backslash escapes allowed) to the client as it is, SECONDS after it "
                         "connected: SECONDS:TEXT (repeatable)")
+    p.add_argument("--bending", type=_parse_bending, default=None, metavar="FREQ:ZETA",
+                   help="the cantilever's first bending mode, e.g. 800:0.02 (default: none)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
 
@@ -233,6 +268,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ask for SCHED_FIFO, mlockall (and --cpu); says plainly if refused, then runs without")
     r.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
     r.set_defaults(func=_run)
+
+    c = sub.add_parser("calibrate", help="identify the complete model (hysteresis, creep, dynamics) in one run")
+    c.add_argument("config", help="the daemon's TOML configuration ([model] and [reference] are ignored)")
+    c.add_argument("--out", required=True, help="model file to write (TOML, for [model] file = ...)")
+    c.add_argument("--plot", default=None, help="PNG of the calibration record, the model and its error")
+    c.add_argument("--hold-s", type=float, default=120.0,
+                   help="length of the creep holds in s (10..180; default 120: a 6.6-minute run)")
+    c.add_argument("--amplitude-v", type=float, default=None, help="sine amplitude in V (default: the voltage limit)")
+    c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")
     rp.add_argument("record", help="a record written by `piezolin run` (.npz)")

@@ -24,9 +24,9 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin import busconfig, protocol
-from piezolin._native import BoucWen, LoopConfig, Mode, ParameterError
+from piezolin._native import BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.cia401 import master as cia401
-from piezolin.identification import MODEL_KEYS, read_model_table
+from piezolin.identification import MODEL_KEYS, model_from_dict, read_model_table
 
 #: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
 MAX_BUS_LOAD = 0.80
@@ -178,7 +178,7 @@ class Config:
     daemon: dict[str, Any]
     amplifier: dict[str, Any]
     model_mode: str
-    model: BoucWen | None
+    model: BoucWen | Model | None
     reference: dict[str, Any]
     record: dict[str, Any]
     #: The run's settings as the real-time loop checked them.
@@ -241,6 +241,7 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
     device = _device(sections["device"], d)
     model = _model(m, base)
+    _check_bending(model, d["rate_hz"])
     if "kind" not in r:
         raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
     python_key = PYTHON_REFERENCE_KEYS.get(r["kind"])
@@ -319,7 +320,7 @@ def safe_ramp_v_per_s(a: dict[str, Any], d: dict[str, Any]) -> float:
     return float(min(span / d["safe_ramp_s"], a["slew_v_per_s"]))
 
 
-def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | None) -> LoopConfig:
+def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | Model | None) -> LoopConfig:
     """The loop's settings; the loop's refusal as a ``ConfigError`` naming the key."""
     d, a, r = sections["daemon"], sections["amplifier"], sections["reference"]
     try:
@@ -353,7 +354,23 @@ def _loop_error(e: ParameterError, sections: dict[str, dict[str, Any]]) -> Confi
     return ConfigError(f"[{section}] {e}")
 
 
-def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
+#: The fastest bending mode the loop can shape, as a share of its tick rate: the shaper needs
+#: several samples per damped period to place its impulses.
+MAX_BENDING_SHARE = 0.1
+
+
+def _check_bending(model: BoucWen | Model | None, rate_hz: Any) -> None:
+    if not isinstance(model, Model) or model.bending is None or not isinstance(rate_hz, (int, float)):
+        return
+    f = model.bending[0]
+    if f > MAX_BENDING_SHARE * rate_hz:
+        raise ConfigError(
+            f"[model] bending mode at {f:g} Hz is above a tenth of [daemon] rate_hz = {rate_hz:g}: it cannot be "
+            f"compensated at this rate; raise rate_hz to at least {f / MAX_BENDING_SHARE:g} Hz"
+        )
+
+
+def _model(m: dict[str, Any], base: Path) -> BoucWen | Model | None:
     inline = {k: m[k] for k in MODEL_KEYS if k in m}
     if "file" in m and inline:
         raise ConfigError("[model] give either file or inline parameters, not both")
@@ -367,19 +384,23 @@ def _model(m: dict[str, Any], base: Path) -> BoucWen | None:
         raise ConfigError(f"[model] {e}") from e
 
 
-def _model_file(name: str, base: Path) -> BoucWen:
-    """The model in file ``name``, its values held to the ranges inline values are."""
+def _model_file(name: str, base: Path) -> BoucWen | Model:
+    """The model in file ``name`` (a ``BoucWen``, or a ``Model`` when it has creep or
+    dynamics), its hysteresis values held to the ranges inline values are (the creep and
+    dynamics values are checked by ``Model``, which names them)."""
     path = base / name
     try:
         table = read_model_table(path)
     except ParameterError as e:
         raise ConfigError(f"[model] file = {name!r}: {e}") from e
     for key, value in table.items():
+        if key not in SCHEMA["model"]:
+            continue
         ok, text = SCHEMA["model"][key]
         if not ok(value):
             raise ConfigError(f"[model] file = {name!r}: {key} = {value!r} in {path}: must be {text}")
     try:
-        return BoucWen.from_dict(table)
+        return model_from_dict(table)
     except ParameterError as e:
         raise ConfigError(f"[model] file = {name!r}: {path}: {e}") from e
 

@@ -92,11 +92,14 @@ class Progress:
         self.stream.flush()
 
     def done(self, outcome: daemon.Outcome) -> None:
+        self.done_text(outcome.reason)
+
+    def done_text(self, text: str) -> None:
         if self.tty:
             self(self.total)
-            self.stream.write(f"  {outcome.reason}\n")
+            self.stream.write(f"  {text}\n")
         else:
-            self.stream.write(f"  {self.name:28} {self.total:g} s: {outcome.reason}\n")
+            self.stream.write(f"  {self.name:28} {self.total:g} s: {text}\n")
         self.stream.flush()
 
 
@@ -146,7 +149,7 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     plot_fit(out_dir / "fig4_identification.png", u, y, fit)
     if not fit.invertible:
         raise RuntimeError(fit.message)
-    m = fit.model
+    m = fit.hysteresis
     model_toml = 'file = "params.toml"'
     runs = {}
     for mode in ("uncompensated", "compensated"):

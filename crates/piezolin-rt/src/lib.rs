@@ -106,6 +106,9 @@ pub struct RtLoop<C: Clock = Monotonic> {
     sched: Scheduler,
     period_s: f64,
     reference: Reference,
+    /// How far ahead the reference is sampled for the pipeline, in ticks (for samples) and in
+    /// seconds (for functions of time); `None` for a live reference or no preview.
+    preview: Option<(u64, f64)>,
     pipeline: Pipeline,
     ramp_step_v: f64,
     phase: Phase,
@@ -130,7 +133,10 @@ impl<C: Clock> RtLoop<C> {
     /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
     /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
     /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
-    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go.
+    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
+    /// compensator a reference known in advance (all but a live one) reaches the pipeline
+    /// [`Pipeline::preview_s`] early (functions of time exactly, samples to the nearest tick),
+    /// so the output is on time; the record keeps the on-time reference.
     ///
     /// # Panics
     /// If `period_ns` is 0.
@@ -149,11 +155,15 @@ impl<C: Clock> RtLoop<C> {
         let start = clock.now_ns() + start_delay_ns;
         let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
+        let ahead_s = pipeline.preview_s();
+        let preview = (ahead_s > 0.0 && !matches!(reference, Reference::Live(_)))
+            .then(|| ((ahead_s / (period_ns as f64 * 1e-9)).round() as u64, ahead_s));
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
             clock,
             period_s,
             reference,
+            preview,
             pipeline,
             ramp_step_v: ramp_v_per_s * period_s,
             phase: Phase::Running,
@@ -302,7 +312,15 @@ impl<C: Clock> RtLoop<C> {
         let (out, yr) = match self.phase {
             Phase::Running => {
                 if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
-                    (self.pipeline.step(r), r)
+                    // The record keeps the on-time reference; the pipeline gets it previewed
+                    // (near the end of a file, the last samples on time).
+                    let ahead = match self.preview {
+                        None => r,
+                        Some((ticks, s)) => {
+                            self.reference.sample(tick.index + ticks, t_s + s, tick.woke_ns).unwrap_or(r)
+                        }
+                    };
+                    (self.pipeline.step(ahead), r)
                 } else {
                     self.ended = true;
                     self.begin_ramp();
@@ -534,6 +552,35 @@ mod tests {
         let key = |r: &Row| (r.index, r.deadline_ns, r.code, r.flags);
         let (a, b) = (plain.finish(true).rows, sliced.finish(true).rows);
         assert_eq!(a.iter().map(key).collect::<Vec<_>>(), b.iter().map(key).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn complete_compensator_gets_the_reference_ahead_and_the_record_keeps_it_on_time() {
+        use piezolin_core::{BoucWenParams, CreepMode, Model, ModelCompensator, ModelParams, PrefilterOptions};
+        let params = ModelParams {
+            creep: vec![CreepMode { k_um_per_v: 0.05, tau_s: 1.0 }],
+            lag_tau_s: Some(4e-3),
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        };
+        let model = Model::new(params, 1e3).unwrap();
+        let comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
+        assert_eq!(pipe.preview_s(), comp.delay_s());
+        let d = comp.delay_samples() as u64;
+        assert!(d >= 1);
+        let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
+        let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
+        let reference = Reference::Samples { values: values.clone(), repeat: false };
+        let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
+        let mut causal = comp;
+        for k in 0..300 {
+            let out = l.tick(f64::NAN, -1).unwrap();
+            // What the causal compensator sends for the sample d ticks ahead.
+            assert!((out.u_v - causal.step(values[k + d as usize])).abs() < 1e-12);
+        }
+        let rows = l.finish(true).rows;
+        assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
     }
 
     #[test]
