@@ -8,27 +8,29 @@ from pathlib import Path
 import pytest
 
 
-#: What README.md and docs/design.md §6 claim for `make demo` (1 Hz, default plant) and the
-#: range this test allows. Measured on 2026-12-14 on this 2-core VM: compensated hysteresis
-#: 0.22 % alone and 0.23-0.28 % beside a busy loop on one core (gain 1.0005-1.0007, phase lag
-#: 0.006-0.027°, RMSE 0.09 µm). The margins also cover heavier load (three busy loops and other
-#: work, 20-43 % of ticks skipped: compensated 0.18-0.58 %, once 1.7 %), where the uncompensated
-#: loop is measured from fewer readings (the report leaves out those answering ticks sent off
-#: schedule) and the gaps cut its widest point: 24-41 %, phase lag 8.3-11.5°, gain 0.549-0.593.
+#: What README.md and docs/design.md §6 claim for `make demo` (1 Hz, default plant: hysteresis,
+#: the logarithmic creep law of 1.5 %/decade, 1 ms lag, noise) and the range this test allows.
+#: Measured on 2026-12-14 on this 2-core VM, three runs: compensated hysteresis 0.58-1.06 %
+#: (the static model leaves what the plant's fast creep modes do at 1 Hz), gain 1.0027, phase
+#: lag 0.07°, RMSE 0.23 µm; uncompensated 41.8 %. Earlier, on the plant with two creep modes,
+#: the same demo measured 0.22-0.28 % with and without a busy loop, and under heavier load
+#: (20-43 % of ticks skipped) the uncompensated loop came out 24-41 %, phase lag 8.3-11.5°,
+#: gain 0.549-0.593, measured from fewer readings: the margins below keep room for that.
 CLAIMS = {
     # metric: (claimed, allowed)
-    "uncompensated hysteresis %": (41.0, (20.0, 44.0)),
-    "compensated hysteresis %": (0.4, (0.0, 1.0)),
-    "uncompensated phase lag deg": (9.2, (7.0, 13.0)),
-    "compensated phase lag deg": (0.01, (-0.3, 0.3)),
-    "uncompensated gain": (0.55, (0.52, 0.61)),
-    "compensated gain": (1.001, (0.99, 1.01)),
-    "compensated RMSE um": (0.1, (0.0, 0.4)),
+    "uncompensated hysteresis %": (42.0, (20.0, 45.0)),
+    "compensated hysteresis %": (0.8, (0.0, 1.6)),
+    "uncompensated phase lag deg": (9.6, (7.0, 13.0)),
+    "compensated phase lag deg": (0.07, (-0.3, 0.3)),
+    "uncompensated gain": (0.54, (0.50, 0.61)),
+    "compensated gain": (1.003, (0.99, 1.015)),
+    "compensated RMSE um": (0.23, (0.0, 0.5)),
 }
-#: Identified against true parameters: the fit absorbs the plant's creep and 1 ms lag (which the
-#: static model lacks) and, under load, works from fewer readings (measured: dp −3 to +3 %, A −1
-#: to +4 %, B −1 to +8 %, Γ −9 to +14 %): dp and A within 5 %, B within 10 %, Γ within 15 %.
-PARAMETER_TOLERANCE = {"dp": 0.05, "a": 0.05, "b": 0.10, "gamma": 0.15}
+#: Identified against true parameters: the static fit absorbs the plant's creep and 1 ms lag
+#: (which the static model lacks), a bias that repeats from run to run (measured, three runs:
+#: dp +6.5 %, A +8.3 to +8.4 %, B +0.1 to +0.2 %, Γ −14 to −15 %); the margins add a few % for
+#: fewer readings under load.
+PARAMETER_TOLERANCE = {"dp": 0.10, "a": 0.12, "b": 0.10, "gamma": 0.20}
 
 
 @pytest.fixture(scope="module")

@@ -176,7 +176,7 @@ def test_config_loads_the_complete_model_and_refuses_a_mode_too_fast_for_the_rat
     fit.model = full(paper)
     fit.save(tmp_path / "model.toml")
     data = {
-        "bus": {"interface": "virtual", "channel": "full-model"},
+        "bus": {"interface": "virtual", "channel": "full-model", "bitrate": 5_000_000},
         "daemon": {"rate_hz": 10_000},
         "amplifier": {"u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": 1e5},
         "model": {"mode": "compensated", "file": "model.toml"},

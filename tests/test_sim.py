@@ -14,6 +14,7 @@ import pytest
 from conftest import PAPER, sine
 
 import piezolin as pl
+from piezolin._native import Plant as NativePlant
 from piezolin import protocol as proto
 from piezolin import sim
 
@@ -39,20 +40,23 @@ def test_default_plant_has_hysteresis_lag_creep_and_noise() -> None:
     assert np.std(y - y_quiet) == pytest.approx(0.010, rel=0.1)
     np.testing.assert_array_equal(sim.Plant(seed=3).run(u, 1000.0), sim.Plant(seed=3).run(u, 1000.0))
     # Lag: a 5 V step (small enough not to slew) settles as the 1 ms first-order lag does,
-    # 1 − e^(−t/τ), the 5 kHz amplifier (32 µs) adding little.
+    # 1 − e^(−t/τ), the 5 kHz amplifier (32 µs) adding little (creep left out: its fastest
+    # mode, 12.5 ms, would add to the first milliseconds).
     fs = 10_000.0
-    step = sim.Plant(noise_um=0.0, resolution_um=0.0).run(np.full(200, 5.0), fs)
+    step = sim.Plant(noise_um=0.0, resolution_um=0.0, creep=[]).run(np.full(200, 5.0), fs)
     assert step[4] / step[-1] == pytest.approx(1 - np.exp(-0.5), abs=0.01)  # 0.5 ms
     assert step[9] / step[-1] == pytest.approx(1 - np.exp(-1.0), abs=0.01)  # 1 ms
     # Creep: 40 V held 20 s; from 0.1 s on the output rises by dp·U·Σ gain·(e^(−0.1/τ) − e^(−20/τ))
-    # for the modes 3 % at 5 s and 2 % at 50 s; without creep it holds.
+    # over the default modes, which follow the logarithmic law (1.5 % of dp·U per decade of
+    # time: about 3.5 % from 0.1 s to 20 s); without creep it holds.
+    modes = NativePlant.default_params()["creep"]
     hold = np.full(2000, 40.0)
     y_hold = sim.Plant(noise_um=0.0, resolution_um=0.0).run(hold, 100.0)
     lsb_v = 100.0 / 32767
     dp_u = 1.6 * np.round(40.0 / lsb_v) * lsb_v
-    rise = dp_u * sum(g * (np.exp(-0.1 / tau) - np.exp(-20.0 / tau)) for g, tau in ((0.03, 5.0), (0.02, 50.0)))
+    rise = dp_u * sum(g * (np.exp(-0.1 / tau) - np.exp(-20.0 / tau)) for g, tau in modes)
     assert y_hold[-1] - y_hold[10] == pytest.approx(rise, rel=0.02)
-    assert rise > 2.0  # µm: the 20 s creep is a few percent of the displacement
+    assert rise == pytest.approx(dp_u * 0.015 * np.log10(20.0 / 0.1), rel=0.1)  # the log law
     flat = sim.Plant(noise_um=0.0, resolution_um=0.0, creep=[]).run(hold, 100.0)
     assert flat[-1] == flat[10]
 
