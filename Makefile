@@ -21,6 +21,7 @@ install: $(PY)
 	$(PY) -m pip install --quiet -e '.[test]'
 
 test-rust:
+	cargo fmt --all --check
 	cargo test --workspace
 	cargo test -p piezolin-core --no-default-features
 	cargo clippy --workspace --all-targets -- -D warnings

@@ -36,7 +36,7 @@ from piezolin.link import Link
 
 SPIN_US = 50.0
 #: The simulated transports have no bit timing. A setpoint and its displacement answer take
-#: 174 bits per tick (DESIGN.md §4): 10 kHz is 174 % of a 1 Mbit/s classic CAN bus, which the
+#: 174 bits per tick (docs/design.md §4): 10 kHz is 174 % of a 1 Mbit/s classic CAN bus, which the
 #: daemon refuses. These runs declare a 5 Mbit/s link (35 %), which no classic CAN bus is: they
 #: measure the daemon, not a bus.
 SIM_BITRATE = 5_000_000

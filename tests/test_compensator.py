@@ -32,7 +32,7 @@ def test_delay_variant_is_worse(paper: pl.BoucWen) -> None:
         y = pl.BoucWen(**PAPER).simulate(c.compensate(yr))
         errs[delayed] = np.max(np.abs(y - yr))
     assert errs[False] < 1e-9
-    assert 0.02 < errs[True] < 0.2  # DESIGN.md: ~0.06 µm at 1 kHz
+    assert 0.02 < errs[True] < 0.2  # docs/design.md §1: ~0.06 µm at 1 kHz
 
 
 def test_step_equals_batch(paper: pl.BoucWen) -> None:

@@ -28,9 +28,9 @@ from piezolin._native import BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.cia401 import master as cia401
 from piezolin.identification import MODEL_KEYS, model_from_dict, read_model_table
 
-#: Largest share of the bus the setpoint stream may take (DESIGN.md §4).
+#: Largest share of the bus the fast profile (setpoints and the displacements answering them) may take (docs/design.md §4).
 MAX_BUS_LOAD = 0.80
-#: Largest share of the bus the CiA 401 cycle (SYNC + RPDO + TPDO) may take (DESIGN.md §8).
+#: Largest share of the bus the CiA 401 cycle (SYNC + RPDO + TPDO) may take (docs/design.md §8).
 MAX_CIA401_BUS_LOAD = 0.40
 #: The link profiles of ``[device] profile``: our own fast frames, or a CiA 401 I/O module.
 PROFILES = ("piezolin", "cia401")

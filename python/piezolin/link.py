@@ -137,7 +137,7 @@ class Link:
 
 
 class Cia401Link:
-    """The cia401 profile's link to a CiA 401 analog I/O module over ``bus`` (DESIGN.md §8),
+    """The cia401 profile's link to a CiA 401 analog I/O module over ``bus`` (docs/design.md §8),
     every frame logged to ``logger`` if there is one.
 
     ``start``: the module brought up with ``canopen`` (``piezolin.cia401.master.start``: NMT,

@@ -1,4 +1,4 @@
-"""The amplifier link: every CAN frame of the protocol (DESIGN.md §4), shared by the daemon
+"""The amplifier link: every CAN frame of the protocol (docs/design.md §4), shared by the daemon
 and the simulated plant.
 
 Classic frames, 11-bit ids, node id N (default 0x10):
@@ -111,7 +111,7 @@ SETPOINT_BYTES, DISPLACEMENT_BYTES = 4, 6
 
 def frame_bits(data_bytes: int) -> int:
     """Bits of one classic 11-bit frame with ``data_bytes`` of payload before bit stuffing:
-    47 + 8·n (DESIGN.md §4)."""
+    47 + 8·n (docs/design.md §4)."""
     return 47 + 8 * data_bytes
 
 

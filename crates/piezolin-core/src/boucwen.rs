@@ -42,13 +42,7 @@ pub struct BoucWenParams {
 impl BoucWenParams {
     /// The seed paper's identified PZT/Nickel unimorph cantilever:
     /// `dp = 1.6 µm/V, A = 0.9 µm/V, B = Γ = 0.008 1/V, n = 1`.
-    pub const PAPER: Self = Self {
-        dp: 1.6,
-        a: 0.9,
-        b: 0.008,
-        gamma: 0.008,
-        n: 1.0,
-    };
+    pub const PAPER: Self = Self { dp: 1.6, a: 0.9, b: 0.008, gamma: 0.008, n: 1.0 };
 
     /// The voltage range over which a valid model stays finite [V]: `|U| ≤ 10 kV`, beyond
     /// any actuator limit the daemon accepts.
@@ -59,13 +53,7 @@ impl BoucWenParams {
     /// voltages within ±[`BoucWenParams::RANGE_V`]: `dp·U`, `A·ΔU`, `(B + |Γ|)·ΔU`, the
     /// saturation `A/(B + Γ)` and `sup dh/dU·ΔU` finite, for `|ΔU|` up to twice the range.
     pub fn validate(&self) -> Result<(), ParameterError> {
-        for (name, value) in [
-            ("dp", self.dp),
-            ("a", self.a),
-            ("b", self.b),
-            ("gamma", self.gamma),
-            ("n", self.n),
-        ] {
+        for (name, value) in [("dp", self.dp), ("a", self.a), ("b", self.b), ("gamma", self.gamma), ("n", self.n)] {
             if !value.is_finite() {
                 return Err(ParameterError::NotFinite { name, value });
             }
@@ -74,11 +62,7 @@ impl BoucWenParams {
             if ok {
                 Ok(())
             } else {
-                Err(ParameterError::OutOfRange {
-                    name,
-                    value,
-                    expected,
-                })
+                Err(ParameterError::OutOfRange { name, value, expected })
             }
         };
         range(self.dp > 0.0, "dp", self.dp, "> 0 µm/V")?;
@@ -344,11 +328,7 @@ fn exact_n1(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
         return h1;
     }
     // Crossed zero (only possible when driving toward zero, so A > 0): split the step.
-    let v_cross = if k == 0.0 {
-        -h0 * s / p.a
-    } else {
-        math::ln1p(-h0 * k * s / p.a) / k
-    };
+    let v_cross = if k == 0.0 { -h0 * s / p.a } else { math::ln1p(-h0 * k * s / p.a) / k };
     let rest = (v - v_cross).max(0.0);
     piece(0.0, sa, p.b + p.gamma, rest)
 }
@@ -374,22 +354,16 @@ fn integrate(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
         let k2 = f(h + dv * (1.0 / 5.0) * k1);
         let k3 = f(h + dv * (3.0 / 40.0 * k1 + 9.0 / 40.0 * k2));
         let k4 = f(h + dv * (44.0 / 45.0 * k1 - 56.0 / 15.0 * k2 + 32.0 / 9.0 * k3));
-        let k5 = f(h + dv
-            * (19372.0 / 6561.0 * k1 - 25360.0 / 2187.0 * k2 + 64448.0 / 6561.0 * k3
-                - 212.0 / 729.0 * k4));
+        let k5 =
+            f(h + dv * (19372.0 / 6561.0 * k1 - 25360.0 / 2187.0 * k2 + 64448.0 / 6561.0 * k3 - 212.0 / 729.0 * k4));
         let k6 = f(h + dv
-            * (9017.0 / 3168.0 * k1 - 355.0 / 33.0 * k2
-                + 46732.0 / 5247.0 * k3
-                + 49.0 / 176.0 * k4
+            * (9017.0 / 3168.0 * k1 - 355.0 / 33.0 * k2 + 46732.0 / 5247.0 * k3 + 49.0 / 176.0 * k4
                 - 5103.0 / 18656.0 * k5));
         let h5 = h + dv
-            * (35.0 / 384.0 * k1 + 500.0 / 1113.0 * k3 + 125.0 / 192.0 * k4
-                - 2187.0 / 6784.0 * k5
-                + 11.0 / 84.0 * k6);
+            * (35.0 / 384.0 * k1 + 500.0 / 1113.0 * k3 + 125.0 / 192.0 * k4 - 2187.0 / 6784.0 * k5 + 11.0 / 84.0 * k6);
         let k7 = f(h5);
         let err = dv
-            * (71.0 / 57600.0 * k1 - 71.0 / 16695.0 * k3 + 71.0 / 1920.0 * k4
-                - 17253.0 / 339_200.0 * k5
+            * (71.0 / 57600.0 * k1 - 71.0 / 16695.0 * k3 + 71.0 / 1920.0 * k4 - 17253.0 / 339_200.0 * k5
                 + 22.0 / 525.0 * k6
                 - 1.0 / 40.0 * k7);
         if h5 * h < 0.0 && h.abs() > atol {
@@ -406,11 +380,7 @@ fn integrate(p: &BoucWenParams, h0: f64, du: f64) -> f64 {
             h = h5;
             k1 = k7;
         }
-        let grow = if ratio == 0.0 {
-            5.0
-        } else {
-            (0.9 * math::powf(ratio, -0.2)).clamp(0.2, 5.0)
-        };
+        let grow = if ratio == 0.0 { 5.0 } else { (0.9 * math::powf(ratio, -0.2)).clamp(0.2, 5.0) };
         dv *= grow;
     }
     debug_assert!(v >= total, "integration did not finish: {v} of {total} V");
@@ -463,7 +433,7 @@ mod tests {
         out
     }
 
-#[test]
+    #[test]
     fn parameters_that_overflow_in_range_are_refused_by_name() {
         let p = BoucWenParams::PAPER;
         let name = |q: BoucWenParams| match q.validate() {
@@ -484,7 +454,7 @@ mod tests {
         }
     }
 
-        #[test]
+    #[test]
     fn rejects_bad_parameters_naming_them() {
         let bad = [
             (BoucWenParams { dp: 0.0, ..BoucWenParams::PAPER }, "dp"),
@@ -507,7 +477,8 @@ mod tests {
         let mut y = alloc::vec![0.0; u.len()];
         m.simulate_into(&u, &mut y);
         let half = u.len() / 2;
-        let hp = crate::metrics::hysteresis_percent(&u[half..], &y[half..], crate::metrics::Normalization::Peak).unwrap();
+        let hp =
+            crate::metrics::hysteresis_percent(&u[half..], &y[half..], crate::metrics::Normalization::Peak).unwrap();
         assert!((45.0..55.0).contains(&hp), "{hp}");
     }
 
@@ -525,15 +496,13 @@ mod tests {
 
     #[test]
     fn euler_error_grows_with_step_size() {
-        // DESIGN.md §1: on the paper's 0.1 Hz loop Euler is off by ~8 nm at 1000 samples/s
+        // docs/design.md §1: on the paper's 0.1 Hz loop Euler is off by ~8 nm at 1000 samples/s
         // and ~0.4 µm at 20 samples/s.
         let p = BoucWenParams::PAPER;
         let err = |fs: usize| {
             let u = sine(80.0, 1.0, (fs * 10) as f64, fs * 10);
             let (mut e, mut x) = (model(p), model(p));
-            u.iter()
-                .map(|&uk| (e.step_euler(uk) - x.step(uk)).abs())
-                .fold(0.0, f64::max)
+            u.iter().map(|&uk| (e.step_euler(uk) - x.step(uk)).abs()).fold(0.0, f64::max)
         };
         let (e1000, e20) = (err(1000), err(20));
         assert!(e1000 > 1e-3 && e1000 < 3e-2, "{e1000}");

@@ -80,18 +80,10 @@ impl Compensator {
     /// `delayed = true` selects the naive discrete form `U_k = (yr_k + h_{k−1}) / dp`, which
     /// breaks the algebraic loop with a one-sample delay instead of solving it. It is offered
     /// only so users can see what the delay costs (~0.06 µm at 1 kHz on the paper's loop).
-    pub fn new(
-        model: BoucWen,
-        u_min_v: f64,
-        u_max_v: f64,
-        delayed: bool,
-    ) -> Result<Self, ParameterError> {
+    pub fn new(model: BoucWen, u_min_v: f64, u_max_v: f64, delayed: bool) -> Result<Self, ParameterError> {
         // `!(a < b)` is also true when either is NaN.
         if u_min_v.is_nan() || u_max_v.is_nan() || u_min_v >= u_max_v {
-            return Err(ParameterError::Limits {
-                u_min: u_min_v,
-                u_max: u_max_v,
-            });
+            return Err(ParameterError::Limits { u_min: u_min_v, u_max: u_max_v });
         }
         let p = model.params();
         let hn = p.saturation_pow_n().max(p.pows(model.h()).1);
@@ -250,11 +242,7 @@ impl Compensator {
         let alpha = a * inv_g;
         let kappa0 = p.slope_dh(h0, s);
         let w = kappa0 * d1;
-        let corr = if p.n == 1.0 {
-            predictor_n1(alpha, w)
-        } else {
-            1.0 + 0.5 * alpha * w
-        };
+        let corr = if p.n == 1.0 { predictor_n1(alpha, w) } else { 1.0 + 0.5 * alpha * w };
         let mut u = u0 + d1 * corr;
         // The bracket is closed: on a piece where dh/dU = sup dh/dU (e.g. B = Γ moving toward
         // h = 0) the root is the far end itself.
@@ -266,10 +254,7 @@ impl Compensator {
         let inv_next = 1.0 / (p.dp - a_next);
         let mut h = m.h_at(u);
         let f = p.dp * u - h - yr;
-        if p.n == 1.0
-            && h * h0 > 0.0
-            && f.abs() <= 4.0 * f64::EPSILON * (yr.abs() + h.abs() + p.dp * u.abs())
-        {
+        if p.n == 1.0 && h * h0 > 0.0 && f.abs() <= 4.0 * f64::EPSILON * (yr.abs() + h.abs() + p.dp * u.abs()) {
             // Same piece (sign of h unchanged), root confirmed: keep the next gain.
             self.next_dir = s;
             self.next_slope = a_next;
@@ -336,8 +321,7 @@ fn predictor_n1(alpha: f64, w: f64) -> f64 {
     let c2 = (1.0 / 6.0) * a1 + 0.5 * a2;
     let c3 = ((1.0 / 24.0) * a1 + (5.0 / 12.0) * a2) + (5.0 / 8.0) * a3;
     let c4 = ((1.0 / 120.0) * a1 + (5.0 / 24.0) * a2) + ((7.0 / 8.0) * a3 + (7.0 / 8.0) * a4);
-    let c5 = ((1.0 / 720.0) * a1 + (7.0 / 90.0) * a2)
-        + (((49.0 / 72.0) * a3 + (7.0 / 4.0) * a4) + (21.0 / 16.0) * a5);
+    let c5 = ((1.0 / 720.0) * a1 + (7.0 / 90.0) * a2) + (((49.0 / 72.0) * a3 + (7.0 / 4.0) * a4) + (21.0 / 16.0) * a5);
     let c6 = (((1.0 / 5040.0) * a1 + (17.0 / 720.0) * a2) + ((137.0 / 360.0) * a3 + (15.0 / 8.0) * a4))
         + ((55.0 / 16.0) * a5 + (33.0 / 16.0) * a6);
     let w2 = w * w;
@@ -349,8 +333,8 @@ fn predictor_n1(alpha: f64, w: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::sine;
     use crate::boucwen::BoucWenParams;
+    use crate::testutil::sine;
     use alloc::vec::Vec;
     use proptest::prelude::*;
 
@@ -375,10 +359,7 @@ mod tests {
     #[test]
     fn refuses_bad_limits() {
         for (lo, hi) in [(1.0, 1.0), (5.0, -5.0), (f64::NAN, 1.0)] {
-            assert!(matches!(
-                Compensator::new(paper(), lo, hi, false),
-                Err(ParameterError::Limits { .. })
-            ));
+            assert!(matches!(Compensator::new(paper(), lo, hi, false), Err(ParameterError::Limits { .. })));
         }
     }
 
@@ -390,9 +371,7 @@ mod tests {
         let run = |delayed| {
             let mut c = Compensator::new(paper(), -1e3, 1e3, delayed).unwrap();
             let mut plant = paper();
-            yr.iter()
-                .map(|&r| (plant.step(c.step(r)) - r).abs())
-                .fold(0.0, f64::max)
+            yr.iter().map(|&r| (plant.step(c.step(r)) - r).abs()).fold(0.0, f64::max)
         };
         let exact = run(false);
         let delayed = run(true);

@@ -28,10 +28,7 @@ pub struct Dac {
 
 impl Default for Dac {
     fn default() -> Self {
-        Self {
-            full_scale_v: 10.0,
-            gain: 10.0,
-        }
+        Self { full_scale_v: 10.0, gain: 10.0 }
     }
 }
 
@@ -40,11 +37,7 @@ impl Dac {
     pub fn new(full_scale_v: f64, gain: f64) -> Result<Self, ParameterError> {
         for (name, value) in [("dac_full_scale_v", full_scale_v), ("amp_gain", gain)] {
             if !(value.is_finite() && value > 0.0) {
-                return Err(ParameterError::OutOfRange {
-                    name,
-                    value,
-                    expected: "finite and > 0",
-                });
+                return Err(ParameterError::OutOfRange { name, value, expected: "finite and > 0" });
             }
         }
         Ok(Self { full_scale_v, gain })

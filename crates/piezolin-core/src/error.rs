@@ -59,11 +59,7 @@ impl fmt::Display for ParameterError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::NotFinite { name, value } => write!(f, "{name} must be finite, got {value}"),
-            Self::OutOfRange {
-                name,
-                value,
-                expected,
-            } => write!(f, "{name} must be {expected}, got {value}"),
+            Self::OutOfRange { name, value, expected } => write!(f, "{name} must be {expected}, got {value}"),
             Self::NotInvertible { dp, bound } => write!(
                 f,
                 "model is not invertible: dp = {dp} µm/V must exceed sup dh/dU = {bound} µm/V \
@@ -145,26 +141,13 @@ impl fmt::Display for InputError {
             Self::NonFinite { name, index, value } => {
                 write!(f, "{name}[{index}] is {value}; every sample must be finite")
             }
-            Self::LengthMismatch {
-                left,
-                left_len,
-                right,
-                right_len,
-            } => write!(
-                f,
-                "{left} and {right} must have the same length, got {left_len} and {right_len}"
-            ),
-            Self::TooShort {
-                name,
-                len,
-                needed,
-                why,
-            } => write!(f, "{name} has {len} samples, needs at least {needed}: {why}"),
-            Self::OutOfRange {
-                name,
-                value,
-                expected,
-            } => write!(f, "{name} must be {expected}, got {value}"),
+            Self::LengthMismatch { left, left_len, right, right_len } => {
+                write!(f, "{left} and {right} must have the same length, got {left_len} and {right_len}")
+            }
+            Self::TooShort { name, len, needed, why } => {
+                write!(f, "{name} has {len} samples, needs at least {needed}: {why}")
+            }
+            Self::OutOfRange { name, value, expected } => write!(f, "{name} must be {expected}, got {value}"),
         }
     }
 }
@@ -174,29 +157,15 @@ impl core::error::Error for InputError {}
 /// The first non-finite sample of `xs`, as an [`InputError`] naming the series.
 pub fn check_finite(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
     match xs.iter().position(|x| !x.is_finite()) {
-        Some(index) => Err(InputError::NonFinite {
-            name,
-            index,
-            value: xs[index],
-        }),
+        Some(index) => Err(InputError::NonFinite { name, index, value: xs[index] }),
         None => Ok(()),
     }
 }
 
-pub(crate) fn check_same_len(
-    left: &'static str,
-    a: &[f64],
-    right: &'static str,
-    b: &[f64],
-) -> Result<(), InputError> {
+pub(crate) fn check_same_len(left: &'static str, a: &[f64], right: &'static str, b: &[f64]) -> Result<(), InputError> {
     if a.len() == b.len() {
         Ok(())
     } else {
-        Err(InputError::LengthMismatch {
-            left,
-            left_len: a.len(),
-            right,
-            right_len: b.len(),
-        })
+        Err(InputError::LengthMismatch { left, left_len: a.len(), right, right_len: b.len() })
     }
 }

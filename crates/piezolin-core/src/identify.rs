@@ -57,10 +57,7 @@ pub struct IdentifyOptions {
 
 impl Default for IdentifyOptions {
     fn default() -> Self {
-        Self {
-            n: Exponent::Fixed(1.0),
-            max_iterations: 200,
-        }
+        Self { n: Exponent::Fixed(1.0), max_iterations: 200 }
     }
 }
 
@@ -130,7 +127,8 @@ impl Fit {
             alloc::format!(
                 "identified model is not invertible: dp = {} µm/V does not exceed sup dh/dU = {} µm/V, \
                  so it cannot serve as a compensator",
-                self.params.dp, self.invertibility_bound
+                self.params.dp,
+                self.invertibility_bound
             )
         })
     }
@@ -196,10 +194,9 @@ impl fmt::Display for IdentifyError {
                 "u reverses direction {found} time(s); at least 2 are needed, since B and gamma \
                  are not identifiable from a monotone sweep"
             ),
-            Self::NotConverged { iterations, rmse } => write!(
-                f,
-                "identification did not converge in {iterations} iterations (output RMSE {rmse} µm)"
-            ),
+            Self::NotConverged { iterations, rmse } => {
+                write!(f, "identification did not converge in {iterations} iterations (output RMSE {rmse} µm)")
+            }
             Self::NoLongHold { needed_s, longest_s } => write!(
                 f,
                 "no hold longer than {needed_s} s (the longest constant voltage lasts {longest_s} s): \
@@ -481,9 +478,7 @@ impl<'a> Problem<'a> {
             ata += row * row.transpose();
             atb += row * (h(j) - h(i));
         }
-        let sol = ata
-            .try_inverse()
-            .map_or_else(|| Vector3::new(0.5 * dp, 0.01, 0.0), |inv| inv * atb);
+        let sol = ata.try_inverse().map_or_else(|| Vector3::new(0.5 * dp, 0.01, 0.0), |inv| inv * atb);
         let a = sol[0].clamp(0.0, 0.95 * dp);
         let b = sol[1].max(0.0);
         let mut gamma = sol[2];
@@ -658,9 +653,7 @@ mod tests {
 
     fn sine_record(p: BoucWenParams, amp: f64, fs: f64, f: f64, periods: f64, skip: usize) -> (Vec<f64>, Vec<f64>) {
         let n = (periods * fs / f) as usize + skip;
-        let u: Vec<f64> = (0..n)
-            .map(|k| amp * math::sin_cos(core::f64::consts::TAU * f * k as f64 / fs).0)
-            .collect();
+        let u: Vec<f64> = (0..n).map(|k| amp * math::sin_cos(core::f64::consts::TAU * f * k as f64 / fs).0).collect();
         let mut m = BoucWen::new(p).unwrap();
         let y: Vec<f64> = u.iter().map(|&x| m.step(x)).collect();
         (u[skip..].to_vec(), y[skip..].to_vec())
@@ -720,10 +713,7 @@ mod tests {
     fn errors_name_the_problem() {
         let u: Vec<f64> = (0..100).map(f64::from).collect();
         let y = u.clone();
-        assert_eq!(
-            identify(&u, &y, &IdentifyOptions::default()),
-            Err(IdentifyError::TooFewReversals { found: 0 })
-        );
+        assert_eq!(identify(&u, &y, &IdentifyOptions::default()), Err(IdentifyError::TooFewReversals { found: 0 }));
         assert!(matches!(
             identify(&u, &y[..99], &IdentifyOptions::default()),
             Err(IdentifyError::Input(InputError::LengthMismatch { .. }))

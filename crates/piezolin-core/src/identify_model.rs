@@ -93,9 +93,7 @@ pub fn log_spaced_taus(tau_min_s: f64, tau_max_s: f64, per_decade: usize) -> Vec
     }
     let decades = math::ln(tau_max_s / tau_min_s) / core::f64::consts::LN_10;
     let n = math::round(decades * per_decade as f64) as usize;
-    (0..=n)
-        .map(|i| tau_min_s * math::exp(core::f64::consts::LN_10 * i as f64 / per_decade as f64))
-        .collect()
+    (0..=n).map(|i| tau_min_s * math::exp(core::f64::consts::LN_10 * i as f64 / per_decade as f64)).collect()
 }
 
 /// An identified [`ModelParams`] and how well it fits.
@@ -197,21 +195,15 @@ impl Dynamics {
 /// let e = identify_model(&[0.0; 100], &[0.0; 100], &ModelIdentifyOptions::new(1000.0)).unwrap_err();
 /// assert!(e.to_string().contains("lag"), "{e}");
 /// ```
-pub fn identify_model(
-    u: &[f64],
-    y: &[f64],
-    opts: &ModelIdentifyOptions,
-) -> Result<ModelFit, IdentifyError> {
+pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<ModelFit, IdentifyError> {
     check_record(u, y, opts)?;
     let ts = 1.0 / opts.fs_hz;
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
     let step = if dynamic {
         Some(
-            largest_step(u, window, opts.step_max_v).ok_or(IdentifyError::NoStep {
-                window_s: opts.step_window_s,
-                max_v: opts.step_max_v,
-            })?,
+            largest_step(u, window, opts.step_max_v)
+                .ok_or(IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v })?,
         )
     } else {
         None
@@ -220,19 +212,13 @@ pub fn identify_model(
     if creep_wanted {
         let longest = holds(u, 1).iter().map(|&(a, b)| b - a).max().unwrap_or(0) as f64 * ts;
         if longest < opts.min_hold_s {
-            return Err(IdentifyError::NoLongHold {
-                needed_s: opts.min_hold_s,
-                longest_s: longest,
-            });
+            return Err(IdentifyError::NoLongHold { needed_s: opts.min_hold_s, longest_s: longest });
         }
     }
     let mut creep_k = vec![0.0; opts.creep_taus_s.len()];
     let mut lag_tau = None;
     let mut mode = None;
-    let mut dynamics = Dynamics {
-        lag: None,
-        bending: None,
-    };
+    let mut dynamics = Dynamics { lag: None, bending: None };
     let rounds = if dynamic && creep_wanted { 3 } else { 1 };
     let mut regressors: Vec<Vec<f64>> = Vec::new();
     for _ in 0..rounds {
@@ -245,10 +231,8 @@ pub fn identify_model(
                 }
             }
             (lag_tau, mode) = fit_dynamics(&yw, ts, opts.lag, opts.bending);
-            dynamics = Dynamics::new(lag_tau, mode, ts).ok_or(IdentifyError::NotConverged {
-                iterations: 0,
-                rmse: f64::NAN,
-            })?;
+            dynamics = Dynamics::new(lag_tau, mode, ts)
+                .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
         }
         if creep_wanted {
             regressors = opts
@@ -274,15 +258,7 @@ pub fn identify_model(
     // The whole model's output error is the hysteresis stage's: the creep part is exact.
     let model = ModelParams {
         hysteresis: fit.params,
-        creep: opts
-            .creep_taus_s
-            .iter()
-            .zip(&creep_k)
-            .map(|(&tau_s, &k)| CreepMode {
-                k_um_per_v: k,
-                tau_s,
-            })
-            .collect(),
+        creep: opts.creep_taus_s.iter().zip(&creep_k).map(|(&tau_s, &k)| CreepMode { k_um_per_v: k, tau_s }).collect(),
         lag_tau_s: lag_tau,
         bending: mode,
     };
@@ -298,11 +274,7 @@ fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(),
         if v.is_finite() && v > 0.0 {
             Ok(())
         } else {
-            Err(InputError::OutOfRange {
-                name,
-                value: v,
-                expected: "finite and > 0",
-            })
+            Err(InputError::OutOfRange { name, value: v, expected: "finite and > 0" })
         }
     };
     positive("fs_hz", opts.fs_hz)?;
@@ -385,22 +357,14 @@ fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<Bending
 }
 
 /// Lag time constant and bending mode from the window after a step.
-fn fit_dynamics(
-    yw: &[f64],
-    ts: f64,
-    lag: bool,
-    bending: bool,
-) -> (Option<f64>, Option<BendingMode>) {
+fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
     let span = yw.len() as f64 * ts;
     let lag_only = |ln_tau: f64| step_misfit(yw, ts, Some(math::exp(ln_tau)), None);
     let mut ln_tau = golden(lag_only, math::ln(ts / 20.0), math::ln(span / 3.0));
     if !bending {
         return (Some(math::exp(ln_tau)), None);
     }
-    let mode = |f: f64, z: f64| BendingMode {
-        freq_hz: f,
-        damping: z,
-    };
+    let mode = |f: f64, z: f64| BendingMode { freq_hz: f, damping: z };
     let cost = |x: &[f64; 3]| {
         let (f, z) = (math::exp(x[1]), math::exp(x[2]));
         if !(f < 0.45 / ts && z < 0.99) {
@@ -418,26 +382,13 @@ fn fit_dynamics(
             best = (c, f);
         }
     }
-    let x = nelder_mead(
-        cost,
-        [ln_tau, math::ln(best.1), math::ln(0.05)],
-        [0.3, 0.1, 0.5],
-        2000,
-    );
+    let x = nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
     ln_tau = x[0];
-    (
-        lag.then(|| math::exp(ln_tau)),
-        Some(mode(math::exp(x[1]), math::exp(x[2]))),
-    )
+    (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
 }
 
 /// Creep gains by non-negative least squares over the settled part of every hold.
-fn fit_creep(
-    y: &[f64],
-    regressors: &[Vec<f64>],
-    holds: &[(usize, usize)],
-    settle: usize,
-) -> Vec<f64> {
+fn fit_creep(y: &[f64], regressors: &[Vec<f64>], holds: &[(usize, usize)], settle: usize) -> Vec<f64> {
     let n = regressors.len();
     let mut ata = DMatrix::<f64>::zeros(n, n);
     let mut atb = DVector::<f64>::zeros(n);
@@ -445,16 +396,9 @@ fn fit_creep(
         let (a, b) = (a + settle, b);
         let len = (b - a) as f64;
         let y_mean = y[a..b].iter().sum::<f64>() / len;
-        let r_mean: Vec<f64> = regressors
-            .iter()
-            .map(|r| r[a..b].iter().sum::<f64>() / len)
-            .collect();
+        let r_mean: Vec<f64> = regressors.iter().map(|r| r[a..b].iter().sum::<f64>() / len).collect();
         for k in a..b {
-            let row: Vec<f64> = regressors
-                .iter()
-                .zip(&r_mean)
-                .map(|(r, m)| r[k] - m)
-                .collect();
+            let row: Vec<f64> = regressors.iter().zip(&r_mean).map(|(r, m)| r[k] - m).collect();
             let dy = y[k] - y_mean;
             for i in 0..n {
                 atb[i] += row[i] * dy;
@@ -472,17 +416,10 @@ fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
     let n = atb.len();
     let mut x = DVector::<f64>::zeros(n);
     let mut passive = vec![false; n];
-    let tol = 1e-12
-        * ata
-            .iter()
-            .fold(0.0f64, |m, v| m.max(v.abs()))
-            .max(f64::MIN_POSITIVE);
+    let tol = 1e-12 * ata.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
     for _ in 0..3 * n + 3 {
         let w = atb - ata * &x;
-        let Some(j) = (0..n)
-            .filter(|&i| !passive[i] && w[i] > tol)
-            .max_by(|&a, &b| w[a].total_cmp(&w[b]))
-        else {
+        let Some(j) = (0..n).filter(|&i| !passive[i] && w[i] > tol).max_by(|&a, &b| w[a].total_cmp(&w[b])) else {
             break;
         };
         passive[j] = true;
@@ -501,11 +438,8 @@ fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
                 x = s;
                 break;
             }
-            let alpha = idx
-                .iter()
-                .filter(|&&i| s[i] <= 0.0)
-                .map(|&i| x[i] / (x[i] - s[i]))
-                .fold(f64::INFINITY, f64::min);
+            let alpha =
+                idx.iter().filter(|&&i| s[i] <= 0.0).map(|&i| x[i] / (x[i] - s[i])).fold(f64::INFINITY, f64::min);
             x += (s - &x) * alpha;
             for &i in &idx {
                 if x[i] <= tol {
@@ -543,12 +477,7 @@ fn golden(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
 }
 
 /// Nelder–Mead minimum of `f` from `x0` with initial steps `step`.
-fn nelder_mead(
-    f: impl Fn(&[f64; 3]) -> f64,
-    x0: [f64; 3],
-    step: [f64; 3],
-    max_evals: usize,
-) -> [f64; 3] {
+fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_evals: usize) -> [f64; 3] {
     let mut simplex: Vec<([f64; 3], f64)> = (0..4)
         .map(|i| {
             let mut x = x0;
@@ -559,19 +488,14 @@ fn nelder_mead(
         })
         .collect();
     let mut evals = 4;
-    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] {
-        core::array::from_fn(|i| a[i] + t * (b[i] - a[i]))
-    };
+    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
     while evals < max_evals {
         simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let spread = (0..3)
-            .map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs())
-            .fold(0.0, f64::max);
+        let spread = (0..3).map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
         if spread < 1e-10 {
             break;
         }
-        let centroid: [f64; 3] =
-            core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
+        let centroid: [f64; 3] = core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
         let worst = simplex[3];
         let xr = comb(&centroid, &worst.0, -1.0);
         let fr = f(&xr);
@@ -624,24 +548,12 @@ mod tests {
     fn truth() -> ModelParams {
         ModelParams {
             creep: vec![
-                CreepMode {
-                    k_um_per_v: 0.032,
-                    tau_s: 0.5,
-                },
-                CreepMode {
-                    k_um_per_v: 0.048,
-                    tau_s: 5.0,
-                },
-                CreepMode {
-                    k_um_per_v: 0.040,
-                    tau_s: 50.0,
-                },
+                CreepMode { k_um_per_v: 0.032, tau_s: 0.5 },
+                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
+                CreepMode { k_um_per_v: 0.040, tau_s: 50.0 },
             ],
             lag_tau_s: Some(1e-3),
-            bending: Some(BendingMode {
-                freq_hz: 150.0,
-                damping: 0.05,
-            }),
+            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.05 }),
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         }
     }
@@ -658,11 +570,8 @@ mod tests {
         let mut m = Model::new(p.clone(), fs).unwrap();
         let mut y = vec![0.0; u.len()];
         m.simulate_into(&u, fs, &mut y).unwrap();
-        let opts = ModelIdentifyOptions {
-            creep_taus_s: vec![0.5, 5.0, 50.0],
-            bending: true,
-            ..ModelIdentifyOptions::new(fs)
-        };
+        let opts =
+            ModelIdentifyOptions { creep_taus_s: vec![0.5, 5.0, 50.0], bending: true, ..ModelIdentifyOptions::new(fs) };
         let got = identify_model(&u, &y, &opts).unwrap();
         let q = &got.model;
         for (a, b) in q.creep.iter().zip(&p.creep) {
@@ -670,10 +579,7 @@ mod tests {
         }
         assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
         let (b, t) = (q.bending.unwrap(), p.bending.unwrap());
-        assert!(
-            rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01,
-            "{b:?}"
-        );
+        assert!(rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01, "{b:?}");
         let (h, th) = (q.hysteresis, p.hysteresis);
         for (a, b) in [(h.dp, th.dp), (h.a, th.a), (h.b, th.b), (h.gamma, th.gamma)] {
             assert!(rel(a, b) < 0.01, "{h:?}");
@@ -684,43 +590,23 @@ mod tests {
     #[test]
     fn errors_name_what_the_record_lacks() {
         let fs = 1000.0;
-        let u: Vec<f64> = (0..5000)
-            .map(|k| 50.0 * math::sin(f64::from(k) * 0.01))
-            .collect();
+        let u: Vec<f64> = (0..5000).map(|k| 50.0 * math::sin(f64::from(k) * 0.01)).collect();
         let y = u.clone();
         let e = identify_model(&u, &y, &ModelIdentifyOptions::new(fs)).unwrap_err();
-        assert_eq!(
-            e,
-            IdentifyError::NoStep {
-                window_s: 0.1,
-                max_v: f64::INFINITY
-            }
-        );
+        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY });
         assert!(alloc::format!("{e}").contains("lag and bending mode cannot be identified"));
         let mut u2 = vec![0.0; 500];
         u2.extend(vec![30.0; 3000]);
         u2.extend(u.iter().copied());
         let y2 = u2.clone();
-        let opts = ModelIdentifyOptions {
-            lag: false,
-            ..ModelIdentifyOptions::new(fs)
-        };
+        let opts = ModelIdentifyOptions { lag: false, ..ModelIdentifyOptions::new(fs) };
         let e = identify_model(&u2, &y2, &opts).unwrap_err();
         assert!(matches!(e, IdentifyError::NoLongHold { .. }), "{e:?}");
-        assert!(
-            alloc::format!("{e}").starts_with("no hold longer than 10 s"),
-            "{e}"
-        );
-        let opts = ModelIdentifyOptions {
-            fs_hz: 0.0,
-            ..ModelIdentifyOptions::new(fs)
-        };
+        assert!(alloc::format!("{e}").starts_with("no hold longer than 10 s"), "{e}");
+        let opts = ModelIdentifyOptions { fs_hz: 0.0, ..ModelIdentifyOptions::new(fs) };
         assert!(matches!(
             identify_model(&u, &y, &opts),
-            Err(IdentifyError::Input(InputError::OutOfRange {
-                name: "fs_hz",
-                ..
-            }))
+            Err(IdentifyError::Input(InputError::OutOfRange { name: "fs_hz", .. }))
         ));
     }
 

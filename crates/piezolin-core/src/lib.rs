@@ -53,7 +53,6 @@ pub mod model_compensator;
 pub mod rng;
 pub mod shaper;
 
-
 pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
@@ -61,10 +60,10 @@ pub use error::{InputError, ParameterError};
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use identify_model::{identify_model, ModelFit, ModelIdentifyOptions};
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
+pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
 pub use model_compensator::{ModelCompensator, PrefilterOptions};
 pub use shaper::{Shaper, ShaperKind};
-pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
 
 #[cfg(test)]
 mod testutil {

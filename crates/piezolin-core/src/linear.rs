@@ -16,32 +16,18 @@ use crate::error::ParameterError;
 use crate::math;
 
 /// `Err(OutOfRange)` naming `name` unless `ok`.
-pub(crate) fn require(
-    ok: bool,
-    name: &'static str,
-    value: f64,
-    expected: &'static str,
-) -> Result<(), ParameterError> {
+pub(crate) fn require(ok: bool, name: &'static str, value: f64, expected: &'static str) -> Result<(), ParameterError> {
     if ok {
         Ok(())
     } else if value.is_nan() {
         Err(ParameterError::NotFinite { name, value })
     } else {
-        Err(ParameterError::OutOfRange {
-            name,
-            value,
-            expected,
-        })
+        Err(ParameterError::OutOfRange { name, value, expected })
     }
 }
 
 fn check_period(ts_s: f64) -> Result<(), ParameterError> {
-    require(
-        ts_s.is_finite() && ts_s > 0.0,
-        "ts_s",
-        ts_s,
-        "finite and > 0 s",
-    )
+    require(ts_s.is_finite() && ts_s > 0.0, "ts_s", ts_s, "finite and > 0 s")
 }
 
 /// `exp(−ts/τ)`, the per-sample decay of a first-order mode; `0` for `τ = 0`.
@@ -104,18 +90,8 @@ impl Creep {
     /// finite and each `τ` finite and `> 0`; errors name `creep.k_um_per_v` or `creep.tau_s`.
     pub fn new(modes: &[CreepMode], ts_s: f64) -> Result<Self, ParameterError> {
         for m in modes {
-            require(
-                m.k_um_per_v.is_finite(),
-                "creep.k_um_per_v",
-                m.k_um_per_v,
-                "finite",
-            )?;
-            require(
-                m.tau_s.is_finite() && m.tau_s > 0.0,
-                "creep.tau_s",
-                m.tau_s,
-                "finite and > 0 s",
-            )?;
+            require(m.k_um_per_v.is_finite(), "creep.k_um_per_v", m.k_um_per_v, "finite")?;
+            require(m.tau_s.is_finite() && m.tau_s > 0.0, "creep.tau_s", m.tau_s, "finite and > 0 s")?;
         }
         let mut c = Self {
             modes: modes.to_vec(),
@@ -139,12 +115,7 @@ impl Creep {
                 *b = (1.0 - *a) * m.k_um_per_v;
             }
             self.input_gain = self.drive.iter().sum();
-            self.free_um = self
-                .state_um
-                .iter()
-                .zip(&self.decay)
-                .map(|(x, a)| a * x)
-                .sum();
+            self.free_um = self.state_um.iter().zip(&self.decay).map(|(x, a)| a * x).sum();
             self.ts_s = ts_s;
         }
         Ok(())
@@ -231,18 +202,8 @@ impl Lag {
     /// A lag at rest with time constant `tau_s` [s] (finite, `≥ 0`) for sample period `ts_s`
     /// [s] (finite, `> 0`).
     pub fn new(tau_s: f64, ts_s: f64) -> Result<Self, ParameterError> {
-        require(
-            tau_s.is_finite() && tau_s >= 0.0,
-            "lag_tau_s",
-            tau_s,
-            "finite and >= 0 s",
-        )?;
-        let mut lag = Self {
-            tau_s,
-            a: 0.0,
-            y: 0.0,
-            ts_s: f64::NAN,
-        };
+        require(tau_s.is_finite() && tau_s >= 0.0, "lag_tau_s", tau_s, "finite and >= 0 s")?;
+        let mut lag = Self { tau_s, a: 0.0, y: 0.0, ts_s: f64::NAN };
         lag.set_period(ts_s)?;
         Ok(lag)
     }
@@ -311,12 +272,7 @@ impl BendingMode {
     /// Checks `freq_hz` (finite, `> 0`) and `damping` (`0 < ζ < 1`); errors name
     /// `bending.freq_hz` or `bending.damping`.
     pub fn validate(&self) -> Result<(), ParameterError> {
-        require(
-            self.freq_hz.is_finite() && self.freq_hz > 0.0,
-            "bending.freq_hz",
-            self.freq_hz,
-            "finite and > 0 Hz",
-        )?;
+        require(self.freq_hz.is_finite() && self.freq_hz > 0.0, "bending.freq_hz", self.freq_hz, "finite and > 0 Hz")?;
         require(
             self.damping > 0.0 && self.damping < 1.0,
             "bending.damping",
@@ -361,13 +317,7 @@ impl Bending {
     /// A mode at rest for sample period `ts_s` [s] (finite, `> 0`).
     pub fn new(mode: BendingMode, ts_s: f64) -> Result<Self, ParameterError> {
         mode.validate()?;
-        let mut b = Self {
-            mode,
-            phi: [[0.0; 2]; 2],
-            gam: [0.0; 2],
-            x: [0.0; 2],
-            ts_s: f64::NAN,
-        };
+        let mut b = Self { mode, phi: [[0.0; 2]; 2], gam: [0.0; 2], x: [0.0; 2], ts_s: f64::NAN };
         b.set_period(ts_s)?;
         Ok(b)
     }
@@ -442,10 +392,7 @@ fn bending_zoh(mode: &BendingMode, ts_s: f64) -> ([[f64; 2]; 2], [f64; 2]) {
     let p21 = -w * w * e * s / wd;
     let p22 = e * (c - z * w / wd * s);
     // Γ = A⁻¹(Φ − I)B with B = [0, ω²]ᵀ.
-    (
-        [[p11, p12], [p21, p22]],
-        [1.0 - p22 - 2.0 * z * w * p12, w * w * p12],
-    )
+    ([[p11, p12], [p21, p22]], [1.0 - p22 - 2.0 * z * w * p12, w * w * p12])
 }
 
 #[cfg(test)]
@@ -454,12 +401,7 @@ mod tests {
     use proptest::prelude::*;
 
     /// Classic RK4 of `ẋ = f(x)` over `t` in `n` sub-steps.
-    fn rk4<const N: usize>(
-        mut x: [f64; N],
-        t: f64,
-        n: usize,
-        f: impl Fn(&[f64; N]) -> [f64; N],
-    ) -> [f64; N] {
+    fn rk4<const N: usize>(mut x: [f64; N], t: f64, n: usize, f: impl Fn(&[f64; N]) -> [f64; N]) -> [f64; N] {
         let h = t / n as f64;
         let add = |a: &[f64; N], b: &[f64; N], s: f64| core::array::from_fn(|i| a[i] + s * b[i]);
         for _ in 0..n {
@@ -467,9 +409,7 @@ mod tests {
             let k2 = f(&add(&x, &k1, h / 2.0));
             let k3 = f(&add(&x, &k2, h / 2.0));
             let k4 = f(&add(&x, &k3, h));
-            x = core::array::from_fn(|i| {
-                x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-            });
+            x = core::array::from_fn(|i| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]));
         }
         x
     }
@@ -477,54 +417,21 @@ mod tests {
     #[test]
     fn errors_name_the_parameter() {
         let name = |e: ParameterError| alloc::format!("{e}");
-        assert!(name(
-            Creep::new(
-                &[CreepMode {
-                    k_um_per_v: 0.1,
-                    tau_s: 0.0
-                }],
-                1e-3
-            )
-            .unwrap_err()
-        )
-        .starts_with("creep.tau_s"));
-        assert!(name(
-            Creep::new(
-                &[CreepMode {
-                    k_um_per_v: f64::NAN,
-                    tau_s: 1.0
-                }],
-                1e-3
-            )
-            .unwrap_err()
-        )
-        .starts_with("creep.k_um_per_v"));
+        assert!(name(Creep::new(&[CreepMode { k_um_per_v: 0.1, tau_s: 0.0 }], 1e-3).unwrap_err())
+            .starts_with("creep.tau_s"));
+        assert!(name(Creep::new(&[CreepMode { k_um_per_v: f64::NAN, tau_s: 1.0 }], 1e-3).unwrap_err())
+            .starts_with("creep.k_um_per_v"));
         assert!(name(Lag::new(-1.0, 1e-3).unwrap_err()).starts_with("lag_tau_s"));
         assert!(name(Lag::new(1.0, 0.0).unwrap_err()).starts_with("ts_s"));
-        let bad = BendingMode {
-            freq_hz: 800.0,
-            damping: 1.0,
-        };
+        let bad = BendingMode { freq_hz: 800.0, damping: 1.0 };
         assert!(name(Bending::new(bad, 1e-4).unwrap_err()).starts_with("bending.damping"));
-        let bad = BendingMode {
-            freq_hz: f64::INFINITY,
-            damping: 0.1,
-        };
+        let bad = BendingMode { freq_hz: f64::INFINITY, damping: 0.1 };
         assert!(name(Bending::new(bad, 1e-4).unwrap_err()).starts_with("bending.freq_hz"));
     }
 
     #[test]
     fn creep_output_is_free_response_plus_input_gain() {
-        let modes = [
-            CreepMode {
-                k_um_per_v: 0.03,
-                tau_s: 0.5,
-            },
-            CreepMode {
-                k_um_per_v: 0.01,
-                tau_s: 20.0,
-            },
-        ];
+        let modes = [CreepMode { k_um_per_v: 0.03, tau_s: 0.5 }, CreepMode { k_um_per_v: 0.01, tau_s: 20.0 }];
         let mut c = Creep::new(&modes, 1e-2).unwrap();
         for k in 0..500 {
             let u = 40.0 * math::sin(f64::from(k) * 0.05);
@@ -540,25 +447,14 @@ mod tests {
     fn bending_delay_matches_a_slow_ramp() {
         // Fed a slow ramp, the output settles to the ramp delayed by the block's DC delay.
         let ts = 1e-4;
-        let mut b = Bending::new(
-            BendingMode {
-                freq_hz: 800.0,
-                damping: 0.3,
-            },
-            ts,
-        )
-        .unwrap();
+        let mut b = Bending::new(BendingMode { freq_hz: 800.0, damping: 0.3 }, ts).unwrap();
         let mut y = 0.0;
         let n = 20_000;
         for k in 0..n {
             y = b.step(f64::from(k));
         }
         let lag = f64::from(n - 1) - y;
-        assert!(
-            (lag - b.dc_delay_samples()).abs() < 1e-6,
-            "{lag} vs {}",
-            b.dc_delay_samples()
-        );
+        assert!((lag - b.dc_delay_samples()).abs() < 1e-6, "{lag} vs {}", b.dc_delay_samples());
     }
 
     proptest! {

@@ -1,4 +1,4 @@
-//! Tracking and hysteresis metrics (DESIGN.md §2), one definition used everywhere.
+//! Tracking and hysteresis metrics (docs/design.md §2), one definition used everywhere.
 
 use alloc::vec;
 
@@ -77,12 +77,7 @@ pub fn hysteresis_percent(x: &[f64], y: &[f64], norm: Normalization) -> Result<f
             hi[j] = hi[j].max(yy);
         }
     }
-    let width = lo
-        .iter()
-        .zip(&hi)
-        .filter(|(l, h)| h >= l)
-        .map(|(l, h)| h - l)
-        .fold(0.0, f64::max);
+    let width = lo.iter().zip(&hi).filter(|(l, h)| h >= l).map(|(l, h)| h - l).fold(0.0, f64::max);
     Ok(100.0 * width / denom)
 }
 
@@ -94,11 +89,7 @@ fn fundamental(name: &'static str, x: &[f64], fs_hz: f64, f_hz: f64) -> Result<(
         return Err(InputError::OutOfRange { name: "fs", value: fs_hz, expected: "finite and > 0 Hz" });
     }
     if !(f_hz.is_finite() && f_hz > 0.0 && f_hz < fs_hz / 2.0) {
-        return Err(InputError::OutOfRange {
-            name: "f",
-            value: f_hz,
-            expected: "finite, > 0 Hz and below fs/2",
-        });
+        return Err(InputError::OutOfRange { name: "f", value: f_hz, expected: "finite, > 0 Hz and below fs/2" });
     }
     let per_period = fs_hz / f_hz;
     let periods = math::floor(x.len() as f64 / per_period);

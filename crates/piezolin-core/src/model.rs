@@ -4,7 +4,7 @@
 //! y = G(s)·[ dp·U − h(U) + Cr(s)·U ],   G = lag · bending (unit DC gain),   Cr = Σ k_i/(τ_i s + 1)
 //! ```
 //!
-//! This is DESIGN.md §7's Hammerstein form, chosen over `y = G·[dp·U − h] + Cr·U` because the
+//! This is docs/design.md §7's Hammerstein form, chosen over `y = G·[dp·U − h] + Cr·U` because the
 //! creep then sits beside the hysteresis inside the static part, so the compensator inverts
 //! `G` with a linear prefilter and solves hysteresis and creep together in-sample
 //! (`(dp + Σ(1 − a_i)k_i)·U − h(U) = v − Σ a_i x_i`) with nothing left over. It is also the
@@ -47,12 +47,7 @@ pub struct ModelParams {
 impl ModelParams {
     /// Hysteresis only: the model is then exactly [`BoucWen`].
     pub fn hysteresis_only(hysteresis: BoucWenParams) -> Self {
-        Self {
-            hysteresis,
-            creep: Vec::new(),
-            lag_tau_s: None,
-            bending: None,
-        }
+        Self { hysteresis, creep: Vec::new(), lag_tau_s: None, bending: None }
     }
 }
 
@@ -89,19 +84,10 @@ pub struct Model {
 impl Model {
     /// A model at rest for sample rate `fs_hz` (finite, `> 0`). Errors name the bad parameter.
     pub fn new(params: ModelParams, fs_hz: f64) -> Result<Self, ParameterError> {
-        crate::linear::require(
-            fs_hz.is_finite() && fs_hz > 0.0,
-            "fs_hz",
-            fs_hz,
-            "finite and > 0 Hz",
-        )?;
+        crate::linear::require(fs_hz.is_finite() && fs_hz > 0.0, "fs_hz", fs_hz, "finite and > 0 Hz")?;
         let ts_s = 1.0 / fs_hz;
         let hysteresis = BoucWen::new(params.hysteresis)?;
-        let creep = if params.creep.is_empty() {
-            None
-        } else {
-            Some(Creep::new(&params.creep, ts_s)?)
-        };
+        let creep = if params.creep.is_empty() { None } else { Some(Creep::new(&params.creep, ts_s)?) };
         let lag = match params.lag_tau_s {
             Some(tau) => {
                 let lag = Lag::new(tau, ts_s)?;
@@ -110,15 +96,7 @@ impl Model {
             None => None,
         };
         let bending = params.bending.map(|b| Bending::new(b, ts_s)).transpose()?;
-        Ok(Self {
-            params,
-            hysteresis,
-            creep,
-            lag,
-            bending,
-            ts_s,
-            y_um: 0.0,
-        })
+        Ok(Self { params, hysteresis, creep, lag, bending, ts_s, y_um: 0.0 })
     }
 
     /// The parameters.
@@ -168,12 +146,7 @@ impl Model {
 
     /// Re-discretizes for sample period `ts_s` [s] (finite, `> 0`), keeping the state.
     pub fn set_period(&mut self, ts_s: f64) -> Result<(), ParameterError> {
-        crate::linear::require(
-            ts_s.is_finite() && ts_s > 0.0,
-            "ts_s",
-            ts_s,
-            "finite and > 0 s",
-        )?;
+        crate::linear::require(ts_s.is_finite() && ts_s > 0.0, "ts_s", ts_s, "finite and > 0 s")?;
         if let Some(c) = &mut self.creep {
             c.set_period(ts_s)?;
         }
@@ -227,15 +200,7 @@ impl Model {
         ts_s: f64,
         y_um: f64,
     ) -> Self {
-        Self {
-            params,
-            hysteresis,
-            creep,
-            lag,
-            bending,
-            ts_s,
-            y_um,
-        }
+        Self { params, hysteresis, creep, lag, bending, ts_s, y_um }
     }
 
     /// `G` applied to the static part's output `x` [µm].
@@ -253,19 +218,10 @@ impl Model {
 
     /// Runs the model over `u` [V] sampled at `fs_hz` (re-discretizing if the rate changed),
     /// writing displacements [µm] into `y`. Refuses mismatched lengths and a bad rate.
-    pub fn simulate_into(
-        &mut self,
-        u: &[f64],
-        fs_hz: f64,
-        y: &mut [f64],
-    ) -> Result<(), InputError> {
+    pub fn simulate_into(&mut self, u: &[f64], fs_hz: f64, y: &mut [f64]) -> Result<(), InputError> {
         crate::error::check_same_len("u", u, "y", y)?;
         if !(fs_hz.is_finite() && fs_hz > 0.0) {
-            return Err(InputError::OutOfRange {
-                name: "fs_hz",
-                value: fs_hz,
-                expected: "finite and > 0 Hz",
-            });
+            return Err(InputError::OutOfRange { name: "fs_hz", value: fs_hz, expected: "finite and > 0 Hz" });
         }
         if 1.0 / fs_hz != self.ts_s {
             // Cannot fail: the period is finite and positive.
@@ -294,15 +250,9 @@ mod tests {
 
     #[test]
     fn lag_zero_is_none_and_bad_values_are_named() {
-        let p = ModelParams {
-            lag_tau_s: Some(0.0),
-            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
-        };
+        let p = ModelParams { lag_tau_s: Some(0.0), ..ModelParams::hysteresis_only(BoucWenParams::PAPER) };
         assert!(Model::new(p, 1e3).unwrap().lag().is_none());
-        let p = ModelParams {
-            lag_tau_s: Some(-1.0),
-            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
-        };
+        let p = ModelParams { lag_tau_s: Some(-1.0), ..ModelParams::hysteresis_only(BoucWenParams::PAPER) };
         assert!(alloc::format!("{}", Model::new(p, 1e3).unwrap_err()).starts_with("lag_tau_s"));
         let p = ModelParams::hysteresis_only(BoucWenParams::PAPER);
         assert!(alloc::format!("{}", Model::new(p, 0.0).unwrap_err()).starts_with("fs_hz"));
@@ -311,33 +261,20 @@ mod tests {
             m.simulate_into(&[1.0], f64::NAN, &mut [0.0]),
             Err(InputError::OutOfRange { name: "fs_hz", .. })
         ));
-        assert!(matches!(
-            m.simulate_into(&[1.0], 1e3, &mut []),
-            Err(InputError::LengthMismatch { .. })
-        ));
+        assert!(matches!(m.simulate_into(&[1.0], 1e3, &mut []), Err(InputError::LengthMismatch { .. })));
     }
 
     #[test]
     fn parts_add_as_the_structure_says() {
         // Creep and lag by hand against the model.
         let params = ModelParams {
-            creep: alloc::vec![CreepMode {
-                k_um_per_v: 0.05,
-                tau_s: 0.2
-            }],
+            creep: alloc::vec![CreepMode { k_um_per_v: 0.05, tau_s: 0.2 }],
             lag_tau_s: Some(2e-3),
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         };
         let mut m = Model::new(params, 2000.0).unwrap();
         let mut bw = BoucWen::new(BoucWenParams::PAPER).unwrap();
-        let mut creep = Creep::new(
-            &[CreepMode {
-                k_um_per_v: 0.05,
-                tau_s: 0.2,
-            }],
-            5e-4,
-        )
-        .unwrap();
+        let mut creep = Creep::new(&[CreepMode { k_um_per_v: 0.05, tau_s: 0.2 }], 5e-4).unwrap();
         let mut lag = Lag::new(2e-3, 5e-4).unwrap();
         for u in sine(70.0, 2.0, 2000.0, 3000) {
             let want = lag.step(bw.step(u) + creep.step(u));

@@ -71,10 +71,7 @@ pub struct PrefilterOptions {
 
 impl Default for PrefilterOptions {
     fn default() -> Self {
-        Self {
-            lead_tau_f_s: None,
-            shaper: ShaperKind::Zvd,
-        }
+        Self { lead_tau_f_s: None, shaper: ShaperKind::Zvd }
     }
 }
 
@@ -118,22 +115,14 @@ impl ModelCompensator {
     /// compensator's) and the voltage limits `[u_min_v, u_max_v]` [V]. Refuses a model whose
     /// hysteresis is not invertible, a negative creep gain (see the module documentation), a
     /// bending mode too fast for the rate, and a bad `lead_tau_f_s`.
-    pub fn new(
-        model: &Model,
-        u_min_v: f64,
-        u_max_v: f64,
-        opts: PrefilterOptions,
-    ) -> Result<Self, ParameterError> {
+    pub fn new(model: &Model, u_min_v: f64, u_max_v: f64, opts: PrefilterOptions) -> Result<Self, ParameterError> {
         let ts_s = model.period_s();
         let hysteresis = model.hysteresis().clone();
         // The hysteresis alone must be invertible (and the limits an interval).
         Compensator::new(hysteresis.clone(), u_min_v, u_max_v, false)?;
         for (index, m) in model.params().creep.iter().enumerate() {
             if m.k_um_per_v < 0.0 {
-                return Err(ParameterError::CreepNotInvertible {
-                    index,
-                    k_um_per_v: m.k_um_per_v,
-                });
+                return Err(ParameterError::CreepNotInvertible { index, k_um_per_v: m.k_um_per_v });
             }
         }
         let creep = model.creep().cloned();
@@ -145,26 +134,14 @@ impl ModelCompensator {
         let lag = model.lag().map(|l| (l.clone(), 1.0 / (1.0 - l.decay())));
         let tau_f = match opts.lead_tau_f_s {
             Some(t) => {
-                crate::linear::require(
-                    t.is_finite() && t >= 0.0,
-                    "lead_tau_f_s",
-                    t,
-                    "finite and >= 0 s",
-                )?;
+                crate::linear::require(t.is_finite() && t >= 0.0, "lead_tau_f_s", t, "finite and >= 0 s")?;
                 t
             }
             None => model.lag().map_or(0.0, |l| 0.25 * l.tau_s()),
         };
-        let lead = if tau_f > 0.0 {
-            Some(Lag::new(tau_f, ts_s)?)
-        } else {
-            None
-        };
+        let lead = if tau_f > 0.0 { Some(Lag::new(tau_f, ts_s)?) } else { None };
         let bending = model.bending().cloned();
-        let shaper = bending
-            .as_ref()
-            .map(|b| Shaper::new(b.mode(), ts_s, opts.shaper))
-            .transpose()?;
+        let shaper = bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
         let mut delay = 0.0;
         if let Some(l) = &lead {
             delay += l.decay() / (1.0 - l.decay());
@@ -197,11 +174,9 @@ impl ModelCompensator {
 
     /// A copy of the compensator's model with the state it has reached.
     pub fn model(&self) -> Model {
-        let mut h =
-            BoucWen::new(self.params.hysteresis).expect("validated when the model was built");
+        let mut h = BoucWen::new(self.params.hysteresis).expect("validated when the model was built");
         let m = self.inner.model();
-        h.set_state(m.u(), m.h())
-            .expect("the solver's state is finite");
+        h.set_state(m.u(), m.h()).expect("the solver's state is finite");
         Model::from_parts(
             self.params.clone(),
             h,
@@ -371,14 +346,8 @@ mod tests {
     fn full(bending: Option<BendingMode>) -> ModelParams {
         ModelParams {
             creep: alloc::vec![
-                CreepMode {
-                    k_um_per_v: 0.048,
-                    tau_s: 5.0
-                },
-                CreepMode {
-                    k_um_per_v: 0.032,
-                    tau_s: 50.0
-                },
+                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
+                CreepMode { k_um_per_v: 0.032, tau_s: 50.0 },
             ],
             lag_tau_s: Some(1e-3),
             bending,
@@ -386,10 +355,7 @@ mod tests {
         }
     }
 
-    const MODE: BendingMode = BendingMode {
-        freq_hz: 800.0,
-        damping: 0.02,
-    };
+    const MODE: BendingMode = BendingMode { freq_hz: 800.0, damping: 0.02 };
 
     #[test]
     fn refuses_negative_creep_gain_saying_why() {
@@ -397,45 +363,23 @@ mod tests {
         p.creep[1].k_um_per_v = -0.01;
         let m = Model::new(p, 1e4).unwrap();
         let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
-        assert_eq!(
-            e,
-            ParameterError::CreepNotInvertible {
-                index: 1,
-                k_um_per_v: -0.01
-            }
-        );
+        assert_eq!(e, ParameterError::CreepNotInvertible { index: 1, k_um_per_v: -0.01 });
         assert!(alloc::format!("{e}").contains("positive-real"));
     }
 
     #[test]
     fn refuses_other_bad_setups() {
-        let p = ModelParams {
-            hysteresis: BoucWenParams {
-                dp: 0.8,
-                ..BoucWenParams::PAPER
-            },
-            ..full(None)
-        };
+        let p = ModelParams { hysteresis: BoucWenParams { dp: 0.8, ..BoucWenParams::PAPER }, ..full(None) };
         let m = Model::new(p, 1e4).unwrap();
         assert!(matches!(
             ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()),
             Err(ParameterError::NotInvertible { .. })
         ));
-        let m = Model::new(
-            full(Some(BendingMode {
-                freq_hz: 6000.0,
-                damping: 0.02,
-            })),
-            1e4,
-        )
-        .unwrap();
+        let m = Model::new(full(Some(BendingMode { freq_hz: 6000.0, damping: 0.02 })), 1e4).unwrap();
         let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
         assert!(alloc::format!("{e}").starts_with("bending.freq_hz"));
         let m = Model::new(full(None), 1e4).unwrap();
-        let opts = PrefilterOptions {
-            lead_tau_f_s: Some(-1.0),
-            ..PrefilterOptions::default()
-        };
+        let opts = PrefilterOptions { lead_tau_f_s: Some(-1.0), ..PrefilterOptions::default() };
         let e = ModelCompensator::new(&m, -80.0, 80.0, opts).unwrap_err();
         assert!(alloc::format!("{e}").starts_with("lead_tau_f_s"));
         assert!(matches!(
@@ -449,15 +393,9 @@ mod tests {
     fn step_residual_percent(design_hz: f64, kind: Option<ShaperKind>) -> f64 {
         let fs = 10_000.0;
         let plant_model = Model::new(full(Some(MODE)), fs).unwrap();
-        let design = kind.map(|_| BendingMode {
-            freq_hz: design_hz,
-            ..MODE
-        });
+        let design = kind.map(|_| BendingMode { freq_hz: design_hz, ..MODE });
         let comp_model = Model::new(full(design), fs).unwrap();
-        let opts = PrefilterOptions {
-            shaper: kind.unwrap_or(ShaperKind::Zvd),
-            ..PrefilterOptions::default()
-        };
+        let opts = PrefilterOptions { shaper: kind.unwrap_or(ShaperKind::Zvd), ..PrefilterOptions::default() };
         let mut comp = ModelCompensator::new(&comp_model, -80.0, 80.0, opts).unwrap();
         let mut plant = plant_model;
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -475,23 +413,14 @@ mod tests {
     #[test]
     fn residual_vibration_of_a_10um_step() {
         let none = step_residual_percent(800.0, None);
-        let zv: Vec<f64> = [800.0, 720.0, 880.0]
-            .iter()
-            .map(|&f| step_residual_percent(f, Some(ShaperKind::Zv)))
-            .collect();
-        let zvd: Vec<f64> = [800.0, 720.0, 880.0]
-            .iter()
-            .map(|&f| step_residual_percent(f, Some(ShaperKind::Zvd)))
-            .collect();
-        std::println!(
-            "residual after 5 ms [% of step]: unshaped {none:.2}; ZV {zv:.2?}; ZVD {zvd:.2?}"
-        );
+        let zv: Vec<f64> =
+            [800.0, 720.0, 880.0].iter().map(|&f| step_residual_percent(f, Some(ShaperKind::Zv))).collect();
+        let zvd: Vec<f64> =
+            [800.0, 720.0, 880.0].iter().map(|&f| step_residual_percent(f, Some(ShaperKind::Zvd))).collect();
+        std::println!("residual after 5 ms [% of step]: unshaped {none:.2}; ZV {zv:.2?}; ZVD {zvd:.2?}");
         // The goals: ≤ 2 % with the exact mode, ≤ 5 % with it ±10 % off.
         assert!(zvd[0] <= 2.0 && zvd[1] <= 5.0 && zvd[2] <= 5.0, "{zvd:?}");
-        assert!(
-            none > zvd[1] && zv[1] > zvd[1] && zv[2] > zvd[2],
-            "{none} {zv:?} {zvd:?}"
-        );
+        assert!(none > zvd[1] && zv[1] > zvd[1] && zv[2] > zvd[2], "{none} {zv:?} {zvd:?}");
     }
 
     #[test]
@@ -500,8 +429,7 @@ mod tests {
         let model = Model::new(full(Some(MODE)), fs).unwrap();
         let yr = sine(60.0, 20.0, fs, 20_000);
         let run = |preview: bool| {
-            let mut comp =
-                ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
+            let mut comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
             let mut u = alloc::vec![0.0; yr.len()];
             if preview {
                 comp.compensate_preview_into(&yr, &mut u);
@@ -511,28 +439,21 @@ mod tests {
             let mut plant = model.clone();
             let mut y = alloc::vec![0.0; yr.len()];
             plant.simulate_into(&u, fs, &mut y).unwrap();
-            crate::metrics::phase_lag_deg(&yr[10_000..19_500], &y[10_000..19_500], fs, 20.0)
-                .unwrap()
+            crate::metrics::phase_lag_deg(&yr[10_000..19_500], &y[10_000..19_500], fs, 20.0).unwrap()
         };
         let comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
         let causal = run(false);
         let expected = 360.0 * 20.0 * comp.delay_s();
         assert!((causal - expected).abs() < 0.05, "{causal} vs {expected}");
         let previewed = run(true);
-        assert!(
-            previewed.abs() < 0.01,
-            "{previewed}"
-        );
+        assert!(previewed.abs() < 0.01, "{previewed}");
     }
 
     #[test]
     fn clipping_keeps_the_model_with_the_applied_voltage() {
         let fs = 10_000.0;
         let model = Model::new(full(None), fs).unwrap();
-        let opts = PrefilterOptions {
-            lead_tau_f_s: Some(0.0),
-            ..PrefilterOptions::default()
-        };
+        let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
         let mut comp = ModelCompensator::new(&model, -80.0, 80.0, opts).unwrap();
         let mut plant = model.clone();
         let mut clipped = 0;
@@ -555,15 +476,8 @@ mod tests {
     #[test]
     fn hysteresis_only_matches_the_hysteresis_compensator() {
         let model = Model::new(ModelParams::hysteresis_only(BoucWenParams::PAPER), 1e3).unwrap();
-        let mut full =
-            ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
-        let mut plain = Compensator::new(
-            BoucWen::new(BoucWenParams::PAPER).unwrap(),
-            -80.0,
-            80.0,
-            false,
-        )
-        .unwrap();
+        let mut full = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let mut plain = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -80.0, 80.0, false).unwrap();
         assert_eq!(full.delay_samples(), 0);
         for r in sine(100.0, 2.0, 1000.0, 2000) {
             assert_eq!(full.step_flags(r), plain.step_flags(r));
@@ -573,8 +487,7 @@ mod tests {
     #[test]
     fn fault_holds_and_counts() {
         let model = Model::new(full(Some(MODE)), 1e4).unwrap();
-        let mut comp =
-            ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let mut comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
         let u = comp.step(5.0);
         let before = comp.clone();
         let (v, flags) = comp.step_flags(f64::NAN);
@@ -583,29 +496,12 @@ mod tests {
     }
 
     fn creep_lag() -> impl Strategy<Value = ModelParams> {
-        (
-            proptest::collection::vec((0.0f64..0.1, 1e-3f64..1e3), 0..5),
-            proptest::option::of(1e-4f64..1e-2),
-            0.0f64..0.9,
-        )
+        (proptest::collection::vec((0.0f64..0.1, 1e-3f64..1e3), 0..5), proptest::option::of(1e-4f64..1e-2), 0.0f64..0.9)
             .prop_map(|(modes, lag, af)| {
-                let per_a = BoucWenParams {
-                    a: 1.0,
-                    ..BoucWenParams::PAPER
-                }
-                .max_slope(1.0 / 0.016);
+                let per_a = BoucWenParams { a: 1.0, ..BoucWenParams::PAPER }.max_slope(1.0 / 0.016);
                 ModelParams {
-                    hysteresis: BoucWenParams {
-                        a: af * 1.6 / per_a,
-                        ..BoucWenParams::PAPER
-                    },
-                    creep: modes
-                        .into_iter()
-                        .map(|(k, tau_s)| CreepMode {
-                            k_um_per_v: k,
-                            tau_s,
-                        })
-                        .collect(),
+                    hysteresis: BoucWenParams { a: af * 1.6 / per_a, ..BoucWenParams::PAPER },
+                    creep: modes.into_iter().map(|(k, tau_s)| CreepMode { k_um_per_v: k, tau_s }).collect(),
                     lag_tau_s: lag,
                     bending: None,
                 }

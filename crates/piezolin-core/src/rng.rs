@@ -23,10 +23,7 @@ pub struct Rng {
 impl Rng {
     /// A generator from `seed` (0 is mapped to a fixed non-zero state).
     pub fn new(seed: u64) -> Self {
-        Self {
-            state: seed ^ 0x9E37_79B9_7F4A_7C15 | 1,
-            spare: None,
-        }
+        Self { state: seed ^ 0x9E37_79B9_7F4A_7C15 | 1, spare: None }
     }
 
     /// Uniform in `[0, 1)`.

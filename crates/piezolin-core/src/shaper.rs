@@ -1,7 +1,7 @@
 //! Input shaping for a lightly damped bending mode, designed in discrete time.
 //!
 //! A zero-vibration (ZV) shaper is a short train of positive impulses whose sum has a zero at
-//! the mode's pole, so the vibrations they start cancel (Singer & Seering 1990; DESIGN.md §7).
+//! the mode's pole, so the vibrations they start cancel (Singer & Seering 1990; docs/design.md §7).
 //! In continuous time the second impulse sits half a damped period after the first, which at
 //! a sample rate of a few times the mode is between two samples. Rounding it to a sample
 //! detunes the shaper; splitting it linearly leaves a residual. Here the taps are placed at
@@ -61,12 +61,7 @@ impl Shaper {
     /// at this rate.
     pub fn new(mode: BendingMode, ts_s: f64, kind: ShaperKind) -> Result<Self, ParameterError> {
         mode.validate()?;
-        crate::linear::require(
-            ts_s.is_finite() && ts_s > 0.0,
-            "ts_s",
-            ts_s,
-            "finite and > 0 s",
-        )?;
+        crate::linear::require(ts_s.is_finite() && ts_s > 0.0, "ts_s", ts_s, "finite and > 0 s")?;
         let half_period = core::f64::consts::PI / mode.omega_d() / ts_s;
         crate::linear::require(
             half_period >= 1.0,
@@ -93,12 +88,7 @@ impl Shaper {
         let longest = taps.iter().map(|t| t.0).max().unwrap_or(0);
         let len = (longest + 1).next_power_of_two();
         let centroid = taps.iter().map(|&(d, w)| d as f64 * w).sum();
-        Ok(Self {
-            taps,
-            buf: alloc::vec![0.0; len],
-            head: 0,
-            centroid,
-        })
+        Ok(Self { taps, buf: alloc::vec![0.0; len], head: 0, centroid })
     }
 
     /// Feeds one sample; returns the shaped sample.
@@ -107,10 +97,7 @@ impl Shaper {
         let mask = self.buf.len() - 1;
         self.head = (self.head + 1) & mask;
         self.buf[self.head] = x;
-        self.taps
-            .iter()
-            .map(|&(d, w)| w * self.buf[(self.head.wrapping_sub(d)) & mask])
-            .sum()
+        self.taps.iter().map(|&(d, w)| w * self.buf[(self.head.wrapping_sub(d)) & mask]).sum()
     }
 
     /// The taps: `(delay [samples], weight)`, weights non-negative and summing to one.
@@ -189,20 +176,8 @@ mod tests {
     fn taps_are_positive_and_sum_to_one() {
         for fs in [4000.0, 10_000.0, 12_345.0, 100_000.0] {
             for kind in [ShaperKind::Zv, ShaperKind::Zvd] {
-                let s = Shaper::new(
-                    BendingMode {
-                        freq_hz: 800.0,
-                        damping: 0.02,
-                    },
-                    1.0 / fs,
-                    kind,
-                )
-                .unwrap();
-                assert!(
-                    s.taps().iter().all(|t| t.1 > 0.0),
-                    "{fs} {kind:?}: {:?}",
-                    s.taps()
-                );
+                let s = Shaper::new(BendingMode { freq_hz: 800.0, damping: 0.02 }, 1.0 / fs, kind).unwrap();
+                assert!(s.taps().iter().all(|t| t.1 > 0.0), "{fs} {kind:?}: {:?}", s.taps());
                 assert!((s.taps().iter().map(|t| t.1).sum::<f64>() - 1.0).abs() < 1e-14);
             }
         }
@@ -210,10 +185,7 @@ mod tests {
 
     #[test]
     fn exact_mode_leaves_no_vibration() {
-        let mode = BendingMode {
-            freq_hz: 800.0,
-            damping: 0.02,
-        };
+        let mode = BendingMode { freq_hz: 800.0, damping: 0.02 };
         for kind in [ShaperKind::Zv, ShaperKind::Zvd] {
             let r = residual(mode, mode, 10_000.0, kind);
             assert!(r < 1e-12, "{kind:?}: {r}");
@@ -223,42 +195,24 @@ mod tests {
     #[test]
     fn zvd_is_robust_to_ten_percent_frequency_error() {
         // Residual vibration relative to the unshaped step's (Singer & Seering's measure):
-        // DESIGN.md §7 quotes ~15 % for ZV and ~2.3 % for ZVD at ±10 %.
-        let truth = BendingMode {
-            freq_hz: 800.0,
-            damping: 0.02,
-        };
+        // docs/design.md §7 quotes ~15 % for ZV and ~2.3 % for ZVD at ±10 %.
+        let truth = BendingMode { freq_hz: 800.0, damping: 0.02 };
         let unshaped = {
             let mut b = Bending::new(truth, 1e-4).unwrap();
             let y: Vec<f64> = (0..500).map(|_| b.step(1.0)).collect();
-            y.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                - y[1..].iter().copied().fold(f64::INFINITY, f64::min)
+            y.iter().copied().fold(f64::NEG_INFINITY, f64::max) - y[1..].iter().copied().fold(f64::INFINITY, f64::min)
         };
         for off in [0.9, 1.1] {
-            let design = BendingMode {
-                freq_hz: 800.0 * off,
-                ..truth
-            };
+            let design = BendingMode { freq_hz: 800.0 * off, ..truth };
             let zv = residual(design, truth, 10_000.0, ShaperKind::Zv) / unshaped;
             let zvd = residual(design, truth, 10_000.0, ShaperKind::Zvd) / unshaped;
-            assert!(
-                zvd < 0.035 && zv > 0.1 && zv < 0.2,
-                "{off}: zv {zv}, zvd {zvd}"
-            );
+            assert!(zvd < 0.035 && zv > 0.1 && zv < 0.2, "{off}: zv {zv}, zvd {zvd}");
         }
     }
 
     #[test]
     fn refuses_a_mode_too_fast_for_the_rate() {
-        let e = Shaper::new(
-            BendingMode {
-                freq_hz: 6000.0,
-                damping: 0.02,
-            },
-            1e-4,
-            ShaperKind::Zvd,
-        )
-        .unwrap_err();
+        let e = Shaper::new(BendingMode { freq_hz: 6000.0, damping: 0.02 }, 1e-4, ShaperKind::Zvd).unwrap_err();
         assert!(alloc::format!("{e}").starts_with("bending.freq_hz"), "{e}");
     }
 }

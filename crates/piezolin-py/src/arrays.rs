@@ -2,8 +2,8 @@
 //! and batch results come back as new float64 arrays.
 
 use numpy::{
-    AllowTypeChange, PyArray1, PyArrayDescrMethods, PyArrayLike1, PyArrayMethods, PyReadonlyArray1,
-    PyUntypedArray, PyUntypedArrayMethods,
+    AllowTypeChange, PyArray1, PyArrayDescrMethods, PyArrayLike1, PyArrayMethods, PyReadonlyArray1, PyUntypedArray,
+    PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
@@ -38,54 +38,33 @@ pub fn samples<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<PyReadonlyA
             .map_err(|e| must_be_numbers(name, &e))?,
     };
     match arr.dtype().kind() {
-        b'c' => {
-            return Err(refuse(
-                name,
-                "complex (the imaginary part would be dropped)",
-            ))
-        }
+        b'c' => return Err(refuse(name, "complex (the imaginary part would be dropped)")),
         b'M' | b'm' => return Err(refuse(name, "datetime64/timedelta64, not numbers")),
         _ => {}
     }
     if arr.ndim() != 1 {
         return Err(errors::input(
-            format!(
-                "{name} must be 1-D, got an array of shape {:?}",
-                arr.shape()
-            ),
+            format!("{name} must be 1-D, got an array of shape {:?}", arr.shape()),
             Cause::named(name).expected("1-D"),
         ));
     }
-    let like: PyArrayLike1<'py, f64, AllowTypeChange> =
-        arr.extract().map_err(|e| must_be_numbers(name, &e))?;
+    let like: PyArrayLike1<'py, f64, AllowTypeChange> = arr.extract().map_err(|e| must_be_numbers(name, &e))?;
     if like.is_contiguous() {
         return Ok(like.readonly());
     }
-    Ok(np
-        .call_method1("ascontiguousarray", (&**like,))?
-        .extract()?)
+    Ok(np.call_method1("ascontiguousarray", (&**like,))?.extract()?)
 }
 
 fn must_be_numbers(name: &str, e: &PyErr) -> PyErr {
-    errors::input(
-        format!("{name} must be a 1-D array of numbers: {e}"),
-        Cause::named(name).expected("real numbers"),
-    )
+    errors::input(format!("{name} must be a 1-D array of numbers: {e}"), Cause::named(name).expected("real numbers"))
 }
 
 fn refuse(name: &str, what: &str) -> PyErr {
-    errors::input(
-        format!("{name} must be real numbers, got {what}"),
-        Cause::named(name).expected("real numbers"),
-    )
+    errors::input(format!("{name} must be real numbers, got {what}"), Cause::named(name).expected("real numbers"))
 }
 
 /// A new float64 array of `n` samples, filled by `fill` with the GIL released.
-pub fn batch(
-    py: Python<'_>,
-    n: usize,
-    fill: impl FnOnce(&mut [f64]) + Send,
-) -> PyResult<Bound<'_, PyArray1<f64>>> {
+pub fn batch(py: Python<'_>, n: usize, fill: impl FnOnce(&mut [f64]) + Send) -> PyResult<Bound<'_, PyArray1<f64>>> {
     let out = PyArray1::<f64>::zeros(py, n, false);
     {
         let mut rw = out.readwrite();

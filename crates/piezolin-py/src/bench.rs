@@ -34,13 +34,7 @@ impl BenchTicks {
         }
         let period = (1e9 / rate_hz).round() as u64;
         let sched = rt::Scheduler::new(period, (spin_us * 1e3) as u64, rt::monotonic_ns() + period);
-        Ok(Self {
-            sched,
-            clock: rt::Monotonic,
-            lateness: rt::Histogram::new(),
-            served: 0,
-            n,
-        })
+        Ok(Self { sched, clock: rt::Monotonic, lateness: rt::Histogram::new(), served: 0, n })
     }
 
     /// Waits for the next deadline (skipping missed ones, as the daemon does); None once all
@@ -71,12 +65,7 @@ impl BenchTicks {
 /// (skipped).
 #[pyfunction]
 #[pyo3(signature = (rate_hz, n, spin_us = 0.0))]
-pub fn bare_sleep_loop(
-    py: Python<'_>,
-    rate_hz: f64,
-    n: u64,
-    spin_us: f64,
-) -> PyResult<Bound<'_, PyDict>> {
+pub fn bare_sleep_loop(py: Python<'_>, rate_hz: f64, n: u64, spin_us: f64) -> PyResult<Bound<'_, PyDict>> {
     let mut t = BenchTicks::new(rate_hz, n, spin_us)?;
     py.detach(|| {
         rt::clock::set_timer_slack_1ns();
@@ -116,9 +105,7 @@ pub fn callback_loop(
             }
             Ok::<_, PyErr>((t, call))
         });
-        (t, call) = py
-            .detach(|| worker.join())
-            .map_err(|_| PyValueError::new_err("the tick thread panicked"))??;
+        (t, call) = py.detach(|| worker.join()).map_err(|_| PyValueError::new_err("the tick thread panicked"))??;
     } else {
         py.detach(rt::clock::set_timer_slack_1ns);
         while let Some(tick) = py.detach(|| t.next()) {

@@ -38,24 +38,15 @@ pub struct Cause<'a> {
 
 impl<'a> Cause<'a> {
     pub fn named(name: &'a str) -> Self {
-        Self {
-            name: Some(name),
-            ..Self::default()
-        }
+        Self { name: Some(name), ..Self::default() }
     }
 
     pub fn value(self, value: f64) -> Self {
-        Self {
-            value: Some(value),
-            ..self
-        }
+        Self { value: Some(value), ..self }
     }
 
     pub fn expected(self, expected: &'a str) -> Self {
-        Self {
-            expected: Some(expected),
-            ..self
-        }
+        Self { expected: Some(expected), ..self }
     }
 }
 
@@ -91,16 +82,10 @@ pub fn from_parameter(e: &core::ParameterError) -> PyErr {
     use core::ParameterError as E;
     let cause = match *e {
         E::NotFinite { name, value } => Cause::named(name).value(value).expected("finite"),
-        E::OutOfRange {
-            name,
-            value,
-            expected,
-        } => Cause::named(name).value(value).expected(expected),
+        E::OutOfRange { name, value, expected } => Cause::named(name).value(value).expected(expected),
         E::NotInvertible { dp, .. } => Cause::named("dp").value(dp),
         E::Limits { u_min, .. } => Cause::named("u_min").value(u_min).expected("u_min < u_max"),
-        E::CreepNotInvertible { k_um_per_v, .. } => Cause::named("creep.k_um_per_v")
-            .value(k_um_per_v)
-            .expected(">= 0"),
+        E::CreepNotInvertible { k_um_per_v, .. } => Cause::named("creep.k_um_per_v").value(k_um_per_v).expected(">= 0"),
     };
     parameter(e.to_string(), cause)
 }
@@ -112,11 +97,7 @@ pub fn from_input(e: &core::InputError) -> PyErr {
         E::NonFinite { name, value, .. } => Cause::named(name).value(value).expected("finite"),
         E::LengthMismatch { left, .. } => Cause::named(left).expected("the same length"),
         E::TooShort { name, len, .. } => Cause::named(name).value(len as f64),
-        E::OutOfRange {
-            name,
-            value,
-            expected,
-        } => Cause::named(name).value(value).expected(expected),
+        E::OutOfRange { name, value, expected } => Cause::named(name).value(value).expected(expected),
     };
     input(e.to_string(), cause)
 }
@@ -126,10 +107,7 @@ pub fn finite_scalar(name: &str, x: f64) -> PyResult<f64> {
     if x.is_finite() {
         Ok(x)
     } else {
-        Err(input(
-            format!("{name} is {x}; it must be finite"),
-            Cause::named(name).value(x).expected("finite"),
-        ))
+        Err(input(format!("{name} is {x}; it must be finite"), Cause::named(name).value(x).expected("finite")))
     }
 }
 

@@ -30,8 +30,7 @@ const UNSET_RATE_HZ: f64 = 1.0;
 impl PyModel {
     /// A model at rest for `params`; errors name the bad parameter.
     pub fn from_params(params: core::ModelParams) -> PyResult<Self> {
-        let inner =
-            core::Model::new(params, UNSET_RATE_HZ).map_err(|e| errors::from_parameter(&e))?;
+        let inner = core::Model::new(params, UNSET_RATE_HZ).map_err(|e| errors::from_parameter(&e))?;
         Ok(Self { inner })
     }
 
@@ -68,19 +67,13 @@ impl PyModel {
     /// The hysteresis part (at rest).
     #[getter]
     fn hysteresis(&self) -> PyResult<PyBoucWen> {
-        let inner = core::BoucWen::new(self.inner.params().hysteresis)
-            .map_err(|e| errors::from_parameter(&e))?;
+        let inner = core::BoucWen::new(self.inner.params().hysteresis).map_err(|e| errors::from_parameter(&e))?;
         Ok(PyBoucWen { inner })
     }
     /// Creep modes as (k_um_per_v, tau_s).
     #[getter]
     fn creep(&self) -> Vec<(f64, f64)> {
-        self.inner
-            .params()
-            .creep
-            .iter()
-            .map(|m| (m.k_um_per_v, m.tau_s))
-            .collect()
+        self.inner.params().creep.iter().map(|m| (m.k_um_per_v, m.tau_s)).collect()
     }
     /// First-order lag time constant [s], or None.
     #[getter]
@@ -149,25 +142,15 @@ impl PyModel {
         }
         d.set_item("creep", creep)?;
         d.set_item("lag_tau_s", self.lag_tau_s())?;
-        d.set_item(
-            "bending",
-            self.bending()
-                .map(|(f, z)| PyList::new(py, [f, z]))
-                .transpose()?,
-        )?;
+        d.set_item("bending", self.bending().map(|(f, z)| PyList::new(py, [f, z])).transpose()?)?;
         Ok(d)
     }
 
     fn __repr__(&self) -> String {
         let p = self.inner.params();
         let h = p.hysteresis;
-        let lag = p
-            .lag_tau_s
-            .map_or_else(|| "None".to_owned(), |t| format!("{t:?}"));
-        let bending = p.bending.map_or_else(
-            || "None".to_owned(),
-            |b| format!("({:?}, {:?})", b.freq_hz, b.damping),
-        );
+        let lag = p.lag_tau_s.map_or_else(|| "None".to_owned(), |t| format!("{t:?}"));
+        let bending = p.bending.map_or_else(|| "None".to_owned(), |b| format!("({:?}, {:?})", b.freq_hz, b.damping));
         format!(
             "Model(BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), creep=<{} modes>, lag_tau_s={lag}, bending={bending})",
             h.dp,
@@ -180,15 +163,11 @@ impl PyModel {
     }
 
     fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {
-        other
-            .cast::<Self>()
-            .is_ok_and(|o| o.borrow().inner.params() == self.inner.params())
+        other.cast::<Self>().is_ok_and(|o| o.borrow().inner.params() == self.inner.params())
     }
 
     fn __copy__(&self) -> Self {
-        Self {
-            inner: self.inner.clone(),
-        }
+        Self { inner: self.inner.clone() }
     }
 
     fn __deepcopy__(&self, _memo: &Bound<'_, PyAny>) -> Self {
@@ -233,17 +212,11 @@ pub fn identify_model_raw<'py>(
         step_window_s,
         step_max_v,
         hysteresis: core::IdentifyOptions {
-            n: if free_n {
-                core::Exponent::Free
-            } else {
-                core::Exponent::Fixed(n)
-            },
+            n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
             max_iterations,
         },
     };
-    let fit = py
-        .detach(|| core::identify_model(u, y, &opts))
-        .map_err(|e| identify_error(&e))?;
+    let fit = py.detach(|| core::identify_model(u, y, &opts)).map_err(|e| identify_error(&e))?;
     let result = PyFitResult::from_fit(py, &fit.fit, u.len())?;
     Ok((PyModel::from_params(fit.model)?, result))
 }

@@ -85,16 +85,10 @@ pub fn identify_raw<'py>(
     let (u, y) = (samples(u, "u")?, samples(y, "y")?);
     let (u, y) = (u.as_slice()?, y.as_slice()?);
     let opts = core::IdentifyOptions {
-        n: if free_n {
-            core::Exponent::Free
-        } else {
-            core::Exponent::Fixed(n)
-        },
+        n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
         max_iterations,
     };
-    let fit = py
-        .detach(|| core::identify(u, y, &opts))
-        .map_err(|e| identify_error(&e))?;
+    let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| identify_error(&e))?;
     PyFitResult::from_fit(py, &fit, u.len())
 }
 
@@ -108,9 +102,7 @@ pub fn identify_error(e: &core::IdentifyError) -> PyErr {
         }
         core::IdentifyError::TooFewReversals { .. }
         | core::IdentifyError::NoLongHold { .. }
-        | core::IdentifyError::NoStep { .. } => {
-            errors::input(e.to_string(), errors::Cause::named("u"))
-        }
+        | core::IdentifyError::NoStep { .. } => errors::input(e.to_string(), errors::Cause::named("u")),
     }
 }
 
@@ -119,14 +111,8 @@ impl PyFitResult {
     pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize) -> PyResult<Self> {
         let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
         let se = fit.std_errors;
-        let mut std_errors = vec![
-            ("dp", se.dp),
-            ("a", se.a),
-            ("b", se.b),
-            ("gamma", se.gamma),
-            ("offset", se.offset),
-            ("h0", se.h0),
-        ];
+        let mut std_errors =
+            vec![("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)];
         if let Some(n) = se.n {
             std_errors.push(("n", n));
         }

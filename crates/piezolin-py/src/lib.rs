@@ -30,16 +30,13 @@ mod _native {
     #[pymodule_export]
     use super::identify::{identify_raw, PyFitResult};
     #[pymodule_export]
-    use super::model::{
-        gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, PyBoucWen,
-        PyCompensator,
-    };
+    use super::model::{gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, PyBoucWen, PyCompensator};
     #[pymodule_export]
     use super::plant::PyPlant;
     #[pymodule_export]
     use super::rt::{
-        record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase,
-        PyRtLoop, PyStats, PyTick,
+        record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase, PyRtLoop, PyStats,
+        PyTick,
     };
 
     /// Benchmark harnesses over the daemon's scheduler (bench/daemon_latency.py); not part of
@@ -54,9 +51,7 @@ mod _native {
             use pyo3::types::PyAnyMethods;
             // `import piezolin._native._bench` finds it only in sys.modules.
             let py = m.py();
-            py.import("sys")?
-                .getattr("modules")?
-                .set_item("piezolin._native._bench", m)?;
+            py.import("sys")?.getattr("modules")?.set_item("piezolin._native._bench", m)?;
             m.setattr("__name__", "piezolin._native._bench")?;
             Ok(())
         }

@@ -24,9 +24,7 @@ impl PyBoucWen {
     #[pyo3(signature = (dp, a, b, gamma, n = 1.0))]
     fn new(dp: f64, a: f64, b: f64, gamma: f64, n: f64) -> PyResult<Self> {
         let p = core::BoucWenParams { dp, a, b, gamma, n };
-        Ok(Self {
-            inner: core::BoucWen::new(p).map_err(|e| errors::from_parameter(&e))?,
-        })
+        Ok(Self { inner: core::BoucWen::new(p).map_err(|e| errors::from_parameter(&e))? })
     }
 
     /// Piezoelectric coefficient [µm/V].
@@ -77,27 +75,16 @@ impl PyBoucWen {
         let get = |k: &str| -> PyResult<Option<f64>> {
             match d.get_item(k) {
                 Ok(v) => v.extract::<f64>().map(Some).map_err(|_| {
-                    errors::parameter(
-                        format!("{k} must be a number, got {v}"),
-                        Cause::named(k).expected("a number"),
-                    )
+                    errors::parameter(format!("{k} must be a number, got {v}"), Cause::named(k).expected("a number"))
                 }),
                 Err(e) if e.is_instance_of::<pyo3::exceptions::PyKeyError>(d.py()) => Ok(None),
                 Err(e) => Err(e),
             }
         };
         let need = |k: &str| -> PyResult<f64> {
-            get(k)?.ok_or_else(|| {
-                errors::parameter(format!("missing model parameter {k:?}"), Cause::named(k))
-            })
+            get(k)?.ok_or_else(|| errors::parameter(format!("missing model parameter {k:?}"), Cause::named(k)))
         };
-        Self::new(
-            need("dp")?,
-            need("a")?,
-            need("b")?,
-            need("gamma")?,
-            get("n")?.unwrap_or(1.0),
-        )
+        Self::new(need("dp")?, need("a")?, need("b")?, need("gamma")?, get("n")?.unwrap_or(1.0))
     }
 
     /// The parameters as a dict {dp, a, b, gamma, n}; `BoucWen.from_dict` reverses it.
@@ -109,13 +96,7 @@ impl PyBoucWen {
     fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let p = self.inner.params();
         let d = PyDict::new(py);
-        for (k, v) in [
-            ("dp", p.dp),
-            ("a", p.a),
-            ("b", p.b),
-            ("gamma", p.gamma),
-            ("n", p.n),
-        ] {
+        for (k, v) in [("dp", p.dp), ("a", p.a), ("b", p.b), ("gamma", p.gamma), ("n", p.n)] {
             d.set_item(k, v)?;
         }
         Ok(d)
@@ -128,11 +109,7 @@ impl PyBoucWen {
 
     /// Runs the model over the voltages `u` [V] (1-D), advancing its state; returns the
     /// displacements [µm] as float64. Nothing changes if a sample is not finite.
-    fn simulate<'py>(
-        &mut self,
-        py: Python<'py>,
-        u: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn simulate<'py>(&mut self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let u = samples(u, "u")?;
         let u = u.as_slice()?;
         check_finite("u", u)?;
@@ -147,23 +124,16 @@ impl PyBoucWen {
 
     /// Sets the state: last voltage `u` [V] and hysteresis `h` [µm].
     fn set_state(&mut self, u: f64, h: f64) -> PyResult<()> {
-        self.inner
-            .set_state(u, h)
-            .map_err(|e| errors::from_parameter(&e))
+        self.inner.set_state(u, h).map_err(|e| errors::from_parameter(&e))
     }
 
     fn __repr__(&self) -> String {
         let p = self.inner.params();
-        format!(
-            "BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?})",
-            p.dp, p.a, p.b, p.gamma, p.n
-        )
+        format!("BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?})", p.dp, p.a, p.b, p.gamma, p.n)
     }
 
     fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {
-        other
-            .cast::<Self>()
-            .is_ok_and(|o| o.borrow().inner == self.inner)
+        other.cast::<Self>().is_ok_and(|o| o.borrow().inner == self.inner)
     }
 
     fn __getnewargs__(&self) -> (f64, f64, f64, f64, f64) {
@@ -180,9 +150,7 @@ impl PyBoucWen {
     }
 
     fn __copy__(&self) -> Self {
-        Self {
-            inner: self.inner.clone(),
-        }
+        Self { inner: self.inner.clone() }
     }
 
     fn __deepcopy__(&self, _memo: &Bound<'_, PyAny>) -> Self {
@@ -230,8 +198,7 @@ impl PyCompensator {
                         Cause::named("fs").value(fs).expected("finite and > 0 Hz"),
                     ));
                 }
-                m.set_period(1.0 / fs)
-                    .map_err(|e| errors::from_parameter(&e))?;
+                m.set_period(1.0 / fs).map_err(|e| errors::from_parameter(&e))?;
             }
             None if !model.is_hysteresis_only() => {
                 return Err(errors::parameter(
@@ -264,16 +231,11 @@ impl PyCompensator {
         if let Ok(bw) = model.cast::<PyBoucWen>() {
             let inner = core::Compensator::new(bw.borrow().inner.clone(), u_min, u_max, delayed)
                 .map_err(|e| errors::from_parameter(&e))?;
-            return Ok(Self {
-                inner: Inner::Hysteresis(inner),
-            });
+            return Ok(Self { inner: Inner::Hysteresis(inner) });
         }
         let Ok(full) = model.cast::<PyModel>() else {
             return Err(errors::parameter(
-                format!(
-                    "model must be a BoucWen or a Model, got {}",
-                    model.get_type().name()?
-                ),
+                format!("model must be a BoucWen or a Model, got {}", model.get_type().name()?),
                 Cause::named("model"),
             ));
         };
@@ -293,14 +255,9 @@ impl PyCompensator {
                 ))
             }
         };
-        let opts = core::PrefilterOptions {
-            lead_tau_f_s,
-            shaper,
-        };
+        let opts = core::PrefilterOptions { lead_tau_f_s, shaper };
         let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts)?;
-        Ok(Self {
-            inner: Inner::Full(Box::new(comp)),
-        })
+        Ok(Self { inner: Inner::Full(Box::new(comp)) })
     }
 
     /// The voltage [V] for one reference sample [µm], causally: with a prefilter the output
@@ -317,11 +274,7 @@ impl PyCompensator {
     /// known in advance, so sample k is computed from yr[k + delay] (the last sample repeated
     /// past the end): the actuator's output is on time. Raises InputError naming the first
     /// non-finite sample, and then changes nothing.
-    fn compensate<'py>(
-        &mut self,
-        py: Python<'py>,
-        yr: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn compensate<'py>(&mut self, py: Python<'py>, yr: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let yr = samples(yr, "yr")?;
         let yr = yr.as_slice()?;
         check_finite("yr", yr)?;
@@ -343,13 +296,7 @@ impl PyCompensator {
     #[getter]
     fn model(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
         Ok(match &self.inner {
-            Inner::Hysteresis(c) => Py::new(
-                py,
-                PyBoucWen {
-                    inner: c.model().clone(),
-                },
-            )?
-            .into_any(),
+            Inner::Hysteresis(c) => Py::new(py, PyBoucWen { inner: c.model().clone() })?.into_any(),
             Inner::Full(c) => Py::new(py, PyModel { inner: c.model() })?.into_any(),
         })
     }
@@ -427,21 +374,11 @@ impl PyCompensator {
 /// span=True), in percent. Pass whole steady periods.
 #[pyfunction]
 #[pyo3(signature = (x, y, *, span = false))]
-pub fn hysteresis_percent(
-    py: Python<'_>,
-    x: &Bound<'_, PyAny>,
-    y: &Bound<'_, PyAny>,
-    span: bool,
-) -> PyResult<f64> {
+pub fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>, span: bool) -> PyResult<f64> {
     let (x, y) = (samples(x, "x")?, samples(y, "y")?);
     let (x, y) = (x.as_slice()?, y.as_slice()?);
-    let norm = if span {
-        core::Normalization::Span
-    } else {
-        core::Normalization::Peak
-    };
-    py.detach(|| core::hysteresis_percent(x, y, norm))
-        .map_err(|e| errors::from_input(&e))
+    let norm = if span { core::Normalization::Span } else { core::Normalization::Peak };
+    py.detach(|| core::hysteresis_percent(x, y, norm)).map_err(|e| errors::from_input(&e))
 }
 
 /// Phase of the reference's fundamental at `f` [Hz] minus the output's, in degrees, by DFT
@@ -456,23 +393,15 @@ pub fn phase_lag_deg(
 ) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    py.detach(|| core::phase_lag_deg(r, o, fs, f))
-        .map_err(|e| errors::from_input(&e))
+    py.detach(|| core::phase_lag_deg(r, o, fs, f)).map_err(|e| errors::from_input(&e))
 }
 
 /// Output fundamental amplitude over the reference's at `f` [Hz], sampled at `fs` [Hz].
 #[pyfunction]
-pub fn gain(
-    py: Python<'_>,
-    reference: &Bound<'_, PyAny>,
-    output: &Bound<'_, PyAny>,
-    fs: f64,
-    f: f64,
-) -> PyResult<f64> {
+pub fn gain(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>, fs: f64, f: f64) -> PyResult<f64> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    py.detach(|| core::gain(r, o, fs, f))
-        .map_err(|e| errors::from_input(&e))
+    py.detach(|| core::gain(r, o, fs, f)).map_err(|e| errors::from_input(&e))
 }
 
 /// Tracking error of `output` against `reference`: (rms, max, nrmse), same unit as the inputs.
@@ -484,18 +413,12 @@ pub fn tracking_error(
 ) -> PyResult<(f64, f64, f64)> {
     let (r, o) = (samples(reference, "reference")?, samples(output, "output")?);
     let (r, o) = (r.as_slice()?, o.as_slice()?);
-    let t = py
-        .detach(|| core::tracking_error(r, o))
-        .map_err(|e| errors::from_input(&e))?;
+    let t = py.detach(|| core::tracking_error(r, o)).map_err(|e| errors::from_input(&e))?;
     Ok((t.rms, t.max, t.nrmse))
 }
 
 /// RMS of `output − reference`.
 #[pyfunction]
-pub fn rms_error(
-    py: Python<'_>,
-    reference: &Bound<'_, PyAny>,
-    output: &Bound<'_, PyAny>,
-) -> PyResult<f64> {
+pub fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<f64> {
     Ok(tracking_error(py, reference, output)?.0)
 }

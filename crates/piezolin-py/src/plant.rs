@@ -34,7 +34,7 @@ fn params_dict<'py>(py: Python<'py>, p: &sim::PlantParams) -> PyResult<Bound<'py
     Ok(d)
 }
 
-/// The simulated amplifier-and-cantilever plant (DESIGN.md §5). All keyword arguments are
+/// The simulated amplifier-and-cantilever plant (docs/design.md §5). All keyword arguments are
 /// optional; what is left out keeps the default plant's value (`PlantParams::default`, the one
 /// place the defaults live). `creep` is a list of (gain, tau_s) modes, `bending` is
 /// (freq_hz, damping), `model` a BoucWen with the true parameters.
@@ -84,53 +84,35 @@ impl PyPlant {
             watchdog_s: watchdog_s.unwrap_or(d.watchdog_s),
             watchdog_ramp_v_per_s: watchdog_ramp_v_per_s.unwrap_or(d.watchdog_ramp_v_per_s),
             model: model.map_or(d.model, |m| m.inner.params()),
-            creep: creep.map_or(d.creep, |c| {
-                c.into_iter()
-                    .map(|(gain, tau_s)| sim::CreepMode { gain, tau_s })
-                    .collect()
-            }),
+            creep: creep
+                .map_or(d.creep, |c| c.into_iter().map(|(gain, tau_s)| sim::CreepMode { gain, tau_s }).collect()),
             lag_tau_s: lag_tau_s.unwrap_or(d.lag_tau_s),
-            bending: bending
-                .map(|(freq_hz, damping)| sim::BendingMode { freq_hz, damping })
-                .or(d.bending),
+            bending: bending.map(|(freq_hz, damping)| sim::BendingMode { freq_hz, damping }).or(d.bending),
             noise_um: noise_um.unwrap_or(d.noise_um),
             offset_um: offset_um.unwrap_or(d.offset_um),
             resolution_um: resolution_um.unwrap_or(d.resolution_um),
             seed: seed.unwrap_or(d.seed),
         };
-        Ok(Self {
-            inner: sim::Plant::new(p).map_err(|e| errors::from_parameter(&e))?,
-        })
+        Ok(Self { inner: sim::Plant::new(p).map_err(|e| errors::from_parameter(&e))? })
     }
 
     /// The default plant's parameters (`PlantParams::default`) as `Plant`'s keyword
     /// arguments: `Plant(**Plant.default_params())` is `Plant()`.
     #[classmethod]
-    fn default_params<'py>(
-        _cls: &Bound<'py, PyType>,
-        py: Python<'py>,
-    ) -> PyResult<Bound<'py, PyDict>> {
+    fn default_params<'py>(_cls: &Bound<'py, PyType>, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         params_dict(py, &sim::PlantParams::default())
     }
 
     /// The ideal chain's parameters (`PlantParams::ideal`: no amplifier dynamics, creep,
     /// linear dynamics, noise or sensor quantization) as `Plant`'s keyword arguments.
     #[classmethod]
-    fn ideal_params<'py>(
-        _cls: &Bound<'py, PyType>,
-        py: Python<'py>,
-    ) -> PyResult<Bound<'py, PyDict>> {
+    fn ideal_params<'py>(_cls: &Bound<'py, PyType>, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         params_dict(py, &sim::PlantParams::ideal())
     }
 
     /// Offline run: each voltage [V] (1-D) goes out as a DAC code for one period 1/fs [Hz];
     /// returns the sensor readings [µm] at the end of each period. Enables the plant.
-    fn run<'py>(
-        &mut self,
-        py: Python<'py>,
-        u_v: &Bound<'py, PyAny>,
-        fs: f64,
-    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn run<'py>(&mut self, py: Python<'py>, u_v: &Bound<'py, PyAny>, fs: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
         if !(fs.is_finite() && fs > 0.0) {
             return Err(errors::input(
                 format!("fs must be finite and > 0 Hz, got {fs}"),
@@ -195,10 +177,7 @@ impl PyPlant {
     /// The cantilever's true hysteresis model (a copy, at rest).
     #[getter]
     fn model(&self) -> PyResult<PyBoucWen> {
-        Ok(PyBoucWen {
-            inner: core::BoucWen::new(self.inner.params().model)
-                .map_err(|e| errors::from_parameter(&e))?,
-        })
+        Ok(PyBoucWen { inner: core::BoucWen::new(self.inner.params().model).map_err(|e| errors::from_parameter(&e))? })
     }
     /// Actuator voltage at full-scale code [V]: DAC full scale × amplifier gain.
     #[getter]

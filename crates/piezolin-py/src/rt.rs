@@ -24,14 +24,7 @@ const MAX_RATE_HZ: f64 = 100_000.0;
 const MAX_LIVE_RAMP_S: f64 = 3600.0;
 
 /// Where the loop is.
-#[pyclass(
-    module = "piezolin._native",
-    name = "Phase",
-    eq,
-    frozen,
-    hash,
-    skip_from_py_object
-)]
+#[pyclass(module = "piezolin._native", name = "Phase", eq, frozen, hash, skip_from_py_object)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PyPhase {
     /// Following the reference.
@@ -66,14 +59,7 @@ impl From<rt::Phase> for PyPhase {
 }
 
 /// How the reference becomes a voltage.
-#[pyclass(
-    module = "piezolin._native",
-    name = "Mode",
-    eq,
-    frozen,
-    hash,
-    from_py_object
-)]
+#[pyclass(module = "piezolin._native", name = "Mode", eq, frozen, hash, from_py_object)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PyMode {
     /// The inverse compensator; the reference is a displacement [µm].
@@ -224,9 +210,7 @@ impl PyLiveHandle {
         if !(0.0..MAX_LIVE_RAMP_S).contains(&ramp_s) {
             return Err(errors::input(
                 format!("ramp_s must be in [0, 3600), got {ramp_s}"),
-                Cause::named("ramp_s")
-                    .value(ramp_s)
-                    .expected("in [0, 3600)"),
+                Cause::named("ramp_s").value(ramp_s).expected("in [0, 3600)"),
             ));
         }
         self.input.command(target, ramp_s, rt::monotonic_ns());
@@ -249,26 +233,14 @@ enum ReferenceSpec {
     Live { initial: f64 },
 }
 
-fn reference_key(
-    spec: &Bound<'_, PyDict>,
-    kind: &str,
-    key: &str,
-    default: Option<f64>,
-) -> PyResult<f64> {
+fn reference_key(spec: &Bound<'_, PyDict>, kind: &str, key: &str, default: Option<f64>) -> PyResult<f64> {
     let name = format!("reference.{key}");
     match spec.get_item(key)? {
         Some(v) => v.extract::<f64>().map_err(|_| {
-            errors::parameter(
-                format!("{name} must be a number, got {v}"),
-                Cause::named(&name).expected("a number"),
-            )
+            errors::parameter(format!("{name} must be a number, got {v}"), Cause::named(&name).expected("a number"))
         }),
-        None => default.ok_or_else(|| {
-            errors::parameter(
-                format!("reference kind {kind:?} needs {key}"),
-                Cause::named(&name),
-            )
-        }),
+        None => default
+            .ok_or_else(|| errors::parameter(format!("reference kind {kind:?} needs {key}"), Cause::named(&name))),
     }
 }
 
@@ -277,9 +249,7 @@ fn reference_key(
 fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
     let kind: String = spec
         .get_item("kind")?
-        .ok_or_else(|| {
-            errors::parameter("reference.kind is required", Cause::named("reference.kind"))
-        })?
+        .ok_or_else(|| errors::parameter("reference.kind is required", Cause::named("reference.kind")))?
         .extract()?;
     let key = |k: &str, default: Option<f64>| reference_key(spec, &kind, k, default);
     let r = match kind.as_str() {
@@ -289,7 +259,11 @@ fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
             offset: key("offset", Some(0.0))?,
             phase_rad: key("phase_rad", Some(0.0))?,
         },
-        "triangle" => rt::Reference::Triangle { amp: key("amp", None)?, freq_hz: key("freq_hz", None)?, offset: key("offset", Some(0.0))? },
+        "triangle" => rt::Reference::Triangle {
+            amp: key("amp", None)?,
+            freq_hz: key("freq_hz", None)?,
+            offset: key("offset", Some(0.0))?,
+        },
         "multisine" => {
             let bad = || {
                 errors::parameter(
@@ -299,7 +273,9 @@ fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
             };
             let tones: Vec<Vec<f64>> = spec
                 .get_item("tones")?
-                .ok_or_else(|| errors::parameter(format!("reference kind {kind:?} needs tones"), Cause::named("reference.tones")))?
+                .ok_or_else(|| {
+                    errors::parameter(format!("reference kind {kind:?} needs tones"), Cause::named("reference.tones"))
+                })?
                 .extract()
                 .map_err(|_| bad())?;
             let tones = tones
@@ -319,9 +295,9 @@ fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
             offset: key("offset", Some(0.0))?,
         },
         "file" => {
-            let v = spec
-                .get_item("values")?
-                .ok_or_else(|| errors::parameter(format!("reference kind {kind:?} needs values"), Cause::named("reference.values")))?;
+            let v = spec.get_item("values")?.ok_or_else(|| {
+                errors::parameter(format!("reference kind {kind:?} needs values"), Cause::named("reference.values"))
+            })?;
             let values = samples(&v, "reference.values")?.as_slice()?.to_vec();
             let repeat = spec.get_item("repeat")?.map(|r| r.is_truthy()).transpose()?.unwrap_or(false);
             rt::Reference::Samples { values, repeat }
@@ -390,49 +366,23 @@ impl PyLoopConfig {
         ramp_v_per_s: f64,
         spin_us: f64,
     ) -> PyResult<Self> {
-        let rate_hz = positive(
-            "rate_hz",
-            rate_hz,
-            rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ,
-            "a number in (0, 100000]",
-        )?;
-        let ramp_v_per_s = positive(
-            "ramp_v_per_s",
-            ramp_v_per_s,
-            ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0,
-            "finite and > 0",
-        )?;
-        let spin_us = positive(
-            "spin_us",
-            spin_us,
-            spin_us.is_finite() && spin_us >= 0.0,
-            "finite and >= 0",
-        )?;
-        let dac =
-            core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
+        let rate_hz = positive("rate_hz", rate_hz, rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ, "a number in (0, 100000]")?;
+        let ramp_v_per_s =
+            positive("ramp_v_per_s", ramp_v_per_s, ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0, "finite and > 0")?;
+        let spin_us = positive("spin_us", spin_us, spin_us.is_finite() && spin_us >= 0.0, "finite and >= 0")?;
+        let dac = core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
         let need_model = || {
-            model.ok_or_else(|| {
-                errors::parameter(
-                    format!("mode {} needs a model", mode.value()),
-                    Cause::named("model"),
-                )
-            })
+            model
+                .ok_or_else(|| errors::parameter(format!("mode {} needs a model", mode.value()), Cause::named("model")))
         };
         let m = match mode {
             PyMode::Compensated => compensated_mode(need_model()?, rate_hz, u_min_v, u_max_v)?,
-            PyMode::Uncompensated => rt::Mode::Uncompensated {
-                dp: model_dp(need_model()?)?,
-            },
+            PyMode::Uncompensated => rt::Mode::Uncompensated { dp: model_dp(need_model()?)? },
             PyMode::Voltage => rt::Mode::Voltage,
         };
         let period_ns = (1e9 / rate_hz).round() as u64;
-        let safety = rt::Safety {
-            u_min_v,
-            u_max_v,
-            slew_v_per_s,
-        };
-        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9)
-            .map_err(|e| limits_err(&e))?;
+        let safety = rt::Safety { u_min_v, u_max_v, slew_v_per_s };
+        let pipeline = rt::Pipeline::new(m, safety, dac, period_ns as f64 * 1e-9).map_err(|e| limits_err(&e))?;
         Ok(Self {
             rate_hz,
             mode,
@@ -505,28 +455,19 @@ impl PyLoopConfig {
 
 /// The compensator for `model` (a `BoucWen`: the hysteresis compensator, as fast as ever; a
 /// `Model` with creep or dynamics: the complete one at the loop's rate).
-fn compensated_mode(
-    model: &Bound<'_, PyAny>,
-    rate_hz: f64,
-    u_min_v: f64,
-    u_max_v: f64,
-) -> PyResult<rt::Mode> {
+fn compensated_mode(model: &Bound<'_, PyAny>, rate_hz: f64, u_min_v: f64, u_max_v: f64) -> PyResult<rt::Mode> {
     if let Ok(full) = model.cast::<PyModel>() {
         let full = full.borrow();
         if !full.is_hysteresis_only() {
             let mut m = full.inner.clone();
-            m.set_period(1.0 / rate_hz)
-                .map_err(|e| errors::from_parameter(&e))?;
-            let comp =
-                core::ModelCompensator::new(&m, u_min_v, u_max_v, core::PrefilterOptions::default())
-                    .map_err(|e| limits_err(&e))?;
+            m.set_period(1.0 / rate_hz).map_err(|e| errors::from_parameter(&e))?;
+            let comp = core::ModelCompensator::new(&m, u_min_v, u_max_v, core::PrefilterOptions::default())
+                .map_err(|e| limits_err(&e))?;
             return Ok(rt::Mode::Full(Box::new(comp)));
         }
     }
     let hysteresis = hysteresis_of(model)?;
-    Ok(rt::Mode::Compensated(
-        core::Compensator::new(hysteresis, u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?,
-    ))
+    Ok(rt::Mode::Compensated(core::Compensator::new(hysteresis, u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?))
 }
 
 /// The hysteresis part of a `BoucWen` or `Model` (at rest for a `Model`).
@@ -535,14 +476,10 @@ fn hysteresis_of(model: &Bound<'_, PyAny>) -> PyResult<core::BoucWen> {
         return Ok(bw.borrow().inner.clone());
     }
     if let Ok(full) = model.cast::<PyModel>() {
-        return core::BoucWen::new(full.borrow().inner.params().hysteresis)
-            .map_err(|e| errors::from_parameter(&e));
+        return core::BoucWen::new(full.borrow().inner.params().hysteresis).map_err(|e| errors::from_parameter(&e));
     }
     Err(errors::parameter(
-        format!(
-            "model must be a BoucWen or a Model, got {}",
-            model.get_type().name()?
-        ),
+        format!("model must be a BoucWen or a Model, got {}", model.get_type().name()?),
         Cause::named("model"),
     ))
 }
@@ -559,12 +496,9 @@ const COST_BUDGET_NS: u64 = 200_000_000;
 /// The core's error, with `u_min`/`u_max` named as `LoopConfig`'s `u_min_v`/`u_max_v`.
 fn limits_err(e: &core::ParameterError) -> PyErr {
     match *e {
-        core::ParameterError::Limits { u_min, .. } => errors::parameter(
-            e.to_string(),
-            Cause::named("u_min_v")
-                .value(u_min)
-                .expected("u_min_v < 0 < u_max_v"),
-        ),
+        core::ParameterError::Limits { u_min, .. } => {
+            errors::parameter(e.to_string(), Cause::named("u_min_v").value(u_min).expected("u_min_v < 0 < u_max_v"))
+        }
         _ => errors::from_parameter(e),
     }
 }
@@ -604,10 +538,7 @@ impl PyRtLoop {
             ReferenceSpec::Live { initial } => {
                 let input = Arc::new(rt::LiveInput::default());
                 input.touch(rt::monotonic_ns());
-                (
-                    rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)),
-                    Some(input),
-                )
+                (rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)), Some(input))
             }
         };
         let sink = match &rows_path {
@@ -631,11 +562,7 @@ impl PyRtLoop {
             sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
         );
-        Ok(Self {
-            inner,
-            live,
-            rate_hz: config.rate_hz,
-        })
+        Ok(Self { inner, live, rate_hz: config.rate_hz })
     }
 
     /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
@@ -697,9 +624,7 @@ impl PyRtLoop {
 
     /// The live reference's handle (None unless the reference kind is "socket").
     fn live_handle(&self) -> Option<PyLiveHandle> {
-        self.live
-            .as_ref()
-            .map(|i| PyLiveHandle { input: i.clone() })
+        self.live.as_ref().map(|i| PyLiveHandle { input: i.clone() })
     }
 
     /// Tick statistics so far.
@@ -735,11 +660,7 @@ impl PyRtLoop {
     fn finish(&mut self, py: Python<'_>, sent: bool) -> PyFinished {
         let inner = &mut self.inner;
         let done = py.detach(|| inner.finish(sent));
-        PyFinished {
-            rows: done.count,
-            lost: done.lost,
-            error: done.error,
-        }
+        PyFinished { rows: done.count, lost: done.lost, error: done.error }
     }
 }
 
@@ -753,10 +674,7 @@ pub fn record_layout(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("magic", PyBytes::new(py, record::FILE_MAGIC))?;
     d.set_item("row_bytes", record::ROW_BYTES)?;
-    let fields: Vec<(&str, &str, usize)> = record::FIELDS
-        .iter()
-        .map(|f| (f.name, f.dtype, f.offset))
-        .collect();
+    let fields: Vec<(&str, &str, usize)> = record::FIELDS.iter().map(|f| (f.name, f.dtype, f.offset)).collect();
     d.set_item("fields", fields)?;
     let flags = PyDict::new(py);
     for (name, bit) in record::all_flags() {

@@ -392,7 +392,17 @@ mod tests {
     fn rt(stall: Option<(u64, u64)>, reference: Reference) -> RtLoop<FakeClock> {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap();
-        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 }, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000)
+        RtLoop::new(
+            FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 },
+            1_000_000,
+            0,
+            reference,
+            pipe,
+            400.0,
+            4096,
+            Sink::Memory,
+            1_000_000,
+        )
     }
 
     #[test]
@@ -426,7 +436,10 @@ mod tests {
         l.tick_flagged(4.0, 3, 0);
         let rows = l.finish(true).rows;
         let got: Vec<(f64, i64, u8)> = rows.iter().map(|r| (r.y_um, r.y_tick, r.flags)).collect();
-        assert_eq!(got[1..], [(2.0, -1, UNKNOWN_TICK), (2.0, -1, UNKNOWN_TICK), (3.0, 2, OUT_OF_RANGE), (4.0, 3, 0), (4.0, 3, 0)]);
+        assert_eq!(
+            got[1..],
+            [(2.0, -1, UNKNOWN_TICK), (2.0, -1, UNKNOWN_TICK), (3.0, 2, OUT_OF_RANGE), (4.0, 3, 0), (4.0, 3, 0)]
+        );
         assert_eq!(got[0].2, 0);
     }
 
@@ -455,7 +468,17 @@ mod tests {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
         let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
-        RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 1_000_000)
+        RtLoop::new(
+            FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 },
+            20_000_000_000,
+            0,
+            reference,
+            pipe,
+            400.0,
+            64,
+            Sink::Memory,
+            1_000_000,
+        )
     }
 
     const SLICE_NS: u64 = 10_000_000;
@@ -523,7 +546,17 @@ mod tests {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
         let reference = Reference::Samples { values: vec![8.0], repeat: false };
-        let mut e = RtLoop::new(FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 }, 20_000_000_000, 0, reference, pipe, 400.0, 64, Sink::Memory, 0);
+        let mut e = RtLoop::new(
+            FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 },
+            20_000_000_000,
+            0,
+            reference,
+            pipe,
+            400.0,
+            64,
+            Sink::Memory,
+            0,
+        );
         let mut us = vec![];
         while let Some(t) = e.tick(f64::NAN, -1) {
             us.push(t.u_v);
@@ -547,7 +580,10 @@ mod tests {
             let a = plain.tick(0.5, 1);
             assert!(sliced.wait(0.5, 1, SLICE_NS), "a 1 ms tick is always due within a slice");
             let b = sliced.tick(0.5, 1);
-            assert_eq!(a.map(|t| (t.index, t.code, t.phase, t.skipped)), b.map(|t| (t.index, t.code, t.phase, t.skipped)));
+            assert_eq!(
+                a.map(|t| (t.index, t.code, t.phase, t.skipped)),
+                b.map(|t| (t.index, t.code, t.phase, t.skipped))
+            );
         }
         let key = |r: &Row| (r.index, r.deadline_ns, r.code, r.flags);
         let (a, b) = (plain.finish(true).rows, sliced.finish(true).rows);

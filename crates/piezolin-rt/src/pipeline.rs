@@ -156,11 +156,19 @@ impl Pipeline {
         }
         for (name, v) in [("u_min_v", u_min_v), ("u_max_v", u_max_v)] {
             if v.abs() > span {
-                return Err(ParameterError::OutOfRange { name, value: v, expected: "within the DAC span (gain × full scale)" });
+                return Err(ParameterError::OutOfRange {
+                    name,
+                    value: v,
+                    expected: "within the DAC span (gain × full scale)",
+                });
             }
         }
         if slew_v_per_s.is_nan() || slew_v_per_s <= 0.0 {
-            return Err(ParameterError::OutOfRange { name: "slew_v_per_s", value: slew_v_per_s, expected: "> 0 (inf: no limit)" });
+            return Err(ParameterError::OutOfRange {
+                name: "slew_v_per_s",
+                value: slew_v_per_s,
+                expected: "> 0 (inf: no limit)",
+            });
         }
         if !(period_s > 0.0 && period_s.is_finite()) {
             return Err(ParameterError::OutOfRange { name: "period_s", value: period_s, expected: "finite and > 0" });
@@ -180,16 +188,7 @@ impl Pipeline {
                 return Err(ParameterError::OutOfRange { name: "dp", value: dp, expected: "finite and > 0 µm/V" });
             }
         }
-        Ok(Self {
-            mode,
-            safety,
-            max_step_v: slew_v_per_s * period_s,
-            dac,
-            u_v: 0.0,
-            clipped: 0,
-            slewed: 0,
-            faults: 0,
-        })
+        Ok(Self { mode, safety, max_step_v: slew_v_per_s * period_s, dac, u_v: 0.0, clipped: 0, slewed: 0, faults: 0 })
     }
 
     /// The last voltage sent [V].
@@ -433,19 +432,26 @@ mod tests {
         let slew = "> 0 (inf: no limit)";
         assert_eq!(refusal(Mode::Voltage, safety(0.0), 1e-3), out_of_range("slew_v_per_s", 0.0, slew));
         assert_eq!(refusal(Mode::Voltage, safety(-5.0), 1e-3), out_of_range("slew_v_per_s", -5.0, slew));
-        assert!(matches!(refusal(Mode::Voltage, safety(f64::NAN), 1e-3),
-                         ParameterError::OutOfRange { name: "slew_v_per_s", .. }));
+        assert!(matches!(
+            refusal(Mode::Voltage, safety(f64::NAN), 1e-3),
+            ParameterError::OutOfRange { name: "slew_v_per_s", .. }
+        ));
         for period in [0.0, -1e-3, f64::INFINITY] {
             assert_eq!(refusal(Mode::Voltage, safety(1.0), period), out_of_range("period_s", period, "finite and > 0"));
         }
         // dp finite and > 0.
         for dp in [-1.0, 0.0, f64::INFINITY] {
-            assert_eq!(refusal(Mode::Uncompensated { dp }, safety(1.0), 1e-3),
-                       out_of_range("dp", dp, "finite and > 0 µm/V"));
+            assert_eq!(
+                refusal(Mode::Uncompensated { dp }, safety(1.0), 1e-3),
+                out_of_range("dp", dp, "finite and > 0 µm/V")
+            );
         }
         // The compensator's own limits inside the safety limits.
         let c = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -90.0, 80.0, false).unwrap();
-        assert_eq!(refusal(Mode::Compensated(c), safety(1.0), 1e-3), ParameterError::Limits { u_min: -90.0, u_max: 80.0 });
+        assert_eq!(
+            refusal(Mode::Compensated(c), safety(1.0), 1e-3),
+            ParameterError::Limits { u_min: -90.0, u_max: 80.0 }
+        );
         let inner = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -60.0, 60.0, false).unwrap();
         assert!(Pipeline::new(Mode::Compensated(inner), safety(1.0), Dac::default(), 1e-3).is_ok());
     }

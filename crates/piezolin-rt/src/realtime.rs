@@ -14,7 +14,10 @@ pub fn request(priority: i32, cpu: Option<usize>) -> Vec<String> {
     out.push(if fifo == 0 {
         format!("SCHED_FIFO priority {priority}: granted")
     } else {
-        format!("SCHED_FIFO priority {priority}: refused ({}); running with the default scheduler", std::io::Error::last_os_error())
+        format!(
+            "SCHED_FIFO priority {priority}: refused ({}); running with the default scheduler",
+            std::io::Error::last_os_error()
+        )
     });
     // SAFETY: as above.
     let lock = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };

@@ -509,7 +509,17 @@ mod tests {
 
     #[test]
     fn fields_say_where_to_le_bytes_puts_each_value() {
-        let r = Row { index: 3, deadline_ns: 5, send_ns: 7, yr: -1.5, u_v: 2.25, code: -9, y_um: 4.5, y_tick: -1, flags: 0x11 };
+        let r = Row {
+            index: 3,
+            deadline_ns: 5,
+            send_ns: 7,
+            yr: -1.5,
+            u_v: 2.25,
+            code: -9,
+            y_um: 4.5,
+            y_tick: -1,
+            flags: 0x11,
+        };
         let b = r.to_le_bytes();
         let at = |name: &str| FIELDS.iter().find(|f| f.name == name).expect(name);
         let bytes = |name: &str, n: usize| b[at(name).offset..at(name).offset + n].to_vec();

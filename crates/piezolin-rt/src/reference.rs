@@ -159,7 +159,9 @@ impl Reference {
     #[inline]
     pub fn sample(&mut self, index: u64, t_s: f64, now_ns: u64) -> Option<f64> {
         Some(match self {
-            Self::Sine { amp, freq_hz, offset, phase_rad } => *offset + *amp * (TAU * *freq_hz * t_s + *phase_rad).sin(),
+            Self::Sine { amp, freq_hz, offset, phase_rad } => {
+                *offset + *amp * (TAU * *freq_hz * t_s + *phase_rad).sin()
+            }
             Self::Triangle { amp, freq_hz, offset } => {
                 let x = (*freq_hz * t_s + 0.25).rem_euclid(1.0); // phase so it starts at 0 rising
                 *offset + *amp * (1.0 - 4.0 * (x - 0.5).abs())
@@ -215,7 +217,8 @@ mod tests {
         for (t, want) in [(0.0, 4.0), (0.125, 1.0), (0.25, -2.0), (0.375, 1.0), (0.5, 4.0)] {
             assert!(close(s.sample(0, t, 0), want), "t = {t}: {:?}", s.sample(0, t, 0));
         }
-        let mut constant = Reference::Sine { amp: 2.0, freq_hz: 0.0, offset: 1.0, phase_rad: -core::f64::consts::FRAC_PI_2 };
+        let mut constant =
+            Reference::Sine { amp: 2.0, freq_hz: 0.0, offset: 1.0, phase_rad: -core::f64::consts::FRAC_PI_2 };
         assert!(close(constant.sample(0, 7.3, 0), -1.0), "0 Hz: offset + amp·sin(phase)");
     }
 

@@ -77,14 +77,7 @@ impl Scheduler {
     /// If `period_ns` is 0.
     pub fn new(period_ns: u64, spin_ns: u64, start_ns: u64) -> Self {
         assert!(period_ns > 0, "period must be > 0 ns");
-        Self {
-            period_ns,
-            spin_ns: spin_ns.min(period_ns),
-            grid_ns: start_ns,
-            grid_index: 0,
-            next_index: 0,
-            missed: 0,
-        }
+        Self { period_ns, spin_ns: spin_ns.min(period_ns), grid_ns: start_ns, grid_index: 0, next_index: 0, missed: 0 }
     }
 
     /// The period [ns].
@@ -146,12 +139,7 @@ impl Scheduler {
         let index = self.next_index + skipped;
         self.missed += skipped;
         self.next_index = index + 1;
-        Tick {
-            index,
-            deadline_ns: self.deadline_of(index),
-            woke_ns: now,
-            skipped,
-        }
+        Tick { index, deadline_ns: self.deadline_of(index), woke_ns: now, skipped }
     }
 
     /// [`wait`](Self::wait) for a run of `n` deadlines (indices `0..n`): `None` once they are

@@ -35,12 +35,7 @@ impl Default for Histogram {
 impl Histogram {
     /// An empty histogram (its bins allocated now, once).
     pub fn new() -> Self {
-        Self {
-            bins: vec![0; BINS + 1],
-            count: 0,
-            max_ns: 0,
-            sum_ns: 0,
-        }
+        Self { bins: vec![0; BINS + 1], count: 0, max_ns: 0, sum_ns: 0 }
     }
 
     /// Records one lateness [ns]. No allocation.
@@ -91,12 +86,7 @@ impl Histogram {
 
     /// Non-empty bins as `(lower edge ns, count)`, for plots.
     pub fn nonzero_bins(&self) -> Vec<(u64, u64)> {
-        self.bins
-            .iter()
-            .enumerate()
-            .filter(|(_, &c)| c > 0)
-            .map(|(i, &c)| (i as u64 * BIN_NS, c))
-            .collect()
+        self.bins.iter().enumerate().filter(|(_, &c)| c > 0).map(|(i, &c)| (i as u64 * BIN_NS, c)).collect()
     }
 }
 

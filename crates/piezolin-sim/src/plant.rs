@@ -53,7 +53,7 @@ pub struct CreepMode {
 }
 
 /// Everything that defines a plant. [`PlantParams::default`] is the default plant of
-/// DESIGN.md §5; each default says where it comes from.
+/// docs/design.md §5; each default says where it comes from.
 /// # Example
 /// ```
 /// use piezolin_core::BoucWenParams;
@@ -68,17 +68,17 @@ pub struct CreepMode {
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantParams {
-    /// DAC scaling (default ±10 V full scale, amplifier gain 10 V/V: DESIGN.md §4).
+    /// DAC scaling (default ±10 V full scale, amplifier gain 10 V/V: docs/design.md §4).
     pub dac: Dac,
     /// Amplifier small-signal bandwidth [Hz] (default 5 kHz: an estimate for a lab HV
     /// amplifier driving a small piezo; `inf` = ideal).
     pub amp_bandwidth_hz: f64,
     /// Amplifier slew-rate limit [V/s] (default 1e5 V/s = 0.1 V/µs: an estimate; `inf` = none).
     pub amp_slew_v_per_s: f64,
-    /// Amplifier output rails [V] (default 100 V: ±10 V × 10 V/V, DESIGN.md §4).
+    /// Amplifier output rails [V] (default 100 V: ±10 V × 10 V/V, docs/design.md §4).
     pub amp_limit_v: f64,
     /// The actuator's safe voltage [V]: beyond it (by more than one DAC code step) the plant
-    /// flags over-voltage (default 80 V, the actuator limit of DESIGN.md §4).
+    /// flags over-voltage (default 80 V, the actuator limit of docs/design.md §4).
     pub overvoltage_v: f64,
     /// Setpoint watchdog [s]: without a setpoint for this long the amplifier ramps to 0 V
     /// (default 0.5 s: an estimate; generous, since the simulated plant shares a preempted VM
@@ -92,12 +92,12 @@ pub struct PlantParams {
     /// the 1–2 %/decade that vendors state for the logarithmic creep law).
     pub creep: Vec<CreepMode>,
     /// First-order lag of the linear dynamics [s] (default 1 ms: identified for this actuator
-    /// family, DESIGN.md §1; 0 = none).
+    /// family, docs/design.md §1; 0 = none).
     pub lag_tau_s: f64,
     /// Optional bending mode in series with the lag (default none; the family's first mode is
     /// in the kHz range).
     pub bending: Option<BendingMode>,
-    /// Sensor noise [µm RMS] (default 10 nm: DESIGN.md §5).
+    /// Sensor noise [µm RMS] (default 10 nm: docs/design.md §5).
     pub noise_um: f64,
     /// Sensor offset [µm] (default 0).
     pub offset_um: f64,
@@ -141,9 +141,7 @@ impl PlantParams {
     /// assert!((law.iter().map(|m| m.gain).sum::<f64>() - 19.0 * 0.005).abs() < 1e-12);
     /// ```
     pub fn creep_law(per_decade: f64) -> Vec<CreepMode> {
-        (0..19)
-            .map(|i| CreepMode { gain: per_decade / 3.0, tau_s: 0.0125 * 10f64.powf(f64::from(i) / 3.0) })
-            .collect()
+        (0..19).map(|i| CreepMode { gain: per_decade / 3.0, tau_s: 0.0125 * 10f64.powf(f64::from(i) / 3.0) }).collect()
     }
 
     /// An ideal chain: no amplifier dynamics, no creep, no linear dynamics, no sensor noise or
@@ -508,7 +506,8 @@ mod tests {
             plant.run_into(&u, fs, &mut y);
             let (amp, _) = response(&u, &y, f, fs);
             let r = f / mode.freq_hz;
-            let want = 10.0 / f64::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
+            let want =
+                10.0 / f64::sqrt((1.0 - r * r) * (1.0 - r * r) + (2.0 * mode.damping * r) * (2.0 * mode.damping * r));
             assert!((amp / want - 1.0).abs() < 0.02, "{f}: {amp} vs {want}");
         }
     }
@@ -717,8 +716,22 @@ mod tests {
         }
         let fs = 1000.0;
         for w in [
-            Want { f_hz: 0.1, dp: (0.03, 0.065), a: (0.05, 0.095), b: (-0.02, 0.01), gamma: (-0.20, -0.11), rmse_um: 0.2 },
-            Want { f_hz: 1.0, dp: (0.005, 0.025), a: (0.015, 0.04), b: (-0.015, 0.005), gamma: (-0.07, -0.02), rmse_um: 0.1 },
+            Want {
+                f_hz: 0.1,
+                dp: (0.03, 0.065),
+                a: (0.05, 0.095),
+                b: (-0.02, 0.01),
+                gamma: (-0.20, -0.11),
+                rmse_um: 0.2,
+            },
+            Want {
+                f_hz: 1.0,
+                dp: (0.005, 0.025),
+                a: (0.015, 0.04),
+                b: (-0.015, 0.005),
+                gamma: (-0.07, -0.02),
+                rmse_um: 0.1,
+            },
         ] {
             let n = (3.0 * fs / w.f_hz) as usize;
             let u: Vec<f64> = (0..n).map(|k| 80.0 * (std::f64::consts::TAU * w.f_hz * k as f64 / fs).sin()).collect();
@@ -730,9 +743,12 @@ mod tests {
             let fit = piezolin_core::identify(&applied, &y, &piezolin_core::IdentifyOptions::default()).unwrap();
             let (h, t) = (fit.params, BoucWenParams::PAPER);
             let f = w.f_hz;
-            for (name, got, want, (lo, hi)) in
-                [("dp", h.dp, t.dp, w.dp), ("A", h.a, t.a, w.a), ("B", h.b, t.b, w.b), ("gamma", h.gamma, t.gamma, w.gamma)]
-            {
+            for (name, got, want, (lo, hi)) in [
+                ("dp", h.dp, t.dp, w.dp),
+                ("A", h.a, t.a, w.a),
+                ("B", h.b, t.b, w.b),
+                ("gamma", h.gamma, t.gamma, w.gamma),
+            ] {
                 let rel = (got - want) / want;
                 assert!((lo..=hi).contains(&rel), "{f} Hz: {name} {got} is {:+.1} % off the true {want}", 100.0 * rel);
             }
@@ -745,8 +761,11 @@ mod tests {
     fn rejects_bad_parameters_by_name() {
         let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
         assert!(format!("{e}").starts_with("lag_tau_s"));
-        let e = Plant::new(PlantParams { bending: Some(BendingMode { freq_hz: 1e3, damping: 1.5 }), ..PlantParams::default() })
-            .unwrap_err();
+        let e = Plant::new(PlantParams {
+            bending: Some(BendingMode { freq_hz: 1e3, damping: 1.5 }),
+            ..PlantParams::default()
+        })
+        .unwrap_err();
         assert!(format!("{e}").starts_with("bending.damping"));
     }
 }

@@ -1,4 +1,4 @@
-"""CANopen CiA 301 / CiA 401 profile: a standard analog I/O module on the bus (DESIGN.md §8).
+"""CANopen CiA 301 / CiA 401 profile: a standard analog I/O module on the bus (docs/design.md §8).
 
 Laid out like the ``canopen`` library, one module per service, device and master sides apart:
 

@@ -14,7 +14,7 @@ when 0x1019 is set). The module applies that RPDO at SYNC k (it was received aft
 and samples its inputs at SYNC k, so the TPDO after SYNC k is tagged with k; it answers the
 setpoint of tick k − 1 when the module samples before applying the new output (the default),
 of tick k when after. The cycle's hot path is raw python-can frames; ``canopen``'s notifier is
-for start-up only (DESIGN.md §8).
+for start-up only (docs/design.md §8).
 """
 
 from __future__ import annotations
