@@ -1,6 +1,7 @@
 """The simulated plant: offline, as a protocol node, as the in-process ``piezolin-sim`` bus, and
 as a separate socketcand process that a python-can client drives."""
 
+import math
 import socket
 import subprocess
 import sys
@@ -80,6 +81,16 @@ def test_plant_parameters_are_checked(tmp_path: Path) -> None:
     cfg.write_text("[plant]\nnoise_um = -1.0\n")
     with pytest.raises(pl.ParameterError, match="plant.toml: noise_um"):
         sim.Plant.from_toml(cfg)
+    cfg.write_text("[plant\n")
+    with pytest.raises(pl.ParameterError, match="plant.toml: not valid TOML"):
+        sim.Plant.from_toml(cfg)
+
+
+@pytest.mark.parametrize("kw", [{"heartbeat_s": math.nan}, {"heartbeat_s": 0.0}, {"monitor_s": math.nan}])
+def test_node_timing_parameters_are_checked(kw: dict[str, float]) -> None:
+    (name, value), = kw.items()
+    with pytest.raises(pl.ParameterError, match=f"{name} must be > 0, got {value}"):
+        sim.PlantNode(sim.Plant(), **kw)  # type: ignore[arg-type]
 
 
 def node(**kw: object) -> sim.PlantNode:

@@ -57,7 +57,7 @@ class PlantNode:
         faults: Faults | None = None,
         now: float | None = None,
     ) -> None:
-        if heartbeat_s <= 0:
+        if not heartbeat_s > 0:  # NaN too: it would silence the heartbeat
             raise ParameterError(f"heartbeat_s must be > 0, got {heartbeat_s}")
         if displacement_every < 1:
             raise ParameterError(f"displacement_every must be >= 1, got {displacement_every}")

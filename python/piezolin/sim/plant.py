@@ -49,7 +49,10 @@ class Plant:
         """Reads a ``[plant]`` table (keys as the keyword arguments, ``[plant.model]``,
         ``[[plant.creep]]``, ``[plant.bending]``)."""
         path = Path(path)
-        data = tomllib.loads(path.read_text())
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ParameterError(f"{path}: not valid TOML: {e}") from e
         table = data.get("plant")
         if not isinstance(table, dict):
             raise ParameterError(f"{path}: no [plant] table")
