@@ -313,6 +313,25 @@ def test_node_that_never_boots(channel: str) -> None:
         net.disconnect()
 
 
+@pytest.mark.parametrize("error", [can.CanOperationError("adapter gone"), BrokenPipeError(32, "Broken pipe")])
+def test_send_failure_at_start_up_is_a_startup_error(channel: str, error: Exception) -> None:
+    # python-can's own error, or the socket's that the socketcand interface lets through.
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        raise error
+
+    bus.send = send  # type: ignore[method-assign]
+    net = canopen.Network(bus)
+    net.connect()
+    try:
+        lk = link()
+        with pytest.raises(master.StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
+            master.start(net, lk, master.load_od(lk, None))
+    finally:
+        net.disconnect()
+
+
 # -- the cycle ---------------------------------------------------------------------------------
 
 

@@ -330,7 +330,7 @@ def start(network: canopen.Network, link: Link, dictionary: ObjectDictionary) ->
                 )
         finally:
             network.unsubscribe(nmt.HEARTBEAT_COB_ID + link.node_id, on_heartbeat)
-    except can.CanError as e:
+    except (can.CanError, OSError) as e:  # an interface may raise the socket's own error (socketcand)
         raise StartupError(f"bus send failed during start-up: {e}") from e
     finally:
         del network[link.node_id]
