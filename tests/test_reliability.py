@@ -438,6 +438,16 @@ def test_link_filters_at_the_source_where_the_interface_can() -> None:
     plain = QueueBus([])
     link.Link(plain, codec)
     assert plain.applied == "never" and plain.filters is None  # filtered in the link instead
+    # The cia401 link's cycle ids go the same way; filters the [bus] table set are left alone.
+    bus = FilteringBus([])
+    link.filter_at_source(bus, (0x1A0, 0x720))
+    assert [(f["can_id"], f["can_mask"], f["extended"]) for f in bus.applied] == [(0x1A0, 0x7FF, False),
+                                                                                 (0x720, 0x7FF, False)]
+    own = [{"can_id": 0x300, "can_mask": 0x700, "extended": False}]
+    bus = FilteringBus([])
+    bus.set_filters(own)  # type: ignore[arg-type]
+    link.filter_at_source(bus, (0x1A0,))
+    assert bus.filters == own and bus.applied == own
 
 
 def test_drain_goes_by_time_not_frame_count_and_skips_other_ids() -> None:

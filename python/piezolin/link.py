@@ -18,6 +18,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
 import can
@@ -61,8 +62,7 @@ class Link:
         self.listened_ids = frozenset(listened_ids(codec))
         #: Frames of other ids dropped here (not counted where the source filters them).
         self.ignored = 0
-        if filters_at_source(bus) and bus.filters is None:
-            bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self.listened_ids)])
+        filter_at_source(bus, sorted(self.listened_ids))
 
     def send_setpoint(self, index: int, code: int, u_v: float) -> None:
         """Tick ``index``'s DAC ``code`` (``u_v`` is the cia401 profile's); python-can's error
@@ -192,9 +192,7 @@ class Cia401Link:
         finally:
             if network.notifier is not None:
                 network.notifier.stop()
-        if filters_at_source(self.bus) and self.bus.filters is None:  # the cycle's ids only, from here on
-            ids = (self._tpdo_id, self._heartbeat_id, self._emcy_id)
-            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+        filter_at_source(self.bus, (self._tpdo_id, self._heartbeat_id, self._emcy_id))  # the cycle's ids only
         if self.settings.measure_sampling:
             self._measure_sampling()
 
@@ -407,6 +405,13 @@ def filters_at_source(bus: can.BusABC) -> bool:
     """Whether ``bus`` applies ``can_filters`` before python-can sees the frames (its class
     implements ``_apply_filters``: socketcan in the kernel, several adapters in hardware)."""
     return type(bus)._apply_filters is not can.BusABC._apply_filters
+
+
+def filter_at_source(bus: can.BusABC, ids: Iterable[int]) -> None:
+    """Lets only the standard frames of ``ids`` through, where ``bus`` filters at the source
+    and its configuration set no filters of its own; elsewhere the link drops the other ids."""
+    if filters_at_source(bus) and bus.filters is None:
+        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
 
 class CanLogRouter(logging.Handler):
