@@ -302,15 +302,20 @@ def test_missing_eds_or_objects_are_startup_errors(tmp_path: Path) -> None:
         master.load_od(link(), str(eds))
 
 
-def test_node_that_never_boots(channel: str) -> None:
-    net = canopen.Network(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+def start_alone(bus: can.BusABC) -> None:
+    """``master.start`` over ``bus`` with no module on it."""
+    net = canopen.Network(bus)
     net.connect()
     try:
         lk = link()
-        with pytest.raises(master.StartupError, match=r"0x1401:01 .* no valid answer .*is the node on the bus"):
-            master.start(net, lk, master.load_od(lk, None))
+        master.start(net, lk, master.load_od(lk, None))
     finally:
         net.disconnect()
+
+
+def test_node_that_never_boots(channel: str) -> None:
+    with pytest.raises(master.StartupError, match=r"0x1401:01 .* no valid answer .*is the node on the bus"):
+        start_alone(can.Bus(interface="virtual", channel=channel, ignore_config=True))
 
 
 @pytest.mark.parametrize("error", [can.CanOperationError("adapter gone"), BrokenPipeError(32, "Broken pipe")])
@@ -322,14 +327,8 @@ def test_send_failure_at_start_up_is_a_startup_error(channel: str, error: Except
         raise error
 
     bus.send = send  # type: ignore[method-assign]
-    net = canopen.Network(bus)
-    net.connect()
-    try:
-        lk = link()
-        with pytest.raises(master.StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
-            master.start(net, lk, master.load_od(lk, None))
-    finally:
-        net.disconnect()
+    with pytest.raises(master.StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
+        start_alone(bus)
 
 
 # -- the cycle ---------------------------------------------------------------------------------
