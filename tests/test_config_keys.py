@@ -123,7 +123,8 @@ def test_safe_ramp_s_sets_the_ramp_rate(tmp_path: Path, monkeypatch: pytest.Monk
 def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     node = sim.PlantNode(ideal_plant(), node_id=0x22)
     ref = 'kind = "sine"\namp = 10.0\nfreq_hz = 1.0'
-    out, rec, _ = run(tmp_path, monkeypatch, node=node, daemon_keys="node_id = 0x22", reference=ref)
+    with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated: write it as \[device\] node_id"):
+        out, rec, _ = run(tmp_path, monkeypatch, node=node, daemon_keys="node_id = 0x22", reference=ref)
     assert out.exit_code == 0, out.reason
     assert node.setpoints > 0 and node.state == proto.STATE_STOPPED
     other = sim.PlantNode(ideal_plant(), node_id=0x22)
@@ -131,7 +132,9 @@ def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyP
     path.write_text(cfg_text(daemon_keys="node_id = 0x23\nstartup_timeout_s = 0.3", reference=ref).replace(
         "startup_timeout_s = 3.0\n", ""))
     monkeypatch.setattr(daemon, "open_bus", lambda _cfg: sim.PlantBus("cfg-keys", node=other))
-    out = daemon.run(config.load(path), duration_s=0.5)
+    with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated"):
+        cfg = config.load(path)
+    out = daemon.run(cfg, duration_s=0.5)
     assert out.exit_code == daemon.EXIT_STARTUP and "no operational heartbeat from node 0x23" in out.reason
     assert other.state == proto.STATE_PRE_OPERATIONAL and other.setpoints == 0  # addressed to another node
 
