@@ -283,3 +283,23 @@ def test_record_ring_overflow_fails_the_run_saying_how_many_rows(tmp_path: Path,
     assert rec["index"].size + lost == out.stats["ticks"] + out.stats["missed_ticks"]  # every tick kept or counted
     assert rec["stats"]["ring_overflow"] == lost and rec["stats"]["exit_code"] == 1
     assert node.state == proto.STATE_STOPPED and node.plant.voltage_v == 0.0  # the run itself stopped safely
+
+
+def test_a_signal_while_stopping_does_not_cut_the_stop_short(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A second Ctrl-C (or a SIGTERM from a supervisor) arriving while NMT stop goes out and the
+    # record is written: the stop is already under way, so it must finish, not raise.
+    stop = daemon._Session.stop
+
+    def signalled_stop(self: Any, *args: Any, **kwargs: Any) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        stop(self, *args, **kwargs)
+
+    monkeypatch.setattr(daemon._Session, "stop", signalled_stop)
+    from test_daemon import run_in_process
+
+    out = run_in_process(tmp_path, "signal-in-stop", duration=0.2)
+    assert out.exit_code == 0 and out.reason == "duration reached", out.reason
+    assert out.record_path is not None
+    rec = load(tmp_path / "r.npz")
+    assert_complete(rec)
+    assert rec["u_v"][-1] == 0.0

@@ -163,17 +163,21 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
             session = _Session.open(cfg, record_path or cfg.record.get("path"))
         except _Refused as e:
             return e.outcome
-        try:
-            with _stop_signals(session.request_stop), _no_cyclic_gc():
-                try:
-                    if session.start():
-                        if on_ready is not None:
-                            on_ready()
-                        session.loop(duration_s, status_stream, progress)
-                except StartupError as e:
-                    session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
-        finally:
-            session.stop(can_log.counts)
+        # The stop signals stay ours through ``stop``: a second Ctrl-C or a SIGTERM while NMT
+        # stop goes out or the record is written asks for a stop already under way, instead
+        # of killing the process before the amplifier is brought down.
+        with _stop_signals(session.request_stop):
+            try:
+                with _no_cyclic_gc():
+                    try:
+                        if session.start():
+                            if on_ready is not None:
+                                on_ready()
+                            session.loop(duration_s, status_stream, progress)
+                    except StartupError as e:
+                        session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
+            finally:
+                session.stop(can_log.counts)
     return session.out
 
 
