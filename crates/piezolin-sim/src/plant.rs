@@ -700,12 +700,13 @@ mod tests {
     #[test]
     fn hysteresis_only_identification_of_the_default_plant_says_how_far_creep_and_lag_move_it() {
         // The demo's identification: an 80 V sine, 3 periods at 1 kHz, on the default plant
-        // (creep 3 % at 5 s and 2 % at 50 s, 1 ms lag, 5 kHz amplifier, 10 nm noise), fitted
-        // with the static Bouc-Wen model, which has no creep or lag. The creep the model cannot
-        // represent goes into dp and A (up) and Γ (down), more so the slower the sine. Measured
-        // (seeded): at 0.1 Hz dp +4.7 %, A +7.1 %, B −0.8 %, Γ −15 %, RMSE 0.14 µm; at 1 Hz
-        // dp +1.4 %, A +2.7 %, B −0.6 %, Γ −4.1 %, RMSE 0.075 µm. The bounds leave room for
-        // a changed seed or solver, not for a fit that ignores the data.
+        // (the logarithmic creep law, 1.5 %/decade over 19 modes from 12.5 ms; 1 ms lag, 5 kHz
+        // amplifier, 10 nm noise), fitted with the static Bouc-Wen model, which has no creep or
+        // lag. The creep the model cannot represent goes into dp and A (up) and Γ (down); with
+        // modes from 12.5 ms on, even a 1 Hz sine sees much of it. Measured (seeded): at 0.1 Hz
+        // dp +7.1 %, A +6.6 %, B +0.9 %, Γ −12.3 %, RMSE 0.19 µm; at 1 Hz dp +6.4 %, A +8.2 %,
+        // B +0.4 %, Γ −13.7 %, RMSE 0.23 µm. The bounds leave room for a changed seed or
+        // solver, not for a fit that ignores the data.
         struct Want {
             f_hz: f64,
             dp: (f64, f64),
@@ -718,19 +719,19 @@ mod tests {
         for w in [
             Want {
                 f_hz: 0.1,
-                dp: (0.03, 0.065),
-                a: (0.05, 0.095),
-                b: (-0.02, 0.01),
-                gamma: (-0.20, -0.11),
-                rmse_um: 0.2,
+                dp: (0.05, 0.09),
+                a: (0.045, 0.085),
+                b: (-0.01, 0.025),
+                gamma: (-0.17, -0.08),
+                rmse_um: 0.25,
             },
             Want {
                 f_hz: 1.0,
-                dp: (0.005, 0.025),
-                a: (0.015, 0.04),
-                b: (-0.015, 0.005),
-                gamma: (-0.07, -0.02),
-                rmse_um: 0.1,
+                dp: (0.045, 0.08),
+                a: (0.06, 0.10),
+                b: (-0.01, 0.02),
+                gamma: (-0.18, -0.09),
+                rmse_um: 0.3,
             },
         ] {
             let n = (3.0 * fs / w.f_hz) as usize;
