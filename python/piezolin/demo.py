@@ -147,8 +147,8 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     fit = identify(u, y)
     fit.save(out_dir / "params.toml")
     plot_fit(out_dir / "fig4_identification.png", u, y, fit)
-    if not fit.invertible:
-        raise RuntimeError(fit.message)
+    if not fit.usable:  # the verdict `piezolin identify` gives: invertible and a close fit
+        raise RuntimeError("the identified model cannot serve as a compensator: " + "; ".join(fit.problems))
     m = fit.hysteresis
     model_toml = 'file = "params.toml"'
     runs = {}
