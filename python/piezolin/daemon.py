@@ -369,6 +369,7 @@ class _Session:
         status_period = d["status_period_s"]
         # A share of the time to the next tick or the next check, whichever comes first.
         drain_budget_s = DRAIN_SHARE * min(1.0 / d["rate_hz"], CHECK_PERIOD_S)
+        sliced = d["rate_hz"] * CHECK_PERIOD_S < 1.0
         request_stop = self.request_stop
         receiving = True
         last_hb = time.monotonic()
@@ -380,8 +381,9 @@ class _Session:
         next_status = started
         while True:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
-            # checks below run at least every CHECK_PERIOD_S; above, a tick is always due.
-            if rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
+            # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
+            # within the slice and ``tick`` waits itself (no second call into Rust per tick).
+            if not sliced or rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
                 t = rt.tick(y_um, y_tick, y_flags)
                 if t is None:
                     break

@@ -465,9 +465,13 @@ mod tests {
 
     /// A 0.05 Hz voltage-mode loop at a constant 8 V (tick 0 at 1 ms).
     fn slow() -> RtLoop<FakeClock> {
+        slow_with(Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 }, 1_000_000)
+    }
+
+    /// A 0.05 Hz voltage-mode loop on `reference`, tick 0 at `start_ns`.
+    fn slow_with(reference: Reference, start_ns: u64) -> RtLoop<FakeClock> {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
-        let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
         RtLoop::new(
             FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 },
             20_000_000_000,
@@ -477,7 +481,7 @@ mod tests {
             400.0,
             64,
             Sink::Memory,
-            1_000_000,
+            start_ns,
         )
     }
 
@@ -543,20 +547,7 @@ mod tests {
         let first = l.tick(f64::NAN, -1).unwrap();
         assert_eq!(first.u_v, 4.0);
         // A 0.05 Hz file reference that ends: the ramp after it is paced the same way.
-        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
-        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 20.0).unwrap();
-        let reference = Reference::Samples { values: vec![8.0], repeat: false };
-        let mut e = RtLoop::new(
-            FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 },
-            20_000_000_000,
-            0,
-            reference,
-            pipe,
-            400.0,
-            64,
-            Sink::Memory,
-            0,
-        );
+        let mut e = slow_with(Reference::Samples { values: vec![8.0], repeat: false }, 0);
         let mut us = vec![];
         while let Some(t) = e.tick(f64::NAN, -1) {
             us.push(t.u_v);
