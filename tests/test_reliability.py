@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -161,15 +162,55 @@ def test_live_bad_json_gets_an_error_reply_and_the_client_goes_on(tmp_path: Path
 
 
 def test_live_many_lines_at_once_are_all_answered_in_order(tmp_path: Path) -> None:
+    """A client that writes 5000 commands while it reads the replies more slowly gets every
+    reply in order: the server waits for it to read rather than dropping it. 5000 replies are
+    more than a Unix socket buffers, so the server's socket fills whatever the machine's load."""
     lc, handle, _ = make_live(tmp_path)
+    n = 5000
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(60.0)
             s.connect(lc.path)
-            s.sendall(b"".join(b'{"cmd": "move", "y_um": %d}\n' % i for i in range(1000)))
+            lines = b"".join(b'{"cmd": "move", "y_um": %d}\n' % i for i in range(n))
+            writer = threading.Thread(target=s.sendall, args=(lines,), daemon=True)
+            writer.start()
             f = s.makefile("rb")
-            replies = [strict_json(f.readline().decode()) for _ in range(1000)]
-        assert replies == [{"ok": True}] * 1000
-        assert handle.commands == [(float(i), 0.0) for i in range(1000)]
+            replies = [strict_json(f.readline().decode()) for _ in range(n)]
+            writer.join(60.0)
+        assert replies == [{"ok": True}] * n
+        assert handle.commands == [(float(i), 0.0) for i in range(n)]
+    finally:
+        lc.close()
+
+
+def test_live_client_that_never_reads_is_dropped_and_the_others_are_served(tmp_path: Path) -> None:
+    """A client that sends commands and never reads its replies holds its slot only
+    ``stall_s``; meanwhile (and after) another client is answered."""
+    lc, handle, _ = make_live(tmp_path)
+    lc.stall_s = 0.0  # drop at the first reply that does not fit
+    n = 3000  # more replies than a Unix socket buffers
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as stuck, \
+                socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as other:
+            stuck.settimeout(60.0)
+            stuck.connect(lc.path)
+            stuck.sendall(b"".join(b'{"cmd": "move", "y_um": %d}\n' % i for i in range(n)))
+            other.settimeout(60.0)
+            other.connect(lc.path)
+            assert ask(other.makefile("rwb"), '{"cmd": "move", "y_um": -1}') == {"ok": True}
+            hangup = select.poll()  # wait for the server's close without reading (reading would unblock it)
+            hangup.register(stuck, select.POLLRDHUP)
+            assert hangup.poll(60_000), "the server kept a client that does not read"
+            got = b""
+            try:
+                while chunk := stuck.recv(65536):  # the replies that fitted, then the end
+                    got += chunk
+            except ConnectionResetError:
+                pass
+            answered = got.count(b"\n")
+            assert 0 < answered < n
+            assert got == b'{"ok": true}\n' * answered
+            assert (-1.0, 0.0) in handle.commands and len(handle.commands) < n + 1
     finally:
         lc.close()
 

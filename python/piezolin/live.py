@@ -5,6 +5,10 @@ system calls (each of which lets the tick's thread take the GIL): at most ``MAX_
 read and ``MAX_LINES_PER_READ`` lines answered per client at a time, lines no longer than
 ``MAX_LINE`` bytes (a longer one gets an error reply and the client is dropped), newlines
 searched only in what arrived since the last search.
+
+Replies go out as the client reads them: while a client's reply is still queued (its socket
+buffer full because it has not read), that client's further lines wait, unread, in the kernel;
+the others are served as usual. A client that leaves a reply unread for ``STALL_S`` is dropped.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import selectors
 import socket
 import stat
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -27,6 +32,8 @@ MAX_READ = 4096
 MAX_LINES_PER_READ = 8
 #: Clients connected at once; more are answered with an error and closed.
 MAX_CLIENTS = 8
+#: A client that leaves a reply unread this long [s] is dropped (its slot freed).
+STALL_S = 10.0
 
 
 class LiveSocketError(ValueError):
@@ -71,6 +78,9 @@ class _Client:
         self.conn = conn
         self.buf = bytearray()
         self.scanned = 0  # bytes of ``buf`` known to hold no newline
+        self.out = bytearray()  # reply bytes the client has not taken yet
+        self.waiting = False  # watched for writability (``out`` could not all go out)
+        self.blocked_since = 0.0  # monotonic time [s] of the last progress while ``out`` is queued
 
 
 class LiveControl:
@@ -105,6 +115,7 @@ class LiveControl:
         self.handle: Any = None
         self.status: Callable[[], dict[str, Any]] = dict
         self.on_stop: Callable[[str], None] = lambda _r: None
+        self.stall_s = STALL_S
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -130,19 +141,26 @@ class LiveControl:
         sel = selectors.DefaultSelector()
         sel.register(self.sock, selectors.EVENT_READ, None)
         clients: dict[socket.socket, _Client] = {}
-        pending: set[_Client] = set()  # clients with whole lines not yet answered
+        pending: set[_Client] = set()  # clients with whole lines not yet answered and no reply queued
         try:
             while not self._stop.is_set():
-                for key, _ in sel.select(timeout=0.0 if pending else 0.1):
+                for key, events in sel.select(timeout=0.0 if pending else 0.1):
                     if key.data is None:
                         self._accept(sel, clients)
-                    elif key.data not in pending:  # a client's unanswered lines first: its buffer stays bounded
-                        c = key.data
-                        if not self._read(c) or not self._answer(c, pending):
+                        continue
+                    c = key.data
+                    if events & selectors.EVENT_WRITE:  # the client took (some of) its reply
+                        if not self._flush(sel, c) or (not c.out and not self._answer(sel, c, pending)):
+                            self._drop(sel, clients, pending, c)
+                    elif c not in pending:  # a client's unanswered lines first: its buffer stays bounded
+                        if not self._read(c) or not self._answer(sel, c, pending):
                             self._drop(sel, clients, pending, c)
                 for c in list(pending):
-                    if not self._answer(c, pending):
+                    if not self._answer(sel, c, pending):
                         self._drop(sel, clients, pending, c)
+                now = time.monotonic()
+                for c in [c for c in clients.values() if c.out and now - c.blocked_since > self.stall_s]:
+                    self._drop(sel, clients, pending, c)
         finally:
             for c in list(clients.values()):
                 c.conn.close()
@@ -158,7 +176,7 @@ class LiveControl:
             return
         conn.setblocking(False)
         if len(clients) >= MAX_CLIENTS:
-            self._send(conn, {"ok": False, "error": f"at most {MAX_CLIENTS} clients at once"})
+            _send_last(conn, {"ok": False, "error": f"at most {MAX_CLIENTS} clients at once"})
             conn.close()
             return
         c = _Client(conn)
@@ -187,37 +205,51 @@ class LiveControl:
         c.buf += chunk
         return True
 
-    def _answer(self, c: _Client, pending: set[_Client]) -> bool:
-        """Answers up to ``MAX_LINES_PER_READ`` whole lines of ``c``; False to drop it."""
+    def _answer(self, sel: selectors.BaseSelector, c: _Client, pending: set[_Client]) -> bool:
+        """Answers up to ``MAX_LINES_PER_READ`` whole lines of ``c``, stopping early while a
+        reply is queued; False to drop the client."""
         for _ in range(MAX_LINES_PER_READ):
             i = c.buf.find(b"\n", c.scanned)
             if i < 0:
                 c.scanned = len(c.buf)
                 pending.discard(c)
                 if len(c.buf) > MAX_LINE:
-                    self._send(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
+                    _send_last(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
                     return False
                 return True
             if i > MAX_LINE:
-                self._send(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
+                _send_last(c.conn, {"ok": False, "error": f"line longer than {MAX_LINE} bytes; closing"})
                 return False
             line = bytes(c.buf[:i])
             del c.buf[: i + 1]
             c.scanned = 0
-            if not self._send(c.conn, self.command(line)):
+            c.out += _encode(self.command(line))
+            if not self._flush(sel, c):
                 return False
+            if c.out:  # the client's socket is full: its next lines wait until it reads
+                pending.discard(c)
+                return True
         pending.add(c)
         return True
 
     @staticmethod
-    def _send(conn: socket.socket, reply: dict[str, Any]) -> bool:
-        """Sends one reply; False if it did not go out whole (a client that does not read
-        its replies is dropped rather than waited for)."""
-        data = (json.dumps(json_safe(reply), allow_nan=False) + "\n").encode()
+    def _flush(sel: selectors.BaseSelector, c: _Client) -> bool:
+        """Sends what the client can take of its queued reply, watching for writability while
+        some is left; False if the client has gone."""
+        was_blocked = c.waiting
         try:
-            return conn.send(data) == len(data)
+            sent = c.conn.send(c.out)
+        except (BlockingIOError, InterruptedError):
+            sent = 0
         except OSError:
             return False
+        del c.out[:sent]
+        if c.out and (sent or not was_blocked):
+            c.blocked_since = time.monotonic()  # a stall is counted from the last progress
+        if bool(c.out) != was_blocked:
+            c.waiting = bool(c.out)
+            sel.modify(c.conn, selectors.EVENT_WRITE if c.waiting else selectors.EVENT_READ, c)
+        return True
 
     def command(self, line: bytes) -> dict[str, Any]:
         """The reply to one command line (never raises)."""
@@ -248,6 +280,18 @@ class LiveControl:
             return {"ok": False, "error": "JSON nested too deeply"}
         except Exception as e:  # any bad line gets a reply, the server lives on
             return {"ok": False, "error": str(e) or type(e).__name__}
+
+
+def _encode(reply: dict[str, Any]) -> bytes:
+    return (json.dumps(json_safe(reply), allow_nan=False) + "\n").encode()
+
+
+def _send_last(conn: socket.socket, reply: dict[str, Any]) -> None:
+    """Best effort, for a client about to be closed: what does not fit its socket is lost."""
+    try:
+        conn.send(_encode(reply))
+    except OSError:
+        pass
 
 
 def _finite_number(v: Any) -> bool:
