@@ -259,3 +259,37 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
     assert (f"readings: {st['readings']} usable for {st['ticks']} ticks served; left out of reports: "
             f"{st['readings_unknown_tick']} whose tick cannot be known, {st['readings_out_of_range']} out of range"
             ) in daemon.summary(out)
+
+
+def test_readings_arriving_in_bursts_are_all_recorded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An amplifier (or a USB adapter) that hands over its readings five at a time: each tick
+    then finds several waiting. The record keeps every one of them, each beside the tick it
+    answers, instead of only the newest of each burst."""
+    from piezolin import alignment, config, daemon, sim
+
+    class Batching(sim.PlantNode):
+        def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+            super().__init__(*args, **kwargs)
+            self.faults = sim.Faults(batch=5)
+
+    monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Batching)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        '[bus]\ninterface = "piezolin-sim"\nchannel = "batching"\nideal = true\n\n'
+        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
+        '[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n'
+    )
+    out = daemon.run(config.load(cfg), duration_s=0.6, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    st = out.stats
+    assert st["readings_unrecorded"] == 0
+    with np.load(tmp_path / "r.npz") as z:
+        index, y_um, y_tick, flags = z["index"], z["y_um"], z["y_tick"], z["flags"]
+    placed = alignment.aligned_displacement(index, y_um, y_tick, interpolate=False, flags=flags)
+    # Every reading taken is in the record; the ticks none answers are the skipped ones, and
+    # the last few, whose readings were still held in the amplifier's batch.
+    assert int(np.isfinite(placed).sum()) == st["readings"] - 1  # the first answers the voltage before the run
+    assert st["readings"] >= st["ticks"] - 5 - 1
+    sent = np.flatnonzero((flags & record.SKIPPED) == 0)
+    assert np.isfinite(placed[sent[1:-6]]).all()

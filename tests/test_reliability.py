@@ -497,7 +497,7 @@ def test_drain_goes_by_time_not_frame_count_and_skips_other_ids() -> None:
     beat = codec.encode(proto.Heartbeat(proto.STATE_OPERATIONAL))
     emcy = codec.encode(proto.Emcy(proto.EMCY_OVERVOLTAGE, 1))
     lk = link.Link(QueueBus([*garbage, beat, *garbage, emcy]), codec)
-    _, _, events = lk.drain(budget_s=10.0)
+    _, events = lk.drain(budget_s=10.0)
     assert events == [("heartbeat", proto.STATE_OPERATIONAL), ("emcy", proto.EMCY_OVERVOLTAGE)]
     assert lk.ignored == 1000 and lk.rx.error_count == 0
     lk = link.Link(QueueBus([*garbage, beat]), codec)

@@ -41,6 +41,7 @@ import os
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -373,9 +374,10 @@ class _Session:
         request_stop = self.request_stop
         receiving = True
         last_hb = time.monotonic()
-        y_um = math.nan
+        y_um = math.nan  # the reading recorded with the next row, and the tick it answers
         y_tick = -1
         y_flags = 0
+        y_latest = math.nan  # the newest reading (status)
         readings = self.readings
         started = time.monotonic()
         next_status = started
@@ -384,6 +386,8 @@ class _Session:
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
             # within the slice and ``tick`` waits itself (no second call into Rust per tick).
             if not sliced or rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
+                if readings.queued:  # one reading per row, oldest first: a burst is recorded whole
+                    y_um, y_tick, y_flags = readings.next()
                 t = rt.tick(y_um, y_tick, y_flags)
                 if t is None:
                     break
@@ -397,16 +401,16 @@ class _Session:
             now = time.monotonic()
             if receiving:
                 try:
-                    y_new, y_new_tick, events = link.drain(drain_budget_s)
+                    new, events = link.drain(drain_budget_s)
                 except BusFailure as e:
                     # Sending still works: bring the amplifier down like any safety stop.
                     receiving = False
                     request_stop(f"{e}; stopped receiving", EXIT_SAFETY)
-                    y_new, y_new_tick, events = math.nan, -1, []
+                    new, events = [], []
                 now = time.monotonic()
-                if not math.isnan(y_new):
-                    y_um = y_new
-                    y_tick, y_flags = readings.classify(y_new, y_new_tick)
+                for y_new, answered in new:
+                    readings.take(y_new, answered)
+                    y_latest = y_new
                 for kind, value in events:
                     if kind == "heartbeat":
                         last_hb = now
@@ -432,9 +436,9 @@ class _Session:
                     # safely rather than run on unrecorded. What was written stays on disk.
                     request_stop(f"the record stopped: {st.rows_lost} rows could not be written", EXIT_SAFETY)
                 if self.live is not None:
-                    self.snapshot.update(st.to_dict(), y_um=y_um)
+                    self.snapshot.update(st.to_dict(), y_um=y_latest)
                 if status_stream is not None:
-                    _status_line(status_stream, st, st.u_v, y_um)
+                    _status_line(status_stream, st, st.u_v, y_latest)
                 if progress is not None:
                     progress(now - started)
         if rt.stats().reference_ended:
@@ -483,29 +487,47 @@ def _link_summary(s: dict[str, Any]) -> str:
 
 
 class _Readings:
-    """Counts the readings the daemon took in: those it could use, those whose tick cannot
-    be known and those at the sensor's out-of-range value (both flagged in the record)."""
+    """The readings the daemon took in, queued for the record one per row (a row holds one
+    reading, and a late tick can find several waiting: each is recorded, the oldest first, with
+    the tick it answers), and counted as recorded: those it could use, those whose tick cannot
+    be known and those at the sensor's out-of-range value (both flagged in the record), and
+    those the queue could not hold (``MAX_QUEUED``; a burst that long means the record lost
+    them)."""
+
+    #: Readings waiting for a row at most; ticks without a fresh reading (skipped ticks, lost
+    #: frames) empty the queue again.
+    MAX_QUEUED = 256
 
     def __init__(self) -> None:
-        self.fresh = self.unknown_tick = self.out_of_range = 0
+        self.fresh = self.unknown_tick = self.out_of_range = self.unrecorded = 0
+        self.queued: deque[tuple[float, int, int]] = deque()
 
-    def classify(self, y_um: float, answered: int | None) -> tuple[int, int]:
-        """The ``y_tick`` and reading flags to record for a new reading ``y_um`` answering the
-        tick ``answered`` (None: cannot be known)."""
+    def take(self, y_um: float, answered: int | None) -> None:
+        """Queues a new reading ``y_um`` answering the tick ``answered`` (None: cannot be known)
+        with its ``y_tick`` and reading flags."""
         flags = 0
         if answered is None:
             flags |= record.Y_UNKNOWN_TICK
-            self.unknown_tick += 1
         if round(y_um * 1000.0) in proto.NM_OUT_OF_RANGE:
             flags |= record.Y_OUT_OF_RANGE
-            self.out_of_range += 1
-        if not flags:
-            self.fresh += 1
-        return (-1 if answered is None else answered), flags
+        if len(self.queued) >= self.MAX_QUEUED:
+            self.queued.popleft()
+            self.unrecorded += 1
+        self.queued.append((y_um, -1 if answered is None else answered, flags))
+
+    def next(self) -> tuple[float, int, int]:
+        """The oldest queued reading, its ``y_tick`` and flags, for the row being recorded
+        (the queue must not be empty)."""
+        y = self.queued.popleft()
+        flags = y[2]
+        self.unknown_tick += bool(flags & record.Y_UNKNOWN_TICK)
+        self.out_of_range += bool(flags & record.Y_OUT_OF_RANGE)
+        self.fresh += not flags
+        return y
 
     def stats(self) -> dict[str, int]:
         return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,
-                "readings_out_of_range": self.out_of_range}
+                "readings_out_of_range": self.out_of_range, "readings_unrecorded": self.unrecorded}
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
@@ -537,6 +559,8 @@ def summary(out: Outcome) -> str:
         + _link_summary(s)
         + f"\n  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "
           f"{s['readings_unknown_tick']} whose tick cannot be known, {s['readings_out_of_range']} out of range"
+        + (f"; {s['readings_unrecorded']} not recorded (more than {_Readings.MAX_QUEUED} waiting at once)"
+           if s.get("readings_unrecorded") else "")
         + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"
            if s["python_can_log"] else "")
         + (f"\n  record: {out.record_path}" if out.record_path else "")

@@ -15,7 +15,6 @@ voltage it answers and the node's heartbeats and EMCYs, ``stop_node()``, ``stats
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Iterable
@@ -35,6 +34,8 @@ log = logging.getLogger("piezolin.daemon")
 
 #: What a drain found besides readings: ``("heartbeat", NMT state)`` or ``("emcy", error code)``.
 Event = tuple[str, int]
+#: A displacement reading: [µm] and the tick whose voltage it answers (None: cannot be known).
+Reading = tuple[float, int | None]
 
 
 class BusFailure(RuntimeError):
@@ -96,14 +97,13 @@ class Link:
         receiving failed (python-can raised: a lost connection, a line it cannot parse)."""
         return _recv(self.bus, timeout_s, self._log)
 
-    def drain(self, budget_s: float) -> tuple[float, int | None, list[Event]]:
+    def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
         """Whatever has arrived, without waiting, for at most ``budget_s`` of this thread's
         time (so that a flood cannot starve the tick; what is left waits for the next drain):
-        the latest displacement [µm] and the tick whose voltage it answers (NaN, −1 if none;
-        None if that tick cannot be known, ``alignment.SentTicks``), and the heartbeats and EMCYs
-        in order."""
-        y = math.nan
-        seq = -1
+        every displacement reading in arrival order, each [µm] with the tick whose voltage it
+        answers (−1: the voltage before the first setpoint; None if that tick cannot be known,
+        ``alignment.SentTicks``), and the heartbeats and EMCYs in order."""
+        readings: list[Reading] = []
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         listened = self.listened_ids
@@ -116,14 +116,14 @@ class Link:
             else:
                 f = self.rx.accept(m)
                 if isinstance(f, proto.Displacement):
-                    y, seq = f.nm[0] / 1000.0, f.seq
+                    readings.append((f.nm[0] / 1000.0, self.sent.answered(f.seq)))
                 elif isinstance(f, proto.Heartbeat):
                     events.append(("heartbeat", f.state))
                 elif isinstance(f, proto.Emcy) and f.error_code != proto.EMCY_NO_ERROR:
                     events.append(("emcy", f.error_code))
             if time.perf_counter() >= end:
                 break
-        return y, self.sent.answered(seq) if seq >= 0 else -1, events
+        return readings, events
 
     def close(self) -> None:
         """Stops the log (flushing it) and shuts the bus down."""
@@ -261,11 +261,11 @@ class Cia401Link:
         self._tick_of_sync[k] = index
         self._tick_of_sync.pop(k - _TICKS_KEPT, None)
 
-    def drain(self, budget_s: float) -> tuple[float, int, list[Event]]:
-        """Whatever has arrived, without waiting, for at most ``budget_s``: the latest
-        reading placed in time [µm] and the tick it answers (NaN, −1 if none), and the
-        module's heartbeats and EMCYs in order."""
-        y, y_tick = math.nan, -1
+    def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
+        """Whatever has arrived, without waiting, for at most ``budget_s``: every reading
+        placed in time, in arrival order, each [µm] with the tick it answers (−1: the output
+        before the first SYNC), and the module's heartbeats and EMCYs in order."""
+        readings: list[Reading] = []
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         while True:
@@ -279,8 +279,7 @@ class Cia401Link:
                 r = self.codec.reading(m, m.timestamp)
                 # answers = −1: the output before the first SYNC (as the piezolin profile's first reading)
                 if r is not None and r.placed and not r.late and (r.answers == -1 or r.answers in self._tick_of_sync):
-                    y = r.y_um
-                    y_tick = self._tick_of_sync.get(r.answers, -1)
+                    readings.append((r.y_um, self._tick_of_sync.get(r.answers, -1)))
             elif cob == self._heartbeat_id and len(m.data) == 1:
                 events.append(("heartbeat", m.data[0]))
             elif cob == self._emcy_id and len(m.data) == 8:
@@ -291,7 +290,7 @@ class Cia401Link:
                 self.ignored += 1
             if time.perf_counter() >= end:
                 break
-        return y, y_tick, events
+        return readings, events
 
     def stop_node(self) -> None:
         """The last words: NMT stop to the module once ``start`` was called, then the daemon's

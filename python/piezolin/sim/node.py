@@ -94,6 +94,7 @@ class PlantNode:
         self._last_status = 0
         self._emcy_sent = False
         self.setpoints = 0
+        self._held: list[proto.Frame] = []  # displacement frames waiting for their batch (``Faults.batch``)
         #: The DAC code of the last setpoint applied (0 before any).
         self.last_code = 0
 
@@ -131,7 +132,10 @@ class PlantNode:
             y_um = self.plant.native.advance(0.0)
             self.setpoints += 1
             if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):
-                out.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
+                self._held.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
+                if len(self._held) >= self.faults.batch:
+                    out += self._held
+                    self._held = []
             if now >= self._next_monitor:
                 self._next_monitor = max(self._next_monitor + self.monitor_s, now)
                 out.append(self._monitor())

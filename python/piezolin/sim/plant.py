@@ -100,6 +100,9 @@ class Faults:
     emcy_at_s: float | None = None
     #: Sensor dropouts: no displacement frames within these (start, end) windows.
     dropout: list[tuple[float, float]] = field(default_factory=list)
+    #: Displacement frames held back and sent this many at once (as a USB adapter that hands
+    #: over frames in batches); 1 sends each with its setpoint.
+    batch: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -107,6 +110,8 @@ class Faults:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ParameterError(f"{name} must be between 0 and 1, got {v}")
+        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1:
+            raise ParameterError(f"batch must be an integer >= 1, got {self.batch!r}")
         for a, b in self.dropout:
             if not b > a:
                 raise ParameterError(f"dropout window must have end > start, got ({a}, {b})")
