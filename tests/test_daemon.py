@@ -148,10 +148,15 @@ def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> No
         rec = load(rec_path)
         assert_complete(rec)
         assert np.all(np.abs(rec["u_v"]) <= 80.0)
-        assert rec["u_v"][-1] == 0.0 and (rec["flags"][-5:] & 16).all()  # ended on the safe ramp
+        # Ended on the safe ramp (as short as one tick: the sine is back near 0 V after 3 s).
+        ramp = np.flatnonzero(rec["flags"] & record.RAMP)
+        assert ramp.size and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0
+        assert np.all(rec["flags"][ramp[0]:] & (record.RAMP | record.SKIPPED))
         results[mode] = tracking_hysteresis(rec)
-    assert results["uncompensated"] > 20
-    assert results["compensated"] < results["uncompensated"] / 10
+    # On the ideal plant with its true model, what is left is the DAC's and the sensor's
+    # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14); uncompensated 33.5 %.
+    assert results["uncompensated"] > 20, results
+    assert results["compensated"] < 0.05, results
 
 
 def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -440,7 +445,7 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     replies: list[dict] = []
 
     def client() -> None:
-        for _ in range(200):
+        for _ in range(6000):  # until the daemon has bound its socket (at most a minute)
             if os.path.exists(sock_path):
                 break
             time.sleep(0.01)
@@ -453,7 +458,6 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
                 f.write(line + "\n")
                 f.flush()
                 replies.append(json.loads(f.readline()))
-                time.sleep(0.3)
 
     t = threading.Thread(target=client)
     t.start()
