@@ -60,3 +60,19 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
     # The plant creeps 1.5 %/decade: about 1 µm of the 60 µm step from 1 s to 8 s.
     err = rec.y_um[held] - rec.yr[held]
     assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
+
+
+def test_calibration_refuses_a_record_missing_readings_around_the_dynamics_step(tmp_path: Path) -> None:
+    from piezolin import calibration
+
+    rate = 1000.0
+    t = np.arange(int(40 * rate)) / rate
+    start = calibration.REST_S + calibration.SINES_S
+    window = np.flatnonzero((t >= start) & (t < start + 3 * calibration.STEP_HOLD_S))
+    measured = np.ones(t.size, dtype=bool)
+    measured[window[:int(0.08 * window.size)]] = False  # 8 %: within the limit
+    calibration._check_dynamics_readings(t, measured, tmp_path / "r.npz")
+    measured[window[:int(0.15 * window.size)]] = False  # 15 %: refused, saying how many and where
+    with pytest.raises(calibration.CalibrationError,
+                       match=r"r\.npz: 15\.0 % of the readings around the dynamics step are missing .*at most 10 %"):
+        calibration._check_dynamics_readings(t, measured, tmp_path / "r.npz")

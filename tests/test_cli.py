@@ -163,18 +163,32 @@ def test_report_frequency_overrides_the_records(tmp_path: Path) -> None:
     assert gain == pytest.approx(1.0, abs=0.02), result  # compensated, on the ideal plant, at its own frequency
 
 
-def test_demo_paper_and_ideal_plant_flags(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_demo_paper_and_ideal_plant_flags(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
     calls: list[dict] = []
 
-    def fake_run(out: Path, frequency_hz: float, ideal_plant: bool, periods: float, **_options: Any) -> dict:
+    def fake_paper(out: Path, frequency_hz: float, ideal_plant: bool, periods: float, **_options: Any) -> dict:
         calls.append({"frequency_hz": frequency_hz, "ideal_plant": ideal_plant, "periods": periods})
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(demo, "run", fake_run)
-    assert cli.main(["demo", "--out", str(tmp_path), "--paper", "--frequency", "3"]) == 2
-    assert cli.main(["demo", "--out", str(tmp_path), "--ideal-plant", "--periods", "2.5"]) == 2
-    assert calls == [{"frequency_hz": 0.1, "ideal_plant": False, "periods": 3.0},  # --paper wins: the paper's 0.1 Hz
-                     {"frequency_hz": 1.0, "ideal_plant": True, "periods": 2.5}]
+    def fake_complete(out: Path, schedule: demo.Schedule, **_options: Any) -> dict:
+        calls.append({"schedule": schedule})
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(demo, "run_paper", fake_paper)
+    monkeypatch.setattr(demo, "run_complete", fake_complete)
+    assert cli.main(["demo", "--out", str(tmp_path), "--paper"]) == 2
+    assert cli.main(["demo", "--out", str(tmp_path), "--paper", "--frequency", "3", "--ideal-plant",
+                     "--periods", "2.5"]) == 2
+    assert cli.main(["demo", "--out", str(tmp_path)]) == 2
+    assert cli.main(["demo", "--out", str(tmp_path), "--quick"]) == 2
+    assert calls == [{"frequency_hz": 0.1, "ideal_plant": False, "periods": 3.0},  # the paper's 0.1 Hz
+                     {"frequency_hz": 3.0, "ideal_plant": True, "periods": 2.5},
+                     {"schedule": demo.FULL}, {"schedule": demo.QUICK}]
+    capsys.readouterr()
+    assert cli.main(["demo", "--out", str(tmp_path), "--ideal-plant", "--periods", "2"]) == 2
+    assert "--periods, --ideal-plant: only with --paper" in capsys.readouterr().err
+    assert len(calls) == 4
 
 
 def test_demo_ideal_plant_starts_the_ideal_plant(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -185,8 +199,8 @@ def test_demo_ideal_plant_starts_the_ideal_plant(monkeypatch: pytest.MonkeyPatch
             started.append(args)
             raise RuntimeError("no plant in this test")
 
-    monkeypatch.setattr(demo, "PlantProcess", NoPlant)
+    monkeypatch.setattr(demo.paper, "PlantProcess", NoPlant)
     for ideal in (True, False):
         with pytest.raises(RuntimeError, match="no plant"):
-            demo.run(tmp_path, ideal_plant=ideal)
+            demo.run_paper(tmp_path, ideal_plant=ideal)
     assert [a for a in started if "--ideal" in a] == [started[0]] and len(started) == 2

@@ -107,6 +107,14 @@ def load(path: Path) -> dict:
     return d
 
 
+def assert_ended_on_the_ramp(rec: dict) -> None:
+    """The record ends on the safe ramp at 0 V: every row from the ramp's first on is a ramp
+    row (or a skipped tick). The ramp may be a single tick when the voltage was near 0 V."""
+    ramp = np.flatnonzero(rec["flags"] & record.RAMP)
+    assert ramp.size and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0, rec["flags"][-10:]
+    assert np.all(rec["flags"][ramp[0]:] & (record.RAMP | record.SKIPPED)), rec["flags"][ramp[0]:]
+
+
 def tracking_hysteresis(rec: dict) -> float:
     y = alignment.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
     ok = (rec["flags"] == 0) & np.isfinite(y)
@@ -148,10 +156,7 @@ def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> No
         rec = load(rec_path)
         assert_complete(rec)
         assert np.all(np.abs(rec["u_v"]) <= 80.0)
-        # Ended on the safe ramp (as short as one tick: the sine is back near 0 V after 3 s).
-        ramp = np.flatnonzero(rec["flags"] & record.RAMP)
-        assert ramp.size and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0
-        assert np.all(rec["flags"][ramp[0]:] & (record.RAMP | record.SKIPPED))
+        assert_ended_on_the_ramp(rec)  # as short as one tick: the sine is back near 0 V after 3 s
         results[mode] = tracking_hysteresis(rec)
     # On the ideal plant with its true model, what is left is the DAC's and the sensor's
     # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14); uncompensated 33.5 %.

@@ -37,7 +37,7 @@ PARAMETER_TOLERANCE = {"dp": 0.10, "a": 0.12, "b": 0.10, "gamma": 0.20}
 def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo")
     r = subprocess.run(
-        [sys.executable, "-m", "piezolin", "demo", "--out", str(out), "--frequency", "1", "--periods", "3"],
+        [sys.executable, "-m", "piezolin", "demo", "--paper", "--out", str(out), "--frequency", "1", "--periods", "3"],
         capture_output=True, text=True, timeout=300,
     )
     assert r.returncode == 0, r.stdout + r.stderr
@@ -104,7 +104,7 @@ def test_report_rejects_a_non_record(tmp_path: Path) -> None:
 
 
 def test_demo_rejects_bad_arguments(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--out", str(tmp_path), "--frequency", "50"],
+    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--paper", "--out", str(tmp_path), "--frequency", "50"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "frequency must be in (0, 5] Hz" in r.stderr

@@ -23,7 +23,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from test_daemon import EXAMPLES, load, plant, run_cli, start_run, write_cfg  # noqa: F401 - plant is a fixture
+from test_daemon import EXAMPLES, assert_ended_on_the_ramp, load, plant, run_cli, start_run, write_cfg  # noqa: F401 - plant is a fixture
 
 from piezolin import config, daemon, link, live, record, sim
 from piezolin import protocol as proto
@@ -100,7 +100,7 @@ def test_receive_error_ramps_down_and_sends_nmt_stop(tmp_path: Path, plant, line
     reason = rec["stats"]["reason"]
     assert reason.startswith("bus receive failed: CanError: Failed to receive:") and "\n" not in reason
     assert "Traceback" not in reason
-    assert rec["u_v"][-1] == 0.0 and (rec["flags"][-5:] & record.RAMP).all()
+    assert_ended_on_the_ramp(rec)  # the fault comes near 0 V (1 s into a 1 Hz sine): a short ramp
     assert rec["index"].size < 10_000  # stopped at the fault, not at the duration
     assert STOPPED in plant_saw(p)
 

@@ -166,16 +166,20 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     measured = rec.y_um[n_id:]
     result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
                          validation_span_um=float(np.ptp(measured)), rate_hz=rate, record_path=record_path)
-    fit.save(out)
+    fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
+                              "span_um": result.validation_span_um})
     if plot is not None:
         plot_calibration(plot, rec.t_s, rec.u_v, rec.y_um, simulated, n_id)
     return result
 
 
 #: Largest share of the readings around the dynamics step that may be missing (skipped ticks,
-#: lost frames): the record there is interpolated, and an interpolated step response
-#: identifies a wrong lag and mode.
-MAX_MISSING_AROUND_STEP = 0.01
+#: lost frames): the record there is interpolated, and a step response interpolated across
+#: long gaps identifies a wrong lag and mode. Measured on a 500 Hz calibration record with
+#: 4-tick gaps cut at random around the step: up to 19 % missing moved the identified lag by
+#: less than 0.5 % (1.024 → 1.026 ms) and the held-out RMSE by less than 0.5 %; a loaded run
+#: with 6 % missing identified 0.98 ms (the plant's 1 ms). 10 % keeps a margin for longer gaps.
+MAX_MISSING_AROUND_STEP = 0.10
 
 
 class CalibrationError(RuntimeError):

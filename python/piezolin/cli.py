@@ -13,11 +13,20 @@ from typing import Any
 def _demo(args: argparse.Namespace) -> int:
     from piezolin import demo
 
-    freq = 0.1 if args.paper else args.frequency
-    result = demo.run(Path(args.out), frequency_hz=freq, ideal_plant=args.ideal_plant, periods=args.periods,
-                      profile=args.profile)
-    print(demo.format_summary(result))
-    print(f"report: {Path(args.out) / 'report.md'}")
+    out = Path(args.out)
+    if args.paper:
+        freq = 0.1 if args.frequency is None else args.frequency
+        result = demo.run_paper(out, frequency_hz=freq, ideal_plant=args.ideal_plant, periods=3.0 if args.periods is None else args.periods,
+                                profile=args.profile)
+        print(demo.paper.format_summary(result))
+    else:
+        only_paper = [f"--{k.replace('_', '-')}" for k, v in (("frequency", args.frequency), ("periods", args.periods),
+                                                               ("ideal_plant", args.ideal_plant or None)) if v is not None]
+        if only_paper:
+            raise ValueError(f"{', '.join(only_paper)}: only with --paper (the paper's experiment)")
+        result = demo.run_complete(out, demo.QUICK if args.quick else demo.FULL, profile=args.profile)
+        print(demo.complete.format_summary(result))
+    print(f"report: {out / 'report.md'}")
     return 0
 
 
@@ -59,7 +68,7 @@ def _identify(args: argparse.Namespace) -> int:
 
 def _calibrate(args: argparse.Namespace) -> int:
     from piezolin.calibration import calibrate, duration_s
-    from piezolin.demo import Progress
+    from piezolin.demo.runs import Progress
 
     progress = Progress("calibration", duration_s(args.hold_s))
     result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
@@ -200,12 +209,18 @@ def build_parser() -> argparse.ArgumentParser:
         prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="the paper's experiment end to end on the simulated actuator")
+    d = sub.add_parser("demo", help="piezolin end to end on the simulated actuator",
+                       description="Without --paper: calibrates the complete model with `piezolin calibrate`, then "
+                                   "compares uncompensated, hysteresis-only and complete compensation on a sine, a "
+                                   "step held 60 s and a 0.1-20 Hz sweep (about 4 minutes). With --paper: the "
+                                   "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked).")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
-    d.add_argument("--frequency", type=float, default=1.0, help="reference frequency in Hz (default: 1)")
-    d.add_argument("--paper", action="store_true", help="run exactly the paper's 0.1 Hz")
-    d.add_argument("--ideal-plant", action="store_true", help="plant without creep, dynamics and noise")
-    d.add_argument("--periods", type=float, default=3.0, help="periods per run (default: 3)")
+    d.add_argument("--quick", action="store_true", help="shorter holds and sweep (about 2 minutes)")
+    d.add_argument("--paper", action="store_true", help="the paper's experiment (default 0.1 Hz, as in the paper)")
+    d.add_argument("--frequency", type=float, default=None, help="with --paper: reference frequency in Hz")
+    d.add_argument("--ideal-plant", action="store_true",
+                   help="with --paper: plant without creep, dynamics and noise")
+    d.add_argument("--periods", type=float, default=None, help="with --paper: periods per run (default: 3)")
     d.add_argument("--profile", choices=("piezolin", "cia401"), default="piezolin",
                    help="the link: piezolin (the fast profile, default) or cia401 (through a simulated CiA 401 "
                         "I/O module, SYNC-driven PDOs)")

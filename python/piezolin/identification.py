@@ -117,8 +117,10 @@ class Fit:
             },
         }
 
-    def save(self, path: str | Path) -> Path:
-        """Writes the parameters and the fit report as TOML; ``load_model`` reads it back."""
+    def save(self, path: str | Path, validation: dict[str, float] | None = None) -> Path:
+        """Writes the parameters and the fit report as TOML; ``load_model`` reads it back.
+        ``validation``: how the model did on data it was not fitted to (``piezolin calibrate``'s
+        held-out part), written as a ``[validation]`` table."""
         path = Path(path)
         d = self.to_dict()
         lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
@@ -131,6 +133,8 @@ class Fit:
         lines += [f"{k} = {_toml(v)}" for k, v in fit.items() if not isinstance(v, dict)]
         lines += ["", "[fit.std_errors]"]
         lines += [f"{k} = {_toml(v)}" for k, v in fit["std_errors"].items()]
+        if validation:
+            lines += ["", "[validation]"] + [f"{k} = {_toml(float(v))}" for k, v in validation.items()]
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text("\n".join(lines) + "\n")
         tmp.replace(path)

@@ -225,7 +225,7 @@ def daemon_summary(run: Run) -> dict[str, Any]:
             "lateness_p99_us": s.get("lateness_p99_us"), "readings_left_out": dict(run.left_out)}
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -236,7 +236,7 @@ def _plt() -> Any:
 
 def plot_loops(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
     """Reference-to-displacement loops (the paper's Fig. 5a)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 5.5), constrained_layout=True)
     lo = hi = 0.0
     for name, run in runs.items():
@@ -256,7 +256,7 @@ def plot_loops(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
 
 def plot_tracking(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
     """Displacement and tracking error over time (the paper's Fig. 5b)."""
-    plt = _plt()
+    plt = pyplot()
     fig, (ax_y, ax_e) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, constrained_layout=True)
     first = next(iter(runs.values()))
     s0 = steady(first, frequency_hz)
@@ -282,7 +282,7 @@ def plot_tracking(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path
 
 def plot_lateness(path: Path, runs: dict[str, Run]) -> Path:
     """Tick-lateness histograms."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
     for name, run in runs.items():
         h = np.array(run.lateness_histogram, dtype=np.float64).reshape(-1, 2)

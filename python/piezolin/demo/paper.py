@@ -1,4 +1,4 @@
-"""``piezolin demo``: the paper's experiment end to end on the simulated actuator.
+"""``piezolin demo --paper``: the paper's experiment end to end on the simulated actuator.
 
 1. for each run ``piezolin plant`` starts as its own process on a free 127.0.0.1 port (with
    ``profile = "cia401"``: behind a simulated CiA 401 I/O module, driven by SYNC-driven PDOs);
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from piezolin import config, daemon, report
+from piezolin.demo.runs import DEVICE, Progress, config_text, plant_args
 from piezolin.identification import identify, plot_fit
 from piezolin.sim.process import PlantProcess
 
@@ -29,92 +30,18 @@ AMPLITUDE_UM = 80.0
 PAPER = {"uncompensated": {"hysteresis_percent": 56.0, "phase_lag_deg": 16.0},
          "compensated": {"hysteresis_percent": 0.0, "phase_lag_deg": 3.0}}
 
-CFG = """[bus]
-interface = "socketcand"
-channel = "can0"
-host = "127.0.0.1"
-port = {port}
-tcp_tune = true
 
-{device}
-[daemon]
-rate_hz = {rate}
-startup_timeout_s = 5.0
-# The simulated plant is a process on this machine: when a loaded VM deschedules it, its
-# heartbeats pause as if the amplifier were gone. 1 s (ten heartbeat periods) rides out such
-# stalls; the 0.3 s default, right for hardware, failed the demo on a 0.2 s stall.
-heartbeat_timeout_s = 1.0
-
-[amplifier]
-u_min_v = -80.0
-u_max_v = 80.0
-
-[model]
-mode = "{mode}"
-{model}
-
-[reference]
-kind = "sine"
-amp = {amp}
-freq_hz = {freq}
-"""
-
-
-#: ``[device]`` of each link profile against the demo's plant.
-DEVICE = {
-    "piezolin": "",
-    # The simulated sensor's range on the module's 16-bit input: ±163.8 µm. The synchronous
-    # window is most of the period: over socketcand on a loaded host the module's answers can
-    # leave later than half a period after their SYNC (they are still placed exactly; a later
-    # one would be counted late and not used).
-    "cia401": """[device]
-profile = "cia401"
-node_id = 0x20
-input = {{ um_per_count = 0.005 }}
-sync_window_us = {window_us}
-""",
-}
-
-
-class Progress:
-    """A progress bar redrawn in place on a terminal; elsewhere (a CI log) one line per run."""
-
-    def __init__(self, name: str, total_s: float, stream: Any = sys.stderr) -> None:
-        self.name, self.total, self.stream = name, total_s, stream
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-
-    def __call__(self, elapsed: float) -> None:
-        if not self.tty:
-            return
-        frac = min(1.0, elapsed / self.total)
-        bar = "#" * int(30 * frac)
-        self.stream.write(f"\r  {self.name:28} [{bar:30}] {100 * frac:3.0f} %")
-        self.stream.flush()
-
-    def done(self, outcome: daemon.Outcome) -> None:
-        self.done_text(outcome.reason)
-
-    def done_text(self, text: str) -> None:
-        if self.tty:
-            self(self.total)
-            self.stream.write(f"  {text}\n")
-        else:
-            self.stream.write(f"  {self.name:28} {self.total:g} s: {text}\n")
-        self.stream.flush()
-
-
-def _daemon_run(out: Path, name: str, plant_args: list[str], rate: float, mode: str, model: str, amp: float,
+def _daemon_run(out: Path, name: str, plants: list[str], rate: float, mode: str, model: str, amp: float,
                 freq: float, periods: float, profile: str) -> Path:
     """One daemon run against a plant of its own: the runs do not inherit each other's creep
     (the fast profile's plant starts afresh for each client anyway; a CiA 401 module stays
     powered between clients, and so would its plant)."""
     cfg_path = out / f"{name}.toml"
-    device = DEVICE[profile].format(window_us=round(0.9e6 / rate))
     duration = periods / freq
     prog = Progress(name, duration)
-    with PlantProcess(*plant_args) as plant:
-        cfg_path.write_text(CFG.format(port=plant.port, rate=rate, mode=mode, model=model, amp=amp, freq=freq,
-                                       device=device))
+    with PlantProcess(*plants) as plant:
+        cfg_path.write_text(config_text(plant.port, profile, rate, f'mode = "{mode}"\n{model}',
+                                        f'kind = "sine"\namp = {amp}\nfreq_hz = {freq}'))
         outcome = daemon.run(config.load(cfg_path), duration_s=duration, record_path=str(out / f"{name}.npz"),
                              progress=prog)
     prog.done(outcome)
@@ -123,8 +50,8 @@ def _daemon_run(out: Path, name: str, plant_args: list[str], rate: float, mode: 
     return out / f"{name}.npz"
 
 
-def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rate_hz: float = 1000.0,
-        periods: float = 3.0, profile: str = "piezolin") -> dict[str, Any]:
+def run_paper(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rate_hz: float = 1000.0,
+              periods: float = 3.0, profile: str = "piezolin") -> dict[str, Any]:
     if profile not in DEVICE:
         raise ValueError(f"profile must be {' or '.join(DEVICE)}, got {profile!r}")
     if not (0 < frequency_hz <= 5.0):
@@ -133,13 +60,10 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
         raise ValueError(f"periods must be >= 2 (the first one settles), got {periods}")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    # --rate-hz (fast profile): setpoints that queue up while the plant process stalls (a loaded
-    # machine) are applied one tick apart, as the daemon sent them (PlantNode.tick_s).
-    plant_args = ["--profile", profile, *(["--ideal"] if ideal_plant else []),
-                  *(["--rate-hz", f"{rate_hz:g}"] if profile == "piezolin" else [])]
+    plants = plant_args(profile, rate_hz, ideal_plant)
     print(f"piezolin demo: plant on 127.0.0.1 (socketcand){' (ideal)' if ideal_plant else ''}, {profile} profile, "
           f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
-    ident = _daemon_run(out_dir, "identification", plant_args, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
+    ident = _daemon_run(out_dir, "identification", plants, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
                         periods + 0.25, profile)
     # The voltage the actuator had (a skipped tick's reference was never sent), at the ticks
     # a reading answers (none is interpolated).
@@ -153,15 +77,15 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     model_toml = 'file = "params.toml"'
     runs = {}
     for mode in ("uncompensated", "compensated"):
-        path = _daemon_run(out_dir, mode, plant_args, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods,
+        path = _daemon_run(out_dir, mode, plants, rate_hz, mode, model_toml, AMPLITUDE_UM, frequency_hz, periods,
                            profile)
         runs[mode] = report.load_run(path)
-    true_model = _true_model()
+    true_model_ = true_model()
     result: dict[str, Any] = {
         "frequency_hz": frequency_hz,
         "profile": profile,
         "identified": {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma, "nrmse": fit.nrmse},
-        "true": true_model,
+        "true": true_model_,
         **{mode: asdict(report.metrics(run, frequency_hz)) for mode, run in runs.items()},
         "daemon": report.daemon_summary(runs["compensated"]),
         "elapsed_s": time.monotonic() - t0,
@@ -174,7 +98,7 @@ def run(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rat
     return result
 
 
-def _true_model() -> dict[str, float]:
+def true_model() -> dict[str, float]:
     """The plant's true hysteresis parameters (the same with or without --ideal-plant)."""
     from piezolin.sim import Plant
 

@@ -1,0 +1,94 @@
+"""What both demos share: the daemon's configuration against a plant process, the plant's
+arguments, and the progress display."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+#: The daemon's configuration against a ``piezolin plant`` on 127.0.0.1 (``str.format`` keys:
+#: port, device, rate, amplifier, model, reference).
+CFG = """[bus]
+interface = "socketcand"
+channel = "can0"
+host = "127.0.0.1"
+port = {port}
+tcp_tune = true
+
+{device}
+[daemon]
+rate_hz = {rate}
+startup_timeout_s = 5.0
+# The simulated plant is a process on this machine: when a loaded VM deschedules it, its
+# heartbeats pause as if the amplifier were gone. 1 s (ten heartbeat periods) rides out such
+# stalls; the 0.3 s default, right for hardware, failed the demo on a 0.2 s stall.
+heartbeat_timeout_s = 1.0
+
+[amplifier]
+u_min_v = -80.0
+u_max_v = 80.0
+{amplifier}
+[model]
+{model}
+
+[reference]
+{reference}
+"""
+
+
+#: ``[device]`` of each link profile against the demo's plant.
+DEVICE = {
+    "piezolin": "",
+    # The simulated sensor's range on the module's 16-bit input: ±163.8 µm. The synchronous
+    # window is most of the period: over socketcand on a loaded host the module's answers can
+    # leave later than half a period after their SYNC (they are still placed exactly; a later
+    # one would be counted late and not used).
+    "cia401": """[device]
+profile = "cia401"
+node_id = 0x20
+input = {{ um_per_count = 0.005 }}
+sync_window_us = {window_us}
+""",
+}
+
+
+def config_text(port: int, profile: str, rate_hz: float, model: str, reference: str, amplifier: str = "") -> str:
+    """``CFG`` filled in for one run: ``model`` and ``reference`` are the lines of those tables,
+    ``amplifier`` extra ``[amplifier]`` lines."""
+    device = DEVICE[profile].format(window_us=round(0.9e6 / rate_hz))
+    return CFG.format(port=port, device=device, rate=rate_hz, model=model, reference=reference, amplifier=amplifier)
+
+
+def plant_args(profile: str, rate_hz: float, ideal_plant: bool = False) -> list[str]:
+    """``piezolin plant`` arguments for the demo's runs. With the fast profile, ``--rate-hz``:
+    setpoints that queue up while the plant process stalls (a loaded machine) are applied one
+    tick apart, as the daemon sent them (``PlantNode.tick_s``)."""
+    return ["--profile", profile, *(["--ideal"] if ideal_plant else []),
+            *(["--rate-hz", f"{rate_hz:g}"] if profile == "piezolin" else [])]
+
+
+class Progress:
+    """A progress bar redrawn in place on a terminal; elsewhere (a CI log) one line per run."""
+
+    def __init__(self, name: str, total_s: float, stream: Any = sys.stderr) -> None:
+        self.name, self.total, self.stream = name, total_s, stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+
+    def __call__(self, elapsed: float) -> None:
+        if not self.tty:
+            return
+        frac = min(1.0, elapsed / self.total)
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r  {self.name:28} [{bar:30}] {100 * frac:3.0f} %")
+        self.stream.flush()
+
+    def done(self, outcome: Any) -> None:
+        self.done_text(outcome.reason)
+
+    def done_text(self, text: str) -> None:
+        if self.tty:
+            self(self.total)
+            self.stream.write(f"  {text}\n")
+        else:
+            self.stream.write(f"  {self.name:28} {self.total:g} s: {text}\n")
+        self.stream.flush()
