@@ -62,17 +62,27 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
     assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
 
 
-def test_calibration_refuses_a_record_missing_readings_around_the_dynamics_step(tmp_path: Path) -> None:
+def test_calibration_fits_the_dynamics_on_a_cleanly_measured_step(tmp_path: Path) -> None:
     from piezolin import calibration
 
     rate = 1000.0
-    t = np.arange(int(40 * rate)) / rate
-    start = calibration.REST_S + calibration.SINES_S
-    window = np.flatnonzero((t >= start) & (t < start + 3 * calibration.STEP_HOLD_S))
-    measured = np.ones(t.size, dtype=bool)
-    measured[window[:int(0.08 * window.size)]] = False  # 8 %: within the limit
-    calibration._check_dynamics_readings(t, measured, tmp_path / "r.npz")
-    measured[window[:int(0.15 * window.size)]] = False  # 15 %: refused, saying how many and where
+    u = pl.calibration_signal(rate, 80.0, step_v=5.0, hold_s=10.0)
+    index = np.arange(u.size, dtype=np.int64)
+    measured = np.ones(u.size, dtype=bool)
+    edges = [int(round((calibration.REST_S + calibration.SINES_S + (2 * i + 1) * calibration.STEP_HOLD_S) * rate))
+             for i in range(calibration.DYNAMICS_STEPS)]
+    assert all(u[e - 1] == 0.0 and u[e] == 5.0 for e in edges)
+    path = tmp_path / "r.npz"
+    assert calibration.clean_dynamics_step(index, u, measured, rate, path) == edges[0]
+    measured[edges[0] + 5] = False  # one reading lost 5 ms after the first edge
+    measured[edges[1] + 40:edges[1] + 55] = False  # 15 % of the second's 0.1 s, after its first 20 ms
+    measured[edges[2] + 30:edges[2] + 35] = False  # 5 %, after the first 20 ms: clean enough
+    assert calibration.clean_dynamics_step(index, u, measured, rate, path) == edges[2]
+    # A skipped tick at the edge holds 0 V one tick longer: the step is where the voltage moved.
+    late = u.copy()
+    late[edges[2]] = 0.0
+    assert calibration.clean_dynamics_step(index, late, measured, rate, path) == edges[2] + 1
+    measured[edges[2] + 1] = measured[edges[3] + 19] = False
     with pytest.raises(calibration.CalibrationError,
-                       match=r"r\.npz: 15\.0 % of the readings around the dynamics step are missing .*at most 10 %"):
-        calibration._check_dynamics_readings(t, measured, tmp_path / "r.npz")
+                       match=r"r\.npz: none of the 4 dynamics steps was measured cleanly .*missing: 1 %, 15 %, 6 %, 1 %"):
+        calibration.clean_dynamics_step(index, u, measured, rate, path)

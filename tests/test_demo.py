@@ -1,4 +1,5 @@
-"""`piezolin demo` (the paper's experiment end to end, short) and `piezolin report`."""
+"""`piezolin demo --paper` (the paper's experiment end to end, short), `piezolin demo --quick`
+(complete open-loop compensation, short) and `piezolin report`."""
 
 import json
 import subprocess
@@ -108,3 +109,65 @@ def test_demo_rejects_bad_arguments(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "frequency must be in (0, 5] Hz" in r.stderr
+
+
+#: What `piezolin demo --quick` (calibration holds of 10 s, step held 10 s, sweep 0.5-20 Hz)
+#: shows, and the bound this test holds it to. Measured on 2026-12-14 on this 2-core VM with a
+#: `make test` and a busy loop running beside it: complete / hysteresis-only / uncompensated
+#: 1 Hz sine 0.20 / 0.59 / 41.8 %; step error at the end 0.076 / 2.5 / −25 µm, largest |error|
+#: from 1 s 0.11 / 2.5 / 26 µm; sweep worst 0.67 / 14.8 / 45.8 % (20 Hz), phase lag at 20 Hz
+#: 0.19° / 4.1° / 11.8°.
+QUICK_CLAIMS = {
+    "complete 1 Hz hysteresis %": (0.0, 0.6),
+    "complete step max |error| um": (0.0, 0.3),
+    "complete sweep worst hysteresis %": (0.0, 1.5),
+    "complete 20 Hz phase lag deg": (-0.5, 0.5),
+    # What the complete model adds must show: creep and dynamics left by the static model.
+    "hysteresis step error at end um": (1.0, 5.0),
+    "hysteresis 20 Hz hysteresis %": (5.0, 30.0),
+    "uncompensated 1 Hz hysteresis %": (20.0, 50.0),
+}
+
+
+@pytest.fixture(scope="module")
+def complete_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("complete")
+    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--quick", "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "complete open-loop compensation" in r.stdout
+    return out
+
+
+def test_complete_demo_report_and_figures(complete_out: Path) -> None:
+    r = json.loads((complete_out / "report.json").read_text())
+    modes = {"uncompensated", "hysteresis", "complete"}
+    assert set(r["sine"]) == set(r["step_hold"]) == set(r["sweep"]) == modes
+    for mode in modes:
+        assert set(r["step_hold"][mode]) == {"hold_s", "err_at_1s_um", "err_at_10s_um", "err_at_end_um",
+                                             "max_abs_err_from_1s_um"}
+        assert r["step_hold"][mode]["hold_s"] >= 10.0
+        assert list(r["sweep"][mode]) == ["0.5", "2", "10", "20"]
+    complete = r["models"]["complete"]
+    assert complete["lag_tau_s"] == pytest.approx(1e-3, rel=0.1) and len(complete["creep"]["tau_s"]) > 3
+    assert 0 < complete["validation"]["rmse_um"] < 0.02 * complete["validation"]["span_um"]
+    for name in ("calibration.png", "identification.png", "loops.png", "step_hold.png", "sweep.png", "lateness.png",
+                 "complete.toml", "hysteresis.toml"):
+        assert (complete_out / name).stat().st_size > 500, name
+    assert "| largest |error| from 1 s µm |" in (complete_out / "report.md").read_text()
+
+
+def test_complete_demo_holds_its_claims(complete_out: Path) -> None:
+    r = json.loads((complete_out / "report.json").read_text())
+    s, st, sw = r["sine"], r["step_hold"], r["sweep"]
+    got = {
+        "complete 1 Hz hysteresis %": s["complete"]["hysteresis_percent"],
+        "complete step max |error| um": st["complete"]["max_abs_err_from_1s_um"],
+        "complete sweep worst hysteresis %": max(v["hysteresis_percent"] for v in sw["complete"].values()),
+        "complete 20 Hz phase lag deg": sw["complete"]["20"]["phase_lag_deg"],
+        "hysteresis step error at end um": st["hysteresis"]["err_at_end_um"],
+        "hysteresis 20 Hz hysteresis %": sw["hysteresis"]["20"]["hysteresis_percent"],
+        "uncompensated 1 Hz hysteresis %": s["uncompensated"]["hysteresis_percent"],
+    }
+    outside = {k: (v, QUICK_CLAIMS[k]) for k, v in got.items() if not QUICK_CLAIMS[k][0] <= v <= QUICK_CLAIMS[k][1]}
+    assert not outside, f"outside the claims' bounds (got, allowed): {outside}; daemon {r['daemon']}"

@@ -27,6 +27,13 @@ FloatArray = npt.NDArray[np.float64]
 VALIDATION_S = 14.0
 #: Constant voltage around the dynamics steps [s] (identification needs 0.1 s each side).
 STEP_HOLD_S = 0.5
+#: Dynamics steps in the signal: the lag and mode are fitted on the first one measured
+#: cleanly (``clean_dynamics_step``), so a loaded machine's skipped ticks at one edge do not
+#: spoil the calibration.
+DYNAMICS_STEPS = 4
+#: After a dynamics step's edge, every reading must be there this long [s], and at most
+#: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses.
+CLEAN_AFTER_EDGE_S = 0.02
 #: Rest at 0 V before anything moves [s].
 REST_S = 0.5
 #: Length of the hysteresis sines [s] (3 + 5 + 1 + 6 periods and the 3 s offset loops).
@@ -44,16 +51,17 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
        0.2 Hz, five of 5 Hz (the dynamics in the loop), then a 1 Hz sine decaying from the
        full amplitude to a fifth (nested minor loops) and two periods of a half-amplitude sine
        about ``amplitude_v / 3`` (offset minor loops);
-    3. the dynamics: ``STEP_HOLD_S`` at 0 V, a step of ``step_v`` held as long, and back to
-       0 V (choose ``step_v`` within what the amplifier slews in one sample, or the step looks
-       like lag; it comes after the sines so that a run's start-up does not touch it);
+    3. the dynamics, ``DYNAMICS_STEPS`` times: ``STEP_HOLD_S`` at 0 V and a step of
+       ``step_v`` held as long; then ``STEP_HOLD_S`` at 0 V (choose ``step_v`` within what the
+       amplifier slews in one sample, or the step looks like lag; the steps come after the
+       sines so that a run's start-up does not touch them);
     4. creep: a step to ``0.75·amplitude_v`` held ``hold_s``, down to 0 V held ``hold_s``, to
        ``−0.5·amplitude_v`` held ``hold_s / 2`` and back to 0 V for ``hold_s / 2`` (creep
        needs holds of at least 10 s; longer holds pin the slow modes);
     5. ``VALIDATION_S`` of held-out data: two periods of a 0.5 Hz sine of ``0.8·amplitude_v``,
        a step to ``0.5·amplitude_v`` held 8 s, and 2 s at 0 V.
 
-    With the default ``hold_s`` it lasts about 6.6 minutes (at most 10 minutes are allowed:
+    With the default ``hold_s`` it lasts about 6.7 minutes (at most 10 minutes are allowed:
     ``hold_s ≤ 180``).
     """
     if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= 1e5):
@@ -85,7 +93,7 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
         const(0.0, REST_S),
         sine(a, 1.0, 3), sine(a, 0.2, 1), sine(a, 5.0, 5),
         sine(a, 1.0, 6, decay_to=0.2), offset_sine(a / 2, 1.0, 2, a / 3),
-        const(0.0, STEP_HOLD_S), const(step_v, STEP_HOLD_S), const(0.0, STEP_HOLD_S),
+        *[const(v, STEP_HOLD_S) for _ in range(DYNAMICS_STEPS) for v in (0.0, step_v)], const(0.0, STEP_HOLD_S),
         const(0.75 * a, hold_s), const(0.0, hold_s), const(-0.5 * a, hold_s / 2), const(0.0, hold_s / 2),
         validation_part(fs_hz, a),
     ]
@@ -156,9 +164,10 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     n_val = int(round(VALIDATION_S * rate))
     if rec.u_v.size <= n_val + int(rate * 30):
         raise RuntimeError(f"{record_path}: only {rec.u_v.size} usable samples; the calibration run was cut short")
-    _check_dynamics_readings(rec.t_s, rec.measured, record_path)
+    step_at = clean_dynamics_step(rec.index, rec.u_v, rec.measured, rate, record_path)
     n_id = rec.u_v.size - n_val
-    fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001)
+    fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001,
+                   step_at=step_at)
     if not isinstance(fit.model, Model):
         raise TypeError("identify with creep and dynamics returns a Model")
     simulated = copy.copy(fit.model).simulate(rec.u_v, rate) + fit.offset
@@ -173,28 +182,44 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     return result
 
 
-#: Largest share of the readings around the dynamics step that may be missing (skipped ticks,
-#: lost frames): the record there is interpolated, and a step response interpolated across
-#: long gaps identifies a wrong lag and mode. Measured on a 500 Hz calibration record with
-#: 4-tick gaps cut at random around the step: up to 19 % missing moved the identified lag by
-#: less than 0.5 % (1.024 → 1.026 ms) and the held-out RMSE by less than 0.5 %; a loaded run
-#: with 6 % missing identified 0.98 ms (the plant's 1 ms). 10 % keeps a margin for longer gaps.
-MAX_MISSING_AROUND_STEP = 0.10
+#: Largest share of the readings over the 0.1 s after a dynamics step's edge that may be
+#: missing (skipped ticks, lost frames), the record there being interpolated. Measured on a
+#: 500 Hz calibration record: gaps right after the edge are what matters (a 4 ms gap there
+#: doubled the identified lag, 10 ms made it 4.6 ms for the plant's 1 ms), while 4-tick gaps
+#: cut at random around the step, 19 % of the readings, moved it by under 0.5 %. Hence
+#: ``CLEAN_AFTER_EDGE_S`` with none missing, and this share after it.
+MAX_MISSING_AFTER_STEP = 0.10
 
 
 class CalibrationError(RuntimeError):
     """The calibration run's record cannot identify the model; the message says why."""
 
 
-def _check_dynamics_readings(t_s: FloatArray, measured: npt.NDArray[np.bool_], record_path: Path) -> None:
-    start = REST_S + SINES_S
-    window = (t_s >= start) & (t_s < start + 3 * STEP_HOLD_S)
-    missing = 1.0 - float(np.mean(measured[window])) if window.any() else 1.0
-    if missing > MAX_MISSING_AROUND_STEP:
-        raise CalibrationError(
-            f"{record_path}: {100 * missing:.1f} % of the readings around the dynamics step are missing (skipped "
-            f"ticks or lost frames; at most {100 * MAX_MISSING_AROUND_STEP:g} %): the lag and bending mode cannot be "
-            "identified; run the calibration again on a quieter machine or with --rt")
+def clean_dynamics_step(index: npt.NDArray[np.int64], u_v: FloatArray, measured: npt.NDArray[np.bool_],
+                        rate_hz: float, record_path: Path) -> int:
+    """The first sample (in the record's arrays) of the first dynamics step measured cleanly:
+    every reading there for ``CLEAN_AFTER_EDGE_S``, and at most ``MAX_MISSING_AFTER_STEP``
+    missing over the next 0.1 s. ``CalibrationError`` if none of the ``DYNAMICS_STEPS`` is."""
+    fit_window = int(round(0.1 * rate_hz))
+    clean = int(round(CLEAN_AFTER_EDGE_S * rate_hz))
+    changes = np.flatnonzero(np.diff(u_v) != 0) + 1  # where the recorded voltage moves
+    tried = []
+    for i in range(DYNAMICS_STEPS):
+        scheduled = round((REST_S + SINES_S + (2 * i + 1) * STEP_HOLD_S) * rate_hz) - int(index[0])
+        # The edge as applied: a skipped tick holds the voltage before, so it can come later.
+        after = changes[changes >= scheduled]
+        if after.size == 0 or after[0] + fit_window > u_v.size:
+            break
+        edge = int(after[0])
+        missing = 1.0 - float(np.mean(measured[edge:edge + fit_window]))
+        if measured[edge:edge + clean].all() and missing <= MAX_MISSING_AFTER_STEP:
+            return edge
+        tried.append(f"{100 * missing:.0f} %")
+    raise CalibrationError(
+        f"{record_path}: none of the {DYNAMICS_STEPS} dynamics steps was measured cleanly (readings missing within "
+        f"{CLEAN_AFTER_EDGE_S * 1e3:g} ms of the edge or more than {100 * MAX_MISSING_AFTER_STEP:g} % of the 0.1 s "
+        f"after it; missing: {', '.join(tried) or 'no step found'}): skipped ticks or lost frames; the lag and "
+        "bending mode cannot be identified; run the calibration again on a quieter machine or with --rt")
 
 
 def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path) -> Any:

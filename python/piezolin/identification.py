@@ -248,6 +248,7 @@ def identify(
     bending: bool = True,
     step_max_v: float = math.inf,
     min_hold_s: float = 10.0,
+    step_at: int | None = None,
 ) -> Fit:
     """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm].
 
@@ -261,7 +262,10 @@ def identify(
     sequence gives the time constants [s] instead); the record then needs a hold of at least
     ``min_hold_s``. ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
     mode, from the largest step with 0.1 s of constant voltage on both sides no larger than
-    ``step_max_v`` [V] (keep it within what the amplifier slews in one sample). A fitted mode
+    ``step_max_v`` [V] (keep it within what the amplifier slews in one sample), or from the
+    step whose first sample is ``step_at`` (``InputError`` if no such step starts there): name
+    one whose readings just after the edge are all measured, since a response interpolated
+    there reads as extra lag (``piezolin calibrate`` does). A fitted mode
     damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is refitted as a lag alone.
     The record must start at rest.
 
@@ -296,7 +300,7 @@ def identify(
     else:
         taus = [float(t) for t in creep]
     kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, lag=dynamics, step_max_v=step_max_v,
-                              min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
+                              step_at=step_at, min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
     model, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
     if model.bending is not None and model.bending[1] >= NO_RESONANCE_DAMPING:
         model, raw = identify_model_raw(u_arr, y, bending=False, **kw)

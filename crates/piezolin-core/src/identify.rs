@@ -179,6 +179,8 @@ pub enum IdentifyError {
         window_s: f64,
         /// The largest step allowed [V].
         max_v: f64,
+        /// The step asked for by its first sample, if one was (`ModelIdentifyOptions::step_at`).
+        at: Option<usize>,
     },
 }
 
@@ -202,10 +204,15 @@ impl fmt::Display for IdentifyError {
                 "no hold longer than {needed_s} s (the longest constant voltage lasts {longest_s} s): \
                  creep cannot be identified"
             ),
-            Self::NoStep { window_s, max_v } => write!(
+            Self::NoStep { window_s, max_v, at: None } => write!(
                 f,
                 "no voltage step of at most {max_v} V with {window_s} s of constant voltage before \
                  and after it: the lag and bending mode cannot be identified"
+            ),
+            Self::NoStep { window_s, max_v, at: Some(k) } => write!(
+                f,
+                "step_at = {k} is not the first sample of a voltage step of at most {max_v} V with \
+                 {window_s} s of constant voltage before and after it"
             ),
         }
     }

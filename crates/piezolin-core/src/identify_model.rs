@@ -58,6 +58,12 @@ pub struct ModelIdentifyOptions {
     /// Largest voltage step the dynamics are fitted on [V], `> 0` (default `inf`). Keep it
     /// below what the amplifier slews in one sample: a slewed step looks like extra lag.
     pub step_max_v: f64,
+    /// The step the dynamics are fitted on, by its first sample (the first at the new
+    /// voltage), with `step_window_s` of constant voltage on both sides and at most
+    /// `step_max_v`; `None` (default): the largest such step. A caller that knows which
+    /// steps were measured cleanly (no readings missing just after the edge, where an
+    /// interpolated response reads as extra lag) names one.
+    pub step_at: Option<usize>,
     /// Options of the hysteresis stage.
     pub hysteresis: IdentifyOptions,
 }
@@ -74,6 +80,7 @@ impl ModelIdentifyOptions {
             min_hold_s: 10.0,
             step_window_s: 0.1,
             step_max_v: f64::INFINITY,
+            step_at: None,
             hysteresis: IdentifyOptions::default(),
         }
     }
@@ -201,10 +208,15 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
     let step = if dynamic {
-        Some(
-            largest_step(u, window, opts.step_max_v)
-                .ok_or(IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v })?,
-        )
+        let found = match opts.step_at {
+            Some(k) => steps(u, window, opts.step_max_v).find(|&s| s == k),
+            None => largest_step(u, window, opts.step_max_v),
+        };
+        Some(found.ok_or(IdentifyError::NoStep {
+            window_s: opts.step_window_s,
+            max_v: opts.step_max_v,
+            at: opts.step_at,
+        })?)
     } else {
         None
     };
@@ -309,15 +321,17 @@ fn holds(u: &[f64], min_len: usize) -> Vec<(usize, usize)> {
     out
 }
 
-/// The first sample of the largest voltage step of at most `max_v` [V] with `window`
-/// constant samples before and after it (the step's sample included in the after-hold).
-fn largest_step(u: &[f64], window: usize, max_v: f64) -> Option<usize> {
+/// The first samples of the voltage steps of at most `max_v` [V] with `window` constant
+/// samples before and after them (the step's sample included in the after-hold), in order.
+fn steps(u: &[f64], window: usize, max_v: f64) -> impl Iterator<Item = usize> + '_ {
     let hs = holds(u, window);
-    hs.windows(2)
-        .filter(|w| w[0].1 == w[1].0)
-        .map(|w| w[1].0)
-        .filter(|&k| (u[k] - u[k - 1]).abs() <= max_v)
-        .max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
+    let starts: Vec<usize> = hs.windows(2).filter(|w| w[0].1 == w[1].0).map(|w| w[1].0).collect();
+    starts.into_iter().filter(move |&k| (u[k] - u[k - 1]).abs() <= max_v)
+}
+
+/// The first sample of the largest of [`steps`].
+fn largest_step(u: &[f64], window: usize, max_v: f64) -> Option<usize> {
+    steps(u, window, max_v).max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
 }
 
 /// Samples for `G` to settle after a step: ten lag time constants, fifteen bending decay times.
@@ -593,7 +607,7 @@ mod tests {
         let u: Vec<f64> = (0..5000).map(|k| 50.0 * math::sin(f64::from(k) * 0.01)).collect();
         let y = u.clone();
         let e = identify_model(&u, &y, &ModelIdentifyOptions::new(fs)).unwrap_err();
-        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY });
+        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: None });
         assert!(alloc::format!("{e}").contains("lag and bending mode cannot be identified"));
         let mut u2 = vec![0.0; 500];
         u2.extend(vec![30.0; 3000]);
@@ -608,6 +622,38 @@ mod tests {
             identify_model(&u, &y, &opts),
             Err(IdentifyError::Input(InputError::OutOfRange { name: "fs_hz", .. }))
         ));
+    }
+
+    #[test]
+    fn step_at_fits_the_dynamics_on_the_step_named() {
+        // The largest step (50 V → −40 V) is measured badly: the 4 ms after its edge are a
+        // straight line (readings lost and interpolated), which reads as a longer lag. Named,
+        // the clean 0 → 50 V step gives the lag back.
+        let fs = 2000.0;
+        let u = record(fs);
+        let p = ModelParams { bending: None, ..truth() };
+        let mut m = Model::new(p, fs).unwrap();
+        let mut y = vec![0.0; u.len()];
+        m.simulate_into(&u, fs, &mut y).unwrap();
+        let window = (0.1 * fs) as usize;
+        let clean = ((0.2 + 1.0 + 0.3) * fs) as usize;
+        let largest = largest_step(&u, window, f64::INFINITY).unwrap();
+        assert_eq!(steps(&u, window, f64::INFINITY).collect::<Vec<_>>(), [clean, largest, largest + 15 * 2000]);
+        let (a, b) = (largest - 1, largest + 8);
+        for k in a..b {
+            y[k] = y[a] + (y[b] - y[a]) * (k - a) as f64 / (b - a) as f64;
+        }
+        let taus = vec![0.5, 5.0, 50.0];
+        let opts = ModelIdentifyOptions { creep_taus_s: taus, ..ModelIdentifyOptions::new(fs) };
+        let biased = identify_model(&u, &y, &opts).unwrap().model.lag_tau_s.unwrap();
+        assert!(rel(biased, 1e-3) > 0.2, "{biased}");
+        let named = ModelIdentifyOptions { step_at: Some(clean), ..opts.clone() };
+        let lag = identify_model(&u, &y, &named).unwrap().model.lag_tau_s.unwrap();
+        assert!(rel(lag, 1e-3) < 0.01, "{lag}");
+        let wrong = ModelIdentifyOptions { step_at: Some(clean + 1), ..opts };
+        let e = identify_model(&u, &y, &wrong).unwrap_err();
+        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(clean + 1) });
+        assert!(alloc::format!("{e}").starts_with(&alloc::format!("step_at = {} is not", clean + 1)), "{e}");
     }
 
     #[test]

@@ -475,6 +475,7 @@ def identify_model_raw(
     min_hold_s: float = 10.0,
     step_window_s: float = 0.1,
     step_max_v: float = ...,
+    step_at: int | None = None,
     n: float = 1.0,
     free_n: bool = False,
     max_iterations: int = 200,

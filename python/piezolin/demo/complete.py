@@ -4,18 +4,18 @@ dynamics) on the simulated actuator, beside hysteresis compensation alone and no
 Every run is the real daemon (``piezolin run``, a process of its own) against a plant process
 of its own (``piezolin plant``, socketcand on 127.0.0.1), so no run inherits another's creep:
 
-1. ``piezolin calibrate`` identifies the complete model (``complete.toml``, ``calibration.png``);
-   meanwhile the paper's identification run (an 80 V sine at 1 Hz, ``identification.npz``)
-   gives the hysteresis-only model piezolin used before (``hysteresis.toml``);
+1. the paper's identification run (an 80 V sine at 1 Hz, ``identification.npz``) gives the
+   hysteresis-only model piezolin used before (``hysteresis.toml``), then ``piezolin
+   calibrate`` the complete model (``complete.toml``, ``calibration.png``), each run alone;
 2. in each mode, ``uncompensated`` (U = yr/dp), ``hysteresis`` and ``complete``: an 80 µm sine
    at 1 Hz (the paper's demo), a 60 µm step held ``step_s`` and a sweep of 60 µm sines from
    0.1 to 20 Hz (one file reference, a segment of whole periods per frequency);
 3. ``report.md``, ``report.json`` (``sine``, ``step_hold``, ``sweep``, each per mode) and the
    figures ``loops.png``, ``step_hold.png``, ``sweep.png``, ``lateness.png``.
 
-The modes' runs go on at the same time, each mode's one after another in a thread of its own
-(at 1 kHz a daemon and its plant take a few % of a core). The plant processes are always
-stopped, on success, error or Ctrl-C.
+Then the three modes' runs go on at the same time, each mode's one after another in a thread of
+its own (at 1 kHz a daemon and its plant take about a quarter of a core between them). The plant
+processes are always stopped, on success, error or Ctrl-C.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -67,7 +67,7 @@ class Schedule:
     sine_periods: float = 3.0
 
     def minutes(self) -> float:
-        """About how long the demo takes: the calibration chain, the longest."""
+        """About how long the demo takes: the calibration, then the modes' runs at once."""
         from piezolin.calibration import duration_s
 
         per_mode = self.sine_periods / SINE_HZ + self.step_s + sum(n / f for f, n in self.sweep)
@@ -188,32 +188,26 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezo
     t0 = time.monotonic()
     say = _Say(t0)
     print(f"piezolin demo: complete open-loop compensation, {profile} profile, {RATE_HZ:g} samples/s, plants on "
-          f"127.0.0.1 (socketcand); about {schedule.minutes():.1f} minutes, the three modes at once",
+          f"127.0.0.1 (socketcand); about {schedule.minutes():.1f} minutes (the three modes' runs at once)",
           file=sys.stderr, flush=True)
     runner = _Runner(out_dir, profile, say)
     ref, segments = sweep_reference(schedule)
     sweep_path = out_dir / "sweep.npy"
     np.save(sweep_path, ref)
 
-    def complete_chain() -> tuple[str, dict[str, Path]]:
-        text = runner.calibrate(schedule.calibration_hold_s)
-        return text, runner.mode_runs("complete", schedule, sweep_path)
-
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        complete: Future[tuple[str, dict[str, Path]]] = pool.submit(complete_chain)
-        # The hysteresis-only model, identified as the paper's demo does.
-        ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0',
-                           3.25, 3.25)
-        u, y = report.voltage_and_readings(report.load_run(ident))
-        fit = identify(u, y)
-        fit.save(out_dir / "hysteresis.toml")
-        plot_fit(out_dir / "identification.png", u, y, fit)
-        if not fit.usable:
-            raise RuntimeError("the hysteresis model cannot serve as a compensator: " + "; ".join(fit.problems))
-        others = {mode: pool.submit(runner.mode_runs, mode, schedule, sweep_path)
-                  for mode in ("uncompensated", "hysteresis")}
-        records = {mode: f.result() for mode, f in others.items()}
-        calibration_text, records["complete"] = complete.result()
+    # The identification runs first and alone: a loaded machine skips ticks, and the
+    # calibration's dynamics step needs its readings (``calibration.MAX_MISSING_AROUND_STEP``).
+    ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0', 3.25, 3.25)
+    u, y = report.voltage_and_readings(report.load_run(ident))
+    fit = identify(u, y)  # the hysteresis-only model, identified as the paper's demo does
+    fit.save(out_dir / "hysteresis.toml")
+    plot_fit(out_dir / "identification.png", u, y, fit)
+    if not fit.usable:
+        raise RuntimeError("the hysteresis model cannot serve as a compensator: " + "; ".join(fit.problems))
+    calibration_text = runner.calibrate(schedule.calibration_hold_s)
+    with ThreadPoolExecutor(max_workers=len(MODES)) as pool:
+        futures = {mode: pool.submit(runner.mode_runs, mode, schedule, sweep_path) for mode in MODES}
+        records = {mode: f.result() for mode, f in futures.items()}
     runs = {mode: {part: report.load_run(p) for part, p in parts.items()} for mode, parts in records.items()}
     sweep = {mode: sweep_metrics(r["sweep"], segments) for mode, r in runs.items()}
     result: dict[str, Any] = {
