@@ -83,6 +83,8 @@ def test_calibration_fits_the_dynamics_on_a_cleanly_measured_step(tmp_path: Path
     late[edges[2]] = 0.0
     assert calibration.clean_dynamics_step(index, late, measured, rate, path) == edges[2] + 1
     measured[edges[2] + 1] = measured[edges[3] + 19] = False
+    for e in edges[4:]:
+        measured[e] = False
     with pytest.raises(calibration.CalibrationError,
-                       match=r"r\.npz: none of the 4 dynamics steps was measured cleanly .*missing: 1 %, 15 %, 6 %, 1 %"):
+                       match=r"r\.npz: none of the 6 dynamics steps was measured cleanly .*missing: 1 %, 15 %, 6 %, 1 %, 1 %, 1 %"):
         calibration.clean_dynamics_step(index, u, measured, rate, path)

@@ -30,9 +30,11 @@ STEP_HOLD_S = 0.5
 #: Dynamics steps in the signal: the lag and mode are fitted on the first one measured
 #: cleanly (``clean_dynamics_step``), so a loaded machine's skipped ticks at one edge do not
 #: spoil the calibration.
-DYNAMICS_STEPS = 4
+DYNAMICS_STEPS = 6
 #: After a dynamics step's edge, every reading must be there this long [s], and at most
-#: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses.
+#: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses. Measured on a
+#: 500 Hz record of the plant's 1 ms lag: two readings lost 0-2 ms after the edge doubled the
+#: identified lag, 4-20 ms after it moved it by at most 8 %; 20 ms covers lags to a few ms.
 CLEAN_AFTER_EDGE_S = 0.02
 #: Rest at 0 V before anything moves [s].
 REST_S = 0.5
@@ -61,7 +63,7 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
     5. ``VALIDATION_S`` of held-out data: two periods of a 0.5 Hz sine of ``0.8·amplitude_v``,
        a step to ``0.5·amplitude_v`` held 8 s, and 2 s at 0 V.
 
-    With the default ``hold_s`` it lasts about 6.7 minutes (at most 10 minutes are allowed:
+    With the default ``hold_s`` it lasts about 6.8 minutes (at most 10 minutes are allowed:
     ``hold_s ≤ 180``).
     """
     if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= 1e5):

@@ -40,6 +40,9 @@ from piezolin.identification import identify, load_model, model_dict, plot_fit
 from piezolin.sim.process import PlantProcess
 
 RATE_HZ = 1000.0
+#: The calibration's rate: 2 ms ticks still resolve the amplifier's 1 ms lag, and half the CPU
+#: of 1 kHz makes skipped ticks, which spoil the dynamics steps, rarer on a loaded machine.
+CALIBRATION_RATE_HZ = 500.0
 #: The modes compared, each with its ``[model]`` lines (``hysteresis.toml`` also gives the
 #: uncompensated run its dp).
 MODES = {
@@ -118,8 +121,8 @@ class _Runner:
 
         cfg = self.out / "calibration.toml"
         expected = duration_s(hold_s)
-        with PlantProcess(*self.plants, max_seconds=expected * 3 + 300) as plant:
-            cfg.write_text(config_text(plant.port, self.profile, RATE_HZ, 'mode = "voltage"',
+        with PlantProcess(*plant_args(self.profile, CALIBRATION_RATE_HZ), max_seconds=expected * 3 + 300) as plant:
+            cfg.write_text(config_text(plant.port, self.profile, CALIBRATION_RATE_HZ, 'mode = "voltage"',
                                        'kind = "sine"\namp = 0.0\nfreq_hz = 0.0'))
             text = _piezolin(["calibrate", str(cfg), "--out", str(self.out / "complete.toml"), "--hold-s",
                               f"{hold_s:g}", "--plot", str(self.out / "calibration.png")],
@@ -303,7 +306,8 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"- **hysteresis**: Bouc-Wen identified from an 80 V sine at 1 Hz (the paper's way; `identification.png`), "
         f"NRMSE {r['models']['hysteresis']['nrmse']:.3g}.",
-        f"- **complete**: `piezolin calibrate` (creep holds of {r['schedule']['calibration_hold_s']:g} s; "
+        f"- **complete**: `piezolin calibrate` at {CALIBRATION_RATE_HZ:g} samples/s (creep holds of "
+        f"{r['schedule']['calibration_hold_s']:g} s; "
         f"`calibration.png`): lag {1e3 * cm.get('lag_tau_s', 0.0):.3g} ms, "
         f"{len(cm.get('creep', {}).get('tau_s', []))} creep modes; held-out validation RMSE "
         f"{v.get('rmse_um', math.nan):.3g} µm of a {v.get('span_um', math.nan):.3g} µm span.",
