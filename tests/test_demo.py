@@ -171,3 +171,54 @@ def test_complete_demo_holds_its_claims(complete_out: Path) -> None:
     }
     outside = {k: (v, QUICK_CLAIMS[k]) for k, v in got.items() if not QUICK_CLAIMS[k][0] <= v <= QUICK_CLAIMS[k][1]}
     assert not outside, f"outside the claims' bounds (got, allowed): {outside}; daemon {r['daemon']}"
+
+
+def test_sweep_segments_and_their_metrics() -> None:
+    """The sweep's segments hold whole periods from 0 to 0, and each is measured on its own:
+    a run whose displacement is the reference two ticks late, starting two ticks into the
+    record (as a daemon's first reading does), shows per frequency the lag 2 ticks make."""
+    import numpy as np
+
+    from piezolin import report
+    from piezolin.demo import complete
+
+    schedule = complete.Schedule(10.0, 10.0, ((0.1, 2), (2.0, 3), (20.0, 4)))
+    rate = 1000.0
+    ref, segments = complete.sweep_reference(schedule, rate)
+    assert [(f, b - a) for f, a, b in segments] == [(0.1, 20_000), (2.0, 1500), (20.0, 200)]
+    assert segments[0][1] == round(complete.SWEEP_LEAD_S * rate) and segments[-1][2] == ref.size
+    assert np.all(ref[: segments[0][1]] == 0) and np.max(np.abs(ref)) == pytest.approx(complete.SWEEP_UM, rel=1e-3)
+    index = np.arange(2, ref.size)
+    y = ref[index - 2]
+    run = report.Run(path="synthetic", mode="compensated", rate_hz=rate, index=index, t_s=index / rate, yr=ref[index],
+                     u_v=y / 1.6, y_um=y, measured=np.ones(index.size, dtype=bool), stats={}, config={},
+                     lateness_histogram=[])
+    got = complete.sweep_metrics(run, segments)
+    assert list(got) == ["0.1", "2", "20"]
+    for f in (0.1, 2.0, 20.0):
+        assert got[f"{f:g}"]["phase_lag_deg"] == pytest.approx(360 * f * 2 / rate, rel=1e-3)
+        assert got[f"{f:g}"]["gain"] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_step_hold_metrics() -> None:
+    """Errors of a held step at 1 s, 10 s and the end, averaged over ±50 ms, and the largest
+    from 1 s on: on an error that grows as 0.01 µm/s over a 20 s hold, with the readings of
+    one stretch lost."""
+    import numpy as np
+
+    from piezolin import report
+    from piezolin.demo import complete
+
+    rate = 1000.0
+    index = np.arange(1, 20_001)
+    t = index / rate
+    measured = np.ones(index.size, dtype=bool)
+    measured[5000:6000] = False
+    yr = np.full(index.size, 60.0)
+    run = report.Run(path="synthetic", mode="compensated", rate_hz=rate, index=index, t_s=t, yr=yr, u_v=yr / 1.6,
+                     y_um=yr + 0.01 * t, measured=measured, stats={}, config={}, lateness_histogram=[])
+    m = complete.step_metrics(run)
+    assert m["hold_s"] == pytest.approx(20.0)
+    assert m["err_at_1s_um"] == pytest.approx(0.01, rel=1e-3) and m["err_at_10s_um"] == pytest.approx(0.1, rel=1e-3)
+    assert m["err_at_end_um"] == pytest.approx(0.01 * (20.0 - 0.05), rel=1e-3)
+    assert m["max_abs_err_from_1s_um"] == pytest.approx(0.2)

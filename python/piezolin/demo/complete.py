@@ -39,10 +39,11 @@ from piezolin.demo.runs import DEVICE, config_text, plant_args
 from piezolin.identification import identify, load_model, model_dict, plot_fit
 from piezolin.sim.process import PlantProcess
 
+#: The runs' tick rate, the calibration's too. Measured offline on the default plant (its
+#: 1 ms lag behind a 5 kHz amplifier), calibrations at 500 Hz / 1 kHz / 2 kHz identified a
+#: lag of 1.16 / 0.98 / 0.99 ms, and compensating a 20 Hz sine at 1 kHz with those models
+#: left 3.7 / 0.40 / 0.18 % hysteresis: calibrate at the rate you run, or faster.
 RATE_HZ = 1000.0
-#: The calibration's rate: 2 ms ticks still resolve the amplifier's 1 ms lag, and half the CPU
-#: of 1 kHz makes skipped ticks, which spoil the dynamics steps, rarer on a loaded machine.
-CALIBRATION_RATE_HZ = 500.0
 #: The modes compared, each with its ``[model]`` lines (``hysteresis.toml`` also gives the
 #: uncompensated run its dp).
 MODES = {
@@ -121,8 +122,8 @@ class _Runner:
 
         cfg = self.out / "calibration.toml"
         expected = duration_s(hold_s)
-        with PlantProcess(*plant_args(self.profile, CALIBRATION_RATE_HZ), max_seconds=expected * 3 + 300) as plant:
-            cfg.write_text(config_text(plant.port, self.profile, CALIBRATION_RATE_HZ, 'mode = "voltage"',
+        with PlantProcess(*self.plants, max_seconds=expected * 3 + 300) as plant:
+            cfg.write_text(config_text(plant.port, self.profile, RATE_HZ, 'mode = "voltage"',
                                        'kind = "sine"\namp = 0.0\nfreq_hz = 0.0'))
             text = _piezolin(["calibrate", str(cfg), "--out", str(self.out / "complete.toml"), "--hold-s",
                               f"{hold_s:g}", "--plot", str(self.out / "calibration.png")],
@@ -132,7 +133,7 @@ class _Runner:
 
     def mode_runs(self, mode: str, schedule: Schedule, sweep_path: Path) -> dict[str, Path]:
         lines = MODES[mode]
-        sweep_s = sum(n / f for f, n in schedule.sweep)
+        sweep_s = SWEEP_LEAD_S + sum(n / f for f, n in schedule.sweep)
         return {
             "sine": self.run(f"{mode}_sine", lines, f'kind = "sine"\namp = {SINE_UM}\nfreq_hz = {SINE_HZ}',
                              schedule.sine_periods / SINE_HZ, schedule.sine_periods / SINE_HZ),
@@ -143,10 +144,16 @@ class _Runner:
         }
 
 
+#: Rest at 0 µm before the sweep [s]: the record's first reading comes a tick or two after the
+#: start, and the first segment must keep all its periods.
+SWEEP_LEAD_S = 0.2
+
+
 def sweep_reference(schedule: Schedule, rate_hz: float = RATE_HZ) -> tuple[np.ndarray, list[tuple[float, int, int]]]:
     """The sweep's reference [µm] and its segments ``(frequency, first tick, end tick)``:
-    ``SWEEP_UM`` sines of whole periods, each from 0 and back to 0."""
-    parts, segments, start = [], [], 0
+    ``SWEEP_LEAD_S`` at 0, then ``SWEEP_UM`` sines of whole periods, each from 0 and back to 0."""
+    lead = int(round(SWEEP_LEAD_S * rate_hz))
+    parts, segments, start = [np.zeros(lead)], [], lead
     for f, periods in schedule.sweep:
         n = int(round(periods * rate_hz / f))
         parts.append(SWEEP_UM * np.sin(2 * np.pi * f * np.arange(n) / rate_hz))
@@ -306,8 +313,7 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"- **hysteresis**: Bouc-Wen identified from an 80 V sine at 1 Hz (the paper's way; `identification.png`), "
         f"NRMSE {r['models']['hysteresis']['nrmse']:.3g}.",
-        f"- **complete**: `piezolin calibrate` at {CALIBRATION_RATE_HZ:g} samples/s (creep holds of "
-        f"{r['schedule']['calibration_hold_s']:g} s; "
+        f"- **complete**: `piezolin calibrate` (creep holds of {r['schedule']['calibration_hold_s']:g} s; "
         f"`calibration.png`): lag {1e3 * cm.get('lag_tau_s', 0.0):.3g} ms, "
         f"{len(cm.get('creep', {}).get('tau_s', []))} creep modes; held-out validation RMSE "
         f"{v.get('rmse_um', math.nan):.3g} µm of a {v.get('span_um', math.nan):.3g} µm span.",
