@@ -2,6 +2,7 @@
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -212,12 +213,30 @@ def test_recovering_a_long_rows_file_keeps_memory_flat(tmp_path: Path) -> None:
         assert json.loads(str(z["stats_json"]))["rate_hz"] == pytest.approx(10_000.0)
 
 
+def voltage_sine_run(tmp_path: Path, channel: str) -> Any:
+    """0.6 s of a 40 V sine at 5 Hz in voltage mode against the in-process ideal plant (the
+    node the test put in ``piezolin.sim.profiles``), recorded to ``tmp_path / "r.npz"``; the
+    outcome, checked to have ended well."""
+    from piezolin import config, daemon
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        f'[bus]\ninterface = "piezolin-sim"\nchannel = "{channel}"\nideal = true\n\n'
+        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
+        '[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n'
+    )
+    out = daemon.run(config.load(cfg), duration_s=0.6, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    return out
+
+
 def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_left_out(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """End to end: an amplifier that answers some setpoints with the sensor's out-of-range
     value (−2³¹ nm) and some with a sequence number never sent. The daemon records both
     flagged and counts them; the report leaves them out and says how many."""
-    from piezolin import config, daemon, report, sim
+    from piezolin import daemon, report, sim
     from piezolin import protocol as proto
 
     class Garbling(sim.PlantNode):
@@ -234,15 +253,7 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
             return out
 
     monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Garbling)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(
-        '[bus]\ninterface = "piezolin-sim"\nchannel = "garbling"\nideal = true\n\n'
-        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
-        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
-        '[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n'
-    )
-    out = daemon.run(config.load(cfg), duration_s=0.6, record_path=str(tmp_path / "r.npz"))
-    assert out.exit_code == 0, out.reason
+    out = voltage_sine_run(tmp_path, "garbling")
     st = out.stats
     assert st["readings_out_of_range"] >= 10 and st["readings_unknown_tick"] >= 10
     assert st["readings"] >= 400
@@ -265,7 +276,7 @@ def test_readings_arriving_in_bursts_are_all_recorded(tmp_path: Path, monkeypatc
     """An amplifier (or a USB adapter) that hands over its readings five at a time: each tick
     then finds several waiting. The record keeps every one of them, each beside the tick it
     answers, instead of only the newest of each burst."""
-    from piezolin import alignment, config, daemon, sim
+    from piezolin import alignment, sim
 
     class Batching(sim.PlantNode):
         def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
@@ -273,15 +284,7 @@ def test_readings_arriving_in_bursts_are_all_recorded(tmp_path: Path, monkeypatc
             self.faults = sim.Faults(batch=5)
 
     monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Batching)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(
-        '[bus]\ninterface = "piezolin-sim"\nchannel = "batching"\nideal = true\n\n'
-        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
-        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "voltage"\n\n'
-        '[reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 5.0\n'
-    )
-    out = daemon.run(config.load(cfg), duration_s=0.6, record_path=str(tmp_path / "r.npz"))
-    assert out.exit_code == 0, out.reason
+    out = voltage_sine_run(tmp_path, "batching")
     st = out.stats
     assert st["readings_unrecorded"] == 0
     with np.load(tmp_path / "r.npz") as z:
