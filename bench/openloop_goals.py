@@ -3,7 +3,8 @@ plant (no daemon, so no timing effects): ``python bench/openloop_goals.py [--qui
 
 1. The default plant with an 800 Hz, ζ = 0.02 bending mode is driven at 10 kHz with
    ``calibration_signal`` and the complete model identified from its sensor readings
-   (``identify(..., creep=True, dynamics=True)``), as ``piezolin calibrate`` does.
+   (``identify(..., creep=True, dynamics=True, creep_tail_s=CREEP_TAIL_S)``), as
+   ``piezolin calibrate`` does (``--no-tail``: the creep only as far as the holds show it).
 2. With that model (and, for comparison, its hysteresis part alone):
    - a 60 µm step, commanded over 2 ms (a raised cosine: within the amplifier's slew, which
      the daemon's slew limit would otherwise enforce), held 600 s: the largest |error| from
@@ -26,6 +27,7 @@ import time
 import numpy as np
 
 import piezolin as pl
+from piezolin.calibration import CREEP_TAIL_S
 from piezolin.sim import Plant
 
 FS = 10_000.0
@@ -89,11 +91,13 @@ def vibration(model: pl.Model) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-tail", action="store_true", help="no extrapolation of the creep law")
     args = ap.parse_args()
     t0 = time.monotonic()
     u = pl.calibration_signal(FS, 80.0, step_v=5.0)
     y = plant().run(u, FS)
-    fit = pl.identify(u, y, fs=FS, creep=True, dynamics=True, step_max_v=5.0)
+    fit = pl.identify(u, y, fs=FS, creep=True, dynamics=True, step_max_v=5.0,
+                      creep_tail_s=None if args.no_tail else CREEP_TAIL_S)
     print(fit.report())
     model = fit.model
     assert isinstance(model, pl.Model)

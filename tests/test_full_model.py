@@ -191,3 +191,27 @@ def test_config_loads_the_complete_model_and_refuses_a_mode_too_fast_for_the_rat
     data["daemon"] = {"rate_hz": 5000}
     with pytest.raises(config.ConfigError, match=r"bending mode at 800 Hz is above a tenth of \[daemon\] rate_hz = 5000"):
         config.parse(data, base=tmp_path)
+
+
+def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
+    """A calibration with 20 s holds on the default plant (creep 1.5 %/decade out to hours),
+    then a 60 µm step held 300 s with the complete compensator: with the law extrapolated to
+    10⁴ s the step stays put, without it the slow creep shows. Measured: 0.003 µm against
+    0.68 µm at 290-300 s."""
+    from piezolin.sim import Plant
+
+    fs = 1000.0
+    u = pl.calibration_signal(fs, 80.0, step_v=5.0, hold_s=20.0)
+    y = Plant(seed=3).run(u, fs)
+    pre = int(0.5 * fs)
+    yr = np.concatenate((np.zeros(pre), np.full(int(300 * fs), 60.0)))
+    drift = {}
+    for tail in (None, 1e4):
+        fit = pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_max_v=5.0, creep_tail_s=tail)
+        assert isinstance(fit.model, pl.Model)
+        comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=fs)
+        e = Plant(seed=4).run(comp.compensate(yr), fs) - yr
+        drift[tail] = float(np.mean(e[-10_000:]))
+    assert abs(drift[1e4]) < 0.1 < abs(drift[None]), drift
+    with pytest.raises(pl.ParameterError, match="creep_tail_s"):
+        pl.identify(u, y, fs=fs, creep=[1.0], creep_tail_s=1e4)

@@ -71,8 +71,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     from piezolin.demo.runs import Progress
 
     progress = Progress("calibration", duration_s(args.hold_s))
+    if not 0 <= args.creep_tail_s <= 1e6:
+        raise ValueError(f"--creep-tail-s must be in [0, 1e6] s (0: no extrapolation), got {args.creep_tail_s}")
     result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
-                       progress=progress)
+                       progress=progress, creep_tail_s=args.creep_tail_s or None)
     progress.done_text("recorded")
     print(result.report())
     print(f"model written to {args.out} (record: {result.record_path})")
@@ -291,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--hold-s", type=float, default=120.0,
                    help="length of the creep holds in s (10..180; default 120: a 6.6-minute run)")
     c.add_argument("--amplitude-v", type=float, default=None, help="sine amplitude in V (default: the voltage limit)")
+    c.add_argument("--creep-tail-s", type=float, default=10_000.0,
+                   help="extrapolate the logarithmic creep law to this time constant in s (default 10000; 0: only "
+                        "as far as the holds show it)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

@@ -249,6 +249,7 @@ def identify(
     step_max_v: float = math.inf,
     min_hold_s: float = 10.0,
     step_at: int | None = None,
+    creep_tail_s: float | None = None,
 ) -> Fit:
     """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm].
 
@@ -260,7 +261,11 @@ def identify(
     complete model and ``Fit.model`` is a ``Model``: ``creep=True`` fits creep gains on
     ``CREEP_TAUS_PER_DECADE`` time constants per decade from 10 ms to the longest hold (a
     sequence gives the time constants [s] instead); the record then needs a hold of at least
-    ``min_hold_s``. ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
+    ``min_hold_s``. ``creep_tail_s`` (with ``creep=True``) extrapolates the logarithmic creep
+    law beyond the record's longest hold ``T``: the time constants go on to ``creep_tail_s``
+    and every mode from ``T / 10`` up shares one gain, the one the record's last decade shows
+    (a record cannot tell modes slower than its holds apart; the law, as vendors state it,
+    holds over many decades). ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
     mode, from the largest step with 0.1 s of constant voltage on both sides no larger than
     ``step_max_v`` [V] (keep it within what the amplifier slews in one sample), or from the
     step whose first sample is ``step_at`` (``InputError`` if no such step starts there): name
@@ -292,14 +297,21 @@ def identify(
     if fs is None or isinstance(fs, bool) or not isinstance(fs, (int, float)) or not (0 < fs < math.inf):
         raise ParameterError(f"identifying creep or dynamics needs the sample rate fs > 0 Hz, got {fs!r}")
     u_arr = np.asarray(u, dtype=np.float64)
+    shared_from = None
+    if creep_tail_s is not None and (creep is not True or not (0 < creep_tail_s <= 1e6)):
+        raise ParameterError(f"creep_tail_s needs creep=True and a time in (0, 1e6] s, got {creep_tail_s!r}")
     if creep is True:
         longest = _longest_hold_s(u_arr, fs)
         taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]
+        if creep_tail_s is not None and longest >= min_hold_s and creep_tail_s > longest:
+            taus = _creep_taus(creep_tail_s)
+            shared_from = longest / 10
     elif creep is False:
         taus = []
     else:
         taus = [float(t) for t in creep]
-    kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, lag=dynamics, step_max_v=step_max_v,
+    kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, creep_shared_from_s=shared_from, lag=dynamics,
+                              step_max_v=step_max_v,
                               step_at=step_at, min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
     model, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
     if model.bending is not None and model.bending[1] >= NO_RESONANCE_DAMPING:

@@ -46,6 +46,12 @@ pub struct ModelIdentifyOptions {
     /// Creep time constants [s] (each finite, `> 0`) whose gains are fitted; empty: no creep.
     /// [`log_spaced_taus`] gives a usual grid.
     pub creep_taus_s: Vec<f64>,
+    /// The modes of time constant at least this [s] (finite, `> 0`) share one gain; `None`
+    /// (default): every gain is fitted on its own. On log-spaced time constants equal gains
+    /// are the logarithmic creep law, so with this set a decade below the record's longest
+    /// hold, the modes slower than any hold (which the record cannot tell apart) take the
+    /// gain that the last observable decade shows: the law extrapolated.
+    pub creep_shared_from_s: Option<f64>,
     /// Identify a first-order lag.
     pub lag: bool,
     /// Identify a bending mode.
@@ -75,6 +81,7 @@ impl ModelIdentifyOptions {
         Self {
             fs_hz,
             creep_taus_s: log_spaced_taus(0.1, 1000.0, 1),
+            creep_shared_from_s: None,
             lag: true,
             bending: false,
             min_hold_s: 10.0,
@@ -227,6 +234,15 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             return Err(IdentifyError::NoLongHold { needed_s: opts.min_hold_s, longest_s: longest });
         }
     }
+    // The fitted gains' columns: each mode its own, or the shared one (the first shared mode's).
+    let shared_from = opts.creep_shared_from_s.unwrap_or(f64::INFINITY);
+    let first_shared = opts.creep_taus_s.iter().position(|&t| t >= shared_from);
+    let column: Vec<usize> = (opts.creep_taus_s.iter().enumerate())
+        .map(|(i, &t)| match first_shared {
+            Some(j) if t >= shared_from => j,
+            _ => i,
+        })
+        .collect();
     let mut creep_k = vec![0.0; opts.creep_taus_s.len()];
     let mut lag_tau = None;
     let mut mode = None;
@@ -257,7 +273,19 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
                 })
                 .collect();
             let settle = settle_samples(&dynamics, ts);
-            creep_k = fit_creep(y, &regressors, &holds(u, settle + 2), settle);
+            let mut columns: Vec<Vec<f64>> = vec![Vec::new(); regressors.len()];
+            for (r, &c) in regressors.iter().zip(&column) {
+                if columns[c].is_empty() {
+                    columns[c].clone_from(r);
+                } else {
+                    columns[c].iter_mut().zip(r).for_each(|(a, b)| *a += b);
+                }
+            }
+            let used: Vec<usize> = (0..columns.len()).filter(|&c| !columns[c].is_empty()).collect();
+            let fitted: Vec<Vec<f64>> = used.iter().map(|&c| core::mem::take(&mut columns[c])).collect();
+            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), settle);
+            creep_k =
+                column.iter().map(|c| gains[used.iter().position(|u| u == c).expect("every column used")]).collect();
         }
     }
     let mut z = y.to_vec();
@@ -302,6 +330,9 @@ fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(),
     }
     for &t in &opts.creep_taus_s {
         positive("creep_taus_s", t)?;
+    }
+    if let Some(t) = opts.creep_shared_from_s {
+        positive("creep_shared_from_s", t)?;
     }
     Ok(())
 }
@@ -654,6 +685,40 @@ mod tests {
         let e = identify_model(&u, &y, &wrong).unwrap_err();
         assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(clean + 1) });
         assert!(alloc::format!("{e}").starts_with(&alloc::format!("step_at = {} is not", clean + 1)), "{e}");
+    }
+
+    #[test]
+    fn shared_creep_gain_extrapolates_to_modes_slower_than_the_holds() {
+        // Creep that follows the logarithmic law from 5 s on (equal gains a decade apart),
+        // with a 500 s mode the record's 15 s holds cannot see on its own: sharing the gain
+        // from 5 s recovers it, and the 0.5 s mode keeps its own.
+        let fs = 1000.0;
+        let u = record(fs);
+        let law = |tau_s, k_um_per_v| CreepMode { k_um_per_v, tau_s };
+        let p = ModelParams {
+            creep: vec![law(0.5, 0.03), law(5.0, 0.04), law(50.0, 0.04), law(500.0, 0.04)],
+            lag_tau_s: None,
+            bending: None,
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        };
+        let mut m = Model::new(p.clone(), fs).unwrap();
+        let mut y = vec![0.0; u.len()];
+        m.simulate_into(&u, fs, &mut y).unwrap();
+        let opts = ModelIdentifyOptions {
+            creep_taus_s: vec![0.5, 5.0, 50.0, 500.0],
+            creep_shared_from_s: Some(5.0),
+            lag: false,
+            ..ModelIdentifyOptions::new(fs)
+        };
+        let got = identify_model(&u, &y, &opts).unwrap().model;
+        for (a, b) in got.creep.iter().zip(&p.creep) {
+            assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{:?}", got.creep);
+        }
+        let bad = ModelIdentifyOptions { creep_shared_from_s: Some(0.0), ..opts };
+        assert!(matches!(
+            identify_model(&u, &y, &bad),
+            Err(IdentifyError::Input(InputError::OutOfRange { name: "creep_shared_from_s", .. }))
+        ));
     }
 
     #[test]

@@ -176,14 +176,15 @@ impl PyModel {
 }
 
 /// Identifies the complete model from voltages `u` [V] and displacements `y` [µm] sampled at
-/// `fs` [Hz]: creep gains on the time constants `creep_taus_s` (empty: no creep), a lag
+/// `fs` [Hz]: creep gains on the time constants `creep_taus_s` (empty: no creep; those of
+/// `creep_shared_from_s` [s] and more share one gain), a lag
 /// (`lag`), a bending mode (`bending`), then the hysteresis on what is left. `step_max_v`
 /// bounds the voltage step the dynamics are fitted on (keep it within the amplifier's
 /// one-sample slew); `step_at` names that step by its first sample (default: the largest).
 /// Returns the model and the fit of its output error.
 #[pyfunction]
 #[pyo3(signature = (
-    u, y, *, fs, creep_taus_s, lag, bending, min_hold_s = 10.0, step_window_s = 0.1,
+    u, y, *, fs, creep_taus_s, lag, bending, creep_shared_from_s = None, min_hold_s = 10.0, step_window_s = 0.1,
     step_max_v = f64::INFINITY, step_at = None, n = 1.0, free_n = false, max_iterations = 200
 ))]
 #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
@@ -195,6 +196,7 @@ pub fn identify_model_raw<'py>(
     creep_taus_s: Vec<f64>,
     lag: bool,
     bending: bool,
+    creep_shared_from_s: Option<f64>,
     min_hold_s: f64,
     step_window_s: f64,
     step_max_v: f64,
@@ -208,6 +210,7 @@ pub fn identify_model_raw<'py>(
     let opts = core::ModelIdentifyOptions {
         fs_hz: fs,
         creep_taus_s,
+        creep_shared_from_s,
         lag,
         bending,
         min_hold_s,

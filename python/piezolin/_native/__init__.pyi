@@ -472,6 +472,7 @@ def identify_model_raw(
     creep_taus_s: list[float],
     lag: bool,
     bending: bool,
+    creep_shared_from_s: float | None = None,
     min_hold_s: float = 10.0,
     step_window_s: float = 0.1,
     step_max_v: float = ...,
