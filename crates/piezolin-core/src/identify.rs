@@ -596,21 +596,6 @@ impl<'a> Problem<'a> {
     }
 }
 
-/// The output [µm] of a fitted model over the voltages `u` it was fitted on (from its `h0`
-/// at `u[0]`, offset included), through `dynamics` if any; `None` if the fit's values do not
-/// make a model.
-pub(crate) fn fitted_output(
-    u: &[f64],
-    fit: &Fit,
-    dynamics: Option<&crate::identify_model::Dynamics>,
-) -> Option<Vec<f64>> {
-    let mut model = BoucWen::new(fit.params).ok()?;
-    model.set_state(*u.first()?, fit.h0).ok()?;
-    let dynamics = dynamics.map(|d| d.settled_at(model.y()));
-    let mut sim = Simulation { model, dynamics, offset: fit.offset };
-    Some(u.iter().map(|&x| sim.output(x)).collect())
-}
-
 /// One run of the model over the record (see [`Problem::simulation`]).
 struct Simulation {
     model: BoucWen,

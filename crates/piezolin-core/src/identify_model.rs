@@ -19,11 +19,7 @@
 //! 3. **Hysteresis** on what is left, `y − G·Cr·U`, by [`identify`](crate::identify)'s output-
 //!    error fit with `G` in the loop.
 //!
-//! 4. **Refinement**: the holds show creep only once `G` has settled, so the fastest modes
-//!    are fitted again on the whole record with the hysteresis fixed (what it leaves is
-//!    linear in the gains), alternating with the hysteresis fit while the output error falls
-//!    (block coordinate descent on the joint output error; not a simultaneous fit of all
-//!    parameters, and the lag and bending mode stay as the step gave them).
+//! Not done: a final joint refinement of all parameters on the output error.
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -31,7 +27,7 @@ use alloc::vec::Vec;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::error::{check_finite, check_same_len, InputError};
-use crate::identify::{self, identify_through, Fit, IdentifyError, IdentifyOptions};
+use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
 use crate::linear::{Bending, BendingMode, CreepMode, Lag};
 use crate::math;
 use crate::model::ModelParams;
@@ -277,33 +273,28 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
                 })
                 .collect();
             let settle = settle_samples(&dynamics, ts);
-            creep_k = fit_creep_grouped(y, &regressors, &column, &holds(u, settle + 2), settle);
-        }
-    }
-    let without_creep = |k: &[f64]| {
-        let mut z = y.to_vec();
-        for (r, k) in regressors.iter().zip(k) {
-            for (v, rk) in z.iter_mut().zip(r) {
-                *v -= k * rk;
+            let mut columns: Vec<Vec<f64>> = vec![Vec::new(); regressors.len()];
+            for (r, &c) in regressors.iter().zip(&column) {
+                if columns[c].is_empty() {
+                    columns[c].clone_from(r);
+                } else {
+                    columns[c].iter_mut().zip(r).for_each(|(a, b)| *a += b);
+                }
             }
-        }
-        z
-    };
-    let through = dynamic.then_some(&dynamics);
-    let mut fit = identify_through(u, &without_creep(&creep_k), &opts.hysteresis, through)?;
-    // Refinement: the holds see creep only once `G` has settled, so the fastest modes are
-    // left to the sines, where the hysteresis alone cannot follow them. With the hysteresis
-    // fixed, what it leaves over the whole record is linear in the gains; the two fits
-    // alternate, each lowering the output error, as long as the error goes down.
-    for _ in 0..if creep_wanted { REFINE_ROUNDS } else { 0 } {
-        let Some(hysteresis) = identify::fitted_output(u, &fit, through) else { break };
-        let left: Vec<f64> = y.iter().zip(&hysteresis).map(|(a, b)| a - b).collect();
-        let k = fit_creep_grouped(&left, &regressors, &column, &[(0, y.len())], 0);
-        match identify_through(u, &without_creep(&k), &opts.hysteresis, through) {
-            Ok(refined) if refined.rmse < fit.rmse => (fit, creep_k) = (refined, k),
-            _ => break,
+            let used: Vec<usize> = (0..columns.len()).filter(|&c| !columns[c].is_empty()).collect();
+            let fitted: Vec<Vec<f64>> = used.iter().map(|&c| core::mem::take(&mut columns[c])).collect();
+            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), settle);
+            creep_k =
+                column.iter().map(|c| gains[used.iter().position(|u| u == c).expect("every column used")]).collect();
         }
     }
+    let mut z = y.to_vec();
+    for (r, k) in regressors.iter().zip(&creep_k) {
+        for (v, rk) in z.iter_mut().zip(r) {
+            *v -= k * rk;
+        }
+    }
+    let fit = identify_through(u, &z, &opts.hysteresis, dynamic.then_some(&dynamics))?;
     // The whole model's output error is the hysteresis stage's: the creep part is exact.
     let model = ModelParams {
         hysteresis: fit.params,
@@ -439,32 +430,6 @@ fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, 
     let x = nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
     ln_tau = x[0];
     (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
-}
-
-/// Rounds of the creep/hysteresis refinement in [`identify_model`].
-const REFINE_ROUNDS: usize = 3;
-
-/// [`fit_creep`] with the modes grouped: mode `i`'s gain is that of column `column[i]`, the
-/// regressors of a column's modes summed (the shared gain of `creep_shared_from_s`).
-fn fit_creep_grouped(
-    y: &[f64],
-    regressors: &[Vec<f64>],
-    column: &[usize],
-    holds: &[(usize, usize)],
-    settle: usize,
-) -> Vec<f64> {
-    let mut columns: Vec<Vec<f64>> = vec![Vec::new(); regressors.len()];
-    for (r, &c) in regressors.iter().zip(column) {
-        if columns[c].is_empty() {
-            columns[c].clone_from(r);
-        } else {
-            columns[c].iter_mut().zip(r).for_each(|(a, b)| *a += b);
-        }
-    }
-    let used: Vec<usize> = (0..columns.len()).filter(|&c| !columns[c].is_empty()).collect();
-    let fitted: Vec<Vec<f64>> = used.iter().map(|&c| core::mem::take(&mut columns[c])).collect();
-    let gains = fit_creep(y, &fitted, holds, settle);
-    column.iter().map(|c| gains[used.iter().position(|u| u == c).expect("every column is used")]).collect()
 }
 
 /// Creep gains by non-negative least squares over the settled part of every hold.
