@@ -16,9 +16,9 @@ from piezolin.identification import load_model
 from piezolin.sim.process import PlantProcess
 
 
-def config_text(port: int, rate: float = 500.0) -> str:
-    # 500 Hz: half the CPU of 1 kHz (fewer stalls on a shared machine), and 2 ms ticks still
-    # resolve the 1 ms lag.
+def config_text(port: int, rate: float = 1000.0) -> str:
+    # 1 kHz, as the demo: 500 Hz calibrations identified the plant's 1 ms lag up to 18 % long
+    # (2 ms ticks resolve it poorly behind the 5 kHz amplifier).
     # A generous heartbeat timeout: a minute-long run on a loaded machine must not stop for a stall.
     return (f'[bus]\ninterface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true\n\n'
             f"[daemon]\nrate_hz = {rate}\nstartup_timeout_s = 5.0\nheartbeat_timeout_s = 2.0\n\n"
