@@ -112,15 +112,17 @@ def test_demo_rejects_bad_arguments(tmp_path: Path) -> None:
 
 
 #: What `piezolin demo --quick` (calibration holds of 10 s, step held 10 s, sweep 0.5-20 Hz)
-#: shows, and the bound this test holds it to. Measured on 2026-12-14 on this 2-core VM with a
-#: `make test` and a busy loop running beside it: complete / hysteresis-only / uncompensated
-#: 1 Hz sine 0.20 / 0.59 / 41.8 %; step error at the end 0.076 / 2.5 / −25 µm, largest |error|
-#: from 1 s 0.11 / 2.5 / 26 µm; sweep worst 0.67 / 14.8 / 45.8 % (20 Hz), phase lag at 20 Hz
-#: 0.19° / 4.1° / 11.8°.
+#: shows, and the bound this test holds it to. Measured on 2026-12-14 on this 2-core VM,
+#: complete / hysteresis-only / uncompensated: 1 Hz sine 0.07-0.20 / 0.60 / 41.8 %; step error
+#: at the end 0.007-0.076 / 2.5 / −25 µm, largest |error| from 1 s 0.05-0.11 / 2.5 / 26 µm;
+#: sweep, segments without a skipped tick, worst 0.09-0.67 / 14 / 46 % (20 Hz), phase lag at
+#: 20 Hz −0.03-0.19° / 4.0° / 11.8°. A segment with a skipped tick is left out of the sweep's
+#: bound: the actuator's answer to the voltage jump after it is the scheduler's, not the
+#: compensator's (one at 20 Hz made 3.9 %); the phase, from a fit over the segment, is kept.
 QUICK_CLAIMS = {
-    "complete 1 Hz hysteresis %": (0.0, 0.6),
+    "complete 1 Hz hysteresis %": (0.0, 0.4),
     "complete step max |error| um": (0.0, 0.3),
-    "complete sweep worst hysteresis %": (0.0, 1.5),
+    "complete sweep worst hysteresis %": (0.0, 1.0),
     "complete 20 Hz phase lag deg": (-0.5, 0.5),
     # What the complete model adds must show: creep and dynamics left by the static model.
     "hysteresis step error at end um": (1.0, 5.0),
@@ -160,10 +162,12 @@ def test_complete_demo_report_and_figures(complete_out: Path) -> None:
 def test_complete_demo_holds_its_claims(complete_out: Path) -> None:
     r = json.loads((complete_out / "report.json").read_text())
     s, st, sw = r["sine"], r["step_hold"], r["sweep"]
+    clean = [v for v in sw["complete"].values() if v["skipped_ticks"] == 0]
+    assert len(clean) >= 2, f"too few sweep segments without a skipped tick to judge: {sw['complete']}"
     got = {
         "complete 1 Hz hysteresis %": s["complete"]["hysteresis_percent"],
         "complete step max |error| um": st["complete"]["max_abs_err_from_1s_um"],
-        "complete sweep worst hysteresis %": max(v["hysteresis_percent"] for v in sw["complete"].values()),
+        "complete sweep worst hysteresis %": max(v["hysteresis_percent"] for v in clean),
         "complete 20 Hz phase lag deg": sw["complete"]["20"]["phase_lag_deg"],
         "hysteresis step error at end um": st["hysteresis"]["err_at_end_um"],
         "hysteresis 20 Hz hysteresis %": sw["hysteresis"]["20"]["hysteresis_percent"],

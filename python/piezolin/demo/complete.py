@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from piezolin import report
+from piezolin import record, report
 from piezolin.demo.paper import true_model
 from piezolin.demo.runs import DEVICE, config_text, plant_args
 from piezolin.identification import identify, load_model, model_dict, plot_fit
@@ -162,17 +162,28 @@ def sweep_reference(schedule: Schedule, rate_hz: float = RATE_HZ) -> tuple[np.nd
     return np.concatenate(parts), segments
 
 
-def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]]) -> dict[str, dict[str, float]]:
-    """Per frequency: hysteresis %, phase lag ° and gain over the whole periods after the first."""
+def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]],
+                  skipped: np.ndarray | None = None) -> dict[str, dict[str, float]]:
+    """Per frequency: hysteresis %, phase lag ° and gain over the whole periods after the
+    first, and how many of the segment's ticks were skipped (``skipped``: the record's skipped
+    tick indices). A skipped tick holds the voltage a tick longer and the actuator's response
+    to the jump after it shows in the loop: at 20 Hz one such tick made a 0.8 µm spike."""
     out = {}
     for f, a, b in segments:
         sel = (run.index >= a) & (run.index < b)
         part = replace(run, index=run.index[sel], t_s=run.t_s[sel], yr=run.yr[sel], u_v=run.u_v[sel],
                        y_um=run.y_um[sel], measured=run.measured[sel])
         m = report.metrics(part, f)
+        n_skipped = 0 if skipped is None else int(np.count_nonzero((skipped >= a) & (skipped < b)))
         out[f"{f:g}"] = {"hysteresis_percent": m.hysteresis_percent, "phase_lag_deg": m.phase_lag_deg,
-                         "gain": m.gain}
+                         "gain": m.gain, "skipped_ticks": n_skipped}
     return out
+
+
+def skipped_ticks(path: Path) -> np.ndarray:
+    """The indices of the ticks a record's loop skipped."""
+    with np.load(path) as z:
+        return np.asarray(z["index"][(z["flags"] & record.SKIPPED) != 0], dtype=np.int64)
 
 
 def step_metrics(run: report.Run) -> dict[str, float]:
@@ -219,7 +230,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezo
         futures = {mode: pool.submit(runner.mode_runs, mode, schedule, sweep_path) for mode in MODES}
         records = {mode: f.result() for mode, f in futures.items()}
     runs = {mode: {part: report.load_run(p) for part, p in parts.items()} for mode, parts in records.items()}
-    sweep = {mode: sweep_metrics(r["sweep"], segments) for mode, r in runs.items()}
+    sweep = {mode: sweep_metrics(r["sweep"], segments, skipped_ticks(records[mode]["sweep"])) for mode, r in runs.items()}
     result: dict[str, Any] = {
         "rate_hz": RATE_HZ,
         "profile": profile,
@@ -339,7 +350,11 @@ def markdown(r: dict[str, Any]) -> str:
         "| Hz | " + " | ".join(f"{m} hysteresis % / lag °" for m in modes) + " |",
         "| --- |" + " --- |" * len(modes),
         *[f"| {f} | " + " | ".join(f"{sw[m][f]['hysteresis_percent']:.3g} / {sw[m][f]['phase_lag_deg']:.3g}"
+                                   + (f" ({sw[m][f]['skipped_ticks']} skipped)" if sw[m][f]["skipped_ticks"] else "")
                                    for m in modes) + " |" for f in freqs],
+        "",
+        "A segment marked skipped had ticks the loop skipped (a loaded machine); the actuator's "
+        "response to the voltage jump after each shows in its loop.",
         "",
         "## Daemon (sweep runs) — `lateness.png`",
         "",
