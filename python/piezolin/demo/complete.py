@@ -270,10 +270,13 @@ def plot_step_hold(path: Path, runs: dict[str, report.Run]) -> Path:
     for mode, run in runs.items():
         m = run.measured & (run.t_s >= 0.01)
         e = run.y_um[m] - run.yr[m]
-        # A running mean over ±AVERAGE_S, so that the drift shows through the sensor noise.
+        # A running mean over ±AVERAGE_S (whole windows only), so that the drift shows
+        # through the sensor noise.
         k = max(1, int(2 * AVERAGE_S * run.rate_hz))
-        smooth = np.convolve(e, np.ones(k) / k, mode="same")
-        ax.semilogx(run.t_s[m], smooth, lw=1.0, label=mode)
+        if e.size < k:
+            continue
+        smooth = np.convolve(e, np.ones(k) / k, mode="valid")
+        ax.semilogx(run.t_s[m][k // 2:k // 2 + smooth.size], smooth, lw=1.0, label=mode)
     ax.axhline(0.0, color="0.5", lw=0.6)
     ax.set(xlabel="time since the step [s]", ylabel="y − yr [µm]",
            title=f"{STEP_UM:g} µm step held (mean over ±{AVERAGE_S * 1e3:g} ms)")
@@ -289,10 +292,16 @@ def plot_sweep(path: Path, sweep: dict[str, dict[str, dict[str, float]]]) -> Pat
     plt = report.pyplot()
     fig, (ax_h, ax_p) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
     for mode, per_f in sweep.items():
-        f = [float(k) for k in per_f]
-        ax_h.loglog(f, [max(v["hysteresis_percent"], 1e-3) for v in per_f.values()], "o-", label=mode)
-        ax_p.semilogx(f, [v["phase_lag_deg"] for v in per_f.values()], "o-", label=mode)
-    ax_h.set(ylabel="hysteresis [%]", title=f"{SWEEP_UM:g} µm sines")
+        f = np.array([float(k) for k in per_f])
+        h = np.array([max(v["hysteresis_percent"], 1e-3) for v in per_f.values()])
+        p = np.array([v["phase_lag_deg"] for v in per_f.values()])
+        skipped = np.array([v.get("skipped_ticks", 0) > 0 for v in per_f.values()])
+        (line,) = ax_h.loglog(f, h, "-", label=mode)
+        ax_p.semilogx(f, p, "-", color=line.get_color())
+        for ax, v in ((ax_h, h), (ax_p, p)):  # open markers: a segment with skipped ticks
+            ax.plot(f[~skipped], v[~skipped], "o", color=line.get_color())
+            ax.plot(f[skipped], v[skipped], "o", mfc="none", color=line.get_color())
+    ax_h.set(ylabel="hysteresis [%]", title=f"{SWEEP_UM:g} µm sines (open marker: ticks skipped in that segment)")
     ax_p.set(xlabel="frequency [Hz]", ylabel="phase lag [°]")
     for ax in (ax_h, ax_p):
         ax.grid(True, which="both", alpha=0.3)
