@@ -1,4 +1,4 @@
-# piezolin: `make test` runs every test, `make demo` runs the paper's experiment.
+# piezolin: `make test` runs every test, `make demo` runs the complete open-loop demo.
 # Both set themselves up: without an active virtual environment they create .venv here.
 SHELL := /bin/bash
 

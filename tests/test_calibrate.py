@@ -78,6 +78,13 @@ def test_calibration_fits_the_dynamics_on_a_cleanly_measured_step(tmp_path: Path
     measured[edges[1] + 40:edges[1] + 55] = False  # 15 % of the second's 0.1 s, after its first 20 ms
     measured[edges[2] + 30:edges[2] + 35] = False  # 5 %, after the first 20 ms: clean enough
     assert calibration.clean_dynamics_step(index, u, measured, rate, path) == edges[2]
+    # At a rate where the parts do not round alike, the edges still are the rising ones.
+    for odd in (333.0, 1001.0):
+        uo = pl.calibration_signal(odd, 80.0, step_v=5.0, hold_s=10.0)
+        k = calibration.clean_dynamics_step(np.arange(uo.size, dtype=np.int64), uo, np.ones(uo.size, dtype=bool), odd,
+                                            path)
+        assert uo[k - 1] == 0.0 and uo[k] == 5.0
+        assert abs(k - (calibration.REST_S + calibration.SINES_S + calibration.STEP_HOLD_S) * odd) < 20
     # A skipped tick at the edge holds 0 V one tick longer: the step is where the voltage moved.
     late = u.copy()
     late[edges[2]] = 0.0

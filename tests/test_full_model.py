@@ -213,5 +213,10 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
         e = Plant(seed=4).run(comp.compensate(yr), fs) - yr
         drift[tail] = float(np.mean(e[-10_000:]))
     assert abs(drift[1e4]) < 0.1 < abs(drift[None]), drift
-    with pytest.raises(pl.ParameterError, match="creep_tail_s"):
+    with pytest.raises(pl.ParameterError, match=r"creep_tail_s extends the creep=True grid; with creep=\[1.0\]"):
         pl.identify(u, y, fs=fs, creep=[1.0], creep_tail_s=1e4)
+    with pytest.raises(pl.ParameterError, match="creep_tail_s must be a time in .* got 'long'"):
+        pl.identify(u, y, fs=fs, creep=True, creep_tail_s="long")  # type: ignore[arg-type]
+    for bad in (-3, True, 2.5):
+        with pytest.raises(pl.ParameterError, match=f"step_at must be .* got {bad!r}"):
+            pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_at=bad)  # type: ignore[arg-type]

@@ -187,7 +187,7 @@ def test_live_client_that_never_reads_is_dropped_and_the_others_are_served(tmp_p
     """A client that sends commands and never reads its replies holds its slot only
     ``stall_s``; meanwhile (and after) another client is answered."""
     lc, handle, _ = make_live(tmp_path)
-    lc.stall_s = 0.0  # drop at the first reply that does not fit
+    lc.stall_s = 5.0  # long beside the other client's exchange, short for a test
     n = 3000  # more replies than a Unix socket buffers
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as stuck, \
@@ -197,9 +197,10 @@ def test_live_client_that_never_reads_is_dropped_and_the_others_are_served(tmp_p
             stuck.sendall(b"".join(b'{"cmd": "move", "y_um": %d}\n' % i for i in range(n)))
             other.settimeout(60.0)
             other.connect(lc.path)
-            assert ask(other.makefile("rwb"), '{"cmd": "move", "y_um": -1}') == {"ok": True}
-            hangup = select.poll()  # wait for the server's close without reading (reading would unblock it)
+            hangup = select.poll()  # the server's close, seen without reading (reading would unblock it)
             hangup.register(stuck, select.POLLRDHUP)
+            assert ask(other.makefile("rwb"), '{"cmd": "move", "y_um": -1}') == {"ok": True}
+            assert not hangup.poll(0), "the stuck client was dropped before its stall time"
             assert hangup.poll(60_000), "the server kept a client that does not read"
             got = b""
             try:
@@ -210,7 +211,8 @@ def test_live_client_that_never_reads_is_dropped_and_the_others_are_served(tmp_p
             answered = got.count(b"\n")
             assert 0 < answered < n
             assert got == b'{"ok": true}\n' * answered
-            assert (-1.0, 0.0) in handle.commands and len(handle.commands) < n + 1
+            # Its commands were carried out up to the reply that did not fit, and no further.
+            assert (-1.0, 0.0) in handle.commands and answered + 1 <= len(handle.commands) <= answered + 2
     finally:
         lc.close()
 

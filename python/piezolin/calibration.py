@@ -63,7 +63,7 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
     5. ``VALIDATION_S`` of held-out data: two periods of a 0.5 Hz sine of ``0.8·amplitude_v``,
        a step to ``0.5·amplitude_v`` held 8 s, and 2 s at 0 V.
 
-    With the default ``hold_s`` it lasts about 6.8 minutes (at most 10 minutes are allowed:
+    With the default ``hold_s`` it lasts about 6.7 minutes (at most 10 minutes are allowed:
     ``hold_s ≤ 180``).
     """
     if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= 1e5):
@@ -213,11 +213,15 @@ def clean_dynamics_step(index: npt.NDArray[np.int64], u_v: FloatArray, measured:
     fit_window = int(round(0.1 * rate_hz))
     clean = int(round(CLEAN_AFTER_EDGE_S * rate_hz))
     changes = np.flatnonzero(np.diff(u_v) != 0) + 1  # where the recorded voltage moves
+    rising = changes[u_v[changes] > u_v[changes - 1]]
+    # The signal rounds each part to whole samples: at rates where a part's length is not a
+    # whole number of samples the edges come a few samples off the nominal times.
+    slack = 2 * (DYNAMICS_STEPS + 8)
     tried = []
     for i in range(DYNAMICS_STEPS):
-        scheduled = round((REST_S + SINES_S + (2 * i + 1) * STEP_HOLD_S) * rate_hz) - int(index[0])
+        scheduled = round((REST_S + SINES_S + (2 * i + 1) * STEP_HOLD_S) * rate_hz) - int(index[0]) - slack
         # The edge as applied: a skipped tick holds the voltage before, so it can come later.
-        after = changes[changes >= scheduled]
+        after = rising[rising >= scheduled]
         if after.size == 0 or after[0] + fit_window > u_v.size:
             break
         edge = int(after[0])

@@ -14,6 +14,8 @@ def _demo(args: argparse.Namespace) -> int:
     from piezolin import demo
 
     out = Path(args.out)
+    if args.paper and args.quick:
+        raise ValueError("--quick: not with --paper (the paper's experiment has its own --periods)")
     if args.paper:
         freq = 0.1 if args.frequency is None else args.frequency
         result = demo.run_paper(out, frequency_hz=freq, ideal_plant=args.ideal_plant, periods=3.0 if args.periods is None else args.periods,
@@ -291,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="model file to write (TOML, for [model] file = ...)")
     c.add_argument("--plot", default=None, help="PNG of the calibration record, the model and its error")
     c.add_argument("--hold-s", type=float, default=120.0,
-                   help="length of the creep holds in s (10..180; default 120: a 6.6-minute run)")
+                   help="length of the creep holds in s (10..180; default 120: a 6.7-minute run)")
     c.add_argument("--amplitude-v", type=float, default=None, help="sine amplitude in V (default: the voltage limit)")
     c.add_argument("--creep-tail-s", type=float, default=10_000.0,
                    help="extrapolate the logarithmic creep law to this time constant in s (default 10000; 0: only "

@@ -491,8 +491,8 @@ class _Readings:
     reading, and a late tick can find several waiting: each is recorded, the oldest first, with
     the tick it answers), and counted as recorded: those it could use, those whose tick cannot
     be known and those at the sensor's out-of-range value (both flagged in the record), and
-    those the queue could not hold (``MAX_QUEUED``; a burst that long means the record lost
-    them)."""
+    those not recorded: the queue could not hold them (``MAX_QUEUED``; a burst that long), or
+    the loop ended before a row took them."""
 
     #: Readings waiting for a row at most; ticks without a fresh reading (skipped ticks, lost
     #: frames) empty the queue again.
@@ -527,7 +527,8 @@ class _Readings:
 
     def stats(self) -> dict[str, int]:
         return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,
-                "readings_out_of_range": self.out_of_range, "readings_unrecorded": self.unrecorded}
+                "readings_out_of_range": self.out_of_range,
+                "readings_unrecorded": self.unrecorded + len(self.queued)}
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
@@ -559,7 +560,8 @@ def summary(out: Outcome) -> str:
         + _link_summary(s)
         + f"\n  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "
           f"{s['readings_unknown_tick']} whose tick cannot be known, {s['readings_out_of_range']} out of range"
-        + (f"; {s['readings_unrecorded']} not recorded (more than {_Readings.MAX_QUEUED} waiting at once)"
+        + (f"; {s['readings_unrecorded']} not recorded (more than {_Readings.MAX_QUEUED} waiting at once, or "
+           "still waiting when the run ended)"
            if s.get("readings_unrecorded") else "")
         + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"
            if s["python_can_log"] else "")

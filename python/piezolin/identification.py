@@ -298,8 +298,14 @@ def identify(
         raise ParameterError(f"identifying creep or dynamics needs the sample rate fs > 0 Hz, got {fs!r}")
     u_arr = np.asarray(u, dtype=np.float64)
     shared_from = None
-    if creep_tail_s is not None and (creep is not True or not (0 < creep_tail_s <= 1e6)):
-        raise ParameterError(f"creep_tail_s needs creep=True and a time in (0, 1e6] s, got {creep_tail_s!r}")
+    if creep_tail_s is not None:
+        if isinstance(creep_tail_s, bool) or not isinstance(creep_tail_s, (int, float)) or not 0 < creep_tail_s <= 1e6:
+            raise ParameterError(f"creep_tail_s must be a time in (0, 1e6] s, got {creep_tail_s!r}")
+        if creep is not True:
+            raise ParameterError(f"creep_tail_s extends the creep=True grid; with creep={creep!r} give the time "
+                                 "constants themselves")
+    if step_at is not None and (isinstance(step_at, bool) or not isinstance(step_at, int) or step_at < 1):
+        raise ParameterError(f"step_at must be the index of a step's first sample (an integer >= 1), got {step_at!r}")
     if creep is True:
         longest = _longest_hold_s(u_arr, fs)
         taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]

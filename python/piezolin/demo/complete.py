@@ -95,7 +95,11 @@ class _Say:
 
 def _piezolin(args: list[str], timeout_s: float, what: str) -> str:
     """Runs ``python -m piezolin ARGS``; its stdout, or RuntimeError with the end of what it said."""
-    r = subprocess.run([sys.executable, "-m", "piezolin", *args], capture_output=True, text=True, timeout=timeout_s)
+    try:
+        r = subprocess.run([sys.executable, "-m", "piezolin", *args], capture_output=True, text=True,
+                           timeout=timeout_s)
+    except subprocess.TimeoutExpired as e:
+        raise RuntimeError(f"{what}: `piezolin {args[0]}` did not finish within {timeout_s:g} s") from e
     if r.returncode != 0:
         tail = "\n".join((r.stderr + r.stdout).strip().splitlines()[-6:])
         raise RuntimeError(f"{what}: `piezolin {args[0]}` exited {r.returncode}:\n{tail}")
@@ -217,7 +221,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezo
     np.save(sweep_path, ref)
 
     # The identification runs first and alone: a loaded machine skips ticks, and the
-    # calibration's dynamics step needs its readings (``calibration.MAX_MISSING_AROUND_STEP``).
+    # calibration's dynamics step needs its readings (``calibration.clean_dynamics_step``).
     ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0', 3.25, 3.25)
     u, y = report.voltage_and_readings(report.load_run(ident))
     fit = identify(u, y)  # the hysteresis-only model, identified as the paper's demo does
