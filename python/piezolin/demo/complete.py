@@ -319,8 +319,10 @@ def markdown(r: dict[str, Any]) -> str:
     modes = list(r["sine"])
     head = "| | " + " | ".join(modes) + " |\n| --- |" + " --- |" * len(modes)
 
-    def row(label: str, values: list[float], fmt: str = ".3g") -> str:
-        return f"| {label} | " + " | ".join("–" if not math.isfinite(v) else format(v, fmt) for v in values) + " |"
+    def rows(table: dict[str, dict[str, float]], spec: list[tuple[str, str, str]]) -> list[str]:
+        """One markdown row per ``(label, key, format)``, a column per mode."""
+        return [f"| {label} | " + " | ".join("–" if not math.isfinite(v := table[m][key]) else format(v, fmt)
+                                             for m in modes) + " |" for label, key, fmt in spec]
 
     s, st, sw = r["sine"], r["step_hold"], r["sweep"]
     freqs = list(sw[modes[0]])
@@ -345,18 +347,15 @@ def markdown(r: dict[str, Any]) -> str:
         f"## {SINE_UM:g} µm sine at {SINE_HZ:g} Hz — `loops.png`",
         "",
         head,
-        row("hysteresis %", [s[m]["hysteresis_percent"] for m in modes]),
-        row("phase lag °", [s[m]["phase_lag_deg"] for m in modes]),
-        row("gain", [s[m]["gain"] for m in modes], ".4f"),
-        row("RMSE µm", [s[m]["rmse_um"] for m in modes]),
+        *rows(s, [("hysteresis %", "hysteresis_percent", ".3g"), ("phase lag °", "phase_lag_deg", ".3g"),
+                  ("gain", "gain", ".4f"), ("RMSE µm", "rmse_um", ".3g")]),
         "",
         f"## {STEP_UM:g} µm step held {r['schedule']['step_s']:g} s — `step_hold.png`",
         "",
         head,
-        row("error at 1 s µm", [st[m]["err_at_1s_um"] for m in modes]),
-        row("error at 10 s µm", [st[m]["err_at_10s_um"] for m in modes]),
-        row("error at the end µm", [st[m]["err_at_end_um"] for m in modes]),
-        row("largest |error| from 1 s µm", [st[m]["max_abs_err_from_1s_um"] for m in modes]),
+        *rows(st, [("error at 1 s µm", "err_at_1s_um", ".3g"), ("error at 10 s µm", "err_at_10s_um", ".3g"),
+                   ("error at the end µm", "err_at_end_um", ".3g"),
+                   ("largest |error| from 1 s µm", "max_abs_err_from_1s_um", ".3g")]),
         "",
         f"## Sweep of {SWEEP_UM:g} µm sines — `sweep.png`",
         "",
