@@ -463,6 +463,7 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
                 f.write(line + "\n")
                 f.flush()
                 replies.append(json.loads(f.readline()))
+                time.sleep(0.3)  # commands spread over the run, as a user's; the stall comes 2 s after the last
 
     t = threading.Thread(target=client)
     t.start()
