@@ -220,3 +220,24 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
     for bad in (-3, True, 2.5):
         with pytest.raises(pl.ParameterError, match=f"step_at must be .* got {bad!r}"):
             pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_at=bad)  # type: ignore[arg-type]
+
+
+def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None:
+    """The complaint: calibrated on the default plant with its 800 Hz, ζ = 0.02 bending mode
+    (which rings for 0.15 s after every step), the complete compensator left a 1.3-1.9 % loop
+    and 0.3-0.5° of phase at 5-20 Hz, because the creep fit waited for the ringing to end and
+    missed the 10-30 ms creep modes. Measured now: 0.09-0.11 %, phase within 0.012°; the bound
+    is 0.3 % (the goal is 0.5 %)."""
+    from piezolin.sim import Plant
+
+    u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)
+    fit = pl.identify(u, Plant(bending=MODE, seed=5).run(u, FS), fs=FS, creep=True, dynamics=True, step_max_v=5.0)
+    assert isinstance(fit.model, pl.Model)
+    for f in (5.0, 10.0, 20.0):
+        n = int(4 * FS / f)
+        yr = 60.0 * np.sin(2 * np.pi * f * np.arange(n) / FS)
+        comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=FS)
+        y = Plant(bending=MODE, seed=6).run(comp.compensate(yr), FS)
+        last = slice(int(FS / f), n - int(FS / f))
+        assert pl.hysteresis_percent(yr[last], y[last]) < 0.3, f
+        assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.1, f

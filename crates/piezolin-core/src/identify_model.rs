@@ -12,9 +12,13 @@
 //!    that form with `α, β` (and a drift) solved linearly inside (variable projection;
 //!    golden-section search for the lag alone, Nelder–Mead with a frequency grid start for
 //!    lag and mode).
-//! 2. **Creep** with the time constants fixed: on every hold, once `G` has settled, the output
-//!    moves only by creep, `y − ȳ = Σ k_i·(r_i − r̄_i)` with `r_i = G·U/(τ_i s + 1)` known, so
-//!    the gains follow by non-negative linear least squares. Steps 1 and 2 alternate three
+//! 2. **Creep** with the time constants fixed: on every hold the output moves only by creep
+//!    and by `G` still answering the step that began the hold, `y = ȳ + Σ k_i·r_i + Σ c_j·e_j`
+//!    with `r_i = G·U/(τ_i s + 1)` known and `e_j` the free responses of `G` (its modes, with
+//!    unknown weights), so the gains follow by non-negative linear least squares once each
+//!    hold's mean and free responses are projected out. The fit starts three lag time
+//!    constants into each hold, not when `G` has settled: behind a lightly damped bending mode
+//!    that takes a tenth of a second, longer than the fastest creep modes last. Steps 1 and 2 alternate three
 //!    times, each dynamics fit on the record with the creep found so far removed.
 //! 3. **Hysteresis** on what is left, `y − G·Cr·U`, by [`identify`](crate::identify)'s output-
 //!    error fit with `G` in the loop.
@@ -273,6 +277,7 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
                 })
                 .collect();
             let settle = settle_samples(&dynamics, ts);
+            let skip = skip_samples(&dynamics, ts);
             let mut columns: Vec<Vec<f64>> = vec![Vec::new(); regressors.len()];
             for (r, &c) in regressors.iter().zip(&column) {
                 if columns[c].is_empty() {
@@ -283,7 +288,7 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             }
             let used: Vec<usize> = (0..columns.len()).filter(|&c| !columns[c].is_empty()).collect();
             let fitted: Vec<Vec<f64>> = used.iter().map(|&c| core::mem::take(&mut columns[c])).collect();
-            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), settle);
+            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), skip, &FreeResponse::new(&dynamics, ts));
             creep_k =
                 column.iter().map(|c| gains[used.iter().position(|u| u == c).expect("every column used")]).collect();
         }
@@ -365,6 +370,14 @@ fn largest_step(u: &[f64], window: usize, max_v: f64) -> Option<usize> {
     steps(u, window, max_v).max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
 }
 
+/// Samples skipped at the start of a hold before its creep is fitted: three lag time
+/// constants, where the misfit of the identified lag to the actual edge (amplifier slew and
+/// bandwidth) has mostly died out; at least one.
+fn skip_samples(d: &Dynamics, ts: f64) -> usize {
+    let t = d.lag.as_ref().map_or(0.0, |l| 3.0 * l.tau_s());
+    (math::ceil(t / ts) as usize).max(1)
+}
+
 /// Samples for `G` to settle after a step: ten lag time constants, fifteen bending decay times.
 fn settle_samples(d: &Dynamics, ts: f64) -> usize {
     let mut t: f64 = 0.0;
@@ -432,26 +445,127 @@ fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, 
     (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
 }
 
-/// Creep gains by non-negative least squares over the settled part of every hold.
-fn fit_creep(y: &[f64], regressors: &[Vec<f64>], holds: &[(usize, usize)], settle: usize) -> Vec<f64> {
+/// The free responses of `G` (its output with the input held at 0, from any state), one per
+/// state: `aᵏ` for the lag (`a` its per-sample decay) and `rᵏ·cos(kθ)`, `rᵏ·sin(kθ)` for the
+/// bending mode (`r = exp(−ζωn·ts)`, `θ = ωd·ts`). Generated sample by sample from `k = 0`.
+#[derive(Debug, Clone)]
+struct FreeResponse {
+    lag: Option<f64>,
+    ring: Option<(f64, f64, f64)>,
+    state: [f64; 3],
+}
+
+impl FreeResponse {
+    fn new(d: &Dynamics, ts: f64) -> Self {
+        let ring = d.bending.as_ref().map(|b| {
+            let m = b.mode();
+            let (s, c) = math::sin_cos(m.omega_d() * ts);
+            (math::exp(-m.damping * m.omega_n() * ts), c, s)
+        });
+        Self { lag: d.lag.as_ref().map(Lag::decay), ring, state: [1.0, 1.0, 0.0] }
+    }
+
+    /// The number of free responses (0 to 3).
+    fn len(&self) -> usize {
+        usize::from(self.lag.is_some()) + 2 * usize::from(self.ring.is_some())
+    }
+
+    /// Back to `k = 0`.
+    fn restart(&mut self) {
+        self.state = [1.0, 1.0, 0.0];
+    }
+
+    /// Writes the responses at the current `k` into `out` (`len()` values), then advances `k`.
+    fn next_into(&mut self, out: &mut [f64]) {
+        let mut i = 0;
+        if let Some(a) = self.lag {
+            out[i] = self.state[0];
+            self.state[0] *= a;
+            i += 1;
+        }
+        if let Some((r, c, s)) = self.ring {
+            let [_, x, y] = self.state;
+            out[i] = x;
+            out[i + 1] = y;
+            self.state[1] = r * (c * x - s * y);
+            self.state[2] = r * (s * x + c * y);
+        }
+    }
+}
+
+/// Creep gains by non-negative least squares over every hold from `skip` samples after its
+/// start. During a hold the hysteresis's output is constant, so the output moves by creep and
+/// by `G` still answering the step that began the hold: the hold's mean and `G`'s free
+/// responses are projected out of the output and the regressors, hold by hold. That keeps the
+/// creep modes faster than `G` settles (tens of ms behind a lightly damped bending mode) in
+/// the fit, where waiting for `G` to settle would leave them to the hysteresis stage.
+fn fit_creep(
+    y: &[f64],
+    regressors: &[Vec<f64>],
+    holds: &[(usize, usize)],
+    skip: usize,
+    free: &FreeResponse,
+) -> Vec<f64> {
     let n = regressors.len();
+    let m = free.len();
+    let mut free = free.clone();
     let mut ata = DMatrix::<f64>::zeros(n, n);
     let mut atb = DVector::<f64>::zeros(n);
+    let (mut row, mut basis) = (vec![0.0; n], vec![0.0; m]);
     for &(a, b) in holds {
-        let (a, b) = (a + settle, b);
+        let a = a + skip;
         let len = (b - a) as f64;
+        // Pass 1: the hold's means, so that the sums below are of centred values.
         let y_mean = y[a..b].iter().sum::<f64>() / len;
         let r_mean: Vec<f64> = regressors.iter().map(|r| r[a..b].iter().sum::<f64>() / len).collect();
+        let mut e_mean = vec![0.0; m];
+        free.restart();
+        for _ in a..b {
+            free.next_into(&mut basis);
+            e_mean.iter_mut().zip(&basis).for_each(|(s, v)| *s += v / len);
+        }
+        // Pass 2: the normal equations of the hold, with and against the free responses.
+        let mut rr = DMatrix::<f64>::zeros(n, n);
+        let mut ry = DVector::<f64>::zeros(n);
+        let mut ee = DMatrix::<f64>::zeros(m, m);
+        let mut er = DMatrix::<f64>::zeros(m, n);
+        let mut ey = DVector::<f64>::zeros(m);
+        free.restart();
         for k in a..b {
-            let row: Vec<f64> = regressors.iter().zip(&r_mean).map(|(r, m)| r[k] - m).collect();
+            for (v, (r, mean)) in row.iter_mut().zip(regressors.iter().zip(&r_mean)) {
+                *v = r[k] - mean;
+            }
+            free.next_into(&mut basis);
+            basis.iter_mut().zip(&e_mean).for_each(|(v, mean)| *v -= mean);
             let dy = y[k] - y_mean;
             for i in 0..n {
-                atb[i] += row[i] * dy;
-                for j in 0..n {
-                    ata[(i, j)] += row[i] * row[j];
+                ry[i] += row[i] * dy;
+                for j in i..n {
+                    rr[(i, j)] += row[i] * row[j];
+                }
+            }
+            for p in 0..m {
+                ey[p] += basis[p] * dy;
+                for q in p..m {
+                    ee[(p, q)] += basis[p] * basis[q];
+                }
+                for i in 0..n {
+                    er[(p, i)] += basis[p] * row[i];
                 }
             }
         }
+        rr.fill_lower_triangle_with_upper_triangle();
+        if m > 0 {
+            ee.fill_lower_triangle_with_upper_triangle();
+            // A hold too short to tell the free responses apart tells nothing about creep.
+            let Some(chol) = ee.cholesky() else {
+                continue;
+            };
+            rr -= er.transpose() * chol.solve(&er);
+            ry -= er.transpose() * chol.solve(&ey);
+        }
+        ata += rr;
+        atb += ry;
     }
     nnls(&ata, &atb)
 }
@@ -685,6 +799,31 @@ mod tests {
         let e = identify_model(&u, &y, &wrong).unwrap_err();
         assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(clean + 1) });
         assert!(alloc::format!("{e}").starts_with(&alloc::format!("step_at = {} is not", clean + 1)), "{e}");
+    }
+
+    #[test]
+    fn creep_faster_than_the_bending_mode_settles_is_identified() {
+        // A 20 ms creep mode behind a 150 Hz, ζ = 0.02 bending mode, which rings for about
+        // 0.8 s after each step: waiting for it to settle, the creep fit saw nothing of the
+        // fast mode and left it to the hysteresis stage (dp too large, a loop at 5–20 Hz).
+        let fs = 2000.0;
+        let u = record(fs);
+        let p = ModelParams {
+            creep: vec![CreepMode { k_um_per_v: 0.012, tau_s: 0.02 }, CreepMode { k_um_per_v: 0.040, tau_s: 5.0 }],
+            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.02 }),
+            ..truth()
+        };
+        let mut m = Model::new(p.clone(), fs).unwrap();
+        let mut y = vec![0.0; u.len()];
+        m.simulate_into(&u, fs, &mut y).unwrap();
+        let opts =
+            ModelIdentifyOptions { creep_taus_s: vec![0.02, 5.0], bending: true, ..ModelIdentifyOptions::new(fs) };
+        let q = identify_model(&u, &y, &opts).unwrap().model;
+        for (a, b) in q.creep.iter().zip(&p.creep) {
+            assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{:?}", q.creep);
+        }
+        assert!(rel(q.hysteresis.dp, p.hysteresis.dp) < 1e-3, "{:?}", q.hysteresis);
+        assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
     }
 
     #[test]
