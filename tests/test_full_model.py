@@ -224,10 +224,11 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
 
 def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None:
     """The complaint: calibrated on the default plant with its 800 Hz, ζ = 0.02 bending mode
-    (which rings for 0.15 s after every step), the complete compensator left a 1.3-1.9 % loop
-    and 0.3-0.5° of phase at 5-20 Hz, because the creep fit waited for the ringing to end and
-    missed the 10-30 ms creep modes. Measured now: 0.09-0.11 %, phase within 0.012°; the bound
-    is 0.3 % (the goal is 0.5 %)."""
+    (which rings for 0.15 s after every step), the complete compensator left a loop at 5-20 Hz,
+    because the creep fit waited for the ringing to end and missed the 10-30 ms creep modes.
+    Measured on this test's record (20 s holds; the bench's 2-minute holds gave 1.1-1.4 %):
+    1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° now; the bound is
+    0.3 % (the goal is 0.5 %)."""
     from piezolin.sim import Plant
 
     u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)

@@ -12,18 +12,24 @@
 //!    that form with `α, β` (and a drift) solved linearly inside (variable projection;
 //!    golden-section search for the lag alone, Nelder–Mead with a frequency grid start for
 //!    lag and mode).
-//! 2. **Creep** with the time constants fixed: on every hold the output moves only by creep
-//!    and by `G` still answering the step that began the hold, `y = ȳ + Σ k_i·r_i + Σ c_j·e_j`
-//!    with `r_i = G·U/(τ_i s + 1)` known and `e_j` the free responses of `G` (its modes, with
-//!    unknown weights), so the gains follow by non-negative linear least squares once each
-//!    hold's mean and free responses are projected out. The fit starts three lag time
-//!    constants into each hold, not when `G` has settled: behind a lightly damped bending mode
-//!    that takes a tenth of a second, longer than the fastest creep modes last. Steps 1 and 2 alternate three
+//! 2. **Creep** with the time constants fixed: on every hold (at least as long as `G` takes
+//!    to settle) the output moves only by creep and by `G` still answering the step that
+//!    began the hold, `y = c₀ + Σ k_i·r_i + Σ c_j·e_j` with `r_i = G·U/(τ_i s + 1)` known and
+//!    `e_j` the free responses of `G` (its modes, with unknown weights `c`), so the gains
+//!    follow by non-negative linear least squares once each hold's mean and free responses
+//!    are projected out. The fit starts three lag time constants into each hold, not when `G`
+//!    has settled: behind a lightly damped bending mode that takes 0.15 s (800 Hz, ζ = 0.02),
+//!    longer than the fastest creep modes last. Steps 1 and 2 alternate three
 //!    times, each dynamics fit on the record with the creep found so far removed.
 //! 3. **Hysteresis** on what is left, `y − G·Cr·U`, by [`identify`](crate::identify)'s output-
 //!    error fit with `G` in the loop.
 //!
-//! Not done: a final joint refinement of all parameters on the output error.
+//! Not done: a final joint refinement of all parameters on the output error. On the default
+//! simulated plant (with an 800 Hz mode) the model identified this way compensates 1–20 Hz
+//! sines to 0.08–0.10 % of loop width, where the plant's own parameters give 0.09–0.18 %
+//! (bench/README.md): there is nothing left for a refinement to gain that the sensor noise
+//! would let it measure. A refit of the creep gains on the whole record alternating with the
+//! hysteresis fit was tried and moved a two-mode plant's gains 60 % off.
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -476,7 +482,13 @@ impl FreeResponse {
     }
 
     /// Writes the responses at the current `k` into `out` (`len()` values), then advances `k`.
+    /// A response that has decayed below `1e-200` is held at 0 (no subnormal arithmetic).
     fn next_into(&mut self, out: &mut [f64]) {
+        for v in &mut self.state {
+            if v.abs() < 1e-200 {
+                *v = 0.0;
+            }
+        }
         let mut i = 0;
         if let Some(a) = self.lag {
             out[i] = self.state[0];
