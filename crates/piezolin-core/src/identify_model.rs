@@ -818,24 +818,39 @@ mod tests {
         // A 20 ms creep mode behind a 150 Hz, ζ = 0.02 bending mode, which rings for about
         // 0.8 s after each step: waiting for it to settle, the creep fit saw nothing of the
         // fast mode and left it to the hysteresis stage (dp too large, a loop at 5–20 Hz).
+        // The same with the lag alone and with the mode alone (one and two free responses).
         let fs = 2000.0;
         let u = record(fs);
-        let p = ModelParams {
-            creep: vec![CreepMode { k_um_per_v: 0.012, tau_s: 0.02 }, CreepMode { k_um_per_v: 0.040, tau_s: 5.0 }],
-            bending: Some(BendingMode { freq_hz: 150.0, damping: 0.02 }),
-            ..truth()
-        };
-        let mut m = Model::new(p.clone(), fs).unwrap();
-        let mut y = vec![0.0; u.len()];
-        m.simulate_into(&u, fs, &mut y).unwrap();
-        let opts =
-            ModelIdentifyOptions { creep_taus_s: vec![0.02, 5.0], bending: true, ..ModelIdentifyOptions::new(fs) };
-        let q = identify_model(&u, &y, &opts).unwrap().model;
-        for (a, b) in q.creep.iter().zip(&p.creep) {
-            assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{:?}", q.creep);
+        let mode = BendingMode { freq_hz: 150.0, damping: 0.02 };
+        for (lag_tau_s, bending) in [(Some(1e-3), Some(mode)), (Some(1e-3), None), (None, Some(mode))] {
+            let p = ModelParams {
+                creep: vec![CreepMode { k_um_per_v: 0.012, tau_s: 0.02 }, CreepMode { k_um_per_v: 0.040, tau_s: 5.0 }],
+                lag_tau_s,
+                bending,
+                ..truth()
+            };
+            let mut m = Model::new(p.clone(), fs).unwrap();
+            let mut y = vec![0.0; u.len()];
+            m.simulate_into(&u, fs, &mut y).unwrap();
+            let opts = ModelIdentifyOptions {
+                creep_taus_s: vec![0.02, 5.0],
+                lag: lag_tau_s.is_some(),
+                bending: bending.is_some(),
+                ..ModelIdentifyOptions::new(fs)
+            };
+            let q = identify_model(&u, &y, &opts).unwrap().model;
+            for (a, b) in q.creep.iter().zip(&p.creep) {
+                assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{lag_tau_s:?} {bending:?}: {:?}", q.creep);
+            }
+            assert!(rel(q.hysteresis.dp, p.hysteresis.dp) < 1e-3, "{lag_tau_s:?} {bending:?}: {:?}", q.hysteresis);
+            if lag_tau_s.is_some() {
+                assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{bending:?}: {:?}", q.lag_tau_s);
+            }
+            if bending.is_some() {
+                let b = q.bending.unwrap();
+                assert!(rel(b.freq_hz, 150.0) < 0.01 && rel(b.damping, 0.02) < 0.01, "{lag_tau_s:?}: {b:?}");
+            }
         }
-        assert!(rel(q.hysteresis.dp, p.hysteresis.dp) < 1e-3, "{:?}", q.hysteresis);
-        assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
     }
 
     #[test]
