@@ -159,6 +159,9 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
     if d.get("rt"):
         for line in request_realtime(80, d.get("cpu")):
             print(f"piezolin run: {line}", file=sys.stderr)
+    elif d.get("cpu") is not None:
+        print(f"piezolin run: [daemon] cpu = {d['cpu']} not applied: the loop is pinned only with rt = true "
+              "(or --rt)", file=sys.stderr)
     with CanLogRouter() as can_log:
         try:
             session = _Session.open(cfg, record_path or cfg.record.get("path"))
