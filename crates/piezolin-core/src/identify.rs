@@ -21,6 +21,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use crate::boucwen::{BoucWen, BoucWenParams};
 use crate::error::{check_finite, check_same_len, InputError};
 use crate::math;
+use crate::minimize;
 
 /// How the exponent `n` is treated.
 /// # Example
@@ -441,31 +442,7 @@ impl<'a> Problem<'a> {
             (t, cost)
         };
         // dp exceeds the loop's mean slope: h rises with u.
-        let (mut lo, mut hi) = (slope, 6.0 * slope);
-        let phi = 0.5 * (math::sqrt(5.0) - 1.0);
-        let mut x1 = hi - phi * (hi - lo);
-        let mut x2 = lo + phi * (hi - lo);
-        let (mut c1, mut c2) = (candidate(x1), candidate(x2));
-        for _ in 0..40 {
-            if c1.1 <= c2.1 {
-                hi = x2;
-                x2 = x1;
-                c2 = c1;
-                x1 = hi - phi * (hi - lo);
-                c1 = candidate(x1);
-            } else {
-                lo = x1;
-                x1 = x2;
-                c1 = c2;
-                x2 = lo + phi * (hi - lo);
-                c2 = candidate(x2);
-            }
-        }
-        if c1.1 <= c2.1 {
-            c1.0
-        } else {
-            c2.0
-        }
+        minimize::golden_section(candidate, slope, 6.0 * slope, 40).1
     }
 
     /// For fixed `dp`: offset from the means, `h = dp·u − y + c`, then `(A, B, Γ)` by linear

@@ -40,6 +40,7 @@ use crate::error::{check_finite, check_same_len, InputError};
 use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
 use crate::linear::{Bending, BendingMode, CreepMode, Lag};
 use crate::math;
+use crate::minimize;
 use crate::model::ModelParams;
 
 /// What [`identify_model`] identifies and how.
@@ -424,7 +425,7 @@ fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<Bending
 fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
     let span = yw.len() as f64 * ts;
     let lag_only = |ln_tau: f64| step_misfit(yw, ts, Some(math::exp(ln_tau)), None);
-    let mut ln_tau = golden(lag_only, math::ln(ts / 20.0), math::ln(span / 3.0));
+    let mut ln_tau = minimize::golden_section(|x| ((), lag_only(x)), math::ln(ts / 20.0), math::ln(span / 3.0), 100).0;
     if !bending {
         return (Some(math::exp(ln_tau)), None);
     }
@@ -446,7 +447,7 @@ fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, 
             best = (c, f);
         }
     }
-    let x = nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
+    let x = minimize::nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
     ln_tau = x[0];
     (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
 }
@@ -621,81 +622,6 @@ fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
         }
     }
     x.iter().copied().collect()
-}
-
-/// Golden-section minimum of `f` on `[lo, hi]`.
-fn golden(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
-    let phi = 0.5 * (math::sqrt(5.0) - 1.0);
-    let mut x1 = hi - phi * (hi - lo);
-    let mut x2 = lo + phi * (hi - lo);
-    let (mut f1, mut f2) = (f(x1), f(x2));
-    for _ in 0..100 {
-        if f1 <= f2 {
-            hi = x2;
-            x2 = x1;
-            f2 = f1;
-            x1 = hi - phi * (hi - lo);
-            f1 = f(x1);
-        } else {
-            lo = x1;
-            x1 = x2;
-            f1 = f2;
-            x2 = lo + phi * (hi - lo);
-            f2 = f(x2);
-        }
-    }
-    0.5 * (lo + hi)
-}
-
-/// Nelder–Mead minimum of `f` from `x0` with initial steps `step`.
-fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_evals: usize) -> [f64; 3] {
-    let mut simplex: Vec<([f64; 3], f64)> = (0..4)
-        .map(|i| {
-            let mut x = x0;
-            if i > 0 {
-                x[i - 1] += step[i - 1];
-            }
-            (x, f(&x))
-        })
-        .collect();
-    let mut evals = 4;
-    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
-    while evals < max_evals {
-        simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let spread = (0..3).map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
-        if spread < 1e-10 {
-            break;
-        }
-        let centroid: [f64; 3] = core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
-        let worst = simplex[3];
-        let xr = comb(&centroid, &worst.0, -1.0);
-        let fr = f(&xr);
-        evals += 1;
-        if fr < simplex[0].1 {
-            let xe = comb(&centroid, &worst.0, -2.0);
-            let fe = f(&xe);
-            evals += 1;
-            simplex[3] = if fe < fr { (xe, fe) } else { (xr, fr) };
-        } else if fr < simplex[2].1 {
-            simplex[3] = (xr, fr);
-        } else {
-            let xc = comb(&centroid, &worst.0, 0.5);
-            let fc = f(&xc);
-            evals += 1;
-            if fc < worst.1 {
-                simplex[3] = (xc, fc);
-            } else {
-                let best = simplex[0].0;
-                for s in simplex.iter_mut().skip(1) {
-                    s.0 = comb(&best, &s.0, 0.5);
-                    s.1 = f(&s.0);
-                }
-                evals += 3;
-            }
-        }
-    }
-    simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
-    simplex[0].0
 }
 
 #[cfg(test)]

@@ -48,6 +48,7 @@ pub mod identify_model;
 pub mod linear;
 mod math;
 pub mod metrics;
+mod minimize;
 pub mod model;
 pub mod model_compensator;
 pub mod rng;
