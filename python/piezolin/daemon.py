@@ -316,9 +316,7 @@ class _Session:
                 raise StartupError(f"{e}; no setpoint was sent") from e
             except BusFailure as e:
                 raise StartupError(str(e)) from e
-            if self._stop_reason is not None:
-                self.out.reason, self.out.exit_code = self._stop_reason
-                self.out.reason += " (before the first setpoint)"
+            if self._stopped_before_start():
                 return False
         elif not self._start_fast(link, self.cfg.daemon["startup_timeout_s"]):
             return False
@@ -331,6 +329,15 @@ class _Session:
             self.live.serve(self.live_handle, lambda: dict(self.snapshot), lambda r: self.request_stop(r))
         return True
 
+    def _stopped_before_start(self) -> bool:
+        """Whether a stop was asked for during the start-up; if so the outcome says it came
+        before the first setpoint."""
+        if self._stop_reason is None:
+            return False
+        self.out.reason, self.out.exit_code = self._stop_reason
+        self.out.reason += " (before the first setpoint)"
+        return True
+
     def _start_fast(self, link: Link, timeout_s: float) -> bool:
         """The piezolin profile's start: NMT start, the operational heartbeat awaited; False
         if a stop was asked for while waiting."""
@@ -340,9 +347,7 @@ class _Session:
             self.started = True
             end = time.monotonic() + timeout_s
             while True:
-                if self._stop_reason is not None:
-                    self.out.reason, self.out.exit_code = self._stop_reason
-                    self.out.reason += " (before the first setpoint)"
+                if self._stopped_before_start():
                     return False
                 if time.monotonic() >= end:
                     raise StartupError(
