@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import queue
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ import pytest
 
 from piezolin.cia401 import analog, emcy, master, nmt, od, pdo, sdo, sync
 from piezolin.cia401.device import Cia401Device
+from piezolin.link import _LoggedNetwork
 from piezolin.sim import IDEAL, Plant
 
 N = 0x20
@@ -329,6 +331,30 @@ def test_send_failure_at_start_up_is_a_startup_error(channel: str, error: Except
     bus.send = send  # type: ignore[method-assign]
     with pytest.raises(master.StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
         start_alone(bus)
+
+
+def test_receive_failure_at_start_up_is_a_startup_error_naming_it(channel: str) -> None:
+    # The adapter stops answering reads: whichever step of the start-up notices first (an SDO
+    # or the heartbeat unanswered), the error says the receive failed, and why.
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+
+    def recv(timeout: float | None = None) -> can.Message | None:
+        raise can.CanOperationError("adapter unplugged")
+
+    bus.recv = recv  # type: ignore[method-assign]
+    net = _LoggedNetwork(bus, lambda msg: None)
+    net.connect()
+    try:
+        for _ in range(3000):  # the notifier's first read has failed (bounded: 30 s)
+            if master.receive_failure(net) is not None:
+                break
+            time.sleep(0.01)
+        lk = link()
+        with pytest.raises(master.StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
+            master.start(net, lk, master.load_od(lk, None))
+    finally:
+        assert net.notifier is not None
+        net.notifier.stop()  # as Cia401Link.start does (disconnect would raise the failure again)
 
 
 # -- the cycle ---------------------------------------------------------------------------------

@@ -377,6 +377,11 @@ class _LoggingListener(MessageListener):
         self._log_frame(msg)
         super().on_message_received(msg)
 
+    def on_error(self, exc: Exception) -> None:
+        """A receive failed: handled here (no thread traceback on stderr), the start-up reports
+        it (``cia401.master.receive_failure``); the notifier tries again after a cycle."""
+        time.sleep(_LoggedNetwork.NOTIFIER_CYCLE)
+
 
 def _recv(bus: can.BusABC, timeout_s: float, log_frame: Any) -> can.Message | None:
     """The next frame on ``bus`` within ``timeout_s`` (passed to ``log_frame``), or None;

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import struct
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -303,6 +304,12 @@ def check_ready(access: _Sdo, link: Link) -> None:
         raise StartupError(f"node 0x{link.node_id:02X} is not set up for the synchronous cycle: " + "; ".join(wrong) + f" ({hint})")
 
 
+def receive_failure(network: canopen.Network) -> BaseException | None:
+    """The error that stopped ``network``'s notifier from receiving, if one did."""
+    notifier = network.notifier
+    return None if notifier is None else notifier.exception
+
+
 def start(network: canopen.Network, link: Link, dictionary: ObjectDictionary) -> list[tuple[int, int, int]]:
     """Brings the module up (see the module doc); the SDO writes made. ``network`` is
     connected (``Network(bus).connect()``)."""
@@ -324,14 +331,21 @@ def start(network: canopen.Network, link: Link, dictionary: ObjectDictionary) ->
         network.subscribe(nmt.HEARTBEAT_COB_ID + link.node_id, on_heartbeat)
         try:
             network.send_message(nmt.COB_ID, nmt.command(nmt.START, link.node_id))
-            if not operational.wait(link.startup_timeout_s):
-                raise StartupError(
-                    f"no operational heartbeat from node 0x{link.node_id:02X} within {link.startup_timeout_s:g} s after NMT start"
-                )
+            deadline = time.monotonic() + link.startup_timeout_s
+            while not operational.wait(min(0.05, max(0.0, deadline - time.monotonic()))):
+                if receive_failure(network) is not None or time.monotonic() >= deadline:
+                    raise StartupError(
+                        f"no operational heartbeat from node 0x{link.node_id:02X} within {link.startup_timeout_s:g} s after NMT start"
+                    )
         finally:
             network.unsubscribe(nmt.HEARTBEAT_COB_ID + link.node_id, on_heartbeat)
-    except (can.CanError, OSError) as e:  # an interface may raise the socket's own error (socketcand)
-        raise StartupError(f"bus send failed during start-up: {e}") from e
+    except Exception as e:
+        failed = receive_failure(network)
+        if failed is not None:  # the cause, whichever step noticed it (an SDO or the heartbeat unanswered, a send)
+            raise StartupError(f"bus receive failed during start-up: {type(failed).__name__}: {failed}") from failed
+        if isinstance(e, (can.CanError, OSError)):  # an interface may raise the socket's own error (socketcand)
+            raise StartupError(f"bus send failed during start-up: {e}") from e
+        raise
     finally:
         del network[link.node_id]
     return writes
