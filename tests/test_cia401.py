@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import queue
 import re
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -355,6 +356,40 @@ def test_receive_failure_at_start_up_is_a_startup_error_naming_it(channel: str) 
     finally:
         assert net.notifier is not None
         net.notifier.stop()  # as Cia401Link.start does (disconnect would raise the failure again)
+        bus.shutdown()
+
+
+def test_receive_failure_while_awaiting_the_heartbeat_ends_the_wait(channel: str, module: OnBus) -> None:
+    # The module is configured over SDO, then the adapter's reads fail from NMT start on (the
+    # operational heartbeat is never read): the start-up says so at once, not after 60 s.
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    unplugged = threading.Event()
+    send, recv = bus.send, bus.recv
+
+    def sending(msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == nmt.COB_ID and msg.data[0] == nmt.START:
+            unplugged.set()
+        send(msg, timeout)
+
+    def receiving(timeout: float | None = None) -> can.Message | None:
+        msg = recv(timeout)
+        if unplugged.is_set():
+            raise can.CanOperationError("adapter unplugged")
+        return msg
+
+    bus.send, bus.recv = sending, receiving  # type: ignore[method-assign]
+    net = _LoggedNetwork(bus, lambda msg: None)
+    net.connect()
+    lk = link(startup_timeout_s=60.0)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(master.StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
+            master.start(net, lk, master.load_od(lk, None))
+    finally:
+        assert net.notifier is not None
+        net.notifier.stop()
+        bus.shutdown()
+    assert unplugged.is_set() and time.monotonic() - t0 < 30.0  # the wait ended on the failure, not the timeout
 
 
 # -- the cycle ---------------------------------------------------------------------------------

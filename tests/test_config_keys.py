@@ -161,7 +161,7 @@ def test_rt_and_cpu_keys_ask_for_real_time(tmp_path: Path) -> None:
     r = run_cli(path, "--duration", "0.3")
     assert r.returncode == 0 and "SCHED_FIFO" not in r.stderr and "CPU affinity" not in r.stderr, r.stderr
     # cpu alone asks for nothing, and says so
-    assert "piezolin run: [daemon] cpu = 0 not applied: the loop is pinned only with rt = true (or --rt)" in r.stderr
+    assert "piezolin run: CPU 0 not pinned: [daemon] cpu (or --cpu) applies only with rt = true (or --rt)" in r.stderr
 
 
 # --- [amplifier] keys ---

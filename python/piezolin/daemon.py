@@ -160,7 +160,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
         for line in request_realtime(80, d.get("cpu")):
             print(f"piezolin run: {line}", file=sys.stderr)
     elif d.get("cpu") is not None:
-        print(f"piezolin run: [daemon] cpu = {d['cpu']} not applied: the loop is pinned only with rt = true "
+        print(f"piezolin run: CPU {d['cpu']} not pinned: [daemon] cpu (or --cpu) applies only with rt = true "
               "(or --rt)", file=sys.stderr)
     with CanLogRouter() as can_log:
         try:
