@@ -141,11 +141,21 @@ def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
 def test_status_period_s_spaces_the_progress_calls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     seen: list[float] = []
-    out, _, _ = run(tmp_path, monkeypatch, daemon_keys="status_period_s = 0.1", progress=seen.append, duration=1.0,
+    out, _, _ = run(tmp_path, monkeypatch, daemon_keys="status_period_s = 0.1", progress=seen.append, duration=2.0,
                     reference='kind = "sine"\namp = 10.0\nfreq_hz = 1.0')
     assert out.exit_code == 0, out.reason
-    assert len(seen) >= 2 and seen[0] < 0.1
+    # About 20 calls in 2 s; the default 0.5 s would make at most 5 (a loaded machine delays
+    # a call, it does not add one).
+    assert len(seen) >= 8 and seen[0] < 0.1, seen
     assert np.all(np.diff(seen) >= 0.1), seen  # never more often than the period
+
+
+def test_spin_us_reaches_the_loop(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(cfg_text(daemon_keys="spin_us = 123.5", reference='kind = "sine"\namp = 10.0\nfreq_hz = 1.0'))
+    assert config.load(path).loop.spin_us == 123.5
+    path.write_text(cfg_text(reference='kind = "sine"\namp = 10.0\nfreq_hz = 1.0'))
+    assert config.load(path).loop.spin_us == 50.0  # the default
 
 
 def test_rt_and_cpu_keys_ask_for_real_time(tmp_path: Path) -> None:
@@ -242,6 +252,8 @@ def edited(section: str, changes: Any, drop: tuple[str, ...] = ()) -> dict[str, 
         (edited("daemon", {"node_id": 0}), "[daemon] node_id = 0: must be an integer in [1, 127]"),
         (edited("daemon", {"node_id": 128}), "[daemon] node_id = 128: must be an integer in [1, 127]"),
         (edited("daemon", {"node_id": True}), "[daemon] node_id = True: must be an integer in [1, 127]"),
+        ({**edited("daemon", {"node_id": 0x10}), "device": {"node_id": 0x10}},
+         "[daemon] node_id and [device] node_id are both given: keep [device] node_id only"),
         (edited("daemon", {"safe_ramp_s": 0}), "[daemon] safe_ramp_s = 0: must be a number in (0, 60]"),
         (edited("daemon", {"heartbeat_timeout_s": -1}),
          "[daemon] heartbeat_timeout_s = -1: must be a number in (0, 60]"),

@@ -30,10 +30,18 @@ WIRE = [
      {"VoltageCode": 26214, "Enabled": 1, "AtRail": 0, "OverVoltage": 0, "Watchdog": 0}),
     (p.Monitor(29490, p.STATUS_ENABLED | p.STATUS_OVERVOLTAGE), 0x290, "32 73 05",
      {"VoltageCode": 29490, "Enabled": 1, "AtRail": 0, "OverVoltage": 1, "Watchdog": 0}),
+    (p.Monitor(32767, p.STATUS_ENABLED | p.STATUS_SATURATED), 0x290, "FF 7F 03",
+     {"VoltageCode": 32767, "Enabled": 1, "AtRail": 1, "OverVoltage": 0, "Watchdog": 0}),
+    (p.Monitor(13107, p.STATUS_ENABLED | p.STATUS_WATCHDOG), 0x290, "33 33 09",
+     {"VoltageCode": 13107, "Enabled": 1, "AtRail": 0, "OverVoltage": 0, "Watchdog": 1}),
     (p.Emcy(p.EMCY_OVERVOLTAGE, 0x05), 0x090, "10 32 05 00 00 00 00 00",
      {"ErrorCode": 0x3210, "ErrorRegister": 5, "Data": 0}),
     (p.Emcy(p.EMCY_WATCHDOG, 0x05), 0x090, "50 82 05 00 00 00 00 00",
      {"ErrorCode": 0x8250, "ErrorRegister": 5, "Data": 0}),
+    (p.Emcy(p.EMCY_SATURATION, 0x05), 0x090, "01 FF 05 00 00 00 00 00",
+     {"ErrorCode": 0xFF01, "ErrorRegister": 5, "Data": 0}),
+    (p.Emcy(p.EMCY_INJECTED, 0x81), 0x090, "00 FF 81 00 00 00 00 00",
+     {"ErrorCode": 0xFF00, "ErrorRegister": 0x81, "Data": 0}),
     (p.Heartbeat(p.STATE_OPERATIONAL), 0x710, "05", {"State": 5}),
 ]
 

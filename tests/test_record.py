@@ -35,11 +35,19 @@ def test_rows_file_round_trip(tmp_path: Path) -> None:
     t = cols["index"][served] / 2000.0
     assert np.allclose(cols["u_v"][served], 10.0 * np.sin(2 * np.pi * 50.0 * t), atol=0.01)
     assert np.all(cols["send_ns"][served] >= cols["deadline_ns"][served])
+    # Tick k was handed the reading k + 1 answering tick k − 1: it lands in that tick's row.
+    answered = slice(0, done.rows - 1)
+    assert np.array_equal(cols["y_um"][answered], cols["index"][answered] + 1.0)
+    assert np.array_equal(cols["y_tick"][answered], cols["index"][answered].astype(np.int64))
+    # The DAC code sent: round(u / 100 V · 32767) for the ±10 V DAC and 10 V/V amplifier.
+    assert np.array_equal(cols["code"], np.round(cols["u_v"] / 100.0 * 32767).astype(np.int16))
     out = record.write_npz(tmp_path / "r.npz", cols, {"rows": done.rows}, {"daemon": {}}, "voltage")
     with np.load(out) as z:
         assert set(record.column_names("voltage")) <= set(z.files) and "ur_v" in z.files and "yr_um" not in z.files
         assert np.array_equal(z["u_v"], cols["u_v"]) and json.loads(str(z["stats_json"]))["rows"] == done.rows
         assert np.array_equal(z["ur_v"], cols["ur_v"])
+        for name in ("y_um", "y_tick", "code", "flags", "index", "deadline_ns", "send_ns"):
+            assert np.array_equal(z[name], cols[name]), name
 
 
 def test_partial_last_row_is_left_out_and_recover_names_it(tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from test_daemon import EXAMPLES, assert_ended_on_the_ramp, load, plant, run_cli, start_run, write_cfg  # noqa: F401 - plant is a fixture
+from test_daemon import EXAMPLES, assert_ended_on_the_ramp, load, plant, run_cli, start_run, wait_rows, write_cfg  # noqa: F401 - plant is a fixture
 
 from piezolin import config, daemon, link, live, record, sim
 from piezolin import protocol as proto
@@ -37,16 +37,6 @@ def plant_saw(p: sim.PlantProcess) -> str:
     p.stop()
     assert p.proc.stdout is not None
     return p.proc.stdout.read()
-
-
-def wait_for_rows(rows_path: Path, proc: subprocess.Popen[str], rows: int) -> None:
-    """Until the running daemon has streamed ``rows`` rows (or has exited)."""
-    import time
-
-    for _ in range(1000):
-        if proc.poll() is not None or (rows_path.exists() and rows_path.stat().st_size > 4096 + rows * 64):
-            return
-        time.sleep(0.01)
 
 
 class Captured:
@@ -398,7 +388,7 @@ def test_sighup_and_sigquit_stop_like_sigterm(tmp_path: Path, plant, sig: signal
     p = plant()
     rec_path = tmp_path / "r.npz"
     proc = start_run(write_cfg(tmp_path / "c.toml", port=p.port), rec_path)
-    wait_for_rows(tmp_path / "r.npz.rows", proc, 500)
+    wait_rows(proc, tmp_path / "r.npz.rows", 500)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
@@ -589,7 +579,7 @@ def test_plant_summary_names_what_it_was_left_at(tmp_path: Path, plant) -> None:
     """The independent check itself: a daemon killed outright leaves the plant operational."""
     p = plant()
     proc = start_run(write_cfg(tmp_path / "c.toml", port=p.port), tmp_path / "r.npz")
-    wait_for_rows(tmp_path / "r.npz.rows", proc, 300)
+    wait_rows(proc, tmp_path / "r.npz.rows", 300)
     proc.kill()
     proc.wait(10)
     assert "session ended: NMT state 0x05" in plant_saw(p)

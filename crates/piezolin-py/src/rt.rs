@@ -404,6 +404,11 @@ impl PyLoopConfig {
     fn mode(&self) -> PyMode {
         self.mode
     }
+    /// How long before each deadline the scheduler stops sleeping and spins [µs] (whole ns).
+    #[getter]
+    fn spin_us(&self) -> f64 {
+        self.spin_ns as f64 / 1e3
+    }
 
     /// What one tick's computation costs on this machine [s]: the configured reference
     /// through a copy of the configured pipeline (compensator, limits, DAC code), the fastest

@@ -454,5 +454,15 @@ mod tests {
         );
         let inner = Compensator::new(BoucWen::new(BoucWenParams::PAPER).unwrap(), -60.0, 60.0, false).unwrap();
         assert!(Pipeline::new(Mode::Compensated(inner), safety(1.0), Dac::default(), 1e-3).is_ok());
+        // The same for the complete compensator.
+        let model = full_model(1e4);
+        let opts = piezolin_core::PrefilterOptions::default();
+        let wide = ModelCompensator::new(&model, -80.0, 85.0, opts).unwrap();
+        assert_eq!(
+            refusal(Mode::Full(Box::new(wide)), safety(1.0), 1e-4),
+            ParameterError::Limits { u_min: -80.0, u_max: 85.0 }
+        );
+        let inner = ModelCompensator::new(&model, -60.0, 60.0, opts).unwrap();
+        assert!(Pipeline::new(Mode::Full(Box::new(inner)), safety(1.0), Dac::default(), 1e-4).is_ok());
     }
 }

@@ -376,6 +376,9 @@ class LoopConfig:
     def rate_hz(self) -> float: ...
     @property
     def mode(self) -> Mode: ...
+    @property
+    def spin_us(self) -> float:
+        """How long before each deadline the scheduler stops sleeping and spins [µs]."""
     def measure_tick_cost_s(self) -> float:
         """One tick's computation on this machine [s]: the fastest of a few batches of ticks
         of the configured reference and pipeline (at most about 0.2 s of measuring)."""
