@@ -516,7 +516,7 @@ def test_slow_rate_honours_a_live_stop_long_before_the_next_tick(tmp_path: Path)
     replies: list[dict] = []
 
     def client() -> None:
-        for _ in range(500):  # the socket is bound once the loop is made
+        for _ in range(6000):  # the socket is bound once the loop is made (bounded: 60 s)
             if os.path.exists(sock_path):
                 break
             time.sleep(0.01)

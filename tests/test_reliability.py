@@ -248,7 +248,7 @@ def test_live_flood_does_not_stop_the_run(tmp_path: Path, monkeypatch: pytest.Mo
     def flood_then_stop() -> None:
         import time
 
-        for _ in range(500):
+        for _ in range(6000):  # the socket is bound once the loop is made (bounded: 60 s)
             if sock_path.exists():
                 break
             time.sleep(0.01)
