@@ -35,10 +35,11 @@ def test_rows_file_round_trip(tmp_path: Path) -> None:
     t = cols["index"][served] / 2000.0
     assert np.allclose(cols["u_v"][served], 10.0 * np.sin(2 * np.pi * 50.0 * t), atol=0.01)
     assert np.all(cols["send_ns"][served] >= cols["deadline_ns"][served])
-    # Tick k was handed the reading k + 1 answering tick k − 1: it lands in that tick's row.
-    answered = slice(0, done.rows - 1)
-    assert np.array_equal(cols["y_um"][answered], cols["index"][answered] + 1.0)
-    assert np.array_equal(cols["y_tick"][answered], cols["index"][answered].astype(np.int64))
+    # Call k handed in the reading k + 1 answering call k − 1: it closes the row of the tick
+    # served before it (skipped rows, if a loaded machine made any, repeat the latest reading).
+    got = cols["y_tick"][served][:-1]
+    assert np.array_equal(got, np.arange(got.size)), got
+    assert np.array_equal(cols["y_um"][served][:-1], got + 1.0)
     # The DAC code sent: round(u / 100 V · 32767) for the ±10 V DAC and 10 V/V amplifier.
     assert np.array_equal(cols["code"], np.round(cols["u_v"] / 100.0 * 32767).astype(np.int16))
     out = record.write_npz(tmp_path / "r.npz", cols, {"rows": done.rows}, {"daemon": {}}, "voltage")
