@@ -295,7 +295,7 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             }
             let used: Vec<usize> = (0..columns.len()).filter(|&c| !columns[c].is_empty()).collect();
             let fitted: Vec<Vec<f64>> = used.iter().map(|&c| core::mem::take(&mut columns[c])).collect();
-            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), skip, &FreeResponse::new(&dynamics, ts));
+            let gains = fit_creep(y, &fitted, &holds(u, settle + 2), skip, FreeResponse::new(&dynamics, ts));
             creep_k =
                 column.iter().map(|c| gains[used.iter().position(|u| u == c).expect("every column used")]).collect();
         }
@@ -517,11 +517,10 @@ fn fit_creep(
     regressors: &[Vec<f64>],
     holds: &[(usize, usize)],
     skip: usize,
-    free: &FreeResponse,
+    mut free: FreeResponse,
 ) -> Vec<f64> {
     let n = regressors.len();
     let m = free.len();
-    let mut free = free.clone();
     let mut ata = DMatrix::<f64>::zeros(n, n);
     let mut atb = DVector::<f64>::zeros(n);
     let (mut row, mut basis) = (vec![0.0; n], vec![0.0; m]);
