@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import report
+from piezolin import calibration, report
 from piezolin.identification import load_model
 from piezolin.sim.process import PlantProcess
 
@@ -39,11 +39,15 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
         model_path = tmp_path / "model.toml"
         r = piezolin("calibrate", str(cfg), "--out", str(model_path), "--hold-s", "10",
                      "--plot", str(tmp_path / "cal.png"), timeout=240)
-        if "readings around the dynamics step are missing" in r.stderr:
+        if "dynamics steps was measured cleanly" in r.stderr:
             # The designed refusal when the loaded machine skipped ticks during the step.
             pytest.skip(f"machine too loaded for a clean calibration record: {r.stderr.strip().splitlines()[-1]}")
         assert r.returncode == 0, r.stderr + r.stdout
         assert "held-out validation" in r.stdout and "creep" in r.stdout and "lag" in r.stdout
+        # Every step measured cleanly fitted the dynamics (together: the lag repeatable to 1 %).
+        rec = report.load_run(tmp_path / "model.calibration.npz")
+        clean = calibration.clean_dynamics_steps(rec.index, rec.u_v, rec.measured, 1000.0, tmp_path)
+        assert f"dynamics fitted on {len(clean)} of the 6 steps" in r.stdout, r.stdout
         assert (tmp_path / "cal.png").stat().st_size > 0
         model = load_model(model_path)
         assert isinstance(model, pl.Model)
@@ -62,9 +66,7 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
     assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
 
 
-def test_calibration_fits_the_dynamics_on_a_cleanly_measured_step(tmp_path: Path) -> None:
-    from piezolin import calibration
-
+def test_calibration_fits_the_dynamics_on_the_cleanly_measured_steps(tmp_path: Path) -> None:
     rate = 1000.0
     u = pl.calibration_signal(rate, 80.0, step_v=5.0, hold_s=10.0)
     index = np.arange(u.size, dtype=np.int64)
@@ -73,25 +75,28 @@ def test_calibration_fits_the_dynamics_on_a_cleanly_measured_step(tmp_path: Path
              for i in range(calibration.DYNAMICS_STEPS)]
     assert all(u[e - 1] == 0.0 and u[e] == 5.0 for e in edges)
     path = tmp_path / "r.npz"
-    assert calibration.clean_dynamics_step(index, u, measured, rate, path) == edges[0]
+    assert calibration.clean_dynamics_steps(index, u, measured, rate, path) == edges
     measured[edges[0] + 5] = False  # one reading lost 5 ms after the first edge
     measured[edges[1] + 40:edges[1] + 55] = False  # 15 % of the second's 0.1 s, after its first 20 ms
     measured[edges[2] + 30:edges[2] + 35] = False  # 5 %, after the first 20 ms: clean enough
-    assert calibration.clean_dynamics_step(index, u, measured, rate, path) == edges[2]
+    assert calibration.clean_dynamics_steps(index, u, measured, rate, path) == edges[2:]
     # At a rate where the parts do not round alike, the edges still are the rising ones.
     for odd in (333.0, 1001.0):
         uo = pl.calibration_signal(odd, 80.0, step_v=5.0, hold_s=10.0)
-        k = calibration.clean_dynamics_step(np.arange(uo.size, dtype=np.int64), uo, np.ones(uo.size, dtype=bool), odd,
-                                            path)
-        assert uo[k - 1] == 0.0 and uo[k] == 5.0
-        assert abs(k - (calibration.REST_S + calibration.SINES_S + calibration.STEP_HOLD_S) * odd) < 20
+        ks = calibration.clean_dynamics_steps(np.arange(uo.size, dtype=np.int64), uo, np.ones(uo.size, dtype=bool),
+                                              odd, path)
+        assert len(ks) == calibration.DYNAMICS_STEPS
+        for i, k in enumerate(ks):
+            assert uo[k - 1] == 0.0 and uo[k] == 5.0
+            nominal = (calibration.REST_S + calibration.SINES_S + (2 * i + 1) * calibration.STEP_HOLD_S) * odd
+            assert abs(k - nominal) < 20, (i, k, nominal)
     # A skipped tick at the edge holds 0 V one tick longer: the step is where the voltage moved.
     late = u.copy()
     late[edges[2]] = 0.0
-    assert calibration.clean_dynamics_step(index, late, measured, rate, path) == edges[2] + 1
+    assert calibration.clean_dynamics_steps(index, late, measured, rate, path) == [edges[2] + 1, *edges[3:]]
     measured[edges[2] + 1] = measured[edges[3] + 19] = False
     for e in edges[4:]:
         measured[e] = False
     with pytest.raises(calibration.CalibrationError,
                        match=r"r\.npz: none of the 6 dynamics steps was measured cleanly .*missing: 1 %, 15 %, 6 %, 1 %, 1 %, 1 %"):
-        calibration.clean_dynamics_step(index, u, measured, rate, path)
+        calibration.clean_dynamics_steps(index, u, measured, rate, path)

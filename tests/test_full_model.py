@@ -8,6 +8,7 @@ import pytest
 from conftest import PAPER, sine
 
 import piezolin as pl
+from piezolin import calibration
 from piezolin.identification import load_model, model_from_dict
 
 FS = 10_000.0
@@ -218,8 +219,15 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
     with pytest.raises(pl.ParameterError, match="creep_tail_s must be a time in .* got 'long'"):
         pl.identify(u, y, fs=fs, creep=True, creep_tail_s="long")  # type: ignore[arg-type]
     for bad in (-3, True, 2.5):
-        with pytest.raises(pl.ParameterError, match=f"step_at must be .* got {bad!r}"):
-            pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_at=bad)  # type: ignore[arg-type]
+        with pytest.raises(pl.ParameterError, match=rf"steps_at must hold .* got {bad!r} in \[{bad!r}\]"):
+            pl.identify(u, y, fs=fs, creep=True, dynamics=True, steps_at=[bad])  # type: ignore[list-item]
+    first = int(round((calibration.REST_S + calibration.SINES_S + calibration.STEP_HOLD_S) * fs))
+    assert u[first - 1] == 0.0 and u[first] == 5.0
+    with pytest.raises(pl.InputError, match=f"steps_at: {first + 1} is not the first sample of a voltage step"):
+        pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_max_v=5.0, steps_at=[first, first + 1])
+    for not_a_sequence in (5, "12"):
+        with pytest.raises(pl.ParameterError, match=f"steps_at must be a sequence .* got {not_a_sequence!r}"):
+            pl.identify(u, y, fs=fs, creep=True, dynamics=True, steps_at=not_a_sequence)  # type: ignore[arg-type]
 
 
 def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None:

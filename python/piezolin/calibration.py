@@ -27,9 +27,11 @@ FloatArray = npt.NDArray[np.float64]
 VALIDATION_S = 14.0
 #: Constant voltage around the dynamics steps [s] (identification needs 0.1 s each side).
 STEP_HOLD_S = 0.5
-#: Dynamics steps in the signal: the lag and mode are fitted on the first one measured
-#: cleanly (``clean_dynamics_step``), so a loaded machine's skipped ticks at one edge do not
-#: spoil the calibration.
+#: Dynamics steps in the signal: the lag and mode are fitted on every one measured cleanly
+#: (``clean_dynamics_steps``), together, so a loaded machine's skipped ticks at one edge do
+#: not spoil the calibration, and the sensor noise and sampling jitter average out (at 1 kHz
+#: the plant's 1 ms lag fitted on one step scattered 0.93-1.02 ms over the six steps of one
+#: record; fitted on all six, by about √6 less).
 DYNAMICS_STEPS = 6
 #: After a dynamics step's edge, every reading must be there this long [s], and at most
 #: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses. Measured on a
@@ -127,10 +129,14 @@ class Calibration:
     validation_span_um: float
     rate_hz: float
     record_path: Path
+    #: How many of the ``DYNAMICS_STEPS`` were measured cleanly and fitted the lag and mode.
+    dynamics_steps: int
 
     def report(self) -> str:
         share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
-        return (f"{self.fit.report()}\n  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
+        missing = " (the others had readings missing)" if self.dynamics_steps < DYNAMICS_STEPS else ""
+        return (f"{self.fit.report()}\n  dynamics fitted on {self.dynamics_steps} of the {DYNAMICS_STEPS} steps{missing}\n"
+                f"  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
                 f"({share:.3g} % of its {self.validation_span_um:.4g} µm span)")
 
 
@@ -174,17 +180,18 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     n_val = int(round(VALIDATION_S * rate))
     if rec.u_v.size <= n_val + int(rate * 30):
         raise RuntimeError(f"{record_path}: only {rec.u_v.size} usable samples; the calibration run was cut short")
-    step_at = clean_dynamics_step(rec.index, rec.u_v, rec.measured, rate, record_path)
+    steps_at = clean_dynamics_steps(rec.index, rec.u_v, rec.measured, rate, record_path)
     n_id = rec.u_v.size - n_val
     fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001,
-                   step_at=step_at, creep_tail_s=creep_tail_s)
+                   steps_at=steps_at, creep_tail_s=creep_tail_s)
     if not isinstance(fit.model, Model):
         raise TypeError("identify with creep and dynamics returns a Model")
     simulated = copy.copy(fit.model).simulate(rec.u_v, rate) + fit.offset
     err = simulated[n_id:] - rec.y_um[n_id:]
     measured = rec.y_um[n_id:]
     result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
-                         validation_span_um=float(np.ptp(measured)), rate_hz=rate, record_path=record_path)
+                         validation_span_um=float(np.ptp(measured)), rate_hz=rate, record_path=record_path,
+                         dynamics_steps=len(steps_at))
     fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
                               "span_um": result.validation_span_um})
     if plot is not None:
@@ -205,11 +212,12 @@ class CalibrationError(RuntimeError):
     """The calibration run's record cannot identify the model; the message says why."""
 
 
-def clean_dynamics_step(index: npt.NDArray[np.int64], u_v: FloatArray, measured: npt.NDArray[np.bool_],
-                        rate_hz: float, record_path: Path) -> int:
-    """The first sample (in the record's arrays) of the first dynamics step measured cleanly:
-    every reading there for ``CLEAN_AFTER_EDGE_S``, and at most ``MAX_MISSING_AFTER_STEP``
-    missing over the next 0.1 s. ``CalibrationError`` if none of the ``DYNAMICS_STEPS`` is."""
+def clean_dynamics_steps(index: npt.NDArray[np.int64], u_v: FloatArray, measured: npt.NDArray[np.bool_],
+                         rate_hz: float, record_path: Path) -> list[int]:
+    """The first samples (in the record's arrays) of the dynamics steps measured cleanly, in
+    order: every reading there for ``CLEAN_AFTER_EDGE_S``, and at most
+    ``MAX_MISSING_AFTER_STEP`` missing over the next 0.1 s. ``CalibrationError`` if none of
+    the ``DYNAMICS_STEPS`` is."""
     fit_window = int(round(0.1 * rate_hz))
     clean = int(round(CLEAN_AFTER_EDGE_S * rate_hz))
     changes = np.flatnonzero(np.diff(u_v) != 0) + 1  # where the recorded voltage moves
@@ -217,7 +225,7 @@ def clean_dynamics_step(index: npt.NDArray[np.int64], u_v: FloatArray, measured:
     # The signal rounds each part to whole samples: at rates where a part's length is not a
     # whole number of samples the edges come a few samples off the nominal times.
     slack = 2 * (DYNAMICS_STEPS + 8)
-    tried = []
+    tried, clean_edges = [], []
     for i in range(DYNAMICS_STEPS):
         scheduled = round((REST_S + SINES_S + (2 * i + 1) * STEP_HOLD_S) * rate_hz) - int(index[0]) - slack
         # The edge as applied: a skipped tick holds the voltage before, so it can come later.
@@ -227,8 +235,10 @@ def clean_dynamics_step(index: npt.NDArray[np.int64], u_v: FloatArray, measured:
         edge = int(after[0])
         missing = 1.0 - float(np.mean(measured[edge:edge + fit_window]))
         if measured[edge:edge + clean].all() and missing <= MAX_MISSING_AFTER_STEP:
-            return edge
+            clean_edges.append(edge)
         tried.append(f"{100 * missing:.0f} %")
+    if clean_edges:
+        return clean_edges
     raise CalibrationError(
         f"{record_path}: none of the {DYNAMICS_STEPS} dynamics steps was measured cleanly (readings missing within "
         f"{CLEAN_AFTER_EDGE_S * 1e3:g} ms of the edge or more than {100 * MAX_MISSING_AFTER_STEP:g} % of the 0.1 s "

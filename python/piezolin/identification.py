@@ -248,7 +248,7 @@ def identify(
     bending: bool = True,
     step_max_v: float = math.inf,
     min_hold_s: float = 10.0,
-    step_at: int | None = None,
+    steps_at: Sequence[int] | None = None,
     creep_tail_s: float | None = None,
 ) -> Fit:
     """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm].
@@ -268,9 +268,12 @@ def identify(
     holds over many decades). ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
     mode, from the largest step with 0.1 s of constant voltage on both sides no larger than
     ``step_max_v`` [V] (keep it within what the amplifier slews in one sample), or from the
-    step whose first sample is ``step_at`` (``InputError`` if no such step starts there): name
-    one whose readings just after the edge are all measured, since a response interpolated
-    there reads as extra lag (``piezolin calibrate`` does). A fitted mode
+    steps whose first samples are ``steps_at``, fitted together (``InputError`` naming the
+    first that is no such step): name those whose readings just after the edge are all
+    measured, since a response interpolated there reads as extra lag, and name several: at
+    1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor noise,
+    and ``n`` steps divide that by about ``√n`` (``piezolin calibrate`` names every clean one of
+    its six). A fitted mode
     damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is refitted as a lag alone.
     The record must start at rest.
 
@@ -304,8 +307,13 @@ def identify(
         if creep is not True:
             raise ParameterError(f"creep_tail_s extends the creep=True grid; with creep={creep!r} give the time "
                                  "constants themselves")
-    if step_at is not None and (isinstance(step_at, bool) or not isinstance(step_at, int) or step_at < 1):
-        raise ParameterError(f"step_at must be the index of a step's first sample (an integer >= 1), got {step_at!r}")
+    if steps_at is not None and (isinstance(steps_at, (str, bytes)) or not isinstance(steps_at, (Sequence, np.ndarray))):
+        raise ParameterError(f"steps_at must be a sequence of steps' first samples, got {steps_at!r}")
+    steps = [] if steps_at is None else list(steps_at)
+    for k in steps:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ParameterError(f"steps_at must hold the indices of steps' first samples (integers >= 1), got {k!r} "
+                                 f"in {steps_at!r}")
     if creep is True:
         longest = _longest_hold_s(u_arr, fs)
         taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]
@@ -318,7 +326,7 @@ def identify(
         taus = [float(t) for t in creep]
     kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, creep_shared_from_s=shared_from, lag=dynamics,
                               step_max_v=step_max_v,
-                              step_at=step_at, min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
+                              steps_at=[int(k) for k in steps], min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
     model, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
     if model.bending is not None and model.bending[1] >= NO_RESONANCE_DAMPING:
         model, raw = identify_model_raw(u_arr, y, bending=False, **kw)

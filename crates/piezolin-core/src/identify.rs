@@ -180,7 +180,7 @@ pub enum IdentifyError {
         window_s: f64,
         /// The largest step allowed [V].
         max_v: f64,
-        /// The step asked for by its first sample, if one was (`ModelIdentifyOptions::step_at`).
+        /// The step asked for by its first sample that is none (`ModelIdentifyOptions::steps_at`).
         at: Option<usize>,
     },
 }
@@ -212,7 +212,7 @@ impl fmt::Display for IdentifyError {
             ),
             Self::NoStep { window_s, max_v, at: Some(k) } => write!(
                 f,
-                "step_at = {k} is not the first sample of a voltage step of at most {max_v} V with \
+                "steps_at: {k} is not the first sample of a voltage step of at most {max_v} V with \
                  {window_s} s of constant voltage before and after it"
             ),
         }

@@ -6,10 +6,11 @@
 //! `step_window_s` of constant voltage before and after it (for the dynamics) and a hold of at
 //! least `min_hold_s` (for the creep).
 //!
-//! 1. **Dynamics** from the largest such step: during the hold `h` is constant (the
-//!    hysteresis is rate independent), so the output is `α + β·g(t) + creep`, `g` the unit
-//!    step response of `G`. The lag `τ` (and `ωn`, `ζ`) minimize the least-squares misfit of
-//!    that form with `α, β` (and a drift) solved linearly inside (variable projection;
+//! 1. **Dynamics** from the largest such step (or the steps named, fitted together): during
+//!    the hold `h` is constant (the hysteresis is rate independent), so the output is
+//!    `α + β·g(t) + creep`, `g` the unit step response of `G`. The lag `τ` (and `ωn`, `ζ`)
+//!    minimize the least-squares misfit of that form, summed over the steps, with each step's
+//!    `α, β` (and a drift) solved linearly inside (variable projection;
 //!    golden-section search for the lag alone, Nelder–Mead with a frequency grid start for
 //!    lag and mode).
 //! 2. **Creep** with the time constants fixed: on every hold (at least as long as `G` takes
@@ -26,7 +27,7 @@
 //!
 //! Not done: a final joint refinement of all parameters on the output error. On the default
 //! simulated plant (with an 800 Hz mode) the model identified this way compensates 1–20 Hz
-//! sines to 0.08–0.10 % of loop width, where the plant's own parameters give 0.09–0.18 %
+//! sines to 0.06–0.11 % of loop width, where the plant's own parameters give 0.09–0.18 %
 //! (bench/README.md): there is nothing left for a refinement to gain that the sensor noise
 //! would let it measure. A refit of the creep gains on the whole record alternating with the
 //! hysteresis fit was tried and moved a two-mode plant's gains 60 % off.
@@ -75,12 +76,16 @@ pub struct ModelIdentifyOptions {
     /// Largest voltage step the dynamics are fitted on [V], `> 0` (default `inf`). Keep it
     /// below what the amplifier slews in one sample: a slewed step looks like extra lag.
     pub step_max_v: f64,
-    /// The step the dynamics are fitted on, by its first sample (the first at the new
-    /// voltage), with `step_window_s` of constant voltage on both sides and at most
-    /// `step_max_v`; `None` (default): the largest such step. A caller that knows which
-    /// steps were measured cleanly (no readings missing just after the edge, where an
-    /// interpolated response reads as extra lag) names one.
-    pub step_at: Option<usize>,
+    /// The steps the dynamics are fitted on, by their first samples (the first at the new
+    /// voltage), each with `step_window_s` of constant voltage on both sides and at most
+    /// `step_max_v`; empty (default): the largest such step. A caller that knows which steps
+    /// were measured cleanly (no readings missing just after the edge, where an interpolated
+    /// response reads as extra lag) names them. Several steps are fitted together (one misfit
+    /// summed over their windows, each with its own level, size and drift): at 1 kHz a 1 ms
+    /// lag shows in three or four samples of each step, so the sensor noise and the sampling
+    /// jitter on one step move the fitted lag by a few per cent, and `n` steps divide that by
+    /// about `√n`.
+    pub steps_at: Vec<usize>,
     /// Options of the hysteresis stage.
     pub hysteresis: IdentifyOptions,
 }
@@ -98,7 +103,7 @@ impl ModelIdentifyOptions {
             min_hold_s: 10.0,
             step_window_s: 0.1,
             step_max_v: f64::INFINITY,
-            step_at: None,
+            steps_at: Vec::new(),
             hysteresis: IdentifyOptions::default(),
         }
     }
@@ -225,18 +230,17 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let ts = 1.0 / opts.fs_hz;
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
-    let step = if dynamic {
-        let found = match opts.step_at {
-            Some(k) => steps(u, window, opts.step_max_v).find(|&s| s == k),
-            None => largest_step(u, window, opts.step_max_v),
-        };
-        Some(found.ok_or(IdentifyError::NoStep {
-            window_s: opts.step_window_s,
-            max_v: opts.step_max_v,
-            at: opts.step_at,
-        })?)
+    let no_step = |at| IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v, at };
+    let step_starts: Vec<usize> = if !dynamic {
+        Vec::new()
+    } else if opts.steps_at.is_empty() {
+        vec![largest_step(u, window, opts.step_max_v).ok_or(no_step(None))?]
     } else {
-        None
+        let found: Vec<usize> = steps(u, window, opts.step_max_v).collect();
+        match opts.steps_at.iter().find(|k| !found.contains(k)) {
+            Some(&k) => return Err(no_step(Some(k))),
+            None => opts.steps_at.clone(),
+        }
     };
     let creep_wanted = !opts.creep_taus_s.is_empty();
     if creep_wanted {
@@ -261,15 +265,20 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let rounds = if dynamic && creep_wanted { 3 } else { 1 };
     let mut regressors: Vec<Vec<f64>> = Vec::new();
     for _ in 0..rounds {
-        if let Some(k0) = step {
-            // The record with the creep found so far removed, around the step.
-            let mut yw: Vec<f64> = y[k0..k0 + window].to_vec();
-            for (r, k) in regressors.iter().zip(&creep_k) {
-                for (j, v) in yw.iter_mut().enumerate() {
-                    *v -= k * r[k0 + j];
-                }
-            }
-            (lag_tau, mode) = fit_dynamics(&yw, ts, opts.lag, opts.bending);
+        if !step_starts.is_empty() {
+            // The record with the creep found so far removed, after each step.
+            let windows: Vec<Vec<f64>> = (step_starts.iter())
+                .map(|&k0| {
+                    let mut yw: Vec<f64> = y[k0..k0 + window].to_vec();
+                    for (r, k) in regressors.iter().zip(&creep_k) {
+                        for (j, v) in yw.iter_mut().enumerate() {
+                            *v -= k * r[k0 + j];
+                        }
+                    }
+                    yw
+                })
+                .collect();
+            (lag_tau, mode) = fit_dynamics(&windows, ts, opts.lag, opts.bending);
             dynamics = Dynamics::new(lag_tau, mode, ts)
                 .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
         }
@@ -398,33 +407,35 @@ fn settle_samples(d: &Dynamics, ts: f64) -> usize {
     math::ceil(t / ts) as usize + 1
 }
 
-/// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics.
-fn step_misfit(yw: &[f64], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
+/// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics,
+/// summed over the windows (all one length, each with its own `α, β, γ`).
+fn step_misfit(windows: &[Vec<f64>], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
     let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else {
         return f64::INFINITY;
     };
     let mut d = d.settled_at(0.0);
-    let mut ata = Matrix3::<f64>::zeros();
-    let mut atb = Vector3::<f64>::zeros();
-    let mut yy = 0.0;
-    let y0 = yw[0];
-    let scale = 1.0 / yw.len() as f64;
-    for (j, &v) in yw.iter().enumerate() {
-        let row = Vector3::new(1.0, d.step(1.0), j as f64 * scale);
-        ata += row * row.transpose();
-        atb += row * (v - y0);
-        yy += (v - y0) * (v - y0);
+    let scale = 1.0 / windows[0].len() as f64;
+    let rows: Vec<Vector3<f64>> =
+        (0..windows[0].len()).map(|j| Vector3::new(1.0, d.step(1.0), j as f64 * scale)).collect();
+    let Some(inv) = rows.iter().map(|r| r * r.transpose()).sum::<Matrix3<f64>>().try_inverse() else {
+        return f64::INFINITY;
+    };
+    let mut misfit = 0.0;
+    for yw in windows {
+        let (mut atb, mut yy) = (Vector3::<f64>::zeros(), 0.0);
+        for (row, &v) in rows.iter().zip(yw) {
+            atb += row * (v - yw[0]);
+            yy += (v - yw[0]) * (v - yw[0]);
+        }
+        misfit += (yy - (atb.transpose() * inv * atb)[0]).max(0.0);
     }
-    match ata.try_inverse() {
-        Some(inv) => (yy - (atb.transpose() * inv * atb)[0]).max(0.0),
-        None => f64::INFINITY,
-    }
+    misfit
 }
 
-/// Lag time constant and bending mode from the window after a step.
-fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
-    let span = yw.len() as f64 * ts;
-    let lag_only = |ln_tau: f64| step_misfit(yw, ts, Some(math::exp(ln_tau)), None);
+/// Lag time constant and bending mode from the windows after the steps (all one length).
+fn fit_dynamics(windows: &[Vec<f64>], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
+    let span = windows[0].len() as f64 * ts;
+    let lag_only = |ln_tau: f64| step_misfit(windows, ts, Some(math::exp(ln_tau)), None);
     let mut ln_tau = minimize::golden_section(|x| ((), lag_only(x)), math::ln(ts / 20.0), math::ln(span / 3.0), 100).0;
     if !bending {
         return (Some(math::exp(ln_tau)), None);
@@ -435,7 +446,7 @@ fn fit_dynamics(yw: &[f64], ts: f64, lag: bool, bending: bool) -> (Option<f64>, 
         if !(f < 0.45 / ts && z < 0.99) {
             return f64::INFINITY;
         }
-        step_misfit(yw, ts, lag.then(|| math::exp(x[0])), Some(mode(f, z)))
+        step_misfit(windows, ts, lag.then(|| math::exp(x[0])), Some(mode(f, z)))
     };
     // Start: the best of a frequency grid at ζ = 0.05.
     let (f_lo, f_hi) = (3.0 / span, 0.4 / ts);
@@ -654,6 +665,11 @@ mod tests {
         }
     }
 
+    fn gaussian(seed: u64, n: usize) -> Vec<f64> {
+        let mut rng = crate::rng::Rng::new(seed);
+        (0..n).map(|_| rng.gaussian()).collect()
+    }
+
     fn rel(a: f64, b: f64) -> f64 {
         (a - b).abs() / b.abs()
     }
@@ -707,7 +723,7 @@ mod tests {
     }
 
     #[test]
-    fn step_at_fits_the_dynamics_on_the_step_named() {
+    fn steps_at_fits_the_dynamics_on_the_step_named() {
         // The largest step (50 V → −40 V) is measured badly: the 4 ms after its edge are a
         // straight line (readings lost and interpolated), which reads as a longer lag. Named,
         // the clean 0 → 50 V step gives the lag back.
@@ -729,13 +745,46 @@ mod tests {
         let opts = ModelIdentifyOptions { creep_taus_s: taus, ..ModelIdentifyOptions::new(fs) };
         let biased = identify_model(&u, &y, &opts).unwrap().model.lag_tau_s.unwrap();
         assert!(rel(biased, 1e-3) > 0.2, "{biased}");
-        let named = ModelIdentifyOptions { step_at: Some(clean), ..opts.clone() };
+        let named = ModelIdentifyOptions { steps_at: vec![clean], ..opts.clone() };
         let lag = identify_model(&u, &y, &named).unwrap().model.lag_tau_s.unwrap();
         assert!(rel(lag, 1e-3) < 0.01, "{lag}");
-        let wrong = ModelIdentifyOptions { step_at: Some(clean + 1), ..opts };
+        let wrong = ModelIdentifyOptions { steps_at: vec![clean, clean + 1], ..opts };
         let e = identify_model(&u, &y, &wrong).unwrap_err();
         assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(clean + 1) });
-        assert!(alloc::format!("{e}").starts_with(&alloc::format!("step_at = {} is not", clean + 1)), "{e}");
+        assert!(alloc::format!("{e}").starts_with(&alloc::format!("steps_at: {} is not", clean + 1)), "{e}");
+    }
+
+    #[test]
+    fn several_steps_named_average_the_noise_out_of_the_lag() {
+        // A 1 kHz calibration: a 1 ms lag shows in three or four samples after each 5 V step,
+        // so 15 nm of sensor noise moves the lag fitted on one step by a few per cent. Six
+        // steps fitted together must scatter about √6 times less.
+        let fs = 1000.0;
+        let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
+        let mut starts = Vec::new();
+        for _ in 0..6 {
+            u.extend(vec![0.0; 500]);
+            starts.push(u.len());
+            u.extend(vec![5.0; 500]);
+        }
+        u.extend(vec![0.0; 500]);
+        let p = ModelParams { creep: vec![], bending: None, ..truth() };
+        let mut clean = vec![0.0; u.len()];
+        Model::new(p, fs).unwrap().simulate_into(&u, fs, &mut clean).unwrap();
+        let opts = ModelIdentifyOptions { creep_taus_s: vec![], ..ModelIdentifyOptions::new(fs) };
+        let (mut one, mut six) = (Vec::new(), Vec::new());
+        for seed in 1..=8 {
+            let y: Vec<f64> = clean.iter().zip(gaussian(seed, u.len())).map(|(v, e)| v + 0.015 * e).collect();
+            let lag = |steps_at: Vec<usize>| {
+                let o = ModelIdentifyOptions { steps_at, ..opts.clone() };
+                rel(identify_model(&u, &y, &o).unwrap().model.lag_tau_s.unwrap(), 1e-3)
+            };
+            one.push(lag(vec![starts[0]]));
+            six.push(lag(starts.clone()));
+        }
+        let rms = |e: &[f64]| math::sqrt(e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64);
+        assert!(rms(&one) > 0.01, "one step: {one:?}");
+        assert!(rms(&six) < rms(&one) / 2.0, "six steps: {six:?}, one: {one:?}");
     }
 
     #[test]

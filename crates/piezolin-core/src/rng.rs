@@ -21,9 +21,15 @@ pub struct Rng {
 }
 
 impl Rng {
-    /// A generator from `seed` (0 is mapped to a fixed non-zero state).
+    /// A generator from `seed`: every seed its own sequence (the seed is spread by
+    /// splitmix64, a bijection, into the state; the one seed it takes to the forbidden state
+    /// 0 gets a fixed non-zero one).
     pub fn new(seed: u64) -> Self {
-        Self { state: seed ^ 0x9E37_79B9_7F4A_7C15 | 1, spare: None }
+        let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        Self { state: if z == 0 { 0x9E37_79B9_7F4A_7C15 } else { z }, spare: None }
     }
 
     /// Uniform in `[0, 1)`.
@@ -47,5 +53,37 @@ impl Rng {
         let (s, c) = math::sin_cos(core::f64::consts::TAU * b);
         self.spare = Some(r * s);
         r * c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn neighbouring_seeds_give_different_sequences() {
+        // The state was once `seed ^ C | 1`: seeds 2k and 2k + 1 gave the same noise.
+        let first: alloc::vec::Vec<u64> = (0..1000).map(|s| Rng::new(s).state).collect();
+        let mut sorted = first.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), first.len());
+        assert!(first.iter().all(|&s| s != 0));
+        assert_ne!(Rng::new(2).uniform(), Rng::new(3).uniform());
+    }
+
+    #[test]
+    fn gaussian_has_unit_variance() {
+        let mut rng = Rng::new(5);
+        let n = 200_000;
+        let (mut sum, mut sq) = (0.0, 0.0);
+        for _ in 0..n {
+            let z = rng.gaussian();
+            sum += z;
+            sq += z * z;
+        }
+        let mean = sum / f64::from(n);
+        assert!(mean.abs() < 0.01, "{mean}");
+        assert!((sq / f64::from(n) - 1.0).abs() < 0.01, "{}", sq / f64::from(n));
     }
 }

@@ -180,12 +180,13 @@ impl PyModel {
 /// `creep_shared_from_s` [s] and more share one gain), a lag
 /// (`lag`), a bending mode (`bending`), then the hysteresis on what is left. `step_max_v`
 /// bounds the voltage step the dynamics are fitted on (keep it within the amplifier's
-/// one-sample slew); `step_at` names that step by its first sample (default: the largest).
+/// one-sample slew); `steps_at` names the steps fitted together by their first samples
+/// (default, empty: the largest).
 /// Returns the model and the fit of its output error.
 #[pyfunction]
 #[pyo3(signature = (
     u, y, *, fs, creep_taus_s, lag, bending, creep_shared_from_s = None, min_hold_s = 10.0, step_window_s = 0.1,
-    step_max_v = f64::INFINITY, step_at = None, n = 1.0, free_n = false, max_iterations = 200
+    step_max_v = f64::INFINITY, steps_at = Vec::new(), n = 1.0, free_n = false, max_iterations = 200
 ))]
 #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
 pub fn identify_model_raw<'py>(
@@ -200,7 +201,7 @@ pub fn identify_model_raw<'py>(
     min_hold_s: f64,
     step_window_s: f64,
     step_max_v: f64,
-    step_at: Option<usize>,
+    steps_at: Vec<usize>,
     n: f64,
     free_n: bool,
     max_iterations: usize,
@@ -216,7 +217,7 @@ pub fn identify_model_raw<'py>(
         min_hold_s,
         step_window_s,
         step_max_v,
-        step_at,
+        steps_at,
         hysteresis: core::IdentifyOptions {
             n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
             max_iterations,

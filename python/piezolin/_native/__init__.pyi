@@ -479,7 +479,7 @@ def identify_model_raw(
     min_hold_s: float = 10.0,
     step_window_s: float = 0.1,
     step_max_v: float = ...,
-    step_at: int | None = None,
+    steps_at: list[int] = ...,
     n: float = 1.0,
     free_n: bool = False,
     max_iterations: int = 200,

@@ -221,7 +221,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezo
     np.save(sweep_path, ref)
 
     # The identification runs first and alone: a loaded machine skips ticks, and the
-    # calibration's dynamics step needs its readings (``calibration.clean_dynamics_step``).
+    # calibration's dynamics steps need their readings (``calibration.clean_dynamics_steps``).
     ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0', 3.25, 3.25)
     u, y = report.voltage_and_readings(report.load_run(ident))
     fit = identify(u, y)  # the hysteresis-only model, identified as the paper's demo does
