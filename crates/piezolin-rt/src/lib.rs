@@ -106,9 +106,9 @@ pub struct RtLoop<C: Clock = Monotonic> {
     sched: Scheduler,
     period_s: f64,
     reference: Reference,
-    /// How far ahead the reference is sampled for the pipeline, in ticks (for samples) and in
-    /// seconds (for functions of time); `None` for a live reference or no preview.
-    preview: Option<(u64, f64)>,
+    /// How far ahead the reference is sampled for the pipeline [ticks, fractional]; `None`
+    /// for a live reference or no preview.
+    preview: Option<f64>,
     pipeline: Pipeline,
     ramp_step_v: f64,
     phase: Phase,
@@ -135,8 +135,9 @@ impl<C: Clock> RtLoop<C> {
     /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
     /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
     /// compensator a reference known in advance (all but a live one) reaches the pipeline
-    /// [`Pipeline::preview_s`] early (functions of time exactly, samples to the nearest tick),
-    /// so the output is on time; the record keeps the on-time reference.
+    /// [`Pipeline::preview_s`] early (functions of time exactly, samples interpolated linearly
+    /// between the two ticks around it), so the output is on time; the record keeps the
+    /// on-time reference.
     ///
     /// # Panics
     /// If `period_ns` is 0.
@@ -156,8 +157,7 @@ impl<C: Clock> RtLoop<C> {
         let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
         let ahead_s = pipeline.preview_s();
-        let preview = (ahead_s > 0.0 && !matches!(reference, Reference::Live(_)))
-            .then(|| ((ahead_s / (period_ns as f64 * 1e-9)).round() as u64, ahead_s));
+        let preview = (ahead_s > 0.0 && !matches!(reference, Reference::Live(_))).then(|| ahead_s / period_s);
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
             clock,
@@ -316,9 +316,10 @@ impl<C: Clock> RtLoop<C> {
                     // (near the end of a file, the last samples on time).
                     let ahead = match self.preview {
                         None => r,
-                        Some((ticks, s)) => {
-                            self.reference.sample(tick.index + ticks, t_s + s, tick.woke_ns).unwrap_or(r)
-                        }
+                        Some(ticks) => self
+                            .reference
+                            .sample_ahead(tick.index, t_s, ticks, self.period_s, tick.woke_ns)
+                            .unwrap_or(r),
                     };
                     (self.pipeline.step(ahead), r)
                 } else {
@@ -594,17 +595,23 @@ mod tests {
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
         assert_eq!(pipe.preview_s(), comp.delay_s());
-        let d = comp.delay_samples() as u64;
-        assert!(d >= 1);
+        // The lead's delay, 0.58 ticks here: the reference interpolated that far ahead.
+        let ahead = comp.delay_s() / 1e-3;
+        assert!(ahead > 0.5 && ahead < 0.6, "{ahead}");
         let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
         let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
         let reference = Reference::Samples { values: values.clone(), repeat: false };
         let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
+        // The same voltages as the offline batch call (what `Compensator.compensate` runs).
+        let mut batch = vec![0.0; values.len()];
+        comp.clone().compensate_preview_into(&values, &mut batch);
         let mut causal = comp;
         for k in 0..300 {
             let out = l.tick(f64::NAN, -1).unwrap();
-            // What the causal compensator sends for the sample d ticks ahead.
-            assert!((out.u_v - causal.step(values[k + d as usize])).abs() < 1e-12);
+            // What the causal compensator sends for the reference `ahead` ticks on.
+            let previewed = values[k] + ahead * (values[k + 1] - values[k]);
+            assert!((out.u_v - causal.step(previewed)).abs() < 1e-12);
+            assert!((out.u_v - batch[k]).abs() < 1e-12, "tick {k}: {} vs the batch's {}", out.u_v, batch[k]);
         }
         let rows = l.finish(true).rows;
         assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
