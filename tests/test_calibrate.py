@@ -44,7 +44,7 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
             pytest.skip(f"machine too loaded for a clean calibration record: {r.stderr.strip().splitlines()[-1]}")
         assert r.returncode == 0, r.stderr + r.stdout
         assert "held-out validation" in r.stdout and "creep" in r.stdout and "lag" in r.stdout
-        # Every step measured cleanly fitted the dynamics (together: the lag repeatable to 1 %).
+        # Every step measured cleanly fitted the dynamics, and the report says how many.
         rec = report.load_run(tmp_path / "model.calibration.npz")
         clean = calibration.clean_dynamics_steps(rec.index, rec.u_v, rec.measured, 1000.0, tmp_path)
         assert f"dynamics fitted on {len(clean)} of the 6 steps" in r.stdout, r.stdout

@@ -2,6 +2,7 @@
 calibration_signal and model files."""
 
 import copy
+import re
 
 import numpy as np
 import pytest
@@ -218,15 +219,15 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
         pl.identify(u, y, fs=fs, creep=[1.0], creep_tail_s=1e4)
     with pytest.raises(pl.ParameterError, match="creep_tail_s must be a time in .* got 'long'"):
         pl.identify(u, y, fs=fs, creep=True, creep_tail_s="long")  # type: ignore[arg-type]
-    for bad in (-3, True, 2.5):
+    for bad in (-3, True, 2.5, u.size):
         with pytest.raises(pl.ParameterError, match=rf"steps_at must hold .* got {bad!r} in \[{bad!r}\]"):
             pl.identify(u, y, fs=fs, creep=True, dynamics=True, steps_at=[bad])  # type: ignore[list-item]
     first = int(round((calibration.REST_S + calibration.SINES_S + calibration.STEP_HOLD_S) * fs))
     assert u[first - 1] == 0.0 and u[first] == 5.0
     with pytest.raises(pl.InputError, match=f"steps_at: {first + 1} is not the first sample of a voltage step"):
         pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_max_v=5.0, steps_at=[first, first + 1])
-    for not_a_sequence in (5, "12"):
-        with pytest.raises(pl.ParameterError, match=f"steps_at must be a sequence .* got {not_a_sequence!r}"):
+    for not_a_sequence in (5, "12", np.array(7)):
+        with pytest.raises(pl.ParameterError, match=f"steps_at must be a sequence .* got {re.escape(repr(not_a_sequence))}"):
             pl.identify(u, y, fs=fs, creep=True, dynamics=True, steps_at=not_a_sequence)  # type: ignore[arg-type]
 
 

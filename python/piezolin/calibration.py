@@ -31,7 +31,7 @@ STEP_HOLD_S = 0.5
 #: (``clean_dynamics_steps``), together, so a loaded machine's skipped ticks at one edge do
 #: not spoil the calibration, and the sensor noise and sampling jitter average out (at 1 kHz
 #: the plant's 1 ms lag fitted on one step scattered 0.93-1.02 ms over the six steps of one
-#: record; fitted on all six, by about √6 less).
+#: record; fitted on all six, by √6 or more less).
 DYNAMICS_STEPS = 6
 #: After a dynamics step's edge, every reading must be there this long [s], and at most
 #: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses. Measured on a

@@ -307,13 +307,14 @@ def identify(
         if creep is not True:
             raise ParameterError(f"creep_tail_s extends the creep=True grid; with creep={creep!r} give the time "
                                  "constants themselves")
-    if steps_at is not None and (isinstance(steps_at, (str, bytes)) or not isinstance(steps_at, (Sequence, np.ndarray))):
+    if steps_at is not None and (isinstance(steps_at, (str, bytes)) or not isinstance(steps_at, (Sequence, np.ndarray))
+                                 or np.ndim(steps_at) != 1):
         raise ParameterError(f"steps_at must be a sequence of steps' first samples, got {steps_at!r}")
     steps = [] if steps_at is None else list(steps_at)
     for k in steps:
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise ParameterError(f"steps_at must hold the indices of steps' first samples (integers >= 1), got {k!r} "
-                                 f"in {steps_at!r}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < u_arr.size:
+            raise ParameterError(f"steps_at must hold the indices of steps' first samples (integers in [1, "
+                                 f"{u_arr.size}), the record's length), got {k!r} in {steps_at!r}")
     if creep is True:
         longest = _longest_hold_s(u_arr, fs)
         taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]

@@ -26,9 +26,9 @@
 //!    error fit with `G` in the loop.
 //!
 //! Not done: a final joint refinement of all parameters on the output error. On the default
-//! simulated plant (with an 800 Hz mode) the model identified this way compensates 1–20 Hz
-//! sines to 0.06–0.11 % of loop width, where the plant's own parameters give 0.09–0.18 %
-//! (bench/README.md): there is nothing left for a refinement to gain that the sensor noise
+//! simulated plant (with an 800 Hz mode) the model identified this way compensates 0.01–20 Hz
+//! sines to 0.06–0.11 % of loop width, where the plant's own parameters give 0.09–0.18 % at
+//! 1–20 Hz (bench/README.md): there is nothing left for a refinement to gain that the sensor noise
 //! would let it measure. A refit of the creep gains on the whole record alternating with the
 //! hysteresis fit was tried and moved a two-mode plant's gains 60 % off.
 
@@ -80,11 +80,11 @@ pub struct ModelIdentifyOptions {
     /// voltage), each with `step_window_s` of constant voltage on both sides and at most
     /// `step_max_v`; empty (default): the largest such step. A caller that knows which steps
     /// were measured cleanly (no readings missing just after the edge, where an interpolated
-    /// response reads as extra lag) names them. Several steps are fitted together (one misfit
-    /// summed over their windows, each with its own level, size and drift): at 1 kHz a 1 ms
-    /// lag shows in three or four samples of each step, so the sensor noise and the sampling
-    /// jitter on one step move the fitted lag by a few per cent, and `n` steps divide that by
-    /// about `√n`.
+    /// response reads as extra lag) names them; a step named twice counts once. Several
+    /// steps are fitted together (one misfit summed over their windows, each with its own
+    /// level, size and drift): at 1 kHz a 1 ms lag shows in three or four samples of each
+    /// step, so the sensor noise and the sampling jitter on one step move the fitted lag by a
+    /// few per cent, and `n` steps divide that by `√n` or more.
     pub steps_at: Vec<usize>,
     /// Options of the hysteresis stage.
     pub hysteresis: IdentifyOptions,
@@ -237,10 +237,13 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
         vec![largest_step(u, window, opts.step_max_v).ok_or(no_step(None))?]
     } else {
         let found: Vec<usize> = steps(u, window, opts.step_max_v).collect();
-        match opts.steps_at.iter().find(|k| !found.contains(k)) {
-            Some(&k) => return Err(no_step(Some(k))),
-            None => opts.steps_at.clone(),
+        if let Some(&k) = opts.steps_at.iter().find(|k| !found.contains(k)) {
+            return Err(no_step(Some(k)));
         }
+        let mut named = opts.steps_at.clone();
+        named.sort_unstable();
+        named.dedup();
+        named
     };
     let creep_wanted = !opts.creep_taus_s.is_empty();
     if creep_wanted {
@@ -758,7 +761,8 @@ mod tests {
     fn several_steps_named_average_the_noise_out_of_the_lag() {
         // A 1 kHz calibration: a 1 ms lag shows in three or four samples after each 5 V step,
         // so 15 nm of sensor noise moves the lag fitted on one step by a few per cent. Six
-        // steps fitted together must scatter about √6 times less.
+        // steps fitted together must scatter at least twice less (√6 from the noise alone;
+        // measured 2.1 % RMS from the first step, 0.24 % from all six).
         let fs = 1000.0;
         let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
         let mut starts = Vec::new();

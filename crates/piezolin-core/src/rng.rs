@@ -21,9 +21,9 @@ pub struct Rng {
 }
 
 impl Rng {
-    /// A generator from `seed`: every seed its own sequence (the seed is spread by
-    /// splitmix64, a bijection, into the state; the one seed it takes to the forbidden state
-    /// 0 gets a fixed non-zero one).
+    /// A generator from `seed`: every seed its own sequence, but for possibly one pair (the
+    /// seed is spread by splitmix64, a bijection, into the state; the one seed it takes to
+    /// the forbidden state 0 gets a fixed non-zero one, which another seed may also reach).
     pub fn new(seed: u64) -> Self {
         let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

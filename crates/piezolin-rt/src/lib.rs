@@ -313,7 +313,7 @@ impl<C: Clock> RtLoop<C> {
             Phase::Running => {
                 if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
                     // The record keeps the on-time reference; the pipeline gets it previewed
-                    // (near the end of a file, the last samples on time).
+                    // (past the end of a file, its last sample held).
                     let ahead = match self.preview {
                         None => r,
                         Some(ticks) => self
@@ -591,30 +591,36 @@ mod tests {
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         };
         let model = Model::new(params, 1e3).unwrap();
-        let comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
-        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
-        let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
-        assert_eq!(pipe.preview_s(), comp.delay_s());
-        // The lead's delay, 0.58 ticks here: the reference interpolated that far ahead.
-        let ahead = comp.delay_s() / 1e-3;
-        assert!(ahead > 0.5 && ahead < 0.6, "{ahead}");
         let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
-        let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
-        let reference = Reference::Samples { values: values.clone(), repeat: false };
-        let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
-        // The same voltages as the offline batch call (what `Compensator.compensate` runs).
-        let mut batch = vec![0.0; values.len()];
-        comp.clone().compensate_preview_into(&values, &mut batch);
-        let mut causal = comp;
-        for k in 0..300 {
-            let out = l.tick(f64::NAN, -1).unwrap();
-            // What the causal compensator sends for the reference `ahead` ticks on.
-            let previewed = values[k] + ahead * (values[k + 1] - values[k]);
-            assert!((out.u_v - causal.step(previewed)).abs() < 1e-12);
-            assert!((out.u_v - batch[k]).abs() < 1e-12, "tick {k}: {} vs the batch's {}", out.u_v, batch[k]);
+        // The default lead's delay, 0.58 ticks, and a slower lead's, 2.5 ticks.
+        for (lead_tau_f_s, lo, hi) in [(None, 0.5, 0.6), (Some(3e-3), 2.4, 2.6)] {
+            let opts = PrefilterOptions { lead_tau_f_s, ..PrefilterOptions::default() };
+            let comp = ModelCompensator::new(&model, -80.0, 80.0, opts).unwrap();
+            let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+            let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
+            assert_eq!(pipe.preview_s(), comp.delay_s());
+            let ahead = comp.delay_s() / 1e-3;
+            assert!(ahead > lo && ahead < hi, "{ahead}");
+            let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
+            let reference = Reference::Samples { values: values.clone(), repeat: false };
+            let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
+            // The same voltages as the offline batch call (what `Compensator.compensate` runs),
+            // to the file's last sample.
+            let mut batch = vec![0.0; values.len()];
+            comp.clone().compensate_preview_into(&values, &mut batch);
+            let mut causal = comp;
+            for (k, &want) in batch.iter().enumerate() {
+                let out = l.tick(f64::NAN, -1).unwrap();
+                // What the causal compensator sends for the reference `ahead` ticks on.
+                let at = |j: usize| values[j.min(values.len() - 1)];
+                let whole = ahead.floor() as usize;
+                let previewed = at(k + whole) + ahead.fract() * (at(k + whole + 1) - at(k + whole));
+                assert!((out.u_v - causal.step(previewed)).abs() < 1e-12, "tick {k}");
+                assert!((out.u_v - want).abs() < 1e-12, "tick {k}: {} vs the batch's {want}", out.u_v);
+            }
+            let rows = l.finish(true).rows;
+            assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
         }
-        let rows = l.finish(true).rows;
-        assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
     }
 
     #[test]

@@ -189,20 +189,24 @@ impl Reference {
 
     /// The reference `ahead_ticks` (fractional, `≥ 0`) after tick `index` at `t_s`, for a
     /// compensator that needs it early: a function of time at `t_s + ahead_ticks·period_s`,
-    /// samples interpolated linearly between the two ticks around it (the earlier one where
-    /// the later is past the end or not finite); `None` past the end. A live reference has
-    /// no future: its value at `now_ns`.
+    /// samples interpolated linearly between the two ticks around it, the last sample held
+    /// past the end of a file that does not repeat, as the batch call
+    /// (`ModelCompensator::compensate_preview_into`) does; where the later sample is not
+    /// finite, the earlier one. `None` when tick `index` itself is past the end. A live
+    /// reference has no future: its value at `now_ns`.
     #[inline]
     pub fn sample_ahead(&mut self, index: u64, t_s: f64, ahead_ticks: f64, period_s: f64, now_ns: u64) -> Option<f64> {
         match self {
-            Self::Samples { .. } => {
+            Self::Samples { values, repeat } => {
+                let n = values.len() as u64;
+                if n == 0 || (!*repeat && index >= n) {
+                    return None;
+                }
+                let at = |k: u64| values[(if *repeat { k % n } else { k.min(n - 1) }) as usize];
                 let whole = ahead_ticks.floor();
-                let (k, frac) = (index + whole as u64, ahead_ticks - whole);
-                let a = self.sample(k, t_s, 0)?;
-                Some(match self.sample(k + 1, t_s, 0) {
-                    Some(b) if frac > 0.0 && b.is_finite() => a + frac * (b - a),
-                    _ => a,
-                })
+                let k = index.saturating_add(whole as u64);
+                let (a, b, frac) = (at(k), at(k.saturating_add(1)), ahead_ticks - whole);
+                Some(if frac > 0.0 && b.is_finite() { a + frac * (b - a) } else { a })
             }
             Self::Live(s) => Some(s.value(now_ns)),
             _ => self.sample(index, t_s + ahead_ticks * period_s, now_ns),
@@ -234,17 +238,22 @@ mod tests {
 
     #[test]
     fn sample_ahead_interpolates_samples_and_shifts_functions_of_time() {
-        // A 1.25-tick preview: between the samples 1 and 2 ticks on (rounding it to 1 tick
-        // left the daemon's 1 kHz output 18 µs late, 0.13° at 20 Hz).
+        // A 1.25-tick preview: between the samples 1 and 2 ticks on. (The daemon rounded it to
+        // whole ticks: at 1 kHz the lead of a 1 ms lag, 0.018 ticks, became none, and the
+        // output came 18 µs late, 0.13° at 20 Hz.)
         let mut s = Reference::Samples { values: vec![0.0, 4.0, 8.0, 20.0, f64::NAN, 1.0], repeat: false };
         assert!(close(s.sample_ahead(0, 0.0, 1.25, 1e-3, 0), 5.0));
         assert!(close(s.sample_ahead(1, 0.0, 1.25, 1e-3, 0), 11.0));
         assert!(close(s.sample_ahead(1, 0.0, 1.0, 1e-3, 0), 8.0));
         assert!(close(s.sample_ahead(2, 0.0, 1.25, 1e-3, 0), 20.0), "the later sample not finite: the earlier");
-        assert!(close(s.sample_ahead(4, 0.0, 1.25, 1e-3, 0), 1.0), "the last sample past the end");
-        assert_eq!(s.sample_ahead(5, 0.0, 1.25, 1e-3, 0), None);
+        assert!(s.sample_ahead(4, 0.0, 0.5, 1e-3, 0).is_some_and(f64::is_nan), "the earlier not finite: held");
+        assert!(close(s.sample_ahead(4, 0.0, 1.25, 1e-3, 0), 1.0), "the last sample held past the end");
+        assert!(close(s.sample_ahead(5, 0.0, 3.5, 1e-3, 0), 1.0));
+        assert!(close(s.sample_ahead(5, 0.0, f64::INFINITY, 1e-3, 0), 1.0), "no overflow");
+        assert_eq!(s.sample_ahead(6, 0.0, 1.25, 1e-3, 0), None, "the file ended");
         let mut looped = Reference::Samples { values: vec![0.0, 4.0, 8.0], repeat: true };
         assert!(close(looped.sample_ahead(1, 0.0, 1.5, 1e-3, 0), 4.0), "8 then 0 again");
+        assert!(close(looped.sample_ahead(2, 0.0, 2.0, 1e-3, 0), 4.0), "a whole-tick preview wraps");
         let mut sine = Reference::Sine { amp: 1.0, freq_hz: 50.0, offset: 0.0, phase_rad: 0.0 };
         assert!(close(sine.sample_ahead(3, 0.003, 2.0, 1e-3, 0), (TAU * 50.0 * 0.005).sin()));
     }
