@@ -289,6 +289,25 @@ impl ModelCompensator {
         }
     }
 
+    /// A tick on which the actuator kept the last voltage (a tick the loop skipped): the
+    /// model's creep, lag and bending advance with that voltage, as the actuator's do, and the
+    /// prefilter takes `yr_um` [µm], the tick's reference, so that both stay in time with
+    /// the ticks (a non-finite `yr_um` leaves the prefilter as it is). Without it every
+    /// skipped tick would leave the creep states a tick behind the actuator's, an offset
+    /// that lasts as long as the fast creep modes (tens of ms).
+    pub fn hold(&mut self, yr_um: f64) {
+        if yr_um.is_finite() {
+            let mut w = yr_um;
+            if let Some(l) = &mut self.lead {
+                w = l.step(w);
+            }
+            if let Some(s) = &mut self.shaper {
+                s.step(w);
+            }
+        }
+        self.advance_model(self.inner.model().u());
+    }
+
     /// Advances creep, lag and bending with the applied `u_v`, whose hysteresis state the
     /// solver has committed.
     #[inline]

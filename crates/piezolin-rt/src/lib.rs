@@ -289,12 +289,21 @@ impl<C: Clock> RtLoop<C> {
         let tick = self.sched.wait(&mut self.clock);
         self.lateness.record(tick.lateness_ns());
         for i in tick.index - tick.skipped..tick.index {
-            // What should have been sent, beside what the actuator held.
+            // What should have been sent, beside what the actuator held; the compensator's
+            // model holds it too.
             let deadline = self.sched.deadline_of(i);
+            let t_s = i as f64 * self.period_s;
             let yr = match self.phase {
-                Phase::Running => self.reference.sample(i, i as f64 * self.period_s, deadline).unwrap_or(f64::NAN),
+                Phase::Running => self.reference.sample(i, t_s, deadline).unwrap_or(f64::NAN),
                 _ => f64::NAN,
             };
+            let ahead = match self.preview {
+                Some(ticks) if yr.is_finite() => {
+                    self.reference.sample_ahead(i, t_s, ticks, self.period_s, deadline).unwrap_or(yr)
+                }
+                _ => yr,
+            };
+            self.pipeline.hold(ahead);
             let u = self.pipeline.u_v();
             self.recorder.push(Row {
                 index: i,
@@ -620,6 +629,42 @@ mod tests {
             }
             let rows = l.finish(true).rows;
             assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
+        }
+    }
+
+    #[test]
+    fn skipped_ticks_keep_the_complete_compensator_in_step_with_the_actuator() {
+        // The actuator holds the last voltage through skipped ticks; so must the compensator's
+        // model, or its creep states fall behind the actuator's and every later tick misses
+        // the reference by the creep the skipped ticks made (the fast modes': tens of ms).
+        // With the lag inverted exactly and the model exact, every tick sent after a stall is
+        // on the reference again.
+        use piezolin_core::{BoucWenParams, CreepMode, Model, ModelCompensator, ModelParams, PrefilterOptions};
+        let params = ModelParams {
+            creep: vec![CreepMode { k_um_per_v: 0.05, tau_s: 0.02 }, CreepMode { k_um_per_v: 0.05, tau_s: 1.0 }],
+            lag_tau_s: Some(1e-3),
+            ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
+        };
+        let model = Model::new(params.clone(), 1e3).unwrap();
+        let exact = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+        let comp = ModelCompensator::new(&model, -80.0, 80.0, exact).unwrap();
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Full(Box::new(comp)), safety, Dac::default(), 1e-3).unwrap();
+        let values: Vec<f64> = (0..400).map(|k| 40.0 * (core::f64::consts::TAU * f64::from(k) / 250.0).sin()).collect();
+        // A 6.5 ms stall after the 120th sleep: six ticks skipped.
+        let clock = FakeClock { now: 0, read_ns: 100, stall: Some((120, 6_500_000)), sleeps: 0 };
+        let reference = Reference::Samples { values: values.clone(), repeat: false };
+        let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
+        while l.tick(f64::NAN, -1).is_some() {}
+        let rows = l.finish(true).rows;
+        let skipped = rows.iter().filter(|r| r.flags & flags::SKIPPED != 0).count();
+        assert_eq!(skipped, 6);
+        let mut actuator = Model::new(params, 1e3).unwrap();
+        for r in rows.iter().take(values.len()) {
+            let y = actuator.step(r.u_v);
+            if r.flags & flags::SKIPPED == 0 {
+                assert!((y - r.yr).abs() < 1e-6, "tick {}: {y} µm for {} µm", r.index, r.yr);
+            }
         }
     }
 

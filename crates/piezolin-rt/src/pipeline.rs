@@ -292,6 +292,16 @@ impl Pipeline {
         self.faults += u64::from(fl & flags::FAULT != 0);
     }
 
+    /// A tick the loop skipped: nothing is sent and the actuator keeps the last voltage; the
+    /// complete compensator's model advances with it ([`ModelCompensator::hold`]), its
+    /// prefilter with `reference` (the tick's, previewed as a sent one would be; NaN: none).
+    /// The hysteresis-only compensator needs nothing: a held voltage moves no hysteresis.
+    pub fn hold(&mut self, reference: f64) {
+        if let Mode::Full(c) = &mut self.mode {
+            c.hold(reference);
+        }
+    }
+
     /// One tick of the safe-stop ramp: the voltage moves toward 0 V by at most `step_v`.
     pub fn ramp_step(&mut self, step_v: f64) -> Output {
         let u = self.u_v - self.u_v.clamp(-step_v, step_v);
