@@ -256,12 +256,14 @@ impl ModelCompensator {
 
     /// [`ModelCompensator::step_flags`] with a last say for the caller: `limit` gets the
     /// solved, clipped voltage and returns the one applied (finite, within the limits); every
-    /// state advances with it. A non-finite reference holds the last voltage and changes no
-    /// state.
+    /// state advances with it. A non-finite reference holds the last voltage: the model
+    /// advances with it (the actuator's creep and lag go on), the prefilter does not.
     #[inline]
     pub fn step_limited(&mut self, yr_um: f64, limit: impl FnOnce(f64) -> f64) -> (f64, StepFlags) {
         if !yr_um.is_finite() {
-            return self.inner.step_limited(yr_um, limit);
+            let (u, flags) = self.inner.step_limited(yr_um, limit);
+            self.advance_model(u);
+            return (u, flags);
         }
         let mut w = yr_um;
         if let Some(l) = &mut self.lead {
@@ -504,6 +506,30 @@ mod tests {
     }
 
     #[test]
+    fn hold_keeps_the_prefilter_and_the_model_in_time() {
+        // Six ticks skipped in a 20 Hz sine, default lead and a ZVD shaper: through and after
+        // them the prefilter is where one that saw every tick is, and the model is where the
+        // actuator, holding the voltage, is.
+        let model = Model::new(full(Some(MODE)), 1e4).unwrap();
+        let mut held = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        assert!(held.lead.is_some() && held.shaper.is_some());
+        let mut every = held.clone();
+        let mut actuator = model.clone();
+        let mut u = 0.0;
+        for (k, r) in sine(40.0, 20.0, 1e4, 600).into_iter().enumerate() {
+            if (300..306).contains(&k) {
+                held.hold(r);
+            } else {
+                u = held.step(r);
+            }
+            every.step(r);
+            let y = actuator.step(u);
+            assert_eq!((&held.lead, &held.shaper), (&every.lead, &every.shaper), "tick {k}");
+            assert!((held.y_um - y).abs() < 1e-9, "tick {k}: the model at {} µm, the actuator at {y} µm", held.y_um);
+        }
+    }
+
+    #[test]
     fn fault_holds_and_counts() {
         let model = Model::new(full(Some(MODE)), 1e4).unwrap();
         let mut comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
@@ -511,7 +537,15 @@ mod tests {
         let before = comp.clone();
         let (v, flags) = comp.step_flags(f64::NAN);
         assert!(flags.fault && v == u && comp.faults() == 1);
-        assert_eq!(comp.model(), before.model());
+        // The voltage held for a tick: the model moves as the actuator does (creep, lag, mode).
+        let mut held = before.model();
+        held.step(u);
+        assert_eq!(comp.model(), held);
+        assert_ne!(comp.model(), before.model());
+        // The prefilter saw nothing: the next step is the one `before` would make after holding.
+        let mut b = before;
+        b.hold(f64::NAN);
+        assert_eq!(comp.step(6.0), b.step(6.0));
     }
 
     fn creep_lag() -> impl Strategy<Value = ModelParams> {

@@ -269,6 +269,17 @@ impl<C: Clock> RtLoop<C> {
         self.tick_flagged(y_um, y_tick, 0)
     }
 
+    /// What the pipeline gets for tick `index` at `t_s` whose on-time reference is `r`: the
+    /// reference [`Pipeline::preview_s`] ahead when there is a preview (past the end of a
+    /// file, its last sample held), `r` otherwise.
+    #[inline]
+    fn previewed(&mut self, index: u64, t_s: f64, r: f64, now_ns: u64) -> f64 {
+        match self.preview {
+            None => r,
+            Some(ticks) => self.reference.sample_ahead(index, t_s, ticks, self.period_s, now_ns).unwrap_or(r),
+        }
+    }
+
     /// [`RtLoop::tick`] with `y_flags`, the [`record::reading_flags`] of that measurement: every
     /// row that carries it carries them too.
     pub fn tick_flagged(&mut self, y_um: f64, y_tick: i64, y_flags: u8) -> Option<TickOut> {
@@ -293,15 +304,13 @@ impl<C: Clock> RtLoop<C> {
             // model holds it too.
             let deadline = self.sched.deadline_of(i);
             let t_s = i as f64 * self.period_s;
-            let yr = match self.phase {
-                Phase::Running => self.reference.sample(i, t_s, deadline).unwrap_or(f64::NAN),
-                _ => f64::NAN,
+            let sampled = match self.phase {
+                Phase::Running => self.reference.sample(i, t_s, deadline),
+                _ => None,
             };
-            let ahead = match self.preview {
-                Some(ticks) if yr.is_finite() => {
-                    self.reference.sample_ahead(i, t_s, ticks, self.period_s, deadline).unwrap_or(yr)
-                }
-                _ => yr,
+            let (yr, ahead) = match sampled {
+                Some(r) => (r, self.previewed(i, t_s, r, deadline)),
+                None => (f64::NAN, f64::NAN),
             };
             self.pipeline.hold(ahead);
             let u = self.pipeline.u_v();
@@ -321,15 +330,8 @@ impl<C: Clock> RtLoop<C> {
         let (out, yr) = match self.phase {
             Phase::Running => {
                 if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
-                    // The record keeps the on-time reference; the pipeline gets it previewed
-                    // (past the end of a file, its last sample held).
-                    let ahead = match self.preview {
-                        None => r,
-                        Some(ticks) => self
-                            .reference
-                            .sample_ahead(tick.index, t_s, ticks, self.period_s, tick.woke_ns)
-                            .unwrap_or(r),
-                    };
+                    // The record keeps the on-time reference; the pipeline gets it previewed.
+                    let ahead = self.previewed(tick.index, t_s, r, tick.woke_ns);
                     (self.pipeline.step(ahead), r)
                 } else {
                     self.ended = true;
