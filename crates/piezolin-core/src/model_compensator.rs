@@ -265,13 +265,7 @@ impl ModelCompensator {
             self.advance_model(u);
             return (u, flags);
         }
-        let mut w = yr_um;
-        if let Some(l) = &mut self.lead {
-            w = l.step(w);
-        }
-        if let Some(s) = &mut self.shaper {
-            w = s.step(w);
-        }
+        let w = self.prefilter(yr_um);
         let v = match &self.lag {
             Some((l, gain)) => (w - l.decay() * l.output()) * gain,
             None => w,
@@ -299,15 +293,22 @@ impl ModelCompensator {
     /// that lasts as long as the fast creep modes (tens of ms).
     pub fn hold(&mut self, yr_um: f64) {
         if yr_um.is_finite() {
-            let mut w = yr_um;
-            if let Some(l) = &mut self.lead {
-                w = l.step(w);
-            }
-            if let Some(s) = &mut self.shaper {
-                s.step(w);
-            }
+            self.prefilter(yr_um);
         }
         self.advance_model(self.inner.model().u());
+    }
+
+    /// The reference [µm] through the lead and the shaper, one tick.
+    #[inline]
+    fn prefilter(&mut self, yr_um: f64) -> f64 {
+        let mut w = yr_um;
+        if let Some(l) = &mut self.lead {
+            w = l.step(w);
+        }
+        if let Some(s) = &mut self.shaper {
+            w = s.step(w);
+        }
+        w
     }
 
     /// Advances creep, lag and bending with the applied `u_v`, whose hysteresis state the
