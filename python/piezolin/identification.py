@@ -272,7 +272,7 @@ def identify(
     first that is no such step): name those whose readings just after the edge are all
     measured, since a response interpolated there reads as extra lag, and name several: at
     1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor noise,
-    and ``n`` steps divide that by about ``√n`` (``piezolin calibrate`` names every clean one of
+    and ``n`` steps divide that by ``√n`` or more (``piezolin calibrate`` names every clean one of
     its six). A fitted mode
     damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is refitted as a lag alone.
     The record must start at rest.

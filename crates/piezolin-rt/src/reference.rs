@@ -208,7 +208,7 @@ impl Reference {
                 let (a, b, frac) = (at(k), at(k.saturating_add(1)), ahead_ticks - whole);
                 Some(if frac > 0.0 && b.is_finite() { a + frac * (b - a) } else { a })
             }
-            Self::Live(s) => Some(s.value(now_ns)),
+            // A function of time; a live reference reads `now_ns` and has no future.
             _ => self.sample(index, t_s + ahead_ticks * period_s, now_ns),
         }
     }
