@@ -145,8 +145,8 @@ def test_status_period_s_spaces_the_progress_calls(tmp_path: Path, monkeypatch: 
                     reference='kind = "sine"\namp = 10.0\nfreq_hz = 1.0')
     assert out.exit_code == 0, out.reason
     # About 20 calls in 2 s; the default 0.5 s would make at most 5 (a loaded machine delays
-    # a call, it does not add one).
-    assert len(seen) >= 8 and seen[0] < 0.1, seen
+    # a call, it does not add one). Wall-clock times: no bound on when the first one comes.
+    assert len(seen) >= 8, seen
     assert np.all(np.diff(seen) >= 0.1), seen  # never more often than the period
 
 

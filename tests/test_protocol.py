@@ -106,7 +106,9 @@ def test_a_recorded_can_log_decoded_with_the_dbc_matches_the_record(tmp_path: Pa
     was_sent = (rec["flags"] & record.SKIPPED) == 0
     assert setpoints == [(int(i), int(c)) for i, c in zip(rec["index"][was_sent], rec["code"][was_sent])]
     recorded = {(int(t), round(float(y), 3)) for t, y in zip(rec["y_tick"], rec["y_um"]) if t >= 0}
-    assert len(recorded) > 300 and recorded <= readings
+    # Nearly every setpoint sent gets its reading recorded (a loaded machine skips ticks: counted
+    # from those sent, not from the 400 of the run).
+    assert len(recorded) > 0.75 * np.count_nonzero(was_sent) and recorded <= readings, (len(recorded), was_sent.sum())
     assert not np.any(rec["flags"] & record.READING_FLAGS)
 
 

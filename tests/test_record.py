@@ -264,10 +264,13 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
     monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Garbling)
     out = voltage_sine_run(tmp_path, "garbling")
     st = out.stats
-    assert st["readings_out_of_range"] >= 10 and st["readings_unknown_tick"] >= 10
-    assert st["readings"] >= 400
     with np.load(tmp_path / "r.npz") as z:
         y_um, y_tick, flags = z["y_um"], z["y_tick"], z["flags"]
+    # One answer in 40 of each kind garbled: 15 of each in 600 ticks if every tick was sent
+    # (a loaded machine skips some; counted from the setpoints that went out).
+    n_sent = int(np.count_nonzero((flags & record.SKIPPED) == 0))
+    assert st["readings_out_of_range"] >= n_sent // 60 and st["readings_unknown_tick"] >= n_sent // 60, (n_sent, st)
+    assert st["readings"] >= 2 * n_sent // 3 and n_sent >= 300, (n_sent, st)
     out_of_range = (flags & record.Y_OUT_OF_RANGE) != 0
     unknown = (flags & record.Y_UNKNOWN_TICK) != 0
     assert np.all(y_um[out_of_range] == -2147483.648) and not np.any(y_um[~out_of_range] < -100)

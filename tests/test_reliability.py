@@ -14,6 +14,7 @@ import os
 import select
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -315,6 +316,39 @@ def test_stale_socket_is_replaced_and_a_live_one_refused(tmp_path: Path) -> None
     try:
         with pytest.raises(live.LiveSocketError, match="another process is listening"):
             live.LiveControl(str(path), "compensated")
+    finally:
+        lc.close()
+    assert not path.exists()
+
+
+@pytest.mark.parametrize("long_dir", [False, True], ids=["renamed-into-place", "path-near-the-limit"])
+def test_the_socket_file_appears_only_once_it_takes_connections(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, long_dir: bool) -> None:
+    """A client that waits for the file and then connects must not be refused: the file must
+    not be at its path before the socket listens. Near the kernel's 107-byte limit the private
+    name does not fit, and the socket is bound at the path itself (still made, still 0600)."""
+    where = tmp_path
+    if long_dir:
+        where = tmp_path / ("d" * (106 - len(f"{tmp_path}/") - len("/live.sock")))
+        where.mkdir()
+    path = where / "live.sock"
+    assert not long_dir or len(str(path)) == 106  # the private name, 2 + pid digits longer, does not fit
+    at_listen: list[bool] = []
+
+    class Watched(socket.socket):
+        def listen(self, *backlog: int) -> None:
+            at_listen.append(path.exists())
+            super().listen(*backlog)
+
+    monkeypatch.setattr(live.socket, "socket", Watched)
+    lc = live.LiveControl(str(path), "compensated")
+    monkeypatch.undo()
+    try:
+        assert at_listen == [long_dir], at_listen
+        assert stat.S_ISSOCK(os.lstat(path).st_mode) and stat.S_IMODE(os.lstat(path).st_mode) == 0o600
+        assert sorted(p.name for p in where.iterdir()) == ["live.sock"]  # no private name left
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+            c.connect(str(path))
     finally:
         lc.close()
     assert not path.exists()

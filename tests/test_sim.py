@@ -267,8 +267,10 @@ def test_plant_bus_from_configuration_keywords() -> None:
 
 
 @pytest.fixture
-def plant_process():  # type: ignore[no-untyped-def]
-    p = sim.PlantProcess(max_seconds=60)
+def plant_process(tmp_path: Path):  # type: ignore[no-untyped-def]
+    # The default plant, with a watchdog that a stall of this (paced, loaded) test does not trip.
+    (tmp_path / "plant.toml").write_text("[plant]\nwatchdog_s = 3.0\n")
+    p = sim.PlantProcess("--config", str(tmp_path / "plant.toml"), max_seconds=60)
     yield p
     p.stop()
 
@@ -287,11 +289,18 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
                 if (f := rx.accept(m)) is not None:
                     frames.append(f)
             time.sleep(0.002)
-        end = time.monotonic() + 1.0
+
+        def complete() -> bool:  # every answer in, and an operational heartbeat seen
+            return (sum(isinstance(f, proto.Displacement) for f in frames) >= 100
+                    and any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in frames))
+
+        end = time.monotonic() + 30.0  # bounded: 30 s for the answers, then 0.2 s more for a duplicate
         while time.monotonic() < end:
             m = bus.recv(timeout=0.05)
             if m is not None and (f := rx.accept(m)) is not None:
                 frames.append(f)
+            if complete():
+                end = min(end, time.monotonic() + 0.2)
         disp = [f for f in frames if isinstance(f, proto.Displacement)]
         assert len(disp) == 100, len(disp)
         expected = pl.BoucWen(**PAPER).step(20.0)

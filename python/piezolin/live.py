@@ -13,6 +13,7 @@ the others are served as usual. A client that leaves a reply unread for ``STALL_
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -62,6 +63,41 @@ def _clear_stale_socket(path: str) -> None:
     raise LiveSocketError(f"{path}: another process is listening on this socket")
 
 
+def _listening_socket(path: str) -> socket.socket:
+    """A Unix socket (mode 0600) listening at ``path``; ``LiveSocketError`` naming the path if
+    it cannot be made.
+
+    Bound under a private name beside ``path`` and renamed onto it once listening, so that the
+    file appears only when connections are taken: a client that waits for the file to exist
+    never meets a bound socket that still refuses it. Where the private name cannot be bound
+    (it is longer, and the kernel limits socket paths to 107 bytes) it binds ``path`` itself,
+    which leaves that short window open."""
+    private = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.{os.getpid()}")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old = os.umask(0o177)
+    bound: str | None = None
+    try:
+        try:
+            sock.bind(private)
+            bound = private
+        except OSError:
+            sock.bind(path)
+            bound = path
+        os.chmod(bound, 0o600)
+        sock.listen(4)
+        if bound != path:
+            os.rename(bound, path)
+    except OSError as e:
+        sock.close()
+        if bound is not None:  # made here (a stale one at ``path`` was cleared before)
+            with contextlib.suppress(OSError):
+                os.unlink(bound)
+        raise LiveSocketError(f"cannot make the socket {path}: {e.strerror or e}") from e
+    finally:
+        os.umask(old)
+    return sock
+
+
 def json_safe(value: Any) -> Any:
     """``value`` with every non-finite float as None, so that the reply is valid JSON."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -100,17 +136,7 @@ class LiveControl:
         self.other_key = "y_um" if mode == "voltage" else "u_v"
         self.mode = mode
         _clear_stale_socket(path)
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        old = os.umask(0o177)
-        try:
-            self.sock.bind(path)
-        except OSError as e:
-            self.sock.close()
-            raise LiveSocketError(f"cannot make the socket {path}: {e.strerror or e}") from e
-        finally:
-            os.umask(old)
-        os.chmod(path, 0o600)
-        self.sock.listen(4)
+        self.sock = _listening_socket(path)
         self.sock.setblocking(False)
         self.handle: Any = None
         self.status: Callable[[], dict[str, Any]] = dict
