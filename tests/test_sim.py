@@ -156,6 +156,34 @@ def test_node_reports_a_watchdog_trip_that_the_next_setpoint_ends() -> None:
     assert not any(isinstance(f, proto.Emcy) for f in after)
 
 
+def test_setpoints_that_queued_in_a_stall_of_the_plant_take_their_ticks() -> None:
+    """``piezolin plant --rate-hz`` (``tick_s``) does not run for 5.5 ms and then reads five
+    setpoints at once: each takes effect at its tick, the first one too, so every reading is
+    that of a plant that got each setpoint on time (the daemon sent them on time; the stall
+    was the simulator's own). Applied when read, the first would hold the voltage before it
+    for the whole stall and the rest would follow half a tick late."""
+    codes = [2000 * (k + 1) for k in range(16)]  # a ramp: 6 V a tick at the actuator
+
+    def readings(stalled: bool) -> dict[int, float]:
+        n = sim.PlantNode(sim.Plant(noise_um=0.0, resolution_um=0.0), now=0.0, tick_s=0.001)
+        c = n.codec
+        n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+        got: dict[int, float] = {}
+        for k, code in enumerate(codes):
+            read_at = 0.001 * (k + 1)  # setpoint k's tick
+            if stalled and 10 <= k <= 14:
+                read_at = 0.0155 + 1e-6 * (k - 10)  # all five read after the stall, in order
+            for f in decode(n, n.handle(c.encode(proto.Setpoint((code,), k)), read_at)):
+                if isinstance(f, proto.Displacement):
+                    got[f.seq] = f.um[0]
+        return got
+
+    on_time, stalled = readings(False), readings(True)
+    assert sorted(stalled) == list(range(16)) and on_time[15] > 50.0
+    assert all(abs(stalled[k] - on_time[k]) <= 0.0011 for k in range(16)), {
+        k: (on_time[k], stalled[k]) for k in range(16) if abs(stalled[k] - on_time[k]) > 0.0011}
+
+
 def test_node_sensor_dropout_sends_no_displacement() -> None:
     n = node(faults=sim.Faults(dropout=[(0.1, 0.2)]))
     c = n.codec

@@ -15,6 +15,10 @@ from piezolin import protocol as proto
 from piezolin._native import ParameterError
 from piezolin.sim.plant import Faults, Plant
 
+#: A node not looked at (handled or polled) for longer than this [s] was in a stall of its
+#: process: its server looks at least every millisecond while a client talks.
+STALL_S = 0.002
+
 
 class Node(Protocol):
     """A simulated node as the transports drive it. Times are monotonic seconds."""
@@ -53,7 +57,11 @@ class PlantNode:
     and applies them one tick apart, as the daemon sent them, instead of holding each for the
     microseconds it takes to read the next one (which would answer every setpoint of the
     backlog with the voltage before it). The physics then runs up to a backlog ahead of the
-    wall clock and waits for it. Without ``tick_s`` setpoints take effect when they are read."""
+    wall clock and waits for it. The first setpoint of such a backlog takes its slot too when
+    that fell inside the stall (the node not looked at for more than ``STALL_S``): it came in
+    at some time the process did not run, and applying it only when read would hold the
+    voltage before it for the whole stall, an error the daemon did not make. Without
+    ``tick_s`` setpoints take effect when they are read."""
 
     def __init__(
         self,
@@ -88,6 +96,8 @@ class PlantNode:
         t = time.monotonic() if now is None else now
         self.t0 = t
         self._t_last = t
+        self._looked_at = t  # wall-clock time of the last handle or poll [s]
+        self._unseen_since: float | None = None  # start of the stall whose backlog is being read
         self._next_heartbeat = t
         self._next_monitor = t
         self.state = proto.STATE_PRE_OPERATIONAL
@@ -110,6 +120,7 @@ class PlantNode:
 
     def handle(self, msg: can.Message, now: float) -> list[can.Message]:
         """Frames to send in answer to ``msg`` received at ``now`` (monotonic seconds)."""
+        self._look(now)
         frame = self.rx.accept(msg)
         out: list[proto.Frame] = []
         if isinstance(frame, proto.Nmt) and frame.node in (0, self.codec.node_id):
@@ -145,12 +156,28 @@ class PlantNode:
         """When the setpoint tagged ``seq`` read at ``now`` takes effect (see ``tick_s``)."""
         if self.tick_s is not None and self._setpoint_seq is not None:
             ticks = (seq - self._setpoint_seq) % proto.SEQ_MODULUS
-            now = max(now, self._setpoint_at + ticks * self.tick_s)
+            slot = self._setpoint_at + ticks * self.tick_s
+            if self._unseen_since is not None and self._unseen_since <= slot < now:
+                # Its slot fell in a stall (the process did not run): it came in at some time
+                # the node could not see, and takes its slot, as it would have on time.
+                now = max(slot, self._t_last)
+            else:
+                self._unseen_since = None  # the backlog (if any) is over
+                now = max(now, slot)
         self._setpoint_seq, self._setpoint_at = seq, now
         return now
 
+    def _look(self, now: float) -> None:
+        """Notes a handle or poll at ``now``; one more than ``STALL_S`` after the last opens a
+        stall, whose backlog the setpoints read until the next poll belong to."""
+        if now - self._looked_at > STALL_S:
+            self._unseen_since = self._looked_at
+        self._looked_at = max(self._looked_at, now)
+
     def poll(self, now: float) -> list[can.Message]:
         """Frames due at ``now``: heartbeats, monitor, EMCY on a status change or injection."""
+        self._looked_at = max(self._looked_at, now)
+        self._unseen_since = None  # the server polls after each read: a backlog is read whole
         self._advance(now)
         out: list[proto.Frame] = []
         t = now - self.t0
