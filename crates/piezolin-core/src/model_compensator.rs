@@ -261,9 +261,9 @@ impl ModelCompensator {
     #[inline]
     pub fn step_limited(&mut self, yr_um: f64, limit: impl FnOnce(f64) -> f64) -> (f64, StepFlags) {
         if !yr_um.is_finite() {
-            let (u, flags) = self.inner.step_limited(yr_um, limit);
-            self.advance_model(u);
-            return (u, flags);
+            let held = self.inner.step_limited(yr_um, limit);
+            self.hold(yr_um); // a tick without a new voltage, as a skipped one
+            return held;
         }
         let w = self.prefilter(yr_um);
         let v = match &self.lag {
