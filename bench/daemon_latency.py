@@ -30,15 +30,15 @@ import can
 import numpy as np
 
 from piezolin import config, daemon, sim
-from piezolin import protocol as proto
 from piezolin._native._bench import bare_sleep_loop, callback_loop
-from piezolin.link import Link
+from piezolin.profiles.piezolin import frames
+from piezolin.profiles.piezolin.link import PiezolinLink
 
 SPIN_US = 50.0
 #: The simulated transports have no bit timing. A setpoint and its displacement answer take
-#: 174 bits per tick (docs/design.md §4): 10 kHz is 174 % of a 1 Mbit/s classic CAN bus, which the
-#: daemon refuses. These runs declare a 5 Mbit/s link (35 %), which no classic CAN bus is: they
-#: measure the daemon, not a bus.
+#: 210 bits per tick with worst-case stuffing (docs/design.md §4): 10 kHz is 210 % of a 1 Mbit/s
+#: classic CAN bus, which the daemon refuses. These runs declare a 5 Mbit/s link (42 %), which no
+#: classic CAN bus is: they measure the daemon, not a bus.
 SIM_BITRATE = 5_000_000
 CFG = """[bus]
 {bus}
@@ -91,11 +91,12 @@ def _socketcand_run(tmp: Path, rate: int, secs: float, port: int) -> tuple[dict[
 def design_comparison(rate: float, secs: float) -> dict[str, dict[str, float]]:
     """Both tick-to-bus designs on the same work; lateness at wake-up and at the call."""
     out = {}
-    link = Link(can.Bus(interface="piezolin-sim", channel="bench-design", ignore_config=True), proto.Codec())
-    link.send(proto.Nmt(proto.NMT_START, link.codec.node_id))
+    bus = can.Bus(interface="piezolin-sim", channel="bench-design", ignore_config=True)
+    link = PiezolinLink(bus, frames.DEFAULT_NODE_ID, startup_timeout_s=2.0)
+    link.start(lambda: False)
 
     def work(index: int) -> None:
-        link.send(proto.Setpoint((index % 4000,), index % proto.SEQ_MODULUS))
+        link.send(link.codec.encode(frames.Setpoint((index % 4000,), index % frames.SEQ_MODULUS)))
         link.drain(0.5 / rate)  # half a period, as the daemon (daemon.DRAIN_SHARE)
 
     gc.disable()

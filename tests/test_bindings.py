@@ -10,6 +10,7 @@ from conftest import PAPER
 
 import piezolin as pl
 from piezolin import record
+from piezolin.readings import NO_READING
 from piezolin._native import (
     FitResult,
     Finished,
@@ -39,7 +40,7 @@ def loop(**changes: Any) -> RtLoop:
 
 def test_tick_is_a_frozen_typed_value_and_the_phases_follow_the_ramp() -> None:
     rt = loop()
-    t = rt.tick(math.nan)
+    t = rt.tick(NO_READING)
     assert isinstance(t, Tick) and t.phase == Phase.RUNNING and rt.phase == Phase.RUNNING
     assert t.index == t.skipped and t.lateness_ns >= 0  # the first tick: skipped ticks came before it
     assert t.u_v == pytest.approx(10.0 * math.sin(2 * math.pi * 50.0 * t.index / 2000.0), abs=0.01)
@@ -48,7 +49,7 @@ def test_tick_is_a_frozen_typed_value_and_the_phases_follow_the_ramp() -> None:
         t.index = 3  # type: ignore[misc]
     rt.begin_ramp()
     phases = []
-    while (t := rt.tick(math.nan)) is not None:
+    while (t := rt.tick(NO_READING)) is not None:
         phases.append(t.phase)
     assert phases[-1] == Phase.DONE and set(phases) <= {Phase.RAMPING, Phase.DONE}
     assert rt.phase == Phase.DONE and Phase.DONE != Phase.RUNNING
@@ -58,7 +59,7 @@ def test_tick_is_a_frozen_typed_value_and_the_phases_follow_the_ramp() -> None:
 def test_stats_and_finished_are_typed() -> None:
     rt = loop()
     for _ in range(5):
-        rt.tick(math.nan)
+        rt.tick(NO_READING)
     st = rt.stats()
     assert isinstance(st, Stats) and st.rate_hz == 2000.0 and st.ticks == 5 and st.reference_ended is False
     assert st.lateness_p50_us <= st.lateness_p99_us <= st.lateness_max_us
@@ -108,18 +109,18 @@ def test_loop_config_errors_name_the_argument(changes: dict[str, Any], name: str
 def test_reference_kinds_use_the_configuration_names() -> None:
     tones = [[1.0, 10.0, 0.0], [0.5, 20.0, 1.0]]  # lists, as TOML gives them
     rt = loop(reference={"kind": "multisine", "tones": tones})
-    assert rt.tick(math.nan) is not None
+    assert rt.tick(NO_READING) is not None
     rt = loop(reference={"kind": "file", "values": [1.0, 2.0, 3.0], "repeat": True})
     for _ in range(10):
-        t = rt.tick(math.nan)
+        t = rt.tick(NO_READING)
         assert t is not None and t.u_v == pytest.approx(1.0 + t.index % 3, abs=0.01)
     rt = loop(reference={"kind": "file", "values": [1.0]})
-    while rt.tick(math.nan) is not None:
+    while rt.tick(NO_READING) is not None:
         pass
     assert rt.stats().reference_ended
     rt = loop(reference={"kind": "socket", "initial": 2.0})
     handle = rt.live_handle()
-    assert handle is not None and rt.tick(math.nan).u_v == pytest.approx(2.0, abs=0.01)  # type: ignore[union-attr]
+    assert handle is not None and rt.tick(NO_READING).u_v == pytest.approx(2.0, abs=0.01)  # type: ignore[union-attr]
     with pytest.raises(ParameterError, match="tones") as e:
         LoopConfig(**{**LOOP, "reference": {"kind": "multisine", "tones": [[1.0, 2.0]]}})
     assert e.value.name == "reference.tones"

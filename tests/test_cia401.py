@@ -19,10 +19,13 @@ import canopen
 import numpy as np
 import pytest
 
-from piezolin.cia401 import analog, emcy, master, nmt, od, pdo, sdo, sync
-from piezolin.cia401.device import Cia401Device
-from piezolin.link import _LoggedNetwork
+from piezolin.profiles.cia401.device import Cia401Device
+from piezolin.profiles.cia401.link import _LoggedNetwork
 from piezolin.sim import IDEAL, Plant
+from piezolin import profiles
+from piezolin.cia301 import bits, emcy, nmt, od, pdo, sdo, sync
+from piezolin.profiles.cia401 import analog, cycle, settings, startup
+from piezolin.link import StartupError
 
 N = 0x20
 DAEMON = 0x01
@@ -125,13 +128,13 @@ def network(channel: str, module: OnBus) -> Iterator[canopen.Network]:
     net.disconnect()
 
 
-def link(**kw: Any) -> master.Link:
-    return master.Link(**{"node_id": N, "daemon_node_id": DAEMON, "startup_timeout_s": 1.0, **kw})
+def link(**kw: Any) -> settings.Settings:
+    return settings.Settings(**{"node_id": N, "daemon_node_id": DAEMON, "startup_timeout_s": 1.0, **kw})
 
 
-def started(network: canopen.Network, module: OnBus, **kw: Any) -> master.Link:
+def started(network: canopen.Network, module: OnBus, **kw: Any) -> settings.Settings:
     lk = link(**kw)
-    master.start(network, lk, master.load_od(lk, None))
+    startup.start(network, lk, startup.load_od(lk))
     assert module.device.state == nmt.OPERATIONAL
     return lk
 
@@ -154,16 +157,16 @@ def test_wire_bytes_are_the_cia301_layouts() -> None:
     assert emcy.payload(emcy.PDO_TOO_LONG, 0x00, b"\x06") == b"\x20\x82\x00\x06\x00\x00\x00\x00"
     assert pdo.Entry(0x6411, 1, 16).encode() == 0x64110110
     lk = link()
-    codec = master.CycleCodec(lk)
+    codec = cycle.CycleCodec(lk)
     sp = codec.setpoint(5.0)  # 5 V of ±10 V: 16383.5 rounds to 16384
     assert (sp.arbitration_id, bytes(sp.data)) == (0x320, b"\x00\x40")
     s = codec.sync_frame(0.0)
     assert (s.arbitration_id, bytes(s.data)) == (0x080, b"\x01")
     r = codec.reading(frame(0x2A0, b"\x10\x27"), 0.0001)
     assert r is not None and (r.count, r.y_um, r.sync_counter, r.answers) == (10000, 50.0, 1, -1)
-    no_counter = master.CycleCodec(link(sync_counter=0)).sync_frame(0.0)
+    no_counter = cycle.CycleCodec(link(sync_counter=0)).sync_frame(0.0)
     assert bytes(no_counter.data) == b""
-    assert master.heartbeat_frame(lk).arbitration_id == 0x701
+    assert cycle.heartbeat_frame(lk).arbitration_id == 0x701
 
 
 def test_boot_up_and_nmt_heartbeats(device: Cia401Device) -> None:
@@ -235,7 +238,7 @@ def test_pdo_configuration_rules(device: Cia401Device) -> None:
 
 
 def test_segmented_upload_and_download(network: canopen.Network, module: OnBus) -> None:
-    node = network.add_node(N, str(od.EDS_PATH))
+    node = network.add_node(N, str(settings.EDS_PATH))
     assert node.sdo.upload(od.DEVICE_NAME, 0).decode() == "piezolin simulated CiA 401 analog I/O module"
     node.sdo.download(od.CYCLE_PERIOD, 0, (2500).to_bytes(4, "little"), force_segment=True)
     assert module.device.values.number(od.CYCLE_PERIOD) == 2500
@@ -249,8 +252,8 @@ def test_segmented_upload_and_download(network: canopen.Network, module: OnBus) 
 
 def test_startup_writes_exactly_the_listed_objects(network: canopen.Network, module: OnBus) -> None:
     lk = link(rate_hz=1000.0)
-    writes = master.start(network, lk, master.load_od(lk, None))
-    assert writes == master.configuration(lk)
+    writes = startup.start(network, lk, startup.load_od(lk))
+    assert writes == startup.configuration(lk)
     final = {(i, s): v for i, s, v in writes}
     assert set(module.device.downloads) == set(final)
     expected = {
@@ -260,7 +263,7 @@ def test_startup_writes_exactly_the_listed_objects(network: canopen.Network, mod
         (0x1016, 1): 0x0001012C, (0x1029, 1): 0, (0x6443, 1): 1, (0x6444, 1): 0,
     }  # fmt: skip
     assert final == expected
-    node = network.add_node(N, str(od.EDS_PATH))
+    node = network.add_node(N, str(settings.EDS_PATH))
     for (index, sub), value in expected.items():
         assert int(od.variable(node.object_dictionary, index, sub).decode_raw(node.sdo.upload(index, sub))) == value
     assert module.device.state == nmt.OPERATIONAL
@@ -268,8 +271,8 @@ def test_startup_writes_exactly_the_listed_objects(network: canopen.Network, mod
 
 def test_factory_defaults_need_configure(network: canopen.Network, module: OnBus) -> None:
     lk = link(configure=False)
-    with pytest.raises(master.StartupError) as e:
-        master.start(network, lk, master.load_od(lk, None))
+    with pytest.raises(StartupError) as e:
+        startup.start(network, lk, startup.load_od(lk))
     msg = str(e.value)
     assert "TPDO2 transmission type 0x1801:02 is 255 (event-driven), expected 1" in msg
     assert "RPDO2 mapping 0x1601:00 is 0x6411:01 (16 bits), 0x6411:02 (16 bits), expected 0x6411:01 (16 bits)" in msg
@@ -279,7 +282,7 @@ def test_factory_defaults_need_configure(network: canopen.Network, module: OnBus
 
 
 def test_sdo_abort_is_a_startup_error_naming_the_object(network: canopen.Network, module: OnBus, tmp_path: Path) -> None:
-    text = od.EDS_PATH.read_text()
+    text = settings.EDS_PATH.read_text()
     lk = link(output_channel=3)  # the module has two outputs
     eds = tmp_path / "three-outputs.eds"
     extra = "".join(
@@ -287,37 +290,37 @@ def test_sdo_abort_is_a_startup_error_naming_the_object(network: canopen.Network
         for i, t in ((0x6411, 3), (0x6443, 5), (0x6444, 4))
     )
     eds.write_text(text + extra)
-    with pytest.raises(master.StartupError) as e:
-        master.start(network, lk, master.load_od(lk, str(eds)))
+    with pytest.raises(StartupError) as e:
+        startup.start(network, lk, startup.load_od(link(output_channel=3, eds=eds)))
     assert "0x1601:01" in str(e.value)
     assert "0x06040041 (object cannot be mapped to the PDO)" in str(e.value)
     assert "node 0x20" in str(e.value)
 
 
 def test_missing_eds_or_objects_are_startup_errors(tmp_path: Path) -> None:
-    with pytest.raises(master.StartupError, match="no such file"):
-        master.load_od(link(), str(tmp_path / "absent.eds"))
-    text = od.EDS_PATH.read_text()
+    with pytest.raises(StartupError, match="no such file"):
+        startup.load_od(link(eds=tmp_path / "absent.eds"))
+    text = settings.EDS_PATH.read_text()
     without = re.sub(r"\[6411(sub\d)?\][^\[]*", "", text).replace("\n0x6411\n", "\n")
     eds = tmp_path / "no-6411.eds"
     eds.write_text(without)
-    with pytest.raises(master.StartupError, match="no object 0x6411"):
-        master.load_od(link(), str(eds))
+    with pytest.raises(StartupError, match="no object 0x6411"):
+        startup.load_od(link(eds=eds))
 
 
 def start_alone(bus: can.BusABC) -> None:
-    """``master.start`` over ``bus`` with no module on it."""
+    """``startup.start`` over ``bus`` with no module on it."""
     net = canopen.Network(bus)
     net.connect()
     try:
         lk = link()
-        master.start(net, lk, master.load_od(lk, None))
+        startup.start(net, lk, startup.load_od(lk))
     finally:
         net.disconnect()
 
 
 def test_node_that_never_boots(channel: str) -> None:
-    with pytest.raises(master.StartupError, match=r"0x1401:01 .* no valid answer .*is the node on the bus"):
+    with pytest.raises(StartupError, match=r"0x1401:01 .* no valid answer .*is the node on the bus"):
         start_alone(can.Bus(interface="virtual", channel=channel, ignore_config=True))
 
 
@@ -330,7 +333,7 @@ def test_send_failure_at_start_up_is_a_startup_error(channel: str, error: Except
         raise error
 
     bus.send = send  # type: ignore[method-assign]
-    with pytest.raises(master.StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
+    with pytest.raises(StartupError, match=f"bus send failed during start-up: .*{error.args[-1]}"):
         start_alone(bus)
 
 
@@ -347,12 +350,12 @@ def test_receive_failure_at_start_up_is_a_startup_error_naming_it(channel: str) 
     net.connect()
     try:
         for _ in range(3000):  # the notifier's first read has failed (bounded: 30 s)
-            if master.receive_failure(net) is not None:
+            if startup.receive_failure(net) is not None:
                 break
             time.sleep(0.01)
         lk = link()
-        with pytest.raises(master.StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
-            master.start(net, lk, master.load_od(lk, None))
+        with pytest.raises(StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
+            startup.start(net, lk, startup.load_od(lk))
     finally:
         assert net.notifier is not None
         net.notifier.stop()  # as Cia401Link.start does (disconnect would raise the failure again)
@@ -383,8 +386,8 @@ def test_receive_failure_while_awaiting_the_heartbeat_ends_the_wait(channel: str
     lk = link(startup_timeout_s=60.0)
     t0 = time.monotonic()
     try:
-        with pytest.raises(master.StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
-            master.start(net, lk, master.load_od(lk, None))
+        with pytest.raises(StartupError, match="bus receive failed during start-up: CanOperationError: adapter unplugged"):
+            startup.start(net, lk, startup.load_od(lk))
     finally:
         assert net.notifier is not None
         net.notifier.stop()
@@ -397,7 +400,7 @@ def test_receive_failure_while_awaiting_the_heartbeat_ends_the_wait(channel: str
 
 def test_setpoint_applied_one_sync_late_and_readings_align(network: canopen.Network, module: OnBus, raw: can.BusABC, clock: Clock) -> None:
     lk = started(network, module)
-    codec = master.CycleCodec(lk)
+    codec = cycle.CycleCodec(lk)
     dev = module.device
     drain(raw)
     # An RPDO waits for the next SYNC.
@@ -429,7 +432,7 @@ def test_setpoint_applied_one_sync_late_and_readings_align(network: canopen.Netw
 
 
 def test_a_second_reading_for_one_sync_is_late() -> None:
-    codec = master.CycleCodec(link())
+    codec = cycle.CycleCodec(link())
     codec.sync_frame(0.0)
     first = codec.reading(frame(0x2A0, b"\x01\x00"), 0.0001)
     second = codec.reading(frame(0x2A0, b"\x02\x00"), 0.0002)
@@ -443,7 +446,7 @@ def test_readings_are_counted_against_the_syncs() -> None:
     """The n-th reading answers the n-th SYNC, however late; a reading outside the window is
     late; after a lost TPDO (every reading then late) the count is dropped and taken up again
     from a reading inside the window."""
-    codec = master.CycleCodec(link(sync_window_us=900))
+    codec = cycle.CycleCodec(link(sync_window_us=900))
     ms = 0.001
     tpdo = frame(0x2A0, b"\x00\x00")
 
@@ -463,30 +466,30 @@ def test_readings_are_counted_against_the_syncs() -> None:
     assert at(3.95) == (4, True, False)  # an extra TPDO before the next SYNC: not placed
     codec.sync_frame(5.0 * ms)  # its TPDO is lost: the count is one behind, all late
     late = []
-    for k in range(6, 6 + master._LOST_AFTER):
+    for k in range(6, 6 + cycle._LOST_AFTER):
         codec.sync_frame(k * ms)
         late.append(at(k + 0.1))
-    assert late == [(k - 1, True, True) for k in range(6, 6 + master._LOST_AFTER)]
+    assert late == [(k - 1, True, True) for k in range(6, 6 + cycle._LOST_AFTER)]
     # The count is dropped; a module catching up (two readings after one SYNC) does not take
     # it up again, readings that keep time do.
-    k = 6 + master._LOST_AFTER
+    k = 6 + cycle._LOST_AFTER
     codec.sync_frame(k * ms)
     assert [at(k + 0.1), at(k + 0.2)] == [(k, True, False)] * 2
     regained = []
-    for j in range(k + 1, k + 1 + master._REGAIN_AFTER):
+    for j in range(k + 1, k + 1 + cycle._REGAIN_AFTER):
         codec.sync_frame(j * ms)
         regained.append(at(j + 0.1))
-    in_time = [(j, True, False) for j in range(k + 1, k + master._REGAIN_AFTER)]
-    assert regained == [*in_time, (k + master._REGAIN_AFTER, False, True)]
+    in_time = [(j, True, False) for j in range(k + 1, k + cycle._REGAIN_AFTER)]
+    assert regained == [*in_time, (k + cycle._REGAIN_AFTER, False, True)]
     codec.sync_frame((k + 4) * ms)
     assert at(k + 4.1) == (k + 4, False, True)
-    unplaced = 1 + 2 + master._REGAIN_AFTER - 1
-    assert codec.late == 1 + master._LOST_AFTER + unplaced and codec.unplaced == unplaced and codec.unmatched == 0
+    unplaced = 1 + 2 + cycle._REGAIN_AFTER - 1
+    assert codec.late == 1 + cycle._LOST_AFTER + unplaced and codec.unplaced == unplaced and codec.unmatched == 0
 
 
 def test_sample_after_output_answers_the_same_tick(clock: Clock, channel: str) -> None:
     dev = Cia401Device(Plant(**IDEAL), node_id=N, sample_after_output=True)
-    for index, sub, value in master.configuration(link()):
+    for index, sub, value in startup.configuration(link()):
         size = len(od.variable(dev.od, index, sub)) // 8
         dev.handle(sdo_request(bytes([0x23 | (4 - size) << 2]) + index.to_bytes(2, "little") + bytes([sub]) + value.to_bytes(4, "little")), 0.0)
     dev.handle(frame(0x000, b"\x01\x20"), 0.0)
@@ -502,7 +505,7 @@ def test_rpdo_and_sync_length_errors_raise_emcy(device: Cia401Device) -> None:
     assert [(m.arbitration_id, bytes(m.data)) for m in out] == [(0x0A0, b"\x10\x82\x00\x02\x00\x00\x00\x00")]
     out = device.handle(frame(0x320, b"\x00\x40\x00\x40\x00\x40"), 0.0)
     assert [bytes(m.data) for m in out] == [b"\x20\x82\x00\x06\x00\x00\x00\x00"]
-    assert device.values.number(od.AO16, 1) == 0  # both ignored
+    assert device.values.number(analog.AO16, 1) == 0  # both ignored
     out = device.handle(frame(0x080, b"\x01"), 0.0)  # 0x1019 = 0 expects no counter
     assert [bytes(m.data) for m in out] == [b"\x40\x82\x00\x01\x00\x00\x00\x00"]
     assert list(device.emcies) == [emcy.PDO_TOO_SHORT, emcy.PDO_TOO_LONG, emcy.SYNC_LENGTH]
@@ -525,14 +528,14 @@ def test_consumer_heartbeat_expiry_ramps_the_output_to_zero(network: canopen.Net
     lk = started(network, module)
     raw = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     try:
-        codec = master.CycleCodec(lk)
+        codec = cycle.CycleCodec(lk)
         period = 1.0 / lk.rate_hz
 
         def tick() -> None:
             raw.send(codec.setpoint(6.0))
             raw.send(codec.sync_frame(clock.now))
             if round(clock.now / period) % 100 == 0:
-                raw.send(master.heartbeat_frame(lk))
+                raw.send(cycle.heartbeat_frame(lk))
 
         module.run_until(0.5, period, tick)
         assert plant.voltage_v == pytest.approx(60.0, abs=0.1)
@@ -565,12 +568,18 @@ def test_consumer_heartbeat_expiry_ramps_the_output_to_zero(network: canopen.Net
 
 
 def test_bus_budget_from_frame_sizes() -> None:
-    assert [master.frame_bits(n) for n in (0, 1, 2, 4)] == [55, 65, 75, 95]
+    assert [bits.frame_bits(n) for n in (0, 1, 2, 4)] == [55, 65, 75, 95]
     lk = link(rate_hz=1000.0)
-    assert master.cycle_bits(lk) == 65 + 75 + 75
-    assert master.check_budget(lk, 1_000_000) == pytest.approx(0.215)
-    with pytest.raises(master.BudgetError, match=r"5000 Hz needs 108% of the 1000000 bit/s bus .* at most 1860 Hz"):
-        master.check_budget(link(rate_hz=5000.0), 1_000_000)
+    assert cycle.cycle_bits(lk) == 65 + 75 + 75
+    profile = profiles.get("cia401")
+
+    def context(rate_hz: float) -> profiles.Context:
+        return profiles.Context(daemon={"rate_hz": rate_hz}, amplifier={}, bus={"bitrate": 1_000_000})
+
+    assert profile.check_budget(lk, context(1000.0)) == pytest.approx(0.215)
+    with pytest.raises(bits.BudgetError, match=r"5000 Hz needs 108 % of the 1000000 bit/s bus \(SYNC \+ setpoint RPDO "
+                                               r"\+ reading TPDO: 215 bits .* at most 1860 Hz"):
+        profile.check_budget(link(rate_hz=5000.0), context(5000.0))
 
 
 def test_scaling_left_and_right_justified() -> None:
@@ -619,9 +628,9 @@ def test_link_from_the_device_table() -> None:
         "input": {"channel": 1, "um_per_count": 0.0025, "offset_um": 0.0},
         "sync_counter": 240, "heartbeat_ms": 100, "consumer_heartbeat_ms": 300,
     }  # fmt: skip
-    lk = master.Link.from_table(table, rate_hz=1000.0, daemon_node_id=DAEMON)
+    lk = settings.Settings.from_table(table, rate_hz=1000.0, daemon_node_id=DAEMON)
     assert (lk.rpdo_id, lk.tpdo_id, lk.output_entry.encode(), lk.input_entry.encode()) == (0x320, 0x2A0, 0x64110110, 0x64010110)
-    right = master.Link.from_table({"output": {"full_scale_count": 2047, "bits": 12, "left_justified": False}, "input": {"bits": 32}}, 500.0, DAEMON)
+    right = settings.Settings.from_table({"output": {"full_scale_count": 2047, "bits": 12, "left_justified": False}, "input": {"bits": 32}}, 500.0, DAEMON)
     assert right.output.count(10.0) == 2047 and right.input_entry.encode() == 0x64020120
     with pytest.raises(ValueError, match=r"\[device\] output: unknown key\(s\) volts"):
-        master.Link.from_table({"output": {"volts": 10}}, 1000.0, DAEMON)
+        settings.Settings.from_table({"output": {"volts": 10}}, 1000.0, DAEMON)

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from piezolin import config, daemon, record, sim
-from piezolin.cia401 import device, master, od
+from piezolin.cia301 import od
+from piezolin.profiles.cia401 import cycle, device, settings, startup
 
 N = 0x20
 _channels = itertools.count()
@@ -140,9 +141,8 @@ def test_startup_writes_exactly_the_listed_objects(tmp_path: Path, transport: Tr
     cfg = write_cfg(tmp_path / "c.toml", transport.bus, extra=f'\n[record]\ncan_log = "{log_path}"\n')
     out = transport.run(cfg, 0.5, tmp_path / "r.npz")
     assert out.exit_code == 0, out.reason
-    link = config.load(cfg).cia401
-    assert link is not None
-    listed = master.configuration(link)
+    link = config.load(cfg).link_settings
+    listed = startup.configuration(link)
     assert sdo_writes_in(log_path) == listed  # on the wire, in order, nothing else written
     assert out.stats["startup_writes"] == len(listed)
     # Read back over SDO from the module, after the run.
@@ -151,7 +151,7 @@ def test_startup_writes_exactly_the_listed_objects(tmp_path: Path, transport: Tr
     network = canopen.Network(bus)
     network.connect()
     try:
-        node = network.add_node(N, str(od.EDS_PATH))
+        node = network.add_node(N, str(settings.EDS_PATH))
         node.nmt.state = "PRE-OPERATIONAL"  # the daemon left it stopped: no SDO in STOPPED
         got = {(i, s): int(od.variable(node.object_dictionary, i, s).decode_raw(node.sdo.upload(i, s))) for i, s in final}
     finally:
@@ -212,9 +212,9 @@ def test_sampling_order_measured_at_start(tmp_path: Path, plant: Any) -> None:
     assert out.exit_code == 0, out.reason
     rec = load(tmp_path / "r.npz")
     assert rec["stats"]["sample_after_output"] is True and rec["stats"]["sampling_measured"] is True
-    step_v = 10.0 * master.Link.measure_step_v  # at the module's output, through the amplifier's gain
+    step_v = 10.0 * settings.Settings.measure_step_v  # at the module's output, through the amplifier's gain
     # A reading now answers the tick whose SYNC sampled it; the step test came first.
-    assert_placed_exactly(rec, tuple(step_v * f for f in master.STEP_TEST), same_tick=True)
+    assert_placed_exactly(rec, tuple(step_v * f for f in cycle.STEP_TEST), same_tick=True)
 
 
 def test_factory_defaults_need_configure(tmp_path: Path, transport: Transport) -> None:
@@ -242,13 +242,13 @@ def three_output_eds(tmp_path: Path) -> Path:
         for i, t in ((0x6411, 3), (0x6443, 5), (0x6444, 4))
     )
     path = tmp_path / "three-outputs.eds"
-    path.write_text(od.EDS_PATH.read_text() + extra)
+    path.write_text(settings.EDS_PATH.read_text() + extra)
     return path
 
 
 def eds_without_6411(tmp_path: Path) -> Path:
     path = tmp_path / "no-6411.eds"
-    path.write_text(re.sub(r"\[6411(sub\d)?\][^\[]*", "", od.EDS_PATH.read_text()).replace("\n0x6411\n", "\n"))
+    path.write_text(re.sub(r"\[6411(sub\d)?\][^\[]*", "", settings.EDS_PATH.read_text()).replace("\n0x6411\n", "\n"))
     return path
 
 
@@ -313,7 +313,7 @@ def test_killed_daemon_the_module_drives_0_v_by_itself(tmp_path: Path, plant: An
     network = canopen.Network(bus)
     network.connect()
     try:
-        node = network.add_node(N, str(od.EDS_PATH))
+        node = network.add_node(N, str(settings.EDS_PATH))
         node.nmt.wait_for_heartbeat(2.0)
         end = time.monotonic() + 5.0
         while node.nmt.state != "PRE-OPERATIONAL":

@@ -17,8 +17,10 @@ import canopen
 import pytest
 
 from piezolin import config, sim
-from piezolin.cia401 import device, master, nmt
-from piezolin.link import Cia401Link
+from piezolin.profiles.cia401.link import Cia401Link
+from piezolin.cia301 import nmt
+from piezolin.profiles.cia401 import cycle, device, settings, startup
+from piezolin.link import StartupError
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 N = 0x20
@@ -39,20 +41,20 @@ def bus(request: pytest.FixtureRequest) -> Iterator[can.BusABC]:
         b.shutdown()
 
 
-def started(b: can.BusABC, **kw: Any) -> master.Link:
+def started(b: can.BusABC, **kw: Any) -> settings.Settings:
     """The module brought up by the master's start-up; only the notifier stops afterwards."""
-    link = master.Link(node_id=N, **kw)
+    link = settings.Settings(node_id=N, **kw)
     network = canopen.Network(b)
     network.connect()
     try:
-        master.start(network, link, master.load_od(link, None))
+        startup.start(network, link, startup.load_od(link))
     finally:
         assert network.notifier is not None
         network.notifier.stop()
     return link
 
 
-def readings(b: can.BusABC, codec: master.CycleCodec, volts: list[float]) -> list[master.Reading]:
+def readings(b: can.BusABC, codec: cycle.CycleCodec, volts: list[float]) -> list[cycle.TpdoReading]:
     """One cycle per value (setpoint RPDO, then SYNC), each TPDO awaited before the next cycle."""
     out = []
     for v in volts:
@@ -71,7 +73,7 @@ def readings(b: can.BusABC, codec: master.CycleCodec, volts: list[float]) -> lis
 
 def test_plant_serves_the_module_on_both_transports(bus: can.BusABC) -> None:
     link = started(bus)
-    codec = master.CycleCodec(link)
+    codec = cycle.CycleCodec(link)
     volts = [0.0, 5.0, 5.0, 5.0, 0.0]
     got = readings(bus, codec, volts)
     assert [r.sync_counter for r in got] == [1, 2, 3, 4, 5]
@@ -88,7 +90,7 @@ def test_in_process_module_watches_the_daemons_heartbeat() -> None:
         assert isinstance(b, sim.PlantBus) and isinstance(b.node, device.Cia401Device)
         assert b.node.node_id == N and "node 0x20" in b.channel_info
         link = started(b)
-        b.send(master.heartbeat_frame(link))
+        b.send(cycle.heartbeat_frame(link))
         assert b.node.state == nmt.OPERATIONAL
         # The daemon falls silent: within the consumer time (300 ms) the module leaves
         # operational and says so (EMCY 0x8130, heartbeat 0x7F).
@@ -133,24 +135,27 @@ def parse(**sections: Any) -> config.Config:
 
 def test_device_table_selects_the_profile() -> None:
     fast = parse()
-    assert (fast.profile, fast.device["node_id"], fast.cia401) == ("piezolin", 0x10, None)
+    assert (fast.profile.name, fast.device["node_id"], fast.link_settings.node_id) == ("piezolin", 0x10, 0x10)
     assert parse(device={"node_id": 0x12}).device["node_id"] == 0x12
     c = parse(device={"profile": "cia401", "eds": "module.eds", "configure": False, "sync_counter": 0,
                       "output": {"full_scale_count": 2047, "bits": 12, "left_justified": False},
                       "input": {"bits": 32, "um_per_count": 0.0001}, "sample_after_output": True},
               daemon={"rate_hz": 500.0, "startup_timeout_s": 1.5})
-    lk = c.cia401
-    assert lk is not None and c.eds == Path("/cfg/module.eds") and c.device["node_id"] == 0x20
+    lk = c.link_settings
+    assert c.profile.name == "cia401" and lk.eds == Path("/cfg/module.eds") and c.device["node_id"] == 0x20
     assert (lk.node_id, lk.daemon_node_id, lk.rate_hz, lk.configure, lk.sync_counter) == (0x20, 0x01, 500.0, False, 0)
     assert (lk.output.count(10.0), lk.input_entry.index, lk.sample_after_output, lk.startup_timeout_s) == (2047, 0x6402, True, 1.5)
     example = config.load(EXAMPLES / "cia401.toml")
-    assert example.cia401 is not None and example.cia401.tpdo_id == 0x2A0 and example.eds is None
+    assert example.link_settings.tpdo_id == 0x2A0 and example.link_settings.eds == settings.EDS_PATH
 
 
-def test_deprecated_daemon_node_id_is_still_read_for_the_fast_profile() -> None:
+def test_deprecated_daemon_node_id_is_still_read_as_the_device_node_id() -> None:
     with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated: write it as \[device\] node_id"):
         c = parse(daemon={"node_id": 0x11})
     assert c.device["node_id"] == 0x11 and "node_id" not in c.daemon
+    with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated"):
+        c = parse(device={"profile": "cia401"}, daemon={"node_id": 0x21})
+    assert c.device["node_id"] == c.link_settings.node_id == 0x21
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for name in ("sim.toml", "can0.toml", "cia401.toml"):
@@ -163,13 +168,14 @@ def test_deprecated_daemon_node_id_is_still_read_for_the_fast_profile() -> None:
         ({"device": {"profile": "canopen"}}, "[device] profile = 'canopen': must be piezolin or cia401"),
         ({"device": {"eds": "m.eds"}}, '[device] eds: only for profile = "cia401"'),
         ({"device": {"node_id": 0x12}, "daemon": {"node_id": 0x12}}, "keep [device] node_id only"),
-        ({"device": {"profile": "cia401"}, "daemon": {"node_id": 0x20}}, "takes the node id as [device] node_id"),
         ({"device": {"profile": "cia401", "output": {"volts": 10}}}, "[device] output: unknown key(s) volts"),
         ({"device": {"profile": "cia401", "sync_counter": 1}}, "[device] SYNC counter overflow (0x1019) must be 0 or 2..240, got 1"),
         ({"device": {"profile": "cia401", "input": {"bits": 24}}}, "[device] input_bits must be 16 (0x6401) or 32 (0x6402), got 24"),
         ({"device": {"profile": "cia401", "node_id": 1}}, "[device] node_id and daemon_node_id must differ"),
         ({"device": {"profile": "cia401"}, "daemon": {"rate_hz": 3000.0}},
-         "[daemon] rate_hz = 3000: 3000 Hz needs 64% of the 1000000 bit/s bus (SYNC + RPDO + TPDO = 215 bits"),
+         "[daemon] rate_hz = 3000: 3000 Hz needs 64 % of the 1000000 bit/s bus (SYNC + setpoint RPDO + reading TPDO: "
+         "215 bits per tick with worst-case bit stuffing), over the 40 % allowed: this bitrate carries at most 1860 Hz; "
+         "[bus] bitrate = 1612500 or more would carry 3000 Hz"),
         ({"device": {"profile": "cia401", "heartbeat_ms": 500}}, "must be longer than the module's heartbeat period"),
         ({"device": {"profile": "cia401", "output": {"full_scale_v": 5.0}}}, "beyond the module's [device] output full_scale_v = 5"),
     ],
@@ -182,8 +188,7 @@ def test_bad_device_table_is_refused_naming_the_key(sections: dict[str, Any], me
 
 def test_budget_names_the_load_from_the_real_frames() -> None:
     c = parse(device={"profile": "cia401"})
-    assert c.cia401 is not None
-    assert master.check_budget(c.cia401, c.bitrate) == pytest.approx(0.215)
+    assert c.bus_load == pytest.approx(0.215)
 
 
 @pytest.mark.parametrize("after", [False, True])
@@ -191,12 +196,12 @@ def test_budget_names_the_load_from_the_real_frames() -> None:
 def test_sampling_order_measured_at_start(after: bool, ideal: bool) -> None:
     node = device.Cia401Device(sim.Plant(**(sim.IDEAL if ideal else {})), now=time.monotonic(),
                                sample_after_output=after)
-    settings = master.Link(measure_sampling=True)
-    link = Cia401Link(sim.PlantBus("cia401-sampling", node=node), settings, master.load_od(settings, None), 10.0)
+    wanted = settings.Settings(measure_sampling=True)
+    link = Cia401Link(sim.PlantBus("cia401-sampling", node=node), wanted, startup.load_od(wanted), 10.0)
     try:
-        link.start()
+        assert link.start(lambda: False)
         assert link.codec.sample_after_output is after
-        assert link.stats()["sample_after_output"] is after and link.stats()["sampling_measured"]
+        assert link.stats().sample_after_output is after and link.stats().sampling_measured
         assert node.output_count() == 0  # back to 0 V after the step
     finally:
         link.close()
@@ -204,7 +209,7 @@ def test_sampling_order_measured_at_start(after: bool, ideal: bool) -> None:
 
 def test_sampling_order_test_needs_a_sensor_that_moves() -> None:
     rest = [0, 2, -1, 1, 0, 2, 1, 0]  # noise up to 3 counts per SYNC
-    assert master.sampling_order([*rest, 5, 900, 0, 0], 20) is False
-    assert master.sampling_order([*rest, 40, 900, 0, 0], 20) is True
-    with pytest.raises(master.StartupError, match="the output step moved the input by 30 counts only .*40 needed"):
-        master.sampling_order([*rest, 0, 30, 0, 0], 20)
+    assert cycle.sampling_order([*rest, 5, 900, 0, 0], 20) is False
+    assert cycle.sampling_order([*rest, 40, 900, 0, 0], 20) is True
+    with pytest.raises(StartupError, match="the output step moved the input by 30 counts only .*40 needed"):
+        cycle.sampling_order([*rest, 0, 30, 0, 0], 20)

@@ -18,7 +18,8 @@ from test_daemon import load, plant, run_cli, run_in_process, write_cfg  # noqa:
 
 import piezolin as pl
 from piezolin import cli, daemon, demo, sim
-from piezolin import protocol as proto
+from piezolin.profiles.piezolin import frames as proto
+from piezolin.profiles.piezolin.node import PlantNode
 
 
 def piezolin(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
@@ -41,7 +42,7 @@ class FakeServer:
         pass
 
 
-def plant_node(monkeypatch: pytest.MonkeyPatch, *args: str) -> sim.PlantNode:
+def plant_node(monkeypatch: pytest.MonkeyPatch, *args: str) -> PlantNode:
     """The node ``piezolin plant ARGS`` would serve."""
     FakeServer.made.clear()
     monkeypatch.setattr(sim, "SocketcandServer", FakeServer)
@@ -49,7 +50,7 @@ def plant_node(monkeypatch: pytest.MonkeyPatch, *args: str) -> sim.PlantNode:
     assert cli.main(["plant", "--port", "0", *args]) == 0
     (server,) = FakeServer.made
     node = server.make_node()
-    assert isinstance(node, sim.PlantNode)
+    assert isinstance(node, PlantNode)
     return node
 
 

@@ -50,7 +50,8 @@ def test_clipping_holds_limits_and_counts(paper: pl.BoucWen) -> None:
     assert c.clipped > 0
     # The internal model advanced with the applied voltage: it equals a model fed u.
     m = pl.BoucWen(**PAPER)
-    m.simulate(u)
+    for v in u:
+        m.step(v)
     assert c.model.u == m.u
     assert c.model.h == pytest.approx(m.h, rel=1e-12)
 

@@ -14,7 +14,9 @@ import pytest
 from test_daemon import load, run_cli, write_cfg
 
 from piezolin import config, daemon, record, sim
-from piezolin import protocol as proto
+from piezolin.profiles.piezolin import frames as proto
+from piezolin.cia301 import nmt
+from piezolin.profiles.piezolin.node import PlantNode
 
 VOLTS = record.reference_column("voltage")
 
@@ -28,13 +30,13 @@ def cfg_text(*, bus: str = 'interface = "piezolin-sim"\nchannel = "cfg-keys"', d
             + (f"\n[record]\n{record_keys}\n" if record_keys else ""))
 
 
-def run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *, node: sim.PlantNode | None = None,
-        duration: float | None = 0.5, progress: Any = None, **cfg: str) -> tuple[daemon.Outcome, dict, sim.PlantNode]:
+def run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *, node: PlantNode | None = None,
+        duration: float | None = 0.5, progress: Any = None, **cfg: str) -> tuple[daemon.Outcome, dict, PlantNode]:
     """The daemon with ``cfg`` against the in-process plant ``node`` (default: the ideal one);
     its outcome, record and the node."""
     path = tmp_path / "c.toml"
     path.write_text(cfg_text(**cfg))
-    node = node or sim.PlantNode(ideal_plant())
+    node = node or PlantNode(ideal_plant())
     monkeypatch.setattr(daemon, "open_bus", lambda _cfg: sim.PlantBus("cfg-keys", node=node))
     out = daemon.run(config.load(path), duration_s=duration, record_path=str(tmp_path / "r.npz"), progress=progress)
     return out, load(tmp_path / "r.npz"), node
@@ -83,7 +85,7 @@ def test_reference_kinds_are_sent_as_configured(tmp_path: Path, monkeypatch: pyt
     np.testing.assert_allclose(rec["u_v"][ok], want, atol=1e-9)  # voltage mode: sent as is
     if "chirp" in reference:  # a chirp ends after its duration
         assert out.reason == "reference ended" and t.max() <= 0.4 + 1e-9
-    assert node.state == proto.STATE_STOPPED and node.plant.voltage_v == 0.0
+    assert node.state == nmt.STOPPED and node.plant.voltage_v == 0.0
 
 
 def test_csv_reference_file_is_sent_sample_by_sample_and_ends(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -121,13 +123,13 @@ def test_safe_ramp_s_sets_the_ramp_rate(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    node = sim.PlantNode(ideal_plant(), node_id=0x22)
+    node = PlantNode(ideal_plant(), node_id=0x22)
     ref = 'kind = "sine"\namp = 10.0\nfreq_hz = 1.0'
     with pytest.warns(FutureWarning, match=r"\[daemon\] node_id is deprecated: write it as \[device\] node_id"):
         out, rec, _ = run(tmp_path, monkeypatch, node=node, daemon_keys="node_id = 0x22", reference=ref)
     assert out.exit_code == 0, out.reason
-    assert node.setpoints > 0 and node.state == proto.STATE_STOPPED
-    other = sim.PlantNode(ideal_plant(), node_id=0x22)
+    assert node.setpoints > 0 and node.state == nmt.STOPPED
+    other = PlantNode(ideal_plant(), node_id=0x22)
     path = tmp_path / "c.toml"
     path.write_text(cfg_text(daemon_keys="node_id = 0x23\nstartup_timeout_s = 0.3", reference=ref).replace(
         "startup_timeout_s = 3.0\n", ""))
@@ -136,7 +138,7 @@ def test_node_id_addresses_that_node(tmp_path: Path, monkeypatch: pytest.MonkeyP
         cfg = config.load(path)
     out = daemon.run(cfg, duration_s=0.5)
     assert out.exit_code == daemon.EXIT_STARTUP and "no operational heartbeat from node 0x23" in out.reason
-    assert other.state == proto.STATE_PRE_OPERATIONAL and other.setpoints == 0  # addressed to another node
+    assert other.state == nmt.PRE_OPERATIONAL and other.setpoints == 0  # addressed to another node
 
 
 def test_status_period_s_spaces_the_progress_calls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -197,7 +199,7 @@ def test_slew_v_per_s_limits_every_voltage_step(tmp_path: Path, monkeypatch: pyt
 def test_dac_scaling_sets_the_codes_and_the_plants_voltage(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # ±5 V DAC into a 16 V/V amplifier: ±80 V at full-scale code.
     plant = ideal_plant(dac_full_scale_v=5.0, amp_gain=16.0)
-    node = sim.PlantNode(plant)
+    node = PlantNode(plant)
     out, rec, _ = run(tmp_path, monkeypatch, node=node, amplifier="dac_full_scale_v = 5.0\ngain = 16.0",
                       reference='kind = "sine"\namp = 60.0\nfreq_hz = 2.0', duration=0.6)
     assert out.exit_code == 0, out.reason
@@ -206,7 +208,7 @@ def test_dac_scaling_sets_the_codes_and_the_plants_voltage(tmp_path: Path, monke
     assert rec["code"][sent].max() > 24000  # 60 V is 3/4 of full scale here (not 60 % as with ±100 V)
     # The plant, scaling the same way, applied the voltage meant (to one code step).
     seen: list[float] = []
-    node2 = sim.PlantNode(ideal_plant(dac_full_scale_v=5.0, amp_gain=16.0))
+    node2 = PlantNode(ideal_plant(dac_full_scale_v=5.0, amp_gain=16.0))
     for code in (int(c) for c in rec["code"][sent][:50]):
         node2.plant.native.enable(True)
         node2.plant.native.set_code(code)
@@ -284,7 +286,8 @@ def edited(section: str, changes: Any, drop: tuple[str, ...] = ()) -> dict[str, 
         (edited("record", {"format": "csv"}), "[record] unknown key 'format'"),
         (edited("extras", {}), "unknown section(s) [extras]"),
         ({**base_data(), "bus": {"interface": "virtual", "bitrate": 62_500}},
-         "[daemon] rate_hz = 1000: the setpoints and the displacements answering them take 278 % of the 62500 bit/s bus"),
+         "[daemon] rate_hz = 1000: 1000 Hz needs 336 % of the 62500 bit/s bus (the setpoint and the displacement "
+         "answering it: 210 bits per tick with worst-case bit stuffing), over the 80 % allowed"),
     ],
 )
 def test_each_config_error_names_the_key(data: dict[str, Any], message: str) -> None:

@@ -20,8 +20,11 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import alignment, config, daemon, record, sim
-from piezolin import protocol as proto
+from piezolin import config, daemon, record, sim
+from piezolin.profiles.piezolin import frames as proto
+from piezolin.cia301 import nmt
+from piezolin import readings
+from piezolin.profiles.piezolin.link import SentTicks
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -116,7 +119,7 @@ def assert_ended_on_the_ramp(rec: dict) -> None:
 
 
 def tracking_hysteresis(rec: dict) -> float:
-    y = alignment.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
+    y = readings.aligned_displacement(rec["index"], rec["y_um"], rec["y_tick"], interpolate=False)
     ok = (rec["flags"] == 0) & np.isfinite(y)
     idx = np.flatnonzero(ok)
     idx = idx[(idx > len(ok) // 3) & (idx < len(ok) - 2)]
@@ -133,7 +136,7 @@ def assert_complete(rec: dict) -> None:
 
 
 def test_readings_answer_the_setpoint_sent_before_even_across_skipped_ticks() -> None:
-    sent = alignment.SentTicks()
+    sent = SentTicks()
     for i in [0, 1, 2, 6, 7, 300, 301]:  # 3..5 and 8..299 skipped
         sent.sent(i)
     assert sent.answered(0) == -1  # the first reading: the voltage before any setpoint
@@ -338,14 +341,14 @@ def test_no_heartbeat_at_start_sends_no_setpoint(tmp_path: Path) -> None:
     # On the bus: NMT start (the question), NMT stop (the answer to silence), nothing else.
     codec = proto.Codec()
     frames = [codec.decode(m) for m in can.LogReader(log_path)]
-    assert frames == [proto.Nmt(proto.NMT_START, 0x10), proto.Nmt(proto.NMT_STOP, 0x10)]
+    assert frames == [proto.Nmt(nmt.START, 0x10), proto.Nmt(nmt.STOP, 0x10)]
 
 
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
         (("rate_hz = 1000", "rate_hz = 0"), "[daemon] rate_hz = 0: must be a number in (0, 100000]"),
-        (("rate_hz = 1000", "rate_hz = 5000"), "take 87 % of the 1000000 bit/s bus ([bus] bitrate); at most 80 %"),
+        (("rate_hz = 1000", "rate_hz = 5000"), "5000 Hz needs 105 % of the 1000000 bit/s bus"),
         (("u_max_v = 80.0", "u_max_v = 150.0"), "[amplifier] u_max_v = 150.0: must be within the DAC span"),
         (("[amplifier]", "[amplifier]\nvolts = 3"), "[amplifier] unknown key 'volts'"),
         (("[reference]", "[extras]\n[reference]"), "unknown section(s) [extras]"),

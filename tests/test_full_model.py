@@ -26,7 +26,7 @@ def test_hysteresis_only_model_is_boucwen(paper: pl.BoucWen) -> None:
     m = pl.Model(paper)
     assert np.array_equal(m.simulate(u, 1000.0), copy.copy(paper).simulate(u))
     assert (m.creep, m.lag_tau_s, m.bending) == ([], None, None)
-    assert m.u == u[-1]
+    assert m.u == 0.0  # a value: simulating it did not move it
 
 
 def test_parts_and_plain_data_round_trip(paper: pl.BoucWen) -> None:

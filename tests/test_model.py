@@ -64,16 +64,18 @@ def test_starts_at_rest_and_steps(paper: pl.BoucWen) -> None:
     assert (paper.u, paper.h) == (0.0, 0.0)
 
 
-def test_simulate_matches_step_and_advances_state(paper: pl.BoucWen) -> None:
+def test_simulate_matches_step_and_leaves_the_model_as_it_was(paper: pl.BoucWen) -> None:
     u = sine(80, 0.1, 100, 2)
     y = paper.simulate(u)
     other = pl.BoucWen(**PAPER)
     ys = np.array([other.step(x) for x in u])
     np.testing.assert_array_equal(y, ys)
-    assert paper.h == other.h and paper.u == u[-1]
-    # Continuing from the reached state equals one long run.
+    assert (paper.u, paper.h) == (0.0, 0.0)  # a value: simulating it did not move it
+    np.testing.assert_array_equal(paper.simulate(u), y)
+    # From a state reached by stepping, it runs on from there: one long run.
     whole = pl.BoucWen(**PAPER).simulate(np.concatenate([u, u]))
-    np.testing.assert_array_equal(paper.simulate(u), whole[len(u) :])
+    np.testing.assert_array_equal(other.simulate(u), whole[len(u) :])
+    assert other.u == u[-1]
 
 
 def test_paper_loop_is_about_fifty_percent(paper: pl.BoucWen) -> None:
@@ -137,7 +139,8 @@ def test_step_rejects_non_finite(paper: pl.BoucWen) -> None:
 
 
 def test_copy_and_pickle_keep_parameters_and_state(paper: pl.BoucWen) -> None:
-    paper.simulate(sine(60, 1, 100, 0.3))
+    for u in sine(60, 1, 100, 0.3):
+        paper.step(u)
     for clone in (copy.copy(paper), copy.deepcopy(paper), pickle.loads(pickle.dumps(paper))):
         assert clone == paper and clone is not paper
         assert (clone.u, clone.h) == (paper.u, paper.h)

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from piezolin import record
-from piezolin._native import Finished, LoopConfig, Mode, RtLoop
+from piezolin._native import Finished, LoopConfig, Mode, Reading, RtLoop
+from piezolin import readings
+from piezolin.profiles.piezolin.node import Faults, PlantNode
 
 
 def voltage_loop(rate_hz: float = 2000.0) -> LoopConfig:
@@ -21,7 +23,7 @@ def short_run(rows_path: Path, ticks: int) -> Finished:
     rt = RtLoop(config=voltage_loop(), rows_path=rows_path,
                 rows_metadata=record.rows_metadata({"daemon": {}}, "voltage"))
     for i in range(ticks):
-        rt.tick(float(i), i - 1)
+        rt.tick(Reading(float(i), i - 1))
     return rt.finish(True)
 
 
@@ -224,7 +226,7 @@ def test_recovering_a_long_rows_file_keeps_memory_flat(tmp_path: Path) -> None:
 
 def voltage_sine_run(tmp_path: Path, channel: str) -> Any:
     """0.6 s of a 40 V sine at 5 Hz in voltage mode against the in-process ideal plant (the
-    node the test put in ``piezolin.sim.profiles``), recorded to ``tmp_path / "r.npz"``; the
+    node the test put in ``piezolin.profiles.piezolin``), recorded to ``tmp_path / "r.npz"``; the
     outcome, checked to have ended well."""
     from piezolin import config, daemon
 
@@ -246,9 +248,9 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
     value (−2³¹ nm) and some with a sequence number never sent. The daemon records both
     flagged and counts them; the report leaves them out and says how many."""
     from piezolin import daemon, report, sim
-    from piezolin import protocol as proto
+    from piezolin.profiles.piezolin import frames as proto
 
-    class Garbling(sim.PlantNode):
+    class Garbling(PlantNode):
         def handle(self, msg, now):  # type: ignore[no-untyped-def]
             out = super().handle(msg, now)
             for m in out:
@@ -261,7 +263,7 @@ def test_readings_whose_tick_or_value_cannot_be_trusted_are_flagged_counted_and_
                     m.data = bytearray(nm.to_bytes(4, "little", signed=True) + seq.to_bytes(2, "little"))
             return out
 
-    monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Garbling)
+    monkeypatch.setattr("piezolin.profiles.piezolin.PlantNode", Garbling)
     out = voltage_sine_run(tmp_path, "garbling")
     st = out.stats
     with np.load(tmp_path / "r.npz") as z:
@@ -288,20 +290,20 @@ def test_readings_arriving_in_bursts_are_all_recorded(tmp_path: Path, monkeypatc
     """An amplifier (or a USB adapter) that hands over its readings five at a time: each tick
     then finds several waiting. The record keeps every one of them, each beside the tick it
     answers, instead of only the newest of each burst."""
-    from piezolin import alignment, sim
+    from piezolin import sim
 
-    class Batching(sim.PlantNode):
+    class Batching(PlantNode):
         def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
             super().__init__(*args, **kwargs)
-            self.faults = sim.Faults(batch=5)
+            self.faults = Faults(batch=5)
 
-    monkeypatch.setattr("piezolin.sim.profiles.PlantNode", Batching)
+    monkeypatch.setattr("piezolin.profiles.piezolin.PlantNode", Batching)
     out = voltage_sine_run(tmp_path, "batching")
     st = out.stats
     assert st["readings_unrecorded"] <= 5  # at most the last burst, still queued when the loop ended (counted)
     with np.load(tmp_path / "r.npz") as z:
         index, y_um, y_tick, flags = z["index"], z["y_um"], z["y_tick"], z["flags"]
-    placed = alignment.aligned_displacement(index, y_um, y_tick, interpolate=False, flags=flags)
+    placed = readings.aligned_displacement(index, y_um, y_tick, interpolate=False, flags=flags)
     # Every reading taken is in the record; the ticks none answers are the skipped ones, and
     # the last few, whose readings were still held in the amplifier's batch.
     assert int(np.isfinite(placed).sum()) == st["readings"] - 1  # the first answers the voltage before the run

@@ -27,7 +27,10 @@ import pytest
 from test_daemon import EXAMPLES, assert_ended_on_the_ramp, load, plant, run_cli, start_run, wait_rows, write_cfg  # noqa: F401 - plant is a fixture
 
 from piezolin import config, daemon, link, live, record, sim
-from piezolin import protocol as proto
+from piezolin.profiles.piezolin import frames as proto
+from piezolin.cia301 import nmt
+from piezolin.profiles.piezolin.link import PiezolinLink
+from piezolin.profiles.piezolin.node import Faults, PlantNode
 
 SINE = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0'
 STOPPED = "NMT state 0x04, last setpoint code 0,"
@@ -43,7 +46,7 @@ def plant_saw(p: sim.PlantProcess) -> str:
 class Captured:
     """The daemon's in-process bus (``piezolin-sim``), kept for the test to look at its node."""
 
-    def __init__(self, monkeypatch: pytest.MonkeyPatch, node: sim.PlantNode | None = None) -> None:
+    def __init__(self, monkeypatch: pytest.MonkeyPatch, node: PlantNode | None = None) -> None:
         self.bus: sim.PlantBus | None = None
         real = daemon.open_bus
 
@@ -54,7 +57,7 @@ class Captured:
         monkeypatch.setattr(daemon, "open_bus", open_bus)
 
     @property
-    def node(self) -> sim.PlantNode:
+    def node(self) -> PlantNode:
         assert self.bus is not None, "the bus was never opened"
         return self.bus.node
 
@@ -66,8 +69,8 @@ def sim_cfg(tmp_path: Path, reference: str = SINE, extra: str = "", rate: float 
     return config.load(path)
 
 
-def assert_brought_down(node: sim.PlantNode) -> None:
-    assert node.state == proto.STATE_STOPPED, "NMT stop reached the amplifier"
+def assert_brought_down(node: PlantNode) -> None:
+    assert node.state == nmt.STOPPED, "NMT stop reached the amplifier"
     assert node.last_code == 0, "the last setpoint was 0 V"
 
 
@@ -435,13 +438,13 @@ def test_sighup_and_sigquit_stop_like_sigterm(tmp_path: Path, plant, sig: signal
 def test_sigint_during_the_startup_wait_is_honoured_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # The amplifier on the bus is node 0x11: the daemon (node 0x10) waits for a heartbeat
     # that never comes; SIGINT arrives once its NMT start is on the bus.
-    node = sim.PlantNode(sim.Plant(**sim.IDEAL), node_id=0x11)
+    node = PlantNode(sim.Plant(**sim.IDEAL), node_id=0x11)
     cap = Captured(monkeypatch, node)
     nmt_sent = threading.Event()
     real_handle = node.handle
 
     def handle(msg: can.Message, now: float) -> list[can.Message]:
-        if msg.arbitration_id == proto.NMT_ID:
+        if msg.arbitration_id == nmt.COB_ID:
             nmt_sent.set()
         return real_handle(msg, now)
 
@@ -497,13 +500,18 @@ class FilteringBus(QueueBus):
         self.applied = filters
 
 
+def piezolin_link(bus: can.BusABC) -> PiezolinLink:
+    return PiezolinLink(bus, proto.DEFAULT_NODE_ID, startup_timeout_s=1.0)
+
+
 def test_link_filters_at_the_source_where_the_interface_can() -> None:
     codec = proto.Codec()
     bus = FilteringBus([])
-    link.Link(bus, codec)
-    assert sorted(f["can_id"] for f in bus.applied) == sorted(link.listened_ids(codec))
+    piezolin_link(bus)
+    listened = (codec.displacement_id, codec.heartbeat_id, codec.emcy_id, codec.monitor_id)
+    assert sorted(f["can_id"] for f in bus.applied) == sorted(listened)
     plain = QueueBus([])
-    link.Link(plain, codec)
+    piezolin_link(plain)
     assert plain.applied == "never" and plain.filters is None  # filtered in the link instead
     # The cia401 link's cycle ids go the same way; filters the [bus] table set are left alone.
     bus = FilteringBus([])
@@ -520,13 +528,13 @@ def test_link_filters_at_the_source_where_the_interface_can() -> None:
 def test_drain_goes_by_time_not_frame_count_and_skips_other_ids() -> None:
     codec = proto.Codec()
     garbage = [can.Message(arbitration_id=0x123, data=b"\0" * 8, is_extended_id=False) for _ in range(500)]
-    beat = codec.encode(proto.Heartbeat(proto.STATE_OPERATIONAL))
+    beat = codec.encode(proto.Heartbeat(nmt.OPERATIONAL))
     emcy = codec.encode(proto.Emcy(proto.EMCY_OVERVOLTAGE, 1))
-    lk = link.Link(QueueBus([*garbage, beat, *garbage, emcy]), codec)
+    lk = piezolin_link(QueueBus([*garbage, beat, *garbage, emcy]))
     _, events = lk.drain(budget_s=10.0)
-    assert events == [("heartbeat", proto.STATE_OPERATIONAL), ("emcy", proto.EMCY_OVERVOLTAGE)]
+    assert events == [link.Heartbeat(nmt.OPERATIONAL), link.Emergency(proto.EMCY_OVERVOLTAGE, 1)]
     assert lk.ignored == 1000 and lk.rx.error_count == 0
-    lk = link.Link(QueueBus([*garbage, beat]), codec)
+    lk = piezolin_link(QueueBus([*garbage, beat]))
     lk.drain(budget_s=0.0)  # no budget: one frame, the rest waits for the next drain
     assert lk.ignored == 1 and len(lk.bus.frames) == 500  # type: ignore[attr-defined]
 
@@ -540,7 +548,7 @@ def test_short_emcy_with_an_error_code_is_acted_on_and_counted() -> None:
     assert rx.errors == {"emcy_length": 1, "malformed": 1}
 
 
-class GarbageNode(sim.PlantNode):
+class GarbageNode(PlantNode):
     """The amplifier, with ``garbage`` frames of a foreign id after every answer, and its EMCY
     sent 3 bytes long."""
 
@@ -557,7 +565,7 @@ class GarbageNode(sim.PlantNode):
 
 
 def test_garbage_flood_and_short_emcy_stop_safely(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    node = GarbageNode(sim.Plant(**sim.IDEAL), faults=sim.Faults(emcy_at_s=0.5))
+    node = GarbageNode(sim.Plant(**sim.IDEAL), faults=Faults(emcy_at_s=0.5))
     cap = Captured(monkeypatch, node)
     out = daemon.run(sim_cfg(tmp_path), duration_s=20.0, record_path=str(tmp_path / "r.npz"))
     assert out.exit_code == 1 and out.reason == "EMCY 0xFF00 from the amplifier", out.reason

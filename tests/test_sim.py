@@ -16,8 +16,10 @@ from conftest import PAPER, sine
 
 import piezolin as pl
 from piezolin._native import Plant as NativePlant
-from piezolin import protocol as proto
+from piezolin.profiles.piezolin import frames as proto
 from piezolin import sim
+from piezolin.cia301 import nmt
+from piezolin.profiles.piezolin.node import Faults, PlantNode
 
 
 def test_ideal_plant_is_the_model_through_the_dac() -> None:
@@ -94,14 +96,14 @@ def test_plant_parameters_are_checked(tmp_path: Path) -> None:
 def test_node_timing_parameters_are_checked(kw: dict[str, float]) -> None:
     (name, value), = kw.items()
     with pytest.raises(pl.ParameterError, match=f"{name} must be > 0, got {value}"):
-        sim.PlantNode(sim.Plant(), **kw)  # type: ignore[arg-type]
+        PlantNode(sim.Plant(), **kw)  # type: ignore[arg-type]
 
 
-def node(**kw: object) -> sim.PlantNode:
-    return sim.PlantNode(sim.Plant(**sim.IDEAL, watchdog_s=0.05), now=0.0, **kw)  # type: ignore[arg-type]
+def node(**kw: object) -> PlantNode:
+    return PlantNode(sim.Plant(**sim.IDEAL, watchdog_s=0.05), now=0.0, **kw)  # type: ignore[arg-type]
 
 
-def decode(n: sim.PlantNode, msgs: list[can.Message]) -> list[proto.Frame]:
+def decode(n: PlantNode, msgs: list[can.Message]) -> list[proto.Frame]:
     return [n.codec.decode(m) for m in msgs]
 
 
@@ -110,9 +112,9 @@ def test_node_starts_on_nmt_and_answers_setpoints() -> None:
     c = n.codec
     sp = c.encode(proto.Setpoint((c_ := n.plant.native.code(40.0),), 0))
     assert decode(n, n.handle(sp, 0.001)) == []  # pre-operational: ignored
-    assert proto.Heartbeat(proto.STATE_PRE_OPERATIONAL) in decode(n, n.poll(0.002))
-    out = decode(n, n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.003))
-    assert out == [proto.Heartbeat(proto.STATE_OPERATIONAL)]
+    assert proto.Heartbeat(nmt.PRE_OPERATIONAL) in decode(n, n.poll(0.002))
+    out = decode(n, n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.003))
+    assert out == [proto.Heartbeat(nmt.OPERATIONAL)]
     d, mon = decode(n, n.handle(c.encode(proto.Setpoint((c_,), 1)), 0.004))
     assert isinstance(d, proto.Displacement) and d.seq == 1 and d.nm == (0,)
     assert isinstance(mon, proto.Monitor)
@@ -127,9 +129,9 @@ def test_node_starts_on_nmt_and_answers_setpoints() -> None:
 
 
 def test_node_watchdog_emcy_and_injected_faults() -> None:
-    n = node(faults=sim.Faults(emcy_at_s=0.5, heartbeat_stop_s=0.3))
+    n = node(faults=Faults(emcy_at_s=0.5, heartbeat_stop_s=0.3))
     c = n.codec
-    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.0)
     n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 0)), 0.01)
     frames = []
     t = 0.01
@@ -148,7 +150,7 @@ def test_node_reports_a_watchdog_trip_that_the_next_setpoint_ends() -> None:
     # an in-process bus has nobody waiting on it): the trip is still reported, once.
     n = node()  # watchdog 50 ms
     c = n.codec
-    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.0)
     n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 0)), 0.01)
     late = decode(n, n.handle(c.encode(proto.Setpoint((n.plant.native.code(20.0),), 1)), 0.21))
     assert [f.error_code for f in late if isinstance(f, proto.Emcy)] == [proto.EMCY_WATCHDOG]
@@ -165,9 +167,9 @@ def test_setpoints_that_queued_in_a_stall_of_the_plant_take_their_ticks() -> Non
     codes = [2000 * (k + 1) for k in range(16)]  # a ramp: 6 V a tick at the actuator
 
     def readings(stalled: bool) -> dict[int, float]:
-        n = sim.PlantNode(sim.Plant(noise_um=0.0, resolution_um=0.0), now=0.0, tick_s=0.001)
+        n = PlantNode(sim.Plant(noise_um=0.0, resolution_um=0.0), now=0.0, tick_s=0.001)
         c = n.codec
-        n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+        n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.0)
         got: dict[int, float] = {}
         for k, code in enumerate(codes):
             read_at = 0.001 * (k + 1)  # setpoint k's tick
@@ -185,9 +187,9 @@ def test_setpoints_that_queued_in_a_stall_of_the_plant_take_their_ticks() -> Non
 
 
 def test_node_sensor_dropout_sends_no_displacement() -> None:
-    n = node(faults=sim.Faults(dropout=[(0.1, 0.2)]))
+    n = node(faults=Faults(dropout=[(0.1, 0.2)]))
     c = n.codec
-    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.0)
     got = {}
     for i in range(30):
         t = 0.01 * (i + 1)
@@ -196,13 +198,13 @@ def test_node_sensor_dropout_sends_no_displacement() -> None:
     assert all(got[t] == [] for t in got if 0.1 <= t < 0.2)
     assert all(len(got[t]) == 1 for t in got if t < 0.1 or t >= 0.2)
     with pytest.raises(pl.ParameterError, match="end > start"):
-        sim.Faults(dropout=[(0.2, 0.1)])
+        Faults(dropout=[(0.2, 0.1)])
 
 
 def test_node_drop_and_corrupt() -> None:
-    n = node(faults=sim.Faults(drop_fraction=0.5, corrupt_fraction=0.5, seed=1))
+    n = node(faults=Faults(drop_fraction=0.5, corrupt_fraction=0.5, seed=1))
     c = n.codec
-    n.handle(c.encode(proto.Nmt(proto.NMT_START, 0x10)), 0.0)
+    n.handle(c.encode(proto.Nmt(nmt.START, 0x10)), 0.0)
     got = []
     for i in range(200):
         got += n.handle(c.encode(proto.Setpoint((0,), i % 256)), 0.001 * (i + 1))
@@ -217,7 +219,7 @@ def test_plant_bus_is_a_python_can_interface() -> None:
     try:
         assert isinstance(bus, sim.PlantBus) and isinstance(bus, can.BusABC)
         c = bus.node.codec
-        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        bus.send(c.encode(proto.Nmt(nmt.START, 0x10)))
         rx = proto.Receiver(c)
         seen: list[proto.Frame] = []
         for i in range(50):
@@ -229,7 +231,7 @@ def test_plant_bus_is_a_python_can_interface() -> None:
                 seen.append(f)
         disp = [f for f in seen if isinstance(f, proto.Displacement)]
         assert len(disp) == 50
-        assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in seen)
+        assert any(isinstance(f, proto.Heartbeat) and f.state == nmt.OPERATIONAL for f in seen)
     finally:
         bus.shutdown()
 
@@ -242,12 +244,12 @@ def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None
     def clock() -> float:
         return 100.0 + ticks[0] / 1024
 
-    bus = sim.PlantBus("test-plant-sync", node=sim.PlantNode(sim.Plant(), heartbeat_s=1 / 16, now=clock()),
+    bus = sim.PlantBus("test-plant-sync", node=PlantNode(sim.Plant(), heartbeat_s=1 / 16, now=clock()),
                        clock=clock)
     try:
         c = bus.node.codec
         rx = proto.Receiver(c)
-        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        bus.send(c.encode(proto.Nmt(nmt.START, 0x10)))
         while bus.recv(timeout=0.0) is not None:
             pass
         for i in range(20):
@@ -277,7 +279,7 @@ def test_plant_bus_answers_in_the_senders_send_and_keeps_its_heartbeat() -> None
 
 
 def test_plant_bus_receiver_waiting_in_real_time_wakes_for_the_heartbeat() -> None:
-    with sim.PlantBus("test-plant-wait", node=sim.PlantNode(sim.Plant(), heartbeat_s=0.05)) as bus:
+    with sim.PlantBus("test-plant-wait", node=PlantNode(sim.Plant(), heartbeat_s=0.05)) as bus:
         rx = proto.Receiver(bus.node.codec)
         while bus.recv(timeout=0.0) is not None:  # the heartbeat due at start
             pass
@@ -309,7 +311,7 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
     try:
         c = proto.Codec(0x10)
         rx = proto.Receiver(c)
-        bus.send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+        bus.send(c.encode(proto.Nmt(nmt.START, 0x10)))
         frames: list[proto.Frame] = []
         for i in range(100):
             bus.send(c.encode(proto.Setpoint((round(20.0 / 100 * 32767),), i)))
@@ -320,7 +322,7 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
 
         def complete() -> bool:  # every answer in, and an operational heartbeat seen
             return (sum(isinstance(f, proto.Displacement) for f in frames) >= 100
-                    and any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in frames))
+                    and any(isinstance(f, proto.Heartbeat) and f.state == nmt.OPERATIONAL for f in frames))
 
         end = time.monotonic() + 30.0  # bounded: 30 s for the answers, then 0.2 s more for a duplicate
         while time.monotonic() < end:
@@ -333,7 +335,7 @@ def test_separate_process_socketcand_client(plant_process) -> None:  # type: ign
         assert len(disp) == 100, len(disp)
         expected = pl.BoucWen(**PAPER).step(20.0)
         assert disp[-1].um[0] == pytest.approx(expected, rel=0.1)  # creep and lag make it approximate
-        assert any(isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL for f in frames)
+        assert any(isinstance(f, proto.Heartbeat) and f.state == nmt.OPERATIONAL for f in frames)
         assert rx.error_count == 0
     finally:
         bus.shutdown()
@@ -360,7 +362,7 @@ def test_plant_process_that_cannot_start_says_why(tmp_path: Path) -> None:
 def test_socketcand_frames_in_one_read_each_reach_the_plant() -> None:
     """Two setpoints in one TCP segment: the reading answering the second holds the first's
     voltage (it was applied, not overwritten at the same instant)."""
-    server = sim.SocketcandServer(lambda: sim.PlantNode(sim.Plant(**sim.IDEAL)), port=0)
+    server = sim.SocketcandServer(lambda: PlantNode(sim.Plant(**sim.IDEAL)), port=0)
     t = threading.Thread(target=server.serve, kwargs={"max_seconds": 20.0}, daemon=True)
     t.start()
     c = proto.Codec(0x10)
@@ -376,7 +378,7 @@ def test_socketcand_frames_in_one_read_each_reach_the_plant() -> None:
                 s.sendall(b"".join(f"< send {m.arbitration_id:03X} {m.dlc} {' '.join(f'{b:02X}' for b in m.data)} >"
                                    .encode() for m in msgs))
 
-            send(c.encode(proto.Nmt(proto.NMT_START, 0x10)))
+            send(c.encode(proto.Nmt(nmt.START, 0x10)))
             time.sleep(0.05)
             code_40v = sim.Plant(**sim.IDEAL).native.code(40.0)
             send(c.encode(proto.Setpoint((code_40v,), 1)), c.encode(proto.Setpoint((0,), 2)))

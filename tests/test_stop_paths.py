@@ -22,22 +22,24 @@ import pytest
 from test_daemon import assert_complete, load, run_cli, write_cfg
 
 from piezolin import config, daemon, record, sim
-from piezolin import protocol as proto
+from piezolin.profiles.piezolin import frames as proto
+from piezolin.cia301 import nmt
+from piezolin.profiles.piezolin.node import Faults, PlantNode
 
 SINE = 'kind = "sine"\namp = 60.0\nfreq_hz = 1.0'
 
 
-def ideal_node(faults: sim.Faults | None = None, **plant: Any) -> sim.PlantNode:
+def ideal_node(faults: Faults | None = None, **plant: Any) -> PlantNode:
     """The ideal plant's node. Its watchdog (unless ``plant`` sets one) is 5 s: in this process
     a stall of the loaded machine is a real setpoint gap, and these tests are not about it."""
-    return sim.PlantNode(sim.Plant(**{**sim.IDEAL, "watchdog_s": 5.0, **plant}), faults=faults)
+    return PlantNode(sim.Plant(**{**sim.IDEAL, "watchdog_s": 5.0, **plant}), faults=faults)
 
 
 class CountingBus(sim.PlantBus):
     """The in-process plant, counting every send the daemon tries; with ``fail_at = k`` the
     k-th send (0: the NMT start) and every one after it fail as a dead adapter's would."""
 
-    def __init__(self, node: sim.PlantNode, fail_at: int | None = None) -> None:
+    def __init__(self, node: PlantNode, fail_at: int | None = None) -> None:
         super().__init__("stop-paths", node=node)
         self.fail_at = fail_at
         self.attempts: list[can.Message] = []
@@ -64,7 +66,7 @@ def run_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, bus: sim.PlantBus, *
     return out, (load(rec_path) if rec_path.exists() else None)
 
 
-def assert_ramped_down_and_stopped(out: daemon.Outcome, rec: dict | None, node: sim.PlantNode,
+def assert_ramped_down_and_stopped(out: daemon.Outcome, rec: dict | None, node: PlantNode,
                                    followed: bool = True) -> None:
     """The safe stop as both ends saw it: the record ends on the ramp at 0 V and the plant
     holds 0 V, stopped by NMT. ``followed = False``: the plant was not taking setpoints; then
@@ -74,7 +76,7 @@ def assert_ramped_down_and_stopped(out: daemon.Outcome, rec: dict | None, node: 
     ramp = (rec["flags"] & record.RAMP) != 0
     assert ramp[-1] and rec["u_v"][-1] == 0.0
     assert np.all(np.abs(np.diff(rec["u_v"][ramp])) <= 80.0 / 0.2 / 1000 + 1e-9), "a ramp, not a jump"
-    assert node.state == proto.STATE_STOPPED, "NMT stop received"
+    assert node.state == nmt.STOPPED, "NMT stop received"
     if not followed:
         node.plant.native.advance(1.0)
     assert node.plant.voltage_v == 0.0
@@ -127,8 +129,8 @@ def test_amplifier_leaving_operational_stops_safely(tmp_path: Path, monkeypatch:
     node = ideal_node()
 
     def reset_amplifier(elapsed_s: float) -> None:
-        if elapsed_s >= 0.3 and node.state == proto.STATE_OPERATIONAL:
-            node.state = proto.STATE_PRE_OPERATIONAL  # as after a reset: its next heartbeat says so
+        if elapsed_s >= 0.3 and node.state == nmt.OPERATIONAL:
+            node.state = nmt.PRE_OPERATIONAL  # as after a reset: its next heartbeat says so
 
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=30.0,
                       daemon_keys="status_period_s = 0.05", progress=reset_amplifier)
@@ -170,7 +172,7 @@ def test_send_failure_at_start_is_a_startup_error_with_nothing_recorded(tmp_path
     assert out.exit_code == daemon.EXIT_STARTUP
     assert out.reason.startswith("bus send failed: ") and "adapter gone" in out.reason
     assert rec is None and not (tmp_path / "r.npz.rows").exists()
-    assert node.state == proto.STATE_PRE_OPERATIONAL and node.setpoints == 0
+    assert node.state == nmt.PRE_OPERATIONAL and node.setpoints == 0
 
 
 def test_send_failure_mid_run_stops_sending_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -210,7 +212,7 @@ def sent(rec: dict) -> np.ndarray:
 
 def test_corrupted_frames_reach_the_daemon_counted_and_never_used(tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    node = ideal_node(sim.Faults(corrupt_fraction=0.3, seed=5))
+    node = ideal_node(Faults(corrupt_fraction=0.3, seed=5))
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=1.0)
     assert out.exit_code == 0, out.reason
     assert rec is not None
@@ -225,7 +227,7 @@ def test_corrupted_frames_reach_the_daemon_counted_and_never_used(tmp_path: Path
 
 
 def test_dropped_frames_reach_the_daemon_as_lost(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    node = ideal_node(sim.Faults(drop_fraction=0.2, seed=3))
+    node = ideal_node(Faults(drop_fraction=0.2, seed=3))
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=1.0)
     assert out.exit_code == 0, out.reason  # 20 % of heartbeats lost is no heartbeat loss
     assert rec is not None
@@ -237,7 +239,7 @@ def test_dropped_frames_reach_the_daemon_as_lost(tmp_path: Path, monkeypatch: py
 
 
 def test_sensor_dropout_holds_the_last_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    node = ideal_node(sim.Faults(dropout=[(0.4, 0.7)]))
+    node = ideal_node(Faults(dropout=[(0.4, 0.7)]))
     out, rec = run_on(tmp_path, monkeypatch, sim.PlantBus("stop-paths", node=node), duration=1.2)
     assert out.exit_code == 0, out.reason
     assert rec is not None
@@ -282,7 +284,7 @@ def test_record_ring_overflow_fails_the_run_saying_how_many_rows(tmp_path: Path,
     rec = load(tmp_path / "r.npz")
     assert rec["index"].size + lost == out.stats["ticks"] + out.stats["missed_ticks"]  # every tick kept or counted
     assert rec["stats"]["ring_overflow"] == lost and rec["stats"]["exit_code"] == 1
-    assert node.state == proto.STATE_STOPPED and node.plant.voltage_v == 0.0  # the run itself stopped safely
+    assert node.state == nmt.STOPPED and node.plant.voltage_v == 0.0  # the run itself stopped safely
 
 
 def test_a_signal_while_stopping_does_not_cut_the_stop_short(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

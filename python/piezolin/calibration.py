@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 import math
 import sys
-import tomllib
+from piezolin import _toml as tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any

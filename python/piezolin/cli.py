@@ -7,7 +7,6 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -91,14 +90,6 @@ def _parse_bending(text: str) -> tuple[float, float]:
     return f, z
 
 
-def _parse_window(text: str) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected START:END in seconds, got {text!r}") from None
-    return a, b
-
-
 def _parse_injection(text: str) -> tuple[float, bytes]:
     at, sep, line = text.partition(":")
     try:
@@ -110,29 +101,19 @@ def _parse_injection(text: str) -> tuple[float, bytes]:
         raise argparse.ArgumentTypeError(f"expected SECONDS:TEXT, got {text!r}") from None
 
 
-#: ``piezolin plant`` options of one profile's node only (their defaults are the node's own).
-_NODE_OPTIONS = {
-    "piezolin": ("heartbeat_s", "displacement_every", "rate_hz", "drop", "corrupt", "heartbeat_stop_s", "emcy_at_s",
-                 "dropout"),
-    "cia401": ("eds", "input_um_per_count", "sample_after_output"),
-}
-#: The fast profile's fault options and the ``sim.Faults`` field each sets.
-_FAULTS = {"drop": "drop_fraction", "corrupt": "corrupt_fraction", "heartbeat_stop_s": "heartbeat_stop_s",
-           "emcy_at_s": "emcy_at_s", "dropout": "dropout"}
-
-
 def _plant(args: argparse.Namespace) -> int:
     import signal
     import time
 
-    from piezolin import sim
-    from piezolin.cia401.device import Cia401Device
+    from piezolin import profiles, sim
 
+    profile = profiles.get(args.profile)
     given = {k: v for k, v in vars(args).items() if v is not None}
-    wrong = [k for profile, keys in _NODE_OPTIONS.items() if profile != args.profile for k in keys if k in given]
+    own = {o.dest for o in profile.plant_options}
+    wrong = [o.flag for name in profiles.names() if name != profile.name for o in profiles.get(name).plant_options
+             if o.dest in given and o.dest not in own]
     if wrong:
-        flags = ", ".join("--" + k.replace("_", "-") for k in wrong)
-        raise ValueError(f"{flags}: not an option of the {args.profile} profile's node")
+        raise ValueError(f"{', '.join(dict.fromkeys(wrong))}: not an option of the {profile.name} profile's node")
     overrides: dict[str, object] = dict(sim.IDEAL) if args.ideal else {}
     if args.seed is not None:
         overrides["seed"] = args.seed
@@ -140,44 +121,28 @@ def _plant(args: argparse.Namespace) -> int:
         overrides["amp_limit_v"] = args.saturate_v
     if args.bending is not None:
         overrides["bending"] = args.bending
-    options: dict[str, Any] = {k: given[k] for k in _NODE_OPTIONS[args.profile] if k in given}
-    if args.profile == "piezolin":
-        faults = {field: options.pop(k) for k, field in _FAULTS.items() if k in options}
-        options["faults"] = sim.Faults(**faults, seed=args.seed or 0)
-        if "rate_hz" in options:
-            options["tick_s"] = 1.0 / options.pop("rate_hz")
+    options = profile.node_options({k: given[k] for k in own if k in given}, args.seed)
+    node_id = args.node_id if args.node_id is not None else profile.default_node_id
 
     def make_plant() -> sim.Plant:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
         return sim.Plant(**overrides)
 
-    if args.rate_hz is not None and not 1.0 <= args.rate_hz <= 100_000.0:
-        raise ValueError(f"--rate-hz must be in [1, 100000] Hz, got {args.rate_hz}")
-
     def node() -> sim.Node:
-        return sim.make_node(args.profile, make_plant(), node_id=args.node_id, now=time.monotonic(), **options)
+        return profile.make_node(make_plant(), node_id, time.monotonic(), **options)
 
     node()  # validate the configuration before listening
 
     def session_end(node: sim.Node) -> None:
         # What the node was left at, for whoever watches the plant (the tests do).
-        if isinstance(node, sim.PlantNode):
-            state, left = node.state, f"last setpoint code {node.last_code}, {node.setpoints} setpoints"
-        elif isinstance(node, Cia401Device):
-            state, left = node.state, f"output count {node.output_count()}, {node.syncs} SYNCs"
-        else:
-            return
-        print(f"piezolin plant: session ended: NMT state 0x{state:02X}, {left}", flush=True)
+        print(f"piezolin plant: session ended: {node.describe()}", flush=True)
 
-    # A CiA 401 module is one device that stays powered between runs; the fast profile's
-    # amplifier starts afresh for each client.
-    server = sim.SocketcandServer(node, port=args.port, keep_node=args.profile == "cia401",
+    server = sim.SocketcandServer(node, port=args.port, keep_node=profile.node_outlives_session,
                                   inject=list(args.inject_line or []), on_session_end=session_end)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
-    node_id = args.node_id if args.node_id is not None else sim.DEFAULT_NODE_ID[args.profile]
-    print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, {args.profile} profile, "
+    print(f"piezolin plant: listening on {sim.LOOPBACK}:{server.port} (socketcand, {profile.name} profile, "
           f"node 0x{node_id:02X})", flush=True)
     server.serve(max_seconds=args.max_seconds)
     print("piezolin plant: stopped", flush=True)
@@ -208,7 +173,16 @@ def _run(args: argparse.Namespace) -> int:
     return out.exit_code
 
 
+def _profile_help(what: str) -> str:
+    from piezolin import profiles
+
+    return f"the link {what}: " + "; ".join(
+        f"{n} ({profiles.get(n).description}{', default' if n == profiles.DEFAULT else ''})" for n in profiles.names())
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from piezolin import profiles
+
     parser = argparse.ArgumentParser(
         prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
     )
@@ -225,9 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ideal-plant", action="store_true",
                    help="with --paper: plant without creep, dynamics and noise")
     d.add_argument("--periods", type=float, default=None, help="with --paper: periods per run (default: 3)")
-    d.add_argument("--profile", choices=("piezolin", "cia401"), default="piezolin",
-                   help="the link: piezolin (the fast profile, default) or cia401 (through a simulated CiA 401 "
-                        "I/O module, SYNC-driven PDOs)")
+    d.add_argument("--profile", choices=profiles.names(), default=profiles.DEFAULT,
+                   help=_profile_help("the demo's daemon speaks to the simulated plant"))
     d.set_defaults(func=_demo)
 
     i = sub.add_parser("identify", help="fit the Bouc-Wen model to a measured (u, y) record",
@@ -248,28 +221,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=29536, help="TCP port on 127.0.0.1 (0: any free port; default 29536)")
     p.add_argument("--config", help="TOML file with a [plant] table (default: the default plant)")
     p.add_argument("--ideal", action="store_true", help="no creep, dynamics, amplifier limits or sensor noise")
-    p.add_argument("--profile", choices=("piezolin", "cia401"), default="piezolin",
-                   help="the link it speaks: piezolin (the fast profile's amplifier, default) or cia401 (the "
-                        "amplifier and sensor behind a simulated CiA 401 analog I/O module)")
+    p.add_argument("--profile", choices=profiles.names(), default=profiles.DEFAULT,
+                   help=_profile_help("its node speaks"))
     p.add_argument("--node-id", type=lambda x: int(x, 0), default=None,
-                   help="CANopen node id (default 0x10; 0x20 with --profile cia401)")
-    p.add_argument("--heartbeat-s", type=float, help="heartbeat period in s (default 0.1)")
-    p.add_argument("--displacement-every", type=int, help="answer every Nth setpoint (default 1)")
-    p.add_argument("--eds", default=None, help="cia401: the EDS the module serves (default: the shipped one)")
-    p.add_argument("--input-um-per-count", type=float, default=None,
-                   help="cia401: the sensor's scale on analog input 1 at 16 bits, µm per count (default 0.005: ±163.8 µm)")
-    p.add_argument("--sample-after-output", action="store_true", default=None,
-                   help="cia401: sample the inputs after applying the new output at a SYNC (default: before)")
+                   help="CANopen node id (default: the profile's, " + ", ".join(
+                       f"0x{profiles.get(n).default_node_id:02X} for {n}" for n in profiles.names()) + ")")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
-    p.add_argument("--rate-hz", type=float, default=None,
-                   help="piezolin: the daemon's rate: setpoints that queued while the plant stalled take effect "
-                        "one tick apart, as they were sent (default: when they are read)")
-    p.add_argument("--drop", type=float, help="fault: fraction of outgoing frames dropped")
-    p.add_argument("--corrupt", type=float, help="fault: fraction of displacement frames corrupted")
-    p.add_argument("--heartbeat-stop-s", type=float, help="fault: stop heartbeats after T s")
-    p.add_argument("--emcy-at-s", type=float, help="fault: send an EMCY at T s")
-    p.add_argument("--dropout", type=_parse_window, action="append", help="fault: sensor dropout START:END s (repeatable)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
+    added: set[str] = set()
+    for name in profiles.names():
+        group = p.add_argument_group(f"the {name} profile's node")
+        for option in profiles.get(name).plant_options:
+            if option.dest not in added:  # an option two profiles share is added once
+                added.add(option.dest)
+                group.add_argument(option.flag, dest=option.dest, **option.kwargs)
     p.add_argument("--inject-line", type=_parse_injection, action="append",
                    help="fault: write TEXT (backslash escapes allowed) to the client as it is, SECONDS after it "
                         "connected: SECONDS:TEXT (repeatable)")

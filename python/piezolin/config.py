@@ -4,95 +4,41 @@ Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the da
 the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[reference]``,
 ``[record]``. Errors name the key, the value and the allowed range.
 
-This module owns the keys' names, types and defaults. The physical rules of a run (the rate
-limit, voltage limits inside the DAC span, an invertible model, what each reference kind needs)
-belong to the Rust loop: ``parse`` builds its ``LoopConfig`` once and turns the error's
-``name`` into the ``[section] key`` it came from (``LOOP_KEYS``). The cia401 profile's
-``[device]`` keys are checked by ``piezolin.cia401.master.Link``.
+This module owns the keys' names, types and the defaults no Rust rule uses. The physical rules
+of a run (the rate limit, voltage limits inside the DAC span, an invertible model, what each
+reference kind needs, and their defaults) belong to the Rust loop: ``parse`` builds its
+``LoopConfig`` once and turns the error's ``name`` into the ``[section] key`` it came from
+(``LOOP_KEYS``). ``[device]`` belongs to the link profile it names (``piezolin.profiles``): its
+keys, their defaults and checks, and the bus budget.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from piezolin import busconfig, protocol
-from piezolin._native import BoucWen, LoopConfig, Mode, Model, ParameterError
-from piezolin.cia401 import master as cia401
+from piezolin import _toml as tomllib
+from piezolin import busconfig, profiles
+from piezolin._native import DAC_DEFAULTS, BoucWen, LoopConfig, Mode, Model, ParameterError
+from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
+from piezolin.cia301.bits import BudgetError
 from piezolin.identification import MODEL_KEYS, model_from_dict, read_model_table
-
-#: Largest share of the bus the fast profile (setpoints and the displacements answering them) may take (docs/design.md §4).
-MAX_BUS_LOAD = 0.80
-#: Largest share of the bus the CiA 401 cycle (SYNC + RPDO + TPDO) may take (docs/design.md §8).
-MAX_CIA401_BUS_LOAD = 0.40
-#: The link profiles of ``[device] profile``: our own fast frames, or a CiA 401 I/O module.
-PROFILES = ("piezolin", "cia401")
-DEFAULT_NODE_ID = {"piezolin": protocol.DEFAULT_NODE_ID, "cia401": cia401.Link.node_id}
 
 
 class ConfigError(ParameterError):
     """A configuration key with a bad or unknown value."""
 
 
-Check = Callable[[Any], bool]
+#: ``[device]``'s own keys; the rest are its profile's (``Profile.device_keys``).
+DEVICE_KEYS: dict[str, Check] = {"profile": (lambda v: isinstance(v, str), "a profile name"), "node_id": NODE_ID}
 
-
-def _num(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, inf_ok: bool = False) -> Check:
-    def ok(v: Any) -> bool:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            return False
-        if math.isnan(v) or (math.isinf(v) and not inf_ok):
-            return False
-        return (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
-
-    return ok
-
-
-def _range_text(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, inf_ok: bool = False) -> str:
-    return f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}" + (" (inf allowed)" if inf_ok else "")
-
-
-def num(lo: float, hi: float, **kw: bool) -> tuple[Check, str]:
-    return _num(lo, hi, **kw), _range_text(lo, hi, **kw)
-
-
-STR = (lambda v: isinstance(v, str) and v != "", "a non-empty string")
-NUMBER = (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isnan(v), "a number")
-BOOL = (lambda v: isinstance(v, bool), "true or false")
-NODE_ID = (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 127, "an integer in [1, 127]")
-INT = (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer")
-TABLE = (lambda v: isinstance(v, dict), "a table, e.g. { channel = 1 }")
-
-SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
-    "device": {
-        "profile": (lambda v: v in PROFILES, " or ".join(PROFILES)),
-        "node_id": NODE_ID,
-        # The rest: the cia401 profile's (``piezolin.cia401.master.Link``, which checks the values).
-        "daemon_node_id": NODE_ID,
-        "eds": STR,
-        "configure": BOOL,
-        "output": TABLE,
-        "input": TABLE,
-        "sync_counter": INT,
-        "sync_window_us": INT,
-        "heartbeat_ms": INT,
-        "consumer_heartbeat_ms": INT,
-        "sample_after_output": BOOL,
-        "measure_sampling": BOOL,
-        "measure_step_v": num(-1000, 1000),
-        "error_behaviour": INT,
-        "rpdo": INT,
-        "rpdo_cob_id": INT,
-        "tpdo": INT,
-        "tpdo_cob_id": INT,
-    },
+SCHEMA: dict[str, dict[str, Check]] = {
     "daemon": {
         "rate_hz": NUMBER,  # its range is the loop's rule (LoopConfig)
         # Deprecated: the node id is ``[device] node_id``; still read for the piezolin profile.
@@ -113,19 +59,18 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
         "slew_v_per_s": num(0, math.inf, lo_open=True, inf_ok=True),
     },
     "model": {
-        "mode": (lambda v: v in ("compensated", "uncompensated", "voltage"), "compensated, uncompensated or voltage"),
+        "mode": one_of("compensated", "uncompensated", "voltage"),
         "file": STR,
         **{k: num(-1e9, 1e9) for k in MODEL_KEYS},
     },
     "reference": {
-        "kind": (lambda v: v in ("sine", "triangle", "multisine", "chirp", "file", "socket"),
-                 "sine, triangle, multisine, chirp, file or socket"),
+        "kind": one_of("sine", "triangle", "multisine", "chirp", "file", "socket"),
         "amp": num(-1e6, 1e6),
         "freq_hz": num(0, 1e5),
         "offset": num(-1e6, 1e6),
         "phase_rad": num(-1e3, 1e3),
         "tones": (lambda v: isinstance(v, list) and len(v) > 0 and all(
-                      isinstance(t, list) and len(t) == 3 and all(_num(-1e6, 1e6)(x) for x in t) for t in v),
+                      isinstance(t, list) and len(t) == 3 and all(num(-1e6, 1e6)[0](x) for x in t) for t in v),
                   "a non-empty list of [amp, freq_hz, phase_rad] (numbers)"),
         "f0_hz": num(0, 1e5),
         "f1_hz": num(0, 1e5),
@@ -139,15 +84,17 @@ SCHEMA: dict[str, dict[str, tuple[Check, str]]] = {
     "record": {"path": STR, "can_log": STR},
 }
 
+#: The defaults of the keys no Rust rule owns (the DAC's are the Rust ``Dac``'s, the reference
+#: kinds' are the Rust loop's).
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "device": {"profile": "piezolin"},
     "daemon": {
         "rate_hz": 1000.0, "safe_ramp_s": 0.2, "heartbeat_timeout_s": 0.3,
         "startup_timeout_s": 2.0, "spin_us": 50.0, "rt": False, "status_period_s": 0.5,
     },
-    "amplifier": {"dac_full_scale_v": 10.0, "gain": 10.0, "u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": math.inf},
+    "amplifier": {"dac_full_scale_v": DAC_DEFAULTS["dac_full_scale_v"], "gain": DAC_DEFAULTS["amp_gain"],
+                  "u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": math.inf},
     "model": {"mode": "compensated"},
-    "reference": {"offset": 0.0, "phase_rad": 0.0, "repeat": False, "stall_timeout_s": 5.0, "initial": 0.0},
+    "reference": {"stall_timeout_s": 5.0},
     "record": {},
 }
 
@@ -173,7 +120,7 @@ LOOP_KEYS: dict[str, tuple[str, str]] = {
 @dataclass
 class Config:
     bus: dict[str, Any]
-    #: ``profile`` and ``node_id`` (the driven node's), always; the cia401 profile's keys as given.
+    #: ``profile`` and ``node_id`` (the driven node's), always; the profile's keys as given.
     device: dict[str, Any]
     daemon: dict[str, Any]
     amplifier: dict[str, Any]
@@ -183,26 +130,14 @@ class Config:
     record: dict[str, Any]
     #: The run's settings as the real-time loop checked them.
     loop: LoopConfig
+    #: The link profile ``[device] profile`` names.
+    profile: profiles.Profile
+    #: That profile's settings of the link (``Profile.settings``).
+    link_settings: Any
+    #: The share of ``[bus] bitrate`` the tick's frames take (worst case).
+    bus_load: float
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
-    #: The cia401 profile's link settings (None for the piezolin profile).
-    cia401: cia401.Link | None = None
-    #: The module's EDS, relative paths resolved against the configuration's directory
-    #: (None: the simulated module's, shipped with piezolin).
-    eds: Path | None = None
-
-    @property
-    def profile(self) -> str:
-        return str(self.device["profile"])
-
-    @property
-    def bitrate(self) -> int:
-        return int(self.bus.get("bitrate", 1_000_000))
-
-    def bus_load(self) -> float:
-        """The share of the bus the piezolin profile takes: setpoints and the displacements
-        answering them."""
-        return protocol.bus_load(self.daemon["rate_hz"], self.bitrate)
 
 
 def load(path: str | Path) -> Config:
@@ -217,9 +152,10 @@ def load(path: str | Path) -> Config:
 
 
 def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = None) -> Config:
-    unknown = set(data) - set(SCHEMA) - {"bus"}
+    unknown = set(data) - set(SCHEMA) - {"bus", "device"}
     if unknown:
-        raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [{'], ['.join(SCHEMA)}]")
+        raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [device], "
+                          f"[{'], ['.join(SCHEMA)}]")
     if not isinstance(data.get("bus"), dict) or not data["bus"]:
         raise ConfigError("[bus] is required: the keyword arguments of can.Bus (interface, channel, ...)")
     try:
@@ -228,18 +164,9 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         raise ConfigError(str(e)) from e
     sections: dict[str, dict[str, Any]] = {}
     for name, schema in SCHEMA.items():
-        given = data.get(name, {})
-        if not isinstance(given, dict):
-            raise ConfigError(f"[{name}] must be a table")
-        for key, value in given.items():
-            if key not in schema:
-                raise ConfigError(f"[{name}] unknown key {key!r}; allowed: {', '.join(schema)}")
-            ok, text = schema[key]
-            if not ok(value):
-                raise ConfigError(f"[{name}] {key} = {value!r}: must be {text}")
-        sections[name] = {**DEFAULTS[name], **given}
+        sections[name] = {**DEFAULTS[name], **_checked(name, data.get(name, {}), schema)}
+    profile, device = _device(data.get("device", {}), sections["daemon"])
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
-    device = _device(sections["device"], d)
     model = _model(m, base)
     _check_bending(model, d["rate_hz"])
     if "kind" not in r:
@@ -250,67 +177,60 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     if r["kind"] == "file":
         r["values"] = _reference_file(base / r["path"])
     loop = _loop(sections, model)
-    cfg = Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=a, model_mode=m["mode"], model=model,
-                 reference=r, record=sections["record"], loop=loop, source=source, raw=data)
-    if cfg.profile == "cia401":
-        cfg.cia401 = _cia401_link(device, d, a)
-        cfg.eds = base / device["eds"] if "eds" in device else None
-        try:
-            cia401.check_budget(cfg.cia401, cfg.bitrate, MAX_CIA401_BUS_LOAD)
-        except cia401.BudgetError as e:
-            raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
-        return cfg
-    load_ = cfg.bus_load()
-    if load_ > MAX_BUS_LOAD:
-        raise ConfigError(
-            f"[daemon] rate_hz = {d['rate_hz']:g}: the setpoints and the displacements answering them take "
-            f"{100 * load_:.0f} % of the {cfg.bitrate} bit/s bus ([bus] bitrate); at most "
-            f"{100 * MAX_BUS_LOAD:.0f} % is allowed"
-        )
-    return cfg
+    context = profiles.Context(daemon=d, amplifier=a, bus=dict(data["bus"]), base=base)
+    try:
+        settings = profile.settings(device, context)
+    except profiles.ProfileError as e:
+        raise ConfigError(str(e)) from e
+    try:
+        load_ = profile.check_budget(settings, context)
+    except BudgetError as e:
+        raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
+    return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=a, model_mode=m["mode"], model=model,
+                  reference=r, record=sections["record"], loop=loop, profile=profile, link_settings=settings,
+                  bus_load=load_, source=source, raw=data)
 
 
-def _device(dev: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
-    """``[device]`` with its ``node_id``, taking the deprecated ``[daemon] node_id`` for the
-    piezolin profile (with a warning)."""
-    profile = dev["profile"]
-    if profile == "piezolin":
-        extra = sorted(set(dev) - {"profile", "node_id"})
-        if extra:
-            raise ConfigError(f"[device] {', '.join(extra)}: only for profile = \"cia401\" (profile is \"piezolin\")")
+def _checked(name: str, given: Any, schema: dict[str, Check]) -> dict[str, Any]:
+    """``[name]`` as given, each key known to ``schema`` and its value passing its check."""
+    if not isinstance(given, dict):
+        raise ConfigError(f"[{name}] must be a table")
+    for key, value in given.items():
+        if key not in schema:
+            raise ConfigError(f"[{name}] unknown key {key!r}; allowed: {', '.join(schema)}")
+        ok, text = schema[key]
+        if not ok(value):
+            raise ConfigError(f"[{name}] {key} = {value!r}: must be {text}")
+    return dict(given)
+
+
+def _device(given: Any, d: dict[str, Any]) -> tuple[profiles.Profile, dict[str, Any]]:
+    """The profile ``[device]`` names and the table with its ``node_id``, every key checked
+    against the profile's; the deprecated ``[daemon] node_id`` taken as ``[device] node_id``
+    (with a warning)."""
+    if not isinstance(given, dict):
+        raise ConfigError("[device] must be a table")
+    name = given.get("profile", profiles.DEFAULT)
+    try:
+        profile = profiles.get(name) if isinstance(name, str) else None
+    except profiles.ProfileError:
+        profile = None
+    if profile is None:
+        raise ConfigError(f"[device] profile = {name!r}: must be {' or '.join(profiles.names())}")
+    schema = {**DEVICE_KEYS, **profile.device_keys}
+    for key in given:
+        others = [p for p in profiles.names() if key in profiles.get(p).device_keys]
+        if key not in schema and others:
+            raise ConfigError(f"[device] {key}: only for profile = \"{others[0]}\" (profile is \"{profile.name}\")")
+    dev = {"profile": profile.name, **_checked("device", given, schema)}
     old = d.pop("node_id", None)
     if old is not None:
         if "node_id" in dev:
             raise ConfigError("[daemon] node_id and [device] node_id are both given: keep [device] node_id only")
-        if profile != "piezolin":
-            raise ConfigError(f"[daemon] node_id: profile = \"{profile}\" takes the node id as [device] node_id")
         warnings.warn("[daemon] node_id is deprecated: write it as [device] node_id", FutureWarning, stacklevel=3)
         dev["node_id"] = old
-    dev.setdefault("node_id", DEFAULT_NODE_ID[profile])
-    return dev
-
-
-def _cia401_link(dev: dict[str, Any], d: dict[str, Any], a: dict[str, Any]) -> cia401.Link:
-    """The cia401 profile's link from ``[device]`` (values checked by ``cia401.Link``) and
-    ``[daemon]``, checked against ``[daemon]`` and ``[amplifier]``."""
-    table = {k: v for k, v in dev.items() if k != "daemon_node_id"}
-    own = dev.get("daemon_node_id", cia401.Link.daemon_node_id)
-    try:
-        link = cia401.Link.from_table({**table, "startup_timeout_s": d["startup_timeout_s"]}, d["rate_hz"], own)
-    except (ValueError, TypeError) as e:
-        raise ConfigError(str(e) if str(e).startswith("[device]") else f"[device] {e}") from e
-    if d["heartbeat_timeout_s"] * 1000.0 <= link.heartbeat_ms:
-        raise ConfigError(
-            f"[daemon] heartbeat_timeout_s = {d['heartbeat_timeout_s']:g}: must be longer than the module's "
-            f"heartbeat period, [device] heartbeat_ms = {link.heartbeat_ms}"
-        )
-    span_v = max(abs(a["u_min_v"]), abs(a["u_max_v"])) / a["gain"]
-    if span_v > link.output.full_scale_v:
-        raise ConfigError(
-            f"[amplifier] u_min_v/u_max_v: ±{span_v * a['gain']:g} V needs ±{span_v:g} V at the amplifier's input "
-            f"(gain {a['gain']:g}), beyond the module's [device] output full_scale_v = {link.output.full_scale_v:g}"
-        )
-    return link
+    dev.setdefault("node_id", profile.default_node_id)
+    return profile, dev
 
 
 def safe_ramp_v_per_s(a: dict[str, Any], d: dict[str, Any]) -> float:

@@ -28,20 +28,19 @@ A run is a ``_Session``: ``open`` (everything that can be refused: the rows file
 the real-time loop's parameters, the live socket, the bus), ``start`` (NMT start, the
 amplifier's heartbeat awaited, the loop made), ``loop`` (the ticks), ``stop`` (the amplifier
 down, the record written). Nothing is sent before ``open`` has succeeded, so a refusal leaves
-the amplifier untouched. Every frame goes through its ``Link`` (``piezolin.link``), which logs
-it; which tick a reading answers is ``piezolin.alignment``'s.
+the amplifier untouched. Every frame goes through the profile's ``Link`` (``piezolin.link``,
+``piezolin.profiles``), which logs it; the rules of trusting a reading are
+``piezolin.readings``'.
 """
 
 from __future__ import annotations
 
 import contextlib
 import gc
-import math
 import os
 import signal
 import sys
 import time
-from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,13 +48,12 @@ from typing import Any
 
 import can
 
-from piezolin import protocol as proto
 from piezolin import record
-from piezolin._native import LiveHandle, ParameterError, Phase, RtLoop, Stats, request_realtime
-from piezolin.cia401 import master as cia401
+from piezolin._native import SLICE_S, LiveHandle, ParameterError, Phase, RtLoop, Stats, request_realtime
 from piezolin.config import Config
-from piezolin.link import BusFailure, CanLogRouter, Cia401Link, Link
+from piezolin.link import BusFailure, CanLogRouter, Emergency, Heartbeat, Link, StartupError
 from piezolin.live import LiveControl, LiveSocketError
+from piezolin.readings import NO_READING, ReadingQueue
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 #: The signals that ask for the safe stop.
@@ -63,9 +61,9 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 #: Share of a tick's period the drain of received frames may take.
 DRAIN_SHARE = 0.5
 
-#: The longest the loop waits without checking stops, the duration and the bus [s]: at slow
-#: rates it waits for a deadline in slices of this length.
-CHECK_PERIOD_S = 0.01
+#: The longest the loop waits without checking stops, the duration and the bus [s] (the Rust
+#: loop's slice, 10 ms): at slow rates it waits for a deadline in slices of this length.
+CHECK_PERIOD_S = SLICE_S
 #: The share of the period one tick's computation may take; the rest is for the bus I/O,
 #: the checks and the wake-up.
 TICK_BUDGET_SHARE = 0.5
@@ -81,15 +79,13 @@ class Outcome:
     reason: str = ""
     stats: dict[str, Any] = field(default_factory=dict)
     record_path: str | None = None
+    #: The link's counters in one line (its profile's ``LinkStats.summary``).
+    link_summary: str = ""
 
     def failed(self, reason: str) -> None:
         """A failure found after the stop (the record's): exit non-zero, reason appended."""
         self.exit_code = self.exit_code or EXIT_SAFETY
         self.reason = f"{self.reason}; {reason}" if self.reason else reason
-
-
-class StartupError(RuntimeError):
-    """The amplifier did not come up: no setpoint was sent."""
 
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
@@ -225,7 +221,7 @@ class _Session:
     ``loop`` (the ticks until a stop), ``stop`` (the amplifier stopped, the record written,
     everything closed)."""
 
-    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link | Cia401Link,
+    def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link,
                  live: LiveControl | None) -> None:
         self.cfg = cfg
         self.record_path = record_path
@@ -239,9 +235,7 @@ class _Session:
         self.snapshot: dict[str, Any] = {}
         #: Whether the last tick's setpoint reached the bus.
         self.sent_last = False
-        #: Whether NMT start went out (then NMT stop goes out at the end, whatever happens).
-        self.started = False
-        self.readings = _Readings()
+        self.readings = ReadingQueue()
         self._stop_reason: tuple[str, int] | None = None
 
     @classmethod
@@ -281,20 +275,15 @@ class _Session:
             except LiveSocketError as e:
                 raise refuse(EXIT_CONFIG, f"[reference] socket = {cfg.reference['socket']!r}: {e}") from e
             undo.append(live.close)
-        dictionary = None
-        if cfg.cia401 is not None:
-            try:  # the module's EDS, checked for every object the link uses
-                dictionary = cia401.load_od(cfg.cia401, str(cfg.eds) if cfg.eds is not None else None)
-            except cia401.StartupError as e:
-                raise refuse(EXIT_STARTUP, f"[device] eds: {e}; nothing was sent") from e
+        try:  # what the link needs that can be refused before the bus (a device's description)
+            prepared = cfg.profile.prepare(cfg.link_settings)
+        except StartupError as e:
+            raise refuse(EXIT_STARTUP, f"{e}; nothing was sent") from e
         try:
             bus = open_bus(cfg)
         except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as e:
             raise refuse(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}") from e
-        if cfg.cia401 is not None and dictionary is not None:
-            link: Link | Cia401Link = Cia401Link(bus, cfg.cia401, dictionary, cfg.amplifier["gain"], logger)
-        else:
-            link = Link(bus, proto.Codec(cfg.device["node_id"]), logger)
+        link = cfg.profile.open_link(cfg.link_settings, prepared, bus, logger, cfg.amplifier["gain"])
         return cls(cfg, record_path, rows_path, link, live)
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
@@ -303,22 +292,17 @@ class _Session:
             self._stop_reason = (reason, code)
 
     def start(self) -> bool:
-        """The node brought up (``StartupError`` if it does not come up: the piezolin
-        profile's NMT start and operational heartbeat within the startup timeout, the cia401
-        profile's ``Cia401Link.start``), then the real-time loop and the live socket's
-        answers. False (no setpoint sent) if a stop was asked for while waiting."""
-        link = self.link
-        if isinstance(link, Cia401Link):
-            self.started = True  # NMT commands go out from here on
-            try:
-                link.start()
-            except cia401.StartupError as e:
-                raise StartupError(f"{e}; no setpoint was sent") from e
-            except BusFailure as e:
-                raise StartupError(str(e)) from e
-            if self._stopped_before_start():
-                return False
-        elif not self._start_fast(link, self.cfg.daemon["startup_timeout_s"]):
+        """The node brought up by the link (``StartupError`` if it does not come up: no setpoint
+        sent), then the real-time loop and the live socket's answers. False (no setpoint sent)
+        if a stop was asked for while waiting."""
+        try:
+            up = self.link.start(lambda: self._stop_reason is not None)
+        except StartupError as e:
+            raise StartupError(f"{e}; no setpoint was sent") from e
+        except BusFailure as e:
+            raise StartupError(str(e)) from e
+        if not up or self._stop_reason is not None:
+            self._stopped_before_start()
             return False
         try:
             self.rt = make_loop(self.cfg, self.rows_path)
@@ -338,33 +322,6 @@ class _Session:
         self.out.reason += " (before the first setpoint)"
         return True
 
-    def _start_fast(self, link: Link, timeout_s: float) -> bool:
-        """The piezolin profile's start: NMT start, the operational heartbeat awaited; False
-        if a stop was asked for while waiting."""
-        node_id = link.codec.node_id
-        try:
-            link.send(proto.Nmt(proto.NMT_START, node_id))
-            self.started = True
-            end = time.monotonic() + timeout_s
-            while True:
-                if self._stopped_before_start():
-                    return False
-                if time.monotonic() >= end:
-                    raise StartupError(
-                        f"no operational heartbeat from node 0x{node_id:02X} within {timeout_s:g} s; no setpoint was sent"
-                    )
-                m = link.recv(0.05)
-                if m is None:
-                    continue
-                f = link.rx.accept(m)
-                if isinstance(f, proto.Heartbeat) and f.state == proto.STATE_OPERATIONAL:
-                    break
-        except BusFailure as e:
-            raise StartupError(str(e)) from e
-        except (can.CanError, OSError) as e:
-            raise StartupError(f"bus send failed: {e}") from e
-        return True
-
     def loop(self, duration_s: float | None, status_stream: Any, progress: Any) -> None:
         """Ticks until the loop ends (after the safe ramp) or a send fails; the outcome's
         exit code and reason are set. After a failed receive, ticks go on without receiving,
@@ -382,10 +339,7 @@ class _Session:
         request_stop = self.request_stop
         receiving = True
         last_hb = time.monotonic()
-        y_um = math.nan  # the reading recorded with the next row, and the tick it answers
-        y_tick = -1
-        y_flags = 0
-        y_latest = math.nan  # the newest reading (status)
+        current = NO_READING  # the reading recorded with the next row
         readings = self.readings
         started = time.monotonic()
         next_status = started
@@ -393,14 +347,14 @@ class _Session:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
             # within the slice and ``tick`` waits itself (no second call into Rust per tick).
-            if not sliced or rt.wait(y_um, y_tick, max_wait_s=CHECK_PERIOD_S):
+            if not sliced or rt.wait(current, max_wait_s=CHECK_PERIOD_S):
                 if readings.queued:  # one reading per row, oldest first: a burst is recorded whole
-                    y_um, y_tick, y_flags = readings.next()
-                t = rt.tick(y_um, y_tick, y_flags)
+                    current = readings.next()
+                t = rt.tick(current)
                 if t is None:
                     break
                 try:
-                    link.send_setpoint(t.index, t.code, t.u_v)
+                    link.send_setpoint(t)
                     self.sent_last = True
                 except (can.CanError, OSError) as e:
                     self.sent_last = False
@@ -416,16 +370,16 @@ class _Session:
                     request_stop(f"{e}; stopped receiving", EXIT_SAFETY)
                     new, events = [], []
                 now = time.monotonic()
-                for y_new, answered in new:
-                    readings.take(y_new, answered)
-                    y_latest = y_new
-                for kind, value in events:
-                    if kind == "heartbeat":
+                for r in new:
+                    readings.take(r)
+                for event in events:
+                    if isinstance(event, Heartbeat):
                         last_hb = now
-                        if value != proto.STATE_OPERATIONAL:
-                            request_stop(f"amplifier left operational state (NMT state 0x{value:02X})", EXIT_SAFETY)
-                    elif kind == "emcy":
-                        request_stop(f"EMCY 0x{value:04X} from the amplifier", EXIT_SAFETY)
+                        if not event.operational:
+                            request_stop(f"amplifier left operational state (NMT state 0x{event.state:02X})",
+                                         EXIT_SAFETY)
+                    elif isinstance(event, Emergency) and event.is_error:
+                        request_stop(f"EMCY 0x{event.code:04X} from the amplifier", EXIT_SAFETY)
                 if now - last_hb > hb_timeout:
                     request_stop(f"heartbeat lost (none for {now - last_hb:.3f} s)", EXIT_SAFETY)
             if duration_s is not None and now - started >= duration_s:
@@ -444,9 +398,9 @@ class _Session:
                     # safely rather than run on unrecorded. What was written stays on disk.
                     request_stop(f"the record stopped: {st.rows_lost} rows could not be written", EXIT_SAFETY)
                 if self.live is not None:
-                    self.snapshot.update(st.to_dict(), y_um=y_latest)
+                    self.snapshot.update(st.to_dict(), y_um=readings.latest.y_um)
                 if status_stream is not None:
-                    _status_line(status_stream, st, st.u_v, y_latest)
+                    _status_line(status_stream, st, st.u_v, readings.latest.y_um)
                 if progress is not None:
                     progress(now - started)
         if rt.stats().reference_ended:
@@ -459,13 +413,15 @@ class _Session:
         loop's rows (none if no tick ran), then the live socket, the CAN log and the bus
         closed. ``can_log_counts``: python-can's log records of the run, by kind."""
         out, link, rt = self.out, self.link, self.rt
-        if self.started and out.exit_code != EXIT_BUS:
+        if out.exit_code != EXIT_BUS:
             link.stop_node()
         if self.live is not None:
             self.live.close()
         if rt is not None:
             done = rt.finish(self.sent_last)
-            out.stats = {**rt.stats().to_dict(), **link.stats(), "profile": self.cfg.profile,
+            link_stats = link.stats()
+            out.link_summary = link_stats.summary()
+            out.stats = {**rt.stats().to_dict(), **link_stats.to_dict(), "profile": self.cfg.profile.name,
                          "python_can_log": dict(can_log_counts or {}),
                          "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:
@@ -483,60 +439,6 @@ class _Session:
         elif self.rows_path is not None:  # stopped before the first tick: nothing to record
             self.rows_path.unlink(missing_ok=True)
         link.close()
-
-
-def _link_summary(s: dict[str, Any]) -> str:
-    if s.get("profile") == "cia401":
-        return (f"readings late {s['tpdo_late']} (not used), unplaced {s['tpdo_unplaced']}, "
-                f"unmatched {s['tpdo_unmatched']}, frames of other ids {s['frames_ignored']}, "
-                f"{s['syncs_sent']} SYNCs, {s['startup_writes']} SDO writes at start")
-    return (f"frame errors {sum(s['frame_errors'].values())}, frames lost {s['frames_lost']}, "
-            f"frames of other ids {s['frames_ignored']}")
-
-
-class _Readings:
-    """The readings the daemon took in, queued for the record one per row (a row holds one
-    reading, and a late tick can find several waiting: each is recorded, the oldest first, with
-    the tick it answers), and counted as recorded: those it could use, those whose tick cannot
-    be known and those at the sensor's out-of-range value (both flagged in the record), and
-    those not recorded: the queue could not hold them (``MAX_QUEUED``; a burst that long), or
-    the loop ended before a row took them."""
-
-    #: Readings waiting for a row at most; ticks without a fresh reading (skipped ticks, lost
-    #: frames) empty the queue again.
-    MAX_QUEUED = 256
-
-    def __init__(self) -> None:
-        self.fresh = self.unknown_tick = self.out_of_range = self.unrecorded = 0
-        self.queued: deque[tuple[float, int, int]] = deque()
-
-    def take(self, y_um: float, answered: int | None) -> None:
-        """Queues a new reading ``y_um`` answering the tick ``answered`` (None: cannot be known)
-        with its ``y_tick`` and reading flags."""
-        flags = 0
-        if answered is None:
-            flags |= record.Y_UNKNOWN_TICK
-        if round(y_um * 1000.0) in proto.NM_OUT_OF_RANGE:
-            flags |= record.Y_OUT_OF_RANGE
-        if len(self.queued) >= self.MAX_QUEUED:
-            self.queued.popleft()
-            self.unrecorded += 1
-        self.queued.append((y_um, -1 if answered is None else answered, flags))
-
-    def next(self) -> tuple[float, int, int]:
-        """The oldest queued reading, its ``y_tick`` and flags, for the row being recorded
-        (the queue must not be empty)."""
-        y = self.queued.popleft()
-        flags = y[2]
-        self.unknown_tick += bool(flags & record.Y_UNKNOWN_TICK)
-        self.out_of_range += bool(flags & record.Y_OUT_OF_RANGE)
-        self.fresh += not flags
-        return y
-
-    def stats(self) -> dict[str, int]:
-        return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,
-                "readings_out_of_range": self.out_of_range,
-                "readings_unrecorded": self.unrecorded + len(self.queued)}
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:
@@ -565,10 +467,10 @@ def summary(out: Outcome) -> str:
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
         f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
-        + _link_summary(s)
+        + out.link_summary
         + f"\n  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "
           f"{s['readings_unknown_tick']} whose tick cannot be known, {s['readings_out_of_range']} out of range"
-        + (f"; {s['readings_unrecorded']} not recorded (more than {_Readings.MAX_QUEUED} waiting at once, or "
+        + (f"; {s['readings_unrecorded']} not recorded (more than {ReadingQueue.MAX_QUEUED} waiting at once, or "
            "still waiting when the run ended)"
            if s.get("readings_unrecorded") else "")
         + (f"\n  python-can log: {', '.join(f'{k} {v}' for k, v in sorted(s['python_can_log'].items()))}"

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
+from piezolin import _toml as tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Sequence
@@ -27,12 +27,16 @@ from piezolin._native import (
     InputError,
     Model,
     ParameterError,
+    identify_defaults,
     identify_model_raw,
     identify_raw,
 )
 
 FloatArray = npt.NDArray[np.float64]
 MODEL_KEYS = ("dp", "a", "b", "gamma", "n")
+#: The identification's defaults, defined once in the Rust core: ``max_iterations``,
+#: ``min_hold_s`` [s], ``step_window_s`` [s], ``step_max_v`` [V].
+DEFAULTS = identify_defaults()
 #: The largest NRMSE (rmse / std(y)) of a fit usable as a compensator: the model then explains
 #: the record to within a tenth of its spread (R² = 1 − NRMSE² ≥ 0.99).
 MAX_NRMSE = 0.1
@@ -241,13 +245,13 @@ def identify(
     y: npt.ArrayLike,
     n: float | Literal["free"] | None = None,
     *,
-    max_iterations: int = 200,
+    max_iterations: int | None = None,
     fs: float | None = None,
     creep: bool | Sequence[float] = False,
     dynamics: bool = False,
     bending: bool = True,
     step_max_v: float = math.inf,
-    min_hold_s: float = 10.0,
+    min_hold_s: float | None = None,
     steps_at: Sequence[int] | None = None,
     creep_tail_s: float | None = None,
 ) -> Fit:
@@ -299,6 +303,8 @@ def identify(
         return _fit(raw.model, raw)
     if fs is None or isinstance(fs, bool) or not isinstance(fs, (int, float)) or not (0 < fs < math.inf):
         raise ParameterError(f"identifying creep or dynamics needs the sample rate fs > 0 Hz, got {fs!r}")
+    if min_hold_s is None:
+        min_hold_s = DEFAULTS["min_hold_s"]
     u_arr = np.asarray(u, dtype=np.float64)
     shared_from = None
     if creep_tail_s is not None:

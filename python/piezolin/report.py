@@ -1,19 +1,14 @@
 """Metrics and figures of recorded runs: ``piezolin report RECORD.npz [--vs OTHER.npz]``.
 
 ``load_run`` puts each recorded reading beside the tick whose voltage it answers
-(``piezolin.alignment``; interpolating the few ticks whose reading was superseded before the
+(``piezolin.readings``; interpolating the few ticks whose reading was superseded before the
 tick closed) and keeps the ticks that followed the reference: not the start-up before the
 first reading, nor the safe-stop ramp.
 
 Readings that do not measure the compensator are left out of the metrics, and counted
-(``Run.left_out``): those the daemon flagged (``Y_UNKNOWN_TICK``: the tick they answer cannot
-be known; ``Y_OUT_OF_RANGE``: the sensor's out-of-range value) and those answering a tick sent
-off the schedule (``off_schedule``): a tick k unless ticks k−2 to k+1 were all sent. After
-skipped ticks the voltage jumps by what the skipped ticks would have moved it (spread over two
-ticks when the slew limit cuts it), and a reading then shows the actuator's step response
-through its lag; a skipped k+1 holds k's voltage for two ticks or more before the reading, which
-then lacks the lag every other reading has. Both are the loop's timing on a loaded machine, not
-the compensator, and on such a machine they set the loop width alone (a max over readings).
+(``Run.left_out``), by the rules of ``piezolin.readings``: those the daemon flagged (their tick
+cannot be known, or the sensor's out-of-range value) and those answering a tick sent off the
+schedule. On a loaded machine the last set the loop width alone (a max over readings).
 """
 
 from __future__ import annotations
@@ -30,8 +25,8 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, hysteresis_percent, tracking_error
-from piezolin.alignment import aligned_displacement, left_out_readings
-from piezolin.record import RAMP, READING_FLAGS, SKIPPED, Y_OUT_OF_RANGE, Y_UNKNOWN_TICK, reference_column
+from piezolin.readings import aligned_displacement, left_out, usable
+from piezolin.record import RAMP, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -124,22 +119,11 @@ def _load_run(path: Path) -> Run:
     if not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise InputError(f"{path}: the record names no tick rate (stats rate_hz = {rate!r})")
     rate = float(rate)
-    # Readings answering a tick sent off the schedule (module docs).
-    sent = (flags & SKIPPED) == 0
-    on_schedule = sent.copy()
-    on_schedule[:2] = False
-    on_schedule[2:] &= sent[1:-1] & sent[:-2]
-    on_schedule[:-1] &= sent[1:]
-    off = (y_tick >= index[0]) & ~on_schedule[np.clip(y_tick - index[0], 0, n - 1)]
     y_um = cols["y_um"]
-    left_out = {
-        "unknown_tick": left_out_readings(y_um, y_tick, flags & Y_UNKNOWN_TICK),
-        "out_of_range": left_out_readings(y_um, y_tick, flags & Y_OUT_OF_RANGE),
-        "off_schedule": left_out_readings(y_um, y_tick, np.where(off & ((flags & READING_FLAGS) == 0), Y_UNKNOWN_TICK, 0)),
-    }
-    usable = np.where(off, flags | Y_UNKNOWN_TICK, flags)  # left out as the flagged ones are
-    y_next = aligned_displacement(index, y_um, y_tick, flags=usable)
-    measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=usable))
+    left = left_out(index, y_um, y_tick, flags)
+    trust = usable(index, flags, y_tick)  # the rules' left-out readings flagged as unknown
+    y_next = aligned_displacement(index, y_um, y_tick, flags=trust)
+    measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=trust))
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
     first = int(np.argmax(keep)) if keep.any() else len(keep)
     keep[:first] = False
@@ -151,7 +135,7 @@ def _load_run(path: Path) -> Run:
         t_s=index[sel] / rate, yr=yr_col[sel].astype(np.float64), u_v=cols["u_v"][sel].astype(np.float64),
         y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
         lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
-        left_out=left_out,
+        left_out=left,
     )
 
 

@@ -101,15 +101,10 @@ impl PyModel {
         self.inner.y()
     }
 
-    /// Runs the model over the voltages `u` [V] (1-D, each held for one sample at `fs` Hz),
-    /// advancing its state; returns the displacements [µm] as float64. Nothing changes if a
-    /// sample is not finite.
-    fn simulate<'py>(
-        &mut self,
-        py: Python<'py>,
-        u: &Bound<'py, PyAny>,
-        fs: f64,
-    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    /// The displacements [µm, float64] of the model run from its current state over the
+    /// voltages `u` [V] (1-D, each held for one sample at `fs` Hz). The model itself does not
+    /// change (it is a value: run a copy, or `Compensator`, to carry a state on).
+    fn simulate<'py>(&self, py: Python<'py>, u: &Bound<'py, PyAny>, fs: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let u = samples(u, "u")?;
         let u = u.as_slice()?;
         check_finite("u", u)?;
@@ -119,7 +114,7 @@ impl PyModel {
                 Cause::named("fs").value(fs).expected("finite and > 0 Hz"),
             ));
         }
-        let model = &mut self.inner;
+        let mut model = self.inner.clone();
         // Cannot fail: lengths agree and the rate was checked.
         batch(py, u.len(), |y| {
             let _ = model.simulate_into(u, fs, y);
@@ -181,12 +176,13 @@ impl PyModel {
 /// (`lag`), a bending mode (`bending`), then the hysteresis on what is left. `step_max_v`
 /// bounds the voltage step the dynamics are fitted on (keep it within the amplifier's
 /// one-sample slew); `steps_at` names the steps fitted together by their first samples
-/// (default, empty: the largest).
+/// (default, empty: the largest). Options left None take the core's defaults
+/// (`identify_defaults()`).
 /// Returns the model and the fit of its output error.
 #[pyfunction]
 #[pyo3(signature = (
-    u, y, *, fs, creep_taus_s, lag, bending, creep_shared_from_s = None, min_hold_s = 10.0, step_window_s = 0.1,
-    step_max_v = f64::INFINITY, steps_at = Vec::new(), n = 1.0, free_n = false, max_iterations = 200
+    u, y, *, fs, creep_taus_s, lag, bending, creep_shared_from_s = None, min_hold_s = None, step_window_s = None,
+    step_max_v = None, steps_at = Vec::new(), n = 1.0, free_n = false, max_iterations = None
 ))]
 #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
 pub fn identify_model_raw<'py>(
@@ -198,30 +194,31 @@ pub fn identify_model_raw<'py>(
     lag: bool,
     bending: bool,
     creep_shared_from_s: Option<f64>,
-    min_hold_s: f64,
-    step_window_s: f64,
-    step_max_v: f64,
+    min_hold_s: Option<f64>,
+    step_window_s: Option<f64>,
+    step_max_v: Option<f64>,
     steps_at: Vec<usize>,
     n: f64,
     free_n: bool,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
 ) -> PyResult<(PyModel, PyFitResult)> {
     let (u, y) = (samples(u, "u")?, samples(y, "y")?);
     let (u, y) = (u.as_slice()?, y.as_slice()?);
+    let d = core::ModelIdentifyOptions::new(fs);
     let opts = core::ModelIdentifyOptions {
-        fs_hz: fs,
         creep_taus_s,
         creep_shared_from_s,
         lag,
         bending,
-        min_hold_s,
-        step_window_s,
-        step_max_v,
+        min_hold_s: min_hold_s.unwrap_or(d.min_hold_s),
+        step_window_s: step_window_s.unwrap_or(d.step_window_s),
+        step_max_v: step_max_v.unwrap_or(d.step_max_v),
         steps_at,
         hysteresis: core::IdentifyOptions {
             n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
-            max_iterations,
+            max_iterations: max_iterations.unwrap_or(d.hysteresis.max_iterations),
         },
+        ..d
     };
     let fit = py.detach(|| core::identify_model(u, y, &opts)).map_err(|e| identify_error(&e))?;
     let result = PyFitResult::from_fit(py, &fit.fit, u.len())?;

@@ -72,24 +72,39 @@ impl PyFitResult {
 }
 
 /// Identifies the static Bouc-Wen model from voltages `u` [V] and displacements `y` [µm].
+/// `max_iterations` None: the core's default (`identify_defaults()`).
 #[pyfunction]
-#[pyo3(signature = (u, y, *, n = 1.0, free_n = false, max_iterations = 200))]
+#[pyo3(signature = (u, y, *, n = 1.0, free_n = false, max_iterations = None))]
 pub fn identify_raw<'py>(
     py: Python<'py>,
     u: &Bound<'py, PyAny>,
     y: &Bound<'py, PyAny>,
     n: f64,
     free_n: bool,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
 ) -> PyResult<PyFitResult> {
     let (u, y) = (samples(u, "u")?, samples(y, "y")?);
     let (u, y) = (u.as_slice()?, y.as_slice()?);
     let opts = core::IdentifyOptions {
         n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
-        max_iterations,
+        max_iterations: max_iterations.unwrap_or(core::IdentifyOptions::default().max_iterations),
     };
     let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| identify_error(&e))?;
     PyFitResult::from_fit(py, &fit, u.len())
+}
+
+/// The identification options' defaults, defined once in the core (`IdentifyOptions`,
+/// `ModelIdentifyOptions`): `max_iterations`, `min_hold_s` [s], `step_window_s` [s],
+/// `step_max_v` [V].
+#[pyfunction]
+pub fn identify_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let d = core::ModelIdentifyOptions::new(1.0);
+    let out = PyDict::new(py);
+    out.set_item("max_iterations", d.hysteresis.max_iterations)?;
+    out.set_item("min_hold_s", d.min_hold_s)?;
+    out.set_item("step_window_s", d.step_window_s)?;
+    out.set_item("step_max_v", d.step_max_v)?;
+    Ok(out)
 }
 
 /// The identification error as the Python exception that names its cause.

@@ -28,15 +28,15 @@ mod _native {
     #[pymodule_export]
     use super::full_model::{identify_model_raw, PyModel};
     #[pymodule_export]
-    use super::identify::{identify_raw, PyFitResult};
+    use super::identify::{identify_defaults, identify_raw, PyFitResult};
     #[pymodule_export]
     use super::model::{gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, PyBoucWen, PyCompensator};
     #[pymodule_export]
     use super::plant::PyPlant;
     #[pymodule_export]
     use super::rt::{
-        record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase, PyRtLoop, PyStats,
-        PyTick,
+        record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase, PyReading, PyRtLoop,
+        PyStats, PyTick,
     };
 
     /// Benchmark harnesses over the daemon's scheduler (bench/daemon_latency.py); not part of
@@ -61,6 +61,9 @@ mod _native {
     fn init(m: &pyo3::Bound<'_, pyo3::types::PyModule>) -> pyo3::PyResult<()> {
         use pyo3::types::PyModuleMethods;
         crate::errors::add_class_attributes(m)?;
+        m.add("MAX_RATE_HZ", crate::rt::MAX_RATE_HZ)?;
+        m.add("SLICE_S", crate::rt::SLICE_S)?;
+        m.add("DAC_DEFAULTS", crate::rt::dac_defaults(m.py())?)?;
         m.add("__version__", env!("CARGO_PKG_VERSION"))
     }
 }

@@ -107,13 +107,14 @@ impl PyBoucWen {
         Ok(self.inner.step(finite_scalar("u", u)?))
     }
 
-    /// Runs the model over the voltages `u` [V] (1-D), advancing its state; returns the
-    /// displacements [µm] as float64. Nothing changes if a sample is not finite.
-    fn simulate<'py>(&mut self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    /// The displacements [µm, float64] of the model run from its current state over the
+    /// voltages `u` [V] (1-D). The model itself does not change (it is a value: `step`
+    /// advances it sample by sample).
+    fn simulate<'py>(&self, py: Python<'py>, u: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let u = samples(u, "u")?;
         let u = u.as_slice()?;
         check_finite("u", u)?;
-        let model = &mut self.inner;
+        let mut model = self.inner.clone();
         batch(py, u.len(), |y| model.simulate_into(u, y))
     }
 
@@ -164,8 +165,8 @@ impl PyBoucWen {
 /// needs the sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting
 /// the dynamics (a lead for the lag with pole `lead_tau_f_s`, default a quarter of the lag;
 /// 0 inverts it exactly; a ZVD or ZV `shaper` for the bending mode), then hysteresis and creep
-/// solved together, U = (v + h(U) − Σ x_i)/dp. Holds its own copy of the model (state
-/// included). Refuses a model whose output does not rise with the voltage everywhere
+/// solved together, U = (v + h(U) − Σ x_i)/dp. Holds its own copy of the model, at rest
+/// (`keep_state=True`: in the state the model is in). Refuses a model whose output does not rise with the voltage everywhere
 /// (dp ≤ sup dh/dU) and a negative creep gain (dp + Cr(s) must stay positive-real). Voltages
 /// are clipped to [u_min, u_max] V and every state advances with the clipped voltage.
 #[pyclass(module = "piezolin._native", name = "Compensator")]
@@ -188,8 +189,12 @@ impl PyCompensator {
         u_max: f64,
         fs: Option<f64>,
         opts: core::PrefilterOptions,
+        keep_state: bool,
     ) -> PyResult<core::ModelCompensator> {
         let mut m = model.inner.clone();
+        if !keep_state {
+            m.reset();
+        }
         match fs {
             Some(fs) => {
                 if !(fs.is_finite() && fs > 0.0) {
@@ -216,9 +221,9 @@ impl PyCompensator {
 impl PyCompensator {
     #[new]
     #[pyo3(signature = (
-        model, *, u_min, u_max, delayed = false, fs = None, lead_tau_f_s = None, shaper = "zvd"
+        model, *, u_min, u_max, delayed = false, fs = None, lead_tau_f_s = None, shaper = "zvd", keep_state = false
     ))]
-    #[allow(clippy::too_many_arguments)]
+    #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
     fn new(
         model: &Bound<'_, PyAny>,
         u_min: f64,
@@ -227,10 +232,14 @@ impl PyCompensator {
         fs: Option<f64>,
         lead_tau_f_s: Option<f64>,
         shaper: &str,
+        keep_state: bool,
     ) -> PyResult<Self> {
         if let Ok(bw) = model.cast::<PyBoucWen>() {
-            let inner = core::Compensator::new(bw.borrow().inner.clone(), u_min, u_max, delayed)
-                .map_err(|e| errors::from_parameter(&e))?;
+            let mut m = bw.borrow().inner.clone();
+            if !keep_state {
+                m.reset();
+            }
+            let inner = core::Compensator::new(m, u_min, u_max, delayed).map_err(|e| errors::from_parameter(&e))?;
             return Ok(Self { inner: Inner::Hysteresis(inner) });
         }
         let Ok(full) = model.cast::<PyModel>() else {
@@ -256,7 +265,7 @@ impl PyCompensator {
             }
         };
         let opts = core::PrefilterOptions { lead_tau_f_s, shaper };
-        let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts)?;
+        let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts, keep_state)?;
         Ok(Self { inner: Inner::Full(Box::new(comp)) })
     }
 

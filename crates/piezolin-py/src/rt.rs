@@ -18,8 +18,12 @@ use crate::errors::{self, finite_scalar, Cause};
 use crate::full_model::PyModel;
 use crate::model::PyBoucWen;
 
-/// The highest loop rate [Hz]: the setpoint frame and the deadline scheduler's resolution.
-const MAX_RATE_HZ: f64 = 100_000.0;
+/// The highest loop rate [Hz]: the setpoint frame and the deadline scheduler's resolution
+/// (`piezolin._native.MAX_RATE_HZ`).
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+/// The longest the daemon waits without checking its stops [s] (`piezolin._native.SLICE_S`):
+/// the loop's slice, also the longest period of the safe-stop ramp's ticks.
+pub const SLICE_S: f64 = rt::RtLoop::<rt::Monotonic>::SLICE_NS as f64 * 1e-9;
 /// The longest live ramp [s].
 const MAX_LIVE_RAMP_S: f64 = 3600.0;
 
@@ -95,6 +99,48 @@ impl PyMode {
             Self::Voltage => "ur_v",
             _ => "yr_um",
         }
+    }
+}
+
+/// A displacement reading as the links hand it to the loop: `y_um` [µm] (NaN: no reading),
+/// the tick whose voltage it answers (`tick`, −1: none, or it cannot be known) and its reading
+/// flags (`flags`: `Y_UNKNOWN_TICK`, `Y_OUT_OF_RANGE` of `record_layout()["flags"]`). The
+/// rules that set them are `piezolin.readings`'.
+#[pyclass(module = "piezolin._native", name = "Reading", frozen, get_all, skip_from_py_object)]
+#[derive(Clone, Copy)]
+pub struct PyReading {
+    /// The displacement [µm]; NaN: no reading.
+    y_um: f64,
+    /// The tick whose voltage it answers (−1: none, or it cannot be known).
+    tick: i64,
+    /// Its reading flags.
+    flags: u8,
+}
+
+#[pymethods]
+impl PyReading {
+    /// Raises ParameterError naming `flags` when it holds a bit that is not a reading flag.
+    #[new]
+    #[pyo3(signature = (y_um, tick = -1, flags = 0))]
+    fn new(y_um: f64, tick: i64, flags: u8) -> PyResult<Self> {
+        let mask = rt::record::reading_flags::MASK;
+        if flags & !mask != 0 {
+            return Err(errors::parameter(
+                format!("flags must hold reading flags only (bits {mask:#04x}), got {flags:#04x}"),
+                Cause::named("flags").value(f64::from(flags)).expected("Y_UNKNOWN_TICK and Y_OUT_OF_RANGE bits only"),
+            ));
+        }
+        Ok(Self { y_um, tick, flags })
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Reading(y_um={:?}, tick={}, flags={})", self.y_um, self.tick, self.flags)
+    }
+}
+
+impl PyReading {
+    fn value(&self) -> rt::Reading {
+        rt::Reading { y_um: self.y_um, tick: self.tick, flags: self.flags }
     }
 }
 
@@ -510,7 +556,7 @@ fn limits_err(e: &core::ParameterError) -> PyErr {
 
 /// The daemon's real-time loop (Rust): deadline scheduler, reference, compensator, safety,
 /// DAC codes, lateness statistics and the lock-free record ring, as `config` says. The bus I/O
-/// is the caller's: call `tick(y_um, y_tick)` once per period; it waits (GIL released) for the
+/// is the caller's: call `tick(reading)` once per period; it waits (GIL released) for the
 /// next deadline and returns what to send. Every tick's row is streamed to `rows_path` (a rows
 /// file whose header holds `rows_metadata`; see `piezolin.record`) or, with None, only counted.
 /// `ring` is the record ring's capacity [rows], `start_delay_s` the time to tick 0.
@@ -570,15 +616,14 @@ impl PyRtLoop {
         Ok(Self { inner, live, rate_hz: config.rate_hz })
     }
 
-    /// Closes the previous tick with the latest measurement `y_um` (NaN if none) and the tick
-    /// whose voltage it answers (`y_tick`, −1 if none) and that measurement's reading flags
-    /// (`y_flags`: `Y_UNKNOWN_TICK`, `Y_OUT_OF_RANGE` of `record_layout()["flags"]`), waits for
-    /// the next deadline (GIL released) and returns what to send, or None once the safe-stop
-    /// ramp has reached 0 V.
-    #[pyo3(signature = (y_um, y_tick = -1, y_flags = 0))]
-    fn tick(&mut self, py: Python<'_>, y_um: f64, y_tick: i64, y_flags: u8) -> Option<PyTick> {
+    /// Closes the previous tick with `reading` (the latest reading, or one whose `y_um` is
+    /// NaN when there is no new one: the previous one is kept; every row closed carries it,
+    /// its tick and its flags), waits for the next deadline (GIL released) and returns what to
+    /// send, or None once the safe-stop ramp has reached 0 V.
+    fn tick(&mut self, py: Python<'_>, reading: &Bound<'_, PyReading>) -> Option<PyTick> {
+        let reading = reading.get().value();
         let inner = &mut self.inner;
-        py.detach(|| inner.tick_flagged(y_um, y_tick, y_flags)).map(|t| PyTick {
+        py.detach(|| inner.tick(reading)).map(|t| PyTick {
             index: t.index,
             code: t.code,
             u_v: t.u_v,
@@ -588,14 +633,13 @@ impl PyRtLoop {
         })
     }
 
-    /// Takes the latest measurement as `tick` does and waits (GIL released) for the next
-    /// tick, at most `max_wait_s` [s, >= 0]: True when it is due (call `tick` now), False
-    /// after a slice that ended before it. The daemon waits in 10 ms slices, so its stop and
-    /// bus checks run every slice at any rate; at rates above 1/`max_wait_s` it is True at
-    /// once.
+    /// Takes `reading` as `tick` does and waits (GIL released) for the next tick, at most
+    /// `max_wait_s` [s, >= 0]: True when it is due (call `tick` now), False after a slice that
+    /// ended before it. The daemon waits in slices of `SLICE_S`, so its stop and bus checks
+    /// run every slice at any rate; at rates above 1/`max_wait_s` it is True at once.
     /// Raises InputError naming `max_wait_s` if it is negative or NaN.
-    #[pyo3(signature = (y_um, y_tick = -1, *, max_wait_s))]
-    fn wait(&mut self, py: Python<'_>, y_um: f64, y_tick: i64, max_wait_s: f64) -> PyResult<bool> {
+    #[pyo3(signature = (reading, *, max_wait_s))]
+    fn wait(&mut self, py: Python<'_>, reading: &Bound<'_, PyReading>, max_wait_s: f64) -> PyResult<bool> {
         if max_wait_s.is_nan() || max_wait_s < 0.0 {
             return Err(errors::input(
                 format!("max_wait_s must be >= 0, got {max_wait_s}"),
@@ -604,8 +648,9 @@ impl PyRtLoop {
         }
         // Saturates: inf waits for the deadline itself.
         let max_wait_ns = (max_wait_s * 1e9) as u64;
+        let reading = reading.get().value();
         let inner = &mut self.inner;
-        Ok(py.detach(|| inner.wait(y_um, y_tick, max_wait_ns)))
+        Ok(py.detach(|| inner.wait(reading, max_wait_ns)))
     }
 
     /// Starts the safe stop: the voltage ramps to 0 V from the next tick. Below 100 Hz the
@@ -686,6 +731,16 @@ pub fn record_layout(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
         flags.set_item(name, bit)?;
     }
     d.set_item("flags", flags)?;
+    Ok(d)
+}
+
+/// The DAC scaling's defaults, the core's `Dac::default()`: `dac_full_scale_v` [V] and
+/// `amp_gain` [V/V] (`piezolin._native.DAC_DEFAULTS`).
+pub fn dac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let dac = core::Dac::default();
+    let d = PyDict::new(py);
+    d.set_item("dac_full_scale_v", dac.full_scale_v)?;
+    d.set_item("amp_gain", dac.gain)?;
     Ok(d)
 }
 

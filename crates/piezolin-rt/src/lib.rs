@@ -17,7 +17,7 @@ pub mod stats;
 
 pub use clock::{monotonic_ns, Clock, Monotonic};
 pub use pipeline::{flags, Mode, Output, Pipeline, Safety};
-pub use record::{Finished, Row, Sink};
+pub use record::{Finished, Reading, Row, Sink};
 pub use reference::{LiveInput, LiveState, Reference};
 pub use scheduler::{Scheduler, Tick};
 pub use stats::Histogram;
@@ -60,13 +60,13 @@ pub struct TickOut {
 /// At slow rates the caller keeps control between ticks with [`RtLoop::wait`]: it sleeps at
 /// most a given slice and says whether the next tick is due, so stop requests and bus checks
 /// run every slice whatever the period. The safe-stop ramp ticks at least every
-/// [`RtLoop::MAX_RAMP_PERIOD_NS`]: at a slower rate it starts at once (not at the next
+/// [`RtLoop::SLICE_NS`]: at a slower rate it starts at once (not at the next
 /// deadline) and steps 10 ms apart, so it keeps its rate in V/s instead of jumping to 0 V.
 ///
 /// # Example
 /// ```
 /// use piezolin_core::Dac;
-/// use piezolin_rt::{Clock, Mode, Phase, Pipeline, Reference, RtLoop, Safety, Sink};
+/// use piezolin_rt::{Clock, Mode, Phase, Pipeline, Reading, Reference, RtLoop, Safety, Sink};
 ///
 /// /// A clock that reads 1 µs later each time and wakes exactly on time.
 /// struct Fake(u64);
@@ -86,13 +86,13 @@ pub struct TickOut {
 /// let reference = Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 8.0, phase_rad: 0.0 };
 /// let mut rt = RtLoop::new(Fake(0), 1_000_000, 0, reference, pipeline, 400.0, 1024, Sink::Memory, 0);
 /// for k in 0..5 {
-///     let out = rt.tick(f64::NAN, -1).unwrap(); // no reading yet
+///     let out = rt.tick(Reading::NONE).unwrap(); // no reading yet
 ///     assert_eq!((out.index, out.u_v, out.phase), (k, 8.0, Phase::Running));
 ///     // ... send `out.code` with sequence `out.index as u8` here ...
 /// }
 /// rt.begin_ramp();
 /// let mut ramp = 0;
-/// while rt.tick(f64::NAN, -1).is_some() {
+/// while rt.tick(Reading::NONE).is_some() {
 ///     ramp += 1;
 /// }
 /// assert_eq!(ramp, 20); // 8 V down to 0 V at 0.4 V per tick
@@ -118,16 +118,17 @@ pub struct RtLoop<C: Clock = Monotonic> {
     /// Lateness of every served tick.
     pub lateness: Histogram,
     ticks: u64,
-    last_y_um: f64,
-    last_y_tick: i64,
-    last_y_flags: u8,
+    /// The latest reading taken in: every row closed from now on carries it.
+    last: Reading,
     ended: bool,
     ramp_v_per_s: f64,
 }
 
 impl<C: Clock> RtLoop<C> {
-    /// The longest period of the safe-stop ramp's ticks [ns]: 10 ms.
-    pub const MAX_RAMP_PERIOD_NS: u64 = 10_000_000;
+    /// The slice [ns], 10 ms: the longest the caller should wait without checking its stops
+    /// (the daemon passes it to [`RtLoop::wait`]), and the longest period of the safe-stop
+    /// ramp's ticks.
+    pub const SLICE_NS: u64 = 10_000_000;
 
     /// A loop whose tick 0 falls `start_delay_ns` from now. `period_ns` is the tick period
     /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
@@ -172,9 +173,7 @@ impl<C: Clock> RtLoop<C> {
             pending: None,
             lateness: Histogram::new(),
             ticks: 0,
-            last_y_um: f64::NAN,
-            last_y_tick: -1,
-            last_y_flags: 0,
+            last: Reading::NONE,
             ended: false,
             ramp_v_per_s,
         }
@@ -212,7 +211,7 @@ impl<C: Clock> RtLoop<C> {
 
     /// Start the safe stop: from the next tick the voltage ramps to 0 V.
     ///
-    /// At periods above [`RtLoop::MAX_RAMP_PERIOD_NS`] the ramp gets its own grid: its first
+    /// At periods above [`RtLoop::SLICE_NS`] the ramp gets its own grid: its first
     /// tick is due now (or that period after the last served tick, if later), the next ones
     /// that period apart, each stepping the ramp rate times that period.
     pub fn begin_ramp(&mut self) {
@@ -220,27 +219,26 @@ impl<C: Clock> RtLoop<C> {
             return;
         }
         self.phase = Phase::Ramping;
-        if self.sched.period_ns() > Self::MAX_RAMP_PERIOD_NS {
+        if self.sched.period_ns() > Self::SLICE_NS {
             let after_last = match self.sched.next_index().checked_sub(1) {
-                Some(last) => self.sched.deadline_of(last) + Self::MAX_RAMP_PERIOD_NS,
+                Some(last) => self.sched.deadline_of(last) + Self::SLICE_NS,
                 None => 0,
             };
             let first = self.clock.now_ns().max(after_last);
-            self.sched.regrid(first, Self::MAX_RAMP_PERIOD_NS);
-            self.ramp_step_v = self.ramp_v_per_s * Self::MAX_RAMP_PERIOD_NS as f64 * 1e-9;
+            self.sched.regrid(first, Self::SLICE_NS);
+            self.ramp_step_v = self.ramp_v_per_s * Self::SLICE_NS as f64 * 1e-9;
         }
     }
 
-    /// Takes the latest reading (as [`RtLoop::tick`] does) and waits for the next tick, at
-    /// most `max_wait_ns`: returns `true` when the tick is due (call [`RtLoop::tick`] now; it
-    /// does the last sleep and the spin), `false` after a slice that ended before it. The
-    /// first call after a tick marks that tick's frame as sent.
+    /// Takes `reading` (as [`RtLoop::tick`] does) and waits for the next tick, at most
+    /// `max_wait_ns`: returns `true` when the tick is due (call [`RtLoop::tick`] now; it does
+    /// the last sleep and the spin), `false` after a slice that ended before it. The first call
+    /// after a tick marks that tick's frame as sent.
     ///
     /// With `max_wait_ns` at least the period this returns `true` at once and changes nothing.
-    pub fn wait(&mut self, y_um: f64, y_tick: i64, max_wait_ns: u64) -> bool {
+    pub fn wait(&mut self, reading: Reading, max_wait_ns: u64) -> bool {
         let now = self.clock.now_ns();
-        // The flags come with the tick ([`RtLoop::tick_flagged`]), which takes this reading again.
-        self.take_reading(y_um, y_tick, 0);
+        self.take_reading(reading);
         if let Some(row) = self.pending.as_mut() {
             if row.send_ns == 0 {
                 row.send_ns = now;
@@ -254,19 +252,11 @@ impl<C: Clock> RtLoop<C> {
         false
     }
 
-    fn take_reading(&mut self, y_um: f64, y_tick: i64, y_flags: u8) {
-        if y_um.is_finite() {
-            self.last_y_um = y_um;
-            self.last_y_tick = y_tick;
-            self.last_y_flags = y_flags & record::reading_flags::MASK;
+    /// Keeps `reading` as the latest if it holds a value (its flags reduced to the reading's).
+    fn take_reading(&mut self, reading: Reading) {
+        if reading.y_um.is_finite() {
+            self.last = Reading { flags: reading.flags & record::reading_flags::MASK, ..reading };
         }
-    }
-
-    /// Closes the previous tick (its frame has been sent; `y_um` is the latest measurement,
-    /// NaN if none, answering the voltage of tick `y_tick`), waits for the next deadline and
-    /// computes what to send. Returns `None` once the safe-stop ramp is done.
-    pub fn tick(&mut self, y_um: f64, y_tick: i64) -> Option<TickOut> {
-        self.tick_flagged(y_um, y_tick, 0)
     }
 
     /// What the pipeline gets for tick `index` at `t_s` whose on-time reference is `r`: the
@@ -280,18 +270,18 @@ impl<C: Clock> RtLoop<C> {
         }
     }
 
-    /// [`RtLoop::tick`] with `y_flags`, the [`record::reading_flags`] of that measurement: every
-    /// row that carries it carries them too.
-    pub fn tick_flagged(&mut self, y_um: f64, y_tick: i64, y_flags: u8) -> Option<TickOut> {
+    /// Closes the previous tick (its frame has been sent; `reading` is the latest reading,
+    /// [`Reading::NONE`] if there is no new one: the previous one is kept), waits for the next
+    /// deadline and computes what to send. Returns `None` once the safe-stop ramp is done.
+    /// Every row closed carries the latest reading, its tick and its flags.
+    pub fn tick(&mut self, reading: Reading) -> Option<TickOut> {
         let now = self.clock.now_ns();
-        self.take_reading(y_um, y_tick, y_flags);
+        self.take_reading(reading);
         if let Some(mut row) = self.pending.take() {
             if row.send_ns == 0 {
                 row.send_ns = now;
             }
-            row.y_um = self.last_y_um;
-            row.y_tick = self.last_y_tick;
-            row.flags |= self.last_y_flags;
+            self.close(&mut row);
             self.recorder.push(row);
         }
         if self.phase == Phase::Done {
@@ -321,9 +311,9 @@ impl<C: Clock> RtLoop<C> {
                 yr,
                 u_v: u,
                 code: self.pipeline.dac().code(u),
-                y_um: self.last_y_um,
-                y_tick: self.last_y_tick,
-                flags: flags::SKIPPED | self.last_y_flags,
+                y_um: self.last.y_um,
+                y_tick: self.last.tick,
+                flags: flags::SKIPPED | self.last.flags,
             });
         }
         let t_s = tick.index as f64 * self.period_s;
@@ -375,12 +365,17 @@ impl<C: Clock> RtLoop<C> {
             } else {
                 row.flags |= flags::SKIPPED;
             }
-            row.y_um = self.last_y_um;
-            row.y_tick = self.last_y_tick;
-            row.flags |= self.last_y_flags;
+            self.close(&mut row);
             self.recorder.push(row);
         }
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
+    }
+
+    /// A row closed with the latest reading.
+    fn close(&self, row: &mut Row) {
+        row.y_um = self.last.y_um;
+        row.y_tick = self.last.tick;
+        row.flags |= self.last.flags;
     }
 
     /// Rows stored by the writer so far.
@@ -422,7 +417,7 @@ mod tests {
         let mut l = rt(Some((50, 5_500_000)), Reference::Sine { amp: 10.0, freq_hz: 1.0, offset: 0.0, phase_rad: 0.0 });
         let mut outs = vec![];
         for _ in 0..200 {
-            outs.push(l.tick(1.0, 0).unwrap());
+            outs.push(l.tick(Reading::at(1.0, 0)).unwrap());
         }
         let rows = l.finish(true).rows;
         assert_eq!(l.scheduler().missed(), 5);
@@ -440,12 +435,13 @@ mod tests {
     fn reading_flags_follow_their_reading_into_every_row() {
         use record::reading_flags::{OUT_OF_RANGE, UNKNOWN_TICK};
         let mut l = rt(None, Reference::Sine { amp: 10.0, freq_hz: 1.0, offset: 0.0, phase_rad: 0.0 });
-        l.tick_flagged(f64::NAN, -1, 0); // row 0 closes with reading 1.0 (tick 0)
-        l.tick_flagged(1.0, 0, 0); // row 1 closes with the unknown-tick reading
-        l.tick_flagged(2.0, -1, UNKNOWN_TICK | flags::CLIPPED); // not a reading flag: dropped
-        l.tick_flagged(f64::NAN, -1, OUT_OF_RANGE); // no new reading: the flags stay its own
-        l.tick_flagged(3.0, 2, OUT_OF_RANGE);
-        l.tick_flagged(4.0, 3, 0);
+        let r = |y_um, tick, flags| Reading { y_um, tick, flags };
+        l.tick(Reading::NONE); // row 0 closes with reading 1.0 (tick 0)
+        l.tick(r(1.0, 0, 0)); // row 1 closes with the unknown-tick reading
+        l.tick(r(2.0, -1, UNKNOWN_TICK | flags::CLIPPED)); // not a reading flag: dropped
+        l.tick(r(f64::NAN, -1, OUT_OF_RANGE)); // no new reading: the flags stay its own
+        l.tick(r(3.0, 2, OUT_OF_RANGE));
+        l.tick(r(4.0, 3, 0));
         let rows = l.finish(true).rows;
         let got: Vec<(f64, i64, u8)> = rows.iter().map(|r| (r.y_um, r.y_tick, r.flags)).collect();
         assert_eq!(
@@ -459,11 +455,11 @@ mod tests {
     fn ramp_to_zero_then_done() {
         let mut l = rt(None, Reference::Sine { amp: 40.0, freq_hz: 0.0, offset: 40.0, phase_rad: 0.0 });
         for _ in 0..5 {
-            l.tick(f64::NAN, -1);
+            l.tick(Reading::NONE);
         }
         l.begin_ramp();
         let mut n = 0;
-        while let Some(o) = l.tick(f64::NAN, -1) {
+        while let Some(o) = l.tick(Reading::NONE) {
             assert!(o.u_v >= 0.0);
             n += 1;
             assert!(n < 1000);
@@ -497,18 +493,18 @@ mod tests {
         )
     }
 
-    const SLICE_NS: u64 = 10_000_000;
+    const SLICE_NS: u64 = RtLoop::<FakeClock>::SLICE_NS;
 
     #[test]
     fn slow_rate_waits_in_slices_and_a_stop_ramps_at_once() {
         let mut l = slow();
-        assert!(l.wait(f64::NAN, -1, SLICE_NS));
-        assert_eq!(l.tick(f64::NAN, -1).unwrap().index, 0);
+        assert!(l.wait(Reading::NONE, SLICE_NS));
+        assert_eq!(l.tick(Reading::NONE).unwrap().index, 0);
         // Between two ticks 20 s apart the caller gets control back every slice.
         let mut slices = 0;
         loop {
             let before = l.clock.now;
-            let due = l.wait(1.0, 0, SLICE_NS);
+            let due = l.wait(Reading::at(1.0, 0), SLICE_NS);
             assert!(l.clock.now - before <= SLICE_NS + 1_000);
             if due {
                 break;
@@ -516,28 +512,28 @@ mod tests {
             slices += 1;
         }
         assert!((1999..=2000).contains(&slices), "{slices}");
-        let t1 = l.tick(1.0, 0).unwrap();
+        let t1 = l.tick(Reading::at(1.0, 0)).unwrap();
         assert_eq!((t1.index, t1.skipped), (1, 0));
         assert!(t1.lateness_ns < 1_000, "served on its deadline after the slices");
         // A stop 30 ms into the next period: the ramp's first tick is due at the next call,
         // and it steps 4 V (400 V/s for 10 ms) every 10 ms, not 8 V at once.
         for _ in 0..3 {
-            assert!(!l.wait(1.0, 0, SLICE_NS));
+            assert!(!l.wait(Reading::at(1.0, 0), SLICE_NS));
         }
         l.begin_ramp();
         let asked = l.clock.now;
-        assert!(l.wait(1.0, 0, SLICE_NS));
-        let ramp = l.tick(1.0, 0).unwrap();
+        assert!(l.wait(Reading::at(1.0, 0), SLICE_NS));
+        let ramp = l.tick(Reading::at(1.0, 0)).unwrap();
         assert_eq!((ramp.index, ramp.u_v, ramp.phase), (2, 4.0, Phase::Ramping));
         let mut slices = 0;
-        while !l.wait(1.0, 0, SLICE_NS) {
+        while !l.wait(Reading::at(1.0, 0), SLICE_NS) {
             slices += 1;
         }
         assert_eq!(slices, 0, "the next ramp tick is within one slice");
-        let last = l.tick(1.0, 0).unwrap();
+        let last = l.tick(Reading::at(1.0, 0)).unwrap();
         assert_eq!((last.index, last.u_v, last.phase), (3, 0.0, Phase::Done));
-        assert!(l.wait(1.0, 0, SLICE_NS));
-        assert!(l.tick(1.0, 0).is_none());
+        assert!(l.wait(Reading::at(1.0, 0), SLICE_NS));
+        assert!(l.tick(Reading::at(1.0, 0)).is_none());
         let rows = l.finish(true).rows;
         assert_eq!(rows.iter().map(|r| r.index).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
         assert_eq!(rows[1].deadline_ns - rows[0].deadline_ns, 20_000_000_000);
@@ -554,14 +550,14 @@ mod tests {
     fn slow_ramp_after_a_tick_waits_its_own_period_and_an_ended_reference_ramps_too() {
         // A stop right after a tick: the first ramp step comes 10 ms after that tick.
         let mut l = slow();
-        l.tick(f64::NAN, -1).unwrap();
+        l.tick(Reading::NONE).unwrap();
         l.begin_ramp();
-        let first = l.tick(f64::NAN, -1).unwrap();
+        let first = l.tick(Reading::NONE).unwrap();
         assert_eq!(first.u_v, 4.0);
         // A 0.05 Hz file reference that ends: the ramp after it is paced the same way.
         let mut e = slow_with(Reference::Samples { values: vec![8.0], repeat: false }, 0);
         let mut us = vec![];
-        while let Some(t) = e.tick(f64::NAN, -1) {
+        while let Some(t) = e.tick(Reading::NONE) {
             us.push(t.u_v);
         }
         assert_eq!(us, vec![8.0, 4.0, 0.0]);
@@ -580,9 +576,9 @@ mod tests {
                 plain.begin_ramp();
                 sliced.begin_ramp();
             }
-            let a = plain.tick(0.5, 1);
-            assert!(sliced.wait(0.5, 1, SLICE_NS), "a 1 ms tick is always due within a slice");
-            let b = sliced.tick(0.5, 1);
+            let a = plain.tick(Reading::at(0.5, 1));
+            assert!(sliced.wait(Reading::at(0.5, 1), SLICE_NS), "a 1 ms tick is always due within a slice");
+            let b = sliced.tick(Reading::at(0.5, 1));
             assert_eq!(
                 a.map(|t| (t.index, t.code, t.phase, t.skipped)),
                 b.map(|t| (t.index, t.code, t.phase, t.skipped))
@@ -621,7 +617,7 @@ mod tests {
             comp.clone().compensate_preview_into(&values, &mut batch);
             let mut causal = comp;
             for (k, &want) in batch.iter().enumerate() {
-                let out = l.tick(f64::NAN, -1).unwrap();
+                let out = l.tick(Reading::NONE).unwrap();
                 // What the causal compensator sends for the reference `ahead` ticks on.
                 let at = |j: usize| values[j.min(values.len() - 1)];
                 let whole = ahead.floor() as usize;
@@ -657,7 +653,7 @@ mod tests {
         let clock = FakeClock { now: 0, read_ns: 100, stall: Some((120, 6_500_000)), sleeps: 0 };
         let reference = Reference::Samples { values: values.clone(), repeat: false };
         let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
-        while l.tick(f64::NAN, -1).is_some() {}
+        while l.tick(Reading::NONE).is_some() {}
         let rows = l.finish(true).rows;
         let skipped = rows.iter().filter(|r| r.flags & flags::SKIPPED != 0).count();
         assert_eq!(skipped, 6);
@@ -674,7 +670,7 @@ mod tests {
     fn samples_reference_ends_with_a_ramp() {
         let mut l = rt(None, Reference::Samples { values: vec![8.0; 10], repeat: false });
         let mut n = 0;
-        while l.tick(f64::NAN, -1).is_some() {
+        while l.tick(Reading::NONE).is_some() {
             n += 1;
         }
         assert!(l.reference_ended());

@@ -64,6 +64,29 @@ pub mod reading_flags {
     pub const ALL: [(&str, u8); 2] = [("Y_UNKNOWN_TICK", UNKNOWN_TICK), ("Y_OUT_OF_RANGE", OUT_OF_RANGE)];
 }
 
+/// A displacement reading as it enters the loop: the value, the tick whose voltage it
+/// answers and the [`reading_flags`] that say whether it can be trusted. The links decide
+/// the tick and the flags; the loop records them with every row the reading closes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// The displacement [µm]; NaN: no reading.
+    pub y_um: f64,
+    /// The tick whose voltage it answers (−1: none, or it cannot be known).
+    pub tick: i64,
+    /// Its [`reading_flags`] (other bits are ignored).
+    pub flags: u8,
+}
+
+impl Reading {
+    /// No reading (yet): the loop keeps the previous one.
+    pub const NONE: Self = Self { y_um: f64::NAN, tick: -1, flags: 0 };
+
+    /// A trusted reading of `y_um` [µm] answering tick `tick`.
+    pub const fn at(y_um: f64, tick: i64) -> Self {
+        Self { y_um, tick, flags: 0 }
+    }
+}
+
 /// Every bit of a row's `flags` by name: the pipeline's and the reading's.
 pub fn all_flags() -> impl Iterator<Item = (&'static str, u8)> {
     crate::flags::ALL.into_iter().chain(reading_flags::ALL)

@@ -10,6 +10,9 @@ import numpy.typing as npt
 from piezolin._native import _bench as _bench
 
 __all__ = [
+    "DAC_DEFAULTS",
+    "MAX_RATE_HZ",
+    "SLICE_S",
     "BoucWen",
     "Compensator",
     "FitResult",
@@ -23,11 +26,13 @@ __all__ = [
     "ParameterError",
     "Phase",
     "Plant",
+    "Reading",
     "RtLoop",
     "Stats",
     "Tick",
     "gain",
     "hysteresis_percent",
+    "identify_defaults",
     "identify_model_raw",
     "identify_raw",
     "phase_lag_deg",
@@ -39,6 +44,17 @@ __all__ = [
     "_bench",
 ]
 __version__: str
+#: The highest loop rate [Hz].
+MAX_RATE_HZ: float
+#: The longest the daemon waits without checking its stops [s]; the safe ramp's longest period.
+SLICE_S: float
+
+class _DacDefaults(TypedDict):
+    dac_full_scale_v: float
+    amp_gain: float
+
+#: The DAC scaling's defaults (the core's ``Dac::default()``).
+DAC_DEFAULTS: _DacDefaults
 
 _ArrayLike: TypeAlias = npt.ArrayLike
 _FloatArray: TypeAlias = npt.NDArray[np.float64]
@@ -92,7 +108,9 @@ class BoucWen:
     def to_dict(self) -> dict[str, float]: ...
     def params(self) -> dict[str, float]: ...
     def step(self, u: float) -> float: ...
-    def simulate(self, u: _ArrayLike) -> _FloatArray: ...
+    def simulate(self, u: _ArrayLike) -> _FloatArray:
+        """The displacements [µm] of the model run from its current state over ``u`` [V]; the
+        model itself does not change."""
     def reset(self) -> None: ...
     def set_state(self, u: float, h: float) -> None: ...
     def __eq__(self, value: object, /) -> bool: ...
@@ -128,7 +146,9 @@ class Model:
     def u(self) -> float: ...
     @property
     def y(self) -> float: ...
-    def simulate(self, u: _ArrayLike, fs: float) -> _FloatArray: ...
+    def simulate(self, u: _ArrayLike, fs: float) -> _FloatArray:
+        """The displacements [µm] of the model run from its current state over ``u`` [V] held
+        for a sample each at ``fs`` [Hz]; the model itself does not change."""
     def reset(self) -> None: ...
     def to_dict(self) -> dict[str, Any]: ...
     def __eq__(self, value: object, /) -> bool: ...
@@ -150,7 +170,10 @@ class Compensator:
         fs: float | None = None,
         lead_tau_f_s: float | None = None,
         shaper: Literal["zvd", "zv"] = "zvd",
-    ) -> Compensator: ...
+        keep_state: bool = False,
+    ) -> Compensator:
+        """A compensator holding its own copy of ``model``, at rest (``keep_state``: in the
+        state the model is in)."""
     def step(self, yr: float) -> float: ...
     def compensate(self, yr: _ArrayLike) -> _FloatArray: ...
     def reset(self) -> None: ...
@@ -251,6 +274,22 @@ class Mode:
     @property
     def reference_column(self) -> Literal["yr_um", "ur_v"]:
         """The record's reference column: ``yr_um`` [µm], or ``ur_v`` [V] in voltage mode."""
+
+@final
+class Reading:
+    """A displacement reading as the links hand it to the loop (``piezolin.readings``)."""
+
+    def __new__(cls, y_um: float, tick: int = ..., flags: int = 0) -> Reading:
+        """``tick`` defaults to −1 (none)."""
+    @property
+    def y_um(self) -> float:
+        """The displacement [µm]; NaN: no reading."""
+    @property
+    def tick(self) -> int:
+        """The tick whose voltage it answers (−1: none, or it cannot be known)."""
+    @property
+    def flags(self) -> int:
+        """Its reading flags (``Y_UNKNOWN_TICK``, ``Y_OUT_OF_RANGE``)."""
 
 @final
 class Tick:
@@ -389,7 +428,7 @@ class LoopConfig:
 
 @final
 class RtLoop:
-    """The daemon's real-time loop: call ``tick(y_um, y_tick)`` once per period."""
+    """The daemon's real-time loop: call ``tick(reading)`` once per period."""
 
     def __new__(
         cls,
@@ -400,9 +439,9 @@ class RtLoop:
         ring: int = ...,
         start_delay_s: float = 0.01,
     ) -> RtLoop: ...
-    def tick(self, y_um: float, y_tick: int = ..., y_flags: int = ...) -> Tick | None:
+    def tick(self, reading: Reading) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
-    def wait(self, y_um: float, y_tick: int = ..., *, max_wait_s: float) -> bool:
+    def wait(self, reading: Reading, *, max_wait_s: float) -> bool:
         """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
         False after a slice that ended first."""
     def begin_ramp(self) -> None:
@@ -465,8 +504,17 @@ def identify_raw(
     *,
     n: float = 1.0,
     free_n: bool = False,
-    max_iterations: int = 200,
+    max_iterations: int | None = None,
 ) -> FitResult: ...
+
+class _IdentifyDefaults(TypedDict):
+    max_iterations: int
+    min_hold_s: float
+    step_window_s: float
+    step_max_v: float
+
+def identify_defaults() -> _IdentifyDefaults:
+    """The identification options' defaults, defined once in the core."""
 def identify_model_raw(
     u: _ArrayLike,
     y: _ArrayLike,
@@ -476,11 +524,11 @@ def identify_model_raw(
     lag: bool,
     bending: bool,
     creep_shared_from_s: float | None = None,
-    min_hold_s: float = 10.0,
-    step_window_s: float = 0.1,
-    step_max_v: float = ...,
+    min_hold_s: float | None = None,
+    step_window_s: float | None = None,
+    step_max_v: float | None = None,
     steps_at: list[int] = ...,
     n: float = 1.0,
     free_n: bool = False,
-    max_iterations: int = 200,
+    max_iterations: int | None = None,
 ) -> tuple[Model, FitResult]: ...

@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from piezolin import record, report
+from piezolin import profiles, record, report
 from piezolin.demo.paper import true_model
-from piezolin.demo.runs import DEVICE, config_text, plant_args
+from piezolin.demo.runs import config_text, plant_args
 from piezolin.identification import identify, load_model, model_dict, plot_fit
 from piezolin.sim.process import PlantProcess
 
@@ -206,9 +206,8 @@ def step_metrics(run: report.Run) -> dict[str, float]:
             "err_at_end_um": at(end), "max_abs_err_from_1s_um": float(np.max(np.abs(e[late])))}
 
 
-def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezolin") -> dict[str, Any]:
-    if profile not in DEVICE:
-        raise ValueError(f"profile must be {' or '.join(DEVICE)}, got {profile!r}")
+def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profiles.DEFAULT) -> dict[str, Any]:
+    profiles.get(profile)  # ProfileError naming an unknown one
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     say = _Say(t0)
@@ -260,7 +259,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = "piezo
 
 def _complete_model(path: Path) -> dict[str, Any]:
     """The calibrated model as written, with its held-out validation."""
-    import tomllib
+    from piezolin import _toml as tomllib
 
     d = model_dict(load_model(path))
     validation = tomllib.loads(path.read_text()).get("validation", {})

@@ -1,7 +1,7 @@
 """``piezolin demo --paper``: the paper's experiment end to end on the simulated actuator.
 
-1. for each run ``piezolin plant`` starts as its own process on a free 127.0.0.1 port (with
-   ``profile = "cia401"``: behind a simulated CiA 401 I/O module, driven by SYNC-driven PDOs);
+1. for each run ``piezolin plant`` starts as its own process on a free 127.0.0.1 port, its node
+   the chosen link profile's (``piezolin.profiles``);
 2. identification run: the daemon in ``voltage`` mode drives an 80 V sine for 3 periods;
 3. identification on that record → ``params.toml`` and the fit plot (the paper's Fig. 4);
 4. tracking runs with an 80 µm sine: ``uncompensated`` (U = yr/dp) and ``compensated`` with
@@ -20,8 +20,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from piezolin import config, daemon, report
-from piezolin.demo.runs import DEVICE, Progress, config_text, plant_args
+from piezolin import config, daemon, profiles, report
+from piezolin.demo.runs import Progress, config_text, plant_args
 from piezolin.identification import identify, plot_fit
 from piezolin.sim.process import PlantProcess
 
@@ -34,8 +34,8 @@ PAPER = {"uncompensated": {"hysteresis_percent": 56.0, "phase_lag_deg": 16.0},
 def _daemon_run(out: Path, name: str, plants: list[str], rate: float, mode: str, model: str, amp: float,
                 freq: float, periods: float, profile: str) -> Path:
     """One daemon run against a plant of its own: the runs do not inherit each other's creep
-    (the fast profile's plant starts afresh for each client anyway; a CiA 401 module stays
-    powered between clients, and so would its plant)."""
+    (a plant process's node may outlive its clients, as a powered module does, and so would
+    its plant)."""
     cfg_path = out / f"{name}.toml"
     duration = periods / freq
     prog = Progress(name, duration)
@@ -51,9 +51,8 @@ def _daemon_run(out: Path, name: str, plants: list[str], rate: float, mode: str,
 
 
 def run_paper(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = False, rate_hz: float = 1000.0,
-              periods: float = 3.0, profile: str = "piezolin") -> dict[str, Any]:
-    if profile not in DEVICE:
-        raise ValueError(f"profile must be {' or '.join(DEVICE)}, got {profile!r}")
+              periods: float = 3.0, profile: str = profiles.DEFAULT) -> dict[str, Any]:
+    profiles.get(profile)  # ProfileError naming an unknown one
     if not (0 < frequency_hz <= 5.0):
         raise ValueError(f"frequency must be in (0, 5] Hz (the static model's band), got {frequency_hz}")
     if periods < 2:
@@ -111,8 +110,8 @@ def markdown(r: dict[str, Any]) -> str:
     lines = [
         f"# piezolin demo: the paper's experiment at {r['frequency_hz']:g} Hz",
         "",
-        "Simulated amplifier and cantilever (`piezolin plant`), driven by the real daemon over socketcand"
-        + (", through a simulated CiA 401 I/O module (SYNC-driven PDOs)." if r.get("profile") == "cia401" else "."),
+        "Simulated amplifier and cantilever (`piezolin plant`), driven by the real daemon over socketcand, "
+        f"{r.get('profile', profiles.DEFAULT)} profile: {profiles.get(r.get('profile', profiles.DEFAULT)).description}.",
         "",
         "## Identification (80 V sine, 3 periods) — Fig. 4: `fig4_identification.png`",
         "",
@@ -143,7 +142,7 @@ def markdown(r: dict[str, Any]) -> str:
 def format_summary(r: dict[str, Any]) -> str:
     u, c = r["uncompensated"], r["compensated"]
     return (
-        f"piezolin demo at {r['frequency_hz']:g} Hz, {r.get('profile', 'piezolin')} profile ({r['elapsed_s']:.0f} s):\n"
+        f"piezolin demo at {r['frequency_hz']:g} Hz, {r.get('profile', profiles.DEFAULT)} profile ({r['elapsed_s']:.0f} s):\n"
         f"  identified dp={r['identified']['dp']:.4g} a={r['identified']['a']:.4g} b={r['identified']['b']:.4g} "
         f"gamma={r['identified']['gamma']:.4g} (NRMSE {r['identified']['nrmse']:.2g})\n"
         f"  {'':14}{'hysteresis %':>14}{'phase lag °':>13}{'gain':>9}{'RMSE µm':>10}\n"

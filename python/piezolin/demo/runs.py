@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from typing import Any
 
+from piezolin import profiles
+
 #: The daemon's configuration against a ``piezolin plant`` on 127.0.0.1 (``str.format`` keys:
 #: port, device, rate, amplifier, model, reference).
 CFG = """[bus]
@@ -36,35 +38,18 @@ u_max_v = 80.0
 """
 
 
-#: ``[device]`` of each link profile against the demo's plant.
-DEVICE = {
-    "piezolin": "",
-    # The simulated sensor's range on the module's 16-bit input: ±163.8 µm. The synchronous
-    # window is most of the period: over socketcand on a loaded host the module's answers can
-    # leave later than half a period after their SYNC (they are still placed exactly; a later
-    # one would be counted late and not used).
-    "cia401": """[device]
-profile = "cia401"
-node_id = 0x20
-input = {{ um_per_count = 0.005 }}
-sync_window_us = {window_us}
-""",
-}
-
-
 def config_text(port: int, profile: str, rate_hz: float, model: str, reference: str, amplifier: str = "") -> str:
-    """``CFG`` filled in for one run: ``model`` and ``reference`` are the lines of those tables,
-    ``amplifier`` extra ``[amplifier]`` lines."""
-    device = DEVICE[profile].format(window_us=round(0.9e6 / rate_hz))
+    """``CFG`` filled in for one run of the link profile named ``profile`` (its ``[device]``
+    table against its simulated node): ``model`` and ``reference`` are the lines of those
+    tables, ``amplifier`` extra ``[amplifier]`` lines."""
+    device = profiles.get(profile).demo_device(rate_hz)
     return CFG.format(port=port, device=device, rate=rate_hz, model=model, reference=reference, amplifier=amplifier)
 
 
 def plant_args(profile: str, rate_hz: float, ideal_plant: bool = False) -> list[str]:
-    """``piezolin plant`` arguments for the demo's runs. With the fast profile, ``--rate-hz``:
-    setpoints that queue up while the plant process stalls (a loaded machine) are applied one
-    tick apart, as the daemon sent them (``PlantNode.tick_s``)."""
-    return ["--profile", profile, *(["--ideal"] if ideal_plant else []),
-            *(["--rate-hz", f"{rate_hz:g}"] if profile == "piezolin" else [])]
+    """``piezolin plant`` arguments for the demo's runs (the profile's own, e.g. the piezolin
+    profile's ``--rate-hz``, which paces setpoints that queue up while the plant process stalls)."""
+    return ["--profile", profile, *(["--ideal"] if ideal_plant else []), *profiles.get(profile).demo_plant_args(rate_hz)]
 
 
 class Progress:

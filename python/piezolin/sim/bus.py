@@ -7,8 +7,8 @@ so a configuration selects it as it would a real adapter::
     interface = "piezolin-sim"
     channel = "sim"
     ideal = true        # optional: the bare hysteresis behind the DAC (``IDEAL``)
-    profile = "cia401"  # optional: the plant behind a CiA 401 I/O module (default "piezolin")
-    node_id = 0x20      # optional: as ``[device] node_id`` (default: the profile's, 0x10 / 0x20)
+    profile = "cia401"  # optional: the link profile whose node it is (default: piezolin.profiles.DEFAULT)
+    node_id = 0x20      # optional: as ``[device] node_id`` (default: the profile's)
 """
 
 from __future__ import annotations
@@ -21,35 +21,37 @@ from typing import Any
 
 import can
 
+from piezolin import profiles
 from piezolin.sim.node import Node
 from piezolin.sim.plant import IDEAL, Plant
-from piezolin.sim.profiles import make_node
 
 
 class PlantBus(can.BusABC):
-    """A bus with one other node on it: a ``PlantNode`` or a ``Cia401Device`` (any ``Node``).
+    """A bus with one other node on it (any ``Node``: a link profile's simulated node).
 
     ``send()`` hands the frame to the node, which answers at once: its answers are queued
     before ``send()`` returns, so the plant's work runs in the sender's thread and adds a few
     µs of Python to the send, instead of a second Python thread taking the GIL from the
     sender at every frame (at 10 kHz that hand-over cost tens of µs each way).
     ``_recv_internal()`` returns the queued answers. The node's own frames (heartbeats,
-    monitor, EMCY) come from ``PlantNode.poll``: every send polls it, and a receiver finding
+    monitor, EMCY) come from the node's ``poll``: every send polls it, and a receiver finding
     nothing queued polls it once every ``poll_s``, waiting for a send in between. No thread
     of its own runs, so nothing runs while nobody uses the bus; the plant catches up on the
     elapsed time at the next call, as it does between any two frames.
 
     ``node``: the node to talk to (default: ``profile``'s node with ``node_id`` around the
-    default plant, or the ideal one with ``ideal``, see ``piezolin.sim.profiles``); ``clock``:
+    default plant, or the ideal one with ``ideal``, see ``piezolin.profiles``); ``clock``:
     the monotonic seconds the node is driven with (tests pass a fake one, with a node made at
     the same ``now``); any further keyword argument is ``BusABC``'s."""
 
     def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: Node | None = None,
-                 ideal: bool = False, profile: str = "piezolin", node_id: int | None = None,
+                 ideal: bool = False, profile: str = profiles.DEFAULT, node_id: int | None = None,
                  clock: Callable[[], float] = time.monotonic, **kwargs: Any) -> None:
         self._clock = clock
         if node is None:
-            node = make_node(profile, Plant(**(IDEAL if ideal else {})), node_id=node_id, now=clock())
+            p = profiles.get(profile)
+            node = p.make_node(Plant(**(IDEAL if ideal else {})), p.default_node_id if node_id is None else node_id,
+                               clock())
         self.node = node
         self.channel = channel
         self.channel_info = f"piezolin simulated plant (node 0x{self.node.node_id:02X}) on {channel!r}"

@@ -1,10 +1,8 @@
-"""The simulated plant (DAC → HV amplifier → cantilever → sensor) and the faults the plant on
-the bus can inject."""
+"""The simulated plant: DAC → HV amplifier → cantilever → sensor (the Rust ``Plant``)."""
 
 from __future__ import annotations
 
-import tomllib
-from dataclasses import dataclass, field
+from piezolin import _toml as tomllib
 from pathlib import Path
 from typing import Any
 
@@ -84,34 +82,3 @@ class Plant:
     @property
     def true_model(self) -> BoucWen:
         return self._p.model
-
-
-@dataclass
-class Faults:
-    """Fault injection for the plant on the bus. Times are seconds since the node started."""
-
-    #: Fraction of outgoing frames silently dropped.
-    drop_fraction: float = 0.0
-    #: Fraction of outgoing displacement frames sent with a wrong length.
-    corrupt_fraction: float = 0.0
-    #: Heartbeats stop after this time.
-    heartbeat_stop_s: float | None = None
-    #: An EMCY is sent at this time.
-    emcy_at_s: float | None = None
-    #: Sensor dropouts: no displacement frames within these (start, end) windows.
-    dropout: list[tuple[float, float]] = field(default_factory=list)
-    #: Displacement frames held back and sent this many at once (as a USB adapter that hands
-    #: over frames in batches); 1 sends each with its setpoint.
-    batch: int = 1
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("drop_fraction", "corrupt_fraction"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ParameterError(f"{name} must be between 0 and 1, got {v}")
-        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1:
-            raise ParameterError(f"batch must be an integer >= 1, got {self.batch!r}")
-        for a, b in self.dropout:
-            if not b > a:
-                raise ParameterError(f"dropout window must have end > start, got ({a}, {b})")

@@ -1,4 +1,4 @@
-"""A simulated node (``PlantNode`` or ``Cia401Device``) behind a socketcand-protocol TCP server
+"""A simulated node (any ``piezolin.sim.Node``) behind a socketcand-protocol TCP server
 on 127.0.0.1, which python-can's ``socketcand`` interface connects to as to a real socketcand
 daemon (``piezolin plant``)."""
 
@@ -25,7 +25,7 @@ MAX_ITEM = 4096
 class SocketcandServer:
     """A node behind the socketcand protocol on 127.0.0.1 (one client at a time).
 
-    ``keep_node`` False: each client gets a new node from ``make_node`` (the fast profile's
+    ``keep_node`` False: each client gets a new node from ``make_node`` (the piezolin profile's
     amplifier, fresh for every run). True: one node for the server's life, polled while no
     client is connected too, as a powered module on a bus stays (the CiA 401 module: its
     heartbeat consumer notices a master that died and drives its fail-safe output; what it

@@ -1,6 +1,6 @@
-"""The fast profile's CAN frames: pinned to the literal bytes of docs/design.md §4 (not a round
-trip through the codec the daemon and the plant share), checked against the DBC file with
-cantools, and malformed frames."""
+"""The piezolin profile's CAN frames: pinned to the literal bytes of docs/design.md §4 (not a
+round trip through the codec the daemon and the plant share), checked against the DBC file with
+cantools, malformed frames, and the bus budget."""
 
 from pathlib import Path
 
@@ -9,18 +9,20 @@ import cantools
 import numpy as np
 import pytest
 
-from piezolin import alignment, config, daemon, record
-from piezolin import protocol as p
+from piezolin import config, daemon, profiles, record
+from piezolin.cia301 import bits, nmt
+from piezolin.profiles.piezolin import frames as p
+from piezolin.profiles.piezolin.link import SentTicks
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGN = (ROOT / "docs" / "design.md").read_text()
-DBC = cantools.database.load_file(str(ROOT / "docs" / "piezolin-fast.dbc"))
+DBC = cantools.database.load_file(str(Path(p.__file__).with_name("piezolin.dbc")))
 
 #: Every example of docs/design.md §4's table, node 0x10: the frame, its id, its bytes, and
 #: what the DBC file decodes from those bytes.
 WIRE = [
-    (p.Nmt(p.NMT_START, 0x10), 0x000, "01 10", {"Command": 1, "Node": 0x10}),
-    (p.Nmt(p.NMT_STOP, 0x10), 0x000, "02 10", {"Command": 2, "Node": 0x10}),
+    (p.Nmt(nmt.START, 0x10), 0x000, "01 10", {"Command": 1, "Node": 0x10}),
+    (p.Nmt(nmt.STOP, 0x10), 0x000, "02 10", {"Command": 2, "Node": 0x10}),
     (p.Setpoint((26214,), 5), 0x210, "66 66 05 00", {"Code": 26214, "Seq": 5}),
     (p.Setpoint((-8192,), 0x1234), 0x210, "00 E0 34 12", {"Code": -8192, "Seq": 0x1234}),
     (p.Displacement((12345,), 5), 0x190, "39 30 00 00 05 00", {"Displacement": 12.345, "Seq": 5}),
@@ -42,7 +44,7 @@ WIRE = [
      {"ErrorCode": 0xFF01, "ErrorRegister": 5, "Data": 0}),
     (p.Emcy(p.EMCY_INJECTED, 0x81), 0x090, "00 FF 81 00 00 00 00 00",
      {"ErrorCode": 0xFF00, "ErrorRegister": 0x81, "Data": 0}),
-    (p.Heartbeat(p.STATE_OPERATIONAL), 0x710, "05", {"State": 5}),
+    (p.Heartbeat(nmt.OPERATIONAL), 0x710, "05", {"State": 5}),
 ]
 
 
@@ -65,7 +67,7 @@ def test_the_dbc_file_decodes_the_same_bytes(_frame: p.Frame, can_id: int, wire:
 def test_the_dbc_file_has_every_frame_of_the_profile() -> None:
     c = p.Codec(0x10)
     sizes = {DBC.get_message_by_frame_id(i).name: DBC.get_message_by_frame_id(i).length
-             for i in (p.NMT_ID, c.setpoint_id, c.displacement_id, c.monitor_id, c.emcy_id, c.heartbeat_id)}
+             for i in (nmt.COB_ID, c.setpoint_id, c.displacement_id, c.monitor_id, c.emcy_id, c.heartbeat_id)}
     assert sizes == {"Nmt": 2, "Setpoint": p.SETPOINT_BYTES, "Displacement": p.DISPLACEMENT_BYTES, "Monitor": 3,
                      "Emcy": 8, "Heartbeat": 1}
 
@@ -92,7 +94,7 @@ def test_a_recorded_can_log_decoded_with_the_dbc_matches_the_record(tmp_path: Pa
         rec = {k: z[k] for k in ("index", "code", "y_um", "y_tick", "flags")}
     setpoints: list[tuple[int, int]] = []
     readings: set[tuple[int, float]] = set()
-    sent = alignment.SentTicks()
+    sent = SentTicks()
     for m in can.LogReader(str(log_path)):
         name = DBC.get_message_by_frame_id(m.arbitration_id).name
         sig = DBC.decode_message(m.arbitration_id, m.data, decode_choices=False)
@@ -151,15 +153,23 @@ def test_receiver_counts_and_never_raises() -> None:
     assert rx.accept(c.encode(p.Displacement((0,), 200))) is None
 
 
-def test_bus_load_counts_the_setpoint_and_its_answer() -> None:
-    # docs/design.md §4: 79 + 95 = 174 bits per tick: 17.4 % of 1 Mbit/s at 1 kHz, 174 % at 10 kHz.
-    assert (p.frame_bits(p.SETPOINT_BYTES), p.frame_bits(p.DISPLACEMENT_BYTES), p.TICK_BITS) == (79, 95, 174)
-    assert p.bus_load(1000, 1_000_000) == pytest.approx(0.174)
-    assert p.bus_load(10_000, 1_000_000) == pytest.approx(1.74)
+def test_bus_budget_counts_the_setpoint_and_its_answer_with_stuff_bits() -> None:
+    # docs/design.md §4: 95 + 115 = 210 bits per tick with worst-case bit stuffing: 21 % of
+    # 1 Mbit/s at 1 kHz; at most 80 %, so 3 809 Hz at 1 Mbit/s, and 10 kHz needs 2.625 Mbit/s.
+    assert (bits.frame_bits(p.SETPOINT_BYTES), bits.frame_bits(p.DISPLACEMENT_BYTES), p.TICK_BITS) == (95, 115, 210)
+    profile = profiles.get("piezolin")
+    ctx = profiles.Context(daemon={"rate_hz": 1000.0}, amplifier={}, bus={"bitrate": 1_000_000})
+    assert profile.check_budget(None, ctx) == pytest.approx(0.21)
+    fast = profiles.Context(daemon={"rate_hz": 10_000.0}, amplifier={}, bus={"bitrate": 1_000_000})
+    with pytest.raises(bits.BudgetError, match=(
+            r"^10000 Hz needs 210 % of the 1000000 bit/s bus \(the setpoint and the displacement answering it: 210 "
+            r"bits per tick with worst-case bit stuffing\), over the 80 % allowed: this bitrate carries at most 3810 "
+            r"Hz; \[bus\] bitrate = 2625000 or more would carry 10000 Hz")):
+        profile.check_budget(None, fast)
 
 
 def test_sent_ticks_name_the_tick_only_when_it_can_be_known() -> None:
-    sent = alignment.SentTicks()
+    sent = SentTicks()
     for i in [0, 1, 2, 6, 7]:  # 3..5 skipped
         sent.sent(i)
     assert (sent.answered(0), sent.answered(2), sent.answered(6)) == (-1, 1, 2)

@@ -1,4 +1,5 @@
-"""Scaling of CiA 401 analog values between counts and volts.
+"""CiA 401 analog I/O: the objects (sub-index = channel) and the scaling of analog values
+between counts and volts.
 
 Vendors differ: ±10 V = ±32767 left-justified (a converter of ``bits`` < 16 ignores the low
 16 − ``bits`` bits) is common; a right-justified 12-bit module has ±10 V = ±2047."""
@@ -7,6 +8,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+#: Analog inputs, 16 and 32 bits (sub = channel).
+AI16 = 0x6401
+AI32 = 0x6402
+#: Analog outputs, 16 bits (sub = channel).
+AO16 = 0x6411
+#: "Analog input global interrupt enable": event-driven analog-input TPDOs only while TRUE.
+AI_INTERRUPT_ENABLE = 0x6423
+#: Analog output error mode (per channel): 1 = go to the error value on a communication
+#: error, 0 = keep the output; and that error value (counts).
+AO_ERROR_MODE = 0x6443
+AO_ERROR_VALUE = 0x6444
 
 
 class ScalingError(ValueError):

@@ -1,5 +1,5 @@
-"""Object dictionary: the indices this profile uses, the EDS shipped with the package, loading
-an EDS with ``canopen``, and the simulated device's values."""
+"""Object dictionary: the CiA 301 communication objects, loading an EDS with ``canopen``, and a
+device's values with the SDO access checks that do not depend on the object."""
 
 from __future__ import annotations
 
@@ -7,10 +7,7 @@ from pathlib import Path
 
 from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable, import_od
 
-from piezolin.cia401 import sdo
-
-#: The simulated module's EDS (``device.Cia401Device`` serves it).
-EDS_PATH = Path(__file__).with_name("piezolin-cia401.eds")
+from piezolin.cia301 import sdo
 
 # CiA 301 communication objects.
 DEVICE_TYPE = 0x1000
@@ -29,13 +26,6 @@ RPDO_COMM = 0x1400  # + PDO number - 1
 RPDO_MAP = 0x1600
 TPDO_COMM = 0x1800
 TPDO_MAP = 0x1A00
-# CiA 401 analog objects (sub = channel).
-AI16 = 0x6401
-AI32 = 0x6402
-AO16 = 0x6411
-AI_INTERRUPT_ENABLE = 0x6423
-AO_ERROR_MODE = 0x6443  # 1 = go to the error value, 0 = keep the output
-AO_ERROR_VALUE = 0x6444
 
 #: 0x1029 sub 1 values: what a communication error does to the NMT state.
 ERROR_TO_PRE_OPERATIONAL, ERROR_NO_CHANGE, ERROR_TO_STOPPED = 0, 1, 2
@@ -52,9 +42,9 @@ def name(index: int, sub: int) -> str:
     return f"0x{index:04X}:{sub:02X}"
 
 
-def load(eds: str | Path | None, node_id: int) -> ObjectDictionary:
-    """The object dictionary in ``eds`` (None: the shipped one) with ``$NODEID`` = ``node_id``."""
-    path = EDS_PATH if eds is None else Path(eds)
+def load(eds: str | Path, node_id: int) -> ObjectDictionary:
+    """The object dictionary in the EDS file ``eds`` with ``$NODEID`` = ``node_id``."""
+    path = Path(eds)
     if not path.is_file():
         raise OdError(f"EDS {path}: no such file")
     try:

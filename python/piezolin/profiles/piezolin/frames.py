@@ -1,5 +1,5 @@
-"""The amplifier link: every CAN frame of the protocol (docs/design.md §4), shared by the daemon
-and the simulated plant.
+"""The piezolin profile's frames (docs/design.md §4), shared by the daemon's link and the
+simulated amplifier node.
 
 Classic frames, 11-bit ids, node id N (default 0x10):
 
@@ -34,27 +34,23 @@ from typing import Union
 
 import can
 
-log = logging.getLogger("piezolin.protocol")
+from piezolin.cia301 import bits, emcy, nmt
+
+log = logging.getLogger("piezolin.profiles.piezolin")
 
 DEFAULT_NODE_ID = 0x10
-NMT_ID = 0x000
-NMT_START = 0x01
-NMT_STOP = 0x02
-STATE_STOPPED = 0x04
-STATE_OPERATIONAL = 0x05
-STATE_PRE_OPERATIONAL = 0x7F
 #: Monitor status bits (see ``piezolin._native.Plant.status_bits``).
 STATUS_ENABLED, STATUS_SATURATED, STATUS_OVERVOLTAGE, STATUS_WATCHDOG = 1, 2, 4, 8
-#: CiA 301 emergency codes used by the amplifier.
+#: The amplifier's emergency codes: CiA 301's over-voltage and RPDO timeout (its setpoint
+#: watchdog), and two of its own (manufacturer-specific, 0xFFxx).
 EMCY_OVERVOLTAGE = 0x3210
 EMCY_SATURATION = 0xFF01
-EMCY_WATCHDOG = 0x8250  # RPDO timeout
+EMCY_WATCHDOG = emcy.RPDO_TIMEOUT
 EMCY_INJECTED = 0xFF00  # fault injection
-EMCY_NO_ERROR = 0x0000
 #: Sequence numbers count ticks modulo this (a uint16 on the wire).
 SEQ_MODULUS = 1 << 16
-#: A displacement reading at either end of int32 is the sensor's "out of range", not a distance.
-NM_OUT_OF_RANGE = (-(1 << 31), (1 << 31) - 1)
+#: The displacement's wire field [bits]: a signed nm count, whose ends mean "out of range".
+DISPLACEMENT_BITS = 32
 
 
 class ProtocolError(ValueError):
@@ -109,20 +105,9 @@ Frame = Union[Nmt, Setpoint, Displacement, Monitor, Emcy, Heartbeat]
 SETPOINT_BYTES, DISPLACEMENT_BYTES = 4, 6
 
 
-def frame_bits(data_bytes: int) -> int:
-    """Bits of one classic 11-bit frame with ``data_bytes`` of payload before bit stuffing:
-    47 + 8·n (docs/design.md §4)."""
-    return 47 + 8 * data_bytes
-
-
-#: Bits on the bus per tick: a setpoint (79 bits) and the displacement answering it (95 bits).
-TICK_BITS = frame_bits(SETPOINT_BYTES) + frame_bits(DISPLACEMENT_BYTES)
-
-
-def bus_load(rate_hz: float, bitrate: int) -> float:
-    """Fraction of a ``bitrate`` bus that ``rate_hz`` ticks take, each a setpoint and the
-    displacement answering it (stuff bits, heartbeats and monitor frames not counted)."""
-    return rate_hz * TICK_BITS / bitrate
+#: Worst-case bits on the bus per tick: a setpoint (95 bits) and the displacement answering it
+#: (115 bits), stuff bits included (``piezolin.cia301.bits``).
+TICK_BITS = bits.frame_bits(SETPOINT_BYTES) + bits.frame_bits(DISPLACEMENT_BYTES)
 
 
 class Codec:
@@ -135,15 +120,15 @@ class Codec:
         self.setpoint_id = 0x200 + node_id
         self.displacement_id = 0x180 + node_id
         self.monitor_id = 0x280 + node_id
-        self.emcy_id = 0x080 + node_id
-        self.heartbeat_id = 0x700 + node_id
+        self.emcy_id = emcy.COB_ID + node_id
+        self.heartbeat_id = nmt.HEARTBEAT_COB_ID + node_id
         # One channel: a second int32 reading beside the 16-bit sequence would need 10 bytes.
         self._sp = struct.Struct("<hH")
         self._disp = struct.Struct("<iH")
 
     def encode(self, frame: Frame) -> can.Message:
         if isinstance(frame, Nmt):
-            return _msg(NMT_ID, bytes([frame.command, frame.node]))
+            return _msg(nmt.COB_ID, nmt.command(frame.command, frame.node))
         if isinstance(frame, (Setpoint, Displacement)) and len(_values(frame)) != 1:
             raise ProtocolError(f"one channel per frame, got {frame!r}")
         if isinstance(frame, Setpoint):
@@ -153,7 +138,7 @@ class Codec:
         if isinstance(frame, Monitor):
             return _msg(self.monitor_id, struct.pack("<hB", frame.code, frame.status))
         if isinstance(frame, Emcy):
-            return _msg(self.emcy_id, struct.pack("<HB", frame.error_code, frame.register) + frame.data[:5].ljust(5, b"\0"))
+            return _msg(self.emcy_id, emcy.payload(frame.error_code, frame.register, frame.data[:5]))
         if isinstance(frame, Heartbeat):
             return _msg(self.heartbeat_id, bytes([frame.state]))
         raise ProtocolError(f"not a protocol frame: {frame!r}")
@@ -168,7 +153,7 @@ class Codec:
             if len(d) != n:
                 raise ProtocolError(f"{what} frame 0x{i:03X}: {len(d)} bytes, expected {n}")
 
-        if i == NMT_ID:
+        if i == nmt.COB_ID:
             need(2, "NMT")
             return Nmt(d[0], d[1])
         if i == self.setpoint_id:
@@ -185,8 +170,8 @@ class Codec:
             return Monitor(code, status)
         if i == self.emcy_id:
             need(8, "EMCY")
-            code, reg = struct.unpack("<HB", d[:3])
-            return Emcy(code, reg, d[3:])
+            code, reg, info = emcy.decode(d)
+            return Emcy(code, reg, info)
         if i == self.heartbeat_id:
             need(1, "heartbeat")
             return Heartbeat(d[0])
@@ -242,14 +227,14 @@ class Receiver:
 
     def _short_emcy(self, msg: can.Message) -> Emcy | None:
         """An EMCY of the wrong length whose error code is there and not 0x0000: an
-        amplifier reporting an error badly is still reporting one (counted as ``emcy_length``)."""
-        d = bytes(msg.data)
-        if msg.arbitration_id != self.codec.emcy_id or msg.is_extended_id or msg.is_remote_frame or len(d) < 2:
+        amplifier reporting an error badly is still reporting one (counted as ``emcy_length``,
+        read by ``piezolin.cia301.emcy.read``)."""
+        if msg.arbitration_id != self.codec.emcy_id or msg.is_extended_id or msg.is_remote_frame:
             return None
-        code = int.from_bytes(d[:2], "little")
-        if code == EMCY_NO_ERROR:
+        e = emcy.read(msg.data)
+        if e is None or not e.is_error:
             return None
-        return Emcy(code, d[2] if len(d) > 2 else 0, d[3:8])
+        return Emcy(e.code, e.register, e.info)
 
     def reset_sequence(self) -> None:
         self._last_seq.clear()

@@ -1,7 +1,7 @@
 """The simulated CiA 401 analog I/O module: the simulated plant's amplifier input on analog
 output 1 (0x6411:1), its displacement sensor on analog input 1 (0x6401:1 / 0x6402:1).
 
-Transport-free like ``piezolin.sim.PlantNode``: ``handle(msg, now)`` and ``poll(now)`` return
+Transport-free like the piezolin profile's ``PlantNode``: ``handle(msg, now)`` and ``poll(now)`` return
 the frames to send (``now`` in monotonic seconds, any clock the caller chooses). What it does,
 by CiA 301/401:
 
@@ -44,10 +44,9 @@ from typing import Any
 
 import can
 
-from piezolin.cia401 import analog, emcy, nmt, od, pdo, sdo, sync
-
-#: The simulated module's node id unless told otherwise (``piezolin plant --profile cia401``).
-DEFAULT_NODE_ID = 0x20
+from piezolin.cia301 import emcy, nmt, od, pdo, sdo, sync
+from piezolin.profiles.cia401 import analog
+from piezolin.profiles.cia401.settings import DEFAULT_NODE_ID, EDS_PATH
 _INT16 = (-32768, 32767)
 _SYNC_PRODUCER = 1 << 30  # 0x1005 bit 30: this node produces SYNC
 _INT32 = (-(2**31), 2**31 - 1)
@@ -100,8 +99,8 @@ class Cia401Device:
         if not amp_input_full_scale_v > 0:
             raise ValueError(f"amp_input_full_scale_v must be > 0, got {amp_input_full_scale_v}")
         self.node_id = node_id
-        self.od = od.load(eds, node_id)
-        for index, sub in ((od.AO16, 1), (od.AI16, 1), (od.AO_ERROR_MODE, 1), (od.AO_ERROR_VALUE, 1)):
+        self.od = od.load(EDS_PATH if eds is None else eds, node_id)
+        for index, sub in ((analog.AO16, 1), (analog.AI16, 1), (analog.AO_ERROR_MODE, 1), (analog.AO_ERROR_VALUE, 1)):
             od.variable(self.od, index, sub)  # OdError naming what the EDS lacks
         self.values = od.Values(self.od)
         self._present = {(v.index, v.subindex) for v in od.entries(self.od)}
@@ -214,7 +213,7 @@ class Cia401Device:
             self._next_heartbeat = max(self._next_heartbeat + self._heartbeat_period_s(), now)
         for node in self.consumer.expired(now):
             self._communication_error(node, out)
-        if self.state == nmt.OPERATIONAL and self.values.number(od.AI_INTERRUPT_ENABLE):
+        if self.state == nmt.OPERATIONAL and self.values.number(analog.AI_INTERRUPT_ENABLE):
             self._event_tpdos(now, out)
         self._drive()
         return out
@@ -256,11 +255,15 @@ class Cia401Device:
             self.native.advance(now - self._t)
             self._t = now
 
+    def describe(self) -> str:
+        """Where the module was left: its NMT state, its output and the SYNCs it saw."""
+        return f"NMT state 0x{self.state:02X}, output count {self.output_count()}, {self.syncs} SYNCs"
+
     def output_count(self, channel: int = 1) -> int:
         """What analog output ``channel`` drives: 0x6411, or 0x6444 in the fail-safe."""
-        if self._fail_safe and self.values.number(od.AO_ERROR_MODE, channel) == 1:
-            return _clamp(self.values.number(od.AO_ERROR_VALUE, channel), _INT16)
-        return self.values.number(od.AO16, channel)
+        if self._fail_safe and self.values.number(analog.AO_ERROR_MODE, channel) == 1:
+            return _clamp(self.values.number(analog.AO_ERROR_VALUE, channel), _INT16)
+        return self.values.number(analog.AO16, channel)
 
     def output_v(self, channel: int = 1) -> float:
         return self.output.volts(self.output_count(channel))
@@ -271,14 +274,14 @@ class Cia401Device:
 
     def _sample(self) -> None:
         y_um = self.native.advance(0.0)
-        self.values[(od.AI16, 1)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
-        if (od.AI32, 1) in self._present:
-            self.values[(od.AI32, 1)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
+        self.values[(analog.AI16, 1)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
+        if (analog.AI32, 1) in self._present:
+            self.values[(analog.AI32, 1)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
         monitor = self.native.voltage_v / MONITOR_RATIO / _MONITOR_FULL_SCALE_V
-        if (od.AI16, 2) in self._present:
-            self.values[(od.AI16, 2)] = _clamp(round(monitor * 32767), _INT16)
-        if (od.AI32, 2) in self._present:
-            self.values[(od.AI32, 2)] = _clamp(round(monitor * 32767 * 65536), _INT32)
+        if (analog.AI16, 2) in self._present:
+            self.values[(analog.AI16, 2)] = _clamp(round(monitor * 32767), _INT16)
+        if (analog.AI32, 2) in self._present:
+            self.values[(analog.AI32, 2)] = _clamp(round(monitor * 32767 * 65536), _INT32)
 
     # -- SYNC and PDOs ----------------------------------------------------------------------
 
@@ -340,7 +343,7 @@ class Cia401Device:
     def _apply(self, values: list[tuple[pdo.Entry, od.Value]]) -> None:
         for e, v in values:
             self.values[(e.index, e.sub)] = v
-            if e.index == od.AO16:
+            if e.index == analog.AO16:
                 self._fail_safe = False
 
     def _event_tpdos(self, now: float, out: list[can.Message]) -> None:
@@ -367,7 +370,7 @@ class Cia401Device:
     # -- the SDO server's dictionary ----------------------------------------------------------
 
     def upload(self, index: int, sub: int) -> bytes:
-        if index in (od.AI16, od.AI32) and sub >= 1:
+        if index in (analog.AI16, analog.AI32) and sub >= 1:
             self._sample()
         return self.values.upload(index, sub)
 
@@ -385,7 +388,7 @@ class Cia401Device:
             self.consumer.configure(self._consumer_entries())
         elif index == od.PRODUCER_HEARTBEAT:
             self._next_heartbeat = self._now + self._heartbeat_period_s()
-        elif index == od.AO16:
+        elif index == analog.AO16:
             self._fail_safe = False
 
     def _check(self, index: int, sub: int, value: int) -> None:
@@ -404,7 +407,7 @@ class Cia401Device:
             raise sdo.SdoAbort(sdo.ABORT_VALUE)
         elif index == od.ERROR_BEHAVIOUR and sub >= 1 and value > od.ERROR_TO_STOPPED:
             raise sdo.SdoAbort(sdo.ABORT_VALUE)
-        elif index == od.AO_ERROR_MODE and value > 1:
+        elif index == analog.AO_ERROR_MODE and value > 1:
             raise sdo.SdoAbort(sdo.ABORT_VALUE)
         elif index == od.CONSUMER_HEARTBEAT and sub >= 1 and value & 0xFFFF and value >> 16 & 0x7F:
             for s, e in enumerate(self._consumer_entries(), start=1):

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from piezolin.cia401 import od, sdo
+from piezolin.cia301 import od, sdo
 
 COB_ID_DISABLED = 1 << 31
 COB_ID_EXTENDED = 1 << 29
