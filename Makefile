@@ -10,7 +10,11 @@ endif
 PY := $(VENV)/bin/python
 DEMO_OUT ?= demo-out
 
-.PHONY: install test test-rust test-python demo bench clean
+# The oldest Python pyproject.toml declares (requires-python), found through pyenv if there.
+OLDEST_PYTHON := 3.10
+OLDEST_VENV := $(CURDIR)/.venv-py$(OLDEST_PYTHON)
+
+.PHONY: install test test-rust test-python test-oldest-python demo bench clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -32,7 +36,16 @@ test-python: install
 	$(PY) -m mypy python/piezolin bench
 	$(PY) -m pytest
 
-test: test-rust test-python
+# The package installed on the oldest declared Python, imported, and its main paths run.
+test-oldest-python:
+	@py=$$(PYENV_VERSION=$$(pyenv versions --bare 2>/dev/null | grep -m1 '^$(OLDEST_PYTHON)\.') \
+	       pyenv which python$(OLDEST_PYTHON) 2>/dev/null || command -v python$(OLDEST_PYTHON)); \
+	if [ -z "$$py" ]; then echo "no Python $(OLDEST_PYTHON) found (pyenv or PATH): it is the oldest one pyproject.toml declares"; exit 1; fi; \
+	[ -x $(OLDEST_VENV)/bin/python ] || $$py -m venv $(OLDEST_VENV)
+	$(OLDEST_VENV)/bin/python -m pip install --quiet .
+	cd tests && $(OLDEST_VENV)/bin/python smoke_oldest_python.py
+
+test: test-rust test-python test-oldest-python
 
 demo: install
 	$(PY) -m piezolin demo --out $(DEMO_OUT)
@@ -44,4 +57,4 @@ bench: install
 
 clean:
 	cargo clean
-	rm -rf .venv $(DEMO_OUT)
+	rm -rf .venv $(OLDEST_VENV) $(DEMO_OUT)

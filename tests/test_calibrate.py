@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import calibration, report
+from piezolin import calibration, report, sim
 from piezolin.identification import load_model
 from piezolin.sim.process import PlantProcess
 
@@ -39,18 +39,17 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
         model_path = tmp_path / "model.toml"
         r = piezolin("calibrate", str(cfg), "--out", str(model_path), "--hold-s", "10",
                      "--plot", str(tmp_path / "cal.png"), timeout=240)
-        if "dynamics steps was measured cleanly" in r.stderr:
-            # The designed refusal when the loaded machine skipped ticks during the step.
-            pytest.skip(f"machine too loaded for a clean calibration record: {r.stderr.strip().splitlines()[-1]}")
         assert r.returncode == 0, r.stderr + r.stdout
         assert "held-out validation" in r.stdout and "creep" in r.stdout and "lag" in r.stdout
-        # Every step measured cleanly fitted the dynamics, and the report says how many.
-        rec = report.load_run(tmp_path / "model.calibration.npz")
-        clean = calibration.clean_dynamics_steps(rec.index, rec.u_v, rec.measured, 1000.0, tmp_path)
-        assert f"dynamics fitted on {len(clean)} of the 6 steps" in r.stdout, r.stdout
         assert (tmp_path / "cal.png").stat().st_size > 0
         model = load_model(model_path)
         assert isinstance(model, pl.Model)
+        # The Python API gives the same model from the same record (without its held-out end).
+        u, y = pl.load_record(tmp_path / "model.calibration.npz")
+        n_id = u.size - round(calibration.VALIDATION_S * 1000.0)
+        fit = pl.identify(u[:n_id], y[:n_id], fs=1000.0, creep=True, dynamics=True)
+        assert fit.model == model
+        assert f"dynamics fitted on {len(fit.dynamics_steps)} of the 12 edges of the 6 steps" in r.stdout, r.stdout
         assert model.lag_tau_s == pytest.approx(1e-3, rel=0.1)
         assert model.bending is None  # the default plant has none
         step = tmp_path / "step.toml"
@@ -66,37 +65,39 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
     assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
 
 
-def test_calibration_fits_the_dynamics_on_the_cleanly_measured_steps(tmp_path: Path) -> None:
+def test_calibration_fits_every_step_on_the_readings_that_exist() -> None:
+    # The default plant (noise, creep, 1 ms lag behind the 5 kHz amplifier) through the
+    # calibration signal at 1 kHz, offline; then 3 % of the readings missing in gaps of 1 to 5
+    # ticks spread over the record (a loaded machine's skipped ticks): the dynamics are still
+    # fitted on every edge of the six steps, and the model hardly moves.
     rate = 1000.0
     u = pl.calibration_signal(rate, 80.0, step_v=5.0, hold_s=10.0)
-    index = np.arange(u.size, dtype=np.int64)
-    measured = np.ones(u.size, dtype=bool)
-    edges = [int(round((calibration.REST_S + calibration.SINES_S + (2 * i + 1) * calibration.STEP_HOLD_S) * rate))
-             for i in range(calibration.DYNAMICS_STEPS)]
-    assert all(u[e - 1] == 0.0 and u[e] == 5.0 for e in edges)
-    path = tmp_path / "r.npz"
-    assert calibration.clean_dynamics_steps(index, u, measured, rate, path) == edges
-    measured[edges[0] + 5] = False  # one reading lost 5 ms after the first edge
-    measured[edges[1] + 40:edges[1] + 55] = False  # 15 % of the second's 0.1 s, after its first 20 ms
-    measured[edges[2] + 30:edges[2] + 35] = False  # 5 %, after the first 20 ms: clean enough
-    assert calibration.clean_dynamics_steps(index, u, measured, rate, path) == edges[2:]
-    # At a rate where the parts do not round alike, the edges still are the rising ones.
-    for odd in (333.0, 1001.0):
-        uo = pl.calibration_signal(odd, 80.0, step_v=5.0, hold_s=10.0)
-        ks = calibration.clean_dynamics_steps(np.arange(uo.size, dtype=np.int64), uo, np.ones(uo.size, dtype=bool),
-                                              odd, path)
-        assert len(ks) == calibration.DYNAMICS_STEPS
-        for i, k in enumerate(ks):
-            assert uo[k - 1] == 0.0 and uo[k] == 5.0
-            nominal = (calibration.REST_S + calibration.SINES_S + (2 * i + 1) * calibration.STEP_HOLD_S) * odd
-            assert abs(k - nominal) < 20, (i, k, nominal)
-    # A skipped tick at the edge holds 0 V one tick longer: the step is where the voltage moved.
-    late = u.copy()
-    late[edges[2]] = 0.0
-    assert calibration.clean_dynamics_steps(index, late, measured, rate, path) == [edges[2] + 1, *edges[3:]]
-    measured[edges[2] + 1] = measured[edges[3] + 19] = False
-    for e in edges[4:]:
-        measured[e] = False
-    with pytest.raises(calibration.CalibrationError,
-                       match=r"r\.npz: none of the 6 dynamics steps was measured cleanly .*missing: 1 %, 15 %, 6 %, 1 %, 1 %, 1 %"):
-        calibration.clean_dynamics_steps(index, u, measured, rate, path)
+    y = sim.Plant(seed=3).run(u, rate)
+    n_id = u.size - round(calibration.VALIDATION_S * rate)
+    whole = pl.identify(u[:n_id], y[:n_id], fs=rate, creep=True, dynamics=True)
+    edges = [int(round((calibration.REST_S + calibration.SINES_S + (i + 1) * calibration.STEP_HOLD_S) * rate))
+             for i in range(2 * calibration.DYNAMICS_STEPS)]
+    assert whole.dynamics_steps == edges
+    gaps = y.copy()
+    rng = np.random.default_rng(1)
+    k = 0
+    while k < gaps.size:
+        if rng.random() < 0.01:
+            n = int(rng.integers(1, 6))
+            gaps[k:k + n] = np.nan
+            k += n
+        k += 1
+    for e in edges[::3]:  # and in some steps' windows, one right after the edge
+        gaps[e + 1:e + 4] = np.nan
+    assert 0.02 < np.mean(np.isnan(gaps)) < 0.05
+    holed = pl.identify(u[:n_id], gaps[:n_id], fs=rate, creep=True, dynamics=True)
+    assert holed.dynamics_steps == edges
+    assert isinstance(whole.model, pl.Model) and isinstance(holed.model, pl.Model)
+    assert whole.model.lag_tau_s == pytest.approx(1e-3, rel=0.02)
+    assert holed.model.lag_tau_s == pytest.approx(whole.model.lag_tau_s, rel=0.01)
+    assert holed.model.hysteresis.dp == pytest.approx(whole.model.hysteresis.dp, rel=1e-3)
+    # With three quarters of every step's window missing, the refusal says why.
+    for e in edges:
+        gaps[e:e + 75] = np.nan
+    with pytest.raises(pl.InputError, match=r"none of the 12 voltage step\(s\) .* has readings for half of the 0.1 s"):
+        pl.identify(u[:n_id], gaps[:n_id], fs=rate, creep=True, dynamics=True)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
+from piezolin import _toml as tomllib
 from piezolin import config, daemon, record, sim
 from piezolin.profiles.piezolin import frames as proto
 from piezolin.cia301 import nmt
@@ -371,6 +372,12 @@ def test_examples_parse() -> None:
         cfg = config.load(EXAMPLES / name)
         assert cfg.daemon["rate_hz"] == 1000 and cfg.model_mode == "compensated"
     assert config.load(EXAMPLES / "can0.toml").bus == {"interface": "socketcan", "channel": "can0", "bitrate": 1000000}
+    # The 10 kHz example fits its declared bus; at classic CAN's 1 Mbit/s it would not.
+    fast = config.load(EXAMPLES / "sim10k.toml")
+    assert fast.daemon["rate_hz"] == 10_000 and fast.bus_load == pytest.approx(0.42)
+    text = (EXAMPLES / "sim10k.toml").read_text().replace("bitrate = 5000000", "bitrate = 1000000")
+    with pytest.raises(config.ConfigError, match=r"\[bus\] bitrate = 2625000 or more would carry 10000 Hz"):
+        config.parse(tomllib.loads(text), base=EXAMPLES)
 
 
 def run_in_process(tmp_path: Path, channel: str, rate: float = 1000,

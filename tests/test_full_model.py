@@ -209,14 +209,12 @@ def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
     yr = np.concatenate((np.zeros(pre), np.full(int(300 * fs), 60.0)))
     drift = {}
     for tail in (None, 1e4):
-        fit = pl.identify(u, y, fs=fs, creep=True, dynamics=True, step_max_v=5.0, creep_tail_s=tail)
+        fit = pl.identify(u, y, fs=fs, creep=True, dynamics=True, creep_tail_s=tail)
         assert isinstance(fit.model, pl.Model)
         comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=fs)
         e = Plant(seed=4).run(comp.compensate(yr), fs) - yr
         drift[tail] = float(np.mean(e[-10_000:]))
     assert abs(drift[1e4]) < 0.1 < abs(drift[None]), drift
-    with pytest.raises(pl.ParameterError, match=r"creep_tail_s extends the creep=True grid; with creep=\[1.0\]"):
-        pl.identify(u, y, fs=fs, creep=[1.0], creep_tail_s=1e4)
     with pytest.raises(pl.ParameterError, match="creep_tail_s must be a time in .* got 'long'"):
         pl.identify(u, y, fs=fs, creep=True, creep_tail_s="long")  # type: ignore[arg-type]
     for bad in (-3, True, 2.5, u.size):

@@ -73,9 +73,14 @@ def test_errors_name_the_problem() -> None:
     with pytest.raises(pl.InputError, match="u and y must have the same length, got 100 and 99"):
         pl.identify(ramp, ramp[:99])
     bad = ramp.copy()
-    bad[17] = np.nan
-    with pytest.raises(pl.InputError, match=r"y\[17\] is NaN"):
+    bad[17] = np.inf  # NaN is a missing reading; an infinity is no reading at all
+    with pytest.raises(pl.InputError, match=r"y\[17\] is inf"):
         pl.identify(ramp, bad)
+    u, y = record(PAPER, fs=100, periods=2)
+    with pytest.raises(pl.InputError, match=r"y holds 0 readings \(its other samples are NaN: missing\), too few"):
+        pl.identify(u, np.full(u.size, np.nan))
+    with pytest.raises(pl.InputError, match=r"u\[3\] is NaN"):
+        pl.identify(np.where(np.arange(u.size) == 3, np.nan, u), y)
     with pytest.raises(pl.InputError, match=r"u is constant \(5 V\)"):
         pl.identify(np.full(50, 5.0), np.zeros(50))
     u, y = record(PAPER, fs=100, periods=2)

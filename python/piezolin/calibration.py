@@ -7,7 +7,6 @@ signal's last ``VALIDATION_S`` seconds, checks it on those and writes the model 
 
 from __future__ import annotations
 
-import copy
 import math
 import sys
 from piezolin import _toml as tomllib
@@ -18,8 +17,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from piezolin._native import Model, ParameterError
-from piezolin.identification import Fit, identify
+from piezolin._native import MAX_RATE_HZ, Model, ParameterError
+from piezolin.identification import CREEP_TAIL_S, Fit, identify
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -27,17 +26,11 @@ FloatArray = npt.NDArray[np.float64]
 VALIDATION_S = 14.0
 #: Constant voltage around the dynamics steps [s] (identification needs 0.1 s each side).
 STEP_HOLD_S = 0.5
-#: Dynamics steps in the signal: the lag and mode are fitted on every one measured cleanly
-#: (``clean_dynamics_steps``), together, so a loaded machine's skipped ticks at one edge do
-#: not spoil the calibration, and the sensor noise and sampling jitter average out (at 1 kHz
-#: the plant's 1 ms lag fitted on one step scattered 0.93-1.02 ms over the six steps of one
-#: record; fitted on all six, by √6 or more less).
+#: Dynamics steps in the signal: the lag and mode are fitted on all their edges, up and down,
+#: together (those with readings for half their window, the missing ones left out), so the
+#: sensor noise and the sampling jitter average out (at 1 kHz the plant's 1 ms lag fitted on one step scattered
+#: 0.93-1.02 ms over the six steps of one record; fitted on all six, by √6 or more less).
 DYNAMICS_STEPS = 6
-#: After a dynamics step's edge, every reading must be there this long [s], and at most
-#: ``MAX_MISSING_AFTER_STEP`` of them missing over the 0.1 s the fit uses. Measured on a
-#: 500 Hz record of the plant's 1 ms lag: two readings lost 0-2 ms after the edge doubled the
-#: identified lag, 4-20 ms after it moved it by at most 8 %; 20 ms covers lags to a few ms.
-CLEAN_AFTER_EDGE_S = 0.02
 #: Rest at 0 V before anything moves [s].
 REST_S = 0.5
 #: Length of the hysteresis sines [s] (3 + 5 + 1 + 6 periods and the 3 s offset loops).
@@ -47,8 +40,8 @@ SINES_S = 18.0
 def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float = 5.0,
                        hold_s: float = 120.0) -> FloatArray:
     """The voltage excitation [V] at ``fs_hz`` samples/s that identifies hysteresis, creep and
-    the linear dynamics in one run (``identify(u, y, fs=fs_hz, creep=True, dynamics=True,
-    step_max_v=step_v)``), starting and ending at 0 V:
+    the linear dynamics in one run (``identify(u, y, fs=fs_hz, creep=True, dynamics=True)``),
+    starting and ending at 0 V:
 
     1. ``REST_S`` at 0 V (the record starts at rest);
     2. the hysteresis, about 18 s: three periods of a 1 Hz sine of ``amplitude_v``, one of
@@ -68,8 +61,8 @@ def calibration_signal(fs_hz: float, amplitude_v: float = 80.0, *, step_v: float
     With the default ``hold_s`` it lasts about 6.7 minutes (at most 10 minutes are allowed:
     ``hold_s ≤ 180``).
     """
-    if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= 1e5):
-        raise ParameterError(f"fs_hz must be a rate in [100, 100000] Hz, got {fs_hz!r}")
+    if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float)) or not (100.0 <= fs_hz <= MAX_RATE_HZ):
+        raise ParameterError(f"fs_hz must be a rate in [100, {MAX_RATE_HZ:g}] Hz, got {fs_hz!r}")
     for name, v in (("amplitude_v", amplitude_v), ("step_v", step_v)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < math.inf):
             raise ParameterError(f"{name} must be a voltage > 0, got {v!r}")
@@ -129,21 +122,19 @@ class Calibration:
     validation_span_um: float
     rate_hz: float
     record_path: Path
-    #: How many of the ``DYNAMICS_STEPS`` were measured cleanly and fitted the lag and mode.
-    dynamics_steps: int
+    #: Readings missing from the record (skipped ticks, lost frames, readings off schedule),
+    #: as a share of its ticks: the fit used the others.
+    missing_share: float
 
     def report(self) -> str:
         share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
-        missing = " (the others had readings missing)" if self.dynamics_steps < DYNAMICS_STEPS else ""
-        return (f"{self.fit.report()}\n  dynamics fitted on {self.dynamics_steps} of the {DYNAMICS_STEPS} steps{missing}\n"
+        edges = len(self.fit.dynamics_steps)
+        unread = " (the others had too few readings)" if edges < 2 * DYNAMICS_STEPS else ""
+        return (f"{self.fit.report()}\n  dynamics fitted on {edges} of the {2 * DYNAMICS_STEPS} edges of the "
+                f"{DYNAMICS_STEPS} steps{unread}; "
+                f"{100 * self.missing_share:.2g} % of the readings missing, left out\n"
                 f"  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
                 f"({share:.3g} % of its {self.validation_span_um:.4g} µm span)")
-
-
-#: How far the creep law is extrapolated beyond the calibration's holds [s] (``identify``'s
-#: ``creep_tail_s``): three hours. Measured offline on the default plant (1 kHz, holds of
-#: 30 s), a 60 µm step held 600 s stayed within 0.05 µm with it and drifted 1.0 µm without.
-CREEP_TAIL_S = 1e4
 
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
@@ -177,73 +168,27 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     if outcome.exit_code != 0 or not outcome.stats.get("reference_ended", True):
         raise RuntimeError(f"calibration run failed: {outcome.reason}")
     rec = report.load_run(record_path)
+    u, y = report.voltage_and_readings(rec)
     n_val = int(round(VALIDATION_S * rate))
-    if rec.u_v.size <= n_val + int(rate * 30):
-        raise RuntimeError(f"{record_path}: only {rec.u_v.size} usable samples; the calibration run was cut short")
-    steps_at = clean_dynamics_steps(rec.index, rec.u_v, rec.measured, rate, record_path)
-    n_id = rec.u_v.size - n_val
-    fit = identify(rec.u_v[:n_id], rec.y_um[:n_id], fs=rate, creep=True, dynamics=True, step_max_v=step_v * 1.001,
-                   steps_at=steps_at, creep_tail_s=creep_tail_s)
+    if u.size <= n_val + int(rate * 30):
+        raise RuntimeError(f"{record_path}: only {u.size} usable samples; the calibration run was cut short")
+    n_id = u.size - n_val
+    # identify's defaults are the calibration's: pl.identify on this record, without its
+    # held-out end, gives this model.
+    fit = identify(u[:n_id], y[:n_id], fs=rate, creep=True, dynamics=True, creep_tail_s=creep_tail_s)
     if not isinstance(fit.model, Model):
         raise TypeError("identify with creep and dynamics returns a Model")
-    simulated = copy.copy(fit.model).simulate(rec.u_v, rate) + fit.offset
-    err = simulated[n_id:] - rec.y_um[n_id:]
-    measured = rec.y_um[n_id:]
+    simulated = fit.model.simulate(u, rate) + fit.offset
+    read = np.isfinite(y[n_id:])
+    err = (simulated[n_id:] - y[n_id:])[read]
     result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
-                         validation_span_um=float(np.ptp(measured)), rate_hz=rate, record_path=record_path,
-                         dynamics_steps=len(steps_at))
+                         validation_span_um=float(np.ptp(y[n_id:][read])), rate_hz=rate, record_path=record_path,
+                         missing_share=float(np.mean(~np.isfinite(y))))
     fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
                               "span_um": result.validation_span_um})
     if plot is not None:
-        plot_calibration(plot, rec.t_s, rec.u_v, rec.y_um, simulated, n_id)
+        plot_calibration(plot, rec.t_s, u, y, simulated, n_id)
     return result
-
-
-#: Largest share of the readings over the 0.1 s after a dynamics step's edge that may be
-#: missing (skipped ticks, lost frames), the record there being interpolated. Measured on a
-#: 500 Hz calibration record: gaps right after the edge are what matters (a 4 ms gap there
-#: doubled the identified lag, 10 ms made it 4.6 ms for the plant's 1 ms), while 4-tick gaps
-#: cut at random around the step, 19 % of the readings, moved it by under 0.5 %. Hence
-#: ``CLEAN_AFTER_EDGE_S`` with none missing, and this share after it.
-MAX_MISSING_AFTER_STEP = 0.10
-
-
-class CalibrationError(RuntimeError):
-    """The calibration run's record cannot identify the model; the message says why."""
-
-
-def clean_dynamics_steps(index: npt.NDArray[np.int64], u_v: FloatArray, measured: npt.NDArray[np.bool_],
-                         rate_hz: float, record_path: Path) -> list[int]:
-    """The first samples (in the record's arrays) of the dynamics steps measured cleanly, in
-    order: every reading there for ``CLEAN_AFTER_EDGE_S``, and at most
-    ``MAX_MISSING_AFTER_STEP`` missing over the next 0.1 s. ``CalibrationError`` if none of
-    the ``DYNAMICS_STEPS`` is."""
-    fit_window = int(round(0.1 * rate_hz))
-    clean = int(round(CLEAN_AFTER_EDGE_S * rate_hz))
-    changes = np.flatnonzero(np.diff(u_v) != 0) + 1  # where the recorded voltage moves
-    rising = changes[u_v[changes] > u_v[changes - 1]]
-    # The signal rounds each part to whole samples: at rates where a part's length is not a
-    # whole number of samples the edges come a few samples off the nominal times.
-    slack = 2 * (DYNAMICS_STEPS + 8)
-    tried, clean_edges = [], []
-    for i in range(DYNAMICS_STEPS):
-        scheduled = round((REST_S + SINES_S + (2 * i + 1) * STEP_HOLD_S) * rate_hz) - int(index[0]) - slack
-        # The edge as applied: a skipped tick holds the voltage before, so it can come later.
-        after = rising[rising >= scheduled]
-        if after.size == 0 or after[0] + fit_window > u_v.size:
-            break
-        edge = int(after[0])
-        missing = 1.0 - float(np.mean(measured[edge:edge + fit_window]))
-        if measured[edge:edge + clean].all() and missing <= MAX_MISSING_AFTER_STEP:
-            clean_edges.append(edge)
-        tried.append(f"{100 * missing:.0f} %")
-    if clean_edges:
-        return clean_edges
-    raise CalibrationError(
-        f"{record_path}: none of the {DYNAMICS_STEPS} dynamics steps was measured cleanly (readings missing within "
-        f"{CLEAN_AFTER_EDGE_S * 1e3:g} ms of the edge or more than {100 * MAX_MISSING_AFTER_STEP:g} % of the 0.1 s "
-        f"after it; missing: {', '.join(tried) or 'no step found'}): skipped ticks or lost frames; the lag and "
-        "bending mode cannot be identified; run the calibration again on a quieter machine or with --rt")
 
 
 def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path) -> Any:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import copy
 import math
 from piezolin import _toml as tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Sequence
 from typing import Any, Literal
@@ -50,6 +50,11 @@ CREEP_TAUS_PER_DECADE = 3
 #: A fitted bending mode damped this much or more is not a vibration to shape (a cantilever's
 #: first mode has ζ of a few %): the dynamics are refitted as a lag alone.
 NO_RESONANCE_DAMPING = 0.3
+#: How far the creep law is extrapolated beyond a record's longest hold [s] by default
+#: (``identify``'s ``creep_tail_s``): three hours. Measured offline on the default plant (1 kHz,
+#: holds of 30 s), a 60 µm step held 600 s stayed within 0.05 µm with it and drifted 1.0 µm
+#: without.
+CREEP_TAIL_S = 1e4
 
 
 @dataclass
@@ -78,6 +83,8 @@ class Fit:
     #: Why the model cannot serve as a compensator, or None.
     message: str | None
     samples: int
+    #: The first samples of the steps the dynamics were fitted on (empty without dynamics).
+    dynamics_steps: list[int] = field(default_factory=list)
 
     @property
     def problems(self) -> list[str]:
@@ -250,12 +257,15 @@ def identify(
     creep: bool | Sequence[float] = False,
     dynamics: bool = False,
     bending: bool = True,
-    step_max_v: float = math.inf,
+    step_max_v: float | None = None,
     min_hold_s: float | None = None,
     steps_at: Sequence[int] | None = None,
-    creep_tail_s: float | None = None,
+    creep_tail_s: float | None = CREEP_TAIL_S,
 ) -> Fit:
-    """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm].
+    """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm], ``y`` NaN
+    where a reading is missing (skipped ticks, lost frames: the voltage held then is still in
+    ``u``, and the model runs through it as the actuator did; ``load_record`` gives a daemon's
+    record so). The defaults are ``piezolin calibrate``'s: the same record gives the same model.
 
     Without ``creep`` and ``dynamics`` it fits the static Bouc-Wen model (``Fit.model`` is a
     ``BoucWen``) to a record of any rate. ``n=None`` fits the paper's model (n = 1, exact
@@ -265,21 +275,22 @@ def identify(
     complete model and ``Fit.model`` is a ``Model``: ``creep=True`` fits creep gains on
     ``CREEP_TAUS_PER_DECADE`` time constants per decade from 10 ms to the longest hold (a
     sequence gives the time constants [s] instead); the record then needs a hold of at least
-    ``min_hold_s``. ``creep_tail_s`` (with ``creep=True``) extrapolates the logarithmic creep
-    law beyond the record's longest hold ``T``: the time constants go on to ``creep_tail_s``
-    and every mode from ``T / 10`` up shares one gain, the one the record's last decade shows
-    (a record cannot tell modes slower than its holds apart; the law, as vendors state it,
-    holds over many decades). ``dynamics=True`` fits a first-order lag and, with ``bending``, a bending
-    mode, from the largest step with 0.1 s of constant voltage on both sides no larger than
-    ``step_max_v`` [V] (keep it within what the amplifier slews in one sample), or from the
-    steps whose first samples are ``steps_at``, fitted together (``InputError`` naming the
-    first that is no such step): name those whose readings just after the edge are all
-    measured, since a response interpolated there reads as extra lag, and name several: at
-    1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor noise,
-    and ``n`` steps divide that by ``√n`` or more (``piezolin calibrate`` names every clean one of
-    its six). A fitted mode
-    damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is refitted as a lag alone.
-    The record must start at rest.
+    ``min_hold_s``. ``creep_tail_s`` (with ``creep=True``; default ``CREEP_TAIL_S``, None: none)
+    extrapolates the logarithmic creep law beyond the record's longest hold ``T``: the time
+    constants go on to ``creep_tail_s`` and every mode from ``T / 10`` up shares one gain, the
+    one the record's last decade shows (a record cannot tell modes slower than its holds apart;
+    the law, as vendors state it, holds over many decades). ``dynamics=True`` fits a
+    first-order lag and, with ``bending``, a bending mode, together on the record's steps with
+    0.1 s of constant voltage on both sides: by default every step of the record's smallest
+    size (``calibration_signal``'s dynamics steps; its larger steps are the creep holds', which
+    the amplifier slews), at most ``step_max_v`` [V] if given, or the steps whose first
+    samples are ``steps_at`` (``InputError`` naming the first that is no such step). A step is
+    fitted where half of its window or more was read; missing readings are left out, never
+    interpolated (interpolated just after an edge they read as extra lag). Several steps
+    matter: at 1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor
+    noise, and ``n`` steps divide that by ``√n`` or more. ``Fit.dynamics_steps`` names those
+    fitted. A fitted mode damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is
+    refitted as a lag alone. The record must start at rest.
 
     Memory (the static fit): the record itself as float64, 16 bytes per sample (``u`` and ``y`` are used in
     place when they already are contiguous float64 arrays, copied otherwise), and nothing more
@@ -310,9 +321,6 @@ def identify(
     if creep_tail_s is not None:
         if isinstance(creep_tail_s, bool) or not isinstance(creep_tail_s, (int, float)) or not 0 < creep_tail_s <= 1e6:
             raise ParameterError(f"creep_tail_s must be a time in (0, 1e6] s, got {creep_tail_s!r}")
-        if creep is not True:
-            raise ParameterError(f"creep_tail_s extends the creep=True grid; with creep={creep!r} give the time "
-                                 "constants themselves")
     if steps_at is not None and (isinstance(steps_at, (str, bytes)) or not isinstance(steps_at, (Sequence, np.ndarray))
                                  or np.ndim(steps_at) != 1):
         raise ParameterError(f"steps_at must be a sequence of steps' first samples, got {steps_at!r}")
@@ -343,7 +351,8 @@ def identify(
 def _fit(model: BoucWen | Model, raw: FitResult) -> Fit:
     return Fit(model=model, offset=raw.offset, h0=raw.h0, rmse=raw.rmse, nrmse=raw.nrmse, r2=raw.r2,
                iterations=raw.iterations, std_errors=raw.std_errors, invertible=raw.invertible,
-               invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples)
+               invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples,
+               dynamics_steps=list(raw.steps))
 
 
 def _creep_taus(tau_max_s: float) -> list[float]:
@@ -394,7 +403,9 @@ def load_model(path: str | Path) -> BoucWen | Model:
 
 def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
     """A voltage/displacement record: CSV with columns ``u_v`` and ``y_um`` (others ignored),
-    or ``.npz`` with arrays ``u_v`` and ``y_um``."""
+    or ``.npz`` with arrays ``u_v`` and ``y_um``; of a daemon's record, every tick's voltage and
+    its reading, NaN where none is usable (``report.voltage_and_readings``), as ``identify``
+    takes them."""
     path = Path(path)
     if path.suffix == ".npz":
         return _load_npz(path)
@@ -413,8 +424,8 @@ def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
 
 def _load_npz(path: Path) -> tuple[FloatArray, FloatArray]:
     """``u_v`` and ``y_um`` of an ``.npz``; of a daemon's record (``y_tick`` beside them), the
-    voltage at each tick a usable reading answers and that reading (``report.load_run``),
-    since its ``y_um`` column holds the latest reading when each tick closed."""
+    voltage at every tick and the reading answering it (``report.load_run``), since its
+    ``y_um`` column holds the latest reading when each tick closed."""
     import zipfile
 
     from piezolin import report

@@ -140,11 +140,10 @@ def _load_run(path: Path) -> Run:
 
 
 def voltage_and_readings(run: Run) -> tuple[FloatArray, FloatArray]:
-    """``(u_v, y_um)`` for identification: the voltage applied at each tick a usable reading
-    answers (for a skipped tick, the voltage held: its reference was never sent), and that
-    reading; no interpolated sample."""
-    m = run.measured
-    return run.u_v[m], run.y_um[m]
+    """``(u_v, y_um)`` for identification (``piezolin.identify``): the voltage the actuator had
+    at every tick (for a skipped tick the voltage held: its reference was never sent), and the
+    usable reading answering it, NaN where there is none (nothing interpolated)."""
+    return run.u_v, np.where(run.measured, run.y_um, np.nan)
 
 
 def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:

@@ -124,6 +124,15 @@ pub enum InputError {
         /// Why that many are needed, in words.
         why: &'static str,
     },
+    /// A series of readings holds too few that are not NaN (missing).
+    TooFewReadings {
+        /// The series' name.
+        name: &'static str,
+        /// Its readings (samples that are not NaN).
+        readings: usize,
+        /// The least the computation accepts.
+        needed: usize,
+    },
     /// A scalar argument is out of range.
     OutOfRange {
         /// The argument's name (`"fs"`, `"f"`, `"n"`, …).
@@ -147,6 +156,11 @@ impl fmt::Display for InputError {
             Self::TooShort { name, len, needed, why } => {
                 write!(f, "{name} has {len} samples, needs at least {needed}: {why}")
             }
+            Self::TooFewReadings { name, readings, needed } => write!(
+                f,
+                "{name} holds {readings} readings (its other samples are NaN: missing), too few: at least {needed} \
+                 are needed"
+            ),
             Self::OutOfRange { name, value, expected } => write!(f, "{name} must be {expected}, got {value}"),
         }
     }
@@ -157,6 +171,15 @@ impl core::error::Error for InputError {}
 /// The first non-finite sample of `xs`, as an [`InputError`] naming the series.
 pub fn check_finite(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
     match xs.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(InputError::NonFinite { name, index, value: xs[index] }),
+        None => Ok(()),
+    }
+}
+
+/// `Ok` when every value of `xs` is finite or NaN (a reading that is missing); the first
+/// infinite one is named otherwise.
+pub fn check_readings(name: &'static str, xs: &[f64]) -> Result<(), InputError> {
+    match xs.iter().position(|x| x.is_infinite()) {
         Some(index) => Err(InputError::NonFinite { name, index, value: xs[index] }),
         None => Ok(()),
     }

@@ -11,6 +11,11 @@
 //!    result.
 //! 3. **Report** parameters, RMSE, NRMSE, R², iterations, standard errors from the Jacobian,
 //!    and whether the model can serve as a compensator.
+//!
+//! **Missing readings.** A record's `y` may hold NaN where no reading was taken (skipped
+//! ticks, lost frames): the model still runs through every voltage sample as the actuator saw
+//! it, and only the readings that exist enter the errors and the statistics (the start's
+//! equation error uses the readings interpolated across the gaps).
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -19,7 +24,7 @@ use core::fmt;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::boucwen::{BoucWen, BoucWenParams};
-use crate::error::{check_finite, check_same_len, InputError};
+use crate::error::{check_finite, check_readings, check_same_len, InputError};
 use crate::math;
 use crate::minimize;
 
@@ -183,6 +188,16 @@ pub enum IdentifyError {
         /// The step asked for by its first sample that is none (`ModelIdentifyOptions::steps_at`).
         at: Option<usize>,
     },
+    /// Dynamics were asked for and the record has such steps, but none has readings for
+    /// at least half of its window (the others were missing: NaN).
+    StepsWithoutReadings {
+        /// The steps the dynamics would be fitted on.
+        steps: usize,
+        /// The window after each step [s].
+        window_s: f64,
+        /// The largest share of a window that was read [%].
+        best_percent: f64,
+    },
 }
 
 impl fmt::Display for IdentifyError {
@@ -215,6 +230,12 @@ impl fmt::Display for IdentifyError {
                 "steps_at: {k} is not the first sample of a voltage step of at most {max_v} V with \
                  {window_s} s of constant voltage before and after it"
             ),
+            Self::StepsWithoutReadings { steps, window_s, best_percent } => write!(
+                f,
+                "none of the {steps} voltage step(s) the dynamics are fitted on has readings for half of the \
+                 {window_s} s after it (the best: {best_percent:.0} %; the others are missing): the lag and \
+                 bending mode cannot be identified"
+            ),
         }
     }
 }
@@ -231,7 +252,8 @@ impl From<InputError> for IdentifyError {
 const MIN_SAMPLES: usize = 10;
 
 /// Identifies `dp, A, B, Γ` (and `n` if free), an output offset and the initial state from
-/// voltages `u` [V] and displacements `y` [µm] sampled at any rate.
+/// voltages `u` [V] and displacements `y` [µm] sampled at any rate (NaN: no reading at that
+/// sample; the voltage is still applied).
 pub fn identify(u: &[f64], y: &[f64], opts: &IdentifyOptions) -> Result<Fit, IdentifyError> {
     identify_through(u, y, opts, None)
 }
@@ -255,7 +277,11 @@ pub(crate) fn identify_through(
         .into());
     }
     check_finite("u", u)?;
-    check_finite("y", y)?;
+    check_readings("y", y)?;
+    let readings = y.iter().filter(|v| !v.is_nan()).count();
+    if readings < MIN_SAMPLES {
+        return Err(InputError::TooFewReadings { name: "y", readings, needed: MIN_SAMPLES }.into());
+    }
     if let Exponent::Fixed(n) = opts.n {
         if !(n.is_finite() && n >= 1.0) {
             return Err(InputError::OutOfRange { name: "n", value: n, expected: "finite and >= 1" }.into());
@@ -270,12 +296,47 @@ pub(crate) fn identify_through(
         return Err(IdentifyError::TooFewReversals { found: reversals });
     }
     let mut problem = Problem::new(u, y, opts.n);
+    let filled = (readings < y.len()).then(|| fill_gaps(y));
+    let seen = filled.as_deref().unwrap_or(y);
     if let Some(d) = dynamics {
-        problem.y_start = Some(d.undo_lag(y));
+        problem.y_start = Some(d.undo_lag(seen));
         problem.dynamics = Some(d);
+    } else if filled.is_some() {
+        problem.y_start = filled;
     }
     let start = problem.initial_estimate(umax - umin);
     problem.levenberg_marquardt(start, opts.max_iterations)
+}
+
+/// `y` with its NaN samples (missing readings) filled in linearly between the readings around
+/// them (held at the first and last reading beyond the ends): for the equation-error start.
+pub(crate) fn fill_gaps(y: &[f64]) -> Vec<f64> {
+    let mut out = y.to_vec();
+    let mut last: Option<usize> = None;
+    for k in 0..out.len() {
+        if out[k].is_nan() {
+            continue;
+        }
+        match last {
+            Some(j) if k > j + 1 => {
+                for i in j + 1..k {
+                    let w = (i - j) as f64 / (k - j) as f64;
+                    out[i] = out[j] + w * (out[k] - out[j]);
+                }
+            }
+            None => {
+                let first = out[k];
+                out[..k].fill(first);
+            }
+            _ => {}
+        }
+        last = Some(k);
+    }
+    if let Some(j) = last {
+        let v = out[j];
+        out[j + 1..].fill(v);
+    }
+    out
 }
 
 /// Direction changes of `u`, ignoring repeated samples.
@@ -299,9 +360,11 @@ fn count_reversals(u: &[f64]) -> usize {
 /// `[dp, a, b, gamma, offset, h0]`, then `n` when it is free.
 struct Problem<'a> {
     u: &'a [f64],
+    /// The readings, NaN where there is none.
     y: &'a [f64],
     n: Exponent,
-    y_mean: f64,
+    /// How many readings there are, and their sum of squares about their mean.
+    readings: usize,
     sst: f64,
     /// Linear dynamics after the static model, if any.
     dynamics: Option<&'a crate::identify_model::Dynamics>,
@@ -319,9 +382,11 @@ const N: usize = 6;
 
 impl<'a> Problem<'a> {
     fn new(u: &'a [f64], y: &'a [f64], n: Exponent) -> Self {
-        let y_mean = y.iter().sum::<f64>() / y.len() as f64;
-        let sst = y.iter().map(|v| (v - y_mean) * (v - y_mean)).sum();
-        Self { u, y, n, y_mean, sst, dynamics: None, y_start: None }
+        let seen = || y.iter().filter(|v| !v.is_nan());
+        let readings = seen().count();
+        let y_mean = seen().sum::<f64>() / readings as f64;
+        let sst = seen().map(|v| (v - y_mean) * (v - y_mean)).sum();
+        Self { u, y, n, readings, sst, dynamics: None, y_start: None }
     }
 
     fn len(&self) -> usize {
@@ -359,7 +424,11 @@ impl<'a> Problem<'a> {
             .zip(self.y)
             .map(|(&uk, &yk)| {
                 let r = sim.output(uk) - yk;
-                r * r
+                if yk.is_nan() {
+                    0.0
+                } else {
+                    r * r
+                }
             })
             .sum();
         cost.is_finite().then_some(cost)
@@ -391,17 +460,23 @@ impl<'a> Problem<'a> {
         let mut cost = 0.0;
         for (&uk, &yk) in self.u.iter().zip(self.y) {
             let r = base.output(uk) - yk;
-            cost += r * r;
+            let missing = yk.is_nan(); // every model still steps through the voltage
             for (i, sim) in perturbed.iter_mut().enumerate() {
                 row[i] = match sim {
                     Some(sim) => {
                         let rp = sim.output(uk) - yk;
-                        perturbed_cost[i] += rp * rp;
+                        if !missing {
+                            perturbed_cost[i] += rp * rp;
+                        }
                         (rp - r) / eps[i]
                     }
                     None => 0.0,
                 };
             }
+            if missing {
+                continue;
+            }
+            cost += r * r;
             for i in 0..np {
                 jtr[i] += row[i] * r;
                 for j in 0..=i {
@@ -432,7 +507,8 @@ impl<'a> Problem<'a> {
         let (u, y) = (self.u, self.y_start.as_deref().unwrap_or(self.y));
         let n = u.len() as f64;
         let um = u.iter().sum::<f64>() / n;
-        let cov: f64 = u.iter().zip(y).map(|(a, b)| (a - um) * (b - self.y_mean)).sum();
+        let y_mean = y.iter().sum::<f64>() / n;
+        let cov: f64 = u.iter().zip(y).map(|(a, b)| (a - um) * (b - y_mean)).sum();
         let var: f64 = u.iter().map(|a| (a - um) * (a - um)).sum();
         let slope = (cov / var).abs().max(f64::MIN_POSITIVE);
         let knots = knots(u, span_u / 200.0);
@@ -450,7 +526,7 @@ impl<'a> Problem<'a> {
     /// range; `h0` from the first sample.
     fn linear_start(&self, dp: f64, u_mean: f64, knots: &[usize]) -> Vec<f64> {
         let (u, y) = (self.u, self.y_start.as_deref().unwrap_or(self.y));
-        let c = self.y_mean - dp * u_mean;
+        let c = y.iter().sum::<f64>() / y.len() as f64 - dp * u_mean;
         let h = |k: usize| dp * u[k] - y[k] + c;
         let mut ata = Matrix3::<f64>::zeros();
         let mut atb = Vector3::<f64>::zeros();
@@ -479,7 +555,7 @@ impl<'a> Problem<'a> {
 
     fn levenberg_marquardt(&self, mut t: Vec<f64>, max_iterations: usize) -> Result<Fit, IdentifyError> {
         let np = self.len();
-        let nr = self.u.len();
+        let nr = self.readings;
         let not_finite = |iterations| IdentifyError::NotConverged { iterations, rmse: f64::NAN };
         let mut cost = self.cost(&t).ok_or(not_finite(0))?;
         let mut lambda = 1e-3;
@@ -534,13 +610,13 @@ impl<'a> Problem<'a> {
         match i {
             DP | A => t[DP],
             B | G => t[B].abs() + t[G].abs(),
-            C | H0 => math::sqrt(self.sst / self.y.len() as f64).max(1e-12),
+            C | H0 => math::sqrt(self.sst / self.readings as f64).max(1e-12),
             _ => 1.0,
         }
     }
 
     fn report(&self, t: &[f64], cost: f64, iterations: usize, jtj: &DMatrix<f64>) -> Fit {
-        let nr = self.u.len();
+        let nr = self.readings;
         let np = t.len();
         let params = self.params(t);
         let dof = nr.saturating_sub(np).max(1) as f64;
@@ -648,6 +724,35 @@ mod tests {
     }
 
     #[test]
+    fn missing_readings_leave_the_fit_to_the_readings_that_exist() {
+        // A fifth of the readings missing, in gaps of 1 to 7 samples (skipped ticks, lost
+        // frames), and the record's first: the model runs through their voltages and the fit
+        // is as exact as on the whole record; the statistics count the readings there are.
+        let p = BoucWenParams { dp: 1.4, a: 0.7, b: 0.01, gamma: 0.005, n: 1.0 };
+        let (u, y) = sine_record(p, 80.0, 200.0, 0.1, 2.0, 0);
+        let mut gaps = y.clone();
+        let mut rng = crate::rng::Rng::new(7);
+        let mut k = 0;
+        while k < gaps.len() {
+            if rng.uniform() < 0.06 {
+                let len = 1 + (rng.uniform() * 7.0) as usize;
+                gaps[k..(k + len).min(y.len())].fill(f64::NAN);
+                k += len;
+            }
+            k += 1;
+        }
+        gaps[0] = f64::NAN;
+        let missing = gaps.iter().filter(|v| v.is_nan()).count();
+        assert!((y.len() / 8..y.len() / 3).contains(&missing), "{missing}");
+        let fit = identify(&u, &gaps, &IdentifyOptions::default()).unwrap();
+        let q = fit.params;
+        for (got, want) in [(q.dp, p.dp), (q.a, p.a), (q.b, p.b), (q.gamma, p.gamma)] {
+            assert!(rel(got, want) < 1e-6, "got {q:?}");
+        }
+        assert!(fit.rmse < 1e-6 && fit.r2 > 1.0 - 1e-12, "{fit:?}");
+    }
+
+    #[test]
     fn recovers_noise_free_parameters() {
         let sets = [
             BoucWenParams::PAPER,
@@ -703,10 +808,15 @@ mod tests {
             Err(IdentifyError::Input(InputError::LengthMismatch { .. }))
         ));
         let mut bad = y.clone();
-        bad[42] = f64::NAN;
+        bad[42] = f64::INFINITY; // NaN is a missing reading, an infinity is not a reading at all
         assert!(matches!(
             identify(&u, &bad, &IdentifyOptions::default()),
             Err(IdentifyError::Input(InputError::NonFinite { name: "y", index: 42, .. }))
+        ));
+        let none = vec![f64::NAN; 100];
+        assert!(matches!(
+            identify(&u, &none, &IdentifyOptions::default()),
+            Err(IdentifyError::Input(InputError::TooFewReadings { name: "y", readings: 0, needed: 10 }))
         ));
         assert_eq!(
             identify(&[3.0; 50], &[1.0; 50], &IdentifyOptions::default()),

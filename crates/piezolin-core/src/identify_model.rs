@@ -6,7 +6,10 @@
 //! `step_window_s` of constant voltage before and after it (for the dynamics) and a hold of at
 //! least `min_hold_s` (for the creep).
 //!
-//! 1. **Dynamics** from the largest such step (or the steps named, fitted together): during
+//! 1. **Dynamics** from the steps of the record's smallest size class (every step within
+//!    `1.5×` the smallest qualifying one: a calibration keeps its dynamics steps small, within
+//!    the amplifier's one-sample slew, and repeats them; larger steps are the creep holds' and
+//!    are slewed), or from the steps named, fitted together: during
 //!    the hold `h` is constant (the hysteresis is rate independent), so the output is
 //!    `α + β·g(t) + creep`, `g` the unit step response of `G`. The lag `τ` (and `ωn`, `ζ`)
 //!    minimize the least-squares misfit of that form, summed over the steps, with each step's
@@ -37,7 +40,7 @@ use alloc::vec::Vec;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
-use crate::error::{check_finite, check_same_len, InputError};
+use crate::error::{check_finite, check_readings, check_same_len, InputError};
 use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
 use crate::linear::{Bending, BendingMode, CreepMode, Lag};
 use crate::math;
@@ -78,9 +81,10 @@ pub struct ModelIdentifyOptions {
     pub step_max_v: f64,
     /// The steps the dynamics are fitted on, by their first samples (the first at the new
     /// voltage), each with `step_window_s` of constant voltage on both sides and at most
-    /// `step_max_v`; empty (default): the largest such step. A caller that knows which steps
-    /// were measured cleanly (no readings missing just after the edge, where an interpolated
-    /// response reads as extra lag) names them; a step named twice counts once. Several
+    /// `step_max_v`; empty (default): every such step of the record's smallest size (within
+    /// 1.5× the smallest). Either way a step is fitted only where half its window or more was
+    /// read (`y` NaN: missing); missing readings are left out, not interpolated (interpolated
+    /// just after the edge they would read as extra lag). A step named twice counts once. Several
     /// steps are fitted together (one misfit summed over their windows, each with its own
     /// level, size and drift): at 1 kHz a 1 ms lag shows in three or four samples of each
     /// step, so the sensor noise and the sampling jitter on one step move the fitted lag by a
@@ -147,6 +151,8 @@ pub struct ModelFit {
     /// The hysteresis stage's fit: its `rmse`, `nrmse`, `r2` are those of the whole model's
     /// output error, its `offset` the output offset [µm].
     pub fit: Fit,
+    /// The first samples of the steps the dynamics were fitted on (empty without dynamics).
+    pub steps: Vec<usize>,
 }
 
 /// The linear dynamics `G` (lag then bending), a template cloned for each simulation.
@@ -230,21 +236,7 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let ts = 1.0 / opts.fs_hz;
     let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
     let dynamic = opts.lag || opts.bending;
-    let no_step = |at| IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v, at };
-    let step_starts: Vec<usize> = if !dynamic {
-        Vec::new()
-    } else if opts.steps_at.is_empty() {
-        vec![largest_step(u, window, opts.step_max_v).ok_or(no_step(None))?]
-    } else {
-        let found: Vec<usize> = steps(u, window, opts.step_max_v).collect();
-        if let Some(&k) = opts.steps_at.iter().find(|k| !found.contains(k)) {
-            return Err(no_step(Some(k)));
-        }
-        let mut named = opts.steps_at.clone();
-        named.sort_unstable();
-        named.dedup();
-        named
-    };
+    let step_starts = if dynamic { dynamics_steps(u, y, opts, window)? } else { Vec::new() };
     let creep_wanted = !opts.creep_taus_s.is_empty();
     if creep_wanted {
         let longest = holds(u, 1).iter().map(|&(a, b)| b - a).max().unwrap_or(0) as f64 * ts;
@@ -267,10 +259,11 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let mut dynamics = Dynamics { lag: None, bending: None };
     let rounds = if dynamic && creep_wanted { 3 } else { 1 };
     let mut regressors: Vec<Vec<f64>> = Vec::new();
+    let mut fitted_steps = step_starts.clone();
     for _ in 0..rounds {
         if !step_starts.is_empty() {
             // The record with the creep found so far removed, after each step.
-            let windows: Vec<Vec<f64>> = (step_starts.iter())
+            let all: Vec<Vec<f64>> = (step_starts.iter())
                 .map(|&k0| {
                     let mut yw: Vec<f64> = y[k0..k0 + window].to_vec();
                     for (r, k) in regressors.iter().zip(&creep_k) {
@@ -281,6 +274,9 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
                     yw
                 })
                 .collect();
+            let kept = consistent_steps(&all, ts);
+            fitted_steps = kept.iter().map(|&i| step_starts[i]).collect();
+            let windows: Vec<Vec<f64>> = kept.iter().map(|&i| all[i].clone()).collect();
             (lag_tau, mode) = fit_dynamics(&windows, ts, opts.lag, opts.bending);
             dynamics = Dynamics::new(lag_tau, mode, ts)
                 .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
@@ -326,14 +322,45 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
         lag_tau_s: lag_tau,
         bending: mode,
     };
-    Ok(ModelFit { model, fit })
+    Ok(ModelFit { model, fit, steps: fitted_steps })
+}
+
+/// The steps the dynamics are fitted on (see [`ModelIdentifyOptions::steps_at`]), each with
+/// `window` samples after its first; errors name what is missing.
+fn dynamics_steps(
+    u: &[f64],
+    y: &[f64],
+    opts: &ModelIdentifyOptions,
+    window: usize,
+) -> Result<Vec<usize>, IdentifyError> {
+    let no_step = |at| IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v, at };
+    let candidates = if opts.steps_at.is_empty() {
+        smallest_steps(u, window, opts.step_max_v)
+    } else {
+        let found: Vec<usize> = steps(u, window, opts.step_max_v).collect();
+        if let Some(&k) = opts.steps_at.iter().find(|k| !found.contains(k)) {
+            return Err(no_step(Some(k)));
+        }
+        let mut named = opts.steps_at.clone();
+        named.sort_unstable();
+        named.dedup();
+        named
+    };
+    if candidates.is_empty() {
+        return Err(no_step(None));
+    }
+    read_steps(y, &candidates, window).map_err(|best| IdentifyError::StepsWithoutReadings {
+        steps: candidates.len(),
+        window_s: opts.step_window_s,
+        best_percent: 100.0 * best,
+    })
 }
 
 /// The record's and options' own checks, before anything is fitted.
 fn check_record(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<(), IdentifyError> {
     check_same_len("u", u, "y", y)?;
     check_finite("u", u)?;
-    check_finite("y", y)?;
+    check_readings("y", y)?;
     let positive = |name, v: f64| {
         if v.is_finite() && v > 0.0 {
             Ok(())
@@ -384,9 +411,31 @@ fn steps(u: &[f64], window: usize, max_v: f64) -> impl Iterator<Item = usize> + 
     starts.into_iter().filter(move |&k| (u[k] - u[k - 1]).abs() <= max_v)
 }
 
-/// The first sample of the largest of [`steps`].
-fn largest_step(u: &[f64], window: usize, max_v: f64) -> Option<usize> {
-    steps(u, window, max_v).max_by(|&a, &b| (u[a] - u[a - 1]).abs().total_cmp(&(u[b] - u[b - 1]).abs()))
+/// How much larger than the smallest qualifying step a step may be and still be fitted by
+/// default: the record's dynamics steps are its smallest ones, repeated.
+const STEP_SIZE_CLASS: f64 = 1.5;
+
+/// The [`steps`] of the record's smallest size: within [`STEP_SIZE_CLASS`] of the smallest.
+fn smallest_steps(u: &[f64], window: usize, max_v: f64) -> Vec<usize> {
+    let size = |k: usize| (u[k] - u[k - 1]).abs();
+    let all: Vec<usize> = steps(u, window, max_v).collect();
+    let smallest = all.iter().map(|&k| size(k)).fold(f64::INFINITY, f64::min);
+    all.into_iter().filter(|&k| size(k) <= STEP_SIZE_CLASS * smallest).collect()
+}
+
+/// The least share of a step's window that must be read (not NaN) for it to be fitted.
+const MIN_STEP_READINGS: f64 = 0.5;
+
+/// The `steps` whose `window` samples from their first hold readings for at least
+/// [`MIN_STEP_READINGS`] of the window; `Err` with the best share when none does.
+fn read_steps(y: &[f64], steps: &[usize], window: usize) -> Result<Vec<usize>, f64> {
+    let share = |k: usize| y[k..k + window].iter().filter(|v| !v.is_nan()).count() as f64 / window as f64;
+    let read: Vec<usize> = steps.iter().copied().filter(|&k| share(k) >= MIN_STEP_READINGS).collect();
+    if read.is_empty() {
+        Err(steps.iter().map(|&k| share(k)).fold(0.0, f64::max))
+    } else {
+        Ok(read)
+    }
 }
 
 /// Samples skipped at the start of a hold before its creep is fitted: three lag time
@@ -411,7 +460,8 @@ fn settle_samples(d: &Dynamics, ts: f64) -> usize {
 }
 
 /// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics,
-/// summed over the windows (all one length, each with its own `α, β, γ`).
+/// summed over the windows (all one length, each with its own `α, β, γ`), over the readings
+/// each window has (NaN: missing).
 fn step_misfit(windows: &[Vec<f64>], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
     let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else {
         return f64::INFINITY;
@@ -420,19 +470,56 @@ fn step_misfit(windows: &[Vec<f64>], ts: f64, lag_tau_s: Option<f64>, mode: Opti
     let scale = 1.0 / windows[0].len() as f64;
     let rows: Vec<Vector3<f64>> =
         (0..windows[0].len()).map(|j| Vector3::new(1.0, d.step(1.0), j as f64 * scale)).collect();
-    let Some(inv) = rows.iter().map(|r| r * r.transpose()).sum::<Matrix3<f64>>().try_inverse() else {
-        return f64::INFINITY;
-    };
     let mut misfit = 0.0;
     for yw in windows {
-        let (mut atb, mut yy) = (Vector3::<f64>::zeros(), 0.0);
-        for (row, &v) in rows.iter().zip(yw) {
-            atb += row * (v - yw[0]);
-            yy += (v - yw[0]) * (v - yw[0]);
+        let Some(&y0) = yw.iter().find(|v| !v.is_nan()) else {
+            continue;
+        };
+        let (mut ata, mut atb, mut yy) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros(), 0.0);
+        for (row, &v) in rows.iter().zip(yw).filter(|(_, v)| !v.is_nan()) {
+            ata += row * row.transpose();
+            atb += row * (v - y0);
+            yy += (v - y0) * (v - y0);
         }
+        let Some(inv) = ata.try_inverse() else {
+            return f64::INFINITY;
+        };
         misfit += (yy - (atb.transpose() * inv * atb)[0]).max(0.0);
     }
     misfit
+}
+
+/// The windows (indices) whose own lag agrees with the others': each window's lag alone is
+/// fitted, and those within `max(3 robust deviations, 10 %)` of the median are kept. A step the
+/// actuator did not see as commanded (its voltage held late by a stall of the amplifier's node,
+/// readings taken late) reads as a lag of its own; the median of a few steps is not moved by
+/// it, where one joint fit would be.
+fn consistent_steps(windows: &[Vec<f64>], ts: f64) -> Vec<usize> {
+    if windows.len() < 3 {
+        return (0..windows.len()).collect();
+    }
+    let span = windows[0].len() as f64 * ts;
+    let ln_taus: Vec<f64> = (windows.iter())
+        .map(|w| {
+            let one = core::slice::from_ref(w);
+            let misfit = |ln_tau: f64| ((), step_misfit(one, ts, Some(math::exp(ln_tau)), None));
+            minimize::golden_section(misfit, math::ln(ts / 20.0), math::ln(span / 3.0), 60).0
+        })
+        .collect();
+    let median = |xs: &[f64]| {
+        let mut v = xs.to_vec();
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        }
+    };
+    let m = median(&ln_taus);
+    let deviations: Vec<f64> = ln_taus.iter().map(|t| (t - m).abs()).collect();
+    let spread = (3.0 * 1.4826 * median(&deviations)).max(math::ln(1.1));
+    (0..windows.len()).filter(|&i| deviations[i] <= spread).collect()
 }
 
 /// Lag time constant and bending mode from the windows after the steps (all one length).
@@ -540,15 +627,24 @@ fn fit_creep(
     let (mut row, mut basis) = (vec![0.0; n], vec![0.0; m]);
     for &(a, b) in holds {
         let a = a + skip;
-        let len = (b - a) as f64;
+        // Only the readings there are count (NaN: missing); the free responses run on.
+        let read = |k: &usize| !y[*k].is_nan();
+        let count = (a..b).filter(read).count();
+        if count == 0 {
+            continue;
+        }
+        let len = count as f64;
         // Pass 1: the hold's means, so that the sums below are of centred values.
-        let y_mean = y[a..b].iter().sum::<f64>() / len;
-        let r_mean: Vec<f64> = regressors.iter().map(|r| r[a..b].iter().sum::<f64>() / len).collect();
+        let y_mean = (a..b).filter(read).map(|k| y[k]).sum::<f64>() / len;
+        let r_mean: Vec<f64> =
+            regressors.iter().map(|r| (a..b).filter(read).map(|k| r[k]).sum::<f64>() / len).collect();
         let mut e_mean = vec![0.0; m];
         free.restart();
-        for _ in a..b {
+        for k in a..b {
             free.next_into(&mut basis);
-            e_mean.iter_mut().zip(&basis).for_each(|(s, v)| *s += v / len);
+            if read(&k) {
+                e_mean.iter_mut().zip(&basis).for_each(|(s, v)| *s += v / len);
+            }
         }
         // Pass 2: the normal equations of the hold, with and against the free responses.
         let mut rr = DMatrix::<f64>::zeros(n, n);
@@ -558,10 +654,13 @@ fn fit_creep(
         let mut ey = DVector::<f64>::zeros(m);
         free.restart();
         for k in a..b {
+            free.next_into(&mut basis);
+            if !read(&k) {
+                continue;
+            }
             for (v, (r, mean)) in row.iter_mut().zip(regressors.iter().zip(&r_mean)) {
                 *v = r[k] - mean;
             }
-            free.next_into(&mut basis);
             basis.iter_mut().zip(&e_mean).for_each(|(v, mean)| *v -= mean);
             let dy = y[k] - y_mean;
             for i in 0..n {
@@ -726,10 +825,11 @@ mod tests {
     }
 
     #[test]
-    fn steps_at_fits_the_dynamics_on_the_step_named() {
-        // The largest step (50 V → −40 V) is measured badly: the 4 ms after its edge are a
-        // straight line (readings lost and interpolated), which reads as a longer lag. Named,
-        // the clean 0 → 50 V step gives the lag back.
+    fn steps_default_to_the_smallest_and_missing_readings_are_left_out_not_interpolated() {
+        // The record's steps: 0 → 50 V, 50 → −40 V (the largest) and −40 → 10 V. By default the
+        // two 50 V steps are fitted (the smallest size class). The largest is then named, its
+        // 4 ms after the edge lost: interpolated they read as a longer lag; left missing (NaN)
+        // the fit uses the readings there are and gives the lag back.
         let fs = 2000.0;
         let u = record(fs);
         let p = ModelParams { bending: None, ..truth() };
@@ -737,24 +837,38 @@ mod tests {
         let mut y = vec![0.0; u.len()];
         m.simulate_into(&u, fs, &mut y).unwrap();
         let window = (0.1 * fs) as usize;
-        let clean = ((0.2 + 1.0 + 0.3) * fs) as usize;
-        let largest = largest_step(&u, window, f64::INFINITY).unwrap();
-        assert_eq!(steps(&u, window, f64::INFINITY).collect::<Vec<_>>(), [clean, largest, largest + 15 * 2000]);
+        let first = ((0.2 + 1.0 + 0.3) * fs) as usize;
+        let largest = first + 15 * 2000;
+        assert_eq!(steps(&u, window, f64::INFINITY).collect::<Vec<_>>(), [first, largest, largest + 15 * 2000]);
+        assert_eq!(smallest_steps(&u, window, f64::INFINITY), [first, largest + 15 * 2000]);
         let (a, b) = (largest - 1, largest + 8);
-        for k in a..b {
-            y[k] = y[a] + (y[b] - y[a]) * (k - a) as f64 / (b - a) as f64;
+        let mut interpolated = y.clone();
+        let mut missing = y.clone();
+        for k in a + 1..b {
+            interpolated[k] = y[a] + (y[b] - y[a]) * (k - a) as f64 / (b - a) as f64;
+            missing[k] = f64::NAN;
         }
         let taus = vec![0.5, 5.0, 50.0];
         let opts = ModelIdentifyOptions { creep_taus_s: taus, ..ModelIdentifyOptions::new(fs) };
-        let biased = identify_model(&u, &y, &opts).unwrap().model.lag_tau_s.unwrap();
+        let by_default = identify_model(&u, &interpolated, &opts).unwrap().model.lag_tau_s.unwrap();
+        assert!(rel(by_default, 1e-3) < 0.01, "{by_default}");
+        let named = ModelIdentifyOptions { steps_at: vec![largest], ..opts.clone() };
+        let biased = identify_model(&u, &interpolated, &named).unwrap().model.lag_tau_s.unwrap();
         assert!(rel(biased, 1e-3) > 0.2, "{biased}");
-        let named = ModelIdentifyOptions { steps_at: vec![clean], ..opts.clone() };
-        let lag = identify_model(&u, &y, &named).unwrap().model.lag_tau_s.unwrap();
+        let lag = identify_model(&u, &missing, &named).unwrap().model.lag_tau_s.unwrap();
         assert!(rel(lag, 1e-3) < 0.01, "{lag}");
-        let wrong = ModelIdentifyOptions { steps_at: vec![clean, clean + 1], ..opts };
+        let wrong = ModelIdentifyOptions { steps_at: vec![first, first + 1], ..opts.clone() };
         let e = identify_model(&u, &y, &wrong).unwrap_err();
-        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(clean + 1) });
-        assert!(alloc::format!("{e}").starts_with(&alloc::format!("steps_at: {} is not", clean + 1)), "{e}");
+        assert_eq!(e, IdentifyError::NoStep { window_s: 0.1, max_v: f64::INFINITY, at: Some(first + 1) });
+        assert!(alloc::format!("{e}").starts_with(&alloc::format!("steps_at: {} is not", first + 1)), "{e}");
+        // A step whose window is mostly unread cannot be fitted, and says so.
+        let mut unread = y.clone();
+        for k in [first, largest + 15 * 2000] {
+            unread[k..k + 3 * window / 4].fill(f64::NAN);
+        }
+        let e = identify_model(&u, &unread, &opts).unwrap_err();
+        assert_eq!(e, IdentifyError::StepsWithoutReadings { steps: 2, window_s: 0.1, best_percent: 25.0 });
+        assert!(alloc::format!("{e}").contains("none of the 2 voltage step(s)"), "{e}");
     }
 
     #[test]
@@ -789,6 +903,42 @@ mod tests {
         let rms = |e: &[f64]| math::sqrt(e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64);
         assert!(rms(&one) > 0.01, "one step: {one:?}");
         assert!(rms(&six) < rms(&one) / 2.0, "six steps: {six:?}, one: {one:?}");
+    }
+
+    #[test]
+    fn a_step_the_actuator_saw_late_is_left_out_of_the_dynamics() {
+        // Six 5 V steps up and down at 1 kHz; at the third the actuator got the new voltage
+        // two samples late (its node stalled), though the record says it on time. Fitted
+        // together, that step alone made the lag a fifth long; its own lag is far from the
+        // others', so it is left out, and the lag is right.
+        let fs = 1000.0;
+        let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
+        let mut starts = Vec::new();
+        for _ in 0..6 {
+            u.extend(vec![0.0; 500]);
+            starts.push(u.len());
+            u.extend(vec![5.0; 500]);
+        }
+        u.extend(vec![0.0; 500]);
+        let p = ModelParams { creep: vec![], bending: None, ..truth() };
+        let seen = |u: &[f64]| {
+            let mut y = vec![0.0; u.len()];
+            Model::new(p.clone(), fs).unwrap().simulate_into(u, fs, &mut y).unwrap();
+            y
+        };
+        let mut applied = u.clone();
+        applied[starts[2]] = 0.0;
+        applied[starts[2] + 1] = 0.0;
+        let y = seen(&applied);
+        let opts = ModelIdentifyOptions { creep_taus_s: vec![], ..ModelIdentifyOptions::new(fs) };
+        let fit = identify_model(&u, &y, &opts).unwrap();
+        let ups: Vec<usize> = fit.steps.iter().copied().filter(|&k| u[k] > u[k - 1]).collect();
+        assert_eq!(ups, [starts[0], starts[1], starts[3], starts[4], starts[5]]);
+        assert!(rel(fit.model.lag_tau_s.unwrap(), 1e-3) < 1e-3, "{:?}", fit.model.lag_tau_s);
+        let together = ModelIdentifyOptions { steps_at: starts.clone(), ..opts };
+        let two = ModelIdentifyOptions { steps_at: vec![starts[1], starts[2]], ..together.clone() };
+        let joint = identify_model(&u, &y, &two).unwrap().model.lag_tau_s.unwrap();
+        assert!(rel(joint, 1e-3) > 0.2, "{joint}");
     }
 
     #[test]

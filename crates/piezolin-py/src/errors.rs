@@ -97,6 +97,7 @@ pub fn from_input(e: &core::InputError) -> PyErr {
         E::NonFinite { name, value, .. } => Cause::named(name).value(value).expected("finite"),
         E::LengthMismatch { left, .. } => Cause::named(left).expected("the same length"),
         E::TooShort { name, len, .. } => Cause::named(name).value(len as f64),
+        E::TooFewReadings { name, readings, .. } => Cause::named(name).value(readings as f64),
         E::OutOfRange { name, value, expected } => Cause::named(name).value(value).expected(expected),
     };
     input(e.to_string(), cause)

@@ -176,8 +176,8 @@ impl PyModel {
 /// (`lag`), a bending mode (`bending`), then the hysteresis on what is left. `step_max_v`
 /// bounds the voltage step the dynamics are fitted on (keep it within the amplifier's
 /// one-sample slew); `steps_at` names the steps fitted together by their first samples
-/// (default, empty: the largest). Options left None take the core's defaults
-/// (`identify_defaults()`).
+/// (default, empty: the record's smallest size class). `y` may hold NaN where a reading is
+/// missing. Options left None take the core's defaults (`identify_defaults()`).
 /// Returns the model and the fit of its output error.
 #[pyfunction]
 #[pyo3(signature = (
@@ -221,6 +221,6 @@ pub fn identify_model_raw<'py>(
         ..d
     };
     let fit = py.detach(|| core::identify_model(u, y, &opts)).map_err(|e| identify_error(&e))?;
-    let result = PyFitResult::from_fit(py, &fit.fit, u.len())?;
+    let result = PyFitResult::from_fit(py, &fit.fit, u.len(), fit.steps)?;
     Ok((PyModel::from_params(fit.model)?, result))
 }

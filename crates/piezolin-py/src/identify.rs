@@ -44,6 +44,9 @@ pub struct PyFitResult {
     /// Samples in the record.
     #[pyo3(get)]
     samples: usize,
+    /// The first samples of the steps the dynamics were fitted on (empty for the static fit).
+    #[pyo3(get)]
+    steps: Vec<usize>,
     std_errors: Vec<(&'static str, f64)>,
 }
 
@@ -90,7 +93,7 @@ pub fn identify_raw<'py>(
         max_iterations: max_iterations.unwrap_or(core::IdentifyOptions::default().max_iterations),
     };
     let fit = py.detach(|| core::identify(u, y, &opts)).map_err(|e| identify_error(&e))?;
-    PyFitResult::from_fit(py, &fit, u.len())
+    PyFitResult::from_fit(py, &fit, u.len(), Vec::new())
 }
 
 /// The identification options' defaults, defined once in the core (`IdentifyOptions`,
@@ -118,12 +121,13 @@ pub fn identify_error(e: &core::IdentifyError) -> PyErr {
         core::IdentifyError::TooFewReversals { .. }
         | core::IdentifyError::NoLongHold { .. }
         | core::IdentifyError::NoStep { .. } => errors::input(e.to_string(), errors::Cause::named("u")),
+        core::IdentifyError::StepsWithoutReadings { .. } => errors::input(e.to_string(), errors::Cause::named("y")),
     }
 }
 
 impl PyFitResult {
-    /// The result for `fit`, identified from `samples` samples.
-    pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize) -> PyResult<Self> {
+    /// The result for `fit`, identified from `samples` samples (the dynamics on `steps`).
+    pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize, steps: Vec<usize>) -> PyResult<Self> {
         let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
         let se = fit.std_errors;
         let mut std_errors =
@@ -143,6 +147,7 @@ impl PyFitResult {
             invertibility_bound: fit.invertibility_bound,
             message: fit.invertibility_message(),
             samples,
+            steps,
             std_errors,
         })
     }

@@ -482,6 +482,9 @@ class FitResult:
     @property
     def samples(self) -> int: ...
     @property
+    def steps(self) -> list[int]:
+        """The first samples of the steps the dynamics were fitted on (empty for the static fit)."""
+    @property
     def std_errors(self) -> dict[str, float]: ...
 
 class _RecordLayout(TypedDict):

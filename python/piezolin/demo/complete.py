@@ -220,7 +220,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profil
     np.save(sweep_path, ref)
 
     # The identification runs first and alone: a loaded machine skips ticks, and the
-    # calibration's dynamics steps need their readings (``calibration.clean_dynamics_steps``).
+    # calibration's dynamics steps need readings for half of each window.
     ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0', 3.25, 3.25)
     u, y = report.voltage_and_readings(report.load_run(ident))
     fit = identify(u, y)  # the hysteresis-only model, identified as the paper's demo does
