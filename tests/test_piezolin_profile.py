@@ -184,3 +184,28 @@ def test_sent_ticks_name_the_tick_only_when_it_can_be_known() -> None:
     assert sent.answered(40_000 - sent.HISTORY) == 39_999 - sent.HISTORY
     sent.sent(70_000)  # a long stall: 70 000 % 65 536 = 4 464, the sequence of tick 4 464 earlier
     assert sent.answered(70_000 % p.SEQ_MODULUS) == 39_999
+
+
+def test_the_ticks_fast_displacement_path_agrees_with_accept() -> None:
+    """The daemon reads each tick's displacement without making a frame object: for any frame on
+    the displacement id it gives what ``accept`` gives, and counts what ``accept`` counts."""
+    c = p.Codec(0x10)
+    rng = np.random.default_rng(3)
+    frames = []
+    seq = 0
+    for _ in range(400):
+        seq = (seq + int(rng.choice([0, 1, 1, 1, 2, 7]))) % p.SEQ_MODULUS  # repeats and gaps
+        m = c.encode(p.Displacement((int(rng.integers(-(2**31), 2**31)),), seq))
+        kind = rng.random()
+        if kind < 0.05:
+            m.data = m.data[:-1]
+            m.dlc = len(m.data)
+        elif kind < 0.08:
+            m.is_extended_id = True
+        frames.append(m)
+    slow, fast = p.Receiver(c), p.Receiver(c)
+    for m in frames:
+        f = slow.accept(m)
+        got = fast.displacement(m)
+        assert got == (None if f is None else (f.nm[0], f.seq))  # type: ignore[union-attr]
+    assert (fast.errors, fast.lost) == (slow.errors, slow.lost) and slow.errors["malformed"] > 0

@@ -125,6 +125,10 @@ class Codec:
         # One channel: a second int32 reading beside the 16-bit sequence would need 10 bytes.
         self._sp = struct.Struct("<hH")
         self._disp = struct.Struct("<iH")
+        #: The setpoint's payload written into a message's data in place (``Setpoint`` bytes).
+        self.pack_setpoint_into = self._sp.pack_into
+        #: A displacement payload's ``(nm, seq)`` (``Displacement`` bytes).
+        self.unpack_displacement = self._disp.unpack
 
     def encode(self, frame: Frame) -> can.Message:
         if isinstance(frame, Nmt):
@@ -235,6 +239,25 @@ class Receiver:
         if e is None or not e.is_error:
             return None
         return Emcy(e.code, e.register, e.info)
+
+    def displacement(self, msg: can.Message) -> tuple[int, int] | None:
+        """``accept`` for a frame on the displacement id, without making the frame: its
+        ``(nm, seq)``, or None when ``accept`` would give none (then counted as it counts).
+        The daemon's tick reads one per tick."""
+        d = msg.data
+        if len(d) != DISPLACEMENT_BYTES or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            self.accept(msg)  # rejected there, counted and logged
+            return None
+        nm, seq = self.codec.unpack_displacement(d)
+        last = self._last_seq.get(Displacement)
+        if last is not None:
+            delta = (seq - last) % SEQ_MODULUS
+            if delta == 0:
+                self._reject("sequence", f"Displacement seq {seq} repeated")
+                return None
+            self.lost += delta - 1
+        self._last_seq[Displacement] = seq
+        return nm, seq
 
     def reset_sequence(self) -> None:
         self._last_seq.clear()

@@ -85,6 +85,9 @@ class PiezolinLink(Link):
         #: The ids the daemon reads (the monitor's is decoded and counted).
         self.listened_ids = frozenset((c.displacement_id, c.heartbeat_id, c.emcy_id, c.monitor_id))
         self.ignored = 0
+        #: The setpoint frame, sent with its data rewritten in place each tick.
+        self._setpoint = can.Message(arbitration_id=c.setpoint_id, data=bytearray(frames.SETPOINT_BYTES),
+                                     is_extended_id=False)
         filter_at_source(bus, sorted(self.listened_ids))
 
     def start(self, stop_requested: Callable[[], bool]) -> bool:
@@ -107,7 +110,12 @@ class PiezolinLink(Link):
         return False
 
     def send_setpoint(self, tick: Tick) -> None:
-        self.send(self.codec.encode(frames.Setpoint((tick.code,), tick.index % frames.SEQ_MODULUS)))
+        msg = self._setpoint
+        if self.logger is not None:  # a log may keep the message to write it later
+            msg = can.Message(arbitration_id=msg.arbitration_id, data=bytearray(frames.SETPOINT_BYTES),
+                              is_extended_id=False)
+        self.codec.pack_setpoint_into(msg.data, 0, tick.code, tick.index % frames.SEQ_MODULUS)
+        self.send(msg)
         self.sent.sent(tick.index)
 
     def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
@@ -115,19 +123,22 @@ class PiezolinLink(Link):
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         listened = self.listened_ids
+        displacement_id = self.codec.displacement_id
         while True:
             m = self.recv(0.0)
             if m is None:
                 break
             if m.arbitration_id not in listened or m.is_extended_id:
                 self.ignored += 1
+            elif m.arbitration_id == displacement_id:  # the tick's reading, without a frame object
+                d = self.rx.displacement(m)
+                if d is not None:
+                    nm, seq = d
+                    readings.append(reading(nm / 1000.0, self.sent.answered(seq),
+                                            out_of_range=at_range_end(nm, frames.DISPLACEMENT_BITS)))
             else:
                 f = self.rx.accept(m)
-                if isinstance(f, frames.Displacement):
-                    nm = f.nm[0]
-                    readings.append(reading(nm / 1000.0, self.sent.answered(f.seq),
-                                            out_of_range=at_range_end(nm, frames.DISPLACEMENT_BITS)))
-                elif isinstance(f, frames.Heartbeat):
+                if isinstance(f, frames.Heartbeat):
                     events.append(Heartbeat(f.state))
                 elif isinstance(f, frames.Emcy):
                     events.append(Emergency(f.error_code, f.register, f.data))
