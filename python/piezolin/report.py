@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from piezolin._native import InputError, hysteresis_percent, tracking_error
+from piezolin._native import InputError, Mode, hysteresis_percent, tracking_error
 from piezolin.readings import aligned_displacement, left_out, usable
 from piezolin.record import RAMP, reference_column
 
@@ -218,20 +218,30 @@ def pyplot() -> Any:
 
 
 def plot_loops(path: Path, runs: dict[str, Run], frequency_hz: float) -> Path:
-    """Reference-to-displacement loops (the paper's Fig. 5a)."""
+    """Reference-to-displacement loops (the paper's Fig. 5a), and beside them the residual
+    ``y − yr`` against ``yr`` of the compensated runs: where they differ, at a scale the loops
+    cannot show."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 5.5), constrained_layout=True)
+    fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 5.5), constrained_layout=True)
+    compensated = [n for n, r in runs.items() if r.mode == Mode.COMPENSATED.value] or list(runs)
     lo = hi = 0.0
-    for name, run in runs.items():
+    for i, (name, run) in enumerate(runs.items()):
         s = steady(run, frequency_hz)
         m = run.measured[s]  # the readings the metrics use, nothing interpolated
-        ax.plot(run.yr[s][m], run.y_um[s][m], lw=1.2, label=name)
+        yr, y = run.yr[s][m], run.y_um[s][m]
+        ax.plot(yr, y, lw=1.2, label=name, color=f"C{i}")
+        if name in compensated:  # the uncompensated residual would dwarf theirs
+            ax_r.plot(yr, y - yr, lw=0.8, label=name, color=f"C{i}")
         lo, hi = min(lo, run.yr[s].min()), max(hi, run.yr[s].max())
     ax.plot([lo, hi], [lo, hi], "k:", lw=1, label="ideal y = yr")
     ax.set(xlabel="reference yr [µm]", ylabel="measured displacement y [µm]",
            title=f"Tracking loops at {frequency_hz:g} Hz")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left")
+    ax_r.axhline(0.0, color="k", lw=0.8, ls=":")
+    ax_r.set(xlabel="reference yr [µm]", ylabel="residual y − yr [µm]",
+             title="Residual against the reference (compensated runs)")
+    for a in (ax, ax_r):
+        a.grid(True, alpha=0.3)
+        a.legend(loc="upper left")
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
