@@ -71,7 +71,9 @@ pub struct ModelIdentifyOptions {
     pub lag: bool,
     /// Identify a bending mode.
     pub bending: bool,
-    /// Least hold [s] the record must contain when creep is identified (default 10 s).
+    /// Least hold [s] the record must contain when creep is identified (default 9.5 s: a
+    /// calibration's shortest creep hold is 10 s, less what the amplifier's slew takes off its
+    /// start at high rates: a 60 V step at 100 kV/s is 6 samples at 10 kHz).
     pub min_hold_s: f64,
     /// Constant voltage needed before and after the step the dynamics are fitted on [s]
     /// (default 0.1 s: several lag time constants and bending decay times).
@@ -104,7 +106,7 @@ impl ModelIdentifyOptions {
             creep_shared_from_s: None,
             lag: true,
             bending: false,
-            min_hold_s: 10.0,
+            min_hold_s: 9.5,
             step_window_s: 0.1,
             step_max_v: f64::INFINITY,
             steps_at: Vec::new(),
@@ -816,7 +818,7 @@ mod tests {
         let opts = ModelIdentifyOptions { lag: false, ..ModelIdentifyOptions::new(fs) };
         let e = identify_model(&u2, &y2, &opts).unwrap_err();
         assert!(matches!(e, IdentifyError::NoLongHold { .. }), "{e:?}");
-        assert!(alloc::format!("{e}").starts_with("no hold longer than 10 s"), "{e}");
+        assert!(alloc::format!("{e}").starts_with("no hold longer than 9.5 s"), "{e}");
         let opts = ModelIdentifyOptions { fs_hz: 0.0, ..ModelIdentifyOptions::new(fs) };
         assert!(matches!(
             identify_model(&u, &y, &opts),
