@@ -228,7 +228,7 @@ impl Dynamics {
 pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Result<ModelFit, IdentifyError> {
     check_record(u, y, opts)?;
     let ts = 1.0 / opts.fs_hz;
-    let window = (opts.step_window_s * opts.fs_hz).ceil() as usize;
+    let window = math::ceil(opts.step_window_s * opts.fs_hz) as usize;
     let dynamic = opts.lag || opts.bending;
     let no_step = |at| IdentifyError::NoStep { window_s: opts.step_window_s, max_v: opts.step_max_v, at };
     let step_starts: Vec<usize> = if !dynamic {
