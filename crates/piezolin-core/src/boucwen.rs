@@ -286,7 +286,7 @@ impl BoucWen {
 /// `(1 − e^(−z))/z` is a degree-7 Taylor polynomial for `|z| < 0.05` (truncation below
 /// 2e-16 relative): the usual case at kHz rates, with no transcendental call and no division.
 #[inline]
-fn piece(h0: f64, sa: f64, k: f64, v: f64) -> f64 {
+pub(crate) fn piece(h0: f64, sa: f64, k: f64, v: f64) -> f64 {
     let z = k * v;
     let drive = sa - k * h0;
     if z.abs() < 0.05 {

@@ -53,6 +53,21 @@ pub enum ParameterError {
         /// Its gain [µm/V].
         k_um_per_v: f64,
     },
+    /// A hysteresis family's condition fails on a state it can reach: its state would grow
+    /// without bound there, or its output would not rise with the voltage (then it cannot serve
+    /// as a compensator). Raised by the families other than the paper's Bouc-Wen, whose bound
+    /// is [`ParameterError::NotInvertible`].
+    Condition {
+        /// The condition, in words, naming the parameters it involves.
+        condition: &'static str,
+        /// Where it fails, in words (a branch of the loop, a play, a voltage).
+        at: &'static str,
+        /// A number locating it further, its meaning given by `at` (a play's index, a voltage
+        /// [V], a state [µm]); NaN when `at` says all.
+        at_value: f64,
+        /// What the quantity the condition bounds came to.
+        value: f64,
+    },
 }
 
 impl fmt::Display for ParameterError {
@@ -76,6 +91,13 @@ impl fmt::Display for ParameterError {
                  when every k_i >= 0 (then dp + Cr(s) is positive-real), so this model cannot \
                  serve as a compensator"
             ),
+            Self::Condition { condition, at, at_value, value } => {
+                write!(f, "{condition} fails at {at}")?;
+                if !at_value.is_nan() {
+                    write!(f, " {at_value}")?;
+                }
+                write!(f, ": got {value}")
+            }
         }
     }
 }

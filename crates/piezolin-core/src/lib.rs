@@ -43,14 +43,19 @@ pub mod boucwen;
 pub mod compensator;
 pub mod dac;
 pub mod error;
+pub mod generalized_boucwen;
+pub mod hysteresis;
+pub mod hysteresis_compensator;
 pub mod identify;
 pub mod identify_model;
+pub mod input_map;
 pub mod linear;
 mod math;
 pub mod metrics;
 mod minimize;
 pub mod model;
 pub mod model_compensator;
+pub mod prandtl_ishlinskii;
 pub mod rng;
 pub mod shaper;
 
@@ -58,12 +63,17 @@ pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
 pub use error::{InputError, ParameterError};
+pub use generalized_boucwen::{GeneralizedBoucWen, GeneralizedBoucWenParams};
+pub use hysteresis::{Hysteresis, HysteresisParams};
+pub use hysteresis_compensator::HysteresisCompensator;
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use identify_model::{identify_model, ModelFit, ModelIdentifyOptions};
+pub use input_map::InputMap;
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
 pub use model_compensator::{ModelCompensator, PrefilterOptions};
+pub use prandtl_ishlinskii::{Play, PrandtlIshlinskii, PrandtlIshlinskiiParams};
 pub use shaper::{Shaper, ShaperKind};
 
 #[cfg(test)]

@@ -86,6 +86,7 @@ pub fn from_parameter(e: &core::ParameterError) -> PyErr {
         E::NotInvertible { dp, .. } => Cause::named("dp").value(dp),
         E::Limits { u_min, .. } => Cause::named("u_min").value(u_min).expected("u_min < u_max"),
         E::CreepNotInvertible { k_um_per_v, .. } => Cause::named("creep.k_um_per_v").value(k_um_per_v).expected(">= 0"),
+        E::Condition { value, .. } => Cause::named("hysteresis").value(value),
     };
     parameter(e.to_string(), cause)
 }
