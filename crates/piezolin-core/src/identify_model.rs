@@ -138,7 +138,7 @@ pub fn log_spaced_taus(tau_min_s: f64, tau_max_s: f64, per_decade: usize) -> Vec
 /// m.simulate_into(&u, fs, &mut y).unwrap();
 /// let opts = ModelIdentifyOptions { creep_taus_s: vec![], lag: false, ..ModelIdentifyOptions::new(fs) };
 /// let fit = identify_model(&u, &y, &opts).unwrap();
-/// assert!((fit.model.hysteresis.dp - 1.6).abs() < 1e-6 && fit.fit.rmse < 1e-6);
+/// assert!((fit.model.hysteresis.bouc_wen().unwrap().dp - 1.6).abs() < 1e-6 && fit.fit.rmse < 1e-6);
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelFit {
@@ -321,10 +321,10 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let fit = identify_through(u, &z, &opts.hysteresis, dynamic.then_some(&dynamics))?;
     // The whole model's output error is the hysteresis stage's: the creep part is exact.
     let model = ModelParams {
-        hysteresis: fit.params,
         creep: opts.creep_taus_s.iter().zip(&creep_k).map(|(&tau_s, &k)| CreepMode { k_um_per_v: k, tau_s }).collect(),
         lag_tau_s: lag_tau,
         bending: mode,
+        ..ModelParams::hysteresis_only(fit.params)
     };
     Ok(ModelFit { model, fit })
 }
@@ -695,7 +695,7 @@ mod tests {
         assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", q.lag_tau_s);
         let (b, t) = (q.bending.unwrap(), p.bending.unwrap());
         assert!(rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01, "{b:?}");
-        let (h, th) = (q.hysteresis, p.hysteresis);
+        let (h, th) = (q.hysteresis.bouc_wen().unwrap(), p.hysteresis.bouc_wen().unwrap());
         for (a, b) in [(h.dp, th.dp), (h.a, th.a), (h.b, th.b), (h.gamma, th.gamma)] {
             assert!(rel(a, b) < 0.01, "{h:?}");
         }
@@ -820,7 +820,11 @@ mod tests {
             for (a, b) in q.creep.iter().zip(&p.creep) {
                 assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{lag_tau_s:?} {bending:?}: {:?}", q.creep);
             }
-            assert!(rel(q.hysteresis.dp, p.hysteresis.dp) < 1e-3, "{lag_tau_s:?} {bending:?}: {:?}", q.hysteresis);
+            assert!(
+                rel(q.hysteresis.bouc_wen().unwrap().dp, p.hysteresis.bouc_wen().unwrap().dp) < 1e-3,
+                "{lag_tau_s:?} {bending:?}: {:?}",
+                q.hysteresis
+            );
             if lag_tau_s.is_some() {
                 assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{bending:?}: {:?}", q.lag_tau_s);
             }

@@ -42,6 +42,7 @@ extern crate alloc;
 pub mod boucwen;
 pub mod compensator;
 pub mod dac;
+mod dead_time;
 pub mod error;
 pub mod generalized_boucwen;
 pub mod hysteresis;

@@ -230,6 +230,13 @@ impl Lag {
         self.y
     }
 
+    /// The output one period after output `y0`, the input `x` held: what [`Lag::step`] would
+    /// return from there, without changing the lag.
+    #[inline]
+    pub(crate) fn response(&self, y0: f64, x: f64) -> f64 {
+        self.a * y0 + (1.0 - self.a) * x
+    }
+
     /// Overrides the output (e.g. after a slew-rate limit acted on it). Must be finite.
     pub fn set_output(&mut self, y: f64) {
         self.y = y;
@@ -347,6 +354,14 @@ impl Bending {
     /// The position (the output) now.
     pub fn output(&self) -> f64 {
         self.x[0]
+    }
+
+    /// The position one period after state `x0`, the input `x` held: what [`Bending::step`]
+    /// would return from there, without changing the mode.
+    #[inline]
+    pub(crate) fn response(&self, x0: [f64; 2], x: f64) -> f64 {
+        let [[p11, p12], _] = self.phi;
+        p11 * x0[0] + p12 * x0[1] + self.gam[0] * x
     }
 
     /// The state `[position, velocity per second]`.

@@ -1,8 +1,13 @@
-//! The complete actuator model: static hysteresis and creep, then the linear dynamics.
+//! The complete actuator model: static hysteresis and creep, then the linear dynamics and the
+//! dead time.
 //!
 //! ```text
-//! y = G(s)·[ dp·U − h(U) + Cr(s)·U ],   G = lag · bending (unit DC gain),   Cr = Σ k_i/(τ_i s + 1)
+//! y = D(s)·G(s)·[ S(φ(U)) + Cr(s)·U ],   G = lag · bending (unit DC gain),   Cr = Σ k_i/(τ_i s + 1)
 //! ```
+//!
+//! `S` is one of the hysteresis families ([`HysteresisParams`]; for the paper's Bouc-Wen
+//! `S = dp·U − h(U)`), `φ` an optional polynomial input map for the field-dependent gain
+//! ([`InputMap`]), and `D(s) = e^(−s·Td)` a pure delay (`dead_time_s`).
 //!
 //! This is docs/design.md §7's Hammerstein form, chosen over `y = G·[dp·U − h] + Cr·U` because the
 //! creep then sits beside the hysteresis inside the static part, so the compensator inverts
@@ -13,12 +18,18 @@
 //!
 //! The two forms differ only by `(1 − G)·Cr·U`, which is below a nanometre for creep modes
 //! slower than the dynamics by a few decades.
+//!
+//! The dead time sits at the output: a pure delay commutes with every block here, and so
+//! placed it never delays the compensator's static state (see `dead_time.rs`).
 
 use alloc::vec::Vec;
 
-use crate::boucwen::{BoucWen, BoucWenParams};
+use crate::boucwen::BoucWenParams;
+use crate::dead_time::{DeadTime, Last, MAX_STEPS};
 use crate::error::{InputError, ParameterError};
-use crate::linear::{Bending, BendingMode, Creep, CreepMode, Lag};
+use crate::hysteresis::{Hysteresis, HysteresisParams};
+use crate::input_map::InputMap;
+use crate::linear::{require, Bending, BendingMode, Creep, CreepMode, Lag};
 
 /// Everything that defines a [`Model`]. Parts other than the hysteresis are optional; a
 /// hysteresis with `A = 0` is a plain linear gain `dp`.
@@ -28,33 +39,144 @@ use crate::linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 /// let full = ModelParams {
 ///     lag_tau_s: Some(1e-3),
 ///     bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }),
+///     dead_time_s: 150e-6,
 ///     ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
 /// };
 /// assert!(full.creep.is_empty());
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelParams {
-    /// The static Bouc-Wen hysteresis (and the piezo coefficient `dp`).
-    pub hysteresis: BoucWenParams,
+    /// The static hysteresis (with the piezo coefficient): one of the families.
+    pub hysteresis: HysteresisParams,
     /// Creep modes (empty: none).
     pub creep: Vec<CreepMode>,
     /// First-order lag time constant [s], finite and `≥ 0` (`None` or `0`: none).
     pub lag_tau_s: Option<f64>,
     /// The first bending mode (`None`: none).
     pub bending: Option<BendingMode>,
+    /// The field-dependent gain: a polynomial map of the voltage in front of the hysteresis
+    /// (`None`: the identity). It must rise over `voltage_range_v`.
+    pub input_map: Option<InputMap>,
+    /// Pure delay of the output [s], finite and `≥ 0` (0: none), at most 65 536 samples.
+    pub dead_time_s: f64,
+    /// The voltages the model is valid for [V], `(lo, hi)` with `lo < hi` (ends may be
+    /// infinite; default ±[`BoucWenParams::RANGE_V`]): the generalized Bouc-Wen's state must
+    /// stay bounded and the input map rise over it (the signs of `U` it reaches decide which
+    /// branches of an asymmetric loop exist).
+    pub voltage_range_v: (f64, f64),
 }
 
 impl ModelParams {
-    /// Hysteresis only: the model is then exactly [`BoucWen`].
-    pub fn hysteresis_only(hysteresis: BoucWenParams) -> Self {
-        Self { hysteresis, creep: Vec::new(), lag_tau_s: None, bending: None }
+    /// Hysteresis only: the model is then exactly the hysteresis ([`BoucWen`](crate::BoucWen) for the
+    /// paper's model).
+    pub fn hysteresis_only(hysteresis: impl Into<HysteresisParams>) -> Self {
+        Self {
+            hysteresis: hysteresis.into(),
+            creep: Vec::new(),
+            lag_tau_s: None,
+            bending: None,
+            input_map: None,
+            dead_time_s: 0.0,
+            voltage_range_v: (-BoucWenParams::RANGE_V, BoucWenParams::RANGE_V),
+        }
+    }
+}
+
+/// The linear part after the static one: lag, bending mode and dead time, exact for a held
+/// input; the model's and the complete compensator's copy of the actuator's dynamics.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Dynamics {
+    pub(crate) lag: Option<Lag>,
+    pub(crate) bending: Option<Bending>,
+    pub(crate) dead_time: Option<DeadTime>,
+}
+
+impl Dynamics {
+    fn new(params: &ModelParams, ts_s: f64) -> Result<Self, ParameterError> {
+        let lag = match params.lag_tau_s {
+            Some(tau) => {
+                let lag = Lag::new(tau, ts_s)?;
+                (tau > 0.0).then_some(lag)
+            }
+            None => None,
+        };
+        let bending = params.bending.map(|b| Bending::new(b, ts_s)).transpose()?;
+        let td = params.dead_time_s;
+        require(td.is_finite() && td >= 0.0, "dead_time_s", td, "finite and >= 0 s")?;
+        require(td / ts_s <= (MAX_STEPS - 2) as f64, "dead_time_s", td, "at most 65 534 sample periods")?;
+        let dead_time = (td > 0.0).then(|| {
+            let last = match (&bending, &lag) {
+                (Some(b), _) => Last::Bending(b.clone()),
+                (None, Some(l)) => Last::Lag(l.clone()),
+                (None, None) => Last::Held,
+            };
+            DeadTime::new(td, ts_s, last)
+        });
+        Ok(Self { lag, bending, dead_time })
+    }
+
+    fn set_period(&mut self, ts_s: f64) -> Result<(), ParameterError> {
+        if let Some(l) = &mut self.lag {
+            l.set_period(ts_s)?;
+        }
+        if let Some(b) = &mut self.bending {
+            b.set_period(ts_s)?;
+        }
+        if let Some(d) = &mut self.dead_time {
+            d.set_period(ts_s);
+        }
+        Ok(())
+    }
+
+    pub(crate) fn reset(&mut self) {
+        if let Some(l) = &mut self.lag {
+            l.reset();
+        }
+        if let Some(b) = &mut self.bending {
+            b.reset();
+        }
+        if let Some(d) = &mut self.dead_time {
+            d.reset();
+        }
+    }
+
+    /// The dead time's low-frequency delay [samples] (0 without one).
+    pub(crate) fn dead_time_samples(&self) -> f64 {
+        self.dead_time.as_ref().map_or(0.0, DeadTime::delay_samples)
+    }
+
+    /// `x` [µm], the static part's output, held for one period: the output at its end.
+    #[inline]
+    pub(crate) fn step(&mut self, x: f64) -> f64 {
+        let Some(d) = &mut self.dead_time else {
+            let mut y = x;
+            if let Some(l) = &mut self.lag {
+                y = l.step(y);
+            }
+            if let Some(b) = &mut self.bending {
+                y = b.step(y);
+            }
+            return y;
+        };
+        // The last block's state before the step and the input it holds, for the delay.
+        let (mut y, mut start, mut held) = (x, [0.0; 2], x);
+        if let Some(l) = &mut self.lag {
+            (start, held) = ([l.output(), 0.0], y);
+            y = l.step(y);
+        }
+        if let Some(b) = &mut self.bending {
+            (start, held) = (b.state(), y);
+            y = b.step(y);
+        }
+        d.push(start, held, y)
     }
 }
 
 /// The actuator model with its state, discretized for a sample rate.
 ///
 /// Each [`Model::step`] holds the voltage for one sample period and returns the displacement
-/// at its end. With hysteresis only, `step` returns exactly what [`BoucWen::step`] returns.
+/// at its end. With hysteresis only, `step` returns exactly what [`BoucWen::step`](crate::BoucWen::step)
+/// returns.
 ///
 /// ```
 /// use piezolin_core::{BoucWenParams, CreepMode, Model, ModelParams};
@@ -73,30 +195,24 @@ impl ModelParams {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Model {
     params: ModelParams,
-    hysteresis: BoucWen,
+    hysteresis: Hysteresis,
     creep: Option<Creep>,
-    lag: Option<Lag>,
-    bending: Option<Bending>,
+    dynamics: Dynamics,
     ts_s: f64,
     y_um: f64,
 }
 
 impl Model {
-    /// A model at rest for sample rate `fs_hz` (finite, `> 0`). Errors name the bad parameter.
+    /// A model at rest for sample rate `fs_hz` (finite, `> 0`). Errors name the bad parameter
+    /// or, for a hysteresis not bounded over `voltage_range_v` or an input map not rising
+    /// there, the condition.
     pub fn new(params: ModelParams, fs_hz: f64) -> Result<Self, ParameterError> {
-        crate::linear::require(fs_hz.is_finite() && fs_hz > 0.0, "fs_hz", fs_hz, "finite and > 0 Hz")?;
+        require(fs_hz.is_finite() && fs_hz > 0.0, "fs_hz", fs_hz, "finite and > 0 Hz")?;
         let ts_s = 1.0 / fs_hz;
-        let hysteresis = BoucWen::new(params.hysteresis)?;
+        let hysteresis = Hysteresis::new(&params.hysteresis, params.input_map, params.voltage_range_v)?;
         let creep = if params.creep.is_empty() { None } else { Some(Creep::new(&params.creep, ts_s)?) };
-        let lag = match params.lag_tau_s {
-            Some(tau) => {
-                let lag = Lag::new(tau, ts_s)?;
-                (tau > 0.0).then_some(lag)
-            }
-            None => None,
-        };
-        let bending = params.bending.map(|b| Bending::new(b, ts_s)).transpose()?;
-        Ok(Self { params, hysteresis, creep, lag, bending, ts_s, y_um: 0.0 })
+        let dynamics = Dynamics::new(&params, ts_s)?;
+        Ok(Self { params, hysteresis, creep, dynamics, ts_s, y_um: 0.0 })
     }
 
     /// The parameters.
@@ -115,7 +231,7 @@ impl Model {
     }
 
     /// The hysteresis part with its state.
-    pub fn hysteresis(&self) -> &BoucWen {
+    pub fn hysteresis(&self) -> &Hysteresis {
         &self.hysteresis
     }
 
@@ -126,12 +242,17 @@ impl Model {
 
     /// The lag with its state, if any.
     pub fn lag(&self) -> Option<&Lag> {
-        self.lag.as_ref()
+        self.dynamics.lag.as_ref()
     }
 
     /// The bending mode with its state, if any.
     pub fn bending(&self) -> Option<&Bending> {
-        self.bending.as_ref()
+        self.dynamics.bending.as_ref()
+    }
+
+    /// The dead time [s] (0: none).
+    pub fn dead_time_s(&self) -> f64 {
+        self.dynamics.dead_time.as_ref().map_or(0.0, DeadTime::delay_s)
     }
 
     /// The last applied voltage [V].
@@ -144,18 +265,14 @@ impl Model {
         self.y_um
     }
 
-    /// Re-discretizes for sample period `ts_s` [s] (finite, `> 0`), keeping the state.
+    /// Re-discretizes for sample period `ts_s` [s] (finite, `> 0`), keeping the state (the
+    /// dead time stays exact across the change).
     pub fn set_period(&mut self, ts_s: f64) -> Result<(), ParameterError> {
-        crate::linear::require(ts_s.is_finite() && ts_s > 0.0, "ts_s", ts_s, "finite and > 0 s")?;
+        require(ts_s.is_finite() && ts_s > 0.0, "ts_s", ts_s, "finite and > 0 s")?;
         if let Some(c) = &mut self.creep {
             c.set_period(ts_s)?;
         }
-        if let Some(l) = &mut self.lag {
-            l.set_period(ts_s)?;
-        }
-        if let Some(b) = &mut self.bending {
-            b.set_period(ts_s)?;
-        }
+        self.dynamics.set_period(ts_s)?;
         self.ts_s = ts_s;
         Ok(())
     }
@@ -166,12 +283,7 @@ impl Model {
         if let Some(c) = &mut self.creep {
             c.reset();
         }
-        if let Some(l) = &mut self.lag {
-            l.reset();
-        }
-        if let Some(b) = &mut self.bending {
-            b.reset();
-        }
+        self.dynamics.reset();
         self.y_um = 0.0;
     }
 
@@ -186,34 +298,25 @@ impl Model {
         if let Some(c) = &mut self.creep {
             x += c.step(u_v);
         }
-        self.y_um = self.linear_step(x);
+        self.y_um = self.dynamics.step(x);
         self.y_um
     }
 
     /// A model from its parts (the compensator's copies), with output `y_um`.
     pub(crate) fn from_parts(
         params: ModelParams,
-        hysteresis: BoucWen,
+        hysteresis: Hysteresis,
         creep: Option<Creep>,
-        lag: Option<Lag>,
-        bending: Option<Bending>,
+        dynamics: Dynamics,
         ts_s: f64,
         y_um: f64,
     ) -> Self {
-        Self { params, hysteresis, creep, lag, bending, ts_s, y_um }
+        Self { params, hysteresis, creep, dynamics, ts_s, y_um }
     }
 
-    /// `G` applied to the static part's output `x` [µm].
-    #[inline]
-    fn linear_step(&mut self, x: f64) -> f64 {
-        let mut y = x;
-        if let Some(l) = &mut self.lag {
-            y = l.step(y);
-        }
-        if let Some(b) = &mut self.bending {
-            y = b.step(y);
-        }
-        y
+    /// The dynamics with their state (for the compensator's copy).
+    pub(crate) fn dynamics(&self) -> &Dynamics {
+        &self.dynamics
     }
 
     /// Runs the model over `u` [V] sampled at `fs_hz` (re-discretizing if the rate changed),
@@ -237,6 +340,7 @@ impl Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::boucwen::BoucWen;
     use crate::testutil::sine;
 
     #[test]

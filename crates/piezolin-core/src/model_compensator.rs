@@ -26,14 +26,18 @@
 //!    `x_i(U) = a_i·x_i + (1 − a_i)·k_i·U`, is part of the solve. It reads
 //!    `(dp + K)·U − h(U) = v − Σ a_i x_i` with `K = Σ (1 − a_i)·k_i`, which is the hysteresis
 //!    compensator's own equation with `dp + K` for `dp`: the same [`Compensator`] solves it.
+//!    For the other hysteresis families, or behind an input map, the equation is
+//!    `S(φ(U)) + K·U = v − Σ a_i x_i` and the family's own in-sample solve
+//!    ([`HysteresisCompensator`]) takes it; the paper's model without a map keeps the path
+//!    above, bit for bit.
 //!
 //! **Stability of the creep inverse.** The inverse of `dp + Cr(s)` is stable when its zeros
 //! are in the left half-plane; with every `k_i ≥ 0`, `dp + Cr(s)` is positive-real and so is
 //! its inverse. Construction refuses a negative gain ([`ParameterError::CreepNotInvertible`]).
 //!
-//! **Delay and preview.** Shaping and the lead filter delay the output: the compensated
-//! actuator follows the reference [`ModelCompensator::delay_s`] late (a 0.8 ms delay is 5.5°
-//! at 20 Hz). For references known in advance, [`ModelCompensator::compensate_preview_into`]
+//! **Delay and preview.** Shaping, the lead filter and the model's dead time delay the output:
+//! the compensated actuator follows the reference [`ModelCompensator::delay_s`] late (a 0.8 ms
+//! delay is 5.5° at 20 Hz). The dead time is reported, not inverted. For references known in advance, [`ModelCompensator::compensate_preview_into`]
 //! evaluates the reference that many samples ahead, so the output is on time; a live
 //! reference gets the causal [`ModelCompensator::step`] and this delay.
 //!
@@ -43,8 +47,10 @@
 use crate::boucwen::{BoucWen, BoucWenParams};
 use crate::compensator::{Compensator, StepFlags};
 use crate::error::ParameterError;
-use crate::linear::{Bending, Creep, Lag};
-use crate::model::{Model, ModelParams};
+use crate::hysteresis::Hysteresis;
+use crate::hysteresis_compensator::HysteresisCompensator;
+use crate::linear::{Creep, Lag};
+use crate::model::{Dynamics, Model, ModelParams};
 use crate::shaper::{Shaper, ShaperKind};
 
 /// How the prefilter inverts the model's dynamics.
@@ -75,6 +81,51 @@ impl Default for PrefilterOptions {
     }
 }
 
+/// The in-sample solve of `S(φ(U)) + K·U = v − Σ a_i·x_i`.
+#[derive(Debug, Clone, PartialEq)]
+enum Solver {
+    /// The paper's Bouc-Wen without an input map: the hysteresis compensator around a copy of
+    /// the model with `dp + K` for `dp`, as before the families (bit for bit); `dp` the
+    /// model's own [µm/V].
+    Paper { comp: Compensator, dp: f64 },
+    /// Any other family, or an input map: the family's own solve, with `K` beside it.
+    Family(HysteresisCompensator),
+}
+
+impl Solver {
+    #[inline]
+    fn step_limited(&mut self, t_um: f64, limit: impl FnOnce(f64) -> f64) -> (f64, StepFlags) {
+        match self {
+            Self::Paper { comp: c, .. } => c.step_limited(t_um, limit),
+            Self::Family(c) => c.step_limited(t_um, limit),
+        }
+    }
+
+    fn apply(&mut self, u_v: f64) {
+        match self {
+            Self::Paper { comp: c, .. } => c.apply(u_v),
+            Self::Family(c) => c.apply(u_v),
+        }
+    }
+
+    fn u(&self) -> f64 {
+        match self {
+            Self::Paper { comp: c, .. } => c.model().u(),
+            Self::Family(c) => c.hysteresis().u(),
+        }
+    }
+
+    /// The static output `S(φ(U))` [µm] for the state committed last at `u_v` [V] (the
+    /// paper's solver carries `dp + K`: its output is not the model's).
+    #[inline]
+    fn static_um(&self, u_v: f64) -> f64 {
+        match self {
+            Self::Paper { comp, dp } => dp * u_v - comp.model().h(),
+            Self::Family(c) => c.hysteresis().y(),
+        }
+    }
+}
+
 /// The complete compensator: prefilter, then hysteresis and creep solved in-sample.
 ///
 /// ```
@@ -97,12 +148,12 @@ impl Default for PrefilterOptions {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelCompensator {
     params: ModelParams,
-    /// The hysteresis compensator around a model with `dp + K` for `dp`.
-    inner: Compensator,
+    inner: Solver,
     creep: Option<Creep>,
-    /// The model's lag, advanced with what was applied, and `1/(1 − a)`.
-    lag: Option<(Lag, f64)>,
-    bending: Option<Bending>,
+    /// The model's lag, bending mode and dead time, advanced with what was applied.
+    dynamics: Dynamics,
+    /// `1/(1 − a)` of the model's lag.
+    lag_gain: f64,
     lead: Option<Lag>,
     shaper: Option<Shaper>,
     ts_s: f64,
@@ -113,13 +164,18 @@ pub struct ModelCompensator {
 impl ModelCompensator {
     /// A compensator for `model` (copied, state included; its sample rate is the
     /// compensator's) and the voltage limits `[u_min_v, u_max_v]` [V]. Refuses a model whose
-    /// hysteresis is not invertible, a negative creep gain (see the module documentation), a
-    /// bending mode too fast for the rate, and a bad `lead_tau_f_s`.
+    /// hysteresis is not invertible within the limits (naming the condition), a negative creep
+    /// gain (see the module documentation), a bending mode too fast for the rate, and a bad
+    /// `lead_tau_f_s`.
     pub fn new(model: &Model, u_min_v: f64, u_max_v: f64, opts: PrefilterOptions) -> Result<Self, ParameterError> {
         let ts_s = model.period_s();
-        let hysteresis = model.hysteresis().clone();
-        // The hysteresis alone must be invertible (and the limits an interval).
-        Compensator::new(hysteresis.clone(), u_min_v, u_max_v, false)?;
+        let hysteresis = model.hysteresis();
+        let paper = hysteresis.as_bouc_wen().filter(|_| hysteresis.input_map().is_none());
+        // The hysteresis alone must be invertible within the limits (and they an interval).
+        match paper {
+            Some(bw) => Compensator::new(bw.clone(), u_min_v, u_max_v, false).map(|_| ())?,
+            None => HysteresisCompensator::new(hysteresis.clone(), 0.0, u_min_v, u_max_v).map(|_| ())?,
+        }
         for (index, m) in model.params().creep.iter().enumerate() {
             if m.k_um_per_v < 0.0 {
                 return Err(ParameterError::CreepNotInvertible { index, k_um_per_v: m.k_um_per_v });
@@ -127,11 +183,17 @@ impl ModelCompensator {
         }
         let creep = model.creep().cloned();
         let k = creep.as_ref().map_or(0.0, Creep::input_gain_um_per_v);
-        let p = hysteresis.params();
-        let mut solver_model = BoucWen::new(BoucWenParams { dp: p.dp + k, ..p })?;
-        solver_model.set_state(hysteresis.u(), hysteresis.h())?;
-        let inner = Compensator::new(solver_model, u_min_v, u_max_v, false)?;
-        let lag = model.lag().map(|l| (l.clone(), 1.0 / (1.0 - l.decay())));
+        let inner = match paper {
+            Some(bw) => {
+                let p = bw.params();
+                let mut solver_model = BoucWen::new(BoucWenParams { dp: p.dp + k, ..p })?;
+                solver_model.set_state(bw.u(), bw.h())?;
+                Solver::Paper { comp: Compensator::new(solver_model, u_min_v, u_max_v, false)?, dp: p.dp }
+            }
+            None => Solver::Family(HysteresisCompensator::new(hysteresis.clone(), k, u_min_v, u_max_v)?),
+        };
+        let dynamics = model.dynamics().clone();
+        let lag_gain = dynamics.lag.as_ref().map_or(1.0, |l| 1.0 / (1.0 - l.decay()));
         let tau_f = match opts.lead_tau_f_s {
             Some(t) => {
                 crate::linear::require(t.is_finite() && t >= 0.0, "lead_tau_f_s", t, "finite and >= 0 s")?;
@@ -140,8 +202,7 @@ impl ModelCompensator {
             None => model.lag().map_or(0.0, |l| 0.25 * l.tau_s()),
         };
         let lead = if tau_f > 0.0 { Some(Lag::new(tau_f, ts_s)?) } else { None };
-        let bending = model.bending().cloned();
-        let shaper = bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
+        let shaper = dynamics.bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
         let mut delay = 0.0;
         if let Some(l) = &lead {
             delay += l.decay() / (1.0 - l.decay());
@@ -149,15 +210,16 @@ impl ModelCompensator {
         if let Some(s) = &shaper {
             delay += s.delay_samples();
         }
-        if let Some(b) = &bending {
+        if let Some(b) = &dynamics.bending {
             delay += b.dc_delay_samples();
         }
+        delay += dynamics.dead_time_samples();
         Ok(Self {
             params: model.params().clone(),
             inner,
             creep,
-            lag,
-            bending,
+            dynamics,
+            lag_gain,
             lead,
             shaper,
             ts_s,
@@ -174,22 +236,29 @@ impl ModelCompensator {
 
     /// A copy of the compensator's model with the state it has reached.
     pub fn model(&self) -> Model {
-        let mut h = BoucWen::new(self.params.hysteresis).expect("validated when the model was built");
-        let m = self.inner.model();
-        h.set_state(m.u(), m.h()).expect("the solver's state is finite");
+        let hysteresis = match &self.inner {
+            Solver::Paper { comp: c, .. } => {
+                let p = self.params.hysteresis.bouc_wen().expect("the paper's solver runs the paper's model");
+                let mut h = BoucWen::new(p).expect("validated when the model was built");
+                let m = c.model();
+                h.set_state(m.u(), m.h()).expect("the solver's state is finite");
+                Hysteresis::from(h)
+            }
+            Solver::Family(c) => c.hysteresis().clone(),
+        };
         Model::from_parts(
             self.params.clone(),
-            h,
+            hysteresis,
             self.creep.clone(),
-            self.lag.as_ref().map(|l| l.0.clone()),
-            self.bending.clone(),
+            self.dynamics.clone(),
             self.ts_s,
             self.y_um,
         )
     }
 
     /// How late the compensated output follows a slow reference [s]: the low-frequency delay
-    /// of lead filter, shaper and the bending mode together.
+    /// of lead filter, shaper, the bending mode and the model's dead time together (the dead
+    /// time is reported, not inverted: preview covers it).
     pub fn delay_s(&self) -> f64 {
         self.delay_s
     }
@@ -199,38 +268,62 @@ impl ModelCompensator {
         math_round(self.delay_s / self.ts_s)
     }
 
+    /// The invertibility margin of the model's hysteresis within the limits [µm/V]: the least
+    /// slope of `S(φ(U))` over the states it can reach there (`dp − sup dh/dU` for the paper's
+    /// model).
+    pub fn margin_um_per_v(&self) -> f64 {
+        match &self.inner {
+            Solver::Paper { comp, dp } => {
+                // The solver carries dp + K; the margin is the hysteresis's own.
+                let p = comp.model().params();
+                dp - p.max_slope(p.saturation_pow_n().max(p.pows(comp.model().h()).1))
+            }
+            Solver::Family(c) => c.margin_um_per_v(),
+        }
+    }
+
     /// Lower voltage limit [V].
     pub fn u_min(&self) -> f64 {
-        self.inner.u_min()
+        match &self.inner {
+            Solver::Paper { comp: c, .. } => c.u_min(),
+            Solver::Family(c) => c.u_min(),
+        }
     }
 
     /// Upper voltage limit [V].
     pub fn u_max(&self) -> f64 {
-        self.inner.u_max()
+        match &self.inner {
+            Solver::Paper { comp: c, .. } => c.u_max(),
+            Solver::Family(c) => c.u_max(),
+        }
     }
 
     /// Non-finite references met so far (each held the last voltage).
     pub fn faults(&self) -> u64 {
-        self.inner.faults()
+        match &self.inner {
+            Solver::Paper { comp: c, .. } => c.faults(),
+            Solver::Family(c) => c.faults(),
+        }
     }
 
     /// Samples whose voltage was clipped to a limit so far.
     pub fn clipped(&self) -> u64 {
-        self.inner.clipped()
+        match &self.inner {
+            Solver::Paper { comp: c, .. } => c.clipped(),
+            Solver::Family(c) => c.clipped(),
+        }
     }
 
     /// Back to rest (all states, the prefilter's included), counters cleared.
     pub fn reset(&mut self) {
-        self.inner.reset();
+        match &mut self.inner {
+            Solver::Paper { comp: c, .. } => c.reset(),
+            Solver::Family(c) => c.reset(),
+        }
         if let Some(c) = &mut self.creep {
             c.reset();
         }
-        if let Some((l, _)) = &mut self.lag {
-            l.reset();
-        }
-        if let Some(b) = &mut self.bending {
-            b.reset();
-        }
+        self.dynamics.reset();
         if let Some(l) = &mut self.lead {
             l.reset();
         }
@@ -266,8 +359,8 @@ impl ModelCompensator {
             return held;
         }
         let w = self.prefilter(yr_um);
-        let v = match &self.lag {
-            Some((l, gain)) => (w - l.decay() * l.output()) * gain,
+        let v = match &self.dynamics.lag {
+            Some(l) => (w - l.decay() * l.output()) * self.lag_gain,
             None => w,
         };
         let free = self.creep.as_ref().map_or(0.0, Creep::free_response_um);
@@ -295,7 +388,7 @@ impl ModelCompensator {
         if yr_um.is_finite() {
             self.prefilter(yr_um);
         }
-        self.advance_model(self.inner.model().u());
+        self.advance_model(self.inner.u());
     }
 
     /// The reference [µm] through the lead and the shaper, one tick.
@@ -311,22 +404,15 @@ impl ModelCompensator {
         w
     }
 
-    /// Advances creep, lag and bending with the applied `u_v`, whose hysteresis state the
+    /// Advances creep and the dynamics with the applied `u_v`, whose hysteresis state the
     /// solver has committed.
     #[inline]
     fn advance_model(&mut self, u_v: f64) {
-        let m = self.inner.model();
-        let mut x = self.params.hysteresis.dp * u_v - m.h();
+        let mut x = self.inner.static_um(u_v);
         if let Some(c) = &mut self.creep {
             x += c.step(u_v);
         }
-        if let Some((l, _)) = &mut self.lag {
-            x = l.step(x);
-        }
-        if let Some(b) = &mut self.bending {
-            x = b.step(x);
-        }
-        self.y_um = x;
+        self.y_um = self.dynamics.step(x);
     }
 
     /// Compensates a reference [µm] causally, writing voltages [V] into `u` (same length).
@@ -391,7 +477,7 @@ mod tests {
 
     #[test]
     fn refuses_other_bad_setups() {
-        let p = ModelParams { hysteresis: BoucWenParams { dp: 0.8, ..BoucWenParams::PAPER }, ..full(None) };
+        let p = ModelParams { hysteresis: BoucWenParams { dp: 0.8, ..BoucWenParams::PAPER }.into(), ..full(None) };
         let m = Model::new(p, 1e4).unwrap();
         assert!(matches!(
             ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()),
@@ -554,10 +640,11 @@ mod tests {
             .prop_map(|(modes, lag, af)| {
                 let per_a = BoucWenParams { a: 1.0, ..BoucWenParams::PAPER }.max_slope(1.0 / 0.016);
                 ModelParams {
-                    hysteresis: BoucWenParams { a: af * 1.6 / per_a, ..BoucWenParams::PAPER },
+                    hysteresis: BoucWenParams { a: af * 1.6 / per_a, ..BoucWenParams::PAPER }.into(),
                     creep: modes.into_iter().map(|(k, tau_s)| CreepMode { k_um_per_v: k, tau_s }).collect(),
                     lag_tau_s: lag,
                     bending: None,
+                    ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
                 }
             })
     }
@@ -595,6 +682,200 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod family_tests {
+    use super::*;
+    use crate::generalized_boucwen::GeneralizedBoucWenParams;
+    use crate::hysteresis::tests::hysteresis;
+    use crate::hysteresis::HysteresisParams;
+    use crate::input_map::InputMap;
+    use crate::linear::{BendingMode, CreepMode};
+    use crate::prandtl_ishlinskii::{Play, PrandtlIshlinskiiParams};
+    use crate::testutil::sine;
+    use alloc::vec::Vec;
+    use proptest::prelude::*;
+
+    const RANGE: (f64, f64) = (-100.0, 100.0);
+
+    /// One model of each family, asymmetric, behind an input map.
+    fn families() -> [(HysteresisParams, Option<InputMap>); 3] {
+        let map = Some(InputMap { c2_per_v: 3e-4, c3_per_v2: 8e-6 });
+        let gbw = GeneralizedBoucWenParams {
+            dp: 1.6,
+            alpha: 0.6,
+            beta: [0.006, 0.008, 0.0015, -0.001, 0.0008, -0.0005, 0.0012],
+        };
+        let plays = PrandtlIshlinskiiParams {
+            p0_um_per_v: 1.0,
+            plays: alloc::vec![
+                Play::shifted(3.0, 0.5, 0.25),
+                Play::shifted(9.0, 2.0, 0.2),
+                Play::shifted(20.0, 3.0, 0.15),
+                Play::shifted(35.0, 2.0, -0.1),
+            ],
+        };
+        [(BoucWenParams::PAPER.into(), map), (gbw.into(), map), (plays.into(), None)]
+    }
+
+    fn full(
+        (hysteresis, input_map): (HysteresisParams, Option<InputMap>),
+        bending: Option<BendingMode>,
+        dead_time_s: f64,
+    ) -> ModelParams {
+        ModelParams {
+            hysteresis,
+            input_map,
+            creep: alloc::vec![
+                CreepMode { k_um_per_v: 0.048, tau_s: 5.0 },
+                CreepMode { k_um_per_v: 0.032, tau_s: 0.05 }
+            ],
+            lag_tau_s: Some(1e-3),
+            bending,
+            dead_time_s,
+            voltage_range_v: RANGE,
+        }
+    }
+
+    #[test]
+    fn refuses_a_family_not_invertible_within_the_limits_naming_the_condition() {
+        let flores = ModelParams {
+            voltage_range_v: (0.0, 150.0),
+            ..ModelParams::hysteresis_only(GeneralizedBoucWenParams::FLORES)
+        };
+        let m = Model::new(flores, 1e4).unwrap();
+        assert!(ModelCompensator::new(&m, 0.0, 150.0, PrefilterOptions::default()).is_ok());
+        let e = ModelCompensator::new(&m, -20.0, 150.0, PrefilterOptions::default()).unwrap_err();
+        assert!(matches!(e, ParameterError::Condition { at: "rising, h > 0, u < 0", .. }), "{e}");
+        let plays = PrandtlIshlinskiiParams::symmetric(0.5, &[(5.0, 0.5), (10.0, -1.2)]);
+        let m = Model::new(ModelParams::hysteresis_only(plays), 1e4).unwrap();
+        let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("Prandtl-Ishlinskii: every reachable slope"), "{e}");
+        let mut p = full(families()[1].clone(), None, 0.0);
+        p.creep[0].k_um_per_v = -0.01;
+        let e =
+            ModelCompensator::new(&Model::new(p, 1e4).unwrap(), -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
+        assert_eq!(e, ParameterError::CreepNotInvertible { index: 0, k_um_per_v: -0.01 });
+    }
+
+    #[test]
+    fn preview_puts_a_20_hz_sine_on_time_with_dead_time() {
+        let fs = 10_000.0;
+        let mode = BendingMode { freq_hz: 800.0, damping: 0.02 };
+        for family in families() {
+            let model = Model::new(full(family, Some(mode), 2.4 / fs), fs).unwrap();
+            let yr: Vec<f64> = sine(40.0, 20.0, fs, 12_000).into_iter().map(|y| y + 20.0).collect();
+            let run = |preview: bool| {
+                let mut comp = ModelCompensator::new(&model, RANGE.0, RANGE.1, PrefilterOptions::default()).unwrap();
+                let mut u = alloc::vec![0.0; yr.len()];
+                if preview {
+                    comp.compensate_preview_into(&yr, &mut u);
+                } else {
+                    comp.compensate_into(&yr, &mut u);
+                }
+                assert_eq!(comp.clipped(), 0);
+                let mut plant = model.clone();
+                let mut y = alloc::vec![0.0; yr.len()];
+                plant.simulate_into(&u, fs, &mut y).unwrap();
+                (crate::metrics::phase_lag_deg(&yr[6000..11_500], &y[6000..11_500], fs, 20.0).unwrap(), comp.delay_s())
+            };
+            let (causal, delay_s) = run(false);
+            let expected = 360.0 * 20.0 * delay_s;
+            assert!(delay_s > 2.4 / fs && (causal - expected).abs() < 0.05, "{causal} vs {expected}");
+            let (previewed, _) = run(true);
+            assert!(previewed.abs() < 0.01, "{previewed}");
+        }
+    }
+
+    #[test]
+    fn clipping_keeps_every_family_with_the_applied_voltage() {
+        let fs = 10_000.0;
+        for family in families() {
+            let model = Model::new(full(family, None, 1.5 / fs), fs).unwrap();
+            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let mut comp = ModelCompensator::new(&model, -60.0, 60.0, opts).unwrap();
+            let mut plant = model.clone();
+            for k in 0..2000 {
+                let yr = if k < 1000 { 80.0 } else { -60.0 };
+                let (u, _) = comp.step_limited(yr, |u| if k % 7 == 0 { 0.5 * u } else { u });
+                plant.step(u);
+                assert_eq!(comp.model(), plant, "{k}");
+            }
+            assert!(comp.clipped() > 0);
+        }
+    }
+
+    /// Creep, lag and a dead time of 0–3 samples around any invertible family.
+    fn model() -> impl Strategy<Value = (ModelParams, f64)> {
+        (
+            hysteresis(),
+            proptest::collection::vec((0.0f64..0.1, 1e-3f64..1e3), 0..5),
+            proptest::option::of(2e-4f64..3e-3),
+            1000.0f64..20_000.0,
+            0.0f64..3.0,
+        )
+            .prop_map(|((hysteresis, input_map), modes, lag_tau_s, fs, dead)| {
+                let p = ModelParams {
+                    hysteresis,
+                    input_map,
+                    creep: modes.into_iter().map(|(k, tau_s)| CreepMode { k_um_per_v: k, tau_s }).collect(),
+                    lag_tau_s,
+                    bending: None,
+                    dead_time_s: dead / fs,
+                    voltage_range_v: RANGE,
+                };
+                (p, fs)
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn every_family_with_dead_time_tracks_a_random_model_exactly((p, fs) in model(), parts in proptest::collection::vec((0.1f64..1.0, 0.5f64..20.0), 1..4)) {
+            // Lag inverted exactly, no mode: the undelayed output is the reference itself, and the
+            // delayed one that output Td earlier, read inside its sample from the lag's closed form.
+            let model = Model::new(p.clone(), fs).unwrap();
+            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let mut comp = ModelCompensator::new(&model, RANGE.0, RANGE.1, opts).unwrap();
+            let reach = model.hysteresis().output_at(50.0).min(-model.hysteresis().output_at(-50.0));
+            let total: f64 = parts.iter().map(|q| q.0).sum();
+            let yr: Vec<f64> = (0..400)
+                .map(|k| {
+                    let t = f64::from(k) / fs;
+                    parts.iter().map(|&(a, f)| a / total * 0.6 * reach * crate::math::sin(core::f64::consts::TAU * f * t)).sum()
+                })
+                .collect();
+            let mut plant = model.clone();
+            let ts = 1.0 / fs;
+            let samples = p.dead_time_s / ts;
+            let whole = crate::math::floor(samples + 1e-9);
+            let (m, theta) = (whole as usize, 1.0 - (samples - whole));
+            let a = model.lag().map_or(0.0, Lag::decay);
+            let a_theta = p.lag_tau_s.map_or(0.0, |tau| crate::math::exp(-theta * ts / tau));
+            let at = |j: usize| if j < yr.len() { yr[j] } else { 0.0 };
+            for (k, &r) in yr.iter().enumerate() {
+                let y = plant.step(comp.step(r));
+                prop_assert_eq!(comp.clipped(), 0);
+                let want = match (k.checked_sub(m), model.lag()) {
+                    (None, _) => 0.0,
+                    (Some(j), None) => yr[j],
+                    (Some(j), Some(_)) => {
+                        let before = j.checked_sub(1).map_or(0.0, at);
+                        let held = (yr[j] - a * before) / (1.0 - a);
+                        if theta >= 1.0 - 1e-9 { yr[j] } else { a_theta * before + (1.0 - a_theta) * held }
+                    }
+                };
+                prop_assert!((y - want).abs() <= 1e-9 * (1.0 + want.abs()), "{}: y {} vs {}", k, y, want);
+                prop_assert!((comp.y() - y).abs() <= 1e-12 * (1.0 + y.abs()));
+            }
+            // The state the compensator reached is the actuator's (the paper's solver may
+            // take its last Newton step on h's Taylor expansion: to rounding).
+            let mine = comp.model();
+            prop_assert_eq!(mine.u(), plant.u());
+            prop_assert!((mine.hysteresis().h() - plant.hysteresis().h()).abs() <= 1e-12 * plant.hysteresis().h().abs().max(1.0));
+            prop_assert!((mine.y() - plant.y()).abs() <= 1e-12 * plant.y().abs().max(1.0));
         }
     }
 }

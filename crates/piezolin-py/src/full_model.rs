@@ -27,6 +27,12 @@ pub struct PyModel {
 /// until `simulate` or a `Compensator` gives the real rate.
 const UNSET_RATE_HZ: f64 = 1.0;
 
+/// The Bouc-Wen parameters of a model's hysteresis: the one family Python builds models of
+/// (`Model(hysteresis=BoucWen)`, `identify`).
+pub fn bouc_wen(p: &core::ModelParams) -> core::BoucWenParams {
+    p.hysteresis.bouc_wen().expect("Python builds Bouc-Wen models only")
+}
+
 impl PyModel {
     /// A model at rest for `params`; errors name the bad parameter.
     pub fn from_params(params: core::ModelParams) -> PyResult<Self> {
@@ -52,7 +58,6 @@ impl PyModel {
         bending: Option<(f64, f64)>,
     ) -> PyResult<Self> {
         let params = core::ModelParams {
-            hysteresis: hysteresis.inner.params(),
             creep: creep
                 .unwrap_or_default()
                 .into_iter()
@@ -60,6 +65,7 @@ impl PyModel {
                 .collect(),
             lag_tau_s,
             bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }),
+            ..core::ModelParams::hysteresis_only(hysteresis.inner.params())
         };
         Self::from_params(params)
     }
@@ -67,7 +73,7 @@ impl PyModel {
     /// The hysteresis part (at rest).
     #[getter]
     fn hysteresis(&self) -> PyResult<PyBoucWen> {
-        let inner = core::BoucWen::new(self.inner.params().hysteresis).map_err(|e| errors::from_parameter(&e))?;
+        let inner = core::BoucWen::new(bouc_wen(self.inner.params())).map_err(|e| errors::from_parameter(&e))?;
         Ok(PyBoucWen { inner })
     }
     /// Creep modes as (k_um_per_v, tau_s).
@@ -148,7 +154,7 @@ impl PyModel {
 
     fn __repr__(&self) -> String {
         let p = self.inner.params();
-        let h = p.hysteresis;
+        let h = bouc_wen(p);
         let lag = p.lag_tau_s.map_or_else(|| "None".to_owned(), |t| format!("{t:?}"));
         let bending = p.bending.map_or_else(|| "None".to_owned(), |b| format!("({:?}, {:?})", b.freq_hz, b.damping));
         format!(

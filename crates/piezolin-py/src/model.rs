@@ -353,7 +353,7 @@ impl PyCompensator {
     fn __repr__(&self) -> String {
         let (p, kind) = match &self.inner {
             Inner::Hysteresis(c) => (c.model().params(), "BoucWen"),
-            Inner::Full(c) => (c.model().params().hysteresis, "Model"),
+            Inner::Full(c) => (crate::full_model::bouc_wen(c.model().params()), "Model"),
         };
         format!(
             "Compensator({kind}(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), u_min={:?}, u_max={:?}, delayed={}, delay_s={:?})",

@@ -10,6 +10,11 @@ use crate::arrays::{batch, check_finite, samples};
 use crate::errors::{self, finite_scalar, Cause};
 use crate::model::PyBoucWen;
 
+/// The plant's true Bouc-Wen parameters: the one family Python builds plants of.
+fn bouc_wen(p: &sim::PlantParams) -> core::BoucWenParams {
+    p.model.bouc_wen().expect("Python builds Bouc-Wen plants only")
+}
+
 /// `Plant`'s keyword arguments for `p` (what `Plant(**d)` takes back).
 fn params_dict<'py>(py: Python<'py>, p: &sim::PlantParams) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
@@ -21,7 +26,7 @@ fn params_dict<'py>(py: Python<'py>, p: &sim::PlantParams) -> PyResult<Bound<'py
     d.set_item("overvoltage_v", p.overvoltage_v)?;
     d.set_item("watchdog_s", p.watchdog_s)?;
     d.set_item("watchdog_ramp_v_per_s", p.watchdog_ramp_v_per_s)?;
-    let model = core::BoucWen::new(p.model).map_err(|e| errors::from_parameter(&e))?;
+    let model = core::BoucWen::new(bouc_wen(p)).map_err(|e| errors::from_parameter(&e))?;
     d.set_item("model", PyBoucWen { inner: model })?;
     let creep: Vec<(f64, f64)> = p.creep.iter().map(|c| (c.gain, c.tau_s)).collect();
     d.set_item("creep", creep)?;
@@ -83,11 +88,13 @@ impl PyPlant {
             overvoltage_v: overvoltage_v.unwrap_or(d.overvoltage_v),
             watchdog_s: watchdog_s.unwrap_or(d.watchdog_s),
             watchdog_ramp_v_per_s: watchdog_ramp_v_per_s.unwrap_or(d.watchdog_ramp_v_per_s),
-            model: model.map_or(d.model, |m| m.inner.params()),
+            model: model.map_or(d.model, |m| m.inner.params().into()),
+            input_map: d.input_map,
             creep: creep
-                .map_or(d.creep, |c| c.into_iter().map(|(gain, tau_s)| sim::CreepMode { gain, tau_s }).collect()),
+                .map_or(d.creep, |c| c.into_iter().map(|(gain, tau_s)| sim::RelativeCreep { gain, tau_s }).collect()),
             lag_tau_s: lag_tau_s.unwrap_or(d.lag_tau_s),
             bending: bending.map(|(freq_hz, damping)| sim::BendingMode { freq_hz, damping }).or(d.bending),
+            dead_time_s: d.dead_time_s,
             noise_um: noise_um.unwrap_or(d.noise_um),
             offset_um: offset_um.unwrap_or(d.offset_um),
             resolution_um: resolution_um.unwrap_or(d.resolution_um),
@@ -177,7 +184,9 @@ impl PyPlant {
     /// The cantilever's true hysteresis model (a copy, at rest).
     #[getter]
     fn model(&self) -> PyResult<PyBoucWen> {
-        Ok(PyBoucWen { inner: core::BoucWen::new(self.inner.params().model).map_err(|e| errors::from_parameter(&e))? })
+        Ok(PyBoucWen {
+            inner: core::BoucWen::new(bouc_wen(self.inner.params())).map_err(|e| errors::from_parameter(&e))?,
+        })
     }
     /// Actuator voltage at full-scale code [V]: DAC full scale × amplifier gain.
     #[getter]

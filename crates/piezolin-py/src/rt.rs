@@ -481,7 +481,8 @@ fn hysteresis_of(model: &Bound<'_, PyAny>) -> PyResult<core::BoucWen> {
         return Ok(bw.borrow().inner.clone());
     }
     if let Ok(full) = model.cast::<PyModel>() {
-        return core::BoucWen::new(full.borrow().inner.params().hysteresis).map_err(|e| errors::from_parameter(&e));
+        return core::BoucWen::new(crate::full_model::bouc_wen(full.borrow().inner.params()))
+            .map_err(|e| errors::from_parameter(&e));
     }
     Err(errors::parameter(
         format!("model must be a BoucWen or a Model, got {}", model.get_type().name()?),

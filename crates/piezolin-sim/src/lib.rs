@@ -26,7 +26,7 @@
 
 pub mod plant;
 
-pub use plant::{BendingMode, CreepMode, Plant, PlantParams, Status};
+pub use plant::{BendingMode, Plant, PlantParams, RelativeCreep, Status};
 
 #[cfg(test)]
 mod testutil {

@@ -3,32 +3,38 @@
 //! ```text
 //! DAC code ─▶ HV amplifier ─▶ cantilever ─────────────────────────────────▶ sensor
 //!  (int16,     (gain, first-     the core's Model with the true parameters:
-//!   ZOH)        order lag,       y = D(s)·[dp·U − h + Σ creep_i(s)·dp·U],     (noise,
-//!               slew limit,      D = first-order lag · optional bending      offset,
-//!               rails,           mode, discretized exactly (ZOH) per step     resolution)
-//!               watchdog)
+//!   ZOH)        order lag,       y = e^(−s·Td)·D(s)·[S(φ(U)) + Σ creep_i(s)·dp·U], (noise,
+//!               slew limit,      S any hysteresis family, φ the field-        offset,
+//!               rails,           dependent gain, D = first-order lag ·        resolution)
+//!               watchdog)        optional bending mode, Td the dead time,
+//!                                discretized exactly (ZOH) per step
 //! ```
 //!
 //! Seeded and deterministic. Each step holds the input over the step (zero-order hold); the
 //! linear parts are piezolin-core's blocks ([`piezolin_core::Lag`], [`piezolin_core::Creep`],
 //! [`piezolin_core::Bending`], inside a [`piezolin_core::Model`]) with their exact ZOH
-//! discretization for the step's length, recomputed only when the length changes.
+//! discretization for the step's length, recomputed only when the length changes. The dead
+//! time is the core model's too, exact for steps of varying length (it keeps each step's
+//! length and reads the output `Td` earlier inside the step that holds it).
 
 use piezolin_core::rng::Rng;
 pub use piezolin_core::BendingMode;
-use piezolin_core::{BoucWenParams, Dac, Lag, Model, ModelParams, ParameterError};
+use piezolin_core::{
+    BoucWenParams, Dac, Hysteresis, HysteresisParams, InputMap, Lag, Model, ModelParams, ParameterError,
+};
 
-/// A slow first-order creep mode: adds `gain · dp·U` with time constant `tau_s`, i.e. the
-/// core's [`piezolin_core::CreepMode`] with `k = gain·dp`.
+/// A slow first-order creep mode relative to the piezo coefficient: adds `gain · dp·U` with
+/// time constant `tau_s`, i.e. the core's [`piezolin_core::CreepMode`] with `k = gain·dp`
+/// ([`HysteresisParams::dp`]).
 /// # Example
 /// ```
 /// use piezolin_core::{BoucWenParams, Dac};
-/// use piezolin_sim::{CreepMode, Plant, PlantParams};
+/// use piezolin_sim::{Plant, PlantParams, RelativeCreep};
 ///
 /// // A linear cantilever (A = 0) with one 5 % creep mode of 1 s, fed 50 V from t = 0.
 /// let p = PlantParams {
-///     model: BoucWenParams { a: 0.0, ..BoucWenParams::PAPER },
-///     creep: vec![CreepMode { gain: 0.05, tau_s: 1.0 }],
+///     model: BoucWenParams { a: 0.0, ..BoucWenParams::PAPER }.into(),
+///     creep: vec![RelativeCreep { gain: 0.05, tau_s: 1.0 }],
 ///     ..PlantParams::ideal()
 /// };
 /// let mut plant = Plant::new(p)?;
@@ -45,7 +51,7 @@ use piezolin_core::{BoucWenParams, Dac, Lag, Model, ModelParams, ParameterError}
 /// # Ok::<(), piezolin_core::ParameterError>(())
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CreepMode {
+pub struct RelativeCreep {
     /// Fraction of `dp·U` the mode adds at steady state (dimensionless, `≥ 0`).
     pub gain: f64,
     /// Time constant [s], `> 0`.
@@ -60,7 +66,7 @@ pub struct CreepMode {
 /// use piezolin_sim::PlantParams;
 ///
 /// let p = PlantParams::default();
-/// assert_eq!(p.model, BoucWenParams::PAPER);
+/// assert_eq!(p.model, BoucWenParams::PAPER.into());
 /// assert_eq!((p.lag_tau_s, p.noise_um, p.amp_limit_v), (1e-3, 0.010, 100.0));
 /// assert!(p.validate().is_ok());
 /// let bad = PlantParams { lag_tau_s: -1.0, ..p };
@@ -86,17 +92,25 @@ pub struct PlantParams {
     pub watchdog_s: f64,
     /// Ramp rate of the watchdog's return to 0 V [V/s] (default 400 V/s: 80 V in 0.2 s, estimate).
     pub watchdog_ramp_v_per_s: f64,
-    /// The cantilever's *true* hysteresis (default: the seed paper's identified parameters).
-    pub model: BoucWenParams,
+    /// The cantilever's *true* hysteresis, any family (default: the seed paper's identified
+    /// Bouc-Wen parameters). It must stay bounded for voltages within the rails.
+    pub model: HysteresisParams,
+    /// The field-dependent gain in front of the hysteresis (default none: the paper's actuator
+    /// has a constant `dp`). It must rise over the rails.
+    pub input_map: Option<InputMap>,
     /// Creep modes (default [`PlantParams::creep_law`]: 1.5 %/decade from 10 ms to 10⁴ s, in
     /// the 1–2 %/decade that vendors state for the logarithmic creep law).
-    pub creep: Vec<CreepMode>,
+    pub creep: Vec<RelativeCreep>,
     /// First-order lag of the linear dynamics [s] (default 1 ms: identified for this actuator
     /// family, docs/design.md §1; 0 = none).
     pub lag_tau_s: f64,
     /// Optional bending mode in series with the lag (default none; the family's first mode is
     /// in the kHz range).
     pub bending: Option<BendingMode>,
+    /// Dead time [s], finite and `≥ 0` (default 0): the DAC update, the amplifier, the sensor's
+    /// filters and the bus delay the reading by this much (a pure delay at the cantilever's
+    /// output, exact for the plant's steps of varying length).
+    pub dead_time_s: f64,
     /// Sensor noise [µm RMS] (default 10 nm: docs/design.md §5).
     pub noise_um: f64,
     /// Sensor offset [µm] (default 0).
@@ -117,10 +131,12 @@ impl Default for PlantParams {
             overvoltage_v: 80.0,
             watchdog_s: 0.5,
             watchdog_ramp_v_per_s: 400.0,
-            model: BoucWenParams::PAPER,
+            model: BoucWenParams::PAPER.into(),
+            input_map: None,
             creep: Self::creep_law(0.015),
             lag_tau_s: 1e-3,
             bending: None,
+            dead_time_s: 0.0,
             noise_um: 0.010,
             offset_um: 0.0,
             resolution_um: 0.001,
@@ -140,8 +156,10 @@ impl PlantParams {
     /// assert_eq!(law.len(), 19);
     /// assert!((law.iter().map(|m| m.gain).sum::<f64>() - 19.0 * 0.005).abs() < 1e-12);
     /// ```
-    pub fn creep_law(per_decade: f64) -> Vec<CreepMode> {
-        (0..19).map(|i| CreepMode { gain: per_decade / 3.0, tau_s: 0.0125 * 10f64.powf(f64::from(i) / 3.0) }).collect()
+    pub fn creep_law(per_decade: f64) -> Vec<RelativeCreep> {
+        (0..19)
+            .map(|i| RelativeCreep { gain: per_decade / 3.0, tau_s: 0.0125 * 10f64.powf(f64::from(i) / 3.0) })
+            .collect()
     }
 
     /// An ideal chain: no amplifier dynamics, no creep, no linear dynamics, no sensor noise or
@@ -159,7 +177,8 @@ impl PlantParams {
         }
     }
 
-    /// Checks every value; errors name the parameter.
+    /// Checks every value; errors name the parameter (the hysteresis's, the input map's, or
+    /// the condition that keeps the hysteresis bounded and the map rising within the rails).
     pub fn validate(&self) -> Result<(), ParameterError> {
         let pos = |name: &'static str, v: f64, inf_ok: bool| {
             if v > 0.0 && (v.is_finite() || inf_ok) {
@@ -186,7 +205,7 @@ impl PlantParams {
         pos("overvoltage_v", self.overvoltage_v, false)?;
         pos("watchdog_s", self.watchdog_s, true)?;
         pos("watchdog_ramp_v_per_s", self.watchdog_ramp_v_per_s, false)?;
-        self.model.validate()?;
+        Hysteresis::new(&self.model, self.input_map, (-self.amp_limit_v, self.amp_limit_v))?;
         for m in &self.creep {
             nonneg("creep.gain", m.gain)?;
             pos("creep.tau_s", m.tau_s, false)?;
@@ -195,6 +214,7 @@ impl PlantParams {
         if let Some(b) = self.bending {
             b.validate()?;
         }
+        nonneg("dead_time_s", self.dead_time_s)?;
         nonneg("noise_um", self.noise_um)?;
         if !self.offset_um.is_finite() {
             return Err(ParameterError::NotFinite { name: "offset_um", value: self.offset_um });
@@ -202,17 +222,22 @@ impl PlantParams {
         nonneg("resolution_um", self.resolution_um)
     }
 
-    /// The cantilever as the core's model: creep gains as `k = gain·dp` [µm/V].
+    /// The cantilever as the core's model: creep gains as `k = gain·dp` [µm/V], valid within
+    /// the rails.
     pub fn cantilever(&self) -> ModelParams {
+        let dp = self.model.dp();
         ModelParams {
-            hysteresis: self.model,
+            hysteresis: self.model.clone(),
+            input_map: self.input_map,
             creep: self
                 .creep
                 .iter()
-                .map(|m| piezolin_core::CreepMode { k_um_per_v: m.gain * self.model.dp, tau_s: m.tau_s })
+                .map(|m| piezolin_core::CreepMode { k_um_per_v: m.gain * dp, tau_s: m.tau_s })
                 .collect(),
             lag_tau_s: Some(self.lag_tau_s),
             bending: self.bending,
+            dead_time_s: self.dead_time_s,
+            voltage_range_v: (-self.amp_limit_v, self.amp_limit_v),
         }
     }
 }
@@ -342,7 +367,8 @@ impl Plant {
         self.amp_v
     }
 
-    /// The cantilever's true displacement [µm], before the sensor.
+    /// The cantilever's true displacement [µm], before the sensor's noise, offset and
+    /// resolution (and after the dead time: as the sensor sees it).
     pub fn y_true_um(&self) -> f64 {
         self.y_true
     }
@@ -468,7 +494,7 @@ mod tests {
 
     fn linear_only(lag: f64, bending: Option<BendingMode>) -> PlantParams {
         PlantParams {
-            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 },
+            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 }.into(),
             lag_tau_s: lag,
             bending,
             dac: Dac { full_scale_v: 10.0, gain: 10.0 },
@@ -515,8 +541,8 @@ mod tests {
     #[test]
     fn creep_step_response_has_its_time_constants() {
         let p = PlantParams {
-            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
-            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 },
+            creep: vec![RelativeCreep { gain: 0.03, tau_s: 5.0 }, RelativeCreep { gain: 0.02, tau_s: 50.0 }],
+            model: BoucWenParams { dp: 1.0, a: 0.0, b: 0.01, gamma: 0.0, n: 1.0 }.into(),
             watchdog_s: f64::INFINITY,
             ..PlantParams::ideal()
         };
@@ -658,7 +684,7 @@ mod tests {
         let fs = 10_000.0;
         let p = PlantParams {
             bending: Some(BendingMode { freq_hz: 800.0, damping: 0.02 }),
-            creep: vec![CreepMode { gain: 0.03, tau_s: 5.0 }, CreepMode { gain: 0.02, tau_s: 50.0 }],
+            creep: vec![RelativeCreep { gain: 0.03, tau_s: 5.0 }, RelativeCreep { gain: 0.02, tau_s: 50.0 }],
             ..PlantParams::default()
         };
         let mut u = vec![0.0; 4000];
@@ -691,7 +717,7 @@ mod tests {
         assert!(rel(fit.model.lag_tau_s.unwrap(), 1e-3) < 0.01, "{:?}", fit.model.lag_tau_s);
         let b = fit.model.bending.unwrap();
         assert!(rel(b.freq_hz, 800.0) < 0.01 && rel(b.damping, 0.02) < 0.01, "{b:?}");
-        let (h, t) = (fit.model.hysteresis, p.model);
+        let (h, t) = (fit.model.hysteresis.bouc_wen().unwrap(), p.model.bouc_wen().unwrap());
         for (a, b) in [(h.dp, t.dp), (h.a, t.a), (h.b, t.b), (h.gamma, t.gamma)] {
             assert!(rel(a, b) < 0.01, "{h:?}");
         }
