@@ -32,13 +32,15 @@
 //! rate.
 //!
 //! **Boundedness** (checked over a voltage range: which signs of `u` it reaches decides which
-//! branches exist): on every reachable *loading* branch (`σ = s`) `Φ > 0`, so `|h|` saturates
-//! at `α/Φ`; on every reachable *returning* branch (`σ = −s`) `α − |h|·Φ ≥ 0` for the largest
-//! reachable `|h|`, so `h` moves back toward 0 instead of running away. The largest reachable
-//! `|h|` of each sign is bounded by the loading branch with the least `Φ` run over the whole
-//! range from `h = 0` when no returning branch of that sign has a larger `Φ` (then no cycle of
-//! minor loops can ratchet `|h|` up: going back undoes at least what going forth did), and by
-//! its saturation `α/Φ` otherwise.
+//! branches exist): on every reachable *loading* branch (`σ = s`, `h` moving away from 0)
+//! `Φ > 0`, so `|h|` saturates at `α/Φ`; and on every reachable *returning* branch (`σ = −s`)
+//! `Φ` is at most the least loading `Φ` with `h` of the same sign. Otherwise minor loops
+//! ratchet `|h|` up (a cycle of `±δ` nets `δ·|h|·(Φ_return − Φ_load)`) until it passes the
+//! returning branch's runaway point `α/Φ`, where going back pushes `|h|` outward. With both,
+//! going back undoes at least what going forth did, so every state stays under the loading
+//! curve with the least `Φ` from `h = 0` at the range's far end: the largest reachable `|h|`
+//! of each sign is that curve run over the whole range (its saturation `α/Φ` for an infinite
+//! range). The paper's model has loading `Φ = B + Γ` and returning `Γ − B`: both hold.
 //!
 //! **Invertibility**: `dy/du = dp − α + |h|·Φ > 0` on every reachable state: since it is affine
 //! in `|h|`, at `h = 0` (`dp > α`) and at the largest reachable `|h|` of each branch with
@@ -172,6 +174,22 @@ impl GeneralizedBoucWenParams {
                 }
             }
             let returning = BRANCHES.iter().filter(|b| b.0 == -sigma && b.1 == sigma && reachable(b.2));
+            // No ratchet: a returning branch whose Φ exceeds the loading ones' would let minor
+            // loops pump |h| past its runaway point α/Φ (to rounding: Φ's terms summed apart).
+            let slack = 1e-12 * self.beta.iter().map(|b| b.abs()).sum::<f64>();
+            for &(s, sg, mu, name, _) in returning.clone() {
+                let excess = phi_load - self.phi(s, sg, mu);
+                if excess < -slack {
+                    return Err(ParameterError::Condition {
+                        condition: "generalized Bouc-Wen: Φ on every returning branch (h moving back toward \
+                                    0) at most the least Φ on the loading branches with h of its sign, or \
+                                    minor loops pump h up without bound",
+                        at: name,
+                        at_value: f64::NAN,
+                        value: excess,
+                    });
+                }
+            }
             let saturation = self.alpha / phi_load;
             // |h| after loading from `start` over a travel of `v` [V], the least Φ throughout.
             let envelope = |start: f64, v: f64| {
@@ -186,17 +204,11 @@ impl GeneralizedBoucWenParams {
             let u0 = u0.clamp(lo_v, hi_v);
             let (behind, ahead) = if sigma > 0.0 { (u0 - lo_v, hi_v - u0) } else { (hi_v - u0, u0 - lo_v) };
             let start = if h0 * sigma > 0.0 { h0.abs() } else { 0.0 };
-            let h_max = if returning.clone().all(|b| self.phi(b.0, b.1, b.2) <= phi_load) {
-                // No ratchet: every state stays under the loading curve it starts under: from
-                // h = 0 at the far end, or through the current state if that is above it.
-                if start <= envelope(0.0, behind) {
-                    envelope(0.0, hi_v - lo_v)
-                } else {
-                    envelope(start, ahead)
-                }
-            } else {
-                saturation.max(start)
-            };
+            // Every state stays under the loading curve it starts under: from h = 0 at the far
+            // end, or through the current state if that is above it.
+            let h_max =
+                if start <= envelope(0.0, behind) { envelope(0.0, hi_v - lo_v) } else { envelope(start, ahead) };
+            // A state beyond saturation (set, not reached) may already be past a runaway point.
             for &(s, sg, mu, _, name) in returning {
                 let margin = self.alpha - h_max * self.phi(s, sg, mu);
                 if margin < -1e-9 * self.alpha {
@@ -454,17 +466,29 @@ mod tests {
         assert_eq!(at, "rising, h > 0, u < 0");
         assert!((value + 0.0002).abs() < 1e-12, "{value}");
         assert!(alloc::format!("{e}").contains("loading branch"), "{e}");
-        // A returning branch with Φ above the loading one of its sign ratchets: refused when
-        // its runaway point α/Φ is below the saturation.
+        // A returning branch with Φ above the loading one of its sign ratchets: refused.
         let q = GeneralizedBoucWenParams { dp: 2.0, alpha: 0.9, beta: [0.004, 0.001, 0.0, 0.0, 0.0, 0.0, 0.0] };
-        // loading Φ = 0.005 (saturation 180 µm), returning Φ = 0.003: runaway at 300 µm, fine.
+        // loading Φ = 0.005, returning Φ = 0.003: fine.
         assert!(q.reachable_h(-100.0, 100.0, 0.0, 0.0).is_ok());
         let q = GeneralizedBoucWenParams { beta: [0.004, 0.001, 0.0, 0.0, 0.003, -0.003, 0.0], ..q };
         // Rising with h < 0 (returning): Φ = 0.004 − 0.001 + 0.003 + 0.003 = 0.009 > 0.005, the
-        // falling loading one: α/Φ = 100 µm < the 180 µm saturation.
+        // falling loading one.
         let e = q.reachable_h(f64::NEG_INFINITY, f64::INFINITY, 0.0, 0.0).unwrap_err();
-        assert!(matches!(e, ParameterError::Condition { at: "rising, h < 0, u > 0, |h| [µm] =", .. }), "{e}");
+        let ParameterError::Condition { at, value, .. } = e else { panic!("{e:?}") };
+        assert_eq!(at, "rising, h < 0, u > 0");
+        assert!((value + 0.004).abs() < 1e-12, "{value}");
         assert!(alloc::format!("{e}").contains("returning branch"), "{e}");
+        // Minor loops do pump it: ±10 V cycles about −50 V with h < 0 push h down and down.
+        let mut m = GeneralizedBoucWen { p: q, u: 0.0, h: 0.0 };
+        m.step(100.0);
+        m.step(-50.0);
+        let h0 = m.h();
+        assert!(h0 < 0.0);
+        for _ in 0..200 {
+            m.step(-40.0);
+            m.step(-60.0);
+        }
+        assert!(m.h() < h0 - 20.0, "{} after {h0}", m.h());
     }
 
     #[test]

@@ -25,8 +25,10 @@
 #![deny(missing_docs)]
 
 pub mod plant;
+pub mod random_actuator;
 
 pub use plant::{BendingMode, Plant, PlantParams, RelativeCreep, Status};
+pub use random_actuator::{RandomActuator, RandomHysteresis};
 
 #[cfg(test)]
 mod testutil {

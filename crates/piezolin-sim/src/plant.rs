@@ -785,6 +785,59 @@ mod tests {
     }
 
     #[test]
+    fn dead_time_and_asymmetric_hysteresis_match_the_core_model_at_the_plants_rate() {
+        // Random actuators of both asymmetric kinds (input map, creep, lag, bending mode, a dead
+        // time of 0–3 samples), the amplifier made ideal and the sensor exact: the plant reads
+        // what the core Model says for the DAC-quantized voltages, at its own rate.
+        use crate::random_actuator::{RandomActuator, RandomHysteresis};
+        for (seed, fs, kind) in [
+            (1, 10_000.0, RandomHysteresis::GeneralizedBoucWen),
+            (2, 10_000.0, RandomHysteresis::Plays),
+            (3, 2000.0, RandomHysteresis::GeneralizedBoucWen),
+            (4, 2000.0, RandomHysteresis::Plays),
+        ] {
+            let p = PlantParams {
+                amp_bandwidth_hz: f64::INFINITY,
+                amp_slew_v_per_s: f64::INFINITY,
+                noise_um: 0.0,
+                resolution_um: 0.0,
+                ..RandomActuator { rate_hz: fs, hysteresis: Some(kind), ..RandomActuator::default() }.params(seed)
+            };
+            assert!(p.dead_time_s > 0.0);
+            let u: Vec<f64> =
+                sine(60.0, 3.0, fs, 3000).iter().zip(sine(15.0, 41.0, fs, 3000)).map(|(a, b)| a + b).collect();
+            let mut plant = Plant::new(p.clone()).unwrap();
+            let mut y = vec![0.0; u.len()];
+            plant.run_into(&u, fs, &mut y);
+            let mut model = Model::new(p.cantilever(), fs).unwrap();
+            for (k, (&uk, &yk)) in u.iter().zip(&y).enumerate() {
+                let want = model.step(p.dac.volts(p.dac.code(uk)));
+                assert!((yk - want).abs() < 1e-9, "seed {seed}, {k}: {yk} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn dead_time_is_exact_for_steps_of_varying_length() {
+        // A linear cantilever with a lag, fed a step at t = 0 and advanced by uneven steps: each
+        // reading is the lag's step response Td earlier, to rounding.
+        let (tau, td) = (1e-3, 0.37e-3);
+        let p = PlantParams { dead_time_s: td, watchdog_s: f64::INFINITY, ..linear_only(tau, None) };
+        let mut plant = Plant::new(p).unwrap();
+        plant.enable(true);
+        let code = Dac::default().code(50.0);
+        plant.set_code(code);
+        let v = Dac::default().volts(code);
+        let mut rng = piezolin_core::rng::Rng::new(9);
+        while plant.time_s() < 0.01 {
+            let y = plant.advance(1e-5 + 2e-4 * rng.uniform());
+            let t = plant.time_s() - td;
+            let want = if t > 0.0 { v * (1.0 - (-t / tau).exp()) } else { 0.0 };
+            assert!((y - want).abs() < 1e-9, "t = {}: {y} vs {want}", plant.time_s());
+        }
+    }
+
+    #[test]
     fn rejects_bad_parameters_by_name() {
         let e = Plant::new(PlantParams { lag_tau_s: -1.0, ..PlantParams::default() }).unwrap_err();
         assert!(format!("{e}").starts_with("lag_tau_s"));
@@ -794,5 +847,21 @@ mod tests {
         })
         .unwrap_err();
         assert!(format!("{e}").starts_with("bending.damping"));
+    }
+
+    #[test]
+    fn rejects_new_parameters_by_name_or_condition() {
+        let e = Plant::new(PlantParams { dead_time_s: -1e-3, ..PlantParams::default() }).unwrap_err();
+        assert!(format!("{e}").starts_with("dead_time_s"), "{e}");
+        let map = InputMap { c2_per_v: f64::NAN, c3_per_v2: 0.0 };
+        let e = Plant::new(PlantParams { input_map: Some(map), ..PlantParams::default() }).unwrap_err();
+        assert!(format!("{e}").starts_with("input_map.c2_per_v"), "{e}");
+        // A map that turns back within the rails, a loop that is unbounded for negative voltages.
+        let map = InputMap { c2_per_v: 0.006, c3_per_v2: 0.0 };
+        let e = Plant::new(PlantParams { input_map: Some(map), ..PlantParams::default() }).unwrap_err();
+        assert!(format!("{e}").starts_with("input map"), "{e}");
+        let flores = piezolin_core::GeneralizedBoucWenParams::FLORES.into();
+        let e = Plant::new(PlantParams { model: flores, ..PlantParams::default() }).unwrap_err();
+        assert!(format!("{e}").contains("loading branch"), "{e}");
     }
 }
