@@ -256,6 +256,14 @@ impl GeneralizedBoucWenParams {
     pub fn slope(&self, h: f64, u: f64, s: f64) -> f64 {
         self.alpha - h.abs() * self.phi(s, sign(h, s), sign(u, s))
     }
+
+    /// `∂(dh/du)/∂h = −sgn(h)·Φ` [1/V] there: with [`GeneralizedBoucWenParams::slope`] it
+    /// gives `d²h/du² = slope_dh · slope` on the piece.
+    #[inline]
+    pub fn slope_dh(&self, h: f64, u: f64, s: f64) -> f64 {
+        let sigma = sign(h, s);
+        -sigma * self.phi(s, sigma, sign(u, s))
+    }
 }
 
 /// The generalized Bouc-Wen model with its state: the last input `u` [V] and `h` [µm].
@@ -279,8 +287,16 @@ impl GeneralizedBoucWenParams {
 #[derive(Debug, Clone, PartialEq)]
 pub struct GeneralizedBoucWen {
     p: GeneralizedBoucWenParams,
+    /// `Φ` on each branch, indexed by [`branch`].
+    phi: [f64; 8],
     u: f64,
     h: f64,
+}
+
+/// The index of the branch `(sgn u̇, sgn h, sgn u) = (s, sigma, mu)` into a table of eight.
+#[inline]
+fn branch(s: f64, sigma: f64, mu: f64) -> usize {
+    usize::from(s < 0.0) << 2 | usize::from(sigma < 0.0) << 1 | usize::from(mu < 0.0)
 }
 
 impl GeneralizedBoucWen {
@@ -289,7 +305,11 @@ impl GeneralizedBoucWen {
     pub fn new(p: GeneralizedBoucWenParams, lo_v: f64, hi_v: f64) -> Result<Self, ParameterError> {
         p.validate()?;
         p.reachable_h(lo_v, hi_v, 0.0, 0.0)?;
-        Ok(Self { p, u: 0.0, h: 0.0 })
+        let mut phi = [0.0; 8];
+        for &(s, sigma, mu, ..) in &BRANCHES {
+            phi[branch(s, sigma, mu)] = p.phi(s, sigma, mu);
+        }
+        Ok(Self { p, phi, u: 0.0, h: 0.0 })
     }
 
     /// The parameters.
@@ -348,6 +368,22 @@ impl GeneralizedBoucWen {
         }
     }
 
+    /// `(dh/du, ∂(dh/du)/∂h)` at state `h` [µm] and input `u` [V] for motion in direction `s`:
+    /// [`GeneralizedBoucWenParams::slope`] and [`GeneralizedBoucWenParams::slope_dh`].
+    #[inline]
+    pub(crate) fn slopes(&self, h: f64, u: f64, s: f64) -> (f64, f64) {
+        let sigma = sign(h, s);
+        let phi = self.phi[branch(s, sigma, sign(u, s))];
+        (self.p.alpha - h.abs() * phi, -sigma * phi)
+    }
+
+    /// Commits a state computed from [`GeneralizedBoucWen::h_at`] for input `u` [V].
+    #[inline]
+    pub(crate) fn commit(&mut self, u: f64, h: f64) {
+        self.u = u;
+        self.h = h;
+    }
+
     /// `h` after a travel `v` [V] in direction `s` with `sgn u = mu` throughout, from `h0`:
     /// the closed form, split where `h` crosses 0.
     #[inline]
@@ -363,14 +399,14 @@ impl GeneralizedBoucWen {
         } else {
             return 0.0;
         };
-        let k = s * sigma * p.phi(s, sigma, mu);
+        let k = s * sigma * self.phi[branch(s, sigma, mu)];
         let h1 = piece(h0, sa, k, v);
         if h1 * sigma >= 0.0 || h0 == 0.0 {
             return h1;
         }
         // Crossed zero (only toward it, so α > 0): finish on the loading branch σ = s.
         let v_cross = if k == 0.0 { -h0 * s / p.alpha } else { math::ln1p(-h0 * k * s / p.alpha) / k };
-        piece(0.0, sa, p.phi(s, s, mu), (v - v_cross).max(0.0))
+        piece(0.0, sa, self.phi[branch(s, s, mu)], (v - v_cross).max(0.0))
     }
 }
 
@@ -479,7 +515,12 @@ mod tests {
         assert!((value + 0.004).abs() < 1e-12, "{value}");
         assert!(alloc::format!("{e}").contains("returning branch"), "{e}");
         // Minor loops do pump it: ±10 V cycles about −50 V with h < 0 push h down and down.
-        let mut m = GeneralizedBoucWen { p: q, u: 0.0, h: 0.0 };
+        // (Built past the check that refuses it.)
+        let mut phi = [0.0; 8];
+        for &(s, sigma, mu, ..) in &BRANCHES {
+            phi[branch(s, sigma, mu)] = q.phi(s, sigma, mu);
+        }
+        let mut m = GeneralizedBoucWen { p: q, phi, u: 0.0, h: 0.0 };
         m.step(100.0);
         m.step(-50.0);
         let h0 = m.h();

@@ -271,31 +271,74 @@ impl Hysteresis {
 
     /// `S(φ(U))` [µm] after moving from the current state to `u_v` [V], without changing it.
     pub fn output_at(&self, u_v: f64) -> f64 {
-        self.eval(u_v, 1.0).0
+        let x = self.map.map_or(u_v, |m| m.phi(u_v));
+        self.point(x, 1.0).y
     }
 
-    /// `(S(φ(U)), dS(φ(U))/dU, scale)` after moving to `u` [V], the slope for further motion in
-    /// direction `s` [µm/V], and the sum of magnitudes of the terms [µm].
+    /// Sets the state the solve found for `u_v` [V]: `h` [µm] for the Bouc-Wen families (from
+    /// [`Hysteresis::solve_state`]).
     #[inline]
-    fn eval(&self, u: f64, s: f64) -> (f64, f64, f64) {
-        let (v, dv) = match &self.map {
-            None => (u, 1.0),
-            Some(m) => (m.phi(u), m.slope(u)),
-        };
-        let (y, slope, scale) = match &self.family {
+    pub(crate) fn commit(&mut self, u_v: f64, h: f64) {
+        let x = self.map.map_or(u_v, |m| m.phi(u_v));
+        match &mut self.family {
+            Family::BoucWen(m) => m.commit(x, h),
+            Family::Generalized(m) => m.commit(x, h),
+            Family::PrandtlIshlinskii(m) => {
+                m.step(x);
+            }
+        }
+        self.u_v = u_v;
+    }
+
+    /// The family after moving from the current state to its input `x` [V], for further motion
+    /// in direction `s`.
+    #[inline]
+    fn point(&self, x: f64, s: f64) -> Point {
+        match &self.family {
             Family::BoucWen(m) => {
                 let p = m.params();
-                let h = m.h_at(v);
-                (p.dp * v - h, p.dp - p.slope(h, s), (p.dp * v).abs() + h.abs())
+                let h = m.h_at(x);
+                let dh = p.slope(h, s);
+                let curv = -p.slope_dh(h, s) * dh;
+                Point {
+                    y: p.dp * x - h,
+                    slope: p.dp - dh,
+                    curv,
+                    h,
+                    dh,
+                    scale: (p.dp * x).abs() + h.abs(),
+                    room: f64::INFINITY,
+                }
             }
             Family::Generalized(m) => {
-                let p = m.params();
-                let h = m.h_at(v);
-                (p.dp * v - h, p.dp - p.slope(h, v, s), (p.dp * v).abs() + h.abs())
+                let dp = m.params().dp;
+                let h = m.h_at(x);
+                let (dh, dh_dh) = m.slopes(h, x, s);
+                let curv = -dh_dh * dh;
+                Point {
+                    y: dp * x - h,
+                    slope: dp - dh,
+                    curv,
+                    h,
+                    dh,
+                    scale: (dp * x).abs() + h.abs(),
+                    room: f64::INFINITY,
+                }
             }
-            Family::PrandtlIshlinskii(m) => m.eval(v, s),
-        };
-        (y, slope * dv, scale)
+            Family::PrandtlIshlinskii(m) => {
+                let (y, slope, scale, room) = m.eval_piece(x, s);
+                Point { y, slope, curv: 0.0, h: f64::NAN, dh: f64::NAN, scale, room }
+            }
+        }
+    }
+
+    /// `(φ(u), φ'(u), φ''(u))`.
+    #[inline]
+    fn map_at(&self, u: f64) -> (f64, f64, f64) {
+        match &self.map {
+            None => (u, 1.0, 0.0),
+            Some(m) => (m.phi(u), m.slope(u), 2.0 * m.c2_per_v + 6.0 * m.c3_per_v2 * u),
+        }
     }
 
     /// The invertibility margin: the least slope `dS(φ(U))/dU` [µm/V] over the states reachable
@@ -355,53 +398,81 @@ impl Hysteresis {
     /// state (`k ≥ 0` [µm/V], `t` [µm]), and whether the solution lies beyond the limits (the
     /// limit is returned then). `min_gain` [µm/V] must be a positive lower bound of
     /// `dS(φ(U))/dU + k` over `[lo_v, hi_v]`: [`Hysteresis::min_slope`] `+ k`. The state is not
-    /// changed; the caller advances it with the voltage it applies. Never fails: with a map or
-    /// a Bouc-Wen family, Newton steps on the exact update within a closed bracket
-    /// (bisection when a step leaves it); the play model without a map takes the exact
-    /// breakpoint walk.
+    /// changed; the caller advances it with the voltage it applies. Never fails: the play model
+    /// without a map takes the exact breakpoint walk; otherwise a Halley step from the current
+    /// state (the exact slope and curvature of its piece) predicts the root and Newton steps on
+    /// the exact update finish, kept inside a closed bracket (bisection when a step leaves it).
     #[inline]
     pub fn solve(&self, k: f64, t: f64, lo_v: f64, hi_v: f64, min_gain: f64) -> (f64, bool) {
+        let (u, beyond, _) = self.solve_state(k, t, lo_v, hi_v, 1.0 / min_gain);
+        (u, beyond)
+    }
+
+    /// [`Hysteresis::solve`] with `1/min_gain` [V/µm], also returning the Bouc-Wen families'
+    /// state `h` [µm] at the solution (NaN for the play model or a limit) for
+    /// [`Hysteresis::commit`]. The last Newton
+    /// step is taken on the Taylor expansion of `h` when its quadratic term is already below
+    /// the residual's rounding, which saves an evaluation (as [`Compensator`](crate::Compensator)
+    /// does).
+    #[inline]
+    pub(crate) fn solve_state(&self, k: f64, t: f64, lo_v: f64, hi_v: f64, inv_min_gain: f64) -> (f64, bool, f64) {
         const MAX_ITER: usize = 100;
-        let clip = |u: f64| {
+        let clip = |u: f64, h: f64| {
             if u < lo_v {
-                (lo_v, true)
+                (lo_v, true, f64::NAN)
             } else if u > hi_v {
-                (hi_v, true)
+                (hi_v, true, f64::NAN)
             } else {
-                (u, false)
+                (u, false, h)
             }
         };
         if let (Family::PrandtlIshlinskii(m), None) = (&self.family, &self.map) {
-            return clip(m.solve(k, t));
+            return clip(m.solve(k, t), f64::NAN);
         }
-        let u0 = self.u();
-        let (y0, _, scale0) = self.eval(u0, 1.0);
-        let f0 = y0 + k * u0 - t;
+        let u0 = self.u_v;
+        let f0 = self.y() + k * u0 - t;
         let tol = |u: f64, scale: f64| 8.0 * f64::EPSILON * (t.abs() + (k * u).abs() + scale);
-        if f0.abs() <= tol(u0, scale0) {
-            return clip(u0);
-        }
+        let (x0, dphi0, ddphi0) = self.map_at(u0);
         let s = direction(f0);
-        let far = u0 - f0 / min_gain;
+        let p0 = match &self.family {
+            Family::PrandtlIshlinskii(m) => {
+                let (slope, scale) = m.here(s);
+                Point { y: m.y(), slope, curv: 0.0, h: f64::NAN, dh: f64::NAN, scale, room: 0.0 }
+            }
+            _ => self.point(x0, s),
+        };
+        if f0.abs() <= tol(u0, p0.scale) {
+            return clip(u0, p0.h);
+        }
+        let far = u0 - f0 * inv_min_gain;
         let (mut lo, mut hi) = if s > 0.0 { (u0, far.min(hi_v)) } else { (far.max(lo_v), u0) };
         // The root beyond a limit: the limit, flagged.
-        if s > 0.0 && far > hi_v && self.eval(hi_v, s).0 + k * hi_v - t < 0.0 {
-            return (hi_v, true);
+        let beyond = |limit: f64| self.point(self.map_at(limit).0, s).y + k * limit - t;
+        if s > 0.0 && far > hi_v && beyond(hi_v) < 0.0 {
+            return (hi_v, true, f64::NAN);
         }
-        if s < 0.0 && far < lo_v && self.eval(lo_v, s).0 + k * lo_v - t > 0.0 {
-            return (lo_v, true);
+        if s < 0.0 && far < lo_v && beyond(lo_v) > 0.0 {
+            return (lo_v, true, f64::NAN);
         }
-        let (mut u, mut f) = (u0, f0);
-        let mut df = self.eval(u0, s).1 + k;
+        // Halley from the current state (F' and F'' of its piece, composed with φ), with the
+        // one division of the solve: later slopes refine this reciprocal.
+        let d1 = p0.slope * dphi0 + k;
+        let d2 = p0.curv * dphi0 * dphi0 + p0.slope * ddphi0;
+        let mut inv = 1.0 / d1;
+        let newton = -f0 * inv;
+        let mut next = u0 + newton * (1.0 - 0.5 * newton * d2 * inv);
+        let mut u = u0;
         for _ in 0..MAX_ITER {
-            let mut next = u - f / df;
             if !(next >= lo && next <= hi) || next == u {
                 next = 0.5 * (lo + hi);
             }
-            let (y, slope, scale) = self.eval(next, s);
-            (u, f, df) = (next, y + k * next - t, slope + k);
-            if f.abs() <= tol(u, scale) {
-                break;
+            u = next;
+            let (x, dphi, ddphi) = self.map_at(u);
+            let pt = self.point(x, s);
+            let f = pt.y + k * u - t;
+            let tolerance = tol(u, pt.scale);
+            if f.abs() <= tolerance {
+                return clip(u, pt.h);
             }
             if f < 0.0 {
                 lo = u;
@@ -409,11 +480,52 @@ impl Hysteresis {
                 hi = u;
             }
             if hi - lo <= 4.0 * f64::EPSILON * lo.abs().max(hi.abs()) {
-                break;
+                return clip(u, pt.h);
+            }
+            // Newton, 1/F' by one refinement of the last reciprocal (a division if it is far).
+            let d1 = pt.slope * dphi + k;
+            let miss = 1.0 - d1 * inv;
+            inv = if miss.abs() < 0.5 { inv * (1.0 + miss) } else { 1.0 / d1 };
+            let step = -f * inv;
+            next = u + step;
+            if next >= lo && next <= hi {
+                // On the same piece the update is exact to second order in the step, and the
+                // residual after it is F''·step²/2 (and f times the reciprocal's error): with that
+                // below the residual's rounding the step lands on the root without evaluating.
+                let dx = self.map_at(next).0 - x;
+                let residual = 0.5 * (pt.curv * dphi * dphi + pt.slope * ddphi) * step * step + f * miss * miss;
+                let quad = 0.5 * pt.curv * dx * dx;
+                let h_taylor = pt.h + pt.dh * dx - quad;
+                let same_piece = if pt.h.is_nan() {
+                    dx.abs() < pt.room
+                } else {
+                    h_taylor * pt.h > 0.0 && (x + dx) * x > 0.0 && (pt.curv * dx).abs() <= 1e-3 * pt.dh.abs()
+                };
+                if same_piece && residual.abs() <= tolerance && quad.abs() <= tolerance {
+                    return clip(next, h_taylor);
+                }
             }
         }
-        clip(u)
+        clip(u, f64::NAN)
     }
+}
+
+/// The family's state after a move, with what the solve needs of it.
+#[derive(Debug, Clone, Copy)]
+struct Point {
+    /// The family's output `S` [µm].
+    y: f64,
+    /// `dS/dx` [µm/V] and `d²S/dx²` [µm/V²] for further motion in the solve's direction.
+    slope: f64,
+    curv: f64,
+    /// The Bouc-Wen families' `h` [µm] and `dh/dx` (NaN for the play model).
+    h: f64,
+    dh: f64,
+    /// The sum of the magnitudes of the terms of `y` [µm].
+    scale: f64,
+    /// How far `x` can move on in the solve's direction on the same linear piece [V] (the
+    /// play model; `+∞` for the others, whose pieces end where `h` or `x` crosses 0).
+    room: f64,
 }
 
 /// `φ` at a range's end (an infinite end stays infinite: φ rises over the range).
@@ -607,7 +719,8 @@ pub(crate) mod tests {
             for &x in &u {
                 h.step(x);
                 for s in [-1.0, 1.0] {
-                    let (_, slope, _) = h.eval(x, s);
+                    let (v, dphi, _) = h.map_at(x);
+                    let slope = h.point(v, s).slope * dphi;
                     prop_assert!(slope >= margin * (1.0 - 1e-12), "{} < {} at {} V", slope, margin, x);
                 }
             }

@@ -41,8 +41,10 @@ pub struct HysteresisCompensator {
     k: f64,
     u_min: f64,
     u_max: f64,
-    /// [`Hysteresis::min_slope`] over the limits [µm/V].
+    /// [`Hysteresis::min_slope`] over the limits [µm/V], and `1/(margin + K)` [V/µm], the
+    /// bracket's.
     margin: f64,
+    inv_min_gain: f64,
     faults: u64,
     clipped: u64,
 }
@@ -65,7 +67,16 @@ impl HysteresisCompensator {
         let k = input_gain_um_per_v;
         require(k.is_finite() && k >= 0.0, "input_gain_um_per_v", k, "finite and >= 0 µm/V")?;
         let margin = hysteresis.min_slope(u_min_v, u_max_v)?;
-        Ok(Self { hysteresis, k, u_min: u_min_v, u_max: u_max_v, margin, faults: 0, clipped: 0 })
+        Ok(Self {
+            hysteresis,
+            k,
+            u_min: u_min_v,
+            u_max: u_max_v,
+            margin,
+            inv_min_gain: 1.0 / (margin + k),
+            faults: 0,
+            clipped: 0,
+        })
     }
 
     /// The compensator's hysteresis, with the state it has reached.
@@ -136,13 +147,17 @@ impl HysteresisCompensator {
             flags.fault = true;
             return (self.hysteresis.u(), flags);
         }
-        let (u, beyond) = self.hysteresis.solve(self.k, t_um, self.u_min, self.u_max, self.margin + self.k);
+        let (u, beyond, h) = self.hysteresis.solve_state(self.k, t_um, self.u_min, self.u_max, self.inv_min_gain);
         if beyond {
             flags.clipped = true;
             self.clipped += 1;
         }
         let applied = limit(u);
-        self.hysteresis.step(applied);
+        if applied == u && !h.is_nan() {
+            self.hysteresis.commit(u, h);
+        } else {
+            self.hysteresis.step(applied);
+        }
         (applied, flags)
     }
 
@@ -202,7 +217,9 @@ mod tests {
                 let (u, flags) = c.step_limited(r, |u| if i % 5 == 4 { last + (u - last).clamp(-2.0, 2.0) } else { u });
                 prop_assert!((-lim..=lim).contains(&u));
                 let y = actuator.step(u);
-                prop_assert_eq!(c.hysteresis(), &actuator);
+                // The state is the actuator's (a solve may finish h on its Taylor expansion).
+                prop_assert_eq!(c.hysteresis().u(), actuator.u());
+                prop_assert!((c.hysteresis().h() - actuator.h()).abs() <= 1e-12 * actuator.h().abs().max(1.0));
                 if !flags.clipped && i % 5 != 4 {
                     prop_assert!((y + k * u - r).abs() <= 1e-9, "{} + {}·{} vs {}", y, k, u, r);
                 }

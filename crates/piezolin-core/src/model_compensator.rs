@@ -801,8 +801,14 @@ mod family_tests {
             for k in 0..2000 {
                 let yr = if k < 1000 { 80.0 } else { -60.0 };
                 let (u, _) = comp.step_limited(yr, |u| if k % 7 == 0 { 0.5 * u } else { u });
-                plant.step(u);
-                assert_eq!(comp.model(), plant, "{k}");
+                let y = plant.step(u);
+                let mine = comp.model();
+                assert_eq!(mine.u(), plant.u(), "{k}");
+                assert!(
+                    (mine.hysteresis().h() - plant.hysteresis().h()).abs()
+                        < 1e-12 * plant.hysteresis().h().abs().max(1.0)
+                );
+                assert!((comp.y() - y).abs() < 1e-9, "{k}: {} vs {y}", comp.y());
             }
             assert!(comp.clipped() > 0);
         }

@@ -159,13 +159,24 @@ pub struct PrandtlIshlinskii {
     f: Vec<f64>,
     v: f64,
     y: f64,
+    /// The slope `dy/dv` [µm/V] for further motion `[down, up]` from the current state, kept
+    /// by `step`.
+    slopes: [f64; 2],
+    /// `Σ |p_j|` [µm/V] and the largest threshold [V]: `|F_j| ≤ |v| + r_max` bounds the terms'
+    /// magnitudes for rounding tolerances.
+    weights: f64,
+    r_max: f64,
 }
 
 impl PrandtlIshlinskii {
     /// A model at rest with validated parameters.
     pub fn new(p: PrandtlIshlinskiiParams) -> Result<Self, ParameterError> {
         p.validate()?;
-        Ok(Self { f: alloc::vec![0.0; p.plays.len()], p, v: 0.0, y: 0.0 })
+        let weights = p.plays.iter().map(|q| q.weight_um_per_v.abs()).sum();
+        let r_max = p.plays.iter().fold(0.0, |m: f64, q| m.max(q.r_up_v).max(q.r_down_v));
+        let mut m = Self { f: alloc::vec![0.0; p.plays.len()], p, v: 0.0, y: 0.0, slopes: [0.0; 2], weights, r_max };
+        m.step(0.0);
+        Ok(m)
     }
 
     /// The parameters.
@@ -191,8 +202,7 @@ impl PrandtlIshlinskii {
     /// Back to rest.
     pub fn reset(&mut self) {
         self.f.fill(0.0);
-        self.v = 0.0;
-        self.y = 0.0;
+        self.step(0.0);
     }
 
     /// Advances to input `v` [V] and returns the output [µm]. A non-finite `v` leaves the state
@@ -202,35 +212,67 @@ impl PrandtlIshlinskii {
         if !v.is_finite() {
             return f64::NAN;
         }
-        let mut y = self.p.p0_um_per_v * v;
+        let p0 = self.p.p0_um_per_v;
+        let (mut y, mut down, mut up) = (p0 * v, p0, p0);
         for (play, f) in self.p.plays.iter().zip(&mut self.f) {
-            *f = (v - play.r_up_v).max((v + play.r_down_v).min(*f));
-            y += play.weight_um_per_v * *f;
+            let (lo, hi) = (v - play.r_up_v, v + play.r_down_v);
+            *f = lo.max(hi.min(*f));
+            let w = play.weight_um_per_v;
+            y += w * *f;
+            // At an edge, further motion that way drags the play along.
+            if *f == lo {
+                up += w;
+            }
+            if *f == hi {
+                down += w;
+            }
         }
-        self.v = v;
-        self.y = y;
+        (self.v, self.y, self.slopes) = (v, y, [down, up]);
         y
     }
 
+    /// A bound on the sum of the magnitudes of `y`'s terms at input `v` [µm].
+    #[inline]
+    fn scale(&self, v: f64) -> f64 {
+        (self.p.p0_um_per_v * v).abs() + self.weights * (v.abs() + self.r_max)
+    }
+
+    /// `(dy/dv, scale)` for further motion in direction `s` from the current state: what
+    /// [`PrandtlIshlinskii::eval`] gives at the current input, without the walk over the plays.
+    #[inline]
+    pub(crate) fn here(&self, s: f64) -> (f64, f64) {
+        (self.slopes[usize::from(s > 0.0)], self.scale(self.v))
+    }
+
     /// `(S, dS/dv, scale)` after moving from the current state to `v` [V]: the output [µm], its
-    /// slope [µm/V] for further motion in direction `s = ±1`, and the sum of the magnitudes of
-    /// the terms summed [µm] (for rounding tolerances). The model is not changed.
+    /// slope [µm/V] for further motion in direction `s = ±1`, and a bound on the sum of the
+    /// magnitudes of the terms summed [µm] (for rounding tolerances). The model is not changed.
     #[inline]
     pub fn eval(&self, v: f64, s: f64) -> (f64, f64, f64) {
+        let (y, slope, scale, _) = self.eval_piece(v, s);
+        (y, slope, scale)
+    }
+
+    /// [`PrandtlIshlinskii::eval`] and how much further [V] the input can move in direction `s`
+    /// before the next resting play starts to move (the piece's extent; `+∞` if none).
+    #[inline]
+    pub(crate) fn eval_piece(&self, v: f64, s: f64) -> (f64, f64, f64, f64) {
         let p0 = self.p.p0_um_per_v;
-        let (mut y, mut slope, mut scale) = (p0 * v, p0, (p0 * v).abs());
+        let (mut y, mut slope, mut room) = (p0 * v, p0, f64::INFINITY);
+        let up = s > 0.0;
         for (play, &f) in self.p.plays.iter().zip(&self.f) {
             let (lo, hi) = (v - play.r_up_v, v + play.r_down_v);
-            let next = lo.max(hi.min(f));
-            let moving = if s > 0.0 { lo >= f } else { hi <= f };
             let w = play.weight_um_per_v;
-            y += w * next;
-            scale += (w * next).abs();
-            if moving {
+            y += w * lo.max(hi.min(f));
+            // How far the input is from dragging this play along (≤ 0: it does).
+            let gap = if up { f - lo } else { hi - f };
+            if gap <= 0.0 {
                 slope += w;
+            } else {
+                room = room.min(gap);
             }
         }
-        (y, slope, scale)
+        (y, slope, self.scale(v), room)
     }
 
     /// The input `v` [V] with `S(v) + k·v = t` from the current state (`S` this model's output
