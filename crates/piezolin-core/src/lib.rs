@@ -2,7 +2,11 @@
 //!
 //! Open-loop hysteresis compensation for piezoelectric actuators: the rate-independent
 //! Bouc-Wen model ([`BoucWen`]), the inverse multiplicative compensator ([`Compensator`]) that
-//! uses the identified direct model as its own inverse, and the metrics that judge it.
+//! uses the identified direct model as its own inverse, and the metrics that judge it. Beyond
+//! the paper's symmetric model, [`Hysteresis`] holds an asymmetric family (the generalized
+//! Bouc-Wen, [`GeneralizedBoucWen`]; asymmetric play operators, [`PrandtlIshlinskii`]) behind an
+//! optional field-dependent gain ([`InputMap`]), solved in-sample by [`HysteresisCompensator`];
+//! [`Model`] and [`ModelCompensator`] add creep, the linear dynamics and a dead time.
 //!
 //! Units throughout: voltage in V, displacement in µm, `dp` and `A` in µm/V.
 //!

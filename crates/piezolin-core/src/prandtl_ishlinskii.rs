@@ -37,6 +37,17 @@ use crate::boucwen::BoucWenParams;
 use crate::error::ParameterError;
 use crate::linear::require;
 
+/// The play's update `max(lo, min(hi, f))` for finite values (`lo ≤ hi`), as plain comparisons.
+#[inline]
+fn clamp(f: f64, lo: f64, hi: f64) -> f64 {
+    let m = if f < hi { f } else { hi };
+    if m > lo {
+        m
+    } else {
+        lo
+    }
+}
+
 /// One play operator with its weight.
 ///
 /// ```
@@ -216,16 +227,12 @@ impl PrandtlIshlinskii {
         let (mut y, mut down, mut up) = (p0 * v, p0, p0);
         for (play, f) in self.p.plays.iter().zip(&mut self.f) {
             let (lo, hi) = (v - play.r_up_v, v + play.r_down_v);
-            *f = lo.max(hi.min(*f));
+            *f = clamp(*f, lo, hi);
             let w = play.weight_um_per_v;
             y += w * *f;
             // At an edge, further motion that way drags the play along.
-            if *f == lo {
-                up += w;
-            }
-            if *f == hi {
-                down += w;
-            }
+            up += if *f == lo { w } else { 0.0 };
+            down += if *f == hi { w } else { 0.0 };
         }
         (self.v, self.y, self.slopes) = (v, y, [down, up]);
         y
@@ -263,14 +270,11 @@ impl PrandtlIshlinskii {
         for (play, &f) in self.p.plays.iter().zip(&self.f) {
             let (lo, hi) = (v - play.r_up_v, v + play.r_down_v);
             let w = play.weight_um_per_v;
-            y += w * lo.max(hi.min(f));
+            y += w * clamp(f, lo, hi);
             // How far the input is from dragging this play along (≤ 0: it does).
             let gap = if up { f - lo } else { hi - f };
-            if gap <= 0.0 {
-                slope += w;
-            } else {
-                room = room.min(gap);
-            }
+            slope += if gap <= 0.0 { w } else { 0.0 };
+            room = if gap > 0.0 && gap < room { gap } else { room };
         }
         (y, slope, self.scale(v), room)
     }
