@@ -2,7 +2,11 @@
 //!
 //! Open-loop hysteresis compensation for piezoelectric actuators: the rate-independent
 //! Bouc-Wen model ([`BoucWen`]), the inverse multiplicative compensator ([`Compensator`]) that
-//! uses the identified direct model as its own inverse, and the metrics that judge it.
+//! uses the identified direct model as its own inverse, and the metrics that judge it. Beyond
+//! the paper's symmetric model, [`Hysteresis`] holds an asymmetric family (the generalized
+//! Bouc-Wen, [`GeneralizedBoucWen`]; asymmetric play operators, [`PrandtlIshlinskii`]) behind an
+//! optional field-dependent gain ([`InputMap`]), solved in-sample by [`HysteresisCompensator`];
+//! [`Model`] and [`ModelCompensator`] add creep, the linear dynamics and a dead time.
 //!
 //! Units throughout: voltage in V, displacement in µm, `dp` and `A` in µm/V.
 //!
@@ -42,15 +46,21 @@ extern crate alloc;
 pub mod boucwen;
 pub mod compensator;
 pub mod dac;
+mod dead_time;
 pub mod error;
+pub mod generalized_boucwen;
+pub mod hysteresis;
+pub mod hysteresis_compensator;
 pub mod identify;
 pub mod identify_model;
+pub mod input_map;
 pub mod linear;
 mod math;
 pub mod metrics;
 mod minimize;
 pub mod model;
 pub mod model_compensator;
+pub mod prandtl_ishlinskii;
 pub mod rng;
 pub mod shaper;
 
@@ -58,12 +68,17 @@ pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
 pub use dac::Dac;
 pub use error::{InputError, ParameterError};
+pub use generalized_boucwen::{GeneralizedBoucWen, GeneralizedBoucWenParams};
+pub use hysteresis::{Hysteresis, HysteresisParams};
+pub use hysteresis_compensator::HysteresisCompensator;
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use identify_model::{identify_model, ModelFit, ModelIdentifyOptions};
+pub use input_map::InputMap;
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
 pub use model_compensator::{ModelCompensator, PrefilterOptions};
+pub use prandtl_ishlinskii::{Play, PrandtlIshlinskii, PrandtlIshlinskiiParams};
 pub use shaper::{Shaper, ShaperKind};
 
 #[cfg(test)]
