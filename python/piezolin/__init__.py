@@ -23,6 +23,7 @@ from piezolin._native import (
 )
 from piezolin.calibration import calibration_signal
 from piezolin.identification import Fit, identify, load_model, load_record
+from piezolin.record import Record, open_record
 
 __all__ = [
     "BoucWen",
@@ -32,6 +33,7 @@ __all__ = [
     "InputError",
     "Model",
     "ParameterError",
+    "Record",
     "__version__",
     "calibration_signal",
     "gain",
@@ -39,6 +41,7 @@ __all__ = [
     "identify",
     "load_model",
     "load_record",
+    "open_record",
     "phase_lag_deg",
     "rms_error",
     "tracking_error",

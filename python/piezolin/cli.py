@@ -38,7 +38,14 @@ def _report(args: argparse.Namespace) -> int:
 
     if args.frequency is not None and not (math.isfinite(args.frequency) and args.frequency > 0):
         raise ValueError(f"--frequency must be a finite number of Hz > 0, got {args.frequency}")
-    result = report.report(args.record, args.out, vs=args.vs, frequency_hz=args.frequency)
+    window = None
+    if args.window is not None:
+        try:
+            start, end = (float(v) for v in args.window.split(":"))
+        except ValueError:
+            raise ValueError(f"--window must be START:END in s, got {args.window!r}") from None
+        window = (start, end)
+    result = report.report(args.record, args.out, vs=args.vs, frequency_hz=args.frequency, window_s=window)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -270,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--vs", help="another record to compare with")
     rp.add_argument("--out", required=True, help="directory for report.json and figures")
     rp.add_argument("--frequency", type=float, default=None, help="reference frequency (default: from the record)")
+    rp.add_argument("--window", metavar="START:END", default=None,
+                    help="only the steady periods between START and END s of the run, every tick in the figures")
     rp.set_defaults(func=_report)
 
     rc = sub.add_parser("recover", help="make the .npz record from the rows file a killed `piezolin run` left")

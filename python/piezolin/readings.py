@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any
+from collections.abc import Iterable
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -40,6 +41,8 @@ __all__ = [
     "NO_READING",
     "Reading",
     "ReadingQueue",
+    "RecordReadings",
+    "Schedule",
     "aligned_displacement",
     "at_range_end",
     "left_out",
@@ -170,11 +173,166 @@ def left_out(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArra
     }
 
 
-def _distinct(y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any], mark: npt.NDArray[Any]) -> int:
+def _distinct(y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any], mark: npt.NDArray[Any],
+              before: tuple[float, int, int] | None = None) -> int:
     """How many distinct readings carry a non-zero ``mark`` (each row repeats the latest
-    reading until a newer one arrives, so a reading is counted at the first row carrying it)."""
+    reading until a newer one arrives, so a reading is counted at the first row carrying it);
+    ``before``: the ``(y_um, y_tick, mark)`` of the row before the first, if any."""
     mark = np.asarray(mark)
     bad = (mark != 0) & np.isfinite(y_um)
     new = np.ones(len(y_um), dtype=bool)
     new[1:] = (y_um[1:] != y_um[:-1]) | (y_tick[1:] != y_tick[:-1]) | (mark[1:] != mark[:-1])
+    if before is not None and len(y_um):
+        new[0] = (y_um[0] != before[0]) | (y_tick[0] != before[1]) | (mark[0] != before[2])
     return int(np.count_nonzero(bad & new))
+
+
+# -- the same rules over a record read in chunks ----------------------------------------------
+#
+# A long record does not fit in memory (36 M rows an hour at 10 kHz), so ``piezolin report``
+# reads it in chunks (``piezolin.record.Record.chunks``). The rules above look across rows: a
+# reading is judged by the ticks around the one it answers, and placed at that tick, which
+# another chunk may hold. What they need of the whole record is small: the skipped ticks
+# (``Schedule``) and the few readings recorded far from their tick (``RecordReadings``).
+
+
+class Schedule:
+    """Which ticks of a record were sent, kept as the positions of the skipped ones: enough to
+    judge ``off_schedule`` for a reading of any tick while the record is read in chunks."""
+
+    def __init__(self, first_index: int, rows: int, skipped: npt.NDArray[np.int64]) -> None:
+        #: The record's first tick index and its rows.
+        self.first_index, self.rows = first_index, rows
+        #: Positions (rows from the first) of the skipped ticks, in order.
+        self.skipped = skipped
+
+    @classmethod
+    def of_flags(cls, first_index: int, rows: int,
+                 chunks: Iterable[tuple[int, npt.NDArray[Any]]]) -> Schedule:
+        """The schedule from the record's ``flags`` column in chunks ``(first row, flags)``, in order."""
+        parts = [first + np.flatnonzero((np.asarray(flags) & SKIPPED) != 0) for first, flags in chunks]
+        return cls(first_index, rows, np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64))
+
+    def off_schedule(self, y_tick: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+        """``off_schedule(index, flags, y_tick)`` of the whole record, for these rows' ``y_tick``:
+        tick ``k`` (clipped to the record) is on schedule unless a tick in ``k − 2`` to
+        ``k + 1`` was skipped or ``k`` is among the record's first two."""
+        y_tick = np.asarray(y_tick, dtype=np.int64)
+        k = np.clip(y_tick - self.first_index, 0, self.rows - 1)
+        skipped_near = np.searchsorted(self.skipped, k + 1, "right") > np.searchsorted(self.skipped, k - 2, "left")
+        return (y_tick >= self.first_index) & ((k < 2) | skipped_near)
+
+    def placeable(self, y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
+                  flags: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+        """Rows whose reading ``aligned_displacement`` places with the flags ``usable`` gives:
+        a finite reading of a tick of the record, neither flagged nor off schedule."""
+        y_tick = np.asarray(y_tick, dtype=np.int64)
+        return ((y_tick >= self.first_index) & (y_tick <= self.first_index + self.rows - 1) & np.isfinite(y_um)
+                & trusted(flags) & ~self.off_schedule(y_tick))
+
+
+class RecordReadings:
+    """The rules above over a record read in chunks, in two steps. ``scan`` every row, in
+    order: it counts ``left_out``, finds the first and last tick a usable reading answers and
+    keeps aside the readings recorded more than ``NEAR_ROWS`` rows from their tick (a rare
+    backlog). Then ``placed`` gives, for any range of ticks, what
+    ``aligned_displacement(..., interpolate=False, flags=usable(...))`` gives there, from the
+    rows around the range (``rows_for``) and the readings kept aside.
+
+    A row that repeats the reading of the row before it (the record's rows carry the latest
+    reading until a newer one arrives) places the same value at the same tick as that row, so
+    it is never kept aside: memory grows with the readings recorded far from their tick, not
+    with the record."""
+
+    #: Rows from its tick within which a reading's row is looked for.
+    NEAR_ROWS = 4096
+
+    def __init__(self, schedule: Schedule) -> None:
+        self.schedule = schedule
+        #: ``left_out`` of the rows scanned.
+        self.left_out = {"unknown_tick": 0, "out_of_range": 0, "off_schedule": 0}
+        #: Positions (rows from the first) of the first and last tick a usable reading answers.
+        self.first_placed: int | None = None
+        self.last_placed: int | None = None
+        self._last: _Row | None = None
+        self._far_parts: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray]] = []
+        self._far: tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray] | None = None
+
+    def scan(self, first_row: int, y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any], flags: npt.NDArray[Any]) -> None:
+        """The next chunk of rows, starting at row ``first_row``."""
+        if not len(y_um):
+            return
+        y_tick = np.asarray(y_tick, dtype=np.int64)
+        y_um = np.asarray(y_um, dtype=np.float64)
+        reading_flags = np.asarray(flags) & READING_FLAGS
+        off = self.schedule.off_schedule(y_tick) & trusted(flags)
+        marks = {"unknown_tick": flags & Y_UNKNOWN_TICK, "out_of_range": flags & Y_OUT_OF_RANGE,
+                 "off_schedule": np.where(off, Y_UNKNOWN_TICK, 0)}
+        last = self._last
+        for key, mark in marks.items():
+            self.left_out[key] += _distinct(y_um, y_tick, mark,
+                                            None if last is None else (last.y_um, last.y_tick, last.marks[key]))
+        # Rows carrying the same reading as the row before them.
+        bits = y_um.view(np.int64)
+        repeat = np.zeros(len(y_um), dtype=bool)
+        repeat[1:] = (bits[1:] == bits[:-1]) & (y_tick[1:] == y_tick[:-1]) & (reading_flags[1:] == reading_flags[:-1])
+        if last is not None:
+            repeat[0] = (bits[0] == last.bits) & (y_tick[0] == last.y_tick) & (reading_flags[0] == last.reading_flags)
+        self._last = _Row(float(y_um[-1]), int(bits[-1]), int(y_tick[-1]), int(reading_flags[-1]),
+                          {key: int(mark[-1]) for key, mark in marks.items()})
+        ok = self.schedule.placeable(y_um, y_tick, flags)
+        if not ok.any():
+            return
+        k = y_tick - self.schedule.first_index
+        rows = first_row + np.arange(len(y_um))
+        lo, hi = int(k[ok].min()), int(k[ok].max())
+        self.first_placed = lo if self.first_placed is None else min(self.first_placed, lo)
+        self.last_placed = hi if self.last_placed is None else max(self.last_placed, hi)
+        far = ok & ~repeat & (np.abs(rows - k) > self.NEAR_ROWS)
+        if far.any():
+            self._far_parts.append((rows[far], k[far], y_um[far]))
+            self._far = None
+
+    def rows_for(self, start: int, stop: int) -> tuple[int, int]:
+        """The rows ``placed`` needs for the ticks at positions ``start`` to ``stop``."""
+        return max(0, start - self.NEAR_ROWS), min(self.schedule.rows, stop + self.NEAR_ROWS)
+
+    def placed(self, start: int, stop: int, first_row: int, y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
+               flags: npt.NDArray[Any]) -> FloatArray:
+        """The readings answering the ticks at positions ``start`` to ``stop`` (NaN: none), as
+        ``aligned_displacement`` places them, from the rows ``rows_for(start, stop)`` (their
+        columns, the first being row ``first_row``) after every row was ``scan``ned."""
+        y_tick = np.asarray(y_tick, dtype=np.int64)
+        k = y_tick - self.schedule.first_index
+        rows = first_row + np.arange(len(y_tick))
+        near = self.schedule.placeable(y_um, y_tick, flags) & (k >= start) & (k < stop) \
+            & (np.abs(rows - k) <= self.NEAR_ROWS)
+        far_rows, far_k, far_y = self._far_readings()
+        lo, hi = np.searchsorted(far_k, start, "left"), np.searchsorted(far_k, stop, "left")
+        row = np.concatenate([rows[near], far_rows[lo:hi]])
+        order = np.argsort(row, kind="stable")  # the last row answering a tick wins, as there
+        out = np.full(stop - start, np.nan)
+        out[np.concatenate([k[near], far_k[lo:hi]])[order] - start] = \
+            np.concatenate([np.asarray(y_um, dtype=np.float64)[near], far_y[lo:hi]])[order]
+        return out
+
+    def _far_readings(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray]:
+        """The readings kept aside, ordered by tick (rows in order within a tick)."""
+        if self._far is None:
+            parts = self._far_parts
+            rows = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
+            k = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+            y = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0)
+            order = np.argsort(k, kind="stable")
+            self._far = (rows[order], k[order], y[order])
+        return self._far
+
+
+class _Row(NamedTuple):
+    """The last row ``RecordReadings.scan`` saw: what the next chunk's first row is compared with."""
+
+    y_um: float
+    bits: int
+    y_tick: int
+    reading_flags: int
+    marks: dict[str, int]

@@ -14,10 +14,14 @@ JSON metadata (``config``, ``mode``), zero padding; then ``ROW_DTYPE`` rows. The
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import struct
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +64,7 @@ def column_names(mode: str) -> tuple[str, ...]:
 
 
 class RecordError(ValueError):
-    """A rows file that is not one, or is damaged."""
+    """A rows file or a record that is not one, or is damaged."""
 
 
 def rows_path_for(record_path: str | Path) -> Path:
@@ -215,3 +219,253 @@ def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
         else float(meta.get("config", {}).get("daemon", {}).get("rate_hz", 1000.0)),
     }
     return rows_to_npz(rows_path, out, stats)
+
+
+# -- a record read in place --------------------------------------------------------------------
+
+#: The members every record holds (the reference column besides, ``Record.reference_column``).
+REQUIRED = ("index", "u_v", "y_um", "y_tick", "flags", "stats_json", "config_json")
+_SMALL = ("stats_json", "config_json", "mode")
+_LOCAL_HEADER = struct.Struct("<4s5H3I2H")  # a zip member's local header (30 bytes)
+_LOCAL_MAGIC = b"PK\x03\x04"
+
+
+@dataclass(frozen=True)
+class _Column:
+    """Where a per-tick column lies in the ``.npz`` file."""
+
+    info: zipfile.ZipInfo
+    dtype: np.dtype[Any]
+    rows: int
+    #: The member's ``.npy`` header (the zip's CRC-32 covers it and the array).
+    header: bytes
+    #: Where the array's first byte is in the file; None for a compressed member (not
+    #: written by piezolin), read through ``zipfile``.
+    data_offset: int | None
+
+
+class Record:
+    """A ``.npz`` record opened in place by ``open_record``: the statistics, configuration and
+    mode are read, the per-tick columns only when asked for, as a read-only memory map of the
+    whole column (``record["y_um"]``, nothing read until touched) or as copies of row ranges
+    (``read``, ``chunks``). ``.npz`` members are stored uncompressed, so each column is one
+    contiguous array in the file. Use as a context manager, or ``close``."""
+
+    def __init__(self, path: Path, zf: zipfile.ZipFile, columns: dict[str, _Column], stats: dict[str, Any],
+                 config: dict[str, Any], mode: str) -> None:
+        self.path, self._zip, self._columns = path, zf, columns
+        self.stats, self.config, self.mode = stats, config, mode
+        self._file = open(path, "rb")  # noqa: SIM115 (closed by close)
+        #: Rows (ticks) in the record.
+        self.rows = columns["index"].rows
+        #: The reference column's name: ``yr_um`` [µm] or ``ur_v`` [V] (``reference_column``);
+        #: records written before the split call it ``yr_um`` in every mode.
+        self.reference_column = next((c for c in (reference_column(mode), "yr_um") if c in columns),
+                                     reference_column(mode))
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The per-tick columns the record holds (``column_names(mode)`` for one written by piezolin)."""
+        return tuple(self._columns)
+
+    def __getitem__(self, name: str) -> npt.NDArray[Any]:
+        """The column ``name`` as a read-only memory map (a compressed member: read whole)."""
+        c = self._column(name)
+        if c.data_offset is None or c.rows == 0:
+            return self.read(name)
+        return np.memmap(self.path, dtype=c.dtype, mode="r", offset=c.data_offset, shape=(c.rows,))
+
+    def read(self, name: str, start: int = 0, stop: int | None = None) -> npt.NDArray[Any]:
+        """Rows ``start`` to ``stop`` (default: the end) of column ``name``, read into memory."""
+        c = self._column(name)
+        start, stop = max(0, start), c.rows if stop is None else min(stop, c.rows)
+        return next(self._stream(c, start, max(start, stop), max(1, stop - start)), np.zeros(0, c.dtype))
+
+    def chunks(self, names: tuple[str, ...] | list[str], start: int = 0, stop: int | None = None,
+               chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, dict[str, npt.NDArray[Any]]]]:
+        """Rows ``start`` to ``stop`` of the columns ``names``, ``chunk_rows`` at a time, each
+        read into memory (so the process's resident memory stays a chunk): ``(first row,
+        {name: array})``. A pass over whole columns checks each one's CRC-32 at its end
+        (``RecordError`` naming a damaged one)."""
+        stop = self.rows if stop is None else min(stop, self.rows)
+        cols = [self._column(n) for n in names]
+        whole = start == 0 and stop == self.rows
+        crcs = [zlib.crc32(c.header) for c in cols]
+        streams = [self._stream(c, start, stop, chunk_rows) for c in cols]
+        for first in range(start, stop, chunk_rows):
+            arrays = [next(s) for s in streams]
+            if whole:
+                crcs = [zlib.crc32(a.data, crc) for a, crc in zip(arrays, crcs)]
+            yield first, dict(zip(names, arrays))
+        for name, c, crc in zip(names, cols, crcs):
+            if whole and crc != c.info.CRC:
+                raise RecordError(f"{self.path}: damaged record: column {name} ({c.rows} rows) fails its CRC-32 "
+                                  "check (its bytes changed after it was written)")
+
+    def close(self) -> None:
+        self._file.close()
+        self._zip.close()
+
+    def __enter__(self) -> Record:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _column(self, name: str) -> _Column:
+        if name not in self._columns:
+            raise KeyError(f"{self.path}: no column {name!r} (it holds {', '.join(self._columns)})")
+        return self._columns[name]
+
+    def _stream(self, c: _Column, start: int, stop: int, chunk_rows: int) -> Iterator[npt.NDArray[Any]]:
+        """Rows ``start`` to ``stop`` of ``c``, ``chunk_rows`` at a time."""
+        size = c.dtype.itemsize
+        f: Any = self._file if c.data_offset is not None else self._zip.open(c.info)
+        try:
+            for first in range(start, stop, chunk_rows):
+                # The file is shared by the columns read side by side: each chunk seeks.
+                f.seek((len(c.header) if c.data_offset is None else c.data_offset) + first * size)
+                out = np.empty(min(chunk_rows, stop - first), c.dtype)
+                got = f.readinto(out.view(np.uint8))
+                if got != out.nbytes:
+                    raise RecordError(f"{self.path}: truncated record: column {c.info.filename} ends at row "
+                                      f"{first + got // size} of {c.rows}")
+                yield out
+        finally:
+            if c.data_offset is None:
+                f.close()
+
+
+def open_record(path: str | Path) -> Record:
+    """The ``.npz`` record at ``path``, opened in place (``Record``): nothing per tick is read
+    until asked for. ``RecordError`` (a ``ValueError``) names the file and what is wrong with
+    it, and for a damaged one how many rows can still be read."""
+    path = Path(path)
+    try:
+        zf = zipfile.ZipFile(path)
+    except zipfile.BadZipFile as e:
+        raise RecordError(_not_a_zip(path, e)) from e
+    try:
+        return _open(path, zf)
+    except BaseException:
+        zf.close()
+        raise
+
+
+def _open(path: Path, zf: zipfile.ZipFile) -> Record:
+    members = {Path(i.filename).stem: i for i in zf.infolist() if i.filename.endswith(".npy")}
+    try:
+        small = {name: str(np.load(io.BytesIO(zf.read(members[name])), allow_pickle=False))
+                 for name in _SMALL if name in members}
+        stats = json.loads(small.get("stats_json", "{}"))
+        config = json.loads(small.get("config_json", "{}"))
+    except (ValueError, zipfile.BadZipFile, zlib.error, EOFError) as e:
+        raise RecordError(f"{path}: damaged record (its statistics, configuration or mode: {e})") from e
+    mode = small.get("mode", "")
+    ref = next((c for c in (reference_column(mode), "yr_um") if c in members), reference_column(mode))
+    missing = {*REQUIRED, ref} - set(members)
+    if missing:
+        raise RecordError(f"{path}: not a piezolin record (missing {', '.join(sorted(missing))})")
+    if not (isinstance(stats, dict) and isinstance(config, dict)):
+        raise RecordError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        columns = {name: _locate(path, f, zf, info, size) for name, info in members.items() if name not in _SMALL}
+    lengths = {name: c.rows for name, c in columns.items()}
+    if len(set(lengths.values())) > 1:
+        shown = ", ".join(f"{k} {v}" for k, v in lengths.items())
+        raise RecordError(f"{path}: damaged record (columns of different lengths: {shown}); "
+                          f"{min(lengths.values())} rows readable in every column")
+    return Record(path, zf, columns, stats, config, mode)
+
+
+def _locate(path: Path, f: Any, zf: zipfile.ZipFile, info: zipfile.ZipInfo, size: int) -> _Column:
+    """Where the array of member ``info`` lies, from its local header and ``.npy`` header."""
+    if info.compress_type == zipfile.ZIP_STORED:
+        f.seek(info.header_offset)
+        head = f.read(_LOCAL_HEADER.size)
+        if len(head) < _LOCAL_HEADER.size or head[:4] != _LOCAL_MAGIC:
+            raise RecordError(f"{path}: damaged record (member {info.filename} has no local header)")
+        *_, name_len, extra_len = _LOCAL_HEADER.unpack(head)
+        start = info.header_offset + _LOCAL_HEADER.size + name_len + extra_len
+        f.seek(start)
+        dtype, rows, header = _npy_header(path, info, f)
+        data_offset: int | None = start + len(header)
+        if start + info.file_size > size or len(header) + rows * dtype.itemsize != info.file_size:
+            raise RecordError(f"{path}: damaged record (member {info.filename} holds {info.file_size} bytes, its "
+                              f"header's {rows} rows need {len(header) + rows * dtype.itemsize}, and the file "
+                              f"ends {size - start} bytes after its start)")
+    else:
+        with zf.open(info) as m:
+            dtype, rows, header = _npy_header(path, info, m)
+        data_offset = None
+    return _Column(info, dtype, rows, header, data_offset)
+
+
+def _npy_header(path: Path, info: zipfile.ZipInfo, f: Any) -> tuple[np.dtype[Any], int, bytes]:
+    """A 1-D array's dtype and length from the ``.npy`` header ``f`` is at, and the header's bytes."""
+    at = f.tell()
+    try:
+        version = np.lib.format.read_magic(f)
+        read = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}[version]
+        shape, fortran, dtype = read(f)
+    except (ValueError, KeyError, EOFError) as e:
+        raise RecordError(f"{path}: damaged record (member {info.filename}: not a readable .npy array: {e})") from e
+    if len(shape) != 1 or dtype.hasobject:
+        raise RecordError(f"{path}: damaged record (member {info.filename}: an array of shape {shape}, {dtype}, "
+                          "not a column)")
+    end = f.tell()
+    f.seek(at)
+    return dtype, int(shape[0]), f.read(end - at)
+
+
+def _not_a_zip(path: Path, e: Exception) -> str:
+    """Why ``path`` does not open as a zip archive, and what is left of a record cut short."""
+    with open(path, "rb") as f:
+        if f.read(4) != _LOCAL_MAGIC:
+            return f"{path}: not a piezolin record (not an .npz archive)"
+    parts = _members_of_truncated(path)
+    size = path.stat().st_size
+    expected = column_names("voltage" if "ur_v" in parts else "") + _SMALL
+    rows = {name: parts.get(name, (0, 0))[0] for name in expected if name not in _SMALL}
+    declared = max((of for _, of in parts.values()), default=0)
+    whole = [name for name, (got, of) in parts.items() if got == of]
+    cut = [f"{name} ({got} rows)" for name, (got, of) in parts.items() if got < of]
+    missing = [name for name in expected if name not in parts]
+    return (f"{path}: truncated record ({size} bytes, no zip directory at its end): {min(rows.values())} of {declared} rows readable in every "
+            f"column; whole: {', '.join(whole) or 'none'}; cut: {', '.join(cut) or 'none'}; "
+            f"missing: {', '.join(missing) or 'none'}")
+
+
+def _members_of_truncated(path: Path) -> dict[str, tuple[int, int]]:
+    """The ``.npy`` members a zip file cut short still holds, walked through their local
+    headers: ``{name: (rows present, rows it holds)}``."""
+    out: dict[str, tuple[int, int]] = {}
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        at = 0
+        while True:
+            f.seek(at)
+            head = f.read(_LOCAL_HEADER.size)
+            if len(head) < _LOCAL_HEADER.size or head[:4] != _LOCAL_MAGIC:
+                return out
+            _, _, _, method, _, _, _, csize, _, name_len, extra_len = _LOCAL_HEADER.unpack(head)
+            name = f.read(name_len).decode("utf-8", "replace")
+            extra = f.read(extra_len)
+            if csize == 0xFFFFFFFF and extra[:2] == b"\x01\x00" and len(extra) >= 20:
+                csize = int.from_bytes(extra[12:20], "little")  # zip64: file size, then compressed size
+            start = at + _LOCAL_HEADER.size + name_len + extra_len
+            if method != zipfile.ZIP_STORED or not name.endswith(".npy"):
+                at = start + csize
+                continue
+            try:
+                f.seek(start)
+                version = np.lib.format.read_magic(f)
+                shape, _, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)(f)
+            except (ValueError, EOFError):
+                return out
+            of = int(shape[0]) if len(shape) == 1 else 0
+            present = (min(size, start + csize) - f.tell()) // max(1, dtype.itemsize)
+            out[name[:-4]] = (max(0, min(of, present)), of)
+            at = start + csize

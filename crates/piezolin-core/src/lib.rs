@@ -61,7 +61,7 @@ pub use error::{InputError, ParameterError};
 pub use identify::{identify, Exponent, Fit, IdentifyError, IdentifyOptions, StdErrors};
 pub use identify_model::{identify_model, ModelFit, ModelIdentifyOptions};
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
-pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, Normalization, TrackingError};
+pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, LoopWidth, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
 pub use model_compensator::{ModelCompensator, PrefilterOptions};
 pub use shaper::{Shaper, ShaperKind};

@@ -36,36 +36,127 @@ const LEVELS: usize = 2001;
 ///
 /// Pass whole steady periods. The width is measured at [`LEVELS`] evenly spaced input levels
 /// across the input's range: at each level, the spread of `y` over every crossing of the
-/// polyline through the samples.
+/// polyline through the samples. [`LoopWidth`] gives the same number from samples in parts.
 pub fn hysteresis_percent(x: &[f64], y: &[f64], norm: Normalization) -> Result<f64, InputError> {
     check_same_len("x", x, "y", y)?;
     check_finite("x", x)?;
     check_finite("y", y)?;
     if x.len() < 3 {
-        return Err(InputError::TooShort {
-            name: "x",
-            len: x.len(),
-            needed: 3,
-            why: "a loop needs a rising and a falling branch",
-        });
+        return Err(too_short(x.len()));
     }
     let (xmin, xmax) = min_max(x);
-    let (ymin_all, ymax_all) = min_max(y);
-    let denom = match norm {
-        Normalization::Peak => ymax_all.abs().max(ymin_all.abs()),
-        Normalization::Span => ymax_all - ymin_all,
-    };
-    if xmax <= xmin || denom == 0.0 {
-        return Ok(0.0);
-    }
-    let step = (xmax - xmin) / (LEVELS - 1) as f64;
-    let mut lo = vec![f64::INFINITY; LEVELS];
-    let mut hi = vec![f64::NEG_INFINITY; LEVELS];
-    for i in 0..x.len() - 1 {
-        let (x0, x1, y0, y1) = (x[i], x[i + 1], y[i], y[i + 1]);
-        if x0 == x1 {
-            continue;
+    let mut width = LoopWidth::new(xmin, xmax)?;
+    width.add(x, y)?;
+    width.percent(norm)
+}
+
+fn too_short(len: usize) -> InputError {
+    InputError::TooShort { name: "x", len, needed: 3, why: "a loop needs a rising and a falling branch" }
+}
+
+/// [`hysteresis_percent`] accumulated over a series given in consecutive parts, in memory
+/// that does not grow with it: the input's range must be known first (a pass for `min` and
+/// `max` of `x`), then every part goes through [`LoopWidth::add`] in order. The levels, the
+/// crossings and the spread at each level are those of [`hysteresis_percent`], computed with
+/// the same operations, so the result is the same number.
+/// # Example
+/// ```
+/// use piezolin_core::{hysteresis_percent, LoopWidth, Normalization};
+///
+/// let n = 1000;
+/// let x: Vec<f64> = (0..n).map(|k| (core::f64::consts::TAU * k as f64 / n as f64).sin()).collect();
+/// let y: Vec<f64> = (0..n).map(|k| -(core::f64::consts::TAU * k as f64 / n as f64).cos()).collect();
+/// let mut width = LoopWidth::new(-1.0, 1.0)?;
+/// for (xs, ys) in x.chunks(300).zip(y.chunks(300)) {
+///     width.add(xs, ys)?;
+/// }
+/// let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+/// let mut exact = LoopWidth::new(lo, hi)?;
+/// exact.add(&x, &y)?;
+/// assert_eq!(exact.percent(Normalization::Peak)?, hysteresis_percent(&x, &y, Normalization::Peak)?);
+/// # Ok::<(), piezolin_core::InputError>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopWidth {
+    x_min: f64,
+    x_max: f64,
+    /// Input between levels.
+    step: f64,
+    /// Lowest and highest `y` at each level's crossings so far.
+    lo: vec::Vec<f64>,
+    hi: vec::Vec<f64>,
+    /// The last sample added: the next part's first segment starts there.
+    last: Option<(f64, f64)>,
+    y_min: f64,
+    y_max: f64,
+    samples: usize,
+}
+
+impl LoopWidth {
+    /// An empty loop over inputs in `[x_min, x_max]` (the range of every `x` to come).
+    pub fn new(x_min: f64, x_max: f64) -> Result<Self, InputError> {
+        for (name, v) in [("x_min", x_min), ("x_max", x_max)] {
+            if !v.is_finite() {
+                return Err(InputError::OutOfRange { name, value: v, expected: "finite" });
+            }
         }
+        if x_max < x_min {
+            return Err(InputError::OutOfRange { name: "x_max", value: x_max, expected: "at least x_min" });
+        }
+        Ok(Self {
+            x_min,
+            x_max,
+            step: (x_max - x_min) / (LEVELS - 1) as f64,
+            lo: vec![f64::INFINITY; LEVELS],
+            hi: vec![f64::NEG_INFINITY; LEVELS],
+            last: None,
+            y_min: f64::INFINITY,
+            y_max: f64::NEG_INFINITY,
+            samples: 0,
+        })
+    }
+
+    /// Samples added so far.
+    pub fn samples(&self) -> usize {
+        self.samples
+    }
+
+    /// The next part of the series (any length, empty too). Errors name the sample by its
+    /// index in the whole series; a part with a bad sample is not added.
+    pub fn add(&mut self, x: &[f64], y: &[f64]) -> Result<(), InputError> {
+        let at = |e: InputError| match e {
+            InputError::NonFinite { name, index, value } => {
+                InputError::NonFinite { name, index: index + self.samples, value }
+            }
+            e => e,
+        };
+        check_same_len("x", x, "y", y)?;
+        check_finite("x", x).map_err(at)?;
+        check_finite("y", y).map_err(at)?;
+        if let Some(&v) = x.iter().find(|&&v| v < self.x_min || v > self.x_max) {
+            return Err(InputError::OutOfRange { name: "x", value: v, expected: "within [x_min, x_max] given to new" });
+        }
+        let (ymin, ymax) = min_max(y);
+        self.y_min = self.y_min.min(ymin);
+        self.y_max = self.y_max.max(ymax);
+        let mut prev = self.last;
+        for (&x1, &y1) in x.iter().zip(y) {
+            if let Some((x0, y0)) = prev {
+                self.segment(x0, y0, x1, y1);
+            }
+            prev = Some((x1, y1));
+        }
+        self.last = prev;
+        self.samples += x.len();
+        Ok(())
+    }
+
+    /// The crossings of the levels by the segment from `(x0, y0)` to `(x1, y1)`.
+    fn segment(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
+        if x0 == x1 || self.x_max <= self.x_min {
+            return;
+        }
+        let (xmin, step) = (self.x_min, self.step);
         let (a, b) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
         let first = math::ceil((a - xmin) / step) as usize;
         let last = (math::floor((b - xmin) / step) as usize).min(LEVELS - 1);
@@ -73,12 +164,26 @@ pub fn hysteresis_percent(x: &[f64], y: &[f64], norm: Normalization) -> Result<f
             let level = xmin + j as f64 * step;
             let t = (level - x0) / (x1 - x0);
             let yy = y0 + t * (y1 - y0);
-            lo[j] = lo[j].min(yy);
-            hi[j] = hi[j].max(yy);
+            self.lo[j] = self.lo[j].min(yy);
+            self.hi[j] = self.hi[j].max(yy);
         }
     }
-    let width = lo.iter().zip(&hi).filter(|(l, h)| h >= l).map(|(l, h)| h - l).fold(0.0, f64::max);
-    Ok(100.0 * width / denom)
+
+    /// Hysteresis in percent of the samples added ([`hysteresis_percent`]); at least 3 are needed.
+    pub fn percent(&self, norm: Normalization) -> Result<f64, InputError> {
+        if self.samples < 3 {
+            return Err(too_short(self.samples));
+        }
+        let denom = match norm {
+            Normalization::Peak => self.y_max.abs().max(self.y_min.abs()),
+            Normalization::Span => self.y_max - self.y_min,
+        };
+        if self.x_max <= self.x_min || denom == 0.0 {
+            return Ok(0.0);
+        }
+        let width = self.lo.iter().zip(&self.hi).filter(|(l, h)| h >= l).map(|(l, h)| h - l).fold(0.0, f64::max);
+        Ok(100.0 * width / denom)
+    }
 }
 
 /// The complex amplitude of `x`'s component at `f_hz`, by DFT over the largest whole number
@@ -221,6 +326,49 @@ mod tests {
         assert!((hs - 100.0 * math::sin(phi)).abs() < 0.1, "{hs}");
         // A single-valued curve has none.
         assert!(hysteresis_percent(&x, &x, Normalization::Peak).unwrap() < 1e-9);
+    }
+
+    #[test]
+    fn loop_width_in_parts_is_the_whole_series_number() {
+        // A noisy, lagging loop with repeated x values and flat stretches, cut every way.
+        let mut rng = crate::rng::Rng::new(7);
+        let n = 5000;
+        let x: Vec<f64> =
+            (0..n).map(|k| math::round(40.0 * math::sin(TAU * 3.0 * k as f64 / n as f64)) / 4.0).collect();
+        let y: Vec<f64> = (0..n)
+            .map(|k| 10.0 * math::sin(TAU * 3.0 * k as f64 / n as f64 - 0.3) + 0.1 * (rng.uniform() - 0.5))
+            .collect();
+        let (lo, hi) = min_max(&x);
+        for norm in [Normalization::Peak, Normalization::Span] {
+            let whole = hysteresis_percent(&x, &y, norm).unwrap();
+            assert!(whole > 1.0);
+            for part in [1, 2, 3, 7, 1000, 4999, 5000, 6000] {
+                let mut w = LoopWidth::new(lo, hi).unwrap();
+                w.add(&[], &[]).unwrap();
+                for (xs, ys) in x.chunks(part).zip(y.chunks(part)) {
+                    w.add(xs, ys).unwrap();
+                }
+                assert_eq!(w.samples(), n);
+                assert_eq!(w.percent(norm).unwrap().to_bits(), whole.to_bits(), "parts of {part}");
+            }
+        }
+        // A constant input has no loop, in parts or not.
+        let mut w = LoopWidth::new(1.0, 1.0).unwrap();
+        w.add(&[1.0; 4], &[0.0, 1.0, 2.0, 3.0]).unwrap();
+        assert_eq!(w.percent(Normalization::Peak).unwrap(), 0.0);
+    }
+
+    #[test]
+    fn loop_width_refuses_what_it_cannot_measure() {
+        assert!(matches!(LoopWidth::new(1.0, 0.0), Err(InputError::OutOfRange { name: "x_max", .. })));
+        assert!(matches!(LoopWidth::new(f64::NAN, 0.0), Err(InputError::OutOfRange { name: "x_min", .. })));
+        let mut w = LoopWidth::new(-1.0, 1.0).unwrap();
+        w.add(&[0.0, 0.5], &[0.0, 0.0]).unwrap();
+        assert!(matches!(w.percent(Normalization::Peak), Err(InputError::TooShort { len: 2, .. })));
+        let e = w.add(&[0.0, f64::NAN], &[0.0; 2]).unwrap_err();
+        assert!(matches!(e, InputError::NonFinite { name: "x", index: 3, .. }), "{e:?}");
+        assert!(matches!(w.add(&[2.0], &[0.0]), Err(InputError::OutOfRange { name: "x", value, .. }) if value == 2.0));
+        assert_eq!(w.samples(), 2);
     }
 
     #[test]

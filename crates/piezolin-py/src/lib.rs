@@ -30,7 +30,9 @@ mod _native {
     #[pymodule_export]
     use super::identify::{identify_defaults, identify_raw, PyFitResult};
     #[pymodule_export]
-    use super::model::{gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, PyBoucWen, PyCompensator};
+    use super::model::{
+        gain, hysteresis_percent, phase_lag_deg, rms_error, tracking_error, PyBoucWen, PyCompensator, PyLoopWidth,
+    };
     #[pymodule_export]
     use super::plant::PyPlant;
     #[pymodule_export]

@@ -390,6 +390,44 @@ pub fn hysteresis_percent(py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, Py
     py.detach(|| core::hysteresis_percent(x, y, norm)).map_err(|e| errors::from_input(&e))
 }
 
+/// `hysteresis_percent` accumulated over a series given in parts (a long record read in
+/// chunks), in memory that does not grow with it: `LoopWidth(x_min, x_max)` with the range of
+/// every x to come, `add(x, y)` for each part in order, then `hysteresis_percent()`, the
+/// number `hysteresis_percent` gives on the whole series.
+#[pyclass(module = "piezolin._native", name = "LoopWidth")]
+pub struct PyLoopWidth {
+    inner: core::LoopWidth,
+}
+
+#[pymethods]
+impl PyLoopWidth {
+    #[new]
+    fn new(x_min: f64, x_max: f64) -> PyResult<Self> {
+        Ok(Self { inner: core::LoopWidth::new(x_min, x_max).map_err(|e| errors::from_input(&e))? })
+    }
+
+    /// Adds the next part of the series (x within [x_min, x_max]).
+    fn add(&mut self, py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>) -> PyResult<()> {
+        let (x, y) = (samples(x, "x")?, samples(y, "y")?);
+        let (x, y) = (x.as_slice()?, y.as_slice()?);
+        let inner = &mut self.inner;
+        py.detach(|| inner.add(x, y)).map_err(|e| errors::from_input(&e))
+    }
+
+    /// Samples added so far.
+    #[getter]
+    fn samples(&self) -> usize {
+        self.inner.samples()
+    }
+
+    /// Hysteresis [%] of the samples added (over the output's peak, or its span with span=True).
+    #[pyo3(signature = (*, span = false))]
+    fn hysteresis_percent(&self, span: bool) -> PyResult<f64> {
+        let norm = if span { core::Normalization::Span } else { core::Normalization::Peak };
+        self.inner.percent(norm).map_err(|e| errors::from_input(&e))
+    }
+}
+
 /// Phase of the reference's fundamental at `f` [Hz] minus the output's, in degrees, by DFT
 /// over whole periods sampled at `fs` [Hz].
 #[pyfunction]

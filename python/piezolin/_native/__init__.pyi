@@ -21,6 +21,7 @@ __all__ = [
     "InputError",
     "LiveHandle",
     "LoopConfig",
+    "LoopWidth",
     "Mode",
     "Model",
     "ParameterError",
@@ -191,6 +192,20 @@ class Compensator:
     def faults(self) -> int: ...
     @property
     def clipped(self) -> int: ...
+
+@final
+class LoopWidth:
+    """``hysteresis_percent`` accumulated over a series given in parts, in order."""
+
+    def __new__(cls, x_min: float, x_max: float) -> LoopWidth:
+        """An empty loop over inputs in ``[x_min, x_max]``, the range of every x to come."""
+    def add(self, x: _ArrayLike, y: _ArrayLike) -> None:
+        """Adds the next part of the series."""
+    @property
+    def samples(self) -> int:
+        """Samples added so far."""
+    def hysteresis_percent(self, *, span: bool = False) -> float:
+        """The number ``hysteresis_percent`` gives on the samples added, all at once."""
 
 @final
 class Plant:
