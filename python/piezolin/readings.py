@@ -219,8 +219,23 @@ class Schedule:
         ``k + 1`` was skipped or ``k`` is among the record's first two."""
         y_tick = np.asarray(y_tick, dtype=np.int64)
         k = np.clip(y_tick - self.first_index, 0, self.rows - 1)
-        skipped_near = np.searchsorted(self.skipped, k + 1, "right") > np.searchsorted(self.skipped, k - 2, "left")
-        return (y_tick >= self.first_index) & ((k < 2) | skipped_near)
+        off = k < 2
+        if not k.size:
+            return off
+        # Most ticks lie around the middle row's: judged from a window of the schedule, the
+        # others one by one.
+        mid = int(k[k.size // 2])
+        lo, hi = max(0, mid - 2 * k.size), min(self.rows, mid + 2 * k.size)
+        inside = (k >= lo) & (k < hi)
+        skipped = self.skipped[np.searchsorted(self.skipped, lo - 1):np.searchsorted(self.skipped, hi + 2)]
+        near_skipped = np.zeros(hi - lo + 4, dtype=bool)  # positions lo − 2 to hi + 1
+        for shift in (-1, 0, 1, 2):  # skipped tick q puts q − 1 to q + 2 off schedule
+            at = skipped + shift - lo + 2
+            near_skipped[at[(at >= 0) & (at < near_skipped.size)]] = True
+        off[inside] |= near_skipped[k[inside] - lo + 2]
+        out = k[~inside]
+        off[~inside] |= np.searchsorted(self.skipped, out + 1, "right") > np.searchsorted(self.skipped, out - 2, "left")
+        return (y_tick >= self.first_index) & off
 
     def placeable(self, y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
                   flags: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
@@ -309,9 +324,12 @@ class RecordReadings:
             & (np.abs(rows - k) <= self.NEAR_ROWS)
         far_rows, far_k, far_y = self._far_readings()
         lo, hi = np.searchsorted(far_k, start, "left"), np.searchsorted(far_k, stop, "left")
+        out = np.full(stop - start, np.nan)
+        if lo == hi:
+            out[k[near] - start] = np.asarray(y_um, dtype=np.float64)[near]
+            return out
         row = np.concatenate([rows[near], far_rows[lo:hi]])
         order = np.argsort(row, kind="stable")  # the last row answering a tick wins, as there
-        out = np.full(stop - start, np.nan)
         out[np.concatenate([k[near], far_k[lo:hi]])[order] - start] = \
             np.concatenate([np.asarray(y_um, dtype=np.float64)[near], far_y[lo:hi]])[order]
         return out
