@@ -117,19 +117,21 @@ def _rows(rec: record.Record, rr: readings.RecordReadings, a: int, b: int) -> tu
     return r0, rec.read("y_um", r0, r1), rec.read("y_tick", r0, r1), rec.read("flags", r0, r1)
 
 
-def test_schedule_judges_readings_as_off_schedule_does() -> None:
-    rng = np.random.default_rng(1)
+@pytest.mark.parametrize("seed", range(4))
+def test_schedule_judges_readings_as_off_schedule_does(seed: int) -> None:
+    rng = np.random.default_rng(seed)
     n = 5000
     index = np.arange(100, 100 + n)
     flags = np.where(rng.random(n) < 0.05, record.SKIPPED, 0).astype(np.uint8)
     y_tick = rng.integers(-5, n + 110, n)
-    y_tick[::7] = np.arange(100, 100 + n)[::7] - 1  # most rows: the tick before theirs
+    y_tick[::7] = np.arange(100, 100 + n)[::7] - 1  # some rows: the tick before theirs
     schedule = readings.Schedule.of_flags(100, n, [(0, flags[:1234]), (1234, flags[1234:])])
     want = readings.off_schedule(index, flags, y_tick)
-    assert np.array_equal(schedule.off_schedule(y_tick), want)
-    # In parts of 100 rows the ticks far from a part's are judged one by one: the same answers.
-    got = np.concatenate([schedule.off_schedule(y_tick[a:a + 100]) for a in range(0, n, 100)])
-    assert np.array_equal(got, want) and want.any() and not want.all()
+    assert np.array_equal(schedule.off_schedule(y_tick), want) and want.any() and not want.all()
+    # In parts, the ticks far from a part's are judged one by one: the same answers.
+    for part in (37, 100, 1000):
+        got = np.concatenate([schedule.off_schedule(y_tick[a:a + part]) for a in range(0, n, part)])
+        assert np.array_equal(got, want), part
 
 
 def test_a_window_gives_the_metrics_of_its_steady_periods(daemon_record: Path) -> None:

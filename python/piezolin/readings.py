@@ -227,7 +227,7 @@ class Schedule:
         mid = int(k[k.size // 2])
         lo, hi = max(0, mid - 2 * k.size), min(self.rows, mid + 2 * k.size)
         inside = (k >= lo) & (k < hi)
-        skipped = self.skipped[np.searchsorted(self.skipped, lo - 1):np.searchsorted(self.skipped, hi + 2)]
+        skipped = self.skipped[np.searchsorted(self.skipped, lo - 2):np.searchsorted(self.skipped, hi + 1)]
         near_skipped = np.zeros(hi - lo + 4, dtype=bool)  # positions lo − 2 to hi + 1
         for shift in (-1, 0, 1, 2):  # skipped tick q puts q − 1 to q + 2 off schedule
             at = skipped + shift - lo + 2
