@@ -1,4 +1,5 @@
-"""The daemon's per-tick record.
+"""The daemon's per-tick record: the rows file a run streams, the ``.npz`` it becomes, and
+``open_record``, which reads an ``.npz`` record in place.
 
 During a run the Rust writer streams one 64-byte row per tick to a *rows file* beside the
 record (``RUN.npz.rows``), flushed every few ms: a run of any length needs no memory for its
@@ -344,7 +345,7 @@ def open_record(path: str | Path) -> Record:
     try:
         zf = zipfile.ZipFile(path)
     except zipfile.BadZipFile as e:
-        raise RecordError(_not_a_zip(path, e)) from e
+        raise RecordError(_not_a_zip(path)) from e
     try:
         return _open(path, zf)
     except BaseException:
@@ -370,7 +371,8 @@ def _open(path: Path, zf: zipfile.ZipFile) -> Record:
         raise RecordError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
     size = path.stat().st_size
     with open(path, "rb") as f:
-        columns = {name: _locate(path, f, zf, info, size) for name, info in members.items() if name not in _SMALL}
+        columns = {name: _locate(path, f, zf, info, size) for name, info in members.items()
+                   if name in (*column_names(mode), "yr_um")}  # other members are not ticks
     lengths = {name: c.rows for name, c in columns.items()}
     if len(set(lengths.values())) > 1:
         shown = ", ".join(f"{k} {v}" for k, v in lengths.items())
@@ -419,7 +421,7 @@ def _npy_header(path: Path, info: zipfile.ZipInfo, f: Any) -> tuple[np.dtype[Any
     return dtype, int(shape[0]), f.read(end - at)
 
 
-def _not_a_zip(path: Path, e: Exception) -> str:
+def _not_a_zip(path: Path) -> str:
     """Why ``path`` does not open as a zip archive, and what is left of a record cut short."""
     with open(path, "rb") as f:
         if f.read(4) != _LOCAL_MAGIC:
@@ -432,9 +434,9 @@ def _not_a_zip(path: Path, e: Exception) -> str:
     whole = [name for name, (got, of) in parts.items() if got == of]
     cut = [f"{name} ({got} rows)" for name, (got, of) in parts.items() if got < of]
     missing = [name for name in expected if name not in parts]
-    return (f"{path}: truncated record ({size} bytes, no zip directory at its end): {min(rows.values())} of {declared} rows readable in every "
-            f"column; whole: {', '.join(whole) or 'none'}; cut: {', '.join(cut) or 'none'}; "
-            f"missing: {', '.join(missing) or 'none'}")
+    return (f"{path}: truncated record ({size} bytes, no zip directory at its end): {min(rows.values())} of "
+            f"{declared} rows readable in every column; whole: {', '.join(whole) or 'none'}; "
+            f"cut: {', '.join(cut) or 'none'}; missing: {', '.join(missing) or 'none'}")
 
 
 def _members_of_truncated(path: Path) -> dict[str, tuple[int, int]]:
