@@ -60,3 +60,24 @@ def test_uncompensated_paper_loop_lags() -> None:
     y = pl.BoucWen(dp=1.6, a=0.9, b=0.008, gamma=0.008).simulate(c.compensate(yr))
     assert abs(pl.phase_lag_deg(yr[last], y[last], fs, f)) < 1e-9
     assert pl.hysteresis_percent(yr[last], y[last]) < 0.01
+
+
+def test_loop_width_in_parts_is_hysteresis_percent() -> None:
+    """`LoopWidth` (two passes over a long series: its range, then its parts) gives the number
+    `hysteresis_percent` gives on the whole, to the last bit; errors name the sample."""
+    from piezolin._native import InputError, LoopWidth
+
+    t = np.linspace(0, 3, 3001)
+    x, y = np.sin(2 * np.pi * t), np.sin(2 * np.pi * t - 0.3) + 0.01 * np.cos(40 * t)
+    for span in (False, True):
+        width = LoopWidth(float(x.min()), float(x.max()))
+        for a in range(0, x.size, 250):
+            width.add(x[a:a + 250], y[a:a + 250])
+        assert width.samples == x.size
+        assert width.hysteresis_percent(span=span) == pl.hysteresis_percent(x, y, span=span)
+    with pytest.raises(InputError, match=r"x\[3002\] is NaN"):
+        width.add([0.0, np.nan], [0.0, 0.0])
+    with pytest.raises(InputError, match="x must be within"):
+        width.add([2.0], [0.0])
+    with pytest.raises(InputError, match="x has 0 samples, needs at least 3"):
+        LoopWidth(0.0, 1.0).hysteresis_percent()
