@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 import piezolin as pl
-from piezolin.calibration import CREEP_TAIL_S
+from piezolin.identification import CREEP_TAIL_S
 from piezolin.sim import Plant
 
 FS = 10_000.0
@@ -101,7 +101,10 @@ def main() -> None:
     print(fit.report())
     model = fit.model
     assert isinstance(model, pl.Model)
-    models: dict[str, pl.BoucWen | pl.Model] = {"hysteresis_only": model.hysteresis, "complete": model}
+    # The hysteresis part alone, as a Model (any family compensates through one).
+    models: dict[str, pl.BoucWen | pl.Model] = {"hysteresis_only": pl.Model(model.hysteresis,
+                                                                            input_map=model.input_map),
+                                                "complete": model}
     hold = 60.0 if args.quick else 600.0
     freqs = [0.1, 1.0, 5.0, 10.0, 20.0, 50.0] if args.quick else [0.01, 0.1, 1.0, 5.0, 10.0, 20.0, 50.0]
     result = {"identified": fit.to_dict(), "step_hold": {"hold_s": hold, **step_hold(models, hold)},

@@ -108,8 +108,11 @@ def test_load_model_errors(tmp_path: Path) -> None:
     p.write_text("[model]\ndp = -1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n")
     with pytest.raises(pl.ParameterError, match="dp must be > 0"):
         pl.load_model(p)
+    p.write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\ndelta = 1\n")
+    with pytest.raises(pl.ParameterError, match=r"unknown key\(s\) in \[model\]: delta"):
+        pl.load_model(p)
     p.write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\nbeta = 1\n")
-    with pytest.raises(pl.ParameterError, match="unknown key"):
+    with pytest.raises(pl.ParameterError, match=r"\[model\] beta: not a parameter of the bouc-wen family"):
         pl.load_model(p)
     p.write_text("dp = 1.6\n")
     with pytest.raises(pl.ParameterError, match=r"no \[model\] table"):

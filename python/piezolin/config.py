@@ -28,7 +28,7 @@ from piezolin import busconfig, profiles
 from piezolin._native import DAC_DEFAULTS, BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
 from piezolin.cia301.bits import BudgetError
-from piezolin.identification import MODEL_KEYS, model_from_dict, read_model_table
+from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_table
 
 
 class ConfigError(ParameterError):
@@ -61,7 +61,10 @@ SCHEMA: dict[str, dict[str, Check]] = {
     "model": {
         "mode": one_of("compensated", "uncompensated", "voltage"),
         "file": STR,
-        **{k: num(-1e9, 1e9) for k in MODEL_KEYS},
+        # The model's own keys, inline: the paper's numbers checked here, every key by the model
+        # (``piezolin.model_file``, which names a bad one).
+        **{k: (lambda v: True, "a model parameter") for k in MODEL_KEYS},
+        **{k: num(-1e9, 1e9) for k in BOUC_WEN_KEYS},
     },
     "reference": {
         "kind": one_of("sine", "triangle", "multisine", "chirp", "file", "socket"),
@@ -113,7 +116,7 @@ LOOP_KEYS: dict[str, tuple[str, str]] = {
     "amp_gain": ("amplifier", "gain"),
     "mode": ("model", "mode"),
     "model": ("model", "mode"),
-    **{k: ("model", k) for k in MODEL_KEYS},
+    **{k: ("model", k) for k in BOUC_WEN_KEYS},
 }
 
 
@@ -299,15 +302,15 @@ def _model(m: dict[str, Any], base: Path) -> BoucWen | Model | None:
     if not inline:
         return None
     try:
-        return BoucWen.from_dict(inline)
+        return model_from_dict(inline)
     except ParameterError as e:
-        raise ConfigError(f"[model] {e}") from e
+        raise ConfigError(str(e) if str(e).startswith("[model]") else f"[model] {e}") from e
 
 
 def _model_file(name: str, base: Path) -> BoucWen | Model:
-    """The model in file ``name`` (a ``BoucWen``, or a ``Model`` when it has creep or
-    dynamics), its hysteresis values held to the ranges inline values are (the creep and
-    dynamics values are checked by ``Model``, which names them)."""
+    """The model in file ``name`` (a ``BoucWen``, or a ``Model`` of any family or with more
+    than hysteresis), the paper's values held to the ranges inline values are (the rest are
+    checked by ``Model``, which names them)."""
     path = base / name
     try:
         table = read_model_table(path)

@@ -21,6 +21,15 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from piezolin.model_file import (
+    Hysteresis,
+    family_of,
+    load_model,
+    model_dict,
+    model_from_dict,
+    read_model_table,
+    toml_value,
+)
 from piezolin._native import (
     BoucWen,
     FitResult,
@@ -33,17 +42,12 @@ from piezolin._native import (
 )
 
 FloatArray = npt.NDArray[np.float64]
-MODEL_KEYS = ("dp", "a", "b", "gamma", "n")
 #: The identification's defaults, defined once in the Rust core: ``max_iterations``,
 #: ``min_hold_s`` [s], ``step_window_s`` [s], ``step_max_v`` [V].
 DEFAULTS = identify_defaults()
 #: The largest NRMSE (rmse / std(y)) of a fit usable as a compensator: the model then explains
 #: the record to within a tenth of its spread (R² = 1 − NRMSE² ≥ 0.99).
 MAX_NRMSE = 0.1
-#: The model file's keys beyond the hysteresis: ``lag_tau_s`` [s] in ``[model]``, and the
-#: tables ``[model.creep]`` (arrays ``k_um_per_v``, ``tau_s``) and ``[model.bending]``
-#: (``freq_hz``, ``damping``).
-DYNAMICS_KEYS = ("lag_tau_s", "creep", "bending")
 #: Creep time constants per decade when ``identify`` picks them (one per decade let the
 #: hysteresis fit drift when the true τ fall between grid points).
 CREEP_TAUS_PER_DECADE = 3
@@ -103,8 +107,9 @@ class Fit:
         return not self.problems
 
     @property
-    def hysteresis(self) -> BoucWen:
-        """The hysteresis part, at rest."""
+    def hysteresis(self) -> Hysteresis:
+        """The hysteresis part, at rest (a ``BoucWen``, ``GeneralizedBoucWen`` or
+        ``PrandtlIshlinskii``)."""
         return self.model if isinstance(self.model, BoucWen) else self.model.hysteresis
 
     def to_dict(self) -> dict[str, Any]:
@@ -135,17 +140,17 @@ class Fit:
         path = Path(path)
         d = self.to_dict()
         lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
-        lines += [f"{k} = {_toml(v)}" for k, v in d["model"].items() if not isinstance(v, dict)]
+        lines += [f"{k} = {toml_value(v)}" for k, v in d["model"].items() if not isinstance(v, dict)]
         for table, values in d["model"].items():
             if isinstance(values, dict):
-                lines += ["", f"[model.{table}]"] + [f"{k} = {_toml(v)}" for k, v in values.items()]
+                lines += ["", f"[model.{table}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
         lines += ["", "[fit]"]
         fit = d["fit"]
-        lines += [f"{k} = {_toml(v)}" for k, v in fit.items() if not isinstance(v, dict)]
+        lines += [f"{k} = {toml_value(v)}" for k, v in fit.items() if not isinstance(v, dict)]
         lines += ["", "[fit.std_errors]"]
-        lines += [f"{k} = {_toml(v)}" for k, v in fit["std_errors"].items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in fit["std_errors"].items()]
         if validation:
-            lines += ["", "[validation]"] + [f"{k} = {_toml(float(v))}" for k, v in validation.items()]
+            lines += ["", "[validation]"] + [f"{k} = {toml_value(float(v))}" for k, v in validation.items()]
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text("\n".join(lines) + "\n")
         tmp.replace(path)
@@ -153,13 +158,16 @@ class Fit:
 
     def report(self) -> str:
         """A human-readable summary."""
-        m = self.hysteresis.to_dict()
+        h = self.hysteresis
         se = self.std_errors
-        rows = [f"identified from {self.samples} samples in {self.iterations} iterations:"]
-        units = {"dp": "µm/V", "a": "µm/V", "b": "1/V", "gamma": "1/V", "n": ""}
-        for k in MODEL_KEYS:
-            err = f" ± {se[k]:.3g}" if k in se else " (fixed)"
-            rows.append(f"  {k:6} = {m[k]:.6g}{err} {units[k]}")
+        rows = [f"identified from {self.samples} samples in {self.iterations} iterations, {family_of(h)} hysteresis:"]
+        units = {"dp": "µm/V", "a": "µm/V", "b": "1/V", "gamma": "1/V", "n": "", "alpha": "µm/V", "beta": "1/V"}
+        for k, v in h.to_dict().items():
+            if isinstance(v, list):
+                rows.append(f"  {k:6} = [{', '.join(f'{x:.4g}' for x in v)}] {units.get(k, '')}")
+            else:
+                err = f" ± {se[k]:.3g}" if k in se else " (fixed)"
+                rows.append(f"  {k:6} = {v:.6g}{err} {units.get(k, '')}")
         rows.append(f"  offset = {self.offset:.6g} ± {se['offset']:.3g} µm, h0 = {self.h0:.6g} ± {se['h0']:.3g} µm")
         if isinstance(self.model, Model):
             rows += _dynamics_rows(self.model)
@@ -183,68 +191,6 @@ def _dynamics_rows(m: Model) -> list[str]:
     if m.bending is not None:
         rows.append(f"  bending mode {m.bending[0]:.5g} Hz, ζ = {m.bending[1]:.3g}")
     return rows
-
-
-def model_dict(model: BoucWen | Model) -> dict[str, Any]:
-    """The model file's ``[model]`` content: the hysteresis keys, then ``lag_tau_s`` and the
-    ``creep`` and ``bending`` tables when the model has them."""
-    if isinstance(model, BoucWen):
-        return model.to_dict()
-    d: dict[str, Any] = dict(model.hysteresis.to_dict())
-    if model.lag_tau_s:
-        d["lag_tau_s"] = model.lag_tau_s
-    if model.creep:
-        d["creep"] = {"k_um_per_v": [k for k, _ in model.creep], "tau_s": [t for _, t in model.creep]}
-    if model.bending is not None:
-        d["bending"] = {"freq_hz": model.bending[0], "damping": model.bending[1]}
-    return d
-
-
-def model_from_dict(d: dict[str, Any]) -> BoucWen | Model:
-    """``model_dict`` reversed: a ``BoucWen`` when only hysteresis keys are present, else a
-    ``Model``. Errors name the bad key."""
-    unknown = set(d) - set(MODEL_KEYS) - set(DYNAMICS_KEYS)
-    if unknown:
-        raise ParameterError(f"unknown key(s) in [model]: {', '.join(sorted(unknown))}")
-    hysteresis = BoucWen.from_dict({k: v for k, v in d.items() if k in MODEL_KEYS})
-    if not any(k in d for k in DYNAMICS_KEYS):
-        return hysteresis
-    creep = d.get("creep", {})
-    if not isinstance(creep, dict) or set(creep) != {"k_um_per_v", "tau_s"}:
-        raise ParameterError("[model.creep] needs exactly the arrays k_um_per_v and tau_s")
-    k, tau = creep.get("k_um_per_v", []), creep.get("tau_s", [])
-    if not (isinstance(k, list) and isinstance(tau, list) and len(k) == len(tau)):
-        raise ParameterError(f"[model.creep] k_um_per_v and tau_s must be arrays of one length, got {k!r} and {tau!r}")
-    bending = d.get("bending")
-    mode = None
-    if bending is not None:
-        if not isinstance(bending, dict) or set(bending) != {"freq_hz", "damping"}:
-            raise ParameterError("[model.bending] needs exactly freq_hz and damping")
-        mode = (float(bending["freq_hz"]), float(bending["damping"]))
-    lag = d.get("lag_tau_s")
-    if lag is not None and (isinstance(lag, bool) or not isinstance(lag, (int, float))):
-        raise ParameterError(f"[model] lag_tau_s must be a number of seconds, got {lag!r}")
-    try:
-        return Model(hysteresis, creep=[(float(a), float(b)) for a, b in zip(k, tau)],
-                     lag_tau_s=None if lag is None else float(lag), bending=mode)
-    except (TypeError, ValueError) as e:
-        raise ParameterError(f"[model] {e}") from e
-
-
-def _toml(v: object) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    raise TypeError(f"cannot write {v!r} to TOML")
 
 
 def identify(
@@ -369,36 +315,6 @@ def _longest_hold_s(u: FloatArray, fs: float) -> float:
     change = np.flatnonzero(np.diff(u) != 0)
     edges = np.concatenate(([-1], change, [u.size - 1]))
     return float(np.max(np.diff(edges))) / fs
-
-
-def read_model_table(path: str | Path) -> dict[str, Any]:
-    """The ``[model]`` table of a model file as written (``ParameterError`` naming the file
-    if it cannot be read, is not TOML, has no such table or has keys other than
-    dp, a, b, gamma, n and ``DYNAMICS_KEYS``)."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ParameterError(f"cannot read the model file {path}: {e}") from e
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ParameterError(f"{path}: not valid TOML: {e}") from e
-    if "model" not in data or not isinstance(data["model"], dict):
-        raise ParameterError(f"{path}: no [model] table with dp, a, b, gamma")
-    unknown = set(data["model"]) - set(MODEL_KEYS) - set(DYNAMICS_KEYS)
-    if unknown:
-        raise ParameterError(f"{path}: unknown key(s) in [model]: {', '.join(sorted(unknown))}")
-    table: dict[str, Any] = data["model"]
-    return table
-
-
-def load_model(path: str | Path) -> BoucWen | Model:
-    """Reads a model file written by ``Fit.save`` (or any TOML with a ``[model]`` table): a
-    ``BoucWen`` when it holds only the hysteresis, else a ``Model`` (see ``DYNAMICS_KEYS``)."""
-    table = read_model_table(path)
-    try:
-        return model_from_dict(table)
-    except ParameterError as e:
-        raise ParameterError(f"{path}: {e}") from e
 
 
 def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:

@@ -1,5 +1,5 @@
-//! The complete actuator model (hysteresis, creep, lag, bending mode) as `Model`, and its
-//! identification `identify_model_raw`.
+//! The complete actuator model (hysteresis of any family, input map, creep, lag, bending
+//! mode, dead time) as `Model`, and its identification `identify_model_raw`.
 
 use numpy::PyArray1;
 use piezolin_core as core;
@@ -8,16 +8,22 @@ use pyo3::types::{PyDict, PyList};
 
 use crate::arrays::{batch, check_finite, samples};
 use crate::errors::{self, Cause};
+use crate::families::{family_key, hysteresis_object, hysteresis_params};
 use crate::identify::{identify_error, PyFitResult};
-use crate::model::PyBoucWen;
 
-/// The actuator model y = G(s)·[dp·U − h(U) + Cr(s)·U] (voltage in V, displacement in µm).
+/// The actuator model y = G(s)·[S(φ(U)) + Cr(s)·U], delayed by a dead time (voltage in V,
+/// displacement in µm).
 ///
-/// `hysteresis` is the static Bouc-Wen part (dp included); `creep` a list of (k_um_per_v,
-/// tau_s) first-order modes, Cr(s) = Σ k/(τs + 1); `lag_tau_s` a first-order lag [s] (None or
-/// 0: none); `bending` the first bending mode as (freq_hz, damping) or None. Every part is
-/// discretized exactly for the rate given to `simulate`. With hysteresis only it computes
-/// exactly what `BoucWen` does. Starts at rest.
+/// `hysteresis` is the static part S, any family: a `BoucWen` (the paper's, dp included), a
+/// `GeneralizedBoucWen` or a `PrandtlIshlinskii`; `input_map` (c2_per_v, c3_per_v2) the
+/// field-dependent gain φ(U) = U + c2·U² + c3·U³ in front of it (None: the identity);
+/// `creep` a list of (k_um_per_v, tau_s) first-order modes, Cr(s) = Σ k/(τs + 1);
+/// `lag_tau_s` a first-order lag [s] (None or 0: none); `bending` the first bending mode as
+/// (freq_hz, damping) or None; `dead_time_s` a pure delay of the output [s];
+/// `voltage_range_v` (lo, hi) the voltages the model is valid for (the generalized
+/// Bouc-Wen's state must stay bounded and the map rise over it; default ±10 kV). Every part is
+/// discretized exactly for the rate given to `simulate`. With the paper's hysteresis only it
+/// computes exactly what `BoucWen` does. Starts at rest.
 #[pyclass(module = "piezolin._native", name = "Model")]
 pub struct PyModel {
     pub inner: core::Model,
@@ -27,12 +33,6 @@ pub struct PyModel {
 /// until `simulate` or a `Compensator` gives the real rate.
 const UNSET_RATE_HZ: f64 = 1.0;
 
-/// The Bouc-Wen parameters of a model's hysteresis: the one family Python builds models of
-/// (`Model(hysteresis=BoucWen)`, `identify`).
-pub fn bouc_wen(p: &core::ModelParams) -> core::BoucWenParams {
-    p.hysteresis.bouc_wen().expect("Python builds Bouc-Wen models only")
-}
-
 impl PyModel {
     /// A model at rest for `params`; errors name the bad parameter.
     pub fn from_params(params: core::ModelParams) -> PyResult<Self> {
@@ -40,23 +40,37 @@ impl PyModel {
         Ok(Self { inner })
     }
 
-    /// Whether the model has more than hysteresis.
-    pub fn is_hysteresis_only(&self) -> bool {
+    /// Whether the model is the paper's Bouc-Wen alone (no map, creep, dynamics or delay):
+    /// the hysteresis compensator serves it.
+    pub fn is_plain_bouc_wen(&self) -> bool {
         let p = self.inner.params();
-        p.creep.is_empty() && p.lag_tau_s.is_none_or(|t| t == 0.0) && p.bending.is_none()
+        p.hysteresis.bouc_wen().is_some() && p.input_map.is_none() && self.is_static()
+    }
+
+    /// Whether the model has no creep, dynamics or delay (a compensator needs no rate).
+    pub fn is_static(&self) -> bool {
+        let p = self.inner.params();
+        p.creep.is_empty() && p.lag_tau_s.is_none_or(|t| t == 0.0) && p.bending.is_none() && p.dead_time_s == 0.0
     }
 }
 
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (hysteresis, *, creep = None, lag_tau_s = None, bending = None))]
+    #[pyo3(signature = (
+        hysteresis, *, creep = None, lag_tau_s = None, bending = None, input_map = None, dead_time_s = 0.0,
+        voltage_range_v = None
+    ))]
     fn new(
-        hysteresis: PyRef<'_, PyBoucWen>,
+        hysteresis: &Bound<'_, PyAny>,
         creep: Option<Vec<(f64, f64)>>,
         lag_tau_s: Option<f64>,
         bending: Option<(f64, f64)>,
+        input_map: Option<(f64, f64)>,
+        dead_time_s: f64,
+        voltage_range_v: Option<(f64, f64)>,
     ) -> PyResult<Self> {
+        let d = core::ModelParams::hysteresis_only(hysteresis_params(hysteresis)?);
         let params = core::ModelParams {
             creep: creep
                 .unwrap_or_default()
@@ -65,16 +79,28 @@ impl PyModel {
                 .collect(),
             lag_tau_s,
             bending: bending.map(|(freq_hz, damping)| core::BendingMode { freq_hz, damping }),
-            ..core::ModelParams::hysteresis_only(hysteresis.inner.params())
+            input_map: input_map.map(|(c2_per_v, c3_per_v2)| core::InputMap { c2_per_v, c3_per_v2 }),
+            dead_time_s,
+            voltage_range_v: voltage_range_v.unwrap_or(d.voltage_range_v),
+            ..d
         };
         Self::from_params(params)
     }
 
-    /// The hysteresis part (at rest).
+    /// The hysteresis part, at rest: a BoucWen, GeneralizedBoucWen or PrandtlIshlinskii.
     #[getter]
-    fn hysteresis(&self) -> PyResult<PyBoucWen> {
-        let inner = core::BoucWen::new(bouc_wen(self.inner.params())).map_err(|e| errors::from_parameter(&e))?;
-        Ok(PyBoucWen { inner })
+    fn hysteresis(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        hysteresis_object(py, &self.inner.params().hysteresis)
+    }
+    /// The hysteresis family: "bouc-wen", "generalized-bouc-wen" or "prandtl-ishlinskii".
+    #[getter]
+    fn family(&self) -> &'static str {
+        family_key(&self.inner.params().hysteresis)
+    }
+    /// The input map as (c2_per_v, c3_per_v2), or None.
+    #[getter]
+    fn input_map(&self) -> Option<(f64, f64)> {
+        self.inner.params().input_map.map(|m| (m.c2_per_v, m.c3_per_v2))
     }
     /// Creep modes as (k_um_per_v, tau_s).
     #[getter]
@@ -90,6 +116,16 @@ impl PyModel {
     #[getter]
     fn bending(&self) -> Option<(f64, f64)> {
         self.inner.params().bending.map(|b| (b.freq_hz, b.damping))
+    }
+    /// Pure delay of the output [s].
+    #[getter]
+    fn dead_time_s(&self) -> f64 {
+        self.inner.params().dead_time_s
+    }
+    /// The voltages the model is valid for, (lo, hi) [V].
+    #[getter]
+    fn voltage_range_v(&self) -> (f64, f64) {
+        self.inner.params().voltage_range_v
     }
     /// Creep's share of the static gain at DC, Σ k [µm/V].
     #[getter]
@@ -132,11 +168,14 @@ impl PyModel {
         self.inner.reset();
     }
 
-    /// The parameters as plain data: {"hysteresis": {dp, a, b, gamma, n}, "creep": [[k_um_per_v,
-    /// tau_s], ...], "lag_tau_s": float | None, "bending": [freq_hz, damping] | None}.
+    /// The parameters as plain data: {"family": str, "hysteresis": {the family's keys},
+    /// "input_map": [c2_per_v, c3_per_v2] | None, "creep": [[k_um_per_v, tau_s], ...],
+    /// "lag_tau_s": float | None, "bending": [freq_hz, damping] | None, "dead_time_s": float}.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        d.set_item("hysteresis", self.hysteresis()?.to_dict(py)?)?;
+        d.set_item("family", self.family())?;
+        d.set_item("hysteresis", self.hysteresis(py)?.bind(py).call_method0("to_dict")?)?;
+        d.set_item("input_map", self.input_map().map(|(a, b)| PyList::new(py, [a, b])).transpose()?)?;
         let creep = PyList::empty(py);
         for (k, tau) in self.creep() {
             creep.append(PyList::new(py, [k, tau])?)?;
@@ -144,23 +183,21 @@ impl PyModel {
         d.set_item("creep", creep)?;
         d.set_item("lag_tau_s", self.lag_tau_s())?;
         d.set_item("bending", self.bending().map(|(f, z)| PyList::new(py, [f, z])).transpose()?)?;
+        d.set_item("dead_time_s", self.dead_time_s())?;
         Ok(d)
     }
 
-    fn __repr__(&self) -> String {
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
         let p = self.inner.params();
-        let h = bouc_wen(p);
         let lag = p.lag_tau_s.map_or_else(|| "None".to_owned(), |t| format!("{t:?}"));
         let bending = p.bending.map_or_else(|| "None".to_owned(), |b| format!("({:?}, {:?})", b.freq_hz, b.damping));
-        format!(
-            "Model(BoucWen(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), creep=<{} modes>, lag_tau_s={lag}, bending={bending})",
-            h.dp,
-            h.a,
-            h.b,
-            h.gamma,
-            h.n,
+        let map = self.input_map().map_or_else(|| "None".to_owned(), |(a, b)| format!("({a:?}, {b:?})"));
+        let h = self.hysteresis(py)?.bind(py).repr()?.to_string();
+        Ok(format!(
+            "Model({h}, input_map={map}, creep=<{} modes>, lag_tau_s={lag}, bending={bending}, dead_time_s={:?})",
             p.creep.len(),
-        )
+            p.dead_time_s
+        ))
     }
 
     fn __eq__(&self, other: &Bound<'_, PyAny>) -> bool {

@@ -13,6 +13,7 @@
 mod arrays;
 mod bench;
 mod errors;
+mod families;
 mod full_model;
 mod identify;
 mod model;
@@ -25,6 +26,8 @@ mod _native {
 
     #[pymodule_export]
     use super::errors::{IdentificationError, InputError, ParameterError};
+    #[pymodule_export]
+    use super::families::{PyGeneralizedBoucWen, PyPrandtlIshlinskii};
     #[pymodule_export]
     use super::full_model::{identify_model_raw, PyModel};
     #[pymodule_export]

@@ -161,14 +161,17 @@ impl PyBoucWen {
 
 /// Inverse multiplicative compensator: U = (yr + h(U)) / dp, solved within each sample.
 ///
-/// `model` is a `BoucWen` (hysteresis only) or a `Model`; a `Model` with creep or dynamics
-/// needs the sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting
-/// the dynamics (a lead for the lag with pole `lead_tau_f_s`, default a quarter of the lag;
-/// 0 inverts it exactly; a ZVD or ZV `shaper` for the bending mode), then hysteresis and creep
-/// solved together, U = (v + h(U) − Σ x_i)/dp. Holds its own copy of the model, at rest
-/// (`keep_state=True`: in the state the model is in). Refuses a model whose output does not rise with the voltage everywhere
-/// (dp ≤ sup dh/dU) and a negative creep gain (dp + Cr(s) must stay positive-real). Voltages
-/// are clipped to [u_min, u_max] V and every state advances with the clipped voltage.
+/// `model` is a `BoucWen` (hysteresis only) or a `Model` (any hysteresis family, input map,
+/// creep, dynamics, dead time); a `Model` with creep, dynamics or a dead time needs the
+/// sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting the
+/// dynamics (a lead for the lag with pole `lead_tau_f_s`, default a quarter of the lag; 0
+/// inverts it exactly; a ZVD or ZV `shaper` for the bending mode), then hysteresis and creep
+/// solved together within the sample; a dead time is reported in `delay_s`, not inverted.
+/// Holds its own copy of the model, at rest (`keep_state=True`: in the state the model is in).
+/// Refuses a model whose output does not rise with the voltage over the limits (for the
+/// paper's model dp ≤ sup dh/dU; `margin_um_per_v` is the least slope it keeps) and a negative
+/// creep gain (dp + Cr(s) must stay positive-real). Voltages are clipped to [u_min, u_max] V
+/// and every state advances with the clipped voltage.
 #[pyclass(module = "piezolin._native", name = "Compensator")]
 pub struct PyCompensator {
     inner: Inner,
@@ -205,9 +208,9 @@ impl PyCompensator {
                 }
                 m.set_period(1.0 / fs).map_err(|e| errors::from_parameter(&e))?;
             }
-            None if !model.is_hysteresis_only() => {
+            None if !model.is_static() => {
                 return Err(errors::parameter(
-                    "a Model with creep or dynamics needs the sample rate fs [Hz]",
+                    "a Model with creep, dynamics or a dead time needs the sample rate fs [Hz]",
                     Cause::named("fs"),
                 ))
             }
@@ -359,23 +362,29 @@ impl PyCompensator {
         }
     }
 
-    fn __repr__(&self) -> String {
-        let (p, kind) = match &self.inner {
-            Inner::Hysteresis(c) => (c.model().params(), "BoucWen"),
-            Inner::Full(c) => (crate::full_model::bouc_wen(c.model().params()), "Model"),
-        };
-        format!(
-            "Compensator({kind}(dp={:?}, a={:?}, b={:?}, gamma={:?}, n={:?}), u_min={:?}, u_max={:?}, delayed={}, delay_s={:?})",
-            p.dp,
-            p.a,
-            p.b,
-            p.gamma,
-            p.n,
+    /// The invertibility margin [µm/V]: the least slope of the static part within the limits
+    /// over the states it can reach (dp − sup dh/dU for the paper's model); > 0.
+    #[getter]
+    fn margin_um_per_v(&self) -> f64 {
+        match &self.inner {
+            Inner::Hysteresis(c) => {
+                let p = c.model().params();
+                p.dp - p.max_slope(p.saturation_pow_n())
+            }
+            Inner::Full(c) => c.margin_um_per_v(),
+        }
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let model = self.model(py)?.bind(py).repr()?.to_string();
+        Ok(format!(
+            "Compensator({model}, u_min={:?}, u_max={:?}, delayed={}, delay_s={:?}, margin_um_per_v={:?})",
             self.u_min(),
             self.u_max(),
             if self.delayed() { "True" } else { "False" },
-            self.delay_s()
-        )
+            self.delay_s(),
+            self.margin_um_per_v()
+        ))
     }
 }
 

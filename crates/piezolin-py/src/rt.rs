@@ -504,12 +504,13 @@ impl PyLoopConfig {
     }
 }
 
-/// The compensator for `model` (a `BoucWen`: the hysteresis compensator, as fast as ever; a
-/// `Model` with creep or dynamics: the complete one at the loop's rate).
+/// The compensator for `model` (a `BoucWen`, or a `Model` of the paper's Bouc-Wen alone: the
+/// hysteresis compensator, as fast as ever; any other `Model`: the complete one at the loop's
+/// rate).
 fn compensated_mode(model: &Bound<'_, PyAny>, rate_hz: f64, u_min_v: f64, u_max_v: f64) -> PyResult<rt::Mode> {
     if let Ok(full) = model.cast::<PyModel>() {
         let full = full.borrow();
-        if !full.is_hysteresis_only() {
+        if !full.is_plain_bouc_wen() {
             let mut m = full.inner.clone();
             m.set_period(1.0 / rate_hz).map_err(|e| errors::from_parameter(&e))?;
             let comp = core::ModelCompensator::new(&m, u_min_v, u_max_v, core::PrefilterOptions::default())
@@ -521,14 +522,15 @@ fn compensated_mode(model: &Bound<'_, PyAny>, rate_hz: f64, u_min_v: f64, u_max_
     Ok(rt::Mode::Compensated(core::Compensator::new(hysteresis, u_min_v, u_max_v, false).map_err(|e| limits_err(&e))?))
 }
 
-/// The hysteresis part of a `BoucWen` or `Model` (at rest for a `Model`).
+/// The Bouc-Wen hysteresis of a `BoucWen`, or of a `Model` of the paper's family (at rest).
 fn hysteresis_of(model: &Bound<'_, PyAny>) -> PyResult<core::BoucWen> {
     if let Ok(bw) = model.cast::<PyBoucWen>() {
         return Ok(bw.borrow().inner.clone());
     }
     if let Ok(full) = model.cast::<PyModel>() {
-        return core::BoucWen::new(crate::full_model::bouc_wen(full.borrow().inner.params()))
-            .map_err(|e| errors::from_parameter(&e));
+        if let Some(p) = full.borrow().inner.params().hysteresis.bouc_wen() {
+            return core::BoucWen::new(p).map_err(|e| errors::from_parameter(&e));
+        }
     }
     Err(errors::parameter(
         format!("model must be a BoucWen or a Model, got {}", model.get_type().name()?),
@@ -536,7 +538,12 @@ fn hysteresis_of(model: &Bound<'_, PyAny>) -> PyResult<core::BoucWen> {
     ))
 }
 
+/// The piezo coefficient [µm/V] of a `BoucWen` or of any `Model`'s hysteresis (the
+/// uncompensated mode's `U = yr / dp`).
 fn model_dp(model: &Bound<'_, PyAny>) -> PyResult<f64> {
+    if let Ok(full) = model.cast::<PyModel>() {
+        return Ok(full.borrow().inner.params().hysteresis.dp());
+    }
     Ok(hysteresis_of(model)?.params().dp)
 }
 

@@ -1,7 +1,7 @@
 """Type stubs for the Rust extension ``piezolin._native`` (kept by hand, checked by stubtest)."""
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar, Literal, TypeAlias, TypedDict, final
 
 import numpy as np
@@ -17,6 +17,7 @@ __all__ = [
     "Compensator",
     "FitResult",
     "Finished",
+    "GeneralizedBoucWen",
     "IdentificationError",
     "InputError",
     "LiveHandle",
@@ -27,6 +28,7 @@ __all__ = [
     "ParameterError",
     "Phase",
     "Plant",
+    "PrandtlIshlinskii",
     "Reading",
     "RtLoop",
     "Stats",
@@ -122,19 +124,67 @@ class BoucWen:
     def __deepcopy__(self, _memo: Any) -> BoucWen: ...
 
 @final
+class GeneralizedBoucWen:
+    """The generalized Bouc-Wen model for asymmetric loops (parameters only)."""
+
+    def __new__(cls, dp: float, alpha: float, beta: Sequence[float]) -> GeneralizedBoucWen: ...
+    @classmethod
+    def flores(cls) -> GeneralizedBoucWen: ...
+    @property
+    def dp(self) -> float: ...
+    @property
+    def alpha(self) -> float: ...
+    @property
+    def beta(self) -> list[float]: ...
+    def to_dict(self) -> dict[str, Any]: ...
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> GeneralizedBoucWen: ...
+    def __eq__(self, other: object, /) -> bool: ...
+
+@final
+class PrandtlIshlinskii:
+    """A Prandtl–Ishlinskii model with asymmetric plays (parameters only)."""
+
+    def __new__(cls, p0_um_per_v: float, plays: Sequence[tuple[float, float, float]]) -> PrandtlIshlinskii: ...
+    @property
+    def p0_um_per_v(self) -> float: ...
+    @property
+    def plays(self) -> list[tuple[float, float, float]]: ...
+    @property
+    def min_slope_um_per_v(self) -> float: ...
+    def to_dict(self) -> dict[str, Any]: ...
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PrandtlIshlinskii: ...
+    def __eq__(self, other: object, /) -> bool: ...
+
+_Hysteresis: TypeAlias = BoucWen | GeneralizedBoucWen | PrandtlIshlinskii
+
+@final
 class Model:
-    """The actuator model y = G(s)·[dp·U − h(U) + Cr(s)·U] (voltage in V, displacement in µm)."""
+    """The actuator model y = G(s)·[S(φ(U)) + Cr(s)·U], delayed by a dead time (voltage in V,
+    displacement in µm)."""
 
     def __new__(
         cls,
-        hysteresis: BoucWen,
+        hysteresis: _Hysteresis,
         *,
         creep: list[tuple[float, float]] | None = None,
         lag_tau_s: float | None = None,
         bending: tuple[float, float] | None = None,
+        input_map: tuple[float, float] | None = None,
+        dead_time_s: float = 0.0,
+        voltage_range_v: tuple[float, float] | None = None,
     ) -> Model: ...
     @property
-    def hysteresis(self) -> BoucWen: ...
+    def hysteresis(self) -> _Hysteresis: ...
+    @property
+    def family(self) -> Literal["bouc-wen", "generalized-bouc-wen", "prandtl-ishlinskii"]: ...
+    @property
+    def input_map(self) -> tuple[float, float] | None: ...
+    @property
+    def dead_time_s(self) -> float: ...
+    @property
+    def voltage_range_v(self) -> tuple[float, float]: ...
     @property
     def creep(self) -> list[tuple[float, float]]: ...
     @property
@@ -192,6 +242,9 @@ class Compensator:
     def faults(self) -> int: ...
     @property
     def clipped(self) -> int: ...
+    @property
+    def margin_um_per_v(self) -> float:
+        """The least slope of the static part within the limits [µm/V] (> 0)."""
 
 @final
 class LoopWidth:
@@ -222,10 +275,12 @@ class Plant:
         overvoltage_v: float | None = None,
         watchdog_s: float | None = None,
         watchdog_ramp_v_per_s: float | None = None,
-        model: BoucWen | None = None,
+        model: _Hysteresis | None = None,
+        input_map: tuple[float, float] | None = None,
         creep: list[tuple[float, float]] | None = None,
         lag_tau_s: float | None = None,
         bending: tuple[float, float] | None = None,
+        dead_time_s: float | None = None,
         noise_um: float | None = None,
         offset_um: float | None = None,
         resolution_um: float | None = None,
@@ -241,6 +296,12 @@ class Plant:
     def default_params(cls) -> dict[str, Any]:
         """The default plant's keyword arguments: ``Plant(**Plant.default_params())`` is ``Plant()``."""
     @classmethod
+    def random_params(
+        cls, seed: int, *, rate_hz: float = 10000.0, range_v: float = 75.0,
+        hysteresis: Literal["generalized-bouc-wen", "plays"] | None = None,
+    ) -> dict[str, Any]:
+        """A random actuator's keyword arguments, drawn from realistic ranges."""
+    @classmethod
     def ideal_params(cls) -> dict[str, Any]:
         """The ideal chain's keyword arguments (no amplifier dynamics, creep, lag, noise)."""
     @property
@@ -252,7 +313,7 @@ class Plant:
     @property
     def status_bits(self) -> int: ...
     @property
-    def model(self) -> BoucWen: ...
+    def model(self) -> _Hysteresis: ...
     @property
     def span_v(self) -> float: ...
 

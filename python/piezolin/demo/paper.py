@@ -22,7 +22,9 @@ from typing import Any
 
 from piezolin import config, daemon, profiles, report
 from piezolin.demo.runs import Progress, config_text, plant_args
+from piezolin._native import BoucWen
 from piezolin.identification import identify, plot_fit
+from piezolin.model_file import model_dict
 from piezolin.sim.process import PlantProcess
 
 AMPLITUDE_V = 80.0
@@ -73,6 +75,7 @@ def run_paper(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = Fals
     if not fit.usable:  # the verdict `piezolin identify` gives: invertible and a close fit
         raise RuntimeError("the identified model cannot serve as a compensator: " + "; ".join(fit.problems))
     m = fit.hysteresis
+    assert isinstance(m, BoucWen)  # the paper's experiment: its static Bouc-Wen model
     model_toml = 'file = "params.toml"'
     runs = {}
     for mode in ("uncompensated", "compensated"):
@@ -97,12 +100,12 @@ def run_paper(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = Fals
     return result
 
 
-def true_model() -> dict[str, float]:
-    """The plant's true hysteresis parameters (the same with or without --ideal-plant)."""
+def true_model() -> dict[str, Any]:
+    """The plant's true hysteresis parameters (the same with or without --ideal-plant), with its
+    family (the model file's name) unless the paper's."""
     from piezolin.sim import Plant
 
-    m = Plant().true_model
-    return {"dp": m.dp, "a": m.a, "b": m.b, "gamma": m.gamma}
+    return model_dict(Plant().true_model)
 
 
 def markdown(r: dict[str, Any]) -> str:
