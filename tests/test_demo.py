@@ -53,7 +53,7 @@ def test_short_demo_report(demo_out: Path) -> None:
     assert set(report["identified"]) == {"dp", "a", "b", "gamma", "nrmse"}
     for run in ("uncompensated", "compensated"):
         assert set(report[run]) == {"hysteresis_percent", "phase_lag_deg", "gain", "rmse_um", "max_error_um",
-                                    "max_error_tick", "readings"}
+                                    "max_error_percent_pp", "max_error_tick", "readings"}
     assert set(report["daemon"]) == {"rate_hz", "ticks", "missed_ticks", "lateness_p99_us", "readings_left_out"}
     for name in ("fig4_identification.png", "fig5a_loops.png", "fig5b_tracking.png", "lateness.png", "report.md",
                  "params.toml"):

@@ -107,6 +107,29 @@ def test_report_loop_width_ignores_ticks_no_reading_answers(tmp_path: Path) -> N
     assert abs(m.gain - 1.0) < 1e-3 and abs(m.phase_lag_deg) < 0.1
 
 
+def test_largest_error_is_given_in_percent_of_the_references_peak_to_peak(tmp_path: Path) -> None:
+    """An offset sine (40 ± 30 µm) tracked exactly but for one reading 0.9 µm off: the largest
+    error is 0.9 µm, 1.5 % of the 60 µm peak-to-peak (not of the 70 µm peak), from the whole
+    load and from the chunked summary alike."""
+    from piezolin import report
+
+    rate, n = 1000.0, 4000
+    idx = np.arange(n, dtype=np.uint64)
+    yr = 40.0 + 30.0 * np.sin(2 * np.pi * 1.0 * idx / rate)
+    y_tick = np.arange(n, dtype=np.int64) - 1
+    y_um = np.concatenate([[np.nan], yr[:-1]])
+    y_um[2600] += 0.9
+    cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": idx * 1_000_000 + 5, "yr_um": yr,
+            "u_v": yr / 1.6, "code": np.zeros(n, np.int16), "y_um": y_um, "y_tick": y_tick,
+            "flags": np.zeros(n, np.uint8)}
+    path = record.write_npz(tmp_path / "r.npz", cols, {"rate_hz": rate}, {"reference": {"freq_hz": 1.0}}, "compensated")
+    whole = report.metrics(report.load_run(path), 1.0)
+    chunked = report.summarize(path, chunk_rows=512).metrics
+    for m in (whole, chunked):
+        assert m.max_error_um == pytest.approx(0.9, abs=1e-9)
+        assert m.max_error_percent_pp == pytest.approx(1.5, rel=1e-3)
+        assert m.max_error_tick == 2599  # the reading in row 2600 answers tick 2599
+
 def synthetic_rows(path: Path, n: int, rate_hz: float) -> None:
     """A rows file as the daemon writes one (no timing involved): a 50 Hz, 10 V sine in voltage
     mode, each row carrying the reading answering the tick before it."""

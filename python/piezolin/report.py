@@ -70,6 +70,9 @@ class Metrics:
     gain: float
     rmse_um: float
     max_error_um: float
+    #: ``max_error_um`` in % of the reference's peak-to-peak over the same readings (nan for a
+    #: constant reference: a hold has no range to scale by).
+    max_error_percent_pp: float
     #: The tick where the error is largest (its index in the record).
     max_error_tick: int
     #: Readings over the steady periods the metrics use (the rest of the ticks interpolated).
@@ -193,6 +196,11 @@ def _lag_deg_and_gain(r1: complex, y1: complex) -> tuple[float, float]:
     return lag, abs(y1) / abs(r1) if abs(r1) > 0 else math.nan
 
 
+def percent_of_range(error_um: float, range_um: float) -> float:
+    """``error_um`` in % of ``range_um`` (a reference's peak-to-peak); nan if the range is 0."""
+    return 100.0 * error_um / range_um if range_um > 0 else math.nan
+
+
 def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metrics:
     """Tracking metrics of ``y`` against the reference (or against ``x``) over steady periods,
     from the readings alone: no interpolated sample enters any of them. Gain and phase lag come
@@ -214,6 +222,7 @@ def metrics(run: Run, frequency_hz: float, x: FloatArray | None = None) -> Metri
         gain=gain,
         rmse_um=rms,
         max_error_um=mx,
+        max_error_percent_pp=percent_of_range(mx, float(np.ptp(ref[m]))),
         max_error_tick=int(run.index[s][m][worst]),
         readings=int(np.count_nonzero(m)),
     )
@@ -349,7 +358,8 @@ def _summarize(rec: Record, frequency_hz: float | None, window_s: tuple[float, f
         width.add(yr[m], y[m])
     lag, gain = _lag_deg_and_gain(fund_r.amplitude(), fund_y.amplitude())
     result = Metrics(hysteresis_percent=width.hysteresis_percent(), phase_lag_deg=lag, gain=gain,
-                     rmse_um=math.sqrt(sq / count), max_error_um=worst, max_error_tick=index0 + worst_at,
+                     rmse_um=math.sqrt(sq / count), max_error_um=worst,
+                     max_error_percent_pp=percent_of_range(worst, x_max - x_min), max_error_tick=index0 + worst_at,
                      readings=count)
     return Summary(
         path=path, mode=rec.mode, rate_hz=rate, frequency_hz=f, stats=rec.stats, config=rec.config,

@@ -180,7 +180,8 @@ def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]],
         m = report.metrics(part, f)
         n_skipped = 0 if skipped is None else int(np.count_nonzero((skipped >= a) & (skipped < b)))
         out[f"{f:g}"] = {"hysteresis_percent": m.hysteresis_percent, "phase_lag_deg": m.phase_lag_deg,
-                         "gain": m.gain, "skipped_ticks": n_skipped}
+                         "gain": m.gain, "max_error_percent_pp": m.max_error_percent_pp,
+                         "skipped_ticks": n_skipped}
     return out
 
 
@@ -347,7 +348,8 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         head,
         *rows(s, [("hysteresis %", "hysteresis_percent", ".3g"), ("phase lag °", "phase_lag_deg", ".3g"),
-                  ("gain", "gain", ".4f"), ("RMSE µm", "rmse_um", ".3g")]),
+                  ("gain", "gain", ".4f"), ("RMSE µm", "rmse_um", ".3g"),
+                  ("largest error % of p-p", "max_error_percent_pp", ".3g")]),
         "",
         f"## {STEP_UM:g} µm step held {r['schedule']['step_s']:g} s — `step_hold.png`",
         "",
@@ -358,9 +360,10 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"## Sweep of {SWEEP_UM:g} µm sines — `sweep.png`",
         "",
-        "| Hz | " + " | ".join(f"{m} hysteresis % / lag °" for m in modes) + " |",
+        "| Hz | " + " | ".join(f"{m} hysteresis % / largest error % p-p / lag °" for m in modes) + " |",
         "| --- |" + " --- |" * len(modes),
-        *[f"| {f} | " + " | ".join(f"{sw[m][f]['hysteresis_percent']:.3g} / {sw[m][f]['phase_lag_deg']:.3g}"
+        *[f"| {f} | " + " | ".join(f"{sw[m][f]['hysteresis_percent']:.3g} / {sw[m][f]['max_error_percent_pp']:.3g}"
+                                   f" / {sw[m][f]['phase_lag_deg']:.3g}"
                                    + (f" ({sw[m][f]['skipped_ticks']} skipped)" if sw[m][f]["skipped_ticks"] else "")
                                    for m in modes) + " |" for f in freqs],
         "",
@@ -385,6 +388,8 @@ def format_summary(r: dict[str, Any]) -> str:
              f"  {'':30}" + "".join(f"{m:>15}" for m in modes),
              f"  {'1 Hz sine: hysteresis %':30}" + "".join(f"{s[m]['hysteresis_percent']:15.3g}" for m in modes),
              f"  {'1 Hz sine: phase lag °':30}" + "".join(f"{s[m]['phase_lag_deg']:15.3g}" for m in modes),
+             f"  {'1 Hz sine: largest error % p-p':30}"
+             + "".join(f"{s[m]['max_error_percent_pp']:15.3g}" for m in modes),
              f"  {'step held: error at end µm':30}" + "".join(f"{st[m]['err_at_end_um']:15.3g}" for m in modes),
              f"  {'step held: max |error| µm':30}" + "".join(f"{st[m]['max_abs_err_from_1s_um']:15.3g}" for m in modes),
              f"  {f'sweep {freqs[0]}-{freqs[-1]} Hz: worst hyst. %':30}" + "".join(f"{worst[m]:15.3g}" for m in modes)]

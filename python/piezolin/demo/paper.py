@@ -132,6 +132,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"| gain | {u['gain']:.4f} | {c['gain']:.4f} | 1 |",
         f"| RMSE µm | {u['rmse_um']:.3f} | {c['rmse_um']:.3f} | |",
         f"| max error µm | {u['max_error_um']:.3f} | {c['max_error_um']:.3f} | |",
+        f"| max error % of p-p | {u['max_error_percent_pp']:.2f} | {c['max_error_percent_pp']:.3f} | |",
         "",
         "## Daemon (compensated run) — `lateness.png`",
         "",
