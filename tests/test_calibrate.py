@@ -1,5 +1,6 @@
 """`piezolin calibrate` against `piezolin plant` (separate processes), then a step held with the
-model it wrote: the record shows the creep compensated."""
+model it wrote: the record shows the creep compensated, relative to rest whatever the sensor's
+zero offset."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
+from piezolin import _toml as tomllib
 from piezolin import calibration, report, sim
 from piezolin.identification import load_model
 from piezolin.sim.process import PlantProcess
@@ -30,9 +32,10 @@ def piezolin(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
 
 
 def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
-    # The default plant, with a watchdog that a stall of the loaded test machine does not trip.
+    # The default plant, with a watchdog that a stall of the loaded test machine does not trip,
+    # and a sensor reading -5.9 µm at rest.
     plant_cfg = tmp_path / "plant.toml"
-    plant_cfg.write_text("[plant]\nwatchdog_s = 3.0\n")
+    plant_cfg.write_text("[plant]\nwatchdog_s = 3.0\noffset_um = -5.9\n")
     with PlantProcess("--config", str(plant_cfg), max_seconds=300) as plant:
         cfg = tmp_path / "amp.toml"
         cfg.write_text(config_text(plant.port))
@@ -52,15 +55,21 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
         assert f"dynamics fitted on {len(fit.dynamics_steps)} of the 12 edges of the 6 steps" in r.stdout, r.stdout
         assert model.lag_tau_s == pytest.approx(1e-3, rel=0.1)
         assert model.bending is None  # the default plant has none
+        # The sensor's offset is written beside the model, and the daemon takes it off.
+        offset_um = tomllib.loads(model_path.read_text())["sensor"]["offset_um"]
+        assert offset_um == pytest.approx(-5.9, abs=0.1), offset_um
+        assert f"sensor offset {offset_um:.4g} µm" in r.stdout
         step = tmp_path / "step.toml"
         step.write_text(config_text(plant.port) + '\n[model]\nmode = "compensated"\nfile = "model.toml"\n\n'
                         '[reference]\nkind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 60.0\n')
         r = piezolin("run", str(step), "--quiet", "--duration", "8", "--record", str(tmp_path / "step.npz"), timeout=60)
         assert r.returncode == 0, r.stderr + r.stdout
     rec = report.load_run(tmp_path / "step.npz")
+    assert rec.stats["sensor_offset_um"] == offset_um
     held = rec.t_s >= 1.0
     assert rec.t_s[-1] > 7.0
-    # The plant creeps 1.5 %/decade: about 1 µm of the 60 µm step from 1 s to 8 s.
+    # The plant creeps 1.5 %/decade: about 1 µm of the 60 µm step from 1 s to 8 s; the reference
+    # and the recorded readings are relative to rest.
     err = rec.y_um[held] - rec.yr[held]
     assert np.max(np.abs(err)) < 0.2, np.max(np.abs(err))
 

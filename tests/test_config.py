@@ -95,3 +95,36 @@ def test_model_file_problems_name_the_key_and_file(tmp_path: Path) -> None:
         config.parse(data, base=tmp_path)
     (tmp_path / "m.toml").write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n")
     assert config.parse(data, base=tmp_path).model is not None
+
+
+def test_the_sensor_offset_comes_from_the_config_or_the_model_file_never_both(tmp_path: Path) -> None:
+    """References are relative to rest: the daemon takes the sensor's reading at rest off every
+    reading, from ``[sensor] offset_um`` or from the model file ``piezolin calibrate`` wrote."""
+    assert parse("model", {}).sensor_offset_um == 0.0 and parse("model", {}).loop.sensor_offset_um == 0.0
+    data = copy.deepcopy(BASE)
+    data["sensor"] = {"offset_um": -5.9}
+    cfg = config.parse(data)
+    assert cfg.sensor_offset_um == -5.9 and cfg.loop.sensor_offset_um == -5.9
+
+    (tmp_path / "m.toml").write_text("[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n\n"
+                                     "[sensor]\noffset_um = 4.25\n")
+    data["model"] = {"mode": "compensated", "file": "m.toml"}
+    with pytest.raises(config.ConfigError, match=r"\[sensor\] offset_um = -5.9 and the model file 'm.toml' "
+                                                 r"\(\[sensor\] offset_um = 4.25\) both give"):
+        config.parse(data, base=tmp_path)
+    del data["sensor"]
+    assert config.parse(data, base=tmp_path).loop.sensor_offset_um == 4.25
+
+    for bad, message in (('"5"', "offset_um = '5': must be a number of µm"),
+                         ("nan", "offset_um = nan: must be a number of µm"),
+                         ("1", None)):
+        (tmp_path / "m.toml").write_text(f"[model]\ndp = 1.6\na = 0.9\nb = 0.008\ngamma = 0.008\n\n"
+                                         f"[sensor]\noffset_um = {bad}\n")
+        if message is None:
+            assert config.parse(data, base=tmp_path).sensor_offset_um == 1.0
+            continue
+        with pytest.raises(config.ConfigError, match=rf"m.toml: \[sensor\] {message}"):
+            config.parse(data, base=tmp_path)
+    data["sensor"] = {"offset_um": float("inf")}
+    with pytest.raises(config.ConfigError, match=r"\[sensor\] offset_um = inf: must be"):
+        config.parse(data, base=tmp_path)

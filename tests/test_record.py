@@ -32,7 +32,7 @@ def test_rows_file_round_trip(tmp_path: Path) -> None:
     done = short_run(rows_path, 300)
     cols, meta = record.read_rows(rows_path)
     assert done.rows == cols["index"].size >= 300 and done.lost == 0 and done.error is None
-    assert np.all(np.diff(cols["index"]) == 1) and meta == {"config": {"daemon": {}}, "mode": "voltage"}
+    assert np.all(np.diff(cols["index"]) == 1) and meta == {"config": {"daemon": {}}, "mode": "voltage", "sensor_offset_um": 0.0}
     served = (cols["flags"] & record.SKIPPED) == 0
     t = cols["index"][served] / 2000.0
     assert np.allclose(cols["u_v"][served], 10.0 * np.sin(2 * np.pi * 50.0 * t), atol=0.01)

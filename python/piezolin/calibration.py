@@ -125,6 +125,9 @@ class Calibration:
     #: Readings missing from the record (skipped ticks, lost frames, readings off schedule),
     #: as a share of its ticks: the fit used the others.
     missing_share: float
+    #: The sensor's reading at rest [µm], written to the model file's ``[sensor] offset_um``:
+    #: the configuration's ``[sensor] offset_um`` the run used plus the offset identified.
+    sensor_offset_um: float = 0.0
 
     def report(self) -> str:
         share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
@@ -134,7 +137,9 @@ class Calibration:
                 f"{DYNAMICS_STEPS} steps{unread}; "
                 f"{100 * self.missing_share:.2g} % of the readings missing, left out\n"
                 f"  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
-                f"({share:.3g} % of its {self.validation_span_um:.4g} µm span)")
+                f"({share:.3g} % of its {self.validation_span_um:.4g} µm span)\n"
+                f"  sensor offset {self.sensor_offset_um:.4g} µm (its reading at rest; references are relative "
+                f"to rest, the daemon takes it off every reading)")
 
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
@@ -183,9 +188,10 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     err = (simulated[n_id:] - y[n_id:])[read]
     result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
                          validation_span_um=float(np.ptp(y[n_id:][read])), rate_hz=rate, record_path=record_path,
-                         missing_share=float(np.mean(~np.isfinite(y))))
+                         missing_share=float(np.mean(~np.isfinite(y))),
+                         sensor_offset_um=cfg.sensor_offset_um + fit.offset)
     fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
-                              "span_um": result.validation_span_um})
+                              "span_um": result.validation_span_um}, recorded_offset_um=cfg.sensor_offset_um)
     if plot is not None:
         plot_calibration(plot, rec.t_s, u, y, simulated, n_id)
     return result

@@ -59,14 +59,14 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _identify(args: argparse.Namespace) -> int:
-    from piezolin.identification import identify, load_record, plot_fit
+    from piezolin.identification import identify, load_record, plot_fit, recorded_sensor_offset_um
 
     u, y = load_record(args.record)
     n: float | str | None = "free" if args.free_n else args.n
     if (args.creep or args.dynamics) and args.fs is None:
         raise ValueError("--creep and --dynamics need the record's sample rate --fs HZ")
     fit = identify(u, y, n=n, fs=args.fs, creep=args.creep, dynamics=args.dynamics)  # type: ignore[arg-type]
-    fit.save(args.out)
+    fit.save(args.out, recorded_offset_um=recorded_sensor_offset_um(args.record))
     print(fit.report())
     print(f"parameters written to {args.out}")
     if args.plot:

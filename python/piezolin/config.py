@@ -1,8 +1,12 @@
 """The daemon's TOML configuration: every key checked at start, unknown keys refused.
 
 Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the daemon drives and
-the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[reference]``,
-``[record]``. Errors name the key, the value and the allowed range.
+the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[sensor]``,
+``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
+
+References are positions relative to rest (the actuator at 0 V, relaxed) and readings are
+recorded so: the sensor's reading at rest, ``[sensor] offset_um`` here or in the model file
+(``piezolin calibrate`` writes the one it identified there), is taken off each one.
 
 This module owns the keys' names, types and the defaults no Rust rule uses. The physical rules
 of a run (the rate limit, voltage limits inside the DAC span, an invertible model, what each
@@ -28,7 +32,7 @@ from piezolin import busconfig, profiles
 from piezolin._native import DAC_DEFAULTS, BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
 from piezolin.cia301.bits import BudgetError
-from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_table
+from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_file
 
 
 class ConfigError(ParameterError):
@@ -66,6 +70,7 @@ SCHEMA: dict[str, dict[str, Check]] = {
         **{k: (lambda v: True, "a model parameter") for k in MODEL_KEYS},
         **{k: num(-1e9, 1e9) for k in BOUC_WEN_KEYS},
     },
+    "sensor": {"offset_um": num(-1e6, 1e6)},
     "reference": {
         "kind": one_of("sine", "triangle", "multisine", "chirp", "file", "socket"),
         "amp": num(-1e6, 1e6),
@@ -97,6 +102,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "amplifier": {"dac_full_scale_v": DAC_DEFAULTS["dac_full_scale_v"], "gain": DAC_DEFAULTS["amp_gain"],
                   "u_min_v": -80.0, "u_max_v": 80.0, "slew_v_per_s": math.inf},
     "model": {"mode": "compensated"},
+    "sensor": {},
     "reference": {"stall_timeout_s": 5.0},
     "record": {},
 }
@@ -129,6 +135,9 @@ class Config:
     amplifier: dict[str, Any]
     model_mode: str
     model: BoucWen | Model | None
+    #: The sensor's reading at rest [µm], taken off every reading (``[sensor] offset_um`` or
+    #: the model file's; 0 if neither gives one).
+    sensor_offset_um: float
     reference: dict[str, Any]
     record: dict[str, Any]
     #: The run's settings as the real-time loop checked them.
@@ -170,7 +179,8 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         sections[name] = {**DEFAULTS[name], **_checked(name, data.get(name, {}), schema)}
     profile, device = _device(data.get("device", {}), sections["daemon"])
     d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
-    model = _model(m, base)
+    model, file_offset_um = _model(m, base)
+    sensor_offset_um = _sensor_offset_um(sections["sensor"], file_offset_um, m.get("file"))
     _check_bending(model, d["rate_hz"])
     if "kind" not in r:
         raise ConfigError("[reference] kind is required: sine, triangle, multisine, chirp, file or socket")
@@ -179,7 +189,7 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         raise ConfigError(f"[reference] kind = {r['kind']!r} needs {python_key}")
     if r["kind"] == "file":
         r["values"] = _reference_file(base / r["path"])
-    loop = _loop(sections, model)
+    loop = _loop(sections, model, sensor_offset_um)
     context = profiles.Context(daemon=d, amplifier=a, bus=dict(data["bus"]), base=base)
     try:
         settings = profile.settings(device, context)
@@ -190,8 +200,8 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     except BudgetError as e:
         raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
     return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=a, model_mode=m["mode"], model=model,
-                  reference=r, record=sections["record"], loop=loop, profile=profile, link_settings=settings,
-                  bus_load=load_, source=source, raw=data)
+                  sensor_offset_um=sensor_offset_um, reference=r, record=sections["record"], loop=loop,
+                  profile=profile, link_settings=settings, bus_load=load_, source=source, raw=data)
 
 
 def _checked(name: str, given: Any, schema: dict[str, Check]) -> dict[str, Any]:
@@ -243,7 +253,15 @@ def safe_ramp_v_per_s(a: dict[str, Any], d: dict[str, Any]) -> float:
     return float(min(span / d["safe_ramp_s"], a["slew_v_per_s"]))
 
 
-def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | Model | None) -> LoopConfig:
+def _sensor_offset_um(sensor: dict[str, Any], in_file: float | None, file: str | None) -> float:
+    """The sensor's reading at rest [µm]: ``[sensor] offset_um`` or the model file's, not both."""
+    if in_file is not None and "offset_um" in sensor:
+        raise ConfigError(f"[sensor] offset_um = {sensor['offset_um']!r} and the model file {file!r} "
+                          f"([sensor] offset_um = {in_file!r}) both give the sensor's offset: keep one")
+    return float(sensor.get("offset_um", 0.0 if in_file is None else in_file))
+
+
+def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | Model | None, sensor_offset_um: float) -> LoopConfig:
     """The loop's settings; the loop's refusal as a ``ConfigError`` naming the key."""
     d, a, r = sections["daemon"], sections["amplifier"], sections["reference"]
     try:
@@ -251,7 +269,7 @@ def _loop(sections: dict[str, dict[str, Any]], model: BoucWen | Model | None) ->
             rate_hz=d["rate_hz"], mode=getattr(Mode, sections["model"]["mode"].upper()), reference=r, model=model,
             u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], slew_v_per_s=a["slew_v_per_s"],
             dac_full_scale_v=a["dac_full_scale_v"], amp_gain=a["gain"],
-            ramp_v_per_s=safe_ramp_v_per_s(a, d), spin_us=d["spin_us"],
+            ramp_v_per_s=safe_ramp_v_per_s(a, d), spin_us=d["spin_us"], sensor_offset_um=sensor_offset_um,
         )
     except ParameterError as e:
         raise _loop_error(e, sections) from e
@@ -293,27 +311,28 @@ def _check_bending(model: BoucWen | Model | None, rate_hz: Any) -> None:
         )
 
 
-def _model(m: dict[str, Any], base: Path) -> BoucWen | Model | None:
+def _model(m: dict[str, Any], base: Path) -> tuple[BoucWen | Model | None, float | None]:
+    """The model, and the sensor offset its file gives (None: none)."""
     inline = {k: m[k] for k in MODEL_KEYS if k in m}
     if "file" in m and inline:
         raise ConfigError("[model] give either file or inline parameters, not both")
     if "file" in m:
         return _model_file(m["file"], base)
     if not inline:
-        return None
+        return None, None
     try:
-        return model_from_dict(inline)
+        return model_from_dict(inline), None
     except ParameterError as e:
         raise ConfigError(str(e) if str(e).startswith("[model]") else f"[model] {e}") from e
 
 
-def _model_file(name: str, base: Path) -> BoucWen | Model:
+def _model_file(name: str, base: Path) -> tuple[BoucWen | Model, float | None]:
     """The model in file ``name`` (a ``BoucWen``, or a ``Model`` of any family or with more
     than hysteresis), the paper's values held to the ranges inline values are (the rest are
-    checked by ``Model``, which names them)."""
+    checked by ``Model``, which names them), and the file's ``[sensor] offset_um``."""
     path = base / name
     try:
-        table = read_model_table(path)
+        table, offset_um = read_model_file(path)
     except ParameterError as e:
         raise ConfigError(f"[model] file = {name!r}: {e}") from e
     for key, value in table.items():
@@ -323,7 +342,7 @@ def _model_file(name: str, base: Path) -> BoucWen | Model:
         if not ok(value):
             raise ConfigError(f"[model] file = {name!r}: {key} = {value!r} in {path}: must be {text}")
     try:
-        return model_from_dict(table)
+        return model_from_dict(table), offset_um
     except ParameterError as e:
         raise ConfigError(f"[model] file = {name!r}: {path}: {e}") from e
 

@@ -93,7 +93,8 @@ def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
     Its tick 0 falls 10 ms after it is made."""
     return RtLoop(
         config=cfg.loop, rows_path=rows_path,
-        rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode) if rows_path is not None else "",
+        rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode, cfg.sensor_offset_um) if rows_path is not None
+        else "",
     )
 
 
@@ -422,6 +423,7 @@ class _Session:
             link_stats = link.stats()
             out.link_summary = link_stats.summary()
             out.stats = {**rt.stats().to_dict(), **link_stats.to_dict(), "profile": self.cfg.profile.name,
+                         "sensor_offset_um": self.cfg.sensor_offset_um,
                          "python_can_log": dict(can_log_counts or {}),
                          "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:

@@ -11,6 +11,7 @@ can serve as a compensator (invertible *and* a close enough fit) and ``Fit.probl
 from __future__ import annotations
 
 import copy
+import json
 import math
 from piezolin import _toml as tomllib
 from dataclasses import dataclass, field
@@ -133,10 +134,13 @@ class Fit:
             },
         }
 
-    def save(self, path: str | Path, validation: dict[str, float] | None = None) -> Path:
+    def save(self, path: str | Path, validation: dict[str, float] | None = None, *,
+             recorded_offset_um: float = 0.0) -> Path:
         """Writes the parameters and the fit report as TOML; ``load_model`` reads it back.
         ``validation``: how the model did on data it was not fitted to (``piezolin calibrate``'s
-        held-out part), written as a ``[validation]`` table."""
+        held-out part), written as a ``[validation]`` table. ``[sensor] offset_um`` is the
+        sensor's reading at rest, which the daemon takes off every reading: the offset fitted
+        plus ``recorded_offset_um`` [µm], the one already taken off the record's readings."""
         path = Path(path)
         d = self.to_dict()
         lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
@@ -151,6 +155,8 @@ class Fit:
         lines += [f"{k} = {toml_value(v)}" for k, v in fit["std_errors"].items()]
         if validation:
             lines += ["", "[validation]"] + [f"{k} = {toml_value(float(v))}" for k, v in validation.items()]
+        lines += ["", "[sensor]  # its reading at rest: references and recorded readings are relative to rest",
+                  f"offset_um = {toml_value(recorded_offset_um + self.offset)}"]
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text("\n".join(lines) + "\n")
         tmp.replace(path)
@@ -360,6 +366,18 @@ def _load_npz(path: Path) -> tuple[FloatArray, FloatArray]:
     except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
         raise InputError(f"{path}: not a readable .npz record ({type(e).__name__}: {e})") from e
     return report.voltage_and_readings(report.load_run(path))
+
+
+def recorded_sensor_offset_um(path: str | Path) -> float:
+    """The sensor offset [µm] the daemon took off the readings of the record at ``path`` (0
+    for a record of another kind): ``Fit.save(..., recorded_offset_um=)`` adds it back."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        return 0.0
+    with np.load(path, allow_pickle=False) as z:
+        if "stats_json" not in z.files:
+            return 0.0
+        return float(json.loads(str(z["stats_json"])).get("sensor_offset_um", 0.0))
 
 
 def plot_fit(path: str | Path, u: FloatArray, y: FloatArray, fit: Fit, fs: float | None = None) -> Path:

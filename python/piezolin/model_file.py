@@ -22,7 +22,11 @@
     freq_hz = 800.0
     damping = 0.02
 
-A file with the paper's Bouc-Wen keys alone (``dp, a, b, gamma[, n]``) is a ``BoucWen``; any
+    [sensor]                           # the sensor it was identified with (optional)
+    offset_um = -5.9                   # its reading with the actuator at rest
+
+References are positions relative to rest (0 V, relaxed), and the daemon records readings so:
+it takes ``[sensor] offset_um`` off each one. A file with the paper's Bouc-Wen keys alone (``dp, a, b, gamma[, n]``) is a ``BoucWen``; any
 other a ``Model``. Errors name the key at fault.
 """
 
@@ -147,6 +151,12 @@ def read_model_table(path: str | Path) -> dict[str, Any]:
     """The ``[model]`` table of a model file as written (``ParameterError`` naming the file
     if it cannot be read, is not TOML or has no such table; unknown keys are refused by
     ``model_from_dict``, naming them)."""
+    return read_model_file(path)[0]
+
+
+def read_model_file(path: str | Path) -> tuple[dict[str, Any], float | None]:
+    """The ``[model]`` table of a model file and its ``[sensor] offset_um`` (None if the file
+    has none); ``ParameterError`` naming the file and the key at fault."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -160,7 +170,20 @@ def read_model_table(path: str | Path) -> dict[str, Any]:
     if unknown:
         raise ParameterError(f"{path}: unknown key(s) in [model]: {', '.join(sorted(unknown))}")
     table: dict[str, Any] = data["model"]
-    return table
+    return table, _sensor_offset_um(path, data.get("sensor"))
+
+
+def _sensor_offset_um(path: Path, sensor: Any) -> float | None:
+    if sensor is None:
+        return None
+    if not isinstance(sensor, dict) or set(sensor) - {"offset_um"}:
+        raise ParameterError(f"{path}: [sensor] holds offset_um only, got {sensor!r}")
+    if "offset_um" not in sensor:
+        return None
+    v = sensor["offset_um"]
+    if not _number(v) or not math.isfinite(v) or abs(v) > 1e6:
+        raise ParameterError(f"{path}: [sensor] offset_um = {v!r}: must be a number of µm within ±1e6")
+    return float(v)
 
 
 def load_model(path: str | Path) -> BoucWen | Model:

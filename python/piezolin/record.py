@@ -74,9 +74,10 @@ def rows_path_for(record_path: str | Path) -> Path:
     return p.with_name(p.name + ".rows")
 
 
-def rows_metadata(config: dict[str, Any], mode: str) -> str:
-    """The JSON the daemon puts in a rows file's header."""
-    return json.dumps({"config": config, "mode": mode}, default=str)
+def rows_metadata(config: dict[str, Any], mode: str, sensor_offset_um: float = 0.0) -> str:
+    """The JSON the daemon puts in a rows file's header: its configuration as given, the mode
+    and the sensor offset [µm] it took off every reading (from the config or the model file)."""
+    return json.dumps({"config": config, "mode": mode, "sensor_offset_um": sensor_offset_um}, default=str)
 
 
 def _read_header(path: Path) -> tuple[int, int, dict[str, Any]]:
@@ -215,6 +216,7 @@ def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
         "rows": n,
         "missed_ticks": skipped,
         "ticks": n - skipped,
+        "sensor_offset_um": float(meta.get("sensor_offset_um", 0.0)),
         # One row per deadline, skipped ones included: the deadlines give the rate.
         "rate_hz": 1e9 * (n - 1) / (last_deadline - first_deadline) if last_deadline > first_deadline
         else float(meta.get("config", {}).get("daemon", {}).get("rate_hz", 1000.0)),

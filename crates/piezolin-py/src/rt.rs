@@ -359,7 +359,7 @@ fn reference_from(spec: &Bound<'_, PyDict>) -> PyResult<ReferenceSpec> {
     Ok(ReferenceSpec::Signal(r))
 }
 
-fn positive(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
+fn checked(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
     if ok {
         Ok(x)
     } else {
@@ -379,13 +379,16 @@ fn positive(name: &str, x: f64, ok: bool, expected: &str) -> PyResult<f64> {
 /// known in advance ahead by its delay). `reference` is a dict: `kind` and that
 /// kind's keys (`file` takes the samples as `values`, `socket` its start as `initial`).
 /// `ramp_v_per_s` is the safe-stop ramp rate, `spin_us` how long before each deadline the
-/// scheduler stops sleeping and spins.
+/// scheduler stops sleeping and spins. References are positions relative to rest, and so is
+/// every reading recorded: `sensor_offset_um` [µm, finite] is the sensor's reading with the
+/// actuator at rest (0 V, relaxed), taken off each reading (what `identify` fits as `offset`).
 #[pyclass(module = "piezolin._native", name = "LoopConfig", frozen)]
 pub struct PyLoopConfig {
     rate_hz: f64,
     mode: PyMode,
     period_ns: u64,
     spin_ns: u64,
+    sensor_offset_um: f64,
     ramp_v_per_s: f64,
     pipeline: rt::Pipeline,
     reference: ReferenceSpec,
@@ -396,7 +399,7 @@ impl PyLoopConfig {
     #[new]
     #[pyo3(signature = (
         *, rate_hz, mode, reference, model, u_min_v, u_max_v, slew_v_per_s, dac_full_scale_v,
-        amp_gain, ramp_v_per_s, spin_us
+        amp_gain, ramp_v_per_s, spin_us, sensor_offset_um = 0.0
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -411,11 +414,13 @@ impl PyLoopConfig {
         amp_gain: f64,
         ramp_v_per_s: f64,
         spin_us: f64,
+        sensor_offset_um: f64,
     ) -> PyResult<Self> {
-        let rate_hz = positive("rate_hz", rate_hz, rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ, "a number in (0, 100000]")?;
+        let rate_hz = checked("rate_hz", rate_hz, rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ, "a number in (0, 100000]")?;
         let ramp_v_per_s =
-            positive("ramp_v_per_s", ramp_v_per_s, ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0, "finite and > 0")?;
-        let spin_us = positive("spin_us", spin_us, spin_us.is_finite() && spin_us >= 0.0, "finite and >= 0")?;
+            checked("ramp_v_per_s", ramp_v_per_s, ramp_v_per_s.is_finite() && ramp_v_per_s > 0.0, "finite and > 0")?;
+        let spin_us = checked("spin_us", spin_us, spin_us.is_finite() && spin_us >= 0.0, "finite and >= 0")?;
+        let sensor_offset_um = checked("sensor_offset_um", sensor_offset_um, sensor_offset_um.is_finite(), "finite")?;
         let dac = core::Dac::new(dac_full_scale_v, amp_gain).map_err(|e| errors::from_parameter(&e))?;
         let need_model = || {
             model
@@ -434,6 +439,7 @@ impl PyLoopConfig {
             mode,
             period_ns,
             spin_ns: (spin_us * 1e3) as u64,
+            sensor_offset_um,
             ramp_v_per_s,
             pipeline,
             reference: reference_from(reference)?,
@@ -454,6 +460,11 @@ impl PyLoopConfig {
     #[getter]
     fn spin_us(&self) -> f64 {
         self.spin_ns as f64 / 1e3
+    }
+    /// The sensor's reading at rest [µm], taken off every reading.
+    #[getter]
+    fn sensor_offset_um(&self) -> f64 {
+        self.sensor_offset_um
     }
 
     /// What one tick's computation costs on this machine [s]: the configured reference
@@ -620,7 +631,8 @@ impl PyRtLoop {
             ring,
             sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
-        );
+        )
+        .with_sensor_offset_um(config.sensor_offset_um);
         Ok(Self { inner, live, rate_hz: config.rate_hz })
     }
 

@@ -120,6 +120,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     ticks: u64,
     /// The latest reading taken in: every row closed from now on carries it.
     last: Reading,
+    /// The sensor's reading with the actuator at rest [µm], taken off every reading.
+    sensor_offset_um: f64,
     ended: bool,
     ramp_v_per_s: f64,
 }
@@ -174,9 +176,23 @@ impl<C: Clock> RtLoop<C> {
             lateness: Histogram::new(),
             ticks: 0,
             last: Reading::NONE,
+            sensor_offset_um: 0.0,
             ended: false,
             ramp_v_per_s,
         }
+    }
+
+    /// Readings are positions relative to rest, as references are: `offset_um` [µm, finite],
+    /// the sensor's reading with the actuator at rest (0 V, relaxed), is taken off every
+    /// reading before it is recorded. Default 0: readings are recorded as the sensor gives them.
+    ///
+    /// # Panics
+    /// If `offset_um` is not finite.
+    #[must_use]
+    pub fn with_sensor_offset_um(mut self, offset_um: f64) -> Self {
+        assert!(offset_um.is_finite(), "sensor offset must be finite, got {offset_um}");
+        self.sensor_offset_um = offset_um;
+        self
     }
 
     /// Where the loop is.
@@ -252,10 +268,15 @@ impl<C: Clock> RtLoop<C> {
         false
     }
 
-    /// Keeps `reading` as the latest if it holds a value (its flags reduced to the reading's).
+    /// Keeps `reading` as the latest if it holds a value (relative to rest, its flags reduced
+    /// to the reading's).
     fn take_reading(&mut self, reading: Reading) {
         if reading.y_um.is_finite() {
-            self.last = Reading { flags: reading.flags & record::reading_flags::MASK, ..reading };
+            self.last = Reading {
+                y_um: reading.y_um - self.sensor_offset_um,
+                flags: reading.flags & record::reading_flags::MASK,
+                ..reading
+            };
         }
     }
 
@@ -449,6 +470,21 @@ mod tests {
             [(2.0, -1, UNKNOWN_TICK), (2.0, -1, UNKNOWN_TICK), (3.0, 2, OUT_OF_RANGE), (4.0, 3, 0), (4.0, 3, 0)]
         );
         assert_eq!(got[0].2, 0);
+    }
+
+    #[test]
+    fn readings_are_recorded_relative_to_rest() {
+        // A sensor reading -5.9 µm with the actuator at rest: a reading of -2.4 µm is 3.5 µm
+        // from rest, in the references' coordinates.
+        let mut l = rt(None, Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 1.0, phase_rad: 0.0 })
+            .with_sensor_offset_um(-5.9);
+        l.tick(Reading::NONE);
+        l.tick(Reading::at(-5.9, 0)); // closes row 0
+        l.tick(Reading::at(-2.4, 1)); // closes row 1
+        l.tick(Reading::NONE); // closes row 2: no new reading, the last one is kept as recorded
+        let rows = l.finish(true).rows;
+        let y: Vec<f64> = rows[..3].iter().map(|r| r.y_um).collect();
+        assert!(y[0].abs() < 1e-12 && (y[1] - 3.5).abs() < 1e-12 && (y[2] - 3.5).abs() < 1e-12, "{y:?}");
     }
 
     #[test]

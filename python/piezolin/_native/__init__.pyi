@@ -486,6 +486,7 @@ class LoopConfig:
         amp_gain: float,
         ramp_v_per_s: float,
         spin_us: float,
+        sensor_offset_um: float = 0.0,
     ) -> LoopConfig: ...
     @property
     def rate_hz(self) -> float: ...
@@ -494,6 +495,10 @@ class LoopConfig:
     @property
     def spin_us(self) -> float:
         """How long before each deadline the scheduler stops sleeping and spins [µs]."""
+    @property
+    def sensor_offset_um(self) -> float:
+        """The sensor's reading with the actuator at rest [µm], taken off every reading:
+        references and recorded readings are positions relative to rest."""
     def measure_tick_cost_s(self) -> float:
         """One tick's computation on this machine [s]: the fastest of a few batches of ticks
         of the configured reference and pipeline (at most about 0.2 s of measuring)."""
