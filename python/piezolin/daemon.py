@@ -467,7 +467,8 @@ def summary(out: Outcome) -> str:
         f"piezolin run: stopped: {out.reason or 'done'} (exit {out.exit_code})\n"
         f"  ticks {s['ticks']} served, {s['missed_ticks']} missed (skipped), {s['rows']} rows recorded\n"
         f"  lateness p50 {s['lateness_p50_us']:.1f} µs, p99 {s['lateness_p99_us']:.1f} µs, "
-        f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs\n"
+        f"p99.9 {s['lateness_p999_us']:.1f} µs, max {s['lateness_max_us']:.1f} µs; "
+        f"between ticks (send, drain, checks) p50 {s['caller_p50_us']:.1f} µs, p99 {s['caller_p99_us']:.1f} µs\n"
         f"  clipped {s['clipped']}, slewed {s['slewed']}, reference faults {s['faults']}, "
         + out.link_summary
         + f"\n  readings: {s['readings']} usable for {s['ticks']} ticks served; left out of reports: "

@@ -191,6 +191,10 @@ pub struct PyStats {
     lateness_p999_us: f64,
     lateness_max_us: f64,
     lateness_mean_us: f64,
+    /// The caller's time per tick (from a tick's return to the next call into the loop: the
+    /// frame's send, the bus drained, the checks), median and 99th percentile [µs].
+    caller_p50_us: f64,
+    caller_p99_us: f64,
     /// Ticks whose voltage was clipped to a limit, slowed by the slew limit, or held on a
     /// non-finite reference.
     clipped: u64,
@@ -219,6 +223,8 @@ impl PyStats {
         d.set_item("lateness_p999_us", self.lateness_p999_us)?;
         d.set_item("lateness_max_us", self.lateness_max_us)?;
         d.set_item("lateness_mean_us", self.lateness_mean_us)?;
+        d.set_item("caller_p50_us", self.caller_p50_us)?;
+        d.set_item("caller_p99_us", self.caller_p99_us)?;
         d.set_item("clipped", self.clipped)?;
         d.set_item("slewed", self.slewed)?;
         d.set_item("faults", self.faults)?;
@@ -710,6 +716,8 @@ impl PyRtLoop {
             lateness_p999_us: h.quantile_ns(0.999) as f64 * 1e-3,
             lateness_max_us: h.max_ns() as f64 * 1e-3,
             lateness_mean_us: h.mean_ns() * 1e-3,
+            caller_p50_us: self.inner.caller.quantile_ns(0.5) as f64 * 1e-3,
+            caller_p99_us: self.inner.caller.quantile_ns(0.99) as f64 * 1e-3,
             clipped: p.clipped,
             slewed: p.slewed,
             faults: p.faults,

@@ -117,6 +117,12 @@ pub struct RtLoop<C: Clock = Monotonic> {
     pending: Option<Row>,
     /// Lateness of every served tick.
     pub lateness: Histogram,
+    /// The caller's time per tick: from a tick's return to the next call into the loop
+    /// ([`RtLoop::tick`] or [`RtLoop::wait`]), i.e. sending the frame, draining the bus and
+    /// the checks around them. What a tick costs outside the loop, measured on every tick.
+    pub caller: Histogram,
+    /// When the last tick returned [ns]; 0: the caller's time is being measured no more.
+    returned_ns: u64,
     ticks: u64,
     /// The latest reading taken in: every row closed from now on carries it.
     last: Reading,
@@ -174,6 +180,8 @@ impl<C: Clock> RtLoop<C> {
             writer: Some(writer),
             pending: None,
             lateness: Histogram::new(),
+            caller: Histogram::new(),
+            returned_ns: 0,
             ticks: 0,
             last: Reading::NONE,
             sensor_offset_um: 0.0,
@@ -254,6 +262,7 @@ impl<C: Clock> RtLoop<C> {
     /// With `max_wait_ns` at least the period this returns `true` at once and changes nothing.
     pub fn wait(&mut self, reading: Reading, max_wait_ns: u64) -> bool {
         let now = self.clock.now_ns();
+        self.caller_returned(now);
         self.take_reading(reading);
         if let Some(row) = self.pending.as_mut() {
             if row.send_ns == 0 {
@@ -266,6 +275,15 @@ impl<C: Clock> RtLoop<C> {
         }
         self.clock.sleep_until_ns(slice_end);
         false
+    }
+
+    /// The caller is back at `now_ns`: its time since the last tick returned, recorded once.
+    #[inline]
+    fn caller_returned(&mut self, now_ns: u64) {
+        if self.returned_ns != 0 {
+            self.caller.record(now_ns.saturating_sub(self.returned_ns));
+            self.returned_ns = 0;
+        }
     }
 
     /// Keeps `reading` as the latest if it holds a value (relative to rest, its flags reduced
@@ -297,6 +315,7 @@ impl<C: Clock> RtLoop<C> {
     /// Every row closed carries the latest reading, its tick and its flags.
     pub fn tick(&mut self, reading: Reading) -> Option<TickOut> {
         let now = self.clock.now_ns();
+        self.caller_returned(now);
         self.take_reading(reading);
         if let Some(mut row) = self.pending.take() {
             if row.send_ns == 0 {
@@ -367,6 +386,7 @@ impl<C: Clock> RtLoop<C> {
             y_tick: -1,
             flags: out.flags,
         });
+        self.returned_ns = self.clock.now_ns().max(1);
         Some(TickOut {
             index: tick.index,
             code: out.code,
@@ -485,6 +505,25 @@ mod tests {
         let rows = l.finish(true).rows;
         let y: Vec<f64> = rows[..3].iter().map(|r| r.y_um).collect();
         assert!(y[0].abs() < 1e-12 && (y[1] - 3.5).abs() < 1e-12 && (y[2] - 3.5).abs() < 1e-12, "{y:?}");
+    }
+
+    #[test]
+    fn the_callers_time_between_ticks_is_measured_per_tick() {
+        let mut l = rt(None, Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 1.0, phase_rad: 0.0 });
+        for k in 0..10u64 {
+            l.tick(Reading::NONE);
+            l.clock.now += if k == 9 { 300_000 } else { 30_000 }; // the caller's send and drain
+        }
+        l.tick(Reading::NONE);
+        assert_eq!(l.caller.count(), 10); // from the first tick's return on
+        let p50 = l.caller.quantile_ns(0.5);
+        assert!((30_000..32_000).contains(&p50), "{p50}");
+        assert!((300_000..302_000).contains(&l.caller.max_ns()), "{}", l.caller.max_ns());
+        // Slices of waiting count once, up to the first call back into the loop.
+        l.clock.now += 5_000;
+        l.wait(Reading::NONE, 0);
+        l.wait(Reading::NONE, 0);
+        assert_eq!(l.caller.count(), 11);
     }
 
     #[test]

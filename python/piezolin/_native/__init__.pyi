@@ -399,6 +399,8 @@ class _StatsDict(TypedDict):
     lateness_p999_us: float
     lateness_max_us: float
     lateness_mean_us: float
+    caller_p50_us: float
+    caller_p99_us: float
     clipped: int
     slewed: int
     faults: int
@@ -429,6 +431,13 @@ class Stats:
     def lateness_max_us(self) -> float: ...
     @property
     def lateness_mean_us(self) -> float: ...
+    @property
+    def caller_p50_us(self) -> float:
+        """The caller's time per tick, median [µs]: from a tick's return to the next call into
+        the loop (the frame sent, the bus drained, the checks)."""
+    @property
+    def caller_p99_us(self) -> float:
+        """The caller's time per tick, 99th percentile [µs]."""
     @property
     def clipped(self) -> int: ...
     @property
