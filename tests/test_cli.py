@@ -75,6 +75,19 @@ def test_plant_node_id_saturation_and_seed_flags(monkeypatch: pytest.MonkeyPatch
     assert not np.array_equal(other.plant.run(u, 1000.0), sim.Plant(seed=9).run(u, 1000.0))
 
 
+def test_plant_random_serves_the_random_actuator_of_that_seed_and_rate(monkeypatch: pytest.MonkeyPatch) -> None:
+    u = sine(60, 1, 1000, 0.5)
+    node = plant_node(monkeypatch, "--random", "7", "--rate-hz", "1000")
+    np.testing.assert_array_equal(node.plant.run(u, 1000.0), sim.Plant.random(7, rate_hz=1000.0).run(u, 1000.0))
+    plays = plant_node(monkeypatch, "--random", "7", "--random-hysteresis", "plays", "--bending", "300:0.05")
+    assert plays.plant.params["bending"] == (300.0, 0.05)  # the options apply on top
+    assert type(plays.plant.true_model).__name__ == "PrandtlIshlinskii"
+    for args, message in ((["--random", "3", "--config", "p.toml"], "--random and --config both describe the plant"),
+                          (["--random-hysteresis", "plays"], "--random-hysteresis needs --random SEED")):
+        r = piezolin("plant", "--port", "0", *args, timeout=60)
+        assert r.returncode == 2 and message in r.stderr, r.stderr
+
+
 def test_plant_bad_fault_flags_are_refused() -> None:
     r = piezolin("plant", "--port", "0", "--drop", "1.5", timeout=60)
     assert r.returncode == 2 and "drop_fraction must be between 0 and 1, got 1.5" in r.stderr

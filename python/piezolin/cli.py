@@ -131,9 +131,17 @@ def _plant(args: argparse.Namespace) -> int:
     options = profile.node_options({k: given[k] for k in own if k in given}, args.seed)
     node_id = args.node_id if args.node_id is not None else profile.default_node_id
 
+    if args.random is not None and args.config:
+        raise ValueError("--random and --config both describe the plant: give one")
+    if args.random_hysteresis is not None and args.random is None:
+        raise ValueError("--random-hysteresis needs --random SEED")
+
     def make_plant() -> sim.Plant:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
+        if args.random is not None:
+            return sim.Plant.random(args.random, rate_hz=getattr(args, "rate_hz", None) or 10_000.0,
+                                    hysteresis=args.random_hysteresis, **overrides)
         return sim.Plant(**overrides)
 
     def node() -> sim.Node:
@@ -228,6 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=29536, help="TCP port on 127.0.0.1 (0: any free port; default 29536)")
     p.add_argument("--config", help="TOML file with a [plant] table (default: the default plant)")
     p.add_argument("--ideal", action="store_true", help="no creep, dynamics, amplifier limits or sensor noise")
+    p.add_argument("--random", type=int, default=None, metavar="SEED",
+                   help="a random asymmetric actuator (piezolin.sim.Plant.random: field-dependent gain, asymmetric "
+                        "loops, irregular creep, lag, dead time, a bending mode below a tenth of --rate-hz), the "
+                        "same for the same SEED and rate")
+    p.add_argument("--random-hysteresis", choices=("generalized-bouc-wen", "plays"), default=None,
+                   help="with --random: its hysteresis (default: either, drawn)")
     p.add_argument("--profile", choices=profiles.names(), default=profiles.DEFAULT,
                    help=_profile_help("its node speaks"))
     p.add_argument("--node-id", type=lambda x: int(x, 0), default=None,
