@@ -168,6 +168,13 @@ def test_cli_identify_bad_record(tmp_path: Path) -> None:
     csv.write_text("u,y\n1,2\n")
     r = subprocess.run([sys.executable, "-m", "piezolin", "identify", str(csv), "--out", str(tmp_path / "p.toml")],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2
-    assert "missing column(s) u_v, y_um" in r.stderr
+    assert r.returncode == 3  # the record cannot give a model
+    assert "no model written" in r.stderr and "missing column(s) u_v, y_um" in r.stderr
+    assert not (tmp_path / "p.toml").exists()
+    # Too short for creep: named, exit 3, nothing written.
+    u, y = record(PAPER, fs=200, periods=2, noise_um=0.01)
+    np.savez(tmp_path / "short.npz", u_v=u, y_um=y)
+    r = subprocess.run([sys.executable, "-m", "piezolin", "identify", str(tmp_path / "short.npz"), "--creep",
+                        "--fs", "200", "--out", str(tmp_path / "p.toml")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3 and "creep cannot be identified" in r.stderr, r.stderr
     assert not (tmp_path / "p.toml").exists()

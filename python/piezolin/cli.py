@@ -302,11 +302,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The commands that make a model from a record, and their exit code when the record cannot
+#: give one (too short, without the excitation a part needs, saturated, its readings missing).
+MODEL_COMMANDS = ("identify", "calibrate")
+EXIT_NO_MODEL = 3
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from piezolin._native import IdentificationError, InputError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, RuntimeError, OSError) as e:  # ParameterError, InputError, IdentificationError
+    except (InputError, IdentificationError) as e:
+        if args.command not in MODEL_COMMANDS:
+            print(f"piezolin {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        print(f"piezolin {args.command}: no model written: {e}", file=sys.stderr)
+        return EXIT_NO_MODEL
+    except (ValueError, RuntimeError, OSError) as e:  # ParameterError and the rest
         print(f"piezolin {args.command}: error: {e}", file=sys.stderr)
         return 2
 
