@@ -1,8 +1,9 @@
 """Calibration: one excitation that identifies the complete model, and ``piezolin calibrate``.
 
 ``calibration_signal`` is the voltage sequence; ``calibrate`` drives it through the daemon in
-voltage mode (the same safety paths as every run), identifies the model on all but the
-signal's last ``VALIDATION_S`` seconds, checks it on those and writes the model file.
+voltage mode (the same safety paths as every run), identifies the model of every hysteresis
+family on all but the signal's last ``VALIDATION_S`` seconds, keeps the one that predicts those
+best (``piezolin.selection``) and writes the model file.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import MAX_RATE_HZ, Model, ParameterError
-from piezolin.identification import CREEP_TAIL_S, Fit, identify
+from piezolin.identification import CREEP_TAIL_S, Fit
+from piezolin.selection import AUTO, Selection, select
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -127,13 +129,15 @@ class Calibration:
     missing_share: float
     #: The sensor's reading at rest [µm], written to the model file's ``[sensor] offset_um``:
     #: the configuration's ``[sensor] offset_um`` the run used plus the offset identified.
-    sensor_offset_um: float = 0.0
+    sensor_offset_um: float
+    #: Every family's fit and validation, and the one chosen (``fit`` is its).
+    selection: Selection
 
     def report(self) -> str:
         share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
         edges = len(self.fit.dynamics_steps)
         unread = " (the others had too few readings)" if edges < 2 * DYNAMICS_STEPS else ""
-        return (f"{self.fit.report()}\n  dynamics fitted on {edges} of the {2 * DYNAMICS_STEPS} edges of the "
+        return (f"{self.selection.table()}\n{self.fit.report()}\n  dynamics fitted on {edges} of the {2 * DYNAMICS_STEPS} edges of the "
                 f"{DYNAMICS_STEPS} steps{unread}; "
                 f"{100 * self.missing_share:.2g} % of the readings missing, left out\n"
                 f"  held-out validation ({VALIDATION_S:g} s): RMSE {self.validation_rmse_um:.4g} µm "
@@ -144,13 +148,15 @@ class Calibration:
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
               plot: str | Path | None = None, progress: Any = None,
-              creep_tail_s: float | None = CREEP_TAIL_S) -> Calibration:
+              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO) -> Calibration:
     """Drives ``calibration_signal`` through the daemon configured by ``config_path`` in
-    voltage mode, identifies the complete model (the creep law extrapolated to
-    ``creep_tail_s``, None: only as far as the holds show it), validates it on the held-out end, writes
-    the model file ``out`` and returns the result. The configuration's ``[model]`` and
-    ``[reference]`` are replaced; its amplifier limits, slew limit and bus are kept. The
-    amplitude defaults to the smaller voltage limit."""
+    voltage mode, identifies the complete model of each hysteresis family (the creep law
+    extrapolated to ``creep_tail_s``, None: only as far as the holds show it), validates each on
+    the held-out end, keeps the best usable one (``model``: that family only), writes the model
+    file ``out`` and returns the result. The configuration's ``[model]`` and ``[reference]`` are
+    replaced; its amplifier limits, slew limit and bus are kept. The amplitude defaults to the
+    smaller voltage limit. ``selection.NoUsableModel`` (an ``InputError``) when no family can
+    compensate; nothing is written then."""
     from piezolin import config, daemon, report
 
     config_path, out = Path(config_path), Path(out)
@@ -178,20 +184,24 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     if u.size <= n_val + int(rate * 30):
         raise RuntimeError(f"{record_path}: only {u.size} usable samples; the calibration run was cut short")
     n_id = u.size - n_val
-    # identify's defaults are the calibration's: pl.identify on this record, without its
-    # held-out end, gives this model.
-    fit = identify(u[:n_id], y[:n_id], fs=rate, creep=True, dynamics=True, creep_tail_s=creep_tail_s)
+    # identify's defaults are the calibration's: pl.identify(model=...) on this record gives
+    # this selection and this model.
+    selection = select(u, y, n_id, fs=rate, u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], model=model,
+                       creep=True, dynamics=True, creep_tail_s=creep_tail_s)
+    chosen = selection.chosen
+    fit = chosen.fit
     if not isinstance(fit.model, Model):
         raise TypeError("identify with creep and dynamics returns a Model")
     simulated = fit.model.simulate(u, rate) + fit.offset
     read = np.isfinite(y[n_id:])
-    err = (simulated[n_id:] - y[n_id:])[read]
-    result = Calibration(fit=fit, validation_rmse_um=float(np.sqrt(np.mean(err**2))),
+    result = Calibration(fit=fit, validation_rmse_um=chosen.validation_rmse_um,
                          validation_span_um=float(np.ptp(y[n_id:][read])), rate_hz=rate, record_path=record_path,
                          missing_share=float(np.mean(~np.isfinite(y))),
-                         sensor_offset_um=cfg.sensor_offset_um + fit.offset)
+                         sensor_offset_um=cfg.sensor_offset_um + fit.offset, selection=selection)
     fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
-                              "span_um": result.validation_span_um}, recorded_offset_um=cfg.sensor_offset_um)
+                              "max_error_um": chosen.validation_max_error_um,
+                              "span_um": result.validation_span_um},
+             recorded_offset_um=cfg.sensor_offset_um, selection=selection)
     if plot is not None:
         plot_calibration(plot, rec.t_s, u, y, simulated, n_id)
     return result

@@ -82,7 +82,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     if not 0 <= args.creep_tail_s <= 1e6:
         raise ValueError(f"--creep-tail-s must be in [0, 1e6] s (0: no extrapolation), got {args.creep_tail_s}")
     result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
-                       progress=progress, creep_tail_s=args.creep_tail_s or None)
+                       progress=progress, creep_tail_s=args.creep_tail_s or None, model=args.model)
     progress.done_text("recorded")
     print(result.report())
     print(f"model written to {args.out} (record: {result.record_path})")
@@ -140,8 +140,9 @@ def _plant(args: argparse.Namespace) -> int:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
         if args.random is not None:
-            return sim.Plant.random(args.random, rate_hz=getattr(args, "rate_hz", None) or 10_000.0,
-                                    hysteresis=args.random_hysteresis, **overrides)
+            params = sim.Plant.random_params(args.random, rate_hz=getattr(args, "rate_hz", None) or 10_000.0,
+                                             hysteresis=args.random_hysteresis)
+            return sim.Plant(**{**params, **overrides})
         return sim.Plant(**overrides)
 
     def node() -> sim.Node:
@@ -197,9 +198,11 @@ def _profile_help(what: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from piezolin import profiles
+    from piezolin.model_file import FAMILIES
+    from piezolin.selection import AUTO
 
     parser = argparse.ArgumentParser(
-        prog="piezolin", description="Open-loop Bouc-Wen hysteresis compensation for piezo actuators."
+        prog="piezolin", description="Open-loop hysteresis compensation for piezo actuators."
     )
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="piezolin end to end on the simulated actuator",
@@ -284,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--creep-tail-s", type=float, default=10_000.0,
                    help="extrapolate the logarithmic creep law to this time constant in s (default 10000; 0: only "
                         "as far as the holds show it)")
+    c.add_argument("--model", choices=(AUTO, *FAMILIES), default=AUTO,
+                   help="the hysteresis family (default auto: every family fitted, the one with the lowest error on "
+                        "the held-out validation part kept)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

@@ -17,7 +17,7 @@ from piezolin import _toml as tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -41,6 +41,9 @@ from piezolin._native import (
     identify_model_raw,
     identify_raw,
 )
+
+if TYPE_CHECKING:
+    from piezolin.selection import Selection
 
 FloatArray = npt.NDArray[np.float64]
 #: The identification's defaults, defined once in the Rust core: ``max_iterations``,
@@ -135,12 +138,13 @@ class Fit:
         }
 
     def save(self, path: str | Path, validation: dict[str, float] | None = None, *,
-             recorded_offset_um: float = 0.0) -> Path:
+             recorded_offset_um: float = 0.0, selection: Selection | None = None) -> Path:
         """Writes the parameters and the fit report as TOML; ``load_model`` reads it back.
         ``validation``: how the model did on data it was not fitted to (``piezolin calibrate``'s
         held-out part), written as a ``[validation]`` table. ``[sensor] offset_um`` is the
         sensor's reading at rest, which the daemon takes off every reading: the offset fitted
-        plus ``recorded_offset_um`` [µm], the one already taken off the record's readings."""
+        plus ``recorded_offset_um`` [µm], the one already taken off the record's readings.
+        ``selection``: every family's validation, as ``[selection]`` and a table per family."""
         path = Path(path)
         d = self.to_dict()
         lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
@@ -155,6 +159,14 @@ class Fit:
         lines += [f"{k} = {toml_value(v)}" for k, v in fit["std_errors"].items()]
         if validation:
             lines += ["", "[validation]"] + [f"{k} = {toml_value(float(v))}" for k, v in validation.items()]
+        if selection is not None:
+            lines += ["", "[selection]  # every family fitted; the chosen one has the lowest validation RMSE",
+                      f'chosen = "{selection.chosen.family}"', f"forced = {toml_value(selection.forced)}"]
+            for c in selection.candidates:
+                lines += ["", f"[selection.{c.family}]"]
+                lines += [f"{k} = {toml_value(float(v))}" for k, v in c.figures().items()]
+                if c.problem is not None:
+                    lines.append(f"problem = {json.dumps(c.problem)}")
         lines += ["", "[sensor]  # its reading at rest: references and recorded readings are relative to rest",
                   f"offset_um = {toml_value(recorded_offset_um + self.offset)}"]
         tmp = path.with_name(path.name + ".tmp")
