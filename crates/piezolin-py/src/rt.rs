@@ -200,10 +200,15 @@ pub struct PyStats {
     ring_overflow: u64,
     /// Rows the writer could not store (a write error).
     rows_lost: u64,
+    /// Rows the writer has stored so far.
+    rows_recorded: u64,
     /// Whether the reference ran out (a file or chirp reference).
     reference_ended: bool,
     /// The last voltage sent [V].
     u_v: f64,
+    /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the
+    /// first tick and on the safe-stop ramp).
+    reference: f64,
 }
 
 #[pymethods]
@@ -224,8 +229,10 @@ impl PyStats {
         d.set_item("faults", self.faults)?;
         d.set_item("ring_overflow", self.ring_overflow)?;
         d.set_item("rows_lost", self.rows_lost)?;
+        d.set_item("rows_recorded", self.rows_recorded)?;
         d.set_item("reference_ended", self.reference_ended)?;
         d.set_item("u_v", self.u_v)?;
+        d.set_item("reference", self.reference)?;
         Ok(d)
     }
 }
@@ -696,8 +703,10 @@ impl PyRtLoop {
             faults: p.faults,
             ring_overflow: self.inner.ring_overflow(),
             rows_lost: self.inner.record_lost(),
+            rows_recorded: self.inner.recorded(),
             reference_ended: self.inner.reference_ended(),
             u_v: p.u_v(),
+            reference: self.inner.last_reference(),
         }
     }
 

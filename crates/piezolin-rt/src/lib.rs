@@ -120,6 +120,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     ticks: u64,
     /// The latest reading taken in: every row closed from now on carries it.
     last: Reading,
+    /// The last tick's reference sample (NaN on the ramp).
+    last_reference: f64,
     ended: bool,
     ramp_v_per_s: f64,
 }
@@ -174,6 +176,7 @@ impl<C: Clock> RtLoop<C> {
             lateness: Histogram::new(),
             ticks: 0,
             last: Reading::NONE,
+            last_reference: f64::NAN,
             ended: false,
             ramp_v_per_s,
         }
@@ -197,6 +200,12 @@ impl<C: Clock> RtLoop<C> {
     /// Ticks served (not counting skipped ones).
     pub fn ticks(&self) -> u64 {
         self.ticks
+    }
+
+    /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the first
+    /// tick and on the safe-stop ramp).
+    pub fn last_reference(&self) -> f64 {
+        self.last_reference
     }
 
     /// Whether the reference ran out (a file or chirp reference).
@@ -335,6 +344,7 @@ impl<C: Clock> RtLoop<C> {
             self.phase = Phase::Done;
         }
         self.ticks += 1;
+        self.last_reference = yr;
         self.pending = Some(Row {
             index: tick.index,
             deadline_ns: tick.deadline_ns,

@@ -343,8 +343,10 @@ class _StatsDict(TypedDict):
     faults: int
     ring_overflow: int
     rows_lost: int
+    rows_recorded: int
     reference_ended: bool
     u_v: float
+    reference: float
 
 @final
 class Stats:
@@ -381,10 +383,17 @@ class Stats:
     def rows_lost(self) -> int:
         """Rows the writer could not store (a write error)."""
     @property
+    def rows_recorded(self) -> int:
+        """Rows the writer has stored so far."""
+    @property
     def reference_ended(self) -> bool: ...
     @property
     def u_v(self) -> float:
         """The last voltage sent [V]."""
+    @property
+    def reference(self) -> float:
+        """The last served tick's reference sample (µm, or V in voltage mode; NaN before the
+        first tick and on the safe-stop ramp)."""
     def to_dict(self) -> _StatsDict:
         """The statistics as a plain dict (for the record's JSON)."""
 
