@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,8 +33,6 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    import math
-
     from piezolin import report
 
     if args.frequency is not None and not (math.isfinite(args.frequency) and args.frequency > 0):
@@ -157,7 +156,7 @@ def _plant(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from piezolin import config, daemon
+    from piezolin import config, daemon, notify
 
     cfg = config.load(args.config)
     if args.rt:
@@ -171,13 +170,40 @@ def _run(args: argparse.Namespace) -> int:
         print(f"piezolin run: complete compensator, prefilter delay {cfg.loop.delay_s * 1e3:.3g} ms: "
               + ("the live reference is followed that late" if live else "the reference is previewed by it"),
               file=sys.stderr)
+    # The status line redraws itself with a carriage return: on a terminal only, never in a
+    # log or the journal.
     stream = sys.stderr if sys.stderr.isatty() and not args.quiet else None
     out = daemon.run(cfg, duration_s=args.duration, record_path=args.record, status_stream=stream,
-                     on_ready=lambda: print(daemon.READY_LINE, file=sys.stderr, flush=True))
+                     on_ready=lambda: print(daemon.READY_LINE, file=sys.stderr, flush=True),
+                     notifier=notify.from_environment())
     if stream is not None:
         stream.write("\n")
     print(daemon.summary(out), file=sys.stderr if out.exit_code else sys.stdout)
     return out.exit_code
+
+
+def _status(args: argparse.Namespace) -> int:
+    from piezolin import status
+
+    if not (math.isfinite(args.interval) and args.interval > 0):
+        raise ValueError(f"--interval must be a finite number of s > 0, got {args.interval}")
+    if args.count is not None and args.count < 1:
+        raise ValueError(f"--count must be >= 1, got {args.count}")
+    path = args.socket or status.DEFAULT_SOCKET
+    try:
+        if args.plot:
+            status.plot(path, args.interval, args.count)
+        elif args.watch:
+            status.watch(path, args.interval, args.count, args.json)
+        else:
+            s = status.ask(path)
+            print(json.dumps(s, indent=2) if args.json else status.describe(s, path))
+    except (status.NoDaemon, RuntimeError) as e:
+        print(f"piezolin status: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        pass
+    return 0
 
 
 def _profile_help(what: str) -> str:
@@ -280,6 +306,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--window", metavar="START:END", default=None,
                     help="only the steady periods between START and END s of the run, every tick in the figures")
     rp.set_defaults(func=_report)
+
+    from piezolin.status import DEFAULT_SOCKET
+
+    st = sub.add_parser("status", help="ask a running daemon what it is doing (its control socket)",
+                        description="Asks the daemon at SOCKET ([daemon] socket, or a live reference's [reference] "
+                                    "socket) for its phase, rate, ticks, missed ticks, lateness, last reference, "
+                                    "voltage and reading, and its record. Exits 1 if no daemon answers there.")
+    st.add_argument("socket", nargs="?", default=None, help=f"the daemon's control socket (default {DEFAULT_SOCKET})")
+    st.add_argument("--json", action="store_true", help="the reply as JSON (with --watch: one object per line)")
+    view = st.add_mutually_exclusive_group()
+    view.add_argument("--watch", action="store_true", help="a line every --interval s until Ctrl-C")
+    view.add_argument("--plot", action="store_true",
+                      help="a live plot of reference and reading (matplotlib, needs a display)")
+    st.add_argument("--interval", type=float, default=1.0, help="refresh period of --watch and --plot in s (default 1)")
+    st.add_argument("--count", type=int, default=None, help="with --watch or --plot: stop after N replies")
+    st.set_defaults(func=_status)
 
     rc = sub.add_parser("recover", help="make the .npz record from the rows file a killed `piezolin run` left")
     rc.add_argument("rows", help="the rows file (RECORD.npz.rows, streamed during the run)")

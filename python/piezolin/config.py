@@ -50,6 +50,8 @@ SCHEMA: dict[str, dict[str, Check]] = {
         "rt": BOOL,
         "cpu": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a CPU number >= 0"),
         "status_period_s": num(0, 60, lo_open=True),
+        # The control socket (status, stop) of a run whose reference is not a live one.
+        "socket": STR,
     },
     "amplifier": {
         "dac_full_scale_v": num(0, 1000, lo_open=True),
@@ -176,6 +178,9 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         raise ConfigError(f"[reference] kind = {r['kind']!r} needs {python_key}")
     if r["kind"] == "file":
         r["values"] = _reference_file(base / r["path"])
+    if r["kind"] == "socket" and "socket" in d:
+        raise ConfigError(f"[daemon] socket = {d['socket']!r}: not with [reference] kind = \"socket\", whose socket "
+                          f"([reference] socket = {r['socket']!r}) answers status and stop too; give that one only")
     loop = _loop(sections, model)
     context = profiles.Context(daemon=d, amplifier=a, bus=dict(data["bus"]), base=base)
     try:
@@ -231,6 +236,17 @@ def _device(given: Any, d: dict[str, Any]) -> tuple[profiles.Profile, dict[str, 
         dev["node_id"] = old
     dev.setdefault("node_id", profile.default_node_id)
     return profile, dev
+
+
+def control_socket(cfg: Config) -> tuple[str, str] | None:
+    """The run's control socket (``piezolin.live``: status and stop, and moves for a live
+    reference) as its ``[section] key`` and path: a socket reference's, else ``[daemon] socket``;
+    None without either."""
+    if cfg.reference["kind"] == "socket":
+        return "[reference] socket", cfg.reference["socket"]
+    if "socket" in cfg.daemon:
+        return "[daemon] socket", cfg.daemon["socket"]
+    return None
 
 
 def safe_ramp_v_per_s(a: dict[str, Any], d: dict[str, Any]) -> float:

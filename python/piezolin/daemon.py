@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import math
 import os
 import signal
 import sys
@@ -48,11 +49,12 @@ from typing import Any
 
 import can
 
-from piezolin import record
+from piezolin import config, record
 from piezolin._native import SLICE_S, LiveHandle, ParameterError, Phase, RtLoop, Stats, request_realtime
 from piezolin.config import Config
 from piezolin.link import BusFailure, CanLogRouter, Emergency, Heartbeat, Link, StartupError
 from piezolin.live import LiveControl, LiveSocketError
+from piezolin.notify import Notifier
 from piezolin.readings import NO_READING, ReadingQueue
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
@@ -71,6 +73,9 @@ TICK_BUDGET_SHARE = 0.5
 #: The line ``piezolin run`` prints on stderr once operational (``run``'s ``on_ready``): a
 #: supervisor or test waits for it instead of guessing how long start-up takes.
 READY_LINE = "piezolin run: operational"
+
+#: What a status reply and the service manager's ``STATUS=`` call each phase of the loop.
+PHASE_NAMES = {Phase.RUNNING: "running", Phase.RAMPING: "ramping", Phase.DONE: "done"}
 
 
 @dataclass
@@ -139,12 +144,26 @@ def check_cpu(cfg: Config) -> str | None:
 
 
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
-        status_stream: Any = None, progress: Any = None, on_ready: Callable[[], None] | None = None) -> Outcome:
+        status_stream: Any = None, progress: Any = None, on_ready: Callable[[], None] | None = None,
+        notifier: Notifier | None = None) -> Outcome:
     """Runs the daemon until a stop; returns the outcome (the record is written).
     ``progress(elapsed_s)`` is called every status period, off the tick's critical part.
     ``on_ready()`` is called once the run is operational, just before the first tick: the
     amplifier answered NMT start, the loop is built, and SIGINT/SIGTERM request the safe stop
-    (``piezolin run`` prints ``READY_LINE`` then, for whoever waits on it)."""
+    (``piezolin run`` prints ``READY_LINE`` then, for whoever waits on it). ``notifier``: the
+    service manager's (``piezolin.notify``): ``READY=1`` then, ``WATCHDOG=1`` from the tick
+    loop, ``STATUS=`` every status period, ``STOPPING=1`` when the stop begins."""
+    try:
+        return _run(cfg, duration_s, record_path, status_stream, progress, on_ready, notifier)
+    finally:
+        if notifier is not None:
+            notifier.close()
+
+
+def _run(cfg: Config, duration_s: float | None, record_path: str | None, status_stream: Any, progress: Any,
+         on_ready: Callable[[], None] | None, notifier: Notifier | None) -> Outcome:
+    if notifier is not None:
+        notifier.status(f"starting: {cfg.loop.rate_hz:g} Hz, the {cfg.profile.name} link")
     problem = realtime_problem(cfg.loop.rate_hz, measure_tick_cost_s(cfg))
     if problem is not None:  # before the bus opens: nothing is sent
         return Outcome(EXIT_CONFIG, problem)
@@ -160,7 +179,7 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
               "(or --rt)", file=sys.stderr)
     with CanLogRouter() as can_log:
         try:
-            session = _Session.open(cfg, record_path or cfg.record.get("path"))
+            session = _Session.open(cfg, record_path or cfg.record.get("path"), notifier)
         except _Refused as e:
             return e.outcome
         # The stop signals stay ours through ``stop``: a second Ctrl-C or a SIGTERM while NMT
@@ -173,6 +192,8 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
                         if session.start():
                             if on_ready is not None:
                                 on_ready()
+                            if notifier is not None:
+                                notifier.ready(f"running: {cfg.loop.rate_hz:g} Hz")
                             session.loop(duration_s, status_stream, progress)
                     except StartupError as e:
                         session.out.exit_code, session.out.reason = EXIT_STARTUP, str(e)
@@ -222,7 +243,7 @@ class _Session:
     everything closed)."""
 
     def __init__(self, cfg: Config, record_path: str | None, rows_path: Path | None, link: Link,
-                 live: LiveControl | None) -> None:
+                 live: LiveControl | None, notifier: Notifier | None = None) -> None:
         self.cfg = cfg
         self.record_path = record_path
         self.rows_path = rows_path
@@ -231,18 +252,23 @@ class _Session:
         self.rt: RtLoop | None = None
         self.live_handle: LiveHandle | None = None
         self.live = live
-        #: What the live socket's ``status`` answers, refreshed every status period.
+        self.notifier = notifier
+        #: Whether the service manager was told the stop began.
+        self.stopping_notified = False
+        #: What the control socket's ``status`` answers, replaced every status period.
         self.snapshot: dict[str, Any] = {}
         #: Whether the last tick's setpoint reached the bus.
         self.sent_last = False
         self.readings = ReadingQueue()
         self._stop_reason: tuple[str, int] | None = None
+        #: When the loop was made (monotonic seconds).
+        self.started_at = 0.0
 
     @classmethod
-    def open(cls, cfg: Config, record_path: str | None) -> _Session:
-        """Opens what the run writes to, binds the live socket and opens the bus (the loop's
-        parameters were checked when the configuration was parsed, ``Config.loop``); ``_Refused`` (nothing sent, nothing left behind) if any of them
-        cannot be had."""
+    def open(cls, cfg: Config, record_path: str | None, notifier: Notifier | None = None) -> _Session:
+        """Opens what the run writes to, binds the control socket and opens the bus (the
+        loop's parameters were checked when the configuration was parsed, ``Config.loop``);
+        ``_Refused`` (nothing sent, nothing left behind) if any of them cannot be had."""
         rows_path = record.rows_path_for(record_path) if record_path else None
         if rows_path is not None:
             if rows_path.exists():  # never overwrite the rows a killed run left
@@ -269,11 +295,13 @@ class _Session:
         if logger is not None:
             undo.append(logger.stop)
         live = None
-        if cfg.reference["kind"] == "socket":
+        control = config.control_socket(cfg)
+        if control is not None:
+            key, path = control
             try:
-                live = LiveControl(cfg.reference["socket"], cfg.model_mode)
+                live = LiveControl(path, cfg.model_mode)
             except LiveSocketError as e:
-                raise refuse(EXIT_CONFIG, f"[reference] socket = {cfg.reference['socket']!r}: {e}") from e
+                raise refuse(EXIT_CONFIG, f"{key} = {path!r}: {e}") from e
             undo.append(live.close)
         try:  # what the link needs that can be refused before the bus (a device's description)
             prepared = cfg.profile.prepare(cfg.link_settings)
@@ -284,7 +312,7 @@ class _Session:
         except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as e:
             raise refuse(EXIT_BUS, f"cannot open the bus {cfg.bus}: {e}") from e
         link = cfg.profile.open_link(cfg.link_settings, prepared, bus, logger, cfg.amplifier["gain"])
-        return cls(cfg, record_path, rows_path, link, live)
+        return cls(cfg, record_path, rows_path, link, live, notifier)
 
     def request_stop(self, reason: str, code: int = EXIT_OK) -> None:
         """Asks for the safe stop; the first reason given is the run's."""
@@ -309,9 +337,27 @@ class _Session:
         except ParameterError as e:  # checked at parse time: only the rows file can fail here
             raise StartupError(f"the real-time loop could not be made: {e}; no setpoint was sent") from e
         self.live_handle = self.rt.live_handle()
-        if self.live is not None and self.live_handle is not None:
-            self.live.serve(self.live_handle, lambda: dict(self.snapshot), lambda r: self.request_stop(r))
+        self.started_at = time.monotonic()
+        if self.live is not None:
+            self.snapshot = self._status(self.rt.stats(), "running", self.started_at)
+            self.live.serve(self.live_handle, lambda: self.snapshot, lambda r: self.request_stop(r))
         return True
+
+    def _status(self, st: Stats, phase: str, started: float) -> dict[str, Any]:
+        """What the control socket's ``status`` answers (a new dict: the socket's thread reads
+        the one it has while the loop makes the next)."""
+        loop_stats = {k: v for k, v in st.to_dict().items() if k not in _LIVE_ONLY}
+        return {**loop_stats, "phase": phase, "pid": os.getpid(), "profile": self.cfg.profile.name,
+                "mode": self.cfg.model_mode, "elapsed_s": time.monotonic() - started,
+                record.reference_column(self.cfg.model_mode): st.reference, "y_um": self.readings.latest.y_um,
+                "record": self.record_path, "rows": st.rows_recorded,
+                "stop_reason": self._stop_reason[0] if self._stop_reason else None}
+
+    def _notify_stopping(self, reason: str) -> None:
+        """``STOPPING=1`` to the service manager, once."""
+        if self.notifier is not None and not self.stopping_notified:
+            self.stopping_notified = True
+            self.notifier.stopping(f"stopping: {reason}")
 
     def _stopped_before_start(self) -> bool:
         """Whether a stop was asked for during the start-up; if so the outcome says it came
@@ -341,8 +387,16 @@ class _Session:
         last_hb = time.monotonic()
         current = NO_READING  # the reading recorded with the next row
         readings = self.readings
-        started = time.monotonic()
+        notifier = self.notifier
+        started = self.started_at
         next_status = started
+        # The keep-alive is one float comparison per iteration: a stuck loop stops it.
+        ping_s = notifier.watchdog_interval_s if notifier is not None else None
+        next_ping = math.inf if ping_s is None else started + ping_s
+        # Room the record keeps for a stop's safe ramp: a stop asked for at the next check
+        # still records every row (``record.room_bytes``).
+        reserve_bytes = record.ramp_reserve_bytes(max(d["rate_hz"], 1.0 / CHECK_PERIOD_S), status_period,
+                                                  _ramp_s(cfg))
         while True:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
@@ -388,17 +442,34 @@ class _Session:
                 age = live_handle.age_s()
                 if age > stall:
                     request_stop(f"live source stalled (no command for {age:.1f} s)", EXIT_SAFETY)
+            if now >= next_ping and notifier is not None and ping_s is not None:  # finite only with both
+                next_ping = now + ping_s
+                notifier.watchdog()
             if self._stop_reason is not None and rt.phase == Phase.RUNNING:
                 rt.begin_ramp()
+                self._notify_stopping(self._stop_reason[0])
             if now >= next_status:
                 next_status = now + status_period
                 st = rt.stats()
-                if st.rows_lost:
-                    # The record can no longer be kept (disk full, file size limit): stop
-                    # safely rather than run on unrecorded. What was written stays on disk.
-                    request_stop(f"the record stopped: {st.rows_lost} rows could not be written", EXIT_SAFETY)
-                if self.live is not None:
-                    self.snapshot.update(st.to_dict(), y_um=readings.latest.y_um)
+                if st.rows_lost or st.ring_overflow:
+                    # The record can no longer be kept (disk full, file size limit, a writer
+                    # that fell behind): stop safely rather than run on unrecorded. What was
+                    # written stays on disk.
+                    request_stop(f"the record stopped: {st.rows_lost + st.ring_overflow} rows could not be written",
+                                 EXIT_SAFETY)
+                elif self.rows_path is not None and (room := record.room_bytes(self.rows_path)) < reserve_bytes:
+                    # Stopped while the ramp's rows still fit: the record ends on the ramp, whole.
+                    request_stop(f"the record is running out of room: {room / 1e6:.3g} MB left for "
+                                 f"{self.rows_path}, less than the {reserve_bytes / 1e6:.3g} MB kept for the safe "
+                                 "stop", EXIT_SAFETY)
+                if self.live is not None or notifier is not None:
+                    phase = PHASE_NAMES[rt.phase]
+                    if self.live is not None:
+                        self.snapshot = self._status(st, phase, started)
+                    if notifier is not None:
+                        if phase != "running":  # a reference that ended began the ramp in the loop
+                            self._notify_stopping(self._stop_reason[0] if self._stop_reason else "reference ended")
+                        notifier.status(_status_text(phase, st, readings.latest.y_um))
                 if status_stream is not None:
                     _status_line(status_stream, st, st.u_v, readings.latest.y_um)
                 if progress is not None:
@@ -413,6 +484,7 @@ class _Session:
         loop's rows (none if no tick ran), then the live socket, the CAN log and the bus
         closed. ``can_log_counts``: python-can's log records of the run, by kind."""
         out, link, rt = self.out, self.link, self.rt
+        self._notify_stopping(out.reason or (self._stop_reason[0] if self._stop_reason else "stopped"))
         if out.exit_code != EXIT_BUS:
             link.stop_node()
         if self.live is not None:
@@ -421,7 +493,8 @@ class _Session:
             done = rt.finish(self.sent_last)
             link_stats = link.stats()
             out.link_summary = link_stats.summary()
-            out.stats = {**rt.stats().to_dict(), **link_stats.to_dict(), "profile": self.cfg.profile.name,
+            loop_stats = {k: v for k, v in rt.stats().to_dict().items() if k not in _LIVE_ONLY}
+            out.stats = {**loop_stats, **link_stats.to_dict(), "profile": self.cfg.profile.name,
                          "python_can_log": dict(can_log_counts or {}),
                          "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:
@@ -439,6 +512,22 @@ class _Session:
         elif self.rows_path is not None:  # stopped before the first tick: nothing to record
             self.rows_path.unlink(missing_ok=True)
         link.close()
+
+
+#: ``Stats`` keys that say where a run is, not what it did: left out of the record's statistics.
+_LIVE_ONLY = ("rows_recorded", "reference")
+
+
+def _ramp_s(cfg: Config) -> float:
+    """How long the safe ramp takes from the furthest limit to 0 V [s]."""
+    a = cfg.amplifier
+    return max(abs(a["u_min_v"]), abs(a["u_max_v"])) / config.safe_ramp_v_per_s(a, cfg.daemon)
+
+
+def _status_text(phase: str, st: Stats, y_um: float) -> str:
+    """The service manager's ``STATUS=`` line."""
+    return (f"{phase}: {st.ticks} ticks, {st.missed_ticks} missed, p99 {st.lateness_p99_us:.0f} µs, "
+            f"u {st.u_v:+.2f} V, y {y_um:+.3f} µm")
 
 
 def _status_line(stream: Any, st: Stats, u_v: float, y_um: float) -> None:

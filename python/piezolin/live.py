@@ -1,4 +1,6 @@
-"""The live reference's control surface: JSON lines on a Unix-domain socket.
+"""The daemon's control socket: JSON lines on a Unix-domain socket. It answers ``status`` and
+``stop`` for any run that has one (``[daemon] socket``, or a live reference's ``[reference]
+socket``) and, for a live reference, ``move``.
 
 One thread serves every client with a selector, doing a bounded piece of work between two
 system calls (each of which lets the tick's thread take the GIL): at most ``MAX_READ`` bytes
@@ -120,11 +122,12 @@ class _Client:
 
 
 class LiveControl:
-    """The live-control surface: a Unix-domain socket (mode 0600) taking JSON lines.
+    """The control surface: a Unix-domain socket (mode 0600) taking JSON lines.
 
     ``{"cmd": "move", "y_um": 12.5, "ramp_s": 0.2}`` (``"u_v"`` instead in voltage mode; the
-    other key is refused), ``{"cmd": "status"}``, ``{"cmd": "stop"}``. Malformed lines get an
-    error reply and change nothing. Nothing listens on a network port.
+    other key is refused; only with a live reference), ``{"cmd": "status"}``,
+    ``{"cmd": "stop"}``. Malformed lines get an error reply and change nothing. Nothing listens
+    on a network port.
 
     Made in two steps so that the socket is bound before the amplifier starts: the
     constructor binds ``path`` (``LiveSocketError`` if it cannot: a missing directory, a file
@@ -146,8 +149,9 @@ class LiveControl:
         self._thread: threading.Thread | None = None
 
     def serve(self, handle: Any, status: Callable[[], dict[str, Any]], on_stop: Callable[[str], None]) -> None:
-        """Starts answering: moves go to ``handle`` (a ``LiveHandle``), ``status`` gives the
-        status reply, ``on_stop(reason)`` is the stop command's."""
+        """Starts answering: moves go to ``handle`` (a ``LiveHandle``; None: the reference is
+        not live, and moves are refused), ``status`` gives the status reply, ``on_stop(reason)``
+        is the stop command's."""
         self.handle, self.status, self.on_stop = handle, status, on_stop
         self._thread = threading.Thread(target=self._serve, name="piezolin-live", daemon=True)
         self._thread.start()
@@ -285,6 +289,9 @@ class LiveControl:
                 raise ValueError("a command is a JSON object")
             cmd = msg.get("cmd")
             if cmd == "move":
+                if self.handle is None:
+                    raise ValueError("move needs a live reference ([reference] kind = \"socket\"); this run's "
+                                     "socket answers status and stop")
                 if self.other_key in msg:
                     raise ValueError(f"move in {self.mode} mode takes {self.target_key}, not {self.other_key}")
                 target: Any = msg.get(self.target_key)
@@ -296,7 +303,8 @@ class LiveControl:
                 self.handle.command(float(target), float(ramp))
                 return {"ok": True}
             if cmd == "status":
-                self.handle.touch()
+                if self.handle is not None:
+                    self.handle.touch()
                 return {"ok": True, **self.status()}
             if cmd == "stop":
                 self.on_stop("stop command")

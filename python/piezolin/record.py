@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import struct
 import zipfile
@@ -72,6 +73,39 @@ def rows_path_for(record_path: str | Path) -> Path:
     """Where the rows of the record at ``record_path`` are streamed during a run."""
     p = Path(record_path)
     return p.with_name(p.name + ".rows")
+
+
+#: What the Rust writer may hold unwritten besides the ring (its file buffer) [bytes].
+WRITER_BUFFER_BYTES = 1 << 16
+
+
+def room_bytes(rows_path: Path) -> float:
+    """How far the rows file at ``rows_path`` can still grow [bytes]: the free space of its
+    file system (for an unprivileged writer) or, if smaller, what the process's file size
+    limit (``RLIMIT_FSIZE``) leaves it; inf where neither is known."""
+    import resource
+
+    room = math.inf
+    try:
+        st = os.statvfs(rows_path.parent)
+        room = float(st.f_bavail * st.f_frsize)
+    except OSError:
+        pass
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        try:
+            room = min(room, float(limit - rows_path.stat().st_size))
+        except OSError:
+            pass
+    return room
+
+
+def ramp_reserve_bytes(rows_per_s: float, check_period_s: float, ramp_s: float) -> float:
+    """The room [bytes] a run checking ``room_bytes`` every ``check_period_s`` keeps so that a
+    stop asked for then still records its safe ramp (``ramp_s`` long) whole, at ``rows_per_s``:
+    twice the rows of a check period and the ramp (a stalled writer catches up in bursts), and
+    the writer's buffer."""
+    return 2.0 * rows_per_s * (check_period_s + ramp_s) * LAYOUT["row_bytes"] + WRITER_BUFFER_BYTES
 
 
 def rows_metadata(config: dict[str, Any], mode: str) -> str:
