@@ -54,20 +54,35 @@ def started(b: can.BusABC, **kw: Any) -> settings.Settings:
     return link
 
 
+#: The most frames a wait for one answer reads (the module's heartbeats, 10 a second, keep
+#: coming: a wait that only stopped on silence could last for ever).
+MAX_FRAMES = 1000
+
+
+def frames_for(b: can.BusABC, timeout_s: float) -> Iterator[can.Message]:
+    """The frames ``b`` receives within ``timeout_s``, at most ``MAX_FRAMES``."""
+    end = time.monotonic() + timeout_s
+    for _ in range(MAX_FRAMES):
+        left = end - time.monotonic()
+        if left <= 0:
+            return
+        m = b.recv(timeout=left)
+        if m is None:
+            return
+        yield m
+
+
 def readings(b: can.BusABC, codec: cycle.CycleCodec, volts: list[float]) -> list[cycle.TpdoReading]:
     """One cycle per value (setpoint RPDO, then SYNC), each TPDO awaited before the next cycle."""
     out = []
     for v in volts:
         b.send(codec.setpoint(v))
         b.send(codec.sync_frame(time.time()))  # on the clock python-can stamps frames with
-        while True:
-            m = b.recv(timeout=5.0)
-            assert m is not None, "no TPDO within 5 s"
-            if codec.is_reading(m):
-                r = codec.reading(m, m.timestamp)
-                assert r is not None
-                out.append(r)
-                break
+        tpdo = next((m for m in frames_for(b, 5.0) if codec.is_reading(m)), None)
+        assert tpdo is not None, "no TPDO within 5 s"
+        r = codec.reading(tpdo, tpdo.timestamp)
+        assert r is not None
+        out.append(r)
     return out
 
 
@@ -95,11 +110,12 @@ def test_in_process_module_watches_the_daemons_heartbeat() -> None:
         # The daemon falls silent: within the consumer time (300 ms) the module leaves
         # operational and says so (EMCY 0x8130, heartbeat 0x7F).
         seen = set()
-        while not {0x0A0, 0x720} <= seen:
-            m = b.recv(timeout=2.0)
-            assert m is not None, "no EMCY and heartbeat within 2 s"
+        for m in frames_for(b, 2.0):
             if (m.arbitration_id, bytes(m.data)) in ((0x0A0, b"\x30\x81\x11\x01\x00\x00\x00\x00"), (0x720, b"\x7f")):
                 seen.add(m.arbitration_id)
+            if {0x0A0, 0x720} <= seen:
+                break
+        assert seen == {0x0A0, 0x720}, f"within 2 s only {sorted(map(hex, seen))} of the EMCY 0x0A0 and heartbeat 0x720"
         assert b.node.state == nmt.PRE_OPERATIONAL and b.node.output_count() == 0
 
 
