@@ -12,7 +12,7 @@ def test_round_trip_is_exact(paper: pl.BoucWen) -> None:
     yr = sine(80, 0.1, 1000, 2)
     u = c.compensate(yr)
     y = pl.BoucWen(**PAPER).simulate(u)
-    assert np.max(np.abs(y - yr)) < 1e-9
+    assert np.max(np.abs(y - yr)) < 3e-13  # rounding: 2.8e-14 µm measured
     assert np.all(np.abs(u) <= 80)
 
 
@@ -31,7 +31,7 @@ def test_delay_variant_is_worse(paper: pl.BoucWen) -> None:
         assert c.delayed is delayed
         y = pl.BoucWen(**PAPER).simulate(c.compensate(yr))
         errs[delayed] = np.max(np.abs(y - yr))
-    assert errs[False] < 1e-9
+    assert errs[False] < 3e-13  # rounding: 2.8e-14 µm measured
     assert 0.02 < errs[True] < 0.2  # docs/design.md §1: ~0.06 µm at 1 kHz
 
 

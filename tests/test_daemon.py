@@ -163,9 +163,10 @@ def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> No
         assert_ended_on_the_ramp(rec)  # as short as one tick: the sine is back near 0 V after 3 s
         results[mode] = tracking_hysteresis(rec)
     # On the ideal plant with its true model, what is left is the DAC's and the sensor's
-    # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14); uncompensated 33.5 %.
+    # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14), 0.0067 % in three runs
+    # with one core kept busy (2026-12-18); uncompensated 33.5 %. The bound is 3x that.
     assert results["uncompensated"] > 20, results
-    assert results["compensated"] < 0.05, results
+    assert results["compensated"] < 0.02, results
 
 
 def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]

@@ -122,11 +122,15 @@ def test_demo_rejects_bad_arguments(tmp_path: Path) -> None:
 #: scheduler's, not the compensator's, and where it lands decides what it does (two skipped
 #: at 20 Hz made 3.9 %; under a busy core, 23-57 skipped per segment left 0.09-0.61 %); the
 #: phase, from a fit over the segment, is kept as it is.
+#: Since the creep fit's mending (bench/README.md) the complete compensator does better; measured
+#: on 2026-12-18, three runs with another process keeping one core busy (11-16 % of the ticks
+#: skipped): 1 Hz 0.050-0.077 %, step 0.043-0.047 µm, sweep median 0.103-0.136 % (segments up
+#: to 0.53 %), 20 Hz phase 0.035-0.038°. Its bounds are within 3x of that.
 QUICK_CLAIMS = {
-    "complete 1 Hz hysteresis %": (0.0, 0.4),
-    "complete step max |error| um": (0.0, 0.3),
-    "complete sweep median hysteresis %": (0.0, 1.0),
-    "complete 20 Hz phase lag deg": (-0.5, 0.5),
+    "complete 1 Hz hysteresis %": (0.0, 0.2),
+    "complete step max |error| um": (0.0, 0.14),
+    "complete sweep median hysteresis %": (0.0, 0.4),
+    "complete 20 Hz phase lag deg": (-0.12, 0.12),
     # What the complete model adds must show: creep and dynamics left by the static model.
     "hysteresis step error at end um": (1.0, 5.0),
     "hysteresis 20 Hz hysteresis %": (5.0, 30.0),
@@ -155,7 +159,9 @@ def test_complete_demo_report_and_figures(complete_out: Path) -> None:
         assert list(r["sweep"][mode]) == ["0.5", "2", "10", "20"]
     complete = r["models"]["complete"]
     assert complete["lag_tau_s"] == pytest.approx(1e-3, rel=0.1) and len(complete["creep"]["tau_s"]) > 3
-    assert 0 < complete["validation"]["rmse_um"] < 0.02 * complete["validation"]["span_um"]
+    # The held-out validation: measured 0.0075-0.0085 % of the span under a busy core (three
+    # runs, 2026-12-18); the bound is 3x that.
+    assert 0 < complete["validation"]["rmse_um"] < 0.00025 * complete["validation"]["span_um"]
     for name in ("calibration.png", "identification.png", "loops.png", "step_hold.png", "sweep.png", "lateness.png",
                  "complete.toml", "hysteresis.toml"):
         assert (complete_out / name).stat().st_size > 500, name

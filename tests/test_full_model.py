@@ -62,7 +62,7 @@ def test_creep_and_lag_are_inverted_exactly(paper: pl.BoucWen) -> None:
     assert comp.delay_s == 0.0
     yr = sine(60.0, 3.0, FS, 4) + 10.0 * np.arange(int(4 * FS / 3)) / FS
     y = full(paper, bending=None).simulate(comp.compensate(yr), FS)
-    assert np.max(np.abs(y - yr)) < 1e-9
+    assert np.max(np.abs(y - yr)) < 2e-13  # rounding: 1.6e-14 µm measured
 
 
 def test_batch_output_is_on_time_and_step_is_late_by_delay_s(paper: pl.BoucWen) -> None:
@@ -234,8 +234,9 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
     (which rings for 0.15 s after every step), the complete compensator left a loop at 5-20 Hz,
     because the creep fit waited for the ringing to end and missed the 10-30 ms creep modes.
     Measured on this test's record (20 s holds; the bench's 2-minute holds gave 1.1-1.4 %):
-    1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° now; the bound is
-    0.3 % (the goal is 0.5 %)."""
+    1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° after; with today's
+    seeded noise 0.078-0.087 % and within 0.0052° (deterministic: the same every run). The
+    bounds keep 1.4× and 3× of that (the goal is 0.5 %)."""
     from piezolin.sim import Plant
 
     u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)
@@ -247,5 +248,5 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
         comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=FS)
         y = Plant(bending=MODE, seed=6).run(comp.compensate(yr), FS)
         last = slice(int(FS / f), n - int(FS / f))
-        assert pl.hysteresis_percent(yr[last], y[last]) < 0.3, f
-        assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.1, f
+        assert pl.hysteresis_percent(yr[last], y[last]) < 0.12, f
+        assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.015, f

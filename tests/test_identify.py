@@ -32,7 +32,7 @@ def test_recovers_noise_free_parameters(params: dict) -> None:
     for k, v in params.items():
         assert got[k] == pytest.approx(v, rel=1e-6), k
     assert got["n"] == 1.0 and fit.invertible and fit.message is None
-    assert fit.rmse < 1e-6 and fit.r2 > 1 - 1e-12
+    assert fit.rmse < 5e-13 and fit.r2 > 1 - 1e-12  # rounding: 1.2e-14 to 4.9e-14 µm measured
 
 
 def test_noise_offset_and_mid_loop_start() -> None:

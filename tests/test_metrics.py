@@ -58,8 +58,9 @@ def test_uncompensated_paper_loop_lags() -> None:
     assert 5 < pl.phase_lag_deg(yr[last], y_open[last], fs, f) < 20
     c = pl.Compensator(pl.BoucWen(dp=1.6, a=0.9, b=0.008, gamma=0.008), u_min=-80, u_max=80)
     y = pl.BoucWen(dp=1.6, a=0.9, b=0.008, gamma=0.008).simulate(c.compensate(yr))
-    assert abs(pl.phase_lag_deg(yr[last], y[last], fs, f)) < 1e-9
-    assert pl.hysteresis_percent(yr[last], y[last]) < 0.01
+    # Exact up to rounding: measured 5.5e-16° and 3.6e-14 %.
+    assert abs(pl.phase_lag_deg(yr[last], y[last], fs, f)) < 6e-15
+    assert pl.hysteresis_percent(yr[last], y[last]) < 4e-13
 
 
 def test_loop_width_in_parts_is_hysteresis_percent() -> None:

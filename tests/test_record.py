@@ -103,8 +103,9 @@ def test_report_loop_width_ignores_ticks_no_reading_answers(tmp_path: Path) -> N
     path = record.write_npz(tmp_path / "r.npz", cols, {"rate_hz": rate}, {"reference": {"freq_hz": 1.0}}, "compensated")
     run = report.load_run(path)
     m = report.metrics(run, 1.0)
-    assert m.hysteresis_percent < 1e-6 and m.max_error_um < 1e-9  # measured points only: exact
-    assert abs(m.gain - 1.0) < 1e-3 and abs(m.phase_lag_deg) < 0.1
+    # Measured points only: exact up to rounding (measured 7.4e-16 %, 4.4e-16, 2.5e-15°).
+    assert m.hysteresis_percent < 8e-15 and m.max_error_um < 1e-9
+    assert abs(m.gain - 1.0) < 5e-15 and abs(m.phase_lag_deg) < 3e-14
 
 
 def synthetic_rows(path: Path, n: int, rate_hz: float) -> None:
@@ -148,7 +149,7 @@ def test_recover_then_report_works(tmp_path: Path, capsys: pytest.CaptureFixture
     assert code == 0, err
     result = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert result["good"]["daemon"]["rate_hz"] == 2000.0
-    assert result["good"]["gain"] == pytest.approx(1.6, rel=1e-6) and result["good"]["hysteresis_percent"] < 0.01
+    assert result["good"]["gain"] == pytest.approx(1.6, rel=1e-14) and result["good"]["hysteresis_percent"] < 0.01
 
 
 def damage(kind: str, good: Path, tmp_path: Path) -> Path:
