@@ -212,18 +212,49 @@ def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Pa
     assert np.all(np.abs(rec["u_v"]) <= 80.0) and np.isfinite(rec["y_um"][-100:]).all()
 
 
-def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_written(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+def run_with_file_size_limit(cfg: Path, rec_path: Path, limit: int, *, room_check: bool = True
+                             ) -> subprocess.CompletedProcess[str]:
+    """``piezolin run`` for up to 30 s under a file size limit (``RLIMIT_FSIZE``, a full disk as
+    the daemon's process sees it); ``room_check = False``: without the daemon's look at the room
+    left, so that a write fails."""
     import resource
 
-    limit = 256 * 1024  # a full disk, as a file size limit on the daemon's process
-    p = plant()
-    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
-    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
-    r = subprocess.run(
-        [sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--duration", "30", "--record", str(rec_path)],
+    prelude = "" if room_check else "from piezolin import record; record.room_bytes = lambda _p: float('inf'); "
+    return subprocess.run(
+        [sys.executable, "-c", f"import sys; {prelude}from piezolin import cli; sys.exit(cli.main(sys.argv[1:]))",
+         "run", str(cfg), "--quiet", "--duration", "30", "--record", str(rec_path)],
         capture_output=True, text=True, timeout=60,
         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
     )
+
+
+def test_record_running_out_of_room_stops_while_the_ramp_still_fits(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    limit = 512 * 1024
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
+    r = run_with_file_size_limit(cfg, rec_path, limit)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "the record is running out of room: " in r.stderr and "File too large" not in r.stderr
+    if not rec_path.exists():  # under load the statistics make the .npz larger than the rows
+        assert f"piezolin recover {rows_path}" in r.stderr
+        rec_path = Path(record.recover(rows_path))
+    rec = load(rec_path)
+    assert_complete(rec)
+    assert_ended_on_the_ramp(rec)  # every row, the ramp's too: stopped while they fitted
+    assert rec["stats"]["rows_lost"] == 0 and 2000 < rec["index"].size < 30_000
+    p.stop()
+    assert "session ended: NMT state 0x04, last setpoint code 0," in p.proc.stdout.read()
+
+
+def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_written(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    # The write itself fails (the room left not looked at, as on a file system that does not
+    # say): the rows from then on are lost, the ramp's too; the plant is brought down all the same.
+    limit = 256 * 1024
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
+    r = run_with_file_size_limit(cfg, rec_path, limit, room_check=False)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "the record stopped" in r.stderr and "record write failed: File too large" in r.stderr
     if rec_path.exists():  # the .npz fitted under the limit: the rows file is gone
@@ -239,6 +270,8 @@ def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_writte
     assert n > 2000 and np.array_equal(rec["index"], np.arange(n))
     assert rec["stats"]["rows"] == n
     assert n < 30_000  # stopped long before the duration
+    p.stop()
+    assert "session ended: NMT state 0x04, last setpoint code 0," in p.proc.stdout.read()
 
 
 def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
