@@ -379,7 +379,12 @@ def test_socketcand_frames_in_one_read_each_reach_the_plant() -> None:
                                    .encode() for m in msgs))
 
             send(c.encode(proto.Nmt(nmt.START, 0x10)))
-            time.sleep(0.05)
+            # The node's answer to NMT start, an operational heartbeat (bounded: 5 s), before
+            # the two setpoints go out together.
+            answer, end = "", time.monotonic() + 5.0
+            while f"< frame {c.heartbeat_id:03X} " not in answer:
+                assert time.monotonic() < end, f"no heartbeat after NMT start within 5 s: {answer!r}"
+                answer += s.recv(65536).decode()
             code_40v = sim.Plant(**sim.IDEAL).native.code(40.0)
             send(c.encode(proto.Setpoint((code_40v,), 1)), c.encode(proto.Setpoint((0,), 2)))
             text, end = "", time.monotonic() + 5.0
