@@ -276,7 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
     p.set_defaults(func=_plant)
 
-    r = sub.add_parser("run", help="run the real-time compensator daemon against an amplifier")
+    r = sub.add_parser("run", help="run the real-time compensator daemon against an amplifier",
+                       description="Runs the daemon until a stop (the safe ramp to 0 V, then NMT stop). Under a "
+                                   "service manager ($NOTIFY_SOCKET, systemd's Type=notify) it sends READY=1 once "
+                                   "operational, WATCHDOG=1 from its tick loop (every quarter of $WATCHDOG_USEC), "
+                                   "STATUS= every status period and STOPPING=1 when the ramp begins.")
     r.add_argument("config", help="TOML configuration ([bus], [daemon], [amplifier], [model], [reference], [record])")
     r.add_argument("--duration", type=float, default=None, help="stop (with the safe ramp) after S seconds")
     r.add_argument("--record", default=None, help="write the per-tick record (.npz) here (overrides [record] path)")
