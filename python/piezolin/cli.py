@@ -316,7 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("status", help="ask a running daemon what it is doing (its control socket)",
                         description="Asks the daemon at SOCKET ([daemon] socket, or a live reference's [reference] "
                                     "socket) for its phase, rate, ticks, missed ticks, lateness, last reference, "
-                                    "voltage and reading, and its record. Exits 1 if no daemon answers there.")
+                                    "voltage and reading, and its record. Exits 1 if no daemon answers there (with "
+                                    "--watch: once it no longer does).")
     st.add_argument("socket", nargs="?", default=None, help=f"the daemon's control socket (default {DEFAULT_SOCKET})")
     st.add_argument("--json", action="store_true", help="the reply as JSON (with --watch: one object per line)")
     view = st.add_mutually_exclusive_group()
