@@ -12,7 +12,9 @@ daemon's timekeeping over the hour, not the static model's creep (which over an 
 the loop of the default plant).
 
 Every ``--sample-s`` (a minute) it prints the daemon's resident memory (and the plant
-process's), and what ``piezolin status`` says (ticks, missed ticks, rows recorded). At the end:
+process's), and what ``piezolin status`` says (ticks, missed ticks, rows recorded); memory
+grows until the record ring's 16 MiB have been written through once (``RING_ROWS``; with
+``--rt``, ``mlockall`` makes them resident at once), flat after. At the end:
 rows recorded against ticks, missed ticks, the lateness quantiles, the largest gap between two
 watchdog keep-alives, and ``piezolin report`` on the record.
 
@@ -70,6 +72,9 @@ SIM_BUS = 'interface = "piezolin-sim"\nchannel = "soak"\nideal = true\nbitrate =
 SOCKETCAND_BUS = 'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
 #: The service manager's watchdog period for the runs [µs].
 WATCHDOG_USEC = 2_000_000
+#: The record ring's rows (docs/design.md, "The record"): 16 MiB whose pages become resident as
+#: the first rows pass through them, 26 s at 10 kHz, 4.4 min at 1 kHz. Memory is judged after.
+RING_ROWS = 1 << 18
 
 
 @dataclass
@@ -180,17 +185,17 @@ def soak(name: str, rate_hz: float, bus: str, minutes: float, sample_s: float, w
         raise RuntimeError(f"{name}: piezolin report exited {rep.returncode}: {rep.stderr[-2000:]}")
     metrics = json.loads(rep.stdout)[rec.stem]
     rss = [x[1] for x in samples]
-    # Memory after the first minute (the writer's buffers, the page cache of the record and the
-    # first collections settle in it) against the last sample.
-    settled = next((i for i, x in enumerate(samples) if x[0] >= 1.0), None)
+    # Memory once the record ring has been written through (``RING_ROWS``) against the last sample.
+    settled = next((i for i, x in enumerate(samples) if x[3]["ticks"] + x[3]["missed_ticks"] >= RING_ROWS), None)
     return {
         "name": name, "rate_hz": rate_hz, "minutes": minutes, "reason": st["reason"], "rows": rows,
         "ticks": st["ticks"], "missed_ticks": st["missed_ticks"], "rows_lost": st["rows_lost"],
         "ring_overflow": st["ring_overflow"], "every_tick_recorded": contiguous and rows == st["ticks"] + st["missed_ticks"],
         "lateness_us": {q: st[f"lateness_{q}_us"] for q in ("p50", "p99", "p999", "max")},
         "rss_mb": rss,
-        "rss_mb_per_min_after_the_first": ((rss[-1] - rss[settled]) / (samples[-1][0] - samples[settled][0])
-                                           if settled is not None and samples[-1][0] > samples[settled][0] else None),
+        "rss_mb_per_min_once_the_ring_is_full": ((rss[-1] - rss[settled]) / (samples[-1][0] - samples[settled][0])
+                                                 if settled is not None and samples[-1][0] > samples[settled][0]
+                                                 else None),
         "watchdog_max_gap_s": manager.max_gap_s(), "watchdog_pings": len(manager.pings),
         "report": {k: metrics[k] for k in ("hysteresis_percent", "phase_lag_deg", "gain", "rmse_um") if k in metrics},
         "summary": out.strip().splitlines(),
@@ -231,9 +236,9 @@ def main() -> int:
         print(f"  lateness p50 {lat['p50']:.1f} µs, p99 {lat['p99']:.1f} µs, p99.9 {lat['p999']:.1f} µs, "
               f"max {lat['max']:.1f} µs")
         if r["rss_mb"]:
-            slope = r["rss_mb_per_min_after_the_first"]
+            slope = r["rss_mb_per_min_once_the_ring_is_full"]
             print(f"  daemon RSS {', '.join(f'{x:.1f}' for x in r['rss_mb'])} MB"
-                  + (f" ({slope:+.3f} MB/min after the first minute)" if slope is not None else ""))
+                  + (f" ({slope:+.3f} MB/min once the record ring is full)" if slope is not None else ""))
         print(f"  watchdog: {r['watchdog_pings']} keep-alives, largest gap {r['watchdog_max_gap_s'] * 1e3:.0f} ms "
               f"(WATCHDOG_USEC {WATCHDOG_USEC / 1e6:g} s: at most {WATCHDOG_USEC / 2e6:g} s allowed)")
         print("  piezolin report: " + ", ".join(f"{k} {v:.4g}" for k, v in r["report"].items()))
