@@ -523,6 +523,11 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     assert not os.path.exists(sock_path)
 
 
+def sent(rec: dict) -> np.ndarray:
+    """Whether each row's setpoint was sent (not a tick the loop skipped)."""
+    return (rec["flags"] & record.SKIPPED) == 0
+
+
 def assert_prompt_paced_ramp(rec: dict, period_s: float) -> None:
     """A slow loop's stop: after the running ticks, the ramp began a small part of the period
     after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V."""
@@ -550,8 +555,9 @@ def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) ->
     out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
     assert out.exit_code == 0 and out.reason == "signal SIGTERM", out.reason
     rec = load(tmp_path / "r.npz")
-    # One running tick at 5 V, then the ramp: 1 V, 0 V.
-    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    # One running tick at 5 V, then the ramp: 1 V, 0 V (a ramp tick a loaded machine skipped
+    # repeats the held voltage, flagged).
+    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
     assert_prompt_paced_ramp(rec, 10.0)
 
 
@@ -591,7 +597,7 @@ def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant)
     r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
     assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
     rec = load(rec_path)
-    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
     assert_prompt_paced_ramp(rec, 10.0)
 
 
