@@ -73,6 +73,21 @@ def test_stats_and_finished_are_typed() -> None:
     assert done.rows == st.ticks + st.missed_ticks
 
 
+def test_stats_say_the_last_reference_and_the_rows_recorded_so_far() -> None:
+    rt = loop()
+    assert math.isnan(rt.stats().reference) and rt.stats().rows_recorded == 0
+    for _ in range(5):
+        t = rt.tick(NO_READING)
+    assert t is not None
+    st = rt.stats()
+    assert st.reference == pytest.approx(10.0 * math.sin(2 * math.pi * 50.0 * t.index / 2000.0), abs=1e-12)
+    rt.begin_ramp()
+    rt.tick(NO_READING)
+    assert math.isnan(rt.stats().reference)  # none on the ramp
+    done = rt.finish(True)
+    assert done.rows == t.index + 2  # counted only: no rows file
+
+
 def test_mode_names_and_reference_columns() -> None:
     assert [m.value for m in (Mode.COMPENSATED, Mode.UNCOMPENSATED, Mode.VOLTAGE)] == [
         "compensated", "uncompensated", "voltage"]
