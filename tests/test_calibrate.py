@@ -30,10 +30,15 @@ def piezolin(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
 
 
 def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
-    # The default plant, with a watchdog that a stall of the loaded test machine does not trip.
+    # The default plant, with a watchdog that a stall of the loaded test machine does not trip,
+    # and setpoints that queued while it stalled applied a tick apart, as sent (``--rate-hz``, as
+    # the demo's): the step's first tick asks for 80 V (the lag's inverse), and a plant that
+    # applied it for microseconds only would be left on another branch of its hysteresis than
+    # the compensator's model, 20 µm off for the whole hold (seen once in two runs with one core
+    # kept busy).
     plant_cfg = tmp_path / "plant.toml"
     plant_cfg.write_text("[plant]\nwatchdog_s = 3.0\n")
-    with PlantProcess("--config", str(plant_cfg), max_seconds=300) as plant:
+    with PlantProcess("--config", str(plant_cfg), "--rate-hz", "1000", max_seconds=300) as plant:
         cfg = tmp_path / "amp.toml"
         cfg.write_text(config_text(plant.port))
         model_path = tmp_path / "model.toml"
