@@ -67,11 +67,26 @@ def test_stats_and_finished_are_typed() -> None:
     assert d["ticks"] == 5 and set(d) == {
         "rate_hz", "ticks", "missed_ticks", "lateness_p50_us", "lateness_p99_us", "lateness_p999_us",
         "lateness_max_us", "lateness_mean_us", "caller_p50_us", "caller_p99_us", "clipped", "slewed", "faults",
-        "ring_overflow", "rows_lost", "reference_ended", "u_v"}
+        "ring_overflow", "rows_lost", "rows_recorded", "reference_ended", "u_v", "reference"}
     assert 0 <= st.caller_p50_us <= st.caller_p99_us
     done = rt.finish(True)
     assert isinstance(done, Finished) and done.error is None and done.lost == 0
     assert done.rows == st.ticks + st.missed_ticks
+
+
+def test_stats_say_the_last_reference_and_the_rows_recorded_so_far() -> None:
+    rt = loop()
+    assert math.isnan(rt.stats().reference) and rt.stats().rows_recorded == 0
+    for _ in range(5):
+        t = rt.tick(NO_READING)
+    assert t is not None
+    st = rt.stats()
+    assert st.reference == pytest.approx(10.0 * math.sin(2 * math.pi * 50.0 * t.index / 2000.0), abs=1e-12)
+    rt.begin_ramp()
+    rt.tick(NO_READING)
+    assert math.isnan(rt.stats().reference)  # none on the ramp
+    done = rt.finish(True)
+    assert done.rows == t.index + 2  # counted only: no rows file
 
 
 def test_mode_names_and_reference_columns() -> None:

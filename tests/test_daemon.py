@@ -163,9 +163,10 @@ def test_end_to_end_compensated_beats_uncompensated(tmp_path: Path, plant) -> No
         assert_ended_on_the_ramp(rec)  # as short as one tick: the sine is back near 0 V after 3 s
         results[mode] = tracking_hysteresis(rec)
     # On the ideal plant with its true model, what is left is the DAC's and the sensor's
-    # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14); uncompensated 33.5 %.
+    # quantization: measured 0.0067-0.0075 % (three runs, 2026-12-14), 0.0067 % in three runs
+    # with one core kept busy (2026-12-18); uncompensated 33.5 %. The bound is 3x that.
     assert results["uncompensated"] > 20, results
-    assert results["compensated"] < 0.05, results
+    assert results["compensated"] < 0.02, results
 
 
 def test_sigterm_ramps_down_and_keeps_the_record(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
@@ -211,18 +212,49 @@ def test_killed_daemon_leaves_its_rows_and_recover_makes_the_record(tmp_path: Pa
     assert np.all(np.abs(rec["u_v"]) <= 80.0) and np.isfinite(rec["y_um"][-100:]).all()
 
 
-def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_written(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+def run_with_file_size_limit(cfg: Path, rec_path: Path, limit: int, *, room_check: bool = True
+                             ) -> subprocess.CompletedProcess[str]:
+    """``piezolin run`` for up to 30 s under a file size limit (``RLIMIT_FSIZE``, a full disk as
+    the daemon's process sees it); ``room_check = False``: without the daemon's look at the room
+    left, so that a write fails."""
     import resource
 
-    limit = 256 * 1024  # a full disk, as a file size limit on the daemon's process
-    p = plant()
-    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
-    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
-    r = subprocess.run(
-        [sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--duration", "30", "--record", str(rec_path)],
+    prelude = "" if room_check else "from piezolin import record; record.room_bytes = lambda _p: float('inf'); "
+    return subprocess.run(
+        [sys.executable, "-c", f"import sys; {prelude}from piezolin import cli; sys.exit(cli.main(sys.argv[1:]))",
+         "run", str(cfg), "--quiet", "--duration", "30", "--record", str(rec_path)],
         capture_output=True, text=True, timeout=60,
         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
     )
+
+
+def test_record_running_out_of_room_stops_while_the_ramp_still_fits(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    limit = 512 * 1024
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
+    r = run_with_file_size_limit(cfg, rec_path, limit)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "the record is running out of room: " in r.stderr and "File too large" not in r.stderr
+    if not rec_path.exists():  # under load the statistics make the .npz larger than the rows
+        assert f"piezolin recover {rows_path}" in r.stderr
+        rec_path = Path(record.recover(rows_path))
+    rec = load(rec_path)
+    assert_complete(rec)
+    assert_ended_on_the_ramp(rec)  # every row, the ramp's too: stopped while they fitted
+    assert rec["stats"]["rows_lost"] == 0 and 2000 < rec["index"].size < 30_000
+    p.stop()
+    assert "session ended: NMT state 0x04, last setpoint code 0," in p.proc.stdout.read()
+
+
+def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_written(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    # The write itself fails (the room left not looked at, as on a file system that does not
+    # say): the rows from then on are lost, the ramp's too; the plant is brought down all the same.
+    limit = 256 * 1024
+    p = plant()
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    rec_path, rows_path = tmp_path / "r.npz", tmp_path / "r.npz.rows"
+    r = run_with_file_size_limit(cfg, rec_path, limit, room_check=False)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "the record stopped" in r.stderr and "record write failed: File too large" in r.stderr
     if rec_path.exists():  # the .npz fitted under the limit: the rows file is gone
@@ -238,6 +270,8 @@ def test_record_that_cannot_grow_stops_the_run_safely_and_keeps_every_row_writte
     assert n > 2000 and np.array_equal(rec["index"], np.arange(n))
     assert rec["stats"]["rows"] == n
     assert n < 30_000  # stopped long before the duration
+    p.stop()
+    assert "session ended: NMT state 0x04, last setpoint code 0," in p.proc.stdout.read()
 
 
 def test_npz_that_cannot_be_written_keeps_the_rows_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -489,6 +523,11 @@ def test_live_socket_moves_and_stalls(tmp_path: Path) -> None:
     assert not os.path.exists(sock_path)
 
 
+def sent(rec: dict) -> np.ndarray:
+    """Whether each row's setpoint was sent (not a tick the loop skipped)."""
+    return (rec["flags"] & record.SKIPPED) == 0
+
+
 def assert_prompt_paced_ramp(rec: dict, period_s: float) -> None:
     """A slow loop's stop: after the running ticks, the ramp began a small part of the period
     after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V."""
@@ -516,8 +555,9 @@ def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) ->
     out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
     assert out.exit_code == 0 and out.reason == "signal SIGTERM", out.reason
     rec = load(tmp_path / "r.npz")
-    # One running tick at 5 V, then the ramp: 1 V, 0 V.
-    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    # One running tick at 5 V, then the ramp: 1 V, 0 V (a ramp tick a loaded machine skipped
+    # repeats the held voltage, flagged).
+    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
     assert_prompt_paced_ramp(rec, 10.0)
 
 
@@ -557,7 +597,7 @@ def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant)
     r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
     assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
     rec = load(rec_path)
-    assert list(rec["u_v"]) == [5.0, 1.0, 0.0]
+    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
     assert_prompt_paced_ramp(rec, 10.0)
 
 

@@ -128,6 +128,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     last: Reading,
     /// The sensor's reading with the actuator at rest [µm], taken off every reading.
     sensor_offset_um: f64,
+    /// The last tick's reference sample (NaN on the ramp).
+    last_reference: f64,
     ended: bool,
     ramp_v_per_s: f64,
 }
@@ -185,6 +187,7 @@ impl<C: Clock> RtLoop<C> {
             ticks: 0,
             last: Reading::NONE,
             sensor_offset_um: 0.0,
+            last_reference: f64::NAN,
             ended: false,
             ramp_v_per_s,
         }
@@ -221,6 +224,12 @@ impl<C: Clock> RtLoop<C> {
     /// Ticks served (not counting skipped ones).
     pub fn ticks(&self) -> u64 {
         self.ticks
+    }
+
+    /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the first
+    /// tick and on the safe-stop ramp).
+    pub fn last_reference(&self) -> f64 {
+        self.last_reference
     }
 
     /// Whether the reference ran out (a file or chirp reference).
@@ -375,6 +384,7 @@ impl<C: Clock> RtLoop<C> {
             self.phase = Phase::Done;
         }
         self.ticks += 1;
+        self.last_reference = yr;
         self.pending = Some(Row {
             index: tick.index,
             deadline_ns: tick.deadline_ns,
