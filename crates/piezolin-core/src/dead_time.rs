@@ -109,6 +109,12 @@ impl DeadTime {
         self.ring.fill(Segment::rest(self.ts_s));
     }
 
+    /// At rest with the last block's state `start` and its input and output `x` [µm] held for
+    /// long (every step in the ring the same).
+    pub(crate) fn settle_at(&mut self, start: [f64; 2], x: f64) {
+        self.ring.fill(Segment { len_s: self.ts_s, start, input: x, end: x });
+    }
+
     /// Records a step of the current period (the last block's state at its start, the input it
     /// held, its output at the end) and returns the output `Td` earlier [µm].
     #[inline]
@@ -133,6 +139,29 @@ impl DeadTime {
         }
         // Not reached: the ring spans the delay.
         seg.end
+    }
+
+    /// Where [`DeadTime::push`] reads the delayed output when every step is `ts_s` long: the
+    /// step that many steps before the newest (0: the newest), and the offset [s] into it
+    /// (`None`: its end). The same walk as `push`, so the same answer.
+    pub(crate) fn read_point(&self) -> (usize, Option<f64>) {
+        let (mut rem, len) = (self.delay_s, self.ts_s);
+        let tol = 1e-9 * len;
+        for back in 0..self.ring.len() {
+            if rem <= tol {
+                return (back, None);
+            }
+            if rem < len - tol {
+                return (back, Some(len - rem));
+            }
+            rem -= len;
+        }
+        (self.ring.len() - 1, None)
+    }
+
+    /// The last block as discretized for the delay (a copy).
+    pub(crate) fn last(&self) -> &Last {
+        &self.last
     }
 
     /// The last block's output `offset_s` [s] into `seg` (`0 < offset < len`).

@@ -24,7 +24,7 @@ use core::fmt;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::boucwen::{BoucWen, BoucWenParams};
-use crate::error::{check_finite, check_readings, check_same_len, InputError};
+use crate::error::{check_finite, check_readings, check_same_len, InputError, ParameterError};
 use crate::math;
 use crate::minimize;
 
@@ -188,6 +188,18 @@ pub enum IdentifyError {
         /// The step asked for by its first sample that is none (`ModelIdentifyOptions::steps_at`).
         at: Option<usize>,
     },
+    /// No model of the family asked for is invertible (its output rising with the voltage on
+    /// every reachable state) over the voltage range and fits the record: the record's loop
+    /// asks for more hysteresis than that. `reason` is the condition that failed at the best
+    /// start found.
+    NoInvertibleFit {
+        /// The family (`"generalized Bouc-Wen"`, …).
+        family: &'static str,
+        /// The voltage range [V] the model must be invertible over.
+        range_v: (f64, f64),
+        /// The condition that fails.
+        reason: ParameterError,
+    },
     /// Dynamics were asked for and the record has such steps, but none has readings for
     /// at least half of its window (the others were missing: NaN).
     StepsWithoutReadings {
@@ -230,6 +242,11 @@ impl fmt::Display for IdentifyError {
                 "steps_at: {k} is not the first sample of a voltage step of at most {max_v} V with \
                  {window_s} s of constant voltage before and after it"
             ),
+            Self::NoInvertibleFit { family, range_v, reason } => write!(
+                f,
+                "no invertible {family} model fits the record over {} V to {} V: {reason}",
+                range_v.0, range_v.1
+            ),
             Self::StepsWithoutReadings { steps, window_s, best_percent } => write!(
                 f,
                 "none of the {steps} voltage step(s) the dynamics are fitted on has readings for half of the \
@@ -264,8 +281,26 @@ pub(crate) fn identify_through(
     u: &[f64],
     y: &[f64],
     opts: &IdentifyOptions,
-    dynamics: Option<&crate::identify_model::Dynamics>,
+    dynamics: Option<&crate::identify_dynamics::Dynamics>,
 ) -> Result<Fit, IdentifyError> {
+    let (umin, umax) = check_record(u, y, opts)?;
+    let readings = y.iter().filter(|v| !v.is_nan()).count();
+    let mut problem = Problem::new(u, y, opts.n);
+    let filled = (readings < y.len()).then(|| fill_gaps(y));
+    let seen = filled.as_deref().unwrap_or(y);
+    if let Some(d) = dynamics {
+        problem.y_start = Some(d.undo_lag(seen));
+        problem.dynamics = Some(d);
+    } else if filled.is_some() {
+        problem.y_start = filled;
+    }
+    let start = problem.initial_estimate(umax - umin);
+    problem.levenberg_marquardt(start, opts.max_iterations)
+}
+
+/// The checks of a record for a hysteresis fit (lengths, finite voltages, readings, a valid
+/// `n`, a voltage that moves and reverses twice); the voltage's range `(min, max)` [V].
+pub(crate) fn check_record(u: &[f64], y: &[f64], opts: &IdentifyOptions) -> Result<(f64, f64), IdentifyError> {
     check_same_len("u", u, "y", y)?;
     if u.len() < MIN_SAMPLES {
         return Err(InputError::TooShort {
@@ -295,17 +330,7 @@ pub(crate) fn identify_through(
     if reversals < 2 {
         return Err(IdentifyError::TooFewReversals { found: reversals });
     }
-    let mut problem = Problem::new(u, y, opts.n);
-    let filled = (readings < y.len()).then(|| fill_gaps(y));
-    let seen = filled.as_deref().unwrap_or(y);
-    if let Some(d) = dynamics {
-        problem.y_start = Some(d.undo_lag(seen));
-        problem.dynamics = Some(d);
-    } else if filled.is_some() {
-        problem.y_start = filled;
-    }
-    let start = problem.initial_estimate(umax - umin);
-    problem.levenberg_marquardt(start, opts.max_iterations)
+    Ok((umin, umax))
 }
 
 /// `y` with its NaN samples (missing readings) filled in linearly between the readings around
@@ -367,7 +392,7 @@ struct Problem<'a> {
     readings: usize,
     sst: f64,
     /// Linear dynamics after the static model, if any.
-    dynamics: Option<&'a crate::identify_model::Dynamics>,
+    dynamics: Option<&'a crate::identify_dynamics::Dynamics>,
     /// The record with the dynamics roughly undone, for the equation-error start.
     y_start: Option<Vec<f64>>,
 }
@@ -652,7 +677,7 @@ impl<'a> Problem<'a> {
 /// One run of the model over the record (see [`Problem::simulation`]).
 struct Simulation {
     model: BoucWen,
-    dynamics: Option<crate::identify_model::Dynamics>,
+    dynamics: Option<crate::identify_dynamics::Dynamics>,
     offset: f64,
 }
 
@@ -676,7 +701,7 @@ struct NormalEquations {
 }
 
 /// Sample indices at least `dv` volts of travel apart, plus every reversal and both ends.
-fn knots(u: &[f64], dv: f64) -> Vec<usize> {
+pub(crate) fn knots(u: &[f64], dv: f64) -> Vec<usize> {
     let mut out = vec![0];
     let mut travel = 0.0;
     let mut last_dir = 0.0;

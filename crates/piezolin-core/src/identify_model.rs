@@ -38,11 +38,15 @@
 use alloc::vec;
 use alloc::vec::Vec;
 
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector};
 
 use crate::error::{check_finite, check_readings, check_same_len, InputError};
-use crate::identify::{identify_through, Fit, IdentifyError, IdentifyOptions};
-use crate::linear::{Bending, BendingMode, CreepMode, Lag};
+use crate::identify::{IdentifyError, IdentifyOptions};
+use crate::identify_dynamics::{
+    consistent_steps, fit_dynamics, settle_samples, skip_samples, Dynamics, DynamicsParts, FreeResponse,
+};
+use crate::identify_families::{identify_family_through, FamilyOptions, HysteresisFit};
+use crate::linear::{CreepMode, Lag};
 use crate::math;
 use crate::minimize;
 use crate::model::ModelParams;
@@ -71,6 +75,10 @@ pub struct ModelIdentifyOptions {
     pub lag: bool,
     /// Identify a bending mode.
     pub bending: bool,
+    /// Identify a dead time (a pure delay of whole and fractional samples, up to
+    /// [`MAX_DEAD_TIME_SAMPLES`](crate::identify_dynamics::MAX_DEAD_TIME_SAMPLES)) with the lag
+    /// and mode (default: no). A lag fitted in its place comes out too long.
+    pub dead_time: bool,
     /// Least hold [s] the record must contain when creep is identified (default 9.5 s: a
     /// calibration's shortest creep hold is 10 s, less what the amplifier's slew takes off its
     /// start at high rates: a 60 V step at 100 kV/s is 6 samples at 10 kHz).
@@ -94,6 +102,9 @@ pub struct ModelIdentifyOptions {
     pub steps_at: Vec<usize>,
     /// Options of the hysteresis stage.
     pub hysteresis: IdentifyOptions,
+    /// The hysteresis family the last stage fits, with or without an input map (default: the
+    /// paper's Bouc-Wen without a map, the model exactly as before).
+    pub family: FamilyOptions,
 }
 
 impl ModelIdentifyOptions {
@@ -106,11 +117,13 @@ impl ModelIdentifyOptions {
             creep_shared_from_s: None,
             lag: true,
             bending: false,
+            dead_time: false,
             min_hold_s: 9.5,
             step_window_s: 0.1,
             step_max_v: f64::INFINITY,
             steps_at: Vec::new(),
             hysteresis: IdentifyOptions::default(),
+            family: FamilyOptions::default(),
         }
     }
 }
@@ -151,79 +164,11 @@ pub struct ModelFit {
     /// The identified model.
     pub model: ModelParams,
     /// The hysteresis stage's fit: its `rmse`, `nrmse`, `r2` are those of the whole model's
-    /// output error, its `offset` the output offset [µm].
-    pub fit: Fit,
+    /// output error, its `offset` the output offset [µm], its standard errors by name, its
+    /// margin the model's over its voltage range.
+    pub fit: HysteresisFit,
     /// The first samples of the steps the dynamics were fitted on (empty without dynamics).
     pub steps: Vec<usize>,
-}
-
-/// The linear dynamics `G` (lag then bending), a template cloned for each simulation.
-#[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Dynamics {
-    lag: Option<Lag>,
-    bending: Option<Bending>,
-}
-
-impl Dynamics {
-    fn new(lag_tau_s: Option<f64>, bending: Option<BendingMode>, ts_s: f64) -> Option<Self> {
-        let lag = match lag_tau_s {
-            Some(t) => Some(Lag::new(t, ts_s).ok()?),
-            None => None,
-        };
-        let bending = match bending {
-            Some(b) => Some(Bending::new(b, ts_s).ok()?),
-            None => None,
-        };
-        Some(Self { lag, bending })
-    }
-
-    /// A copy at rest at output `x` (input `x` held for long).
-    pub(crate) fn settled_at(&self, x: f64) -> Self {
-        let mut d = self.clone();
-        if let Some(l) = &mut d.lag {
-            l.set_output(x);
-        }
-        if let Some(b) = &mut d.bending {
-            b.settle_at(x);
-        }
-        d
-    }
-
-    #[inline]
-    pub(crate) fn step(&mut self, x: f64) -> f64 {
-        let mut y = x;
-        if let Some(l) = &mut self.lag {
-            y = l.step(y);
-        }
-        if let Some(b) = &mut self.bending {
-            y = b.step(y);
-        }
-        y
-    }
-
-    fn filter(&self, x: &[f64]) -> Vec<f64> {
-        let mut d = self.settled_at(0.0);
-        x.iter().map(|&v| d.step(v)).collect()
-    }
-
-    /// `y` with the lag's exact discrete inverse applied (the bending mode left in): a start
-    /// for the static fit.
-    pub(crate) fn undo_lag(&self, y: &[f64]) -> Vec<f64> {
-        match &self.lag {
-            Some(l) => {
-                let a = l.decay();
-                let mut prev = y[0];
-                y.iter()
-                    .map(|&v| {
-                        let x = (v - a * prev) / (1.0 - a);
-                        prev = v;
-                        x
-                    })
-                    .collect()
-            }
-            None => y.to_vec(),
-        }
-    }
 }
 
 /// Identifies the complete model from voltages `u` [V] and displacements `y` [µm].
@@ -258,7 +203,9 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
     let mut creep_k = vec![0.0; opts.creep_taus_s.len()];
     let mut lag_tau = None;
     let mut mode = None;
-    let mut dynamics = Dynamics { lag: None, bending: None };
+    let mut dead_time_s = 0.0;
+    let mut dynamics = Dynamics::none(ts);
+    let parts = DynamicsParts { lag: opts.lag, bending: opts.bending, dead_time: opts.dead_time };
     let rounds = if dynamic && creep_wanted { 3 } else { 1 };
     let mut regressors: Vec<Vec<f64>> = Vec::new();
     let mut fitted_steps = step_starts.clone();
@@ -279,8 +226,8 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             let kept = consistent_steps(&all, ts);
             fitted_steps = kept.iter().map(|&i| step_starts[i]).collect();
             let windows: Vec<Vec<f64>> = kept.iter().map(|&i| all[i].clone()).collect();
-            (lag_tau, mode) = fit_dynamics(&windows, ts, opts.lag, opts.bending);
-            dynamics = Dynamics::new(lag_tau, mode, ts)
+            (lag_tau, mode, dead_time_s) = fit_dynamics(&windows, ts, parts);
+            dynamics = Dynamics::new(lag_tau, mode, dead_time_s, ts)
                 .ok_or(IdentifyError::NotConverged { iterations: 0, rmse: f64::NAN })?;
         }
         if creep_wanted {
@@ -316,13 +263,18 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
             *v -= k * rk;
         }
     }
-    let fit = identify_through(u, &z, &opts.hysteresis, dynamic.then_some(&dynamics))?;
+    let fit = identify_family_through(u, &z, &opts.hysteresis, &opts.family, dynamic.then_some(&dynamics))?;
     // The whole model's output error is the hysteresis stage's: the creep part is exact.
+    let base = ModelParams::hysteresis_only(fit.hysteresis.clone());
     let model = ModelParams {
         creep: opts.creep_taus_s.iter().zip(&creep_k).map(|(&tau_s, &k)| CreepMode { k_um_per_v: k, tau_s }).collect(),
         lag_tau_s: lag_tau,
         bending: mode,
-        ..ModelParams::hysteresis_only(fit.params)
+        input_map: fit.input_map,
+        dead_time_s,
+        // The paper's model is valid for any voltage, as before; the others over the fit's range.
+        voltage_range_v: if opts.family.is_paper() { base.voltage_range_v } else { fit.voltage_range_v },
+        ..base
     };
     Ok(ModelFit { model, fit, steps: fitted_steps })
 }
@@ -440,175 +392,6 @@ fn read_steps(y: &[f64], steps: &[usize], window: usize) -> Result<Vec<usize>, f
     }
 }
 
-/// Samples skipped at the start of a hold before its creep is fitted: three lag time
-/// constants, where the misfit of the identified lag to the actual edge (amplifier slew and
-/// bandwidth) has mostly died out; at least one.
-fn skip_samples(d: &Dynamics, ts: f64) -> usize {
-    let t = d.lag.as_ref().map_or(0.0, |l| 3.0 * l.tau_s());
-    (math::ceil(t / ts) as usize).max(1)
-}
-
-/// Samples for `G` to settle after a step: ten lag time constants, fifteen bending decay times.
-fn settle_samples(d: &Dynamics, ts: f64) -> usize {
-    let mut t: f64 = 0.0;
-    if let Some(l) = &d.lag {
-        t = t.max(10.0 * l.tau_s());
-    }
-    if let Some(b) = &d.bending {
-        let m = b.mode();
-        t = t.max(15.0 / (m.damping * m.omega_n()));
-    }
-    math::ceil(t / ts) as usize + 1
-}
-
-/// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics,
-/// summed over the windows (all one length, each with its own `α, β, γ`), over the readings
-/// each window has (NaN: missing).
-fn step_misfit(windows: &[Vec<f64>], ts: f64, lag_tau_s: Option<f64>, mode: Option<BendingMode>) -> f64 {
-    let Some(d) = Dynamics::new(lag_tau_s, mode, ts) else {
-        return f64::INFINITY;
-    };
-    let mut d = d.settled_at(0.0);
-    let scale = 1.0 / windows[0].len() as f64;
-    let rows: Vec<Vector3<f64>> =
-        (0..windows[0].len()).map(|j| Vector3::new(1.0, d.step(1.0), j as f64 * scale)).collect();
-    let mut misfit = 0.0;
-    for yw in windows {
-        let Some(&y0) = yw.iter().find(|v| !v.is_nan()) else {
-            continue;
-        };
-        let (mut ata, mut atb, mut yy) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros(), 0.0);
-        for (row, &v) in rows.iter().zip(yw).filter(|(_, v)| !v.is_nan()) {
-            ata += row * row.transpose();
-            atb += row * (v - y0);
-            yy += (v - y0) * (v - y0);
-        }
-        let Some(inv) = ata.try_inverse() else {
-            return f64::INFINITY;
-        };
-        misfit += (yy - (atb.transpose() * inv * atb)[0]).max(0.0);
-    }
-    misfit
-}
-
-/// The windows (indices) whose own lag agrees with the others': each window's lag alone is
-/// fitted, and those within `max(3 robust deviations, 10 %)` of the median are kept. A step the
-/// actuator did not see as commanded (its voltage held late by a stall of the amplifier's node,
-/// readings taken late) reads as a lag of its own; the median of a few steps is not moved by
-/// it, where one joint fit would be.
-fn consistent_steps(windows: &[Vec<f64>], ts: f64) -> Vec<usize> {
-    if windows.len() < 3 {
-        return (0..windows.len()).collect();
-    }
-    let span = windows[0].len() as f64 * ts;
-    let ln_taus: Vec<f64> = (windows.iter())
-        .map(|w| {
-            let one = core::slice::from_ref(w);
-            let misfit = |ln_tau: f64| ((), step_misfit(one, ts, Some(math::exp(ln_tau)), None));
-            minimize::golden_section(misfit, math::ln(ts / 20.0), math::ln(span / 3.0), 60).0
-        })
-        .collect();
-    let median = |xs: &[f64]| {
-        let mut v = xs.to_vec();
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        if n % 2 == 1 {
-            v[n / 2]
-        } else {
-            0.5 * (v[n / 2 - 1] + v[n / 2])
-        }
-    };
-    let m = median(&ln_taus);
-    let deviations: Vec<f64> = ln_taus.iter().map(|t| (t - m).abs()).collect();
-    let spread = (3.0 * 1.4826 * median(&deviations)).max(math::ln(1.1));
-    (0..windows.len()).filter(|&i| deviations[i] <= spread).collect()
-}
-
-/// Lag time constant and bending mode from the windows after the steps (all one length).
-fn fit_dynamics(windows: &[Vec<f64>], ts: f64, lag: bool, bending: bool) -> (Option<f64>, Option<BendingMode>) {
-    let span = windows[0].len() as f64 * ts;
-    let lag_only = |ln_tau: f64| step_misfit(windows, ts, Some(math::exp(ln_tau)), None);
-    let mut ln_tau = minimize::golden_section(|x| ((), lag_only(x)), math::ln(ts / 20.0), math::ln(span / 3.0), 100).0;
-    if !bending {
-        return (Some(math::exp(ln_tau)), None);
-    }
-    let mode = |f: f64, z: f64| BendingMode { freq_hz: f, damping: z };
-    let cost = |x: &[f64; 3]| {
-        let (f, z) = (math::exp(x[1]), math::exp(x[2]));
-        if !(f < 0.45 / ts && z < 0.99) {
-            return f64::INFINITY;
-        }
-        step_misfit(windows, ts, lag.then(|| math::exp(x[0])), Some(mode(f, z)))
-    };
-    // Start: the best of a frequency grid at ζ = 0.05.
-    let (f_lo, f_hi) = (3.0 / span, 0.4 / ts);
-    let mut best = (f64::INFINITY, f_lo);
-    for i in 0..80 {
-        let f = f_lo * math::exp(math::ln(f_hi / f_lo) * f64::from(i) / 79.0);
-        let c = cost(&[ln_tau, math::ln(f), math::ln(0.05)]);
-        if c < best.0 {
-            best = (c, f);
-        }
-    }
-    let x = minimize::nelder_mead(cost, [ln_tau, math::ln(best.1), math::ln(0.05)], [0.3, 0.1, 0.5], 2000);
-    ln_tau = x[0];
-    (lag.then(|| math::exp(ln_tau)), Some(mode(math::exp(x[1]), math::exp(x[2]))))
-}
-
-/// The free responses of `G` (its output with the input held at 0, from any state), one per
-/// state: `aᵏ` for the lag (`a` its per-sample decay) and `rᵏ·cos(kθ)`, `rᵏ·sin(kθ)` for the
-/// bending mode (`r = exp(−ζωn·ts)`, `θ = ωd·ts`). Generated sample by sample from `k = 0`.
-#[derive(Debug, Clone)]
-struct FreeResponse {
-    lag: Option<f64>,
-    ring: Option<(f64, f64, f64)>,
-    state: [f64; 3],
-}
-
-impl FreeResponse {
-    fn new(d: &Dynamics, ts: f64) -> Self {
-        let ring = d.bending.as_ref().map(|b| {
-            let m = b.mode();
-            let (s, c) = math::sin_cos(m.omega_d() * ts);
-            (math::exp(-m.damping * m.omega_n() * ts), c, s)
-        });
-        Self { lag: d.lag.as_ref().map(Lag::decay), ring, state: [1.0, 1.0, 0.0] }
-    }
-
-    /// The number of free responses (0 to 3).
-    fn len(&self) -> usize {
-        usize::from(self.lag.is_some()) + 2 * usize::from(self.ring.is_some())
-    }
-
-    /// Back to `k = 0`.
-    fn restart(&mut self) {
-        self.state = [1.0, 1.0, 0.0];
-    }
-
-    /// Writes the responses at the current `k` into `out` (`len()` values), then advances `k`.
-    /// A response that has decayed below `1e-200` is held at 0 (no subnormal arithmetic).
-    fn next_into(&mut self, out: &mut [f64]) {
-        for v in &mut self.state {
-            if v.abs() < 1e-200 {
-                *v = 0.0;
-            }
-        }
-        let mut i = 0;
-        if let Some(a) = self.lag {
-            out[i] = self.state[0];
-            self.state[0] *= a;
-            i += 1;
-        }
-        if let Some((r, c, s)) = self.ring {
-            let [_, x, y] = self.state;
-            out[i] = x;
-            out[i + 1] = y;
-            self.state[1] = r * (c * x - s * y);
-            self.state[2] = r * (s * x + c * y);
-        }
-    }
-}
-
 /// Creep gains by non-negative least squares over every hold from `skip` samples after its
 /// start. During a hold the hysteresis's output is constant, so the output moves by creep and
 /// by `G` still answering the step that began the hold: the hold's mean and `G`'s free
@@ -694,54 +477,14 @@ fn fit_creep(
         ata += rr;
         atb += ry;
     }
-    nnls(&ata, &atb)
-}
-
-/// Lawson–Hanson non-negative least squares on the normal equations `AᵀA·x = Aᵀb`.
-fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
-    let n = atb.len();
-    let mut x = DVector::<f64>::zeros(n);
-    let mut passive = vec![false; n];
-    let tol = 1e-12 * ata.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
-    for _ in 0..3 * n + 3 {
-        let w = atb - ata * &x;
-        let Some(j) = (0..n).filter(|&i| !passive[i] && w[i] > tol).max_by(|&a, &b| w[a].total_cmp(&w[b])) else {
-            break;
-        };
-        passive[j] = true;
-        for _ in 0..3 * n + 3 {
-            let idx: Vec<usize> = (0..n).filter(|&i| passive[i]).collect();
-            let sub = DMatrix::from_fn(idx.len(), idx.len(), |r, c| ata[(idx[r], idx[c])]);
-            let rhs = DVector::from_fn(idx.len(), |r, _| atb[idx[r]]);
-            let Some(sol) = sub.cholesky().map(|c| c.solve(&rhs)) else {
-                break;
-            };
-            let mut s = DVector::<f64>::zeros(n);
-            for (r, &i) in idx.iter().enumerate() {
-                s[i] = sol[r];
-            }
-            if idx.iter().all(|&i| s[i] > 0.0) {
-                x = s;
-                break;
-            }
-            let alpha =
-                idx.iter().filter(|&&i| s[i] <= 0.0).map(|&i| x[i] / (x[i] - s[i])).fold(f64::INFINITY, f64::min);
-            x += (s - &x) * alpha;
-            for &i in &idx {
-                if x[i] <= tol {
-                    x[i] = 0.0;
-                    passive[i] = false;
-                }
-            }
-        }
-    }
-    x.iter().copied().collect()
+    minimize::nnls(&ata, &atb)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::boucwen::BoucWenParams;
+    use crate::linear::BendingMode;
     use crate::model::Model;
 
     /// A calibration-like record: a sine with reversals, a short rest, then steps with holds.
@@ -1019,15 +762,5 @@ mod tests {
             identify_model(&u, &y, &bad),
             Err(IdentifyError::Input(InputError::OutOfRange { name: "creep_shared_from_s", .. }))
         ));
-    }
-
-    #[test]
-    fn nnls_keeps_gains_non_negative() {
-        // Unconstrained LS gives x = [11/3, −3/4]; with x ≥ 0 the slope is 0 and the
-        // intercept the mean, 13/6.
-        let a = DMatrix::from_row_slice(3, 2, &[1.0, 1.0, 1.0, 2.0, 1.0, 3.0]);
-        let b = DVector::from_row_slice(&[3.0, 2.0, 1.5]);
-        let x = nnls(&(a.transpose() * &a), &(a.transpose() * &b));
-        assert!(x[1] == 0.0 && (x[0] - 13.0 / 6.0).abs() < 1e-12, "{x:?}");
     }
 }

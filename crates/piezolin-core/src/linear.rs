@@ -364,6 +364,11 @@ impl Bending {
         p11 * x0[0] + p12 * x0[1] + self.gam[0] * x
     }
 
+    /// The discretization `(Φ, Γ)` for the current period: `x ← Φ·x + Γ·in`.
+    pub(crate) fn coefficients(&self) -> ([[f64; 2]; 2], [f64; 2]) {
+        (self.phi, self.gam)
+    }
+
     /// The state `[position, velocity per second]`.
     pub fn state(&self) -> [f64; 2] {
         self.x

@@ -1,6 +1,9 @@
 //! Derivative-free minimizers for the identification's few nonlinear parameters.
 
+use alloc::vec;
 use alloc::vec::Vec;
+
+use nalgebra::{DMatrix, DVector};
 
 use crate::math;
 
@@ -34,9 +37,15 @@ pub(crate) fn golden_section<T>(
     }
 }
 
-/// Nelder–Mead minimum of `f` from `x0` with initial steps `step`.
-pub(crate) fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64; 3], max_evals: usize) -> [f64; 3] {
-    let mut simplex: Vec<([f64; 3], f64)> = (0..4)
+/// Nelder–Mead minimum of `f` over `N` dimensions from `x0` with initial steps `step`, within
+/// `max_evals` evaluations (or until the simplex spans less than `1e-10` in every coordinate).
+pub(crate) fn nelder_mead<const N: usize>(
+    f: impl Fn(&[f64; N]) -> f64,
+    x0: [f64; N],
+    step: [f64; N],
+    max_evals: usize,
+) -> [f64; N] {
+    let mut simplex: Vec<([f64; N], f64)> = (0..=N)
         .map(|i| {
             let mut x = x0;
             if i > 0 {
@@ -45,16 +54,19 @@ pub(crate) fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64
             (x, f(&x))
         })
         .collect();
-    let mut evals = 4;
-    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
+    let mut evals = N + 1;
+    let comb = |a: &[f64; N], b: &[f64; N], t: f64| -> [f64; N] { core::array::from_fn(|i| a[i] + t * (b[i] - a[i])) };
     while evals < max_evals {
         simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
-        let spread = (0..3).map(|i| (simplex[3].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
+        let spread = (0..N).map(|i| (simplex[N].0[i] - simplex[0].0[i]).abs()).fold(0.0, f64::max);
         if spread < 1e-10 {
             break;
         }
-        let centroid: [f64; 3] = core::array::from_fn(|i| (simplex[0].0[i] + simplex[1].0[i] + simplex[2].0[i]) / 3.0);
-        let worst = simplex[3];
+        let centroid: [f64; N] = core::array::from_fn(|i| {
+            let sum = simplex[1..N].iter().fold(simplex[0].0[i], |acc, s| acc + s.0[i]);
+            sum / N as f64
+        });
+        let worst = simplex[N];
         let xr = comb(&centroid, &worst.0, -1.0);
         let fr = f(&xr);
         evals += 1;
@@ -62,27 +74,68 @@ pub(crate) fn nelder_mead(f: impl Fn(&[f64; 3]) -> f64, x0: [f64; 3], step: [f64
             let xe = comb(&centroid, &worst.0, -2.0);
             let fe = f(&xe);
             evals += 1;
-            simplex[3] = if fe < fr { (xe, fe) } else { (xr, fr) };
-        } else if fr < simplex[2].1 {
-            simplex[3] = (xr, fr);
+            simplex[N] = if fe < fr { (xe, fe) } else { (xr, fr) };
+        } else if fr < simplex[N - 1].1 {
+            simplex[N] = (xr, fr);
         } else {
             let xc = comb(&centroid, &worst.0, 0.5);
             let fc = f(&xc);
             evals += 1;
             if fc < worst.1 {
-                simplex[3] = (xc, fc);
+                simplex[N] = (xc, fc);
             } else {
                 let best = simplex[0].0;
                 for s in simplex.iter_mut().skip(1) {
                     s.0 = comb(&best, &s.0, 0.5);
                     s.1 = f(&s.0);
                 }
-                evals += 3;
+                evals += N;
             }
         }
     }
     simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
     simplex[0].0
+}
+
+/// Lawson–Hanson non-negative least squares on the normal equations `AᵀA·x = Aᵀb`.
+pub(crate) fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
+    let n = atb.len();
+    let mut x = DVector::<f64>::zeros(n);
+    let mut passive = vec![false; n];
+    let tol = 1e-12 * ata.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
+    for _ in 0..3 * n + 3 {
+        let w = atb - ata * &x;
+        let Some(j) = (0..n).filter(|&i| !passive[i] && w[i] > tol).max_by(|&a, &b| w[a].total_cmp(&w[b])) else {
+            break;
+        };
+        passive[j] = true;
+        for _ in 0..3 * n + 3 {
+            let idx: Vec<usize> = (0..n).filter(|&i| passive[i]).collect();
+            let sub = DMatrix::from_fn(idx.len(), idx.len(), |r, c| ata[(idx[r], idx[c])]);
+            let rhs = DVector::from_fn(idx.len(), |r, _| atb[idx[r]]);
+            let Some(sol) = sub.cholesky().map(|c| c.solve(&rhs)) else {
+                break;
+            };
+            let mut s = DVector::<f64>::zeros(n);
+            for (r, &i) in idx.iter().enumerate() {
+                s[i] = sol[r];
+            }
+            if idx.iter().all(|&i| s[i] > 0.0) {
+                x = s;
+                break;
+            }
+            let alpha =
+                idx.iter().filter(|&&i| s[i] <= 0.0).map(|&i| x[i] / (x[i] - s[i])).fold(f64::INFINITY, f64::min);
+            x += (s - &x) * alpha;
+            for &i in &idx {
+                if x[i] <= tol {
+                    x[i] = 0.0;
+                    passive[i] = false;
+                }
+            }
+        }
+    }
+    x.iter().copied().collect()
 }
 
 #[cfg(test)]
@@ -103,5 +156,15 @@ mod tests {
         for (a, b) in x.iter().zip([1.0, -0.5, 2.0]) {
             assert!((a - b).abs() < 1e-4, "{x:?}");
         }
+    }
+
+    #[test]
+    fn nnls_keeps_gains_non_negative() {
+        // Unconstrained LS gives x = [11/3, −3/4]; with x ≥ 0 the slope is 0 and the
+        // intercept the mean, 13/6.
+        let a = DMatrix::from_row_slice(3, 2, &[1.0, 1.0, 1.0, 2.0, 1.0, 3.0]);
+        let b = DVector::from_row_slice(&[3.0, 2.0, 1.5]);
+        let x = nnls(&(a.transpose() * &a), &(a.transpose() * &b));
+        assert!(x[1] == 0.0 && (x[0] - 13.0 / 6.0).abs() < 1e-12, "{x:?}");
     }
 }

@@ -93,15 +93,26 @@ pub(crate) struct Dynamics {
 
 impl Dynamics {
     fn new(params: &ModelParams, ts_s: f64) -> Result<Self, ParameterError> {
-        let lag = match params.lag_tau_s {
+        Self::from_parts(params.lag_tau_s, params.bending, params.dead_time_s, ts_s)
+    }
+
+    /// The lag (`None` or 0: none), the bending mode and the dead time [s] at rest, for sample
+    /// period `ts_s` [s]; errors name `lag_tau_s`, `bending.*` or `dead_time_s`.
+    pub(crate) fn from_parts(
+        lag_tau_s: Option<f64>,
+        bending: Option<BendingMode>,
+        dead_time_s: f64,
+        ts_s: f64,
+    ) -> Result<Self, ParameterError> {
+        let lag = match lag_tau_s {
             Some(tau) => {
                 let lag = Lag::new(tau, ts_s)?;
                 (tau > 0.0).then_some(lag)
             }
             None => None,
         };
-        let bending = params.bending.map(|b| Bending::new(b, ts_s)).transpose()?;
-        let td = params.dead_time_s;
+        let bending = bending.map(|b| Bending::new(b, ts_s)).transpose()?;
+        let td = dead_time_s;
         require(td.is_finite() && td >= 0.0, "dead_time_s", td, "finite and >= 0 s")?;
         require(td / ts_s <= (MAX_STEPS - 2) as f64, "dead_time_s", td, "at most 65 534 sample periods")?;
         let dead_time = (td > 0.0).then(|| {
@@ -137,6 +148,22 @@ impl Dynamics {
         }
         if let Some(d) = &mut self.dead_time {
             d.reset();
+        }
+    }
+
+    /// At rest at output `x` [µm]: the input `x` held for long (the lag at `x`, the mode
+    /// settled there, the delay line full of it).
+    pub(crate) fn settle_at(&mut self, x: f64) {
+        let mut start = [x, 0.0];
+        if let Some(l) = &mut self.lag {
+            l.set_output(x);
+        }
+        if let Some(b) = &mut self.bending {
+            b.settle_at(x);
+            start = b.state();
+        }
+        if let Some(d) = &mut self.dead_time {
+            d.settle_at(start, x);
         }
     }
 

@@ -1,0 +1,392 @@
+//! Identification of every hysteresis family from one record: the paper's Bouc-Wen, the
+//! generalized Bouc-Wen and Prandtl–Ishlinskii with asymmetric plays, each optionally behind
+//! the field-dependent gain (the [`InputMap`]).
+//!
+//! - **The paper's Bouc-Wen** without a map is [`identify`](crate::identify), unchanged (the
+//!   same result bit for bit); with a map, the generalized fit below restricted to the paper's
+//!   terms.
+//! - **The generalized Bouc-Wen** (`identify_generalized.rs`): for a fixed `dp`, the state
+//!   update `dh/dU = α − |h|·Φ` is linear in `(α, β0 … β6)` (the equation error, as the
+//!   paper's start); a golden-section search over `dp` picks the start whose *simulation*
+//!   fits best, projected into the valid region; then Levenberg–Marquardt on the output error
+//!   over `dp, α, β`, the output offset, the initial state and the map.
+//! - **Prandtl–Ishlinskii** (`identify_plays.rs`): thresholds on a grid over the record's
+//!   voltage span; the output is linear in `p0`, the weights and the offset, so those follow
+//!   by least squares with every cumulative slope `p0 + p_1 + … + p_j` held at or above a
+//!   floor (non-negative least squares in the slopes); the map by a 2-D search around that
+//!   solve (variable projection).
+//!
+//! **Invertible by construction.** Every fit stays inside the region where the model is valid
+//! and invertible over the voltage range (the record's, or the one given): the generalized
+//! Bouc-Wen's state bounded and `dp − α + |h|·Φ > 0` on every reachable state, the play
+//! model's cumulative slopes positive, the map rising. The equation-error start is projected
+//! into it, Levenberg–Marquardt rejects steps that leave it, the play weights are solved
+//! under the constraint. So [`Model::new`](crate::Model::new) and
+//! [`ModelCompensator::new`](crate::ModelCompensator::new) accept the result over that range,
+//! and the margin is reported; when no start inside exists the error says which condition
+//! failed ([`IdentifyError::NoInvertibleFit`]). Only the paper's unchanged fit may return a
+//! model that is not invertible, flagged (`invertible == false`), as before.
+
+use alloc::format;
+use alloc::string::String;
+use alloc::vec::Vec;
+
+use crate::boucwen::BoucWenParams;
+use crate::error::InputError;
+use crate::hysteresis::{Hysteresis, HysteresisParams};
+use crate::identify::{check_record, identify_through, Exponent, Fit, IdentifyError, IdentifyOptions};
+use crate::identify_dynamics::Dynamics;
+use crate::input_map::InputMap;
+
+/// A hysteresis family, as identification names it.
+///
+/// ```
+/// use piezolin_core::HysteresisFamily;
+/// assert_eq!(HysteresisFamily::from_key("prandtl-ishlinskii"), Some(HysteresisFamily::PrandtlIshlinskii));
+/// assert_eq!(HysteresisFamily::GeneralizedBoucWen.key(), "generalized-bouc-wen");
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HysteresisFamily {
+    /// The paper's symmetric Bouc-Wen model (the default).
+    #[default]
+    BoucWen,
+    /// The generalized Bouc-Wen model for asymmetric loops.
+    GeneralizedBoucWen,
+    /// Prandtl–Ishlinskii with asymmetric play operators.
+    PrandtlIshlinskii,
+}
+
+impl HysteresisFamily {
+    /// Every family, in the order above.
+    pub const ALL: [Self; 3] = [Self::BoucWen, Self::GeneralizedBoucWen, Self::PrandtlIshlinskii];
+
+    /// The family's key in model files: `"bouc-wen"`, `"generalized-bouc-wen"`,
+    /// `"prandtl-ishlinskii"`.
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::BoucWen => "bouc-wen",
+            Self::GeneralizedBoucWen => "generalized-bouc-wen",
+            Self::PrandtlIshlinskii => "prandtl-ishlinskii",
+        }
+    }
+
+    /// The family of a key (see [`HysteresisFamily::key`]).
+    pub fn from_key(key: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.key() == key)
+    }
+
+    /// The family's name in words, as [`HysteresisParams::family`] gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::BoucWen => "Bouc-Wen",
+            Self::GeneralizedBoucWen => "generalized Bouc-Wen",
+            Self::PrandtlIshlinskii => "Prandtl-Ishlinskii",
+        }
+    }
+}
+
+/// The default number of plays of the Prandtl–Ishlinskii fit.
+pub const DEFAULT_PLAYS: usize = 24;
+
+/// Which family a hysteresis fit identifies, and how.
+///
+/// ```
+/// use piezolin_core::{FamilyOptions, HysteresisFamily};
+/// let opts = FamilyOptions { family: HysteresisFamily::GeneralizedBoucWen, input_map: true, ..FamilyOptions::default() };
+/// assert_eq!(FamilyOptions::default().family, HysteresisFamily::BoucWen);
+/// assert!(opts.voltage_range_v.is_none()); // the record's own
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FamilyOptions {
+    /// The family (default: the paper's Bouc-Wen).
+    pub family: HysteresisFamily,
+    /// Also fit the field-dependent gain `φ(U) = U + c2·U² + c3·U³` (default: no).
+    pub input_map: bool,
+    /// The voltages [V] the model must be valid and invertible over, `(lo, hi)` with `lo < hi`
+    /// (ends may be infinite); `None` (default): the record's voltage range. A compensator's
+    /// limits should lie within it: the generalized Bouc-Wen's boundedness depends on the signs
+    /// of `U` reachable, and every family's margin on how far the voltage goes.
+    pub voltage_range_v: Option<(f64, f64)>,
+    /// Plays of the Prandtl–Ishlinskii fit, at least 1 (default [`DEFAULT_PLAYS`]): their
+    /// half-widths evenly spaced over half the voltage span.
+    pub plays: usize,
+}
+
+impl Default for FamilyOptions {
+    fn default() -> Self {
+        Self { family: HysteresisFamily::BoucWen, input_map: false, voltage_range_v: None, plays: DEFAULT_PLAYS }
+    }
+}
+
+impl FamilyOptions {
+    /// Whether this is the paper's unchanged fit ([`identify`](crate::identify)).
+    pub(crate) fn is_paper(&self) -> bool {
+        self.family == HysteresisFamily::BoucWen && !self.input_map
+    }
+}
+
+/// An identified hysteresis of any family and how well it fits.
+///
+/// ```
+/// use piezolin_core::{identify_family, FamilyOptions, HysteresisFamily, IdentifyOptions, Model, ModelParams};
+/// use piezolin_core::{GeneralizedBoucWenParams, Hysteresis};
+/// // A bipolar record of an asymmetric loop: 70 V sines with minor loops, 20 samples/s.
+/// let truth = GeneralizedBoucWenParams { dp: 1.5, alpha: 0.8, beta: [0.006, 0.01, 0.001, -0.001, 0.0005, 0.001, -0.0005] };
+/// let u: Vec<f64> = (0..600).map(|k| { let t = f64::from(k) / 200.0; 70.0 * (6.283 * t).sin() * (1.0 - 0.25 * t) }).collect();
+/// let mut m = Hysteresis::new(&truth.into(), None, (-70.0, 70.0))?;
+/// let y: Vec<f64> = u.iter().map(|&x| m.step(x)).collect();
+/// let opts = FamilyOptions { family: HysteresisFamily::GeneralizedBoucWen, ..FamilyOptions::default() };
+/// let fit = identify_family(&u, &y, &IdentifyOptions::default(), &opts)?;
+/// assert!(fit.rmse < 1e-6 && fit.margin_um_per_v > 0.0);
+/// // The model is valid over the record's voltage range:
+/// let params = ModelParams { voltage_range_v: fit.voltage_range_v, ..ModelParams::hysteresis_only(fit.hysteresis.clone()) };
+/// assert!(Model::new(params, 20.0).is_ok());
+/// # Ok::<(), Box<dyn core::error::Error>>(())
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct HysteresisFit {
+    /// The identified family and its parameters.
+    pub hysteresis: HysteresisParams,
+    /// The identified map (`None` when not fitted).
+    pub input_map: Option<InputMap>,
+    /// The voltages [V] the model was held valid and invertible over.
+    pub voltage_range_v: (f64, f64),
+    /// Output offset [µm]: the record is `y ≈ S(φ(U)) + offset` (through the dynamics).
+    pub offset: f64,
+    /// The Bouc-Wen families' state at the first sample [µm] (the play model starts at rest,
+    /// moved to the first voltage: 0).
+    pub h0: f64,
+    /// RMS of the output error [µm].
+    pub rmse: f64,
+    /// `rmse / std(y)`.
+    pub nrmse: f64,
+    /// `1 − SSR/SST`.
+    pub r2: f64,
+    /// Iterations of the nonlinear fit.
+    pub iterations: usize,
+    /// One-sigma standard errors by parameter name (`dp`, `alpha`, `beta[3]`, `p0_um_per_v`,
+    /// `weight_um_per_v[2]`, `c2_per_v`, `offset`, `h0`, …).
+    pub std_errors: Vec<(String, f64)>,
+    /// The invertibility margin [µm/V]: the least slope `dS(φ(U))/dU` over the states reachable
+    /// from rest within `voltage_range_v` (`dp − sup dh/dU` for the paper's model). A
+    /// compensator needs it `> 0`.
+    pub margin_um_per_v: f64,
+    /// Whether the margin is positive, i.e. the model can serve as a compensator over the range.
+    pub invertible: bool,
+    /// The paper's `sup dh/dU` from rest [µm/V] (NaN for the other families).
+    pub invertibility_bound: f64,
+}
+
+impl HysteresisFit {
+    /// The standard error of the parameter `name`, if it was fitted.
+    pub fn std_error(&self, name: &str) -> Option<f64> {
+        self.std_errors.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
+    }
+
+    /// Why the model cannot serve as a compensator, if it cannot.
+    pub fn invertibility_message(&self) -> Option<String> {
+        (!self.invertible).then(|| match &self.hysteresis {
+            HysteresisParams::BoucWen(p) => format!(
+                "identified model is not invertible: dp = {} µm/V does not exceed sup dh/dU = {} µm/V, \
+                 so it cannot serve as a compensator",
+                p.dp, self.invertibility_bound
+            ),
+            h => format!(
+                "identified {} model is not invertible over {} V to {} V (margin {} µm/V)",
+                h.family(),
+                self.voltage_range_v.0,
+                self.voltage_range_v.1,
+                self.margin_um_per_v
+            ),
+        })
+    }
+
+    /// The paper's fit as a family fit over `range` [V].
+    pub(crate) fn from_paper(fit: &Fit, range: (f64, f64)) -> Self {
+        let se = fit.std_errors;
+        let mut std_errors: Vec<(String, f64)> =
+            [("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)]
+                .into_iter()
+                .map(|(k, v)| (String::from(k), v))
+                .collect();
+        if let Some(n) = se.n {
+            std_errors.push((String::from("n"), n));
+        }
+        Self {
+            hysteresis: fit.params.into(),
+            input_map: None,
+            voltage_range_v: range,
+            offset: fit.offset,
+            h0: fit.h0,
+            rmse: fit.rmse,
+            nrmse: fit.nrmse,
+            r2: fit.r2,
+            iterations: fit.iterations,
+            std_errors,
+            margin_um_per_v: fit.params.dp - fit.invertibility_bound,
+            invertible: fit.invertible,
+            invertibility_bound: fit.invertibility_bound,
+        }
+    }
+}
+
+/// Identifies the hysteresis family `family` names (and its map, if asked) from voltages `u`
+/// [V] and displacements `y` [µm] sampled at any rate (NaN: no reading at that sample; the
+/// voltage is still applied). `opts` gives the iterations (and `n` for the paper's model).
+pub fn identify_family(
+    u: &[f64],
+    y: &[f64],
+    opts: &IdentifyOptions,
+    family: &FamilyOptions,
+) -> Result<HysteresisFit, IdentifyError> {
+    identify_family_through(u, y, opts, family, None)
+}
+
+/// [`identify_family`] for a record whose static output passes through known linear dynamics
+/// (started settled at the first sample's static output) before the offset.
+pub(crate) fn identify_family_through(
+    u: &[f64],
+    y: &[f64],
+    opts: &IdentifyOptions,
+    family: &FamilyOptions,
+    dynamics: Option<&Dynamics>,
+) -> Result<HysteresisFit, IdentifyError> {
+    check_options(family)?;
+    if family.is_paper() {
+        let fit = identify_through(u, y, opts, dynamics)?;
+        let range = family.voltage_range_v.unwrap_or_else(|| voltage_range(u));
+        return Ok(HysteresisFit::from_paper(&fit, range));
+    }
+    let (lo, hi) = check_record(u, y, opts)?;
+    let range = family.voltage_range_v.unwrap_or((lo, hi));
+    let problem = FamilyProblem::new(u, y, range, dynamics, opts, family);
+    match family.family {
+        HysteresisFamily::BoucWen | HysteresisFamily::GeneralizedBoucWen => {
+            crate::identify_generalized::fit(&problem, family.family)
+        }
+        HysteresisFamily::PrandtlIshlinskii => crate::identify_plays::fit(&problem, family.plays),
+    }
+}
+
+/// The record's voltage range `(min, max)` [V].
+pub(crate) fn voltage_range(u: &[f64]) -> (f64, f64) {
+    u.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)))
+}
+
+/// The options' own checks; errors name the option.
+fn check_options(family: &FamilyOptions) -> Result<(), IdentifyError> {
+    if let Some((lo, hi)) = family.voltage_range_v {
+        if lo.is_nan() || hi.is_nan() || lo >= hi {
+            return Err(InputError::OutOfRange {
+                name: "voltage_range_v",
+                value: hi,
+                expected: "an interval lo < hi [V]",
+            }
+            .into());
+        }
+    }
+    if family.family == HysteresisFamily::PrandtlIshlinskii && family.plays == 0 {
+        return Err(InputError::OutOfRange { name: "plays", value: 0.0, expected: ">= 1" }.into());
+    }
+    Ok(())
+}
+
+/// What every family's fit works on: the record (the holds summarized), the start's view of
+/// it, the range, the dynamics, the options.
+pub(crate) struct FamilyProblem<'a> {
+    pub record: crate::identify_record::Record<'a>,
+    /// The readings with the gaps filled and the dynamics roughly undone, for the starts.
+    pub y_start: Vec<f64>,
+    pub range: (f64, f64),
+    pub dynamics: Option<&'a Dynamics>,
+    pub max_iterations: usize,
+    pub n: Exponent,
+    pub input_map: bool,
+}
+
+impl<'a> FamilyProblem<'a> {
+    fn new(
+        u: &'a [f64],
+        y: &'a [f64],
+        range: (f64, f64),
+        dynamics: Option<&'a Dynamics>,
+        opts: &IdentifyOptions,
+        family: &FamilyOptions,
+    ) -> Self {
+        let settle = dynamics.map_or(1, Dynamics::constant_after);
+        let record = crate::identify_record::Record::new(u, y, settle);
+        let filled = crate::identify::fill_gaps(y);
+        let y_start = match dynamics {
+            Some(d) => d.undo_lag(&filled),
+            None => filled,
+        };
+        Self {
+            record,
+            y_start,
+            range,
+            dynamics,
+            max_iterations: opts.max_iterations,
+            n: opts.n,
+            input_map: family.input_map,
+        }
+    }
+
+    /// `√(SST / readings)` [µm]: the readings' spread.
+    pub(crate) fn std_y(&self) -> f64 {
+        crate::math::sqrt(self.record.sst / self.record.readings.max(1) as f64).max(1e-12)
+    }
+
+    /// The largest voltage magnitude of the range (or of the record, for an infinite range) [V].
+    pub(crate) fn reach_v(&self) -> f64 {
+        let (lo, hi) = voltage_range(self.record.u);
+        let (a, b) = (self.range.0.max(lo), self.range.1.min(hi));
+        a.abs().max(b.abs()).max(1e-12)
+    }
+
+    /// The report for a family's fit with parameters `hysteresis`, `map`, cost and standard
+    /// errors (the margin computed over the range from rest).
+    pub(crate) fn report(&self, parts: FitParts) -> HysteresisFit {
+        let margin = Hysteresis::new(&parts.hysteresis, parts.input_map, self.range)
+            .and_then(|h| h.min_slope(self.range.0, self.range.1))
+            .unwrap_or(f64::NAN);
+        let nr = self.record.readings.max(1) as f64;
+        let rmse = crate::math::sqrt(parts.cost / nr);
+        let std_y = crate::math::sqrt(self.record.sst / nr);
+        let bound = match &parts.hysteresis {
+            HysteresisParams::BoucWen(p) => p.max_slope(p.saturation_pow_n()),
+            _ => f64::NAN,
+        };
+        HysteresisFit {
+            hysteresis: parts.hysteresis,
+            input_map: parts.input_map,
+            voltage_range_v: self.range,
+            offset: parts.offset,
+            h0: parts.h0,
+            rmse,
+            nrmse: if std_y > 0.0 { rmse / std_y } else { f64::INFINITY },
+            r2: if self.record.sst > 0.0 { 1.0 - parts.cost / self.record.sst } else { f64::NAN },
+            iterations: parts.iterations,
+            std_errors: parts.std_errors,
+            margin_um_per_v: margin,
+            invertible: margin > 0.0,
+            invertibility_bound: bound,
+        }
+    }
+}
+
+/// A family fit's result before the report.
+pub(crate) struct FitParts {
+    pub hysteresis: HysteresisParams,
+    pub input_map: Option<InputMap>,
+    pub offset: f64,
+    pub h0: f64,
+    pub cost: f64,
+    pub iterations: usize,
+    pub std_errors: Vec<(String, f64)>,
+}
+
+/// The paper's parameters from the generalized ones restricted to its terms (`α = A`,
+/// `β0 = Γ`, `β1 = B`).
+pub(crate) fn paper_params(dp: f64, alpha: f64, beta0: f64, beta1: f64, n: f64) -> BoucWenParams {
+    BoucWenParams { dp, a: alpha, b: beta1, gamma: beta0, n }
+}
