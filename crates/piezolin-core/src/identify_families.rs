@@ -390,3 +390,249 @@ pub(crate) struct FitParts {
 pub(crate) fn paper_params(dp: f64, alpha: f64, beta0: f64, beta1: f64, n: f64) -> BoucWenParams {
     BoucWenParams { dp, a: alpha, b: beta1, gamma: beta0, n }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generalized_boucwen::GeneralizedBoucWenParams;
+    use crate::model::{Model, ModelParams};
+    use crate::model_compensator::{ModelCompensator, PrefilterOptions};
+    use crate::prandtl_ishlinskii::{Play, PrandtlIshlinskiiParams};
+    use alloc::vec::Vec;
+
+    /// 1 Hz sines decaying from 80 V over six periods (nested minor loops), then two periods of
+    /// 30 V about 25 V (offset minor loops), from rest, at `fs` [Hz].
+    fn excitation(fs: f64) -> Vec<f64> {
+        let tau = core::f64::consts::TAU;
+        let mut u = alloc::vec![0.0; 10];
+        let n = (6.0 * fs) as usize;
+        u.extend((0..n).map(|k| {
+            let t = k as f64 / fs;
+            80.0 * (1.0 - 0.12 * t) * crate::math::sin(tau * t)
+        }));
+        let m = (2.0 * fs) as usize;
+        u.extend((0..m).map(|k| 25.0 + 30.0 * crate::math::sin(tau * k as f64 / fs)));
+        u
+    }
+
+    fn run(p: &HysteresisParams, map: Option<InputMap>, u: &[f64]) -> Vec<f64> {
+        let mut h = Hysteresis::new(p, map, (-100.0, 100.0)).unwrap();
+        u.iter().map(|&x| h.step(x)).collect()
+    }
+
+    fn noisy(y: &[f64], seed: u64, sigma: f64) -> Vec<f64> {
+        let mut rng = crate::rng::Rng::new(seed);
+        y.iter().map(|v| v + sigma * rng.gaussian()).collect()
+    }
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / b.abs()
+    }
+
+    const MAP: InputMap = InputMap { c2_per_v: 2e-4, c3_per_v2: 5e-6 };
+
+    fn asymmetric() -> GeneralizedBoucWenParams {
+        GeneralizedBoucWenParams { dp: 1.5, alpha: 0.8, beta: [0.006, 0.01, 0.001, -0.001, 0.0005, 0.001, -0.0005] }
+    }
+
+    /// Plays on the fit's own grid for the record `u` (half-widths `j·span/(2·(N + 1))`), each
+    /// shifted by a tenth of its half-width, weights falling with the width.
+    fn on_grid(u: &[f64], plays: usize) -> PrandtlIshlinskiiParams {
+        let (lo, hi) = voltage_range(u);
+        let w = |j: usize| 0.5 * (hi - lo) / (plays + 1) as f64 * j as f64;
+        let plays = (1..=plays).map(|j| Play::shifted(w(j), 0.1 * w(j), 0.3 / j as f64)).collect();
+        PrandtlIshlinskiiParams { p0_um_per_v: 1.0, plays }
+    }
+
+    fn options(family: HysteresisFamily, input_map: bool) -> FamilyOptions {
+        FamilyOptions { family, input_map, plays: 12, ..FamilyOptions::default() }
+    }
+
+    fn fit(u: &[f64], y: &[f64], family: HysteresisFamily, input_map: bool) -> HysteresisFit {
+        identify_family(u, y, &IdentifyOptions::default(), &options(family, input_map)).unwrap()
+    }
+
+    #[test]
+    fn each_family_recovers_its_own_parameters_from_a_noise_free_record() {
+        let u = excitation(200.0);
+        for map in [None, Some(MAP)] {
+            let truth = asymmetric();
+            let got = fit(&u, &run(&truth.into(), map, &u), HysteresisFamily::GeneralizedBoucWen, map.is_some());
+            let HysteresisParams::GeneralizedBoucWen(q) = got.hysteresis else { panic!("{got:?}") };
+            assert!(rel(q.dp, truth.dp) < 1e-9 && rel(q.alpha, truth.alpha) < 1e-9, "{q:?}");
+            for (a, b) in q.beta.iter().zip(truth.beta) {
+                assert!((a - b).abs() < 1e-9 * truth.beta[1], "{q:?}");
+            }
+            assert!(got.rmse < 1e-9 && got.offset.abs() < 1e-9 && got.h0.abs() < 1e-9, "{got:?}");
+            assert_eq!(got.voltage_range_v, voltage_range(&u));
+
+            let truth = BoucWenParams::PAPER;
+            let got = fit(&u, &run(&truth.into(), map, &u), HysteresisFamily::BoucWen, true);
+            let q = got.hysteresis.bouc_wen().unwrap();
+            for (a, b) in [(q.dp, truth.dp), (q.a, truth.a), (q.b, truth.b), (q.gamma, truth.gamma)] {
+                assert!(rel(a, b) < 1e-9, "{q:?}");
+            }
+
+            let truth = on_grid(&u, 12);
+            let got = fit(&u, &run(&truth.clone().into(), map, &u), HysteresisFamily::PrandtlIshlinskii, map.is_some());
+            let HysteresisParams::PrandtlIshlinskii(q) = &got.hysteresis else { panic!("{got:?}") };
+            assert!(rel(q.p0_um_per_v, 1.0) < 1e-6, "{q:?}");
+            for (a, b) in q.plays.iter().zip(&truth.plays) {
+                assert!((a.weight_um_per_v - b.weight_um_per_v).abs() < 1e-6, "{a:?} vs {b:?}");
+                assert!((a.r_up_v - b.r_up_v).abs() < 1e-4 && (a.r_down_v - b.r_down_v).abs() < 1e-4, "{a:?} vs {b:?}");
+            }
+            assert!(got.rmse < 1e-5, "{}", got.rmse);
+            if let (Some(m), Some(t)) = (got.input_map, map) {
+                assert!(rel(m.c2_per_v, t.c2_per_v) < 1e-5 && rel(m.c3_per_v2, t.c3_per_v2) < 1e-5, "{m:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn noisy_records_are_fitted_within_stated_tolerances() {
+        // 10 nm of sensor noise at 1 kHz: the generalized Bouc-Wen within 1 % (its small
+        // asymmetric terms within 5 % of β1), the map's gains within 2 %, the play weights
+        // within 0.01 µm/V, and the RMSE the noise's.
+        let u = excitation(1000.0);
+        let truth = asymmetric();
+        let y = noisy(&run(&truth.into(), Some(MAP), &u), 3, 0.010);
+        let got = fit(&u, &y, HysteresisFamily::GeneralizedBoucWen, true);
+        let HysteresisParams::GeneralizedBoucWen(q) = got.hysteresis else { panic!("{got:?}") };
+        assert!(rel(q.dp, truth.dp) < 0.01 && rel(q.alpha, truth.alpha) < 0.01, "{q:?}");
+        for (a, b) in q.beta.iter().zip(truth.beta) {
+            assert!((a - b).abs() < 0.05 * truth.beta[1], "{q:?}");
+        }
+        let m = got.input_map.unwrap();
+        assert!(rel(m.c2_per_v, MAP.c2_per_v) < 0.02 && rel(m.c3_per_v2, MAP.c3_per_v2) < 0.02, "{m:?}");
+        assert!((got.rmse - 0.010).abs() < 0.001, "{}", got.rmse);
+        let se = got.std_error("beta[3]").unwrap();
+        assert!(se > 0.0 && se < 0.05 * truth.beta[1], "{:?}", got.std_errors);
+        assert!(got.std_error("c3_per_v2").is_some() && got.std_error("h0").is_some());
+
+        let truth = on_grid(&u, 12);
+        let y = noisy(&run(&truth.clone().into(), Some(MAP), &u), 4, 0.010);
+        let got = fit(&u, &y, HysteresisFamily::PrandtlIshlinskii, true);
+        let HysteresisParams::PrandtlIshlinskii(q) = &got.hysteresis else { panic!("{got:?}") };
+        for (a, b) in q.plays.iter().zip(&truth.plays) {
+            assert!((a.weight_um_per_v - b.weight_um_per_v).abs() < 0.01, "{a:?} vs {b:?}");
+        }
+        assert!((got.rmse - 0.010).abs() < 0.001, "{}", got.rmse);
+        let names: Vec<&str> = got.std_errors.iter().map(|(k, _)| k.as_str()).collect();
+        assert_eq!(&names[..3], ["p0_um_per_v", "weight_um_per_v[0]", "weight_um_per_v[1]"]);
+        assert!(names.ends_with(&["offset", "c2_per_v", "c3_per_v2"]), "{names:?}");
+    }
+
+    #[test]
+    fn missing_readings_leave_the_fits_to_the_readings_that_exist() {
+        let u = excitation(200.0);
+        let truth = asymmetric();
+        let mut y = run(&truth.into(), Some(MAP), &u);
+        let mut rng = crate::rng::Rng::new(5);
+        for v in &mut y {
+            if rng.uniform() < 0.2 {
+                *v = f64::NAN;
+            }
+        }
+        y[0] = f64::NAN;
+        let got = fit(&u, &y, HysteresisFamily::GeneralizedBoucWen, true);
+        let HysteresisParams::GeneralizedBoucWen(q) = got.hysteresis else { panic!("{got:?}") };
+        assert!(rel(q.dp, truth.dp) < 1e-9 && got.rmse < 1e-9, "{q:?}");
+        let truth = on_grid(&u, 12);
+        let mut y = run(&truth.into(), None, &u);
+        y.iter_mut().step_by(3).for_each(|v| *v = f64::NAN);
+        let got = fit(&u, &y, HysteresisFamily::PrandtlIshlinskii, false);
+        assert!(got.rmse < 1e-5, "{}", got.rmse);
+    }
+
+    #[test]
+    fn records_from_actuators_at_the_edge_give_invertible_models() {
+        // Two actuators whose margin over the record's range is +2 % and −2 % of dp (the
+        // second not invertible: its falling branch turns back near the tip). Noise-free, the
+        // first is fitted exactly; the second's optimum lies outside the invertible region, and
+        // every family's fit stays inside it (the paper's unchanged fit flags it instead). The
+        // models are accepted by the model and the compensator over the record's range.
+        let u = excitation(1000.0);
+        let range = voltage_range(&u);
+        let base = asymmetric();
+        let margin = |alpha: f64| {
+            let p = GeneralizedBoucWenParams { alpha, ..base };
+            p.min_slope(range.0, range.1, 0.0, 0.0).map_or(-1.0, |m| m.0)
+        };
+        for share in [0.02, -0.02] {
+            let (mut lo, mut hi) = (base.alpha, 1.2 * base.dp);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if margin(mid) > share * base.dp {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            let truth = GeneralizedBoucWenParams { alpha: lo, ..base };
+            let y = run(&truth.into(), None, &u);
+            let paper = crate::identify::identify(&u, &y, &IdentifyOptions::default()).unwrap();
+            assert_eq!(paper.invertible, share > 0.0, "{share}: {paper:?}");
+            for (family, input_map) in [
+                (HysteresisFamily::GeneralizedBoucWen, true),
+                (HysteresisFamily::BoucWen, true),
+                (HysteresisFamily::PrandtlIshlinskii, true),
+            ] {
+                let got = fit(&u, &y, family, input_map);
+                assert!(got.invertible && got.margin_um_per_v > 0.0, "{share} {family:?}: {got:?}");
+                let params = ModelParams {
+                    input_map: got.input_map,
+                    voltage_range_v: got.voltage_range_v,
+                    ..ModelParams::hysteresis_only(got.hysteresis.clone())
+                };
+                let model = Model::new(params, 1000.0).unwrap();
+                let comp = ModelCompensator::new(&model, range.0, range.1, PrefilterOptions::default()).unwrap();
+                assert!((comp.margin_um_per_v() - got.margin_um_per_v).abs() <= 1e-9 * got.margin_um_per_v.max(1.0));
+                if share > 0.0 && family == HysteresisFamily::GeneralizedBoucWen {
+                    assert!(got.rmse < 1e-6 && rel(got.margin_um_per_v, margin(truth.alpha)) < 1e-4, "{got:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_paper_without_a_map_is_identify_bit_for_bit() {
+        let u = excitation(200.0);
+        let y = noisy(&run(&BoucWenParams::PAPER.into(), None, &u), 1, 0.01);
+        let paper = crate::identify::identify(&u, &y, &IdentifyOptions::default()).unwrap();
+        let got = fit(&u, &y, HysteresisFamily::BoucWen, false);
+        assert_eq!(got.hysteresis, paper.params.into());
+        assert_eq!((got.offset.to_bits(), got.rmse.to_bits()), (paper.offset.to_bits(), paper.rmse.to_bits()));
+        assert_eq!(got.std_error("gamma"), Some(paper.std_errors.gamma));
+        assert_eq!(got.margin_um_per_v, paper.params.dp - paper.invertibility_bound);
+    }
+
+    #[test]
+    fn errors_name_the_option_or_the_condition() {
+        let u = excitation(200.0);
+        let y = run(&BoucWenParams::PAPER.into(), None, &u);
+        let opts = IdentifyOptions::default();
+        let bad = FamilyOptions { plays: 0, ..options(HysteresisFamily::PrandtlIshlinskii, false) };
+        let e = identify_family(&u, &y, &opts, &bad).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("plays must be >= 1"), "{e}");
+        let bad = FamilyOptions { voltage_range_v: Some((10.0, -10.0)), ..options(HysteresisFamily::BoucWen, true) };
+        let e = identify_family(&u, &y, &opts, &bad).unwrap_err();
+        assert!(alloc::format!("{e}").starts_with("voltage_range_v must be an interval"), "{e}");
+        // A loop whose falling branch turns back: no invertible model of the paper's form fits
+        // over the range it is asked for, and the error says which condition fails.
+        let steep = BoucWenParams { dp: 0.8, a: 0.9, b: 0.008, gamma: 0.008, n: 1.0 };
+        let y = run(&steep.into(), None, &u);
+        let got = identify_family(&u, &y, &opts, &options(HysteresisFamily::BoucWen, true)).unwrap();
+        assert!(got.invertible, "{got:?}");
+        assert_eq!(
+            IdentifyError::NoInvertibleFit {
+                family: "generalized Bouc-Wen",
+                range_v: (0.0, 1.0),
+                reason: crate::ParameterError::NotInvertible { dp: 0.8, bound: 0.9 }
+            }
+            .to_string(),
+            "no invertible generalized Bouc-Wen model fits the record over 0 V to 1 V: model is not invertible: dp = \
+             0.8 µm/V must exceed sup dh/dU = 0.9 µm/V (the largest hysteresis slope over the reachable states), \
+             otherwise the displacement does not rise with the voltage and the compensator has no unique solution"
+        );
+    }
+}

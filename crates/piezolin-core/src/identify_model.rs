@@ -763,4 +763,116 @@ mod tests {
             Err(IdentifyError::Input(InputError::OutOfRange { name: "creep_shared_from_s", .. }))
         ));
     }
+
+    /// The record of [`record`] with its sine decaying from 70 V to 30 V (nested minor loops).
+    fn nested_record(fs: f64) -> Vec<f64> {
+        let mut u = record(fs);
+        let (start, n) = ((0.2 * fs) as usize, (fs * 1.0) as usize);
+        for k in 0..n {
+            u[start + k] *= 1.0 - 0.6 * k as f64 / n as f64;
+        }
+        u
+    }
+
+    fn simulate(p: &ModelParams, u: &[f64], fs: f64) -> Vec<f64> {
+        let mut y = vec![0.0; u.len()];
+        Model::new(p.clone(), fs).unwrap().simulate_into(u, fs, &mut y).unwrap();
+        y
+    }
+
+    #[test]
+    fn every_family_with_creep_lag_dead_time_and_a_mode() {
+        // A noise-free record of an asymmetric actuator behind a field-dependent gain, with
+        // creep, a 1 ms lag, a 150 Hz mode and 1.5 samples of dead time at 2 kHz: the dynamics
+        // and the dead time within 1 %, the creep gains within 1 %, the output within 0.1 % and
+        // the model invertible over the record's range. (Behind the dynamics the map and the
+        // family's curvature trade off: the parameters are checked by identify_families' tests.)
+        use crate::generalized_boucwen::GeneralizedBoucWenParams;
+        use crate::hysteresis::HysteresisParams;
+        use crate::identify_families::HysteresisFamily;
+        use crate::input_map::InputMap;
+        use crate::prandtl_ishlinskii::{Play, PrandtlIshlinskiiParams};
+        let fs = 2000.0;
+        let u = nested_record(fs);
+        let map = InputMap { c2_per_v: 2e-4, c3_per_v2: 5e-6 };
+        let gbw = GeneralizedBoucWenParams {
+            dp: 1.5,
+            alpha: 0.8,
+            beta: [0.006, 0.01, 0.001, -0.001, 0.0005, 0.001, -0.0005],
+        };
+        let range = crate::identify_families::voltage_range(&u);
+        let w = |j: usize| 0.5 * (range.1 - range.0) / 13.0 * j as f64;
+        let plays = PrandtlIshlinskiiParams {
+            p0_um_per_v: 1.0,
+            plays: (1..=12).map(|j| Play::shifted(w(j), 0.1 * w(j), 0.3 / j as f64)).collect(),
+        };
+        for (family, hysteresis) in [
+            (HysteresisFamily::GeneralizedBoucWen, HysteresisParams::from(gbw)),
+            (HysteresisFamily::PrandtlIshlinskii, plays.into()),
+        ] {
+            let p = ModelParams {
+                hysteresis: hysteresis.clone(),
+                input_map: Some(map),
+                dead_time_s: 1.5 / fs,
+                voltage_range_v: (-100.0, 100.0),
+                ..truth()
+            };
+            let y = simulate(&p, &u, fs);
+            let opts = ModelIdentifyOptions {
+                creep_taus_s: vec![0.5, 5.0, 50.0],
+                bending: true,
+                dead_time: true,
+                family: FamilyOptions { family, input_map: true, plays: 12, ..FamilyOptions::default() },
+                ..ModelIdentifyOptions::new(fs)
+            };
+            let got = identify_model(&u, &y, &opts).unwrap();
+            let q = &got.model;
+            assert!(rel(q.lag_tau_s.unwrap(), 1e-3) < 0.01, "{family:?}: {:?}", q.lag_tau_s);
+            assert!(rel(q.dead_time_s * fs, 1.5) < 0.01, "{family:?}: {} samples", q.dead_time_s * fs);
+            let (b, t) = (q.bending.unwrap(), p.bending.unwrap());
+            assert!(rel(b.freq_hz, t.freq_hz) < 0.01 && rel(b.damping, t.damping) < 0.01, "{b:?}");
+            for (a, b) in q.creep.iter().zip(&p.creep) {
+                assert!(rel(a.k_um_per_v, b.k_um_per_v) < 0.01, "{family:?}: {:?}", q.creep);
+            }
+            assert_eq!(q.voltage_range_v, range);
+            assert!(got.fit.nrmse < 1e-3 && got.fit.invertible, "{:?}", got.fit);
+            assert!(Model::new(q.clone(), fs).is_ok());
+        }
+    }
+
+    #[test]
+    fn the_dead_time_is_recovered_with_the_lag() {
+        // 0, 1.5 and 3 samples of dead time at 10 kHz behind a 0.6 ms lag: the delay within 0.05
+        // samples, the lag within 5 % (a fractional delay's interpolation is itself a little lag); without the dead time in the fit, the delay reads as a
+        // longer lag.
+        let fs = 10_000.0;
+        let mut u: Vec<f64> =
+            (0..3000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / 2000.0)).collect();
+        for _ in 0..6 {
+            u.extend(vec![0.0; 1500]);
+            u.extend(vec![5.0; 1500]);
+        }
+        u.extend(vec![0.0; 1500]);
+        let opts = ModelIdentifyOptions { creep_taus_s: vec![], dead_time: true, ..ModelIdentifyOptions::new(fs) };
+        for samples in [0.0, 1.5, 3.0] {
+            let p = ModelParams {
+                creep: vec![],
+                bending: None,
+                lag_tau_s: Some(6e-4),
+                dead_time_s: samples / fs,
+                ..truth()
+            };
+            let y = simulate(&p, &u, fs);
+            let got = identify_model(&u, &y, &opts).unwrap().model;
+            assert!((got.dead_time_s * fs - samples).abs() < 0.05, "{samples}: {} samples", got.dead_time_s * fs);
+            assert!(rel(got.lag_tau_s.unwrap(), 6e-4) < 0.05, "{samples}: {:?}", got.lag_tau_s);
+            if samples == 0.0 {
+                continue;
+            }
+            let without = ModelIdentifyOptions { dead_time: false, ..opts.clone() };
+            let lag = identify_model(&u, &y, &without).unwrap().model.lag_tau_s.unwrap();
+            let with = got.lag_tau_s.unwrap();
+            assert!(lag > with + 0.1 * samples / fs, "{samples}: {lag} without the dead time, {with} with it");
+        }
+    }
 }

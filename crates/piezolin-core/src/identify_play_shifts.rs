@@ -68,7 +68,7 @@ impl Shifts<'_> {
     /// the normal equations of the shifts.
     fn sums(&self, s: &[f64], jacobian: bool) -> Sums {
         let n = self.widths.len();
-        let th: Vec<(f64, f64)> = self.widths.iter().zip(s).map(|(&w, &sj)| (w + sj, w - sj)).collect();
+        let th = crate::identify_plays_pass::thresholds(self.widths, s, 0.0);
         let mut f = vec![0.0; n];
         let mut tangent = vec![0.0; n];
         let mut jac = vec![0.0; if jacobian { n } else { 0 }];

@@ -188,19 +188,17 @@ pub(crate) fn fit(problem: &FamilyProblem<'_>, plays: usize) -> Result<Hysteresi
     if let Some(m) = map {
         t.extend([m.c2_per_v, m.c3_per_v2]);
     }
-    let ne =
-        oe::normal_equations(&problem.record, &layout, problem.dynamics, &t).ok_or(IdentifyError::NoInvertibleFit {
-            family: "Prandtl-Ishlinskii",
-            range_v: problem.range,
-            reason: crate::ParameterError::OutOfRange {
-                name: "input_map",
-                value: map.map_or(0.0, |m| m.c3_per_v2),
-                expected: "rising over the voltage range",
-            },
-        })?;
+    let hysteresis: HysteresisParams = params(&s, &th).into();
+    let no_fit =
+        |reason| IdentifyError::NoInvertibleFit { family: "Prandtl-Ishlinskii", range_v: problem.range, reason };
+    Hysteresis::new(&hysteresis, map, problem.range)
+        .and_then(|h| h.min_slope(problem.range.0, problem.range.1))
+        .map_err(no_fit)?;
+    let not_finite = IdentifyError::NotConverged { iterations, rmse: f64::NAN };
+    let ne = oe::normal_equations(&problem.record, &layout, problem.dynamics, &t).ok_or(not_finite)?;
     let se = oe::std_errors(&ne.jtj, ne.cost, problem.record.readings);
     Ok(problem.report(FitParts {
-        hysteresis: params(&s, &th).into(),
+        hysteresis,
         input_map: map,
         offset,
         h0: 0.0,

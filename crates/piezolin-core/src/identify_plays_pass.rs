@@ -29,9 +29,17 @@ pub(crate) fn shape_map(x: &Shape, reach_v: f64) -> InputMap {
 }
 
 /// The plays for half-widths `widths` [V], shifts `shifts` [V] and a common asymmetry `rho`:
-/// `(r⁺, r⁻) = (w + s + ρ·w, w − s − ρ·w)`.
+/// `(r⁺, r⁻) = (w + s + ρ·w, w − s − ρ·w)`, each sequence held non-decreasing and `≥ 0`
+/// against rounding (the shifts are kept within that, `|s_(j+1) − s_j| ≤ w_(j+1) − w_j`).
 pub(crate) fn thresholds(widths: &[f64], shifts: &[f64], rho: f64) -> Vec<(f64, f64)> {
-    widths.iter().zip(shifts).map(|(&w, &s)| (w + s + rho * w, w - s - rho * w)).collect()
+    let (mut up, mut down) = (0.0f64, 0.0f64);
+    (widths.iter().zip(shifts))
+        .map(|(&w, &s)| {
+            up = up.max(w + s + rho * w);
+            down = down.max(w - s - rho * w);
+            (up, down)
+        })
+        .collect()
 }
 
 /// The plays with their state and the map before them: raw regressors sample by sample.
