@@ -15,6 +15,7 @@ import piezolin as pl
 from piezolin import _toml as tomllib
 from piezolin import calibration, report, sim
 from piezolin.identification import load_model
+from piezolin.model_file import FAMILIES
 from piezolin.sim.process import PlantProcess
 
 
@@ -51,10 +52,18 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
         assert (tmp_path / "cal.png").stat().st_size > 0
         model = load_model(model_path)
         assert isinstance(model, pl.Model)
-        # The Python API gives the same model from the same record (without its held-out end).
+        # The Python API gives the same model from the same record (without its held-out end),
+        # of the family chosen, held invertible within the amplifier's limits as calibrate does.
+        # The default plant is symmetric: the paper's family is chosen (the others fit it no
+        # better on the held-out part).
+        saved = tomllib.loads(model_path.read_text())
+        assert saved["selection"]["chosen"] == "bouc-wen" and saved["selection"]["forced"] is False
+        assert set(saved["selection"]) == {"chosen", "forced", *FAMILIES}
+        assert "model families fitted, bouc-wen chosen" in r.stdout, r.stdout
         u, y = pl.load_record(tmp_path / "model.calibration.npz")
         n_id = u.size - round(calibration.VALIDATION_S * 1000.0)
-        fit = pl.identify(u[:n_id], y[:n_id], fs=1000.0, creep=True, dynamics=True)
+        fit = pl.identify(u[:n_id], y[:n_id], fs=1000.0, creep=True, dynamics=True, model="bouc-wen",
+                          voltage_range_v=(-80.0, 80.0))
         assert fit.model == model
         assert f"dynamics fitted on {len(fit.dynamics_steps)} of the 12 edges of the 6 steps" in r.stdout, r.stdout
         assert model.lag_tau_s == pytest.approx(1e-3, rel=0.1)

@@ -11,6 +11,7 @@ can serve as a compensator (invertible *and* a close enough fit) and ``Fit.probl
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 from piezolin import _toml as tomllib
@@ -23,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin.model_file import (
+    FAMILIES,
     Hysteresis,
     family_of,
     load_model,
@@ -86,13 +88,18 @@ class Fit:
     std_errors: dict[str, float]
     #: Whether dp > sup dh/dU, i.e. the model can serve as a compensator.
     invertible: bool
-    #: sup dh/dU from rest [µm/V].
+    #: sup dh/dU from rest [µm/V] (the paper's family; nan for the others).
     invertibility_bound: float
     #: Why the model cannot serve as a compensator, or None.
     message: str | None
     samples: int
     #: The first samples of the steps the dynamics were fitted on (empty without dynamics).
     dynamics_steps: list[int] = field(default_factory=list)
+    #: The least slope of the static model over the voltages it was held invertible over
+    #: [µm/V] (``dp − sup dh/dU`` for the paper's family): > 0 to compensate.
+    margin_um_per_v: float = math.nan
+    #: With ``identify(model="auto")``: every family's validation and the one chosen.
+    selection: Selection | None = None
 
     @property
     def problems(self) -> list[str]:
@@ -133,6 +140,7 @@ class Fit:
                 "invertible": self.invertible,
                 "usable": self.usable,
                 "invertibility_bound_um_per_v": self.invertibility_bound,
+                "margin_um_per_v": self.margin_um_per_v,
                 "std_errors": dict(self.std_errors),
             },
         }
@@ -156,11 +164,11 @@ class Fit:
         fit = d["fit"]
         lines += [f"{k} = {toml_value(v)}" for k, v in fit.items() if not isinstance(v, dict)]
         lines += ["", "[fit.std_errors]"]
-        lines += [f"{k} = {toml_value(v)}" for k, v in fit["std_errors"].items()]
+        lines += [f"{_toml_key(k)} = {toml_value(v)}" for k, v in fit["std_errors"].items()]
         if validation:
             lines += ["", "[validation]"] + [f"{k} = {toml_value(float(v))}" for k, v in validation.items()]
         if selection is not None:
-            lines += ["", "[selection]  # every family fitted; the chosen one has the lowest validation RMSE",
+            lines += ["", "[selection]  # every family fitted; the chosen one: selection.select says how",
                       f'chosen = "{selection.chosen.family}"', f"forced = {toml_value(selection.forced)}"]
             for c in selection.candidates:
                 lines += ["", f"[selection.{c.family}]"]
@@ -190,8 +198,10 @@ class Fit:
         if isinstance(self.model, Model):
             rows += _dynamics_rows(self.model)
         rows.append(f"  RMSE {self.rmse:.4g} µm, NRMSE {self.nrmse:.3g}, R² {self.r2:.8f}")
-        if self.invertible:
+        if self.invertible and isinstance(h, BoucWen) and math.isfinite(self.invertibility_bound):
             rows.append(f"  invertible: dp > sup dh/dU = {self.invertibility_bound:.4g} µm/V")
+        elif self.invertible:
+            rows.append(f"  invertible: least slope {self.margin_um_per_v:.4g} µm/V > 0")
         if self.usable:
             rows.append(f"  usable as compensator: invertible, NRMSE {self.nrmse:.3g} <= {MAX_NRMSE:g}")
         else:
@@ -199,8 +209,15 @@ class Fit:
         return "\n".join(rows)
 
 
+def _toml_key(k: str) -> str:
+    """``k`` as a TOML key: bare if it can be (``dp``), quoted otherwise (``"beta[3]"``)."""
+    return k if k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k) else json.dumps(k)
+
+
 def _dynamics_rows(m: Model) -> list[str]:
     rows = []
+    if m.input_map is not None:
+        rows.append(f"  input map φ(U) = U + c2·U² + c3·U³: c2 = {m.input_map[0]:.4g} 1/V, c3 = {m.input_map[1]:.4g} 1/V²")
     if m.creep:
         modes = ", ".join(f"{k:.3g}@{tau:.3g}s" for k, tau in m.creep if k > 0) or "all zero"
         rows.append(f"  creep  = {m.creep_dc_gain_um_per_v:.4g} µm/V in all ({len(m.creep)} modes; k@τ: {modes})")
@@ -208,6 +225,8 @@ def _dynamics_rows(m: Model) -> list[str]:
         rows.append(f"  lag    = {m.lag_tau_s * 1e3:.4g} ms")
     if m.bending is not None:
         rows.append(f"  bending mode {m.bending[0]:.5g} Hz, ζ = {m.bending[1]:.3g}")
+    if m.dead_time_s:
+        rows.append(f"  dead time {m.dead_time_s * 1e6:.4g} µs")
     return rows
 
 
@@ -225,6 +244,12 @@ def identify(
     min_hold_s: float | None = None,
     steps_at: Sequence[int] | None = None,
     creep_tail_s: float | None = CREEP_TAIL_S,
+    model: str | None = None,
+    input_map: bool | None = None,
+    dead_time: bool | None = None,
+    voltage_range_v: tuple[float, float] | None = None,
+    plays: int | None = None,
+    validation_s: float | None = None,
 ) -> Fit:
     """Identifies the actuator from voltages ``u`` [V] and displacements ``y`` [µm], ``y`` NaN
     where a reading is missing (skipped ticks, lost frames: the voltage held then is still in
@@ -263,6 +288,21 @@ def identify(
     its arrays; the former Jacobian-matrix version took 120 bytes per sample, 6 GB at 50 M).
     Time grows linearly with the length (about 8 simulations of the record per iteration).
 
+    ``model`` is the hysteresis family (``model_file.FAMILIES``; None: ``"bouc-wen"``, the
+    paper's): ``"generalized-bouc-wen"`` for loops asymmetric about their centre line,
+    ``"prandtl-ishlinskii"`` (``plays`` asymmetric play operators) for loops of any shape. A
+    family other than the paper's always gives a ``Model`` and needs ``fs``. ``input_map``
+    also fits the field-dependent gain ``φ(U) = U + c2·U² + c3·U³`` (None: for every family but
+    the paper's static fit). ``dead_time`` fits a pure delay with the lag (None: with
+    ``dynamics``); without it a delay reads as a longer lag. ``voltage_range_v`` ``(lo, hi)``
+    [V]: the voltages the model must be invertible over (None: the record's); a compensator's
+    limits should lie within it. ``Fit.margin_um_per_v`` is how far from not invertible it is.
+    ``model="auto"`` fits every family on all but the record's last ``validation_s`` [s] (None:
+    ``calibration.VALIDATION_S``, ``calibration_signal``'s held-out end) and keeps the one
+    ``selection.select`` chooses, within ``voltage_range_v`` (None: the record's range), as
+    ``piezolin calibrate`` does; ``Fit.selection`` holds every family's figures, and
+    ``selection.NoUsableModel`` (an ``InputError``) says why when no family can compensate.
+
     Raises ``InputError`` naming what is wrong with the record (lengths, non-finite samples,
     constant input, fewer than two reversals, no long hold, no step) and
     ``IdentificationError`` when the fit does not converge.
@@ -273,11 +313,30 @@ def identify(
         n_kw = {"n": 1.0 if n is None else float(n)}
     else:
         raise ParameterError(f"n must be None, a number >= 1 or 'free', got {n!r}")
-    if creep is False and not dynamics:
+    family = "bouc-wen" if model is None else model
+    if family == "auto":
+        return _identify_auto(u, y, fs, validation_s, voltage_range_v,
+                              dict(n=n, max_iterations=max_iterations, creep=creep, dynamics=dynamics, bending=bending,
+                                   step_max_v=step_max_v, min_hold_s=min_hold_s, steps_at=steps_at,
+                                   creep_tail_s=creep_tail_s, input_map=input_map, dead_time=dead_time, plays=plays))
+    if family not in FAMILIES:
+        raise ParameterError(f"model = {model!r}: must be 'auto' or one of {', '.join(FAMILIES)}")
+    static = creep is False and not dynamics
+    if input_map is None:
+        input_map = not (family == "bouc-wen" and static)
+    if static and family == "bouc-wen" and not input_map and voltage_range_v is None:
         raw = identify_raw(u, y, max_iterations=max_iterations, **n_kw)
         return _fit(raw.model, raw)
     if fs is None or isinstance(fs, bool) or not isinstance(fs, (int, float)) or not (0 < fs < math.inf):
-        raise ParameterError(f"identifying creep or dynamics needs the sample rate fs > 0 Hz, got {fs!r}")
+        what = "creep or dynamics" if not static else f"the {family} family, an input map or a voltage range"
+        raise ParameterError(f"identifying {what} needs the sample rate fs > 0 Hz, got {fs!r}")
+    if voltage_range_v is not None:
+        lo, hi = voltage_range_v
+        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
+            raise ParameterError(f"voltage_range_v must be (lo, hi) in V with lo < hi, got {voltage_range_v!r}")
+        voltage_range_v = (float(lo), float(hi))
+    if plays is not None and (isinstance(plays, bool) or not isinstance(plays, int) or plays < 1):
+        raise ParameterError(f"plays must be an integer >= 1, got {plays!r}")
     if min_hold_s is None:
         min_hold_s = DEFAULTS["min_hold_s"]
     u_arr = np.asarray(u, dtype=np.float64)
@@ -305,18 +364,40 @@ def identify(
         taus = [float(t) for t in creep]
     kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, creep_shared_from_s=shared_from, lag=dynamics,
                               step_max_v=step_max_v,
-                              steps_at=[int(k) for k in steps], min_hold_s=min_hold_s, max_iterations=max_iterations, **n_kw)
-    model, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
-    if model.bending is not None and model.bending[1] >= NO_RESONANCE_DAMPING:
-        model, raw = identify_model_raw(u_arr, y, bending=False, **kw)
-    return _fit(model, raw)
+                              steps_at=[int(k) for k in steps], min_hold_s=min_hold_s, max_iterations=max_iterations,
+                              family=family, input_map=input_map, dead_time=dynamics if dead_time is None else dead_time,
+                              voltage_range_v=voltage_range_v, plays=plays, **n_kw)
+    fitted, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
+    if fitted.bending is not None and fitted.bending[1] >= NO_RESONANCE_DAMPING:
+        fitted, raw = identify_model_raw(u_arr, y, bending=False, **kw)
+    return _fit(fitted, raw)
 
 
-def _fit(model: BoucWen | Model, raw: FitResult) -> Fit:
+def _identify_auto(u: npt.ArrayLike, y: npt.ArrayLike, fs: float | None, validation_s: float | None,
+                   voltage_range_v: tuple[float, float] | None, kw: dict[str, Any]) -> Fit:
+    """``identify(model="auto")``: every family fitted, the one ``selection.select`` keeps."""
+    from piezolin.calibration import VALIDATION_S
+    from piezolin.selection import select
+
+    if fs is None or isinstance(fs, bool) or not isinstance(fs, (int, float)) or not (0 < fs < math.inf):
+        raise ParameterError(f"model='auto' validates on the record's end and needs the sample rate fs > 0 Hz, got {fs!r}")
+    seconds = VALIDATION_S if validation_s is None else validation_s
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not 0 < seconds < math.inf:
+        raise ParameterError(f"validation_s must be a time > 0 s, got {validation_s!r}")
+    u_arr, y_arr = np.asarray(u, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    n_fit = u_arr.size - round(seconds * fs)
+    if u_arr.size == 0 or not np.all(np.isfinite(u_arr)):
+        raise InputError(f"u must be a non-empty record of finite voltages (got {u_arr.size} samples)")
+    lo, hi = voltage_range_v if voltage_range_v is not None else (float(np.min(u_arr)), float(np.max(u_arr)))
+    sel = select(u_arr, y_arr, n_fit, fs=float(fs), u_min_v=lo, u_max_v=hi, **kw)
+    return dataclasses.replace(sel.chosen.fit, selection=sel)
+
+
+def _fit(model: Any, raw: FitResult) -> Fit:
     return Fit(model=model, offset=raw.offset, h0=raw.h0, rmse=raw.rmse, nrmse=raw.nrmse, r2=raw.r2,
                iterations=raw.iterations, std_errors=raw.std_errors, invertible=raw.invertible,
                invertibility_bound=raw.invertibility_bound, message=raw.message, samples=raw.samples,
-               dynamics_steps=list(raw.steps))
+               dynamics_steps=list(raw.steps), margin_um_per_v=raw.margin_um_per_v)
 
 
 def _creep_taus(tau_max_s: float) -> list[float]:

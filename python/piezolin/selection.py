@@ -4,8 +4,11 @@ that predicts best the part of the record no fit saw.
 A family's fit error on its own data favours the family with the most parameters; the held-out
 part (``piezolin calibrate``'s last ``VALIDATION_S``: sines, minor loops and a hold the fits
 never saw) does not. A family is a candidate only if its model can compensate: invertible
-within the voltage limits (a margin > 0) and a close fit (``Fit.problems`` empty); among the
-candidates the lowest validation RMSE wins. The table beside it says what each family gave,
+within the voltage limits (a margin > 0) and a close fit (``Fit.problems`` empty). Among the
+candidates the simplest family (``FAMILIES`` order: the paper's Bouc-Wen, the generalized
+Bouc-Wen, Prandtl–Ishlinskii) whose validation RMSE is within ``SIMPLER_WITHIN`` of the lowest
+wins: a family with more parameters must predict clearly better to be kept, since one that
+nests a simpler one always fits a little better. The table beside it says what each family gave,
 so the choice can be checked, and ``model=FAMILY`` forces one.
 """
 
@@ -29,6 +32,9 @@ AUTO = "auto"
 #: Samples the complete compensator's cost per sample is measured over (best of ``COST_REPEATS``).
 COST_SAMPLES = 20_000
 COST_REPEATS = 3
+#: A simpler family is kept when its validation RMSE is at most this much (relative) above the
+#: lowest one.
+SIMPLER_WITHIN = 0.1
 
 
 class NoUsableModel(InputError):
@@ -83,7 +89,8 @@ class Selection:
             rows.append(f"  {c.family:22}{_num(c.validation_rmse_um, '.4g'):>20}"
                         f"{_num(c.validation_max_error_um, '.4g'):>18}{_num(c.margin_um_per_v, '.3g'):>13}"
                         f"{_num(c.cost_ns_per_sample, '.0f'):>11}  {mark}")
-        how = "forced" if self.forced else "the lowest validation RMSE of the usable families"
+        how = ("forced" if self.forced else
+               f"the simplest usable family within {SIMPLER_WITHIN:.0%} of the lowest validation RMSE")
         return "\n".join([f"model families fitted, {self.chosen.family} chosen ({how}):", *rows])
 
 
@@ -112,12 +119,15 @@ def select(u: FloatArray, y: FloatArray, n_fit: int, *, fs: float, u_min_v: floa
     if np.count_nonzero(read) < 3:
         raise InputError(f"the held-out part has {np.count_nonzero(read)} readings; validation needs 3")
     families = list(FAMILIES) if model == AUTO else [model]
+    # Each fit held invertible where the compensator will drive it.
+    identify_kw = {"voltage_range_v": (u_min_v, u_max_v), **identify_kw}
     candidates = [_candidate(f, identify, u, y, n_fit, read, fs, u_min_v, u_max_v, identify_kw) for f in families]
     usable = [c for c in candidates if c.usable]
     if not usable:
         raise NoUsableModel("no model family can compensate this actuator: "
                             + "; ".join(f"{c.family}: {c.problem}" for c in candidates))
-    chosen = min(usable, key=lambda c: c.validation_rmse_um)
+    best = min(c.validation_rmse_um for c in usable)
+    chosen = next(c for c in usable if c.validation_rmse_um <= best * (1 + SIMPLER_WITHIN))
     return Selection(candidates=candidates, chosen=chosen, forced=model != AUTO)
 
 

@@ -219,13 +219,17 @@ impl PyModel {
 /// (`lag`), a bending mode (`bending`), then the hysteresis on what is left. `step_max_v`
 /// bounds the voltage step the dynamics are fitted on (keep it within the amplifier's
 /// one-sample slew); `steps_at` names the steps fitted together by their first samples
-/// (default, empty: the record's smallest size class). `y` may hold NaN where a reading is
-/// missing. Options left None take the core's defaults (`identify_defaults()`).
-/// Returns the model and the fit of its output error.
+/// (default, empty: the record's smallest size class), with `dead_time` a pure delay too.
+/// `family` ("bouc-wen", "generalized-bouc-wen", "prandtl-ishlinskii") is the hysteresis
+/// fitted, `input_map` adds the field-dependent gain, `voltage_range_v` the voltages [V] the
+/// model must be invertible over (None: the record's), `plays` the Prandtl-Ishlinskii plays.
+/// `y` may hold NaN where a reading is missing. Options left None take the core's defaults
+/// (`identify_defaults()`). Returns the model and the fit of its output error.
 #[pyfunction]
 #[pyo3(signature = (
     u, y, *, fs, creep_taus_s, lag, bending, creep_shared_from_s = None, min_hold_s = None, step_window_s = None,
-    step_max_v = None, steps_at = Vec::new(), n = 1.0, free_n = false, max_iterations = None
+    step_max_v = None, steps_at = Vec::new(), n = 1.0, free_n = false, max_iterations = None,
+    family = "bouc-wen", input_map = false, dead_time = false, voltage_range_v = None, plays = None
 ))]
 #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
 pub fn identify_model_raw<'py>(
@@ -244,10 +248,30 @@ pub fn identify_model_raw<'py>(
     n: f64,
     free_n: bool,
     max_iterations: Option<usize>,
+    family: &str,
+    input_map: bool,
+    dead_time: bool,
+    voltage_range_v: Option<(f64, f64)>,
+    plays: Option<usize>,
 ) -> PyResult<(PyModel, PyFitResult)> {
     let (u, y) = (samples(u, "u")?, samples(y, "y")?);
     let (u, y) = (u.as_slice()?, y.as_slice()?);
     let d = core::ModelIdentifyOptions::new(fs);
+    let Some(family) = core::HysteresisFamily::from_key(family) else {
+        return Err(errors::parameter(
+            format!(
+                "family must be one of {}, got {family:?}",
+                core::HysteresisFamily::ALL.map(core::HysteresisFamily::key).join(", ")
+            ),
+            Cause::named("family"),
+        ));
+    };
+    let family = core::FamilyOptions {
+        family,
+        input_map,
+        voltage_range_v,
+        plays: plays.unwrap_or(core::FamilyOptions::default().plays),
+    };
     let opts = core::ModelIdentifyOptions {
         creep_taus_s,
         creep_shared_from_s,
@@ -257,6 +281,8 @@ pub fn identify_model_raw<'py>(
         step_window_s: step_window_s.unwrap_or(d.step_window_s),
         step_max_v: step_max_v.unwrap_or(d.step_max_v),
         steps_at,
+        dead_time,
+        family,
         hysteresis: core::IdentifyOptions {
             n: if free_n { core::Exponent::Free } else { core::Exponent::Fixed(n) },
             max_iterations: max_iterations.unwrap_or(d.hysteresis.max_iterations),
@@ -264,6 +290,6 @@ pub fn identify_model_raw<'py>(
         ..d
     };
     let fit = py.detach(|| core::identify_model(u, y, &opts)).map_err(|e| identify_error(&e))?;
-    let result = PyFitResult::from_fit(py, &fit.fit, u.len(), fit.steps)?;
+    let result = PyFitResult::from_family_fit(py, &fit.fit, u.len(), fit.steps)?;
     Ok((PyModel::from_params(fit.model)?, result))
 }

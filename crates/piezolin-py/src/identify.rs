@@ -1,4 +1,5 @@
-//! Identification of the static Bouc-Wen model from a record: `identify_raw` and its result.
+//! Identification of the static Bouc-Wen model from a record (`identify_raw`) and the result
+//! of every identification (`FitResult`).
 
 use piezolin_core as core;
 use pyo3::prelude::*;
@@ -6,14 +7,16 @@ use pyo3::types::PyDict;
 
 use crate::arrays::samples;
 use crate::errors::{self, IdentificationError};
-use crate::model::PyBoucWen;
+use crate::families::hysteresis_object;
 
-/// The result of `identify_raw`; `piezolin.identify` wraps it in a `Fit`.
+/// The result of `identify_raw` and `identify_model_raw`; `piezolin.identify` wraps it in a
+/// `Fit`.
 #[pyclass(module = "piezolin._native", name = "FitResult", frozen)]
 pub struct PyFitResult {
-    /// The identified model, at rest.
+    /// The identified hysteresis, at rest (`BoucWen`, `GeneralizedBoucWen` or
+    /// `PrandtlIshlinskii`).
     #[pyo3(get)]
-    model: Py<PyBoucWen>,
+    model: Py<PyAny>,
     /// Output offset c [µm]: the record is y ≈ dp·u − h + c.
     #[pyo3(get)]
     offset: f64,
@@ -35,9 +38,16 @@ pub struct PyFitResult {
     /// Whether dp > sup dh/dU, i.e. the model can serve as a compensator.
     #[pyo3(get)]
     invertible: bool,
-    /// sup dh/dU from rest [µm/V].
+    /// sup dh/dU from rest [µm/V] (the paper's family; NaN for the others).
     #[pyo3(get)]
     invertibility_bound: f64,
+    /// The least slope of the static model over the voltages reachable within
+    /// `voltage_range_v` [µm/V] (`dp − sup dh/dU` for the paper's family): > 0 to compensate.
+    #[pyo3(get)]
+    margin_um_per_v: f64,
+    /// The voltages [V] the fit was held invertible over (the record's range by default).
+    #[pyo3(get)]
+    voltage_range_v: (f64, f64),
     /// Why the model cannot serve as a compensator, or None.
     #[pyo3(get)]
     message: Option<String>,
@@ -47,18 +57,19 @@ pub struct PyFitResult {
     /// The first samples of the steps the dynamics were fitted on (empty for the static fit).
     #[pyo3(get)]
     steps: Vec<usize>,
-    std_errors: Vec<(&'static str, f64)>,
+    std_errors: Vec<(String, f64)>,
 }
 
 #[pymethods]
 impl PyFitResult {
     /// One-sigma standard errors by parameter name (dp, a, b, gamma, offset, h0, and n when
-    /// it was fitted).
+    /// it was fitted; alpha, beta[i], p0_um_per_v, weight_um_per_v[i], c2_per_v, c3_per_v2 for
+    /// the other families and the map).
     #[getter]
     fn std_errors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for &(k, v) in &self.std_errors {
-            d.set_item(k, v)?;
+        for (k, v) in &self.std_errors {
+            d.set_item(k, *v)?;
         }
         Ok(d)
     }
@@ -113,7 +124,9 @@ pub fn identify_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
 /// The identification error as the Python exception that names its cause.
 pub fn identify_error(e: &core::IdentifyError) -> PyErr {
     match e {
-        core::IdentifyError::NotConverged { .. } => IdentificationError::new_err(e.to_string()),
+        core::IdentifyError::NotConverged { .. } | core::IdentifyError::NoInvertibleFit { .. } => {
+            IdentificationError::new_err(e.to_string())
+        }
         core::IdentifyError::Input(i) => errors::from_input(i),
         core::IdentifyError::ConstantInput { value } => {
             errors::input(e.to_string(), errors::Cause::named("u").value(*value))
@@ -128,7 +141,6 @@ pub fn identify_error(e: &core::IdentifyError) -> PyErr {
 impl PyFitResult {
     /// The result for `fit`, identified from `samples` samples (the dynamics on `steps`).
     pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize, steps: Vec<usize>) -> PyResult<Self> {
-        let model = core::BoucWen::new(fit.params).map_err(|e| errors::from_parameter(&e))?;
         let se = fit.std_errors;
         let mut std_errors =
             vec![("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)];
@@ -136,7 +148,7 @@ impl PyFitResult {
             std_errors.push(("n", n));
         }
         Ok(Self {
-            model: Py::new(py, PyBoucWen { inner: model })?,
+            model: hysteresis_object(py, &fit.params.into())?,
             offset: fit.offset,
             h0: fit.h0,
             rmse: fit.rmse,
@@ -145,10 +157,40 @@ impl PyFitResult {
             iterations: fit.iterations,
             invertible: fit.invertible,
             invertibility_bound: fit.invertibility_bound,
+            margin_um_per_v: fit.params.dp - fit.invertibility_bound,
+            // The paper's bound holds for every voltage.
+            voltage_range_v: (f64::NEG_INFINITY, f64::INFINITY),
             message: fit.invertibility_message(),
             samples,
             steps,
-            std_errors,
+            std_errors: std_errors.into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
+        })
+    }
+
+    /// The result for a family's `fit` (`identify_model`'s), from `samples` samples (the
+    /// dynamics on `steps`).
+    pub fn from_family_fit(
+        py: Python<'_>,
+        fit: &core::HysteresisFit,
+        samples: usize,
+        steps: Vec<usize>,
+    ) -> PyResult<Self> {
+        Ok(Self {
+            model: hysteresis_object(py, &fit.hysteresis)?,
+            offset: fit.offset,
+            h0: fit.h0,
+            rmse: fit.rmse,
+            nrmse: fit.nrmse,
+            r2: fit.r2,
+            iterations: fit.iterations,
+            invertible: fit.invertible,
+            invertibility_bound: fit.invertibility_bound,
+            margin_um_per_v: fit.margin_um_per_v,
+            voltage_range_v: fit.voltage_range_v,
+            message: fit.invertibility_message(),
+            samples,
+            steps,
+            std_errors: fit.std_errors.clone(),
         })
     }
 }

@@ -556,10 +556,12 @@ class RtLoop:
 
 @final
 class FitResult:
-    """The result of ``identify_raw``; ``piezolin.identify`` wraps it in a ``Fit``."""
+    """The result of ``identify_raw`` and ``identify_model_raw``; ``piezolin.identify`` wraps it
+    in a ``Fit``."""
 
     @property
-    def model(self) -> BoucWen: ...
+    def model(self) -> BoucWen | GeneralizedBoucWen | PrandtlIshlinskii:
+        """The identified hysteresis, at rest."""
     @property
     def offset(self) -> float: ...
     @property
@@ -576,6 +578,11 @@ class FitResult:
     def invertible(self) -> bool: ...
     @property
     def invertibility_bound(self) -> float: ...
+    @property
+    def margin_um_per_v(self) -> float:
+        """The least slope of the static model over ``voltage_range_v`` [µm/V]."""
+    @property
+    def voltage_range_v(self) -> tuple[float, float]: ...
     @property
     def message(self) -> str | None: ...
     @property
@@ -633,4 +640,9 @@ def identify_model_raw(
     n: float = 1.0,
     free_n: bool = False,
     max_iterations: int | None = None,
+    family: str = "bouc-wen",
+    input_map: bool = False,
+    dead_time: bool = False,
+    voltage_range_v: tuple[float, float] | None = None,
+    plays: int | None = None,
 ) -> tuple[Model, FitResult]: ...
