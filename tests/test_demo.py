@@ -122,18 +122,18 @@ def test_demo_rejects_bad_arguments(tmp_path: Path) -> None:
 #: scheduler's, not the compensator's, and where it lands decides what it does (two skipped
 #: at 20 Hz made 3.9 %; under a busy core, 23-57 skipped per segment left 0.09-0.61 %); the
 #: phase, from a fit over the segment, is kept as it is.
-#: Since the creep fit's mending (bench/README.md) the complete compensator does better; measured
-#: on 2026-12-18, three runs with another process keeping one core busy (11-16 % of the ticks
-#: skipped): 1 Hz 0.050-0.077 %, step 0.043-0.047 µm, sweep median 0.103-0.136 % (segments up
-#: to 0.53 %), 20 Hz phase 0.035-0.038°. Its bounds are within 3x of that.
+#: Since the demo runs on a random asymmetric actuator (``complete.DEMO_ACTUATOR_SEED``: a
+#: generalized Bouc-Wen one, lag 0.28 ms, dead time 0.14 ms), measured on 2026-12-18 with two
+#: other processes keeping both cores busy (9-15 % of the ticks skipped): complete 1 Hz within
+#: the bound, 20 Hz phase 0.15°; hysteresis-only 20 Hz 4.0 % (the actuator's short lag).
 QUICK_CLAIMS = {
     "complete 1 Hz hysteresis %": (0.0, 0.2),
     "complete step max |error| um": (0.0, 0.14),
     "complete sweep median hysteresis %": (0.0, 0.4),
-    "complete 20 Hz phase lag deg": (-0.12, 0.12),
+    "complete 20 Hz phase lag deg": (-0.3, 0.3),
     # What the complete model adds must show: creep and dynamics left by the static model.
     "hysteresis step error at end um": (1.0, 5.0),
-    "hysteresis 20 Hz hysteresis %": (5.0, 30.0),
+    "hysteresis 20 Hz hysteresis %": (2.0, 30.0),
     "uncompensated 1 Hz hysteresis %": (20.0, 50.0),
 }
 
@@ -158,7 +158,15 @@ def test_complete_demo_report_and_figures(complete_out: Path) -> None:
         assert r["step_hold"][mode]["hold_s"] >= 10.0
         assert list(r["sweep"][mode]) == ["0.5", "2", "10", "20"]
     complete = r["models"]["complete"]
-    assert complete["lag_tau_s"] == pytest.approx(1e-3, rel=0.1) and len(complete["creep"]["tau_s"]) > 3
+    # The demo's actuator is asymmetric behind a field-dependent gain: the generalized Bouc-Wen
+    # is chosen (the paper's family predicts the held-out part 30x worse), its map fitted; the
+    # lag within what the actuator's lag and dead time add up to (0.28 + 0.14 ms).
+    assert r["selection"]["chosen"] == complete["family"] == "generalized-bouc-wen", r["selection"]
+    assert set(r["selection"]) == {"chosen", "forced", "bouc-wen", "generalized-bouc-wen", "prandtl-ishlinskii"}
+    assert "input_map" in complete
+    true_delay_s = r["true"]["lag_tau_s"] + r["true"]["dead_time_s"]
+    assert 0.5 * true_delay_s < complete["lag_tau_s"] < 1.5 * true_delay_s and "dead_time_s" not in complete
+    assert len(complete["creep"]["tau_s"]) > 3
     # The held-out validation: measured 0.0075-0.0085 % of the span under a busy core (three
     # runs, 2026-12-18); the bound is 3x that.
     assert 0 < complete["validation"]["rmse_um"] < 0.00025 * complete["validation"]["span_um"]

@@ -148,7 +148,7 @@ class Calibration:
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
               plot: str | Path | None = None, progress: Any = None,
-              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO) -> Calibration:
+              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO, dead_time: bool = False) -> Calibration:
     """Drives ``calibration_signal`` through the daemon configured by ``config_path`` in
     voltage mode, identifies the complete model of each hysteresis family (the creep law
     extrapolated to ``creep_tail_s``, None: only as far as the holds show it), validates each on
@@ -156,7 +156,8 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     file ``out`` and returns the result. The configuration's ``[model]`` and ``[reference]`` are
     replaced; its amplifier limits, slew limit and bus are kept. The amplitude defaults to the
     smaller voltage limit. ``selection.NoUsableModel`` (an ``InputError``) when no family can
-    compensate; nothing is written then."""
+    compensate; nothing is written then. ``dead_time``: fit a pure delay with the lag
+    (``identify``'s ``dead_time``, off by default: it says why)."""
     from piezolin import config, daemon, report
 
     config_path, out = Path(config_path), Path(out)
@@ -187,7 +188,7 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     # identify's defaults are the calibration's: pl.identify(model=...) on this record gives
     # this selection and this model.
     selection = select(u, y, n_id, fs=rate, u_min_v=a["u_min_v"], u_max_v=a["u_max_v"], model=model,
-                       creep=True, dynamics=True, creep_tail_s=creep_tail_s)
+                       creep=True, dynamics=True, creep_tail_s=creep_tail_s, dead_time=dead_time)
     chosen = selection.chosen
     fit = chosen.fit
     if not isinstance(fit.model, Model):

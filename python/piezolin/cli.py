@@ -81,7 +81,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     if not 0 <= args.creep_tail_s <= 1e6:
         raise ValueError(f"--creep-tail-s must be in [0, 1e6] s (0: no extrapolation), got {args.creep_tail_s}")
     result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
-                       progress=progress, creep_tail_s=args.creep_tail_s or None, model=args.model)
+                       progress=progress, creep_tail_s=args.creep_tail_s or None, model=args.model,
+                       dead_time=args.dead_time)
     progress.done_text("recorded")
     print(result.report())
     print(f"model written to {args.out} (record: {result.record_path})")
@@ -134,13 +135,15 @@ def _plant(args: argparse.Namespace) -> int:
         raise ValueError("--random and --config both describe the plant: give one")
     if args.random_hysteresis is not None and args.random is None:
         raise ValueError("--random-hysteresis needs --random SEED")
+    if args.random_rate_hz is not None and args.random is None:
+        raise ValueError("--random-rate-hz needs --random SEED")
+    random_rate_hz = args.random_rate_hz or getattr(args, "rate_hz", None) or 10_000.0
 
     def make_plant() -> sim.Plant:
         if args.config:
             return sim.Plant.from_toml(args.config, **overrides)
         if args.random is not None:
-            params = sim.Plant.random_params(args.random, rate_hz=getattr(args, "rate_hz", None) or 10_000.0,
-                                             hysteresis=args.random_hysteresis)
+            params = sim.Plant.random_params(args.random, rate_hz=random_rate_hz, hysteresis=args.random_hysteresis)
             return sim.Plant(**{**params, **overrides})
         return sim.Plant(**overrides)
 
@@ -267,8 +270,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ideal", action="store_true", help="no creep, dynamics, amplifier limits or sensor noise")
     p.add_argument("--random", type=int, default=None, metavar="SEED",
                    help="a random asymmetric actuator (piezolin.sim.Plant.random: field-dependent gain, asymmetric "
-                        "loops, irregular creep, lag, dead time, a bending mode below a tenth of --rate-hz), the "
+                        "loops, irregular creep, lag, dead time, a bending mode below a tenth of the rate), the "
                         "same for the same SEED and rate")
+    p.add_argument("--random-rate-hz", type=float, default=None, metavar="HZ",
+                   help="with --random: the daemon's rate the actuator is drawn for (its dead time is 0-3 ticks; "
+                        "default: --rate-hz where the profile has it, else 10000)")
     p.add_argument("--random-hysteresis", choices=("generalized-bouc-wen", "plays"), default=None,
                    help="with --random: its hysteresis (default: either, drawn)")
     p.add_argument("--profile", choices=profiles.names(), default=profiles.DEFAULT,
@@ -318,8 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extrapolate the logarithmic creep law to this time constant in s (default 10000; 0: only "
                         "as far as the holds show it)")
     c.add_argument("--model", choices=(AUTO, *FAMILIES), default=AUTO,
-                   help="the hysteresis family (default auto: every family fitted, the one with the lowest error on "
-                        "the held-out validation part kept)")
+                   help="the hysteresis family (default auto: every family fitted, validated on the held-out part, "
+                        "the simplest within 10%% of the lowest error kept)")
+    c.add_argument("--dead-time", action="store_true",
+                   help="also fit a pure delay with the lag (off by default: on a loaded machine edges sent late "
+                        "read as a dead time the runs do not have)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

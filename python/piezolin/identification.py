@@ -189,12 +189,18 @@ class Fit:
         rows = [f"identified from {self.samples} samples in {self.iterations} iterations, {family_of(h)} hysteresis:"]
         units = {"dp": "µm/V", "a": "µm/V", "b": "1/V", "gamma": "1/V", "n": "", "alpha": "µm/V", "beta": "1/V"}
         for k, v in h.to_dict().items():
-            if isinstance(v, list):
+            if isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
                 rows.append(f"  {k:6} = [{', '.join(f'{x:.4g}' for x in v)}] {units.get(k, '')}")
+            elif isinstance(v, list):
+                rows.append(f"  {k:6} = {len(v)} {k}")
             else:
                 err = f" ± {se[k]:.3g}" if k in se else " (fixed)"
                 rows.append(f"  {k:6} = {v:.6g}{err} {units.get(k, '')}")
-        rows.append(f"  offset = {self.offset:.6g} ± {se['offset']:.3g} µm, h0 = {self.h0:.6g} ± {se['h0']:.3g} µm")
+
+        def pm(name: str) -> str:
+            return f" ± {se[name]:.3g}" if name in se else ""
+
+        rows.append(f"  offset = {self.offset:.6g}{pm('offset')} µm, h0 = {self.h0:.6g}{pm('h0')} µm")
         if isinstance(self.model, Model):
             rows += _dynamics_rows(self.model)
         rows.append(f"  RMSE {self.rmse:.4g} µm, NRMSE {self.nrmse:.3g}, R² {self.r2:.8f}")
@@ -246,7 +252,7 @@ def identify(
     creep_tail_s: float | None = CREEP_TAIL_S,
     model: str | None = None,
     input_map: bool | None = None,
-    dead_time: bool | None = None,
+    dead_time: bool = False,
     voltage_range_v: tuple[float, float] | None = None,
     plays: int | None = None,
     validation_s: float | None = None,
@@ -293,8 +299,11 @@ def identify(
     ``"prandtl-ishlinskii"`` (``plays`` asymmetric play operators) for loops of any shape. A
     family other than the paper's always gives a ``Model`` and needs ``fs``. ``input_map``
     also fits the field-dependent gain ``φ(U) = U + c2·U² + c3·U³`` (None: for every family but
-    the paper's static fit). ``dead_time`` fits a pure delay with the lag (None: with
-    ``dynamics``); without it a delay reads as a longer lag. ``voltage_range_v`` ``(lo, hi)``
+    the paper's static fit). ``dead_time`` fits a pure delay with the lag; without it a
+    delay reads as a longer lag. It is off by default: through the daemon on
+    a loaded machine, edges sent late read as a dead time the runs do not have (a 1 kHz
+    calibration gave 1.5-1.7 samples where the actuator had 0.14, and a 20 Hz loop of 35 %),
+    while a lag fitted in its place keeps the output within the demo's bounds. ``voltage_range_v`` ``(lo, hi)``
     [V]: the voltages the model must be invertible over (None: the record's); a compensator's
     limits should lie within it. ``Fit.margin_um_per_v`` is how far from not invertible it is.
     ``model="auto"`` fits every family on all but the record's last ``validation_s`` [s] (None:
@@ -365,11 +374,13 @@ def identify(
     kw: dict[str, Any] = dict(fs=float(fs), creep_taus_s=taus, creep_shared_from_s=shared_from, lag=dynamics,
                               step_max_v=step_max_v,
                               steps_at=[int(k) for k in steps], min_hold_s=min_hold_s, max_iterations=max_iterations,
-                              family=family, input_map=input_map, dead_time=dynamics if dead_time is None else dead_time,
+                              family=family, input_map=input_map, dead_time=bool(dead_time),
                               voltage_range_v=voltage_range_v, plays=plays, **n_kw)
-    fitted, raw = identify_model_raw(u_arr, y, bending=dynamics and bending, **kw)
+    kw["bending"] = dynamics and bending
+    fitted, raw = identify_model_raw(u_arr, y, **kw)
     if fitted.bending is not None and fitted.bending[1] >= NO_RESONANCE_DAMPING:
-        fitted, raw = identify_model_raw(u_arr, y, bending=False, **kw)
+        kw["bending"] = False
+        fitted, raw = identify_model_raw(u_arr, y, **kw)
     return _fit(fitted, raw)
 
 

@@ -1,5 +1,9 @@
 """``piezolin demo``: complete open-loop compensation (hysteresis, creep and the linear
-dynamics) on the simulated actuator, beside hysteresis compensation alone and none.
+dynamics) on a simulated actuator as real stacks are, beside hysteresis compensation alone and
+none. The actuator is the random one of seed ``DEMO_ACTUATOR_SEED`` (``piezolin plant --random``):
+a field-dependent gain and loops asymmetric about their centre line, irregular creep, a lag and
+a dead time, so the paper's symmetric Bouc-Wen no longer fits it and ``piezolin calibrate``
+chooses the family by validation.
 
 Every run is the real daemon (``piezolin run``, a process of its own) against a plant process
 of its own (``piezolin plant``, socketcand on 127.0.0.1), so no run inherits another's creep:
@@ -34,7 +38,6 @@ from typing import Any
 import numpy as np
 
 from piezolin import profiles, record, report
-from piezolin.demo.paper import true_model
 from piezolin.demo.runs import config_text, plant_args
 from piezolin.identification import identify, load_model, model_dict, plot_fit
 from piezolin.sim.process import PlantProcess
@@ -51,6 +54,10 @@ MODES = {
     "hysteresis": 'mode = "compensated"\nfile = "hysteresis.toml"',
     "complete": 'mode = "compensated"\nfile = "complete.toml"',
 }
+#: The demo's actuator: ``Plant.random_params(DEMO_ACTUATOR_SEED, rate_hz=RATE_HZ)``, a
+#: generalized Bouc-Wen one behind a field-dependent gain, reaching about −100 to +94 µm at
+#: ±80 V (its loops are asymmetric: the paper's model leaves a loop of a few % on it).
+DEMO_ACTUATOR_SEED = 7
 SINE_UM, SINE_HZ = 80.0, 1.0
 STEP_UM = 60.0
 SWEEP_UM = 60.0
@@ -109,7 +116,7 @@ def _piezolin(args: list[str], timeout_s: float, what: str) -> str:
 class _Runner:
     def __init__(self, out: Path, profile: str, say: _Say) -> None:
         self.out, self.profile, self.say = out, profile, say
-        self.plants = plant_args(profile, RATE_HZ)
+        self.plants = plant_args(profile, RATE_HZ, random_seed=DEMO_ACTUATOR_SEED)
 
     def run(self, name: str, mode_lines: str, reference: str, duration_s: float | None, expected_s: float) -> Path:
         """One ``piezolin run`` against a fresh plant; the record's path."""
@@ -242,6 +249,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profil
         "models": {"hysteresis": {**model_dict(fit.hysteresis), "nrmse": fit.nrmse},
                    "complete": _complete_model(out_dir / "complete.toml")},
         "true": true_model(),
+        "selection": _selection(out_dir / "complete.toml"),
         "sine": {mode: asdict(report.metrics(r["sine"], SINE_HZ)) for mode, r in runs.items()},
         "step_hold": {mode: step_metrics(r["step"]) for mode, r in runs.items()},
         "sweep": sweep,
@@ -256,6 +264,22 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profil
     (out_dir / "report.json").write_text(json.dumps(result, indent=2, allow_nan=True) + "\n")
     (out_dir / "report.md").write_text(markdown(result))
     return result
+
+
+def true_model() -> dict[str, Any]:
+    """The demo actuator's true hysteresis and input map, as a model file's ``[model]``."""
+    from piezolin.sim import Plant
+
+    p = Plant.random_params(DEMO_ACTUATOR_SEED, rate_hz=RATE_HZ)
+    return {**model_dict(p["model"]), "input_map": list(p["input_map"]), "lag_tau_s": p["lag_tau_s"],
+            "dead_time_s": p["dead_time_s"]}
+
+
+def _selection(path: Path) -> dict[str, Any]:
+    """The model file's ``[selection]``: the family chosen and every family's figures."""
+    from piezolin import _toml as tomllib
+
+    return dict(tomllib.loads(path.read_text()).get("selection", {}))
 
 
 def _complete_model(path: Path) -> dict[str, Any]:
@@ -328,21 +352,30 @@ def markdown(r: dict[str, Any]) -> str:
     freqs = list(sw[modes[0]])
     cm = r["models"]["complete"]
     v = cm.get("validation", {})
+    sel = r.get("selection", {})
     lines = [
         "# piezolin demo: complete open-loop compensation",
         "",
-        "Simulated amplifier and cantilever (`piezolin plant`: hysteresis, the logarithmic creep law, "
-        "1 ms amplifier lag, sensor noise), each run the real daemon over socketcand against a fresh plant "
-        f"at {r['rate_hz']:g} samples/s ({r['profile']} profile).",
+        f"Simulated amplifier and actuator (`piezolin plant --random {DEMO_ACTUATOR_SEED}`: a random actuator "
+        "as real stacks are, with a field-dependent gain, loops asymmetric about their centre line, irregular "
+        "creep, a lag, a dead time and sensor noise), each run the real daemon over socketcand against a fresh "
+        f"plant at {r['rate_hz']:g} samples/s ({r['profile']} profile).",
         "",
         "## Models",
         "",
-        f"- **hysteresis**: Bouc-Wen identified from an 80 V sine at 1 Hz (the paper's way; `identification.png`), "
-        f"NRMSE {r['models']['hysteresis']['nrmse']:.3g}.",
-        f"- **complete**: `piezolin calibrate` (creep holds of {r['schedule']['calibration_hold_s']:g} s; "
+        f"- **hysteresis**: the paper's Bouc-Wen identified from an 80 V sine at 1 Hz (the paper's way; "
+        f"`identification.png`), NRMSE {r['models']['hysteresis']['nrmse']:.3g}.",
+        f"- **complete**: `piezolin calibrate` chose the {sel.get('chosen', '?')} family by validation "
+        f"(table below), creep holds of {r['schedule']['calibration_hold_s']:g} s; "
         f"`calibration.png`): lag {1e3 * cm.get('lag_tau_s', 0.0):.3g} ms, "
         f"{len(cm.get('creep', {}).get('tau_s', []))} creep modes; held-out validation RMSE "
         f"{v.get('rmse_um', math.nan):.3g} µm of a {v.get('span_um', math.nan):.3g} µm span.",
+        "",
+        "| family | validation RMSE µm | largest error µm | margin µm/V | ns/sample |",
+        "| --- | --- | --- | --- | --- |",
+        *[f"| {fam}{' (chosen)' if fam == sel.get('chosen') else ''} | {f.get('validation_rmse_um', math.nan):.3g} | "
+          f"{f.get('validation_max_error_um', math.nan):.3g} | {f.get('margin_um_per_v', math.nan):.3g} | "
+          f"{f.get('cost_ns_per_sample', math.nan):.0f} |" for fam, f in sel.items() if isinstance(f, dict)],
         "",
         f"## {SINE_UM:g} µm sine at {SINE_HZ:g} Hz — `loops.png`",
         "",

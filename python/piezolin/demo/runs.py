@@ -46,10 +46,13 @@ def config_text(port: int, profile: str, rate_hz: float, model: str, reference: 
     return CFG.format(port=port, device=device, rate=rate_hz, model=model, reference=reference, amplifier=amplifier)
 
 
-def plant_args(profile: str, rate_hz: float, ideal_plant: bool = False) -> list[str]:
+def plant_args(profile: str, rate_hz: float, ideal_plant: bool = False, random_seed: int | None = None) -> list[str]:
     """``piezolin plant`` arguments for the demo's runs (the profile's own, e.g. the piezolin
-    profile's ``--rate-hz``, which paces setpoints that queue up while the plant process stalls)."""
-    return ["--profile", profile, *(["--ideal"] if ideal_plant else []), *profiles.get(profile).demo_plant_args(rate_hz)]
+    profile's ``--rate-hz``, which paces setpoints that queue up while the plant process stalls);
+    ``random_seed``: the random actuator of that seed, drawn for ``rate_hz``."""
+    random = [] if random_seed is None else ["--random", str(random_seed), "--random-rate-hz", f"{rate_hz:g}"]
+    return ["--profile", profile, *(["--ideal"] if ideal_plant else []), *random,
+            *profiles.get(profile).demo_plant_args(rate_hz)]
 
 
 class Progress:
