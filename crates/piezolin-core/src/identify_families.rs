@@ -268,6 +268,29 @@ pub(crate) fn identify_family_through(
     }
 }
 
+/// `y` [µm] with every hold (run of constant `u`) longer than `settle` samples set to its
+/// mean from `settle` samples on. The hysteresis does not move while the voltage is held, but
+/// [`Dynamics::undo_lag`] leaves the bending mode in: behind a lightly damped mode the
+/// reading just after a step is far from the level it rings toward, and the equation-error
+/// start took it for the state's jump (the asymmetric terms and the map projected to 0, a
+/// local minimum the output-error fit stayed in).
+fn settled_holds(u: &[f64], y: &[f64], settle: usize) -> Vec<f64> {
+    let mut out = y.to_vec();
+    let mut start = 0;
+    for k in 1..=u.len() {
+        if k < u.len() && u[k] == u[start] {
+            continue;
+        }
+        if k > start + settle {
+            let tail = &y[start + settle..k];
+            let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+            out[start..k].fill(mean);
+        }
+        start = k;
+    }
+    out
+}
+
 /// The record's voltage range `(min, max)` [V].
 pub(crate) fn voltage_range(u: &[f64]) -> (f64, f64) {
     u.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)))
@@ -295,7 +318,8 @@ fn check_options(family: &FamilyOptions) -> Result<(), IdentifyError> {
 /// it, the range, the dynamics, the options.
 pub(crate) struct FamilyProblem<'a> {
     pub record: crate::identify_record::Record<'a>,
-    /// The readings with the gaps filled and the dynamics roughly undone, for the starts.
+    /// The readings with the gaps filled and the dynamics roughly undone (the lag and the dead
+    /// time inverted, every settled hold at its settled level), for the starts.
     pub y_start: Vec<f64>,
     pub range: (f64, f64),
     pub dynamics: Option<&'a Dynamics>,
@@ -317,7 +341,7 @@ impl<'a> FamilyProblem<'a> {
         let record = crate::identify_record::Record::new(u, y, settle);
         let filled = crate::identify::fill_gaps(y);
         let y_start = match dynamics {
-            Some(d) => d.undo_lag(&filled),
+            Some(d) => settled_holds(u, &d.undo_lag(&filled), settle),
             None => filled,
         };
         Self {
@@ -623,13 +647,13 @@ mod tests {
         let y = run(&steep.into(), None, &u);
         let got = identify_family(&u, &y, &opts, &options(HysteresisFamily::BoucWen, true)).unwrap();
         assert!(got.invertible, "{got:?}");
+        let e = IdentifyError::NoInvertibleFit {
+            family: "generalized Bouc-Wen",
+            range_v: (0.0, 1.0),
+            reason: crate::ParameterError::NotInvertible { dp: 0.8, bound: 0.9 },
+        };
         assert_eq!(
-            IdentifyError::NoInvertibleFit {
-                family: "generalized Bouc-Wen",
-                range_v: (0.0, 1.0),
-                reason: crate::ParameterError::NotInvertible { dp: 0.8, bound: 0.9 }
-            }
-            .to_string(),
+            alloc::format!("{e}"),
             "no invertible generalized Bouc-Wen model fits the record over 0 V to 1 V: model is not invertible: dp = \
              0.8 µm/V must exceed sup dh/dU = 0.9 µm/V (the largest hysteresis slope over the reachable states), \
              otherwise the displacement does not rise with the voltage and the compensator has no unique solution"
