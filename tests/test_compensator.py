@@ -32,7 +32,7 @@ def test_delay_variant_is_worse(paper: pl.BoucWen) -> None:
         y = pl.BoucWen(**PAPER).simulate(c.compensate(yr))
         errs[delayed] = np.max(np.abs(y - yr))
     assert errs[False] < 3e-13  # rounding: 2.8e-14 µm measured
-    assert 0.02 < errs[True] < 0.2  # docs/design.md §1: ~0.06 µm at 1 kHz
+    assert 0.02 < errs[True] < 0.2  # bench/README.md, "Accuracy of the model and the compensator"
 
 
 def test_step_equals_batch(paper: pl.BoucWen) -> None:

@@ -496,8 +496,8 @@ mod tests {
 
     #[test]
     fn euler_error_grows_with_step_size() {
-        // docs/design.md §1: on the paper's 0.1 Hz loop Euler is off by ~8 nm at 1000 samples/s
-        // and ~0.4 µm at 20 samples/s.
+        // On the paper's 0.1 Hz loop Euler's error shrinks only with the step (figures:
+        // bench/README.md, "Accuracy of the model and the compensator").
         let p = BoucWenParams::PAPER;
         let err = |fs: usize| {
             let u = sine(80.0, 1.0, (fs * 10) as f64, fs * 10);

@@ -79,7 +79,7 @@ impl Compensator {
     ///
     /// `delayed = true` selects the naive discrete form `U_k = (yr_k + h_{k−1}) / dp`, which
     /// breaks the algebraic loop with a one-sample delay instead of solving it. It is offered
-    /// only so users can see what the delay costs (~0.06 µm at 1 kHz on the paper's loop).
+    /// only so users can see what the delay costs (`bench/README.md`).
     pub fn new(model: BoucWen, u_min_v: f64, u_max_v: f64, delayed: bool) -> Result<Self, ParameterError> {
         // `!(a < b)` is also true when either is NaN.
         if u_min_v.is_nan() || u_max_v.is_nan() || u_min_v >= u_max_v {

@@ -194,8 +194,8 @@ mod tests {
 
     #[test]
     fn zvd_is_robust_to_ten_percent_frequency_error() {
-        // Residual vibration relative to the unshaped step's (Singer & Seering's measure):
-        // docs/design.md §7 quotes ~15 % for ZV and ~2.3 % for ZVD at ±10 %.
+        // Residual vibration relative to the unshaped step's (Singer & Seering's measure), with
+        // the mode's frequency 10 % off: ZVD within the goal of 5 %, ZV not.
         let truth = BendingMode { freq_hz: 800.0, damping: 0.02 };
         let unshaped = {
             let mut b = Bending::new(truth, 1e-4).unwrap();
