@@ -24,8 +24,6 @@
 //! ```
 #![deny(missing_docs)]
 
-pub mod calibration;
-pub mod offline;
 pub mod plant;
 pub mod random_actuator;
 
