@@ -83,10 +83,13 @@ def test_stats_say_the_last_reference_and_the_rows_recorded_so_far() -> None:
     st = rt.stats()
     assert st.reference == pytest.approx(10.0 * math.sin(2 * math.pi * 50.0 * t.index / 2000.0), abs=1e-12)
     rt.begin_ramp()
-    rt.tick(NO_READING)
+    ramp = rt.tick(NO_READING)
+    assert ramp is not None and ramp.index > t.index
     assert math.isnan(rt.stats().reference)  # none on the ramp
     done = rt.finish(True)
-    assert done.rows == t.index + 2  # counted only: no rows file
+    # Counted only (no rows file): every tick up to the ramp's, those a stall of this loaded
+    # machine skipped included.
+    assert done.rows == ramp.index + 1
 
 
 def test_mode_names_and_reference_columns() -> None:

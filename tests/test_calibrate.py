@@ -79,7 +79,9 @@ def test_calibrate_then_hold_a_step_without_creep(tmp_path: Path) -> None:
         assert r.returncode == 0, r.stderr + r.stdout
     rec = report.load_run(tmp_path / "step.npz")
     assert rec.stats["sensor_offset_um"] == offset_um
-    held = rec.t_s >= 1.0
+    # The readings that answer their ticks, as the metrics take them (Run.y_um also holds those
+    # the record flags untrusted: at the end of a loaded run, seen for the last 25 ticks).
+    held = (rec.t_s >= 1.0) & rec.measured
     assert rec.t_s[-1] > 7.0
     # The plant creeps 1.5 %/decade: about 1 µm of the 60 µm step from 1 s to 8 s; the reference
     # and the recorded readings are relative to rest.
