@@ -103,21 +103,16 @@ def test_identify_names_a_bad_family_option(bad: dict[str, object], message: str
     assert message in str(e.value)
 
 
-def test_the_dead_time_is_fitted_when_the_record_has_its_readings() -> None:
-    # 1.9 samples of dead time behind a 1.3 ms lag: recovered from a whole record; from one
-    # that lost a tenth of its readings (a loaded machine) the lag alone is fitted, and takes
-    # the delay.
+def test_the_dead_time_is_fitted_on_request() -> None:
+    # 1.9 samples of dead time behind a 1.3 ms lag: recovered with dead_time=True; by default
+    # the lag alone is fitted, and takes the delay.
     params = Plant.random_params(1, rate_hz=FS, hysteresis="generalized-bouc-wen")
     u, y = calibration_record(params)
     kw = dict(fs=FS, creep=True, dynamics=True, model="generalized-bouc-wen", voltage_range_v=(-LIMIT_V, LIMIT_V))
-    whole = pl.identify(u, y, **kw)  # type: ignore[arg-type]
-    assert isinstance(whole.model, pl.Model)
-    assert whole.model.dead_time_s * FS == pytest.approx(params["dead_time_s"] * FS, abs=0.1)  # type: ignore[operator]
-    assert whole.model.lag_tau_s == pytest.approx(params["lag_tau_s"], rel=0.05)
-    lossy = y.copy()
-    lossy[np.random.default_rng(3).random(y.size) < 0.1] = np.nan
-    lag_only = pl.identify(u, lossy, **kw)  # type: ignore[arg-type]
+    fitted = pl.identify(u, y, dead_time=True, **kw)  # type: ignore[arg-type]
+    assert isinstance(fitted.model, pl.Model)
+    assert fitted.model.dead_time_s * FS == pytest.approx(params["dead_time_s"] * FS, abs=0.1)  # type: ignore[operator]
+    assert fitted.model.lag_tau_s == pytest.approx(params["lag_tau_s"], rel=0.05)
+    lag_only = pl.identify(u, y, **kw)  # type: ignore[arg-type]
     assert isinstance(lag_only.model, pl.Model) and lag_only.model.dead_time_s == 0.0
-    assert lag_only.model.lag_tau_s > whole.model.lag_tau_s
-    forced = pl.identify(u, lossy, dead_time=True, **kw)  # type: ignore[arg-type]
-    assert isinstance(forced.model, pl.Model) and forced.model.dead_time_s > 0.0
+    assert lag_only.model.lag_tau_s > fitted.model.lag_tau_s

@@ -235,9 +235,8 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
     because the creep fit waited for the ringing to end and missed the 10-30 ms creep modes.
     Measured on this test's record (20 s holds; the bench's 2-minute holds gave 1.1-1.4 %):
     1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° after; with today's
-    seeded noise 0.078-0.087 % and within 0.0052° (deterministic: the same every run); with the
-    dead time fitted too (0.05 samples here, the amplifier’s 5 kHz pole) 0.10-0.13 % and within 0.016°. The bounds
-    keep 1.4× and 1.5× of that (the goal is 0.5 %)."""
+    seeded noise 0.078-0.087 % and within 0.0052° (deterministic: the same every run). The
+    bounds keep 1.4× and 3× of that (the goal is 0.5 %)."""
     from piezolin.sim import Plant
 
     u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)
@@ -249,5 +248,5 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
         comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=FS)
         y = Plant(bending=MODE, seed=6).run(comp.compensate(yr), FS)
         last = slice(int(FS / f), n - int(FS / f))
-        assert pl.hysteresis_percent(yr[last], y[last]) < 0.19, f
-        assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.025, f
+        assert pl.hysteresis_percent(yr[last], y[last]) < 0.12, f
+        assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.015, f

@@ -326,10 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", choices=(AUTO, *FAMILIES), default=AUTO,
                    help="the hysteresis family (default auto: every family fitted, validated on the held-out part, "
                         "the simplest within 10%% of the lowest error kept)")
-    c.add_argument("--dead-time", action=argparse.BooleanOptionalAction, default=None,
-                   help="fit a pure delay with the lag, or not (default: when 95%% of the record's readings are "
-                        "there; a loaded machine's record lacks the readings after the edges that tell a delay "
-                        "from a lag)")
+    c.add_argument("--dead-time", action="store_true",
+                   help="also fit a pure delay with the lag (off by default: on records made through the daemon "
+                        "the delay search has found delays the actuator does not have)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

@@ -65,13 +65,6 @@ NO_RESONANCE_DAMPING = 0.3
 #: holds of 30 s), a 60 µm step held 600 s stayed within 0.05 µm with it and drifted 1.0 µm
 #: without.
 CREEP_TAIL_S = 1e4
-#: ``identify`` fits a dead time by default only when this share of the record's readings is
-#: there: a dead time is told from a lag by the few samples after each edge, and a loaded
-#: machine's record loses readings there (a 1 kHz calibration through the daemon with 42 % of
-#: them missing gave 1.5 samples of dead time where the actuator had 0.14, and a 20 Hz loop of
-#: 35 %; the lag alone, fitted in its place, kept 0.3 %). Offline on random actuators with
-#: 0.1-2.7 samples of dead time it comes out within 0.05 samples.
-DEAD_TIME_MIN_READ_SHARE = 0.95
 
 
 @dataclass
@@ -259,7 +252,7 @@ def identify(
     creep_tail_s: float | None = CREEP_TAIL_S,
     model: str | None = None,
     input_map: bool | None = None,
-    dead_time: bool | None = None,
+    dead_time: bool = False,
     voltage_range_v: tuple[float, float] | None = None,
     plays: int | None = None,
     validation_s: float | None = None,
@@ -306,10 +299,11 @@ def identify(
     ``"prandtl-ishlinskii"`` (``plays`` asymmetric play operators) for loops of any shape. A
     family other than the paper's always gives a ``Model`` and needs ``fs``. ``input_map``
     also fits the field-dependent gain ``φ(U) = U + c2·U² + c3·U³`` (None: for every family but
-    the paper's static fit). ``dead_time`` fits a pure delay with the lag; without it a
-    delay reads as a longer lag. None (default): with ``dynamics``, when at least
-    ``DEAD_TIME_MIN_READ_SHARE`` of the record's readings are there (without it the model's
-    ``dead_time_s`` is 0). ``voltage_range_v`` ``(lo, hi)``
+    the paper's static fit). ``dead_time`` (with ``dynamics``) fits a pure delay with the
+    lag; without it a delay reads as a longer lag. Off by default: offline it is recovered within
+    0.05 samples, but on records made through the daemon the search has found 1.6 samples where
+    the actuator had 0.14, whether readings were missing or not, and a compensator previewing
+    that leads by as much. ``voltage_range_v`` ``(lo, hi)``
     [V]: the voltages the model must be invertible over (None: the record's); a compensator's
     limits should lie within it. ``Fit.margin_um_per_v`` is how far from not invertible it is.
     ``model="auto"`` fits every family on all but the record's last ``validation_s`` [s] (None:
@@ -381,7 +375,7 @@ def identify(
                               step_max_v=step_max_v,
                               steps_at=[int(k) for k in steps], min_hold_s=min_hold_s, max_iterations=max_iterations,
                               family=family, input_map=input_map,
-                              dead_time=_fit_dead_time(dead_time, dynamics, y),
+                              dead_time=bool(dead_time) and dynamics,
                               voltage_range_v=voltage_range_v, plays=plays, **n_kw)
     kw["bending"] = dynamics and bending
     fitted, raw = identify_model_raw(u_arr, y, **kw)
@@ -389,14 +383,6 @@ def identify(
         kw["bending"] = False
         fitted, raw = identify_model_raw(u_arr, y, **kw)
     return _fit(fitted, raw)
-
-
-def _fit_dead_time(dead_time: bool | None, dynamics: bool, y: npt.ArrayLike) -> bool:
-    """``identify``'s ``dead_time``: as given, or (None) with the dynamics when the record has
-    its readings."""
-    if dead_time is not None:
-        return bool(dead_time) and dynamics
-    return dynamics and float(np.mean(np.isfinite(np.asarray(y, dtype=np.float64)))) >= DEAD_TIME_MIN_READ_SHARE
 
 
 def _identify_auto(u: npt.ArrayLike, y: npt.ArrayLike, fs: float | None, validation_s: float | None,
