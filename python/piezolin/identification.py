@@ -284,7 +284,8 @@ def identify(
     interpolated (interpolated just after an edge they read as extra lag). Several steps
     matter: at 1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor
     noise, and ``n`` steps divide that by ``√n`` or more. ``Fit.dynamics_steps`` names those
-    fitted. A fitted mode damped ``NO_RESONANCE_DAMPING`` or more has no resonance and is
+    fitted. A fitted mode damped ``NO_RESONANCE_DAMPING`` or more has no resonance, and one above
+    ``config.MAX_BENDING_SHARE`` of ``fs`` cannot be compensated at that rate: both are
     refitted as a lag alone. The record must start at rest.
 
     Memory (the static fit): the record itself as float64, 16 bytes per sample (``u`` and ``y`` are used in
@@ -379,7 +380,12 @@ def identify(
                               voltage_range_v=voltage_range_v, plays=plays, **n_kw)
     kw["bending"] = dynamics and bending
     fitted, raw = identify_model_raw(u_arr, y, **kw)
-    if fitted.bending is not None and fitted.bending[1] >= NO_RESONANCE_DAMPING:
+    from piezolin.config import MAX_BENDING_SHARE
+
+    # A mode damped like no resonance, or too fast for the rate to compensate (and to resolve:
+    # at 1 kHz an actuator without one gave a 416 Hz "mode"), is refitted as a lag alone.
+    if fitted.bending is not None and (fitted.bending[1] >= NO_RESONANCE_DAMPING
+                                       or fitted.bending[0] > MAX_BENDING_SHARE * fs):
         kw["bending"] = False
         fitted, raw = identify_model_raw(u_arr, y, **kw)
     return _fit(fitted, raw)
