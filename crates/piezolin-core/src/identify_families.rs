@@ -202,7 +202,7 @@ impl HysteresisFit {
     }
 
     /// The paper's fit as a family fit over `range` [V].
-    pub(crate) fn from_paper(fit: &Fit, range: (f64, f64)) -> Self {
+    pub fn from_paper(fit: &Fit, range: (f64, f64)) -> Self {
         let se = fit.std_errors;
         let mut std_errors: Vec<(String, f64)> =
             [("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)]

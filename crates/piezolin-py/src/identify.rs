@@ -141,30 +141,9 @@ pub fn identify_error(e: &core::IdentifyError) -> PyErr {
 impl PyFitResult {
     /// The result for `fit`, identified from `samples` samples (the dynamics on `steps`).
     pub fn from_fit(py: Python<'_>, fit: &core::Fit, samples: usize, steps: Vec<usize>) -> PyResult<Self> {
-        let se = fit.std_errors;
-        let mut std_errors =
-            vec![("dp", se.dp), ("a", se.a), ("b", se.b), ("gamma", se.gamma), ("offset", se.offset), ("h0", se.h0)];
-        if let Some(n) = se.n {
-            std_errors.push(("n", n));
-        }
-        Ok(Self {
-            model: hysteresis_object(py, &fit.params.into())?,
-            offset: fit.offset,
-            h0: fit.h0,
-            rmse: fit.rmse,
-            nrmse: fit.nrmse,
-            r2: fit.r2,
-            iterations: fit.iterations,
-            invertible: fit.invertible,
-            invertibility_bound: fit.invertibility_bound,
-            margin_um_per_v: fit.params.dp - fit.invertibility_bound,
-            // The paper's bound holds for every voltage.
-            voltage_range_v: (f64::NEG_INFINITY, f64::INFINITY),
-            message: fit.invertibility_message(),
-            samples,
-            steps,
-            std_errors: std_errors.into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
-        })
+        // The paper's bound holds for every voltage.
+        let range = (f64::NEG_INFINITY, f64::INFINITY);
+        Self::from_family_fit(py, &core::HysteresisFit::from_paper(fit, range), samples, steps)
     }
 
     /// The result for a family's `fit` (`identify_model`'s), from `samples` samples (the
