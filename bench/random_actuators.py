@@ -1,7 +1,7 @@
 """Issue 20's goals on random actuators, offline (no daemon, no bus), along ``piezolin
 calibrate``'s path: ``python bench/random_actuators.py [--draws 20] [--rate-hz 10000]
 [--hold-s 20] [--first-seed 0] [--symmetric] [--hysteresis {plays,generalized-bouc-wen}]
-[--dead-time]`` (``--dead-time``: as ``calibrate --dead-time``).
+[--no-dead-time]`` (``--no-dead-time``: as ``calibrate --no-dead-time``).
 
 For each seed, ``Plant.random_params(seed, rate_hz=fs)`` is the actuator (``Plant(**p)`` is
 the same actuator every time, its noise included: the noise seed is ``p["seed"]``). It is
@@ -141,7 +141,8 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--symmetric", action="store_true", help="the paper's symmetric Bouc-Wen, scaled")
     ap.add_argument("--hysteresis", choices=["plays", "generalized-bouc-wen"], default=None)
-    ap.add_argument("--dead-time", action="store_true", help="fit the dead time too (calibrate --dead-time)")
+    ap.add_argument("--dead-time", action=argparse.BooleanOptionalAction, default=True,
+                    help="fit the dead time with the lag (default; --no-dead-time as calibrate --no-dead-time)")
     args = ap.parse_args()
     cols = columns(args.symmetric)
     print(f"{args.draws} draws from seed {args.first_seed}, {args.rate_hz:g} Hz, holds {args.hold_s:g} s; "

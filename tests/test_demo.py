@@ -165,8 +165,10 @@ def test_complete_demo_report_and_figures(complete_out: Path) -> None:
     assert set(r["selection"]) == {"chosen", "forced", "bouc-wen", "generalized-bouc-wen", "prandtl-ishlinskii"}
     assert "input_map" in complete
     true_delay_s = r["true"]["lag_tau_s"] + r["true"]["dead_time_s"]
-    # (with a dead time when the calibration kept 95 % of its readings, else the lag alone).
     assert 0.5 * true_delay_s < complete["lag_tau_s"] + complete.get("dead_time_s", 0.0) < 1.5 * true_delay_s
+    # The dead time fitted with it: 0.14 samples at 1 kHz, where a search blind to the level
+    # before each step found 1.5-1.7 and the compensator led by that much.
+    assert complete.get("dead_time_s", 0.0) < r["true"]["dead_time_s"] + 0.3e-3
     assert len(complete["creep"]["tau_s"]) > 3
     # The held-out validation: on the demo's actuator measured 0.025 % of the span with both
     # cores busy (2026-12-18); the bound is 2x that.

@@ -103,16 +103,16 @@ def test_identify_names_a_bad_family_option(bad: dict[str, object], message: str
     assert message in str(e.value)
 
 
-def test_the_dead_time_is_fitted_on_request() -> None:
-    # 1.9 samples of dead time behind a 1.3 ms lag: recovered with dead_time=True; by default
+def test_the_dead_time_is_fitted_and_can_be_left_out() -> None:
+    # 1.9 samples of dead time behind a 1.3 ms lag: recovered by default; with dead_time=False
     # the lag alone is fitted, and takes the delay.
     params = Plant.random_params(1, rate_hz=FS, hysteresis="generalized-bouc-wen")
     u, y = calibration_record(params)
     kw = dict(fs=FS, creep=True, dynamics=True, model="generalized-bouc-wen", voltage_range_v=(-LIMIT_V, LIMIT_V))
-    fitted = pl.identify(u, y, dead_time=True, **kw)  # type: ignore[arg-type]
+    fitted = pl.identify(u, y, **kw)  # type: ignore[arg-type]
     assert isinstance(fitted.model, pl.Model)
     assert fitted.model.dead_time_s * FS == pytest.approx(params["dead_time_s"] * FS, abs=0.1)  # type: ignore[operator]
     assert fitted.model.lag_tau_s == pytest.approx(params["lag_tau_s"], rel=0.05)
-    lag_only = pl.identify(u, y, **kw)  # type: ignore[arg-type]
+    lag_only = pl.identify(u, y, dead_time=False, **kw)  # type: ignore[arg-type]
     assert isinstance(lag_only.model, pl.Model) and lag_only.model.dead_time_s == 0.0
     assert lag_only.model.lag_tau_s > fitted.model.lag_tau_s

@@ -148,7 +148,7 @@ class Calibration:
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
               plot: str | Path | None = None, progress: Any = None,
-              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO, dead_time: bool = False) -> Calibration:
+              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO, dead_time: bool = True) -> Calibration:
     """Drives ``calibration_signal`` through the daemon configured by ``config_path`` in
     voltage mode, identifies the complete model of each hysteresis family (the creep law
     extrapolated to ``creep_tail_s``, None: only as far as the holds show it), validates each on
@@ -157,7 +157,7 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     replaced; its amplifier limits, slew limit and bus are kept. The amplitude defaults to the
     smaller voltage limit. ``selection.NoUsableModel`` (an ``InputError``) when no family can
     compensate; nothing is written then. ``dead_time``: fit a pure delay with the lag
-    (``identify``'s ``dead_time``, off by default: it says why)."""
+    (``identify``'s ``dead_time``; False: the lag alone)."""
     from piezolin import config, daemon, report
 
     config_path, out = Path(config_path), Path(out)

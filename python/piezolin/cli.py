@@ -326,9 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", choices=(AUTO, *FAMILIES), default=AUTO,
                    help="the hysteresis family (default auto: every family fitted, validated on the held-out part, "
                         "the simplest within 10%% of the lowest error kept)")
-    c.add_argument("--dead-time", action="store_true",
-                   help="also fit a pure delay with the lag (off by default: on records made through the daemon "
-                        "the delay search has found delays the actuator does not have)")
+    c.add_argument("--dead-time", action=argparse.BooleanOptionalAction, default=True,
+                   help="fit a pure delay with the lag (default; --no-dead-time: the lag alone, which then takes "
+                        "the delay)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

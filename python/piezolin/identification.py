@@ -252,7 +252,7 @@ def identify(
     creep_tail_s: float | None = CREEP_TAIL_S,
     model: str | None = None,
     input_map: bool | None = None,
-    dead_time: bool = False,
+    dead_time: bool = True,
     voltage_range_v: tuple[float, float] | None = None,
     plays: int | None = None,
     validation_s: float | None = None,
@@ -301,10 +301,8 @@ def identify(
     family other than the paper's always gives a ``Model`` and needs ``fs``. ``input_map``
     also fits the field-dependent gain ``φ(U) = U + c2·U² + c3·U³`` (None: for every family but
     the paper's static fit). ``dead_time`` (with ``dynamics``) fits a pure delay with the
-    lag; without it a delay reads as a longer lag. Off by default: offline it is recovered within
-    0.05 samples, but on records made through the daemon the search has found 1.6 samples where
-    the actuator had 0.14, whether readings were missing or not, and a compensator previewing
-    that leads by as much. ``voltage_range_v`` ``(lo, hi)``
+    lag (False: the lag alone, which then takes the delay and comes out about that much longer).
+    ``voltage_range_v`` ``(lo, hi)``
     [V]: the voltages the model must be invertible over (None: the record's); a compensator's
     limits should lie within it. ``Fit.margin_um_per_v`` is how far from not invertible it is.
     ``model="auto"`` fits every family on all but the record's last ``validation_s`` [s] (None:

@@ -81,13 +81,26 @@ impl DeadTime {
         self.delay_s
     }
 
-    /// The low-frequency delay at the samples [samples of the current period]: the whole delay
-    /// behind a lag or a mode, its whole samples behind a held output.
+    /// The low-frequency delay at the samples [samples of the current period], what a
+    /// preview must cover: its whole samples, and of the fraction `f` what shows at the
+    /// samples. Behind a held output none; behind a lag (`a = exp(−ts/τ)`) the delayed lag
+    /// samples as `y_k = a·y_{k−1} + b0·x_k + b1·x_{k−1}` with `b1 = a^(1−f) − a`, a delay of
+    /// `b1/(1 − a)` (from 0 for a lag much shorter than a sample to `f` for a long one: a lag
+    /// of 0.28 samples behind 0.14 samples of delay shows 0.019 of them, and previewing all
+    /// 0.14 led by 0.9° at 20 Hz and 1 kHz). Behind a mode (at most a tenth of the rate, slow
+    /// within a sample) the whole fraction.
     pub(crate) fn delay_samples(&self) -> f64 {
         let samples = self.delay_s / self.ts_s;
-        match self.last {
-            Last::Held => math::floor(samples * (1.0 + 1e-9)),
-            _ => samples,
+        let whole = math::floor(samples * (1.0 + 1e-9));
+        let f = (samples - whole).max(0.0);
+        match &self.last {
+            Last::Held => whole,
+            Last::Lag(l) if l.tau_s() > 0.0 => {
+                let a = math::exp(-self.ts_s / l.tau_s());
+                whole + (math::exp(-(1.0 - f) * self.ts_s / l.tau_s()) - a) / (1.0 - a)
+            }
+            Last::Lag(_) => whole,
+            Last::Bending(_) => samples,
         }
     }
 

@@ -5,7 +5,11 @@
 //! independent), so the output is `α + β·g(t)` plus a drift, `g` the unit step response of `G`.
 //! The dynamics minimize that form's misfit summed over the steps, each step's `α, β` and
 //! drift solved linearly inside (variable projection): a golden-section search on `ln τ` for
-//! the lag alone, Nelder–Mead from a frequency grid with a mode.
+//! the lag alone, Nelder–Mead from a frequency grid with a mode. Each window begins
+//! [`PRE_STEP_SAMPLES`] before its step, where `g = 0`: those readings fix `α`, so the share of
+//! the step the first readings after it show is fitted, not absorbed into `β` (after a lag's
+//! first sample, a delay of less than a sample only scales the exponential, and without the
+//! level before the step any delay below one sample fitted equally well).
 //!
 //! **Dead time.** A pure delay `Td` makes `g(t − Td)`. A first-order lag fitted in its place
 //! comes out too long (about `Td` too long) and leaves a phase error growing with frequency. A
@@ -29,6 +33,10 @@ use crate::model;
 /// The largest dead time searched [samples]: DAC update, amplifier, sensor filter and bus
 /// together take a few samples at kHz rates.
 pub const MAX_DEAD_TIME_SAMPLES: f64 = 8.0;
+
+/// Readings before each step in its window [samples]: the level the step starts from, read
+/// at the end of the hold before it.
+pub(crate) const PRE_STEP_SAMPLES: usize = 8;
 
 /// The linear dynamics `G` (lag, then bending, then the dead time), as the model computes them:
 /// a template cloned for each simulation.
@@ -250,8 +258,8 @@ pub(crate) fn settle_samples(d: &Dynamics, ts: f64) -> usize {
 }
 
 /// Misfit of `yw ≈ α + β·g + γ·j` for the unit step response `g` of the candidate dynamics,
-/// summed over the windows (all one length, each with its own `α, β, γ`), over the readings
-/// each window has (NaN: missing).
+/// summed over the windows (all one length, each with its own `α, β, γ`, the step at
+/// [`PRE_STEP_SAMPLES`] into each), over the readings each window has (NaN: missing).
 fn step_misfit(
     windows: &[Vec<f64>],
     ts: f64,
@@ -264,8 +272,9 @@ fn step_misfit(
     };
     let mut d = d.settled_at(0.0);
     let scale = 1.0 / windows[0].len() as f64;
-    let rows: Vec<Vector3<f64>> =
-        (0..windows[0].len()).map(|j| Vector3::new(1.0, d.step(1.0), j as f64 * scale)).collect();
+    let rows: Vec<Vector3<f64>> = (0..windows[0].len())
+        .map(|j| Vector3::new(1.0, d.step(if j < PRE_STEP_SAMPLES { 0.0 } else { 1.0 }), j as f64 * scale))
+        .collect();
     let mut misfit = 0.0;
     for yw in windows {
         let Some(&y0) = yw.iter().find(|v| !v.is_nan()) else {

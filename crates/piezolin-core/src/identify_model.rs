@@ -44,6 +44,7 @@ use crate::error::{check_finite, check_readings, check_same_len, InputError};
 use crate::identify::{IdentifyError, IdentifyOptions};
 use crate::identify_dynamics::{
     consistent_steps, fit_dynamics, settle_samples, skip_samples, Dynamics, DynamicsParts, FreeResponse,
+    PRE_STEP_SAMPLES,
 };
 use crate::identify_families::{identify_family_through, FamilyOptions, HysteresisFit};
 use crate::linear::{CreepMode, Lag};
@@ -213,11 +214,17 @@ pub fn identify_model(u: &[f64], y: &[f64], opts: &ModelIdentifyOptions) -> Resu
         if !step_starts.is_empty() {
             // The record with the creep found so far removed, after each step.
             let all: Vec<Vec<f64>> = (step_starts.iter())
-                .map(|&k0| {
-                    let mut yw: Vec<f64> = y[k0..k0 + window].to_vec();
-                    for (r, k) in regressors.iter().zip(&creep_k) {
-                        for (j, v) in yw.iter_mut().enumerate() {
-                            *v -= k * r[k0 + j];
+                .map(|&k| {
+                    // From PRE_STEP_SAMPLES before the step; of a hold before it shorter than
+                    // that (a window of fewer samples), the missing ones read as not read.
+                    let pre = PRE_STEP_SAMPLES.min(window);
+                    let k0 = k - pre;
+                    let mut yw: Vec<f64> = core::iter::repeat_n(f64::NAN, PRE_STEP_SAMPLES - pre)
+                        .chain(y[k0..k + window].iter().copied())
+                        .collect();
+                    for (r, c) in regressors.iter().zip(&creep_k) {
+                        for (v, &x) in yw[PRE_STEP_SAMPLES - pre..].iter_mut().zip(&r[k0..]) {
+                            *v -= c * x;
                         }
                     }
                     yw
@@ -619,9 +626,9 @@ mod tests {
     #[test]
     fn several_steps_named_average_the_noise_out_of_the_lag() {
         // A 1 kHz calibration: a 1 ms lag shows in three or four samples after each 5 V step,
-        // so 15 nm of sensor noise moves the lag fitted on one step by a few per cent. Six
+        // so 15 nm of sensor noise moves the lag fitted on one step by about a per cent. Six
         // steps fitted together must scatter at least twice less (√6 from the noise alone;
-        // measured 2.1 % RMS from the first step, 0.24 % from all six).
+        // measured 0.73 % RMS from the first step, 0.21 % from all six).
         let fs = 1000.0;
         let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
         let mut starts = Vec::new();
@@ -646,7 +653,7 @@ mod tests {
             six.push(lag(starts.clone()));
         }
         let rms = |e: &[f64]| math::sqrt(e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64);
-        assert!(rms(&one) > 0.01, "one step: {one:?}");
+        assert!(rms(&one) > 0.004, "one step: {one:?}");
         assert!(rms(&six) < rms(&one) / 2.0, "six steps: {six:?}, one: {one:?}");
     }
 
@@ -873,6 +880,40 @@ mod tests {
             let lag = identify_model(&u, &y, &without).unwrap().model.lag_tau_s.unwrap();
             let with = got.lag_tau_s.unwrap();
             assert!(lag > with + 0.1 * samples / fs, "{samples}: {lag} without the dead time, {with} with it");
+        }
+    }
+
+    #[test]
+    fn a_delay_shorter_than_a_sample_behind_a_lag_shorter_than_one() {
+        // The demo's actuator at 1 kHz: a 0.28 ms lag behind 0.14 (or 0.5) ms of dead time, 5 nm
+        // of noise, five noise draws. Both end inside the first sample after a step, where only
+        // the share of the step read there tells them apart: without the level before each
+        // step in its window any delay below a sample fitted as well, and the search returned
+        // 0 to 1.7 samples. The second sample after a step holds the rest of the step within
+        // the noise, so the lag and the delay still trade a little (measured: within 0.15
+        // samples and 17 %).
+        let fs = 1000.0;
+        let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
+        for _ in 0..6 {
+            u.extend(vec![0.0; 500]);
+            u.extend(vec![5.0; 500]);
+        }
+        u.extend(vec![0.0; 500]);
+        let opts = ModelIdentifyOptions { creep_taus_s: vec![], dead_time: true, ..ModelIdentifyOptions::new(fs) };
+        for (samples, seed) in [0.14, 0.5].into_iter().flat_map(|d| (1..=5).map(move |s| (d, s))) {
+            let p = ModelParams {
+                creep: vec![],
+                bending: None,
+                lag_tau_s: Some(2.8e-4),
+                dead_time_s: samples / fs,
+                ..truth()
+            };
+            let noise = gaussian(seed, u.len());
+            let y: Vec<f64> = simulate(&p, &u, fs).iter().zip(noise).map(|(v, e)| v + 0.005 * e).collect();
+            let got = identify_model(&u, &y, &opts).unwrap().model;
+            let (delay, lag) = (got.dead_time_s * fs, got.lag_tau_s.unwrap());
+            assert!((delay - samples).abs() < 0.2, "{samples} (noise {seed}): {delay} samples");
+            assert!(rel(lag, 2.8e-4) < 0.2, "{samples} (noise {seed}): lag {lag}");
         }
     }
 }

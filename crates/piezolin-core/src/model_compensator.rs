@@ -791,6 +791,26 @@ mod family_tests {
     }
 
     #[test]
+    fn preview_covers_what_a_fraction_of_a_sample_delays_behind_a_short_lag() {
+        // The demo's actuator at 1 kHz: a 0.28 ms lag behind 0.14 ms of dead time. The lag all
+        // but settles within a sample, so of the 0.14 samples of delay only 0.019 show at the
+        // samples; previewing all of them led the output by 0.9° at 20 Hz.
+        let fs = 1000.0;
+        for family in families() {
+            let p = ModelParams { lag_tau_s: Some(2.8e-4), ..full(family, None, 1.4e-4) };
+            let model = Model::new(p, fs).unwrap();
+            let yr: Vec<f64> = sine(40.0, 20.0, fs, 1200).into_iter().map(|y| y + 20.0).collect();
+            let mut comp = ModelCompensator::new(&model, RANGE.0, RANGE.1, PrefilterOptions::default()).unwrap();
+            let mut u = alloc::vec![0.0; yr.len()];
+            comp.compensate_preview_into(&yr, &mut u);
+            let mut y = alloc::vec![0.0; yr.len()];
+            model.clone().simulate_into(&u, fs, &mut y).unwrap();
+            let phase = crate::metrics::phase_lag_deg(&yr[600..1150], &y[600..1150], fs, 20.0).unwrap();
+            assert!(phase.abs() < 0.02, "{phase}° with {} samples previewed", comp.delay_s() * fs);
+        }
+    }
+
+    #[test]
     fn clipping_keeps_every_family_with_the_applied_voltage() {
         let fs = 10_000.0;
         for family in families() {
