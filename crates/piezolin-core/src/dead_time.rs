@@ -94,12 +94,11 @@ impl DeadTime {
         let whole = math::floor(samples * (1.0 + 1e-9));
         let f = (samples - whole).max(0.0);
         match &self.last {
-            Last::Held => whole,
             Last::Lag(l) if l.tau_s() > 0.0 => {
                 let a = math::exp(-self.ts_s / l.tau_s());
                 whole + (math::exp(-(1.0 - f) * self.ts_s / l.tau_s()) - a) / (1.0 - a)
             }
-            Last::Lag(_) => whole,
+            Last::Held | Last::Lag(_) => whole,
             Last::Bending(_) => samples,
         }
     }

@@ -847,28 +847,34 @@ mod tests {
         }
     }
 
+    /// The paper's hysteresis behind a lag of `lag_tau_s` and a dead time of `dead_time_s` [s].
+    fn lag_and_delay(lag_tau_s: f64, dead_time_s: f64) -> ModelParams {
+        ModelParams { creep: vec![], bending: None, lag_tau_s: Some(lag_tau_s), dead_time_s, ..truth() }
+    }
+
+    /// `sine` samples of a 70 V sine of `period` samples, then six 5 V steps up and down, each
+    /// level held `hold` samples, and `hold` at 0 V.
+    fn sine_then_steps(sine: u32, period: f64, hold: usize) -> Vec<f64> {
+        let mut u: Vec<f64> =
+            (0..sine).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / period)).collect();
+        for _ in 0..6 {
+            u.extend(vec![0.0; hold]);
+            u.extend(vec![5.0; hold]);
+        }
+        u.extend(vec![0.0; hold]);
+        u
+    }
+
     #[test]
     fn the_dead_time_is_recovered_with_the_lag() {
         // 0, 1.5 and 3 samples of dead time at 10 kHz behind a 0.6 ms lag: the delay within 0.05
         // samples, the lag within 5 % (a fractional delay's interpolation is itself a little lag); without the dead time in the fit, the delay reads as a
         // longer lag.
         let fs = 10_000.0;
-        let mut u: Vec<f64> =
-            (0..3000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / 2000.0)).collect();
-        for _ in 0..6 {
-            u.extend(vec![0.0; 1500]);
-            u.extend(vec![5.0; 1500]);
-        }
-        u.extend(vec![0.0; 1500]);
+        let u = sine_then_steps(3000, 2000.0, 1500);
         let opts = ModelIdentifyOptions { creep_taus_s: vec![], dead_time: true, ..ModelIdentifyOptions::new(fs) };
         for samples in [0.0, 1.5, 3.0] {
-            let p = ModelParams {
-                creep: vec![],
-                bending: None,
-                lag_tau_s: Some(6e-4),
-                dead_time_s: samples / fs,
-                ..truth()
-            };
+            let p = lag_and_delay(6e-4, samples / fs);
             let y = simulate(&p, &u, fs);
             let got = identify_model(&u, &y, &opts).unwrap().model;
             assert!((got.dead_time_s * fs - samples).abs() < 0.05, "{samples}: {} samples", got.dead_time_s * fs);
@@ -893,21 +899,10 @@ mod tests {
         // the noise, so the lag and the delay still trade a little (measured: within 0.15
         // samples and 17 %).
         let fs = 1000.0;
-        let mut u: Vec<f64> = (0..2000).map(|k| 70.0 * math::sin(core::f64::consts::TAU * f64::from(k) / fs)).collect();
-        for _ in 0..6 {
-            u.extend(vec![0.0; 500]);
-            u.extend(vec![5.0; 500]);
-        }
-        u.extend(vec![0.0; 500]);
+        let u = sine_then_steps(2000, fs, 500);
         let opts = ModelIdentifyOptions { creep_taus_s: vec![], dead_time: true, ..ModelIdentifyOptions::new(fs) };
         for (samples, seed) in [0.14, 0.5].into_iter().flat_map(|d| (1..=5).map(move |s| (d, s))) {
-            let p = ModelParams {
-                creep: vec![],
-                bending: None,
-                lag_tau_s: Some(2.8e-4),
-                dead_time_s: samples / fs,
-                ..truth()
-            };
+            let p = lag_and_delay(2.8e-4, samples / fs);
             let noise = gaussian(seed, u.len());
             let y: Vec<f64> = simulate(&p, &u, fs).iter().zip(noise).map(|(v, e)| v + 0.005 * e).collect();
             let got = identify_model(&u, &y, &opts).unwrap().model;
