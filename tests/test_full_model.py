@@ -234,9 +234,11 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
     (which rings for 0.15 s after every step), the complete compensator left a loop at 5-20 Hz,
     because the creep fit waited for the ringing to end and missed the 10-30 ms creep modes.
     Measured on this test's record (20 s holds; the bench's 2-minute holds gave 1.1-1.4 %):
-    1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° after; with today's
-    seeded noise 0.078-0.087 % and within 0.0052° (deterministic: the same every run). The
-    bounds keep 1.4× and 3× of that (the goal is 0.5 %)."""
+    1.3-1.9 % and 0.3-0.5° of phase before, 0.09-0.11 % and within 0.012° after. With today's
+    seeded noise (deterministic: the same every run) and the dead time fitted by default (0.045
+    samples here: the amplifier's 5 kHz pole), 0.095-0.119 % and within 0.012°; without it
+    0.088-0.092 % and within 0.0066°. The bounds (0.12 %, 0.015°) are barely above the first:
+    the goal is 0.5 %."""
     from piezolin.sim import Plant
 
     u = pl.calibration_signal(FS, 80.0, step_v=5.0, hold_s=20.0)
