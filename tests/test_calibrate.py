@@ -120,8 +120,8 @@ def test_calibration_fits_every_step_on_the_readings_that_exist() -> None:
     assert whole.model.lag_tau_s == pytest.approx(1e-3, rel=0.02)
     assert holed.model.lag_tau_s == pytest.approx(whole.model.lag_tau_s, rel=0.01)
     assert holed.model.hysteresis.dp == pytest.approx(whole.model.hysteresis.dp, rel=1e-3)
-    # With three quarters of every step's window missing, the refusal says why.
+    # With nine tenths of every step's window missing, the refusal says why.
     for e in edges:
-        gaps[e:e + 75] = np.nan
-    with pytest.raises(pl.InputError, match=r"none of the 12 voltage step\(s\) .* has readings for half of the 0.1 s"):
+        gaps[e:e + 90] = np.nan
+    with pytest.raises(pl.InputError, match=r"none of the 12 voltage step\(s\) .* has readings for 20 % of the 0.1 s"):
         pl.identify(u[:n_id], gaps[:n_id], fs=rate, creep=True, dynamics=True)

@@ -93,9 +93,14 @@ def test_csv_reference_file_is_sent_sample_by_sample_and_ends(tmp_path: Path, mo
     np.savetxt(tmp_path / "ref.csv", values, delimiter=",")
     out, rec, _ = run(tmp_path, monkeypatch, reference='kind = "file"\npath = "ref.csv"', duration=10.0)
     assert (out.exit_code, out.reason) == (0, "reference ended")
+    # Every sample has its tick, the last one too (sent, or skipped by a loaded machine: then
+    # its row records the sample that was due), and the ramp follows (a tick skipped past the
+    # end records no sample: NaN).
+    sample = ((rec["flags"] & record.RAMP) == 0) & np.isfinite(rec[VOLTS])
+    assert rec["index"][sample].tolist() == list(range(300))
+    np.testing.assert_allclose(rec[VOLTS][sample], values, rtol=0, atol=1e-12)
     ok = running(rec)
-    assert rec["index"][ok].max() == 299
-    np.testing.assert_allclose(rec[VOLTS][ok], values[rec["index"][ok]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rec["u_v"][ok], values[rec["index"][ok]], rtol=0, atol=1e-12)
 
 
 def test_repeat_starts_the_file_over(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -74,7 +74,9 @@ def test_demo_holds_the_readmes_claims(demo_out: Path) -> None:
     # The metrics agree with each other: the largest error is within a few RMSE of noise-free
     # tracking, and the report says at which tick it is.
     assert c["max_error_um"] <= 8 * c["rmse_um"], c
-    assert c["readings"] >= 100, c
+    # The readings counted are those of the two steady periods' 2000 ticks (a loaded machine
+    # skips ticks, and the readings around them are left out): never an interpolated one.
+    assert 3 <= c["readings"] <= 2000, c
 
 
 def test_demo_identifies_the_plants_true_parameters(demo_out: Path) -> None:
@@ -212,7 +214,7 @@ def test_sweep_segments_and_their_metrics() -> None:
     index = np.arange(2, ref.size)
     y = ref[index - 2]
     run = report.Run(path="synthetic", mode="compensated", rate_hz=rate, index=index, t_s=index / rate, yr=ref[index],
-                     u_v=y / 1.6, y_um=y, measured=np.ones(index.size, dtype=bool), stats={}, config={},
+                     u_v=y / 1.6, y_um=y, measured=np.ones(index.size, dtype=bool), y_sampled_um=y, stats={}, config={},
                      lateness_histogram=[])
     got = complete.sweep_metrics(run, segments)
     assert list(got) == ["0.1", "2", "20"]
@@ -236,7 +238,8 @@ def test_step_hold_metrics() -> None:
     measured[5000:6000] = False
     yr = np.full(index.size, 60.0)
     run = report.Run(path="synthetic", mode="compensated", rate_hz=rate, index=index, t_s=t, yr=yr, u_v=yr / 1.6,
-                     y_um=yr + 0.01 * t, measured=measured, stats={}, config={}, lateness_histogram=[])
+                     y_um=yr + 0.01 * t, measured=measured, y_sampled_um=np.where(measured, yr + 0.01 * t, np.nan),
+                     stats={}, config={}, lateness_histogram=[])
     m = complete.step_metrics(run)
     assert m["hold_s"] == pytest.approx(20.0)
     assert m["err_at_1s_um"] == pytest.approx(0.01, rel=1e-3) and m["err_at_10s_um"] == pytest.approx(0.1, rel=1e-3)

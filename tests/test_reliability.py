@@ -589,7 +589,11 @@ def test_safe_ramp_is_no_faster_than_the_slew_limit(tmp_path: Path, monkeypatch:
     ramp = np.flatnonzero(rec["flags"] & record.RAMP)
     steps = -np.diff(rec["u_v"][ramp[0] - 1:])
     assert steps.max() <= 50.0 / 1000 + 1e-9 and rec["u_v"][-1] == 0.0
-    assert ramp.size >= 40.0 / 50.0 * 1000 - 2  # 0.8 s down from 40 V
+    # Up from 0 V at the same limit (0.8 s to 40 V, less where a loaded machine skipped ticks:
+    # a skipped tick moves nothing), then down in as many ticks sent as the voltage reached.
+    u_start = rec["u_v"][ramp[0] - 1]
+    assert 20.0 <= u_start <= 40.0
+    assert ramp.size >= u_start / (50.0 / 1000) - 2
     assert_brought_down(cap.node)
 
 

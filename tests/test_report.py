@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import piezolin as pl
-from piezolin import readings, record, report
+from piezolin import readings, record, report, sim
 
 RATE_HZ, FREQ_HZ = 1000.0, 5.0
 
@@ -134,6 +134,54 @@ def test_schedule_judges_readings_as_off_schedule_does(seed: int) -> None:
         assert np.array_equal(got, want), part
 
 
+def test_a_reading_after_skipped_ticks_is_placed_at_the_end_of_the_hold() -> None:
+    """Ticks 12, 13 and 16 skipped: the reading answering 11 was sampled when 14's setpoint
+    arrived (the end of tick 13, 11's voltage held through 12 and 13), the one answering 15 at
+    the end of 16; others at their own tick, those of no tick of the record unmoved."""
+    index = np.arange(10, 18)
+    flags = np.array([0, 0, 1, 1, 0, 0, 1, 0], np.uint8) * record.SKIPPED
+    y_tick = np.array([-1, 9, 10, 11, 14, 15, 17, 40])
+    assert readings.sampled_tick(index, flags, y_tick).tolist() == [-1, 9, 10, 13, 14, 16, 17, 40]
+
+
+def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_path: Path) -> None:
+    """A loaded machine skips one tick in five: the record's voltage holds through them, and
+    every reading sampled (one per tick sent) is the actuator's response at the end of the
+    tick it is placed at, its lag included; the metrics' off-schedule rule would leave out
+    about half of them."""
+    rng = np.random.default_rng(5)
+    n = 3000
+    t = np.arange(n) / RATE_HZ
+    u_ref = 40.0 * np.sin(2 * np.pi * 7.0 * t) + np.where(t % 0.5 < 0.25, 10.0, -10.0)
+    sent = rng.random(n) >= 0.2
+    sent[:3] = True
+    last = np.maximum.accumulate(np.where(sent, np.arange(n), 0))
+    u = u_ref[last]  # a skipped tick holds the voltage of the last one sent
+    plant = sim.Plant(**{**sim.IDEAL, "lag_tau_s": 2e-3})
+    y_end = plant.run(u, RATE_HZ)  # the sensor at the end of each tick
+    # Row m sent records the reading its setpoint's arrival sampled (the end of m − 1), tagged
+    # with the tick sent before m; skipped rows repeat the latest reading.
+    prev_sent = np.r_[-1, last[:-1]]
+    y_um = np.r_[np.nan, y_end[:-1]]
+    y_tick = prev_sent.copy()
+    for m in range(1, n):
+        if not sent[m]:
+            y_um[m], y_tick[m] = y_um[m - 1], y_tick[m - 1]
+    idx = np.arange(n, dtype=np.uint64)
+    cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": np.where(sent, idx * 1_000_000 + 7_000, 0),
+            "ur_v": u_ref, "u_v": u, "code": np.zeros(n, np.int16), "y_um": y_um, "y_tick": y_tick,
+            "flags": np.where(sent, 0, record.SKIPPED).astype(np.uint8)}
+    path = Path(record.write_npz(tmp_path / "r.npz", cols, {"rate_hz": RATE_HZ, "ticks": n},
+                                 {"reference": {"kind": "file"}}, "voltage"))
+    run = report.load_run(path)
+    got_u, got_y = report.voltage_and_readings(run)
+    assert np.array_equal(got_u, u[run.index])
+    placed = np.isfinite(got_y)
+    np.testing.assert_allclose(got_y[placed], y_end[run.index[placed]], rtol=0, atol=1e-12)
+    assert placed.sum() >= sent[run.index[0] + 1:].sum() - 1  # every sampled reading but the last
+    assert run.measured.sum() < 0.6 * placed.sum()
+
+
 def test_a_window_gives_the_metrics_of_its_steady_periods(daemon_record: Path) -> None:
     """--window 4.1:9.3 s: its 26 whole periods, computed as `metrics` computes them on
     the run cut one period before the window (its settling period) and at its end."""
@@ -142,7 +190,7 @@ def test_a_window_gives_the_metrics_of_its_steady_periods(daemon_record: Path) -
     lo, hi = int(4.1 * RATE_HZ) - per, int(9.3 * RATE_HZ)
     sel = (run.index >= lo) & (run.index < hi)
     part = dataclasses.replace(run, index=run.index[sel], t_s=run.t_s[sel], yr=run.yr[sel], u_v=run.u_v[sel],
-                               y_um=run.y_um[sel], measured=run.measured[sel])
+                               y_um=run.y_um[sel], measured=run.measured[sel], y_sampled_um=run.y_sampled_um[sel])
     got = report.summarize(daemon_record, window_s=(4.1, 9.3), chunk_rows=500)
     assert_same_metrics(got.metrics, report.metrics(part, FREQ_HZ))
     assert got.steady_s == (4.1, 9.3) and not got.tracking.envelope

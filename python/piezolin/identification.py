@@ -280,7 +280,7 @@ def identify(
     size (``calibration_signal``'s dynamics steps; its larger steps are the creep holds', which
     the amplifier slews), at most ``step_max_v`` [V] if given, or the steps whose first
     samples are ``steps_at`` (``InputError`` naming the first that is no such step). A step is
-    fitted where half of its window or more was read; missing readings are left out, never
+    fitted where a fifth of its window or more was read; missing readings are left out, never
     interpolated (interpolated just after an edge they read as extra lag). Several steps
     matter: at 1 kHz a 1 ms lag fitted on one step scatters by a few per cent with the sensor
     noise, and ``n`` steps divide that by ``√n`` or more. ``Fit.dynamics_steps`` names those

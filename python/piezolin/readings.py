@@ -20,6 +20,11 @@ The rules:
   lag; a skipped ``k + 1`` holds ``k``'s voltage for two ticks or more, so the reading lacks the
   lag every other reading has. Both say how the machine kept time, not how well the model
   compensates. Left out and counted.
+
+Identification asks a different question: not how well the reference was tracked but how the
+actuator answers the voltage it had. Its input is that voltage at every tick (a skipped tick's:
+the voltage held), so a reading after skipped ticks is as good as any other once it sits at the
+tick whose end the sensor sampled it (``sampled_tick``): the off-schedule rule does not apply.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ __all__ = [
     "left_out",
     "off_schedule",
     "reading",
+    "sampled_tick",
     "trusted",
     "usable",
 ]
@@ -134,6 +140,22 @@ def off_schedule(index: npt.NDArray[Any], flags: npt.NDArray[Any], y_tick: npt.N
     on_schedule[2:] &= sent[1:-1] & sent[:-2]
     on_schedule[:-1] &= sent[1:]
     return (y_tick >= index[0]) & ~on_schedule[np.clip(y_tick - index[0], 0, n - 1)]
+
+
+def sampled_tick(index: npt.NDArray[Any], flags: npt.NDArray[Any], y_tick: npt.NDArray[Any]) -> npt.NDArray[np.int64]:
+    """The tick at whose end each row's reading was sampled [tick index]. A reading answers the
+    voltage of the last setpoint sent before the one whose arrival sampled it (``y_tick``); when
+    ticks were skipped in between, the actuator held that voltage through them and the sample
+    was taken at the end of the last one: the tick before the next one sent after ``y_tick``.
+    Readings of ticks outside the record, or of its last tick sent, keep ``y_tick``."""
+    y_tick = np.asarray(y_tick, dtype=np.int64)
+    sent = np.flatnonzero((np.asarray(flags) & SKIPPED) == 0)
+    k = y_tick - int(index[0])
+    next_sent = np.searchsorted(sent, k, side="right")
+    moved = (k >= 0) & (k < index.size) & (next_sent < sent.size)
+    out = y_tick.copy()
+    out[moved] = int(index[0]) + sent[next_sent[moved]] - 1
+    return out
 
 
 def usable(index: npt.NDArray[Any], flags: npt.NDArray[Any], y_tick: npt.NDArray[Any]) -> npt.NDArray[Any]:

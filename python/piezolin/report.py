@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
-from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, usable
+from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_tick, usable
 from piezolin.record import RAMP, Record, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
@@ -52,6 +52,10 @@ class Run:
     y_um: FloatArray
     #: Whether a reading answers the tick (False: skipped tick or lost frame, ``y_um`` filled in).
     measured: npt.NDArray[np.bool_]
+    #: For identification: each reading at the tick whose end the sensor sampled it
+    #: (``readings.sampled_tick``), NaN at ticks none was sampled at; nothing interpolated and
+    #: nothing left out for being off schedule (the input is the voltage the actuator had).
+    y_sampled_um: FloatArray
     stats: dict[str, Any]
     config: dict[str, Any]
     lateness_histogram: list[tuple[int, int]]
@@ -133,6 +137,7 @@ def _load_run(path: Path) -> Run:
     trust = usable(index, flags, y_tick)  # the rules' left-out readings flagged as unknown
     y_next = aligned_displacement(index, y_um, y_tick, flags=trust)
     measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=trust))
+    y_sampled = aligned_displacement(index, y_um, sampled_tick(index, flags, y_tick), interpolate=False, flags=flags)
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
     first = int(np.argmax(keep)) if keep.any() else len(keep)
     keep[:first] = False
@@ -142,7 +147,7 @@ def _load_run(path: Path) -> Run:
     return Run(
         path=str(path), mode=mode, rate_hz=rate, index=index[sel],
         t_s=index[sel] / rate, yr=yr_col[sel].astype(np.float64), u_v=cols["u_v"][sel].astype(np.float64),
-        y_um=y_next[sel], measured=measured[sel], stats=stats, config=cfg,
+        y_um=y_next[sel], measured=measured[sel], y_sampled_um=y_sampled[sel], stats=stats, config=cfg,
         lateness_histogram=[tuple(b) for b in stats.get("lateness_histogram", [])],
         left_out=left,
     )
@@ -151,8 +156,8 @@ def _load_run(path: Path) -> Run:
 def voltage_and_readings(run: Run) -> tuple[FloatArray, FloatArray]:
     """``(u_v, y_um)`` for identification (``piezolin.identify``): the voltage the actuator had
     at every tick (for a skipped tick the voltage held: its reference was never sent), and the
-    usable reading answering it, NaN where there is none (nothing interpolated)."""
-    return run.u_v, np.where(run.measured, run.y_um, np.nan)
+    reading sampled at the tick's end (``Run.y_sampled_um``), NaN where there is none."""
+    return run.u_v, run.y_sampled_um
 
 
 def steady(run: Run, frequency_hz: float, settle_periods: float = 1.0) -> slice:

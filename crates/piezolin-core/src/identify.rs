@@ -201,12 +201,14 @@ pub enum IdentifyError {
         reason: ParameterError,
     },
     /// Dynamics were asked for and the record has such steps, but none has readings for
-    /// at least half of its window (the others were missing: NaN).
+    /// at least a fifth of its window (the others were missing: NaN).
     StepsWithoutReadings {
         /// The steps the dynamics would be fitted on.
         steps: usize,
         /// The window after each step [s].
         window_s: f64,
+        /// The share of a window that must be read for its step to be fitted [%].
+        needed_percent: f64,
         /// The largest share of a window that was read [%].
         best_percent: f64,
     },
@@ -247,10 +249,10 @@ impl fmt::Display for IdentifyError {
                 "no invertible {family} model fits the record over {} V to {} V: {reason}",
                 range_v.0, range_v.1
             ),
-            Self::StepsWithoutReadings { steps, window_s, best_percent } => write!(
+            Self::StepsWithoutReadings { steps, window_s, needed_percent, best_percent } => write!(
                 f,
-                "none of the {steps} voltage step(s) the dynamics are fitted on has readings for half of the \
-                 {window_s} s after it (the best: {best_percent:.0} %; the others are missing): the lag and \
+                "none of the {steps} voltage step(s) the dynamics are fitted on has readings for {needed_percent:.0} % \
+                 of the {window_s} s after it (the best: {best_percent:.0} %; the others are missing): the lag and \
                  bending mode cannot be identified"
             ),
         }

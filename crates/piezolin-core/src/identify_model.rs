@@ -93,8 +93,8 @@ pub struct ModelIdentifyOptions {
     /// The steps the dynamics are fitted on, by their first samples (the first at the new
     /// voltage), each with `step_window_s` of constant voltage on both sides and at most
     /// `step_max_v`; empty (default): every such step of the record's smallest size (within
-    /// 1.5× the smallest). Either way a step is fitted only where half its window or more was
-    /// read (`y` NaN: missing); missing readings are left out, not interpolated (interpolated
+    /// 1.5× the smallest). Either way a step is fitted only where a fifth of its window or more
+    /// was read (`y` NaN: missing); missing readings are left out, not interpolated (interpolated
     /// just after the edge they would read as extra lag). A step named twice counts once. Several
     /// steps are fitted together (one misfit summed over their windows, each with its own
     /// level, size and drift): at 1 kHz a 1 ms lag shows in three or four samples of each
@@ -313,6 +313,7 @@ fn dynamics_steps(
     read_steps(y, &candidates, window).map_err(|best| IdentifyError::StepsWithoutReadings {
         steps: candidates.len(),
         window_s: opts.step_window_s,
+        needed_percent: 100.0 * MIN_STEP_READINGS,
         best_percent: 100.0 * best,
     })
 }
@@ -384,8 +385,10 @@ fn smallest_steps(u: &[f64], window: usize, max_v: f64) -> Vec<usize> {
     all.into_iter().filter(|&k| size(k) <= STEP_SIZE_CLASS * smallest).collect()
 }
 
-/// The least share of a step's window that must be read (not NaN) for it to be fitted.
-const MIN_STEP_READINGS: f64 = 0.5;
+/// The least share of a step's window that must be read (not NaN) for it to be fitted. A
+/// loaded machine skips a tick in ten, or in three at worst, and no reading is sampled at a
+/// skipped one: every step must still count; the fit itself uses what was read.
+const MIN_STEP_READINGS: f64 = 0.2;
 
 /// The `steps` whose `window` samples from their first hold readings for at least
 /// [`MIN_STEP_READINGS`] of the window; `Err` with the best share when none does.
@@ -616,10 +619,14 @@ mod tests {
         // A step whose window is mostly unread cannot be fitted, and says so.
         let mut unread = y.clone();
         for k in [first, largest + 15 * 2000] {
-            unread[k..k + 3 * window / 4].fill(f64::NAN);
+            unread[k..k + 7 * window / 8].fill(f64::NAN);
         }
         let e = identify_model(&u, &unread, &opts).unwrap_err();
-        assert_eq!(e, IdentifyError::StepsWithoutReadings { steps: 2, window_s: 0.1, best_percent: 25.0 });
+        let needed_percent = 20.0;
+        assert_eq!(
+            e,
+            IdentifyError::StepsWithoutReadings { steps: 2, window_s: 0.1, needed_percent, best_percent: 12.5 }
+        );
         assert!(alloc::format!("{e}").contains("none of the 2 voltage step(s)"), "{e}");
     }
 

@@ -17,9 +17,9 @@ of its own (``piezolin plant``, socketcand on 127.0.0.1), so no run inherits ano
 3. ``report.md``, ``report.json`` (``sine``, ``step_hold``, ``sweep``, each per mode) and the
    figures ``loops.png``, ``step_hold.png``, ``sweep.png``, ``lateness.png``.
 
-Then the three modes' runs go on at the same time, each mode's one after another in a thread of
-its own (at 1 kHz a daemon and its plant take about a quarter of a core between them). The plant
-processes are always stopped, on success, error or Ctrl-C.
+Every run goes alone, one after another: at 1 kHz a daemon and its plant take about half a
+core between them, and three pairs at once on a 2-core machine with another job running skipped
+a third of their ticks. The plant processes are always stopped, on success, error or Ctrl-C.
 """
 
 from __future__ import annotations
@@ -28,9 +28,7 @@ import json
 import math
 import subprocess
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -78,11 +76,11 @@ class Schedule:
     sine_periods: float = 3.0
 
     def minutes(self) -> float:
-        """About how long the demo takes: the calibration, then the modes' runs at once."""
+        """About how long the demo takes: the calibration, then each mode's runs."""
         from piezolin.calibration import duration_s
 
         per_mode = self.sine_periods / SINE_HZ + self.step_s + sum(n / f for f, n in self.sweep)
-        return (duration_s(self.calibration_hold_s) + per_mode + 15.0) / 60.0
+        return (duration_s(self.calibration_hold_s) + len(MODES) * (per_mode + 5.0)) / 60.0
 
 
 FULL = Schedule(30.0, 60.0, ((0.1, 2), (0.5, 3), (1.0, 3), (2.0, 3), (5.0, 4), (10.0, 4), (20.0, 4)))
@@ -90,14 +88,13 @@ QUICK = Schedule(10.0, 10.0, ((0.5, 3), (2.0, 3), (10.0, 4), (20.0, 4)))
 
 
 class _Say:
-    """One line per finished part, from any thread."""
+    """One line per finished part."""
 
     def __init__(self, t0: float) -> None:
-        self.t0, self.lock = t0, threading.Lock()
+        self.t0 = t0
 
     def __call__(self, text: str) -> None:
-        with self.lock:
-            print(f"  [{time.monotonic() - self.t0:5.0f} s] {text}", file=sys.stderr, flush=True)
+        print(f"  [{time.monotonic() - self.t0:5.0f} s] {text}", file=sys.stderr, flush=True)
 
 
 def _piezolin(args: list[str], timeout_s: float, what: str) -> str:
@@ -183,7 +180,7 @@ def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]],
     for f, a, b in segments:
         sel = (run.index >= a) & (run.index < b)
         part = replace(run, index=run.index[sel], t_s=run.t_s[sel], yr=run.yr[sel], u_v=run.u_v[sel],
-                       y_um=run.y_um[sel], measured=run.measured[sel])
+                       y_um=run.y_um[sel], measured=run.measured[sel], y_sampled_um=run.y_sampled_um[sel])
         m = report.metrics(part, f)
         n_skipped = 0 if skipped is None else int(np.count_nonzero((skipped >= a) & (skipped < b)))
         out[f"{f:g}"] = {"hysteresis_percent": m.hysteresis_percent, "phase_lag_deg": m.phase_lag_deg,
@@ -220,15 +217,13 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profil
     t0 = time.monotonic()
     say = _Say(t0)
     print(f"piezolin demo: complete open-loop compensation, {profile} profile, {RATE_HZ:g} samples/s, plants on "
-          f"127.0.0.1 (socketcand); about {schedule.minutes():.1f} minutes (the three modes' runs at once)",
+          f"127.0.0.1 (socketcand); about {schedule.minutes():.1f} minutes",
           file=sys.stderr, flush=True)
     runner = _Runner(out_dir, profile, say)
     ref, segments = sweep_reference(schedule)
     sweep_path = out_dir / "sweep.npy"
     np.save(sweep_path, ref)
 
-    # The identification runs first and alone: a loaded machine skips ticks, and the
-    # calibration's dynamics steps need readings for half of each window.
     ident = runner.run("identification", 'mode = "voltage"', 'kind = "sine"\namp = 80.0\nfreq_hz = 1.0', 3.25, 3.25)
     u, y = report.voltage_and_readings(report.load_run(ident))
     fit = identify(u, y)  # the hysteresis-only model, identified as the paper's demo does
@@ -237,9 +232,7 @@ def run_complete(out_dir: Path, schedule: Schedule = FULL, profile: str = profil
     if not fit.usable:
         raise RuntimeError("the hysteresis model cannot serve as a compensator: " + "; ".join(fit.problems))
     calibration_text = runner.calibrate(schedule.calibration_hold_s)
-    with ThreadPoolExecutor(max_workers=len(MODES)) as pool:
-        futures = {mode: pool.submit(runner.mode_runs, mode, schedule, sweep_path) for mode in MODES}
-        records = {mode: f.result() for mode, f in futures.items()}
+    records = {mode: runner.mode_runs(mode, schedule, sweep_path) for mode in MODES}
     runs = {mode: {part: report.load_run(p) for part, p in parts.items()} for mode, parts in records.items()}
     sweep = {mode: sweep_metrics(r["sweep"], segments, skipped_ticks(records[mode]["sweep"])) for mode, r in runs.items()}
     result: dict[str, Any] = {
