@@ -147,28 +147,31 @@ def test_a_reading_after_skipped_ticks_is_placed_at_the_end_of_the_hold() -> Non
 def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_path: Path) -> None:
     """A loaded machine skips one tick in five: the record's voltage holds through them, and
     every reading sampled (one per tick sent) is the actuator's response at the end of the
-    tick it is placed at, its lag included; the metrics' off-schedule rule would leave out
-    about half of them."""
+    tick it is placed at, its lag included. The setpoint sent after a skipped run left late
+    (0.8 of a period past the usual), so the reading its arrival sampled saw the actuator later
+    than a tick's end: those are left out. The metrics' off-schedule rule keeps a third fewer."""
     rng = np.random.default_rng(5)
     n = 3000
     t = np.arange(n) / RATE_HZ
     u_ref = 40.0 * np.sin(2 * np.pi * 7.0 * t) + np.where(t % 0.5 < 0.25, 10.0, -10.0)
     sent = rng.random(n) >= 0.2
     sent[:3] = True
+    late = sent & np.r_[False, ~sent[:-1]]  # the first sent after skipped ticks
     last = np.maximum.accumulate(np.where(sent, np.arange(n), 0))
     u = u_ref[last]  # a skipped tick holds the voltage of the last one sent
     plant = sim.Plant(**{**sim.IDEAL, "lag_tau_s": 2e-3})
     y_end = plant.run(u, RATE_HZ)  # the sensor at the end of each tick
-    # Row m sent records the reading its setpoint's arrival sampled (the end of m − 1), tagged
-    # with the tick sent before m; skipped rows repeat the latest reading.
-    prev_sent = np.r_[-1, last[:-1]]
-    y_um = np.r_[np.nan, y_end[:-1]]
-    y_tick = prev_sent.copy()
+    # Row m sent records the reading its setpoint's arrival sampled (the end of m − 1, or near
+    # the end of m when m left late), tagged with the tick sent before m; skipped rows repeat
+    # the latest reading.
+    y_um = np.r_[np.nan, np.where(late[1:], y_end[1:], y_end[:-1])]
+    y_tick = np.r_[-1, last[:-1]]
     for m in range(1, n):
         if not sent[m]:
             y_um[m], y_tick[m] = y_um[m - 1], y_tick[m - 1]
     idx = np.arange(n, dtype=np.uint64)
-    cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": np.where(sent, idx * 1_000_000 + 7_000, 0),
+    send = idx * 1_000_000 + np.where(late, 7_000 + 800_000, 7_000)
+    cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": np.where(sent, send, 0),
             "ur_v": u_ref, "u_v": u, "code": np.zeros(n, np.int16), "y_um": y_um, "y_tick": y_tick,
             "flags": np.where(sent, 0, record.SKIPPED).astype(np.uint8)}
     path = Path(record.write_npz(tmp_path / "r.npz", cols, {"rate_hz": RATE_HZ, "ticks": n},
@@ -178,8 +181,9 @@ def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_pat
     assert np.array_equal(got_u, u[run.index])
     placed = np.isfinite(got_y)
     np.testing.assert_allclose(got_y[placed], y_end[run.index[placed]], rtol=0, atol=1e-12)
-    assert placed.sum() >= sent[run.index[0] + 1:].sum() - 1  # every sampled reading but the last
-    assert run.measured.sum() < 0.6 * placed.sum()
+    on_time = sent & ~late
+    assert placed.sum() == on_time[run.index[0] + 1:].sum()  # each setpoint sent on time sampled one
+    assert run.measured.sum() < 0.7 * placed.sum()
 
 
 def test_a_window_gives_the_metrics_of_its_steady_periods(daemon_record: Path) -> None:

@@ -25,6 +25,12 @@ Identification asks a different question: not how well the reference was tracked
 actuator answers the voltage it had. Its input is that voltage at every tick (a skipped tick's:
 the voltage held), so a reading after skipped ticks is as good as any other once it sits at the
 tick whose end the sensor sampled it (``sampled_tick``): the off-schedule rule does not apply.
+One rule does (``sampled_readings``):
+
+- **sampled late**: the setpoint whose arrival sampled the reading left the daemon later after
+  its deadline than the record's median setpoint, by more than ``LATE_SAMPLE_PERIODS`` of a
+  period: the sensor read the actuator that much after the tick's end, and the response had
+  moved on (it reads as less lag). A setpoint sent after skipped ticks usually is.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ __all__ = [
     "left_out",
     "off_schedule",
     "reading",
+    "sampled_readings",
     "sampled_tick",
     "trusted",
     "usable",
@@ -156,6 +163,30 @@ def sampled_tick(index: npt.NDArray[Any], flags: npt.NDArray[Any], y_tick: npt.N
     out = y_tick.copy()
     out[moved] = int(index[0]) + sent[next_sent[moved]] - 1
     return out
+
+
+#: How much later than the record's median a setpoint may leave the daemon after its deadline
+#: and the reading its arrival sampled still be used for identification [periods].
+LATE_SAMPLE_PERIODS = 0.5
+
+
+def sampled_readings(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
+                     flags: npt.NDArray[Any], period_ns: float, deadline_ns: npt.NDArray[Any] | None = None,
+                     send_ns: npt.NDArray[Any] | None = None) -> FloatArray:
+    """The readings for identification: each trusted one at the tick whose end it was sampled
+    at (``sampled_tick``), NaN at ticks none was; with the record's ``deadline_ns`` and
+    ``send_ns`` [ns], those sampled late (the rule above, ``period_ns`` the tick period) are
+    left out. Nothing is interpolated."""
+    at = sampled_tick(index, flags, y_tick)
+    if deadline_ns is not None and send_ns is not None:
+        sent = (np.asarray(flags) & SKIPPED) == 0
+        latency = np.asarray(send_ns, dtype=np.int64) - np.asarray(deadline_ns, dtype=np.int64)
+        if sent.any():
+            late = sent & (latency > np.median(latency[sent]) + LATE_SAMPLE_PERIODS * period_ns)
+            trigger = at + 1 - int(index[0])  # the row of the setpoint whose arrival sampled it
+            inside = (trigger >= 0) & (trigger < index.size)
+            flags = np.where(inside & late[np.clip(trigger, 0, index.size - 1)], flags | Y_UNKNOWN_TICK, flags)
+    return aligned_displacement(index, y_um, at, interpolate=False, flags=flags)
 
 
 def usable(index: npt.NDArray[Any], flags: npt.NDArray[Any], y_tick: npt.NDArray[Any]) -> npt.NDArray[Any]:

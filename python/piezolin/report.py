@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
-from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_tick, usable
+from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_readings, usable
 from piezolin.record import RAMP, Record, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
@@ -52,9 +52,9 @@ class Run:
     y_um: FloatArray
     #: Whether a reading answers the tick (False: skipped tick or lost frame, ``y_um`` filled in).
     measured: npt.NDArray[np.bool_]
-    #: For identification: each reading at the tick whose end the sensor sampled it
-    #: (``readings.sampled_tick``), NaN at ticks none was sampled at; nothing interpolated and
-    #: nothing left out for being off schedule (the input is the voltage the actuator had).
+    #: For identification: each reading at the tick whose end the sensor sampled it, NaN at
+    #: ticks none was sampled at or where it was sampled late (``readings.sampled_readings``);
+    #: nothing interpolated, nothing left out for being off schedule.
     y_sampled_um: FloatArray
     stats: dict[str, Any]
     config: dict[str, Any]
@@ -116,7 +116,7 @@ def _load_run(path: Path) -> Run:
         cfg = json.loads(str(z["config_json"]))
         if not (isinstance(stats, dict) and isinstance(cfg, dict)):
             raise InputError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
-        cols = {c: z[c] for c in ("index", "deadline_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
+        cols = {c: z[c] for c in ("index", "deadline_ns", "send_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
         yr_col = z[ref]
     n = cols["index"].size
     if n == 0 or any(c.size != n for c in (*cols.values(), yr_col)):
@@ -137,7 +137,7 @@ def _load_run(path: Path) -> Run:
     trust = usable(index, flags, y_tick)  # the rules' left-out readings flagged as unknown
     y_next = aligned_displacement(index, y_um, y_tick, flags=trust)
     measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=trust))
-    y_sampled = aligned_displacement(index, y_um, sampled_tick(index, flags, y_tick), interpolate=False, flags=flags)
+    y_sampled = sampled_readings(index, y_um, y_tick, flags, 1e9 / rate, cols.get("deadline_ns"), cols.get("send_ns"))
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
     first = int(np.argmax(keep)) if keep.any() else len(keep)
     keep[:first] = False
