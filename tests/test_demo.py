@@ -74,9 +74,16 @@ def test_demo_holds_the_readmes_claims(demo_out: Path) -> None:
     # The metrics agree with each other: the largest error is within a few RMSE of noise-free
     # tracking, and the report says at which tick it is.
     assert c["max_error_um"] <= 8 * c["rmse_um"], c
-    # The readings counted are those of the two steady periods' 2000 ticks (a loaded machine
-    # skips ticks, and the readings around them are left out): never an interpolated one.
-    assert 3 <= c["readings"] <= 2000, c
+    # The readings counted are of the steady periods' ticks that were sent (a loaded machine
+    # skips ticks, and leaves out the readings around them): never one interpolated in a gap.
+    from piezolin import record, report
+
+    run = report.load_run(demo_out / "compensated.npz")
+    window = run.index[report.steady(run, 1.0)]
+    with np.load(demo_out / "compensated.npz") as z:
+        at = np.isin(z["index"], window)
+        sent = int(np.count_nonzero(at & ((z["flags"] & record.SKIPPED) == 0)))
+    assert 3 <= c["readings"] <= sent, (c, sent)
 
 
 def test_demo_identifies_the_plants_true_parameters(demo_out: Path) -> None:

@@ -142,6 +142,20 @@ def test_a_reading_after_skipped_ticks_is_placed_at_the_end_of_the_hold() -> Non
     flags = np.array([0, 0, 1, 1, 0, 0, 1, 0], np.uint8) * record.SKIPPED
     y_tick = np.array([-1, 9, 10, 11, 14, 15, 17, 40])
     assert readings.sampled_tick(index, flags, y_tick).tolist() == [-1, 9, 10, 13, 14, 16, 17, 40]
+    # For identification, each reading at that tick (1 ms ticks); with the send times, the one
+    # tick 14's setpoint sampled is left out: it left 0.6 ms later than the others' 0.1 ms.
+    y_um = np.array([np.nan, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
+    deadline = (index * 1_000_000).astype(np.uint64)
+    send = deadline + np.array([100, 100, 0, 0, 700, 100, 0, 100], np.uint64) * 1000
+    nan = math.nan
+    assert readings.sampled_readings(index, y_um, y_tick, flags, 1e6).tolist() == pytest.approx(
+        [2.0, nan, nan, 3.0, 4.0, nan, 5.0, 6.0], nan_ok=True)
+    assert readings.sampled_readings(index, y_um, y_tick, flags, 1e6, deadline, send).tolist() == pytest.approx(
+        [2.0, nan, nan, nan, 4.0, nan, 5.0, 6.0], nan_ok=True)
+    # A module sampling after its own output: each reading stays at the tick it answers, and
+    # that tick's setpoint is the one judged (tick 14 late: its own reading, 4.0, left out).
+    assert readings.sampled_readings(index, y_um, y_tick, flags, 1e6, deadline, send, after_output=True).tolist() \
+        == pytest.approx([2.0, 3.0, nan, nan, nan, 5.0, nan, 6.0], nan_ok=True)
 
 
 def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_path: Path) -> None:
@@ -170,7 +184,7 @@ def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_pat
         if not sent[m]:
             y_um[m], y_tick[m] = y_um[m - 1], y_tick[m - 1]
     idx = np.arange(n, dtype=np.uint64)
-    send = idx * 1_000_000 + np.where(late, 7_000 + 800_000, 7_000)
+    send = idx * 1_000_000 + np.where(late, 7_000 + 800_000, 7_000).astype(np.uint64)
     cols = {"index": idx, "deadline_ns": idx * 1_000_000, "send_ns": np.where(sent, send, 0),
             "ur_v": u_ref, "u_v": u, "code": np.zeros(n, np.int16), "y_um": y_um, "y_tick": y_tick,
             "flags": np.where(sent, 0, record.SKIPPED).astype(np.uint8)}
@@ -182,7 +196,8 @@ def test_identification_keeps_the_readings_of_a_machine_that_skips_ticks(tmp_pat
     placed = np.isfinite(got_y)
     np.testing.assert_allclose(got_y[placed], y_end[run.index[placed]], rtol=0, atol=1e-12)
     on_time = sent & ~late
-    assert placed.sum() == on_time[run.index[0] + 1:].sum()  # each setpoint sent on time sampled one
+    # Each setpoint sent on time sampled one, placed a tick before its own.
+    assert placed.sum() == on_time[run.index[0] + 1:run.index[-1] + 2].sum()
     assert run.measured.sum() < 0.7 * placed.sum()
 
 

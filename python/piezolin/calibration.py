@@ -124,7 +124,7 @@ class Calibration:
     validation_span_um: float
     rate_hz: float
     record_path: Path
-    #: Readings missing from the record (skipped ticks, lost frames, readings off schedule),
+    #: Readings missing from the record (skipped ticks, lost frames, readings sampled late),
     #: as a share of its ticks: the fit used the others.
     missing_share: float
     #: The sensor's reading at rest [µm], written to the model file's ``[sensor] offset_um``:

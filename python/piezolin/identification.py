@@ -435,8 +435,8 @@ def _longest_hold_s(u: FloatArray, fs: float) -> float:
 def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
     """A voltage/displacement record: CSV with columns ``u_v`` and ``y_um`` (others ignored),
     or ``.npz`` with arrays ``u_v`` and ``y_um``; of a daemon's record, every tick's voltage and
-    its reading, NaN where none is usable (``report.voltage_and_readings``), as ``identify``
-    takes them."""
+    the reading sampled at its end, NaN where none is usable (``report.voltage_and_readings``),
+    as ``identify`` takes them."""
     path = Path(path)
     if path.suffix == ".npz":
         return _load_npz(path)
@@ -455,7 +455,7 @@ def load_record(path: str | Path) -> tuple[FloatArray, FloatArray]:
 
 def _load_npz(path: Path) -> tuple[FloatArray, FloatArray]:
     """``u_v`` and ``y_um`` of an ``.npz``; of a daemon's record (``y_tick`` beside them), the
-    voltage at every tick and the reading answering it (``report.load_run``), since its
+    voltage at every tick and the reading sampled at its end (``report.load_run``), since its
     ``y_um`` column holds the latest reading when each tick closed."""
     import zipfile
 

@@ -172,18 +172,21 @@ LATE_SAMPLE_PERIODS = 0.5
 
 def sampled_readings(index: npt.NDArray[Any], y_um: npt.NDArray[Any], y_tick: npt.NDArray[Any],
                      flags: npt.NDArray[Any], period_ns: float, deadline_ns: npt.NDArray[Any] | None = None,
-                     send_ns: npt.NDArray[Any] | None = None) -> FloatArray:
+                     send_ns: npt.NDArray[Any] | None = None, after_output: bool = False) -> FloatArray:
     """The readings for identification: each trusted one at the tick whose end it was sampled
     at (``sampled_tick``), NaN at ticks none was; with the record's ``deadline_ns`` and
     ``send_ns`` [ns], those sampled late (the rule above, ``period_ns`` the tick period) are
-    left out. Nothing is interpolated."""
-    at = sampled_tick(index, flags, y_tick)
+    left out. Nothing is interpolated. ``after_output``: the sensor sampled each reading after
+    its own tick's output took effect (a CiA 401 module with ``sample_after_output``), so it
+    stays at the tick it answers, and that tick's setpoint is the one judged late."""
+    at = np.asarray(y_tick, dtype=np.int64) if after_output else sampled_tick(index, flags, y_tick)
     if deadline_ns is not None and send_ns is not None:
         sent = (np.asarray(flags) & SKIPPED) == 0
         latency = np.asarray(send_ns, dtype=np.int64) - np.asarray(deadline_ns, dtype=np.int64)
         if sent.any():
             late = sent & (latency > np.median(latency[sent]) + LATE_SAMPLE_PERIODS * period_ns)
-            trigger = at + 1 - int(index[0])  # the row of the setpoint whose arrival sampled it
+            # The row of the setpoint whose arrival (or SYNC) sampled it.
+            trigger = at - int(index[0]) + (0 if after_output else 1)
             inside = (trigger >= 0) & (trigger < index.size)
             flags = np.where(inside & late[np.clip(trigger, 0, index.size - 1)], flags | Y_UNKNOWN_TICK, flags)
     return aligned_displacement(index, y_um, at, interpolate=False, flags=flags)

@@ -10,6 +10,7 @@ Readings that do not measure the compensator are left out of the metrics, and co
 (``Run.left_out``), by the rules of ``piezolin.readings``: those the daemon flagged (their tick
 cannot be known, or the sensor's out-of-range value) and those answering a tick sent off the
 schedule. On a loaded machine the last set the loop width alone (a max over readings).
+Identification takes the readings by its own rule (``Run.y_sampled_um``, ``voltage_and_readings``).
 
 ``load_run`` and ``metrics`` hold the whole record in memory (about 280 bytes a tick):
 ``summarize``, which ``piezolin report`` uses, gives the same metrics from the record read in
@@ -137,7 +138,8 @@ def _load_run(path: Path) -> Run:
     trust = usable(index, flags, y_tick)  # the rules' left-out readings flagged as unknown
     y_next = aligned_displacement(index, y_um, y_tick, flags=trust)
     measured = np.isfinite(aligned_displacement(index, y_um, y_tick, interpolate=False, flags=trust))
-    y_sampled = sampled_readings(index, y_um, y_tick, flags, 1e9 / rate, cols.get("deadline_ns"), cols.get("send_ns"))
+    y_sampled = sampled_readings(index, y_um, y_tick, flags, 1e9 / rate, cols.get("deadline_ns"), cols.get("send_ns"),
+                                 after_output=bool(stats.get("sample_after_output", False)))
     keep = ((flags & RAMP) == 0) & np.isfinite(y_next) & np.isfinite(yr_col)
     first = int(np.argmax(keep)) if keep.any() else len(keep)
     keep[:first] = False

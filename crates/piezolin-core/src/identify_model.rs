@@ -386,8 +386,9 @@ fn smallest_steps(u: &[f64], window: usize, max_v: f64) -> Vec<usize> {
 }
 
 /// The least share of a step's window that must be read (not NaN) for it to be fitted. A
-/// loaded machine skips a tick in ten, or in three at worst, and no reading is sampled at a
-/// skipped one: every step must still count; the fit itself uses what was read.
+/// loaded machine skips a tick in ten, or in three at worst, each skipped tick leaves a tick
+/// without a reading and a reading sampled late is left out: every step must still count;
+/// the fit itself uses what was read.
 const MIN_STEP_READINGS: f64 = 0.2;
 
 /// The `steps` whose `window` samples from their first hold readings for at least

@@ -76,11 +76,12 @@ class Schedule:
     sine_periods: float = 3.0
 
     def minutes(self) -> float:
-        """About how long the demo takes: the calibration, then each mode's runs."""
+        """About how long the demo takes: the identification run and the calibration, then each
+        mode's runs (each run about 5 s more for its start and stop)."""
         from piezolin.calibration import duration_s
 
         per_mode = self.sine_periods / SINE_HZ + self.step_s + sum(n / f for f, n in self.sweep)
-        return (duration_s(self.calibration_hold_s) + len(MODES) * (per_mode + 5.0)) / 60.0
+        return (10.0 + duration_s(self.calibration_hold_s) + len(MODES) * (per_mode + 3 * 5.0)) / 60.0
 
 
 FULL = Schedule(30.0, 60.0, ((0.1, 2), (0.5, 3), (1.0, 3), (2.0, 3), (5.0, 4), (10.0, 4), (20.0, 4)))

@@ -66,8 +66,8 @@ def run_paper(out_dir: Path, frequency_hz: float = 1.0, ideal_plant: bool = Fals
           f"{frequency_hz:g} Hz, {rate_hz:g} samples/s", file=sys.stderr)
     ident = _daemon_run(out_dir, "identification", plants, rate_hz, "voltage", "", AMPLITUDE_V, frequency_hz,
                         periods + 0.25, profile)
-    # The voltage the actuator had (a skipped tick's reference was never sent), at the ticks
-    # a reading answers (none is interpolated).
+    # The voltage the actuator had (a skipped tick's reference was never sent), and each
+    # reading at the tick whose end it was sampled at (none is interpolated).
     u, y = report.voltage_and_readings(report.load_run(ident))
     fit = identify(u, y)
     fit.save(out_dir / "params.toml")
