@@ -136,7 +136,8 @@ class Calibration:
     def report(self) -> str:
         share = 100 * self.validation_rmse_um / max(self.validation_span_um, 1e-12)
         edges = len(self.fit.dynamics_steps)
-        unread = " (the others had too few readings)" if edges < 2 * DYNAMICS_STEPS else ""
+        unread = (" (the others were left out: too few readings, or a lag of their own that the others do not "
+                  "share)") if edges < 2 * DYNAMICS_STEPS else ""
         return (f"{self.selection.table()}\n{self.fit.report()}\n  dynamics fitted on {edges} of the {2 * DYNAMICS_STEPS} edges of the "
                 f"{DYNAMICS_STEPS} steps{unread}; "
                 f"{100 * self.missing_share:.2g} % of the readings missing, left out\n"
