@@ -237,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="piezolin end to end on the simulated actuator",
                        description="Without --paper: calibrates the complete model with `piezolin calibrate`, then "
                                    "compares uncompensated, hysteresis-only and complete compensation on a sine, a "
-                                   "step held 60 s and a 0.1-20 Hz sweep (about 7 minutes). With --paper: the "
+                                   "step held 60 s and a 0.1-20 Hz sweep (about 8 minutes). With --paper: the "
                                    "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked).")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
     d.add_argument("--quick", action="store_true", help="shorter holds and sweep (about 3 minutes)")
