@@ -208,8 +208,7 @@ def test_a_window_gives_the_metrics_of_its_steady_periods(daemon_record: Path) -
     per = round(RATE_HZ / FREQ_HZ)
     lo, hi = int(4.1 * RATE_HZ) - per, int(9.3 * RATE_HZ)
     sel = (run.index >= lo) & (run.index < hi)
-    part = dataclasses.replace(run, index=run.index[sel], t_s=run.t_s[sel], yr=run.yr[sel], u_v=run.u_v[sel],
-                               y_um=run.y_um[sel], measured=run.measured[sel], y_sampled_um=run.y_sampled_um[sel])
+    part = run.part(sel)
     got = report.summarize(daemon_record, window_s=(4.1, 9.3), chunk_rows=500)
     assert_same_metrics(got.metrics, report.metrics(part, FREQ_HZ))
     assert got.steady_s == (4.1, 9.3) and not got.tracking.envelope

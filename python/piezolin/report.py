@@ -24,7 +24,7 @@ import json
 import math
 import zipfile
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -66,6 +66,11 @@ class Run:
     @property
     def frequency_hz(self) -> float | None:
         return _reference_frequency(self.config)
+
+    def part(self, sel: npt.NDArray[np.bool_]) -> Run:
+        """The run cut to the ticks ``sel`` selects (a mask over its ticks); the rest as is."""
+        return replace(self, index=self.index[sel], t_s=self.t_s[sel], yr=self.yr[sel], u_v=self.u_v[sel],
+                       y_um=self.y_um[sel], measured=self.measured[sel], y_sampled_um=self.y_sampled_um[sel])
 
 
 @dataclass

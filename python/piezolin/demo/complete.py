@@ -29,7 +29,7 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -180,9 +180,7 @@ def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]],
     out = {}
     for f, a, b in segments:
         sel = (run.index >= a) & (run.index < b)
-        part = replace(run, index=run.index[sel], t_s=run.t_s[sel], yr=run.yr[sel], u_v=run.u_v[sel],
-                       y_um=run.y_um[sel], measured=run.measured[sel], y_sampled_um=run.y_sampled_um[sel])
-        m = report.metrics(part, f)
+        m = report.metrics(run.part(sel), f)
         n_skipped = 0 if skipped is None else int(np.count_nonzero((skipped >= a) & (skipped < b)))
         out[f"{f:g}"] = {"hysteresis_percent": m.hysteresis_percent, "phase_lag_deg": m.phase_lag_deg,
                          "gain": m.gain, "max_error_percent_pp": m.max_error_percent_pp,
