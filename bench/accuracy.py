@@ -9,7 +9,7 @@
 3. The paper's model driven by an 80 V sine: its loop width (peak- and span-normalised), and
    tracking an 80 µm sine uncompensated (``U = yr / dp``).
 4. The complete compensator's delay for the default plant's 1 ms lag with an 800 Hz, ζ = 0.02
-   mode at 10 kHz: the lead alone, with a ZV and with a ZVD shaper, and its phase at 20 Hz.
+   mode at 10 kHz: the moving average alone, with a ZV and with a ZVD shaper, and its phase at 20 Hz.
 """
 
 from __future__ import annotations
@@ -59,9 +59,10 @@ def main() -> None:
     print("4. delay of the complete compensator, 1 ms lag + 800 Hz ζ 0.02 mode at 10 kHz:")
     lag_only = pl.Model(model, lag_tau_s=1e-3)
     full = pl.Model(model, lag_tau_s=1e-3, bending=(800.0, 0.02))
-    for name, m, shaper in (("lead alone", lag_only, "zvd"), ("lead + ZV", full, "zv"), ("lead + ZVD", full, "zvd")):
+    variants = (("smoothing alone", lag_only, "zvd"), ("smoothing + ZV", full, "zv"), ("smoothing + ZVD", full, "zvd"))
+    for name, m, shaper in variants:
         d = pl.Compensator(m, u_min=-80.0, u_max=80.0, fs=10_000.0, shaper=shaper).delay_s  # type: ignore[arg-type]
-        print(f"   {name:12} {d * 1e3:.3g} ms, {360 * 20 * d:.2g}° at 20 Hz (without preview)")
+        print(f"   {name:16} {d * 1e3:.3g} ms, {360 * 20 * d:.2g}° at 20 Hz (without preview)")
 
 
 if __name__ == "__main__":

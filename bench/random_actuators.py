@@ -20,7 +20,10 @@ calibrated ``sensor_offset_um`` off):
   ±75 V sine: about 0, 0.8·min(hi, −lo); about ±40 µm, min(0.9·hi − 40, −40 − 0.9·lo, 40);
 - holds at ±50 µm for 60 s after a 0.5 s raised-cosine ramp: the largest |y − yr| over the
   hold [µm] (goal ≤ 0.25 µm); "reach" when 50 µm is beyond 0.9 of the reach;
-- ``--symmetric``: loop widths at 20 and 50 Hz about 0 (goals ≤ 0.15 % and ≤ 0.4 %).
+- ``--symmetric``: loop widths at 20 and 50 Hz about 0 (goals ≤ 0.15 % and ≤ 0.4 %), at an
+  amplitude of at most 40 µm (``FAST_AMP_UM``): at 0.8 of the reach the inverse of a 3 ms lag
+  asks more at 50 Hz than the ±75 V limits, and a clipped sine measures the limits; ``50r``
+  the 50 Hz sine started within a three-period raised-cosine envelope, measured after it.
 
 ``random_params`` draws only asymmetric hysteresis, so ``--symmetric`` replaces its model by the
 paper's Bouc-Wen (dp 1.6, a 0.9, b 0.008, γ 0.008, n 1) scaled to the same static span over
@@ -46,8 +49,10 @@ FloatArray = npt.NDArray[np.float64]
 U_MAX = 75.0
 STEP_V = 5.0
 HOLD_TEST_S = 60.0
+#: The largest amplitude of the 20 and 50 Hz sines [µm].
+FAST_AMP_UM = 40.0
 SINES = [("0.1", 0.1, 0.0), ("1", 1.0, 0.0), ("10", 10.0, 0.0), ("+40", 1.0, 40.0), ("-40", 1.0, -40.0)]
-GOALS = {"err": (1.0, "%pp"), "hold": (0.25, "µm"), "w20": (0.15, "%"), "w50": (0.4, "%"), "id_s": (120.0, "s")}
+GOALS = {"err": (1.0, "%pp"), "hold": (0.25, "µm"), "w20": (0.15, "%"), "w50": (0.4, "%"), "w50r": (0.4, "%"), "id_s": (120.0, "s")}
 
 
 def symmetric(p: dict[str, Any], fs: float) -> dict[str, Any]:
@@ -70,14 +75,19 @@ def track(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, yr: FloatArray, 
 
 
 def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f: float, amp: float,
-              centre: float) -> tuple[float, float]:
-    """(largest |error| in % of p-p, loop width %) of a sine of ``amp`` about ``centre``."""
+              centre: float, envelope_periods: int = 0) -> tuple[float, float]:
+    """(largest |error| in % of p-p, loop width %) of a sine of ``amp`` about ``centre``, started
+    at full amplitude (``envelope_periods``: within a raised-cosine envelope over that many
+    periods, measured after it)."""
     periods = 4 if f <= 1 else int(2 * f)
     n_period = int(round(fs / f))
     head = ramp_in(centre, fs) if centre else np.zeros(0)
-    yr = np.concatenate((head, centre + sine(amp, f, fs, periods)))
+    wave = sine(amp, f, fs, periods)
+    n_env = envelope_periods * n_period
+    wave[:n_env] *= 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, n_env))
+    yr = np.concatenate((head, centre + wave))
     y = track(p, comp, fit, yr, fs)
-    s = slice(head.size + n_period, yr.size - n_period)
+    s = slice(head.size + max(n_period, n_env), yr.size - n_period)
     _, largest, _ = pl.tracking_error(yr[s], y[s])
     return 100 * largest / float(np.ptp(yr[s])), pl.hysteresis_percent(yr[s], y[s])
 
@@ -116,9 +126,11 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     comp = pl.Compensator(model, u_min=-U_MAX, u_max=U_MAX, fs=fs)
     tests = SINES + ([("20", 20.0, 0.0), ("50", 50.0, 0.0)] if args.symmetric else [])
     for name, f, centre in tests:
-        amp = a40 if centre else a0
+        amp = a40 if centre else a0 if f <= 10 else min(a0, FAST_AMP_UM)
         not_run = (math.nan, math.nan)
         row[f"e{name}"], row[f"w{name}"] = sine_test(p, comp, fit, fs, f, amp, centre) if amp > 0 else not_run
+    if args.symmetric:
+        row["e50r"], row["w50r"] = sine_test(p, comp, fit, fs, 50.0, min(a0, FAST_AMP_UM), 0.0, envelope_periods=3)
     for level in (50.0, -50.0):
         reachable = 0.9 * lo < level < 0.9 * hi
         row[f"h{level:+.0f}"] = hold_test(p, comp, fit, fs, level) if reachable else math.nan
@@ -128,7 +140,7 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def columns(symmetric: bool) -> list[tuple[str, str]]:
-    sines = [n for n, _, _ in SINES] + (["20", "50"] if symmetric else [])
+    sines = [n for n, _, _ in SINES] + (["20", "50", "50r"] if symmetric else [])
     return ([("e" + n, "6.3f") for n, _, _ in SINES] + [("w" + n, "6.3f") for n in sines]
             + [("h+50", "6.3f"), ("h-50", "6.3f")])
 

@@ -27,7 +27,7 @@ def test_the_readme_python_quick_start_runs_as_written(tmp_path: Path, monkeypat
     script.write_text(blocks[0])
     monkeypatch.chdir(tmp_path)
     names = runpy.run_path(str(script))
-    assert names["comp"].delay_s > 0  # the complete compensator: lead and shaper
+    assert names["comp"].delay_s > 0  # the complete compensator: moving average and shaper
     assert names["fit"].usable
 
 

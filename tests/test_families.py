@@ -48,7 +48,7 @@ def test_each_family_compensates_its_own_model_exactly(hysteresis: object, limit
     # previewed.
     model = pl.Model(hysteresis, voltage_range_v=limits, **extra)  # type: ignore[arg-type]
     yr = model.simulate(voltages(limits[0] + 2.0, limits[1] - 2.0), FS)
-    comp = pl.Compensator(model, u_min=limits[0], u_max=limits[1], fs=FS, lead_tau_f_s=0.0)
+    comp = pl.Compensator(model, u_min=limits[0], u_max=limits[1], fs=FS, smoothing_s=0.0)
     assert comp.margin_um_per_v > 0 and comp.delay_s == pytest.approx(extra.get("dead_time_s", 0.0))
     y = model.simulate(comp.compensate(yr), FS)
     assert np.max(np.abs(y - yr)[:-5]) < 1e-7  # the preview holds the last sample past the end

@@ -58,7 +58,7 @@ def test_bad_parts_are_named(paper: pl.BoucWen, kwargs: dict, name: str) -> None
 
 def test_creep_and_lag_are_inverted_exactly(paper: pl.BoucWen) -> None:
     m = full(paper, bending=None)
-    comp = pl.Compensator(m, u_min=-1e3, u_max=1e3, fs=FS, lead_tau_f_s=0.0)
+    comp = pl.Compensator(m, u_min=-1e3, u_max=1e3, fs=FS, smoothing_s=0.0)
     assert comp.delay_s == 0.0
     yr = sine(60.0, 3.0, FS, 4) + 10.0 * np.arange(int(4 * FS / 3)) / FS
     y = full(paper, bending=None).simulate(comp.compensate(yr), FS)
@@ -69,7 +69,7 @@ def test_batch_output_is_on_time_and_step_is_late_by_delay_s(paper: pl.BoucWen) 
     yr = sine(60.0, 5.0, FS, 6)
     comp = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS)
     d = comp.delay_s
-    assert 0.5e-3 < d < 1.5e-3  # the lead's 0.25 ms and the ZVD's one damped period
+    assert 0.5e-3 < d < 1.5e-3  # the moving average's 0.2 ms and the ZVD's one damped period
     y_batch = full(paper).simulate(comp.compensate(yr), FS)
     last = slice(len(yr) // 2, None)
     assert pl.phase_lag_deg(yr[last], y_batch[last], FS, 5.0) == pytest.approx(0.0, abs=0.1)
@@ -84,6 +84,34 @@ def test_one_sample_step_rings_little(paper: pl.BoucWen) -> None:
     y = full(paper).simulate(comp.compensate(yr), FS)
     after = y[100 + 50:]  # 5 ms after the step
     assert np.ptp(after) < 0.02 * 10.0
+
+
+def test_a_slew_limited_amplifier_is_followed_not_wound_up(paper: pl.BoucWen) -> None:
+    # A 60 µm step through an amplifier that slews 2 V per sample: the compensator that knows
+    # the slew rate sends only what the amplifier can do and its model follows it, so the
+    # actuator ends on the step; one that does not know leaves the actuator on another branch
+    # of its hysteresis (the voltage it asked for overshot and came back, the amplifier's rose
+    # once), far off the step for good.
+    slew_v_per_s = 20_000.0
+    yr = np.r_[np.zeros(100), np.full(3000, 60.0)]
+
+    def amplifier(u: np.ndarray) -> np.ndarray:
+        out, last, most = np.empty_like(u), 0.0, slew_v_per_s / FS
+        for i, x in enumerate(u):
+            last = min(max(x, last - most), last + most)
+            out[i] = last
+        return out
+
+    aware = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS, slew_v_per_s=slew_v_per_s)
+    u = aware.compensate(yr)
+    assert np.array_equal(amplifier(u), u) and aware.slewed > 10
+    assert abs(full(paper).simulate(u, FS)[-1] - 60.0) < 1e-3
+    unaware = pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS)
+    asked = unaware.compensate(yr)
+    assert np.max(np.abs(np.diff(asked))) > 4 * slew_v_per_s / FS and unaware.slewed == 0
+    assert abs(full(paper).simulate(amplifier(asked), FS)[-1] - 60.0) > 1.0
+    aware.reset()
+    assert aware.slewed == 0 and aware.step(0.0) == 0.0
 
 
 def test_compensator_refusals(paper: pl.BoucWen) -> None:
@@ -101,6 +129,17 @@ def test_compensator_refusals(paper: pl.BoucWen) -> None:
         pl.Compensator(PAPER, u_min=-80.0, u_max=80.0)  # type: ignore[arg-type]
     with pytest.raises(pl.ParameterError, match="not invertible|dp"):
         pl.Compensator(pl.Model(pl.BoucWen(0.8, 0.9, 0.008, 0.008)), u_min=-80.0, u_max=80.0)
+    with pytest.raises(pl.ParameterError, match=r"^slew_v_per_s must be > 0 V/s, got -5") as e:
+        pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS, slew_v_per_s=-5.0)
+    assert e.value.name == "slew_v_per_s"
+    with pytest.raises(pl.ParameterError, match=r"^slew_v_per_s = 10000 needs a sample rate"):
+        pl.Compensator(paper, u_min=-80.0, u_max=80.0, slew_v_per_s=1e4)
+    with pytest.raises(pl.ParameterError, match=r"^slew_v_per_s = 10000 needs the sample rate fs") as e:
+        pl.Compensator(pl.Model(paper), u_min=-80.0, u_max=80.0, slew_v_per_s=1e4)
+    assert e.value.name == "fs"
+    with pytest.raises(pl.ParameterError, match="smoothing_s") as e:
+        pl.Compensator(full(paper), u_min=-80.0, u_max=80.0, fs=FS, smoothing_s=-1e-3)
+    assert e.value.name == "smoothing_s"
 
 
 def test_calibration_signal_shape() -> None:

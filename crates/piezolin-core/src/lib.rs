@@ -71,6 +71,7 @@ pub mod model_compensator;
 pub mod prandtl_ishlinskii;
 pub mod rng;
 pub mod shaper;
+pub mod smoother;
 
 pub use boucwen::{BoucWen, BoucWenParams};
 pub use compensator::{Compensator, StepFlags};
@@ -86,9 +87,10 @@ pub use input_map::InputMap;
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, LoopWidth, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
-pub use model_compensator::{ModelCompensator, PrefilterOptions};
+pub use model_compensator::{ModelCompensator, PrefilterOptions, MIN_SMOOTHING_S};
 pub use prandtl_ishlinskii::{Play, PrandtlIshlinskii, PrandtlIshlinskiiParams};
 pub use shaper::{Shaper, ShaperKind};
+pub use smoother::Smoother;
 
 #[cfg(test)]
 mod testutil {

@@ -3,17 +3,22 @@
 //! Per sample, for a reference `yr` [µm]:
 //!
 //! 1. **Prefilter** `v = P·yr`, `P ≈ G⁻¹` within the actuator's limits:
-//!    - a first-order *lead filter* `1/(τf s + 1)` (exact ZOH) on the reference, then the
-//!      exact discrete inverse of the model's lag, `v = (w − a·ŷ)/(1 − a)` with `ŷ` the
-//!      model's lag state: together the lead `(τs + 1)/(τf s + 1)`. `τf` bounds the voltage
-//!      a step asks for (a step of `Δ` first asks `Δ·(1 − a_f)/(1 − a)`); `τf = 0` inverts the
-//!      lag exactly. Since `ŷ` advances with the voltage actually applied, a clipped sample
-//!      is caught up on the next ones instead of winding up.
+//!    - a centred moving average of the reference ([`Smoother`], `N` samples, about half the
+//!      model's lag), then the exact discrete inverse of the model's lag, `v = (w − a·ŷ)/(1 −
+//!      a)` with `ŷ` the model's lag state. The average bounds the voltage a step asks (a
+//!      ramp over `N` samples instead of a jump: about `(1 + τ/(N·ts))·Δ` instead of
+//!      `Δ/(1 − a)`), and being symmetric it delays every frequency by the same whole
+//!      `(N − 1)/2` samples, which preview removes: it draws no loop. (A first-order pole in
+//!      its place, the lead `(τs + 1)/(τf s + 1)`, leaves a phase that is not a delay, and
+//!      wider 50 Hz loops: bench/README.md, "Random actuators".) `smoothing_s = 0` inverts
+//!      the lag exactly. Since `ŷ` advances with
+//!      the voltage actually applied, a clipped sample is caught up on the next ones instead
+//!      of winding up.
 //!    - for the bending mode, discrete-time **ZVD input shaping** ([`Shaper`]). Measured on
 //!      a 10 µm step commanded in one sample (paper hysteresis, 1 ms lag, 800 Hz mode with
-//!      ζ = 0.02, 10 kHz, `τf` = 0.25 ms; residual peak-to-peak from 5 ms on, in % of the
-//!      step): unshaped 72 %; ZV 0.0 % with the exact frequency, 12.6 % / 10.1 % with it
-//!      10 % low / high; ZVD 0.0 % exact, 2.3 % / 1.5 % at ±10 %. ZVD is the default: it
+//!      ζ = 0.02, 10 kHz, the default 5-sample average; residual peak-to-peak from 5 ms on,
+//!      in % of the step): unshaped 66 %; ZV 0.0 % with the exact frequency, 11.6 % / 9.3 %
+//!      with it 10 % low / high; ZVD 0.0 % exact, 2.1 % / 1.4 % at ±10 %. ZVD is the default: it
 //!      alone meets the ±10 % goal (≤ 5 %), for twice ZV's delay (one damped period instead
 //!      of half, ~0.63 ms of low-frequency delay at 800 Hz, which preview removes). An
 //!      inverse-dynamics biquad or a notch would avoid the delay by cancelling the poles,
@@ -35,7 +40,7 @@
 //! are in the left half-plane; with every `k_i ≥ 0`, `dp + Cr(s)` is positive-real and so is
 //! its inverse. Construction refuses a negative gain ([`ParameterError::CreepNotInvertible`]).
 //!
-//! **Delay and preview.** Shaping, the lead filter and the model's dead time delay the output:
+//! **Delay and preview.** Shaping, the moving average and the model's dead time delay the output:
 //! the compensated actuator follows the reference [`ModelCompensator::delay_s`] late (a 0.8 ms
 //! delay is 5.5° at 20 Hz). The dead time is reported, not inverted. For references known in advance, [`ModelCompensator::compensate_preview_into`]
 //! evaluates the reference that many samples ahead, so the output is on time; a live
@@ -49,9 +54,18 @@ use crate::compensator::{Compensator, StepFlags};
 use crate::error::ParameterError;
 use crate::hysteresis::Hysteresis;
 use crate::hysteresis_compensator::HysteresisCompensator;
-use crate::linear::{Creep, Lag};
+use crate::linear::Creep;
 use crate::model::{Dynamics, Model, ModelParams};
 use crate::shaper::{Shaper, ShaperKind};
+use crate::smoother::Smoother;
+
+/// The shortest moving average [s] behind a lag, by default: under it a short lag's inverse
+/// hands a reference step to the amplifier within a sample or two, faster than it slews. On
+/// three random actuators with 0.24–0.38 ms lags at 10 kHz, half the lag (a single sample: no
+/// average) left 50 Hz sines started at once 1.1–2.4 % wide loops, and 20 µm steps still 1 %
+/// off after 60 ms, through the simulated amplifier's 100 kV/s; 3 samples, 0.11–0.34 % and
+/// settled within 1.2 ms.
+pub const MIN_SMOOTHING_S: f64 = 0.3e-3;
 
 /// How the prefilter inverts the model's dynamics.
 ///
@@ -59,25 +73,27 @@ use crate::shaper::{Shaper, ShaperKind};
 /// use piezolin_core::{BoucWenParams, Model, ModelCompensator, ModelParams, PrefilterOptions};
 /// let params = ModelParams { lag_tau_s: Some(1e-3), ..ModelParams::hysteresis_only(BoucWenParams::PAPER) };
 /// let model = Model::new(params, 10_000.0).unwrap();
-/// // The default lead filter (τf = 0.25 ms) delays the output by about 2 samples ...
+/// // The default moving average (5 samples, half the 1 ms lag) delays the output by 2 samples ...
 /// let soft = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
 /// assert_eq!(soft.delay_samples(), 2);
-/// // ... τf = 0 inverts the lag exactly, asking ~10× the step for one sample.
-/// let exact = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+/// // ... smoothing_s = 0 inverts the lag exactly, asking ~10× the step for one sample.
+/// let exact = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
 /// assert_eq!(ModelCompensator::new(&model, -80.0, 80.0, exact).unwrap().delay_samples(), 0);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PrefilterOptions {
-    /// Time constant `τf` [s] of the lead's pole, finite and `≥ 0`; `None`: a quarter of the
-    /// model's lag (no lag: none). `0` inverts the lag exactly.
-    pub lead_tau_f_s: Option<f64>,
+    /// The window [s] of the reference's moving average before the lag's inverse
+    /// ([`Smoother::for_window`]: the odd number of samples nearest to it), finite, `0..=1`
+    /// s; `None`: half the model's lag, at least [`MIN_SMOOTHING_S`] and at most 1 s (no lag:
+    /// none). `0` inverts the lag exactly.
+    pub smoothing_s: Option<f64>,
     /// The shaper for the bending mode (used only when the model has one).
     pub shaper: ShaperKind,
 }
 
 impl Default for PrefilterOptions {
     fn default() -> Self {
-        Self { lead_tau_f_s: None, shaper: ShaperKind::Zvd }
+        Self { smoothing_s: None, shaper: ShaperKind::Zvd }
     }
 }
 
@@ -136,7 +152,7 @@ impl Solver {
 ///     ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
 /// };
 /// let model = Model::new(params, 10_000.0).unwrap();
-/// let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+/// let opts = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
 /// let mut comp = ModelCompensator::new(&model, -1e3, 1e3, opts).unwrap();
 /// let mut plant = model.clone();
 /// for k in 0..20_000 {
@@ -154,7 +170,7 @@ pub struct ModelCompensator {
     dynamics: Dynamics,
     /// `1/(1 − a)` of the model's lag.
     lag_gain: f64,
-    lead: Option<Lag>,
+    smoother: Smoother,
     shaper: Option<Shaper>,
     ts_s: f64,
     delay_s: f64,
@@ -166,7 +182,7 @@ impl ModelCompensator {
     /// compensator's) and the voltage limits `[u_min_v, u_max_v]` [V]. Refuses a model whose
     /// hysteresis is not invertible within the limits (naming the condition), a negative creep
     /// gain (see the module documentation), a bending mode too fast for the rate, and a bad
-    /// `lead_tau_f_s`.
+    /// `smoothing_s`.
     pub fn new(model: &Model, u_min_v: f64, u_max_v: f64, opts: PrefilterOptions) -> Result<Self, ParameterError> {
         let ts_s = model.period_s();
         let hysteresis = model.hysteresis();
@@ -194,19 +210,17 @@ impl ModelCompensator {
         };
         let dynamics = model.dynamics().clone();
         let lag_gain = dynamics.lag.as_ref().map_or(1.0, |l| 1.0 / (1.0 - l.decay()));
-        let tau_f = match opts.lead_tau_f_s {
-            Some(t) => {
-                crate::linear::require(t.is_finite() && t >= 0.0, "lead_tau_f_s", t, "finite and >= 0 s")?;
-                t
-            }
-            None => model.lag().map_or(0.0, |l| 0.25 * l.tau_s()),
-        };
-        let lead = if tau_f > 0.0 { Some(Lag::new(tau_f, ts_s)?) } else { None };
-        let shaper = dynamics.bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
-        let mut delay = 0.0;
-        if let Some(l) = &lead {
-            delay += l.decay() / (1.0 - l.decay());
+        let window_s = opts
+            .smoothing_s
+            .unwrap_or_else(|| model.lag().map_or(0.0, |l| (0.5 * l.tau_s()).clamp(MIN_SMOOTHING_S, 1.0)));
+        let mut smoother = Smoother::for_window(window_s, ts_s)?;
+        let mut shaper = dynamics.bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
+        // A model handed over in a state: its reference is taken to have been where it is.
+        smoother.settle_at(model.y());
+        if let Some(s) = &mut shaper {
+            s.settle_at(model.y());
         }
+        let mut delay = smoother.delay_samples() as f64;
         if let Some(s) = &shaper {
             delay += s.delay_samples();
         }
@@ -220,7 +234,7 @@ impl ModelCompensator {
             creep,
             dynamics,
             lag_gain,
-            lead,
+            smoother,
             shaper,
             ts_s,
             delay_s: delay.max(0.0) * ts_s,
@@ -257,7 +271,7 @@ impl ModelCompensator {
     }
 
     /// How late the compensated output follows a slow reference [s]: the low-frequency delay
-    /// of lead filter, shaper, the bending mode and the model's dead time together (the dead
+    /// of the moving average, shaper, the bending mode and the model's dead time together (the dead
     /// time is reported, not inverted: preview covers it).
     pub fn delay_s(&self) -> f64 {
         self.delay_s
@@ -280,6 +294,16 @@ impl ModelCompensator {
             }
             Solver::Family(c) => c.margin_um_per_v(),
         }
+    }
+
+    /// The sample period [s]: the model's.
+    pub fn period_s(&self) -> f64 {
+        self.ts_s
+    }
+
+    /// The voltage applied last [V] (0 at rest).
+    pub fn u_v(&self) -> f64 {
+        self.inner.u()
     }
 
     /// Lower voltage limit [V].
@@ -324,9 +348,7 @@ impl ModelCompensator {
             c.reset();
         }
         self.dynamics.reset();
-        if let Some(l) = &mut self.lead {
-            l.reset();
-        }
+        self.smoother.settle_at(0.0);
         if let Some(s) = &mut self.shaper {
             s.settle_at(0.0);
         }
@@ -391,13 +413,10 @@ impl ModelCompensator {
         self.advance_model(self.inner.u());
     }
 
-    /// The reference [µm] through the lead and the shaper, one tick.
+    /// The reference [µm] through the moving average and the shaper, one tick.
     #[inline]
     fn prefilter(&mut self, yr_um: f64) -> f64 {
-        let mut w = yr_um;
-        if let Some(l) = &mut self.lead {
-            w = l.step(w);
-        }
+        let mut w = self.smoother.step(yr_um);
         if let Some(s) = &mut self.shaper {
             w = s.step(w);
         }
@@ -427,13 +446,27 @@ impl ModelCompensator {
     /// interpolation between its neighbours; the last sample repeated past the end), so the
     /// actuator's output is on time. Writes voltages [V] into `u`.
     pub fn compensate_preview_into(&mut self, yr_um: &[f64], u: &mut [f64]) {
+        self.compensate_preview_limited_into(yr_um, u, |_, u_v| u_v);
+    }
+
+    /// [`ModelCompensator::compensate_preview_into`] with the caller's last say on each sample,
+    /// as [`ModelCompensator::step_limited`]: `limit(last_v, u_v)` gets the voltage applied on
+    /// the sample before and the solved, clipped one, and returns the one applied (an
+    /// amplifier's slew rate, say); every state advances with it.
+    pub fn compensate_preview_limited_into(
+        &mut self,
+        yr_um: &[f64],
+        u: &mut [f64],
+        mut limit: impl FnMut(f64, f64) -> f64,
+    ) {
         let ahead = self.delay_s / self.ts_s;
         let whole = crate::math::floor(ahead);
         let (d, frac) = (whole as usize, ahead - whole);
-        let last = yr_um.len().saturating_sub(1);
+        let end = yr_um.len().saturating_sub(1);
         for (k, uk) in u.iter_mut().enumerate().take(yr_um.len()) {
-            let (a, b) = (yr_um[(k + d).min(last)], yr_um[(k + d + 1).min(last)]);
-            *uk = self.step(a + frac * (b - a));
+            let (a, b) = (yr_um[(k + d).min(end)], yr_um[(k + d + 1).min(end)]);
+            let before = self.inner.u();
+            *uk = self.step_limited(a + frac * (b - a), |u_v| limit(before, u_v)).0;
         }
     }
 }
@@ -487,9 +520,9 @@ mod tests {
         let e = ModelCompensator::new(&m, -80.0, 80.0, PrefilterOptions::default()).unwrap_err();
         assert!(alloc::format!("{e}").starts_with("bending.freq_hz"));
         let m = Model::new(full(None), 1e4).unwrap();
-        let opts = PrefilterOptions { lead_tau_f_s: Some(-1.0), ..PrefilterOptions::default() };
+        let opts = PrefilterOptions { smoothing_s: Some(-1.0), ..PrefilterOptions::default() };
         let e = ModelCompensator::new(&m, -80.0, 80.0, opts).unwrap_err();
-        assert!(alloc::format!("{e}").starts_with("lead_tau_f_s"));
+        assert!(alloc::format!("{e}").starts_with("smoothing_s"));
         assert!(matches!(
             ModelCompensator::new(&m, 1.0, -1.0, PrefilterOptions::default()),
             Err(ParameterError::Limits { .. })
@@ -561,7 +594,7 @@ mod tests {
     fn clipping_keeps_the_model_with_the_applied_voltage() {
         let fs = 10_000.0;
         let model = Model::new(full(None), fs).unwrap();
-        let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+        let opts = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
         let mut comp = ModelCompensator::new(&model, -80.0, 80.0, opts).unwrap();
         let mut plant = model.clone();
         let mut clipped = 0;
@@ -582,6 +615,41 @@ mod tests {
     }
 
     #[test]
+    fn a_model_handed_over_in_a_state_is_held_there() {
+        // The prefilter starts as if the reference had been where the model is: asked to stay
+        // there, the voltage stays (the model still creeps a little), instead of the average
+        // and the shaper starting from 0 µm and the lag's inverse clipping to undo it.
+        let mut model = Model::new(full(Some(MODE)), 1e4).unwrap();
+        for _ in 0..2000 {
+            model.step(20.0);
+        }
+        let mut comp = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
+        let held = model.y();
+        for _ in 0..20 {
+            let u = comp.step(held);
+            assert!((u - 20.0).abs() < 0.5, "{u} V");
+        }
+        assert_eq!(comp.clipped(), 0);
+    }
+
+    #[test]
+    fn a_short_lag_still_gets_its_steps_spread_over_the_shortest_average() {
+        // Half a 0.2 ms lag is one sample at 10 kHz: no average, and the lag's inverse would
+        // hand a 10 µm step to the amplifier in one sample, 2.5 times its static voltage.
+        let fs = 10_000.0;
+        let params = ModelParams { lag_tau_s: Some(0.2e-3), ..ModelParams::hysteresis_only(BoucWenParams::PAPER) };
+        let model = Model::new(params, fs).unwrap();
+        let peak_volts = |opts: PrefilterOptions| {
+            let mut comp = ModelCompensator::new(&model, -1e3, 1e3, opts).unwrap();
+            ((0..6).map(|_| comp.step(10.0)).fold(0.0, f64::max), comp.delay_samples())
+        };
+        let (exact, none) = peak_volts(PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() });
+        let (default, delay) = peak_volts(PrefilterOptions::default());
+        assert_eq!((none, delay), (0, 1)); // 3 taps over MIN_SMOOTHING_S
+        assert!(exact > 2.4 * 10.0 / 1.6 && default < 0.65 * exact, "{default} V against {exact} V");
+    }
+
+    #[test]
     fn hysteresis_only_matches_the_hysteresis_compensator() {
         let model = Model::new(ModelParams::hysteresis_only(BoucWenParams::PAPER), 1e3).unwrap();
         let mut full = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
@@ -594,12 +662,12 @@ mod tests {
 
     #[test]
     fn hold_keeps_the_prefilter_and_the_model_in_time() {
-        // Six ticks skipped in a 20 Hz sine, default lead and a ZVD shaper: through and after
+        // Six ticks skipped in a 20 Hz sine, the default moving average and a ZVD shaper: through and after
         // them the prefilter is where one that saw every tick is, and the model is where the
         // actuator, holding the voltage, is.
         let model = Model::new(full(Some(MODE)), 1e4).unwrap();
         let mut held = ModelCompensator::new(&model, -80.0, 80.0, PrefilterOptions::default()).unwrap();
-        assert!(held.lead.is_some() && held.shaper.is_some());
+        assert!(held.smoother.taps() > 1 && held.shaper.is_some());
         let mut every = held.clone();
         let mut actuator = model.clone();
         let mut u = 0.0;
@@ -611,7 +679,7 @@ mod tests {
             }
             every.step(r);
             let y = actuator.step(u);
-            assert_eq!((&held.lead, &held.shaper), (&every.lead, &every.shaper), "tick {k}");
+            assert_eq!((&held.smoother, &held.shaper), (&every.smoother, &every.shaper), "tick {k}");
             assert!((held.y_um - y).abs() < 1e-9, "tick {k}: the model at {} µm, the actuator at {y} µm", held.y_um);
         }
     }
@@ -651,16 +719,16 @@ mod tests {
 
     proptest! {
         #[test]
-        fn round_trip_is_exact_for_creep_and_lag(p in creep_lag(), fs in 100.0f64..20_000.0, yr in proptest::collection::vec(-100.0f64..100.0, 1..80), tau_f in proptest::option::of(1e-4f64..1e-2)) {
+        fn round_trip_is_exact_for_creep_and_lag(p in creep_lag(), fs in 100.0f64..20_000.0, yr in proptest::collection::vec(-100.0f64..100.0, 1..80), window in proptest::option::of(1e-4f64..1e-2)) {
             let model = Model::new(p, fs).unwrap();
-            let opts = PrefilterOptions { lead_tau_f_s: Some(tau_f.unwrap_or(0.0)), ..PrefilterOptions::default() };
+            let opts = PrefilterOptions { smoothing_s: Some(window.unwrap_or(0.0)), ..PrefilterOptions::default() };
             let mut comp = ModelCompensator::new(&model, f64::NEG_INFINITY, f64::INFINITY, opts).unwrap();
             let mut plant = model.clone();
-            let mut lead = Lag::new(tau_f.unwrap_or(0.0), 1.0 / fs).unwrap();
+            let mut smoother = Smoother::for_window(window.unwrap_or(0.0), 1.0 / fs).unwrap();
             for &r in &yr {
                 let y = plant.step(comp.step(r));
-                // With τf = 0 the lead filter is a pass-through: y = yr exactly.
-                let want = lead.step(r);
+                // The lag inverted exactly: the output is the moving average (none: y = yr).
+                let want = smoother.step(r);
                 prop_assert!((y - want).abs() <= 1e-9 * (1.0 + want.abs()), "y {} vs {}", y, want);
             }
         }
@@ -670,7 +738,7 @@ mod tests {
             let fs = 20_000.0;
             let p = ModelParams { bending: Some(BendingMode { freq_hz: f, damping: zeta }), ..p };
             let model = Model::new(p, fs).unwrap();
-            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let opts = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
             let mut comp = ModelCompensator::new(&model, f64::NEG_INFINITY, f64::INFINITY, opts).unwrap();
             let settle = Shaper::new(BendingMode { freq_hz: f, damping: zeta }, 1.0 / fs, ShaperKind::Zvd).unwrap().length_samples();
             let mut plant = model.clone();
@@ -693,7 +761,7 @@ mod family_tests {
     use crate::hysteresis::tests::hysteresis;
     use crate::hysteresis::HysteresisParams;
     use crate::input_map::InputMap;
-    use crate::linear::{BendingMode, CreepMode};
+    use crate::linear::{BendingMode, CreepMode, Lag};
     use crate::prandtl_ishlinskii::{Play, PrandtlIshlinskiiParams};
     use crate::testutil::sine;
     use alloc::vec::Vec;
@@ -815,7 +883,7 @@ mod family_tests {
         let fs = 10_000.0;
         for family in families() {
             let model = Model::new(full(family, None, 1.5 / fs), fs).unwrap();
-            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let opts = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
             let mut comp = ModelCompensator::new(&model, -60.0, 60.0, opts).unwrap();
             let mut plant = model.clone();
             for k in 0..2000 {
@@ -863,7 +931,7 @@ mod family_tests {
             // Lag inverted exactly, no mode: the undelayed output is the reference itself, and the
             // delayed one that output Td earlier, read inside its sample from the lag's closed form.
             let model = Model::new(p.clone(), fs).unwrap();
-            let opts = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+            let opts = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
             let mut comp = ModelCompensator::new(&model, RANGE.0, RANGE.1, opts).unwrap();
             let reach = model.hysteresis().output_at(50.0).min(-model.hysteresis().output_at(-50.0));
             let total: f64 = parts.iter().map(|q| q.0).sum();

@@ -164,17 +164,23 @@ impl PyBoucWen {
 /// `model` is a `BoucWen` (hysteresis only) or a `Model` (any hysteresis family, input map,
 /// creep, dynamics, dead time); a `Model` with creep, dynamics or a dead time needs the
 /// sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting the
-/// dynamics (a lead for the lag with pole `lead_tau_f_s`, default a quarter of the lag; 0
-/// inverts it exactly; a ZVD or ZV `shaper` for the bending mode), then hysteresis and creep
+/// dynamics (a centred moving average of the reference over `smoothing_s` [s], default half
+/// the lag but at least 0.3 ms, then the lag's exact inverse; 0: no average; a ZVD or ZV
+/// `shaper` for the bending mode), then hysteresis and creep
 /// solved together within the sample; a dead time is reported in `delay_s`, not inverted.
 /// Holds its own copy of the model, at rest (`keep_state=True`: in the state the model is in).
 /// Refuses a model whose output does not rise with the voltage over the limits (for the
 /// paper's model dp ≤ sup dh/dU; `margin_um_per_v` is the least slope it keeps) and a negative
 /// creep gain (dp + Cr(s) must stay positive-real). Voltages are clipped to [u_min, u_max] V
-/// and every state advances with the clipped voltage.
+/// and, with `slew_v_per_s` (a `Model`'s compensator only), moved by at most that rate [V/s]
+/// per sample, as the amplifier would; every state advances with the voltage applied.
 #[pyclass(module = "piezolin._native", name = "Compensator")]
 pub struct PyCompensator {
     inner: Inner,
+    /// The most a voltage may move in one sample [V] (`slew_v_per_s / fs`; infinite: no limit).
+    max_step_v: f64,
+    /// Samples whose voltage step the slew limit cut.
+    slewed: u64,
 }
 
 /// Which compensator, and whether it was built from a `Model`.
@@ -224,7 +230,8 @@ impl PyCompensator {
 impl PyCompensator {
     #[new]
     #[pyo3(signature = (
-        model, *, u_min, u_max, delayed = false, fs = None, lead_tau_f_s = None, shaper = "zvd", keep_state = false
+        model, *, u_min, u_max, delayed = false, fs = None, smoothing_s = None, shaper = "zvd", keep_state = false,
+        slew_v_per_s = None
     ))]
     #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
     fn new(
@@ -233,17 +240,35 @@ impl PyCompensator {
         u_max: f64,
         delayed: bool,
         fs: Option<f64>,
-        lead_tau_f_s: Option<f64>,
+        smoothing_s: Option<f64>,
         shaper: &str,
         keep_state: bool,
+        slew_v_per_s: Option<f64>,
     ) -> PyResult<Self> {
+        if let Some(slew) = slew_v_per_s {
+            if slew.is_nan() || slew <= 0.0 {
+                return Err(errors::parameter(
+                    format!("slew_v_per_s must be > 0 V/s, got {slew}"),
+                    Cause::named("slew_v_per_s").value(slew).expected("> 0 V/s"),
+                ));
+            }
+        }
         if let Ok(bw) = model.cast::<PyBoucWen>() {
+            if let Some(slew) = slew_v_per_s {
+                return Err(errors::parameter(
+                    format!(
+                        "slew_v_per_s = {slew} needs a sample rate: it applies to a Model's compensator (with fs), \
+                         not a BoucWen's"
+                    ),
+                    Cause::named("slew_v_per_s").value(slew),
+                ));
+            }
             let mut m = bw.borrow().inner.clone();
             if !keep_state {
                 m.reset();
             }
             let inner = core::Compensator::new(m, u_min, u_max, delayed).map_err(|e| errors::from_parameter(&e))?;
-            return Ok(Self { inner: Inner::Hysteresis(inner) });
+            return Ok(Self { inner: Inner::Hysteresis(inner), max_step_v: f64::INFINITY, slewed: 0 });
         }
         let Ok(full) = model.cast::<PyModel>() else {
             return Err(errors::parameter(
@@ -267,18 +292,30 @@ impl PyCompensator {
                 ))
             }
         };
-        let opts = core::PrefilterOptions { lead_tau_f_s, shaper };
+        if let (Some(slew), None) = (slew_v_per_s, fs) {
+            return Err(errors::parameter(
+                format!("slew_v_per_s = {slew} needs the sample rate fs [Hz]"),
+                Cause::named("fs"),
+            ));
+        }
+        let opts = core::PrefilterOptions { smoothing_s, shaper };
         let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts, keep_state)?;
-        Ok(Self { inner: Inner::Full(Box::new(comp)) })
+        let max_step_v = slew_v_per_s.map_or(f64::INFINITY, |slew| slew * comp.period_s());
+        Ok(Self { inner: Inner::Full(Box::new(comp)), max_step_v, slewed: 0 })
     }
 
     /// The voltage [V] for one reference sample [µm], causally: with a prefilter the output
-    /// follows the reference `delay_s` late. A non-finite reference holds the last voltage,
-    /// leaves the state unchanged and counts a fault.
+    /// follows the reference `delay_s` late. A non-finite reference holds the last voltage
+    /// and counts a fault: the prefilter leaves it out, and a `Model`'s creep, lag and mode
+    /// advance with the held voltage, as the actuator's do.
     fn step(&mut self, yr: f64) -> f64 {
+        let (max, slewed) = (self.max_step_v, &mut self.slewed);
         match &mut self.inner {
             Inner::Hysteresis(c) => c.step(yr),
-            Inner::Full(c) => c.step(yr),
+            Inner::Full(c) => {
+                let last = c.u_v();
+                c.step_limited(yr, |u| slew(last, u, max, slewed)).0
+            }
         }
     }
 
@@ -292,7 +329,10 @@ impl PyCompensator {
         check_finite("yr", yr)?;
         match &mut self.inner {
             Inner::Hysteresis(c) => batch(py, yr.len(), |u| c.compensate_into(yr, u)),
-            Inner::Full(c) => batch(py, yr.len(), |u| c.compensate_preview_into(yr, u)),
+            Inner::Full(c) => {
+                let (max, slewed) = (self.max_step_v, &mut self.slewed);
+                batch(py, yr.len(), |u| c.compensate_preview_limited_into(yr, u, |last, v| slew(last, v, max, slewed)))
+            }
         }
     }
 
@@ -302,6 +342,13 @@ impl PyCompensator {
             Inner::Hysteresis(c) => c.reset(),
             Inner::Full(c) => c.reset(),
         }
+        self.slewed = 0;
+    }
+
+    /// Samples whose voltage step `slew_v_per_s` cut (0 without it).
+    #[getter]
+    fn slewed(&self) -> u64 {
+        self.slewed
     }
 
     /// A copy of the internal model with its current state (a BoucWen or a Model, as given).
@@ -477,4 +524,13 @@ pub fn tracking_error(
 #[pyfunction]
 pub fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_, PyAny>) -> PyResult<f64> {
     Ok(tracking_error(py, reference, output)?.0)
+}
+
+/// `u_v` [V] moved from `last_v` by at most `max_step_v`, counting a cut in `slewed`.
+fn slew(last_v: f64, u_v: f64, max_step_v: f64, slewed: &mut u64) -> f64 {
+    let v = u_v.clamp(last_v - max_step_v, last_v + max_step_v);
+    if v != u_v {
+        *slewed += 1;
+    }
+    v
 }

@@ -680,13 +680,16 @@ mod tests {
         let params = ModelParams {
             creep: vec![CreepMode { k_um_per_v: 0.05, tau_s: 1.0 }],
             lag_tau_s: Some(4e-3),
+            dead_time_s: 0.4e-3,
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         };
         let model = Model::new(params, 1e3).unwrap();
         let values: Vec<f64> = (0..400).map(|k| 30.0 * (core::f64::consts::TAU * f64::from(k) / 200.0).sin()).collect();
-        // The default lead's delay, 0.58 ticks, and a slower lead's, 2.5 ticks.
-        for (lead_tau_f_s, lo, hi) in [(None, 0.5, 0.6), (Some(3e-3), 2.4, 2.6)] {
-            let opts = PrefilterOptions { lead_tau_f_s, ..PrefilterOptions::default() };
+        // The dead time (0.4 ms, about 0.37 ticks as it shows behind the 4 ms lag) after the
+        // default moving average's 1 (3 taps over half the lag) and after a longer one's 2 (5
+        // taps over 5 ms).
+        for (smoothing_s, lo, hi) in [(None, 1.35, 1.45), (Some(5e-3), 2.35, 2.45)] {
+            let opts = PrefilterOptions { smoothing_s, ..PrefilterOptions::default() };
             let comp = ModelCompensator::new(&model, -80.0, 80.0, opts).unwrap();
             let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
             let pipe = Pipeline::new(Mode::Full(Box::new(comp.clone())), safety, Dac::default(), 1e-3).unwrap();
@@ -729,7 +732,7 @@ mod tests {
             ..ModelParams::hysteresis_only(BoucWenParams::PAPER)
         };
         let model = Model::new(params.clone(), 1e3).unwrap();
-        let exact = PrefilterOptions { lead_tau_f_s: Some(0.0), ..PrefilterOptions::default() };
+        let exact = PrefilterOptions { smoothing_s: Some(0.0), ..PrefilterOptions::default() };
         let comp = ModelCompensator::new(&model, -80.0, 80.0, exact).unwrap();
         let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
         let pipe = Pipeline::new(Mode::Full(Box::new(comp)), safety, Dac::default(), 1e-3).unwrap();

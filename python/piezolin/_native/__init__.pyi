@@ -219,12 +219,14 @@ class Compensator:
         u_max: float,
         delayed: bool = False,
         fs: float | None = None,
-        lead_tau_f_s: float | None = None,
+        smoothing_s: float | None = None,
         shaper: Literal["zvd", "zv"] = "zvd",
         keep_state: bool = False,
+        slew_v_per_s: float | None = None,
     ) -> Compensator:
         """A compensator holding its own copy of ``model``, at rest (``keep_state``: in the
-        state the model is in)."""
+        state the model is in); ``slew_v_per_s`` the amplifier's slew rate [V/s] (a ``Model``'s
+        compensator only), which every state then follows."""
     def step(self, yr: float) -> float: ...
     def compensate(self, yr: _ArrayLike) -> _FloatArray: ...
     def reset(self) -> None: ...
@@ -242,6 +244,8 @@ class Compensator:
     def faults(self) -> int: ...
     @property
     def clipped(self) -> int: ...
+    @property
+    def slewed(self) -> int: ...
     @property
     def margin_um_per_v(self) -> float:
         """The least slope of the static part within the limits [µm/V] (> 0)."""
