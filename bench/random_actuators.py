@@ -52,6 +52,8 @@ HOLD_TEST_S = 60.0
 #: The largest amplitude of the 20 and 50 Hz sines [µm].
 FAST_AMP_UM = 40.0
 SINES = [("0.1", 0.1, 0.0), ("1", 1.0, 0.0), ("10", 10.0, 0.0), ("+40", 1.0, 40.0), ("-40", 1.0, -40.0)]
+#: ``--symmetric``'s fast sines about 0: (name, frequency [Hz], periods of raised-cosine envelope).
+FAST_SINES = [("20", 20.0, 0), ("50", 50.0, 0), ("50r", 50.0, 3)]
 GOALS = {"err": (1.0, "%pp"), "hold": (0.25, "µm"), "w20": (0.15, "%"), "w50": (0.4, "%"), "w50r": (0.4, "%"), "id_s": (120.0, "s")}
 
 
@@ -124,13 +126,13 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     a0, a40 = 0.8 * min(hi, -lo), min(0.9 * hi - 40, -40 - 0.9 * lo, 40.0)
     row.update(a0=a0, a40=a40)
     comp = pl.Compensator(model, u_min=-U_MAX, u_max=U_MAX, fs=fs)
-    tests = SINES + ([("20", 20.0, 0.0), ("50", 50.0, 0.0)] if args.symmetric else [])
-    for name, f, centre in tests:
-        amp = a40 if centre else a0 if f <= 10 else min(a0, FAST_AMP_UM)
-        not_run = (math.nan, math.nan)
-        row[f"e{name}"], row[f"w{name}"] = sine_test(p, comp, fit, fs, f, amp, centre) if amp > 0 else not_run
+    tests = [(name, f, centre, a40 if centre else a0, 0) for name, f, centre in SINES]
     if args.symmetric:
-        row["e50r"], row["w50r"] = sine_test(p, comp, fit, fs, 50.0, min(a0, FAST_AMP_UM), 0.0, envelope_periods=3)
+        tests += [(name, f, 0.0, min(a0, FAST_AMP_UM), envelope) for name, f, envelope in FAST_SINES]
+    for name, f, centre, amp, envelope in tests:
+        not_run = (math.nan, math.nan)
+        row[f"e{name}"], row[f"w{name}"] = (sine_test(p, comp, fit, fs, f, amp, centre, envelope) if amp > 0
+                                            else not_run)
     for level in (50.0, -50.0):
         reachable = 0.9 * lo < level < 0.9 * hi
         row[f"h{level:+.0f}"] = hold_test(p, comp, fit, fs, level) if reachable else math.nan
@@ -140,7 +142,7 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def columns(symmetric: bool) -> list[tuple[str, str]]:
-    sines = [n for n, _, _ in SINES] + (["20", "50", "50r"] if symmetric else [])
+    sines = [n for n, _, _ in SINES] + ([n for n, _, _ in FAST_SINES] if symmetric else [])
     return ([("e" + n, "6.3f") for n, _, _ in SINES] + [("w" + n, "6.3f") for n in sines]
             + [("h+50", "6.3f"), ("h-50", "6.3f")])
 

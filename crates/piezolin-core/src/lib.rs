@@ -74,7 +74,7 @@ pub mod shaper;
 pub mod smoother;
 
 pub use boucwen::{BoucWen, BoucWenParams};
-pub use compensator::{Compensator, StepFlags};
+pub use compensator::{slew_limited, Compensator, StepFlags};
 pub use dac::Dac;
 pub use error::{InputError, ParameterError};
 pub use generalized_boucwen::{GeneralizedBoucWen, GeneralizedBoucWenParams};

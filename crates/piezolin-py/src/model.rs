@@ -526,9 +526,9 @@ pub fn rms_error(py: Python<'_>, reference: &Bound<'_, PyAny>, output: &Bound<'_
     Ok(tracking_error(py, reference, output)?.0)
 }
 
-/// `u_v` [V] moved from `last_v` by at most `max_step_v`, counting a cut in `slewed`.
+/// [`core::slew_limited`], counting a cut in `slewed`.
 fn slew(last_v: f64, u_v: f64, max_step_v: f64, slewed: &mut u64) -> f64 {
-    let v = u_v.clamp(last_v - max_step_v, last_v + max_step_v);
+    let v = core::slew_limited(last_v, u_v, max_step_v);
     if v != u_v {
         *slewed += 1;
     }

@@ -218,10 +218,6 @@ impl Pipeline {
         }
     }
 
-    fn slew(last: f64, max: f64, u: f64) -> f64 {
-        last + (u - last).clamp(-max, max)
-    }
-
     /// One reference sample to one DAC code.
     #[inline]
     pub fn step(&mut self, reference: f64) -> Output {
@@ -231,7 +227,7 @@ impl Pipeline {
             Mode::Compensated(c) => {
                 let mut slewed = false;
                 let (u, f) = c.step_limited(reference, |u| {
-                    let v = Self::slew(last, max, u);
+                    let v = piezolin_core::slew_limited(last, u, max);
                     slewed = v != u;
                     v
                 });
@@ -242,7 +238,7 @@ impl Pipeline {
                 // Every state (hysteresis, creep, lag, bending) advances with the slewed voltage.
                 let mut slewed = false;
                 let (u, f) = c.step_limited(reference, |u| {
-                    let v = Self::slew(last, max, u);
+                    let v = piezolin_core::slew_limited(last, u, max);
                     slewed = v != u;
                     v
                 });
@@ -279,7 +275,7 @@ impl Pipeline {
         if c != u {
             *fl |= flags::CLIPPED;
         }
-        let v = Self::slew(last, max, c);
+        let v = piezolin_core::slew_limited(last, c, max);
         if v != c {
             *fl |= flags::SLEWED;
         }
