@@ -120,10 +120,13 @@ def test_safe_ramp_s_sets_the_ramp_rate(tmp_path: Path, monkeypatch: pytest.Monk
     out, rec, node = run(tmp_path, monkeypatch, daemon_keys="safe_ramp_s = 0.5",
                          reference='kind = "sine"\namp = 40.0\nfreq_hz = 0.0\nphase_rad = 1.5707963267948966')
     assert out.exit_code == 0, out.reason
-    ramp = rec["u_v"][(rec["flags"] & record.RAMP) != 0]
+    stop = rec["u_v"][(rec["flags"] & record.RAMP) != 0]
+    # The ramp down to 0 V, then the rest at 0 V that records the last readings.
+    ramp, rest = np.split(stop, [int(np.argmax(stop == 0.0)) + 1])
     steps = -np.diff(np.concatenate([[40.0], ramp]))
     assert np.allclose(steps[:-1], 0.16, atol=1e-9) and 0 < steps[-1] <= 0.16 + 1e-9
     assert ramp.size in (250, 251) and ramp[-1] == 0.0  # 40 V / 0.16 V per tick (plus rounding's last)
+    assert rest.size >= daemon.IN_FLIGHT_TICKS and np.all(rest == 0.0)
     assert node.plant.voltage_v == 0.0
 
 

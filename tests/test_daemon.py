@@ -528,9 +528,18 @@ def sent(rec: dict) -> np.ndarray:
     return (rec["flags"] & record.SKIPPED) == 0
 
 
+def assert_sent_then_rest(rec: dict, sent_v: list[float]) -> None:
+    """The setpoints sent were ``sent_v`` (the last at 0 V), then only 0 V: the rest after the
+    ramp, at least ``IN_FLIGHT_TICKS`` long, that records the last readings."""
+    u = list(rec["u_v"][sent(rec)])
+    assert u[:len(sent_v)] == sent_v and sent_v[-1] == 0.0, u
+    assert len(u) - len(sent_v) >= daemon.IN_FLIGHT_TICKS and set(u[len(sent_v):]) == {0.0}, u
+
+
 def assert_prompt_paced_ramp(rec: dict, period_s: float) -> None:
     """A slow loop's stop: after the running ticks, the ramp began a small part of the period
-    after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V."""
+    after the last one and stepped down 10 ms apart at the safe ramp's 400 V/s, to 0 V (and
+    rested there on the same grid)."""
     assert_complete(rec)
     ramp = np.flatnonzero(rec["flags"] & record.RAMP)
     assert ramp.size >= 1 and ramp[-1] == rec["index"].size - 1 and rec["u_v"][-1] == 0.0
@@ -557,7 +566,7 @@ def test_slow_rate_honours_a_signal_long_before_the_next_tick(tmp_path: Path) ->
     rec = load(tmp_path / "r.npz")
     # One running tick at 5 V, then the ramp: 1 V, 0 V (a ramp tick a loaded machine skipped
     # repeats the held voltage, flagged).
-    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
+    assert_sent_then_rest(rec, [5.0, 1.0, 0.0])
     assert_prompt_paced_ramp(rec, 10.0)
 
 
@@ -597,7 +606,7 @@ def test_slow_rate_notices_a_lost_heartbeat_between_ticks(tmp_path: Path, plant)
     r = run_cli(cfg, "--duration", "60", "--record", str(rec_path))
     assert r.returncode == 1 and "heartbeat lost" in r.stderr, r.stdout + r.stderr
     rec = load(rec_path)
-    assert list(rec["u_v"][sent(rec)]) == [5.0, 1.0, 0.0]
+    assert_sent_then_rest(rec, [5.0, 1.0, 0.0])
     assert_prompt_paced_ramp(rec, 10.0)
 
 

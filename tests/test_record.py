@@ -336,3 +336,25 @@ def test_readings_arriving_in_bursts_are_all_recorded(tmp_path: Path, monkeypatc
     assert st["readings"] >= st["ticks"] - 5 - 1
     sent = np.flatnonzero((flags & record.SKIPPED) == 0)
     assert np.isfinite(placed[sent[1:-6]]).all()
+
+
+def test_a_backlog_of_readings_is_recorded_whole_before_the_run_ends(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An amplifier process that stalled and then sent 150 readings at once: the daemon takes
+    one per row, so the backlog lasts to the end of the run. The run rests at 0 V after its
+    ramp until every reading has a row: each tick that followed the reference keeps its
+    reading, and none is counted unrecorded."""
+    class Stalling(PlantNode):
+        def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+            super().__init__(*args, **kwargs)
+            self.faults = Faults(stall_setpoints=(100, 250))
+
+    monkeypatch.setattr("piezolin.profiles.piezolin.PlantNode", Stalling)
+    st = voltage_sine_run(tmp_path, "stalling").stats
+    assert st["readings_unrecorded"] == 0, st
+    with np.load(tmp_path / "r.npz") as z:
+        index, y_um, y_tick, flags = z["index"], z["y_um"], z["y_tick"], z["flags"]
+    placed = readings.aligned_displacement(index, y_um, y_tick, interpolate=False, flags=flags)
+    followed = np.flatnonzero(((flags & record.SKIPPED) == 0) & ((flags & record.RAMP) == 0))
+    assert followed.size >= 300, followed.size
+    assert np.isfinite(placed[followed[1:]]).all(), np.flatnonzero(~np.isfinite(placed[followed]))

@@ -62,6 +62,10 @@ EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 #: Share of a tick's period the drain of received frames may take.
 DRAIN_SHARE = 0.5
+#: Ticks at 0 V after the safe-stop ramp besides one per reading still queued for a row: the
+#: readings of the last setpoints are on their way (an amplifier answers a setpoint in the
+#: frame of a later one), and they are recorded too.
+IN_FLIGHT_TICKS = 3
 
 #: The longest the loop waits without checking stops, the duration and the bus [s] (the Rust
 #: loop's slice, 10 ms): at slow rates it waits for a deadline in slices of this length.
@@ -385,6 +389,7 @@ class _Session:
         sliced = d["rate_hz"] * CHECK_PERIOD_S < 1.0
         request_stop = self.request_stop
         receiving = True
+        rest_from: int | None = None  # the first tick of the rest after the ramp
         last_hb = time.monotonic()
         current = NO_READING  # the reading recorded with the next row
         readings = self.readings
@@ -394,10 +399,11 @@ class _Session:
         # The keep-alive is one float comparison per iteration: a stuck loop stops it.
         ping_s = notifier.watchdog_interval_s if notifier is not None else None
         next_ping = math.inf if ping_s is None else started + ping_s
-        # Room the record keeps for a stop's safe ramp: a stop asked for at the next check
-        # still records every row (``record.room_bytes``).
-        reserve_bytes = record.ramp_reserve_bytes(max(d["rate_hz"], 1.0 / CHECK_PERIOD_S), status_period,
-                                                  _ramp_s(cfg))
+        # Room the record keeps for a stop's safe ramp and the rest after it: a stop asked for
+        # at the next check still records every row (``record.room_bytes``).
+        rows_per_s = max(d["rate_hz"], 1.0 / CHECK_PERIOD_S)
+        rest_s = (ReadingQueue.MAX_QUEUED + IN_FLIGHT_TICKS) / rows_per_s
+        reserve_bytes = record.ramp_reserve_bytes(rows_per_s, status_period, _ramp_s(cfg) + rest_s)
         while True:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
@@ -406,6 +412,13 @@ class _Session:
                 if readings.queued:  # one reading per row, oldest first: a burst is recorded whole
                     current = readings.next()
                 t = rt.tick(current)
+                if t is None and rest_from is None:
+                    # The ramp is done: rest at 0 V until every reading taken in, and those
+                    # of the last setpoints, has a row (readings that came in a burst wait
+                    # in the queue, one per row).
+                    rt.rest(len(readings.queued) + IN_FLIGHT_TICKS if receiving else 0)
+                    t = rt.tick(current)
+                    rest_from = t.index if t is not None else -1
                 if t is None:
                     break
                 try:
@@ -475,6 +488,8 @@ class _Session:
                     _status_line(status_stream, st, st.u_v, readings.latest.y_um)
                 if progress is not None:
                     progress(now - started)
+        if rest_from is not None and rest_from >= 0:
+            readings.forget_from(rest_from)
         if rt.stats().reference_ended:
             request_stop("reference ended")
         if out.exit_code == EXIT_OK and self._stop_reason is not None:

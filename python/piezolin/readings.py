@@ -93,7 +93,8 @@ class ReadingQueue:
     the tick it answers), and counted as recorded: those it could use, those whose tick cannot
     be known and those out of range (both flagged in the record), and those not recorded: the
     queue could not hold them (``MAX_QUEUED``; a burst that long), or the loop ended before a
-    row took them."""
+    row took them. The answers to the setpoints of the rest at 0 V after a run
+    (``forget_from``) are not the run's readings and are not counted."""
 
     #: Readings waiting for a row at most; ticks without a fresh reading (skipped ticks, lost
     #: frames) empty the queue again.
@@ -121,6 +122,11 @@ class ReadingQueue:
         self.out_of_range += bool(flags & Y_OUT_OF_RANGE)
         self.fresh += not flags
         return r
+
+    def forget_from(self, tick: int) -> None:
+        """Drops the queued readings of ticks from ``tick`` on: those of the rest after the
+        run, still waiting when it ended."""
+        self.queued = deque(r for r in self.queued if r.tick < tick)
 
     def stats(self) -> dict[str, int]:
         return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,

@@ -693,6 +693,12 @@ impl PyRtLoop {
         self.inner.begin_ramp();
     }
 
+    /// Once the safe-stop ramp is done, `ticks` more ticks at 0 V before `tick` returns None
+    /// (recorded as the ramp's rows), so the readings still on their way reach the record.
+    fn rest(&mut self, ticks: u64) {
+        self.inner.rest(ticks);
+    }
+
     /// Where the loop is.
     #[getter]
     fn phase(&self) -> PyPhase {

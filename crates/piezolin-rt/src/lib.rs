@@ -132,6 +132,8 @@ pub struct RtLoop<C: Clock = Monotonic> {
     last_reference: f64,
     ended: bool,
     ramp_v_per_s: f64,
+    /// Ticks still to serve at 0 V once the ramp is done ([`RtLoop::rest`]).
+    rest_ticks: u64,
 }
 
 impl<C: Clock> RtLoop<C> {
@@ -190,6 +192,7 @@ impl<C: Clock> RtLoop<C> {
             last_reference: f64::NAN,
             ended: false,
             ramp_v_per_s,
+            rest_ticks: 0,
         }
     }
 
@@ -263,6 +266,14 @@ impl<C: Clock> RtLoop<C> {
         }
     }
 
+    /// Once the safe-stop ramp is done, serve `ticks` more ticks at 0 V (recorded as the ramp's
+    /// rows, flagged `RAMP`) before [`RtLoop::tick`] returns `None`: the readings still on their
+    /// way then reach the record (an amplifier answers a setpoint in the frame of a later one;
+    /// readings that arrived in a burst wait for a row each). Replaces what was asked before.
+    pub fn rest(&mut self, ticks: u64) {
+        self.rest_ticks = ticks;
+    }
+
     /// Takes `reading` (as [`RtLoop::tick`] does) and waits for the next tick, at most
     /// `max_wait_ns`: returns `true` when the tick is due (call [`RtLoop::tick`] now; it does
     /// the last sleep and the spin), `false` after a slice that ended before it. The first call
@@ -279,7 +290,7 @@ impl<C: Clock> RtLoop<C> {
             }
         }
         let slice_end = now.saturating_add(max_wait_ns);
-        if self.phase == Phase::Done || self.sched.next_wake_ns() <= slice_end {
+        if (self.phase == Phase::Done && self.rest_ticks == 0) || self.sched.next_wake_ns() <= slice_end {
             return true;
         }
         self.clock.sleep_until_ns(slice_end);
@@ -320,7 +331,8 @@ impl<C: Clock> RtLoop<C> {
 
     /// Closes the previous tick (its frame has been sent; `reading` is the latest reading,
     /// [`Reading::NONE`] if there is no new one: the previous one is kept), waits for the next
-    /// deadline and computes what to send. Returns `None` once the safe-stop ramp is done.
+    /// deadline and computes what to send. Returns `None` once the safe-stop ramp is done
+    /// (and the ticks at rest asked for, [`RtLoop::rest`], are served).
     /// Every row closed carries the latest reading, its tick and its flags.
     pub fn tick(&mut self, reading: Reading) -> Option<TickOut> {
         let now = self.clock.now_ns();
@@ -334,7 +346,10 @@ impl<C: Clock> RtLoop<C> {
             self.recorder.push(row);
         }
         if self.phase == Phase::Done {
-            return None;
+            if self.rest_ticks == 0 {
+                return None;
+            }
+            self.rest_ticks -= 1;
         }
         let tick = self.sched.wait(&mut self.clock);
         self.lateness.record(tick.lateness_ns());
@@ -480,6 +495,35 @@ mod tests {
         let after = outs.iter().find(|o| o.skipped > 0).unwrap();
         assert_eq!(after.index, 54);
         assert!((after.u_v - 10.0 * (core::f64::consts::TAU * 0.054).sin()).abs() < 0.01);
+    }
+
+    #[test]
+    fn ticks_at_rest_after_the_ramp_record_the_readings_still_coming() {
+        // A file of 3 samples: ticks 0-2 follow it, tick 3 finds it ended and ramps from 0 V.
+        // Each call hands over the reading of the tick before the last (as an amplifier that
+        // answers a setpoint in the frame of the next one).
+        let mut l = rt(None, Reference::Samples { values: vec![0.0, 0.0, 0.0], repeat: false });
+        let answer = |k: i64| Reading::at(k as f64, k);
+        let mut served = vec![];
+        let mut k = -2;
+        while let Some(t) = l.tick(answer(k)) {
+            served.push(t.phase);
+            k += 1;
+        }
+        assert_eq!(served, [Phase::Running, Phase::Running, Phase::Running, Phase::Done]);
+        // Two more ticks at 0 V: the call that found the ramp done hands its reading over again.
+        l.rest(2);
+        let mut rest = vec![];
+        while let Some(t) = l.tick(answer(k)) {
+            rest.push((t.index, t.u_v, t.phase));
+            k += 1;
+        }
+        assert_eq!(rest, [(4, 0.0, Phase::Done), (5, 0.0, Phase::Done)]);
+        assert!(l.wait(answer(k), RtLoop::<FakeClock>::SLICE_NS), "done: nothing to wait for");
+        let rows = l.finish(true).rows;
+        let got: Vec<(u64, i64, bool)> = rows.iter().map(|r| (r.index, r.y_tick, r.flags & flags::RAMP != 0)).collect();
+        // Without the rest, ticks 3 and 4's readings would have had no row.
+        assert_eq!(got, [(0, -1, false), (1, 0, false), (2, 1, false), (3, 2, true), (4, 3, true), (5, 4, true)]);
     }
 
     #[test]

@@ -543,12 +543,15 @@ class RtLoop:
         start_delay_s: float = 0.01,
     ) -> RtLoop: ...
     def tick(self, reading: Reading) -> Tick | None:
-        """Waits for the next deadline; None once the safe-stop ramp has reached 0 V."""
+        """Waits for the next deadline; None once the safe-stop ramp has reached 0 V (and the
+        ticks asked for by ``rest`` are served)."""
     def wait(self, reading: Reading, *, max_wait_s: float) -> bool:
         """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
         False after a slice that ended first."""
     def begin_ramp(self) -> None:
         """Starts the safe stop; below 100 Hz the ramp ticks every 10 ms, the first one now."""
+    def rest(self, ticks: int) -> None:
+        """Once the ramp is done, ``ticks`` more ticks at 0 V before ``tick`` returns None."""
     @property
     def phase(self) -> Phase: ...
     @property

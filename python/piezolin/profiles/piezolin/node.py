@@ -37,6 +37,10 @@ class Faults:
     #: Displacement frames held back and sent this many at once (as a USB adapter that hands
     #: over frames in batches); 1 sends each with its setpoint.
     batch: int = 1
+    #: The displacement frames of setpoints ``first`` to ``last`` (counted from 1) held back and
+    #: sent with the last one's, as from an adapter or amplifier process that stalled: the
+    #: daemon finds a backlog of readings that long.
+    stall_setpoints: tuple[int, int] | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -49,6 +53,9 @@ class Faults:
         for a, b in self.dropout:
             if not b > a:
                 raise ParameterError(f"dropout window must have end > start, got ({a}, {b})")
+        if self.stall_setpoints is not None and not 1 <= self.stall_setpoints[0] <= self.stall_setpoints[1]:
+            raise ParameterError(f"stall_setpoints must be (first, last) with 1 <= first <= last, "
+                                 f"got {self.stall_setpoints}")
 
 
 class PlantNode:
@@ -159,7 +166,7 @@ class PlantNode:
             self.setpoints += 1
             if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):
                 self._held.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
-                if len(self._held) >= self.faults.batch:
+                if len(self._held) >= self.faults.batch and not self._stalled():
                     out += self._held
                     self._held = []
             if now >= self._next_monitor:
@@ -222,6 +229,11 @@ class PlantNode:
     def _monitor(self) -> proto.Monitor:
         n = self.plant.native
         return proto.Monitor(n.code(n.voltage_v), n.status_bits)
+
+    def _stalled(self) -> bool:
+        """Whether the displacement frames are held back (``Faults.stall_setpoints``)."""
+        st = self.faults.stall_setpoints
+        return st is not None and st[0] <= self.setpoints < st[1]
 
     def _in_dropout(self, now: float) -> bool:
         t = now - self.t0
