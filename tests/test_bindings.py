@@ -67,7 +67,7 @@ def test_stats_and_finished_are_typed() -> None:
     assert d["ticks"] == 5 and set(d) == {
         "rate_hz", "ticks", "missed_ticks", "lateness_p50_us", "lateness_p99_us", "lateness_p999_us",
         "lateness_max_us", "lateness_mean_us", "caller_p50_us", "caller_p99_us", "clipped", "slewed", "faults",
-        "ring_overflow", "rows_lost", "rows_recorded", "reference_ended", "u_v", "reference"}
+        "ring_overflow", "rows_lost", "rows_recorded", "reference_ended", "reference_lead_ticks", "u_v", "reference"}
     assert 0 <= st.caller_p50_us <= st.caller_p99_us
     done = rt.finish(True)
     assert isinstance(done, Finished) and done.error is None and done.lost == 0

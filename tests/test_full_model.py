@@ -291,3 +291,59 @@ def test_calibrated_model_compensates_5_to_20_hz_behind_a_ringing_mode() -> None
         last = slice(int(FS / f), n - int(FS / f))
         assert pl.hysteresis_percent(yr[last], y[last]) < 0.12, f
         assert abs(pl.phase_lag_deg(yr[last], y[last], FS, f)) < 0.015, f
+
+
+def test_the_daemon_begins_a_previewed_sine_where_it_starts_not_where_it_is_a_preview_later(
+        tmp_path, paper: pl.BoucWen) -> None:
+    """The complaint: with the complete compensator, a 50 Hz sine run by the daemon begins with
+    a voltage jump (the first tick computed from the sine a preview later: here 2.5 ms, 21 µm
+    on), which the amplifier's slew cuts and a bending mode rings on. The daemon begins the
+    reference the preview's ticks into the run, its start value held until then: the first
+    voltage is the start's, and the record holds that lead and then the sine, on time."""
+    from piezolin import config, daemon
+
+    rate = 2000.0
+    model = pl.Model(paper, lag_tau_s=2e-3, dead_time_s=2e-3)  # 1 tick of average, 4 of dead time
+    fit = pl.identify(sine(80.0, 1.0, 1000.0, 3), copy.copy(paper).simulate(sine(80.0, 1.0, 1000.0, 3)))
+    fit.model = model
+    fit.save(tmp_path / "model.toml")
+    (tmp_path / "c.toml").write_text(
+        '[bus]\ninterface = "piezolin-sim"\nchannel = "lead-in"\nideal = true\n\n'
+        f"[daemon]\nrate_hz = {rate:g}\nstartup_timeout_s = 3.0\nheartbeat_timeout_s = 0.5\n\n"
+        '[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n[model]\nmode = "compensated"\nfile = "model.toml"\n\n'
+        '[reference]\nkind = "sine"\namp = 30.0\nfreq_hz = 50.0\n')
+    out = daemon.run(config.load(tmp_path / "c.toml"), duration_s=0.3, record_path=str(tmp_path / "r.npz"))
+    assert out.exit_code == 0, out.reason
+    delay_ticks = pl.Compensator(model, u_min=-80.0, u_max=80.0, fs=rate).delay_s * rate
+    lead = int(np.ceil(delay_ticks))
+    assert out.stats["reference_lead_ticks"] == lead == 5, (delay_ticks, out.stats)
+    with np.load(tmp_path / "r.npz") as z:
+        yr, u = z["yr_um"], z["u_v"]
+    assert np.all(yr[:lead] == 0.0)
+    k = np.arange(200)
+    assert np.allclose(yr[lead:lead + 200], 30.0 * np.sin(2 * np.pi * 50.0 * k / rate), atol=1e-9)
+    # Without the lead the first voltage would answer the sine 2.5 ms on: 35 V, at once.
+    assert abs(u[0]) < 0.5, u[:lead + 20]
+
+
+def test_flat_gain_brings_a_50_hz_sine_up_to_its_amplitude(paper: pl.BoucWen) -> None:
+    """The complaint: a 50 Hz scan line through the complete compensator comes out 2 % short
+    (the shaper for a 420 Hz mode and the moving average, against the mode's own lift).
+    ``flat_gain=True`` brings it within a few tenths of a per cent, at the cost of a step that
+    overshoots by about 3 %; a BoucWen's compensator has no prefilter to flatten."""
+    model = pl.Model(paper, lag_tau_s=1e-3, bending=(420.0, 0.03))
+    amp, f = 40.0, 50.0
+    for flat_gain, lo, hi in ((False, 0.975, 0.985), (True, 0.997, 1.003)):
+        comp = pl.Compensator(model, u_min=-1e3, u_max=1e3, fs=FS, flat_gain=flat_gain)
+        lead = int(np.ceil(comp.delay_s * FS))
+        yr = np.concatenate((np.zeros(lead), sine(amp, f, FS, 20)))
+        y = model.simulate(comp.compensate(yr), FS)[lead:]
+        s = slice(int(FS / f) * 2, int(FS / f) * 18)
+        assert lo < pl.gain(yr[lead:][s], y[s], FS, f) < hi, flat_gain
+        comp.reset()
+        step = np.concatenate((np.zeros(lead + 100), np.full(2000, 10.0)))
+        over = model.simulate(comp.compensate(step), FS).max() / 10.0 - 1.0
+        assert (0.02 < over < 0.04) if flat_gain else over < 0.002, (flat_gain, over)
+    with pytest.raises(pl.ParameterError, match="flat_gain") as e:
+        pl.Compensator(paper, u_min=-80.0, u_max=80.0, flat_gain=True)
+    assert e.value.name == "flat_gain"

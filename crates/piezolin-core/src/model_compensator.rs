@@ -51,10 +51,11 @@
 
 use crate::boucwen::{BoucWen, BoucWenParams};
 use crate::compensator::{Compensator, StepFlags};
+use crate::equalizer::Equalizer;
 use crate::error::ParameterError;
 use crate::hysteresis::Hysteresis;
 use crate::hysteresis_compensator::HysteresisCompensator;
-use crate::linear::Creep;
+use crate::linear::{BendingMode, Creep};
 use crate::model::{Dynamics, Model, ModelParams};
 use crate::shaper::{Shaper, ShaperKind};
 use crate::smoother::Smoother;
@@ -89,11 +90,16 @@ pub struct PrefilterOptions {
     pub smoothing_s: Option<f64>,
     /// The shaper for the bending mode (used only when the model has one).
     pub shaper: ShaperKind,
+    /// Flatten the gain the moving average, the shaper and the bending mode leave on sines
+    /// ([`Equalizer`]): a 50 Hz sine behind a 420 Hz mode at 10 kHz comes out 0.2 % short
+    /// instead of 2 %, for a step that dips before and overshoots after by about 2.8 % and a
+    /// longer delay (preview removes it). For sines and scans; off by default (steps).
+    pub flat_gain: bool,
 }
 
 impl Default for PrefilterOptions {
     fn default() -> Self {
-        Self { smoothing_s: None, shaper: ShaperKind::Zvd }
+        Self { smoothing_s: None, shaper: ShaperKind::Zvd, flat_gain: false }
     }
 }
 
@@ -172,6 +178,7 @@ pub struct ModelCompensator {
     lag_gain: f64,
     smoother: Smoother,
     shaper: Option<Shaper>,
+    equalizer: Equalizer,
     ts_s: f64,
     delay_s: f64,
     y_um: f64,
@@ -215,12 +222,23 @@ impl ModelCompensator {
             .unwrap_or_else(|| model.lag().map_or(0.0, |l| (0.5 * l.tau_s()).clamp(MIN_SMOOTHING_S, 1.0)));
         let mut smoother = Smoother::for_window(window_s, ts_s)?;
         let mut shaper = dynamics.bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
+        let mut equalizer = Equalizer::for_droop(if opts.flat_gain {
+            droop_samples2(
+                &smoother,
+                shaper.as_ref(),
+                dynamics.bending.as_ref().map(crate::linear::Bending::mode),
+                ts_s,
+            )
+        } else {
+            0.0
+        });
         // A model handed over in a state: its reference is taken to have been where it is.
         smoother.settle_at(model.y());
         if let Some(s) = &mut shaper {
             s.settle_at(model.y());
         }
-        let mut delay = smoother.delay_samples() as f64;
+        equalizer.settle_at(model.y());
+        let mut delay = (smoother.delay_samples() + equalizer.delay_samples()) as f64;
         if let Some(s) = &shaper {
             delay += s.delay_samples();
         }
@@ -236,6 +254,7 @@ impl ModelCompensator {
             lag_gain,
             smoother,
             shaper,
+            equalizer,
             ts_s,
             delay_s: delay.max(0.0) * ts_s,
             y_um: model.y(),
@@ -352,6 +371,7 @@ impl ModelCompensator {
         if let Some(s) = &mut self.shaper {
             s.settle_at(0.0);
         }
+        self.equalizer.settle_at(0.0);
         self.y_um = 0.0;
     }
 
@@ -413,14 +433,14 @@ impl ModelCompensator {
         self.advance_model(self.inner.u());
     }
 
-    /// The reference [µm] through the moving average and the shaper, one tick.
+    /// The reference [µm] through the moving average, the shaper and the equalizer, one tick.
     #[inline]
     fn prefilter(&mut self, yr_um: f64) -> f64 {
         let mut w = self.smoother.step(yr_um);
         if let Some(s) = &mut self.shaper {
             w = s.step(w);
         }
-        w
+        self.equalizer.step(w)
     }
 
     /// Advances creep and the dynamics with the applied `u_v`, whose hysteresis state the
@@ -463,16 +483,37 @@ impl ModelCompensator {
         let whole = crate::math::floor(ahead);
         let (d, frac) = (whole as usize, ahead - whole);
         let end = yr_um.len().saturating_sub(1);
+        let at = |j: usize| {
+            let (a, b) = (yr_um[j.min(end)], yr_um[(j + 1).min(end)]);
+            a + frac * (b - a)
+        };
         for (k, uk) in u.iter_mut().enumerate().take(yr_um.len()) {
-            let (a, b) = (yr_um[(k + d).min(end)], yr_um[(k + d + 1).min(end)]);
             let before = self.inner.u();
-            *uk = self.step_limited(a + frac * (b - a), |u_v| limit(before, u_v)).0;
+            *uk = self.step_limited(at(k + d), |u_v| limit(before, u_v)).0;
         }
     }
 }
 
 fn math_round(x: f64) -> usize {
     crate::math::round(x).max(0.0) as usize
+}
+
+/// `c` [samples²] of the gain `1 − c·ω²` (`ω` [rad/sample], low) that the moving average and
+/// the shaper (half their taps' variance) and the bending mode they leave in place (which
+/// lifts it by `(1 − 2ζ²)/(ωn·ts)²`) leave between the reference and the actuator.
+fn droop_samples2(smoother: &Smoother, shaper: Option<&Shaper>, mode: Option<BendingMode>, ts_s: f64) -> f64 {
+    let n = smoother.taps() as f64;
+    let mut c = (n * n - 1.0) / 24.0;
+    if let Some(s) = shaper {
+        let mean = s.delay_samples();
+        let var: f64 = s.taps().iter().map(|&(d, w)| w * (d as f64 - mean) * (d as f64 - mean)).sum();
+        c += var / 2.0;
+    }
+    if let Some(m) = mode {
+        let wn = m.omega_n() * ts_s;
+        c -= (1.0 - 2.0 * m.damping * m.damping) / (wn * wn);
+    }
+    c
 }
 
 #[cfg(test)]
@@ -588,6 +629,35 @@ mod tests {
         assert!((causal - expected).abs() < 0.05, "{causal} vs {expected}");
         let previewed = run(true);
         assert!(previewed.abs() < 0.01, "{previewed}");
+    }
+
+    #[test]
+    fn flat_gain_takes_the_prefilters_droop_off_a_50_hz_sine() {
+        // The complaint: a 50 Hz sine through the complete compensator comes out short (the
+        // shaper for a 420 Hz mode and the moving average), by more than at 20 Hz.
+        let fs = 10_000.0;
+        let model = Model::new(full(Some(BendingMode { freq_hz: 420.0, damping: 0.03 })), fs).unwrap();
+        let through = |flat_gain: bool, f_hz: f64| {
+            let opts = PrefilterOptions { flat_gain, ..PrefilterOptions::default() };
+            let mut comp = ModelCompensator::new(&model, -1e3, 1e3, opts).unwrap();
+            let yr = sine(40.0, f_hz, fs, 20_000);
+            let mut u = alloc::vec![0.0; yr.len()];
+            comp.compensate_preview_into(&yr, &mut u);
+            let mut plant = model.clone();
+            let mut y = alloc::vec![0.0; yr.len()];
+            plant.simulate_into(&u, fs, &mut y).unwrap();
+            let s = 10_000..20_000 - 2 * comp.delay_samples();
+            let gain = crate::metrics::gain(&yr[s.clone()], &y[s.clone()], fs, f_hz).unwrap();
+            let lag = crate::metrics::phase_lag_deg(&yr[s.clone()], &y[s], fs, f_hz).unwrap();
+            (gain, lag)
+        };
+        let (short50, _) = through(false, 50.0);
+        let (short20, _) = through(false, 20.0);
+        assert!(1.0 - short50 > 0.015 && 1.0 - short20 > 0.002, "{short50} {short20}");
+        for f_hz in [20.0, 50.0] {
+            let (gain, lag) = through(true, f_hz);
+            assert!((gain - 1.0).abs() < 0.003 && lag.abs() < 0.02, "{f_hz} Hz: gain {gain}, lag {lag}°");
+        }
     }
 
     #[test]

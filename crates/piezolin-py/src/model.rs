@@ -166,7 +166,8 @@ impl PyBoucWen {
 /// sample rate `fs` [Hz] and gets the complete compensator: a prefilter inverting the
 /// dynamics (a centred moving average of the reference over `smoothing_s` [s], default half
 /// the lag but at least 0.3 ms, then the lag's exact inverse; 0: no average; a ZVD or ZV
-/// `shaper` for the bending mode), then hysteresis and creep
+/// `shaper` for the bending mode; `flat_gain=True`: their gain on sines flattened, for a step
+/// that dips and overshoots about 3 %), then hysteresis and creep
 /// solved together within the sample; a dead time is reported in `delay_s`, not inverted.
 /// Holds its own copy of the model, at rest (`keep_state=True`: in the state the model is in).
 /// Refuses a model whose output does not rise with the voltage over the limits (for the
@@ -231,7 +232,7 @@ impl PyCompensator {
     #[new]
     #[pyo3(signature = (
         model, *, u_min, u_max, delayed = false, fs = None, smoothing_s = None, shaper = "zvd", keep_state = false,
-        slew_v_per_s = None
+        slew_v_per_s = None, flat_gain = false
     ))]
     #[allow(clippy::too_many_arguments, clippy::fn_params_excessive_bools)]
     fn new(
@@ -244,6 +245,7 @@ impl PyCompensator {
         shaper: &str,
         keep_state: bool,
         slew_v_per_s: Option<f64>,
+        flat_gain: bool,
     ) -> PyResult<Self> {
         if let Some(slew) = slew_v_per_s {
             if slew.is_nan() || slew <= 0.0 {
@@ -261,6 +263,12 @@ impl PyCompensator {
                          not a BoucWen's"
                     ),
                     Cause::named("slew_v_per_s").value(slew),
+                ));
+            }
+            if flat_gain {
+                return Err(errors::parameter(
+                    "flat_gain=True flattens a Model's prefilter: a BoucWen's compensator has none",
+                    Cause::named("flat_gain"),
                 ));
             }
             let mut m = bw.borrow().inner.clone();
@@ -298,7 +306,7 @@ impl PyCompensator {
                 Cause::named("fs"),
             ));
         }
-        let opts = core::PrefilterOptions { smoothing_s, shaper };
+        let opts = core::PrefilterOptions { smoothing_s, shaper, flat_gain };
         let comp = Self::full(&full.borrow(), u_min, u_max, fs, opts, keep_state)?;
         let max_step_v = slew_v_per_s.map_or(f64::INFINITY, |slew| slew * comp.period_s());
         Ok(Self { inner: Inner::Full(Box::new(comp)), max_step_v, slewed: 0 })

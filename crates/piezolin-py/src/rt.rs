@@ -208,6 +208,10 @@ pub struct PyStats {
     rows_recorded: u64,
     /// Whether the reference ran out (a file or chirp reference).
     reference_ended: bool,
+    /// Ticks the reference began into the run, its start value held until then (the
+    /// complete compensator's preview, rounded up; 0 without one): the reference's sample `k`
+    /// is tick `k + reference_lead_ticks`.
+    reference_lead_ticks: u64,
     /// The last voltage sent [V].
     u_v: f64,
     /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the
@@ -237,6 +241,7 @@ impl PyStats {
         d.set_item("rows_lost", self.rows_lost)?;
         d.set_item("rows_recorded", self.rows_recorded)?;
         d.set_item("reference_ended", self.reference_ended)?;
+        d.set_item("reference_lead_ticks", self.reference_lead_ticks)?;
         d.set_item("u_v", self.u_v)?;
         d.set_item("reference", self.reference)?;
         Ok(d)
@@ -738,6 +743,7 @@ impl PyRtLoop {
             rows_lost: self.inner.record_lost(),
             rows_recorded: self.inner.recorded(),
             reference_ended: self.inner.reference_ended(),
+            reference_lead_ticks: self.inner.lead_ticks(),
             u_v: p.u_v(),
             reference: self.inner.last_reference(),
         }

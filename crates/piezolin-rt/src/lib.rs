@@ -109,6 +109,9 @@ pub struct RtLoop<C: Clock = Monotonic> {
     /// How far ahead the reference is sampled for the pipeline [ticks, fractional]; `None`
     /// for a live reference or no preview.
     preview: Option<f64>,
+    /// Ticks the reference's start value is held before the reference begins: the preview's,
+    /// rounded up (0 without one), so that the pipeline sees the start coming.
+    lead: u64,
     pipeline: Pipeline,
     ramp_step_v: f64,
     phase: Phase,
@@ -150,7 +153,11 @@ impl<C: Clock> RtLoop<C> {
     /// compensator a reference known in advance (all but a live one) reaches the pipeline
     /// [`Pipeline::preview_s`] early (functions of time exactly, samples interpolated linearly
     /// between the two ticks around it), so the output is on time; the record keeps the
-    /// on-time reference.
+    /// on-time reference. Such a reference begins that many ticks into the run, rounded up
+    /// ([`RtLoop::lead_ticks`]), its start value held until then: otherwise the first tick
+    /// would get the reference from that far on, and a sine started at phase 0 would begin
+    /// with a jump (a kick a lightly damped mode rings on, or one faster than the amplifier
+    /// slews).
     ///
     /// # Panics
     /// If `period_ns` is 0.
@@ -177,6 +184,7 @@ impl<C: Clock> RtLoop<C> {
             period_s,
             reference,
             preview,
+            lead: preview.map_or(0, |ticks| ticks.ceil() as u64),
             pipeline,
             ramp_step_v: ramp_v_per_s * period_s,
             phase: Phase::Running,
@@ -318,14 +326,39 @@ impl<C: Clock> RtLoop<C> {
         }
     }
 
-    /// What the pipeline gets for tick `index` at `t_s` whose on-time reference is `r`: the
-    /// reference [`Pipeline::preview_s`] ahead when there is a preview (past the end of a
-    /// file, its last sample held), `r` otherwise.
+    /// Ticks the reference begins into the run (its start value held before): the preview
+    /// rounded up, 0 without one.
+    pub fn lead_ticks(&self) -> u64 {
+        self.lead
+    }
+
+    /// The on-time reference for tick `index`: its start value for the first
+    /// [`RtLoop::lead_ticks`], then the reference from its start; `None` once it has ended.
     #[inline]
-    fn previewed(&mut self, index: u64, t_s: f64, r: f64, now_ns: u64) -> f64 {
+    fn on_time(&mut self, index: u64, now_ns: u64) -> Option<f64> {
+        let k = index.saturating_sub(self.lead);
+        self.reference.sample(k, k as f64 * self.period_s, now_ns)
+    }
+
+    /// What the pipeline gets for tick `index` whose on-time reference is `r`: the reference
+    /// [`Pipeline::preview_s`] ahead when there is a preview (past the end of a file, its last
+    /// sample held; before the reference begins, its start value), `r` otherwise.
+    #[inline]
+    fn previewed(&mut self, index: u64, r: f64, now_ns: u64) -> f64 {
         match self.preview {
             None => r,
-            Some(ticks) => self.reference.sample_ahead(index, t_s, ticks, self.period_s, now_ns).unwrap_or(r),
+            Some(ticks) => {
+                // Where the horizon falls in the reference's own ticks; before its start, the
+                // start value (the on-time reference there).
+                let at = index as f64 + ticks - self.lead as f64;
+                if at <= 0.0 {
+                    return r;
+                }
+                let k = index.saturating_sub(self.lead);
+                self.reference
+                    .sample_ahead(k, k as f64 * self.period_s, at - k as f64, self.period_s, now_ns)
+                    .unwrap_or(r)
+            }
         }
     }
 
@@ -357,13 +390,12 @@ impl<C: Clock> RtLoop<C> {
             // What should have been sent, beside what the actuator held; the compensator's
             // model holds it too.
             let deadline = self.sched.deadline_of(i);
-            let t_s = i as f64 * self.period_s;
             let sampled = match self.phase {
-                Phase::Running => self.reference.sample(i, t_s, deadline),
+                Phase::Running => self.on_time(i, deadline),
                 _ => None,
             };
             let (yr, ahead) = match sampled {
-                Some(r) => (r, self.previewed(i, t_s, r, deadline)),
+                Some(r) => (r, self.previewed(i, r, deadline)),
                 None => (f64::NAN, f64::NAN),
             };
             self.pipeline.hold(ahead);
@@ -380,12 +412,11 @@ impl<C: Clock> RtLoop<C> {
                 flags: flags::SKIPPED | self.last.flags,
             });
         }
-        let t_s = tick.index as f64 * self.period_s;
         let (out, yr) = match self.phase {
             Phase::Running => {
-                if let Some(r) = self.reference.sample(tick.index, t_s, tick.woke_ns) {
+                if let Some(r) = self.on_time(tick.index, tick.woke_ns) {
                     // The record keeps the on-time reference; the pipeline gets it previewed.
-                    let ahead = self.previewed(tick.index, t_s, r, tick.woke_ns);
+                    let ahead = self.previewed(tick.index, r, tick.woke_ns);
                     (self.pipeline.step(ahead), r)
                 } else {
                     self.ended = true;
@@ -743,22 +774,29 @@ mod tests {
             let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
             let reference = Reference::Samples { values: values.clone(), repeat: false };
             let mut l = RtLoop::new(clock, 1_000_000, 0, reference, pipe, 400.0, 4096, Sink::Memory, 1_000_000);
-            // The same voltages as the offline batch call (what `Compensator.compensate` runs),
-            // to the file's last sample.
-            let mut batch = vec![0.0; values.len()];
-            comp.clone().compensate_preview_into(&values, &mut batch);
+            // The file begins the preview's ticks, rounded up, into the run: its first sample
+            // held until then, so that the pipeline sees the start coming.
+            let lead = ahead.ceil() as usize;
+            assert_eq!(l.lead_ticks(), lead as u64);
+            let led: Vec<f64> = std::iter::repeat_n(values[0], lead).chain(values.iter().copied()).collect();
+            // The same voltages as the offline batch call (what `Compensator.compensate` runs)
+            // on the led-in file, to its last sample.
+            let mut batch = vec![0.0; led.len()];
+            comp.clone().compensate_preview_into(&led, &mut batch);
             let mut causal = comp;
             for (k, &want) in batch.iter().enumerate() {
                 let out = l.tick(Reading::NONE).unwrap();
                 // What the causal compensator sends for the reference `ahead` ticks on.
-                let at = |j: usize| values[j.min(values.len() - 1)];
+                let at = |j: usize| led[j.min(led.len() - 1)];
                 let whole = ahead.floor() as usize;
                 let previewed = at(k + whole) + ahead.fract() * (at(k + whole + 1) - at(k + whole));
-                assert!((out.u_v - causal.step(previewed)).abs() < 1e-12, "tick {k}");
+                let c = causal.step(previewed);
+                assert!((out.u_v - c).abs() < 1e-12, "tick {k}: {} vs {c}, {:?}", out.u_v, out.phase);
                 assert!((out.u_v - want).abs() < 1e-12, "tick {k}: {} vs the batch's {want}", out.u_v);
             }
+            assert!(l.tick(Reading::NONE).unwrap().phase != Phase::Running, "the file ended after its lead");
             let rows = l.finish(true).rows;
-            assert!(rows.iter().zip(&values).all(|(r, v)| r.yr == *v));
+            assert_eq!(rows.iter().take(led.len()).map(|r| r.yr).collect::<Vec<_>>(), led);
         }
     }
 

@@ -223,10 +223,12 @@ class Compensator:
         shaper: Literal["zvd", "zv"] = "zvd",
         keep_state: bool = False,
         slew_v_per_s: float | None = None,
+        flat_gain: bool = False,
     ) -> Compensator:
         """A compensator holding its own copy of ``model``, at rest (``keep_state``: in the
         state the model is in); ``slew_v_per_s`` the amplifier's slew rate [V/s] (a ``Model``'s
-        compensator only), which every state then follows."""
+        compensator only), which every state then follows; ``flat_gain`` (a ``Model``'s only)
+        flattens the prefilter's gain on sines, for steps that dip and overshoot about 3 %."""
     def step(self, yr: float) -> float: ...
     def compensate(self, yr: _ArrayLike) -> _FloatArray: ...
     def reset(self) -> None: ...
@@ -412,6 +414,7 @@ class _StatsDict(TypedDict):
     rows_lost: int
     rows_recorded: int
     reference_ended: bool
+    reference_lead_ticks: int
     u_v: float
     reference: float
 
@@ -461,6 +464,9 @@ class Stats:
         """Rows the writer has stored so far."""
     @property
     def reference_ended(self) -> bool: ...
+    @property
+    def reference_lead_ticks(self) -> int:
+        """Ticks the reference began into the run, its start value held until then."""
     @property
     def u_v(self) -> float:
         """The last voltage sent [V]."""

@@ -178,7 +178,9 @@ def sweep_metrics(run: report.Run, segments: list[tuple[float, int, int]],
     tick indices). A skipped tick holds the voltage a tick longer and the actuator's response
     to the jump after it shows in the loop: at 20 Hz one such tick made a 0.8 µm spike."""
     out = {}
+    lead = int(run.stats.get("reference_lead_ticks", 0))  # the file's sample k is tick k + lead
     for f, a, b in segments:
+        a, b = a + lead, b + lead
         sel = (run.index >= a) & (run.index < b)
         m = report.metrics(run.part(sel), f)
         n_skipped = 0 if skipped is None else int(np.count_nonzero((skipped >= a) & (skipped < b)))
