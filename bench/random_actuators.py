@@ -1,7 +1,8 @@
 """Issue 20's goals on random actuators, offline (no daemon, no bus), along ``piezolin
 calibrate``'s path: ``python bench/random_actuators.py [--draws 20] [--rate-hz 10000]
 [--hold-s 20] [--first-seed 0] [--symmetric] [--hysteresis {plays,generalized-bouc-wen}]
-[--no-dead-time]`` (``--no-dead-time``: as ``calibrate --no-dead-time``).
+[--no-dead-time] [--flat-gain]`` (``--no-dead-time``: as ``calibrate --no-dead-time``;
+``--flat-gain``: ``Compensator(..., flat_gain=True)``).
 
 For each seed, ``Plant.random_params(seed, rate_hz=fs)`` is the actuator (``Plant(**p)`` is
 the same actuator every time, its noise included: the noise seed is ``p["seed"]``). It is
@@ -18,8 +19,12 @@ calibrated ``sensor_offset_um`` off):
   whole periods after the first and before the last (preview repeats the last sample). The
   amplitudes come from the reach [lo, hi] the plant showed over the calibration's first 1 Hz,
   ±75 V sine: about 0, 0.8·min(hi, −lo); about ±40 µm, min(0.9·hi − 40, −40 − 0.9·lo, 40);
+- beside each loop width (``w``) the same of the readings averaged over the measured periods
+  (``a``): the loop width is the readings' spread at each level, so the sensor's noise (1–20 nm)
+  widens it, by up to 0.25 % at 40 µm; averaged over the periods, the compensator's own loop;
 - holds at ±50 µm for 60 s after a 0.5 s raised-cosine ramp: the largest |y − yr| over the
-  hold [µm] (goal ≤ 0.25 µm); "reach" when 50 µm is beyond 0.9 of the reach;
+  hold [µm] (goal ≤ 0.25 µm), of the readings (``h``) and of their 10 ms moving average
+  (``m``, ``HOLD_AVERAGE_S``); "reach" when 50 µm is beyond 0.9 of the reach;
 - ``--symmetric``: loop widths at 20 and 50 Hz about 0 (goals ≤ 0.15 % and ≤ 0.4 %), at an
   amplitude of at most 40 µm (``FAST_AMP_UM``): at 0.8 of the reach the inverse of a 3 ms lag
   asks more at 50 Hz than the ±75 V limits, and a clipped sine measures the limits; ``50r``
@@ -49,6 +54,8 @@ FloatArray = npt.NDArray[np.float64]
 U_MAX = 75.0
 STEP_V = 5.0
 HOLD_TEST_S = 60.0
+#: The holds' readings are also averaged over this long [s] (noise of 20 nm falls to 2 nm).
+HOLD_AVERAGE_S = 0.01
 #: The largest amplitude of the 20 and 50 Hz sines [µm].
 FAST_AMP_UM = 40.0
 SINES = [("0.1", 0.1, 0.0), ("1", 1.0, 0.0), ("10", 10.0, 0.0), ("+40", 1.0, 40.0), ("-40", 1.0, -40.0)]
@@ -71,16 +78,23 @@ def ramp_in(level: float, fs: float) -> FloatArray:
 
 
 def track(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, yr: FloatArray, fs: float) -> FloatArray:
-    """The plant's readings relative to rest for reference ``yr`` [µm], from rest."""
+    """The plant's readings relative to rest for reference ``yr`` [µm], from rest. As the
+    daemon does (``RtLoop.lead_ticks``), ``yr`` begins the preview's samples (rounded up) into
+    the run, its first sample held until then, so that the compensator sees its start coming."""
     comp.reset()
-    return Plant(**p).run(comp.compensate(yr), fs) - fit.offset
+    lead = math.ceil(comp.delay_s * fs)
+    led = np.concatenate((np.full(lead, yr[0]), yr))
+    return (Plant(**p).run(comp.compensate(led), fs) - fit.offset)[lead:]
 
 
 def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f: float, amp: float,
-              centre: float, envelope_periods: int = 0) -> tuple[float, float]:
-    """(largest |error| in % of p-p, loop width %) of a sine of ``amp`` about ``centre``, started
-    at full amplitude (``envelope_periods``: within a raised-cosine envelope over that many
-    periods, measured after it)."""
+              centre: float, envelope_periods: int = 0) -> tuple[float, float, float]:
+    """(largest |error| in % of p-p, loop width %, loop width % of the readings averaged over
+    the periods) of a sine of ``amp`` about ``centre``, started at full amplitude
+    (``envelope_periods``: within a raised-cosine envelope over that many periods, measured
+    after it). The loop width takes the spread of the readings at each level, so the sensor's
+    noise widens it (by about 0.1–0.25 % at 40 µm with 10–20 nm of noise); averaged over the
+    periods, what is left is the compensator's."""
     periods = 4 if f <= 1 else int(2 * f)
     n_period = int(round(fs / f))
     head = ramp_in(centre, fs) if centre else np.zeros(0)
@@ -91,14 +105,20 @@ def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f
     y = track(p, comp, fit, yr, fs)
     s = slice(head.size + max(n_period, n_env), yr.size - n_period)
     _, largest, _ = pl.tracking_error(yr[s], y[s])
-    return 100 * largest / float(np.ptp(yr[s])), pl.hysteresis_percent(yr[s], y[s])
+    averaged = y[s].reshape(-1, n_period).mean(axis=0)
+    return (100 * largest / float(np.ptp(yr[s])), pl.hysteresis_percent(yr[s], y[s]),
+            pl.hysteresis_percent(yr[s][:n_period], averaged))
 
 
-def hold_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, level: float) -> float:
+def hold_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, level: float) -> tuple[float, float]:
+    """The largest |error| [µm] over a hold at ``level``, of the readings and of their
+    ``HOLD_AVERAGE_S`` moving average (the sensor's noise taken out)."""
     head = ramp_in(level, fs)
     yr = np.concatenate((head, np.full(int(HOLD_TEST_S * fs), level)))
-    y = track(p, comp, fit, yr, fs)
-    return float(np.max(np.abs(y[head.size:] - level)))
+    err = track(p, comp, fit, yr, fs)[head.size:] - level
+    n = int(round(HOLD_AVERAGE_S * fs))
+    averaged = np.convolve(err, np.full(n, 1.0 / n), mode="valid")
+    return float(np.max(np.abs(err))), float(np.max(np.abs(averaged)))
 
 
 def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -125,17 +145,18 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     lo, hi = float(np.min(first)), float(np.max(first))
     a0, a40 = 0.8 * min(hi, -lo), min(0.9 * hi - 40, -40 - 0.9 * lo, 40.0)
     row.update(a0=a0, a40=a40)
-    comp = pl.Compensator(model, u_min=-U_MAX, u_max=U_MAX, fs=fs)
+    comp = pl.Compensator(model, u_min=-U_MAX, u_max=U_MAX, fs=fs, flat_gain=args.flat_gain)
     tests = [(name, f, centre, a40 if centre else a0, 0) for name, f, centre in SINES]
     if args.symmetric:
         tests += [(name, f, 0.0, min(a0, FAST_AMP_UM), envelope) for name, f, envelope in FAST_SINES]
     for name, f, centre, amp, envelope in tests:
-        not_run = (math.nan, math.nan)
-        row[f"e{name}"], row[f"w{name}"] = (sine_test(p, comp, fit, fs, f, amp, centre, envelope) if amp > 0
-                                            else not_run)
+        not_run = (math.nan, math.nan, math.nan)
+        row[f"e{name}"], row[f"w{name}"], row[f"a{name}"] = (
+            sine_test(p, comp, fit, fs, f, amp, centre, envelope) if amp > 0 else not_run)
     for level in (50.0, -50.0):
         reachable = 0.9 * lo < level < 0.9 * hi
-        row[f"h{level:+.0f}"] = hold_test(p, comp, fit, fs, level) if reachable else math.nan
+        row[f"h{level:+.0f}"], row[f"m{level:+.0f}"] = (hold_test(p, comp, fit, fs, level) if reachable
+                                                        else (math.nan, math.nan))
     # The counters are cumulative (reset() returns the state to rest, not the counts).
     row["clip"], row["faults"] = comp.clipped, comp.faults
     return row
@@ -143,8 +164,16 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
 
 def columns(symmetric: bool) -> list[tuple[str, str]]:
     sines = [n for n, _, _ in SINES] + ([n for n, _, _ in FAST_SINES] if symmetric else [])
-    return ([("e" + n, "6.3f") for n, _, _ in SINES] + [("w" + n, "6.3f") for n in sines]
-            + [("h+50", "6.3f"), ("h-50", "6.3f")])
+    return ([("e" + n, "6.3f") for n in sines] + [("w" + n, "6.3f") for n in sines]
+            + [("a" + n, "6.3f") for n in sines] + [("h+50", "6.3f"), ("h-50", "6.3f"), ("m+50", "6.3f"),
+                                                    ("m-50", "6.3f")])
+
+
+def goal(column: str) -> tuple[float, str] | None:
+    """The goal a column is judged by: the loop width's for its averaged loop (``a``), the
+    hold's for both hold columns (``h``, ``m``)."""
+    kind, name = column[0], column[1:]
+    return GOALS.get({"e": "err", "h": "hold", "m": "hold", "a": "w" + name}.get(kind, column))
 
 
 def main() -> None:
@@ -155,12 +184,14 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--symmetric", action="store_true", help="the paper's symmetric Bouc-Wen, scaled")
     ap.add_argument("--hysteresis", choices=["plays", "generalized-bouc-wen"], default=None)
+    ap.add_argument("--flat-gain", action="store_true", help="Compensator(..., flat_gain=True)")
     ap.add_argument("--dead-time", action=argparse.BooleanOptionalAction, default=True,
                     help="fit the dead time with the lag (default; --no-dead-time as calibrate --no-dead-time)")
     args = ap.parse_args()
     cols = columns(args.symmetric)
     print(f"{args.draws} draws from seed {args.first_seed}, {args.rate_hz:g} Hz, holds {args.hold_s:g} s; "
-          "e: largest |error| % of p-p, w: loop width %, h: largest |error| over a 60 s hold µm; "
+          "e: largest |error| % of p-p, w: loop width %, a: loop width % of the readings averaged over the "
+          "periods, h / m: largest |error| over a 60 s hold µm, of the readings / of their 10 ms average; "
           "a0/a40: sine amplitudes about 0 / ±40 µm")
     print(f"{'seed':>4} {'kind':4} {'td':>5} {'lag':>5} {'family':20} {'td_fit':>6} {'lagfit':>6} {'id_s':>6} "
           f"{'a0':>6} {'a40':>6} " + " ".join(f"{c:>6}" for c, _ in cols))
@@ -172,7 +203,7 @@ def main() -> None:
         if "refused" in r:
             print(head + f"REFUSED after {r['id_s']:.0f} s: {r['refused']}", flush=True)
             continue
-        cells = " ".join("reach".rjust(6) if c.startswith("h") and math.isnan(r[c]) else f"{r[c]:{fmt}}"
+        cells = " ".join("reach".rjust(6) if c[0] in "hm" and math.isnan(r[c]) else f"{r[c]:{fmt}}"
                          for c, fmt in cols)
         extra = f"  clipped {r['clip']} faults {r['faults']}" if r["clip"] or r["faults"] else ""
         print(head + f"{r['family']:20} {r['td_fit']:6.2f} {r['lag_fit']:6.3f} {r['id_s']:6.1f} "
@@ -183,11 +214,11 @@ def main() -> None:
     print("families chosen: " + ", ".join(f"{f} {families.count(f)}" for f in sorted(set(families))))
     for c, _ in [("id_s", "")] + cols:
         v = np.array([r[c] for r in ok], dtype=float)
-        goal = GOALS.get("err" if c.startswith("e") else "hold" if c.startswith("h") else c)
+        g = goal(c)
         if v.size == 0 or np.all(np.isnan(v)):
             continue
         worst = int(np.nanargmax(v))
-        beside = f"goal ≤ {goal[0]:g} {goal[1]}" if goal else ""
+        beside = f"goal ≤ {g[0]:g} {g[1]}" if g else ""
         print(f"  {c:6} median {np.nanmedian(v):8.3f}  worst {v[worst]:8.3f} (seed {ok[worst]['seed']})  "
               f"{beside}  [{int(np.sum(np.isnan(v)))} not run]")
 
