@@ -389,7 +389,8 @@ class _Session:
         sliced = d["rate_hz"] * CHECK_PERIOD_S < 1.0
         request_stop = self.request_stop
         receiving = True
-        rest_from: int | None = None  # the first tick of the rest after the ramp
+        resting = False  # once the ramp is done
+        rest_from: int | None = None  # the first tick of the rest after it
         last_hb = time.monotonic()
         current = NO_READING  # the reading recorded with the next row
         readings = self.readings
@@ -412,13 +413,14 @@ class _Session:
                 if readings.queued:  # one reading per row, oldest first: a burst is recorded whole
                     current = readings.next()
                 t = rt.tick(current)
-                if t is None and rest_from is None:
+                if t is None and not resting:
                     # The ramp is done: rest at 0 V until every reading taken in, and those
                     # of the last setpoints, has a row (readings that came in a burst wait
                     # in the queue, one per row).
+                    resting = True
                     rt.rest(len(readings.queued) + IN_FLIGHT_TICKS if receiving else 0)
                     t = rt.tick(current)
-                    rest_from = t.index if t is not None else -1
+                    rest_from = None if t is None else t.index
                 if t is None:
                     break
                 try:
@@ -488,7 +490,7 @@ class _Session:
                     _status_line(status_stream, st, st.u_v, readings.latest.y_um)
                 if progress is not None:
                     progress(now - started)
-        if rest_from is not None and rest_from >= 0:
+        if rest_from is not None:
             readings.forget_from(rest_from)
         if rt.stats().reference_ended:
             request_stop("reference ended")

@@ -178,7 +178,8 @@ pub struct ModelCompensator {
     lag_gain: f64,
     smoother: Smoother,
     shaper: Option<Shaper>,
-    equalizer: Equalizer,
+    /// With [`PrefilterOptions::flat_gain`] only.
+    equalizer: Option<Equalizer>,
     ts_s: f64,
     delay_s: f64,
     y_um: f64,
@@ -222,25 +223,24 @@ impl ModelCompensator {
             .unwrap_or_else(|| model.lag().map_or(0.0, |l| (0.5 * l.tau_s()).clamp(MIN_SMOOTHING_S, 1.0)));
         let mut smoother = Smoother::for_window(window_s, ts_s)?;
         let mut shaper = dynamics.bending.as_ref().map(|b| Shaper::new(b.mode(), ts_s, opts.shaper)).transpose()?;
-        let mut equalizer = Equalizer::for_droop(if opts.flat_gain {
-            droop_samples2(
-                &smoother,
-                shaper.as_ref(),
-                dynamics.bending.as_ref().map(crate::linear::Bending::mode),
-                ts_s,
-            )
-        } else {
-            0.0
+        let mut equalizer = opts.flat_gain.then(|| {
+            let mode = dynamics.bending.as_ref().map(crate::linear::Bending::mode);
+            Equalizer::for_droop(droop_samples2(&smoother, shaper.as_ref(), mode, ts_s))
         });
         // A model handed over in a state: its reference is taken to have been where it is.
         smoother.settle_at(model.y());
         if let Some(s) = &mut shaper {
             s.settle_at(model.y());
         }
-        equalizer.settle_at(model.y());
-        let mut delay = (smoother.delay_samples() + equalizer.delay_samples()) as f64;
+        if let Some(e) = &mut equalizer {
+            e.settle_at(model.y());
+        }
+        let mut delay = smoother.delay_samples() as f64;
         if let Some(s) = &shaper {
             delay += s.delay_samples();
+        }
+        if let Some(e) = &equalizer {
+            delay += e.delay_samples() as f64;
         }
         if let Some(b) = &dynamics.bending {
             delay += b.dc_delay_samples();
@@ -371,7 +371,9 @@ impl ModelCompensator {
         if let Some(s) = &mut self.shaper {
             s.settle_at(0.0);
         }
-        self.equalizer.settle_at(0.0);
+        if let Some(e) = &mut self.equalizer {
+            e.settle_at(0.0);
+        }
         self.y_um = 0.0;
     }
 
@@ -440,7 +442,10 @@ impl ModelCompensator {
         if let Some(s) = &mut self.shaper {
             w = s.step(w);
         }
-        self.equalizer.step(w)
+        if let Some(e) = &mut self.equalizer {
+            w = e.step(w);
+        }
+        w
     }
 
     /// Advances creep and the dynamics with the applied `u_v`, whose hysteresis state the
@@ -483,13 +488,10 @@ impl ModelCompensator {
         let whole = crate::math::floor(ahead);
         let (d, frac) = (whole as usize, ahead - whole);
         let end = yr_um.len().saturating_sub(1);
-        let at = |j: usize| {
-            let (a, b) = (yr_um[j.min(end)], yr_um[(j + 1).min(end)]);
-            a + frac * (b - a)
-        };
         for (k, uk) in u.iter_mut().enumerate().take(yr_um.len()) {
+            let (a, b) = (yr_um[(k + d).min(end)], yr_um[(k + d + 1).min(end)]);
             let before = self.inner.u();
-            *uk = self.step_limited(at(k + d), |u_v| limit(before, u_v)).0;
+            *uk = self.step_limited(a + frac * (b - a), |u_v| limit(before, u_v)).0;
         }
     }
 }
