@@ -30,9 +30,11 @@ CLAIMS = {
 }
 #: Identified against true parameters: the static fit absorbs the plant's creep and 1 ms lag
 #: (which the static model lacks), a bias that repeats from run to run (measured, three runs:
-#: dp +6.5 %, A +8.3 to +8.4 %, B +0.1 to +0.2 %, Γ −14 to −15 %); the margins add a few % for
-#: fewer readings under load.
-PARAMETER_TOLERANCE = {"dp": 0.10, "a": 0.12, "b": 0.10, "gamma": 0.20}
+#: dp +6.5 %, A +8.3 to +8.4 %, B +0.1 to +0.2 %, Γ −14 to −15 %; the same beside two busy
+#: loops, 5-10 % of ticks skipped). A loaded CI machine delays and bunches the plant process's
+#: setpoints, which reads as more lag and moves the bias the same way (measured once: dp +8.3 %,
+#: A +10.3 %, B −2.0 %, Γ −20.4 %): the margins hold that with room.
+PARAMETER_TOLERANCE = {"dp": 0.12, "a": 0.15, "b": 0.10, "gamma": 0.27}
 
 
 @pytest.fixture(scope="module")
