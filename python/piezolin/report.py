@@ -134,7 +134,7 @@ def _load_run(path: Path) -> Run:
     # Records recovered by older versions lack the rate: the deadlines give it.
     rate = stats.get("rate_hz")
     if rate is None and "deadline_ns" in cols and n >= 2:
-        rate = 1e9 / float(np.median(np.diff(cols["deadline_ns"].astype(np.int64))))
+        rate = 1e9 / float(np.median(np.diff(cols["deadline_ns"].astype(np.int64)).astype(np.float64)))
     if not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise InputError(f"{path}: the record names no tick rate (stats rate_hz = {rate!r})")
     rate = float(rate)
