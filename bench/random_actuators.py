@@ -82,7 +82,7 @@ def track(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, yr: FloatArray, 
     daemon does (``RtLoop.lead_ticks``), ``yr`` begins the preview's samples (rounded up) into
     the run, its first sample held until then, so that the compensator sees its start coming."""
     comp.reset()
-    lead = math.ceil(comp.delay_s * fs)
+    lead = comp.lead_samples
     led = np.concatenate((np.full(lead, yr[0]), yr))
     return (Plant(**p).run(comp.compensate(led), fs) - fit.offset)[lead:]
 

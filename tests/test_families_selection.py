@@ -116,3 +116,24 @@ def test_the_dead_time_is_fitted_and_can_be_left_out() -> None:
     lag_only = pl.identify(u, y, dead_time=False, **kw)  # type: ignore[arg-type]
     assert isinstance(lag_only.model, pl.Model) and lag_only.model.dead_time_s == 0.0
     assert lag_only.model.lag_tau_s > fitted.model.lag_tau_s
+
+
+@pytest.mark.parametrize("centre_um", [40.0, -40.0])
+def test_offset_sines_from_rest_track_within_one_percent_on_irregular_plays(centre_um: float) -> None:
+    # The complaint: a stack of plays whose asymmetry changes sign from one width to the next
+    # (seed 16), calibrated as usual, tracked 1 Hz sines of 40 µm about ±40 µm from rest 1.5-1.7 %
+    # off, a constant offset: the wide plays those loops never reach keep the state the first
+    # stroke left them in, which only their fitted shifts tell. Measured: 0.41 / 0.45 %.
+    params = Plant.random_params(16, rate_hz=FS, hysteresis="plays")
+    u, y = calibration_record(params)
+    fit = pl.identify(u, y, fs=FS, creep=True, dynamics=True, model="prandtl-ishlinskii",
+                      voltage_range_v=(-LIMIT_V, LIMIT_V))
+    assert isinstance(fit.model, pl.Model)
+    comp = pl.Compensator(fit.model, u_min=-LIMIT_V, u_max=LIMIT_V, fs=FS)
+    ramp = centre_um * np.sin(np.pi / 2 * np.arange(int(0.5 * FS)) / (0.5 * FS)) ** 2
+    yr = np.concatenate((ramp, centre_um + 40.0 * np.sin(2 * np.pi * np.arange(int(3 * FS)) / FS)))
+    lead = comp.lead_samples  # the daemon's: the reference's start held for the preview
+    y = Plant(**params).run(comp.compensate(np.concatenate((np.full(lead, 0.0), yr))), FS)[lead:] - fit.offset
+    steady = slice(ramp.size + int(FS), yr.size)  # after the first period
+    assert comp.clipped == 0
+    assert 100 * np.max(np.abs(y[steady] - yr[steady])) / np.ptp(yr[steady]) < 1.0

@@ -512,6 +512,59 @@ mod tests {
         }
     }
 
+    /// The largest gap [µm] between two play models over a stroke from rest to `centre` [V]
+    /// along a half cosine, then two periods of a sine of `centre` about it (offset minor
+    /// loops that leave the wide plays as the first stroke left them).
+    fn offset_loop_gap(
+        a: (&HysteresisParams, InputMap),
+        b: (&HysteresisParams, InputMap),
+        offset: f64,
+        centre: f64,
+    ) -> f64 {
+        let tau = core::f64::consts::TAU;
+        let mut u: Vec<f64> = (0..500)
+            .map(|k| centre * crate::math::sin(core::f64::consts::FRAC_PI_2 * f64::from(k) / 500.0).powi(2))
+            .collect();
+        u.extend((0..2000).map(|k| centre + centre * crate::math::sin(tau * f64::from(k) / 1000.0)));
+        let (ya, yb) = (run(a.0, Some(a.1), &u), run(b.0, Some(b.1), &u));
+        ya.iter().zip(&yb).map(|(p, q)| (p + offset - q).abs()).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn irregular_play_shifts_are_fitted_on_the_first_stroke_for_offset_loops_from_rest() {
+        // Plays whose asymmetry changes sign from one width to the next (a random actuator's,
+        // seed 16): on loops about ±20 V from rest the wide plays the loops never reach keep
+        // the state the first stroke gave them, so their shifts, which only that stroke shows,
+        // set the error. Fitted from one start the shifts stopped in a local minimum (0.24 /
+        // 0.41 µm here; with the creep and dynamics of that actuator, 1.2 % of p-p on its ±40 µm
+        // sines); from two, 0.29 / 0.30 µm.
+        let r_up = [12.43, 12.70, 32.26, 33.65, 35.64, 40.47, 58.97, 70.70];
+        let r_down = [8.66, 12.31, 23.14, 29.51, 43.48, 46.94, 53.95, 75.73];
+        let weights = [0.245, 0.222, 0.210, 0.148, 0.083, 0.135, 0.111, 0.076];
+        let plays =
+            (0..8).map(|j| Play { r_up_v: r_up[j], r_down_v: r_down[j], weight_um_per_v: weights[j] }).collect();
+        let truth: HysteresisParams = PrandtlIshlinskiiParams { p0_um_per_v: 1.94, plays }.into();
+        let map = InputMap { c2_per_v: -1.2e-4, c3_per_v2: 4.6e-6 };
+        let fs = 1000.0;
+        let tau = core::f64::consts::TAU;
+        let mut u = alloc::vec![0.0; 10];
+        u.extend((0..(3.0 * fs) as usize).map(|k| 75.0 * crate::math::sin(tau * k as f64 / fs)));
+        u.extend(excitation(fs).into_iter().map(|v| 75.0 / 80.0 * v));
+        let y = noisy(&run(&truth, Some(map), &u), 6, 0.010);
+        let got = identify_family(
+            &u,
+            &y,
+            &IdentifyOptions::default(),
+            &FamilyOptions { family: HysteresisFamily::PrandtlIshlinskii, input_map: true, ..FamilyOptions::default() },
+        )
+        .unwrap();
+        let model_map = got.input_map.unwrap();
+        for centre in [20.0, -20.0] {
+            let gap = offset_loop_gap((&got.hysteresis, model_map), (&truth, map), got.offset, centre);
+            assert!(gap < 0.35, "{centre} V: {gap} µm");
+        }
+    }
+
     #[test]
     fn noisy_records_are_fitted_within_stated_tolerances() {
         // 10 nm of sensor noise at 1 kHz: the generalized Bouc-Wen within 1 % (its small

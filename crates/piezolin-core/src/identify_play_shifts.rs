@@ -27,7 +27,7 @@ use crate::identify_record::{Piece, Record};
 use crate::input_map::InputMap;
 
 /// Gauss–Newton iterations of the shift fit.
-const ITERATIONS: usize = 8;
+const ITERATIONS: usize = 30;
 
 /// The play model with fixed weights, its shifts the unknowns.
 pub(crate) struct Shifts<'a> {

@@ -6,8 +6,11 @@
 //! and falling thresholds `r⁺ = (1 + ρ)·w`, `r⁻ = (1 − ρ)·w`. A play with `r⁺ ≠ r⁻` is the
 //! symmetric play of half-width `w` on the input shifted by `ρ·w`: once it has moved, the shift
 //! is a constant in the output, so the loops fix the widths and only the record's first
-//! strokes (and the offset) tell the shift; one common `ρ` is chosen by a golden-section
-//! search. A grid need not match the actuator's thresholds (those of a real stack are
+//! strokes (and the offset) tell the shift. One common `ρ` is fitted with the map; then each
+//! play's own shift (`identify_play_shifts.rs`) and the weights again, in rounds, from two
+//! starts, the common shift and none, the lower cost kept: the shifts' cost is not convex
+//! (each play's breakpoint on the first stroke), and a start can stop in a local minimum (a
+//! random actuator left 1.2 % of p-p on sines about ±40 µm so). A grid need not match the actuator's thresholds (those of a real stack are
 //! irregular): the least-squares weights of the neighbouring plays interpolate a play between
 //! them, and the misfit left shrinks with the grid's spacing.
 //!
@@ -42,7 +45,7 @@ use crate::prandtl_ishlinskii::{Play, PrandtlIshlinskiiParams};
 const MIN_SLOPE_SHARE: f64 = 1e-3;
 
 /// Rounds of the plays' own shifts, each followed by the weights.
-const SHIFT_ROUNDS: usize = 2;
+const SHIFT_ROUNDS: usize = 6;
 
 /// Trials rejected (each with ten times the damping) before the Gauss–Newton step gives up.
 const MAX_REJECTIONS: usize = 8;
@@ -152,26 +155,32 @@ pub(crate) fn fit(problem: &FamilyProblem<'_>, plays: usize) -> Result<Hysteresi
         map: problem.input_map,
     };
     let (mut x, iterations) = gauss_newton(&pass, problem.range, [0.0; 3], floor, problem.max_iterations);
-    // Each play's own shift from the common one, with the weights and the map held; then the
-    // weights again for those thresholds.
+    // Each play's own shift, with the weights and the map held, then the weights again for
+    // those thresholds, in rounds; from two starts (the common shift, and none), since the
+    // shifts' cost is not convex (a play's breakpoint on the first stroke): the lower kept.
     let map = problem.input_map.then(|| shape_map(&x, reach));
-    let mut shifts: Vec<f64> = widths.iter().map(|w| x[2] * w).collect();
+    let common: Vec<f64> = widths.iter().map(|w| x[2] * w).collect();
     x[2] = 0.0;
-    let mut s = solve(&Pass { shifts: &shifts, ..pass }.sums(&x, None).centred(), floor).0;
-    for _ in 0..SHIFT_ROUNDS {
-        let weights: Vec<f64> = s.windows(2).map(|w| w[1] - w[0]).collect();
-        let stage = Shifts {
-            record: &problem.record,
-            dynamics: problem.dynamics,
-            widths: &widths,
-            map,
-            p0: s[0],
-            weights: &weights,
-        };
-        shifts = stage.fit(&shifts);
-        s = solve(&Pass { shifts: &shifts, ..pass }.sums(&x, None).centred(), floor).0;
-    }
-    let (s, offset, _) = solve(&Pass { shifts: &shifts, ..pass }.sums(&x, None).centred(), floor);
+    let refine = |start: Vec<f64>| {
+        let mut shifts = start;
+        let mut s = solve(&Pass { shifts: &shifts, ..pass }.sums(&x, None).centred(), floor);
+        for _ in 0..SHIFT_ROUNDS {
+            let weights: Vec<f64> = s.0.windows(2).map(|w| w[1] - w[0]).collect();
+            let stage = Shifts {
+                record: &problem.record,
+                dynamics: problem.dynamics,
+                widths: &widths,
+                map,
+                p0: s.0[0],
+                weights: &weights,
+            };
+            shifts = stage.fit(&shifts);
+            s = solve(&Pass { shifts: &shifts, ..pass }.sums(&x, None).centred(), floor);
+        }
+        (shifts, s)
+    };
+    let (a, b) = (refine(common), refine(none.clone()));
+    let (shifts, (s, offset, _)) = if a.1 .2 <= b.1 .2 { a } else { b };
     let th = thresholds(&widths, &shifts, 0.0);
     let layout = PlayLayout {
         th: &th,

@@ -301,6 +301,14 @@ impl ModelCompensator {
         math_round(self.delay_s / self.ts_s)
     }
 
+    /// [`ModelCompensator::delay_s`] rounded up to whole samples: how long a previewed
+    /// reference should hold its first value before it begins, so that the output starts
+    /// where the reference does instead of jumping to where it is a preview later (the
+    /// daemon's lead, `RtLoop::lead_ticks`).
+    pub fn lead_samples(&self) -> usize {
+        crate::math::ceil(self.delay_s / self.ts_s).max(0.0) as usize
+    }
+
     /// The invertibility margin of the model's hysteresis within the limits [µm/V]: the least
     /// slope of `S(φ(U))` over the states it can reach there (`dp − sup dh/dU` for the paper's
     /// model).

@@ -400,6 +400,17 @@ impl PyCompensator {
             Inner::Full(c) => c.delay_s(),
         }
     }
+    /// `delay_s` rounded up to whole samples (0 for hysteresis only): begin a reference given
+    /// to `compensate` with this many samples of its first value, as the daemon does, or its
+    /// first voltage is computed from where the reference is `delay_s` later (a jump at the
+    /// start).
+    #[getter]
+    fn lead_samples(&self) -> usize {
+        match &self.inner {
+            Inner::Hysteresis(_) => 0,
+            Inner::Full(c) => c.lead_samples(),
+        }
+    }
     /// Non-finite reference samples met by `step` (each held the last voltage).
     #[getter]
     fn faults(&self) -> u64 {
