@@ -642,6 +642,36 @@ mod tests {
     }
 
     #[test]
+    fn a_reference_led_in_by_lead_samples_starts_without_a_jump() {
+        // A 20 Hz sine started at phase 0: previewed as it is, the first voltage is computed
+        // from the sine a preview on, a jump from rest; begun after `lead_samples` of its
+        // first value, the voltage leaves rest in steps a quarter of that (4.1 V against 1.05 V
+        // here: the lag's inverse still steepens the sine's kink at its start).
+        let fs = 10_000.0;
+        let model = Model::new(full(Some(MODE)), fs).unwrap();
+        let comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
+        let lead = comp.lead_samples();
+        assert_eq!(lead, crate::math::ceil(comp.delay_s() * fs) as usize);
+        assert!(lead >= comp.delay_samples() && lead > 0);
+        let yr = sine(40.0, 20.0, fs, 2_000);
+        let largest_step = |led: bool| {
+            let input: Vec<f64> =
+                if led { core::iter::repeat_n(yr[0], lead).chain(yr.iter().copied()).collect() } else { yr.clone() };
+            let mut u = alloc::vec![0.0; input.len()];
+            comp.clone().compensate_preview_into(&input, &mut u);
+            // From rest (0 V) over the first 5 ms.
+            core::iter::once(0.0)
+                .chain(u[..50].iter().copied())
+                .collect::<Vec<f64>>()
+                .windows(2)
+                .map(|w| (w[1] - w[0]).abs())
+                .fold(0.0, f64::max)
+        };
+        let (jumped, led) = (largest_step(false), largest_step(true));
+        assert!(jumped > 3.0 * led, "largest voltage step led in {led} V, at once {jumped} V");
+    }
+
+    #[test]
     fn flat_gain_takes_the_prefilters_droop_off_a_50_hz_sine() {
         // The complaint: a 50 Hz sine through the complete compensator comes out short (the
         // shaper for a 420 Hz mode and the moving average), by more than at 20 Hz.
