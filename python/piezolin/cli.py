@@ -11,12 +11,22 @@ from pathlib import Path
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from piezolin import demo
+    from piezolin import demo, profiles
 
     out = Path(args.out)
     if args.paper and args.quick:
         raise ValueError("--quick: not with --paper (the paper's experiment has its own --periods)")
-    if args.paper:
+    if args.xy:
+        not_xy = [f"--{k.replace('_', '-')}" for k, v in (("paper", args.paper or None), ("frequency", args.frequency),
+                                                           ("periods", args.periods),
+                                                           ("ideal_plant", args.ideal_plant or None)) if v is not None]
+        if args.profile != profiles.DEFAULT:
+            not_xy.append("--profile")
+        if not_xy:
+            raise ValueError(f"{', '.join(not_xy)}: not with --xy (its actuator runs offline, without the daemon)")
+        result = demo.run_xy(out, demo.XY_QUICK if args.quick else demo.XY_FULL)
+        print(demo.xy.format_summary(result))
+    elif args.paper:
         freq = 0.1 if args.frequency is None else args.frequency
         result = demo.run_paper(out, frequency_hz=freq, ideal_plant=args.ideal_plant, periods=3.0 if args.periods is None else args.periods,
                                 profile=args.profile)
@@ -242,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
     d.add_argument("--quick", action="store_true", help="shorter holds and sweep (about 3 minutes)")
     d.add_argument("--paper", action="store_true", help="the paper's experiment (default 0.1 Hz, as in the paper)")
+    d.add_argument("--xy", action="store_true",
+                   help="a 60 µm raster at 10 lines/s on a coupled XY actuator, offline (--quick: 20 lines, 2 kHz)")
     d.add_argument("--frequency", type=float, default=None, help="with --paper: reference frequency in Hz")
     d.add_argument("--ideal-plant", action="store_true",
                    help="with --paper: plant without creep, dynamics and noise")

@@ -11,6 +11,8 @@ socketcand protocol on 127.0.0.1.
 - ``SocketcandServer`` (``socketcand``): a node behind a socketcand-protocol TCP server on
   127.0.0.1 (``piezolin plant``), for python-can's ``socketcand`` interface.
 - ``PlantProcess`` (``process``): ``piezolin plant`` started as a separate process.
+- ``CoupledPlant`` (``coupled``): several axes' plants whose sensors see each other's axes,
+  offline.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any
 
 from piezolin import profiles
 from piezolin.sim.bus import PlantBus
+from piezolin.sim.coupled import CoupledPlant
 from piezolin.sim.node import Node
 from piezolin.sim.plant import IDEAL, PLANT_KEYS, Plant
 from piezolin.sim.process import PlantProcess
@@ -40,6 +43,7 @@ def make_node(profile: str, plant: Plant, node_id: int | None = None, now: float
 
 __all__ = [
     "IDEAL",
+    "CoupledPlant",
     "LOOPBACK",
     "PLANT_KEYS",
     "Node",

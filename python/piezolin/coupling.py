@@ -1,0 +1,112 @@
+"""Cross-coupling between the axes of one actuator (an XY(Z) scanner, a 2-DOF gripper).
+
+Each axis's model maps its own voltage to its own displacement ``z_j`` as its own sensor sees
+it when it is driven alone. What the sensors read with several axes moving is
+``y_i = Σ_j K_ij·z_j``: the coupling matrix ``K`` (``K_jj = 1``), static gains from axis ``j``
+into sensor ``i`` (a few % on a real scanner: the flexure's geometry, the sensor's
+alignment). ``identify_coupling`` reads ``K`` from records where one axis at a time is driven
+and every sensor is read; ``Coupling.decouple`` turns the references the sensors should read
+into the displacements each axis must make, ``z = K⁻¹·r``, which the per-axis compensators
+then track. The transform is in front of the compensators, so each axis keeps its own
+compensator (and its own family, limits and dynamics) unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from piezolin._native import InputError, ParameterError
+
+FloatArray = npt.NDArray[np.float64]
+
+#: The largest condition number of ``K`` accepted: beyond it the decoupled references amplify
+#: the sensors' noise and the model's errors more than they remove.
+MAX_CONDITION = 100.0
+#: The least share of a sensor's range its own axis must move in its record [µm, peak-to-peak].
+MIN_SPAN_UM = 1.0
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """``K`` (axes × axes): sensor ``i`` reads ``Σ_j K[i, j]·z_j``; unit diagonal, finite,
+    condition number at most ``MAX_CONDITION``. ``ParameterError`` naming the entry or the
+    condition otherwise."""
+
+    matrix: FloatArray
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.matrix, dtype=np.float64)
+        if k.ndim != 2 or k.shape[0] != k.shape[1] or not 1 <= k.shape[0] <= 4:
+            raise ParameterError(f"the coupling matrix must be square with 1 to 4 axes, got shape {k.shape}")
+        bad = np.argwhere(~np.isfinite(k))
+        if bad.size:
+            i, j = bad[0]
+            raise ParameterError(f"coupling[{i}][{j}] = {float(k[i, j])!r} must be finite")
+        off = np.argwhere(np.abs(np.diag(k) - 1.0) > 1e-12)
+        if off.size:
+            i = int(off[0][0])
+            raise ParameterError(f"coupling[{i}][{i}] = {float(k[i, i])!r} must be 1 (each axis's model is its own sensor's)")
+        cond = float(np.linalg.cond(k))
+        if not cond <= MAX_CONDITION:
+            raise ParameterError(f"the coupling matrix is singular or nearly so (condition number {cond:.3g} > "
+                                 f"{MAX_CONDITION:g}): {k.tolist()}")
+        object.__setattr__(self, "matrix", k)
+
+    @property
+    def axes(self) -> int:
+        return int(self.matrix.shape[0])
+
+    def couple(self, z_um: npt.ArrayLike) -> FloatArray:
+        """What the sensors read when the axes make ``z_um`` (samples × axes) [µm]."""
+        return self._check(z_um) @ self.matrix.T
+
+    def decouple(self, r_um: npt.ArrayLike) -> FloatArray:
+        """The displacements (samples × axes) [µm] the axes must make so that the sensors read
+        ``r_um`` (samples × axes): ``K⁻¹·r`` per sample."""
+        r = self._check(r_um)
+        return np.linalg.solve(self.matrix, r.T).T
+
+    def _check(self, a: npt.ArrayLike) -> FloatArray:
+        x = np.asarray(a, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.axes:
+            raise ParameterError(f"expected samples × {self.axes} axes, got shape {x.shape}")
+        return x
+
+    def percent(self) -> FloatArray:
+        """The off-diagonal gains in % (the diagonal 0)."""
+        return 100 * (self.matrix - np.eye(self.axes))
+
+
+def identify_coupling(records: Sequence[npt.ArrayLike]) -> Coupling:
+    """``K`` from one record per axis: ``records[j]`` the sensors' readings (samples × axes)
+    [µm] while axis ``j`` alone is driven and the others hold 0 V. ``K[i, j]`` is the slope of
+    sensor ``i`` on sensor ``j`` by least squares (an offset beside it), over the samples where
+    both read (NaN where a reading is missing). ``InputError`` naming the record when its own
+    axis did not move or a sensor has too few readings."""
+    axes = len(records)
+    if not 1 <= axes <= 4:
+        raise ParameterError(f"one record per axis, 1 to 4 axes, got {axes}")
+    k = np.eye(axes)
+    for j, rec in enumerate(records):
+        y = np.asarray(rec, dtype=np.float64)
+        if y.ndim != 2 or y.shape[1] != axes:
+            raise InputError(f"record {j} (axis {j} driven) must be samples × {axes} sensors, got shape {y.shape}")
+        own = y[:, j]
+        seen = own[np.isfinite(own)]
+        if not (seen.size and np.ptp(seen) >= MIN_SPAN_UM):
+            raise InputError(f"record {j}: axis {j}'s own sensor moved less than {MIN_SPAN_UM:g} µm "
+                             "(was the axis driven?)")
+        for i in range(axes):
+            if i == j:
+                continue
+            ok = np.isfinite(own) & np.isfinite(y[:, i])
+            if np.count_nonzero(ok) < 10:
+                raise InputError(f"record {j}: sensor {i} has {np.count_nonzero(ok)} readings beside axis {j}'s")
+            a = np.column_stack((own[ok], np.ones(np.count_nonzero(ok))))
+            (slope, _), *_ = np.linalg.lstsq(a, y[ok, i], rcond=None)
+            k[i, j] = slope
+    return Coupling(k)
