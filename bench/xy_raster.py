@@ -34,7 +34,6 @@ import numpy as np
 
 from piezolin import scan
 from piezolin.demo.xy import MODES, XyActuator, calibrate, measure
-from piezolin.sim import Plant
 
 GOALS = {"complete, decoupled max": 0.5, "complete, decoupled rms": 0.2, "complete, decoupled coupling": 0.2}
 SHORT = {"uncompensated": "open", "hysteresis only": "hyst", "complete": "full", "complete, decoupled": "decoupled"}
@@ -44,7 +43,7 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     fs = args.rate_hz
     rng = np.random.default_rng(seed)
     k = np.array([[1.0, rng.uniform(-0.03, 0.03)], [args.coupling_percent / 100, 1.0]])
-    actuator = XyActuator([Plant.random_params(2 * seed + j, rate_hz=fs) for j in range(2)], k)
+    actuator = XyActuator.random(seed, fs, k)
     cal = calibrate(actuator, fs, args.hold_s)
     row: dict[str, Any] = {"seed": seed, "families": "/".join(f.selection.chosen.family[:2] for f in cal.fits
                                                              if f.selection is not None),

@@ -24,7 +24,7 @@ def test_the_coupling_is_found_and_taken_out_of_the_raster(xy_out: Path) -> None
     k = r["coupling_identified"]
     assert abs(k[1][0] - 0.05) < 0.001 and abs(k[0][1] + 0.02) < 0.001, k  # the demo's 5 % and −2 %
     # Measured (2 kHz, 20 lines): coupling 5.03 % in every run but the decoupled one (0.07 %),
-    # grid largest 17.2 / 7.1 / 2.6 / 0.28 %, RMS 11.2 / 5.0 / 1.6 / 0.10 %: issue 22's goals
+    # grid largest 16.8 / 6.9 / 2.6 / 0.28 %, RMS 10.8 / 5.0 / 1.6 / 0.10 %: issue 22's goals
     # for the decoupled run are 0.5 % and 0.2 %, coupling 0.2 %.
     for mode in ("uncompensated", "hysteresis only", "complete"):
         assert 4.8 < r[mode]["coupling_percent"] < 5.3, (mode, r[mode])
@@ -37,7 +37,8 @@ def test_the_coupling_is_found_and_taken_out_of_the_raster(xy_out: Path) -> None
 
 
 @pytest.mark.parametrize("extra, named", [(["--paper"], "--paper"), (["--frequency", "1"], "--frequency"),
-                                          (["--profile", "cia401"], "--profile")])
+                                          (["--periods", "2"], "--periods"), (["--ideal-plant"], "--ideal-plant"),
+                                          (["--profile", "piezolin"], "--profile")])
 def test_xy_refuses_the_daemons_options_naming_them(extra: list[str], named: str, tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--xy", *extra, "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)

@@ -14,29 +14,26 @@ def _demo(args: argparse.Namespace) -> int:
     from piezolin import demo, profiles
 
     out = Path(args.out)
-    if args.paper and args.quick:
-        raise ValueError("--quick: not with --paper (the paper's experiment has its own --periods)")
+    given = [f"--{k.replace('_', '-')}" for k in ("paper", "frequency", "periods", "ideal_plant", "profile")
+             if getattr(args, k) not in (None, False)]
     if args.xy:
-        not_xy = [f"--{k.replace('_', '-')}" for k, v in (("paper", args.paper or None), ("frequency", args.frequency),
-                                                           ("periods", args.periods),
-                                                           ("ideal_plant", args.ideal_plant or None)) if v is not None]
-        if args.profile != profiles.DEFAULT:
-            not_xy.append("--profile")
-        if not_xy:
-            raise ValueError(f"{', '.join(not_xy)}: not with --xy (its actuator runs offline, without the daemon)")
+        if given:
+            raise ValueError(f"{', '.join(given)}: not with --xy (its actuator runs offline, without the daemon)")
         result = demo.run_xy(out, demo.XY_QUICK if args.quick else demo.XY_FULL)
         print(demo.xy.format_summary(result))
     elif args.paper:
+        if args.quick:
+            raise ValueError("--quick: not with --paper (the paper's experiment has its own --periods)")
         freq = 0.1 if args.frequency is None else args.frequency
-        result = demo.run_paper(out, frequency_hz=freq, ideal_plant=args.ideal_plant, periods=3.0 if args.periods is None else args.periods,
-                                profile=args.profile)
+        result = demo.run_paper(out, frequency_hz=freq, ideal_plant=args.ideal_plant,
+                                periods=3.0 if args.periods is None else args.periods,
+                                profile=args.profile or profiles.DEFAULT)
         print(demo.paper.format_summary(result))
     else:
-        only_paper = [f"--{k.replace('_', '-')}" for k, v in (("frequency", args.frequency), ("periods", args.periods),
-                                                               ("ideal_plant", args.ideal_plant or None)) if v is not None]
+        only_paper = [k for k in given if k not in ("--paper", "--profile")]
         if only_paper:
             raise ValueError(f"{', '.join(only_paper)}: only with --paper (the paper's experiment)")
-        result = demo.run_complete(out, demo.QUICK if args.quick else demo.FULL, profile=args.profile)
+        result = demo.run_complete(out, demo.QUICK if args.quick else demo.FULL, profile=args.profile or profiles.DEFAULT)
         print(demo.complete.format_summary(result))
     print(f"report: {out / 'report.md'}")
     return 0
@@ -248,9 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Without --paper: calibrates the complete model with `piezolin calibrate`, then "
                                    "compares uncompensated, hysteresis-only and complete compensation on a sine, a "
                                    "step held 60 s and a 0.1-20 Hz sweep (about 8 minutes). With --paper: the "
-                                   "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked).")
+                                   "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked). "
+                                   "With --xy: a raster on a coupled XY actuator, offline (about 5 minutes).")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
-    d.add_argument("--quick", action="store_true", help="shorter holds and sweep (about 3 minutes)")
+    d.add_argument("--quick", action="store_true",
+                   help="shorter holds and sweep (about 3 minutes); with --xy 20 lines at 2 kHz (about 1 minute)")
     d.add_argument("--paper", action="store_true", help="the paper's experiment (default 0.1 Hz, as in the paper)")
     d.add_argument("--xy", action="store_true",
                    help="a 60 µm raster at 10 lines/s on a coupled XY actuator, offline (--quick: 20 lines, 2 kHz)")
@@ -258,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ideal-plant", action="store_true",
                    help="with --paper: plant without creep, dynamics and noise")
     d.add_argument("--periods", type=float, default=None, help="with --paper: periods per run (default: 3)")
-    d.add_argument("--profile", choices=profiles.names(), default=profiles.DEFAULT,
+    d.add_argument("--profile", choices=profiles.names(), default=None,
                    help=_profile_help("the demo's daemon speaks to the simulated plant"))
     d.set_defaults(func=_demo)
 

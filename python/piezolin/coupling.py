@@ -26,11 +26,11 @@ FloatArray = npt.NDArray[np.float64]
 #: The largest condition number of ``K`` accepted: beyond it the decoupled references amplify
 #: the sensors' noise and the model's errors more than they remove.
 MAX_CONDITION = 100.0
-#: The least share of a sensor's range its own axis must move in its record [µm, peak-to-peak].
+#: The least peak-to-peak [µm] an axis's own sensor must move in its record.
 MIN_SPAN_UM = 1.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Coupling:
     """``K`` (axes × axes): sensor ``i`` reads ``Σ_j K[i, j]·z_j``; unit diagonal, finite,
     condition number at most ``MAX_CONDITION``. ``ParameterError`` naming the entry or the
@@ -39,7 +39,10 @@ class Coupling:
     matrix: FloatArray
 
     def __post_init__(self) -> None:
-        k = np.asarray(self.matrix, dtype=np.float64)
+        try:
+            k = np.asarray(self.matrix, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ParameterError(f"the coupling matrix must be a square array of numbers, got {self.matrix!r}") from e
         if k.ndim != 2 or k.shape[0] != k.shape[1] or not 1 <= k.shape[0] <= 4:
             raise ParameterError(f"the coupling matrix must be square with 1 to 4 axes, got shape {k.shape}")
         bad = np.argwhere(~np.isfinite(k))
@@ -66,12 +69,20 @@ class Coupling:
 
     def decouple(self, r_um: npt.ArrayLike) -> FloatArray:
         """The displacements (samples × axes) [µm] the axes must make so that the sensors read
-        ``r_um`` (samples × axes): ``K⁻¹·r`` per sample."""
+        ``r_um`` (samples × axes): ``K⁻¹·r`` per sample. ``InputError`` naming the first
+        non-finite reference (it would reach every axis through the inverse)."""
         r = self._check(r_um)
+        bad = np.argwhere(~np.isfinite(r))
+        if bad.size:
+            k, j = bad[0]
+            raise InputError(f"reference sample {k} of axis {j} is {float(r[k, j])!r}: decoupling needs finite references")
         return np.linalg.solve(self.matrix, r.T).T
 
     def _check(self, a: npt.ArrayLike) -> FloatArray:
-        x = np.asarray(a, dtype=np.float64)
+        try:
+            x = np.asarray(a, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ParameterError(f"expected samples × {self.axes} axes of numbers: {e}") from e
         if x.ndim != 2 or x.shape[1] != self.axes:
             raise ParameterError(f"expected samples × {self.axes} axes, got shape {x.shape}")
         return x
@@ -87,19 +98,25 @@ def identify_coupling(records: Sequence[npt.ArrayLike]) -> Coupling:
     sensor ``i`` on sensor ``j`` by least squares (an offset beside it), over the samples where
     both read (NaN where a reading is missing). ``InputError`` naming the record when its own
     axis did not move or a sensor has too few readings."""
+    records = list(records)
     axes = len(records)
     if not 1 <= axes <= 4:
         raise ParameterError(f"one record per axis, 1 to 4 axes, got {axes}")
     k = np.eye(axes)
     for j, rec in enumerate(records):
-        y = np.asarray(rec, dtype=np.float64)
-        if y.ndim != 2 or y.shape[1] != axes:
+        try:
+            y = np.asarray(rec, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"record {j} (axis {j} driven) is not an array of readings: {e}") from e
+        if y.ndim != 2 or y.shape[1] != axes or y.shape[0] == 0:
             raise InputError(f"record {j} (axis {j} driven) must be samples × {axes} sensors, got shape {y.shape}")
         own = y[:, j]
         seen = own[np.isfinite(own)]
-        if not (seen.size and np.ptp(seen) >= MIN_SPAN_UM):
-            raise InputError(f"record {j}: axis {j}'s own sensor moved less than {MIN_SPAN_UM:g} µm "
-                             "(was the axis driven?)")
+        if seen.size == 0:
+            raise InputError(f"record {j}: axis {j}'s own sensor has no reading")
+        if np.ptp(seen) < MIN_SPAN_UM:
+            raise InputError(f"record {j}: axis {j}'s own sensor moved {np.ptp(seen):.3g} µm, less than "
+                             f"{MIN_SPAN_UM:g} µm (was the axis driven?)")
         for i in range(axes):
             if i == j:
                 continue
@@ -109,4 +126,7 @@ def identify_coupling(records: Sequence[npt.ArrayLike]) -> Coupling:
             a = np.column_stack((own[ok], np.ones(np.count_nonzero(ok))))
             (slope, _), *_ = np.linalg.lstsq(a, y[ok, i], rcond=None)
             k[i, j] = slope
-    return Coupling(k)
+    try:
+        return Coupling(k)
+    except ParameterError as e:
+        raise InputError(f"the coupling the records give is not usable: {e}") from e

@@ -89,7 +89,7 @@ pub use input_map::InputMap;
 pub use linear::{Bending, BendingMode, Creep, CreepMode, Lag};
 pub use metrics::{gain, hysteresis_percent, phase_lag_deg, tracking_error, LoopWidth, Normalization, TrackingError};
 pub use model::{Model, ModelParams};
-pub use model_compensator::{ModelCompensator, PrefilterOptions, MIN_SMOOTHING_S};
+pub use model_compensator::{lead_samples, ModelCompensator, PrefilterOptions, MIN_SMOOTHING_S};
 pub use prandtl_ishlinskii::{Play, PrandtlIshlinskii, PrandtlIshlinskiiParams};
 pub use shaper::{Shaper, ShaperKind};
 pub use smoother::Smoother;

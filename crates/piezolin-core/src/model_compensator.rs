@@ -306,7 +306,7 @@ impl ModelCompensator {
     /// where the reference does instead of jumping to where it is a preview later (the
     /// daemon's lead, `RtLoop::lead_ticks`).
     pub fn lead_samples(&self) -> usize {
-        crate::math::ceil(self.delay_s / self.ts_s).max(0.0) as usize
+        lead_samples(self.delay_s, self.ts_s)
     }
 
     /// The invertibility margin of the model's hysteresis within the limits [µm/V]: the least
@@ -504,6 +504,13 @@ impl ModelCompensator {
     }
 }
 
+/// A preview of `delay_s` [s] rounded up to whole samples of `period_s` [s], a delay within
+/// rounding of a whole number of samples (it is built as samples × period) counted as that
+/// number: the lead of [`ModelCompensator::lead_samples`] and of the daemon's loop.
+pub fn lead_samples(delay_s: f64, period_s: f64) -> usize {
+    crate::math::ceil(delay_s / period_s * (1.0 - 1e-9)).max(0.0) as usize
+}
+
 fn math_round(x: f64) -> usize {
     crate::math::round(x).max(0.0) as usize
 }
@@ -651,8 +658,12 @@ mod tests {
         let model = Model::new(full(Some(MODE)), fs).unwrap();
         let comp = ModelCompensator::new(&model, -1e3, 1e3, PrefilterOptions::default()).unwrap();
         let lead = comp.lead_samples();
-        assert_eq!(lead, crate::math::ceil(comp.delay_s() * fs) as usize);
-        assert!(lead >= comp.delay_samples() && lead > 0);
+        assert!(lead > 0);
+        // A delay of whole samples (as the shaper's and the average's are built) is that many,
+        // not one more for the rounding of samples × period.
+        assert_eq!(lead_samples(13.0 * 1e-4, 1e-4), 13);
+        assert_eq!(lead_samples(13.000_01 * 1e-4, 1e-4), 14);
+        assert_eq!(lead_samples(0.0, 1e-4), 0);
         let yr = sine(40.0, 20.0, fs, 2_000);
         let largest_step = |led: bool| {
             let input: Vec<f64> =

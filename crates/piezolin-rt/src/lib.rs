@@ -184,7 +184,7 @@ impl<C: Clock> RtLoop<C> {
             period_s,
             reference,
             preview,
-            lead: preview.map_or(0, |ticks| ticks.ceil() as u64),
+            lead: if preview.is_some() { piezolin_core::lead_samples(ahead_s, period_s) as u64 } else { 0 },
             pipeline,
             ramp_step_v: ramp_v_per_s * period_s,
             phase: Phase::Running,

@@ -98,25 +98,27 @@ def calibrate(actuator: XyActuator, fs: float, hold_s: float) -> XyCalibration:
     return XyCalibration(fits, slopes, coupling.identify_coupling(records))
 
 
-def voltages(cal: XyCalibration, mode: str, refs_um: FloatArray, fs: float) -> FloatArray:
+def voltages(cal: XyCalibration, mode: str, refs_um: FloatArray, fs: float) -> tuple[FloatArray, int]:
     """The voltages (samples × axes) for the references (samples × axes, what the sensors
-    should read relative to rest) in ``mode`` (one of ``MODES``)."""
+    should read relative to rest) in ``mode`` (one of ``MODES``), and the lead they begin
+    with: as the daemon leads a previewed reference, the references' first sample held for
+    the longest preview of the axes' compensators (the same lead on every axis, so that they
+    stay in step); the readings of the lead's samples are not the references'."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if mode == "uncompensated":
-        return np.clip(refs_um / np.array(cal.slopes_um_per_v), -U_MAX_V, U_MAX_V)
+        return np.clip(refs_um / np.array(cal.slopes_um_per_v), -U_MAX_V, U_MAX_V), 0
     if mode == "complete, decoupled":
         refs_um = cal.coupling.decouple(refs_um)
-    cols = []
-    for j, fit in enumerate(cal.fits):
+    comps = []
+    for fit in cal.fits:
         model = fit.model
         assert isinstance(model, pl.Model)
         m = pl.Model(model.hysteresis, input_map=model.input_map) if mode == "hysteresis only" else model
-        comp = pl.Compensator(m, u_min=-U_MAX_V, u_max=U_MAX_V, fs=fs)
-        n = comp.lead_samples  # the reference's start held for the preview, as the daemon does
-        r = refs_um[:, j]
-        cols.append(comp.compensate(np.concatenate((np.full(n, r[0]), r)))[n:])
-    return np.column_stack(cols)
+        comps.append(pl.Compensator(m, u_min=-U_MAX_V, u_max=U_MAX_V, fs=fs))
+    lead = max(c.lead_samples for c in comps)
+    led = np.concatenate((np.repeat(refs_um[:1], lead, axis=0), refs_um))
+    return np.column_stack([c.compensate(led[:, j]) for j, c in enumerate(comps)]), lead
 
 
 def measure(actuator: XyActuator, cal: XyCalibration, raster: scan.Scan, fs: float,
@@ -124,12 +126,16 @@ def measure(actuator: XyActuator, cal: XyCalibration, raster: scan.Scan, fs: flo
     """``mode``'s grid error on ``raster``, the coupling left [%] (Y's sensor over a 1 Hz X
     line of the raster's width with Y's reference at 0, peak-to-peak in % of X's, its second
     and third periods) and the raster's readings relative to rest (samples × axes)."""
-    refs = np.column_stack((raster.x_um, raster.y_um))
-    y = actuator.run(voltages(cal, mode, refs, fs), fs) - cal.offsets_um
+
+    def readings(refs: FloatArray) -> FloatArray:
+        u, lead = voltages(cal, mode, refs, fs)
+        return actuator.run(u, fs)[lead:] - cal.offsets_um
+
+    y = readings(np.column_stack((raster.x_um, raster.y_um)))
     err = scan.grid_error(raster, y[:, 0], y[:, 1])
     n = int(round(fs))
     line = np.column_stack((0.5 * raster.range_um[0] * np.sin(2 * np.pi * np.arange(3 * n) / n), np.zeros(3 * n)))
-    yl = actuator.run(voltages(cal, mode, line, fs), fs)[n:] - cal.offsets_um
+    yl = readings(line)[n:]
     return err, 100 * float(np.ptp(yl[:, 1]) / np.ptp(yl[:, 0])), y
 
 
@@ -172,10 +178,10 @@ def plot_grids(path: Path, raster: scan.Scan, landed: dict[str, scan.GridError])
     magnified so that the run's largest is two pixel pitches, the factor in the title)."""
     plt = report.pyplot()
     _, _, x, y = raster.pixels_um()
-    pitch = raster.range_um[0] / max(1, int(raster.pixel.max()))
+    pitch = raster.range_um[0] / (int(raster.pixel.max()) + 1)
     fig, axes = plt.subplots(1, len(landed), figsize=(4.2 * len(landed), 4.6), constrained_layout=True)
     for ax, (name, err) in zip(np.atleast_1d(axes), landed.items()):
-        largest = float(np.max(np.hypot(err.dx_um, err.dy_um)))
+        largest = float(np.nanmax(np.hypot(err.dx_um, err.dy_um)))
         gain = 2 * pitch / largest if largest > 0 else 1.0
         ax.plot(x, y, ".", color="0.75", ms=2)
         ax.plot(x + gain * err.dx_um, y + gain * err.dy_um, ".", color="C3", ms=2)
