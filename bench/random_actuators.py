@@ -1,6 +1,6 @@
 """Issue 20's goals on random actuators, offline (no daemon, no bus), along ``piezolin
 calibrate``'s path: ``python bench/random_actuators.py [--draws 20] [--rate-hz 10000]
-[--hold-s 20] [--first-seed 0] [--symmetric] [--hysteresis {plays,generalized-bouc-wen}]
+[--hold-s 20] [--hold-test-s 60] [--first-seed 0] [--symmetric] [--hysteresis {plays,generalized-bouc-wen}]
 [--no-dead-time] [--flat-gain]`` (``--no-dead-time``: as ``calibrate --no-dead-time``;
 ``--flat-gain``: ``Compensator(..., flat_gain=True)``).
 
@@ -22,9 +22,10 @@ calibrated ``sensor_offset_um`` off):
 - beside each loop width (``w``) the same of the readings averaged over the measured periods
   (``a``): the loop width is the readings' spread at each level, so the sensor's noise (1–20 nm)
   widens it, by up to 0.25 % at 40 µm; averaged over the periods, the compensator's own loop;
-- holds at ±50 µm for 60 s after a 0.5 s raised-cosine ramp: the largest |y − yr| over the
-  hold [µm] (goal ≤ 0.25 µm), of the readings (``h``) and of their 10 ms moving average
-  (``m``, ``HOLD_AVERAGE_S``); "reach" when 50 µm is beyond 0.9 of the reach;
+- holds at ±50 µm for ``--hold-test-s`` (60 s) after a 0.5 s raised-cosine ramp: the largest
+  |y − yr| over the hold [µm] (goal ≤ 0.25 µm; over 600 s on symmetric actuators ≤ 0.1 µm), of
+  the readings (``h``) and of their 10 ms moving average (``m``, ``HOLD_AVERAGE_S``); "reach"
+  when 50 µm is beyond 0.9 of the reach;
 - ``--symmetric``: loop widths at 20 and 50 Hz about 0 (goals ≤ 0.15 % and ≤ 0.4 %), at an
   amplitude of at most 40 µm (``FAST_AMP_UM``): at 0.8 of the reach the inverse of a 3 ms lag
   asks more at 50 Hz than the ±75 V limits, and a clipped sine measures the limits; ``50r``
@@ -53,7 +54,6 @@ from piezolin.calibration import REST_S
 FloatArray = npt.NDArray[np.float64]
 U_MAX = 75.0
 STEP_V = 5.0
-HOLD_TEST_S = 60.0
 #: The holds' readings are also averaged over this long [s] (noise of 20 nm falls to 2 nm).
 HOLD_AVERAGE_S = 0.01
 #: The largest amplitude of the 20 and 50 Hz sines [µm].
@@ -61,7 +61,7 @@ FAST_AMP_UM = 40.0
 SINES = [("0.1", 0.1, 0.0), ("1", 1.0, 0.0), ("10", 10.0, 0.0), ("+40", 1.0, 40.0), ("-40", 1.0, -40.0)]
 #: ``--symmetric``'s fast sines about 0: (name, frequency [Hz], periods of raised-cosine envelope).
 FAST_SINES = [("20", 20.0, 0), ("50", 50.0, 0), ("50r", 50.0, 3)]
-GOALS = {"err": (1.0, "%pp"), "hold": (0.25, "µm"), "w20": (0.15, "%"), "w50": (0.4, "%"), "w50r": (0.4, "%"), "id_s": (120.0, "s")}
+GOALS = {"err": (1.0, "%pp"), "hold": (0.25, "µm"), "hold600": (0.1, "µm"), "w20": (0.15, "%"), "w50": (0.4, "%"), "w50r": (0.4, "%"), "id_s": (120.0, "s")}
 
 
 def symmetric(p: dict[str, Any], fs: float) -> dict[str, Any]:
@@ -110,11 +110,12 @@ def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f
             pl.hysteresis_percent(yr[s][:n_period], averaged))
 
 
-def hold_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, level: float) -> tuple[float, float]:
-    """The largest |error| [µm] over a hold at ``level``, of the readings and of their
-    ``HOLD_AVERAGE_S`` moving average (the sensor's noise taken out)."""
+def hold_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, level: float,
+              duration_s: float) -> tuple[float, float]:
+    """The largest |error| [µm] over a hold at ``level`` for ``duration_s``, of the readings
+    and of their ``HOLD_AVERAGE_S`` moving average (the sensor's noise taken out)."""
     head = ramp_in(level, fs)
-    yr = np.concatenate((head, np.full(int(HOLD_TEST_S * fs), level)))
+    yr = np.concatenate((head, np.full(int(duration_s * fs), level)))
     err = track(p, comp, fit, yr, fs)[head.size:] - level
     n = int(round(HOLD_AVERAGE_S * fs))
     averaged = np.convolve(err, np.full(n, 1.0 / n), mode="valid")
@@ -155,7 +156,8 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
             sine_test(p, comp, fit, fs, f, amp, centre, envelope) if amp > 0 else not_run)
     for level in (50.0, -50.0):
         reachable = 0.9 * lo < level < 0.9 * hi
-        row[f"h{level:+.0f}"], row[f"m{level:+.0f}"] = (hold_test(p, comp, fit, fs, level) if reachable
+        row[f"h{level:+.0f}"], row[f"m{level:+.0f}"] = (hold_test(p, comp, fit, fs, level, args.hold_test_s)
+                                                        if reachable
                                                         else (math.nan, math.nan))
     # The counters are cumulative (reset() returns the state to rest, not the counts).
     row["clip"], row["faults"] = comp.clipped, comp.faults
@@ -169,11 +171,12 @@ def columns(symmetric: bool) -> list[tuple[str, str]]:
                                                     ("m-50", "6.3f")])
 
 
-def goal(column: str) -> tuple[float, str] | None:
+def goal(column: str, args: argparse.Namespace) -> tuple[float, str] | None:
     """The goal a column is judged by: the loop width's for its averaged loop (``a``), the
-    hold's for both hold columns (``h``, ``m``)."""
+    hold's for both hold columns (``h``, ``m``: over 600 s on symmetric actuators, its own)."""
     kind, name = column[0], column[1:]
-    return GOALS.get({"e": "err", "h": "hold", "m": "hold", "a": "w" + name}.get(kind, column))
+    hold = "hold600" if args.symmetric and args.hold_test_s >= 600 else "hold"
+    return GOALS.get({"e": "err", "h": hold, "m": hold, "a": "w" + name}.get(kind, column))
 
 
 def main() -> None:
@@ -181,6 +184,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=20)
     ap.add_argument("--rate-hz", type=float, default=10_000.0)
     ap.add_argument("--hold-s", type=float, default=20.0, help="the calibration's creep holds [s]")
+    ap.add_argument("--hold-test-s", type=float, default=60.0, help="the ±50 µm holds tested [s]")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--symmetric", action="store_true", help="the paper's symmetric Bouc-Wen, scaled")
     ap.add_argument("--hysteresis", choices=["plays", "generalized-bouc-wen"], default=None)
@@ -191,7 +195,7 @@ def main() -> None:
     cols = columns(args.symmetric)
     print(f"{args.draws} draws from seed {args.first_seed}, {args.rate_hz:g} Hz, holds {args.hold_s:g} s; "
           "e: largest |error| % of p-p, w: loop width %, a: loop width % of the readings averaged over the "
-          "periods, h / m: largest |error| over a 60 s hold µm, of the readings / of their 10 ms average; "
+          f"periods, h / m: largest |error| over a {args.hold_test_s:g} s hold µm, of the readings / of their 10 ms average; "
           "a0/a40: sine amplitudes about 0 / ±40 µm")
     print(f"{'seed':>4} {'kind':4} {'td':>5} {'lag':>5} {'family':20} {'td_fit':>6} {'lagfit':>6} {'id_s':>6} "
           f"{'a0':>6} {'a40':>6} " + " ".join(f"{c:>6}" for c, _ in cols))
@@ -214,7 +218,7 @@ def main() -> None:
     print("families chosen: " + ", ".join(f"{f} {families.count(f)}" for f in sorted(set(families))))
     for c, _ in [("id_s", "")] + cols:
         v = np.array([r[c] for r in ok], dtype=float)
-        g = goal(c)
+        g = goal(c, args)
         if v.size == 0 or np.all(np.isnan(v)):
             continue
         worst = int(np.nanargmax(v))

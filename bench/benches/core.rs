@@ -126,12 +126,13 @@ fn families() -> Vec<(&'static str, HysteresisParams, Option<InputMap>, f64)> {
     let map = Some(InputMap { c2_per_v: 3e-4, c3_per_v2: 8e-6 });
     let gbw =
         GeneralizedBoucWenParams { dp: 1.6, alpha: 0.6, beta: [0.006, 0.008, 0.0015, -0.001, 0.0008, -0.0005, 0.0012] };
-    let plays = PrandtlIshlinskiiParams {
+    // Plays every `step` V from 2 V; 24 is what identification fits (`DEFAULT_PLAYS`).
+    let plays = |n: u32, step: f64| PrandtlIshlinskiiParams {
         p0_um_per_v: 1.0,
-        plays: (0..12)
+        plays: (0..n)
             .map(|j| {
-                let r = 2.0 + 6.0 * f64::from(j);
-                Play { r_up_v: 1.1 * r, r_down_v: 0.9 * r, weight_um_per_v: 0.3 * (-r / 30.0).exp() }
+                let r = 2.0 + step * f64::from(j);
+                Play { r_up_v: 1.1 * r, r_down_v: 0.9 * r, weight_um_per_v: 0.3 * step / 6.0 * (-r / 30.0).exp() }
             })
             .collect(),
     };
@@ -141,8 +142,9 @@ fn families() -> Vec<(&'static str, HysteresisParams, Option<InputMap>, f64)> {
         ("generalized_bouc_wen", gbw.into(), None, 0.0),
         ("generalized_bouc_wen_map", gbw.into(), map, 0.0),
         ("generalized_bouc_wen_map_dead_time", gbw.into(), map, 1.5e-4),
-        ("prandtl_ishlinskii_12", plays.clone().into(), None, 0.0),
-        ("prandtl_ishlinskii_12_map", plays.into(), map, 0.0),
+        ("prandtl_ishlinskii_12", plays(12, 6.0).into(), None, 0.0),
+        ("prandtl_ishlinskii_12_map", plays(12, 6.0).into(), map, 0.0),
+        ("prandtl_ishlinskii_24_map", plays(24, 3.0).into(), map, 0.0),
     ]
 }
 
