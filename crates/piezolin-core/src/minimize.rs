@@ -97,7 +97,9 @@ pub(crate) fn nelder_mead<const N: usize>(
     simplex[0].0
 }
 
-/// Lawson–Hanson non-negative least squares on the normal equations `AᵀA·x = Aᵀb`.
+/// Lawson–Hanson non-negative least squares on the normal equations `AᵀA·x = Aᵀb`. The
+/// result does not depend on the scale of `A` and `b`: the tolerance on the gradient is in
+/// `AᵀA`'s units, and a variable leaves the passive set only when the step reaches its bound.
 pub(crate) fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
     let n = atb.len();
     let mut x = DVector::<f64>::zeros(n);
@@ -124,11 +126,19 @@ pub(crate) fn nnls(ata: &DMatrix<f64>, atb: &DVector<f64>) -> Vec<f64> {
                 x = s;
                 break;
             }
-            let alpha =
-                idx.iter().filter(|&&i| s[i] <= 0.0).map(|&i| x[i] / (x[i] - s[i])).fold(f64::INFINITY, f64::min);
+            // The longest step towards `s` that keeps x ≥ 0; the variable that bounds it is
+            // set to 0 exactly (not compared with `tol`, whose units are AᵀA's, not x's).
+            let (alpha, bound) = idx
+                .iter()
+                .filter(|&&i| s[i] <= 0.0)
+                .map(|&i| (x[i] / (x[i] - s[i]), i))
+                .fold((f64::INFINITY, usize::MAX), |m, v| if v.0 < m.0 { v } else { m });
             x += (s - &x) * alpha;
+            if bound < n {
+                x[bound] = 0.0;
+            }
             for &i in &idx {
-                if x[i] <= tol {
+                if x[i] <= 0.0 {
                     x[i] = 0.0;
                     passive[i] = false;
                 }
@@ -166,5 +176,29 @@ mod tests {
         let b = DVector::from_row_slice(&[3.0, 2.0, 1.5]);
         let x = nnls(&(a.transpose() * &a), &(a.transpose() * &b));
         assert!(x[1] == 0.0 && (x[0] - 13.0 / 6.0).abs() < 1e-12, "{x:?}");
+    }
+
+    #[test]
+    fn nnls_does_not_depend_on_the_regressors_scale() {
+        // Creep's regressors: first-order responses of a step, a decade apart, strongly
+        // correlated; gains of a few nm/V, some 0, and a misfit that makes the active set
+        // move. Scaling A and b together (volts over a million samples instead of one over
+        // a few hundred) must not change the gains: a threshold in AᵀA's units must not
+        // zero them.
+        let rows = 400;
+        let taus = [0.01, 0.03, 0.1, 0.3, 1.0, 3.0];
+        let a = DMatrix::from_fn(rows, taus.len(), |r, c| 1.0 - (-(r as f64 / rows as f64) / taus[c]).exp());
+        let gains = [0.002, 0.0, 0.003, 0.0005, 0.0, 0.001];
+        let b = DVector::from_fn(rows, |r, _| {
+            let wobble = 2e-5 * (r as f64 * 0.37).sin();
+            (0..taus.len()).map(|c| a[(r, c)] * gains[c]).sum::<f64>() + wobble
+        });
+        let x1 = nnls(&(a.transpose() * &a), &(a.transpose() * &b));
+        let (a2, b2) = (&a * 5e4, &b * 5e4);
+        let x2 = nnls(&(a2.transpose() * &a2), &(a2.transpose() * &b2));
+        assert!(x1.iter().all(|&v| v >= 0.0) && x1.iter().sum::<f64>() > 0.005, "{x1:?}");
+        for (p, q) in x1.iter().zip(&x2) {
+            assert!((p - q).abs() < 1e-9, "{x1:?} against {x2:?}");
+        }
     }
 }
