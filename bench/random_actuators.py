@@ -39,6 +39,7 @@ paper's Bouc-Wen (dp 1.6, a 0.9, b 0.008, γ 0.008, n 1) scaled to the same stat
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import math
 import time
 from typing import Any
@@ -77,18 +78,23 @@ def ramp_in(level: float, fs: float) -> FloatArray:
     return level * 0.5 * (1 - np.cos(np.linspace(0, np.pi, int(0.5 * fs))))
 
 
-def track(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, yr: FloatArray, fs: float) -> FloatArray:
+def track(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, yr: FloatArray, fs: float,
+          counts: Counter[str]) -> FloatArray:
     """The plant's readings relative to rest for reference ``yr`` [µm], from rest. As the
     daemon does (``RtLoop.lead_ticks``), ``yr`` begins the preview's samples (rounded up) into
-    the run, its first sample held until then, so that the compensator sees its start coming."""
+    the run, its first sample held until then, so that the compensator sees its start coming.
+    The run's clipped samples and faults are added to ``counts`` (``reset`` clears the
+    compensator's own)."""
     comp.reset()
     lead = comp.lead_samples
     led = np.concatenate((np.full(lead, yr[0]), yr))
-    return (Plant(**p).run(comp.compensate(led), fs) - fit.offset)[lead:]
+    u = comp.compensate(led)
+    counts.update(clip=comp.clipped, faults=comp.faults)
+    return (Plant(**p).run(u, fs) - fit.offset)[lead:]
 
 
 def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f: float, amp: float,
-              centre: float, envelope_periods: int = 0) -> tuple[float, float, float]:
+              centre: float, counts: Counter[str], envelope_periods: int = 0) -> tuple[float, float, float]:
     """(largest |error| in % of p-p, loop width %, loop width % of the readings averaged over
     the periods) of a sine of ``amp`` about ``centre``, started at full amplitude
     (``envelope_periods``: within a raised-cosine envelope over that many periods, measured
@@ -102,8 +108,9 @@ def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f
     n_env = envelope_periods * n_period
     wave[:n_env] *= 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, n_env))
     yr = np.concatenate((head, centre + wave))
-    y = track(p, comp, fit, yr, fs)
+    y = track(p, comp, fit, yr, fs, counts)
     s = slice(head.size + max(n_period, n_env), yr.size - n_period)
+    s = slice(s.start, s.stop - (s.stop - s.start) % n_period)  # whole periods, to average them
     _, largest, _ = pl.tracking_error(yr[s], y[s])
     averaged = y[s].reshape(-1, n_period).mean(axis=0)
     return (100 * largest / float(np.ptp(yr[s])), pl.hysteresis_percent(yr[s], y[s]),
@@ -111,12 +118,12 @@ def sine_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, f
 
 
 def hold_test(p: dict[str, Any], comp: pl.Compensator, fit: pl.Fit, fs: float, level: float,
-              duration_s: float) -> tuple[float, float]:
+              duration_s: float, counts: Counter[str]) -> tuple[float, float]:
     """The largest |error| [µm] over a hold at ``level`` for ``duration_s``, of the readings
     and of their ``HOLD_AVERAGE_S`` moving average (the sensor's noise taken out)."""
     head = ramp_in(level, fs)
     yr = np.concatenate((head, np.full(int(duration_s * fs), level)))
-    err = track(p, comp, fit, yr, fs)[head.size:] - level
+    err = track(p, comp, fit, yr, fs, counts)[head.size:] - level
     n = int(round(HOLD_AVERAGE_S * fs))
     averaged = np.convolve(err, np.full(n, 1.0 / n), mode="valid")
     return float(np.max(np.abs(err))), float(np.max(np.abs(averaged)))
@@ -150,17 +157,17 @@ def draw(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     tests = [(name, f, centre, a40 if centre else a0, 0) for name, f, centre in SINES]
     if args.symmetric:
         tests += [(name, f, 0.0, min(a0, FAST_AMP_UM), envelope) for name, f, envelope in FAST_SINES]
+    counts: Counter[str] = Counter()
     for name, f, centre, amp, envelope in tests:
         not_run = (math.nan, math.nan, math.nan)
         row[f"e{name}"], row[f"w{name}"], row[f"a{name}"] = (
-            sine_test(p, comp, fit, fs, f, amp, centre, envelope) if amp > 0 else not_run)
+            sine_test(p, comp, fit, fs, f, amp, centre, counts, envelope) if amp > 0 else not_run)
     for level in (50.0, -50.0):
         reachable = 0.9 * lo < level < 0.9 * hi
-        row[f"h{level:+.0f}"], row[f"m{level:+.0f}"] = (hold_test(p, comp, fit, fs, level, args.hold_test_s)
+        row[f"h{level:+.0f}"], row[f"m{level:+.0f}"] = (hold_test(p, comp, fit, fs, level, args.hold_test_s, counts)
                                                         if reachable
                                                         else (math.nan, math.nan))
-    # The counters are cumulative (reset() returns the state to rest, not the counts).
-    row["clip"], row["faults"] = comp.clipped, comp.faults
+    row["clip"], row["faults"] = counts["clip"], counts["faults"]
     return row
 
 

@@ -202,6 +202,8 @@ def test_demo_paper_and_ideal_plant_flags(monkeypatch: pytest.MonkeyPatch, tmp_p
     capsys.readouterr()
     assert cli.main(["demo", "--out", str(tmp_path), "--ideal-plant", "--periods", "2"]) == 2
     assert "--periods, --ideal-plant: only with --paper" in capsys.readouterr().err
+    assert cli.main(["demo", "--out", str(tmp_path), "--frequency", "0"]) == 2  # a 0 is given too
+    assert "--frequency: only with --paper" in capsys.readouterr().err
     assert len(calls) == 4
 
 

@@ -314,9 +314,8 @@ def test_the_daemon_begins_a_previewed_sine_where_it_starts_not_where_it_is_a_pr
         '[reference]\nkind = "sine"\namp = 30.0\nfreq_hz = 50.0\n')
     out = daemon.run(config.load(tmp_path / "c.toml"), duration_s=0.3, record_path=str(tmp_path / "r.npz"))
     assert out.exit_code == 0, out.reason
-    delay_ticks = pl.Compensator(model, u_min=-80.0, u_max=80.0, fs=rate).delay_s * rate
-    lead = int(np.ceil(delay_ticks))
-    assert out.stats["reference_lead_ticks"] == lead == 5, (delay_ticks, out.stats)
+    lead = pl.Compensator(model, u_min=-80.0, u_max=80.0, fs=rate).lead_samples  # the delay: 5 whole ticks
+    assert out.stats["reference_lead_ticks"] == lead == 5, out.stats
     with np.load(tmp_path / "r.npz") as z:
         yr, u = z["yr_um"], z["u_v"]
     assert np.all(yr[:lead] == 0.0)
@@ -335,7 +334,7 @@ def test_flat_gain_brings_a_50_hz_sine_up_to_its_amplitude(paper: pl.BoucWen) ->
     amp, f = 40.0, 50.0
     for flat_gain, lo, hi in ((False, 0.975, 0.985), (True, 0.997, 1.003)):
         comp = pl.Compensator(model, u_min=-1e3, u_max=1e3, fs=FS, flat_gain=flat_gain)
-        lead = int(np.ceil(comp.delay_s * FS))
+        lead = comp.lead_samples
         yr = np.concatenate((np.zeros(lead), sine(amp, f, FS, 20)))
         y = model.simulate(comp.compensate(yr), FS)[lead:]
         s = slice(int(FS / f) * 2, int(FS / f) * 18)

@@ -158,6 +158,17 @@ def test_a_bad_coupling_matrix_is_refused_naming_the_entry(matrix: list[list[flo
     assert message in str(e.value)
 
 
+def test_a_coupling_keeps_the_matrix_it_checked() -> None:
+    k = np.array(K)
+    c = coupling.Coupling(k)
+    k[1, 0] = 0.5  # the caller's array changes afterwards: the coupling does not
+    assert c.matrix[1, 0] == K[1][0]
+    with pytest.raises(ValueError, match="read-only"):
+        c.matrix[1, 0] = 0.5
+    with pytest.raises(pl.ParameterError, match="square array of numbers"):
+        CoupledPlant(hysteresis_axes(), [["x", 0.0], [0.0, 1.0]])
+
+
 def test_a_record_whose_axis_did_not_move_is_refused_naming_it() -> None:
     moving = np.column_stack((np.linspace(0, 50, 100), np.linspace(0, 2.5, 100)))
     still = np.zeros((100, 2))

@@ -188,6 +188,31 @@ def test_send_failure_mid_run_stops_sending_at_once(tmp_path: Path, monkeypatch:
     assert node.setpoints == 300
 
 
+def test_send_failure_at_rest_keeps_the_stops_reason_and_says_it(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    # 0.1 Hz in voltage mode, SIGTERM after the first tick: NMT start, 5 V, the ramp's 1 V and
+    # 0 V, then the adapter is gone at the rest's first 0 V: the actuator is already at 0 V.
+    node = ideal_node()
+    bus = CountingBus(node, fail_at=4)
+    cfg_path = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "stop-paths"', rate=0.1,
+                         mode="voltage", reference='kind = "sine"\namp = 0.0\nfreq_hz = 0.0\noffset = 5.0')
+    monkeypatch.setattr(daemon, "open_bus", lambda _cfg: bus)
+
+    def progress(_elapsed_s: float) -> None:
+        if not signalled:
+            signalled.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    signalled: list[bool] = []
+    out = daemon.run(config.load(cfg_path), duration_s=None, record_path=str(tmp_path / "r.npz"), progress=progress)
+    assert out.exit_code == daemon.EXIT_BUS, out.reason
+    assert out.reason.startswith("signal SIGTERM; bus send failed at rest, at 0 V: ") and "adapter gone" in out.reason
+    assert len(bus.attempts) == 5, "nothing tried after the failed send (no NMT stop)"
+    rec = load(tmp_path / "r.npz")
+    assert list(rec["u_v"][(rec["flags"] & record.SKIPPED) == 0]) == [5.0, 1.0, 0.0]
+    assert node.setpoints == 3
+
+
 def test_bus_that_cannot_be_opened_is_exit_4_naming_it(tmp_path: Path) -> None:
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))

@@ -15,7 +15,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     given = [f"--{k.replace('_', '-')}" for k in ("paper", "frequency", "periods", "ideal_plant", "profile")
-             if getattr(args, k) not in (None, False)]
+             if (v := getattr(args, k)) is not None and v is not False]  # 0 is given: 0 == False
     if args.xy:
         if given:
             raise ValueError(f"{', '.join(given)}: not with --xy (its actuator runs offline, without the daemon)")

@@ -40,7 +40,7 @@ class Coupling:
 
     def __post_init__(self) -> None:
         try:
-            k = np.asarray(self.matrix, dtype=np.float64)
+            k = np.array(self.matrix, dtype=np.float64)  # a copy: the caller's array may change
         except (TypeError, ValueError) as e:
             raise ParameterError(f"the coupling matrix must be a square array of numbers, got {self.matrix!r}") from e
         if k.ndim != 2 or k.shape[0] != k.shape[1] or not 1 <= k.shape[0] <= 4:
@@ -57,6 +57,7 @@ class Coupling:
         if not cond <= MAX_CONDITION:
             raise ParameterError(f"the coupling matrix is singular or nearly so (condition number {cond:.3g} > "
                                  f"{MAX_CONDITION:g}): {k.tolist()}")
+        k.setflags(write=False)  # checked once: nothing changes it afterwards
         object.__setattr__(self, "matrix", k)
 
     @property

@@ -391,6 +391,7 @@ class _Session:
         receiving = True
         resting = False  # once the ramp is done
         rest_from: int | None = None  # the first tick of the rest after it
+        rest_failure: str | None = None  # a send that failed at rest, after the ramp reached 0 V
         last_hb = time.monotonic()
         current = NO_READING  # the reading recorded with the next row
         readings = self.readings
@@ -428,7 +429,10 @@ class _Session:
                     self.sent_last = True
                 except (can.CanError, OSError) as e:
                     self.sent_last = False
-                    out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
+                    if resting:  # already at 0 V: told after the stop's own reason and code
+                        rest_failure = f"bus send failed at rest, at 0 V: {e}"
+                    else:
+                        out.exit_code, out.reason = EXIT_BUS, f"bus send failed: {e}"
                     break
             now = time.monotonic()
             if receiving:
@@ -496,6 +500,9 @@ class _Session:
             request_stop("reference ended")
         if out.exit_code == EXIT_OK and self._stop_reason is not None:
             out.reason, out.exit_code = self._stop_reason
+        if rest_failure is not None:
+            out.reason = f"{out.reason}; {rest_failure}" if out.reason else rest_failure
+            out.exit_code = out.exit_code or EXIT_BUS
 
     def stop(self, can_log_counts: dict[str, int] | None = None) -> None:
         """NMT stop (once NMT start went out, unless a send failed), then the record from the

@@ -93,8 +93,9 @@ class ReadingQueue:
     the tick it answers), and counted as recorded: those it could use, those whose tick cannot
     be known and those out of range (both flagged in the record), and those not recorded: the
     queue could not hold them (``MAX_QUEUED``; a burst that long), or the loop ended before a
-    row took them. The answers to the setpoints of the rest at 0 V after a run
-    (``forget_from``) are not the run's readings and are not counted."""
+    row took them. Answers to the setpoints of the rest at 0 V after a run still queued
+    when it ends are dropped (``forget_from``), not counted as unrecorded; those its rows took
+    count as any reading."""
 
     #: Readings waiting for a row at most; ticks without a fresh reading (skipped ticks, lost
     #: frames) empty the queue again.

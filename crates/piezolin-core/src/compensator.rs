@@ -33,15 +33,18 @@ pub struct StepFlags {
 
 /// `u_v` [V] moved from `last_v` [V] by at most `max_step_v` [V] (≥ 0; infinite: `u_v`
 /// itself): an amplifier's slew rate over one sample, for a compensator's `step_limited`.
+/// Never panics: a NaN `last_v` or `max_step_v` leaves `u_v` as it is.
 ///
 /// ```
 /// use piezolin_core::slew_limited;
 /// assert_eq!(slew_limited(10.0, 30.0, 2.0), 12.0);
 /// assert_eq!(slew_limited(10.0, 0.1, f64::INFINITY), 0.1);
+/// assert_eq!(slew_limited(f64::NAN, 0.1, 2.0), 0.1);
 /// ```
 #[inline]
 pub fn slew_limited(last_v: f64, u_v: f64, max_step_v: f64) -> f64 {
-    u_v.clamp(last_v - max_step_v, last_v + max_step_v)
+    // Not `clamp`, which panics on a NaN bound.
+    u_v.max(last_v - max_step_v).min(last_v + max_step_v)
 }
 
 /// Inverse multiplicative compensator around its own copy of a [`BoucWen`] model.

@@ -47,8 +47,9 @@ impl Equalizer {
         if !c_samples2.is_finite() || c_samples2 == 0.0 {
             return Self { past: alloc::vec![0.0], next: 0, h: 0, k: 0.0 };
         }
-        // At least one sample; c in samples² is at most a few thousand for any mode the
-        // shaper takes (a period up to a second at the rate), so h fits a usize.
+        // At least one sample. c grows with the square of the prefilter's length: tens of
+        // samples² for a ZVD shaper and a lag of a few samples, about 4·10⁶ for a moving
+        // average of a second at 10 kHz (h about 12 000 samples, a 1.2 s longer preview).
         let h = crate::math::ceil(Self::SPAN * crate::math::sqrt(c_samples2.abs())).max(1.0) as usize;
         Self { past: alloc::vec![0.0; 2 * h + 1], next: 0, h, k: c_samples2 / (h * h) as f64 }
     }
@@ -58,9 +59,13 @@ impl Equalizer {
     pub fn step(&mut self, x: f64) -> f64 {
         let n = self.past.len();
         self.past[self.next] = x;
-        let at = |back: usize| self.past[(self.next + n - back) % n];
+        // `back` ≤ 2h = n − 1, so one wrap is enough (no division per sample).
+        let at = |back: usize| {
+            let i = self.next + n - back;
+            self.past[if i >= n { i - n } else { i }]
+        };
         let (newest, middle, oldest) = (x, at(self.h), at(2 * self.h));
-        self.next = (self.next + 1) % n;
+        self.next = if self.next + 1 == n { 0 } else { self.next + 1 };
         middle - self.k * (newest - 2.0 * middle + oldest)
     }
 

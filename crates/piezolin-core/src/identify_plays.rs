@@ -179,8 +179,16 @@ pub(crate) fn fit(problem: &FamilyProblem<'_>, plays: usize) -> Result<Hysteresi
         }
         (shifts, s)
     };
-    let (a, b) = (refine(common), refine(none.clone()));
-    let (shifts, (s, offset, _)) = if a.1 .2 <= b.1 .2 { a } else { b };
+    let (shifts, (s, offset, _)) = if common == none {
+        refine(common) // one start: the two are the same
+    } else {
+        let (a, b) = (refine(common), refine(none.clone()));
+        if a.1 .2 <= b.1 .2 {
+            a
+        } else {
+            b
+        }
+    };
     let th = thresholds(&widths, &shifts, 0.0);
     let layout = PlayLayout {
         th: &th,

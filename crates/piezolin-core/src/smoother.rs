@@ -62,6 +62,9 @@ impl Smoother {
     /// Feeds one sample; returns the mean of the last `N`.
     #[inline]
     pub fn step(&mut self, x: f64) -> f64 {
+        if self.past.len() == 1 {
+            return x; // no lag to average over: the identity, no work per sample
+        }
         self.sum += x - self.past[self.next];
         self.past[self.next] = x;
         self.next += 1;

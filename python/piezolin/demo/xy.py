@@ -1,5 +1,5 @@
 """``piezolin demo --xy``: a raster on a simulated XY actuator whose axes are coupled, offline
-(the plants run in this process; the daemon drives one axis).
+(the plants run in this process: the daemon drives only one axis so far).
 
 1. two random actuators (``Plant.random_params``, asymmetric) are the X and Y axes of a
    ``CoupledPlant``, 5 % of X in Y's sensor and −2 % of Y in X's;

@@ -5,6 +5,7 @@ static coupling matrix (``piezolin.coupling.Coupling``)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -23,7 +24,7 @@ class CoupledPlant:
 
     def __init__(self, axes: Sequence[Plant], coupling: npt.ArrayLike) -> None:
         self.axes = list(axes)
-        self.coupling = coupling if isinstance(coupling, Coupling) else Coupling(np.asarray(coupling, np.float64))
+        self.coupling = coupling if isinstance(coupling, Coupling) else Coupling(cast(FloatArray, coupling))  # Coupling checks and converts it
         if self.coupling.axes != len(self.axes):
             raise ParameterError(f"{len(self.axes)} plants for a coupling matrix of {self.coupling.axes} axes")
 
