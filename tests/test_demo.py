@@ -37,16 +37,20 @@ CLAIMS = {
 PARAMETER_TOLERANCE = {"dp": 0.12, "a": 0.15, "b": 0.10, "gamma": 0.27}
 
 
+def run_demo(out: Path, *args: str, says: tuple[str, ...], timeout_s: float) -> Path:
+    """``piezolin demo ARGS --out OUT`` in its own process, as a user runs it: exit 0, every
+    one of ``says`` in what it printed; ``out``."""
+    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", *args, "--out", str(out)],
+                       capture_output=True, text=True, timeout=timeout_s)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert all(s in r.stdout for s in says), r.stdout
+    return out
+
+
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run(
-        [sys.executable, "-m", "piezolin", "demo", "--paper", "--out", str(out), "--frequency", "1", "--periods", "3"],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "compensated" in r.stdout and "paper" in r.stdout
-    return out
+    return run_demo(tmp_path_factory.mktemp("demo"), "--paper", "--frequency", "1", "--periods", "3",
+                    says=("compensated", "paper"), timeout_s=300)
 
 
 def test_short_demo_report(demo_out: Path) -> None:
@@ -151,12 +155,8 @@ QUICK_CLAIMS = {
 
 @pytest.fixture(scope="module")
 def complete_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("complete")
-    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--quick", "--out", str(out)],
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "complete open-loop compensation" in r.stdout
-    return out
+    return run_demo(tmp_path_factory.mktemp("complete"), "--quick", says=("complete open-loop compensation",),
+                    timeout_s=900)
 
 
 def test_complete_demo_report_and_figures(complete_out: Path) -> None:

@@ -7,16 +7,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_demo import run_demo
 
 
 @pytest.fixture(scope="module")
 def xy_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("xy")
-    r = subprocess.run([sys.executable, "-m", "piezolin", "demo", "--xy", "--quick", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "complete and decoupled" in r.stdout
-    return out
+    return run_demo(tmp_path_factory.mktemp("xy"), "--xy", "--quick", says=("complete and decoupled",), timeout_s=600)
 
 
 def test_the_coupling_is_found_and_taken_out_of_the_raster(xy_out: Path) -> None:
