@@ -91,9 +91,10 @@ class Outcome:
     #: The link's counters in one line (its profile's ``LinkStats.summary``).
     link_summary: str = ""
 
-    def failed(self, reason: str) -> None:
-        """A failure found after the stop (the record's): exit non-zero, reason appended."""
-        self.exit_code = self.exit_code or EXIT_SAFETY
+    def failed(self, reason: str, code: int = EXIT_SAFETY) -> None:
+        """A failure found after the stop (a send at rest, the record's): the reason appended,
+        the exit ``code`` unless the run already failed with its own."""
+        self.exit_code = self.exit_code or code
         self.reason = f"{self.reason}; {reason}" if self.reason else reason
 
 
@@ -501,8 +502,7 @@ class _Session:
         if out.exit_code == EXIT_OK and self._stop_reason is not None:
             out.reason, out.exit_code = self._stop_reason
         if rest_failure is not None:
-            out.reason = f"{out.reason}; {rest_failure}" if out.reason else rest_failure
-            out.exit_code = out.exit_code or EXIT_BUS
+            out.failed(rest_failure, EXIT_BUS)
 
     def stop(self, can_log_counts: dict[str, int] | None = None) -> None:
         """NMT stop (once NMT start went out, unless a send failed), then the record from the

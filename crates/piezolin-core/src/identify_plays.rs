@@ -179,11 +179,12 @@ pub(crate) fn fit(problem: &FamilyProblem<'_>, plays: usize) -> Result<Hysteresi
         }
         (shifts, s)
     };
+    let cost = |fit: &(Vec<f64>, (Vec<f64>, f64, f64))| fit.1 .2;
     let (shifts, (s, offset, _)) = if common == none {
         refine(common) // one start: the two are the same
     } else {
         let (a, b) = (refine(common), refine(none.clone()));
-        if a.1 .2 <= b.1 .2 {
+        if cost(&a) <= cost(&b) {
             a
         } else {
             b
