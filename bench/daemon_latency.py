@@ -5,7 +5,8 @@ Run: `python bench/daemon_latency.py [--seconds 60]`. It measures, one after the
   1. a bare periodic clock_nanosleep loop (Rust, no work, the daemon's scheduler and skip
      policy) at 1 kHz and 10 kHz,
   2. `piezolin run` over socketcand against `piezolin plant` (separate processes) at 1 kHz and
-     at 10 kHz,
+     at 10 kHz, and at 10 kHz again with each process pinned to a CPU of its own (the daemon's
+     `--cpu`, the plant's `--cpu`; on a machine with two CPUs or more),
   3. the daemon at 10 kHz on the in-process plant's bus (``piezolin-sim``),
   4. the two ways a tick can reach the bus, on the same per-tick work (a setpoint sent on the
      in-process plant's bus, its answer drained): a Python thread waiting on the
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -68,19 +70,25 @@ def rows_ok(path: Path) -> tuple[int, bool]:
         return int(idx.size), bool(idx[0] == 0 and np.all(np.diff(idx) == 1))
 
 
-def socketcand_run(tmp: Path, rate: int, secs: float) -> tuple[dict[str, Any], int, bool, int]:
-    """`piezolin run` against `piezolin plant`, separate processes; (stats, rows, complete, exit)."""
-    with sim.PlantProcess(max_seconds=secs + 60) as plant:
-        return _socketcand_run(tmp, rate, secs, plant.port)
+def socketcand_run(tmp: Path, rate: int, secs: float,
+                   cpus: tuple[int, int] | None = None) -> tuple[dict[str, Any], int, bool, int]:
+    """`piezolin run` against `piezolin plant`, separate processes, pinned to ``cpus`` (the
+    daemon's, the plant's) if given; (stats, rows, complete, exit)."""
+    plant_args = () if cpus is None else ("--cpu", str(cpus[1]))
+    with sim.PlantProcess(*plant_args, max_seconds=secs + 60) as plant:
+        return _socketcand_run(tmp, rate, secs, plant.port, None if cpus is None else cpus[0])
 
 
-def _socketcand_run(tmp: Path, rate: int, secs: float, port: int) -> tuple[dict[str, Any], int, bool, int]:
-    cfg_path = tmp / f"sock{rate}.toml"
+def _socketcand_run(tmp: Path, rate: int, secs: float, port: int,
+                    cpu: int | None) -> tuple[dict[str, Any], int, bool, int]:
+    name = f"sock{rate}" + ("" if cpu is None else "pinned")
+    cfg_path = tmp / f"{name}.toml"
     bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
     cfg_path.write_text(CFG.format(bus=bus, rate=rate, bitrate=SIM_BITRATE))
-    rec = tmp / f"sock{rate}.npz"
+    rec = tmp / f"{name}.npz"
+    pin = () if cpu is None else ("--cpu", str(cpu))
     r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
-                        "--record", str(rec)], capture_output=True, text=True)
+                        "--record", str(rec), *pin], capture_output=True, text=True)
     if not rec.exists():
         sys.exit(f"piezolin run wrote no record (exit {r.returncode}): {r.stderr}")
     with np.load(rec) as z:
@@ -125,6 +133,10 @@ def main() -> None:
         st, n, complete, code = socketcand_run(tmp, sock_rate, secs)
         results.append((f"{sock_rate // 1000} kHz, socketcand, separate processes", float(sock_rate), st, n, complete,
                         code))
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) >= 2:
+        st, n, complete, code = socketcand_run(tmp, 10_000, secs, (cpus[0], cpus[1]))
+        results.append((f"10 kHz, socketcand, on CPUs {cpus[0]} and {cpus[1]}", 10_000.0, st, n, complete, code))
 
     cfg_path = tmp / "virt.toml"
     cfg_path.write_text(CFG.format(bus='interface = "piezolin-sim"\nchannel = "bench10k"', rate=10_000,

@@ -125,3 +125,31 @@ def test_calibration_fits_every_step_on_the_readings_that_exist() -> None:
         gaps[e:e + 90] = np.nan
     with pytest.raises(pl.InputError, match=r"none of the 12 voltage step\(s\) .* has readings for 20 % of the 0.1 s"):
         pl.identify(u[:n_id], gaps[:n_id], fs=rate, creep=True, dynamics=True)
+
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def test_the_10_khz_recipe_calibrates_the_bending_mode(tmp_path: Path) -> None:
+    # The README's 10 kHz recipe, short: `examples/sim10k.toml` as written (its port the test
+    # plant's, and no CPU pinned: on a loaded test machine the CPU it names may be the busy
+    # one) against `piezolin plant --rate-hz 10000 --bending 800:0.02`, 10 s holds. Whatever
+    # ticks a loaded machine skips, the model has the plant's lag and mode.
+    text = (EXAMPLES / "sim10k.toml").read_text()
+    assert "\ncpu = 0 " in text and "port = 29536\n" in text
+    with PlantProcess("--rate-hz", "10000", "--bending", "800:0.02", max_seconds=400) as plant:
+        cfg = tmp_path / "sim10k.toml"
+        cfg.write_text(text.replace("port = 29536\n", f"port = {plant.port}\n").replace("\ncpu = 0 ", "\n# cpu = 0 "))
+        model_path = tmp_path / "model.toml"
+        r = piezolin("calibrate", str(cfg), "--out", str(model_path), "--hold-s", "10", "--model", "bouc-wen",
+                     timeout=360)
+    assert r.returncode == 0, r.stderr + r.stdout
+    model = load_model(model_path)
+    assert isinstance(model, pl.Model) and model.bending is not None
+    freq_hz, damping = model.bending
+    assert freq_hz == pytest.approx(800.0, rel=0.02) and damping == pytest.approx(0.02, rel=0.25)
+    assert model.lag_tau_s == pytest.approx(1e-3, rel=0.1)
+    # Every tick of the 69 s signal is in the record, a skipped one as a flagged row.
+    with np.load(tmp_path / "model.calibration.npz") as z:
+        index = z["index"]
+    assert index[0] == 0 and np.all(np.diff(index) == 1) and index.size >= calibration.duration_s(10.0) * 10_000

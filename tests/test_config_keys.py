@@ -179,9 +179,9 @@ def test_rt_and_cpu_keys_ask_for_real_time(tmp_path: Path) -> None:
         assert f"piezolin run: {what}" in r.stderr, r.stderr
     path.write_text(path.read_text().replace("rt = true", "rt = false"))
     r = run_cli(path, "--duration", "0.3")
-    assert r.returncode == 0 and "SCHED_FIFO" not in r.stderr and "CPU affinity" not in r.stderr, r.stderr
-    # cpu alone asks for nothing, and says so
-    assert "piezolin run: CPU 0 not pinned: [daemon] cpu (or --cpu) applies only with rt = true (or --rt)" in r.stderr
+    # cpu alone pins the loop and asks for nothing else
+    assert r.returncode == 0 and "SCHED_FIFO" not in r.stderr and "mlockall" not in r.stderr, r.stderr
+    assert "piezolin run: CPU affinity 0: " in r.stderr, r.stderr
 
 
 # --- [amplifier] keys ---

@@ -348,6 +348,35 @@ def test_rt_request_reports_what_the_system_granted(tmp_path: Path, plant) -> No
         assert verdict == ("granted" if granted[key] == "1" else "refused"), (line, granted)
 
 
+def test_cpu_pins_the_loop_and_the_plant_without_real_time(tmp_path: Path, plant) -> None:  # type: ignore[no-untyped-def]
+    # The 10 kHz recipe on a 2-core machine: the plant process on one CPU, the daemon's loop on
+    # another, neither asking for SCHED_FIFO.
+    cpus = sorted(os.sched_getaffinity(0))
+    daemon_cpu, plant_cpu = cpus[0], cpus[-1]
+    p = plant("--cpu", str(plant_cpu))
+    assert os.sched_getaffinity(p.proc.pid) == {plant_cpu}
+    cfg = write_cfg(tmp_path / "c.toml", port=p.port)
+    cfg.write_text(cfg.read_text().replace("rate_hz = 1000\n", f"rate_hz = 1000\ncpu = {daemon_cpu}\n"))
+    proc = start_run(cfg, tmp_path / "r.npz")
+    try:
+        before = wait_ready(proc)
+        assert os.sched_getaffinity(proc.pid) == {daemon_cpu}
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert f"piezolin run: CPU affinity {daemon_cpu}: granted\n" in before, before
+    assert "SCHED_FIFO" not in "".join(before) + err
+
+
+def test_plant_cpu_it_may_not_run_on_is_refused() -> None:
+    r = subprocess.run([sys.executable, "-m", "piezolin", "plant", "--port", "0", "--cpu", "99999",
+                        "--max-seconds", "5"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "piezolin plant: error: --cpu 99999: not a CPU this process may run on (allowed: " \
+        in r.stderr, r.stderr
+    assert "listening" not in r.stdout
+
+
 #: Asks for what ``--rt --cpu 0`` asks for and prints whether each was granted.
 RT_PROBE = """
 import ctypes, os

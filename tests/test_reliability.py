@@ -391,6 +391,7 @@ def test_bad_tones_are_refused_before_the_bus_opens(tmp_path: Path) -> None:
         (("tcp_tune = true", "tcp_tuen = true"), "[bus] unknown key(s) 'tcp_tuen' for interface 'socketcand'"),
         (('interface = "socketcand"', 'interface = "sockettcand"'), "[bus] interface = 'sockettcand': not a python-can"),
         (("[daemon]", "[daemon]\nrt = true\ncpu = 99999"), "[daemon] cpu = 99999: not a CPU this process may run on"),
+        (("[daemon]", "[daemon]\ncpu = 99999"), "[daemon] cpu = 99999: not a CPU this process may run on"),
     ],
 )
 def test_bad_bus_and_cpu_are_refused_naming_the_key(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
@@ -402,8 +403,9 @@ def test_bad_bus_and_cpu_are_refused_naming_the_key(tmp_path: Path, edit: tuple[
 
 
 def test_cpu_from_the_command_line_is_checked_too(tmp_path: Path) -> None:
-    r = run_cli(write_cfg(tmp_path / "c.toml", port=1), "--rt", "--cpu", "99999", timeout=30)
-    assert r.returncode == 2 and "[daemon] cpu = 99999" in r.stderr, r.stderr
+    for rt in (["--rt"], []):
+        r = run_cli(write_cfg(tmp_path / "c.toml", port=1), *rt, "--cpu", "99999", timeout=30)
+        assert r.returncode == 2 and "[daemon] cpu = 99999" in r.stderr, r.stderr
 
 
 def test_generic_and_interface_keys_are_accepted() -> None:

@@ -5,6 +5,7 @@ be (``[section] key = value: must be TEXT``). Shared by ``piezolin.config`` and 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -42,3 +43,11 @@ TABLE: Check = (lambda v: isinstance(v, dict), "a table, e.g. { channel = 1 }")
 def one_of(*names: str) -> Check:
     """One of ``names``."""
     return (lambda v: v in names, " or ".join(names) if len(names) < 3 else ", ".join(names[:-1]) + " or " + names[-1])
+
+
+def cpu_refusal(cpu: int) -> str | None:
+    """Why this process cannot be pinned to ``cpu`` (None if it can): the CPUs it may run on."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu in allowed:
+        return None
+    return f"not a CPU this process may run on (allowed: {', '.join(map(str, allowed))})"

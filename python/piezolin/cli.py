@@ -158,6 +158,14 @@ def _plant(args: argparse.Namespace) -> int:
         return profile.make_node(make_plant(), node_id, time.monotonic(), **options)
 
     node()  # validate the configuration before listening
+    if args.cpu is not None:
+        from piezolin._native import pin_cpu
+        from piezolin.checks import cpu_refusal
+
+        refused = cpu_refusal(args.cpu)
+        if refused is not None:
+            raise ValueError(f"--cpu {args.cpu}: {refused}")
+        print(f"piezolin plant: {pin_cpu(args.cpu)}", file=sys.stderr, flush=True)
 
     def session_end(node: sim.Node) -> None:
         # What the node was left at, for whoever watches the plant (the tests do).
@@ -308,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bending", type=_parse_bending, default=None, metavar="FREQ:ZETA",
                    help="the cantilever's first bending mode, e.g. 800:0.02 (default: none)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (default: until SIGTERM)")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="run on this CPU only (beside a daemon pinned to another: [daemon] cpu)")
     p.set_defaults(func=_plant)
 
     r = sub.add_parser("run", help="run the real-time compensator daemon against an amplifier",
@@ -321,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no live status line")
     r.add_argument("--rt", action="store_true",
                    help="ask for SCHED_FIFO, mlockall (and --cpu); says plainly if refused, then runs without")
-    r.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
+    r.add_argument("--cpu", type=int, default=None,
+                   help="pin the loop to this CPU (with or without --rt; overrides [daemon] cpu)")
     r.set_defaults(func=_run)
 
     c = sub.add_parser("calibrate", help="identify the complete model (hysteresis, creep, dynamics) in one run")

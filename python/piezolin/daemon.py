@@ -50,7 +50,8 @@ from typing import Any
 import can
 
 from piezolin import config, record
-from piezolin._native import SLICE_S, LiveHandle, ParameterError, Phase, RtLoop, Stats, request_realtime
+from piezolin._native import SLICE_S, LiveHandle, ParameterError, Phase, RtLoop, Stats, pin_cpu, request_realtime
+from piezolin.checks import cpu_refusal
 from piezolin.config import Config
 from piezolin.link import BusFailure, CanLogRouter, Emergency, Heartbeat, Link, StartupError
 from piezolin.live import LiveControl, LiveSocketError
@@ -139,14 +140,10 @@ def open_bus(cfg: Config) -> can.BusABC:
 
 
 def check_cpu(cfg: Config) -> str | None:
-    """Why ``[daemon] cpu`` cannot be used with ``rt`` (None if it can, or is not asked for)."""
+    """Why ``[daemon] cpu`` cannot be used (None if it can, or is not asked for)."""
     cpu = cfg.daemon.get("cpu")
-    if not cfg.daemon.get("rt") or cpu is None:
-        return None
-    allowed = sorted(os.sched_getaffinity(0))
-    if cpu not in allowed:
-        return f"[daemon] cpu = {cpu}: not a CPU this process may run on (allowed: {', '.join(map(str, allowed))})"
-    return None
+    why = None if cpu is None else cpu_refusal(cpu)
+    return None if why is None else f"[daemon] cpu = {cpu}: {why}"
 
 
 def run(cfg: Config, duration_s: float | None = None, record_path: str | None = None,
@@ -181,8 +178,7 @@ def _run(cfg: Config, duration_s: float | None, record_path: str | None, status_
         for line in request_realtime(80, d.get("cpu")):
             print(f"piezolin run: {line}", file=sys.stderr)
     elif d.get("cpu") is not None:
-        print(f"piezolin run: CPU {d['cpu']} not pinned: [daemon] cpu (or --cpu) applies only with rt = true "
-              "(or --rt)", file=sys.stderr)
+        print(f"piezolin run: {pin_cpu(d['cpu'])}", file=sys.stderr)
     with CanLogRouter() as can_log:
         try:
             session = _Session.open(cfg, record_path or cfg.record.get("path"), notifier)

@@ -40,8 +40,8 @@ mod _native {
     use super::plant::PyPlant;
     #[pymodule_export]
     use super::rt::{
-        record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase, PyReading, PyRtLoop,
-        PyStats, PyTick,
+        pin_cpu, record_layout, request_realtime, PyFinished, PyLiveHandle, PyLoopConfig, PyMode, PyPhase, PyReading,
+        PyRtLoop, PyStats, PyTick,
     };
 
     /// Benchmark harnesses over the daemon's scheduler (bench/daemon_latency.py); not part of

@@ -800,3 +800,10 @@ pub fn dac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
 pub fn request_realtime(priority: i32, cpu: Option<usize>) -> Vec<String> {
     rt::realtime::request(priority, cpu)
 }
+
+/// Pins the calling thread (and the threads it starts afterwards) to `cpu`, without asking for
+/// anything else; the line saying whether the system granted it.
+#[pyfunction]
+pub fn pin_cpu(cpu: usize) -> String {
+    rt::realtime::pin(cpu)
+}

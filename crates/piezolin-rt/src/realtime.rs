@@ -1,5 +1,6 @@
-//! Asking the OS for real-time treatment (`--rt`): `SCHED_FIFO`, `mlockall`, a CPU. Each
-//! request reports plainly whether the system granted it; the loop runs either way.
+//! Asking the OS for real-time treatment (`--rt`): `SCHED_FIFO`, `mlockall`, a CPU; or for
+//! the CPU alone (`pin`). Each request reports plainly whether the system granted it; the
+//! loop runs either way.
 
 /// How many CPUs a `cpu_set_t` can name.
 #[allow(clippy::cast_sign_loss)] // a positive constant (1024)
@@ -27,14 +28,15 @@ pub fn request(priority: i32, cpu: Option<usize>) -> Vec<String> {
         format!("mlockall: refused ({}); memory may be paged", std::io::Error::last_os_error())
     });
     if let Some(cpu) = cpu {
-        out.push(pin_to(cpu));
+        out.push(pin(cpu));
     }
     out
 }
 
-/// Pins the calling thread to `cpu`; the outcome as a line. A CPU beyond `CPU_SETSIZE` is
-/// refused, never indexed.
-fn pin_to(cpu: usize) -> String {
+/// Pins the calling thread (and the threads it starts afterwards) to `cpu`; the outcome as a
+/// line. A CPU beyond `CPU_SETSIZE` is refused, never indexed.
+#[must_use]
+pub fn pin(cpu: usize) -> String {
     if cpu >= CPU_SETSIZE {
         return format!("CPU affinity {cpu}: refused (CPU numbers stop at {})", CPU_SETSIZE - 1);
     }
@@ -57,6 +59,6 @@ mod tests {
 
     #[test]
     fn a_cpu_beyond_the_set_is_refused_not_indexed() {
-        assert!(pin_to(99_999).starts_with("CPU affinity 99999: refused (CPU numbers stop at"));
+        assert!(pin(99_999).starts_with("CPU affinity 99999: refused (CPU numbers stop at"));
     }
 }
