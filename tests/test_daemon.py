@@ -360,6 +360,8 @@ def test_cpu_pins_the_loop_and_the_plant_without_real_time(tmp_path: Path, plant
     proc = start_run(cfg, tmp_path / "r.npz")
     try:
         before = wait_ready(proc)
+        # The loop runs on the main thread, whose id is the process's (numpy's idle BLAS worker,
+        # started at import, keeps its CPUs).
         assert os.sched_getaffinity(proc.pid) == {daemon_cpu}
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -367,6 +369,20 @@ def test_cpu_pins_the_loop_and_the_plant_without_real_time(tmp_path: Path, plant
     assert proc.returncode == 0, err
     assert f"piezolin run: CPU affinity {daemon_cpu}: granted\n" in before, before
     assert "SCHED_FIFO" not in "".join(before) + err
+
+
+def test_cpu_pins_an_in_process_run_for_the_run_only(tmp_path: Path) -> None:
+    # `piezolin calibrate` and the demos run the daemon in their own process: the identification
+    # after it, and a library caller's code, get every CPU back.
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    cfg = write_cfg(tmp_path / "c.toml", bus='interface = "piezolin-sim"\nchannel = "pin-once"\nideal = true')
+    cfg.write_text(cfg.read_text().replace("rate_hz = 1000\n", f"rate_hz = 1000\ncpu = {cpu}\n"))
+    during: list[set[int]] = []
+    out = daemon.run(config.load(cfg), duration_s=1.0, progress=lambda _: during.append(os.sched_getaffinity(0)))
+    assert out.exit_code == 0, out.reason
+    assert during and all(d == {cpu} for d in during), during
+    assert os.sched_getaffinity(0) == before
 
 
 def test_plant_cpu_it_may_not_run_on_is_refused() -> None:

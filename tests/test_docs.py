@@ -27,7 +27,9 @@ def test_the_readme_python_quick_start_runs_as_written(tmp_path: Path, monkeypat
     script.write_text(blocks[0])
     monkeypatch.chdir(tmp_path)
     names = runpy.run_path(str(script))
-    assert names["comp"].delay_s > 0  # the complete compensator: moving average and shaper
+    # The complete model of the default plant: its 1 ms lag, which the compensator inverts, and
+    # no bending mode (nothing to shape).
+    assert names["full"].lag_tau_s == pytest.approx(1e-3, rel=0.05) and names["full"].bending is None
     assert names["fit"].usable
 
 

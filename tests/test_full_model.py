@@ -234,6 +234,27 @@ def test_config_loads_the_complete_model_and_refuses_a_mode_too_fast_for_the_rat
         config.parse(data, base=tmp_path)
 
 
+def test_a_creep_mode_the_holds_show_is_not_extrapolated() -> None:
+    """Creep that departs from the law within the holds (here a mode of 5.8 s, a third of the
+    20 s holds, four times the law's gain) is fitted there, not taken for the law and
+    extrapolated over the decades the holds never saw: a 60 µm step held five holds long
+    stays put, where with the gain shared from a tenth of the hold up (2 s) it was 0.5 µm off
+    (bench/README.md, "Holds of 600 s")."""
+    from piezolin._native import Plant as NativePlant
+    from piezolin.sim import Plant
+
+    fs = 1000.0
+    creep = [(4 * k, tau) if 5 < tau < 6 else (k, tau) for k, tau in NativePlant.default_params()["creep"]]
+    u = pl.calibration_signal(fs, 80.0, step_v=5.0, hold_s=20.0)
+    y = Plant(seed=3, creep=creep).run(u, fs)
+    fit = pl.identify(u, y, fs=fs, creep=True, dynamics=True)
+    assert isinstance(fit.model, pl.Model)
+    comp = pl.Compensator(fit.model, u_min=-80.0, u_max=80.0, fs=fs)
+    yr = np.concatenate((np.zeros(int(0.5 * fs)), np.full(int(100 * fs), 60.0)))
+    e = Plant(seed=4, creep=creep).run(comp.compensate(yr), fs) - yr
+    assert abs(float(np.mean(e[-10_000:]))) < 0.1
+
+
 def test_creep_tail_extrapolates_the_law_past_the_calibration_holds() -> None:
     """A calibration with 20 s holds on the default plant (creep 1.5 %/decade out to hours),
     then a 60 µm step held 300 s with the complete compensator: with the law extrapolated to

@@ -1,6 +1,7 @@
 """Checks of configuration values: each a predicate and the text that says what the value must
 be (``[section] key = value: must be TEXT``). Shared by ``piezolin.config`` and the profiles'
-``[device]`` keys."""
+``[device]`` keys; and ``cpu_refusal``, the CPU check that ``[daemon] cpu`` and ``piezolin
+plant --cpu`` share (it asks the system which CPUs this process may use)."""
 
 from __future__ import annotations
 

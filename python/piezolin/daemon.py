@@ -156,9 +156,11 @@ def run(cfg: Config, duration_s: float | None = None, record_path: str | None = 
     (``piezolin run`` prints ``READY_LINE`` then, for whoever waits on it). ``notifier``: the
     service manager's (``piezolin.notify``): ``READY=1`` then, ``WATCHDOG=1`` from the tick
     loop, ``STATUS=`` every status period, ``STOPPING=1`` when the stop begins."""
+    affinity = os.sched_getaffinity(0)  # ``[daemon] cpu`` pins this thread for the run only
     try:
         return _run(cfg, duration_s, record_path, status_stream, progress, on_ready, notifier)
     finally:
+        os.sched_setaffinity(0, affinity)
         if notifier is not None:
             notifier.close()
 

@@ -65,6 +65,12 @@ NO_RESONANCE_DAMPING = 0.3
 #: holds of 30 s), a 60 µm step held 600 s stayed within 0.05 µm with it and drifted 1.0 µm
 #: without.
 CREEP_TAIL_S = 1e4
+#: With the law extrapolated (``creep_tail_s``), the creep modes from this share of the longest
+#: hold up share one gain. A faster mode rises 95 % or more within the hold and is fitted on
+#: its own; slower ones the holds cannot tell apart. Sharing from a tenth instead averaged the
+#: last decade the holds do show into the extrapolation, which on irregular creep (a random
+#: actuator's) moved long holds off (``bench/README.md``, "Random actuators").
+CREEP_SHARED_FROM_HOLD = 1.0 / 3.0
 
 
 @dataclass
@@ -272,8 +278,9 @@ def identify(
     sequence gives the time constants [s] instead); the record then needs a hold of at least
     ``min_hold_s``. ``creep_tail_s`` (with ``creep=True``; default ``CREEP_TAIL_S``, None: none)
     extrapolates the logarithmic creep law beyond the record's longest hold ``T``: the time
-    constants go on to ``creep_tail_s`` and every mode from ``T / 10`` up shares one gain, the
-    one the record's last decade shows (a record cannot tell modes slower than its holds apart;
+    constants go on to ``creep_tail_s`` and every mode from ``T · CREEP_SHARED_FROM_HOLD`` (a
+    third) up shares one gain, the one the holds' slowest part shows (a record cannot tell modes
+    slower than its holds apart;
     the law, as vendors state it, holds over many decades). ``dynamics=True`` fits a
     first-order lag and, with ``bending``, a bending mode, together on the record's steps with
     0.1 s of constant voltage on both sides: by default every step of the record's smallest
@@ -365,7 +372,7 @@ def identify(
         taus = _creep_taus(min(max(longest, 0.01), 1e4)) if longest >= min_hold_s else [1.0]
         if creep_tail_s is not None and longest >= min_hold_s and creep_tail_s > longest:
             taus = _creep_taus(creep_tail_s)
-            shared_from = longest / 10
+            shared_from = longest * CREEP_SHARED_FROM_HOLD
     elif creep is False:
         taus = []
     else:

@@ -68,9 +68,9 @@ pub struct ModelIdentifyOptions {
     pub creep_taus_s: Vec<f64>,
     /// The modes of time constant at least this [s] (finite, `> 0`) share one gain; `None`
     /// (default): every gain is fitted on its own. On log-spaced time constants equal gains
-    /// are the logarithmic creep law, so with this set a decade below the record's longest
-    /// hold, the modes slower than any hold (which the record cannot tell apart) take the
-    /// gain that the last observable decade shows: the law extrapolated.
+    /// are the logarithmic creep law, so with this set at a fraction of the record's longest
+    /// hold (a third from Python), the modes slower than the holds show (which the record
+    /// cannot tell apart) take the gain of the slowest ones it does: the law extrapolated.
     pub creep_shared_from_s: Option<f64>,
     /// Identify a first-order lag.
     pub lag: bool,
