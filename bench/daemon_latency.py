@@ -74,21 +74,14 @@ def socketcand_run(tmp: Path, rate: int, secs: float,
                    cpus: tuple[int, int] | None = None) -> tuple[dict[str, Any], int, bool, int]:
     """`piezolin run` against `piezolin plant`, separate processes, pinned to ``cpus`` (the
     daemon's, the plant's) if given; (stats, rows, complete, exit)."""
-    plant_args = () if cpus is None else ("--cpu", str(cpus[1]))
-    with sim.PlantProcess(*plant_args, max_seconds=secs + 60) as plant:
-        return _socketcand_run(tmp, rate, secs, plant.port, None if cpus is None else cpus[0])
-
-
-def _socketcand_run(tmp: Path, rate: int, secs: float, port: int,
-                    cpu: int | None) -> tuple[dict[str, Any], int, bool, int]:
-    name = f"sock{rate}" + ("" if cpu is None else "pinned")
-    cfg_path = tmp / f"{name}.toml"
-    bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {port}\ntcp_tune = true'
-    cfg_path.write_text(CFG.format(bus=bus, rate=rate, bitrate=SIM_BITRATE))
-    rec = tmp / f"{name}.npz"
-    pin = () if cpu is None else ("--cpu", str(cpu))
-    r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration", str(secs),
-                        "--record", str(rec), *pin], capture_output=True, text=True)
+    daemon_pin, plant_pin = ((), ()) if cpus is None else (("--cpu", str(cpus[0])), ("--cpu", str(cpus[1])))
+    name = f"sock{rate}" + ("" if cpus is None else "pinned")
+    cfg_path, rec = tmp / f"{name}.toml", tmp / f"{name}.npz"
+    with sim.PlantProcess(*plant_pin, max_seconds=secs + 60) as plant:
+        bus = f'interface = "socketcand"\nchannel = "can0"\nhost = "127.0.0.1"\nport = {plant.port}\ntcp_tune = true'
+        cfg_path.write_text(CFG.format(bus=bus, rate=rate, bitrate=SIM_BITRATE))
+        r = subprocess.run([sys.executable, "-m", "piezolin", "run", str(cfg_path), "--quiet", "--duration",
+                            str(secs), "--record", str(rec), *daemon_pin], capture_output=True, text=True)
     if not rec.exists():
         sys.exit(f"piezolin run wrote no record (exit {r.returncode}): {r.stderr}")
     with np.load(rec) as z:

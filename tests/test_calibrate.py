@@ -18,6 +18,8 @@ from piezolin.identification import load_model
 from piezolin.model_file import FAMILIES
 from piezolin.sim.process import PlantProcess
 
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
 
 def config_text(port: int, rate: float = 1000.0) -> str:
     # 1 kHz, as the demo: 500 Hz calibrations identified the plant's 1 ms lag up to 18 % long
@@ -125,9 +127,6 @@ def test_calibration_fits_every_step_on_the_readings_that_exist() -> None:
         gaps[e:e + 90] = np.nan
     with pytest.raises(pl.InputError, match=r"none of the 12 voltage step\(s\) .* has readings for 20 % of the 0.1 s"):
         pl.identify(u[:n_id], gaps[:n_id], fs=rate, creep=True, dynamics=True)
-
-
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
 def test_the_10_khz_recipe_calibrates_the_bending_mode(tmp_path: Path) -> None:
