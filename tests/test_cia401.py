@@ -26,6 +26,7 @@ from piezolin import profiles
 from piezolin.cia301 import bits, emcy, nmt, od, pdo, sdo, sync
 from piezolin.profiles.cia401 import analog, cycle, settings, startup
 from piezolin.link import StartupError
+from piezolin._native import ParameterError
 
 N = 0x20
 DAEMON = 0x01
@@ -158,7 +159,7 @@ def test_wire_bytes_are_the_cia301_layouts() -> None:
     assert pdo.Entry(0x6411, 1, 16).encode() == 0x64110110
     lk = link()
     codec = cycle.CycleCodec(lk)
-    sp = codec.setpoint(5.0)  # 5 V of ±10 V: 16383.5 rounds to 16384
+    sp = codec.setpoint([5.0])  # 5 V of ±10 V: 16383.5 rounds to 16384
     assert (sp.arbitration_id, bytes(sp.data)) == (0x320, b"\x00\x40")
     s = codec.sync_frame(0.0)
     assert (s.arbitration_id, bytes(s.data)) == (0x080, b"\x01")
@@ -283,15 +284,15 @@ def test_factory_defaults_need_configure(network: canopen.Network, module: OnBus
 
 def test_sdo_abort_is_a_startup_error_naming_the_object(network: canopen.Network, module: OnBus, tmp_path: Path) -> None:
     text = settings.EDS_PATH.read_text()
-    lk = link(output_channel=3)  # the module has two outputs
-    eds = tmp_path / "three-outputs.eds"
+    lk = link(output_channels=(5,))  # the module has four outputs
+    eds = tmp_path / "five-outputs.eds"
     extra = "".join(
-        f"\n[{i:04X}sub3]\nParameterName=channel 3\nObjectType=0x7\nDataType=0x{t:04X}\nAccessType=rw\nDefaultValue=0\nPDOMapping=1\n"
+        f"\n[{i:04X}sub5]\nParameterName=channel 5\nObjectType=0x7\nDataType=0x{t:04X}\nAccessType=rw\nDefaultValue=0\nPDOMapping=1\n"
         for i, t in ((0x6411, 3), (0x6443, 5), (0x6444, 4))
     )
     eds.write_text(text + extra)
     with pytest.raises(StartupError) as e:
-        startup.start(network, lk, startup.load_od(link(output_channel=3, eds=eds)))
+        startup.start(network, lk, startup.load_od(link(output_channels=(5,), eds=eds)))
     assert "0x1601:01" in str(e.value)
     assert "0x06040041 (object cannot be mapped to the PDO)" in str(e.value)
     assert "node 0x20" in str(e.value)
@@ -404,14 +405,14 @@ def test_setpoint_applied_one_sync_late_and_readings_align(network: canopen.Netw
     dev = module.device
     drain(raw)
     # An RPDO waits for the next SYNC.
-    raw.send(codec.setpoint(2.0))
+    raw.send(codec.setpoint([2.0]))
     assert dev.output_count() == 0
     period = 1.0 / lk.rate_hz
     u = 6.0 * np.sin(np.linspace(0.0, 4 * np.pi, 200))  # module volts; the amplifier's gain is 10
     readings = []
     for k, uk in enumerate(u):
         clock.now = k * period
-        raw.send(codec.setpoint(float(uk)))
+        raw.send(codec.setpoint([float(uk)]))
         raw.send(codec.sync_frame(clock.now))
         assert dev.output_count() == lk.output.count(float(uk))  # applied at this tick's SYNC
         for m in drain(raw):
@@ -532,7 +533,7 @@ def test_consumer_heartbeat_expiry_ramps_the_output_to_zero(network: canopen.Net
         period = 1.0 / lk.rate_hz
 
         def tick() -> None:
-            raw.send(codec.setpoint(6.0))
+            raw.send(codec.setpoint([6.0]))
             raw.send(codec.sync_frame(clock.now))
             if round(clock.now / period) % 100 == 0:
                 raw.send(cycle.heartbeat_frame(lk))
@@ -565,6 +566,84 @@ def test_consumer_heartbeat_expiry_ramps_the_output_to_zero(network: canopen.Net
 
 
 # -- bus budget -------------------------------------------------------------------------------
+
+
+def test_two_axes_wire_bytes_and_mapping() -> None:
+    lk = link(output_channels=(1, 3), input_channels=(2, 1))
+    codec = cycle.CycleCodec(lk)
+    sp = codec.setpoint([5.0, -2.5])  # 16384 and -8192 (0xE000), X's count first
+    assert (sp.arbitration_id, bytes(sp.data)) == (0x320, b"\x00\x40\x00\xe0")
+    codec.sync_frame(0.0)
+    r = codec.reading(frame(0x2A0, b"\x10\x27\xf0\xd8"), 0.0001)  # 10000 and -10000
+    assert r is not None and (r.counts, r.y_ums, r.answers) == ((10000, -10000), (50.0, -50.0), -1)
+    assert codec.reading(frame(0x2A0, b"\x10\x27"), 0.0002) is None and codec.unmatched == 1  # one axis short
+    writes = startup.configuration(lk)
+    assert writes[:7] == [(0x1401, 1, 0x80000320), (0x1401, 2, 1), (0x1601, 0, 0), (0x1601, 1, 0x64110110),
+                          (0x1601, 2, 0x64110310), (0x1601, 0, 2), (0x1401, 1, 0x320)]
+    assert writes[7:14] == [(0x1801, 1, 0x800002A0), (0x1801, 2, 1), (0x1A01, 0, 0), (0x1A01, 1, 0x64010210),
+                            (0x1A01, 2, 0x64010110), (0x1A01, 0, 2), (0x1801, 1, 0x2A0)]
+    assert writes[-4:] == [(0x6443, 1, 1), (0x6444, 1, 0), (0x6443, 3, 1), (0x6444, 3, 0)]  # both outputs fail safe
+    assert cycle.cycle_bits(lk) == 65 + 95 + 95
+    with pytest.raises(ValueError, match=r"input_bits = 32: 3 inputs of 32 bits do not fit TPDO2's 8 bytes"):
+        link(output_channels=(1, 2, 3), input_channels=(1, 2, 3), input_bits=32)
+    with pytest.raises(ValueError, match=r"output_channels \(1, 1\): a channel serves one axis only"):
+        link(output_channels=(1, 1), input_channels=(1, 2))
+    with pytest.raises(ValueError, match="2 output channels for 1 input channels"):
+        link(output_channels=(1, 2))
+
+
+def test_two_axes_through_the_module_and_both_fail_safe(channel: str, clock: Clock) -> None:
+    x, y = Plant(**IDEAL, watchdog_s=1e9), Plant(**IDEAL, watchdog_s=1e9)
+    dev = Cia401Device([x, y], node_id=N, now=clock.now)
+    module = OnBus(dev, channel, clock)
+    module.poll()
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+    net.connect()
+    raw = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        lk = started(net, module, output_channels=(1, 2), input_channels=(1, 2))
+        codec = cycle.CycleCodec(lk)
+        drain(raw)
+        period = 1.0 / lk.rate_hz
+        readings = []
+        for k in range(100):
+            clock.now = k * period
+            raw.send(codec.setpoint([4.0, -6.0]))
+            raw.send(codec.sync_frame(clock.now))
+            if k % 100 == 0:
+                raw.send(cycle.heartbeat_frame(lk))
+            # One SYNC applies both outputs; each plant gets its own.
+            assert (dev.output_count(1), dev.output_count(2)) == (lk.output.count(4.0), lk.output.count(-6.0))
+            readings += [r for m in drain(raw) if codec.is_reading(m) and (r := codec.reading(m, clock.now))]
+        assert x.voltage_v == pytest.approx(40.0, abs=0.1) and y.voltage_v == pytest.approx(-60.0, abs=0.1)
+        last = readings[-1]
+        assert last.y_ums[0] > 20.0 and last.y_ums[1] < -20.0  # each sensor reads its own plant
+        # The daemon goes silent: after 0x1016's 300 ms both outputs go to their 0 V fail-safe.
+        module.run_until(0.5, period)
+        assert (dev.output_count(1), dev.output_count(2)) == (0, 0)
+        assert abs(x.voltage_v) < 0.01 and abs(y.voltage_v) < 0.01
+    finally:
+        raw.shutdown()
+        net.disconnect()
+        module.bus.shutdown()
+
+
+def test_coupled_sensors_read_each_others_axes(clock: Clock) -> None:
+    # Y's sensor reads 5 % of X (and X's 2 % of Y): a coupled XY stage behind one module.
+    x, y = Plant(**IDEAL), Plant(**IDEAL)
+    dev = Cia401Device([x, y], node_id=N, now=clock.now, coupling=[[1.0, 0.02], [0.05, 1.0]])
+    dev.values[(analog.AO16, 1)] = 16000  # X driven, Y at 0 V
+    dev.poll(0.01)
+    dev.poll(0.02)
+    dev.upload(analog.AI16, 1)  # an SDO read samples the inputs
+    z_x = x.native.advance(0.0)
+    assert z_x > 30.0 and y.native.advance(0.0) == 0.0
+    counts = [dev.values.number(analog.AI16, ch) for ch in (1, 2)]
+    assert counts == [round(z_x / 0.005), round(0.05 * z_x / 0.005)]
+    with pytest.raises(ParameterError, match="singular"):
+        Cia401Device([x, y], node_id=N, coupling=[[1.0, 1.0], [1.0, 1.0]])
+    with pytest.raises(ValueError, match="a coupling matrix of 2 axes for 1 plants"):
+        Cia401Device(x, node_id=N, coupling=[[1.0, 0.0], [0.0, 1.0]])
 
 
 def test_bus_budget_from_frame_sizes() -> None:
@@ -629,8 +708,8 @@ def test_link_from_the_device_table() -> None:
         "sync_counter": 240, "heartbeat_ms": 100, "consumer_heartbeat_ms": 300,
     }  # fmt: skip
     lk = settings.Settings.from_table(table, rate_hz=1000.0, daemon_node_id=DAEMON)
-    assert (lk.rpdo_id, lk.tpdo_id, lk.output_entry.encode(), lk.input_entry.encode()) == (0x320, 0x2A0, 0x64110110, 0x64010110)
+    assert (lk.rpdo_id, lk.tpdo_id, lk.output_entries[0].encode(), lk.input_entries[0].encode()) == (0x320, 0x2A0, 0x64110110, 0x64010110)
     right = settings.Settings.from_table({"output": {"full_scale_count": 2047, "bits": 12, "left_justified": False}, "input": {"bits": 32}}, 500.0, DAEMON)
-    assert right.output.count(10.0) == 2047 and right.input_entry.encode() == 0x64020120
+    assert right.output.count(10.0) == 2047 and right.input_entries[0].encode() == 0x64020120
     with pytest.raises(ValueError, match=r"\[device\] output: unknown key\(s\) volts"):
         settings.Settings.from_table({"output": {"volts": 10}}, 1000.0, DAEMON)

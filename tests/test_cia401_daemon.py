@@ -8,6 +8,7 @@ import itertools
 import json
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -234,14 +235,14 @@ def test_factory_defaults_need_configure(tmp_path: Path, transport: Transport) -
     assert load(tmp_path / "r.npz")["stats"]["startup_writes"] == 22
 
 
-def three_output_eds(tmp_path: Path) -> Path:
-    """An EDS claiming a third analog output the simulated module does not have."""
+def five_output_eds(tmp_path: Path) -> Path:
+    """An EDS claiming a fifth analog output the simulated module (four) does not have."""
     extra = "".join(
-        f"\n[{i:04X}sub3]\nParameterName=channel 3\nObjectType=0x7\nDataType=0x{t:04X}\nAccessType=rw\nDefaultValue=0\n"
+        f"\n[{i:04X}sub5]\nParameterName=channel 5\nObjectType=0x7\nDataType=0x{t:04X}\nAccessType=rw\nDefaultValue=0\n"
         "PDOMapping=1\n"
         for i, t in ((0x6411, 3), (0x6443, 5), (0x6444, 4))
     )
-    path = tmp_path / "three-outputs.eds"
+    path = tmp_path / "five-outputs.eds"
     path.write_text(settings.EDS_PATH.read_text() + extra)
     return path
 
@@ -256,7 +257,7 @@ def eds_without_6411(tmp_path: Path) -> Path:
 @pytest.mark.parametrize(
     ("case", "message"),
     [
-        ("sdo-abort", r"SDO write of 0x1601:01 \(.*\) of node 0x20 = 0x64110310 aborted: 0x06040041 \(object "
+        ("sdo-abort", r"SDO write of 0x1601:01 \(.*\) of node 0x20 = 0x64110510 aborted: 0x06040041 \(object "
                       r"cannot be mapped to the PDO\)"),
         ("missing-eds", r"\[device\] eds: EDS .*absent.eds: no such file; nothing was sent"),
         ("no-6411", r"\[device\] eds: the object dictionary has no object 0x6411"),
@@ -265,7 +266,7 @@ def eds_without_6411(tmp_path: Path) -> Path:
 )
 def test_startup_failures_exit_3(tmp_path: Path, plant: Any, kind: str, case: str, message: str) -> None:
     device_extra = {
-        "sdo-abort": f'eds = "{three_output_eds(tmp_path)}"\noutput = {{ channel = 3 }}',
+        "sdo-abort": f'eds = "{five_output_eds(tmp_path)}"\noutput = {{ channel = 5 }}',
         "missing-eds": f'eds = "{tmp_path / "absent.eds"}"',
         "no-6411": f'eds = "{eds_without_6411(tmp_path)}"',
         "never-boots": "",
@@ -330,3 +331,72 @@ def test_killed_daemon_the_module_drives_0_v_by_itself(tmp_path: Path, plant: An
     finally:
         network.disconnect()
     assert abs(volts[-1]) <= 0.1
+
+
+# -- several axes ---------------------------------------------------------------------------------
+
+
+def write_xy_cfg(path: Path, bus: str, extra: str = "", y_output: int = 2) -> Path:
+    """Two axes on the module in voltage mode: X a 40 V sine at 3 Hz on output/input 1, Y a
+    20 V sine about 30 V at 2 Hz on output/input ``y_output``/2, its limits ±60 V."""
+    path.write_text(
+        f"[bus]\n{bus}\n\n"
+        '[device]\nprofile = "cia401"\nnode_id = 0x20\ninput = { um_per_count = 0.005 }\nsync_window_us = 900\n\n'
+        "[daemon]\nrate_hz = 1000\nstartup_timeout_s = 2.0\nheartbeat_timeout_s = 0.5\n\n"
+        "[amplifier]\nu_min_v = -80.0\nu_max_v = 80.0\n\n"
+        '[[axis]]\nname = "x"\noutput = 1\ninput = 1\n[axis.model]\nmode = "voltage"\n'
+        '[axis.reference]\nkind = "sine"\namp = 40.0\nfreq_hz = 3.0\n\n'
+        f'[[axis]]\nname = "y"\noutput = {y_output}\ninput = 2\n[axis.amplifier]\nu_min_v = -60.0\nu_max_v = 60.0\n'
+        '[axis.model]\nmode = "voltage"\n[axis.reference]\nkind = "sine"\namp = 20.0\nfreq_hz = 2.0\noffset = 30.0\n'
+        f"{extra}"
+    )
+    return path
+
+
+def test_two_axes_every_sync_carries_both_setpoints(tmp_path: Path, plant: Any) -> None:
+    p = plant("--ideal", "--channels", "2")
+    log_path = tmp_path / "run.blf"
+    cfg = write_xy_cfg(tmp_path / "xy.toml", socketcand_bus(p.port), extra=f'\n[record]\ncan_log = "{log_path}"\n')
+    r = run_cli(cfg, "--duration", "1.5", "--record", str(tmp_path / "xy.npz"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = load(tmp_path / "xy.npz")
+    assert rec["axes"].tolist() == ["x", "y"] and rec["code"].shape[1] == 2
+    sent = (rec["flags"][:, 0] & record.SKIPPED) == 0
+    # On the wire: per tick one RPDO of both axes' int16 counts (X then Y, little-endian),
+    # then SYNC; the counts are the record's codes of that tick (the module's ±10 V is the
+    # amplifier's input, gain 10: the same scale as the DAC code).
+    frames = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log_path))]
+    cycle = [f for f in frames if f[0] in (0x320, 0x080)]
+    assert [f[0] for f in cycle] == [0x320, 0x080] * int(sent.sum())
+    on_wire = [struct.unpack("<hh", d) for _, d in cycle[0::2]]
+    assert on_wire == [tuple(c) for c in rec["code"][sent].tolist()]
+    # Both axes moved as told, each within its own limits, and both ended at 0 V.
+    u = rec["u_v"]
+    running = sent & ((rec["flags"][:, 0] & record.RAMP) == 0)
+    assert np.ptp(u[running, 0]) == pytest.approx(80.0, abs=2.0) and u[running, 1].min() > 9.0
+    assert u[-1].tolist() == [0.0, 0.0] and on_wire[-1] == (0, 0)
+    # Each TPDO carries both sensors: every reading is placed at the same tick on both axes,
+    # and each is its own ideal plant's response to the voltages of its axis up to that tick.
+    y, y_tick = rec["y_um"], rec["y_tick"]
+    assert np.array_equal(y_tick[:, 0], y_tick[:, 1])
+    have = y_tick[:, 0] >= 0
+    assert have.sum() > 0.5 * sent.sum()
+    at = np.searchsorted(rec["index"][sent], y_tick[have, 0])
+    for k in (0, 1):
+        offline = sim.Plant(**sim.IDEAL).run(u[sent, k], 1000.0)
+        np.testing.assert_allclose(y[have, k], offline[at], atol=0.006)  # the sensor's 5 nm step
+        assert np.max(np.abs(y[have, k] - offline[np.clip(at + 1, 0, offline.size - 1)])) > 0.2  # not a tick off
+    # The module was left with both outputs at 0 V (the plant's line when the session ended).
+    p.stop()
+    assert re.search(r"output count 0, 0,", p.proc.stdout.read() if p.proc.stdout else "")
+
+
+def test_two_axes_a_channel_the_module_lacks_exits_3_naming_it(tmp_path: Path, plant: Any) -> None:
+    p = plant("--ideal", "--channels", "2")
+    cfg = write_xy_cfg(tmp_path / "xy.toml", socketcand_bus(p.port), y_output=5,
+                       extra=f'\n[record]\npath = "{tmp_path / "xy.npz"}"\n')
+    cfg.write_text(cfg.read_text().replace('sync_window_us = 900\n', f'sync_window_us = 900\neds = "{five_output_eds(tmp_path)}"\n'))
+    r = run_cli(cfg, "--duration", "1")
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert re.search(r"SDO write of 0x1601:02 \(.*\) of node 0x20 = 0x64110510 aborted: 0x06040041", r.stderr), r.stderr
+    assert not (tmp_path / "xy.npz").exists()

@@ -76,7 +76,7 @@ def readings(b: can.BusABC, codec: cycle.CycleCodec, volts: list[float]) -> list
     """One cycle per value (setpoint RPDO, then SYNC), each TPDO awaited before the next cycle."""
     out = []
     for v in volts:
-        b.send(codec.setpoint(v))
+        b.send(codec.setpoint([v]))
         b.send(codec.sync_frame(time.time()))  # on the clock python-can stamps frames with
         tpdo = next((m for m in frames_for(b, 5.0) if codec.is_reading(m)), None)
         assert tpdo is not None, "no TPDO within 5 s"
@@ -160,7 +160,7 @@ def test_device_table_selects_the_profile() -> None:
     lk = c.link_settings
     assert c.profile.name == "cia401" and lk.eds == Path("/cfg/module.eds") and c.device["node_id"] == 0x20
     assert (lk.node_id, lk.daemon_node_id, lk.rate_hz, lk.configure, lk.sync_counter) == (0x20, 0x01, 500.0, False, 0)
-    assert (lk.output.count(10.0), lk.input_entry.index, lk.sample_after_output, lk.startup_timeout_s) == (2047, 0x6402, True, 1.5)
+    assert (lk.output.count(10.0), lk.input_entries[0].index, lk.sample_after_output, lk.startup_timeout_s) == (2047, 0x6402, True, 1.5)
     example = config.load(EXAMPLES / "cia401.toml")
     assert example.link_settings.tpdo_id == 0x2A0 and example.link_settings.eds == settings.EDS_PATH
 

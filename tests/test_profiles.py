@@ -180,6 +180,14 @@ class FakeTick:
     code: int = 0
     u_v: float = 1.0
 
+    @property
+    def codes(self) -> list[int]:
+        return [self.code]
+
+    @property
+    def u_vs(self) -> list[float]:
+        return [self.u_v]
+
 
 # -- models are values ----------------------------------------------------------------------------
 

@@ -149,7 +149,8 @@ class Calibration:
 
 def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0, amplitude_v: float | None = None,
               plot: str | Path | None = None, progress: Any = None,
-              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO, dead_time: bool = True) -> Calibration:
+              creep_tail_s: float | None = CREEP_TAIL_S, model: str = AUTO, dead_time: bool = True,
+              axis: str | None = None) -> Calibration:
     """Drives ``calibration_signal`` through the daemon configured by ``config_path`` in
     voltage mode, identifies the complete model of each hysteresis family (the creep law
     extrapolated to ``creep_tail_s``, None: only as far as the holds show it), validates each on
@@ -158,7 +159,9 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
     replaced; its amplifier limits, slew limit and bus are kept. The amplitude defaults to the
     smaller voltage limit. ``selection.NoUsableModel`` (an ``InputError``) when no family can
     compensate; nothing is written then. ``dead_time``: fit a pure delay with the lag
-    (``identify``'s ``dead_time``; False: the lag alone)."""
+    (``identify``'s ``dead_time``; False: the lag alone). A configuration of ``[[axis]]`` tables
+    calibrates axis ``axis`` (required then; its ``[axis.amplifier]`` limits), the other axes
+    held at 0 V in the same run; the model file is that axis's ``[axis.model] file``."""
     from piezolin import config, daemon, report
 
     config_path, out = Path(config_path), Path(out)
@@ -166,21 +169,21 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
         data = tomllib.loads(config_path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise config.ConfigError(f"{config_path}: {e}") from e
-    base_cfg = _parsed(config, data, {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}, config_path.parent)
+    base_cfg = _parsed(config, data, _AT_REST, config_path.parent, axis)
     rate = float(base_cfg.daemon["rate_hz"])
-    a = base_cfg.amplifier
+    a = next(x.amplifier for x in base_cfg.axes if x.name == (axis or ""))
     amp = amplitude_v if amplitude_v is not None else min(-a["u_min_v"], a["u_max_v"])
     # The dynamics step: within what the slew limit lets through in one tick.
     step_v = min(5.0, 0.1 * amp, a["slew_v_per_s"] / rate)
     u = calibration_signal(rate, amp, step_v=step_v, hold_s=hold_s)
     signal_path = out.with_name(out.stem + ".calibration.npy")
     np.save(signal_path, u)
-    cfg = _parsed(config, data, {"kind": "file", "path": str(signal_path.resolve())}, config_path.parent)
+    cfg = _parsed(config, data, {"kind": "file", "path": str(signal_path.resolve())}, config_path.parent, axis)
     record_path = out.with_name(out.stem + ".calibration.npz")
     outcome = daemon.run(cfg, duration_s=u.size / rate + 1.0, record_path=str(record_path), progress=progress)
     if outcome.exit_code != 0 or not outcome.stats.get("reference_ended", True):
         raise RuntimeError(f"calibration run failed: {outcome.reason}")
-    rec = report.load_run(record_path)
+    rec = report.load_run(record_path, axis)
     u, y = report.voltage_and_readings(rec)
     n_val = int(round(VALIDATION_S * rate))
     if u.size <= n_val + int(rate * 30):
@@ -196,22 +199,42 @@ def calibrate(config_path: str | Path, out: str | Path, *, hold_s: float = 120.0
         raise TypeError("identify with creep and dynamics returns a Model")
     simulated = fit.model.simulate(u, rate) + fit.offset
     read = np.isfinite(y[n_id:])
+    recorded_offset_um = next(x.sensor_offset_um for x in cfg.axes if x.name == (axis or ""))
     result = Calibration(fit=fit, validation_rmse_um=chosen.validation_rmse_um,
                          validation_span_um=float(np.ptp(y[n_id:][read])), rate_hz=rate, record_path=record_path,
                          missing_share=float(np.mean(~np.isfinite(y))),
-                         sensor_offset_um=cfg.sensor_offset_um + fit.offset, selection=selection)
+                         sensor_offset_um=recorded_offset_um + fit.offset, selection=selection)
     fit.save(out, validation={"seconds": VALIDATION_S, "rmse_um": result.validation_rmse_um,
                               "max_error_um": chosen.validation_max_error_um,
                               "span_um": result.validation_span_um},
-             recorded_offset_um=cfg.sensor_offset_um, selection=selection)
+             recorded_offset_um=recorded_offset_um, selection=selection)
     if plot is not None:
         plot_calibration(plot, rec.t_s, u, y, simulated, n_id)
     return result
 
 
-def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path) -> Any:
+#: What the axes not being calibrated follow: 0 V.
+_AT_REST = {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}
+
+
+def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path, axis: str | None) -> Any:
+    """``data`` in voltage mode following ``reference`` (of ``[[axis]]`` tables: axis ``axis``
+    follows it, the others rest at 0 V); ``ConfigError`` naming a missing or unknown axis."""
     d = {k: v for k, v in data.items() if k not in ("model", "reference")}
-    d["model"], d["reference"] = {"mode": "voltage"}, reference
+    tables = data.get("axis")
+    if tables is None:
+        if axis is not None:
+            raise config.ConfigError(f"--axis {axis}: the configuration has no [[axis]] tables (it drives one axis)")
+        d["model"], d["reference"] = {"mode": "voltage"}, reference
+        return config.parse(d, base=base)
+    names = [t.get("name") for t in tables if isinstance(t, dict)]
+    if axis not in names:
+        raise config.ConfigError(f"--axis {axis}: name the axis to calibrate, one of {', '.join(map(str, names))}"
+                                 if axis is not None else
+                                 f"a configuration of [[axis]] tables: give the axis to calibrate (--axis "
+                                 f"{' or '.join(map(str, names))})")
+    d["axis"] = [{**{k: v for k, v in t.items() if k not in ("model", "reference")}, "model": {"mode": "voltage"},
+                  "reference": reference if t.get("name") == axis else _AT_REST} for t in tables]
     return config.parse(d, base=base)
 
 

@@ -89,7 +89,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         raise ValueError(f"--creep-tail-s must be in [0, 1e6] s (0: no extrapolation), got {args.creep_tail_s}")
     result = calibrate(args.config, args.out, hold_s=args.hold_s, amplitude_v=args.amplitude_v, plot=args.plot,
                        progress=progress, creep_tail_s=args.creep_tail_s or None, model=args.model,
-                       dead_time=args.dead_time)
+                       dead_time=args.dead_time, axis=args.axis)
     progress.done_text("recorded")
     print(result.report())
     print(f"model written to {args.out} (record: {result.record_path})")
@@ -146,16 +146,27 @@ def _plant(args: argparse.Namespace) -> int:
         raise ValueError("--random-rate-hz needs --random SEED")
     random_rate_hz = args.random_rate_hz or getattr(args, "rate_hz", None) or 10_000.0
 
-    def make_plant() -> sim.Plant:
+    channels = 1 if args.channels is None else args.channels
+    if not 1 <= channels <= profile.max_axes:
+        raise ValueError(f"--channels {channels}: the {profile.name} profile's node drives 1 to {profile.max_axes} "
+                         "axes")
+
+    def make_plant(k: int) -> sim.Plant:
+        """Axis ``k``'s plant (0: the first); the axes' seeds differ."""
+        own = dict(overrides)
+        if k:
+            own["seed"] = (args.seed if args.seed is not None else 0) + k
         if args.config:
-            return sim.Plant.from_toml(args.config, **overrides)
+            return sim.Plant.from_toml(args.config, **own)
         if args.random is not None:
-            params = sim.Plant.random_params(args.random, rate_hz=random_rate_hz, hysteresis=args.random_hysteresis)
-            return sim.Plant(**{**params, **overrides})
-        return sim.Plant(**overrides)
+            params = sim.Plant.random_params(args.random + k, rate_hz=random_rate_hz,
+                                             hysteresis=args.random_hysteresis)
+            return sim.Plant(**{**params, **own})
+        return sim.Plant(**own)
 
     def node() -> sim.Node:
-        return profile.make_node(make_plant(), node_id, time.monotonic(), **options)
+        plants = [make_plant(k) for k in range(channels)]
+        return profile.make_node(plants[0] if channels == 1 else plants, node_id, time.monotonic(), **options)
 
     node()  # validate the configuration before listening
     if args.cpu is not None:
@@ -302,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CANopen node id (default: the profile's, " + ", ".join(
                        f"0x{profiles.get(n).default_node_id:02X} for {n}" for n in profiles.names()) + ")")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
+    p.add_argument("--channels", type=int, default=None, metavar="N",
+                   help="axes behind the node: N plants, plant k on the node's output and input k (cia401: 1 to "
+                        "4; with --seed or --random, plant k's seed is SEED + k - 1; default 1)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
     added: set[str] = set()
     for name in profiles.names():
@@ -351,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dead-time", action=argparse.BooleanOptionalAction, default=True,
                    help="fit a pure delay with the lag (default; --no-dead-time: the lag alone, which then takes "
                         "the delay)")
+    c.add_argument("--axis", default=None, metavar="NAME",
+                   help="of a configuration of [[axis]] tables: the axis to calibrate (the others rest at 0 V)")
     c.set_defaults(func=_calibrate)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")

@@ -4,6 +4,13 @@ Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the da
 the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[sensor]``,
 ``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
 
+Several axes: one to ``MAX_AXES`` (the Rust loop's, 4) ``[[axis]]`` tables instead of ``[model]``, ``[sensor]`` and
+``[reference]``, each with its ``name``, its ``output`` and ``input`` channels (what they number
+is the profile's: a CiA 401 module's analog channels) and its own ``[axis.model]``,
+``[axis.sensor]``, ``[axis.reference]`` and, over ``[amplifier]``, ``[axis.amplifier]`` (the
+keys of those sections). Every axis runs in the same mode. Each axis is checked as a
+single-axis configuration is, and its errors name it (``[[axis]] "y": [axis.reference] ...``).
+
 References are positions relative to rest (the actuator at 0 V, relaxed) and readings are
 recorded so: the sensor's reading at rest, ``[sensor] offset_um`` here or in the model file
 (``piezolin calibrate`` writes the one it identified there), is taken off each one.
@@ -29,7 +36,7 @@ import numpy.typing as npt
 
 from piezolin import _toml as tomllib
 from piezolin import busconfig, profiles
-from piezolin._native import DAC_DEFAULTS, BoucWen, LoopConfig, Mode, Model, ParameterError
+from piezolin._native import DAC_DEFAULTS, MAX_AXES, BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
 from piezolin.cia301.bits import BudgetError
 from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_file
@@ -128,6 +135,34 @@ LOOP_KEYS: dict[str, tuple[str, str]] = {
 }
 
 
+#: An ``[[axis]]`` table's keys besides its sections (``AXIS_SECTIONS``).
+AXIS_KEYS: dict[str, Check] = {
+    "name": (lambda v: isinstance(v, str) and v.isidentifier(), "a name of letters, digits and _ (e.g. \"x\")"),
+    "output": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1, "a channel number >= 1"),
+    "input": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1, "a channel number >= 1"),
+}
+#: The sections an ``[[axis]]`` table holds as its own.
+AXIS_SECTIONS = ("model", "sensor", "reference", "amplifier")
+#: The ``[amplifier]`` keys every axis shares (the link's scaling of the setpoints).
+SHARED_AMPLIFIER_KEYS = ("gain", "dac_full_scale_v")
+
+
+@dataclass
+class Axis:
+    """One axis of a run: what its reference, model and amplifier are, as its loop checked them."""
+
+    #: The ``[[axis]]`` table's name ("" for a configuration without ``[[axis]]``).
+    name: str
+    #: Its channels as given (the profile says what they number; None: not given).
+    output: int | None
+    input: int | None
+    model: BoucWen | Model | None
+    sensor_offset_um: float
+    reference: dict[str, Any]
+    amplifier: dict[str, Any]
+    loop: LoopConfig
+
+
 @dataclass
 class Config:
     bus: dict[str, Any]
@@ -152,6 +187,15 @@ class Config:
     bus_load: float
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    #: Every axis, in the ``[[axis]]`` tables' order (one, unnamed, without them); the fields
+    #: above of one axis (``model``, ``reference``, ``loop``, …) are the first's.
+    axes: list[Axis] = field(default_factory=list)
+
+    @property
+    def named_axes(self) -> bool:
+        """Whether the configuration has ``[[axis]]`` tables (its record then has one column
+        per axis for each per-axis column)."""
+        return bool(self.axes and self.axes[0].name)
 
 
 def load(path: str | Path) -> Config:
@@ -166,10 +210,10 @@ def load(path: str | Path) -> Config:
 
 
 def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = None) -> Config:
-    unknown = set(data) - set(SCHEMA) - {"bus", "device"}
+    unknown = set(data) - set(SCHEMA) - {"bus", "device", "axis"}
     if unknown:
         raise ConfigError(f"unknown section(s) [{'], ['.join(sorted(unknown))}]; allowed: [bus], [device], "
-                          f"[{'], ['.join(SCHEMA)}]")
+                          f"[{'], ['.join(SCHEMA)}], [[axis]]")
     if not isinstance(data.get("bus"), dict) or not data["bus"]:
         raise ConfigError("[bus] is required: the keyword arguments of can.Bus (interface, channel, ...)")
     try:
@@ -180,7 +224,98 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     for name, schema in SCHEMA.items():
         sections[name] = {**DEFAULTS[name], **_checked(name, data.get(name, {}), schema)}
     profile, device = _device(data.get("device", {}), sections["daemon"])
-    d, a, m, r = sections["daemon"], sections["amplifier"], sections["model"], sections["reference"]
+    d = sections["daemon"]
+    axes = _axes(data, sections, base) if "axis" in data else [_axis("", None, None, sections, base)]
+    if len(axes) > profile.max_axes:
+        raise ConfigError(f"[[axis]]: {len(axes)} axes, but the {profile.name} profile drives "
+                          f"{profile.max_axes} at most")
+    first = axes[0]
+    channels = tuple(profiles.AxisContext(a.name, a.output, a.input, a.amplifier) for a in axes) if first.name else ()
+    context = profiles.Context(daemon=d, amplifier=first.amplifier, bus=dict(data["bus"]), base=base, axes=channels)
+    try:
+        settings = profile.settings(device, context)
+    except profiles.ProfileError as e:
+        raise ConfigError(str(e)) from e
+    try:
+        load_ = profile.check_budget(settings, context)
+    except BudgetError as e:
+        raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
+    mode = first.loop.mode.value
+    return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=first.amplifier, model_mode=mode,
+                  model=first.model, sensor_offset_um=first.sensor_offset_um, reference=first.reference,
+                  record=sections["record"], loop=first.loop, profile=profile, link_settings=settings,
+                  bus_load=load_, source=source, raw=data, axes=axes)
+
+
+def _axes(data: dict[str, Any], sections: dict[str, dict[str, Any]], base: Path) -> list[Axis]:
+    """The ``[[axis]]`` tables' axes, each checked as a configuration of one axis is."""
+    tables = data["axis"]
+    if not isinstance(tables, list) or not 1 <= len(tables) <= MAX_AXES or not all(isinstance(t, dict) for t in tables):
+        raise ConfigError(f"[[axis]]: 1 to {MAX_AXES} tables (one per axis), got "
+                          f"{len(tables) if isinstance(tables, list) else repr(tables)}")
+    shared = [s for s in ("model", "sensor", "reference") if s in data]
+    if shared:
+        raise ConfigError(f"[{'], ['.join(shared)}] with [[axis]] tables: give each axis its own "
+                          f"[axis.{'], [axis.'.join(shared)}]")
+    axes: list[Axis] = []
+    for k, t in enumerate(tables):
+        where = f"[[axis]] {t['name']!r}" if isinstance(t.get("name"), str) else f"[[axis]] number {k + 1}"
+        try:
+            own = _checked("axis", {key: v for key, v in t.items() if key not in AXIS_SECTIONS}, AXIS_KEYS)
+            if "name" not in own:
+                raise ConfigError("name is required (e.g. name = \"x\")")
+            axis_sections = dict(sections)
+            for name in AXIS_SECTIONS:
+                checked = _checked(name, t.get(name, {}), SCHEMA[name])
+                base_section = sections["amplifier"] if name == "amplifier" else DEFAULTS[name]
+                axis_sections[name] = {**base_section, **checked}
+            axis = _axis(own["name"], own.get("output"), own.get("input"), axis_sections, base)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {_in_axis(str(e))}") from e
+        axes.append(axis)
+    _check_axes(axes)
+    return axes
+
+
+def _in_axis(message: str) -> str:
+    """A single-axis section's error said of the ``[[axis]]`` table's own section."""
+    for name in AXIS_SECTIONS:
+        message = message.replace(f"[{name}]", f"[axis.{name}]")
+    return message
+
+
+def _check_axes(axes: list[Axis]) -> None:
+    """Names and channels differ between axes; every axis runs in the first's mode, its
+    amplifier with the first's gain and DAC scale."""
+
+    def where(a: Axis) -> str:
+        return f"[[axis]] {a.name!r}"
+
+    for key in ("name", "output", "input"):
+        seen: dict[Any, int] = {}
+        for number, a in enumerate(axes, start=1):
+            v = getattr(a, key)
+            if v is not None and v in seen:
+                raise ConfigError(f"[[axis]] number {number}: {key} = {v!r}, the same as [[axis]] number {seen[v]}'s: "
+                                  "each axis needs its own")
+            seen[v] = number
+    mode = axes[0].loop.mode
+    for a in axes[1:]:
+        if a.loop.mode != mode:
+            raise ConfigError(f"{where(a)}: [axis.model] mode = {a.loop.mode.value!r}, but {where(axes[0])} runs "
+                              f"{mode.value!r}: every axis runs in the same mode")
+        for key in SHARED_AMPLIFIER_KEYS:
+            if a.amplifier[key] != axes[0].amplifier[key]:
+                raise ConfigError(f"{where(a)}: [axis.amplifier] {key} = {a.amplifier[key]!r}, but {where(axes[0])} "
+                                  f"has {axes[0].amplifier[key]!r}: every axis's amplifier has the same {key} (the "
+                                  "link scales every setpoint by it); the limits and slew rate may differ")
+
+
+def _axis(name: str, output: int | None, input_: int | None, sections: dict[str, dict[str, Any]],
+          base: Path) -> Axis:
+    """One axis from its ``[model]``, ``[sensor]``, ``[reference]`` and ``[amplifier]``
+    sections (a single-axis configuration's, or an ``[[axis]]`` table's)."""
+    d, m, r = sections["daemon"], sections["model"], dict(sections["reference"])
     model, file_offset_um = _model(m, base)
     sensor_offset_um = _sensor_offset_um(sections["sensor"], file_offset_um, m.get("file"))
     _check_bending(model, d["rate_hz"])
@@ -194,19 +329,12 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     if r["kind"] == "socket" and "socket" in d:
         raise ConfigError(f"[daemon] socket = {d['socket']!r}: not with [reference] kind = \"socket\", whose socket "
                           f"([reference] socket = {r['socket']!r}) answers status and stop too; give that one only")
-    loop = _loop(sections, model, sensor_offset_um)
-    context = profiles.Context(daemon=d, amplifier=a, bus=dict(data["bus"]), base=base)
-    try:
-        settings = profile.settings(device, context)
-    except profiles.ProfileError as e:
-        raise ConfigError(str(e)) from e
-    try:
-        load_ = profile.check_budget(settings, context)
-    except BudgetError as e:
-        raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
-    return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=a, model_mode=m["mode"], model=model,
-                  sensor_offset_um=sensor_offset_um, reference=r, record=sections["record"], loop=loop,
-                  profile=profile, link_settings=settings, bus_load=load_, source=source, raw=data)
+    if r["kind"] == "socket" and name:
+        raise ConfigError("[reference] kind = \"socket\": a live reference drives a configuration of one axis "
+                          "without [[axis]] tables only")
+    loop = _loop({**sections, "reference": r}, model, sensor_offset_um)
+    return Axis(name=name, output=output, input=input_, model=model, sensor_offset_um=sensor_offset_um,
+                reference=r, amplifier=sections["amplifier"], loop=loop)
 
 
 def _checked(name: str, given: Any, schema: dict[str, Check]) -> dict[str, Any]:

@@ -56,7 +56,7 @@ from piezolin.config import Config
 from piezolin.link import BusFailure, CanLogRouter, Emergency, Heartbeat, Link, StartupError
 from piezolin.live import LiveControl, LiveSocketError
 from piezolin.notify import Notifier
-from piezolin.readings import NO_READING, ReadingQueue
+from piezolin.readings import NO_READING, ReadingQueue, Readings
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 #: The signals that ask for the safe stop.
@@ -100,18 +100,30 @@ class Outcome:
 
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
-    """The real-time loop for ``cfg``, streaming its rows to ``rows_path`` (None: counted only).
-    Its tick 0 falls 10 ms after it is made."""
+    """The real-time loop for ``cfg`` (every axis), streaming its rows to ``rows_path`` (None:
+    counted only). Its tick 0 falls 10 ms after it is made."""
     return RtLoop(
-        config=cfg.loop, rows_path=rows_path,
-        rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode, cfg.sensor_offset_um) if rows_path is not None
-        else "",
+        config=[a.loop for a in cfg.axes], rows_path=rows_path,
+        rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode, _sensor_offsets_um(cfg), _axis_names(cfg))
+        if rows_path is not None else "",
     )
 
 
+def _axis_names(cfg: Config) -> list[str] | None:
+    """The record's axis names: the ``[[axis]]`` tables' (None without them: one axis, 1-D
+    columns)."""
+    return [a.name for a in cfg.axes] if cfg.named_axes else None
+
+
+def _sensor_offsets_um(cfg: Config) -> float | list[float]:
+    """The sensor offset taken off every reading [µm]: one per axis with ``[[axis]]`` tables."""
+    return [a.sensor_offset_um for a in cfg.axes] if cfg.named_axes else cfg.sensor_offset_um
+
+
 def measure_tick_cost_s(cfg: Config) -> float:
-    """One tick's computation for ``cfg`` on this machine [s] (``LoopConfig.measure_tick_cost_s``)."""
-    return cfg.loop.measure_tick_cost_s()
+    """One tick's computation for ``cfg`` on this machine [s]: every axis's
+    (``LoopConfig.measure_tick_cost_s``)."""
+    return sum(a.loop.measure_tick_cost_s() for a in cfg.axes)
 
 
 def realtime_problem(rate_hz: float, tick_cost_s: float) -> str | None:
@@ -392,7 +404,8 @@ class _Session:
         rest_from: int | None = None  # the first tick of the rest after it
         rest_failure: str | None = None  # a send that failed at rest, after the ramp reached 0 V
         last_hb = time.monotonic()
-        current = NO_READING  # the reading recorded with the next row
+        # The reading recorded with the next row (of every axis).
+        current: Readings = NO_READING if len(cfg.axes) == 1 else (NO_READING,) * len(cfg.axes)
         readings = self.readings
         notifier = self.notifier
         started = self.started_at
@@ -518,7 +531,7 @@ class _Session:
             out.link_summary = link_stats.summary()
             loop_stats = {k: v for k, v in rt.stats().to_dict().items() if k not in _LIVE_ONLY}
             out.stats = {**loop_stats, **link_stats.to_dict(), "profile": self.cfg.profile.name,
-                         "sensor_offset_um": self.cfg.sensor_offset_um,
+                         "sensor_offset_um": _sensor_offsets_um(self.cfg),
                          "python_can_log": dict(can_log_counts or {}),
                          "rows": done.rows, "rows_lost": done.lost, **self.readings.stats()}
             if out.stats["ring_overflow"]:

@@ -23,7 +23,7 @@ import can
 from piezolin._native import Tick
 from piezolin.cia301 import nmt
 from piezolin.cia301.emcy import Emergency
-from piezolin.readings import Reading
+from piezolin.readings import Readings
 
 log = logging.getLogger("piezolin.daemon")
 
@@ -103,15 +103,16 @@ class Link(ABC):
 
     @abstractmethod
     def send_setpoint(self, tick: Tick) -> None:
-        """The tick's setpoint (``tick.index``, ``tick.code``, ``tick.u_v``) on the bus;
-        python-can's error if a send failed."""
+        """The tick's setpoint (``tick.index``, ``tick.code``, ``tick.u_v``; several axes:
+        ``tick.codes``, ``tick.u_vs``) on the bus; python-can's error if a send failed."""
 
     @abstractmethod
-    def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
+    def drain(self, budget_s: float) -> tuple[list[Readings], list[Event]]:
         """Whatever has arrived, without waiting, for at most ``budget_s`` of this thread's time
         (a flood cannot starve the tick; what is left waits for the next drain): every reading in
-        arrival order (``piezolin.readings.reading``), and the node's heartbeats and EMCYs in
-        order. ``BusFailure`` if receiving failed."""
+        arrival order (``piezolin.readings.reading``; a link of several axes: a tuple of one
+        per axis), and the node's heartbeats and EMCYs in order. ``BusFailure`` if receiving
+        failed."""
 
     @abstractmethod
     def stop_node(self) -> None:

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -52,10 +52,12 @@ __all__ = [
     "NO_READING",
     "Reading",
     "ReadingQueue",
+    "Readings",
     "RecordReadings",
     "Schedule",
     "aligned_displacement",
     "at_range_end",
+    "first_axis",
     "left_out",
     "off_schedule",
     "reading",
@@ -74,6 +76,26 @@ def at_range_end(raw: int, bits: int) -> bool:
     its range: a sensor's "out of range", not a value."""
     top = (1 << (bits - 1)) - 1
     return raw == top or raw == -top - 1
+
+
+#: What a link's drain returns per sensor frame: one ``Reading``, or for a link driving several
+#: axes a tuple of one per axis (the axes' order), all answering the same tick.
+Readings = Union[Reading, tuple[Reading, ...]]
+
+
+def first_axis(r: Readings) -> Reading:
+    """The first axis's reading of ``r``."""
+    return r[0] if isinstance(r, tuple) else r
+
+
+def _flags(r: Readings) -> int:
+    """Every reading flag any axis of ``r`` has."""
+    if isinstance(r, tuple):
+        flags = 0
+        for x in r:
+            flags |= x.flags
+        return flags
+    return r.flags
 
 
 def reading(y_um: float, tick: int | None, *, out_of_range: bool = False) -> Reading:
@@ -103,22 +125,23 @@ class ReadingQueue:
 
     def __init__(self) -> None:
         self.fresh = self.unknown_tick = self.out_of_range = self.unrecorded = 0
-        self.queued: deque[Reading] = deque()
-        #: The newest reading taken in (for the status).
+        self.queued: deque[Readings] = deque()
+        #: The newest reading taken in (for the status; the first axis's of several).
         self.latest = NO_READING
 
-    def take(self, r: Reading) -> None:
+    def take(self, r: Readings) -> None:
         """Queues ``r``; the oldest is dropped (and counted) when the queue is full."""
         if len(self.queued) >= self.MAX_QUEUED:
             self.queued.popleft()
             self.unrecorded += 1
         self.queued.append(r)
-        self.latest = r
+        self.latest = first_axis(r)
 
-    def next(self) -> Reading:
-        """The oldest queued reading, for the row being recorded (the queue must not be empty)."""
+    def next(self) -> Readings:
+        """The oldest queued reading, for the row being recorded (the queue must not be empty).
+        Several axes' readings count once (a frame's), by the flags of any of them."""
         r = self.queued.popleft()
-        flags = r.flags
+        flags = _flags(r)
         self.unknown_tick += bool(flags & Y_UNKNOWN_TICK)
         self.out_of_range += bool(flags & Y_OUT_OF_RANGE)
         self.fresh += not flags
@@ -127,7 +150,7 @@ class ReadingQueue:
     def forget_from(self, tick: int) -> None:
         """Drops the queued readings of ticks from ``tick`` on: those of the rest after the
         run, still waiting when it ended."""
-        self.queued = deque(r for r in self.queued if r.tick < tick)
+        self.queued = deque(r for r in self.queued if first_axis(r).tick < tick)
 
     def stats(self) -> dict[str, int]:
         return {"readings": self.fresh, "readings_unknown_tick": self.unknown_tick,

@@ -9,8 +9,14 @@ per column, the run's statistics and configuration as JSON) and the rows file is
 ``piezolin recover RUN.npz.rows`` makes the ``.npz`` from a rows file a killed run left.
 
 Rows file: ``ROWS_MAGIC``, the header's length in bytes (little-endian u64, a multiple of 64),
-JSON metadata (``config``, ``mode``), zero padding; then ``ROW_DTYPE`` rows. The layout
-(magic, row size, fields, flag bits) comes from the Rust writer (``_native.record_layout``).
+JSON metadata (``config``, ``mode``, ``sensor_offset_um``, and ``axes`` for a run of
+``[[axis]]`` tables), zero padding; then ``ROW_DTYPE`` rows. The layout (magic, row size,
+fields, flag bits) comes from the Rust writer (``_native.record_layout``).
+
+Several axes: the rows file holds one row per axis per tick, axis by axis. In the record the
+tick's own columns (``TICK_COLUMNS``: index and times) stay 1-D; every other column is 2-D,
+ticks × axes, under the same name, and ``axes`` holds the axes' names. A record of one axis
+without ``[[axis]]`` tables has no ``axes`` and only 1-D columns.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -58,6 +64,12 @@ def reference_column(mode: str) -> str:
     ``yr_um`` in every mode; readers fall back to it."""
     m = getattr(_native.Mode, mode.upper(), None)
     return m.reference_column if isinstance(m, _native.Mode) else "yr_um"
+
+
+#: The columns a tick has once, whatever its axes: 1-D in every record.
+TICK_COLUMNS = ("index", "deadline_ns", "send_ns")
+#: The member naming the axes of a record of ``[[axis]]`` tables.
+_AXES = "axes"
 
 
 def column_names(mode: str) -> tuple[str, ...]:
@@ -108,10 +120,26 @@ def ramp_reserve_bytes(rows_per_s: float, check_period_s: float, ramp_s: float) 
     return 2.0 * rows_per_s * (check_period_s + ramp_s) * LAYOUT["row_bytes"] + WRITER_BUFFER_BYTES
 
 
-def rows_metadata(config: dict[str, Any], mode: str, sensor_offset_um: float = 0.0) -> str:
-    """The JSON the daemon puts in a rows file's header: its configuration as given, the mode
-    and the sensor offset [µm] it took off every reading (from the config or the model file)."""
-    return json.dumps({"config": config, "mode": mode, "sensor_offset_um": sensor_offset_um}, default=str)
+def rows_metadata(config: dict[str, Any], mode: str, sensor_offset_um: float | list[float] = 0.0,
+                  axes: list[str] | None = None) -> str:
+    """The JSON the daemon puts in a rows file's header: its configuration as given, the mode,
+    the sensor offset [µm] it took off every reading (from the config or the model file; one
+    per axis with ``axes``) and, for a run of ``[[axis]]`` tables, the axes' names (``axes``
+    rows per tick)."""
+    meta: dict[str, Any] = {"config": config, "mode": mode, "sensor_offset_um": sensor_offset_um}
+    if axes is not None:
+        meta["axes"] = list(axes)
+    return json.dumps(meta, default=str)
+
+
+def _axes_of(meta: dict[str, Any], path: Path) -> list[str] | None:
+    """The axes' names a rows file's metadata gives (None: one axis, 1-D columns)."""
+    axes = meta.get("axes")
+    if axes is None:
+        return None
+    if not (isinstance(axes, list) and axes and all(isinstance(a, str) for a in axes)):
+        raise RecordError(f"{path}: damaged header metadata (axes = {axes!r}: not a list of names)")
+    return axes
 
 
 def _read_header(path: Path) -> tuple[int, int, dict[str, Any]]:
@@ -144,22 +172,34 @@ def _column_names(mode: str) -> dict[str, str]:
 
 def read_rows(path: str | Path) -> tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]:
     """The columns of a rows file (views of a read-only memory map: nothing is loaded), named
-    as ``column_names(mode)`` for the header's mode, and its header's metadata. A partial last row
-    (a write cut short) is left out."""
+    as ``column_names(mode)`` for the header's mode (several axes: ticks × axes, the tick's own
+    columns 1-D), and its header's metadata. A partial last row or tick (a write cut short) is
+    left out."""
     path = Path(path)
     header_len, n, meta = _read_header(path)
-    if n == 0:
-        rows: npt.NDArray[Any] = np.zeros(0, ROW_DTYPE)
+    axes = _axes_of(meta, path)
+    width = 1 if axes is None else len(axes)
+    ticks = n // width
+    if ticks == 0:
+        rows: npt.NDArray[Any] = np.zeros((0, width), ROW_DTYPE)
     else:
-        rows = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=header_len, shape=(n,))
+        rows = np.memmap(path, dtype=ROW_DTYPE, mode="r", offset=header_len, shape=(ticks, width))
     names = _column_names(str(meta.get("mode", "")))
-    return {names[c]: rows[c] for c in ROW_DTYPE.names or ()}, meta
+    return {names[c]: _axis_column(rows, c, axes) for c in ROW_DTYPE.names or ()}, meta
+
+
+def _axis_column(rows: npt.NDArray[Any], field: str, axes: list[str] | None) -> npt.NDArray[Any]:
+    """Field ``field`` of ``rows`` (ticks × axes) as its record column: 1-D for a tick's own
+    columns and for a record without axes, ticks × axes otherwise."""
+    column = rows[field]
+    return column[:, 0] if axes is None or field in TICK_COLUMNS else column
 
 
 def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dict[str, Any],
-              config: dict[str, Any], mode: str) -> str:
-    """The record as ``.npz`` from ``columns`` (arrays in memory or memory maps), written to a
-    temporary file and renamed, so a reader never sees half a file."""
+              config: dict[str, Any], mode: str, axes: list[str] | None = None) -> str:
+    """The record as ``.npz`` from ``columns`` (arrays in memory or memory maps; with ``axes``,
+    the axes' names, the per-axis columns ticks × axes), written to a temporary file and
+    renamed, so a reader never sees half a file."""
     n = len(columns["index"])
 
     def chunks(name: str) -> Iterator[npt.NDArray[Any]]:
@@ -167,7 +207,7 @@ def write_npz(path: str | Path, columns: dict[str, npt.NDArray[Any]], stats: dic
             yield np.asarray(columns[name][start:start + CHUNK_ROWS])
 
     dtypes = {c: np.asarray(columns[c][:0]).dtype for c in column_names(mode)}
-    return _write_npz(Path(path), n, dtypes, chunks, stats, config, mode)
+    return _write_npz(Path(path), n, dtypes, chunks, stats, config, mode, axes)
 
 
 def rows_to_npz(rows_path: str | Path, out: str | Path, stats: dict[str, Any]) -> str:
@@ -177,45 +217,53 @@ def rows_to_npz(rows_path: str | Path, out: str | Path, stats: dict[str, Any]) -
     header_len, n, meta = _read_header(rows_path)
     mode = str(meta.get("mode", ""))
     names = _column_names(mode)
+    axes = _axes_of(meta, rows_path)
+    width = 1 if axes is None else len(axes)
 
     def chunks(name: str) -> Iterator[npt.NDArray[Any]]:
         field = next(k for k, v in names.items() if v == name)
-        for rows in _row_chunks(rows_path, header_len, n):
-            yield rows[field]
+        for rows in _row_chunks(rows_path, header_len, n // width, width):
+            yield _axis_column(rows, field, axes)
 
     dtypes = {names[c]: ROW_DTYPE.fields[c][0] for c in ROW_DTYPE.names or ()}  # type: ignore[index]
-    return _write_npz(Path(out), n, dtypes, chunks, stats, meta.get("config", {}), mode)
+    return _write_npz(Path(out), n // width, dtypes, chunks, stats, meta.get("config", {}), mode, axes)
 
 
 #: Rows per chunk when a record is copied column by column (64 Ki rows: 4 MiB of rows).
 CHUNK_ROWS = 1 << 16
 
 
-def _row_chunks(path: Path, header_len: int, n: int) -> Iterator[npt.NDArray[Any]]:
-    """The ``n`` rows of a rows file, ``CHUNK_ROWS`` at a time, read (not memory-mapped, so
-    the process's resident memory stays one chunk whatever the file's size)."""
+def _row_chunks(path: Path, header_len: int, ticks: int, width: int = 1) -> Iterator[npt.NDArray[Any]]:
+    """The first ``ticks`` ticks of a rows file of ``width`` rows per tick, ``CHUNK_ROWS``
+    ticks at a time as arrays of ticks × ``width`` rows, read (not memory-mapped, so the
+    process's resident memory stays one chunk whatever the file's size)."""
+    size = ROW_DTYPE.itemsize * width
     with open(path, "rb") as f:
         f.seek(header_len)
-        for start in range(0, n, CHUNK_ROWS):
-            count = min(CHUNK_ROWS, n - start)
-            data = f.read(count * ROW_DTYPE.itemsize)
-            if len(data) < count * ROW_DTYPE.itemsize:
-                raise RecordError(f"{path}: shrank while being read ({start} of {n} rows)")
-            yield np.frombuffer(data, dtype=ROW_DTYPE, count=count)
+        for start in range(0, ticks, CHUNK_ROWS):
+            count = min(CHUNK_ROWS, ticks - start)
+            data = f.read(count * size)
+            if len(data) < count * size:
+                raise RecordError(f"{path}: shrank while being read ({start} of {ticks} ticks)")
+            yield np.frombuffer(data, dtype=ROW_DTYPE, count=count * width).reshape(count, width)
 
 
 def _write_npz(path: Path, n: int, dtypes: dict[str, np.dtype[Any]],
                chunks: Callable[[str], Iterator[npt.NDArray[Any]]], stats: dict[str, Any],
-               config: dict[str, Any], mode: str) -> str:
+               config: dict[str, Any], mode: str, axes: list[str] | None = None) -> str:
+    """The record of ``n`` ticks (``axes``: the axes' names, the per-axis columns ticks × axes)."""
     tmp = path.with_name(path.name + ".tmp.npz")
     small = {"stats_json": np.array(json.dumps(stats, default=str)),
              "config_json": np.array(json.dumps(config, default=str)), "mode": np.array(mode)}
+    if axes is not None:
+        small[_AXES] = np.array(axes)
     try:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
             for name in column_names(mode):
                 with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                    shape = (n,) if axes is None or name in TICK_COLUMNS else (n, len(axes))
                     header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtypes[name])),
-                              "fortran_order": False, "shape": (n,)}
+                              "fortran_order": False, "shape": shape}
                     np.lib.format.write_array_header_2_0(f, header)
                     for chunk in chunks(name):
                         f.write(np.ascontiguousarray(chunk, dtype=dtypes[name]).tobytes())
@@ -236,21 +284,24 @@ def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
     header_len, n, meta = _read_header(rows_path)
     if out is None:
         out = rows_path.with_suffix("") if rows_path.suffix == ".rows" else rows_path.with_name(rows_path.name + ".npz")
+    axes = _axes_of(meta, rows_path)
+    n //= 1 if axes is None else len(axes)  # ticks
     if n == 0:
         raise RecordError(f"{rows_path}: no rows to recover (the run stopped before its first tick was written)")
     skipped = 0
     first_deadline = last_deadline = 0
-    for i, rows in enumerate(_row_chunks(rows_path, header_len, n)):
-        skipped += int(np.count_nonzero(rows["flags"] & SKIPPED))
-        first_deadline = int(rows["deadline_ns"][0]) if i == 0 else first_deadline
-        last_deadline = int(rows["deadline_ns"][-1])
+    for i, rows in enumerate(_row_chunks(rows_path, header_len, n, 1 if axes is None else len(axes))):
+        first = rows[:, 0]
+        skipped += int(np.count_nonzero(first["flags"] & SKIPPED))
+        first_deadline = int(first["deadline_ns"][0]) if i == 0 else first_deadline
+        last_deadline = int(first["deadline_ns"][-1])
     stats = {
         "reason": f"recovered from {rows_path.name}: the run ended without writing its record",
         "exit_code": None,
         "rows": n,
         "missed_ticks": skipped,
         "ticks": n - skipped,
-        "sensor_offset_um": float(meta.get("sensor_offset_um", 0.0)),
+        "sensor_offset_um": meta.get("sensor_offset_um", 0.0),
         # One row per deadline, skipped ones included: the deadlines give the rate.
         "rate_hz": 1e9 * (n - 1) / (last_deadline - first_deadline) if last_deadline > first_deadline
         else float(meta.get("config", {}).get("daemon", {}).get("rate_hz", 1000.0)),
@@ -274,6 +325,8 @@ class _Column:
     info: zipfile.ZipInfo
     dtype: np.dtype[Any]
     rows: int
+    #: The shape of one row: ``()`` for a 1-D column, ``(axes,)`` for a per-axis one.
+    tail: tuple[int, ...]
     #: The member's ``.npy`` header (the zip's CRC-32 covers it and the array).
     header: bytes
     #: Where the array's first byte is in the file; None for a compressed member (not
@@ -289,12 +342,15 @@ class Record:
     contiguous array in the file. Use as a context manager, or ``close``."""
 
     def __init__(self, path: Path, zf: zipfile.ZipFile, columns: dict[str, _Column], stats: dict[str, Any],
-                 config: dict[str, Any], mode: str) -> None:
+                 config: dict[str, Any], mode: str, axes: list[str] | None = None) -> None:
         self.path, self._zip, self._columns = path, zf, columns
         self.stats, self.config, self.mode = stats, config, mode
         self._file = open(path, "rb")  # noqa: SIM115 (closed by close)
         #: Rows (ticks) in the record.
         self.rows = columns["index"].rows
+        #: The axes' names of a run of ``[[axis]]`` tables (its per-axis columns are ticks ×
+        #: axes), None for one axis without them.
+        self.axes = axes
         #: The reference column's name: ``yr_um`` [µm] or ``ur_v`` [V] (``reference_column``);
         #: records written before the split call it ``yr_um`` in every mode.
         self.reference_column = next((c for c in (reference_column(mode), "yr_um") if c in columns),
@@ -310,13 +366,13 @@ class Record:
         c = self._column(name)
         if c.data_offset is None or c.rows == 0:
             return self.read(name)
-        return np.memmap(self.path, dtype=c.dtype, mode="r", offset=c.data_offset, shape=(c.rows,))
+        return np.memmap(self.path, dtype=c.dtype, mode="r", offset=c.data_offset, shape=(c.rows, *c.tail))
 
     def read(self, name: str, start: int = 0, stop: int | None = None) -> npt.NDArray[Any]:
         """Rows ``start`` to ``stop`` (default: the end) of column ``name``, read into memory."""
         c = self._column(name)
         start, stop = max(0, start), c.rows if stop is None else min(stop, c.rows)
-        return next(self._stream(c, start, max(start, stop), max(1, stop - start)), np.zeros(0, c.dtype))
+        return next(self._stream(c, start, max(start, stop), max(1, stop - start)), np.zeros((0, *c.tail), c.dtype))
 
     def chunks(self, names: tuple[str, ...] | list[str], start: int = 0, stop: int | None = None,
                chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, dict[str, npt.NDArray[Any]]]]:
@@ -339,6 +395,13 @@ class Record:
                 raise RecordError(f"{self.path}: damaged record: column {name} ({c.rows} rows) fails its CRC-32 "
                                   "check (its bytes changed after it was written)")
 
+    def axis(self, name: str) -> AxisRecord:
+        """Axis ``name`` of a record of several, read as a record of one (``AxisRecord``);
+        ``KeyError`` naming the axes it has."""
+        if self.axes is None or name not in self.axes:
+            raise KeyError(f"{self.path}: no axis {name!r} (it holds {', '.join(self.axes or ['one, unnamed'])})")
+        return AxisRecord(self, name)
+
     def close(self) -> None:
         self._file.close()
         self._zip.close()
@@ -356,13 +419,13 @@ class Record:
 
     def _stream(self, c: _Column, start: int, stop: int, chunk_rows: int) -> Iterator[npt.NDArray[Any]]:
         """Rows ``start`` to ``stop`` of ``c``, ``chunk_rows`` at a time."""
-        size = c.dtype.itemsize
+        size = c.dtype.itemsize * math.prod(c.tail)
         f: Any = self._file if c.data_offset is not None else self._zip.open(c.info)
         try:
             for first in range(start, stop, chunk_rows):
                 # The file is shared by the columns read side by side: each chunk seeks.
                 f.seek((len(c.header) if c.data_offset is None else c.data_offset) + first * size)
-                out = np.empty(min(chunk_rows, stop - first), c.dtype)
+                out = np.empty((min(chunk_rows, stop - first), *c.tail), c.dtype)
                 got = f.readinto(out.view(np.uint8))
                 if got != out.nbytes:
                     raise RecordError(f"{self.path}: truncated record: column {c.info.filename} ends at row "
@@ -371,6 +434,40 @@ class Record:
         finally:
             if c.data_offset is None:
                 f.close()
+
+
+class AxisRecord:
+    """One axis of a record of several (``Record.axis``): the record's interface (``rows``,
+    ``columns``, ``record[name]``, ``read``, ``chunks``, ``stats``, ``mode``,
+    ``reference_column``) with every per-axis column 1-D, this axis's; ``config`` is the run's
+    with this axis's ``[[axis]]`` sections (``reference``, ``model``, …) as its own."""
+
+    def __init__(self, record: Record, name: str) -> None:
+        assert record.axes is not None
+        self.record, self.name, self._k = record, name, record.axes.index(name)
+        self.path, self.rows, self.stats, self.mode = record.path, record.rows, record.stats, record.mode
+        self.reference_column, self.columns = record.reference_column, record.columns
+        tables = record.config.get("axis", [])
+        own = next((t for t in tables if isinstance(t, dict) and t.get("name") == name), {})
+        self.config = {**{k: v for k, v in record.config.items() if k != "axis"}, **own}
+
+    def _one(self, name: str, a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        return a if name in TICK_COLUMNS else a[:, self._k]
+
+    def __getitem__(self, name: str) -> npt.NDArray[Any]:
+        return self._one(name, self.record[name])
+
+    def read(self, name: str, start: int = 0, stop: int | None = None) -> npt.NDArray[Any]:
+        return np.ascontiguousarray(self._one(name, self.record.read(name, start, stop)))
+
+    def chunks(self, names: tuple[str, ...] | list[str], start: int = 0, stop: int | None = None,
+               chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, dict[str, npt.NDArray[Any]]]]:
+        for first, c in self.record.chunks(names, start, stop, chunk_rows):
+            yield first, {n: np.ascontiguousarray(self._one(n, a)) for n, a in c.items()}
+
+
+#: A record read in place: the whole of one axis, or one axis of several.
+RecordLike = Union[Record, AxisRecord]
 
 
 def open_record(path: str | Path) -> Record:
@@ -392,13 +489,14 @@ def open_record(path: str | Path) -> Record:
 def _open(path: Path, zf: zipfile.ZipFile) -> Record:
     members = {Path(i.filename).stem: i for i in zf.infolist() if i.filename.endswith(".npy")}
     try:
-        small = {name: str(np.load(io.BytesIO(zf.read(members[name])), allow_pickle=False))
-                 for name in _SMALL if name in members}
-        stats = json.loads(small.get("stats_json", "{}"))
-        config = json.loads(small.get("config_json", "{}"))
+        small = {name: np.load(io.BytesIO(zf.read(members[name])), allow_pickle=False)
+                 for name in (*_SMALL, _AXES) if name in members}
+        stats = json.loads(str(small.get("stats_json", "{}")))
+        config = json.loads(str(small.get("config_json", "{}")))
     except (ValueError, zipfile.BadZipFile, zlib.error, EOFError) as e:
         raise RecordError(f"{path}: damaged record (its statistics, configuration or mode: {e})") from e
-    mode = small.get("mode", "")
+    mode = str(small.get("mode", ""))
+    axes = [str(a) for a in small[_AXES]] if _AXES in small else None
     ref = next((c for c in (reference_column(mode), "yr_um") if c in members), reference_column(mode))
     missing = {*REQUIRED, ref} - set(members)
     if missing:
@@ -414,7 +512,12 @@ def _open(path: Path, zf: zipfile.ZipFile) -> Record:
         shown = ", ".join(f"{k} {v}" for k, v in lengths.items())
         raise RecordError(f"{path}: damaged record (columns of different lengths: {shown}); "
                           f"{min(lengths.values())} rows readable in every column")
-    return Record(path, zf, columns, stats, config, mode)
+    for name, c in columns.items():
+        want = () if axes is None or name in TICK_COLUMNS else (len(axes),)
+        if c.tail != want:
+            raise RecordError(f"{path}: damaged record (column {name} has rows of shape {c.tail}, expected {want} "
+                              f"for {'no axes' if axes is None else f'the axes {axes}'})")
+    return Record(path, zf, columns, stats, config, mode, axes)
 
 
 def _locate(path: Path, f: Any, zf: zipfile.ZipFile, info: zipfile.ZipInfo, size: int) -> _Column:
@@ -427,21 +530,23 @@ def _locate(path: Path, f: Any, zf: zipfile.ZipFile, info: zipfile.ZipInfo, size
         *_, name_len, extra_len = _LOCAL_HEADER.unpack(head)
         start = info.header_offset + _LOCAL_HEADER.size + name_len + extra_len
         f.seek(start)
-        dtype, rows, header = _npy_header(path, info, f)
+        dtype, rows, tail, header = _npy_header(path, info, f)
         data_offset: int | None = start + len(header)
-        if start + info.file_size > size or len(header) + rows * dtype.itemsize != info.file_size:
+        need = len(header) + rows * dtype.itemsize * math.prod(tail)
+        if start + info.file_size > size or need != info.file_size:
             raise RecordError(f"{path}: damaged record (member {info.filename} holds {info.file_size} bytes, its "
-                              f"header's {rows} rows need {len(header) + rows * dtype.itemsize}, and the file "
-                              f"ends {size - start} bytes after its start)")
+                              f"header's {rows} rows need {need}, and the file ends {size - start} bytes after "
+                              f"its start)")
     else:
         with zf.open(info) as m:
-            dtype, rows, header = _npy_header(path, info, m)
+            dtype, rows, tail, header = _npy_header(path, info, m)
         data_offset = None
-    return _Column(info, dtype, rows, header, data_offset)
+    return _Column(info, dtype, rows, tail, header, data_offset)
 
 
-def _npy_header(path: Path, info: zipfile.ZipInfo, f: Any) -> tuple[np.dtype[Any], int, bytes]:
-    """A 1-D array's dtype and length from the ``.npy`` header ``f`` is at, and the header's bytes."""
+def _npy_header(path: Path, info: zipfile.ZipInfo, f: Any) -> tuple[np.dtype[Any], int, tuple[int, ...], bytes]:
+    """A column's dtype, length and row shape (``()``, or ``(axes,)`` for a per-axis column)
+    from the ``.npy`` header ``f`` is at, and the header's bytes."""
     at = f.tell()
     try:
         version = np.lib.format.read_magic(f)
@@ -449,12 +554,12 @@ def _npy_header(path: Path, info: zipfile.ZipInfo, f: Any) -> tuple[np.dtype[Any
         shape, fortran, dtype = read(f)
     except (ValueError, KeyError, EOFError) as e:
         raise RecordError(f"{path}: damaged record (member {info.filename}: not a readable .npy array: {e})") from e
-    if len(shape) != 1 or dtype.hasobject:
+    if not 1 <= len(shape) <= 2 or fortran or dtype.hasobject:
         raise RecordError(f"{path}: damaged record (member {info.filename}: an array of shape {shape}, {dtype}, "
                           "not a column)")
     end = f.tell()
     f.seek(at)
-    return dtype, int(shape[0]), f.read(end - at)
+    return dtype, int(shape[0]), tuple(int(x) for x in shape[1:]), f.read(end - at)
 
 
 def _not_a_zip(path: Path) -> str:
@@ -503,7 +608,7 @@ def _members_of_truncated(path: Path) -> dict[str, tuple[int, int]]:
                                    else np.lib.format.read_array_header_2_0)(f)
             except (ValueError, EOFError):
                 return out
-            of = int(shape[0]) if len(shape) == 1 else 0
-            present = (min(size, start + csize) - f.tell()) // max(1, dtype.itemsize)
+            of = int(shape[0]) if len(shape) in (1, 2) else 0
+            present = (min(size, start + csize) - f.tell()) // max(1, dtype.itemsize * math.prod(shape[1:]))
             out[name[:-4]] = (max(0, min(of, present)), of)
             at = start + csize

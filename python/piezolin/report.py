@@ -34,7 +34,7 @@ import numpy.typing as npt
 
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
 from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_readings, usable
-from piezolin.record import RAMP, Record, open_record, reference_column
+from piezolin.record import RAMP, TICK_COLUMNS, RecordLike, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -93,18 +93,19 @@ class Metrics:
 _DAMAGED = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
-def load_run(path: str | Path) -> Run:
-    """The record at ``path``; ``InputError`` naming the file and what is wrong with it."""
+def load_run(path: str | Path, axis: str | None = None) -> Run:
+    """The record at ``path`` (of several axes: axis ``axis``'s); ``InputError`` naming the
+    file and what is wrong with it."""
     path = Path(path)
     try:
-        return _load_run(path)
+        return _load_run(path, axis)
     except InputError:
         raise
     except _DAMAGED as e:
         raise InputError(f"{path}: not a readable piezolin record ({type(e).__name__}: {e})") from e
 
 
-def _load_run(path: Path) -> Run:
+def _load_run(path: Path, axis: str | None) -> Run:
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as e:
@@ -112,6 +113,11 @@ def _load_run(path: Path) -> Run:
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not a piezolin record (a single array, not an .npz archive)")
     with z:
+        axes = [str(a) for a in z["axes"]] if "axes" in z.files else None
+        if (axes is None) != (axis is None) or (axes is not None and axis not in axes):
+            held = f"the axes {', '.join(axes)}" if axes is not None else "one axis, without names"
+            raise InputError(f"{path}: a record of {held}: axis = {axis!r} is not one of them")
+        k = None if axes is None or axis is None else axes.index(axis)
         mode = str(z["mode"]) if "mode" in z.files else ""
         # The reference column is named for its unit; older records call it yr_um in every mode.
         ref = next((c for c in (reference_column(mode), "yr_um") if c in z.files), reference_column(mode))
@@ -124,6 +130,11 @@ def _load_run(path: Path) -> Run:
             raise InputError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
         cols = {c: z[c] for c in ("index", "deadline_ns", "send_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
         yr_col = z[ref]
+        if k is not None:  # the axis's own columns
+            cols = {c: a if c in TICK_COLUMNS else a[:, k] for c, a in cols.items()}
+            yr_col = yr_col[:, k]
+            cfg = {**{key: v for key, v in cfg.items() if key != "axis"},
+                   **next(t for t in cfg.get("axis", []) if t.get("name") == axis)}
     n = cols["index"].size
     if n == 0 or any(c.size != n for c in (*cols.values(), yr_col)):
         raise InputError(f"{path}: the record holds no rows" if n == 0 else
@@ -301,7 +312,7 @@ class Summary:
 
 
 def summarize(path: str | Path, frequency_hz: float | None = None, window_s: tuple[float, float] | None = None,
-              chunk_rows: int = CHUNK_ROWS) -> Summary:
+              chunk_rows: int = CHUNK_ROWS, axis: str | None = None) -> Summary:
     """``metrics(load_run(path), frequency_hz)`` without loading the record: the record is
     read in place (``piezolin.record.open_record``), ``chunk_rows`` rows at a time, in five
     passes (the skipped ticks; the readings' rules; the run's ticks; sums and the input's
@@ -311,12 +322,27 @@ def summarize(path: str | Path, frequency_hz: float | None = None, window_s: tup
     equal to rounding. ``frequency_hz`` defaults to the record's reference's; with
     ``window_s = (start, end)`` [s] the metrics and figures cover the whole steady periods in
     that part of the run, every tick of them when it is short (``DETAIL_TICKS``).
-    ``InputError`` or ``RecordError`` (both ``ValueError``) name the file and the problem."""
+    ``axis``: of a record of several axes (``record_axes``), the one named so (its reference's
+    frequency the default). ``InputError`` or ``RecordError`` (both ``ValueError``) name the
+    file and the problem."""
     with open_record(path) as rec:
+        if rec.axes is not None:
+            if axis not in rec.axes:
+                raise InputError(f"{path}: a record of the axes {', '.join(rec.axes)}: name one "
+                                 f"(axis = {axis!r} is not)")
+            return _summarize(rec.axis(axis), frequency_hz, window_s, chunk_rows)
+        if axis is not None:
+            raise InputError(f"{path}: a record of one axis, without names: axis = {axis!r} is not one")
         return _summarize(rec, frequency_hz, window_s, chunk_rows)
 
 
-def _summarize(rec: Record, frequency_hz: float | None, window_s: tuple[float, float] | None,
+def record_axes(path: str | Path) -> list[str] | None:
+    """The axes' names of the record at ``path``, None for one of a single axis without them."""
+    with open_record(path) as rec:
+        return rec.axes
+
+
+def _summarize(rec: RecordLike, frequency_hz: float | None, window_s: tuple[float, float] | None,
                chunk_rows: int) -> Summary:
     path, n = str(rec.path), rec.rows
     if n == 0:
@@ -381,6 +407,16 @@ def _summarize(rec: Record, frequency_hz: float | None, window_s: tuple[float, f
     )
 
 
+def _summaries(path: str | Path, frequency_hz: float | None, window_s: tuple[float, float] | None,
+               chunk_rows: int) -> dict[str, Summary]:
+    """The record's summary under its file's stem, or each axis's under ``STEM.AXIS``."""
+    stem = Path(path).stem
+    axes = record_axes(path)
+    if axes is None:
+        return {stem: summarize(path, frequency_hz, window_s, chunk_rows)}
+    return {f"{stem}.{a}": summarize(path, frequency_hz, window_s, chunk_rows, axis=a) for a in axes}
+
+
 def _reference_frequency(config: dict[str, Any]) -> float | None:
     f = config.get("reference", {}).get("freq_hz")
     return float(f) if f else None
@@ -392,7 +428,7 @@ def _check_frequency(frequency_hz: float, rate_hz: float) -> None:
                          f"got {frequency_hz}")
 
 
-def _rate_hz(rec: Record, chunk_rows: int) -> float:
+def _rate_hz(rec: RecordLike, chunk_rows: int) -> float:
     """The record's tick rate: its statistics', or (records recovered by older versions) the
     median period of its deadlines, as ``load_run`` finds them."""
     rate = rec.stats.get("rate_hz")
@@ -425,7 +461,7 @@ def _median_of_counts(counts: dict[int, int]) -> float:
     return float(np.mean(out))
 
 
-def _run_ticks(rec: Record, readings: RecordReadings, chunk_rows: int) -> tuple[int, int]:
+def _run_ticks(rec: RecordLike, readings: RecordReadings, chunk_rows: int) -> tuple[int, int]:
     """``load_run``'s ticks, as positions ``(first, stop)``: from the first that followed the
     reference (not the ramp, a finite reference) with a reading at or around it, up to the
     first after it that did not. The whole columns are read (their CRC-32 checked)."""
@@ -476,7 +512,7 @@ def _steady_ticks(path: str, index0: int, n: int, rate: float, f: float, first: 
     return a, a + int(round(whole * per))
 
 
-def _placed(rec: Record, readings: RecordReadings, start: int, stop: int,
+def _placed(rec: RecordLike, readings: RecordReadings, start: int, stop: int,
             chunk_rows: int) -> Iterator[tuple[int, FloatArray, FloatArray]]:
     """The ticks at positions ``start`` to ``stop``, a chunk at a time: ``(first position,
     reference, the reading answering each tick or NaN)``."""
@@ -674,14 +710,15 @@ def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None
            chunk_rows: int = CHUNK_ROWS) -> dict[str, Any]:
     """Metrics and figures of a recorded run (and of another to compare with), each record
     read in chunks (``summarize``), in memory that does not grow with it; ``window_s``
-    ``(start, end)`` [s]: of the steady periods in that part of the runs."""
+    ``(start, end)`` [s]: of the steady periods in that part of the runs. A record of several
+    axes is reported axis by axis, each under ``STEM.AXIS``, at its own reference's frequency
+    unless ``frequency_hz``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    first = summarize(record, frequency_hz, window_s, chunk_rows)
-    f = first.frequency_hz
-    runs = {Path(record).stem: first}
+    runs = _summaries(record, frequency_hz, window_s, chunk_rows)
+    f = next(iter(runs.values())).frequency_hz
     if vs is not None:
-        runs[Path(vs).stem] = summarize(vs, f, window_s, chunk_rows)
+        runs.update(_summaries(vs, frequency_hz or f, window_s, chunk_rows))
     result: dict[str, Any] = {"frequency_hz": f}
     if window_s is not None:
         result["window_s"] = list(window_s)

@@ -68,6 +68,7 @@ mod _native {
         crate::errors::add_class_attributes(m)?;
         m.add("MAX_RATE_HZ", crate::rt::MAX_RATE_HZ)?;
         m.add("SLICE_S", crate::rt::SLICE_S)?;
+        m.add("MAX_AXES", piezolin_rt::MAX_AXES)?;
         m.add("DAC_DEFAULTS", crate::rt::dac_defaults(m.py())?)?;
         m.add("__version__", env!("CARGO_PKG_VERSION"))
     }

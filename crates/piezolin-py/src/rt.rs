@@ -11,7 +11,7 @@ use std::sync::Arc;
 use piezolin_core as core;
 use piezolin_rt as rt;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict};
+use pyo3::types::{PyBytes, PyDict, PyTuple};
 
 use crate::arrays::samples;
 use crate::errors::{self, finite_scalar, Cause};
@@ -149,10 +149,14 @@ impl PyReading {
 pub struct PyTick {
     /// Tick index (deadline number since the start).
     index: u64,
-    /// The int16 DAC code to send.
+    /// The int16 DAC code to send (of the first axis).
     code: i16,
-    /// The voltage it stands for [V].
+    /// The voltage it stands for [V] (of the first axis).
     u_v: f64,
+    /// Every axis's DAC code, in the axes' order.
+    codes: Vec<i16>,
+    /// Every axis's voltage [V], in the axes' order.
+    u_vs: Vec<f64>,
     /// Where the loop is after this tick.
     phase: PyPhase,
     /// Deadlines skipped before this one.
@@ -165,10 +169,10 @@ pub struct PyTick {
 impl PyTick {
     fn __repr__(&self) -> String {
         format!(
-            "Tick(index={}, code={}, u_v={:?}, phase={}, skipped={}, lateness_ns={})",
+            "Tick(index={}, codes={:?}, u_vs={:?}, phase={}, skipped={}, lateness_ns={})",
             self.index,
-            self.code,
-            self.u_v,
+            self.codes,
+            self.u_vs,
             self.phase.repr(),
             self.skipped,
             self.lateness_ns
@@ -592,16 +596,20 @@ fn limits_err(e: &core::ParameterError) -> PyErr {
 }
 
 /// The daemon's real-time loop (Rust): deadline scheduler, reference, compensator, safety,
-/// DAC codes, lateness statistics and the lock-free record ring, as `config` says. The bus I/O
-/// is the caller's: call `tick(reading)` once per period; it waits (GIL released) for the
-/// next deadline and returns what to send. Every tick's row is streamed to `rows_path` (a rows
-/// file whose header holds `rows_metadata`; see `piezolin.record`) or, with None, only counted.
-/// `ring` is the record ring's capacity [rows], `start_delay_s` the time to tick 0.
+/// DAC codes, lateness statistics and the lock-free record ring, as `config` says (a
+/// `LoopConfig`, or a list of 1 to `MAX_AXES` of them: one per axis, ticked together). The bus
+/// I/O is the caller's: call `tick(reading)` once per period; it waits (GIL released) for the
+/// next deadline and returns what to send. Every tick's rows (one per axis) are streamed to
+/// `rows_path` (a rows file whose header holds `rows_metadata`; see `piezolin.record`) or, with
+/// None, only counted. `ring` is the record ring's capacity [ticks], `start_delay_s` the time
+/// to tick 0.
 #[pyclass(module = "piezolin._native", name = "RtLoop", unsendable)]
 pub struct PyRtLoop {
     inner: rt::RtLoop,
     live: Option<Arc<rt::LiveInput>>,
     rate_hz: f64,
+    /// The readings handed to a tick, one per axis (kept: no allocation per tick).
+    readings: Vec<rt::Reading>,
 }
 
 #[pymethods]
@@ -609,7 +617,7 @@ impl PyRtLoop {
     #[new]
     #[pyo3(signature = (*, config, rows_path, rows_metadata, ring = 1 << 18, start_delay_s = 0.01))]
     fn new(
-        config: &PyLoopConfig,
+        config: &Bound<'_, PyAny>,
         rows_path: Option<PathBuf>,
         rows_metadata: &str,
         ring: usize,
@@ -621,14 +629,28 @@ impl PyRtLoop {
                 Cause::named("ring").value(ring as f64).expected(">= 2"),
             ));
         }
-        let (reference, live) = match &config.reference {
-            ReferenceSpec::Signal(r) => (r.clone(), None),
-            ReferenceSpec::Live { initial } => {
-                let input = Arc::new(rt::LiveInput::default());
-                input.touch(rt::monotonic_ns());
-                (rt::Reference::Live(rt::LiveState::new(input.clone(), *initial)), Some(input))
-            }
-        };
+        let configs = axis_configs(config)?;
+        let first = configs[0].get();
+        let mut live = None;
+        let mut axes = Vec::with_capacity(configs.len());
+        for c in &configs {
+            let c = c.get();
+            let reference = match &c.reference {
+                ReferenceSpec::Signal(r) => r.clone(),
+                ReferenceSpec::Live { initial } => {
+                    let input = Arc::new(rt::LiveInput::default());
+                    input.touch(rt::monotonic_ns());
+                    live = Some(input.clone());
+                    rt::Reference::Live(rt::LiveState::new(input, *initial))
+                }
+            };
+            axes.push(rt::AxisSpec {
+                reference,
+                pipeline: c.pipeline.clone(),
+                ramp_v_per_s: c.ramp_v_per_s,
+                sensor_offset_um: c.sensor_offset_um,
+            });
+        }
         let sink = match &rows_path {
             Some(p) => rt::Sink::create_file(p, rows_metadata).map_err(|e| {
                 errors::parameter(
@@ -639,36 +661,36 @@ impl PyRtLoop {
             None => rt::Sink::Discard,
         };
         rt::clock::set_timer_slack_1ns();
-        let inner = rt::RtLoop::new(
+        let inner = rt::RtLoop::with_axes(
             rt::Monotonic,
-            config.period_ns,
-            config.spin_ns,
-            reference,
-            config.pipeline.clone(),
-            config.ramp_v_per_s,
-            ring,
+            first.period_ns,
+            first.spin_ns,
+            axes,
+            ring.saturating_mul(configs.len()),
             sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
-        )
-        .with_sensor_offset_um(config.sensor_offset_um);
-        Ok(Self { inner, live, rate_hz: config.rate_hz })
+        );
+        Ok(Self { inner, live, rate_hz: first.rate_hz, readings: Vec::with_capacity(rt::MAX_AXES) })
     }
 
     /// Closes the previous tick with `reading` (the latest reading, or one whose `y_um` is
     /// NaN when there is no new one: the previous one is kept; every row closed carries it,
-    /// its tick and its flags), waits for the next deadline (GIL released) and returns what to
-    /// send, or None once the safe-stop ramp has reached 0 V.
-    fn tick(&mut self, py: Python<'_>, reading: &Bound<'_, PyReading>) -> Option<PyTick> {
-        let reading = reading.get().value();
-        let inner = &mut self.inner;
-        py.detach(|| inner.tick(reading)).map(|t| PyTick {
+    /// its tick and its flags; several axes: a tuple of one reading per axis), waits for the
+    /// next deadline (GIL released) and returns what to send, or None once the safe-stop ramp
+    /// has reached 0 V. Raises InputError naming `reading` if it is neither.
+    fn tick(&mut self, py: Python<'_>, reading: &Bound<'_, PyAny>) -> PyResult<Option<PyTick>> {
+        self.take(reading)?;
+        let (inner, readings) = (&mut self.inner, &self.readings);
+        Ok(py.detach(|| inner.tick_axes(readings)).map(|t| PyTick {
             index: t.index,
             code: t.code,
             u_v: t.u_v,
+            codes: t.codes[..t.axes].to_vec(),
+            u_vs: t.u_vs[..t.axes].to_vec(),
             phase: t.phase.into(),
             skipped: t.skipped,
             lateness_ns: t.lateness_ns,
-        })
+        }))
     }
 
     /// Takes `reading` as `tick` does and waits (GIL released) for the next tick, at most
@@ -677,7 +699,7 @@ impl PyRtLoop {
     /// run every slice at any rate; at rates above 1/`max_wait_s` it is True at once.
     /// Raises InputError naming `max_wait_s` if it is negative or NaN.
     #[pyo3(signature = (reading, *, max_wait_s))]
-    fn wait(&mut self, py: Python<'_>, reading: &Bound<'_, PyReading>, max_wait_s: f64) -> PyResult<bool> {
+    fn wait(&mut self, py: Python<'_>, reading: &Bound<'_, PyAny>, max_wait_s: f64) -> PyResult<bool> {
         if max_wait_s.is_nan() || max_wait_s < 0.0 {
             return Err(errors::input(
                 format!("max_wait_s must be >= 0, got {max_wait_s}"),
@@ -686,9 +708,9 @@ impl PyRtLoop {
         }
         // Saturates: inf waits for the deadline itself.
         let max_wait_ns = (max_wait_s * 1e9) as u64;
-        let reading = reading.get().value();
-        let inner = &mut self.inner;
-        Ok(py.detach(|| inner.wait(reading, max_wait_ns)))
+        self.take(reading)?;
+        let (inner, readings) = (&mut self.inner, &self.readings);
+        Ok(py.detach(|| inner.wait_axes(readings, max_wait_ns)))
     }
 
     /// Starts the safe stop: the voltage ramps to 0 V from the next tick. Below 100 Hz the
@@ -736,9 +758,9 @@ impl PyRtLoop {
             lateness_mean_us: h.mean_ns() * 1e-3,
             caller_p50_us: self.inner.caller.quantile_ns(0.5) as f64 * 1e-3,
             caller_p99_us: self.inner.caller.quantile_ns(0.99) as f64 * 1e-3,
-            clipped: p.clipped,
-            slewed: p.slewed,
-            faults: p.faults,
+            clipped: self.inner.pipelines().map(|p| p.clipped).sum(),
+            slewed: self.inner.pipelines().map(|p| p.slewed).sum(),
+            faults: self.inner.pipelines().map(|p| p.faults).sum(),
             ring_overflow: self.inner.ring_overflow(),
             rows_lost: self.inner.record_lost(),
             rows_recorded: self.inner.recorded(),
@@ -758,9 +780,74 @@ impl PyRtLoop {
     /// was. Read the rows with `piezolin.record.read_rows`.
     fn finish(&mut self, py: Python<'_>, sent: bool) -> PyFinished {
         let inner = &mut self.inner;
+        let axes = inner.axes() as u64;
         let done = py.detach(|| inner.finish(sent));
-        PyFinished { rows: done.count, lost: done.lost, error: done.error }
+        PyFinished { rows: done.count / axes, lost: done.lost.div_ceil(axes), error: done.error }
     }
+}
+
+impl PyRtLoop {
+    /// `reading` (a Reading, or a tuple of one per axis) into `self.readings`.
+    fn take(&mut self, reading: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.readings.clear();
+        if let Ok(r) = reading.cast::<PyReading>() {
+            self.readings.push(r.get().value());
+            return Ok(());
+        }
+        let axes = self.inner.axes();
+        let bad = || {
+            errors::input(
+                format!("reading must be a Reading or a tuple of {axes} Readings (one per axis), got {reading}"),
+                Cause::named("reading"),
+            )
+        };
+        let tuple = reading.cast::<PyTuple>().map_err(|_| bad())?;
+        if tuple.len() != axes {
+            return Err(bad());
+        }
+        for r in tuple.iter() {
+            self.readings.push(r.cast::<PyReading>().map_err(|_| bad())?.get().value());
+        }
+        Ok(())
+    }
+}
+
+/// The axes' settings of one loop: a `LoopConfig`, or a list of 1 to `MAX_AXES` of them at
+/// one rate and spin (a live reference on one axis only, of a single-axis loop).
+fn axis_configs<'py>(config: &Bound<'py, PyAny>) -> PyResult<Vec<Bound<'py, PyLoopConfig>>> {
+    if let Ok(c) = config.cast::<PyLoopConfig>() {
+        return Ok(vec![c.clone()]);
+    }
+    let bad = |why: String| errors::parameter(why, Cause::named("config"));
+    let configs: Vec<Bound<'py, PyLoopConfig>> = config.extract().map_err(|_| {
+        bad(format!(
+            "config must be a LoopConfig or a list of them, got {}",
+            config.get_type().name().map_or_else(|_| "?".into(), |n| n.to_string())
+        ))
+    })?;
+    if !(1..=rt::MAX_AXES).contains(&configs.len()) {
+        return Err(bad(format!("config must hold 1 to {} axes, got {}", rt::MAX_AXES, configs.len())));
+    }
+    let first = configs[0].get();
+    for (k, c) in configs.iter().enumerate() {
+        let c = c.get();
+        if c.period_ns != first.period_ns || c.spin_ns != first.spin_ns {
+            return Err(bad(format!(
+                "every axis runs at one rate and spin: axis {k} has rate_hz {} and spin_us {}, axis 0 {} and {}",
+                c.rate_hz,
+                c.spin_ns as f64 / 1e3,
+                first.rate_hz,
+                first.spin_ns as f64 / 1e3
+            )));
+        }
+        if configs.len() > 1 && matches!(c.reference, ReferenceSpec::Live { .. }) {
+            return Err(errors::parameter(
+                format!("axis {k}: a live (socket) reference drives a single-axis loop only"),
+                Cause::named("reference.kind"),
+            ));
+        }
+    }
+    Ok(configs)
 }
 
 /// The rows file's layout, as `piezolin_rt::record` writes it: `magic` (bytes), `row_bytes`,

@@ -34,6 +34,9 @@ pub enum Phase {
     Done,
 }
 
+/// The most axes one loop drives.
+pub const MAX_AXES: usize = 4;
+
 /// What to send this tick.
 /// See [`RtLoop`] for an example.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,10 +44,16 @@ pub struct TickOut {
     /// The tick's number since start (continuous with skipped ticks): the setpoint frame's
     /// sequence number is its low byte.
     pub index: u64,
-    /// DAC code to send (−32767…32767).
+    /// DAC code to send (−32767…32767), of the first axis.
     pub code: i16,
-    /// The actuator voltage that code commands [V].
+    /// The actuator voltage that code commands [V], of the first axis.
     pub u_v: f64,
+    /// Each axis's DAC code, in the axes' order (the first [`TickOut::axes`] hold values).
+    pub codes: [i16; MAX_AXES],
+    /// Each axis's voltage [V], in the axes' order.
+    pub u_vs: [f64; MAX_AXES],
+    /// How many axes the loop drives.
+    pub axes: usize,
     /// Where the loop is after this tick.
     pub phase: Phase,
     /// Deadlines skipped just before this tick.
@@ -53,9 +62,69 @@ pub struct TickOut {
     pub lateness_ns: u64,
 }
 
-/// The daemon's real-time loop: scheduler, reference, pipeline, statistics and record.
-/// The caller sends each tick's frame between two [`RtLoop::tick`] calls and passes back the
-/// latest reading; every deadline, served or skipped, becomes one record row.
+/// One axis as the loop is given it: what it follows, how that becomes a voltage, how fast a
+/// stop ramps it down and where its sensor reads at rest.
+#[derive(Debug, Clone)]
+pub struct AxisSpec {
+    /// The axis's reference.
+    pub reference: Reference,
+    /// The axis's pipeline (mode, limits, DAC).
+    pub pipeline: Pipeline,
+    /// The safe-stop ramp rate [V/s], `> 0`.
+    pub ramp_v_per_s: f64,
+    /// The sensor's reading with the actuator at rest [µm, finite], taken off every reading.
+    pub sensor_offset_um: f64,
+}
+
+/// One axis of a running loop: its reference, pipeline, latest reading and open row.
+struct Axis {
+    reference: Reference,
+    /// How far ahead the reference is sampled for the pipeline [ticks, fractional]; `None`
+    /// for a live reference or no preview.
+    preview: Option<f64>,
+    pipeline: Pipeline,
+    ramp_v_per_s: f64,
+    ramp_step_v: f64,
+    /// The latest reading taken in: every row closed from now on carries it.
+    last: Reading,
+    sensor_offset_um: f64,
+    /// The last tick's reference sample (NaN on the ramp).
+    last_reference: f64,
+    /// The row of the tick last served, closed at the next call.
+    pending: Row,
+}
+
+impl Axis {
+    /// Keeps `reading` as the latest if it holds a value (relative to rest, its flags reduced
+    /// to the reading's).
+    fn take_reading(&mut self, reading: Reading) {
+        if reading.y_um.is_finite() {
+            self.last = Reading {
+                y_um: reading.y_um - self.sensor_offset_um,
+                flags: reading.flags & record::reading_flags::MASK,
+                ..reading
+            };
+        }
+    }
+
+    /// `row` closed with the latest reading.
+    fn close(&self, mut row: Row) -> Row {
+        row.y_um = self.last.y_um;
+        row.y_tick = self.last.tick;
+        row.flags |= self.last.flags;
+        row
+    }
+}
+
+/// The daemon's real-time loop: scheduler, the axes' references and pipelines, statistics and
+/// record. The caller sends each tick's frame between two [`RtLoop::tick`] calls and passes
+/// back the latest reading; every deadline, served or skipped, becomes one record row per axis.
+///
+/// Several axes ([`RtLoop::with_axes`], up to [`MAX_AXES`]) share the one deadline grid: every
+/// tick computes all of them, the rows of a tick are stored together (axis by axis, so the
+/// rows file holds `axes` rows per tick), and they have one phase: a stop ramps every axis to
+/// 0 V, and the loop is done when all are there. The reference of every axis begins at the
+/// same tick (the longest of their previews, [`RtLoop::lead_ticks`]); one that ends stops all.
 ///
 /// At slow rates the caller keeps control between ticks with [`RtLoop::wait`]: it sleeps at
 /// most a given slice and says whether the next tick is due, so stop requests and bus checks
@@ -105,19 +174,15 @@ pub struct RtLoop<C: Clock = Monotonic> {
     clock: C,
     sched: Scheduler,
     period_s: f64,
-    reference: Reference,
-    /// How far ahead the reference is sampled for the pipeline [ticks, fractional]; `None`
-    /// for a live reference or no preview.
-    preview: Option<f64>,
-    /// Ticks the reference's start value is held before the reference begins: the preview's,
-    /// rounded up (0 without one), so that the pipeline sees the start coming.
+    axes: Vec<Axis>,
+    /// Ticks every reference's start value is held before the references begin: the longest
+    /// preview, rounded up (0 without one), so that each pipeline sees the start coming.
     lead: u64,
-    pipeline: Pipeline,
-    ramp_step_v: f64,
     phase: Phase,
     recorder: record::Recorder,
     writer: Option<record::Writer>,
-    pending: Option<Row>,
+    /// Whether the axes hold the open rows of a tick served.
+    pending: bool,
     /// Lateness of every served tick.
     pub lateness: Histogram,
     /// The caller's time per tick: from a tick's return to the next call into the loop
@@ -127,14 +192,7 @@ pub struct RtLoop<C: Clock = Monotonic> {
     /// When the last tick returned [ns]; 0: the caller's time is being measured no more.
     returned_ns: u64,
     ticks: u64,
-    /// The latest reading taken in: every row closed from now on carries it.
-    last: Reading,
-    /// The sensor's reading with the actuator at rest [µm], taken off every reading.
-    sensor_offset_um: f64,
-    /// The last tick's reference sample (NaN on the ramp).
-    last_reference: f64,
     ended: bool,
-    ramp_v_per_s: f64,
     /// Ticks still to serve at 0 V once the ramp is done ([`RtLoop::rest`]).
     rest_ticks: u64,
 }
@@ -145,11 +203,11 @@ impl<C: Clock> RtLoop<C> {
     /// ramp's ticks.
     pub const SLICE_NS: u64 = 10_000_000;
 
-    /// A loop whose tick 0 falls `start_delay_ns` from now. `period_ns` is the tick period
-    /// [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to a busy-wait
-    /// [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop ramp rate
-    /// [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the rows of a
-    /// writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
+    /// A loop of one axis whose tick 0 falls `start_delay_ns` from now. `period_ns` is the
+    /// tick period [ns], `> 0`; `spin_ns` how long before each deadline the sleep gives way to
+    /// a busy-wait [ns] (capped at the period; 0: sleep only). `ramp_v_per_s` is the safe-stop
+    /// ramp rate [V/s], `> 0`; `ring` the record ring's capacity in rows (it must absorb the
+    /// rows of a writer stall: the daemon uses 2¹⁸), `sink` where the rows go. With the complete
     /// compensator a reference known in advance (all but a live one) reaches the pipeline
     /// [`Pipeline::preview_s`] early (functions of time exactly, samples interpolated linearly
     /// between the two ticks around it), so the output is on time; the record keeps the
@@ -163,7 +221,7 @@ impl<C: Clock> RtLoop<C> {
     /// If `period_ns` is 0.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        mut clock: C,
+        clock: C,
         period_ns: u64,
         spin_ns: u64,
         reference: Reference,
@@ -173,47 +231,82 @@ impl<C: Clock> RtLoop<C> {
         sink: Sink,
         start_delay_ns: u64,
     ) -> Self {
+        let axis = AxisSpec { reference, pipeline, ramp_v_per_s, sensor_offset_um: 0.0 };
+        Self::with_axes(clock, period_ns, spin_ns, vec![axis], ring, sink, start_delay_ns)
+    }
+
+    /// A loop of `axes` (1 to [`MAX_AXES`]) on one deadline grid, as [`RtLoop::new`] says
+    /// (`ring` counts rows of every axis: `axes` per tick).
+    ///
+    /// # Panics
+    /// If `period_ns` is 0, `axes` is empty or longer than [`MAX_AXES`], or an axis's sensor
+    /// offset is not finite.
+    pub fn with_axes(
+        mut clock: C,
+        period_ns: u64,
+        spin_ns: u64,
+        axes: Vec<AxisSpec>,
+        ring: usize,
+        sink: Sink,
+        start_delay_ns: u64,
+    ) -> Self {
+        assert!((1..=MAX_AXES).contains(&axes.len()), "1 to {MAX_AXES} axes, got {}", axes.len());
         let start = clock.now_ns() + start_delay_ns;
         let (recorder, writer) = record::channel(ring, sink);
         let period_s = period_ns as f64 * 1e-9;
-        let ahead_s = pipeline.preview_s();
-        let preview = (ahead_s > 0.0 && !matches!(reference, Reference::Live(_))).then(|| ahead_s / period_s);
+        let mut lead = 0;
+        let axes = axes
+            .into_iter()
+            .map(|a| {
+                assert!(a.sensor_offset_um.is_finite(), "sensor offset must be finite, got {}", a.sensor_offset_um);
+                let ahead_s = a.pipeline.preview_s();
+                let preview = (ahead_s > 0.0 && !matches!(a.reference, Reference::Live(_))).then(|| ahead_s / period_s);
+                if preview.is_some() {
+                    lead = lead.max(piezolin_core::lead_samples(ahead_s, period_s) as u64);
+                }
+                Axis {
+                    reference: a.reference,
+                    preview,
+                    pipeline: a.pipeline,
+                    ramp_v_per_s: a.ramp_v_per_s,
+                    ramp_step_v: a.ramp_v_per_s * period_s,
+                    last: Reading::NONE,
+                    sensor_offset_um: a.sensor_offset_um,
+                    last_reference: f64::NAN,
+                    pending: Row::default(),
+                }
+            })
+            .collect();
         Self {
             sched: Scheduler::new(period_ns, spin_ns, start),
             clock,
             period_s,
-            reference,
-            preview,
-            lead: if preview.is_some() { piezolin_core::lead_samples(ahead_s, period_s) as u64 } else { 0 },
-            pipeline,
-            ramp_step_v: ramp_v_per_s * period_s,
+            axes,
+            lead,
             phase: Phase::Running,
             recorder,
             writer: Some(writer),
-            pending: None,
+            pending: false,
             lateness: Histogram::new(),
             caller: Histogram::new(),
             returned_ns: 0,
             ticks: 0,
-            last: Reading::NONE,
-            sensor_offset_um: 0.0,
-            last_reference: f64::NAN,
             ended: false,
-            ramp_v_per_s,
             rest_ticks: 0,
         }
     }
 
     /// Readings are positions relative to rest, as references are: `offset_um` [µm, finite],
     /// the sensor's reading with the actuator at rest (0 V, relaxed), is taken off every
-    /// reading before it is recorded. Default 0: readings are recorded as the sensor gives them.
+    /// reading of the first axis before it is recorded. Default 0: readings are recorded as the
+    /// sensor gives them. (Several axes: [`AxisSpec::sensor_offset_um`].)
     ///
     /// # Panics
     /// If `offset_um` is not finite.
     #[must_use]
     pub fn with_sensor_offset_um(mut self, offset_um: f64) -> Self {
         assert!(offset_um.is_finite(), "sensor offset must be finite, got {offset_um}");
-        self.sensor_offset_um = offset_um;
+        self.axes[0].sensor_offset_um = offset_um;
         self
     }
 
@@ -222,9 +315,20 @@ impl<C: Clock> RtLoop<C> {
         self.phase
     }
 
-    /// The pipeline, with its counters and (in compensated mode) the compensator's state.
+    /// How many axes the loop drives.
+    pub fn axes(&self) -> usize {
+        self.axes.len()
+    }
+
+    /// The first axis's pipeline, with its counters and (in compensated mode) the
+    /// compensator's state.
     pub fn pipeline(&self) -> &Pipeline {
-        &self.pipeline
+        &self.axes[0].pipeline
+    }
+
+    /// Every axis's pipeline, in the axes' order.
+    pub fn pipelines(&self) -> impl Iterator<Item = &Pipeline> {
+        self.axes.iter().map(|a| &a.pipeline)
     }
 
     /// The scheduler, with its count of missed deadlines.
@@ -237,20 +341,21 @@ impl<C: Clock> RtLoop<C> {
         self.ticks
     }
 
-    /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the first
-    /// tick and on the safe-stop ramp).
+    /// The last served tick's reference sample of the first axis (µm, or V in voltage mode;
+    /// NaN before the first tick and on the safe-stop ramp).
     pub fn last_reference(&self) -> f64 {
-        self.last_reference
+        self.axes[0].last_reference
     }
 
-    /// Whether the reference ran out (a file or chirp reference).
+    /// Whether a reference ran out (a file or chirp reference).
     pub fn reference_ended(&self) -> bool {
         self.ended
     }
 
-    /// Rows lost because the record ring was full (0 unless the writer thread fell behind).
+    /// Ticks whose rows were lost because the record ring was full (0 unless the writer
+    /// thread fell behind).
     pub fn ring_overflow(&self) -> u64 {
-        self.recorder.overflow()
+        self.recorder.overflow().div_ceil(self.axes.len() as u64)
     }
 
     /// Start the safe stop: from the next tick the voltage ramps to 0 V.
@@ -270,7 +375,9 @@ impl<C: Clock> RtLoop<C> {
             };
             let first = self.clock.now_ns().max(after_last);
             self.sched.regrid(first, Self::SLICE_NS);
-            self.ramp_step_v = self.ramp_v_per_s * Self::SLICE_NS as f64 * 1e-9;
+            for a in &mut self.axes {
+                a.ramp_step_v = a.ramp_v_per_s * Self::SLICE_NS as f64 * 1e-9;
+            }
         }
     }
 
@@ -289,12 +396,20 @@ impl<C: Clock> RtLoop<C> {
     ///
     /// With `max_wait_ns` at least the period this returns `true` at once and changes nothing.
     pub fn wait(&mut self, reading: Reading, max_wait_ns: u64) -> bool {
+        self.wait_axes(&[reading], max_wait_ns)
+    }
+
+    /// [`RtLoop::wait`] with a reading per axis (`readings[i]` is axis `i`'s; missing ones
+    /// are [`Reading::NONE`]).
+    pub fn wait_axes(&mut self, readings: &[Reading], max_wait_ns: u64) -> bool {
         let now = self.clock.now_ns();
         self.caller_returned(now);
-        self.take_reading(reading);
-        if let Some(row) = self.pending.as_mut() {
-            if row.send_ns == 0 {
-                row.send_ns = now;
+        self.take_readings(readings);
+        if self.pending {
+            for a in &mut self.axes {
+                if a.pending.send_ns == 0 {
+                    a.pending.send_ns = now;
+                }
             }
         }
         let slice_end = now.saturating_add(max_wait_ns);
@@ -314,52 +429,16 @@ impl<C: Clock> RtLoop<C> {
         }
     }
 
-    /// Keeps `reading` as the latest if it holds a value (relative to rest, its flags reduced
-    /// to the reading's).
-    fn take_reading(&mut self, reading: Reading) {
-        if reading.y_um.is_finite() {
-            self.last = Reading {
-                y_um: reading.y_um - self.sensor_offset_um,
-                flags: reading.flags & record::reading_flags::MASK,
-                ..reading
-            };
+    fn take_readings(&mut self, readings: &[Reading]) {
+        for (a, r) in self.axes.iter_mut().zip(readings) {
+            a.take_reading(*r);
         }
     }
 
-    /// Ticks the reference begins into the run (its start value held before): the preview
-    /// rounded up, 0 without one.
+    /// Ticks the references begin into the run (their start values held before): the longest
+    /// preview rounded up, 0 without one.
     pub fn lead_ticks(&self) -> u64 {
         self.lead
-    }
-
-    /// The on-time reference for tick `index`: its start value for the first
-    /// [`RtLoop::lead_ticks`], then the reference from its start; `None` once it has ended.
-    #[inline]
-    fn on_time(&mut self, index: u64, now_ns: u64) -> Option<f64> {
-        let k = index.saturating_sub(self.lead);
-        self.reference.sample(k, k as f64 * self.period_s, now_ns)
-    }
-
-    /// What the pipeline gets for tick `index` whose on-time reference is `r`: the reference
-    /// [`Pipeline::preview_s`] ahead when there is a preview (past the end of a file, its last
-    /// sample held; before the reference begins, its start value), `r` otherwise.
-    #[inline]
-    fn previewed(&mut self, index: u64, r: f64, now_ns: u64) -> f64 {
-        match self.preview {
-            None => r,
-            Some(ticks) => {
-                // Where the horizon falls in the reference's own ticks; before its start, the
-                // start value (the on-time reference there).
-                let at = index as f64 + ticks - self.lead as f64;
-                if at <= 0.0 {
-                    return r;
-                }
-                let k = index.saturating_sub(self.lead);
-                self.reference
-                    .sample_ahead(k, k as f64 * self.period_s, at - k as f64, self.period_s, now_ns)
-                    .unwrap_or(r)
-            }
-        }
     }
 
     /// Closes the previous tick (its frame has been sent; `reading` is the latest reading,
@@ -368,15 +447,24 @@ impl<C: Clock> RtLoop<C> {
     /// (and the ticks at rest asked for, [`RtLoop::rest`], are served).
     /// Every row closed carries the latest reading, its tick and its flags.
     pub fn tick(&mut self, reading: Reading) -> Option<TickOut> {
+        self.tick_axes(&[reading])
+    }
+
+    /// [`RtLoop::tick`] with a reading per axis (`readings[i]` is axis `i`'s; missing ones are
+    /// [`Reading::NONE`]): every axis's voltage for the same deadline.
+    pub fn tick_axes(&mut self, readings: &[Reading]) -> Option<TickOut> {
         let now = self.clock.now_ns();
         self.caller_returned(now);
-        self.take_reading(reading);
-        if let Some(mut row) = self.pending.take() {
-            if row.send_ns == 0 {
-                row.send_ns = now;
+        self.take_readings(readings);
+        if self.pending {
+            self.pending = false;
+            for a in &mut self.axes {
+                let mut row = a.pending;
+                if row.send_ns == 0 {
+                    row.send_ns = now;
+                }
+                self.recorder.push(a.close(row));
             }
-            self.close(&mut row);
-            self.recorder.push(row);
         }
         if self.phase == Phase::Done {
             if self.rest_ticks == 0 {
@@ -386,103 +474,145 @@ impl<C: Clock> RtLoop<C> {
         }
         let tick = self.sched.wait(&mut self.clock);
         self.lateness.record(tick.lateness_ns());
+        let (lead, period_s, running) = (self.lead, self.period_s, self.phase == Phase::Running);
         for i in tick.index - tick.skipped..tick.index {
             // What should have been sent, beside what the actuator held; the compensator's
             // model holds it too.
             let deadline = self.sched.deadline_of(i);
-            let sampled = match self.phase {
-                Phase::Running => self.on_time(i, deadline),
-                _ => None,
-            };
-            let (yr, ahead) = match sampled {
-                Some(r) => (r, self.previewed(i, r, deadline)),
-                None => (f64::NAN, f64::NAN),
-            };
-            self.pipeline.hold(ahead);
-            let u = self.pipeline.u_v();
-            self.recorder.push(Row {
-                index: i,
-                deadline_ns: deadline,
-                send_ns: 0,
-                yr,
-                u_v: u,
-                code: self.pipeline.dac().code(u),
-                y_um: self.last.y_um,
-                y_tick: self.last.tick,
-                flags: flags::SKIPPED | self.last.flags,
-            });
-        }
-        let (out, yr) = match self.phase {
-            Phase::Running => {
-                if let Some(r) = self.on_time(tick.index, tick.woke_ns) {
-                    // The record keeps the on-time reference; the pipeline gets it previewed.
-                    let ahead = self.previewed(tick.index, r, tick.woke_ns);
-                    (self.pipeline.step(ahead), r)
-                } else {
-                    self.ended = true;
-                    self.begin_ramp();
-                    (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN)
-                }
+            for a in &mut self.axes {
+                let (yr, ahead) = match running.then(|| on_time(a, lead, period_s, i, deadline)).flatten() {
+                    Some(r) => (r, previewed(a, lead, period_s, i, r, deadline)),
+                    None => (f64::NAN, f64::NAN),
+                };
+                a.pipeline.hold(ahead);
+                let u = a.pipeline.u_v();
+                self.recorder.push(Row {
+                    index: i,
+                    deadline_ns: deadline,
+                    send_ns: 0,
+                    yr,
+                    u_v: u,
+                    code: a.pipeline.dac().code(u),
+                    y_um: a.last.y_um,
+                    y_tick: a.last.tick,
+                    flags: flags::SKIPPED | a.last.flags,
+                });
             }
-            _ => (self.pipeline.ramp_step(self.ramp_step_v), f64::NAN),
-        };
-        if self.phase == Phase::Ramping && out.u_v == 0.0 {
-            self.phase = Phase::Done;
         }
-        self.ticks += 1;
-        self.last_reference = yr;
-        self.pending = Some(Row {
+        // Every axis's on-time reference first: one that ended stops them all this tick.
+        let mut on = [None; MAX_AXES];
+        if self.phase == Phase::Running {
+            for (a, r) in self.axes.iter_mut().zip(&mut on) {
+                *r = on_time(a, lead, period_s, tick.index, tick.woke_ns);
+            }
+            if on[..self.axes.len()].iter().any(Option::is_none) {
+                self.ended = true;
+                self.begin_ramp();
+            }
+        }
+        let mut out = TickOut {
             index: tick.index,
-            deadline_ns: tick.deadline_ns,
-            send_ns: 0,
-            yr,
-            u_v: out.u_v,
-            code: out.code,
-            y_um: f64::NAN,
-            y_tick: -1,
-            flags: out.flags,
-        });
-        self.returned_ns = self.clock.now_ns().max(1);
-        Some(TickOut {
-            index: tick.index,
-            code: out.code,
-            u_v: out.u_v,
+            code: 0,
+            u_v: 0.0,
+            codes: [0; MAX_AXES],
+            u_vs: [0.0; MAX_AXES],
+            axes: self.axes.len(),
             phase: self.phase,
             skipped: tick.skipped,
             lateness_ns: tick.lateness_ns(),
-        })
+        };
+        let mut at_rest = true;
+        for (k, a) in self.axes.iter_mut().enumerate() {
+            let (o, yr) = match on[k] {
+                // The record keeps the on-time reference; the pipeline gets it previewed.
+                Some(r) if self.phase == Phase::Running => {
+                    let ahead = previewed(a, lead, period_s, tick.index, r, tick.woke_ns);
+                    (a.pipeline.step(ahead), r)
+                }
+                _ => (a.pipeline.ramp_step(a.ramp_step_v), f64::NAN),
+            };
+            at_rest &= o.u_v == 0.0;
+            a.last_reference = yr;
+            a.pending = Row {
+                index: tick.index,
+                deadline_ns: tick.deadline_ns,
+                send_ns: 0,
+                yr,
+                u_v: o.u_v,
+                code: o.code,
+                y_um: f64::NAN,
+                y_tick: -1,
+                flags: o.flags,
+            };
+            out.codes[k] = o.code;
+            out.u_vs[k] = o.u_v;
+        }
+        if self.phase == Phase::Ramping && at_rest {
+            self.phase = Phase::Done;
+        }
+        self.pending = true;
+        self.ticks += 1;
+        (out.code, out.u_v, out.phase) = (out.codes[0], out.u_vs[0], self.phase);
+        self.returned_ns = self.clock.now_ns().max(1);
+        Some(out)
     }
 
     /// Closes the last tick (if its frame was sent, `sent`), waits for the writer to store
-    /// every row and says what it stored (the rows themselves for [`Sink::Memory`]).
+    /// every row and says what it stored (the rows themselves for [`Sink::Memory`], axis by
+    /// axis within each tick).
     pub fn finish(&mut self, sent: bool) -> Finished {
-        if let Some(mut row) = self.pending.take() {
-            if sent {
-                row.send_ns = self.clock.now_ns();
-            } else {
-                row.flags |= flags::SKIPPED;
+        if self.pending {
+            self.pending = false;
+            let now = self.clock.now_ns();
+            for a in &mut self.axes {
+                let mut row = a.pending;
+                if sent {
+                    row.send_ns = now;
+                } else {
+                    row.flags |= flags::SKIPPED;
+                }
+                self.recorder.push(a.close(row));
             }
-            self.close(&mut row);
-            self.recorder.push(row);
         }
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
     }
 
-    /// A row closed with the latest reading.
-    fn close(&self, row: &mut Row) {
-        row.y_um = self.last.y_um;
-        row.y_tick = self.last.tick;
-        row.flags |= self.last.flags;
-    }
-
-    /// Rows stored by the writer so far.
+    /// Ticks whose rows the writer stored so far (each tick's rows are stored together).
     pub fn recorded(&self) -> u64 {
-        self.writer.as_ref().map_or(0, record::Writer::len)
+        self.writer.as_ref().map_or(0, record::Writer::len) / self.axes.len() as u64
     }
 
-    /// Rows the writer could not store (a write error: disk full, file too large).
+    /// Rows the writer could not store (a write error: disk full, file too large), in ticks.
     pub fn record_lost(&self) -> u64 {
-        self.writer.as_ref().map_or(0, record::Writer::lost)
+        self.writer.as_ref().map_or(0, record::Writer::lost).div_ceil(self.axes.len() as u64)
+    }
+}
+
+/// The on-time reference of `axis` for tick `index`: its start value for the first `lead`
+/// ticks, then the reference from its start; `None` once it has ended.
+#[inline]
+fn on_time(axis: &mut Axis, lead: u64, period_s: f64, index: u64, now_ns: u64) -> Option<f64> {
+    let k = index.saturating_sub(lead);
+    axis.reference.sample(k, k as f64 * period_s, now_ns)
+}
+
+/// What `axis`'s pipeline gets for tick `index` whose on-time reference is `r`: the reference
+/// [`Pipeline::preview_s`] ahead when there is a preview (past the end of a file, its last
+/// sample held; before the reference begins, its start value), `r` otherwise.
+#[inline]
+fn previewed(axis: &mut Axis, lead: u64, period_s: f64, index: u64, r: f64, now_ns: u64) -> f64 {
+    match axis.preview {
+        None => r,
+        Some(ticks) => {
+            // Where the horizon falls in the reference's own ticks; before its start, the
+            // start value (the on-time reference there).
+            let at = index as f64 + ticks - lead as f64;
+            if at <= 0.0 {
+                return r;
+            }
+            let k = index.saturating_sub(lead);
+            axis.reference.sample_ahead(k, k as f64 * period_s, at - k as f64, period_s, now_ns).unwrap_or(r)
+        }
     }
 }
 
@@ -834,6 +964,87 @@ mod tests {
                 assert!((y - r.yr).abs() < 1e-6, "tick {}: {y} µm for {} µm", r.index, r.yr);
             }
         }
+    }
+
+    /// Two voltage-mode axes at 1 kHz: `x` on `rx` (its stop ramp 0.4 V per tick), `y` on `ry`
+    /// (0.25 V per tick), `y`'s sensor reading 1.5 µm at rest.
+    fn two_axes(stall: Option<(u64, u64)>, rx: Reference, ry: Reference) -> RtLoop<FakeClock> {
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let pipe = Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap();
+        let axis = |reference, ramp_v_per_s, sensor_offset_um| AxisSpec {
+            reference,
+            pipeline: pipe.clone(),
+            ramp_v_per_s,
+            sensor_offset_um,
+        };
+        RtLoop::with_axes(
+            FakeClock { now: 0, read_ns: 100, stall, sleeps: 0 },
+            1_000_000,
+            0,
+            vec![axis(rx, 400.0, 0.0), axis(ry, 250.0, 1.5)],
+            4096,
+            Sink::Memory,
+            1_000_000,
+        )
+    }
+
+    fn constant(v: f64) -> Reference {
+        Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: v, phase_rad: 0.0 }
+    }
+
+    #[test]
+    fn every_tick_serves_every_axis_and_a_stop_waits_for_the_slowest_ramp() {
+        let mut l = two_axes(Some((3, 2_500_000)), constant(8.0), constant(-6.0));
+        let mut outs = vec![];
+        for k in 0..6 {
+            let r = [Reading::at(f64::from(k), i64::from(k) - 1), Reading::at(10.0 + f64::from(k), i64::from(k) - 1)];
+            outs.push(l.tick_axes(&r).unwrap());
+        }
+        assert!(outs
+            .iter()
+            .all(|o| o.axes == 2 && o.codes[..2] == [Dac::default().code(8.0), Dac::default().code(-6.0)]));
+        assert_eq!((outs[0].code, outs[0].u_v), (outs[0].codes[0], 8.0));
+        assert_eq!(outs.iter().map(|o| o.skipped).sum::<u64>(), 2, "the stall skipped two deadlines");
+        // The stop: x ramps 8 V at 0.4 V per tick (20 ticks), y 6 V at 0.25 V (24 ticks); x
+        // holds 0 V meanwhile, and the loop is done once both are there.
+        l.begin_ramp();
+        let mut ramp = vec![];
+        while let Some(o) = l.tick_axes(&[]) {
+            ramp.push((o.u_vs[0], o.u_vs[1], o.phase));
+        }
+        assert_eq!(ramp.len(), 24);
+        assert_eq!(ramp.last().unwrap(), &(0.0, 0.0, Phase::Done));
+        assert!(ramp[..23].iter().all(|&(_, y, p)| y < 0.0 && p == Phase::Ramping));
+        assert!(ramp[19..].iter().all(|&(x, _, _)| x == 0.0));
+        let rows = l.finish(true).rows;
+        assert_eq!(rows.len(), 2 * (6 + 2 + 24), "two rows per deadline, skipped ones included");
+        for (pair, tick) in rows.chunks(2).zip(0u64..) {
+            assert_eq!((pair[0].index, pair[1].index), (tick, tick));
+            assert_eq!(pair[0].deadline_ns, pair[1].deadline_ns);
+            assert_eq!(pair[0].flags & flags::SKIPPED, pair[1].flags & flags::SKIPPED);
+        }
+        let skipped: Vec<u64> =
+            rows.iter().step_by(2).filter(|r| r.flags & flags::SKIPPED != 0).map(|r| r.index).collect();
+        assert_eq!(skipped, [2, 3]);
+        // Each axis's row carries its own reading, relative to its own rest.
+        let last_running = &rows[2 * 7..2 * 8];
+        assert_eq!((last_running[0].y_um, last_running[1].y_um), (5.0, 13.5));
+        assert_eq!((last_running[0].yr, last_running[1].yr), (8.0, -6.0));
+    }
+
+    #[test]
+    fn one_axis_reference_ending_stops_every_axis() {
+        let mut l = two_axes(None, Reference::Samples { values: vec![8.0; 3], repeat: false }, constant(-2.5));
+        let mut n = 0;
+        while let Some(o) = l.tick_axes(&[]) {
+            if n == 3 {
+                assert_eq!(o.phase, Phase::Ramping, "tick 3 finds x's file ended: both ramp");
+                assert_eq!(o.u_vs[1], -2.25);
+            }
+            n += 1;
+        }
+        assert!(l.reference_ended());
+        assert_eq!(n, 3 + 20, "x's 8 V ramp (20 ticks) is the longer; y's 2.5 V takes 10");
     }
 
     #[test]

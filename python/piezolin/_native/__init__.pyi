@@ -11,6 +11,7 @@ from piezolin._native import _bench as _bench
 
 __all__ = [
     "DAC_DEFAULTS",
+    "MAX_AXES",
     "MAX_RATE_HZ",
     "SLICE_S",
     "BoucWen",
@@ -50,6 +51,8 @@ __all__ = [
 __version__: str
 #: The highest loop rate [Hz].
 MAX_RATE_HZ: float
+#: The most axes one ``RtLoop`` drives.
+MAX_AXES: int
 #: The longest the daemon waits without checking its stops [s]; the safe ramp's longest period.
 SLICE_S: float
 
@@ -385,10 +388,16 @@ class Tick:
         """Tick index (deadline number since the start)."""
     @property
     def code(self) -> int:
-        """The int16 DAC code to send."""
+        """The int16 DAC code to send (of the first axis)."""
     @property
     def u_v(self) -> float:
-        """The voltage it stands for [V]."""
+        """The voltage it stands for [V] (of the first axis)."""
+    @property
+    def codes(self) -> list[int]:
+        """Every axis's DAC code, in the axes' order."""
+    @property
+    def u_vs(self) -> list[float]:
+        """Every axis's voltage [V], in the axes' order."""
     @property
     def phase(self) -> Phase:
         """Where the loop is after this tick."""
@@ -545,16 +554,16 @@ class RtLoop:
     def __new__(
         cls,
         *,
-        config: LoopConfig,
+        config: LoopConfig | Sequence[LoopConfig],
         rows_path: str | os.PathLike[str] | None,
         rows_metadata: str,
         ring: int = ...,
         start_delay_s: float = 0.01,
     ) -> RtLoop: ...
-    def tick(self, reading: Reading) -> Tick | None:
+    def tick(self, reading: Reading | tuple[Reading, ...]) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V (and the
         ticks asked for by ``rest`` are served)."""
-    def wait(self, reading: Reading, *, max_wait_s: float) -> bool:
+    def wait(self, reading: Reading | tuple[Reading, ...], *, max_wait_s: float) -> bool:
         """Waits at most ``max_wait_s`` for the next tick: True when it is due (call ``tick``),
         False after a slice that ended first."""
     def begin_ramp(self) -> None:

@@ -47,14 +47,29 @@ class ProfileError(ValueError):
 
 
 @dataclass(frozen=True)
+class AxisContext:
+    """One ``[[axis]]`` table as a profile's settings see it: its name, its channels as given
+    (None: not given; what a channel number means is the profile's, e.g. a CiA 401 module's
+    analog output and input) and its ``[amplifier]`` keys (``[axis.amplifier]`` over
+    ``[amplifier]``)."""
+
+    name: str
+    output: int | None
+    input: int | None
+    amplifier: dict[str, Any]
+
+
+@dataclass(frozen=True)
 class Context:
     """What a profile's settings may depend on beyond ``[device]``: the other sections as
-    checked (``[daemon]``, ``[amplifier]``, ``[bus]``) and the configuration's directory."""
+    checked (``[daemon]``, ``[amplifier]``, ``[bus]``), the configuration's directory and its
+    ``[[axis]]`` tables' channels (empty for a configuration of one axis without them)."""
 
     daemon: dict[str, Any]
     amplifier: dict[str, Any]
     bus: dict[str, Any]
     base: Path = Path(".")
+    axes: tuple[AxisContext, ...] = ()
 
     @property
     def rate_hz(self) -> float:
@@ -99,6 +114,8 @@ class Profile(ABC):
     #: Whether one simulated node serves every client of a plant process (a powered module
     #: stays on the bus between runs), instead of a fresh one per client.
     node_outlives_session: ClassVar[bool] = False
+    #: The most ``[[axis]]`` tables its link drives in one tick.
+    max_axes: ClassVar[int] = 1
 
     # -- configuration ------------------------------------------------------------------------
 
@@ -134,8 +151,9 @@ class Profile(ABC):
     # -- the simulated node -------------------------------------------------------------------
 
     @abstractmethod
-    def make_node(self, plant: Plant, node_id: int, now: float, **options: Any) -> Node:
-        """The simulated node around ``plant`` at ``node_id``, started at ``now`` (monotonic
+    def make_node(self, plant: Plant | list[Plant], node_id: int, now: float, **options: Any) -> Node:
+        """The simulated node around ``plant`` (a list: one plant per axis, at most
+        ``max_axes``; ``ProfileError`` for more) at ``node_id``, started at ``now`` (monotonic
         seconds); ``options`` as ``node_options`` makes them."""
 
     def node_options(self, given: dict[str, Any], seed: int | None) -> dict[str, Any]:

@@ -13,6 +13,7 @@ SYNC and synchronous PDOs.
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 import can
@@ -24,8 +25,17 @@ from piezolin.profiles import Context, PlantOption, Profile, ProfileError
 from piezolin.profiles.cia401 import cycle, startup
 from piezolin.profiles.cia401.device import Cia401Device
 from piezolin.profiles.cia401.link import Cia401Link
-from piezolin.profiles.cia401.settings import DEFAULT_NODE_ID, Settings
+from piezolin.profiles.cia401.settings import DEFAULT_NODE_ID, MAX_CHANNELS, Settings
 from piezolin.sim.plant import Plant
+
+
+def parse_matrix(text: str) -> list[list[float]]:
+    """``'1,0.02;0.05,1'`` as rows of numbers (``Coupling`` checks the matrix itself)."""
+    try:
+        return [[float(x) for x in row.split(",")] for row in text.split(";")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected rows of numbers, entries by ',' and rows by ';', e.g. "
+                                         f"'1,0.02;0.05,1', got {text!r}") from None
 
 
 class Cia401Profile(Profile):
@@ -36,6 +46,7 @@ class Cia401Profile(Profile):
     max_bus_load = 0.40
     tick_frames = "SYNC + setpoint RPDO + reading TPDO"
     node_outlives_session = True
+    max_axes = MAX_CHANNELS
     device_keys = {
         "daemon_node_id": checks.NODE_ID,
         "eds": checks.STR,
@@ -61,6 +72,9 @@ class Cia401Profile(Profile):
             "the sensor's scale on analog input 1 at 16 bits, µm per count (default 0.005: ±163.8 µm)")}),
         PlantOption("--sample-after-output", {"action": "store_true", "default": None, "help": (
             "sample the inputs after applying the new output at a SYNC (default: before)")}),
+        PlantOption("--coupling", {"type": parse_matrix, "default": None, "metavar": "K", "help": (
+            "with --channels N: the sensors' coupling matrix, N rows of N gains, rows by ';', e.g. "
+            "'1,0.02;0.05,1' (Y's sensor reads 5 %% of X; default: none)")}),
     )
 
     def settings(self, device: dict[str, Any], context: Context) -> Settings:
@@ -69,8 +83,11 @@ class Cia401Profile(Profile):
         if "eds" in table:
             table["eds"] = context.base / table["eds"]
         own = device.get("daemon_node_id", Settings.daemon_node_id)
+        # Each [[axis]] table's channels; an axis without them takes its number's.
+        channels = tuple((ax.output or k, ax.input or k) for k, ax in enumerate(context.axes, start=1))
         try:
-            link = Settings.from_table({**table, "startup_timeout_s": d["startup_timeout_s"]}, d["rate_hz"], own)
+            link = Settings.from_table({**table, "startup_timeout_s": d["startup_timeout_s"]}, d["rate_hz"], own,
+                                       channels)
         except (ValueError, TypeError) as e:
             raise ProfileError(str(e) if str(e).startswith("[device]") else f"[device] {e}") from e
         if d["heartbeat_timeout_s"] * 1000.0 <= link.heartbeat_ms:
@@ -78,13 +95,15 @@ class Cia401Profile(Profile):
                 f"[daemon] heartbeat_timeout_s = {d['heartbeat_timeout_s']:g}: must be longer than the module's "
                 f"heartbeat period, [device] heartbeat_ms = {link.heartbeat_ms}"
             )
-        span_v = max(abs(a["u_min_v"]), abs(a["u_max_v"])) / a["gain"]
-        if span_v > link.output.full_scale_v:
-            raise ProfileError(
-                f"[amplifier] u_min_v/u_max_v: ±{span_v * a['gain']:g} V needs ±{span_v:g} V at the amplifier's "
-                f"input (gain {a['gain']:g}), beyond the module's [device] output full_scale_v = "
-                f"{link.output.full_scale_v:g}"
-            )
+        for where, amp in [(f"[[axis]] {ax.name!r}: [axis.amplifier]", ax.amplifier) for ax in context.axes] or \
+                [("[amplifier]", a)]:
+            span_v = max(abs(amp["u_min_v"]), abs(amp["u_max_v"])) / amp["gain"]
+            if span_v > link.output.full_scale_v:
+                raise ProfileError(
+                    f"{where} u_min_v/u_max_v: ±{span_v * amp['gain']:g} V needs ±{span_v:g} V at the amplifier's "
+                    f"input (gain {amp['gain']:g}), beyond the module's [device] output full_scale_v = "
+                    f"{link.output.full_scale_v:g}"
+                )
         return link
 
     def bits_per_tick(self, settings: Settings) -> int:
@@ -101,7 +120,7 @@ class Cia401Profile(Profile):
                   logger: can.Listener | None, amp_gain: float) -> Cia401Link:
         return Cia401Link(bus, settings, prepared, amp_gain, logger)
 
-    def make_node(self, plant: Plant, node_id: int, now: float, **options: Any) -> Cia401Device:
+    def make_node(self, plant: Plant | list[Plant], node_id: int, now: float, **options: Any) -> Cia401Device:
         return Cia401Device(plant, node_id=node_id, now=now, **options)
 
     def demo_device(self, rate_hz: float) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import struct
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import can
@@ -20,13 +21,13 @@ from piezolin.profiles.cia401.settings import Settings
 
 @dataclass(frozen=True)
 class TpdoReading:
-    """A TPDO's input, tagged with the SYNC that sampled it."""
+    """A TPDO's inputs (one per axis, the axes' order), tagged with the SYNC that sampled them."""
 
     #: Index of the sampling SYNC among those sent (0, 1, …) and its counter byte.
     sync_index: int
     sync_counter: int | None
-    count: int
-    y_um: float
+    counts: tuple[int, ...]
+    y_ums: tuple[float, ...]
     #: The tick (= SYNC index) whose setpoint this reading answers (−1: the output before
     #: the first SYNC; meaningless when not ``placed``).
     answers: int
@@ -35,6 +36,16 @@ class TpdoReading:
     #: Whether the SYNC that sampled it is known (``sync_index`` is otherwise the newest
     #: SYNC sent before it).
     placed: bool = True
+
+    @property
+    def count(self) -> int:
+        """The first axis's input count."""
+        return self.counts[0]
+
+    @property
+    def y_um(self) -> float:
+        """The first axis's displacement [µm]."""
+        return self.y_ums[0]
 
 
 #: SYNCs kept for matching readings to (256 ms at 1 kHz).
@@ -64,7 +75,8 @@ class CycleCodec:
     def __init__(self, link: Settings) -> None:
         self.link = link
         self.producer = sync.Producer(link.sync_counter)
-        self._input = struct.Struct("<h" if link.input_bits == 16 else "<i")
+        self._output = struct.Struct("<" + "h" * link.axes)
+        self._input = struct.Struct("<" + ("h" if link.input_bits == 16 else "i") * link.axes)
         self._window_s = link.window_us * 1e-6
         #: ``(index, sent at)`` of the SYNCs kept, indices consecutive.
         self._sent: deque[tuple[int, float]] = deque(maxlen=_KEEP_SYNCS)
@@ -80,9 +92,11 @@ class CycleCodec:
         #: Readings whose tick could not be known (the count lost, or an extra TPDO).
         self.unplaced = 0
 
-    def setpoint(self, u_v: float) -> can.Message:
-        """The RPDO commanding ``u_v`` [V] on the output channel."""
-        return _msg(self.link.rpdo_id, struct.pack("<h", self.link.output.count(u_v)))
+    def setpoint(self, volts: Sequence[float]) -> can.Message:
+        """The RPDO commanding ``volts`` [V at the module's outputs], one per axis in the
+        axes' order, each an int16 count, little-endian."""
+        count = self.link.output.count
+        return _msg(self.link.rpdo_id, self._output.pack(*(count(v) for v in volts)))
 
     def sync_frame(self, now: float) -> can.Message:
         """The next SYNC (after the tick's setpoint), sent at ``now``."""
@@ -125,10 +139,11 @@ class CycleCodec:
                 self._lose()
         if late:
             self.late += 1
-        (count,) = self._input.unpack(bytes(msg.data))
+        counts = self._input.unpack(bytes(msg.data))
         answers = (k if self.sample_after_output else k - 1) if placed else -2
-        y_um = count * self.link.um_per_count + self.link.offset_um
-        return TpdoReading(k, self.producer.counter_of(k), count, y_um, answers, late, placed)
+        scale, offset = self.link.um_per_count, self.link.offset_um
+        y_ums = tuple(c * scale + offset for c in counts)
+        return TpdoReading(k, self.producer.counter_of(k), counts, y_ums, answers, late, placed)
 
     def _lose(self) -> None:
         self._next, self._in_time, self._late_in_a_row = None, [], 0
@@ -181,6 +196,7 @@ def _msg(cob: int, data: bytes) -> can.Message:
 
 def cycle_bits(link: Settings) -> int:
     """Worst-case bits of one cycle: SYNC (with its counter byte when 0x1019 is set), the
-    setpoint RPDO and the reading TPDO (``piezolin.cia301.bits.frame_bits``)."""
-    return bits.frame_bits(1 if link.sync_counter else 0) + bits.frame_bits(2) + bits.frame_bits(link.input_bits // 8)
+    setpoint RPDO (2 bytes per axis) and the reading TPDO (``piezolin.cia301.bits.frame_bits``)."""
+    return (bits.frame_bits(1 if link.sync_counter else 0) + bits.frame_bits(2 * link.axes)
+            + bits.frame_bits(link.input_bits // 8 * link.axes))
 

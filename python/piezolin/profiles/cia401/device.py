@@ -1,5 +1,10 @@
 """The simulated CiA 401 analog I/O module: the simulated plant's amplifier input on analog
-output 1 (0x6411:1), its displacement sensor on analog input 1 (0x6401:1 / 0x6402:1).
+output 1 (0x6411:1), its displacement sensor on analog input 1 (0x6401:1 / 0x6402:1). Around
+several plants (one per axis, up to ``MAX_CHANNELS``), plant ``k``'s amplifier is on output
+``k`` and its sensor on input ``k``; the SYNC samples every input at once and applies every
+output at once. With a ``coupling`` matrix ``K`` the sensors see each other's axes, as on a
+coupled XY stage: input ``i`` reads ``Σ_j K[i, j]·z_j`` (``piezolin.coupling``), ``z_j`` plant
+``j``'s own reading.
 
 Transport-free like the piezolin profile's ``PlantNode``: ``handle(msg, now)`` and ``poll(now)`` return
 the frames to send (``now`` in monotonic seconds, any clock the caller chooses). What it does,
@@ -28,9 +33,9 @@ by CiA 301/401:
   (sub 3, 100 µs), and at the event timer (sub 5, ms) if set.
 - PDO configuration rules: see ``pdo.check_write``.
 
-Analog input 2 (0x6401:2, 0x6402:2) is wired to the amplifier's voltage monitor output: the
-amplifier's output voltage / ``MONITOR_RATIO``, ±10 V = ±32767 (a lab wires it the same way
-to watch what the actuator gets).
+The input after the plants' (input 2 around one plant: 0x6401:2, 0x6402:2) is wired to the
+first amplifier's voltage monitor output: its output voltage / ``MONITOR_RATIO``, ±10 V =
+±32767 (a lab wires it the same way to watch what the actuator gets).
 
 The module drives its analog output continuously, so the plant's own setpoint watchdog never
 fires behind it: the fail-safe is the module's.
@@ -45,13 +50,16 @@ from typing import Any
 import can
 
 from piezolin.cia301 import emcy, nmt, od, pdo, sdo, sync
+from piezolin.coupling import Coupling
 from piezolin.profiles.cia401 import analog
 from piezolin.profiles.cia401.settings import DEFAULT_NODE_ID, EDS_PATH
 _INT16 = (-32768, 32767)
 _SYNC_PRODUCER = 1 << 30  # 0x1005 bit 30: this node produces SYNC
 _INT32 = (-(2**31), 2**31 - 1)
-#: The amplifier's voltage monitor: output voltage / 10 on analog input 2.
+#: The amplifier's voltage monitor: output voltage / 10 on the input after the plants'.
 MONITOR_RATIO = 10.0
+#: The most plants (analog outputs with an amplifier, inputs with a sensor) the module drives.
+MAX_CHANNELS = 4
 _MONITOR_FULL_SCALE_V = 10.0
 
 
@@ -66,7 +74,7 @@ def _clamp(v: int, lim: tuple[int, int]) -> int:
 
 class Cia401Device:
     """The module at node ``node_id`` around ``plant`` (a ``piezolin.sim.Plant`` or a
-    ``piezolin._native.Plant``).
+    ``piezolin._native.Plant``, or a list of 1 to ``MAX_CHANNELS`` of them: channel ``k``'s).
 
     ``output``: count ↔ volts of the analog outputs (the module's DAC). ``amp_input_full_scale_v``:
     the amplifier input voltage that the plant's DAC code 32767 stands for (the plant's
@@ -85,6 +93,7 @@ class Cia401Device:
         input_um_per_count: float = 0.005,
         sample_after_output: bool = False,
         settle_s: float = 50e-6,
+        coupling: Any = None,
     ) -> None:
         if not 1 <= node_id <= 0x7F:
             raise ValueError(f"node id must be 1..127, got {node_id}")
@@ -92,16 +101,26 @@ class Cia401Device:
             raise ValueError(f"input_um_per_count must be > 0, got {input_um_per_count}")
         if not settle_s >= 0:
             raise ValueError(f"settle_s must be >= 0, got {settle_s}")
-        self.native = plant.native if hasattr(plant, "native") else plant
+        plants = list(plant) if isinstance(plant, (list, tuple)) else [plant]
+        if not 1 <= len(plants) <= MAX_CHANNELS:
+            raise ValueError(f"the module drives 1 to {MAX_CHANNELS} plants (one per channel), got {len(plants)}")
+        #: Each channel's plant (the Rust one), channel 1 first.
+        self.natives = [p.native if hasattr(p, "native") else p for p in plants]
+        self.native = self.natives[0]
+        #: The sensors' coupling matrix (None: each input reads its own plant only).
+        self.coupling = None if coupling is None else Coupling(coupling)
+        if self.coupling is not None and self.coupling.axes != len(plants):
+            raise ValueError(f"a coupling matrix of {self.coupling.axes} axes for {len(plants)} plants")
         if amp_input_full_scale_v is None:
-            params = getattr(plant, "params", {})
+            params = getattr(plants[0], "params", {})
             amp_input_full_scale_v = float(params.get("dac_full_scale_v", 10.0))
         if not amp_input_full_scale_v > 0:
             raise ValueError(f"amp_input_full_scale_v must be > 0, got {amp_input_full_scale_v}")
         self.node_id = node_id
         self.od = od.load(EDS_PATH if eds is None else eds, node_id)
-        for index, sub in ((analog.AO16, 1), (analog.AI16, 1), (analog.AO_ERROR_MODE, 1), (analog.AO_ERROR_VALUE, 1)):
-            od.variable(self.od, index, sub)  # OdError naming what the EDS lacks
+        for ch in range(1, len(plants) + 1):
+            for index in (analog.AO16, analog.AI16, analog.AO_ERROR_MODE, analog.AO_ERROR_VALUE):
+                od.variable(self.od, index, ch)  # OdError naming what the EDS lacks
         self.values = od.Values(self.od)
         self._present = {(v.index, v.subindex) for v in od.entries(self.od)}
         self.output = output or analog.Scaling()
@@ -117,7 +136,8 @@ class Cia401Device:
         #: The last EMCY codes sent, oldest first.
         self.emcies: deque[int] = deque(maxlen=64)
         self.syncs = 0
-        self.native.enable(True)
+        for n in self.natives:
+            n.enable(True)
         self._t = now
         self._now = now
         self._boot(now)
@@ -252,12 +272,14 @@ class Cia401Device:
     def _advance(self, now: float) -> None:
         self._now = now
         if now > self._t:
-            self.native.advance(now - self._t)
+            for n in self.natives:
+                n.advance(now - self._t)
             self._t = now
 
     def describe(self) -> str:
         """Where the module was left: its NMT state, its output and the SYNCs it saw."""
-        return f"NMT state 0x{self.state:02X}, output count {self.output_count()}, {self.syncs} SYNCs"
+        counts = ", ".join(str(self.output_count(ch)) for ch in range(1, len(self.natives) + 1))
+        return f"NMT state 0x{self.state:02X}, output count {counts}, {self.syncs} SYNCs"
 
     def output_count(self, channel: int = 1) -> int:
         """What analog output ``channel`` drives: 0x6411, or 0x6444 in the fail-safe."""
@@ -269,19 +291,23 @@ class Cia401Device:
         return self.output.volts(self.output_count(channel))
 
     def _drive(self) -> None:
-        code = round(self.output_v(1) / self.amp_input_full_scale_v * 32767)
-        self.native.set_code(_clamp(code, (-32767, 32767)))
+        for ch, n in enumerate(self.natives, start=1):
+            code = round(self.output_v(ch) / self.amp_input_full_scale_v * 32767)
+            n.set_code(_clamp(code, (-32767, 32767)))
 
     def _sample(self) -> None:
-        y_um = self.native.advance(0.0)
-        self.values[(analog.AI16, 1)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
-        if (analog.AI32, 1) in self._present:
-            self.values[(analog.AI32, 1)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
+        z_um = [n.advance(0.0) for n in self.natives]
+        sensed = z_um if self.coupling is None else self.coupling.matrix @ z_um
+        for ch, y_um in enumerate(sensed, start=1):
+            self.values[(analog.AI16, ch)] = _clamp(round(y_um / self.input_um_per_count), _INT16)
+            if (analog.AI32, ch) in self._present:
+                self.values[(analog.AI32, ch)] = _clamp(round(y_um / self.input_um_per_count * 65536), _INT32)
         monitor = self.native.voltage_v / MONITOR_RATIO / _MONITOR_FULL_SCALE_V
-        if (analog.AI16, 2) in self._present:
-            self.values[(analog.AI16, 2)] = _clamp(round(monitor * 32767), _INT16)
-        if (analog.AI32, 2) in self._present:
-            self.values[(analog.AI32, 2)] = _clamp(round(monitor * 32767 * 65536), _INT32)
+        ch = len(self.natives) + 1
+        if (analog.AI16, ch) in self._present:
+            self.values[(analog.AI16, ch)] = _clamp(round(monitor * 32767), _INT16)
+        if (analog.AI32, ch) in self._present:
+            self.values[(analog.AI32, ch)] = _clamp(round(monitor * 32767 * 65536), _INT32)
 
     # -- SYNC and PDOs ----------------------------------------------------------------------
 
@@ -301,7 +327,8 @@ class Cia401Device:
         self._rpdo_buffer = {}
         self._drive()
         if self.sample_after_output:
-            self.native.advance(self.settle_s)
+            for n in self.natives:
+                n.advance(self.settle_s)
             self._t += self.settle_s
             self._sample()
         for p in self.pdos:

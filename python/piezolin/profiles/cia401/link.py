@@ -6,8 +6,8 @@ first, on a thread of its own (off the tick path), every third of the module's c
 After start-up only the notifier of ``canopen`` is stopped: the bus stays the daemon's, and the
 cycle is raw python-can frames.
 
-Per tick (``send_setpoint``): the setpoint RPDO (the module's output volts: the actuator voltage
-/ the amplifier's gain), then SYNC with its counter. ``drain`` tags each TPDO with the SYNC that
+Per tick (``send_setpoint``): the setpoint RPDO (the module's output volts: each axis's actuator
+voltage / the amplifier's gain), then SYNC with its counter. ``drain`` tags each TPDO with the SYNC that
 sampled it (``CycleCodec``) and so with the tick whose voltage it answers, exactly, skipped
 ticks included; a TPDO after its synchronous window, or while the count is lost, answers a tick
 that cannot be known (``piezolin.readings``). Arrival times are the bus's receive timestamps
@@ -33,7 +33,7 @@ from piezolin.cia301 import emcy, nmt
 from piezolin.link import Event, Heartbeat, Link, LinkStats, StartupError, filter_at_source
 from piezolin.profiles.cia401 import cycle, startup
 from piezolin.profiles.cia401.settings import Settings
-from piezolin.readings import Reading, at_range_end, reading
+from piezolin.readings import Readings, at_range_end, reading
 
 #: SYNCs whose tick a reading can still be placed at (a module this far behind is late anyway).
 _TICKS_KEPT = 64
@@ -119,8 +119,9 @@ class Cia401Link(Link):
         settings = self.settings
         counts: list[int] = []
         try:
+            rest = [0.0] * (settings.axes - 1)  # the test steps the first axis only
             for factor in cycle.STEP_TEST:
-                self.send(self.codec.setpoint(factor * settings.measure_step_v))
+                self.send(self.codec.setpoint([factor * settings.measure_step_v, *rest]))
                 self.send(self.codec.sync_frame(time.time()))
                 counts.append(self._await_reading(settings.startup_timeout_s))
         except (can.CanError, OSError) as e:
@@ -166,16 +167,19 @@ class Cia401Link(Link):
     # -- the cycle --------------------------------------------------------------------------
 
     def send_setpoint(self, tick: Tick) -> None:
-        """Tick ``tick.index``'s actuator voltage ``tick.u_v`` [V]: its RPDO, then SYNC."""
+        """Tick ``tick.index``'s actuator voltages ``tick.u_vs`` [V] (every axis's): its RPDO,
+        then SYNC."""
         codec = self.codec
-        self.send(codec.setpoint(tick.u_v / self.amp_gain))
+        gain = self.amp_gain
+        self.send(codec.setpoint([u / gain for u in tick.u_vs]))
         self.send(codec.sync_frame(time.time()))
         k = codec.producer.sent - 1
         self._tick_of_sync[k] = tick.index
         self._tick_of_sync.pop(k - _TICKS_KEPT, None)
 
-    def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
-        readings: list[Reading] = []
+    def drain(self, budget_s: float) -> tuple[list[Readings], list[Event]]:
+        """As ``Link.drain``; with several axes each TPDO is a tuple of one reading per axis."""
+        readings: list[Readings] = []
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         while True:
@@ -192,7 +196,9 @@ class Cia401Link(Link):
                     # first reading); a late or unplaced reading answers a tick not known.
                     known = r.placed and not r.late and (r.answers == -1 or r.answers in self._tick_of_sync)
                     tick = self._tick_of_sync.get(r.answers, -1) if known else None
-                    readings.append(reading(r.y_um, tick, out_of_range=at_range_end(r.count, self._input_bits)))
+                    bits = self._input_bits
+                    each = tuple(reading(y, tick, out_of_range=at_range_end(c, bits)) for y, c in zip(r.y_ums, r.counts))
+                    readings.append(each if len(each) > 1 else each[0])
             elif cob == self._heartbeat_id and len(m.data) == 1:
                 events.append(Heartbeat(m.data[0]))
             elif cob == self._emcy_id and (e := emcy.read(m.data)) is not None:

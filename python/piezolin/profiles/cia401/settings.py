@@ -17,11 +17,19 @@ EDS_PATH = Path(__file__).with_name("piezolin-cia401.eds")
 DEFAULT_NODE_ID = 0x20
 
 
+#: The most axes one module's PDOs carry: four int16 setpoints in RPDO2's 8 bytes.
+MAX_CHANNELS = 4
+#: The bytes one PDO carries.
+PDO_BYTES = 8
+
+
 @dataclass(frozen=True)
 class Settings:
     """The CiA 401 link's settings (the ``[device]`` table), CiA 401 defaults: RPDO2
     (0x300 + N) → 0x6411:1, TPDO2 (0x280 + N) → 0x6401:1, ±10 V = ±32767 left-justified.
-    Every value is checked here; errors name the key."""
+    Several axes: RPDO2 maps 0x6411 at each axis's output channel and TPDO2 0x6401 (or 0x6402)
+    at each one's input channel, in the axes' order. Every value is checked here; errors name
+    the key."""
 
     node_id: int = DEFAULT_NODE_ID
     #: The daemon's own node id: the module watches its heartbeat (0x1016).
@@ -32,9 +40,11 @@ class Settings:
     rpdo_cob_id: int | None = None
     tpdo: int = 2
     tpdo_cob_id: int | None = None
-    output_channel: int = 1
+    #: Each axis's analog output channel (0x6411 sub-index), in the axes' order.
+    output_channels: tuple[int, ...] = (1,)
     output: analog.Scaling = field(default_factory=analog.Scaling)
-    input_channel: int = 1
+    #: Each axis's analog input channel (0x6401/0x6402 sub-index), in the axes' order.
+    input_channels: tuple[int, ...] = (1,)
     #: 16 → 0x6401 (INTEGER16), 32 → 0x6402 (INTEGER32).
     input_bits: int = 16
     #: The sensor channel's scale [µm per count]; the default is the simulated module's
@@ -75,12 +85,23 @@ class Settings:
             v = getattr(self, name)
             if v is not None and not 0x001 <= v <= 0x7FF:
                 raise ValueError(f"{name} must be an 11-bit id 0x001..0x7FF, got 0x{v:X}")
-        for name in ("output_channel", "input_channel"):
-            v = getattr(self, name)
-            if not 1 <= v <= 0xFE:
-                raise ValueError(f"{name} must be 1..254, got {v}")
+        for name in ("output_channels", "input_channels"):
+            channels = getattr(self, name)
+            if not 1 <= len(channels) <= MAX_CHANNELS:
+                raise ValueError(f"{name} must name 1 to {MAX_CHANNELS} channels, got {channels}")
+            for v in channels:
+                if not 1 <= v <= 0xFE:
+                    raise ValueError(f"{name}: channel {v} is not 1..254")
+            if len(set(channels)) != len(channels):
+                raise ValueError(f"{name} {channels}: a channel serves one axis only")
+        if len(self.output_channels) != len(self.input_channels):
+            raise ValueError(f"{len(self.output_channels)} output channels for {len(self.input_channels)} input "
+                             "channels: one of each per axis")
         if self.input_bits not in (16, 32):
             raise ValueError(f"input_bits must be 16 (0x6401) or 32 (0x6402), got {self.input_bits}")
+        if self.axes * self.input_bits // 8 > PDO_BYTES:
+            raise ValueError(f"input_bits = {self.input_bits}: {self.axes} inputs of {self.input_bits} bits do not "
+                             f"fit TPDO{self.tpdo}'s {PDO_BYTES} bytes; use 16-bit inputs (0x6401)")
         if not (math.isfinite(self.um_per_count) and self.um_per_count != 0):
             raise ValueError(f"um_per_count must be finite and non-zero, got {self.um_per_count}")
         sync.check_overflow(self.sync_counter)
@@ -100,7 +121,8 @@ class Settings:
             raise ValueError(f"startup_timeout_s must be > 0, got {self.startup_timeout_s}")
 
     @classmethod
-    def from_table(cls, table: dict[str, Any], rate_hz: float, daemon_node_id: int) -> Settings:
+    def from_table(cls, table: dict[str, Any], rate_hz: float, daemon_node_id: int,
+                   channels: tuple[tuple[int, int], ...] = ()) -> Settings:
         """From a ``[device]`` table (``profile`` is the caller's; ``eds`` a path as given)::
 
             node_id = 0x20, configure = true, sync_counter = 240, heartbeat_ms = 100, …
@@ -108,7 +130,8 @@ class Settings:
             output = { channel = 1, full_scale_v = 10.0, full_scale_count = 32767, bits = 16, left_justified = true }
             input  = { channel = 1, bits = 16, um_per_count = 0.005, offset_um = 0.0 }
 
-        ``ValueError`` naming an unknown key or a bad value."""
+        ``channels``: each ``[[axis]]`` table's (output, input) channels, which then replace
+        ``output`` and ``input``'s ``channel``. ``ValueError`` naming an unknown key or a bad value."""
         t = dict(table)
         t.pop("profile", None)
         if "eds" in t:
@@ -124,12 +147,26 @@ class Settings:
                 where = f"[device] {name}" if name else "[device]"
                 raise ValueError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
         kw: dict[str, Any] = dict(t, rate_hz=rate_hz, daemon_node_id=daemon_node_id)
+        if channels:
+            for name, sub in (("output", out), ("input", inp)):
+                if "channel" in sub:
+                    raise ValueError(f"[device] {name} channel = {sub['channel']}: with [[axis]] tables each axis "
+                                     f"gives its own ({name} = N in the [[axis]] table)")
+            kw["output_channels"] = tuple(o for o, _ in channels)
+            kw["input_channels"] = tuple(i for _, i in channels)
         if "channel" in out:
-            kw["output_channel"] = out.pop("channel")
+            kw["output_channels"] = (out.pop("channel"),)
         kw["output"] = analog.Scaling(**out)
-        names = {"channel": "input_channel", "bits": "input_bits", "um_per_count": "um_per_count", "offset_um": "offset_um"}
+        if "channel" in inp:
+            kw["input_channels"] = (inp.pop("channel"),)
+        names = {"bits": "input_bits", "um_per_count": "um_per_count", "offset_um": "offset_um"}
         kw.update({names[key]: value for key, value in inp.items()})
         return cls(**kw)
+
+    @property
+    def axes(self) -> int:
+        """How many axes the link drives (one output and one input channel each)."""
+        return len(self.output_channels)
 
     @property
     def period_us(self) -> int:
@@ -148,12 +185,15 @@ class Settings:
         return self.tpdo_cob_id if self.tpdo_cob_id is not None else pdo.Pdo.tpdo(self.tpdo).default_cob_id(self.node_id)
 
     @property
-    def output_entry(self) -> pdo.Entry:
-        return pdo.Entry(analog.AO16, self.output_channel, 16)
+    def output_entries(self) -> list[pdo.Entry]:
+        """RPDO's mapping: each axis's output, in the axes' order."""
+        return [pdo.Entry(analog.AO16, ch, 16) for ch in self.output_channels]
 
     @property
-    def input_entry(self) -> pdo.Entry:
-        return pdo.Entry(analog.AI16 if self.input_bits == 16 else analog.AI32, self.input_channel, self.input_bits)
+    def input_entries(self) -> list[pdo.Entry]:
+        """TPDO's mapping: each axis's input, in the axes' order."""
+        index = analog.AI16 if self.input_bits == 16 else analog.AI32
+        return [pdo.Entry(index, ch, self.input_bits) for ch in self.input_channels]
 
 
 _OUTPUT_KEYS = {"channel", "full_scale_v", "full_scale_count", "bits", "left_justified"}

@@ -1,8 +1,9 @@
 """The cia401 profile's start-up over NMT and SDO, with ``canopen``.
 
 ``start``: NMT pre-operational; with ``Settings.configure`` the SDO writes of ``configuration``
-(RPDO/TPDO mapping and transmission type 1, 0x6423 TRUE, 0x1006/0x1007/0x1019 SYNC, 0x1017
-producer and 0x1016 consumer heartbeat, 0x1029, 0x6443/0x6444 fail-safe at 0 V); then a read-back
+(RPDO/TPDO mapping of every axis's channel and transmission type 1, 0x6423 TRUE,
+0x1006/0x1007/0x1019 SYNC, 0x1017 producer and 0x1016 consumer heartbeat, 0x1029, 0x6443/0x6444
+fail-safe at 0 V on every output used); then a read-back
 check that the module will do what the cycle needs (so a module left at its factory defaults
 fails here with a clear message when ``configure`` is off); NMT start; wait for the operational
 heartbeat. Every SDO abort or silence is one ``StartupError`` naming the object (``index:sub``)
@@ -30,16 +31,15 @@ def configuration(link: Settings) -> list[tuple[int, int, int]]:
     0x1006 is 0."""
     r, t = pdo.Pdo.rpdo(link.rpdo), pdo.Pdo.tpdo(link.tpdo)
     writes: list[tuple[int, int, int]] = []
-    for p, cob, entry in ((r, link.rpdo_id, link.output_entry), (t, link.tpdo_id, link.input_entry)):
+    for p, cob, entries in ((r, link.rpdo_id, link.output_entries), (t, link.tpdo_id, link.input_entries)):
         writes += [
             (p.comm, 1, cob | pdo.COB_ID_DISABLED),
             (p.comm, 2, 1),
             (p.mapping, 0, 0),
-            (p.mapping, 1, entry.encode()),
-            (p.mapping, 0, 1),
+            *((p.mapping, sub, entry.encode()) for sub, entry in enumerate(entries, start=1)),
+            (p.mapping, 0, len(entries)),
             (p.comm, 1, cob),
         ]
-    ch = link.output_channel
     writes += [
         (analog.AI_INTERRUPT_ENABLE, 0, 1),
         (od.CYCLE_PERIOD, 0, 0),
@@ -49,15 +49,15 @@ def configuration(link: Settings) -> list[tuple[int, int, int]]:
         (od.PRODUCER_HEARTBEAT, 0, link.heartbeat_ms),
         (od.CONSUMER_HEARTBEAT, 1, nmt.consumer_entry(link.daemon_node_id, link.consumer_heartbeat_ms)),
         (od.ERROR_BEHAVIOUR, 1, link.error_behaviour),
-        (analog.AO_ERROR_MODE, ch, 1),
-        (analog.AO_ERROR_VALUE, ch, link.output.count(0.0)),
     ]
+    for ch in link.output_channels:  # every output used goes to 0 V on a communication error
+        writes += [(analog.AO_ERROR_MODE, ch, 1), (analog.AO_ERROR_VALUE, ch, link.output.count(0.0))]
     return writes
 
 
 def required_objects(link: Settings) -> list[tuple[int, int]]:
     """Objects the EDS must have for this link."""
-    channels = {(link.output_entry.index, link.output_channel), (link.input_entry.index, link.input_channel)}
+    channels = {(e.index, e.sub) for e in link.output_entries + link.input_entries}
     return sorted({(i, s) for i, s, _ in configuration(link)} | channels)
 
 
@@ -119,8 +119,9 @@ def check_ready(access: _Sdo, link: Settings) -> None:
         if not ok:
             wrong.append(f"{what} {od.name(index, sub)} is {got}, expected {want}")
 
-    pdos = ((pdo.Pdo.rpdo(link.rpdo), link.rpdo_id, link.output_entry), (pdo.Pdo.tpdo(link.tpdo), link.tpdo_id, link.input_entry))
-    for p, cob, entry in pdos:
+    pdos = ((pdo.Pdo.rpdo(link.rpdo), link.rpdo_id, link.output_entries),
+            (pdo.Pdo.tpdo(link.tpdo), link.tpdo_id, link.input_entries))
+    for p, cob, entries in pdos:
         got = access.read(p.comm, 1)
         expect(p.comm, 1, f"{p.label} COB-ID", got == cob, f"0x{got:08X}", f"0x{cob:03X} (enabled)")
         tt = access.read(p.comm, 2)
@@ -129,7 +130,8 @@ def check_ready(access: _Sdo, link: Settings) -> None:
         expect(p.comm, 2, f"{p.label} transmission type", ok, f"{tt} ({kind})", "1 (synchronous, every SYNC)")
         n = access.read(p.mapping, 0)
         mapped = [pdo.Entry.decode(access.read(p.mapping, s)) for s in range(1, n + 1)]
-        expect(p.mapping, 0, f"{p.label} mapping", mapped == [entry], ", ".join(map(str, mapped)) or "empty", str(entry))
+        expect(p.mapping, 0, f"{p.label} mapping", mapped == entries, ", ".join(map(str, mapped)) or "empty",
+               ", ".join(map(str, entries)))
     got = access.read(od.SYNC_OVERFLOW, 0)
     expect(od.SYNC_OVERFLOW, 0, "SYNC counter overflow", got == link.sync_counter, str(got), str(link.sync_counter))
     got = access.read(od.PRODUCER_HEARTBEAT, 0)

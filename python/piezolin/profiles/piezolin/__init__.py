@@ -78,7 +78,11 @@ class PiezolinProfile(Profile):
                   amp_gain: float) -> PiezolinLink:
         return PiezolinLink(bus, settings.node_id, settings.startup_timeout_s, logger)
 
-    def make_node(self, plant: Plant, node_id: int, now: float, **options: Any) -> PlantNode:
+    def make_node(self, plant: Plant | list[Plant], node_id: int, now: float, **options: Any) -> PlantNode:
+        if isinstance(plant, list):
+            if len(plant) != 1:
+                raise ProfileError(f"the {self.name} profile's node drives one axis, not {len(plant)}")
+            plant = plant[0]
         try:
             return PlantNode(plant, node_id=node_id, now=now, **options)
         except ParameterError as e:

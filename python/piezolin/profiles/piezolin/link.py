@@ -19,7 +19,7 @@ from piezolin._native import Tick
 from piezolin.cia301 import nmt
 from piezolin.link import Emergency, Event, Heartbeat, Link, LinkStats, StartupError, filter_at_source
 from piezolin.profiles.piezolin import frames
-from piezolin.readings import Reading, at_range_end, reading
+from piezolin.readings import Readings, at_range_end, reading
 
 
 class SentTicks:
@@ -118,8 +118,8 @@ class PiezolinLink(Link):
         self.send(msg)
         self.sent.sent(tick.index)
 
-    def drain(self, budget_s: float) -> tuple[list[Reading], list[Event]]:
-        readings: list[Reading] = []
+    def drain(self, budget_s: float) -> tuple[list[Readings], list[Event]]:
+        readings: list[Readings] = []
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         listened = self.listened_ids

@@ -1,0 +1,220 @@
+"""Several axes in one daemon: the ``[[axis]]`` configuration and its refusals, the real-time
+loop ticking every axis at once, the record's per-axis columns (ticks × axes), each axis read
+back as a record of one, and a two-axis run against the simulated CiA 401 module in-process."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from piezolin import _toml as tomllib
+from piezolin import config, daemon, record, report
+from piezolin._native import InputError, LoopConfig, Mode, ParameterError, Reading, RtLoop
+from piezolin.link import StartupError
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "xy-cia401.toml"
+_channels = itertools.count()
+
+
+def example() -> dict[str, Any]:
+    return tomllib.loads(EXAMPLE.read_text())
+
+
+def parse(data: dict[str, Any]) -> config.Config:
+    return config.parse(data, base=EXAMPLE.parent)
+
+
+# -- configuration ---------------------------------------------------------------------------
+
+
+def test_the_xy_example_configures_two_axes_on_one_module() -> None:
+    c = parse(example())
+    assert [(a.name, a.output, a.input) for a in c.axes] == [("x", 1, 1), ("y", 2, 2)]
+    assert (c.link_settings.output_channels, c.link_settings.input_channels) == ((1, 2), (1, 2))
+    # Y's [axis.amplifier] over [amplifier]: its own limits, the shared slew rate.
+    assert [(a.amplifier["u_min_v"], a.amplifier["u_max_v"], a.amplifier["slew_v_per_s"]) for a in c.axes] == \
+        [(-80.0, 80.0, 100000.0), (-60.0, 60.0, 100000.0)]
+    assert [a.reference["kind"] for a in c.axes] == ["triangle", "sine"]
+    assert c.model_mode == "compensated" and c.named_axes
+    # The bus budget counts both axes' bytes: SYNC (1 byte: 65 bits), RPDO and TPDO of 4 bytes
+    # (95 bits each), 1000 times a second on 1 Mbit/s.
+    assert c.bus_load == pytest.approx(1000 * (65 + 2 * 95) / 1e6)
+
+
+def test_every_key_of_the_xy_example_is_commented() -> None:
+    bare = [line for line in EXAMPLE.read_text().splitlines() if "=" in line and not line.startswith("#")
+            and "#" not in line]
+    assert bare == []
+
+
+def test_a_configuration_without_axes_is_one_unnamed_axis() -> None:
+    data = example()
+    first = data.pop("axis")[0]
+    data["model"], data["reference"] = first["model"], first["reference"]
+    c = parse(data)
+    assert [(a.name, a.output, a.input) for a in c.axes] == [("", None, None)]
+    assert not c.named_axes and c.link_settings.output_channels == (1,)
+
+
+def _edit(change: Any) -> dict[str, Any]:
+    data = copy.deepcopy(example())
+    change(data)
+    return data
+
+
+def _third_axis(d: dict[str, Any], **keys: Any) -> None:
+    d["axis"].append({**copy.deepcopy(d["axis"][1]), **keys})
+
+
+REFUSED = [
+    (lambda d: d["axis"][1].update(name="x"), "[[axis]] number 2: name = 'x', the same as [[axis]] number 1's"),
+    (lambda d: d["axis"][1].update(output=1), "[[axis]] number 2: output = 1, the same as [[axis]] number 1's"),
+    (lambda d: d["axis"][1].update(input=1), "[[axis]] number 2: input = 1, the same as [[axis]] number 1's"),
+    (lambda d: d["axis"][1].pop("name"), "[[axis]] number 2: name is required"),
+    (lambda d: d["axis"][1].update(name="y axis"), "[[axis]] 'y axis': [axis] name = 'y axis': must be a name"),
+    (lambda d: d["axis"][1].update(speed=3), "[[axis]] 'y': [axis] unknown key 'speed'"),
+    (lambda d: d["axis"][1]["model"].clear(), "[[axis]] 'y': [axis.model] mode = 'compensated' needs a model"),
+    (lambda d: d["axis"][1]["reference"].pop("kind"), "[[axis]] 'y': [axis.reference] kind is required"),
+    (lambda d: d["axis"][1]["reference"].update(amp="big"), "[[axis]] 'y': [axis.reference] amp = 'big': must be"),
+    (lambda d: d["axis"][1]["reference"].update(kind="socket", socket="/tmp/s"),
+     "[[axis]] 'y': [axis.reference] kind = \"socket\": a live reference drives a configuration of one axis"),
+    (lambda d: d["axis"][1]["model"].update(mode="voltage"),
+     "[[axis]] 'y': [axis.model] mode = 'voltage', but [[axis]] 'x' runs 'compensated'"),
+    (lambda d: d["axis"][1].setdefault("amplifier", {}).update(gain=20.0),
+     "[[axis]] 'y': [axis.amplifier] gain = 20.0, but [[axis]] 'x' has 10.0"),
+    (lambda d: d["axis"][1]["amplifier"].update(u_max_v=95.0) or d["device"]["output"].update(full_scale_v=9.0),
+     "[[axis]] 'y': [axis.amplifier] u_min_v/u_max_v: ±95 V needs ±9.5 V at the amplifier's input"),
+    (lambda d: d.update(model={"mode": "compensated"}), "[model] with [[axis]] tables: give each axis its own"),
+    (lambda d: d.update(axis=[]), "[[axis]]: 1 to 4 tables"),
+    (lambda d: [_third_axis(d, name=f"a{k}", output=3 + k, input=3 + k) for k in range(3)],
+     "[[axis]]: 1 to 4 tables (one per axis), got 5"),
+    (lambda d: d.update(device={"profile": "piezolin"}), "[[axis]]: 2 axes, but the piezolin profile drives 1 at most"),
+    (lambda d: d["device"].update(output={"channel": 1}),
+     "[device] output channel = 1: with [[axis]] tables each axis gives its own"),
+    (lambda d: d["device"].update(input={"bits": 32}) or _third_axis(d, name="z", output=3, input=3),
+     "[device] input_bits = 32: 3 inputs of 32 bits do not fit TPDO2's 8 bytes"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), REFUSED)
+def test_bad_axes_are_refused_naming_the_axis_and_key(change: Any, message: str) -> None:
+    with pytest.raises(config.ConfigError) as e:
+        parse(_edit(change))
+    assert message in str(e.value)
+
+
+def test_a_module_lacking_an_axis_channel_is_refused_before_the_bus(tmp_path: Path) -> None:
+    # Channel 5 is beyond the shipped EDS's four outputs: refused naming it, nothing sent.
+    cfg = parse(_edit(lambda d: d["axis"][1].update(output=5)))
+    with pytest.raises(StartupError) as e:
+        cfg.profile.prepare(cfg.link_settings)
+    assert "0x6411" in str(e.value) and "05" in str(e.value)
+
+
+# -- the loop --------------------------------------------------------------------------------
+
+
+def loop_config(rate_hz: float, offset_v: float, u_max_v: float = 80.0, **reference: Any) -> LoopConfig:
+    ref = {"kind": "sine", "amp": 0.0, "freq_hz": 0.0, "offset": offset_v, **reference}
+    return LoopConfig(rate_hz=rate_hz, mode=Mode.VOLTAGE, reference=ref, model=None, u_min_v=-u_max_v,
+                      u_max_v=u_max_v, slew_v_per_s=math.inf, dac_full_scale_v=10.0, amp_gain=10.0,
+                      ramp_v_per_s=400.0, spin_us=0.0)
+
+
+def test_one_tick_serves_every_axis_and_the_record_keeps_them_side_by_side(tmp_path: Path) -> None:
+    rows = tmp_path / "run.npz.rows"
+    meta = record.rows_metadata({"daemon": {"rate_hz": 1000}}, "voltage", [0.0, 0.0], ["x", "y"])
+    rt = RtLoop(config=[loop_config(1000, 8.0), loop_config(1000, -4.0, u_max_v=60.0)], rows_path=rows,
+                rows_metadata=meta)
+    ticks = []
+    reading: Any = (Reading(math.nan), Reading(math.nan))
+    for k in range(20):
+        t = rt.tick(reading)
+        assert t is not None
+        ticks.append(t)
+        reading = (Reading(1.0 + k, k), Reading(-1.0 - k, k))
+    rt.begin_ramp()
+    while (t := rt.tick(reading)) is not None:
+        ticks.append(t)
+    done = rt.finish(True)
+    assert all(t.u_vs[:1] == [t.u_v] and t.codes[:1] == [t.code] and len(t.u_vs) == 2 for t in ticks)
+    assert ticks[0].u_vs == [8.0, -4.0] and ticks[0].codes == [2621, -1311]
+    assert ticks[-1].u_vs == [0.0, 0.0]
+    served = len(ticks) + sum(t.skipped for t in ticks)
+    assert done.rows == served  # ticks, not rows of the file (two per tick)
+    out = record.rows_to_npz(rows, tmp_path / "run.npz", {"rate_hz": 1000.0})
+    with record.open_record(out) as rec:
+        assert rec.axes == ["x", "y"] and rec.rows == served
+        assert rec["index"].shape == (served,) and rec["u_v"].shape == (served, 2)
+        assert rec["flags"].shape == (served, 2) and rec["deadline_ns"].shape == (served,)
+        np.testing.assert_array_equal(rec["index"], np.arange(served))
+        assert rec["ur_v"][5].tolist() == [8.0, -4.0]
+        assert rec["y_um"][5].tolist() == [6.0, -6.0]  # each axis's own reading (the one handed in after tick 5)
+        y = rec.axis("y")
+        assert y.read("u_v", 0, 3).tolist() == [-4.0, -4.0, -4.0] and y["index"].shape == (served,)
+        _, chunk = next(y.chunks(["u_v", "index"], chunk_rows=4))
+        assert chunk["u_v"].shape == (4,) and chunk["index"].tolist() == [0, 1, 2, 3]
+        with pytest.raises(KeyError, match="no axis 'z'"):
+            rec.axis("z")
+
+
+def test_a_killed_run_of_two_axes_is_recovered_per_axis(tmp_path: Path) -> None:
+    rows = tmp_path / "run.npz.rows"
+    meta = record.rows_metadata({"daemon": {"rate_hz": 1000}}, "voltage", [0.0, 0.0], ["x", "y"])
+    rt = RtLoop(config=[loop_config(1000, 2.0), loop_config(1000, 3.0)], rows_path=rows, rows_metadata=meta)
+    for _ in range(10):
+        rt.tick((Reading(math.nan), Reading(math.nan)))
+    rt.finish(True)
+    with rows.open("ab") as f:  # a write cut short: half of the next tick's rows
+        f.write(bytes(record.ROW_DTYPE.itemsize))
+    out = record.recover(rows)
+    with record.open_record(out) as rec:
+        assert rec.rows == 10 and rec.stats["rows"] == 10 and rec["u_v"][3].tolist() == [2.0, 3.0]
+
+
+def test_the_loop_refuses_axes_it_cannot_tick_together() -> None:
+    with pytest.raises(ParameterError, match="every axis runs at one rate"):
+        RtLoop(config=[loop_config(1000, 1.0), loop_config(500, 1.0)], rows_path=None, rows_metadata="")
+    with pytest.raises(ParameterError, match="1 to 4 axes, got 5"):
+        RtLoop(config=[loop_config(1000, 1.0)] * 5, rows_path=None, rows_metadata="")
+    rt = RtLoop(config=[loop_config(1000, 1.0)] * 2, rows_path=None, rows_metadata="")
+    with pytest.raises(InputError, match="reading must be a Reading or a tuple of 2 Readings"):
+        rt.tick((Reading(1.0),))
+    rt.finish(False)
+
+
+# -- a run -------------------------------------------------------------------------------------
+
+
+def test_a_two_axis_run_drives_both_outputs_and_records_both_sensors(tmp_path: Path) -> None:
+    data = example()
+    data["bus"] = {"interface": "piezolin-sim", "channel": f"axes-{next(_channels)}", "profile": "cia401",
+                   "ideal": True, "channels": 2}
+    for a in data["axis"]:
+        a["model"] = {"mode": "voltage"}
+    data["axis"][0]["reference"] = {"kind": "sine", "amp": 30.0, "freq_hz": 5.0}
+    data["axis"][1]["reference"] = {"kind": "sine", "amp": 10.0, "freq_hz": 5.0, "offset": 20.0}
+    out = daemon.run(parse(data), duration_s=1.0, record_path=str(tmp_path / "xy.npz"))
+    assert out.exit_code == 0, out.reason
+    with record.open_record(tmp_path / "xy.npz") as rec:
+        u, y, flags = rec["u_v"], rec["y_um"], rec["flags"]
+        ok = (flags[:, 0] & (record.SKIPPED | record.RAMP)) == 0
+        assert ok.sum() > 500
+        # Each sensor follows its own axis: the ideal plants' y ≈ dp·u, X about 0, Y about 20 V.
+        assert np.ptp(u[ok, 0]) == pytest.approx(60.0, abs=1.0) and np.ptp(u[ok, 1]) == pytest.approx(20.0, abs=1.0)
+        fin = ok & np.isfinite(y[:, 0]) & np.isfinite(y[:, 1])
+        assert abs(np.mean(y[fin, 0])) < 5.0 and np.mean(y[fin, 1]) > 20.0
+        # Every stop ends both axes at 0 V.
+        assert u[-1].tolist() == [0.0, 0.0]
+    summaries = report.report(tmp_path / "xy.npz", tmp_path / "rep")
+    assert set(summaries) >= {"xy.x", "xy.y"}
+    with pytest.raises(InputError, match="a record of the axes x, y"):
+        report.load_run(tmp_path / "xy.npz")
+    run = report.load_run(tmp_path / "xy.npz", "y")
+    assert run.config["reference"]["offset"] == 20.0 and run.u_v.ndim == 1
