@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from piezolin import _toml as tomllib
-from piezolin import config, daemon, record, report
+from piezolin import config, coupling, daemon, record, report
 from piezolin._native import InputError, LoopConfig, Mode, ParameterError, Reading, RtLoop
 from piezolin.link import StartupError
 
@@ -218,3 +218,99 @@ def test_a_two_axis_run_drives_both_outputs_and_records_both_sensors(tmp_path: P
         report.load_run(tmp_path / "xy.npz")
     run = report.load_run(tmp_path / "xy.npz", "y")
     assert run.config["reference"]["offset"] == 20.0 and run.u_v.ndim == 1
+
+
+# -- cross-coupling ----------------------------------------------------------------------------
+
+#: Y's sensor reads 5 % of X, X's 2 % of Y (the simulated module's sensors, and [coupling]).
+K = [[1.0, 0.02], [0.05, 1.0]]
+
+
+def coupled_run(tmp_path: Path, name: str, references: list[dict[str, Any]], mode: str = "compensated",
+                coupling: dict[str, Any] | None = None, seconds: float = 1.2) -> record.Record:
+    """Two ideal axes behind a module whose sensors are coupled by ``K``, the paper's model on
+    both (the ideal plant's own: the compensator is exact but for the coupling)."""
+    data = example()
+    data["bus"] = {"interface": "piezolin-sim", "channel": f"axes-{next(_channels)}", "profile": "cia401",
+                   "ideal": True, "channels": 2, "coupling": K}
+    for a, ref in zip(data["axis"], references):
+        a["model"] = {"mode": mode, "dp": 1.6, "a": 0.9, "b": 0.008, "gamma": 0.008} if mode != "voltage" else \
+            {"mode": "voltage"}
+        a["reference"] = ref
+        a.pop("amplifier", None)
+    if coupling is not None:
+        data["coupling"] = coupling
+    path = tmp_path / f"{name}.npz"
+    out = daemon.run(parse(data), duration_s=seconds, record_path=str(path))
+    assert out.exit_code == 0, out.reason
+    return record.open_record(path)
+
+
+def _y_over_x_percent(rec: record.Record) -> float:
+    """Y's sensor peak-to-peak over X's, % (readings of the run, ramp and skipped left out)."""
+    y, flags = rec["y_um"], rec["flags"]
+    ok = ((flags[:, 0] & (record.RAMP | record.SKIPPED)) == 0) & np.isfinite(y).all(axis=1)
+    ok[: int(0.2 * ok.size)] = False  # the start
+    return float(100 * np.ptp(y[ok, 1]) / np.ptp(y[ok, 0]))
+
+
+def test_the_coupling_is_removed_before_the_compensators(tmp_path: Path) -> None:
+    # X sweeps, Y should stay at rest: its sensor reads 5 % of X's sweep unless decoupled.
+    refs = [{"kind": "sine", "amp": 30.0, "freq_hz": 4.0}, {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}]
+    with coupled_run(tmp_path, "plain", refs) as rec:
+        plain = _y_over_x_percent(rec)
+    with coupled_run(tmp_path, "decoupled", refs, coupling={"matrix": K}) as rec:
+        decoupled = _y_over_x_percent(rec)
+        assert rec["yr_um"][100].tolist() == [pytest.approx(rec["yr_um"][100, 0]), 0.0]  # the record keeps r
+    assert plain == pytest.approx(5.0, abs=0.3)
+    assert decoupled < 0.3, (plain, decoupled)
+
+
+def test_the_coupling_is_identified_from_one_calibration_record_per_axis(tmp_path: Path) -> None:
+    rest = {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}
+    drive = {"kind": "triangle", "amp": 60.0, "freq_hz": 2.0}
+    paths = []
+    for name, refs in (("y", [rest, drive]), ("x", [drive, rest])):  # in any order
+        with coupled_run(tmp_path, name, refs, mode="voltage") as rec:
+            paths.append(rec.path)
+    axes, k = coupling.from_records(paths)
+    assert axes == ["x", "y"]
+    np.testing.assert_allclose(k.matrix, K, atol=0.001)
+    out = coupling.write_file(tmp_path / "coupling.toml", axes, k)
+    assert coupling.read_file(out)[0] == ["x", "y"]
+    data = example()
+    data["coupling"] = {"file": str(out)}
+    np.testing.assert_array_equal(parse(data).coupling.matrix, k.matrix)  # type: ignore[union-attr]
+    with pytest.raises(InputError, match="no record drives the axes \\['x'\\]"):
+        coupling.from_records(paths[:1])
+
+
+COUPLING_REFUSED = [
+    ({"matrix": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "[coupling] matrix: 3 × 3 for the 2 axes"),
+    ({"matrix": [[1.0, 1.0], [1.0, 1.0]]}, "the coupling matrix is singular or nearly so"),
+    ({"matrix": [[2.0, 0.0], [0.0, 1.0]]}, "coupling[0][0] = 2.0 must be 1"),
+    ({"matrix": K, "file": "c.toml"}, "[coupling]: give either matrix or file"),
+    ({"matrix": "K"}, "[coupling] matrix = 'K': must be rows of numbers"),
+    ({"file": "absent.toml"}, "[coupling] file = 'absent.toml': "),
+]
+
+
+@pytest.mark.parametrize(("table", "message"), COUPLING_REFUSED)
+def test_a_coupling_that_cannot_be_used_is_refused(table: dict[str, Any], message: str) -> None:
+    data = example()
+    data["coupling"] = table
+    with pytest.raises(config.ConfigError) as e:
+        parse(data)
+    assert message in str(e.value)
+
+
+def test_a_coupling_needs_axes_that_move_in_displacements() -> None:
+    data = example()
+    for a in data["axis"]:
+        a["model"] = {"mode": "voltage"}
+    data["coupling"] = {"matrix": K}
+    with pytest.raises(config.ConfigError, match="voltage mode, whose references are voltages"):
+        parse(data)
+    single = _edit(lambda d: d.update(axis=d["axis"][:1], coupling={"matrix": [[1.0]]}))
+    with pytest.raises(config.ConfigError, match="only with two or more"):
+        parse(single)

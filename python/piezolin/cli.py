@@ -56,6 +56,17 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _coupling(args: argparse.Namespace) -> int:
+    from piezolin import coupling
+
+    axes, k = coupling.from_records(args.records)
+    path = coupling.write_file(args.out, axes, k, source=", ".join(args.records))
+    shown = "; ".join(f"{a} ← " + ", ".join(f"{b} {k.percent()[i, j]:+.3f} %" for j, b in enumerate(axes) if j != i)
+                      for i, a in enumerate(axes))
+    print(f"piezolin coupling: {shown}\ncoupling written to {path} ([coupling] file = \"{path}\")")
+    return 0
+
+
 def _recover(args: argparse.Namespace) -> int:
     from piezolin import record
 
@@ -368,6 +379,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--axis", default=None, metavar="NAME",
                    help="of a configuration of [[axis]] tables: the axis to calibrate (the others rest at 0 V)")
     c.set_defaults(func=_calibrate)
+
+    cp = sub.add_parser("coupling", help="the axes' cross-coupling from one calibration record per axis",
+                        description="Identifies the coupling matrix K (sensor i reads sum_j K[i][j] z_j) from the "
+                                    "records `piezolin calibrate CONFIG --axis NAME` wrote, one per axis, and writes "
+                                    "it for [coupling] file = ...")
+    cp.add_argument("records", nargs="+", help="one record per axis (NAME.calibration.npz), each driving its axis")
+    cp.add_argument("--out", required=True, help="the coupling file to write (TOML)")
+    cp.set_defaults(func=_coupling)
 
     rp = sub.add_parser("report", help="metrics and figures of a recorded run")
     rp.add_argument("record", help="a record written by `piezolin run` (.npz)")

@@ -2,7 +2,8 @@
 
 Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the daemon drives and
 the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[sensor]``,
-``[reference]``, ``[record]``. Errors name the key, the value and the allowed range.
+``[reference]``, ``[record]``, ``[coupling]``. Errors name the key, the value and the allowed
+range.
 
 Several axes: one to ``MAX_AXES`` (the Rust loop's, 4) ``[[axis]]`` tables instead of ``[model]``, ``[sensor]`` and
 ``[reference]``, each with its ``name``, its ``output`` and ``input`` channels (what they number
@@ -38,6 +39,7 @@ from piezolin import _toml as tomllib
 from piezolin import busconfig, profiles
 from piezolin._native import DAC_DEFAULTS, MAX_AXES, BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
+from piezolin.coupling import Coupling, read_file
 from piezolin.cia301.bits import BudgetError
 from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_file
 
@@ -99,6 +101,13 @@ SCHEMA: dict[str, dict[str, Check]] = {
         "initial": num(-1e6, 1e6),
     },
     "record": {"path": STR, "can_log": STR},
+    # The axes' cross-coupling (with [[axis]] tables): the matrix, or the file `piezolin coupling` wrote.
+    "coupling": {
+        "matrix": (lambda v: isinstance(v, list) and all(isinstance(row, list) and all(
+                       isinstance(x, (int, float)) and not isinstance(x, bool) for x in row) for row in v),
+                   "rows of numbers, one per axis (e.g. [[1.0, 0.02], [0.05, 1.0]])"),
+        "file": STR,
+    },
 }
 
 #: The defaults of the keys no Rust rule owns (the DAC's are the Rust ``Dac``'s, the reference
@@ -114,6 +123,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "sensor": {},
     "reference": {"stall_timeout_s": 5.0},
     "record": {},
+    "coupling": {},
 }
 
 #: The reference keys only Python reads (the loop is handed the samples and the socket's start).
@@ -187,6 +197,9 @@ class Config:
     bus_load: float
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    #: The axes' cross-coupling, removed from the references before the compensators (None:
+    #: none given).
+    coupling: Coupling | None = None
     #: Every axis, in the ``[[axis]]`` tables' order (one, unnamed, without them); the fields
     #: above of one axis (``model``, ``reference``, ``loop``, …) are the first's.
     axes: list[Axis] = field(default_factory=list)
@@ -241,10 +254,40 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     except BudgetError as e:
         raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
     mode = first.loop.mode.value
+    coupling = _coupling(sections["coupling"], axes, base) if sections["coupling"] else None
     return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=first.amplifier, model_mode=mode,
                   model=first.model, sensor_offset_um=first.sensor_offset_um, reference=first.reference,
                   record=sections["record"], loop=first.loop, profile=profile, link_settings=settings,
-                  bus_load=load_, source=source, raw=data, axes=axes)
+                  bus_load=load_, source=source, raw=data, coupling=coupling, axes=axes)
+
+
+def _coupling(c: dict[str, Any], axes: list[Axis], base: Path) -> Coupling:
+    """``[coupling]``'s matrix (given, or the file ``piezolin coupling`` wrote, for these axes),
+    checked for the run's axes."""
+    if not axes[0].name or len(axes) < 2:
+        raise ConfigError("[coupling]: only with two or more [[axis]] tables")
+    if ("matrix" in c) == ("file" in c):
+        raise ConfigError("[coupling]: give either matrix or file (written by `piezolin coupling`)")
+    names = [a.name for a in axes]
+    if "file" in c:
+        try:
+            file_axes, coupling = read_file(base / c["file"])
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"[coupling] file = {c['file']!r}: {e}") from e
+        if file_axes != names:
+            raise ConfigError(f"[coupling] file = {c['file']!r}: its axes are {file_axes}, the [[axis]] tables' "
+                              f"{names}")
+    else:
+        try:
+            coupling = Coupling(np.array(c["matrix"], dtype=np.float64))
+        except (ParameterError, ValueError) as e:
+            raise ConfigError(f"[coupling] matrix = {c['matrix']!r}: {e}") from e
+        if coupling.axes != len(axes):
+            raise ConfigError(f"[coupling] matrix: {coupling.axes} × {coupling.axes} for the {len(axes)} axes {names}")
+    if axes[0].loop.mode == Mode.VOLTAGE:
+        raise ConfigError("[coupling]: the axes run in voltage mode, whose references are voltages; the decoupling "
+                          "turns displacements into displacements")
+    return coupling
 
 
 def _axes(data: dict[str, Any], sections: dict[str, dict[str, Any]], base: Path) -> list[Axis]:

@@ -8,17 +8,22 @@ alignment). ``identify_coupling`` reads ``K`` from records where one axis at a t
 and every sensor is read; ``Coupling.decouple`` turns the references the sensors should read
 into the displacements each axis must make, ``z = K⁻¹·r``, which the per-axis compensators
 then track. The transform is in front of the compensators, so each axis keeps its own
-compensator (and its own family, limits and dynamics) unchanged.
+compensator (and its own family, limits and dynamics) unchanged; the daemon applies it per
+tick (``[coupling]``). ``from_records`` identifies ``K`` from the daemon's records of
+``piezolin calibrate --axis``, ``write_file`` and ``read_file`` keep it with the axes' names.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
+from piezolin import _toml as tomllib
 from piezolin._native import InputError, ParameterError
 
 FloatArray = npt.NDArray[np.float64]
@@ -131,3 +136,64 @@ def identify_coupling(records: Sequence[npt.ArrayLike]) -> Coupling:
         return Coupling(k)
     except ParameterError as e:
         raise InputError(f"the coupling the records give is not usable: {e}") from e
+
+
+def from_records(paths: Sequence[str | Path]) -> tuple[list[str], Coupling]:
+    """The axes' names and ``K`` from one daemon record per axis (``piezolin calibrate --axis
+    NAME`` writes them): in each one axis is driven (the one whose voltage moves most) and the
+    others rest, every sensor read. Readings the rules of ``piezolin.readings`` leave out, and
+    the ramp's, are not used. ``InputError`` naming the record that has no axes, another run's
+    axes, or an axis driven twice or never."""
+    from piezolin import readings, record
+
+    by_axis: dict[int, FloatArray] = {}
+    names: list[str] | None = None
+    for path in paths:
+        with record.open_record(path) as rec:
+            if rec.axes is None:
+                raise InputError(f"{path}: a record of one axis: the coupling needs a run of [[axis]] tables")
+            if names is not None and rec.axes != names:
+                raise InputError(f"{path}: its axes are {rec.axes}, the first record's {names}")
+            names = rec.axes
+            u, y, flags, y_tick = rec["u_v"], rec["y_um"], rec["flags"], rec["y_tick"]
+            index = np.asarray(rec["index"]).astype(np.int64)
+            driven = int(np.argmax(np.ptp(np.nan_to_num(np.asarray(u)), axis=0)))
+            if driven in by_axis:
+                raise InputError(f"{path}: drives axis {names[driven]!r}, as an earlier record does")
+            ok = np.ones(rec.rows, dtype=bool)
+            for k in range(len(names)):
+                f = readings.usable(index, flags[:, k], y_tick[:, k])
+                ok &= readings.trusted(f) & (y_tick[:, k] >= 0) & ((f & record.RAMP) == 0)
+            by_axis[driven] = np.where(ok[:, None], np.asarray(y, dtype=np.float64), np.nan)
+    if names is None:
+        raise InputError("no records: one per axis, each driving that axis")
+    missing = [names[k] for k in range(len(names)) if k not in by_axis]
+    if missing:
+        raise InputError(f"no record drives the axes {missing}: one record per axis ({names})")
+    return names, identify_coupling([by_axis[k] for k in range(len(names))])
+
+
+def write_file(path: str | Path, axes: Sequence[str], coupling: Coupling, source: str = "") -> Path:
+    """``coupling`` and its axes' names as the TOML ``[coupling]`` table ``read_file`` reads
+    (``[coupling] file = "PATH"`` in the daemon's configuration)."""
+    path = Path(path)
+    rows = ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in coupling.matrix)
+    path.write_text(f"# The axes' cross-coupling{' from ' + source if source else ''}: sensor i reads "
+                    f"sum_j matrix[i][j] * z_j (piezolin.coupling)\n"
+                    f"[coupling]\naxes = {json.dumps(list(axes))}\nmatrix = [{rows}]\n")
+    return path
+
+
+def read_file(path: str | Path) -> tuple[list[str], Coupling]:
+    """The axes' names and ``K`` of a file ``write_file`` wrote; ``ValueError`` (or
+    ``ParameterError``) naming what is missing or wrong, ``OSError`` if it cannot be read."""
+    table = tomllib.loads(Path(path).read_text()).get("coupling")
+    if not isinstance(table, dict) or "axes" not in table or "matrix" not in table:
+        raise ValueError(f"{path}: no [coupling] table with axes and matrix")
+    axes = table["axes"]
+    if not (isinstance(axes, list) and all(isinstance(a, str) for a in axes)):
+        raise ValueError(f"{path}: [coupling] axes = {axes!r}: must be the axes' names")
+    coupling = Coupling(np.array(table["matrix"], dtype=np.float64))
+    if coupling.axes != len(axes):
+        raise ValueError(f"{path}: a {coupling.axes} × {coupling.axes} matrix for the axes {axes}")
+    return axes, coupling

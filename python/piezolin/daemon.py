@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from piezolin import config, record
 from piezolin._native import SLICE_S, LiveHandle, ParameterError, Phase, RtLoop, Stats, pin_cpu, request_realtime
@@ -100,12 +101,14 @@ class Outcome:
 
 
 def make_loop(cfg: Config, rows_path: Path | None) -> RtLoop:
-    """The real-time loop for ``cfg`` (every axis), streaming its rows to ``rows_path`` (None:
-    counted only). Its tick 0 falls 10 ms after it is made."""
+    """The real-time loop for ``cfg`` (every axis, behind the decoupling ``K⁻¹`` of its
+    ``[coupling]``), streaming its rows to ``rows_path`` (None: counted only). Its tick 0 falls
+    10 ms after it is made."""
     return RtLoop(
         config=[a.loop for a in cfg.axes], rows_path=rows_path,
         rows_metadata=record.rows_metadata(cfg.raw, cfg.model_mode, _sensor_offsets_um(cfg), _axis_names(cfg))
         if rows_path is not None else "",
+        decouple=None if cfg.coupling is None else np.linalg.inv(cfg.coupling.matrix).tolist(),
     )
 
 

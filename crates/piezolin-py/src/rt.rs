@@ -602,7 +602,9 @@ fn limits_err(e: &core::ParameterError) -> PyErr {
 /// next deadline and returns what to send. Every tick's rows (one per axis) are streamed to
 /// `rows_path` (a rows file whose header holds `rows_metadata`; see `piezolin.record`) or, with
 /// None, only counted. `ring` is the record ring's capacity [ticks], `start_delay_s` the time
-/// to tick 0.
+/// to tick 0. `decouple`: the inverse of the axes' coupling matrix `K` (one row per axis; see
+/// `piezolin.coupling`): each axis's pipeline gets `K⁻¹·r` of the axes' references `r`, so that
+/// the coupled sensors read `r`; the record keeps `r`.
 #[pyclass(module = "piezolin._native", name = "RtLoop", unsendable)]
 pub struct PyRtLoop {
     inner: rt::RtLoop,
@@ -615,13 +617,14 @@ pub struct PyRtLoop {
 #[pymethods]
 impl PyRtLoop {
     #[new]
-    #[pyo3(signature = (*, config, rows_path, rows_metadata, ring = 1 << 18, start_delay_s = 0.01))]
+    #[pyo3(signature = (*, config, rows_path, rows_metadata, ring = 1 << 18, start_delay_s = 0.01, decouple = None))]
     fn new(
         config: &Bound<'_, PyAny>,
         rows_path: Option<PathBuf>,
         rows_metadata: &str,
         ring: usize,
         start_delay_s: f64,
+        decouple: Option<Vec<Vec<f64>>>,
     ) -> PyResult<Self> {
         if ring < 2 {
             return Err(errors::parameter(
@@ -631,6 +634,7 @@ impl PyRtLoop {
         }
         let configs = axis_configs(config)?;
         let first = configs[0].get();
+        let decouple = decouple.map(|m| decoupling(&m, &configs)).transpose()?;
         let mut live = None;
         let mut axes = Vec::with_capacity(configs.len());
         for c in &configs {
@@ -661,7 +665,7 @@ impl PyRtLoop {
             None => rt::Sink::Discard,
         };
         rt::clock::set_timer_slack_1ns();
-        let inner = rt::RtLoop::with_axes(
+        let mut inner = rt::RtLoop::with_axes(
             rt::Monotonic,
             first.period_ns,
             first.spin_ns,
@@ -670,6 +674,9 @@ impl PyRtLoop {
             sink,
             (start_delay_s.max(0.0) * 1e9) as u64,
         );
+        if let Some(inverse) = decouple {
+            inner = inner.with_decoupling(inverse);
+        }
         Ok(Self { inner, live, rate_hz: first.rate_hz, readings: Vec::with_capacity(rt::MAX_AXES) })
     }
 
@@ -848,6 +855,29 @@ fn axis_configs<'py>(config: &Bound<'py, PyAny>) -> PyResult<Vec<Bound<'py, PyLo
         }
     }
     Ok(configs)
+}
+
+/// `decouple` (the inverse of the coupling matrix, one row per axis) checked for `configs`: as
+/// many rows and columns as axes, finite, and the references displacements (not voltage mode).
+fn decoupling(m: &[Vec<f64>], configs: &[Bound<'_, PyLoopConfig>]) -> PyResult<[[f64; rt::MAX_AXES]; rt::MAX_AXES]> {
+    let n = configs.len();
+    let bad = |why: String| errors::parameter(why, Cause::named("decouple"));
+    if m.len() != n || m.iter().any(|row| row.len() != n) {
+        return Err(bad(format!("decouple must be {n} rows of {n} numbers (one per axis), got {m:?}")));
+    }
+    if configs.iter().any(|c| c.get().mode == PyMode::Voltage) {
+        return Err(bad("decouple: the references of voltage mode are voltages, not displacements".into()));
+    }
+    let mut out = [[0.0; rt::MAX_AXES]; rt::MAX_AXES];
+    for (i, row) in m.iter().enumerate() {
+        for (j, &x) in row.iter().enumerate() {
+            if !x.is_finite() {
+                return Err(bad(format!("decouple[{i}][{j}] must be finite, got {x}")));
+            }
+            out[i][j] = x;
+        }
+    }
+    Ok(out)
 }
 
 /// The rows file's layout, as `piezolin_rt::record` writes it: `magic` (bytes), `row_bytes`,

@@ -195,7 +195,13 @@ pub struct RtLoop<C: Clock = Monotonic> {
     ended: bool,
     /// Ticks still to serve at 0 V once the ramp is done ([`RtLoop::rest`]).
     rest_ticks: u64,
+    /// The inverse of the axes' coupling matrix ([`RtLoop::with_decoupling`]), zero beyond the
+    /// axes; `None`: the references go to the pipelines as they are.
+    decouple: Option<[[f64; MAX_AXES]; MAX_AXES]>,
 }
+
+/// No reference on any axis: the on-time references and what the pipelines get.
+const NO_REFERENCES: ([f64; MAX_AXES], [f64; MAX_AXES], bool) = ([f64::NAN; MAX_AXES], [f64::NAN; MAX_AXES], false);
 
 impl<C: Clock> RtLoop<C> {
     /// The slice [ns], 10 ms: the longest the caller should wait without checking its stops
@@ -293,7 +299,30 @@ impl<C: Clock> RtLoop<C> {
             ticks: 0,
             ended: false,
             rest_ticks: 0,
+            decouple: None,
         }
+    }
+
+    /// The axes' references are decoupled before their pipelines: each pipeline gets
+    /// `z = K⁻¹·r` of every axis's (previewed) reference `r`, so that sensor `i`, which reads
+    /// `Σ_j K[i][j]·z_j`, reads `r_i`. `inverse` is `K⁻¹` (its first [`RtLoop::axes`] rows and
+    /// columns; the rest is ignored). The record keeps `r`. A reference that is not finite on
+    /// one axis reaches every axis through the inverse (each holds its voltage, `FAULT`).
+    ///
+    /// # Panics
+    /// If an entry of the axes' part of `inverse` is not finite.
+    #[must_use]
+    pub fn with_decoupling(mut self, inverse: [[f64; MAX_AXES]; MAX_AXES]) -> Self {
+        let n = self.axes.len();
+        let mut m = [[0.0; MAX_AXES]; MAX_AXES];
+        for (i, row) in inverse.iter().take(n).enumerate() {
+            for (j, &x) in row.iter().take(n).enumerate() {
+                assert!(x.is_finite(), "decoupling [{i}][{j}] must be finite, got {x}");
+                m[i][j] = x;
+            }
+        }
+        self.decouple = Some(m);
+        self
     }
 
     /// Readings are positions relative to rest, as references are: `offset_um` [µm, finite],
@@ -474,23 +503,20 @@ impl<C: Clock> RtLoop<C> {
         }
         let tick = self.sched.wait(&mut self.clock);
         self.lateness.record(tick.lateness_ns());
-        let (lead, period_s, running) = (self.lead, self.period_s, self.phase == Phase::Running);
+        let running = self.phase == Phase::Running;
         for i in tick.index - tick.skipped..tick.index {
             // What should have been sent, beside what the actuator held; the compensator's
             // model holds it too.
             let deadline = self.sched.deadline_of(i);
-            for a in &mut self.axes {
-                let (yr, ahead) = match running.then(|| on_time(a, lead, period_s, i, deadline)).flatten() {
-                    Some(r) => (r, previewed(a, lead, period_s, i, r, deadline)),
-                    None => (f64::NAN, f64::NAN),
-                };
-                a.pipeline.hold(ahead);
+            let (yr, ahead, _) = if running { self.references(i, deadline) } else { NO_REFERENCES };
+            for (k, a) in self.axes.iter_mut().enumerate() {
+                a.pipeline.hold(ahead[k]);
                 let u = a.pipeline.u_v();
                 self.recorder.push(Row {
                     index: i,
                     deadline_ns: deadline,
                     send_ns: 0,
-                    yr,
+                    yr: yr[k],
                     u_v: u,
                     code: a.pipeline.dac().code(u),
                     y_um: a.last.y_um,
@@ -499,17 +525,17 @@ impl<C: Clock> RtLoop<C> {
                 });
             }
         }
-        // Every axis's on-time reference first: one that ended stops them all this tick.
-        let mut on = [None; MAX_AXES];
-        if self.phase == Phase::Running {
-            for (a, r) in self.axes.iter_mut().zip(&mut on) {
-                *r = on_time(a, lead, period_s, tick.index, tick.woke_ns);
-            }
-            if on[..self.axes.len()].iter().any(Option::is_none) {
+        // Every axis's reference first: one that ended stops them all this tick.
+        let (yr, ahead) = if running {
+            let (yr, ahead, all) = self.references(tick.index, tick.woke_ns);
+            if !all {
                 self.ended = true;
                 self.begin_ramp();
             }
-        }
+            (yr, ahead)
+        } else {
+            (NO_REFERENCES.0, NO_REFERENCES.1)
+        };
         let mut out = TickOut {
             index: tick.index,
             code: 0,
@@ -523,13 +549,12 @@ impl<C: Clock> RtLoop<C> {
         };
         let mut at_rest = true;
         for (k, a) in self.axes.iter_mut().enumerate() {
-            let (o, yr) = match on[k] {
-                // The record keeps the on-time reference; the pipeline gets it previewed.
-                Some(r) if self.phase == Phase::Running => {
-                    let ahead = previewed(a, lead, period_s, tick.index, r, tick.woke_ns);
-                    (a.pipeline.step(ahead), r)
-                }
-                _ => (a.pipeline.ramp_step(a.ramp_step_v), f64::NAN),
+            // The record keeps the on-time reference; the pipeline gets it previewed (and
+            // decoupled).
+            let (o, yr) = if self.phase == Phase::Running {
+                (a.pipeline.step(ahead[k]), yr[k])
+            } else {
+                (a.pipeline.ramp_step(a.ramp_step_v), f64::NAN)
             };
             at_rest &= o.u_v == 0.0;
             a.last_reference = yr;
@@ -555,6 +580,31 @@ impl<C: Clock> RtLoop<C> {
         (out.code, out.u_v, out.phase) = (out.codes[0], out.u_vs[0], self.phase);
         self.returned_ns = self.clock.now_ns().max(1);
         Some(out)
+    }
+
+    /// Every axis's on-time reference for tick `index` (NaN for one that has ended) and what
+    /// its pipeline gets: the reference previewed, then through the decoupling if there is
+    /// one; whether every axis had a reference.
+    fn references(&mut self, index: u64, now_ns: u64) -> ([f64; MAX_AXES], [f64; MAX_AXES], bool) {
+        let (lead, period_s) = (self.lead, self.period_s);
+        let (mut yr, mut ahead, _) = NO_REFERENCES;
+        let mut all = true;
+        for (k, a) in self.axes.iter_mut().enumerate() {
+            match on_time(a, lead, period_s, index, now_ns) {
+                Some(r) => {
+                    yr[k] = r;
+                    ahead[k] = previewed(a, lead, period_s, index, r, now_ns);
+                }
+                None => all = false,
+            }
+        }
+        if let Some(inverse) = &self.decouple {
+            let (n, r) = (self.axes.len(), ahead);
+            for (z, row) in ahead.iter_mut().zip(inverse).take(n) {
+                *z = row.iter().zip(&r).take(n).map(|(m, x)| m * x).sum();
+            }
+        }
+        (yr, ahead, all)
     }
 
     /// Closes the last tick (if its frame was sent, `sent`), waits for the writer to store
@@ -1030,6 +1080,28 @@ mod tests {
         let last_running = &rows[2 * 7..2 * 8];
         assert_eq!((last_running[0].y_um, last_running[1].y_um), (5.0, 13.5));
         assert_eq!((last_running[0].yr, last_running[1].yr), (8.0, -6.0));
+    }
+
+    #[test]
+    fn the_decoupling_gives_each_pipeline_the_inverse_of_the_coupling_and_the_record_the_reference() {
+        // Y's sensor reads 5 % of X: K = [[1, 0], [0.05, 1]], K⁻¹ = [[1, 0], [-0.05, 1]]. With
+        // X at 10 and Y at 2, the axes must make 10 and 2 − 0.5.
+        let mut inverse = [[0.0; MAX_AXES]; MAX_AXES];
+        inverse[0][0] = 1.0;
+        inverse[1][0] = -0.05;
+        inverse[1][1] = 1.0;
+        let mut l = two_axes(Some((3, 2_500_000)), constant(10.0), constant(2.0)).with_decoupling(inverse);
+        for _ in 0..6 {
+            let o = l.tick_axes(&[]).unwrap();
+            assert_eq!(o.u_vs[..2], [10.0, 1.5]);
+        }
+        let rows = l.finish(true).rows;
+        // Skipped ticks hold the decoupled voltages too; the record keeps the references.
+        assert!(rows.iter().any(|r| r.flags & flags::SKIPPED != 0));
+        for pair in rows.chunks(2) {
+            assert_eq!((pair[0].yr, pair[1].yr), (10.0, 2.0));
+            assert_eq!((pair[0].u_v, pair[1].u_v), (10.0, 1.5));
+        }
     }
 
     #[test]

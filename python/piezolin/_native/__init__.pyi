@@ -559,6 +559,7 @@ class RtLoop:
         rows_metadata: str,
         ring: int = ...,
         start_delay_s: float = 0.01,
+        decouple: Sequence[Sequence[float]] | None = None,
     ) -> RtLoop: ...
     def tick(self, reading: Reading | tuple[Reading, ...]) -> Tick | None:
         """Waits for the next deadline; None once the safe-stop ramp has reached 0 V (and the

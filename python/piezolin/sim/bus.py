@@ -41,19 +41,22 @@ class PlantBus(can.BusABC):
 
     ``node``: the node to talk to (default: ``profile``'s node with ``node_id`` around the
     default plant, or the ideal one with ``ideal``, see ``piezolin.profiles``; ``channels``
-    plants, one per axis, their noise seeds 0, 1, …, as ``piezolin plant --channels``); ``clock``:
+    plants, one per axis, their noise seeds 0, 1, …, as ``piezolin plant --channels``, their
+    sensors coupled by ``coupling`` as ``--coupling`` does, the cia401 profile's); ``clock``:
     the monotonic seconds the node is driven with (tests pass a fake one, with a node made at
     the same ``now``); any further keyword argument is ``BusABC``'s."""
 
     def __init__(self, channel: Any = "piezolin-sim", can_filters: Any = None, *, node: Node | None = None,
                  ideal: bool = False, profile: str = profiles.DEFAULT, node_id: int | None = None,
-                 channels: int = 1, clock: Callable[[], float] = time.monotonic, **kwargs: Any) -> None:
+                 channels: int = 1, coupling: Any = None, clock: Callable[[], float] = time.monotonic,
+                 **kwargs: Any) -> None:
         self._clock = clock
         if node is None:
             p = profiles.get(profile)
             plants = [Plant(**(IDEAL if ideal else {}), **({"seed": k} if k else {})) for k in range(channels)]
             node = p.make_node(plants[0] if channels == 1 else plants,
-                               p.default_node_id if node_id is None else node_id, clock())
+                               p.default_node_id if node_id is None else node_id, clock(),
+                               **({} if coupling is None else {"coupling": coupling}))
         self.node = node
         self.channel = channel
         self.channel_info = f"piezolin simulated plant (node 0x{self.node.node_id:02X}) on {channel!r}"
