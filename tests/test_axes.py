@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from piezolin import _toml as tomllib
-from piezolin import config, coupling, daemon, record, report
+from piezolin import cli, config, coupling, daemon, record, report
 from piezolin._native import InputError, LoopConfig, Mode, ParameterError, Reading, RtLoop
 from piezolin.link import StartupError
 
@@ -276,13 +276,17 @@ def test_the_coupling_is_identified_from_one_calibration_record_per_axis(tmp_pat
     axes, k = coupling.from_records(paths)
     assert axes == ["x", "y"]
     np.testing.assert_allclose(k.matrix, K, atol=0.001)
-    out = coupling.write_file(tmp_path / "coupling.toml", axes, k)
+    # `piezolin coupling` writes the file [coupling] file = ... reads.
+    out = tmp_path / "coupling.toml"
+    assert cli.main(["coupling", *map(str, paths), "--out", str(out)]) == 0
     assert coupling.read_file(out)[0] == ["x", "y"]
+    np.testing.assert_array_equal(coupling.read_file(out)[1].matrix, k.matrix)
     data = example()
     data["coupling"] = {"file": str(out)}
     np.testing.assert_array_equal(parse(data).coupling.matrix, k.matrix)  # type: ignore[union-attr]
     with pytest.raises(InputError, match="no record drives the axes \\['x'\\]"):
         coupling.from_records(paths[:1])
+    assert cli.main(["coupling", str(paths[0]), str(paths[0]), "--out", str(out)]) == 2  # y twice, named
 
 
 COUPLING_REFUSED = [

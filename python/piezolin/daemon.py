@@ -418,9 +418,9 @@ class _Session:
         next_ping = math.inf if ping_s is None else started + ping_s
         # Room the record keeps for a stop's safe ramp and the rest after it: a stop asked for
         # at the next check still records every row (``record.room_bytes``).
-        rows_per_s = max(d["rate_hz"], 1.0 / CHECK_PERIOD_S)
-        rest_s = (ReadingQueue.MAX_QUEUED + IN_FLIGHT_TICKS) / rows_per_s
-        reserve_bytes = record.ramp_reserve_bytes(rows_per_s, status_period, _ramp_s(cfg) + rest_s)
+        ticks_per_s = max(d["rate_hz"], 1.0 / CHECK_PERIOD_S)
+        rest_s = (ReadingQueue.MAX_QUEUED + IN_FLIGHT_TICKS) / ticks_per_s
+        reserve_bytes = record.ramp_reserve_bytes(ticks_per_s * len(cfg.axes), status_period, _ramp_s(cfg) + rest_s)
         while True:
             # At rates below 1/CHECK_PERIOD_S the wait returns between deadlines, so the
             # checks below run at least every CHECK_PERIOD_S; above, a tick is always due
@@ -559,9 +559,9 @@ _LIVE_ONLY = ("rows_recorded", "reference")
 
 
 def _ramp_s(cfg: Config) -> float:
-    """How long the safe ramp takes from the furthest limit to 0 V [s]."""
-    a = cfg.amplifier
-    return max(abs(a["u_min_v"]), abs(a["u_max_v"])) / config.safe_ramp_v_per_s(a, cfg.daemon)
+    """How long the safe ramp takes from the furthest limit to 0 V [s] (the slowest axis's)."""
+    return max(max(abs(a["u_min_v"]), abs(a["u_max_v"])) / config.safe_ramp_v_per_s(a, cfg.daemon)
+               for a in (axis.amplifier for axis in cfg.axes))
 
 
 def _status_text(phase: str, st: Stats, y_um: float) -> str:

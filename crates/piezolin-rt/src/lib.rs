@@ -583,25 +583,35 @@ impl<C: Clock> RtLoop<C> {
     }
 
     /// Every axis's on-time reference for tick `index` (NaN for one that has ended) and what
-    /// its pipeline gets: the reference previewed, then through the decoupling if there is
-    /// one; whether every axis had a reference.
+    /// its pipeline gets: the reference previewed by the pipeline's delay or, with the
+    /// decoupling, `Σ_j K⁻¹[i][j]·r_j` of every axis's reference previewed by axis `i`'s delay
+    /// (what axis `i` must make when its output comes); whether every axis had a reference.
     fn references(&mut self, index: u64, now_ns: u64) -> ([f64; MAX_AXES], [f64; MAX_AXES], bool) {
-        let (lead, period_s) = (self.lead, self.period_s);
+        let (lead, period_s, n) = (self.lead, self.period_s, self.axes.len());
         let (mut yr, mut ahead, _) = NO_REFERENCES;
         let mut all = true;
-        for (k, a) in self.axes.iter_mut().enumerate() {
+        for (r, a) in yr.iter_mut().zip(&mut self.axes) {
             match on_time(a, lead, period_s, index, now_ns) {
-                Some(r) => {
-                    yr[k] = r;
-                    ahead[k] = previewed(a, lead, period_s, index, r, now_ns);
-                }
+                Some(x) => *r = x,
                 None => all = false,
             }
         }
-        if let Some(inverse) = &self.decouple {
-            let (n, r) = (self.axes.len(), ahead);
-            for (z, row) in ahead.iter_mut().zip(inverse).take(n) {
-                *z = row.iter().zip(&r).take(n).map(|(m, x)| m * x).sum();
+        match &self.decouple {
+            None => {
+                for (k, a) in self.axes.iter_mut().enumerate() {
+                    ahead[k] = previewed(&mut a.reference, a.preview, lead, period_s, index, yr[k], now_ns);
+                }
+            }
+            Some(inverse) => {
+                for (i, row) in inverse.iter().enumerate().take(n) {
+                    let preview = self.axes[i].preview;
+                    ahead[i] = (0..n)
+                        .map(|j| {
+                            let a = &mut self.axes[j];
+                            row[j] * previewed(&mut a.reference, preview, lead, period_s, index, yr[j], now_ns)
+                        })
+                        .sum();
+                }
             }
         }
         (yr, ahead, all)
@@ -646,12 +656,21 @@ fn on_time(axis: &mut Axis, lead: u64, period_s: f64, index: u64, now_ns: u64) -
     axis.reference.sample(k, k as f64 * period_s, now_ns)
 }
 
-/// What `axis`'s pipeline gets for tick `index` whose on-time reference is `r`: the reference
-/// [`Pipeline::preview_s`] ahead when there is a preview (past the end of a file, its last
-/// sample held; before the reference begins, its start value), `r` otherwise.
+/// What a pipeline whose preview is `preview` [ticks] gets of `reference` for tick `index`
+/// whose on-time sample is `r`: the reference that far ahead when there is a preview (past the
+/// end of a file, its last sample held; before the reference begins, its start value), `r`
+/// otherwise.
 #[inline]
-fn previewed(axis: &mut Axis, lead: u64, period_s: f64, index: u64, r: f64, now_ns: u64) -> f64 {
-    match axis.preview {
+fn previewed(
+    reference: &mut Reference,
+    preview: Option<f64>,
+    lead: u64,
+    period_s: f64,
+    index: u64,
+    r: f64,
+    now_ns: u64,
+) -> f64 {
+    match preview {
         None => r,
         Some(ticks) => {
             // Where the horizon falls in the reference's own ticks; before its start, the
@@ -661,7 +680,7 @@ fn previewed(axis: &mut Axis, lead: u64, period_s: f64, index: u64, r: f64, now_
                 return r;
             }
             let k = index.saturating_sub(lead);
-            axis.reference.sample_ahead(k, k as f64 * period_s, at - k as f64, period_s, now_ns).unwrap_or(r)
+            reference.sample_ahead(k, k as f64 * period_s, at - k as f64, period_s, now_ns).unwrap_or(r)
         }
     }
 }
