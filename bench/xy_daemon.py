@@ -12,10 +12,10 @@ plant ``j`` drawn as ``Plant.random_params(2·seed + j, rate_hz=1000)``, the axe
 1. ``calibrate --axis x`` and ``--axis y`` (``--hold-s`` creep holds), each axis's model on
    its own sensor with the other at 0 V;
 2. ``piezolin coupling`` from the two calibration records;
-3. a ``--range-um`` square raster (``scan.raster``, ``--lines`` lines and pixels at
-   ``--line-rate-hz``, led in from rest), one file reference per axis, with the complete
-   models, without and with ``[coupling] file``: where the pixels landed (``grid_error``, %
-   of the range; goals ≤ 0.5 % largest, ≤ 0.2 % RMS, decoupled);
+3. a ``--range-um`` square raster (``[scan] kind = "raster"``, ``--lines`` lines and pixels at
+   ``--line-rate-hz``, led in from rest) with the complete models, without and with
+   ``[coupling] file``: where the pixels landed (``report.scan_grid``, % of the range; goals
+   ≤ 0.5 % largest, ≤ 0.2 % RMS, decoupled);
 4. the coupling left: Y's sensor over a 1 Hz X sine of the range with Y's reference 0,
    peak-to-peak in % of X's (goal ≤ 0.2 %, from 5 %), without and with the decoupling.
 """
@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from piezolin import config, coupling, daemon, readings, record, scan, sim
+from piezolin import _toml as tomllib
+from piezolin import config, coupling, daemon, record, report, scan, sim
 from piezolin.calibration import calibrate
 
 RATE_HZ = 1000.0
@@ -80,20 +81,6 @@ def write_cfg(path: Path, port: int, models: tuple[str, str], references: tuple[
     return path
 
 
-def aligned(path: Path) -> tuple[np.ndarray[Any, Any], int]:
-    """Each tick's reading of each axis (ticks × axes, NaN where none is trusted) and the
-    reference's lead [ticks]."""
-    with record.open_record(path) as rec:
-        index = np.asarray(rec["index"]).astype(np.int64)
-        cols = []
-        for k in range(len(rec.axes or [])):
-            flags, y_tick = np.asarray(rec["flags"][:, k]), np.asarray(rec["y_tick"][:, k])
-            trust = readings.usable(index, flags, y_tick)
-            cols.append(readings.aligned_displacement(index, np.asarray(rec["y_um"][:, k]), y_tick,
-                                                      interpolate=False, flags=trust))
-        return np.column_stack(cols), int(rec.stats["reference_lead_ticks"])
-
-
 def draw(seed: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     k_xy, k_yx = rng.uniform(-0.03, 0.03), args.coupling_percent / 100
@@ -118,30 +105,35 @@ def draw(seed: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     coupling_file = coupling.write_file(tmp / "coupling.toml", axes, k)
     row["err_k"] = 100 * float(np.max(np.abs(k.matrix - np.array([[1.0, k_xy], [k_yx, 1.0]]))))
     models = (f'file = "{tmp / "x.toml"}"', f'file = "{tmp / "y.toml"}"')
-    raster = scan.raster(RATE_HZ, args.range_um, lines=args.lines, line_rate_hz=args.line_rate_hz).from_rest()
-    np.save(tmp / "rx.npy", raster.x_um)
-    np.save(tmp / "ry.npy", raster.y_um)
+    raster = {"kind": "raster", "range_um": args.range_um, "lines": args.lines, "line_rate_hz": args.line_rate_hz}
+    raster_s = scan.from_table(raster, RATE_HZ).samples / RATE_HZ
     n = int(RATE_HZ)
     sine = 0.5 * args.range_um * np.sin(2 * np.pi * np.arange(3 * n) / n)
     np.save(tmp / "sx.npy", sine)
     np.save(tmp / "sy.npy", np.zeros_like(sine))
 
-    def run(name: str, refs: tuple[str, str], cf: Path | None, seconds: float) -> tuple[Path, int]:
+    def run(name: str, refs: tuple[str, str] | None, cf: Path | None, seconds: float) -> tuple[Path, int]:
+        """A run on a fresh actuator: the axes on ``refs``, or (None) on the raster's ``[scan]``."""
         with actuator() as plant:
-            cfg = config.load(write_cfg(tmp / f"{name}.toml", plant.port, models, refs, cf))
+            text = write_cfg(tmp / f"{name}.toml", plant.port, models, refs or ("", ""), cf).read_text()
+            data = tomllib.loads(text)
+            if refs is None:
+                data["scan"] = raster
+                for a in data["axis"]:
+                    a.pop("reference")
+            cfg = config.parse(data)
             path = tmp / f"{name}.npz"
             return path, daemon.run(cfg, duration_s=seconds, record_path=str(path)).exit_code
 
     for name, cf in (("full", None), ("decoupled", coupling_file)):
-        refs = (f'kind = "file"\npath = "{tmp / "rx.npy"}"', f'kind = "file"\npath = "{tmp / "ry.npy"}"')
-        rec_path, code = run(f"{name}-raster", refs, cf, raster.samples / RATE_HZ + 5)
-        y, lead = aligned(rec_path)
-        y = y[lead:lead + raster.samples]
-        err = scan.grid_error(raster, y[:, 0], y[:, 1])
-        row[f"{name} max"], row[f"{name} rms"] = err.max_percent, err.rms_percent
+        rec_path, code = run(f"{name}-raster", None, cf, raster_s + 5)
+        grid = report.scan_grid(rec_path)
+        assert grid is not None
+        row[f"{name} max"], row[f"{name} rms"] = grid[1].max_percent, grid[1].rms_percent
         refs = (f'kind = "file"\npath = "{tmp / "sx.npy"}"', f'kind = "file"\npath = "{tmp / "sy.npy"}"')
         line_path, code2 = run(f"{name}-line", refs, cf, 3 * n / RATE_HZ + 5)
-        y, lead = aligned(line_path)
+        with record.open_record(line_path) as rec:
+            y, lead = report.axis_readings(rec)
         y = y[lead + n:lead + 3 * n]
         ok = np.isfinite(y).all(axis=1)
         row[f"{name} coupling"] = 100 * float(np.ptp(y[ok, 1]) / np.ptp(y[ok, 0]))

@@ -318,3 +318,48 @@ def test_a_coupling_needs_axes_that_move_in_displacements() -> None:
     single = _edit(lambda d: d.update(axis=d["axis"][:1], coupling={"matrix": [[1.0]]}))
     with pytest.raises(config.ConfigError, match="only with two or more"):
         parse(single)
+
+
+# -- scan references -------------------------------------------------------------------------
+
+
+RASTER = {"kind": "raster", "range_um": 40.0, "lines": 6, "line_rate_hz": 5.0, "approach_s": 0.2}
+
+
+def test_a_raster_scan_drives_the_first_two_axes_and_the_report_draws_its_grid(tmp_path: Path) -> None:
+    data = example()
+    data["bus"] = {"interface": "piezolin-sim", "channel": f"axes-{next(_channels)}", "profile": "cia401",
+                   "ideal": True, "channels": 2}
+    for a in data["axis"]:
+        a.pop("reference")
+        a.pop("amplifier", None)
+    data["scan"] = RASTER
+    cfg = parse(data)
+    assert cfg.scan is not None and cfg.axes[0].reference["kind"] == "file"
+    np.testing.assert_array_equal(cfg.axes[1].reference["values"], cfg.scan.y_um)
+    out = daemon.run(cfg, duration_s=cfg.scan.samples / 1000 + 1.0, record_path=str(tmp_path / "raster.npz"))
+    assert out.exit_code == 0 and "reference ended" in out.reason, out.reason
+    result = report.report(tmp_path / "raster.npz", tmp_path / "rep", frequency_hz=2.5)
+    grid = result["raster.grid"]
+    # The ideal plants and the paper's model: every pixel lands within a small share of the range.
+    assert 0 < grid["rms_percent"] <= grid["max_percent"] < 1.0
+    assert (tmp_path / "rep" / "grid.png").stat().st_size > 10_000
+
+
+SCAN_REFUSED = [
+    (lambda d: d.update(scan=RASTER), "[axis.reference] with [scan]: the scan gives the first two axes' references"),
+    (lambda d: [a.pop("reference") for a in d["axis"]] and d.update(scan={**RASTER, "lines": 1}),
+     "[scan] lines must be"),
+    (lambda d: [a.pop("reference") for a in d["axis"]] and d.update(scan={**RASTER, "turns": 3}),
+     "[scan] unknown key(s) turns for kind = 'raster'"),
+    (lambda d: [a.pop("reference") for a in d["axis"]] and d.update(scan={"kind": "zigzag", "range_um": 1.0}),
+     "[scan] kind = 'zigzag': must be one of raster, spiral, lissajous"),
+    (lambda d: d.update(axis=d["axis"][:1], scan=RASTER), "[scan]: only with two or more [[axis]] tables"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), SCAN_REFUSED)
+def test_a_scan_that_cannot_be_run_is_refused(change: Any, message: str) -> None:
+    with pytest.raises(config.ConfigError) as e:
+        parse(_edit(change))
+    assert message in str(e.value)

@@ -2,8 +2,8 @@
 
 Sections: ``[bus]`` (passed to ``can.Bus`` as is), ``[device]`` (the node the daemon drives and
 the link profile it speaks), ``[daemon]``, ``[amplifier]``, ``[model]``, ``[sensor]``,
-``[reference]``, ``[record]``, ``[coupling]``. Errors name the key, the value and the allowed
-range.
+``[reference]``, ``[record]``, ``[coupling]``, ``[scan]``. Errors name the key, the value and
+the allowed range.
 
 Several axes: one to ``MAX_AXES`` (the Rust loop's, 4) ``[[axis]]`` tables instead of ``[model]``, ``[sensor]`` and
 ``[reference]``, each with its ``name``, its ``output`` and ``input`` channels (what they number
@@ -39,9 +39,11 @@ from piezolin import _toml as tomllib
 from piezolin import busconfig, profiles
 from piezolin._native import DAC_DEFAULTS, MAX_AXES, BoucWen, LoopConfig, Mode, Model, ParameterError
 from piezolin.checks import BOOL, NODE_ID, NUMBER, STR, Check, num, one_of
-from piezolin.coupling import Coupling, read_file
 from piezolin.cia301.bits import BudgetError
+from piezolin.coupling import Coupling, read_file
 from piezolin.model_file import BOUC_WEN_KEYS, MODEL_KEYS, model_from_dict, read_model_file
+from piezolin.scan import SCAN_KEYS, Scan
+from piezolin.scan import from_table as scan_from_table
 
 
 class ConfigError(ParameterError):
@@ -101,6 +103,9 @@ SCHEMA: dict[str, dict[str, Check]] = {
         "initial": num(-1e6, 1e6),
     },
     "record": {"path": STR, "can_log": STR},
+    # The first two axes' references as a scan pattern (piezolin.scan, which checks the values).
+    "scan": {k: (lambda v: True, "a scan parameter") for k in (
+        "kind", "range_um", "approach_s", *{key for keys in SCAN_KEYS.values() for key in keys})},
     # The axes' cross-coupling (with [[axis]] tables): the matrix, or the file `piezolin coupling` wrote.
     "coupling": {
         "matrix": (lambda v: isinstance(v, list) and all(isinstance(row, list) and all(
@@ -124,6 +129,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "reference": {"stall_timeout_s": 5.0},
     "record": {},
     "coupling": {},
+    "scan": {},
 }
 
 #: The reference keys only Python reads (the loop is handed the samples and the socket's start).
@@ -200,6 +206,8 @@ class Config:
     #: The axes' cross-coupling, removed from the references before the compensators (None:
     #: none given).
     coupling: Coupling | None = None
+    #: ``[scan]``'s pattern, which the first two axes follow (None: each axis its own reference).
+    scan: Scan | None = None
     #: Every axis, in the ``[[axis]]`` tables' order (one, unnamed, without them); the fields
     #: above of one axis (``model``, ``reference``, ``loop``, …) are the first's.
     axes: list[Axis] = field(default_factory=list)
@@ -238,7 +246,8 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         sections[name] = {**DEFAULTS[name], **_checked(name, data.get(name, {}), schema)}
     profile, device = _device(data.get("device", {}), sections["daemon"])
     d = sections["daemon"]
-    axes = _axes(data, sections, base) if "axis" in data else [_axis("", None, None, sections, base)]
+    pattern = _scan(sections["scan"], data, d) if sections["scan"] else None
+    axes = _axes(data, sections, base, pattern) if "axis" in data else [_axis("", None, None, sections, base)]
     if len(axes) > profile.max_axes:
         raise ConfigError(f"[[axis]]: {len(axes)} axes, but the {profile.name} profile drives "
                           f"{profile.max_axes} at most")
@@ -258,7 +267,17 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
     return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=first.amplifier, model_mode=mode,
                   model=first.model, sensor_offset_um=first.sensor_offset_um, reference=first.reference,
                   record=sections["record"], loop=first.loop, profile=profile, link_settings=settings,
-                  bus_load=load_, source=source, raw=data, coupling=coupling, axes=axes)
+                  bus_load=load_, source=source, raw=data, coupling=coupling, scan=pattern, axes=axes)
+
+
+def _scan(table: dict[str, Any], data: dict[str, Any], d: dict[str, Any]) -> Scan:
+    """``[scan]``'s pattern at the daemon's rate (the first two ``[[axis]]`` tables follow it)."""
+    if not isinstance(data.get("axis"), list) or len(data["axis"]) < 2:
+        raise ConfigError("[scan]: only with two or more [[axis]] tables (the first two follow the scan: X, then Y)")
+    try:
+        return scan_from_table(table, float(d["rate_hz"]))
+    except (ParameterError, ValueError, TypeError) as e:
+        raise ConfigError(f"[scan] {e}") from e
 
 
 def _coupling(c: dict[str, Any], axes: list[Axis], base: Path) -> Coupling:
@@ -290,8 +309,10 @@ def _coupling(c: dict[str, Any], axes: list[Axis], base: Path) -> Coupling:
     return coupling
 
 
-def _axes(data: dict[str, Any], sections: dict[str, dict[str, Any]], base: Path) -> list[Axis]:
-    """The ``[[axis]]`` tables' axes, each checked as a configuration of one axis is."""
+def _axes(data: dict[str, Any], sections: dict[str, dict[str, Any]], base: Path,
+          pattern: Scan | None) -> list[Axis]:
+    """The ``[[axis]]`` tables' axes, each checked as a configuration of one axis is; with a
+    ``pattern`` the first two follow its X and Y samples."""
     tables = data["axis"]
     if not isinstance(tables, list) or not 1 <= len(tables) <= MAX_AXES or not all(isinstance(t, dict) for t in tables):
         raise ConfigError(f"[[axis]]: 1 to {MAX_AXES} tables (one per axis), got "
@@ -312,6 +333,12 @@ def _axes(data: dict[str, Any], sections: dict[str, dict[str, Any]], base: Path)
                 checked = _checked(name, t.get(name, {}), SCHEMA[name])
                 base_section = sections["amplifier"] if name == "amplifier" else DEFAULTS[name]
                 axis_sections[name] = {**base_section, **checked}
+            if pattern is not None and k < 2:
+                if "reference" in t:
+                    raise ConfigError(f"[axis.reference] with [scan]: the scan gives the first two axes' references "
+                                      f"(X, Y); this axis is its {'XY'[k]}")
+                axis_sections["reference"] = {**DEFAULTS["reference"], "kind": "file", "path": "[scan]",
+                                              "values": (pattern.x_um, pattern.y_um)[k]}
             axis = _axis(own["name"], own.get("output"), own.get("input"), axis_sections, base)
         except ConfigError as e:
             raise ConfigError(f"{where}: {_in_axis(str(e))}") from e
@@ -367,7 +394,7 @@ def _axis(name: str, output: int | None, input_: int | None, sections: dict[str,
     python_key = PYTHON_REFERENCE_KEYS.get(r["kind"])
     if python_key is not None and python_key not in r:
         raise ConfigError(f"[reference] kind = {r['kind']!r} needs {python_key}")
-    if r["kind"] == "file":
+    if r["kind"] == "file" and "values" not in r:  # a scan's axis has its samples already
         r["values"] = _reference_file(base / r["path"])
     if r["kind"] == "socket" and "socket" in d:
         raise ConfigError(f"[daemon] socket = {d['socket']!r}: not with [reference] kind = \"socket\", whose socket "

@@ -33,8 +33,9 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
+from piezolin import scan
 from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_readings, usable
-from piezolin.record import RAMP, TICK_COLUMNS, RecordLike, open_record, reference_column
+from piezolin.record import RAMP, TICK_COLUMNS, Record, RecordLike, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -705,6 +706,57 @@ def plot_lateness(path: Path, runs: Mapping[str, Run | Summary]) -> Path:
     return path
 
 
+def plot_grids(path: Path, raster: scan.Scan, landed: dict[str, scan.GridError]) -> Path:
+    """One panel per run: the commanded pixels (grey) and where they landed (the error
+    magnified so that the run's largest is two pixel pitches, the factor in the title)."""
+    plt = pyplot()
+    _, _, x, y = raster.pixels_um()
+    pitch = raster.range_um[0] / (int(raster.pixel.max()) + 1)
+    fig, axes = plt.subplots(1, len(landed), figsize=(4.2 * len(landed), 4.6), constrained_layout=True)
+    for ax, (name, err) in zip(np.atleast_1d(axes), landed.items()):
+        largest = float(np.nanmax(np.hypot(err.dx_um, err.dy_um)))
+        gain = 2 * pitch / largest if largest > 0 else 1.0
+        ax.plot(x, y, ".", color="0.75", ms=2)
+        ax.plot(x + gain * err.dx_um, y + gain * err.dy_um, ".", color="C3", ms=2)
+        ax.set_title(f"{name}\nlargest {err.max_percent:.2f} %, RMS {err.rms_percent:.2f} % (errors ×{gain:.3g})",
+                     fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [µm]")
+    np.atleast_1d(axes)[0].set_ylabel("y [µm]")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def axis_readings(rec: Record) -> tuple[FloatArray, int]:
+    """Each tick's reading of each axis of a record of several (ticks × axes [µm], NaN where
+    none is trusted: the rules of ``piezolin.readings``, at the tick each answers) and the
+    references' lead [ticks]: reference sample ``k`` is tick ``k + lead``."""
+    index = np.asarray(rec["index"]).astype(np.int64)
+    cols = []
+    for k in range(len(rec.axes or [])):
+        flags, y_tick = np.asarray(rec["flags"][:, k]), np.asarray(rec["y_tick"][:, k])
+        cols.append(aligned_displacement(index, np.asarray(rec["y_um"][:, k]), y_tick, interpolate=False,
+                                         flags=usable(index, flags, y_tick)))
+    return np.column_stack(cols), int(rec.stats.get("reference_lead_ticks", 0))
+
+
+def scan_grid(path: str | Path) -> tuple[scan.Scan, scan.GridError] | None:
+    """Where the pixels of the record's ``[scan]`` landed (its first two axes' readings against
+    the scan, regenerated from the record's configuration at its rate), or None for a record
+    without a scan."""
+    with open_record(path) as rec:
+        table = rec.config.get("scan")
+        if not table or rec.axes is None or len(rec.axes) < 2:
+            return None
+        pattern = scan.from_table(table, float(rec.config.get("daemon", {}).get("rate_hz", 1000.0)))
+        y, lead = axis_readings(rec)
+    xy = np.full((pattern.samples, 2), np.nan)
+    got = y[lead:lead + pattern.samples, :2]
+    xy[:got.shape[0]] = got
+    return pattern, scan.grid_error(pattern, xy[:, 0], xy[:, 1])
+
+
 def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None,
            frequency_hz: float | None = None, window_s: tuple[float, float] | None = None,
            chunk_rows: int = CHUNK_ROWS) -> dict[str, Any]:
@@ -712,7 +764,8 @@ def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None
     read in chunks (``summarize``), in memory that does not grow with it; ``window_s``
     ``(start, end)`` [s]: of the steady periods in that part of the runs. A record of several
     axes is reported axis by axis, each under ``STEM.AXIS``, at its own reference's frequency
-    unless ``frequency_hz``."""
+    unless ``frequency_hz``. A record of a ``[scan]`` also gets ``STEM.grid``, where its pixels
+    landed (``scan_grid``: largest and RMS distance in % of the range), and ``grid.png``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = _summaries(record, frequency_hz, window_s, chunk_rows)
@@ -725,6 +778,11 @@ def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None
     for name, run in runs.items():
         result[name] = {**asdict(run.metrics), "steady_s": list(run.steady_s), "daemon": daemon_summary(run),
                         "mode": run.mode}
+    grids = {Path(p).stem: g for p in (record, vs) if p is not None and (g := scan_grid(p)) is not None}
+    for name, (_, err) in grids.items():
+        result[f"{name}.grid"] = {"max_percent": err.max_percent, "rms_percent": err.rms_percent}
+    if grids:
+        plot_grids(out / "grid.png", next(iter(grids.values()))[0], {name: err for name, (_, err) in grids.items()})
     plot_loop_readings(out / "loops.png", {name: run.loop for name, run in runs.items()}, f, compensated_runs(runs))
     plot_traces(out / "tracking.png", {name: run.tracking for name, run in runs.items()})
     plot_lateness(out / "lateness.png", runs)

@@ -248,6 +248,45 @@ def lissajous(fs_hz: float, range_um: float | tuple[float, float], *, fx_hz: flo
     return Scan(fs, x + cx, y + cy, np.zeros(n, np.int64), np.arange(n, dtype=np.int64), (rx, ry))
 
 
+#: ``[scan]``'s keys by kind (besides ``kind``, ``range_um`` and ``approach_s``): each scan
+#: function's keyword arguments.
+SCAN_KEYS = {
+    "raster": ("lines", "line_rate_hz", "pixels", "turn_s", "slow"),
+    "spiral": ("turns", "duration_s", "velocity"),
+    "lissajous": ("fx_hz", "fy_hz", "duration_s", "phase_rad"),
+}
+
+
+def from_table(table: dict[str, Any], fs_hz: float) -> Scan:
+    """The scan a ``[scan]`` table describes at ``fs_hz`` (the daemon's rate), led in from
+    rest over ``approach_s`` (default 0.5 s): ``kind`` (raster, spiral, lissajous),
+    ``range_um`` (one span or ``[x, y]``) and that kind's keyword arguments (``SCAN_KEYS``).
+    ``ParameterError`` naming a missing, unknown or bad key."""
+    t = dict(table)
+    kind = t.pop("kind", None)
+    if kind not in SCAN_KEYS:
+        raise ParameterError(f"kind = {kind!r}: must be one of {', '.join(SCAN_KEYS)}")
+    if "range_um" not in t:
+        raise ParameterError("range_um is required (the scan's span [µm], or [x, y])")
+    rng = t.pop("range_um")
+    approach_s = t.pop("approach_s", 0.5)
+    unknown = set(t) - set(SCAN_KEYS[kind])
+    if unknown:
+        raise ParameterError(f"unknown key(s) {', '.join(sorted(unknown))} for kind = {kind!r}; allowed: "
+                             f"{', '.join(SCAN_KEYS[kind])}")
+    span = tuple(rng) if isinstance(rng, list) else rng
+    try:
+        if kind == "raster":
+            pattern = raster(fs_hz, span, **t)
+        elif kind == "spiral":
+            pattern = spiral(fs_hz, span, **t)
+        else:
+            pattern = lissajous(fs_hz, span, **t)
+    except TypeError as e:  # a required keyword missing
+        raise ParameterError(f"kind = {kind!r}: {e}") from e
+    return pattern.from_rest(approach_s)
+
+
 def grid_error(scan: Scan, x_um: npt.ArrayLike, y_um: npt.ArrayLike) -> GridError:
     """Where each pixel of ``scan`` landed: the readings ``x_um``, ``y_um`` (one per sample of
     the scan, NaN where none) averaged over each pixel's samples that have both, against the

@@ -167,32 +167,10 @@ def run_xy(out_dir: Path, schedule: XySchedule = XY_FULL, seed: int = 0) -> dict
         **runs,
         "elapsed_s": time.monotonic() - t0,
     }
-    plot_grids(out_dir / "xy_grid.png", raster, landed)
+    report.plot_grids(out_dir / "xy_grid.png", raster, landed)
     (out_dir / "report.json").write_text(json.dumps(result, indent=2) + "\n")
     (out_dir / "report.md").write_text(markdown(result))
     return result
-
-
-def plot_grids(path: Path, raster: scan.Scan, landed: dict[str, scan.GridError]) -> Path:
-    """One panel per run: the commanded pixels (grey) and where they landed (the error
-    magnified so that the run's largest is two pixel pitches, the factor in the title)."""
-    plt = report.pyplot()
-    _, _, x, y = raster.pixels_um()
-    pitch = raster.range_um[0] / (int(raster.pixel.max()) + 1)
-    fig, axes = plt.subplots(1, len(landed), figsize=(4.2 * len(landed), 4.6), constrained_layout=True)
-    for ax, (name, err) in zip(np.atleast_1d(axes), landed.items()):
-        largest = float(np.nanmax(np.hypot(err.dx_um, err.dy_um)))
-        gain = 2 * pitch / largest if largest > 0 else 1.0
-        ax.plot(x, y, ".", color="0.75", ms=2)
-        ax.plot(x + gain * err.dx_um, y + gain * err.dy_um, ".", color="C3", ms=2)
-        ax.set_title(f"{name}\nlargest {err.max_percent:.2f} %, RMS {err.rms_percent:.2f} % (errors ×{gain:.3g})",
-                     fontsize=9)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [µm]")
-    np.atleast_1d(axes)[0].set_ylabel("y [µm]")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def markdown(r: dict[str, Any]) -> str:
