@@ -184,8 +184,9 @@ def test_the_loop_refuses_axes_it_cannot_tick_together() -> None:
     with pytest.raises(ParameterError, match="1 to 4 axes, got 5"):
         RtLoop(config=[loop_config(1000, 1.0)] * 5, rows_path=None, rows_metadata="")
     rt = RtLoop(config=[loop_config(1000, 1.0)] * 2, rows_path=None, rows_metadata="")
-    with pytest.raises(InputError, match="reading must be a Reading or a tuple of 2 Readings"):
-        rt.tick((Reading(1.0),))
+    for wrong in ((Reading(1.0),), Reading(1.0)):  # one axis's reading would leave the other's stale
+        with pytest.raises(InputError, match="reading must be a tuple of 2 Readings"):
+            rt.tick(wrong)
     rt.finish(False)
 
 
@@ -261,7 +262,8 @@ def test_the_coupling_is_removed_before_the_compensators(tmp_path: Path) -> None
         plain = _y_over_x_percent(rec)
     with coupled_run(tmp_path, "decoupled", refs, coupling={"matrix": K}) as rec:
         decoupled = _y_over_x_percent(rec)
-        assert rec["yr_um"][100].tolist() == [pytest.approx(rec["yr_um"][100, 0]), 0.0]  # the record keeps r
+        # The record keeps the references, not what the decoupling made of them: Y's is 0.
+        assert np.all(rec["yr_um"][:, 1][np.isfinite(rec["yr_um"][:, 1])] == 0.0) and np.ptp(rec["u_v"][:, 1]) > 1.0
     assert plain == pytest.approx(5.0, abs=0.3)
     assert decoupled < 0.3, (plain, decoupled)
 
@@ -339,7 +341,8 @@ def test_a_raster_scan_drives_the_first_two_axes_and_the_report_draws_its_grid(t
     np.testing.assert_array_equal(cfg.axes[1].reference["values"], cfg.scan.y_um)
     out = daemon.run(cfg, duration_s=cfg.scan.samples / 1000 + 1.0, record_path=str(tmp_path / "raster.npz"))
     assert out.exit_code == 0 and "reference ended" in out.reason, out.reason
-    result = report.report(tmp_path / "raster.npz", tmp_path / "rep", frequency_hz=2.5)
+    result = report.report(tmp_path / "raster.npz", tmp_path / "rep")  # no frequency: the scan's axes by their grid
+    assert "raster.x" not in result and "raster.y" not in result
     grid = result["raster.grid"]
     # The ideal plants and the paper's model: every pixel lands within a small share of the range.
     assert 0 < grid["rms_percent"] <= grid["max_percent"] < 1.0

@@ -628,6 +628,24 @@ def test_two_axes_through_the_module_and_both_fail_safe(channel: str, clock: Clo
         module.bus.shutdown()
 
 
+def test_an_output_without_its_fail_safe_is_refused_at_start(channel: str, clock: Clock) -> None:
+    dev = Cia401Device([Plant(**IDEAL), Plant(**IDEAL)], node_id=N, now=clock.now)
+    module = OnBus(dev, channel, clock)
+    module.poll()
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+    net.connect()
+    try:
+        axes = {"output_channels": (1, 2), "input_channels": (1, 2)}
+        started(net, module, **axes)
+        net.send_message(0x000, nmt.command(nmt.ENTER_PRE_OPERATIONAL, N))
+        dev.values[(analog.AO_ERROR_MODE, 2)] = 0  # output 2 would keep its voltage if the daemon died
+        with pytest.raises(StartupError, match=r"output 2's error mode 0x6443:02 is 0, expected 1"):
+            started(net, module, configure=False, **axes)
+    finally:
+        net.disconnect()
+        module.bus.shutdown()
+
+
 def test_coupled_sensors_read_each_others_axes(clock: Clock) -> None:
     # Y's sensor reads 5 % of X (and X's 2 % of Y): a coupled XY stage behind one module.
     x, y = Plant(**IDEAL), Plant(**IDEAL)

@@ -220,7 +220,7 @@ _AT_REST = {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}
 def _parsed(config: Any, data: dict[str, Any], reference: dict[str, Any], base: Path, axis: str | None) -> Any:
     """``data`` in voltage mode following ``reference`` (of ``[[axis]]`` tables: axis ``axis``
     follows it, the others rest at 0 V); ``ConfigError`` naming a missing or unknown axis."""
-    d = {k: v for k, v in data.items() if k not in ("model", "reference", "coupling")}
+    d = {k: v for k, v in data.items() if k not in ("model", "reference", "coupling", "scan")}
     tables = data.get("axis")
     if tables is None:
         if axis is not None:

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from piezolin import _toml as tomllib
-from piezolin._native import InputError, ParameterError
+from piezolin._native import MAX_AXES, InputError, ParameterError
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -48,8 +48,8 @@ class Coupling:
             k = np.array(self.matrix, dtype=np.float64)  # a copy: the caller's array may change
         except (TypeError, ValueError) as e:
             raise ParameterError(f"the coupling matrix must be a square array of numbers, got {self.matrix!r}") from e
-        if k.ndim != 2 or k.shape[0] != k.shape[1] or not 1 <= k.shape[0] <= 4:
-            raise ParameterError(f"the coupling matrix must be square with 1 to 4 axes, got shape {k.shape}")
+        if k.ndim != 2 or k.shape[0] != k.shape[1] or not 1 <= k.shape[0] <= MAX_AXES:
+            raise ParameterError(f"the coupling matrix must be square with 1 to {MAX_AXES} axes, got shape {k.shape}")
         bad = np.argwhere(~np.isfinite(k))
         if bad.size:
             i, j = bad[0]
@@ -106,8 +106,8 @@ def identify_coupling(records: Sequence[npt.ArrayLike]) -> Coupling:
     axis did not move or a sensor has too few readings."""
     records = list(records)
     axes = len(records)
-    if not 1 <= axes <= 4:
-        raise ParameterError(f"one record per axis, 1 to 4 axes, got {axes}")
+    if not 1 <= axes <= MAX_AXES:
+        raise ParameterError(f"one record per axis, 1 to {MAX_AXES} axes, got {axes}")
     k = np.eye(axes)
     for j, rec in enumerate(records):
         try:

@@ -301,7 +301,8 @@ def recover(rows_path: str | Path, out: str | Path | None = None) -> str:
         "rows": n,
         "missed_ticks": skipped,
         "ticks": n - skipped,
-        "sensor_offset_um": meta.get("sensor_offset_um", 0.0),
+        # One per axis in a record of [[axis]] tables.
+        "sensor_offset_um": meta.get("sensor_offset_um", 0.0) if axes else float(meta.get("sensor_offset_um", 0.0)),
         # One row per deadline, skipped ones included: the deadlines give the rate.
         "rate_hz": 1e9 * (n - 1) / (last_deadline - first_deadline) if last_deadline > first_deadline
         else float(meta.get("config", {}).get("daemon", {}).get("rate_hz", 1000.0)),
@@ -436,6 +437,13 @@ class Record:
                 f.close()
 
 
+def axis_config(config: dict[str, Any], name: str) -> dict[str, Any]:
+    """A run's configuration as one axis's: its ``[[axis]]`` table's sections (``reference``,
+    ``model``, …) in place of the shared ones, the other axes' tables left out."""
+    own = next((t for t in config.get("axis", []) if isinstance(t, dict) and t.get("name") == name), {})
+    return {**{k: v for k, v in config.items() if k != "axis"}, **own}
+
+
 class AxisRecord:
     """One axis of a record of several (``Record.axis``): the record's interface (``rows``,
     ``columns``, ``record[name]``, ``read``, ``chunks``, ``stats``, ``mode``,
@@ -447,9 +455,7 @@ class AxisRecord:
         self.record, self.name, self._k = record, name, record.axes.index(name)
         self.path, self.rows, self.stats, self.mode = record.path, record.rows, record.stats, record.mode
         self.reference_column, self.columns = record.reference_column, record.columns
-        tables = record.config.get("axis", [])
-        own = next((t for t in tables if isinstance(t, dict) and t.get("name") == name), {})
-        self.config = {**{k: v for k, v in record.config.items() if k != "axis"}, **own}
+        self.config = axis_config(record.config, name)
 
     def _one(self, name: str, a: npt.NDArray[Any]) -> npt.NDArray[Any]:
         return a if name in TICK_COLUMNS else a[:, self._k]

@@ -35,7 +35,7 @@ import numpy.typing as npt
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
 from piezolin import scan
 from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_readings, usable
-from piezolin.record import RAMP, TICK_COLUMNS, Record, RecordLike, open_record, reference_column
+from piezolin.record import RAMP, TICK_COLUMNS, Record, RecordLike, axis_config, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -131,11 +131,10 @@ def _load_run(path: Path, axis: str | None) -> Run:
             raise InputError(f"{path}: damaged record (its statistics or configuration is not a JSON object)")
         cols = {c: z[c] for c in ("index", "deadline_ns", "send_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
         yr_col = z[ref]
-        if k is not None:  # the axis's own columns
+        if k is not None and axis is not None:  # the axis's own columns
             cols = {c: a if c in TICK_COLUMNS else a[:, k] for c, a in cols.items()}
             yr_col = yr_col[:, k]
-            cfg = {**{key: v for key, v in cfg.items() if key != "axis"},
-                   **next(t for t in cfg.get("axis", []) if t.get("name") == axis)}
+            cfg = axis_config(cfg, axis)
     n = cols["index"].size
     if n == 0 or any(c.size != n for c in (*cols.values(), yr_col)):
         raise InputError(f"{path}: the record holds no rows" if n == 0 else
@@ -410,12 +409,16 @@ def _summarize(rec: RecordLike, frequency_hz: float | None, window_s: tuple[floa
 
 def _summaries(path: str | Path, frequency_hz: float | None, window_s: tuple[float, float] | None,
                chunk_rows: int) -> dict[str, Summary]:
-    """The record's summary under its file's stem, or each axis's under ``STEM.AXIS``."""
+    """The record's summary under its file's stem, or each axis's under ``STEM.AXIS``; without
+    ``frequency_hz``, the axes a ``[scan]`` drives are left to its grid (``scan_grid``): a scan
+    has no one frequency."""
     stem = Path(path).stem
     axes = record_axes(path)
     if axes is None:
         return {stem: summarize(path, frequency_hz, window_s, chunk_rows)}
-    return {f"{stem}.{a}": summarize(path, frequency_hz, window_s, chunk_rows, axis=a) for a in axes}
+    with open_record(path) as rec:
+        scanned = 2 if rec.config.get("scan") and frequency_hz is None else 0
+    return {f"{stem}.{a}": summarize(path, frequency_hz, window_s, chunk_rows, axis=a) for a in axes[scanned:]}
 
 
 def _reference_frequency(config: dict[str, Any]) -> float | None:
@@ -769,9 +772,10 @@ def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = _summaries(record, frequency_hz, window_s, chunk_rows)
-    f = next(iter(runs.values())).frequency_hz
+    f = next(iter(runs.values())).frequency_hz if runs else frequency_hz
     if vs is not None:
-        runs.update(_summaries(vs, frequency_hz or f, window_s, chunk_rows))
+        # Records of one axis compare at one frequency; several axes, each at its own.
+        runs.update(_summaries(vs, frequency_hz if record_axes(record) else frequency_hz or f, window_s, chunk_rows))
     result: dict[str, Any] = {"frequency_hz": f}
     if window_s is not None:
         result["window_s"] = list(window_s)
@@ -783,8 +787,10 @@ def report(record: str | Path, out_dir: str | Path, vs: str | Path | None = None
         result[f"{name}.grid"] = {"max_percent": err.max_percent, "rms_percent": err.rms_percent}
     if grids:
         plot_grids(out / "grid.png", next(iter(grids.values()))[0], {name: err for name, (_, err) in grids.items()})
-    plot_loop_readings(out / "loops.png", {name: run.loop for name, run in runs.items()}, f, compensated_runs(runs))
-    plot_traces(out / "tracking.png", {name: run.tracking for name, run in runs.items()})
-    plot_lateness(out / "lateness.png", runs)
+    if runs:
+        plot_loop_readings(out / "loops.png", {name: run.loop for name, run in runs.items()}, f or 0.0,
+                           compensated_runs(runs))
+        plot_traces(out / "tracking.png", {name: run.tracking for name, run in runs.items()})
+        plot_lateness(out / "lateness.png", runs)
     (out / "report.json").write_text(json.dumps(result, indent=2) + "\n")
     return result

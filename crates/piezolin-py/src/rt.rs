@@ -145,37 +145,67 @@ impl PyReading {
 }
 
 /// What to send this tick.
-#[pyclass(module = "piezolin._native", name = "Tick", frozen, get_all)]
+#[pyclass(module = "piezolin._native", name = "Tick", frozen)]
 pub struct PyTick {
-    /// Tick index (deadline number since the start).
-    index: u64,
-    /// The int16 DAC code to send (of the first axis).
-    code: i16,
-    /// The voltage it stands for [V] (of the first axis).
-    u_v: f64,
-    /// Every axis's DAC code, in the axes' order.
-    codes: Vec<i16>,
-    /// Every axis's voltage [V], in the axes' order.
-    u_vs: Vec<f64>,
-    /// Where the loop is after this tick.
-    phase: PyPhase,
-    /// Deadlines skipped before this one.
-    skipped: u64,
-    /// How late the wake-up was [ns].
-    lateness_ns: u64,
+    out: rt::TickOut,
 }
 
 #[pymethods]
 impl PyTick {
+    /// Tick index (deadline number since the start).
+    #[getter]
+    fn index(&self) -> u64 {
+        self.out.index
+    }
+    /// The int16 DAC code to send (of the first axis).
+    #[getter]
+    fn code(&self) -> i16 {
+        self.out.code
+    }
+    /// The voltage it stands for [V] (of the first axis).
+    #[getter]
+    fn u_v(&self) -> f64 {
+        self.out.u_v
+    }
+    /// Every axis's DAC code, in the axes' order.
+    #[getter]
+    fn codes(&self) -> Vec<i16> {
+        self.out.codes[..self.out.axes].to_vec()
+    }
+    /// Every axis's voltage [V], in the axes' order.
+    #[getter]
+    fn u_vs(&self) -> Vec<f64> {
+        self.out.u_vs[..self.out.axes].to_vec()
+    }
+    /// Where the loop is after this tick.
+    #[getter]
+    fn phase(&self) -> PyPhase {
+        self.out.phase.into()
+    }
+    /// Deadlines skipped before this one.
+    #[getter]
+    fn skipped(&self) -> u64 {
+        self.out.skipped
+    }
+    /// How late the wake-up was [ns].
+    #[getter]
+    fn lateness_ns(&self) -> u64 {
+        self.out.lateness_ns
+    }
+
     fn __repr__(&self) -> String {
+        let t = &self.out;
+        let values = if t.axes == 1 {
+            format!("code={}, u_v={:?}", t.code, t.u_v)
+        } else {
+            format!("codes={:?}, u_vs={:?}", &t.codes[..t.axes], &t.u_vs[..t.axes])
+        };
         format!(
-            "Tick(index={}, codes={:?}, u_vs={:?}, phase={}, skipped={}, lateness_ns={})",
-            self.index,
-            self.codes,
-            self.u_vs,
-            self.phase.repr(),
-            self.skipped,
-            self.lateness_ns
+            "Tick(index={}, {values}, phase={}, skipped={}, lateness_ns={})",
+            t.index,
+            PyPhase::from(t.phase).repr(),
+            t.skipped,
+            t.lateness_ns
         )
     }
 }
@@ -204,11 +234,12 @@ pub struct PyStats {
     clipped: u64,
     slewed: u64,
     faults: u64,
-    /// Rows lost because the record ring was full.
+    /// Rows lost because the record ring was full (ticks: with several axes, a tick's rows
+    /// are kept or lost together).
     ring_overflow: u64,
-    /// Rows the writer could not store (a write error).
+    /// Rows the writer could not store (a write error), in ticks.
     rows_lost: u64,
-    /// Rows the writer has stored so far.
+    /// Rows the writer has stored so far, in ticks (one row per axis each).
     rows_recorded: u64,
     /// Whether the reference ran out (a file or chirp reference).
     reference_ended: bool,
@@ -255,9 +286,9 @@ impl PyStats {
 /// What the record's writer stored when the run finished.
 #[pyclass(module = "piezolin._native", name = "Finished", frozen, get_all)]
 pub struct PyFinished {
-    /// Rows stored (in the rows file, or counted without one).
+    /// Rows stored (in the rows file, or counted without one), in ticks (one row per axis each).
     rows: u64,
-    /// Rows lost after a write error.
+    /// Rows lost after a write error, in ticks.
     lost: u64,
     /// The first write error, or None.
     error: Option<String>,
@@ -688,16 +719,7 @@ impl PyRtLoop {
     fn tick(&mut self, py: Python<'_>, reading: &Bound<'_, PyAny>) -> PyResult<Option<PyTick>> {
         self.take(reading)?;
         let (inner, readings) = (&mut self.inner, &self.readings);
-        Ok(py.detach(|| inner.tick_axes(readings)).map(|t| PyTick {
-            index: t.index,
-            code: t.code,
-            u_v: t.u_v,
-            codes: t.codes[..t.axes].to_vec(),
-            u_vs: t.u_vs[..t.axes].to_vec(),
-            phase: t.phase.into(),
-            skipped: t.skipped,
-            lateness_ns: t.lateness_ns,
-        }))
+        Ok(py.detach(|| inner.tick_axes(readings)).map(|out| PyTick { out }))
     }
 
     /// Takes `reading` as `tick` does and waits (GIL released) for the next tick, at most
@@ -797,14 +819,20 @@ impl PyRtLoop {
     /// `reading` (a Reading, or a tuple of one per axis) into `self.readings`.
     fn take(&mut self, reading: &Bound<'_, PyAny>) -> PyResult<()> {
         self.readings.clear();
-        if let Ok(r) = reading.cast::<PyReading>() {
-            self.readings.push(r.get().value());
-            return Ok(());
-        }
         let axes = self.inner.axes();
+        if axes == 1 {
+            if let Ok(r) = reading.cast::<PyReading>() {
+                self.readings.push(r.get().value());
+                return Ok(());
+            }
+        }
         let bad = || {
             errors::input(
-                format!("reading must be a Reading or a tuple of {axes} Readings (one per axis), got {reading}"),
+                if axes == 1 {
+                    format!("reading must be a Reading or a tuple of 1 Reading, got {reading}")
+                } else {
+                    format!("reading must be a tuple of {axes} Readings (one per axis), got {reading}")
+                },
                 Cause::named("reading"),
             )
         };

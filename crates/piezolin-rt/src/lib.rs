@@ -325,20 +325,6 @@ impl<C: Clock> RtLoop<C> {
         self
     }
 
-    /// Readings are positions relative to rest, as references are: `offset_um` [µm, finite],
-    /// the sensor's reading with the actuator at rest (0 V, relaxed), is taken off every
-    /// reading of the first axis before it is recorded. Default 0: readings are recorded as the
-    /// sensor gives them. (Several axes: [`AxisSpec::sensor_offset_um`].)
-    ///
-    /// # Panics
-    /// If `offset_um` is not finite.
-    #[must_use]
-    pub fn with_sensor_offset_um(mut self, offset_um: f64) -> Self {
-        assert!(offset_um.is_finite(), "sensor offset must be finite, got {offset_um}");
-        self.axes[0].sensor_offset_um = offset_um;
-        self
-    }
-
     /// Where the loop is.
     pub fn phase(&self) -> Phase {
         self.phase
@@ -384,7 +370,7 @@ impl<C: Clock> RtLoop<C> {
     /// Ticks whose rows were lost because the record ring was full (0 unless the writer
     /// thread fell behind).
     pub fn ring_overflow(&self) -> u64 {
-        self.recorder.overflow().div_ceil(self.axes.len() as u64)
+        self.recorder.overflow() / self.axes.len() as u64
     }
 
     /// Start the safe stop: from the next tick the voltage ramps to 0 V.
@@ -487,13 +473,15 @@ impl<C: Clock> RtLoop<C> {
         self.take_readings(readings);
         if self.pending {
             self.pending = false;
-            for a in &mut self.axes {
+            let mut rows = [Row::default(); MAX_AXES];
+            for (out, a) in rows.iter_mut().zip(&self.axes) {
                 let mut row = a.pending;
                 if row.send_ns == 0 {
                     row.send_ns = now;
                 }
-                self.recorder.push(a.close(row));
+                *out = a.close(row);
             }
+            self.recorder.push_all(&rows[..self.axes.len()]);
         }
         if self.phase == Phase::Done {
             if self.rest_ticks == 0 {
@@ -509,10 +497,11 @@ impl<C: Clock> RtLoop<C> {
             // model holds it too.
             let deadline = self.sched.deadline_of(i);
             let (yr, ahead, _) = if running { self.references(i, deadline) } else { NO_REFERENCES };
-            for (k, a) in self.axes.iter_mut().enumerate() {
+            let mut rows = [Row::default(); MAX_AXES];
+            for (k, (out, a)) in rows.iter_mut().zip(&mut self.axes).enumerate() {
                 a.pipeline.hold(ahead[k]);
                 let u = a.pipeline.u_v();
-                self.recorder.push(Row {
+                *out = Row {
                     index: i,
                     deadline_ns: deadline,
                     send_ns: 0,
@@ -522,8 +511,9 @@ impl<C: Clock> RtLoop<C> {
                     y_um: a.last.y_um,
                     y_tick: a.last.tick,
                     flags: flags::SKIPPED | a.last.flags,
-                });
+                };
             }
+            self.recorder.push_all(&rows[..self.axes.len()]);
         }
         // Every axis's reference first: one that ended stops them all this tick.
         let (yr, ahead) = if running {
@@ -624,15 +614,17 @@ impl<C: Clock> RtLoop<C> {
         if self.pending {
             self.pending = false;
             let now = self.clock.now_ns();
-            for a in &mut self.axes {
+            let mut rows = [Row::default(); MAX_AXES];
+            for (out, a) in rows.iter_mut().zip(&self.axes) {
                 let mut row = a.pending;
                 if sent {
                     row.send_ns = now;
                 } else {
                     row.flags |= flags::SKIPPED;
                 }
-                self.recorder.push(a.close(row));
+                *out = a.close(row);
             }
+            self.recorder.push_all(&rows[..self.axes.len()]);
         }
         self.writer.take().map(record::Writer::finish).unwrap_or_default()
     }
@@ -780,8 +772,15 @@ mod tests {
     fn readings_are_recorded_relative_to_rest() {
         // A sensor reading -5.9 µm with the actuator at rest: a reading of -2.4 µm is 3.5 µm
         // from rest, in the references' coordinates.
-        let mut l = rt(None, Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 1.0, phase_rad: 0.0 })
-            .with_sensor_offset_um(-5.9);
+        let safety = Safety { u_min_v: -80.0, u_max_v: 80.0, slew_v_per_s: f64::INFINITY };
+        let axis = AxisSpec {
+            reference: Reference::Sine { amp: 0.0, freq_hz: 0.0, offset: 1.0, phase_rad: 0.0 },
+            pipeline: Pipeline::new(Mode::Voltage, safety, Dac::default(), 1e-3).unwrap(),
+            ramp_v_per_s: 400.0,
+            sensor_offset_um: -5.9,
+        };
+        let clock = FakeClock { now: 0, read_ns: 100, stall: None, sleeps: 0 };
+        let mut l = RtLoop::with_axes(clock, 1_000_000, 0, vec![axis], 4096, Sink::Memory, 1_000_000);
         l.tick(Reading::NONE);
         l.tick(Reading::at(-5.9, 0)); // closes row 0
         l.tick(Reading::at(-2.4, 1)); // closes row 1

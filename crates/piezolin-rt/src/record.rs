@@ -226,6 +226,21 @@ impl Recorder {
         }
     }
 
+    /// Queues `rows` (a tick's, one per axis) for the writer, all of them or, when the ring
+    /// cannot take them all, none (each counted as an overflow): the rows of a tick stay
+    /// together, so a reader that takes them `rows.len()` at a time never misplaces one.
+    #[inline]
+    pub fn push_all(&mut self, rows: &[Row]) {
+        if self.producer.slots() < rows.len() {
+            self.overflow += rows.len() as u64;
+            return;
+        }
+        for &row in rows {
+            // Cannot fail: only this producer fills the ring, and there was room for all.
+            let _ = self.producer.push(row);
+        }
+    }
+
     /// Rows lost because the ring was full (a failure to report, never silent).
     pub fn overflow(&self) -> u64 {
         self.overflow
@@ -388,6 +403,23 @@ pub fn channel(capacity: usize, sink: Sink) -> (Recorder, Writer) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_full_ring_drops_whole_ticks_so_every_row_stays_with_its_axis() {
+        // A ring of 5 rows nobody drains: two ticks of two axes fit (4 rows); the third tick's
+        // two rows do not fit the one slot left and are dropped together.
+        let (producer, mut consumer) = rtrb::RingBuffer::new(5);
+        let mut recorder = Recorder { producer, overflow: 0 };
+        for k in 0..3 {
+            recorder.push_all(&[
+                Row { index: k, u_v: 1.0, ..Row::default() },
+                Row { index: k, u_v: 2.0, ..Row::default() },
+            ]);
+        }
+        assert_eq!(recorder.overflow(), 2, "the third tick's rows, both");
+        let got: Vec<(u64, f64)> = std::iter::from_fn(|| consumer.pop().ok()).map(|r| (r.index, r.u_v)).collect();
+        assert_eq!(got, [(0, 1.0), (0, 2.0), (1, 1.0), (1, 2.0)]);
+    }
 
     use std::time::Instant;
 

@@ -29,6 +29,24 @@ from piezolin.profiles.cia401.settings import DEFAULT_NODE_ID, MAX_CHANNELS, Set
 from piezolin.sim.plant import Plant
 
 
+def _axis_channels(context: Context) -> tuple[tuple[int, int], ...]:
+    """Each ``[[axis]]`` table's (output, input) channels, an axis without them taking its
+    number's; ``ProfileError`` naming the axis whose channel is not one of the module's or is
+    another axis's."""
+    channels = tuple((ax.output or k, ax.input or k) for k, ax in enumerate(context.axes, start=1))
+    for which, key in enumerate(("output", "input")):
+        seen: dict[int, str] = {}
+        for ax, pair in zip(context.axes, channels):
+            ch = pair[which]
+            given = "" if getattr(ax, key) is not None else " (its number: not given)"
+            if not 1 <= ch <= 0xFE:
+                raise ProfileError(f"[[axis]] {ax.name!r}: {key} = {ch}: must be a channel 1..254 of the module")
+            if ch in seen:
+                raise ProfileError(f"[[axis]] {ax.name!r}: {key} = {ch}{given} is also [[axis]] {seen[ch]!r}'s")
+            seen[ch] = ax.name
+    return channels
+
+
 def parse_matrix(text: str) -> list[list[float]]:
     """``'1,0.02;0.05,1'`` as rows of numbers (``Coupling`` checks the matrix itself)."""
     try:
@@ -83,8 +101,7 @@ class Cia401Profile(Profile):
         if "eds" in table:
             table["eds"] = context.base / table["eds"]
         own = device.get("daemon_node_id", Settings.daemon_node_id)
-        # Each [[axis]] table's channels; an axis without them takes its number's.
-        channels = tuple((ax.output or k, ax.input or k) for k, ax in enumerate(context.axes, start=1))
+        channels = _axis_channels(context)
         try:
             link = Settings.from_table({**table, "startup_timeout_s": d["startup_timeout_s"]}, d["rate_hz"], own,
                                        channels)

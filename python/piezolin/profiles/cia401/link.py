@@ -80,6 +80,8 @@ class Cia401Link(Link):
         self._emcy_id = emcy.COB_ID + settings.node_id
         self._tpdo_id = settings.tpdo_id
         self._input_bits = settings.input_bits
+        #: One axis: its setpoint and reading without the per-axis sequences.
+        self._one_axis = settings.axes == 1
         #: The tick index of each SYNC sent, by SYNC index (the last ``_TICKS_KEPT``).
         self._tick_of_sync: dict[int, int] = {}
         self._heartbeat_stop = threading.Event()
@@ -171,7 +173,7 @@ class Cia401Link(Link):
         then SYNC."""
         codec = self.codec
         gain = self.amp_gain
-        self.send(codec.setpoint([u / gain for u in tick.u_vs]))
+        self.send(codec.setpoint((tick.u_v / gain,) if self._one_axis else [u / gain for u in tick.u_vs]))
         self.send(codec.sync_frame(time.time()))
         k = codec.producer.sent - 1
         self._tick_of_sync[k] = tick.index
@@ -197,8 +199,11 @@ class Cia401Link(Link):
                     known = r.placed and not r.late and (r.answers == -1 or r.answers in self._tick_of_sync)
                     tick = self._tick_of_sync.get(r.answers, -1) if known else None
                     bits = self._input_bits
-                    each = tuple(reading(y, tick, out_of_range=at_range_end(c, bits)) for y, c in zip(r.y_ums, r.counts))
-                    readings.append(each if len(each) > 1 else each[0])
+                    if self._one_axis:
+                        readings.append(reading(r.y_um, tick, out_of_range=at_range_end(r.count, bits)))
+                    else:
+                        readings.append(tuple(reading(y, tick, out_of_range=at_range_end(c, bits))
+                                              for y, c in zip(r.y_ums, r.counts)))
             elif cob == self._heartbeat_id and len(m.data) == 1:
                 events.append(Heartbeat(m.data[0]))
             elif cob == self._emcy_id and (e := emcy.read(m.data)) is not None:

@@ -91,7 +91,7 @@ class Settings:
                 raise ValueError(f"{name} must name 1 to {MAX_CHANNELS} channels, got {channels}")
             for v in channels:
                 if not 1 <= v <= 0xFE:
-                    raise ValueError(f"{name}: channel {v} is not 1..254")
+                    raise ValueError(f"{name.removesuffix('s')} must be 1..254, got {v}")
             if len(set(channels)) != len(channels):
                 raise ValueError(f"{name} {channels}: a channel serves one axis only")
         if len(self.output_channels) != len(self.input_channels):

@@ -3,8 +3,8 @@
 ``start``: NMT pre-operational; with ``Settings.configure`` the SDO writes of ``configuration``
 (RPDO/TPDO mapping of every axis's channel and transmission type 1, 0x6423 TRUE,
 0x1006/0x1007/0x1019 SYNC, 0x1017 producer and 0x1016 consumer heartbeat, 0x1029, 0x6443/0x6444
-fail-safe at 0 V on every output used); then a read-back
-check that the module will do what the cycle needs (so a module left at its factory defaults
+fail-safe at 0 V on every output used); then a read-back check that the module will do what
+the cycle needs, every output's fail-safe included (so a module left at its factory defaults
 fails here with a clear message when ``configure`` is off); NMT start; wait for the operational
 heartbeat. Every SDO abort or silence is one ``StartupError`` naming the object (``index:sub``)
 and the abort code's meaning.
@@ -132,6 +132,11 @@ def check_ready(access: _Sdo, link: Settings) -> None:
         mapped = [pdo.Entry.decode(access.read(p.mapping, s)) for s in range(1, n + 1)]
         expect(p.mapping, 0, f"{p.label} mapping", mapped == entries, ", ".join(map(str, mapped)) or "empty",
                ", ".join(map(str, entries)))
+    for ch in link.output_channels:  # every output used goes to 0 V by itself on a communication error
+        mode, value = access.read(analog.AO_ERROR_MODE, ch), access.read(analog.AO_ERROR_VALUE, ch)
+        expect(analog.AO_ERROR_MODE, ch, f"output {ch}'s error mode", mode == 1, str(mode), "1 (to the error value)")
+        zero = link.output.count(0.0)
+        expect(analog.AO_ERROR_VALUE, ch, f"output {ch}'s error value", value == zero, str(value), f"{zero} (0 V)")
     got = access.read(od.SYNC_OVERFLOW, 0)
     expect(od.SYNC_OVERFLOW, 0, "SYNC counter overflow", got == link.sync_counter, str(got), str(link.sync_counter))
     got = access.read(od.PRODUCER_HEARTBEAT, 0)
