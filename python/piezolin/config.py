@@ -185,22 +185,15 @@ class Config:
     #: ``profile`` and ``node_id`` (the driven node's), always; the profile's keys as given.
     device: dict[str, Any]
     daemon: dict[str, Any]
-    amplifier: dict[str, Any]
-    model_mode: str
-    model: BoucWen | Model | None
-    #: The sensor's reading at rest [µm], taken off every reading (``[sensor] offset_um`` or
-    #: the model file's; 0 if neither gives one).
-    sensor_offset_um: float
-    reference: dict[str, Any]
     record: dict[str, Any]
-    #: The run's settings as the real-time loop checked them.
-    loop: LoopConfig
     #: The link profile ``[device] profile`` names.
     profile: profiles.Profile
     #: That profile's settings of the link (``Profile.settings``).
     link_settings: Any
     #: The share of ``[bus] bitrate`` the tick's frames take (worst case).
     bus_load: float
+    #: Every axis, in the ``[[axis]]`` tables' order (one, unnamed, without them).
+    axes: list[Axis]
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
     #: The axes' cross-coupling, removed from the references before the compensators (None:
@@ -208,9 +201,36 @@ class Config:
     coupling: Coupling | None = None
     #: ``[scan]``'s pattern, which the first two axes follow (None: each axis its own reference).
     scan: Scan | None = None
-    #: Every axis, in the ``[[axis]]`` tables' order (one, unnamed, without them); the fields
-    #: above of one axis (``model``, ``reference``, ``loop``, …) are the first's.
-    axes: list[Axis] = field(default_factory=list)
+
+    # One axis's settings, the first's: a configuration without ``[[axis]]`` has no other.
+
+    @property
+    def amplifier(self) -> dict[str, Any]:
+        return self.axes[0].amplifier
+
+    @property
+    def model_mode(self) -> str:
+        """``compensated``, ``uncompensated`` or ``voltage``: every axis's."""
+        return str(self.axes[0].loop.mode.value)
+
+    @property
+    def model(self) -> BoucWen | Model | None:
+        return self.axes[0].model
+
+    @property
+    def sensor_offset_um(self) -> float:
+        """The sensor's reading at rest [µm], taken off every reading (``[sensor] offset_um``
+        or the model file's; 0 if neither gives one)."""
+        return self.axes[0].sensor_offset_um
+
+    @property
+    def reference(self) -> dict[str, Any]:
+        return self.axes[0].reference
+
+    @property
+    def loop(self) -> LoopConfig:
+        """The run's settings as the real-time loop checked them."""
+        return self.axes[0].loop
 
     @property
     def named_axes(self) -> bool:
@@ -262,12 +282,10 @@ def parse(data: dict[str, Any], base: Path = Path("."), source: Path | None = No
         load_ = profile.check_budget(settings, context)
     except BudgetError as e:
         raise ConfigError(f"[daemon] rate_hz = {d['rate_hz']:g}: {e}") from e
-    mode = first.loop.mode.value
     coupling = _coupling(sections["coupling"], axes, base) if sections["coupling"] else None
-    return Config(bus=dict(data["bus"]), device=device, daemon=d, amplifier=first.amplifier, model_mode=mode,
-                  model=first.model, sensor_offset_um=first.sensor_offset_um, reference=first.reference,
-                  record=sections["record"], loop=first.loop, profile=profile, link_settings=settings,
-                  bus_load=load_, source=source, raw=data, coupling=coupling, scan=pattern, axes=axes)
+    return Config(bus=dict(data["bus"]), device=device, daemon=d, record=sections["record"], profile=profile,
+                  link_settings=settings, bus_load=load_, axes=axes, source=source, raw=data, coupling=coupling,
+                  scan=pattern)
 
 
 def _scan(table: dict[str, Any], data: dict[str, Any], d: dict[str, Any]) -> Scan:

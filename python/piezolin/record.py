@@ -437,6 +437,12 @@ class Record:
                 f.close()
 
 
+def of_axis(name: str, column: npt.NDArray[Any], k: int) -> npt.NDArray[Any]:
+    """Axis ``k``'s part of the record column ``name`` (ticks × axes), or the column itself
+    for one of the tick's own (``TICK_COLUMNS``)."""
+    return column if name in TICK_COLUMNS else column[:, k]
+
+
 def axis_config(config: dict[str, Any], name: str) -> dict[str, Any]:
     """A run's configuration as one axis's: its ``[[axis]]`` table's sections (``reference``,
     ``model``, …) in place of the shared ones, the other axes' tables left out."""
@@ -458,7 +464,7 @@ class AxisRecord:
         self.config = axis_config(record.config, name)
 
     def _one(self, name: str, a: npt.NDArray[Any]) -> npt.NDArray[Any]:
-        return a if name in TICK_COLUMNS else a[:, self._k]
+        return of_axis(name, a, self._k)
 
     def __getitem__(self, name: str) -> npt.NDArray[Any]:
         return self._one(name, self.record[name])

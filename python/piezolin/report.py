@@ -35,7 +35,7 @@ import numpy.typing as npt
 from piezolin._native import InputError, LoopWidth, Mode, hysteresis_percent, tracking_error
 from piezolin import scan
 from piezolin.readings import RecordReadings, Schedule, aligned_displacement, left_out, sampled_readings, usable
-from piezolin.record import RAMP, TICK_COLUMNS, Record, RecordLike, axis_config, open_record, reference_column
+from piezolin.record import RAMP, Record, RecordLike, axis_config, of_axis, open_record, reference_column
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -132,7 +132,7 @@ def _load_run(path: Path, axis: str | None) -> Run:
         cols = {c: z[c] for c in ("index", "deadline_ns", "send_ns", "u_v", "y_um", "y_tick", "flags") if c in z.files}
         yr_col = z[ref]
         if k is not None and axis is not None:  # the axis's own columns
-            cols = {c: a if c in TICK_COLUMNS else a[:, k] for c, a in cols.items()}
+            cols = {c: of_axis(c, a, k) for c, a in cols.items()}
             yr_col = yr_col[:, k]
             cfg = axis_config(cfg, axis)
     n = cols["index"].size
