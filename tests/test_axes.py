@@ -94,7 +94,9 @@ REFUSED = [
     (lambda d: d.update(axis=[]), "[[axis]]: 1 to 4 tables"),
     (lambda d: [_third_axis(d, name=f"a{k}", output=3 + k, input=3 + k) for k in range(3)],
      "[[axis]]: 1 to 4 tables (one per axis), got 5"),
-    (lambda d: d.update(device={"profile": "piezolin"}), "[[axis]]: 2 axes, but the piezolin profile drives 1 at most"),
+    (lambda d: d.update(device={"profile": "piezolin"}),
+     "2 axes: the piezolin profile's displacement frame of 2 axes is 10 bytes, more than a classic frame's 8: set "
+     "[bus] fd = true (CAN FD) and [bus] data_bitrate"),
     (lambda d: d["device"].update(output={"channel": 1}),
      "[device] output channel = 1: with [[axis]] tables each axis gives its own"),
     (lambda d: d["device"].update(input={"bits": 32}) or _third_axis(d, name="z", output=3, input=3),
@@ -228,12 +230,19 @@ K = [[1.0, 0.02], [0.05, 1.0]]
 
 
 def coupled_run(tmp_path: Path, name: str, references: list[dict[str, Any]], mode: str = "compensated",
-                coupling: dict[str, Any] | None = None, seconds: float = 1.2) -> record.Record:
-    """Two ideal axes behind a module whose sensors are coupled by ``K``, the paper's model on
-    both (the ideal plant's own: the compensator is exact but for the coupling)."""
+                coupling: dict[str, Any] | None = None, seconds: float = 1.2, profile: str = "cia401") -> record.Record:
+    """Two ideal axes behind a module (or, ``profile = "piezolin"``, a two-channel amplifier over
+    CAN FD) whose sensors are coupled by ``K``, the paper's model on both (the ideal plant's
+    own: the compensator is exact but for the coupling)."""
     data = example()
-    data["bus"] = {"interface": "piezolin-sim", "channel": f"axes-{next(_channels)}", "profile": "cia401",
+    data["bus"] = {"interface": "piezolin-sim", "channel": f"axes-{next(_channels)}", "profile": profile,
                    "ideal": True, "channels": 2, "coupling": K}
+    if profile == "piezolin":
+        del data["device"]
+        data["bus"].update(fd=True, data_bitrate=5_000_000)
+        for a in data["axis"]:
+            a.pop("output", None)
+            a.pop("input", None)
     for a, ref in zip(data["axis"], references):
         a["model"] = {"mode": mode, "dp": 1.6, "a": 0.9, "b": 0.008, "gamma": 0.008} if mode != "voltage" else \
             {"mode": "voltage"}
@@ -255,12 +264,13 @@ def _y_over_x_percent(rec: record.Record) -> float:
     return float(100 * np.ptp(y[ok, 1]) / np.ptp(y[ok, 0]))
 
 
-def test_the_coupling_is_removed_before_the_compensators(tmp_path: Path) -> None:
+@pytest.mark.parametrize("profile", ["cia401", "piezolin"])
+def test_the_coupling_is_removed_before_the_compensators(tmp_path: Path, profile: str) -> None:
     # X sweeps, Y should stay at rest: its sensor reads 5 % of X's sweep unless decoupled.
     refs = [{"kind": "sine", "amp": 30.0, "freq_hz": 4.0}, {"kind": "sine", "amp": 0.0, "freq_hz": 0.0}]
-    with coupled_run(tmp_path, "plain", refs) as rec:
+    with coupled_run(tmp_path, "plain", refs, profile=profile) as rec:
         plain = _y_over_x_percent(rec)
-    with coupled_run(tmp_path, "decoupled", refs, coupling={"matrix": K}) as rec:
+    with coupled_run(tmp_path, "decoupled", refs, coupling={"matrix": K}, profile=profile) as rec:
         decoupled = _y_over_x_percent(rec)
         # The record keeps the references, not what the decoupling made of them: Y's is 0.
         assert np.all(rec["yr_um"][:, 1][np.isfinite(rec["yr_um"][:, 1])] == 0.0) and np.ptp(rec["u_v"][:, 1]) > 1.0

@@ -72,9 +72,11 @@ def test_the_dbc_file_has_every_frame_of_the_profile() -> None:
                      "Emcy": 8, "Heartbeat": 1}
 
 
-def test_one_channel_per_frame() -> None:
-    with pytest.raises(p.ProtocolError, match="one channel per frame"):
+def test_a_frame_carries_the_codecs_axes() -> None:
+    with pytest.raises(p.ProtocolError, match=r"^1 axes per frame, got Setpoint\(codes=\(1, 2\)"):
         p.Codec().encode(p.Setpoint((1, 2), 0))
+    with pytest.raises(p.ProtocolError, match="2 axes: one axis per classic frame, 2..4 need CAN FD"):
+        p.Codec(0x10, 2)
 
 
 def test_a_recorded_can_log_decoded_with_the_dbc_matches_the_record(tmp_path: Path) -> None:

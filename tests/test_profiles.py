@@ -50,11 +50,12 @@ from piezolin import checks
 
 
 class Echo(PiezolinProfile):
-    """The piezolin frames at another default node id, with a key of its own."""
+    """The piezolin frames at another default node id, with a key of its own, for one axis."""
 
     name = "echo"
     description = "a test profile"
     default_node_id = 0x33
+    max_axes = 1
     device_keys = {"greeting": checks.STR}
 
     def settings(self, device, context: Context) -> Settings:
@@ -101,6 +102,12 @@ def test_a_profile_registered_by_entry_point_is_configured_run_and_offered(
     bad = cfg_path.read_text().replace('greeting = "hello"', 'greeting = "hello"\nconfigure = true')
     cfg_path.write_text(bad)
     with pytest.raises(config.ConfigError, match=r'\[device\] configure: only for profile = "cia401" \(profile is "echo"\)'):
+        config.load(cfg_path)
+    # More axes than it drives are refused before its settings are asked for.
+    axes = '[[axis]]\nname = "x"\n[axis.model]\nmode = "voltage"\n[axis.reference]\nkind = "sine"\namp = 1.0\nfreq_hz = 1.0\n'
+    two = cfg_path.read_text().split("[model]")[0].replace("\nconfigure = true", "") + axes + axes.replace('"x"', '"y"')
+    cfg_path.write_text(two)
+    with pytest.raises(config.ConfigError, match=r"^\[\[axis\]\]: 2 axes, but the echo profile drives 1 at most$"):
         config.load(cfg_path)
 
 

@@ -4,7 +4,8 @@ python-can interface before anything is opened.
 A key is accepted if the interface's bus class names it as a parameter, or if it is one of
 python-can's generic keys (``GENERIC_KEYS``, which ``BusABC`` or ``can.Bus`` take for every
 interface). A parameter the class needs (no default) must be given. ``bitrate``, if given, is
-a whole number of bit/s > 0, so the bus-load check can be made.
+a whole number of bit/s > 0, so the bus-load check can be made; so is ``data_bitrate`` (CAN
+FD's data phase), which needs ``fd = true`` and is at least ``bitrate``.
 """
 
 from __future__ import annotations
@@ -49,11 +50,21 @@ def check(bus: dict[str, Any]) -> None:
     interface = bus.get("interface")
     if not isinstance(interface, str) or not interface:
         raise BusConfigError("[bus] interface is required: the python-can interface name (socketcan, socketcand, ...)")
-    if "bitrate" in bus:
-        b = bus["bitrate"]
+    for key in ("bitrate", "data_bitrate"):
+        b = bus.get(key, 1)
         if isinstance(b, bool) or not isinstance(b, (int, float)) or not math.isfinite(b) or b != int(b) \
                 or not 0 < b <= MAX_BITRATE:
-            raise BusConfigError(f"[bus] bitrate = {b!r}: must be a whole number of bit/s in (0, {MAX_BITRATE}]")
+            raise BusConfigError(f"[bus] {key} = {b!r}: must be a whole number of bit/s in (0, {MAX_BITRATE}]")
+    fd = bus.get("fd", False)
+    if not isinstance(fd, bool):
+        raise BusConfigError(f"[bus] fd = {fd!r}: must be true (CAN FD) or false")
+    if "data_bitrate" in bus:
+        if not fd:
+            raise BusConfigError(f"[bus] data_bitrate = {bus['data_bitrate']!r}: a CAN FD data phase, needs "
+                                 "[bus] fd = true")
+        if bus["data_bitrate"] < bus.get("bitrate", 1_000_000):
+            raise BusConfigError(f"[bus] data_bitrate = {bus['data_bitrate']!r}: must be at least [bus] bitrate "
+                                 f"({bus.get('bitrate', 1_000_000)}), the arbitration's")
     cls = bus_class(interface)
     params = inspect.signature(cls.__init__).parameters
     named = {n for n, p in params.items() if n != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}

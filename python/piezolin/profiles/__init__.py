@@ -15,6 +15,7 @@ Built in:
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import importlib.metadata
 import pkgutil
@@ -92,6 +93,22 @@ class PlantOption:
     @property
     def dest(self) -> str:
         return self.flag.removeprefix("--").replace("-", "_")
+
+
+def parse_matrix(text: str) -> list[list[float]]:
+    """``'1,0.02;0.05,1'`` as rows of numbers (``Coupling`` checks the matrix itself)."""
+    try:
+        return [[float(x) for x in row.split(",")] for row in text.split(";")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected rows of numbers, entries by ',' and rows by ';', e.g. "
+                                         f"'1,0.02;0.05,1', got {text!r}") from None
+
+
+#: ``piezolin plant --coupling K`` for a profile whose node drives several plants (its
+#: ``make_node`` takes ``coupling``): the sensors' coupling matrix.
+COUPLING_OPTION = PlantOption("--coupling", {"type": parse_matrix, "default": None, "metavar": "K", "help": (
+    "with --channels N: the sensors' coupling matrix, N rows of N gains, rows by ';', e.g. "
+    "'1,0.02;0.05,1' (Y's sensor reads 5 %% of X; default: none)")})
 
 
 class Profile(ABC):

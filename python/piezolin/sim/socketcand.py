@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import can
 
+from piezolin.cia301 import bits
 from piezolin.sim.node import Node
 
 log = logging.getLogger("piezolin.sim")
@@ -179,7 +180,10 @@ class SocketcandServer:
 
 
 def parse_send(item: str) -> can.Message | None:
-    """``< send ID LEN B0 B1 … >`` (hex) as a message, or None for anything else."""
+    """``< send ID LEN B0 B1 … >`` (hex) as a message, or None for anything else. A length
+    above 8 (one of CAN FD's) is a CAN FD frame: python-can's socketcand client writes one so,
+    without its flags, and reads the answers' ``< frame >`` lines of any length (a socketcand
+    daemon for classic CAN refuses them)."""
     parts = item.strip("<> ").split()
     if len(parts) < 3 or parts[0] != "send":
         return None
@@ -189,9 +193,9 @@ def parse_send(item: str) -> can.Message | None:
         data = bytes(int(b, 16) for b in parts[3 : 3 + n])
     except ValueError:
         return None
-    if len(data) != n or n > 8:
+    if len(data) != n or n not in bits.FD_LENGTHS:
         return None
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=len(parts[1]) > 3)
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=len(parts[1]) > 3, is_fd=n > 8)
 
 
 def format_frame(msg: can.Message) -> str:

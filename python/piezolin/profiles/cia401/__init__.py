@@ -13,7 +13,6 @@ SYNC and synchronous PDOs.
 
 from __future__ import annotations
 
-import argparse
 from typing import Any
 
 import can
@@ -21,7 +20,7 @@ from canopen.objectdictionary import ObjectDictionary
 
 from piezolin import checks
 from piezolin.link import StartupError
-from piezolin.profiles import Context, PlantOption, Profile, ProfileError
+from piezolin.profiles import COUPLING_OPTION, Context, PlantOption, Profile, ProfileError
 from piezolin.profiles.cia401 import cycle, startup
 from piezolin.profiles.cia401.device import Cia401Device
 from piezolin.profiles.cia401.link import Cia401Link
@@ -45,15 +44,6 @@ def _axis_channels(context: Context) -> tuple[tuple[int, int], ...]:
                 raise ProfileError(f"[[axis]] {ax.name!r}: {key} = {ch}{given} is also [[axis]] {seen[ch]!r}'s")
             seen[ch] = ax.name
     return channels
-
-
-def parse_matrix(text: str) -> list[list[float]]:
-    """``'1,0.02;0.05,1'`` as rows of numbers (``Coupling`` checks the matrix itself)."""
-    try:
-        return [[float(x) for x in row.split(",")] for row in text.split(";")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected rows of numbers, entries by ',' and rows by ';', e.g. "
-                                         f"'1,0.02;0.05,1', got {text!r}") from None
 
 
 class Cia401Profile(Profile):
@@ -90,9 +80,7 @@ class Cia401Profile(Profile):
             "the sensor's scale on analog input 1 at 16 bits, µm per count (default 0.005: ±163.8 µm)")}),
         PlantOption("--sample-after-output", {"action": "store_true", "default": None, "help": (
             "sample the inputs after applying the new output at a SYNC (default: before)")}),
-        PlantOption("--coupling", {"type": parse_matrix, "default": None, "metavar": "K", "help": (
-            "with --channels N: the sensors' coupling matrix, N rows of N gains, rows by ';', e.g. "
-            "'1,0.02;0.05,1' (Y's sensor reads 5 %% of X; default: none)")}),
+        COUPLING_OPTION,
     )
 
     def settings(self, device: dict[str, Any], context: Context) -> Settings:

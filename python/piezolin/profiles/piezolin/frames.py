@@ -1,7 +1,7 @@
 """The piezolin profile's frames (docs/design.md §4), shared by the daemon's link and the
 simulated amplifier node.
 
-Classic frames, 11-bit ids, node id N (default 0x10):
+11-bit ids, node id N (default 0x10):
 
 =================  ===========  =====================  ==========================================
 frame              id           direction              payload
@@ -13,6 +13,13 @@ monitor TPDO2      0x280 + N    amp → daemon           int16 LE output-voltage
 EMCY               0x080 + N    amp → daemon           uint16 error code, uint8 register, 5 bytes
 heartbeat          0x700 + N    amp → daemon           uint8 NMT state
 =================  ===========  =====================  ==========================================
+
+Several axes (``axes`` 2..4) need CAN FD (``fd``): the setpoint and displacement frames keep the
+first axis's field and the sequence where one axis has them and append the other axes' fields
+(int16 codes, int32 nm) after the sequence, zero-padded to the next FD length
+(``setpoint_bytes``, ``displacement_bytes``). With ``fd`` these two tick frames are CAN FD
+frames with the bit-rate switch (one axis: the classic frames' bytes); NMT, monitor, EMCY and
+heartbeat stay classic CiA 301 frames.
 
 The sequence is the setpoint's tick index modulo 2¹⁶ (``SEQ_MODULUS``), and a displacement
 frame echoes the sequence of the setpoint it was sampled at: it wraps after 6.5 s at 10 kHz, so
@@ -100,51 +107,83 @@ class Heartbeat:
 Frame = Union[Nmt, Setpoint, Displacement, Monitor, Emcy, Heartbeat]
 
 
-#: Payload bytes of the frames sent every tick: the setpoint (int16 code, uint16 sequence)
-#: and the displacement answering it (int32 nm, uint16 sequence).
-SETPOINT_BYTES, DISPLACEMENT_BYTES = 4, 6
+#: The most axes one node drives (one setpoint and one displacement frame for all).
+MAX_AXES = 4
 
 
-#: Worst-case bits on the bus per tick: a setpoint (95 bits) and the displacement answering it
-#: (115 bits), stuff bits included (``piezolin.cia301.bits``).
+def setpoint_bytes(axes: int, fd: bool = False) -> int:
+    """The setpoint frame's payload [bytes]: ``axes`` int16 codes and the uint16 sequence
+    (4 for one axis), padded to a CAN FD length with ``fd``."""
+    return bits.fd_length(2 * axes + 2) if fd else 2 * axes + 2
+
+
+def displacement_bytes(axes: int, fd: bool = False) -> int:
+    """The displacement frame's payload [bytes]: ``axes`` int32 readings and the uint16
+    sequence (6 for one axis), padded to a CAN FD length with ``fd``."""
+    return bits.fd_length(4 * axes + 2) if fd else 4 * axes + 2
+
+
+#: One classic axis's tick: the setpoint (95 bits) and the displacement answering it (115
+#: bits), stuff bits included (``piezolin.cia301.bits``).
+SETPOINT_BYTES, DISPLACEMENT_BYTES = setpoint_bytes(1), displacement_bytes(1)
 TICK_BITS = bits.frame_bits(SETPOINT_BYTES) + bits.frame_bits(DISPLACEMENT_BYTES)
+
+
+def fd_tick_bits(axes: int) -> list[tuple[int, int]]:
+    """The tick's two CAN FD frames' worst-case ``(nominal, data)`` bits (``bits.fd_frame_bits``)."""
+    return [bits.fd_frame_bits(setpoint_bytes(axes, True)), bits.fd_frame_bits(displacement_bytes(axes, True))]
 
 
 class Codec:
     """Encodes and decodes the protocol's frames for one node."""
 
-    def __init__(self, node_id: int = DEFAULT_NODE_ID) -> None:
+    def __init__(self, node_id: int = DEFAULT_NODE_ID, axes: int = 1, fd: bool = False) -> None:
         if not 1 <= node_id <= 0x7F:
             raise ProtocolError(f"node id must be 1..127, got {node_id}")
+        if not 1 <= axes <= MAX_AXES or (axes > 1 and not fd):
+            raise ProtocolError(f"{axes} axes: one axis per classic frame, 2..{MAX_AXES} need CAN FD")
         self.node_id = node_id
+        self.axes = axes
+        self.fd = fd
         self.setpoint_id = 0x200 + node_id
         self.displacement_id = 0x180 + node_id
         self.monitor_id = 0x280 + node_id
         self.emcy_id = emcy.COB_ID + node_id
         self.heartbeat_id = nmt.HEARTBEAT_COB_ID + node_id
-        # One channel: a second int32 reading beside the 16-bit sequence would need 10 bytes.
-        self._sp = struct.Struct("<hH")
-        self._disp = struct.Struct("<iH")
-        #: The setpoint's payload written into a message's data in place (``Setpoint`` bytes).
+        more = axes - 1
+        self.setpoint_bytes, self.displacement_bytes = setpoint_bytes(axes, fd), displacement_bytes(axes, fd)
+        self._sp = struct.Struct(f"<hH{more}h{self.setpoint_bytes - 2 * axes - 2}x")
+        self._disp = struct.Struct(f"<iH{more}i{self.displacement_bytes - 4 * axes - 2}x")
+        #: The setpoint's payload written into a message's data in place: ``(buffer, 0, code₁,
+        #: seq, code₂, …)`` (``Setpoint`` bytes).
         self.pack_setpoint_into = self._sp.pack_into
-        #: A displacement payload's ``(nm, seq)`` (``Displacement`` bytes).
+        #: A displacement payload's ``(nm₁, seq, nm₂, …)``, in wire order (``Displacement`` bytes).
         self.unpack_displacement = self._disp.unpack
+
+    def message(self, arbitration_id: int, data: bytes | bytearray, tick_frame: bool = True) -> can.Message:
+        """A frame: a tick frame (setpoint, displacement) of this codec's kind, CAN FD with the
+        bit-rate switch or classic; any other classic."""
+        fd = self.fd and tick_frame
+        return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=fd,
+                           bitrate_switch=fd)
 
     def encode(self, frame: Frame) -> can.Message:
         if isinstance(frame, Nmt):
-            return _msg(nmt.COB_ID, nmt.command(frame.command, frame.node))
-        if isinstance(frame, (Setpoint, Displacement)) and len(_values(frame)) != 1:
-            raise ProtocolError(f"one channel per frame, got {frame!r}")
+            return self.message(nmt.COB_ID, nmt.command(frame.command, frame.node), tick_frame=False)
+        if isinstance(frame, (Setpoint, Displacement)) and len(_values(frame)) != self.axes:
+            raise ProtocolError(f"{self.axes} axes per frame, got {frame!r}")
         if isinstance(frame, Setpoint):
-            return _msg(self.setpoint_id, self._sp.pack(*frame.codes, frame.seq % SEQ_MODULUS))
+            first, *more = frame.codes
+            return self.message(self.setpoint_id, self._sp.pack(first, frame.seq % SEQ_MODULUS, *more))
         if isinstance(frame, Displacement):
-            return _msg(self.displacement_id, self._disp.pack(*frame.nm, frame.seq % SEQ_MODULUS))
+            first, *more = frame.nm
+            return self.message(self.displacement_id, self._disp.pack(first, frame.seq % SEQ_MODULUS, *more))
         if isinstance(frame, Monitor):
-            return _msg(self.monitor_id, struct.pack("<hB", frame.code, frame.status))
+            return self.message(self.monitor_id, struct.pack("<hB", frame.code, frame.status), tick_frame=False)
         if isinstance(frame, Emcy):
-            return _msg(self.emcy_id, emcy.payload(frame.error_code, frame.register, frame.data[:5]))
+            return self.message(self.emcy_id, emcy.payload(frame.error_code, frame.register, frame.data[:5]), tick_frame=False)
         if isinstance(frame, Heartbeat):
-            return _msg(self.heartbeat_id, bytes([frame.state]))
+            return self.message(self.heartbeat_id, bytes([frame.state]), tick_frame=False)
         raise ProtocolError(f"not a protocol frame: {frame!r}")
 
     def decode(self, msg: can.Message) -> Frame:
@@ -162,12 +201,12 @@ class Codec:
             return Nmt(d[0], d[1])
         if i == self.setpoint_id:
             need(self._sp.size, "setpoint")
-            *codes, seq = self._sp.unpack(d)
-            return Setpoint(tuple(codes), seq)
+            first, seq, *more = self._sp.unpack(d)
+            return Setpoint((first, *more), seq)
         if i == self.displacement_id:
             need(self._disp.size, "displacement")
-            *nm, seq = self._disp.unpack(d)
-            return Displacement(tuple(nm), seq)
+            first, seq, *more = self._disp.unpack(d)
+            return Displacement((first, *more), seq)
         if i == self.monitor_id:
             need(3, "monitor")
             code, status = struct.unpack("<hB", d)
@@ -184,10 +223,6 @@ class Codec:
 
 def _values(frame: Setpoint | Displacement) -> tuple[int, ...]:
     return frame.codes if isinstance(frame, Setpoint) else frame.nm
-
-
-def _msg(arbitration_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
 @dataclass
@@ -240,15 +275,17 @@ class Receiver:
             return None
         return Emcy(e.code, e.register, e.info)
 
-    def displacement(self, msg: can.Message) -> tuple[int, int] | None:
+    def displacement(self, msg: can.Message) -> tuple[int, ...] | None:
         """``accept`` for a frame on the displacement id, without making the frame: its
-        ``(nm, seq)``, or None when ``accept`` would give none (then counted as it counts).
-        The daemon's tick reads one per tick."""
+        ``(nm₁, seq, nm₂, …)`` (``Codec.unpack_displacement``), or None when ``accept`` would
+        give none (then counted as it counts). The daemon's tick reads one per tick."""
         d = msg.data
-        if len(d) != DISPLACEMENT_BYTES or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+        if len(d) != self.codec.displacement_bytes or msg.is_extended_id or msg.is_error_frame \
+                or msg.is_remote_frame:
             self.accept(msg)  # rejected there, counted and logged
             return None
-        nm, seq = self.codec.unpack_displacement(d)
+        fields = self.codec.unpack_displacement(d)
+        seq = fields[1]
         last = self._last_seq.get(Displacement)
         if last is not None:
             delta = (seq - last) % SEQ_MODULUS
@@ -257,7 +294,7 @@ class Receiver:
                 return None
             self.lost += delta - 1
         self._last_seq[Displacement] = seq
-        return nm, seq
+        return fields
 
     def reset_sequence(self) -> None:
         self._last_seq.clear()

@@ -74,9 +74,9 @@ class PiezolinLink(Link):
     decoding elsewhere."""
 
     def __init__(self, bus: can.BusABC, node_id: int, startup_timeout_s: float,
-                 logger: can.Listener | None = None) -> None:
+                 logger: can.Listener | None = None, axes: int = 1, fd: bool = False) -> None:
         super().__init__(bus, logger)
-        self.codec = frames.Codec(node_id)
+        self.codec = frames.Codec(node_id, axes, fd)
         self.rx = frames.Receiver(self.codec)
         self.sent = SentTicks()
         self.node_id = node_id
@@ -86,8 +86,7 @@ class PiezolinLink(Link):
         self.listened_ids = frozenset((c.displacement_id, c.heartbeat_id, c.emcy_id, c.monitor_id))
         self.ignored = 0
         #: The setpoint frame, sent with its data rewritten in place each tick.
-        self._setpoint = can.Message(arbitration_id=c.setpoint_id, data=bytearray(frames.SETPOINT_BYTES),
-                                     is_extended_id=False)
+        self._setpoint = c.message(c.setpoint_id, bytearray(c.setpoint_bytes))
         filter_at_source(bus, sorted(self.listened_ids))
 
     def start(self, stop_requested: Callable[[], bool]) -> bool:
@@ -110,20 +109,30 @@ class PiezolinLink(Link):
         return False
 
     def send_setpoint(self, tick: Tick) -> None:
+        """Tick ``tick.index``'s DAC codes, every axis's in one frame."""
         msg = self._setpoint
+        c = self.codec
         if self.logger is not None:  # a log may keep the message to write it later
-            msg = can.Message(arbitration_id=msg.arbitration_id, data=bytearray(frames.SETPOINT_BYTES),
-                              is_extended_id=False)
-        self.codec.pack_setpoint_into(msg.data, 0, tick.code, tick.index % frames.SEQ_MODULUS)
+            msg = c.message(c.setpoint_id, bytearray(c.setpoint_bytes))
+        seq = tick.index % frames.SEQ_MODULUS
+        if c.axes == 1:
+            c.pack_setpoint_into(msg.data, 0, tick.code, seq)
+        else:
+            first, *more = tick.codes
+            c.pack_setpoint_into(msg.data, 0, first, seq, *more)
         self.send(msg)
         self.sent.sent(tick.index)
 
     def drain(self, budget_s: float) -> tuple[list[Readings], list[Event]]:
+        """As ``Link.drain``; with several axes each displacement frame is a tuple of one
+        reading per axis."""
         readings: list[Readings] = []
         events: list[Event] = []
         end = time.perf_counter() + budget_s
         listened = self.listened_ids
         displacement_id = self.codec.displacement_id
+        one_axis = self.codec.axes == 1
+        top = frames.DISPLACEMENT_BITS
         while True:
             m = self.recv(0.0)
             if m is None:
@@ -133,9 +142,13 @@ class PiezolinLink(Link):
             elif m.arbitration_id == displacement_id:  # the tick's reading, without a frame object
                 d = self.rx.displacement(m)
                 if d is not None:
-                    nm, seq = d
-                    readings.append(reading(nm / 1000.0, self.sent.answered(seq),
-                                            out_of_range=at_range_end(nm, frames.DISPLACEMENT_BITS)))
+                    tick = self.sent.answered(d[1])
+                    if one_axis:
+                        nm = d[0]
+                        readings.append(reading(nm / 1000.0, tick, out_of_range=at_range_end(nm, top)))
+                    else:
+                        readings.append(tuple(reading(nm / 1000.0, tick, out_of_range=at_range_end(nm, top))
+                                              for nm in (d[0], *d[2:])))
             else:
                 f = self.rx.accept(m)
                 if isinstance(f, frames.Heartbeat):

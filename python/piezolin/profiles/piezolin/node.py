@@ -7,11 +7,13 @@ from __future__ import annotations
 import random
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
 from piezolin._native import ParameterError
 from piezolin.cia301 import nmt
+from piezolin.coupling import Coupling
 from piezolin.profiles.piezolin import frames as proto
 from piezolin.sim.plant import Plant
 
@@ -79,11 +81,17 @@ class PlantNode:
     that fell inside the stall (the node not looked at for more than ``STALL_S``): it came in
     at some time the process did not run, and applying it only when read would hold the
     voltage before it for the whole stall, an error the daemon did not make. Without
-    ``tick_s`` setpoints take effect when they are read."""
+    ``tick_s`` setpoints take effect when they are read.
+
+    ``plant`` a list: one plant per axis (up to ``proto.MAX_AXES``), driven by one setpoint
+    frame and read in one displacement frame, both CAN FD with several plants; with a
+    ``coupling`` matrix ``K`` the sensors see each other's axes (sensor ``i`` reads
+    ``Σ_j K[i, j]·z_j``, ``piezolin.coupling``). The monitor frame reports the first plant's
+    voltage and every plant's status bits together; an EMCY names no axis."""
 
     def __init__(
         self,
-        plant: Plant,
+        plant: Plant | list[Plant],
         node_id: int = proto.DEFAULT_NODE_ID,
         heartbeat_s: float = 0.1,
         displacement_every: int = 1,
@@ -91,7 +99,15 @@ class PlantNode:
         faults: Faults | None = None,
         now: float | None = None,
         tick_s: float | None = None,
+        coupling: Any = None,
     ) -> None:
+        plants = list(plant) if isinstance(plant, (list, tuple)) else [plant]
+        if not 1 <= len(plants) <= proto.MAX_AXES:
+            raise ParameterError(f"the amplifier drives 1 to {proto.MAX_AXES} plants (one per axis), got {len(plants)}")
+        #: The sensors' coupling matrix (None: each sensor reads its own plant only).
+        self.coupling = None if coupling is None else Coupling(coupling)
+        if self.coupling is not None and self.coupling.axes != len(plants):
+            raise ParameterError(f"a coupling matrix of {self.coupling.axes} axes for {len(plants)} plants")
         if not heartbeat_s > 0:  # NaN too: it would silence the heartbeat
             raise ParameterError(f"heartbeat_s must be > 0, got {heartbeat_s}")
         if displacement_every < 1:
@@ -103,8 +119,11 @@ class PlantNode:
         self.tick_s = tick_s
         self._setpoint_seq: int | None = None
         self._setpoint_at = 0.0
-        self.plant = plant
-        self.codec = proto.Codec(node_id)
+        self.plants = plants
+        #: The first axis's plant (the monitor's voltage).
+        self.plant = plants[0]
+        self._natives = [p.native for p in plants]
+        self.codec = proto.Codec(node_id, len(plants), fd=len(plants) > 1)
         self.rx = proto.Receiver(self.codec)
         self.heartbeat_s = heartbeat_s
         self.displacement_every = displacement_every
@@ -137,7 +156,8 @@ class PlantNode:
     def _advance(self, now: float) -> None:
         dt = now - self._t_last
         if dt > 0:
-            self.plant.native.advance(dt)
+            for n in self._natives:
+                n.advance(dt)
             self._t_last = now
 
     def handle(self, msg: can.Message, now: float) -> list[can.Message]:
@@ -148,24 +168,28 @@ class PlantNode:
         if isinstance(frame, proto.Nmt) and frame.node in (0, self.codec.node_id):
             self._advance(now)
             if frame.command == nmt.START:
-                self.plant.native.enable(True)
+                for n in self._natives:
+                    n.enable(True)
                 self.state = nmt.OPERATIONAL
                 self.rx.reset_sequence()
                 self._setpoint_seq = None
             elif frame.command == nmt.STOP:
-                self.plant.native.enable(False)
+                for n in self._natives:
+                    n.enable(False)
                 self.state = nmt.STOPPED
             out.append(proto.Heartbeat(self.state))
         elif isinstance(frame, proto.Setpoint) and self.state == nmt.OPERATIONAL:
             now = self._takes_effect(frame.seq, now)
             self._advance(now)
             out += self._status_emcy()  # e.g. the watchdog that tripped while it waited for this one
-            self.plant.native.set_code(frame.codes[0])
+            for n, code in zip(self._natives, frame.codes):
+                n.set_code(code)
             self.last_code = frame.codes[0]
-            y_um = self.plant.native.advance(0.0)
+            z_um = [n.advance(0.0) for n in self._natives]
+            sensed = z_um if self.coupling is None else self.coupling.matrix @ z_um
             self.setpoints += 1
             if self.setpoints % self.displacement_every == 0 and not self._in_dropout(now):
-                self._held.append(proto.Displacement((round(y_um * 1000.0),), frame.seq))
+                self._held.append(proto.Displacement(tuple(round(y * 1000.0) for y in sensed), frame.seq))
                 if len(self._held) >= self.faults.batch and not self._stalled():
                     out += self._held
                     self._held = []
@@ -217,7 +241,7 @@ class PlantNode:
 
     def _status_emcy(self) -> list[proto.Frame]:
         """An EMCY for each status bit (over-voltage, saturation, watchdog) set since the last look."""
-        status = self.plant.native.status_bits
+        status = self._status_bits()
         rising = status & ~self._last_status
         self._last_status = status
         return [proto.Emcy(code, 0x05) for bit, code in (
@@ -227,8 +251,15 @@ class PlantNode:
         ) if rising & bit]
 
     def _monitor(self) -> proto.Monitor:
-        n = self.plant.native
-        return proto.Monitor(n.code(n.voltage_v), n.status_bits)
+        n = self._natives[0]
+        return proto.Monitor(n.code(n.voltage_v), self._status_bits())
+
+    def _status_bits(self) -> int:
+        """Every plant's status bits together."""
+        status = 0
+        for n in self._natives:
+            status |= n.status_bits
+        return status
 
     def _stalled(self) -> bool:
         """Whether the displacement frames are held back (``Faults.stall_setpoints``)."""
