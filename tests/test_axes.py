@@ -19,6 +19,7 @@ from piezolin._native import InputError, LoopConfig, Mode, ParameterError, Readi
 from piezolin.link import StartupError
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "xy-cia401.toml"
+FD_EXAMPLE = EXAMPLE.with_name("xy-fd.toml")
 _channels = itertools.count()
 
 
@@ -47,8 +48,18 @@ def test_the_xy_example_configures_two_axes_on_one_module() -> None:
     assert c.bus_load == pytest.approx(1000 * (65 + 2 * 95) / 1e6)
 
 
-def test_every_key_of_the_xy_example_is_commented() -> None:
-    bare = [line for line in EXAMPLE.read_text().splitlines() if "=" in line and not line.startswith("#")
+def test_the_can_fd_example_configures_two_axes_on_one_amplifier() -> None:
+    c = config.parse(tomllib.loads(FD_EXAMPLE.read_text()), base=FD_EXAMPLE.parent)
+    assert [a.name for a in c.axes] == ["x", "y"] and c.scan is not None
+    s = c.link_settings
+    assert (s.axes, s.fd, s.bitrate, s.data_bitrate) == (2, True, 1_000_000, 5_000_000)
+    # Two CAN FD frames, 34 bits each at 1 Mbit/s and 93 + 153 bits at 5 Mbit/s, 5000 times a second.
+    assert c.bus_load == pytest.approx(5000 * (68e-6 + (93 + 153) / 5e6))
+
+
+@pytest.mark.parametrize("path", [EXAMPLE, FD_EXAMPLE], ids=lambda p: p.name)
+def test_every_key_of_the_xy_examples_is_commented(path: Path) -> None:
+    bare = [line for line in path.read_text().splitlines() if "=" in line and not line.startswith("#")
             and "#" not in line]
     assert bare == []
 

@@ -9,6 +9,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -121,3 +122,45 @@ def test_daemon_socket_with_a_socket_reference_is_refused(tmp_path: Path) -> Non
         config.load(cfg)
     cfg.write_text(cfg.read_text().replace('kind = "socket"', 'kind = "sine"\namp = 1.0\nfreq_hz = 1.0'))
     assert config.control_socket(config.load(cfg)) == ("[daemon] socket", str(tmp_path / "d.sock"))
+
+
+def test_status_of_several_axes_gives_each_axis(tmp_path: Path) -> None:
+    """Two axes on one amplifier (CAN FD): the reply and the printed status name each axis with
+    its own reference, voltage and reading."""
+    sock = tmp_path / "xy.sock"
+    cfg = tmp_path / "xy.toml"
+    axis = '[[axis]]\nname = "{}"\n[axis.model]\nmode = "voltage"\n[axis.reference]\nkind = "sine"\namp = 0.0\n' \
+           'freq_hz = 0.0\noffset = {}\n'
+    cfg.write_text('[bus]\ninterface = "piezolin-sim"\nchannel = "status-xy"\nideal = true\nchannels = 2\nfd = true\n'
+                   f'data_bitrate = 5000000\n\n[daemon]\nrate_hz = 1000\nsocket = "{sock}"\nstatus_period_s = 0.05\n\n'
+                   + axis.format("x", 20.0) + axis.format("y", -10.0))
+    proc = subprocess.Popen([sys.executable, "-m", "piezolin", "run", str(cfg), "--quiet", "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_ready(proc)
+        end = time.monotonic() + 30.0
+        s = status.ask(str(sock))
+        while not (all(isinstance(a["y_um"], float) for a in s["axes"]) and s["rows"] > 20):  # NaN: null
+            assert time.monotonic() < end, s  # a snapshot every 50 ms: one with both axes' readings
+            time.sleep(0.02)
+            s = status.ask(str(sock))
+        got = [(a["name"], a["ur_v"], a["u_v"]) for a in s["axes"]]
+        assert got == [("x", 20.0, 20.0), ("y", -10.0, -10.0)], s
+        ys = [a["y_um"] for a in s["axes"]]
+        assert ys[0] > 10.0 and ys[1] < -5.0, s  # each sensor its own axis's (the ideal plant's ~1.6 µm/V)
+        assert (s["ur_v"], s["u_v"], s["y_um"]) == (20.0, 20.0, ys[0])  # the top level: the first axis
+        lines = piezolin_status(str(sock)).stdout.splitlines()
+        assert lines[2].startswith("  axis x     reference +20.000 V, voltage +20.000 V, reading +"), lines
+        assert lines[3].startswith("  axis y     reference -10.000 V, voltage -10.000 V, reading -"), lines
+        assert lines[4].startswith("  record     none: "), lines
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+            c.settimeout(30)
+            c.connect(str(sock))
+            c.sendall(b'{"cmd": "stop"}\n')
+            assert json.loads(c.makefile("rb").readline()) == {"ok": True}
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    assert proc.returncode == 0

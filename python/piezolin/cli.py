@@ -18,7 +18,8 @@ def _demo(args: argparse.Namespace) -> int:
              if (v := getattr(args, k)) is not None and v is not False]  # 0 is given: 0 == False
     if args.xy:
         if given:
-            raise ValueError(f"{', '.join(given)}: not with --xy (its actuator runs offline, without the daemon)")
+            raise ValueError(f"{', '.join(given)}: not with --xy (its own actuator, two axes behind the piezolin "
+                             "profile's amplifier)")
         result = demo.run_xy(out, demo.XY_QUICK if args.quick else demo.XY_FULL)
         print(demo.xy.format_summary(result))
     elif args.paper:
@@ -276,13 +277,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "compares uncompensated, hysteresis-only and complete compensation on a sine, a "
                                    "step held 60 s and a 0.1-20 Hz sweep (about 8 minutes). With --paper: the "
                                    "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked). "
-                                   "With --xy: a raster on a coupled XY actuator, offline (about 5 minutes).")
+                                   "With --xy: a raster on a coupled XY actuator through the daemon (about 10 minutes).")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
     d.add_argument("--quick", action="store_true",
-                   help="shorter holds and sweep (about 3 minutes); with --xy 20 lines at 2 kHz (about 1 minute)")
+                   help="shorter holds and sweep (about 3 minutes); with --xy 20 lines at 2 kHz (about 3 minutes)")
     d.add_argument("--paper", action="store_true", help="the paper's experiment (default 0.1 Hz, as in the paper)")
     d.add_argument("--xy", action="store_true",
-                   help="a 60 µm raster at 10 lines/s on a coupled XY actuator, offline (--quick: 20 lines, 2 kHz)")
+                   help="a 60 µm raster at 10 lines/s on a coupled XY actuator through the daemon at 5 kHz over CAN FD "
+                        "(--quick: 20 lines, 2 kHz)")
     d.add_argument("--frequency", type=float, default=None, help="with --paper: reference frequency in Hz")
     d.add_argument("--ideal-plant", action="store_true",
                    help="with --paper: plant without creep, dynamics and noise")

@@ -366,9 +366,13 @@ class _Session:
         """What the control socket's ``status`` answers (a new dict: the socket's thread reads
         the one it has while the loop makes the next)."""
         loop_stats = {k: v for k, v in st.to_dict().items() if k not in _LIVE_ONLY}
+        ref = record.reference_column(self.cfg.model_mode)
+        axes = {} if not self.cfg.named_axes else {"axes": [
+            {"name": a.name, ref: r, "u_v": u, "y_um": y.y_um}
+            for a, r, u, y in zip(self.cfg.axes, st.references, st.u_vs, self.readings.latest_axes)]}
         return {**loop_stats, "phase": phase, "pid": os.getpid(), "profile": self.cfg.profile.name,
                 "mode": self.cfg.model_mode, "elapsed_s": time.monotonic() - started,
-                record.reference_column(self.cfg.model_mode): st.reference, "y_um": self.readings.latest.y_um,
+                ref: st.reference, "y_um": self.readings.latest.y_um, **axes,
                 "record": self.record_path, "rows": st.rows_recorded,
                 "stop_reason": self._stop_reason[0] if self._stop_reason else None}
 

@@ -126,8 +126,10 @@ class ReadingQueue:
     def __init__(self) -> None:
         self.fresh = self.unknown_tick = self.out_of_range = self.unrecorded = 0
         self.queued: deque[Readings] = deque()
-        #: The newest reading taken in (for the status; the first axis's of several).
+        #: The newest reading taken in (for the status; the first axis's of several), and
+        #: every axis's.
         self.latest = NO_READING
+        self.latest_axes: tuple[Reading, ...] = (NO_READING,)
 
     def take(self, r: Readings) -> None:
         """Queues ``r``; the oldest is dropped (and counted) when the queue is full."""
@@ -136,6 +138,7 @@ class ReadingQueue:
             self.unrecorded += 1
         self.queued.append(r)
         self.latest = first_axis(r)
+        self.latest_axes = r if isinstance(r, tuple) else (r,)
 
     def next(self) -> Readings:
         """The oldest queued reading, for the row being recorded (the queue must not be empty).

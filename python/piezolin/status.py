@@ -69,18 +69,19 @@ def reference_key(s: dict[str, Any]) -> str:
 
 
 def describe(s: dict[str, Any], path: str) -> str:
-    """The reply as a few lines for a person."""
+    """The reply as a few lines for a person (the last values of each axis of several)."""
     ref = reference_key(s)
     unit = " V" if ref == "ur_v" else " µm"
     stop = f" (stopping: {s['stop_reason']})" if s.get("stop_reason") else ""
+    values = [(f"axis {a.get('name', '?')}", a) for a in s["axes"]] if s.get("axes") else [("last", s)]
     return "\n".join([
         f"piezolin daemon at {path}: {s.get('phase', '?')}{stop}, pid {s.get('pid', '?')}, "
         f"{s.get('profile', '?')} link, {s.get('mode', '?')} mode",
         f"  rate       {_num(s.get('rate_hz'), 'g', ' Hz')} for {_num(s.get('elapsed_s'), '.1f', ' s')}: "
         f"{_num(s.get('ticks'), 'd')} ticks, {_num(s.get('missed_ticks'), 'd')} missed, "
         f"lateness p99 {_num(s.get('lateness_p99_us'), '.1f', ' µs')}",
-        f"  last       reference {_num(s.get(ref), '+.3f', unit)}, voltage {_num(s.get('u_v'), '+.3f', ' V')}, "
-        f"reading {_num(s.get('y_um'), '+.3f', ' µm')}",
+        *[f"  {label:10} reference {_num(v.get(ref), '+.3f', unit)}, voltage {_num(v.get('u_v'), '+.3f', ' V')}, "
+          f"reading {_num(v.get('y_um'), '+.3f', ' µm')}" for label, v in values],
         f"  record     {s.get('record') or 'none'}: {_num(s.get('rows'), 'd')} rows, "
         f"{_num(s.get('rows_lost'), 'd')} lost",
     ])

@@ -252,6 +252,10 @@ pub struct PyStats {
     /// The last served tick's reference sample (µm, or V in voltage mode; NaN before the
     /// first tick and on the safe-stop ramp).
     reference: f64,
+    /// Every axis's last voltage [V] and reference sample, in the axes' order (`u_v` and
+    /// `reference` are the first's).
+    u_vs: Vec<f64>,
+    references: Vec<f64>,
 }
 
 #[pymethods]
@@ -797,6 +801,8 @@ impl PyRtLoop {
             reference_lead_ticks: self.inner.lead_ticks(),
             u_v: p.u_v(),
             reference: self.inner.last_reference(),
+            u_vs: self.inner.pipelines().map(rt::Pipeline::u_v).collect(),
+            references: self.inner.last_references().collect(),
         }
     }
 

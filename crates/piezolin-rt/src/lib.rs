@@ -362,6 +362,11 @@ impl<C: Clock> RtLoop<C> {
         self.axes[0].last_reference
     }
 
+    /// Every axis's last reference sample, as [`RtLoop::last_reference`] gives the first's.
+    pub fn last_references(&self) -> impl Iterator<Item = f64> + '_ {
+        self.axes.iter().map(|a| a.last_reference)
+    }
+
     /// Whether a reference ran out (a file or chirp reference).
     pub fn reference_ended(&self) -> bool {
         self.ended

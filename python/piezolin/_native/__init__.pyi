@@ -486,6 +486,12 @@ class Stats:
     def reference(self) -> float:
         """The last served tick's reference sample (µm, or V in voltage mode; NaN before the
         first tick and on the safe-stop ramp)."""
+    @property
+    def u_vs(self) -> list[float]:
+        """Every axis's last voltage [V], in the axes' order."""
+    @property
+    def references(self) -> list[float]:
+        """Every axis's last reference sample, in the axes' order."""
     def to_dict(self) -> _StatsDict:
         """The statistics as a plain dict (for the record's JSON)."""
 

@@ -185,6 +185,11 @@ class Profile(ABC):
         node (``piezolin plant --profile NAME``), empty for the defaults."""
         return ""
 
+    def demo_bus(self, rate_hz: float, axes: int) -> str:
+        """Extra ``[bus]`` lines of a demo configuration of ``axes`` axes at ``rate_hz``
+        against this profile's simulated node, empty for none."""
+        return ""
+
     def demo_plant_args(self, rate_hz: float) -> list[str]:
         """Extra ``piezolin plant`` arguments for a demo run at ``rate_hz``."""
         return []

@@ -21,6 +21,9 @@ log = logging.getLogger("piezolin.sim")
 LOOPBACK = "127.0.0.1"
 #: Longest ``< … >`` item kept while waiting for its end [characters].
 MAX_ITEM = 4096
+#: Longest wait for a frame in a session [s]: the node is looked at (polled) at least this
+#: often while its process runs (``piezolin.profiles.piezolin.node.STALL_S`` counts on it).
+POLL_S = 0.00025
 
 
 class SocketcandServer:
@@ -113,7 +116,7 @@ class SocketcandServer:
         rview = memoryview(rbuf)
         try:
             while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                if sel.select(timeout=0.001):
+                if sel.select(timeout=POLL_S):
                     try:
                         n = conn.recv_into(rbuf)
                     except BlockingIOError:

@@ -140,6 +140,11 @@ class PiezolinProfile(Profile):
             options["tick_s"] = 1.0 / rate
         return options
 
+    def demo_bus(self, rate_hz: float, axes: int) -> str:
+        # Several axes: CAN FD at a data bitrate real transceivers have (5 Mbit/s carries two
+        # axes up to 6.8 kHz, docs/design.md §4).
+        return "fd = true\ndata_bitrate = 5000000\n" if axes > 1 else ""
+
     def demo_plant_args(self, rate_hz: float) -> list[str]:
         # Setpoints that queue up while the plant process stalls (a loaded machine) are applied
         # one tick apart, as the daemon sent them (``PlantNode.tick_s``).

@@ -18,8 +18,8 @@ from piezolin.profiles.piezolin import frames as proto
 from piezolin.sim.plant import Plant
 
 #: A node not looked at (handled or polled) for longer than this [s] was in a stall of its
-#: process: its server looks at least every millisecond while a client talks.
-STALL_S = 0.002
+#: process: its server looks at least every 0.25 ms (``piezolin.sim.socketcand.POLL_S``).
+STALL_S = 0.001
 
 
 @dataclass
