@@ -132,7 +132,7 @@ def test_malformed_frames_raise_naming_the_problem() -> None:
         c.decode(can.Message(arbitration_id=0x210, data=b"\0\0\0", is_extended_id=False))
     with pytest.raises(p.ProtocolError, match=r"unknown id 0x211"):
         c.decode(can.Message(arbitration_id=0x211, data=b"\0\0\0", is_extended_id=False))
-    with pytest.raises(p.ProtocolError, match="not a classic 11-bit"):
+    with pytest.raises(p.ProtocolError, match="not an 11-bit data frame"):
         c.decode(can.Message(arbitration_id=0x210, data=b"\0\0\0", is_extended_id=True))
     with pytest.raises(p.ProtocolError, match="node id must be 1..127"):
         p.Codec(0)

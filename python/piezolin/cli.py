@@ -277,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "compares uncompensated, hysteresis-only and complete compensation on a sine, a "
                                    "step held 60 s and a 0.1-20 Hz sweep (about 8 minutes). With --paper: the "
                                    "paper's experiment (a Bouc-Wen model identified from a sine, the sine tracked). "
-                                   "With --xy: a raster on a coupled XY actuator through the daemon (about 10 minutes).")
+                                   "With --xy: a raster on a coupled XY actuator through the daemon (about 5 minutes).")
     d.add_argument("--out", default="demo-out", help="directory for report and figures (default: demo-out)")
     d.add_argument("--quick", action="store_true",
                    help="shorter holds and sweep (about 3 minutes); with --xy 20 lines at 2 kHz (about 3 minutes)")
@@ -327,8 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
                        f"0x{profiles.get(n).default_node_id:02X} for {n}" for n in profiles.names()) + ")")
     p.add_argument("--seed", type=int, default=None, help="noise and fault seed")
     p.add_argument("--channels", type=int, default=None, metavar="N",
-                   help="axes behind the node: N plants, plant k on the node's output and input k (cia401: 1 to "
-                        "4; with --seed or --random, plant k's seed is SEED + k - 1; default 1)")
+                   help="axes behind the node: N plants, plant k on the node's output and input k (1 to 4; the "
+                        "piezolin profile's several over CAN FD; with --seed or --random, plant k's seed is "
+                        "SEED + k - 1; default 1)")
     p.add_argument("--saturate-v", type=float, default=None, help="fault: amplifier rails at this voltage")
     added: set[str] = set()
     for name in profiles.names():

@@ -57,7 +57,7 @@ from piezolin.config import Config
 from piezolin.link import BusFailure, CanLogRouter, Emergency, Heartbeat, Link, StartupError
 from piezolin.live import LiveControl, LiveSocketError
 from piezolin.notify import Notifier
-from piezolin.readings import NO_READING, ReadingQueue, Readings
+from piezolin.readings import NO_READING, ReadingQueue, Readings, first_axis
 
 EXIT_OK, EXIT_SAFETY, EXIT_CONFIG, EXIT_STARTUP, EXIT_BUS = 0, 1, 2, 3, 4
 #: The signals that ask for the safe stop.
@@ -278,7 +278,7 @@ class _Session:
         self.snapshot: dict[str, Any] = {}
         #: Whether the last tick's setpoint reached the bus.
         self.sent_last = False
-        self.readings = ReadingQueue()
+        self.readings = ReadingQueue(len(cfg.axes))
         self._stop_reason: tuple[str, int] | None = None
         #: When the loop was made (monotonic seconds).
         self.started_at = 0.0
@@ -367,12 +367,14 @@ class _Session:
         the one it has while the loop makes the next)."""
         loop_stats = {k: v for k, v in st.to_dict().items() if k not in _LIVE_ONLY}
         ref = record.reference_column(self.cfg.model_mode)
+        latest = self.readings.latest
+        each = latest if isinstance(latest, tuple) else (latest,)
         axes = {} if not self.cfg.named_axes else {"axes": [
             {"name": a.name, ref: r, "u_v": u, "y_um": y.y_um}
-            for a, r, u, y in zip(self.cfg.axes, st.references, st.u_vs, self.readings.latest_axes)]}
+            for a, r, u, y in zip(self.cfg.axes, st.references, st.u_vs, each, strict=True)]}
         return {**loop_stats, "phase": phase, "pid": os.getpid(), "profile": self.cfg.profile.name,
                 "mode": self.cfg.model_mode, "elapsed_s": time.monotonic() - started,
-                ref: st.reference, "y_um": self.readings.latest.y_um, **axes,
+                ref: st.reference, "y_um": first_axis(latest).y_um, **axes,
                 "record": self.record_path, "rows": st.rows_recorded,
                 "stop_reason": self._stop_reason[0] if self._stop_reason else None}
 
@@ -508,9 +510,9 @@ class _Session:
                     if notifier is not None:
                         if phase != "running":  # a reference that ended began the ramp in the loop
                             self._notify_stopping(self._stop_reason[0] if self._stop_reason else "reference ended")
-                        notifier.status(_status_text(phase, st, readings.latest.y_um))
+                        notifier.status(_status_text(phase, st, first_axis(readings.latest).y_um))
                 if status_stream is not None:
-                    _status_line(status_stream, st, st.u_v, readings.latest.y_um)
+                    _status_line(status_stream, st, st.u_v, first_axis(readings.latest).y_um)
                 if progress is not None:
                     progress(now - started)
         if rest_from is not None:

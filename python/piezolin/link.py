@@ -152,21 +152,22 @@ class Link(ABC):
         self.send(can.Message(arbitration_id=nmt.COB_ID, data=nmt.command(command, node_id), is_extended_id=False))
 
     def recv(self, timeout_s: float) -> can.Message | None:
-        """The next frame received within ``timeout_s`` (logged; one of more than 8 bytes as
-        the CAN FD frame it is), or None. ``BusFailure`` if receiving failed (python-can raised: a lost connection, a line it cannot parse)."""
+        """The next frame received within ``timeout_s`` (logged), or None. ``BusFailure`` if
+        receiving failed (python-can raised: a lost connection, a line it cannot parse)."""
         try:
             msg = self.bus.recv(timeout=timeout_s)
         except Exception as e:  # an interface may raise anything on bad input
             raise BusFailure(f"bus receive failed: {type(e).__name__}: {_first_line(e)}") from e
         if msg is not None:
-            if len(msg.data) > 8:
-                msg.is_fd = True  # python-can's socketcand client drops the flag, not the bytes
             self.log_frame(msg)
         return msg
 
     def log_frame(self, msg: can.Message) -> None:
-        """``msg`` to the CAN log, if there is one (any thread may log)."""
+        """``msg`` to the CAN log, if there is one (any thread may log); one of more than 8
+        bytes as the CAN FD frame it is."""
         if self.logger is not None:
+            if len(msg.data) > 8:
+                msg.is_fd = True  # python-can's socketcand client drops the flag, not the bytes
             with self._log_lock:
                 self.logger(msg)
 

@@ -123,13 +123,11 @@ class ReadingQueue:
     #: frames) empty the queue again.
     MAX_QUEUED = 256
 
-    def __init__(self) -> None:
+    def __init__(self, axes: int = 1) -> None:
         self.fresh = self.unknown_tick = self.out_of_range = self.unrecorded = 0
         self.queued: deque[Readings] = deque()
-        #: The newest reading taken in (for the status; the first axis's of several), and
-        #: every axis's.
-        self.latest = NO_READING
-        self.latest_axes: tuple[Reading, ...] = (NO_READING,)
+        #: The newest reading taken in, for the status (a tuple of one per axis of several).
+        self.latest: Readings = NO_READING if axes == 1 else (NO_READING,) * axes
 
     def take(self, r: Readings) -> None:
         """Queues ``r``; the oldest is dropped (and counted) when the queue is full."""
@@ -137,8 +135,7 @@ class ReadingQueue:
             self.queued.popleft()
             self.unrecorded += 1
         self.queued.append(r)
-        self.latest = first_axis(r)
-        self.latest_axes = r if isinstance(r, tuple) else (r,)
+        self.latest = r
 
     def next(self) -> Readings:
         """The oldest queued reading, for the row being recorded (the queue must not be empty).

@@ -260,7 +260,8 @@ pub struct PyStats {
 
 #[pymethods]
 impl PyStats {
-    /// The statistics as a plain dict (for the record's JSON), keyed by attribute name.
+    /// The scalar statistics as a plain dict (for the record's JSON), keyed by attribute name
+    /// (every attribute but the per-axis `u_vs` and `references`).
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
         d.set_item("rate_hz", self.rate_hz)?;

@@ -47,7 +47,7 @@ _FD_NOMINAL_BITS = 17 + 4 + 13
 def fd_length(data_bytes: int) -> int:
     """The shortest CAN FD payload that holds ``data_bytes`` (0..64) [bytes]."""
     for n in FD_LENGTHS:
-        if n >= data_bytes:
+        if n >= data_bytes >= 0:
             return n
     raise ValueError(f"a CAN FD frame carries 0..64 bytes, got {data_bytes}")
 

@@ -7,8 +7,8 @@ plant processes.
 - ``paper.run_paper`` (``piezolin demo --paper``): the paper's experiment, a Bouc-Wen model
   identified from a sine and the sine tracked with and without it;
 - ``xy.run_xy`` (``piezolin demo --xy``): a raster on a simulated XY actuator whose axes are
-  coupled, offline: uncompensated, hysteresis only, complete, and complete with the coupling
-  removed.
+  coupled, each axis calibrated and the coupling identified through the daemon:
+  uncompensated, hysteresis only, complete, and complete with the coupling removed.
 """
 
 from piezolin.demo.complete import FULL, QUICK, Schedule, run_complete

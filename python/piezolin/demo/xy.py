@@ -5,8 +5,7 @@ the daemon.
    its own over socketcand (the piezolin profile's amplifier over CAN FD: one setpoint and one
    displacement frame carry both axes), two random asymmetric actuators with 5 % of X in Y's
    sensor and −2 % of Y in X's; a fresh process for every run, so each starts from rest (an
-   axis driven hard creeps back for minutes); with two CPUs the daemon's loop on CPU 0 and
-   the plant on CPU 1;
+   axis driven hard creeps back for minutes);
 2. ``piezolin calibrate --axis x`` and ``--axis y`` (``calibration.calibrate``): each axis's
    complete model on its own sensor with the other at 0 V, both sensors recorded; ``piezolin
    coupling`` (``coupling.from_records``) from the two records;
@@ -34,7 +33,6 @@ import numpy as np
 
 from piezolin import config, coupling, daemon, profiles, record, report, scan, sim
 from piezolin.calibration import Calibration, calibrate
-from piezolin.checks import cpu_refusal
 from piezolin.demo.runs import plant_args
 from piezolin.model_file import read_model_file, toml_value
 
@@ -81,7 +79,6 @@ rate_hz = {rate}
 startup_timeout_s = 5.0
 # The plant is a process on this machine: 1 s of heartbeats rides out a loaded VM's stalls.
 heartbeat_timeout_s = 1.0
-{cpu}
 
 [amplifier]
 u_min_v = -{u_max}
@@ -90,9 +87,6 @@ u_max_v = {u_max}
 """
 
 _AT_REST = 'kind = "sine"\namp = 0.0\nfreq_hz = 0.0'
-#: With two CPUs or more, the daemon's loop runs on CPU 0 and the plant process on CPU 1, as
-#: examples/sim10k.toml has them (fewer ticks skipped: bench/README.md).
-_PINNED = cpu_refusal(0) is None and cpu_refusal(1) is None
 
 
 class XyRig:
@@ -110,8 +104,7 @@ class XyRig:
         ``Plant.random_params(2·seed + j)``, drawn for the rate)."""
         k = ";".join(",".join(f"{v:g}" for v in row) for row in self.k)
         return sim.PlantProcess(*plant_args(self.profile, self.schedule.rate_hz, random_seed=2 * self.seed),
-                                "--channels", "2", "--coupling", k, *(["--cpu", "1"] if _PINNED else []),
-                                max_seconds=3600)
+                                "--channels", "2", "--coupling", k, max_seconds=3600)
 
     def write(self, name: str, port: int, models: tuple[str, str], references: tuple[str, str] | None,
               coupling_file: Path | None = None) -> Path:
@@ -127,7 +120,7 @@ class XyRig:
             tables += f"[axis.reference]\n{ref}\n" if references is not None else ""
         path = self.work / f"{name}.toml"
         path.write_text(CFG.format(port=port, bus=p.demo_bus(rate, 2), device=p.demo_device(rate), rate=f"{rate:g}",
-                                   u_max=U_MAX_V, tables=tables, cpu="cpu = 0" if _PINNED else ""))
+                                   u_max=U_MAX_V, tables=tables))
         return path
 
     def calibrate(self, axis: str) -> Calibration:

@@ -42,7 +42,7 @@ class PlantBus(can.BusABC):
     ``node``: the node to talk to (default: ``profile``'s node with ``node_id`` around the
     default plant, or the ideal one with ``ideal``, see ``piezolin.profiles``; ``channels``
     plants, one per axis, their noise seeds 0, 1, …, as ``piezolin plant --channels``, their
-    sensors coupled by ``coupling`` as ``--coupling`` does, the cia401 profile's); ``clock``:
+    sensors coupled by ``coupling`` as ``--coupling`` does); ``clock``:
     the monotonic seconds the node is driven with (tests pass a fake one, with a node made at
     the same ``now``); any further keyword argument is ``BusABC``'s."""
 

@@ -1,14 +1,15 @@
 """The piezolin profile: frames of our own to a custom amplifier node, up to 10 kHz
 (docs/design.md §4).
 
-Per tick one setpoint frame (the DAC code and the tick's 16-bit sequence number) and the
+Per tick one setpoint frame (each axis's DAC code and the tick's 16-bit sequence number) and the
 displacement frame answering it, which echoes the sequence number of the setpoint at whose
 arrival it was sampled; NMT start and stop, the amplifier's heartbeat and EMCYs as in CiA 301.
 Up to four axes share the two tick frames over CAN FD (``[bus] fd = true``): an axis's slot in
 them is its place among the ``[[axis]]`` tables.
 
 - ``frames``: the codec (``Codec``, ``Receiver``), shared by the link and the simulated node;
-  ``piezolin.dbc`` beside it describes the same frames for other tools.
+  ``piezolin.dbc`` beside it describes the same frames for other tools, ``piezolin-fd.dbc``
+  the CAN FD tick frames of several axes.
 - ``link``: the daemon's link (``PiezolinLink``, ``SentTicks``).
 - ``node``: the simulated amplifier (``PlantNode``, ``Faults``).
 """

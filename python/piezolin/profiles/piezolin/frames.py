@@ -140,7 +140,9 @@ class Codec:
     def __init__(self, node_id: int = DEFAULT_NODE_ID, axes: int = 1, fd: bool = False) -> None:
         if not 1 <= node_id <= 0x7F:
             raise ProtocolError(f"node id must be 1..127, got {node_id}")
-        if not 1 <= axes <= MAX_AXES or (axes > 1 and not fd):
+        if not 1 <= axes <= MAX_AXES:
+            raise ProtocolError(f"{axes} axes: a node drives 1..{MAX_AXES}")
+        if axes > 1 and not fd:
             raise ProtocolError(f"{axes} axes: one axis per classic frame, 2..{MAX_AXES} need CAN FD")
         self.node_id = node_id
         self.axes = axes
@@ -189,7 +191,7 @@ class Codec:
     def decode(self, msg: can.Message) -> Frame:
         """The frame in ``msg``; ``ProtocolError`` naming the problem otherwise."""
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-            raise ProtocolError(f"id 0x{msg.arbitration_id:X}: not a classic 11-bit data frame")
+            raise ProtocolError(f"id 0x{msg.arbitration_id:X}: not an 11-bit data frame")
         i, d = msg.arbitration_id, bytes(msg.data)
 
         def need(n: int, what: str) -> None:

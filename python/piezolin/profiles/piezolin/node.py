@@ -1,4 +1,4 @@
-"""The simulated amplifier of the piezolin profile around a ``Plant``, transport-free:
+"""The simulated amplifier of the piezolin profile around one ``Plant`` per axis, transport-free:
 ``handle(msg, now)`` and ``poll(now)`` return the frames to send (``piezolin.sim.node.Node``);
 ``Faults``: what it can inject."""
 
@@ -84,10 +84,12 @@ class PlantNode:
     ``tick_s`` setpoints take effect when they are read.
 
     ``plant`` a list: one plant per axis (up to ``proto.MAX_AXES``), driven by one setpoint
-    frame and read in one displacement frame, both CAN FD with several plants; with a
+    frame and read in one displacement frame, both CAN FD with several plants (with one, once
+    a setpoint came as CAN FD); with a
     ``coupling`` matrix ``K`` the sensors see each other's axes (sensor ``i`` reads
     ``Σ_j K[i, j]·z_j``, ``piezolin.coupling``). The monitor frame reports the first plant's
-    voltage and every plant's status bits together; an EMCY names no axis."""
+    voltage and every plant's status bits together; an EMCY names no axis, and goes out when
+    a bit rises on the node, not again for a second plant while the first still has it."""
 
     def __init__(
         self,
@@ -179,6 +181,7 @@ class PlantNode:
                 self.state = nmt.STOPPED
             out.append(proto.Heartbeat(self.state))
         elif isinstance(frame, proto.Setpoint) and self.state == nmt.OPERATIONAL:
+            self.codec.fd = self.codec.fd or msg.is_fd  # answered as addressed (one axis: either)
             now = self._takes_effect(frame.seq, now)
             self._advance(now)
             out += self._status_emcy()  # e.g. the watchdog that tripped while it waited for this one
