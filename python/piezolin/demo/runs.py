@@ -1,4 +1,4 @@
-"""What both demos share: the daemon's configuration against a plant process, the plant's
+"""What the demos share: the daemon's configuration against a plant process, the plant's
 arguments, and the progress display."""
 
 from __future__ import annotations
@@ -8,15 +8,15 @@ from typing import Any
 
 from piezolin import profiles
 
-#: The daemon's configuration against a ``piezolin plant`` on 127.0.0.1 (``str.format`` keys:
-#: port, device, rate, amplifier, model, reference).
-CFG = """[bus]
+#: The ``[bus]``, ``[device]`` and ``[daemon]`` tables against a ``piezolin plant`` on 127.0.0.1
+#: (``str.format`` keys: port, bus (extra ``[bus]`` lines), device, rate).
+LINK = """[bus]
 interface = "socketcand"
 channel = "can0"
 host = "127.0.0.1"
 port = {port}
 tcp_tune = true
-
+{bus}
 {device}
 [daemon]
 rate_hz = {rate}
@@ -25,7 +25,9 @@ startup_timeout_s = 5.0
 # heartbeats pause as if the amplifier were gone. 1 s (ten heartbeat periods) rides out such
 # stalls; the 0.3 s default, right for hardware, failed the demo on a 0.2 s stall.
 heartbeat_timeout_s = 1.0
-
+"""
+#: A run of one axis (``LINK``'s keys and amplifier, model, reference).
+CFG = LINK + """
 [amplifier]
 u_min_v = -80.0
 u_max_v = 80.0
@@ -43,7 +45,8 @@ def config_text(port: int, profile: str, rate_hz: float, model: str, reference: 
     table against its simulated node): ``model`` and ``reference`` are the lines of those
     tables, ``amplifier`` extra ``[amplifier]`` lines."""
     device = profiles.get(profile).demo_device(rate_hz)
-    return CFG.format(port=port, device=device, rate=rate_hz, model=model, reference=reference, amplifier=amplifier)
+    return CFG.format(port=port, bus="", device=device, rate=rate_hz, model=model, reference=reference,
+                      amplifier=amplifier)
 
 
 def plant_args(profile: str, rate_hz: float, ideal_plant: bool = False, random_seed: int | None = None) -> list[str]:

@@ -33,7 +33,7 @@ import numpy as np
 
 from piezolin import config, coupling, daemon, profiles, record, report, scan, sim
 from piezolin.calibration import Calibration, calibrate
-from piezolin.demo.runs import plant_args
+from piezolin.demo.runs import LINK, plant_args
 from piezolin.model_file import read_model_file, toml_value
 
 U_MAX_V = 75.0
@@ -66,20 +66,8 @@ class XySchedule:
 XY_FULL = XySchedule(rate_hz=5000.0, hold_s=20.0, lines=60, line_rate_hz=10.0, range_um=60.0)
 XY_QUICK = XySchedule(rate_hz=2000.0, hold_s=10.0, lines=20, line_rate_hz=10.0, range_um=60.0)
 
-CFG = """[bus]
-interface = "socketcand"
-channel = "can0"
-host = "127.0.0.1"
-port = {port}
-tcp_tune = true
-{bus}
-{device}
-[daemon]
-rate_hz = {rate}
-startup_timeout_s = 5.0
-# The plant is a process on this machine: 1 s of heartbeats rides out a loaded VM's stalls.
-heartbeat_timeout_s = 1.0
-
+#: A run of the two axes (``runs.LINK``'s keys and u_max, tables).
+CFG = LINK + """
 [amplifier]
 u_min_v = -{u_max}
 u_max_v = {u_max}
