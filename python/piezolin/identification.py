@@ -30,6 +30,7 @@ from piezolin.model_file import (
     load_model,
     model_dict,
     model_from_dict,
+    model_lines,
     read_model_table,
     toml_value,
 )
@@ -161,11 +162,8 @@ class Fit:
         ``selection``: every family's validation, as ``[selection]`` and a table per family."""
         path = Path(path)
         d = self.to_dict()
-        lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)", "[model]"]
-        lines += [f"{k} = {toml_value(v)}" for k, v in d["model"].items() if not isinstance(v, dict)]
-        for table, values in d["model"].items():
-            if isinstance(values, dict):
-                lines += ["", f"[model.{table}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
+        lines = ["# piezolin: identified actuator model (voltage in V, displacement in µm, time in s)",
+                 *model_lines(d["model"])]
         lines += ["", "[fit]"]
         fit = d["fit"]
         lines += [f"{k} = {toml_value(v)}" for k, v in fit.items() if not isinstance(v, dict)]

@@ -196,6 +196,16 @@ def load_model(path: str | Path) -> BoucWen | Model:
         raise ParameterError(f"{path}: {e}") from e
 
 
+def model_lines(model: dict[str, Any]) -> list[str]:
+    """A ``[model]`` table (``model_dict``'s, or a model file's) as the lines of a model file:
+    ``[model]`` with its keys, then each sub-table (``[model.creep]``, …)."""
+    lines = ["[model]"] + [f"{k} = {toml_value(v)}" for k, v in model.items() if not isinstance(v, dict)]
+    for table, values in model.items():
+        if isinstance(values, dict):
+            lines += ["", f"[model.{table}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
+    return lines
+
+
 def toml_value(v: object) -> str:
     """A value as TOML (numbers, booleans, lists of them)."""
     if isinstance(v, list):

@@ -34,7 +34,7 @@ import numpy as np
 from piezolin import config, coupling, daemon, profiles, record, report, scan, sim
 from piezolin.calibration import Calibration, calibrate
 from piezolin.demo.runs import LINK, plant_args
-from piezolin.model_file import read_model_file, toml_value
+from piezolin.model_file import model_lines, read_model_file, toml_value
 
 U_MAX_V = 75.0
 #: The demo's coupling: sensor i reads Σ_j K[i][j]·z_j (X into Y 5 %, Y into X −2 %).
@@ -155,11 +155,8 @@ def static_model_file(complete: Path, out: Path) -> Path:
     """The model file ``complete`` without its creep and dynamics: the static model (its
     hysteresis behind its input map), the same sensor offset."""
     model, offset_um = read_model_file(complete)
-    lines = ["# the static part of " + complete.name, "[model]"]
-    tables = {k: v for k, v in model.items() if isinstance(v, dict) and k not in _DYNAMIC_KEYS}
-    lines += [f"{k} = {toml_value(v)}" for k, v in model.items() if not isinstance(v, dict) and k not in _DYNAMIC_KEYS]
-    for name, values in tables.items():
-        lines += ["", f"[model.{name}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
+    lines = ["# the static part of " + complete.name,
+             *model_lines({k: v for k, v in model.items() if k not in _DYNAMIC_KEYS})]
     if offset_um is not None:
         lines += ["", "[sensor]", f"offset_um = {toml_value(offset_um)}"]
     out.write_text("\n".join(lines) + "\n")
